@@ -1,0 +1,42 @@
+# drivefed — every target bootstraps .venv itself on a fresh machine.
+# CONFIG defaults to every experiment in scenarios/ (scenarios/*.toml).
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+EXTRAS ?= test
+CONFIG ?= $(sort $(wildcard scenarios/*.toml))
+# The stamp names the pyproject hash, so changing dependencies reinstalls.
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
+
+.PHONY: setup scenarios train replay reproduce bench test clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
+	@rm -f $(VENV)/.installed-*
+	@touch $@
+
+scenarios: $(STAMP)
+	$(PY) -m sim generate $(CONFIG)
+
+train: $(STAMP)
+	$(PY) -m federated train $(CONFIG) $(if $(RUNNER),--runner $(RUNNER))
+
+replay: $(STAMP)
+	$(PY) -m federated replay $(CONFIG)
+
+reproduce: $(STAMP)
+	$(MAKE) scenarios train replay CONFIG="$(CONFIG)"
+
+bench: $(STAMP)
+	$(PY) -m benchmarks
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+clean:
+	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,28 @@
+"""Command line: ``python -m federated {train,replay} CONFIG...``."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m federated")
+    sub = parser.add_subparsers(dest="command", required=True)
+    train = sub.add_parser("train", help="train local, pooled, federated and personalized models")
+    train.add_argument("configs", nargs="+", type=Path)
+    train.add_argument("--runner", default=None, help="inprocess (default) or flower; overrides the config")
+    replay = sub.add_parser("replay", help="closed-loop replay of the learned models in SUMO")
+    replay.add_argument("configs", nargs="+", type=Path)
+    args = parser.parse_args(argv)
+    if args.command == "train":
+        from federated.pipeline import train_main
+
+        return train_main(args.configs, runner=args.runner)
+    from federated.replay import replay_main
+
+    return replay_main(args.configs)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
