@@ -1,0 +1,356 @@
+"""Experiment configs: parse and validate a TOML file into frozen dataclasses.
+
+The layout is the contract of docs/ARCHITECTURE.md. Every error is a
+:class:`ConfigError` whose message names the file and the dotted key, e.g.
+``scenarios/x.toml: classes.acc.tau: must be > 0, got -1.0``. The tables ``model``,
+``federated`` and ``replay`` belong to ``federated.config`` and are kept raw in
+:attr:`ExperimentConfig.extra`.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+PROFILE_KINDS = ("cruise", "decel", "accel", "oscillation", "csv")
+EXTRA_TABLES = ("model", "federated", "replay")
+
+# Allowed keys per profile kind: key -> (type, default or REQUIRED). Units in ProfileSpec.
+_REQUIRED = object()
+_PROFILE_KEYS: dict[str, dict[str, tuple[type, Any]]] = {
+    "cruise": {"speed": (float, _REQUIRED), "duration": (float, _REQUIRED)},
+    "decel": {"speed_start": (float, _REQUIRED), "speed_end": (float, _REQUIRED),
+              "rate": (float, _REQUIRED), "start": (float, 0.0), "duration": (float, _REQUIRED)},
+    "accel": {"speed_start": (float, _REQUIRED), "speed_end": (float, _REQUIRED),
+              "rate": (float, _REQUIRED), "start": (float, 0.0), "duration": (float, _REQUIRED)},
+    "oscillation": {"speed_high": (float, _REQUIRED), "speed_low": (float, _REQUIRED),
+                    "decel_rate": (float, _REQUIRED), "accel_rate": (float, _REQUIRED),
+                    "cruise_before": (float, _REQUIRED), "hold_low": (float, _REQUIRED),
+                    "duration": (float, _REQUIRED)},
+    "csv": {"path": (str, _REQUIRED), "time_column": (str, "time"),
+            "speed_column": (str, "speed"), "duration": (float, None)},
+}
+
+
+class ConfigError(ValueError):
+    """A config is malformed; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class ProfileSpec:
+    """One leader speed profile (all speeds m/s, rates m/s² as positive magnitudes, times s).
+
+    ``cruise``: constant ``speed`` for ``duration``.
+    ``decel``/``accel``: ``speed_start`` until ``start``, then a constant ``rate`` ramp to
+    ``speed_end``, held until ``duration``.
+    ``oscillation``: ``speed_high`` for ``cruise_before``, ramp down at ``decel_rate`` to
+    ``speed_low``, hold ``hold_low``, ramp up at ``accel_rate`` to ``speed_high``, cruise
+    until ``duration``.
+    ``csv``: a recorded ``time_column``/``speed_column`` file (``path`` relative to the
+    config), linearly resampled to the step; ``duration`` defaults to the recorded span.
+    """
+
+    name: str
+    kind: str
+    params: tuple[tuple[str, Any], ...]  # sorted (key, value) pairs, validated per kind
+    source: Path  # the config file the profile came from (for messages, csv paths)
+
+    def get(self, key: str) -> Any:
+        return dict(self.params)[key]
+
+    @property
+    def duration(self) -> float | None:
+        """Total time (s), or None for a csv profile that spans its whole file."""
+        return dict(self.params).get("duration")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, **{k: (str(v) if isinstance(v, Path) else v) for k, v in self.params}}
+
+
+@dataclass(frozen=True)
+class VehicleClass:
+    """An AV class of Eq. 1-2: u = k_s·(gap − v·tau − delta) + k_v·(v_leader − v) + k_a·a.
+
+    ``K`` = (k_s 1/s², k_v 1/s, k_a −), ``tau`` s, ``delta`` m, ``a_min`` < 0 < ``a_max``
+    m/s², ``actuator_lag`` τ_a s (0: a = clip(u)), noise σ on the measured gap (m) and
+    speeds (m/s), drawn once per step.
+    """
+
+    name: str
+    K: tuple[float, float, float]
+    tau: float
+    delta: float
+    a_min: float
+    a_max: float
+    actuator_lag: float = 0.0
+    noise_gap: float = 0.0
+    noise_speed: float = 0.0
+
+    @property
+    def k_s(self) -> float:
+        return self.K[0]
+
+    @property
+    def k_v(self) -> float:
+        return self.K[1]
+
+    @property
+    def k_a(self) -> float:
+        return self.K[2]
+
+    def equilibrium_gap(self, speed: float) -> float:
+        """d* = v·τ* + δ* (m)."""
+        return speed * self.tau + self.delta
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"K": list(self.K), "tau": self.tau, "delta": self.delta, "a_min": self.a_min,
+                "a_max": self.a_max, "actuator_lag": self.actuator_lag,
+                "noise_gap": self.noise_gap, "noise_speed": self.noise_speed}
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One AV follower: its class name and the scenarios (profile names) it trains on."""
+
+    name: str
+    class_name: str
+    train: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A parsed experiment; ``name`` is the file stem, ``config_hash`` a sha256 of its content."""
+
+    name: str
+    path: Path
+    seed: int
+    step_length: float
+    profiles: dict[str, ProfileSpec]
+    classes: dict[str, VehicleClass]
+    vehicles: dict[str, VehicleSpec]
+    test: tuple[str, ...]
+    extra: dict[str, dict[str, Any]] = field(default_factory=dict)
+    config_hash: str = ""
+    description: str = ""
+
+    def vehicle_class(self, vehicle: str) -> VehicleClass:
+        return self.classes[self.vehicles[vehicle].class_name]
+
+    def pairs(self) -> list[tuple[str, str, tuple[str, ...]]]:
+        """Every (vehicle, scenario, roles) to simulate, roles ⊆ ("train", "test"), in config order."""
+        out = []
+        for vname, spec in self.vehicles.items():
+            scenarios = list(dict.fromkeys([*spec.train, *self.test]))
+            for scenario in scenarios:
+                roles = tuple(r for r, names in (("train", spec.train), ("test", self.test)) if scenario in names)
+                out.append((vname, scenario, roles))
+        return out
+
+
+class _Reader:
+    """Typed access to one TOML table with messages naming file and dotted key."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def fail(self, key: str, message: str) -> ConfigError:
+        return ConfigError(f"{self.path}: {key}: {message}")
+
+    def table(self, raw: dict, key: str) -> dict:
+        value = raw.get(key.rsplit(".", 1)[-1])
+        if not isinstance(value, dict):
+            raise self.fail(key, f"must be a table, got {_type_name(value)}")
+        return value
+
+    def number(self, value: Any, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(key, f"must be a number, got {_type_name(value)} {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.fail(key, f"must be finite, got {value}")
+        return value
+
+    def check_keys(self, raw: dict, allowed: set[str] | dict, prefix: str) -> None:
+        for key in raw:
+            if key not in allowed:
+                where = f"{prefix}.{key}" if prefix else key
+                raise self.fail(where, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def _type_name(value: Any) -> str:
+    return "missing" if value is None else type(value).__name__
+
+
+def _positive(r: _Reader, value: float, key: str, *, strict: bool = True) -> float:
+    if (value <= 0) if strict else (value < 0):
+        raise r.fail(key, f"must be {'>' if strict else '>='} 0, got {value}")
+    return value
+
+
+def _parse_profile(r: _Reader, name: str, raw: Any) -> ProfileSpec:
+    prefix = f"profiles.{name}"
+    if not isinstance(raw, dict):
+        raise r.fail(prefix, f"must be a table, got {_type_name(raw)}")
+    kind = raw.get("kind")
+    if kind not in PROFILE_KINDS:
+        raise r.fail(f"{prefix}.kind", f"must be one of {', '.join(PROFILE_KINDS)}, got {kind!r}")
+    spec = _PROFILE_KEYS[kind]
+    r.check_keys(raw, {"kind", *spec}, prefix)
+    params: dict[str, Any] = {}
+    for key, (typ, default) in spec.items():
+        where = f"{prefix}.{key}"
+        if key not in raw:
+            if default is _REQUIRED:
+                raise r.fail(where, f"missing (required for kind {kind!r})")
+            params[key] = default
+            continue
+        value = raw[key]
+        if typ is float:
+            params[key] = _positive(r, r.number(value, where), where, strict=key in ("duration", "rate", "decel_rate", "accel_rate"))
+        elif not isinstance(value, str) or not value:
+            raise r.fail(where, f"must be a non-empty string, got {_type_name(value)} {value!r}")
+        else:
+            params[key] = value
+    _check_profile_shape(r, prefix, kind, params)
+    if kind == "csv":
+        csv_path = Path(params["path"])
+        params["path"] = csv_path if csv_path.is_absolute() else (r.path.parent / csv_path)
+        if not params["path"].is_file():
+            raise r.fail(f"{prefix}.path", f"file not found: {params['path']}")
+    return ProfileSpec(name=name, kind=kind, params=tuple(sorted(params.items())), source=r.path)
+
+
+def _check_profile_shape(r: _Reader, prefix: str, kind: str, p: dict[str, Any]) -> None:
+    """Speeds ordered as the kind says and every phase fits inside ``duration``."""
+    if kind in ("decel", "accel"):
+        lower, higher = ("speed_end", "speed_start") if kind == "decel" else ("speed_start", "speed_end")
+        if not p[lower] < p[higher]:
+            raise r.fail(f"{prefix}.speed_end", f"{kind} needs {lower} < {higher}, got {p[lower]} and {p[higher]}")
+        end = p["start"] + abs(p["speed_end"] - p["speed_start"]) / p["rate"]
+        if end > p["duration"] + 1e-9:
+            raise r.fail(f"{prefix}.duration", f"the ramp ends at {end:g} s, after duration {p['duration']:g} s")
+    elif kind == "oscillation":
+        if not p["speed_low"] < p["speed_high"]:
+            raise r.fail(f"{prefix}.speed_low", f"must be < speed_high, got {p['speed_low']} and {p['speed_high']}")
+        span = p["speed_high"] - p["speed_low"]
+        end = p["cruise_before"] + span / p["decel_rate"] + p["hold_low"] + span / p["accel_rate"]
+        if end > p["duration"] + 1e-9:
+            raise r.fail(f"{prefix}.duration", f"the oscillation ends at {end:g} s, after duration {p['duration']:g} s")
+
+
+def _parse_class(r: _Reader, name: str, raw: Any) -> VehicleClass:
+    prefix = f"classes.{name}"
+    if not isinstance(raw, dict):
+        raise r.fail(prefix, f"must be a table, got {_type_name(raw)}")
+    required = ("K", "tau", "delta", "a_min", "a_max")
+    optional = ("actuator_lag", "noise_gap", "noise_speed")
+    r.check_keys(raw, {*required, *optional}, prefix)
+    for key in required:
+        if key not in raw:
+            raise r.fail(f"{prefix}.{key}", "missing")
+    K = raw["K"]
+    if not isinstance(K, list) or len(K) != 3:
+        raise r.fail(f"{prefix}.K", f"must be a list [k_s, k_v, k_a] of 3 numbers, got {K!r}")
+    gains = tuple(r.number(k, f"{prefix}.K[{i}]") for i, k in enumerate(K))
+    if gains[0] < 0 or gains[1] < 0:
+        raise r.fail(f"{prefix}.K", f"k_s and k_v must be >= 0, got {list(gains)}")
+    if gains[0] == 0 and gains[1] == 0:
+        raise r.fail(f"{prefix}.K", "k_s and k_v cannot both be 0 (the follower would ignore its leader)")
+    if gains[2] >= 1:
+        raise r.fail(f"{prefix}.K[2]", f"k_a must be < 1 (a = u/(1 − k_a) has no solution otherwise), got {gains[2]}")
+    num = {k: r.number(raw[k], f"{prefix}.{k}") for k in (*required[1:], *[o for o in optional if o in raw])}
+    _positive(r, num["tau"], f"{prefix}.tau")
+    _positive(r, num["delta"], f"{prefix}.delta", strict=False)
+    if num["a_min"] >= 0:
+        raise r.fail(f"{prefix}.a_min", f"must be < 0, got {num['a_min']}")
+    if num["a_max"] <= 0:
+        raise r.fail(f"{prefix}.a_max", f"must be > 0, got {num['a_max']}")
+    for key in optional:
+        if key in num:
+            _positive(r, num[key], f"{prefix}.{key}", strict=False)
+    return VehicleClass(name=name, K=gains, tau=num["tau"], delta=num["delta"], a_min=num["a_min"],
+                        a_max=num["a_max"], actuator_lag=num.get("actuator_lag", 0.0),
+                        noise_gap=num.get("noise_gap", 0.0), noise_speed=num.get("noise_speed", 0.0))
+
+
+def _names(r: _Reader, value: Any, key: str, known: dict, *, allow_empty: bool) -> tuple[str, ...]:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise r.fail(key, f"must be a list of profile names, got {value!r}")
+    if not value and not allow_empty:
+        raise r.fail(key, "must name at least one scenario")
+    if len(set(value)) != len(value):
+        raise r.fail(key, f"names a scenario twice: {value}")
+    for v in value:
+        if v not in known:
+            raise r.fail(key, f"scenario {v!r} is not defined under [profiles] (defined: {', '.join(known)})")
+    return tuple(value)
+
+
+def load_config(path: str | Path) -> ExperimentConfig:
+    """Parse and validate one experiment file (see docs/ARCHITECTURE.md)."""
+    path = Path(path)
+    r = _Reader(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
+    try:
+        raw = tomllib.loads(data.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", *EXTRA_TABLES}
+    r.check_keys(raw, top, "")
+    seed = raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise r.fail("seed", f"must be an integer >= 0, got {seed!r}")
+    step_length = _positive(r, r.number(raw.get("step_length", 0.1), "step_length"), "step_length")
+    if step_length > 1.0:
+        raise r.fail("step_length", f"must be <= 1 s, got {step_length}")
+    description = raw.get("description", "")
+    if not isinstance(description, str):
+        raise r.fail("description", f"must be a string, got {_type_name(description)}")
+
+    for key in ("profiles", "classes", "vehicles"):
+        if key not in raw:
+            raise r.fail(key, "missing")
+        if not r.table(raw, key):
+            raise r.fail(key, "must define at least one entry")
+    profiles = {n: _parse_profile(r, n, v) for n, v in raw["profiles"].items()}
+    classes = {n: _parse_class(r, n, v) for n, v in raw["classes"].items()}
+    vehicles: dict[str, VehicleSpec] = {}
+    for name, v in raw["vehicles"].items():
+        prefix = f"vehicles.{name}"
+        if not isinstance(v, dict):
+            raise r.fail(prefix, f"must be a table, got {_type_name(v)}")
+        if "__" in name or not name.replace("_", "").replace("-", "").isalnum():
+            raise r.fail(prefix, "vehicle names use letters, digits, '-' and single '_' only (they name files)")
+        r.check_keys(v, {"class", "train"}, prefix)
+        cls = v.get("class")
+        if cls not in classes:
+            raise r.fail(f"{prefix}.class", f"class {cls!r} is not defined under [classes] (defined: {', '.join(classes)})")
+        train = _names(r, v.get("train"), f"{prefix}.train", profiles, allow_empty=False)
+        vehicles[name] = VehicleSpec(name=name, class_name=cls, train=train)
+    for name in profiles:
+        if "__" in name or not name.replace("_", "").replace("-", "").isalnum():
+            raise r.fail(f"profiles.{name}", "profile names use letters, digits, '-' and single '_' only (they name files)")
+    test = _names(r, raw.get("test", []), "test", profiles, allow_empty=True)
+    extra = {}
+    for key in EXTRA_TABLES:
+        if key in raw:
+            extra[key] = r.table(raw, key)
+    return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length,
+                            profiles=profiles, classes=classes, vehicles=vehicles, test=test,
+                            extra=extra, config_hash=_config_hash(raw, profiles), description=description)
+
+
+def _config_hash(raw: dict, profiles: dict[str, ProfileSpec]) -> str:
+    """sha256 of the parsed config (canonical JSON) plus the bytes of every csv profile it reads."""
+    h = hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode())
+    for name in sorted(profiles):
+        if profiles[name].kind == "csv":
+            h.update(Path(profiles[name].get("path")).read_bytes())
+    return h.hexdigest()

@@ -1,0 +1,252 @@
+"""Follower controllers: the interface and the paper's linear ACC law (Eq. 1-2).
+
+A controller drives one or more followers, batched: the engine calls ``command`` once per
+step with arrays of shape (n,) and applies the returned speeds through SUMO. A learned
+model implements the same protocol.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from sim.config import VehicleClass
+
+# Intra-step check points of the exact (unsaturated) solution: the command must stay
+# inside [a_min, a_max] and the speed >= 0 at t = j·dt/CHECK_POINTS, j = 0..CHECK_POINTS,
+# else that follower is integrated with fine RK4 sub-steps. The closed loop of Eq. 1-2 is
+# a low-order linear system (real poles for the paper's classes), so between check points
+# the command can leave the limits only by a sliver.
+CHECK_POINTS = 8
+# RK4 sub-step (s) for saturating followers: at most this, and at most 0.5/|fastest pole|.
+RK4_MAX_SUBSTEP = 0.002
+
+
+@dataclass(frozen=True)
+class FollowerState:
+    """State of the followers one controller drives, at the start of a step (SI units)."""
+
+    time: float                 # s, at the start of the step
+    gap: np.ndarray             # m, bumper-to-bumper to the leader
+    speed: np.ndarray           # m/s
+    accel: np.ndarray           # m/s^2
+    leader_speed: np.ndarray    # m/s
+    leader_accel: np.ndarray    # m/s^2 (held constant over the step)
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """State in, speed command out (see docs/ARCHITECTURE.md).
+
+    Optional: an attribute ``accel`` (np.ndarray) holding each follower's acceleration at
+    the end of the last commanded step; the engine reports it as the follower's
+    acceleration (and passes it back as ``FollowerState.accel``), else it uses
+    (v_new − v_old)/dt.
+    """
+
+    def reset(self, state: FollowerState) -> None: ...
+
+    def command(self, state: FollowerState, dt: float) -> np.ndarray:
+        """Speed (m/s) each follower must have at the end of the step."""
+        ...
+
+
+@dataclass(frozen=True)
+class _Discretisation:
+    """Exact ZOH maps of the unsaturated closed loop over one step and at the check points.
+
+    State x = [gap, v_leader, v] (+ [a] with actuator lag), inputs w = [a_leader, 1, bias]
+    held over the step (the 1 carries −k_s·δ*, the bias the sensor noise term).
+    ``matrix`` maps z = [x; w] to the rows [x(dt); a(dt); checks], where the checks
+    u(t_j) − a_min, a_max − u(t_j) and v(t_j) (u the unclipped command, j = 0..m) must all
+    be >= 0 for the exact map to hold over the step.
+    """
+
+    matrix: np.ndarray
+    n_state: int
+    substeps: int
+
+
+def _closed_loop(vc: VehicleClass) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C_u, D_u) of the unsaturated law; u = C_u x + D_u w."""
+    ks, kv, ka = vc.K
+    lin = np.array([ks, kv, -(ks * vc.tau + kv)])  # coefficients of gap, v_leader, v in k_s·Δd + k_v·Δv
+    if vc.actuator_lag > 0:
+        # u = k_s Δd + k_v Δv + k_a a + bias; ȧ = (u − a)/τ_a
+        c_u = np.append(lin, ka)
+        d_u = np.array([0.0, -ks * vc.delta, 1.0])
+        A = np.zeros((4, 4))
+        A[0, 1], A[0, 2], A[2, 3] = 1.0, -1.0, 1.0
+        A[3] = c_u / vc.actuator_lag
+        A[3, 3] -= 1.0 / vc.actuator_lag
+        B = np.zeros((4, 3))
+        B[1, 0] = 1.0
+        B[3] = d_u / vc.actuator_lag
+        return A, B, c_u, d_u
+    # no lag: a = u solves a = clip((k_s Δd + k_v Δv + bias)/(1 − k_a)) (k_a < 1)
+    c = 1.0 / (1.0 - ka)
+    c_u = c * lin
+    d_u = c * np.array([0.0, -ks * vc.delta, 1.0])
+    A = np.zeros((3, 3))
+    A[0, 1], A[0, 2] = 1.0, -1.0
+    A[2] = c_u
+    B = np.zeros((3, 3))
+    B[1, 0] = 1.0
+    B[2] = d_u
+    return A, B, c_u, d_u
+
+
+def _discretise(vc: VehicleClass, dt: float) -> _Discretisation:
+    import control  # python-control's exact ZOH; imported here because it is slow to import
+
+    A, B, c_u, d_u = _closed_loop(vc)
+    k = A.shape[0]
+    one = k + 1  # column of the constant input 1 in z
+    sys = control.ss(A, B, np.eye(k), np.zeros((k, 3)))
+    maps = [np.hstack([np.eye(k), np.zeros((k, 3))])]
+    for j in range(1, CHECK_POINTS + 1):
+        sd = control.sample_system(sys, dt * j / CHECK_POINTS, method="zoh")
+        maps.append(np.hstack([np.asarray(sd.A), np.asarray(sd.B)]))
+    u_rows = []
+    for M in maps:  # u(t) = C_u x(t) + D_u w
+        row = c_u @ M
+        row[k:] += d_u
+        u_rows.append(row)
+    u = np.vstack(u_rows)
+    above_min, below_max = u.copy(), -u
+    above_min[:, one] -= vc.a_min
+    below_max[:, one] += vc.a_max
+    speeds = np.vstack([M[2] for M in maps])
+    a_end = maps[-1][3] if k == 4 else u_rows[-1]
+    matrix = np.vstack([maps[-1], a_end, above_min, below_max, speeds])
+    fastest = float(np.max(np.abs(np.linalg.eigvals(A)))) or 1.0
+    h = min(RK4_MAX_SUBSTEP, 0.5 / fastest)
+    return _Discretisation(matrix=np.ascontiguousarray(matrix), n_state=k,
+                           substeps=max(1, math.ceil(dt / h - 1e-9)))
+
+
+class LinearACC:
+    """Eq. 1-2 for every follower it drives, integrated exactly within each step.
+
+    d* = v·τ* + δ*, Δd = gap − d*, Δv = v_leader − v, u = k_s·Δd + k_v·Δv + k_a·a,
+    a = clip(u, a_min, a_max) (without lag: a = clip((k_s·Δd + k_v·Δv)/(1 − k_a)); with
+    lag: ȧ = (clip(u) − a)/τ_a), v̇ = a, ġap = v_leader − v, v ≥ 0. The leader's
+    acceleration is held over the step. Followers whose command stays inside the limits
+    (and speed >= 0) over the step advance by the exact ZOH map (python-control,
+    computed once per step length: one matrix product for all followers); the others by
+    RK4 sub-steps of at most 2 ms.
+
+    Sensor noise (``noise_gap``, ``noise_speed``) is drawn once per step and follower from
+    a generator seeded with ``seed`` (re-seeded on ``reset``), and held over the step.
+    After ``command``, ``accel`` holds each follower's acceleration at the end of the step.
+    """
+
+    def __init__(self, vehicle_class: VehicleClass, seed: int = 0):
+        self.vehicle_class = vehicle_class
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._noisy = vehicle_class.noise_gap > 0 or vehicle_class.noise_speed > 0
+        self._discretisations: dict[float, _Discretisation] = {}
+        self._z: np.ndarray | None = None  # [x; w] buffer, reused while n stays the same
+        self.accel: np.ndarray = np.zeros(0)
+
+    def equilibrium_gap(self, speed: float | np.ndarray) -> float | np.ndarray:
+        """d* = v·τ* + δ* (m) at ``speed`` (m/s)."""
+        return speed * self.vehicle_class.tau + self.vehicle_class.delta
+
+    def current_accel(self, state: FollowerState) -> np.ndarray:
+        """Acceleration (m/s²) at ``state``: without lag the algebraic clip(u), with lag the state's own a."""
+        vc = self.vehicle_class
+        if vc.actuator_lag > 0:
+            return np.asarray(state.accel, dtype=float).copy()
+        _, _, c_u, d_u = _closed_loop(vc)
+        u = c_u[0] * state.gap + c_u[1] * state.leader_speed + c_u[2] * state.speed + d_u[1]
+        return self._limit(u, state.speed)
+
+    def reset(self, state: FollowerState) -> None:
+        self._rng = np.random.default_rng(self.seed)
+        self.accel = self.current_accel(state)
+
+    def _limit(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        a = np.clip(u, self.vehicle_class.a_min, self.vehicle_class.a_max)
+        return np.where((v <= 0.0) & (a < 0.0), 0.0, a)
+
+    def _bias(self, n: int) -> np.ndarray:
+        """Noise term of u: k_s·ε_gap − k_s·τ·ε_v + k_v·(ε_vL − ε_v) (m/s²; scaled by 1/(1−k_a) in the map)."""
+        vc = self.vehicle_class
+        e_gap = self._rng.normal(0.0, vc.noise_gap, n) if vc.noise_gap > 0 else np.zeros(n)
+        if vc.noise_speed > 0:
+            e_v = self._rng.normal(0.0, vc.noise_speed, n)
+            e_lead = self._rng.normal(0.0, vc.noise_speed, n)
+        else:
+            e_v = e_lead = np.zeros(n)
+        return vc.k_s * e_gap - vc.k_s * vc.tau * e_v + vc.k_v * (e_lead - e_v)
+
+    def command(self, state: FollowerState, dt: float) -> np.ndarray:
+        d = self._discretisations.get(dt)
+        if d is None:
+            d = self._discretisations[dt] = _discretise(self.vehicle_class, float(dt))
+        k = d.n_state
+        n = state.speed.shape[0]
+        z = self._z
+        if z is None or z.shape[1] != n:
+            z = self._z = np.zeros((k + 3, n))
+            z[k + 1] = 1.0
+        z[0] = state.gap
+        z[1] = state.leader_speed
+        z[2] = state.speed
+        if k == 4:
+            z[3] = state.accel
+        # a leader cannot reverse: limit its predicted deceleration to stopping within the step
+        np.maximum(state.leader_accel, state.leader_speed * (-1.0 / dt), out=z[k])
+        if self._noisy:
+            z[k + 2] = self._bias(n)
+        out = d.matrix @ z
+        speed, accel = out[2], out[k]
+        checks = out[k + 1:]
+        if checks.min() < 0.0:  # some follower saturates or stops within the step
+            sat = checks.min(axis=0) < 0.0
+            v_sat, a_sat = self._rk4(z[:, sat], d.substeps, dt, k == 4)
+            speed[sat] = v_sat
+            accel[sat] = a_sat
+        self.accel = accel
+        return speed
+
+    def _rk4(self, z: np.ndarray, substeps: int, dt: float, lag: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Integrate the clipped law for the saturating subset; returns (v, a) at the end."""
+        vc = self.vehicle_class
+        ks, kv, ka = vc.K
+        k = 4 if lag else 3
+        g, vl, v = z[0].copy(), z[1].copy(), z[2].copy()
+        a = z[3].copy() if lag else None
+        al, bias = z[k], z[k + 2]
+        c = 1.0 / (1.0 - ka)
+
+        def s(g, vl, v):  # k_s·Δd + k_v·Δv + bias
+            return ks * (g - vc.tau * v - vc.delta) + kv * (vl - v) + bias
+
+        def rhs(g, vl, v, a):
+            if lag:
+                da = (np.clip(s(g, vl, v) + ka * a, vc.a_min, vc.a_max) - a) / vc.actuator_lag
+                acc = np.where((v <= 0.0) & (a < 0.0), 0.0, a)
+                return vl - v, acc, da
+            return vl - v, self._limit(c * s(g, vl, v), v), None
+
+        h = dt / substeps
+        for _ in range(substeps):
+            # vl is affine in time (a_leader held): advance it exactly, RK4 for the rest
+            dg1, dv1, da1 = rhs(g, vl, v, a)
+            vl_m, vl_e = vl + al * h / 2, vl + al * h
+            dg2, dv2, da2 = rhs(g + h / 2 * dg1, vl_m, v + h / 2 * dv1, a + h / 2 * da1 if lag else None)
+            dg3, dv3, da3 = rhs(g + h / 2 * dg2, vl_m, v + h / 2 * dv2, a + h / 2 * da2 if lag else None)
+            dg4, dv4, da4 = rhs(g + h * dg3, vl_e, v + h * dv3, a + h * da3 if lag else None)
+            g = g + h / 6 * (dg1 + 2 * dg2 + 2 * dg3 + dg4)
+            v = np.maximum(v + h / 6 * (dv1 + 2 * dv2 + 2 * dv3 + dv4), 0.0)
+            if lag:
+                a = a + h / 6 * (da1 + 2 * da2 + 2 * da3 + da4)
+            vl = vl_e
+        if lag:
+            return v, np.where((v <= 0.0) & (a < 0.0), 0.0, a)
+        return v, self._limit(c * s(g, vl, v), v)

@@ -1,0 +1,381 @@
+"""One SUMO session: a leader driven through a speed profile and a platoon of controlled followers.
+
+Timing (SUMO 1.28, ``--step-method.ballistic``): the engine inserts every vehicle in a
+first ``simulationStep`` (row 0, t = 0: the insertion state). In each later step it asks
+every controller for the speed its followers must have at the end of the step, sends
+those speeds (and the leader's profile speed) with ``setSpeed`` before
+``simulationStep()``, and SUMO moves each vehicle by dt·(v_old + v_new)/2. Speed mode 32
+(every safety check off) makes SUMO execute the commanded speeds exactly; its collision
+detection stays on (``--collision.action warn``, ``--collision.mingap-factor 0``: only
+real bumper overlap counts) and is polled every step, teleports are off.
+
+The engine keeps each vehicle's position by the same trapezoid update, so it does not read
+SUMO's state back on the hot path: every ``verify_every`` steps and at the end it compares
+SUMO's positions and speeds with its own (1e-6 m, 1e-9 m/s) and fails on any divergence.
+The trajectory's numbers are therefore the engine's, equal to SUMO's to that tolerance.
+
+Platoon: follower i follows follower i−1 (follower 0 the leader). A controller sees its
+predecessor's speed and acceleration at the start of the step and holds that acceleration
+over the step (a sampled-data controller); the gap it sees next step is SUMO's.
+"""
+from __future__ import annotations
+
+import collections
+import os
+import time as _time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import sumo
+
+from sim.controllers import Controller, FollowerState
+from sim.network import EDGE_ID, LANE_SPEED, road_network, sumo_binary
+
+ROAD_MARGIN = 50.0  # m of road kept behind the last follower and ahead of the leader's end point
+POSITION_TOLERANCE = 1e-6  # m, SUMO vs engine
+SPEED_TOLERANCE = 1e-9  # m/s, SUMO vs engine
+WIDE_LIMIT = 1000.0  # m/s² for vType accel/decel/emergencyDecel: never clamps a command
+LEADER_ID = "L"
+
+
+class SimulationError(RuntimeError):
+    """SUMO failed or a vehicle collided; the message names the vehicle, time and gap."""
+
+
+@dataclass(frozen=True)
+class Follower:
+    """One controlled follower: its name, controller, length (m) and initial gap (m).
+
+    ``initial_gap`` None: the controller's ``equilibrium_gap(v0)`` at the leader's initial speed.
+    """
+
+    name: str
+    controller: Controller
+    length: float = 5.0
+    initial_gap: float | None = None
+
+
+@dataclass(frozen=True)
+class CollisionRecord:
+    """A follower overlapping its leader: ``gap`` (m, < 0) at ``time`` (s)."""
+
+    vehicle: str
+    leader: str
+    time: float
+    gap: float
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Every vehicle's motion at t_k = k·dt. Follower arrays are (T, n), in platoon order."""
+
+    step_length: float
+    time: np.ndarray
+    leader_speed: np.ndarray
+    leader_accel: np.ndarray  # over the step starting at t_k (the profile's uniform acceleration)
+    leader_pos: np.ndarray  # m, SUMO lane position of the front bumper
+    follower_names: tuple[str, ...]
+    speed: np.ndarray
+    accel: np.ndarray
+    gap: np.ndarray  # m, bumper-to-bumper to the vehicle ahead
+    pos: np.ndarray
+    collisions: tuple[CollisionRecord, ...] = ()
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def index(self, name: str) -> int:
+        try:
+            return self.follower_names.index(name)
+        except ValueError:
+            raise KeyError(f"no follower {name!r} in this trajectory (followers: {self.follower_names})") from None
+
+    def predecessor_speed(self, i: int) -> np.ndarray:
+        """Speed (m/s) of the vehicle ahead of follower i."""
+        return self.leader_speed if i == 0 else self.speed[:, i - 1]
+
+    def predecessor_accel(self, i: int) -> np.ndarray:
+        return self.leader_accel if i == 0 else self.accel[:, i - 1]
+
+
+def _api(backend: str, gui: bool):
+    if backend == "libsumo":
+        if gui:
+            raise ValueError("gui=True needs backend='traci' (libsumo runs SUMO in-process without a GUI)")
+        import libsumo
+        return libsumo
+    if backend == "traci":
+        import traci
+        return traci
+    raise ValueError(f"backend must be 'libsumo' or 'traci', got {backend!r}")
+
+
+def _check_leader(leader_speeds: Any) -> np.ndarray:
+    v = np.asarray(leader_speeds, dtype=float)
+    if v.ndim != 1 or v.size < 2:
+        raise ValueError(f"leader_speeds must be a 1-d array of at least 2 speeds, got shape {v.shape}")
+    bad = np.flatnonzero(~np.isfinite(v) | (v < 0))
+    if bad.size:
+        raise ValueError(f"leader_speeds[{bad[0]}] = {v[bad[0]]} is not a finite speed >= 0")
+    return v
+
+
+def _initial_gaps(followers: Sequence[Follower], v0: float) -> np.ndarray:
+    gaps = []
+    for f in followers:
+        if f.initial_gap is not None:
+            gap = float(f.initial_gap)
+        elif hasattr(f.controller, "equilibrium_gap"):
+            gap = float(f.controller.equilibrium_gap(v0))
+        else:
+            raise ValueError(f"follower {f.name!r}: give initial_gap (its controller has no equilibrium_gap)")
+        if not np.isfinite(gap) or gap < 0:
+            raise ValueError(f"follower {f.name!r}: initial gap must be a finite value >= 0 m, got {gap}")
+        gaps.append(gap)
+    return np.asarray(gaps)
+
+
+def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Follower], *,
+             step_length: float, seed: int = 0, backend: str = "libsumo", gui: bool = False,
+             on_collision: str = "raise", leader_length: float = 5.0, verify_every: int = 10,
+             gui_delay_ms: int = 100, timings: bool = False) -> Trajectory:
+    """Drive a leader through ``leader_speeds`` (m/s at t_k = k·step_length) with a platoon behind it.
+
+    ``on_collision``: "raise" fails with :class:`SimulationError` at the first collision;
+    "record" keeps going and lists every collision onset in ``Trajectory.collisions``.
+    ``verify_every``: steps between checks of SUMO's state against the engine's (0: only
+    at the end). ``timings``: measure where the step loop's time goes (``Trajectory.timings``, s).
+    """
+    vl = _check_leader(leader_speeds)
+    if on_collision not in ("raise", "record"):
+        raise ValueError(f"on_collision must be 'raise' or 'record', got {on_collision!r}")
+    if not followers:
+        raise ValueError("simulate needs at least one follower")
+    names = [f.name for f in followers]
+    if len(set(names)) != len(names):
+        raise ValueError(f"follower names must be unique, got {names}")
+    dt = float(step_length)
+    n, steps = len(followers), vl.size
+    lengths = np.array([leader_length] + [f.length for f in followers], dtype=float)
+    gaps0 = _initial_gaps(followers, float(vl[0]))
+
+    # front-bumper positions: the last follower starts ROAD_MARGIN + its length from the road start
+    pos = np.empty(n + 1)
+    pos[n] = ROAD_MARGIN + lengths[n]
+    for i in range(n - 1, -1, -1):
+        pos[i] = pos[i + 1] + gaps0[i] + lengths[i]
+    leader_distance = float(np.sum(vl[:-1] + vl[1:]) * dt / 2)
+    net = road_network(pos[0] + leader_distance + ROAD_MARGIN)
+    if vl.max() > LANE_SPEED:
+        raise ValueError(f"leader speed {vl.max()} m/s exceeds the road's {LANE_SPEED} m/s")
+
+    api = _api(backend, gui)
+    binary = sumo_binary("sumo-gui" if gui else "sumo")
+    cmd = [binary, "--net-file", str(net), "--step-length", repr(dt), "--begin", "0",
+           "--step-method.ballistic", "true", "--collision.action", "warn",
+           "--collision.mingap-factor", "0", "--time-to-teleport", "-1", "--seed", str(int(seed)),
+           "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true"]
+    if gui:
+        cmd += ["--start", "true", "--quit-on-end", "true", "--delay", str(gui_delay_ms)]
+    os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
+    try:
+        api.start(cmd)
+    except Exception as exc:  # libsumo raises TraCIException / FatalTraCIError on a bad start
+        raise SimulationError(f"SUMO failed to start ({binary}): {exc}") from None
+    try:
+        return _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings)
+    finally:
+        try:
+            api.close()
+        except Exception:  # already closed by a SUMO failure; nothing left to release
+            pass
+
+
+def _insert(api, vl0: float, ids: list[str], lengths: np.ndarray, pos: np.ndarray, dt: float) -> None:
+    api.route.add("r", [EDGE_ID])
+    vtypes: dict[float, str] = {}
+    for length in sorted(set(lengths.tolist())):
+        vt = f"t{len(vtypes)}"
+        api.vehicletype.copy("DEFAULT_VEHTYPE", vt)
+        api.vehicletype.setLength(vt, length)
+        api.vehicletype.setMinGap(vt, 0.0)
+        api.vehicletype.setMaxSpeed(vt, LANE_SPEED)
+        api.vehicletype.setAccel(vt, WIDE_LIMIT)
+        api.vehicletype.setDecel(vt, WIDE_LIMIT)
+        api.vehicletype.setEmergencyDecel(vt, WIDE_LIMIT)
+        api.vehicletype.setSpeedFactor(vt, 1.0)
+        api.vehicletype.setSpeedDeviation(vt, 0.0)
+        api.vehicletype.setTau(vt, dt)  # insertion's safe-speed check only; the controller drives
+        vtypes[length] = vt
+    for vid, length, p in zip(ids, lengths.tolist(), pos.tolist()):
+        api.vehicle.add(vid, "r", typeID=vtypes[length], depart="now", departLane="0",
+                        departPos=repr(p), departSpeed=repr(vl0))
+    api.simulationStep()
+    present = set(api.vehicle.getIDList())
+    missing = [vid for vid in ids if vid not in present]
+    if missing:
+        raise SimulationError(f"SUMO did not insert vehicle(s) {missing[:5]} at t=0 s (unsafe initial gap?)")
+    for vid in ids:
+        api.vehicle.setSpeedMode(vid, 32)
+        api.vehicle.setLaneChangeMode(vid, 0)
+
+
+def _groups(followers: Sequence[Follower]) -> list[tuple[Controller, np.ndarray | None]]:
+    """(controller, follower indices) per distinct controller object; indices None = all, in order."""
+    by_id: dict[int, tuple[Controller, list[int]]] = {}
+    for i, f in enumerate(followers):
+        by_id.setdefault(id(f.controller), (f.controller, []))[1].append(i)
+    groups = [(c, np.asarray(ix)) for c, ix in by_id.values()]
+    if len(groups) == 1:
+        return [(groups[0][0], None)]
+    return groups
+
+
+def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings):
+    n = len(followers)
+    ids = [LEADER_ID] + [str(i) for i in range(n)]
+    _insert(api, float(vl[0]), ids, lengths, pos, dt)
+    _verify(api, ids, names, pos, np.full(n + 1, vl[0]), 0.0)
+
+    al = np.diff(vl) / dt
+    lead_len = lengths[:-1]
+    speed = np.full(n + 1, float(vl[0]))  # index 0 the leader, 1.. the followers
+    accel = np.zeros(n + 1)
+    groups = _groups(followers)
+    gap = pos[:-1] - lead_len - pos[1:]
+    accel[0] = al[0]
+    for ctrl, ix in groups:
+        st = _state(0.0, gap, speed, accel, ix)
+        ctrl.reset(st)
+        a0 = getattr(ctrl, "accel", None)
+        if a0 is not None and np.shape(a0) == st.speed.shape:
+            accel[1:][slice(None) if ix is None else ix] = a0
+
+    rec_speed = np.empty((steps, n + 1))
+    rec_accel = np.empty((steps, n + 1))
+    rec_pos = np.empty((steps, n + 1))
+    rec_speed[0], rec_accel[0], rec_pos[0] = speed, accel, pos
+    rec_accel[0, 0] = al[0]
+    collisions: list[CollisionRecord] = []
+    colliding_before: set[str] = set()
+    set_speed = api.vehicle.setSpeed
+    step = api.simulationStep
+    sim = api.simulation
+    follower_ids = ids[1:]
+    sink = collections.deque(maxlen=0)
+    clock = _time.perf_counter
+    spent = dict.fromkeys(("controller", "set_speed", "sumo_step", "checks", "bookkeeping"), 0.0)
+    t_loop = clock()
+
+    for k in range(steps - 1):
+        t = k * dt
+        if timings:
+            t0 = clock()
+        accel[0] = al[k]
+        new_speed = np.empty(n + 1)
+        new_speed[0] = vl[k + 1]
+        new_accel = np.empty(n + 1)
+        new_accel[0] = al[k + 1] if k + 1 < steps - 1 else al[k]
+        for ctrl, ix in groups:
+            st = _state(t, gap, speed, accel, ix)
+            cmd = np.asarray(ctrl.command(st, dt), dtype=float)
+            if cmd.shape != st.speed.shape or not np.isfinite(cmd).all():
+                bad = names[0] if ix is None else names[int(ix[0])]
+                raise SimulationError(f"controller of {bad!r} returned speeds of shape {cmd.shape} "
+                                      f"(want {st.speed.shape}) or non-finite values at t={t:.2f} s")
+            cmd = np.maximum(cmd, 0.0)  # a vehicle cannot reverse
+            a_ctrl = getattr(ctrl, "accel", None)
+            if a_ctrl is None or np.shape(a_ctrl) != cmd.shape:
+                a_ctrl = (cmd - st.speed) / dt
+            if ix is None:
+                new_speed[1:] = cmd
+                new_accel[1:] = a_ctrl
+            else:
+                new_speed[1:][ix] = cmd
+                new_accel[1:][ix] = a_ctrl
+        if timings:
+            t1 = clock()
+            spent["controller"] += t1 - t0
+        set_speed(LEADER_ID, float(vl[k + 1]))
+        sink.extend(map(set_speed, follower_ids, new_speed[1:].tolist()))
+        if timings:
+            t2 = clock()
+            spent["set_speed"] += t2 - t1
+        step()
+        if timings:
+            t3 = clock()
+            spent["sumo_step"] += t3 - t2
+        pos = pos + (speed + new_speed) * (dt / 2)
+        speed, accel = new_speed, new_accel
+        gap = pos[:-1] - lead_len - pos[1:]
+        rec_speed[k + 1], rec_accel[k + 1], rec_pos[k + 1] = speed, accel, pos
+        if timings:
+            t4 = clock()
+            spent["bookkeeping"] += t4 - t3
+        t_end = (k + 1) * dt
+        if sim.getCollidingVehiclesNumber():
+            colliding_now = _collisions(sim, names, ids, gap, t_end, colliding_before, collisions, on_collision)
+            colliding_before = colliding_now
+        elif colliding_before:
+            colliding_before = set()
+        if sim.getStartingTeleportNumber():
+            raise SimulationError(f"SUMO teleported {list(sim.getStartingTeleportIDList())} at t={t_end:.2f} s")
+        if sim.getArrivedNumber():
+            raise SimulationError(f"vehicle(s) {list(sim.getArrivedIDList())} reached the end of the road at "
+                                  f"t={t_end:.2f} s (road too short)")
+        if verify_every and (k + 1) % verify_every == 0:
+            _verify(api, ids, names, pos, speed, t_end)
+        if timings:
+            spent["checks"] += clock() - t4
+    loop_seconds = clock() - t_loop
+    _verify(api, ids, names, pos, speed, (steps - 1) * dt)
+    rec_gap = rec_pos[:, :-1] - lead_len - rec_pos[:, 1:]
+    out_timings = {"loop": loop_seconds, **(spent if timings else {})}
+    return Trajectory(step_length=dt, time=np.arange(steps) * dt, leader_speed=rec_speed[:, 0].copy(),
+                      leader_accel=np.append(al, al[-1]), leader_pos=rec_pos[:, 0].copy(),
+                      follower_names=tuple(names), speed=rec_speed[:, 1:].copy(),
+                      accel=rec_accel[:, 1:].copy(), gap=rec_gap, pos=rec_pos[:, 1:].copy(),
+                      collisions=tuple(collisions), timings=out_timings)
+
+
+def _state(t: float, gap: np.ndarray, speed: np.ndarray, accel: np.ndarray, ix: np.ndarray | None) -> FollowerState:
+    """FollowerState of the followers ``ix`` (None: all); index 0 of speed/accel is the leader."""
+    if ix is None:
+        return FollowerState(time=t, gap=gap, speed=speed[1:], accel=accel[1:],
+                             leader_speed=speed[:-1], leader_accel=accel[:-1])
+    return FollowerState(time=t, gap=gap[ix], speed=speed[1:][ix], accel=accel[1:][ix],
+                         leader_speed=speed[:-1][ix], leader_accel=accel[:-1][ix])
+
+
+def _collisions(sim, names, ids, gap, t, before, records, on_collision) -> set[str]:
+    """Record collision onsets reported by SUMO this step; raise on the first if asked to."""
+    index = {vid: i for i, vid in enumerate(ids)}
+    now: set[str] = set()
+    for c in sim.getCollisions():
+        if c.collider not in index or index[c.collider] == 0:
+            continue
+        i = index[c.collider] - 1
+        now.add(c.collider)
+        if c.collider in before:
+            continue
+        leader = "leader" if index.get(c.victim, 0) == 0 else names[index[c.victim] - 1]
+        rec = CollisionRecord(vehicle=names[i], leader=leader, time=round(t, 9), gap=float(gap[i]))
+        if on_collision == "raise":
+            raise SimulationError(f"collision: follower {rec.vehicle!r} ran into {rec.leader!r} at "
+                                  f"t={rec.time:.2f} s, gap {rec.gap:.3f} m")
+        records.append(rec)
+    return now
+
+
+def _verify(api, ids, names, pos, speed, t) -> None:
+    """SUMO's lane positions and speeds must equal the engine's."""
+    get_pos, get_speed = api.vehicle.getLanePosition, api.vehicle.getSpeed
+    sumo_pos = np.fromiter(map(get_pos, ids), float, len(ids))
+    sumo_speed = np.fromiter(map(get_speed, ids), float, len(ids))
+    dp = np.abs(sumo_pos - pos)
+    dv = np.abs(sumo_speed - speed)
+    if dp.max() > POSITION_TOLERANCE or dv.max() > SPEED_TOLERANCE:
+        i = int(np.argmax(dp / POSITION_TOLERANCE + dv / SPEED_TOLERANCE))
+        who = "leader" if i == 0 else names[i - 1]
+        raise SimulationError(f"SUMO diverged from the commanded motion: vehicle {who!r} at t={t:.2f} s: "
+                              f"SUMO pos {sumo_pos[i]:.6f} m speed {sumo_speed[i]:.9f} m/s, "
+                              f"engine pos {pos[i]:.6f} m speed {speed[i]:.9f} m/s")

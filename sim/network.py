@@ -1,0 +1,69 @@
+"""The SUMO network: one straight single-lane road, built by netconvert and cached.
+
+The road is keyed by its length, rounded up to a multiple of ``LENGTH_QUANTUM`` so that
+nearby lengths share one file: ``$DRIVEFED_CACHE`` (default ``.cache``)
+``/sumo/road_<L>m.net.xml``. A build goes to a temp file and is renamed into place, so
+concurrent builders and interrupted builds never leave a partial network.
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import sumo
+
+EDGE_ID = "road"
+LANE_ID = "road_0"
+LANE_SPEED = 70.0  # m/s, speed limit of the lane: far above any scenario, never clamps a command
+LENGTH_QUANTUM = 500.0  # m
+
+
+class NetworkError(RuntimeError):
+    """netconvert is missing or failed."""
+
+
+def sumo_binary(name: str) -> str:
+    """Path of a SUMO executable (``sumo``, ``sumo-gui``, ``netconvert``) of the eclipse-sumo package."""
+    path = Path(sumo.SUMO_HOME) / "bin" / name
+    if not path.exists():
+        raise NetworkError(f"SUMO executable {name!r} not found at {path} (is eclipse-sumo installed?)")
+    return str(path)
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("DRIVEFED_CACHE", ".cache")) / "sumo"
+
+
+def road_length_for(distance: float) -> float:
+    """Road length (m) for a run that needs ``distance`` m of road, rounded up to the quantum."""
+    return max(LENGTH_QUANTUM, math.ceil(distance / LENGTH_QUANTUM) * LENGTH_QUANTUM)
+
+
+def road_network(length: float) -> Path:
+    """Path of a cached single-lane road of ``length`` m (rounded up), building it if needed."""
+    length = road_length_for(length)
+    folder = cache_dir()
+    target = folder / f"road_{int(length)}m.net.xml"
+    if target.exists():
+        return target
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
+        tmpdir = Path(tmp)
+        (tmpdir / "road.nod.xml").write_text(
+            f'<nodes>\n  <node id="start" x="0" y="0"/>\n  <node id="end" x="{length:.1f}" y="0"/>\n</nodes>\n')
+        (tmpdir / "road.edg.xml").write_text(
+            f'<edges>\n  <edge id="{EDGE_ID}" from="start" to="end" numLanes="1" speed="{LANE_SPEED}"/>\n</edges>\n')
+        out = tmpdir / "road.net.xml"
+        cmd = [sumo_binary("netconvert"), "--node-files", str(tmpdir / "road.nod.xml"),
+               "--edge-files", str(tmpdir / "road.edg.xml"), "--output-file", str(out),
+               "--no-turnarounds", "true", "--no-warnings", "true"]
+        env = {**os.environ, "SUMO_HOME": sumo.SUMO_HOME}
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        if proc.returncode != 0 or not out.exists():
+            raise NetworkError(f"netconvert failed (exit {proc.returncode}) building {target}: "
+                               f"{(proc.stderr or proc.stdout).strip()[-500:]}")
+        os.replace(out, target)
+    return target
