@@ -27,9 +27,12 @@ with x = ω² and P, Q polynomials, so the maximum over x ≥ 0 is at x = 0, at 
 positive root of P'Q − PQ' or as x → ∞. This avoids slycot (``control.linfnorm`` needs
 it and it is not a dependency) and a grid that could miss a narrow resonance.
 
-Empirical part: ``empirical_string_stability`` runs a platoon of followers of one
-controller behind a leader through the engine (``sim.platoon``) and compares the speed
-deviation amplitude of the last follower with the leader's.
+Empirical part: ``empirical_string_stability`` runs a platoon of 8 followers of one
+controller behind a leader manoeuvre through the engine (``sim.engine.simulate``, real
+SUMO, with the clipping, sampling and any nonlinearity of the controller) and compares the
+speed-deviation amplitude of the last follower with the leader's. A ratio above 1 means
+the platoon amplifies the disturbance. It is the check that applies to a learned model,
+which has no transfer function.
 """
 from __future__ import annotations
 
@@ -147,3 +150,99 @@ def class_stability(vehicle_class) -> AnalyticStability:
     """``analytic_stability`` of a class config (any object with ``K``, ``tau``, ``actuator_lag``)."""
     k_s, k_v, k_a = (float(k) for k in vehicle_class.K)
     return analytic_stability(k_s, k_v, k_a, float(vehicle_class.tau), float(getattr(vehicle_class, "actuator_lag", 0.0)))
+
+
+# ---------------------------------------------------------------------------------------
+# Empirical check: a platoon through the engine
+# ---------------------------------------------------------------------------------------
+
+#: Followers in the empirical platoon (issue 4).
+PLATOON_SIZE = 8
+#: A last/leader amplitude ratio up to 1 + EMPIRICAL_TOLERANCE counts as not amplifying.
+#: A finite platoon driven at 0.1 s with the leader's acceleration held over each step
+#: measures a neutral class (peak gain exactly 1 at ω → 0) within a fraction of a percent
+#: of 1; the tolerance keeps such classes from flipping on round-off and sampling.
+EMPIRICAL_TOLERANCE = 0.01
+
+
+@dataclass(frozen=True)
+class EmpiricalStability:
+    """Speed-deviation amplitudes along a platoon behind one leader manoeuvre.
+
+    The amplitude of a vehicle is max_t |v(t) − v(t₀)| over t ≥ t₀, the start of the
+    manoeuvre (after the settling cruise); ``amplitude_ratio`` = last follower / leader.
+    """
+
+    amplitude_ratio: float
+    leader_amplitude: float            # m/s
+    amplitudes: tuple[float, ...]      # m/s, followers in platoon order
+    string_stable: bool                # amplitude_ratio ≤ 1 + tolerance and no collision
+    collisions: int                    # collision onsets SUMO reported in the platoon
+    min_gap: float                     # m, smallest bumper-to-bumper gap in the platoon
+
+    def as_dict(self) -> dict:
+        return {
+            "amplitude_ratio": self.amplitude_ratio,
+            "leader_amplitude": self.leader_amplitude,
+            "amplitudes": list(self.amplitudes),
+            "string_stable": self.string_stable,
+            "collisions": self.collisions,
+            "min_gap": self.min_gap,
+        }
+
+
+def padded_leader(leader_speeds: np.ndarray, step_length: float, settle: float = 10.0, tail: float = 60.0) -> tuple[np.ndarray, int]:
+    """The manoeuvre with a constant-speed cruise of ``settle`` s before and ``tail`` s after.
+
+    The settling cruise lets a follower that does not start at its own equilibrium (a
+    learned model) settle before the manoeuvre; the tail lets the last follower finish
+    responding. Returns (speeds m/s, index of the manoeuvre's first sample).
+    """
+    v = np.asarray(leader_speeds, dtype=float)
+    before = int(round(settle / step_length))
+    after = int(round(tail / step_length))
+    return np.concatenate([np.full(before, v[0]), v, np.full(after, v[-1])]), before
+
+
+def empirical_string_stability(
+    leader_speeds: np.ndarray,
+    controller,
+    *,
+    step_length: float,
+    followers: int = PLATOON_SIZE,
+    initial_gap: float | None = None,
+    measure_from: int = 0,
+    seed: int = 0,
+    tolerance: float = EMPIRICAL_TOLERANCE,
+) -> EmpiricalStability:
+    """Drive ``followers`` vehicles, all with ``controller`` (batched), behind the leader in SUMO.
+
+    ``initial_gap`` (m): every follower's starting gap; None uses the controller's
+    ``equilibrium_gap`` at the leader's first speed. ``measure_from``: index of t₀ (see
+    :class:`EmpiricalStability`). Collisions are recorded, not raised.
+    """
+    from sim.engine import Follower, simulate  # the engine starts SUMO; analytic users need none of it
+
+    if followers < 1:
+        raise ValueError(f"a platoon needs at least 1 follower, got {followers}")
+    v_leader = np.asarray(leader_speeds, dtype=float)
+    if not 0 <= measure_from < v_leader.size - 1:
+        raise ValueError(f"measure_from={measure_from} outside the {v_leader.size} leader samples")
+    platoon = [Follower(f"p{i + 1}", controller, initial_gap=initial_gap) for i in range(followers)]
+    traj = simulate(v_leader, platoon, step_length=step_length, seed=seed, on_collision="record")
+    lead = traj.leader_speed[measure_from:]
+    leader_amplitude = float(np.max(np.abs(lead - lead[0])))
+    if leader_amplitude <= 0:
+        raise ValueError("the leader does not change speed after measure_from: no amplitude to compare")
+    speed = traj.speed[measure_from:]
+    amplitudes = np.max(np.abs(speed - speed[0]), axis=0)
+    ratio = float(amplitudes[-1] / leader_amplitude)
+    collisions = len(traj.collisions)
+    return EmpiricalStability(
+        amplitude_ratio=ratio,
+        leader_amplitude=leader_amplitude,
+        amplitudes=tuple(float(a) for a in amplitudes),
+        string_stable=bool(ratio <= 1.0 + tolerance and collisions == 0),
+        collisions=collisions,
+        min_gap=float(traj.gap.min()),
+    )
