@@ -41,6 +41,17 @@ JITTER = 1e-6  # added to the noise variance for numerical safety (standardised 
 # Box in which a parameter is plausible at all; a reply outside is rejected (strategy).
 LOG_BOUND = 12.0  # |log σ|, |log l| ≤ 12 (a factor e¹² ≈ 1.6e5 in standardised units)
 WEIGHT_BOUND = 1.0e3  # |w| in standardised units
+# Box that training projects onto after every step (strictly inside the one above, so an
+# honest vehicle never sends a rejected reply). The noise floor σ_ε ≥ 1e-3 (standardised:
+# 5 mm/s of speed, 1e-3 m/s² of acceleration) matters on noise-free simulated data: there
+# the likelihood keeps improving as σ_ε → 0 until the jitter dominates, and Adam, which
+# normalises the vanishing gradient, would walk log σ_ε down without end.
+TRAIN_BOX = {
+    "log_sigma_o": (-7.0, 7.0),
+    "log_lengthscale": (-7.0, 7.0),
+    "log_sigma_eps": (math.log(1e-3), math.log(10.0)),
+    "mean_weights": (-100.0, 100.0),
+}
 
 
 @dataclass(frozen=True)
@@ -76,6 +87,11 @@ def param_bounds(spec: GPSpec) -> dict[str, tuple[float, float]]:
     if spec.mean == "linear":
         bounds["mean_weights"] = (-WEIGHT_BOUND, WEIGHT_BOUND)
     return bounds
+
+
+def train_box(spec: GPSpec) -> dict[str, tuple[float, float]]:
+    """The box training projects every parameter onto (see TRAIN_BOX)."""
+    return {k: TRAIN_BOX[k] for k in initial_params(spec)}
 
 
 def rbf(z1: torch.Tensor, z2: torch.Tensor, log_sigma_o: torch.Tensor, log_lengthscale: torch.Tensor) -> torch.Tensor:

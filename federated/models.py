@@ -8,6 +8,7 @@ replay rely on; another model kind joins by providing the same methods):
 - ``get_shared() -> dict[str, np.ndarray]`` (copies), ``set_shared(params)``
 - ``loss(params: dict[str, torch.Tensor], z, t) -> torch scalar``: the training loss
 - ``param_bounds() -> dict[str, (lo, hi)]``: plausible box, used to reject wild replies
+- ``train_box() -> dict[str, (lo, hi)]``: the (narrower) box training projects onto
 - ``condition(z, t)``: fix the data predictions condition on (capped, copied)
 - ``predict(x_raw) -> y_raw``: physical units in and out
 - ``accel_command(gap=, speed=, leader_speed=, accel=, leader_accel=) -> accel`` (m/s²),
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 
 from federated.features import FeatureSpec, inputs_from_state
-from federated.gp import DTYPE, GPPredictor, GPSpec, conditioning_indices, initial_params, param_bounds, scaled_nll
+from federated.gp import DTYPE, GPPredictor, GPSpec, conditioning_indices, initial_params, param_bounds, scaled_nll, train_box
 
 FORMAT = "drivefed-model/1"
 
@@ -64,6 +65,9 @@ class GPDriverModel:
 
     def param_bounds(self) -> dict[str, tuple[float, float]]:
         return param_bounds(self.spec)
+
+    def train_box(self) -> dict[str, tuple[float, float]]:
+        return train_box(self.spec)
 
     def loss(self, params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return scaled_nll(params, z, t)

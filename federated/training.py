@@ -54,7 +54,8 @@ def sgd_steps(
     """Run ``steps`` minibatch steps from the model's current parameters; update the model.
 
     ``z`` (n, d) and ``t`` (n,) are standardised data. Returns the minibatch losses (the
-    data term, without the penalty). Raises ``FloatingPointError`` on a non-finite loss.
+    data term, without the penalty). After every step the parameters are projected onto the
+model's ``train_box()`` (projected SGD). Raises ``FloatingPointError`` on a non-finite loss.
     """
     n = len(t)
     if n == 0:
@@ -70,6 +71,7 @@ def sgd_steps(
         opt = torch.optim.SGD(leaves, lr=settings.lr)
     else:
         raise ValueError(f"unknown optimizer {settings.optimizer!r}")
+    box = model.train_box()
     gen = torch.Generator().manual_seed(seed)
     b = min(settings.batch_size, n)
     losses: list[float] = []
@@ -84,6 +86,9 @@ def sgd_steps(
             raise FloatingPointError(f"non-finite training loss {float(loss)}")
         loss.backward()
         opt.step()
+        with torch.no_grad():  # projected step: stay inside the model's training box
+            for k, (lo, hi) in box.items():
+                params[k].clamp_(lo, hi)
         losses.append(float(data_loss.detach()))
     model.set_shared({k: v.detach().numpy().copy() for k, v in params.items()})
     return losses

@@ -1,0 +1,137 @@
+"""The ``[model]`` and ``[federated]`` tables of an experiment config (typed, validated).
+
+``sim.config.load_config`` keeps these tables raw in ``ExperimentConfig.extra``; this
+module turns them into frozen dataclasses. Errors are ``sim.config.ConfigError`` naming the
+file and the dotted key, like the sim part's. Defaults are listed in the dataclasses.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from sim.config import ConfigError
+
+from federated.features import INPUT_FEATURES, PRESETS
+
+METHOD_FAMILIES = {
+    # method name -> (kind, GP prior mean)
+    "local": ("local", "zero"),
+    "pooled": ("pooled", "zero"),
+    "federated": ("federated", "zero"),
+    "personalized": ("personalized", "zero"),
+    "local_mean": ("local", "linear"),
+    "pooled_mean": ("pooled", "linear"),
+    "federated_mean": ("federated", "linear"),
+    "personalized_mean": ("personalized", "linear"),
+}
+RUNNERS = ("inprocess", "flower")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """``[model]``: feature preset, inputs (dynamic only), prediction cap, methods to train."""
+
+    preset: str = "paper"
+    inputs: tuple[str, ...] | None = None  # None: the preset's default inputs
+    cond_cap: int = 512  # max points a prediction conditions on
+    methods: tuple[str, ...] = tuple(METHOD_FAMILIES)
+
+
+@dataclass(frozen=True)
+class FederatedConfig:
+    """``[federated]``: Algorithm 1-2 and Eq. 8 settings.
+
+    rounds S, local_steps U, lr η, batch_size b, optimizer (adam|sgd), omega ω and
+    personalization_steps of Eq. 8, seed (default: the experiment's), min_replies per
+    round, round_timeout (s, 0 = none), runner (inprocess|flower).
+    """
+
+    rounds: int = 20
+    local_steps: int = 25
+    lr: float = 0.05
+    batch_size: int = 128
+    optimizer: str = "adam"
+    omega: float = 1.0
+    personalization_steps: int = 100
+    seed: int = 0
+    min_replies: int = 1
+    round_timeout: float = 0.0
+    runner: str = "inprocess"
+
+
+def _fail(path: Path, key: str, message: str) -> ConfigError:
+    return ConfigError(f"{path}: {key}: {message}")
+
+
+def _int(path: Path, key: str, value: Any, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise _fail(path, key, f"must be an integer >= {lo}, got {value!r}")
+    return value
+
+
+def _float(path: Path, key: str, value: Any, lo: float, strict: bool) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _fail(path, key, f"must be a finite number, got {value!r}")
+    if value < lo or (strict and value == lo):
+        raise _fail(path, key, f"must be {'>' if strict else '>='} {lo:g}, got {value!r}")
+    return float(value)
+
+
+def _choice(path: Path, key: str, value: Any, allowed) -> str:
+    if value not in allowed:
+        raise _fail(path, key, f"must be one of {', '.join(allowed)}, got {value!r}")
+    return value
+
+
+def _check_keys(path: Path, raw: dict, cls, table: str) -> None:
+    allowed = {f.name for f in fields(cls)}
+    for key in raw:
+        if key not in allowed:
+            raise _fail(path, f"{table}.{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def parse_model(raw: dict | None, path: Path) -> ModelConfig:
+    raw = dict(raw or {})
+    _check_keys(path, raw, ModelConfig, "model")
+    preset = _choice(path, "model.preset", raw.get("preset", "paper"), tuple(PRESETS))
+    inputs = raw.get("inputs")
+    if inputs is not None:
+        if preset != "dynamic":
+            raise _fail(path, "model.inputs", "only the dynamic preset takes custom inputs")
+        if not isinstance(inputs, list) or not inputs or len(set(inputs)) != len(inputs):
+            raise _fail(path, "model.inputs", f"must be a non-empty list of distinct feature names, got {inputs!r}")
+        for name in inputs:
+            _choice(path, "model.inputs", name, INPUT_FEATURES)
+        inputs = tuple(inputs)
+    methods = raw.get("methods", list(METHOD_FAMILIES))
+    if not isinstance(methods, list) or not methods:
+        raise _fail(path, "model.methods", f"must be a non-empty list, got {methods!r}")
+    for m in methods:
+        _choice(path, "model.methods", m, tuple(METHOD_FAMILIES))
+    for m in methods:
+        kind, mean = METHOD_FAMILIES[m]
+        if kind == "personalized" and (("federated" if mean == "zero" else "federated_mean") not in methods):
+            raise _fail(path, "model.methods", f"{m!r} personalizes the global model of its federated method: list that too")
+    return ModelConfig(preset=preset, inputs=inputs, cond_cap=_int(path, "model.cond_cap", raw.get("cond_cap", 512), 1),
+                       methods=tuple(methods))
+
+
+def parse_federated(raw: dict | None, path: Path, default_seed: int) -> FederatedConfig:
+    raw = dict(raw or {})
+    _check_keys(path, raw, FederatedConfig, "federated")
+    d = FederatedConfig()
+    return FederatedConfig(
+        rounds=_int(path, "federated.rounds", raw.get("rounds", d.rounds), 1),
+        local_steps=_int(path, "federated.local_steps", raw.get("local_steps", d.local_steps), 1),
+        lr=_float(path, "federated.lr", raw.get("lr", d.lr), 0.0, strict=True),
+        batch_size=_int(path, "federated.batch_size", raw.get("batch_size", d.batch_size), 2),
+        optimizer=_choice(path, "federated.optimizer", raw.get("optimizer", d.optimizer), ("adam", "sgd")),
+        omega=_float(path, "federated.omega", raw.get("omega", d.omega), 0.0, strict=False),
+        personalization_steps=_int(path, "federated.personalization_steps", raw.get("personalization_steps", d.personalization_steps), 0),
+        seed=_int(path, "federated.seed", raw.get("seed", default_seed), 0),
+        min_replies=_int(path, "federated.min_replies", raw.get("min_replies", d.min_replies), 1),
+        round_timeout=_float(path, "federated.round_timeout", raw.get("round_timeout", d.round_timeout), 0.0, strict=False),
+        runner=_choice(path, "federated.runner", raw.get("runner", d.runner), RUNNERS),
+    )

@@ -1,0 +1,169 @@
+"""Load one experiment's datasets (results/<exp>/data) and validate them.
+
+Schema (docs/ARCHITECTURE.md): ``<vehicle>__<scenario>.csv`` with a header whose first
+columns are ``time, leader_speed, leader_accel, speed, accel, gap`` (optionally followed
+by ``leader_pos, pos``), SI units, one row per step; ``manifest.json`` lists every file
+with its vehicle, scenario, role(s) and row count. Every problem is a :class:`DataError`
+naming the file and, for values, the line (1-based, the header is line 1) and column.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REQUIRED_COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap")
+OPTIONAL_COLUMNS = ("leader_pos", "pos")
+
+
+class DataError(ValueError):
+    """A dataset or manifest is missing or malformed; the message says which and where."""
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One recorded (vehicle, scenario) run, arrays of shape (rows,), SI units."""
+
+    vehicle: str
+    scenario: str
+    step_length: float
+    time: np.ndarray
+    leader_speed: np.ndarray
+    leader_accel: np.ndarray
+    speed: np.ndarray
+    accel: np.ndarray
+    gap: np.ndarray
+
+
+@dataclass(frozen=True)
+class VehicleData:
+    """A vehicle's own datasets: training scenarios and test scenarios (name → trajectory)."""
+
+    vehicle: str
+    class_name: str
+    train: dict[str, Trajectory]
+    test: dict[str, Trajectory]
+
+
+@dataclass(frozen=True)
+class ExperimentData:
+    experiment: str
+    step_length: float
+    manifest: dict
+    vehicles: dict[str, VehicleData]
+
+
+def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float, expected_rows: int | None = None) -> Trajectory:
+    """Parse and validate one CSV file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DataError(f"{path}: dataset file missing (run `make scenarios` for this experiment)") from None
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    lines = text.splitlines()
+    if not lines:
+        raise DataError(f"{path}: empty file (no header)")
+    header = [c.strip() for c in lines[0].split(",")]
+    if tuple(header[: len(REQUIRED_COLUMNS)]) != REQUIRED_COLUMNS:
+        missing = [c for c in REQUIRED_COLUMNS if c not in header]
+        detail = f"missing columns {missing}" if missing else "columns out of order"
+        raise DataError(f"{path}: line 1: header {header} does not start with {list(REQUIRED_COLUMNS)} ({detail})")
+    unknown = [c for c in header[len(REQUIRED_COLUMNS):] if c not in OPTIONAL_COLUMNS]
+    if unknown:
+        raise DataError(f"{path}: line 1: unexpected columns {unknown} (allowed after the required ones: {list(OPTIONAL_COLUMNS)})")
+    rows = lines[1:]
+    while rows and not rows[-1].strip():
+        rows.pop()
+    if len(rows) < 2:
+        raise DataError(f"{path}: needs at least 2 data rows, has {len(rows)}")
+    values = np.empty((len(rows), len(header)))
+    for i, line in enumerate(rows):
+        cells = line.split(",")
+        if len(cells) != len(header):
+            raise DataError(f"{path}: line {i + 2}: {len(cells)} values, header has {len(header)}")
+        for j, cell in enumerate(cells):
+            try:
+                values[i, j] = float(cell)
+            except ValueError:
+                raise DataError(f"{path}: line {i + 2}, column {header[j]!r}: not a number: {cell.strip()!r}") from None
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        raise DataError(f"{path}: line {i + 2}, column {header[j]!r}: {values[i, j]} (NaN/inf not allowed)")
+    if expected_rows is not None and expected_rows != len(rows):
+        raise DataError(f"{path}: {len(rows)} data rows, manifest.json says {expected_rows}")
+    col = {name: values[:, j].copy() for j, name in enumerate(header)}
+    steps = np.diff(col["time"])
+    off = np.flatnonzero(np.abs(steps - step_length) > 1e-6 * max(1.0, step_length))
+    if off.size:
+        i = int(off[0]) + 1
+        raise DataError(f"{path}: line {i + 2}, column 'time': step {steps[i - 1]:g} s, expected {step_length:g} s")
+    for name in ("speed", "leader_speed"):
+        neg = np.flatnonzero(col[name] < 0)
+        if neg.size:
+            raise DataError(f"{path}: line {int(neg[0]) + 2}, column {name!r}: negative speed {col[name][neg[0]]}")
+    return Trajectory(vehicle, scenario, step_length, col["time"], col["leader_speed"], col["leader_accel"],
+                      col["speed"], col["accel"], col["gap"])
+
+
+def _roles(entry: dict, where: str) -> set[str]:
+    role = entry.get("role")
+    roles = {role} if isinstance(role, str) else set(role) if isinstance(role, list) else None
+    if not roles or not roles <= {"train", "test"}:
+        raise DataError(f"{where}: role must be 'train', 'test' or a list of them, got {role!r}")
+    return roles
+
+
+def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set[str] | None = None) -> ExperimentData:
+    """Read ``manifest.json`` and every file it lists; validate everything.
+
+    ``vehicles``: read only these vehicles' files (a federated node loads only its own).
+    """
+    data_dir = Path(data_dir)
+    mpath = data_dir / "manifest.json"
+    try:
+        manifest = json.loads(mpath.read_text())
+    except FileNotFoundError:
+        raise DataError(f"{mpath}: manifest missing (run `make scenarios` for this experiment)") from None
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{mpath}: not valid JSON: {exc}") from None
+    for key in ("experiment", "step_length", "vehicles", "files"):
+        if key not in manifest:
+            raise DataError(f"{mpath}: key {key!r} missing")
+    if experiment is not None and manifest["experiment"] != experiment:
+        raise DataError(f"{mpath}: experiment is {manifest['experiment']!r}, expected {experiment!r}")
+    dt = float(manifest["step_length"])
+    per_vehicle: dict[str, dict[str, dict[str, Trajectory]]] = {}
+    for fname, entry in sorted(manifest["files"].items()):
+        where = f"{mpath}: files.{fname}"
+        if not isinstance(entry, dict) or "vehicle" not in entry or "scenario" not in entry:
+            raise DataError(f"{where}: needs 'vehicle', 'scenario', 'role', 'rows'")
+        vehicle, scenario = entry["vehicle"], entry["scenario"]
+        if fname != f"{vehicle}__{scenario}.csv":
+            raise DataError(f"{where}: file name does not match vehicle {vehicle!r} and scenario {scenario!r}")
+        if vehicle not in manifest["vehicles"]:
+            raise DataError(f"{where}: vehicle {vehicle!r} not in the manifest's vehicles")
+        if vehicles is not None and vehicle not in vehicles:
+            continue
+        traj = read_trajectory(data_dir / fname, vehicle, scenario, dt, entry.get("rows"))
+        for role in sorted(_roles(entry, where)):
+            per_vehicle.setdefault(vehicle, {"train": {}, "test": {}})[role][scenario] = traj
+    if vehicles is not None and not vehicles <= set(manifest["vehicles"]):
+        raise DataError(f"{mpath}: no vehicle(s) {sorted(vehicles - set(manifest['vehicles']))} in this experiment")
+    out: dict[str, VehicleData] = {}
+    for name, spec in manifest["vehicles"].items():
+        if vehicles is not None and name not in vehicles:
+            continue
+        got = per_vehicle.get(name, {"train": {}, "test": {}})
+        for role in ("train", "test"):
+            for scenario in spec.get(role, []):
+                if scenario not in got[role]:
+                    raise DataError(f"{data_dir / f'{name}__{scenario}.csv'}: listed as {role} data of {name} but not in manifest files")
+        if not got["train"]:
+            raise DataError(f"{mpath}: vehicle {name!r} has no training data")
+        out[name] = VehicleData(name, str(spec.get("class", "")), got["train"], got["test"])
+    return ExperimentData(str(manifest["experiment"]), dt, manifest, out)

@@ -1,0 +1,104 @@
+"""Figures of a trained experiment (the paper's Figs. 3, 5, 6/7), rendered to PNG bytes.
+
+- ``training_data.png``: each vehicle's training scenarios, leader and AV speed (Fig. 3).
+- ``knowledge_sharing_<scenario>.png``: per vehicle, truth vs local and federated
+  predictions on a test scenario (Fig. 5).
+- ``personalization_<scenario>.png``: per vehicle, truth vs pooled and personalized
+  predictions (Figs. 6 and 7).
+"""
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+SHARING = ("local", "local_mean", "federated", "federated_mean")
+PERSONAL = ("pooled", "pooled_mean", "personalized", "personalized_mean")
+STYLE = {
+    "local": ("tab:red", "-"), "local_mean": ("tab:red", ":"),
+    "federated": ("tab:blue", "-"), "federated_mean": ("tab:blue", "--"),
+    "pooled": ("tab:cyan", "-"), "pooled_mean": ("tab:cyan", ":"),
+    "personalized": ("tab:green", "-"), "personalized_mean": ("tab:green", "--"),
+}
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _grid(n: int, title: str):
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.6 * n), squeeze=False, sharex=False)
+    fig.suptitle(title)
+    return fig, axes[:, 0]
+
+
+def training_figure(data) -> bytes:
+    vehicles = list(data.vehicles)
+    fig, axes = _grid(len(vehicles), f"{data.experiment}: training scenarios")
+    for ax, v in zip(axes, vehicles):
+        offset = 0.0
+        for scenario, traj in sorted(data.vehicles[v].train.items()):
+            t = traj.time + offset
+            ax.plot(t, traj.leader_speed, color="black", lw=1, label="leader" if offset == 0 else None)
+            ax.plot(t, traj.speed, color="tab:red", lw=1.2, label=f"{v} ({data.vehicles[v].class_name})" if offset == 0 else None)
+            ax.text(t[0], traj.leader_speed.max(), scenario, fontsize=7, va="bottom")
+            offset = t[-1] + traj.step_length
+        ax.set_ylabel("speed (m/s)")
+        ax.legend(fontsize=7, loc="lower left")
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def prediction_figure(data, traces: dict, scenario: str, methods: tuple[str, ...], title: str) -> bytes | None:
+    shown = [m for m in methods if m in traces]
+    vehicles = [v for v in data.vehicles if scenario in data.vehicles[v].test]
+    if not shown or not vehicles:
+        return None
+    fig, axes = _grid(len(vehicles), f"{data.experiment}: {title} on '{scenario}'")
+    for ax, v in zip(axes, vehicles):
+        traj = data.vehicles[v].test[scenario]
+        ax.plot(traj.time, traj.leader_speed, color="black", lw=0.8, alpha=0.5, label="leader")
+        ax.plot(traj.time, traj.speed, color="black", lw=1.6, label=f"{v} truth")
+        for m in shown:
+            color, ls = STYLE[m]
+            ax.plot(traj.time, traces[m][v][scenario], color=color, ls=ls, lw=1.2, label=m)
+        ax.set_ylabel("speed (m/s)")
+        ax.legend(fontsize=7, ncol=3, loc="lower left")
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def render_all(setup, data, traces: dict) -> dict[str, bytes]:
+    """Every figure of an experiment as {file name: PNG bytes} (nothing written yet)."""
+    out = {"training_data.png": training_figure(data)}
+    scenarios = sorted({s for vd in data.vehicles.values() for s in vd.test})
+    for s in scenarios:
+        for stem, methods, title in (("knowledge_sharing", SHARING, "before/after knowledge sharing"),
+                                     ("personalization", PERSONAL, "pooled vs personalized")):
+            png = prediction_figure(data, traces, s, methods, title)
+            if png is not None:
+                out[f"{stem}_{s}.png"] = png
+    return out
+
+
+def write_png(path: Path, png: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(png)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
