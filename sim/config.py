@@ -320,6 +320,10 @@ def load_config(path: str | Path) -> ExperimentConfig:
         if not r.table(raw, key):
             raise r.fail(key, "must define at least one entry")
     profiles = {n: _parse_profile(r, n, v) for n, v in raw["profiles"].items()}
+    for name, spec in profiles.items():
+        if spec.duration is not None and round(spec.duration / step_length) < 2:
+            raise r.fail(f"profiles.{name}.duration", f"{spec.duration} s gives {round(spec.duration / step_length)} "
+                         f"sample(s) at step_length {step_length} s; need at least 2 samples")
     classes = {n: _parse_class(r, n, v) for n, v in raw["classes"].items()}
     vehicles: dict[str, VehicleSpec] = {}
     for name, v in raw["vehicles"].items():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -98,7 +99,9 @@ def _closed_loop(vc: VehicleClass) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return A, B, c_u, d_u
 
 
+@lru_cache(maxsize=128)
 def _discretise(vc: VehicleClass, dt: float) -> _Discretisation:
+    """Computed once per (class, step length); LinearACC instances keep their own lookup too."""
     import control  # python-control's exact ZOH; imported here because it is slow to import
 
     A, B, c_u, d_u = _closed_loop(vc)

@@ -29,7 +29,7 @@ from typing import Any, Sequence
 import numpy as np
 import sumo
 
-from sim.controllers import Controller, FollowerState
+from sim.controllers import Controller, FollowerState, LinearACC
 from sim.network import EDGE_ID, LANE_SPEED, road_network, sumo_binary
 
 ROAD_MARGIN = 50.0  # m of road kept behind the last follower and ahead of the leader's end point
@@ -172,7 +172,7 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     binary = sumo_binary("sumo-gui" if gui else "sumo")
     cmd = [binary, "--net-file", str(net), "--step-length", repr(dt), "--begin", "0",
            "--step-method.ballistic", "true", "--collision.action", "warn",
-           "--collision.mingap-factor", "0", "--time-to-teleport", "-1", "--seed", str(int(seed)),
+           "--collision.mingap-factor", "0", "--time-to-teleport", "-1", "--seed", str(int(seed) % 2**31),
            "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true"]
     if gui:
         cmd += ["--start", "true", "--quit-on-end", "true", "--delay", str(gui_delay_ms)]
@@ -255,37 +255,39 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
     rec_pos = np.empty((steps, n + 1))
     rec_speed[0], rec_accel[0], rec_pos[0] = speed, accel, pos
     rec_accel[0, 0] = al[0]
+    vl_list = vl.tolist()
+    half_dt = dt / 2
     collisions: list[CollisionRecord] = []
     colliding_before: set[str] = set()
-    set_speed = api.vehicle.setSpeed
-    step = api.simulationStep
+    fast = _fast_calls(api)
+    set_speed, step = fast["set_speed"], fast["step"]
+    n_colliding, n_teleports, n_arrived = fast["colliding"], fast["teleports"], fast["arrived"]
     sim = api.simulation
     follower_ids = ids[1:]
     sink = collections.deque(maxlen=0)
+    trusted = [isinstance(ctrl, LinearACC) for ctrl, _ in groups]  # outputs finite speeds >= 0 by construction
     clock = _time.perf_counter
-    spent = dict.fromkeys(("controller", "set_speed", "sumo_step", "checks", "bookkeeping"), 0.0)
+    spent = dict.fromkeys(("controller", "set_speed", "sumo_step", "bookkeeping", "checks"), 0.0)
     t_loop = clock()
 
     for k in range(steps - 1):
         t = k * dt
         if timings:
             t0 = clock()
-        accel[0] = al[k]
         new_speed = np.empty(n + 1)
         new_speed[0] = vl[k + 1]
         new_accel = np.empty(n + 1)
-        new_accel[0] = al[k + 1] if k + 1 < steps - 1 else al[k]
-        for ctrl, ix in groups:
+        new_accel[0] = al[k + 1] if k + 2 < steps else al[k]
+        for (ctrl, ix), ok in zip(groups, trusted):
             st = _state(t, gap, speed, accel, ix)
-            cmd = np.asarray(ctrl.command(st, dt), dtype=float)
-            if cmd.shape != st.speed.shape or not np.isfinite(cmd).all():
-                bad = names[0] if ix is None else names[int(ix[0])]
-                raise SimulationError(f"controller of {bad!r} returned speeds of shape {cmd.shape} "
-                                      f"(want {st.speed.shape}) or non-finite values at t={t:.2f} s")
-            cmd = np.maximum(cmd, 0.0)  # a vehicle cannot reverse
-            a_ctrl = getattr(ctrl, "accel", None)
-            if a_ctrl is None or np.shape(a_ctrl) != cmd.shape:
-                a_ctrl = (cmd - st.speed) / dt
+            cmd = ctrl.command(st, dt)
+            if ok:
+                a_ctrl = ctrl.accel
+            else:
+                cmd = _checked_command(cmd, st, names, ix, t)
+                a_ctrl = getattr(ctrl, "accel", None)
+                if a_ctrl is None or np.shape(a_ctrl) != cmd.shape:
+                    a_ctrl = (cmd - st.speed) / dt
             if ix is None:
                 new_speed[1:] = cmd
                 new_accel[1:] = a_ctrl
@@ -295,35 +297,37 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
         if timings:
             t1 = clock()
             spent["controller"] += t1 - t0
-        set_speed(LEADER_ID, float(vl[k + 1]))
+        set_speed(LEADER_ID, vl_list[k + 1])
         sink.extend(map(set_speed, follower_ids, new_speed[1:].tolist()))
         if timings:
             t2 = clock()
             spent["set_speed"] += t2 - t1
-        step()
+        step(0.0)
         if timings:
             t3 = clock()
             spent["sumo_step"] += t3 - t2
-        pos = pos + (speed + new_speed) * (dt / 2)
+        # SUMO's ballistic update, x += dt·(v_old + v_new)/2
+        pos = pos + (speed + new_speed) * half_dt
         speed, accel = new_speed, new_accel
-        gap = pos[:-1] - lead_len - pos[1:]
-        rec_speed[k + 1], rec_accel[k + 1], rec_pos[k + 1] = speed, accel, pos
+        gap = pos[:-1] - pos[1:]
+        gap -= lead_len
+        rec_speed[k + 1] = speed
+        rec_accel[k + 1] = accel
+        rec_pos[k + 1] = pos
         if timings:
             t4 = clock()
             spent["bookkeeping"] += t4 - t3
-        t_end = (k + 1) * dt
-        if sim.getCollidingVehiclesNumber():
-            colliding_now = _collisions(sim, names, ids, gap, t_end, colliding_before, collisions, on_collision)
-            colliding_before = colliding_now
+        if n_colliding():
+            colliding_before = _collisions(sim, names, ids, gap, (k + 1) * dt, colliding_before, collisions, on_collision)
         elif colliding_before:
             colliding_before = set()
-        if sim.getStartingTeleportNumber():
-            raise SimulationError(f"SUMO teleported {list(sim.getStartingTeleportIDList())} at t={t_end:.2f} s")
-        if sim.getArrivedNumber():
+        if n_teleports():
+            raise SimulationError(f"SUMO teleported {list(sim.getStartingTeleportIDList())} at t={(k + 1) * dt:.2f} s")
+        if n_arrived():
             raise SimulationError(f"vehicle(s) {list(sim.getArrivedIDList())} reached the end of the road at "
-                                  f"t={t_end:.2f} s (road too short)")
+                                  f"t={(k + 1) * dt:.2f} s (road too short)")
         if verify_every and (k + 1) % verify_every == 0:
-            _verify(api, ids, names, pos, speed, t_end)
+            _verify(api, ids, names, pos, speed, (k + 1) * dt)
         if timings:
             spent["checks"] += clock() - t4
     loop_seconds = clock() - t_loop
@@ -335,6 +339,35 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
                       follower_names=tuple(names), speed=rec_speed[:, 1:].copy(),
                       accel=rec_accel[:, 1:].copy(), gap=rec_gap, pos=rec_pos[:, 1:].copy(),
                       collisions=tuple(collisions), timings=out_timings)
+
+
+def _fast_calls(api) -> dict[str, Any]:
+    """The per-step calls. For libsumo, its raw SWIG functions: the Python wrappers add a
+    frame per call (~30% of a setSpeed) and ``simulationStep``'s step-listener dispatch,
+    which this engine does not use."""
+    raw = getattr(getattr(api, "libsumo", None), "_libsumo", None)
+    if raw is not None and hasattr(raw, "vehicle_setSpeed"):
+        return {"set_speed": raw.vehicle_setSpeed, "step": raw.simulation_step,
+                "colliding": raw.simulation_getCollidingVehiclesNumber,
+                "teleports": raw.simulation_getStartingTeleportNumber,
+                "arrived": raw.simulation_getArrivedNumber}
+    return {"set_speed": api.vehicle.setSpeed, "step": api.simulationStep,
+            "colliding": api.simulation.getCollidingVehiclesNumber,
+            "teleports": api.simulation.getStartingTeleportNumber,
+            "arrived": api.simulation.getArrivedNumber}
+
+
+def _checked_command(cmd: Any, st: FollowerState, names: list[str], ix: np.ndarray | None, t: float) -> np.ndarray:
+    """A foreign controller's speeds as a float array of the right shape, finite, clipped at 0."""
+    out = np.asarray(cmd, dtype=float)
+    if out.shape != st.speed.shape or not np.isfinite(out).all():
+        bad = names[0] if ix is None else names[int(ix[0])]
+        if out.shape == st.speed.shape:
+            j = int(np.flatnonzero(~np.isfinite(out))[0])
+            bad = names[j] if ix is None else names[int(ix[j])]
+        raise SimulationError(f"controller of follower {bad!r} returned speeds of shape {out.shape} "
+                              f"(want {st.speed.shape}) or non-finite values at t={t:.2f} s")
+    return np.maximum(out, 0.0)  # a vehicle cannot reverse
 
 
 def _state(t: float, gap: np.ndarray, speed: np.ndarray, accel: np.ndarray, ix: np.ndarray | None) -> FollowerState:

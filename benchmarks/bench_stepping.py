@@ -1,0 +1,145 @@
+"""Stepping benchmark: Python-controlled LinearACC platoons vs SUMO's own C++ ACC, same run.
+
+For N = 10, 100, 1000 followers behind one leader driving an oscillation (15 ↔ 5 m/s at
+±1 m/s²), time the step loop of
+
+- ``native``: SUMO's ``carFollowModel="ACC"`` drives the followers; Python only sets the
+  leader's speed and calls ``simulationStep()``;
+- ``engine``: ``sim.engine.simulate`` with one batched :class:`~sim.controllers.LinearACC`
+  (the exp1 class) for all followers, SUMO executing the commanded speeds.
+
+Both use the same SUMO options (0.1 s, ballistic, collisions on) and the same initial
+platoon. Runs alternate native/engine ``REPEATS`` times (the machine is shared and noisy);
+medians are reported, with the ratio engine/native in vehicle-steps per second (target
+>= 0.5). One extra engine run per N with ``timings=True`` says where the time goes.
+Writes ``<out>/stepping.json`` atomically.
+"""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.config import VehicleClass
+from sim.controllers import LinearACC
+from sim.engine import Follower, simulate
+from sim.network import EDGE_ID, road_network, sumo_binary
+
+STEP = 0.1
+SIZES = (10, 100, 1000)
+STEPS = {10: 2000, 100: 2000, 1000: 400}  # ~20k-400k vehicle-steps a run
+REPEATS = 5
+TARGET = 0.5
+ACC_CLASS = VehicleClass(name="acc", K=(0.3, 0.6, -0.01), tau=1.5, delta=5.0, a_min=-5.0, a_max=3.0)
+LENGTH = 5.0
+NATIVE_VTYPE = ('<additional>\n  <vType id="acc" carFollowModel="ACC" length="5" maxSpeed="70" '
+                'speedFactor="1" speedDev="0"/>\n</additional>\n')
+
+
+def leader_profile(steps: int) -> np.ndarray:
+    """Repeated oscillations 15 → 5 → 15 m/s at ±1 m/s² (10 s cruise, 10 s ramps, 10 s low), `steps` samples."""
+    period = np.array([0.0, 10.0, 20.0, 30.0, 40.0]), np.array([15.0, 15.0, 5.0, 5.0, 15.0])
+    t = np.arange(steps) * STEP
+    return np.interp(t % 40.0, *period)
+
+
+def platoon_positions(n: int, speed: float) -> list[float]:
+    """Front-bumper positions, leader first, at the class's equilibrium gap (as the engine places them)."""
+    gap = ACC_CLASS.equilibrium_gap(speed)
+    last = 50.0 + LENGTH
+    return [last + (n - i) * (gap + LENGTH) for i in range(n + 1)]
+
+
+def run_native(n: int, vl: np.ndarray, vtype_file: Path) -> float:
+    """Seconds of the native step loop (leader setSpeed + simulationStep)."""
+    import libsumo
+
+    pos = platoon_positions(n, float(vl[0]))
+    net = road_network(pos[0] + float(np.sum(vl)) * STEP + 100.0)
+    libsumo.start([sumo_binary("sumo"), "--net-file", str(net), "--additional-files", str(vtype_file),
+                   "--step-length", repr(STEP), "--step-method.ballistic", "true",
+                   "--collision.action", "warn", "--collision.mingap-factor", "0",
+                   "--time-to-teleport", "-1", "--no-step-log", "true", "--no-warnings", "true"])
+    try:
+        libsumo.route.add("r", [EDGE_ID])
+        ids = ["L"] + [str(i) for i in range(n)]
+        for vid, p in zip(ids, pos):
+            libsumo.vehicle.add(vid, "r", typeID="acc", depart="now", departPos=repr(p), departSpeed=repr(float(vl[0])))
+        libsumo.simulationStep()
+        assert libsumo.vehicle.getIDCount() == n + 1, "native platoon not fully inserted"
+        libsumo.vehicle.setSpeedMode("L", 32)
+        set_speed = libsumo.libsumo._libsumo.vehicle_setSpeed  # same raw binding the engine uses
+        step = libsumo.simulationStep
+        speeds = vl.tolist()
+        t0 = time.perf_counter()
+        for k in range(1, len(speeds)):
+            set_speed("L", speeds[k])
+            step()
+        return time.perf_counter() - t0
+    finally:
+        libsumo.close()
+
+
+def run_engine(n: int, vl: np.ndarray, timings: bool = False) -> tuple[float, dict[str, float]]:
+    ctrl = LinearACC(ACC_CLASS)
+    traj = simulate(vl, [Follower(str(i), ctrl, length=LENGTH) for i in range(n)], step_length=STEP,
+                    verify_every=0, timings=timings)
+    if traj.collisions:
+        raise RuntimeError(f"benchmark platoon collided: {traj.collisions[0]}")
+    return traj.timings["loop"], traj.timings
+
+
+def main(out_dir: Path) -> dict:
+    results: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        vtype_file = Path(tmp) / "acc.add.xml"
+        vtype_file.write_text(NATIVE_VTYPE)
+        run_engine(2, leader_profile(20))  # warm-up: imports, discretisation, network cache
+        total = len(SIZES) * (2 * REPEATS + 1)
+        with tqdm(total=total, desc="stepping benchmark", unit="run") as bar:
+            for n in SIZES:
+                vl = leader_profile(STEPS[n])
+                veh_steps = n * (STEPS[n] - 1)
+                native, engine = [], []
+                for _ in range(REPEATS):
+                    native.append(run_native(n, vl, vtype_file) / veh_steps)
+                    bar.update()
+                    engine.append(run_engine(n, vl)[0] / veh_steps)
+                    bar.update()
+                _, parts = run_engine(n, vl, timings=True)
+                bar.update()
+                ratios = [a / b for a, b in zip(native, engine)]
+                results[str(n)] = {
+                    "steps": STEPS[n],
+                    "native_us_per_vehicle_step": 1e6 * statistics.median(native),
+                    "engine_us_per_vehicle_step": 1e6 * statistics.median(engine),
+                    "native_vehicle_steps_per_s": 1.0 / statistics.median(native),
+                    "engine_vehicle_steps_per_s": 1.0 / statistics.median(engine),
+                    "ratio": statistics.median(native) / statistics.median(engine),
+                    "ratio_per_pair": ratios,
+                    "engine_breakdown_us_per_vehicle_step": {
+                        k: 1e6 * v / veh_steps for k, v in parts.items() if k != "loop"},
+                    "meets_target": statistics.median(native) / statistics.median(engine) >= TARGET,
+                }
+    report = {"benchmark": "stepping", "step_length": STEP, "repeats": REPEATS, "target_ratio": TARGET,
+              "controller": "LinearACC " + json.dumps(ACC_CLASS.as_dict()), "native": "SUMO carFollowModel=ACC",
+              "sumo_options": "ballistic, collision.action warn, mingap-factor 0, teleport off",
+              "results": results}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / "stepping.json"
+    fd, tmp_path = tempfile.mkstemp(dir=out_dir, prefix=".stepping-", suffix=".json")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(report, fh, indent=2)
+    os.replace(tmp_path, target)
+    for n, r in results.items():
+        b = r["engine_breakdown_us_per_vehicle_step"]
+        print(f"N={n:>5}: native {r['native_us_per_vehicle_step']:.3f} us/veh-step, engine "
+              f"{r['engine_us_per_vehicle_step']:.3f} -> ratio {r['ratio']:.2f} (target {TARGET}); "
+              + ", ".join(f"{k} {v:.3f}" for k, v in b.items()))
+    return report

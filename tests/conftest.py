@@ -1,0 +1,44 @@
+"""Shared fixtures: results/cache folders in tmp, config writing, the paper's classes."""
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.config import VehicleClass
+
+REPO = Path(__file__).resolve().parents[1]
+SCENARIOS = REPO / "scenarios"
+
+AGGRESSIVE = VehicleClass(name="aggressive", K=(0.01, 10.0, -0.01), tau=0.5, delta=5.0, a_min=-5.0, a_max=3.0)
+PASSIVE = VehicleClass(name="passive", K=(10.0, 0.01, -0.01), tau=2.5, delta=7.0, a_min=-5.0, a_max=3.0)
+ACC = VehicleClass(name="acc", K=(0.3, 0.6, -0.01), tau=1.5, delta=5.0, a_min=-5.0, a_max=3.0)
+
+
+def wave(dt: float = 0.1, high: float = 15.0, low: float = 5.0, rate: float = 1.0,
+         cruise: float = 5.0, hold: float = 5.0, tail: float = 5.0) -> np.ndarray:
+    """Leader speeds of a cruise → decel → low → accel → cruise wave on the step grid."""
+    ramp = (high - low) / rate
+    knots_t = np.cumsum([0.0, cruise, ramp, hold, ramp, tail])
+    knots_v = [high, high, low, low, high, high]
+    n = int(round(knots_t[-1] / dt))
+    return np.interp(np.arange(n) * dt, knots_t, knots_v)
+
+
+@pytest.fixture
+def results_dir(tmp_path, monkeypatch) -> Path:
+    out = tmp_path / "results"
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(out))
+    return out
+
+
+@pytest.fixture
+def write_config(tmp_path):
+    """write_config(text, name="exp") -> path of a TOML file holding the dedented text."""
+    def write(text: str, name: str = "exp") -> Path:
+        path = tmp_path / f"{name}.toml"
+        path.write_text(textwrap.dedent(text))
+        return path
+    return write
