@@ -61,8 +61,8 @@ class _Discretisation:
     State x = [gap, v_leader, v] (+ [a] with actuator lag), inputs w = [a_leader, 1, bias]
     held over the step (the 1 carries −k_s·δ*, the bias the sensor noise term).
     ``matrix`` maps z = [x; w] to the rows [x(dt); a(dt); checks], where the checks
-    u(t_j) − a_min, a_max − u(t_j) and v(t_j) (u the unclipped command, j = 0..m) must all
-    be >= 0 for the exact map to hold over the step.
+    u(t_j) − a_min, a_max − u(t_j), v(t_j) (u the unclipped command, j = 0..m) and the
+    leader's v_leader(dt) must all be >= 0 for the exact map to hold over the step.
     """
 
     matrix: np.ndarray
@@ -123,7 +123,9 @@ def _discretise(vc: VehicleClass, dt: float) -> _Discretisation:
     below_max[:, one] += vc.a_max
     speeds = np.vstack([M[2] for M in maps])
     a_end = maps[-1][3] if k == 4 else u_rows[-1]
-    matrix = np.vstack([maps[-1], a_end, above_min, below_max, speeds])
+    leader_end = np.zeros(k + 3)  # v_leader + a_leader·dt >= 0: the predicted leader does not reverse
+    leader_end[1], leader_end[k] = 1.0, dt
+    matrix = np.vstack([maps[-1], a_end, above_min, below_max, speeds, leader_end])
     fastest = float(np.max(np.abs(np.linalg.eigvals(A)))) or 1.0
     h = min(RK4_MAX_SUBSTEP, 0.5 / fastest)
     return _Discretisation(matrix=np.ascontiguousarray(matrix), n_state=k,
@@ -202,14 +204,13 @@ class LinearACC:
         z[2] = state.speed
         if k == 4:
             z[3] = state.accel
-        # a leader cannot reverse: limit its predicted deceleration to stopping within the step
-        np.maximum(state.leader_accel, state.leader_speed * (-1.0 / dt), out=z[k])
+        z[k] = state.leader_accel
         if self._noisy:
             z[k + 2] = self._bias(n)
         out = d.matrix @ z
         speed, accel = out[2], out[k]
         checks = out[k + 1:]
-        if checks.min() < 0.0:  # some follower saturates or stops within the step
+        if checks.min() < 0.0:  # some follower saturates or stops (or its leader does) within the step
             sat = checks.min(axis=0) < 0.0
             v_sat, a_sat = self._rk4(z[:, sat], d.substeps, dt, k == 4)
             speed[sat] = v_sat
@@ -224,7 +225,8 @@ class LinearACC:
         k = 4 if lag else 3
         g, vl, v = z[0].copy(), z[1].copy(), z[2].copy()
         a = z[3].copy() if lag else None
-        al, bias = z[k], z[k + 2]
+        # a leader cannot reverse: limit its predicted deceleration to stopping within the step
+        al, bias = np.maximum(z[k], -z[1] / dt), z[k + 2]
         c = 1.0 / (1.0 - ka)
 
         def s(g, vl, v):  # k_s·Δd + k_v·Δv + bias

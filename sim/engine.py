@@ -205,6 +205,7 @@ def _insert(api, vl0: float, ids: list[str], lengths: np.ndarray, pos: np.ndarra
         api.vehicletype.setSpeedFactor(vt, 1.0)
         api.vehicletype.setSpeedDeviation(vt, 0.0)
         api.vehicletype.setTau(vt, dt)  # insertion's safe-speed check only; the controller drives
+        api.vehicletype.setImperfection(vt, 0.0)  # no Krauss dawdling draws: SUMO's model is overridden anyway
         vtypes[length] = vt
     for vid, length, p in zip(ids, lengths.tolist(), pos.tolist()):
         api.vehicle.add(vid, "r", typeID=vtypes[length], depart="now", departLane="0",
@@ -236,27 +237,33 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
     _insert(api, float(vl[0]), ids, lengths, pos, dt)
     _verify(api, ids, names, pos, np.full(n + 1, vl[0]), 0.0)
 
+    # The loop tracks q = pos + Σ_{j<i} length_j: then gap_i = q_{i} − q_{i+1} in one
+    # subtraction, and q moves by the same trapezoid as pos. Every row of the record
+    # arrays is written once and then only read, so the FollowerState arrays handed to
+    # controllers (views of those rows) stay valid for a controller that keeps them.
+    offset = np.concatenate([[0.0], np.cumsum(lengths[:-1])])
     al = np.diff(vl) / dt
-    lead_len = lengths[:-1]
-    speed = np.full(n + 1, float(vl[0]))  # index 0 the leader, 1.. the followers
-    accel = np.zeros(n + 1)
+    al_row = np.append(al, al[-1])  # leader acceleration logged in row k: over [t_k, t_k+1]
+    rec_speed = np.empty((steps, n + 1))  # column 0 the leader, 1.. the followers
+    rec_accel = np.empty((steps, n + 1))
+    rec_q = np.empty((steps, n + 1))
+    rec_gap = np.empty((steps, n))
+    rec_speed[0] = vl[0]
+    rec_accel[0] = 0.0
+    rec_accel[0, 0] = al_row[0]
+    rec_q[0] = pos + offset
+    np.subtract(rec_q[0, :-1], rec_q[0, 1:], out=rec_gap[0])
     groups = _groups(followers)
-    gap = pos[:-1] - lead_len - pos[1:]
-    accel[0] = al[0]
     for ctrl, ix in groups:
-        st = _state(0.0, gap, speed, accel, ix)
+        st = _state(0.0, rec_gap[0], rec_speed[0], rec_accel[0], ix)
         ctrl.reset(st)
         a0 = getattr(ctrl, "accel", None)
         if a0 is not None and np.shape(a0) == st.speed.shape:
-            accel[1:][slice(None) if ix is None else ix] = a0
+            rec_accel[0, 1:][slice(None) if ix is None else ix] = a0
 
-    rec_speed = np.empty((steps, n + 1))
-    rec_accel = np.empty((steps, n + 1))
-    rec_pos = np.empty((steps, n + 1))
-    rec_speed[0], rec_accel[0], rec_pos[0] = speed, accel, pos
-    rec_accel[0, 0] = al[0]
-    vl_list = vl.tolist()
+    vl_list, al_list = vl.tolist(), al_row.tolist()
     half_dt = dt / 2
+    trapezoid = np.empty(n + 1)
     collisions: list[CollisionRecord] = []
     colliding_before: set[str] = set()
     fast = _fast_calls(api)
@@ -274,10 +281,10 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
         t = k * dt
         if timings:
             t0 = clock()
-        new_speed = np.empty(n + 1)
-        new_speed[0] = vl[k + 1]
-        new_accel = np.empty(n + 1)
-        new_accel[0] = al[k + 1] if k + 2 < steps else al[k]
+        speed, accel, gap = rec_speed[k], rec_accel[k], rec_gap[k]
+        new_speed, new_accel = rec_speed[k + 1], rec_accel[k + 1]
+        new_speed[0] = vl_list[k + 1]
+        new_accel[0] = al_list[k + 1]
         for (ctrl, ix), ok in zip(groups, trusted):
             st = _state(t, gap, speed, accel, ix)
             cmd = ctrl.command(st, dt)
@@ -307,18 +314,17 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
             t3 = clock()
             spent["sumo_step"] += t3 - t2
         # SUMO's ballistic update, x += dt·(v_old + v_new)/2
-        pos = pos + (speed + new_speed) * half_dt
-        speed, accel = new_speed, new_accel
-        gap = pos[:-1] - pos[1:]
-        gap -= lead_len
-        rec_speed[k + 1] = speed
-        rec_accel[k + 1] = accel
-        rec_pos[k + 1] = pos
+        np.add(speed, new_speed, out=trapezoid)
+        trapezoid *= half_dt
+        q = rec_q[k + 1]
+        np.add(rec_q[k], trapezoid, out=q)
+        np.subtract(q[:-1], q[1:], out=rec_gap[k + 1])
         if timings:
             t4 = clock()
             spent["bookkeeping"] += t4 - t3
         if n_colliding():
-            colliding_before = _collisions(sim, names, ids, gap, (k + 1) * dt, colliding_before, collisions, on_collision)
+            colliding_before = _collisions(sim, names, ids, rec_gap[k + 1], (k + 1) * dt, colliding_before,
+                                           collisions, on_collision)
         elif colliding_before:
             colliding_before = set()
         if n_teleports():
@@ -327,15 +333,15 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
             raise SimulationError(f"vehicle(s) {list(sim.getArrivedIDList())} reached the end of the road at "
                                   f"t={(k + 1) * dt:.2f} s (road too short)")
         if verify_every and (k + 1) % verify_every == 0:
-            _verify(api, ids, names, pos, speed, (k + 1) * dt)
+            _verify(api, ids, names, q - offset, new_speed, (k + 1) * dt)
         if timings:
             spent["checks"] += clock() - t4
     loop_seconds = clock() - t_loop
-    _verify(api, ids, names, pos, speed, (steps - 1) * dt)
-    rec_gap = rec_pos[:, :-1] - lead_len - rec_pos[:, 1:]
+    rec_pos = rec_q - offset
+    _verify(api, ids, names, rec_pos[-1], rec_speed[-1], (steps - 1) * dt)
     out_timings = {"loop": loop_seconds, **(spent if timings else {})}
     return Trajectory(step_length=dt, time=np.arange(steps) * dt, leader_speed=rec_speed[:, 0].copy(),
-                      leader_accel=np.append(al, al[-1]), leader_pos=rec_pos[:, 0].copy(),
+                      leader_accel=al_row, leader_pos=rec_pos[:, 0].copy(),
                       follower_names=tuple(names), speed=rec_speed[:, 1:].copy(),
                       accel=rec_accel[:, 1:].copy(), gap=rec_gap, pos=rec_pos[:, 1:].copy(),
                       collisions=tuple(collisions), timings=out_timings)

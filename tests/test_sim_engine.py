@@ -134,3 +134,10 @@ def test_bad_arguments():
         simulate(np.full(5, 10.0), [Follower("a", NaNAfter())], step_length=DT)
     with pytest.raises(ValueError, match="unique"):
         simulate(np.full(5, 10.0), [Follower("a", LinearACC(ACC)), Follower("a", LinearACC(ACC))], step_length=DT)
+
+
+def test_platoon_stops_behind_a_stopping_leader():
+    leader = np.concatenate([np.linspace(12.0, 0.0, 41), np.zeros(200)])
+    traj = simulate(leader, [Follower(f"p{i}", LinearACC(PASSIVE)) for i in range(3)], step_length=DT, verify_every=1)
+    assert traj.speed.min() >= 0.0 and traj.gap.min() > 0.0
+    np.testing.assert_allclose(traj.gap[-1], PASSIVE.delta, atol=0.3)  # still creeping in (slow pole −0.41 1/s)
