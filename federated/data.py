@@ -111,7 +111,7 @@ def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float,
 
 
 def _roles(entry: dict, where: str) -> set[str]:
-    role = entry.get("role")
+    role = entry.get("roles", entry.get("role"))
     roles = {role} if isinstance(role, str) else set(role) if isinstance(role, list) else None
     if not roles or not roles <= {"train", "test"}:
         raise DataError(f"{where}: role must be 'train', 'test' or a list of them, got {role!r}")

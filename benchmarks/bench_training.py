@@ -1,0 +1,107 @@
+"""Federated vs pooled training wall time (results/bench/training.json).
+
+100 vehicles × 10⁴ points each (dynamic preset features, a linear ACC law plus noise,
+synthesised in numpy: the benchmark measures training cost, not data realism). Both arms
+take the **same total number of minibatch gradient steps** of the same batch size b:
+federated = S rounds × U local steps × V vehicles (Alg. 1, in-process runner, FedAvg,
+per-round loss evaluation included); pooled = one model, S·U·V steps on all 10⁶ points in
+one optimiser run (the cheapest pooled baseline). Target: federated ≤ 1.5 × pooled.
+A second federated run with a quarter of the vehicles checks that cost grows linearly in V.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from federated.client import ClientSettings, VehicleClient
+from federated.features import make_feature_spec
+from federated.gp import GPSpec
+from federated.models import GPDriverModel
+from federated.runner import run_inprocess
+from federated.strategy import FedAvg
+from federated.training import SGDSettings, sgd_steps
+
+VEHICLES = 100
+POINTS = 10_000
+ROUNDS = 5
+LOCAL_STEPS = 20
+BATCH = 128
+TARGET_RATIO = 1.5
+
+
+def synthetic_fleet(vehicles: int, points: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per vehicle (z, t): states around equilibrium and a = (k_s Δd + k_v Δv)/(1 − k_a) + noise."""
+    fs = make_feature_spec("dynamic")
+    rng = np.random.default_rng(seed)
+    fleet = []
+    for _ in range(vehicles):
+        k_s, k_v, tau = rng.uniform(0.1, 0.5), rng.uniform(0.3, 1.0), rng.uniform(1.0, 2.0)
+        v = rng.uniform(5, 25, points)
+        gap = tau * v + 5 + rng.normal(0, 3, points)
+        dv = rng.normal(0, 1.5, points)
+        al = rng.normal(0, 0.5, points)
+        a = (k_s * (gap - tau * v - 5) + k_v * dv) / 1.01 + rng.normal(0, 0.05, points)
+        x = np.column_stack([gap, dv, v, al])
+        fleet.append((fs.standardize_x(x), fs.standardize_y(a)))
+    return fleet
+
+
+def _federated_seconds(fleet, settings) -> float:
+    fs = make_feature_spec("dynamic")
+    template = GPDriverModel(GPSpec(fs.dim, "linear"), fs)
+    clients = [VehicleClient(f"v{i:03d}", template, z, t, settings) for i, (z, t) in enumerate(fleet)]
+    strategy = FedAvg(template.get_shared(), template.param_bounds())
+    start = time.perf_counter()
+    run_inprocess(clients, template.get_shared(), strategy, ROUNDS, desc=f"federated V={len(fleet)}")
+    return time.perf_counter() - start
+
+
+def _pooled_seconds(fleet, settings, steps: int) -> float:
+    fs = make_feature_spec("dynamic")
+    model = GPDriverModel(GPSpec(fs.dim, "linear"), fs)
+    z = np.concatenate([f[0] for f in fleet])
+    t = np.concatenate([f[1] for f in fleet])
+    start = time.perf_counter()
+    sgd_steps(model, z, t, steps, settings.sgd, seed=0)
+    return time.perf_counter() - start
+
+
+def main(out_dir: Path) -> dict:
+    torch.set_num_threads(1)
+    fleet = synthetic_fleet(VEHICLES, POINTS)
+    settings = ClientSettings(local_steps=LOCAL_STEPS, sgd=SGDSettings(lr=0.05, batch_size=BATCH), seed=0)
+    total_steps = ROUNDS * LOCAL_STEPS * VEHICLES
+    pooled = _pooled_seconds(fleet, settings, total_steps)
+    federated = _federated_seconds(fleet, settings)
+    quarter = _federated_seconds(fleet[: VEHICLES // 4], settings)
+    result = {
+        "vehicles": VEHICLES,
+        "points_per_vehicle": POINTS,
+        "rounds": ROUNDS,
+        "local_steps": LOCAL_STEPS,
+        "batch_size": BATCH,
+        "total_gradient_steps_each_arm": total_steps,
+        "pooled_seconds": round(pooled, 3),
+        "federated_seconds": round(federated, 3),
+        "ratio_federated_over_pooled": round(federated / pooled, 3),
+        "target_ratio": TARGET_RATIO,
+        "target_met": federated / pooled <= TARGET_RATIO,
+        "federated_seconds_quarter_fleet": round(quarter, 3),
+        "linearity_full_over_4x_quarter": round(federated / (4 * quarter), 3),
+        "torch_threads": torch.get_num_threads(),
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "training.json"
+    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=".training.json.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(result, fh, indent=1, sort_keys=True)
+        fh.write("\n")
+    os.replace(tmp, path)
+    print(json.dumps(result, indent=1, sort_keys=True))
+    return result

@@ -1,0 +1,139 @@
+"""End-to-end ``make train`` on the smoke config: real SUMO data, every method, files, determinism."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from federated.data import load_experiment
+from federated.evaluate import speed_rmse
+from federated.models import load_model
+from federated.pipeline import train_main
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
+
+
+@pytest.fixture(scope="session")
+def smoke_data(tmp_path_factory) -> Path:
+    """The smoke config's datasets, generated once by `python -m sim generate` (real SUMO)."""
+    root = tmp_path_factory.mktemp("fed_results")
+    env = {**os.environ, "DRIVEFED_RESULTS": str(root)}
+    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(SMOKE)], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert (root / "smoke" / "data" / "manifest.json").is_file()
+    return root
+
+
+def _fresh_results(smoke_data: Path, tmp_path: Path) -> Path:
+    root = tmp_path / "results"
+    shutil.copytree(smoke_data / "smoke" / "data", root / "smoke" / "data")
+    return root
+
+
+@pytest.fixture(scope="session")
+def trained_twice(smoke_data, tmp_path_factory):
+    """Two independent trainings of the smoke config (same seed) in two results folders."""
+    roots = []
+    for i in range(2):
+        root = tmp_path_factory.mktemp(f"train{i}")
+        shutil.copytree(smoke_data / "smoke" / "data", root / "smoke" / "data")
+        old = os.environ.get("DRIVEFED_RESULTS")
+        os.environ["DRIVEFED_RESULTS"] = str(root)
+        try:
+            assert train_main([SMOKE]) == 0
+        finally:
+            if old is None:
+                os.environ.pop("DRIVEFED_RESULTS")
+            else:
+                os.environ["DRIVEFED_RESULTS"] = old
+        roots.append(root / "smoke")
+    return roots
+
+
+METHODS = {"local", "pooled", "federated", "personalized", "local_mean", "pooled_mean", "federated_mean", "personalized_mean"}
+
+
+def test_train_writes_metrics_models_report_figures(trained_twice, smoke_data):
+    out = trained_twice[0]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["rmse"]) == METHODS
+    data = load_experiment(smoke_data / "smoke" / "data")
+    for method in METHODS:
+        assert set(metrics["rmse"][method]) == {"a1", "p1"}
+        for vehicle in ("a1", "p1"):
+            score = metrics["rmse"][method][vehicle]["wave"]
+            assert np.isfinite(score) and 0 <= score < 10
+            path = out / "models" / method / f"{vehicle}.pt"
+            torch.load(path, weights_only=True)  # plain tensors and primitives only
+            model = load_model(path)
+            # the saved model reproduces the reported score from the recorded test data
+            assert speed_rmse(model, data.vehicles[vehicle].test["wave"]) == pytest.approx(score, rel=1e-5, abs=1e-6)
+    rounds = metrics["rounds"]["federated"]
+    assert len(rounds) == metrics["settings"]["federated"]["rounds"]
+    assert all(r["replied"] == ["a1", "p1"] and not r["missing"] for r in rounds)
+    report = (out / "report.md").read_text()
+    assert "## Speed RMSE (m/s) on the test scenarios" in report and "| personalized_mean |" in report
+    for fig in ("training_data.png", "knowledge_sharing_wave.png", "personalization_wave.png"):
+        assert (out / "figures" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"figures/{fig}" in report
+    # personalization starts from the global θ̂ but ends elsewhere; pooled is one model
+    fed, pers = load_model(out / "models/federated_mean/a1.pt"), load_model(out / "models/personalized_mean/a1.pt")
+    assert any(not np.array_equal(fed.get_shared()[k], pers.get_shared()[k]) for k in fed.get_shared())
+    pa, pp = load_model(out / "models/pooled/a1.pt"), load_model(out / "models/pooled/p1.pt")
+    assert all(np.array_equal(pa.get_shared()[k], pp.get_shared()[k]) for k in pa.get_shared())
+
+
+def test_seeded_metrics_are_byte_identical(trained_twice):
+    first, second = ((root / "metrics.json").read_bytes() for root in trained_twice)
+    assert first == second
+
+
+def test_missing_dataset_fails_cleanly_and_writes_nothing(smoke_data, tmp_path, monkeypatch, capsys):
+    root = _fresh_results(smoke_data, tmp_path)
+    (root / "smoke" / "data" / "p1__brake.csv").unlink()
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(root))
+    assert train_main([SMOKE]) == 2
+    err = capsys.readouterr().err
+    assert "p1__brake.csv: dataset file missing" in err
+    assert sorted(p.name for p in (root / "smoke").iterdir()) == ["data"]
+
+
+def test_nan_in_dataset_names_file_and_line(smoke_data, tmp_path, monkeypatch, capsys):
+    root = _fresh_results(smoke_data, tmp_path)
+    path = root / "smoke" / "data" / "a1__brake.csv"
+    lines = path.read_text().splitlines()
+    cells = lines[5].split(",")
+    cells[3] = "nan"
+    lines[5] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(root))
+    assert train_main([SMOKE]) == 2
+    assert "a1__brake.csv: line 6, column 'speed'" in capsys.readouterr().err
+    assert not (root / "smoke" / "metrics.json").exists()
+
+
+def test_bad_federated_key_names_key_and_file(tmp_path, capsys):
+    cfg = tmp_path / "smoke.toml"
+    cfg.write_text(SMOKE.read_text() + "\n[federated]\nrounds = 0\n")
+    assert train_main([cfg]) == 2
+    assert f"{cfg}: federated.rounds: must be an integer >= 1" in capsys.readouterr().err
+    cfg.write_text(SMOKE.read_text() + "\n[federated]\nrouds = 3\n")
+    assert train_main([cfg]) == 2
+    assert "federated.rouds: unknown key" in capsys.readouterr().err
+
+
+def test_cli_exit_code(smoke_data, tmp_path):
+    env = {**os.environ, "DRIVEFED_RESULTS": str(tmp_path / "empty")}
+    proc = subprocess.run([sys.executable, "-m", "federated", "train", str(SMOKE)], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "manifest.json: manifest missing" in proc.stderr
