@@ -34,7 +34,7 @@ from sim.network import EDGE_ID, road_network, sumo_binary
 STEP = 0.1
 SIZES = (10, 100, 1000)
 STEPS = {10: 2000, 100: 2000, 1000: 400}  # ~20k-400k vehicle-steps a run
-REPEATS = 5
+REPEATS = 7
 TARGET = 0.5
 ACC_CLASS = VehicleClass(name="acc", K=(0.3, 0.6, -0.01), tau=1.5, delta=5.0, a_min=-5.0, a_max=3.0)
 LENGTH = 5.0

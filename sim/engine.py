@@ -270,7 +270,6 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
     set_speed, step = fast["set_speed"], fast["step"]
     n_colliding, n_teleports, n_arrived = fast["colliding"], fast["teleports"], fast["arrived"]
     sim = api.simulation
-    follower_ids = ids[1:]
     sink = collections.deque(maxlen=0)
     trusted = [isinstance(ctrl, LinearACC) for ctrl, _ in groups]  # outputs finite speeds >= 0 by construction
     clock = _time.perf_counter
@@ -304,8 +303,7 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
         if timings:
             t1 = clock()
             spent["controller"] += t1 - t0
-        set_speed(LEADER_ID, vl_list[k + 1])
-        sink.extend(map(set_speed, follower_ids, new_speed[1:].tolist()))
+        sink.extend(map(set_speed, ids, new_speed.tolist()))  # the leader (its profile speed) and every follower
         if timings:
             t2 = clock()
             spent["set_speed"] += t2 - t1
@@ -373,6 +371,11 @@ def _checked_command(cmd: Any, st: FollowerState, names: list[str], ix: np.ndarr
             bad = names[j] if ix is None else names[int(ix[j])]
         raise SimulationError(f"controller of follower {bad!r} returned speeds of shape {out.shape} "
                               f"(want {st.speed.shape}) or non-finite values at t={t:.2f} s")
+    if out.size and out.max() > LANE_SPEED:
+        j = int(np.argmax(out))
+        bad = names[j] if ix is None else names[int(ix[j])]
+        raise SimulationError(f"controller of follower {bad!r} commanded {out[j]:.1f} m/s at t={t:.2f} s, "
+                              f"above the road's {LANE_SPEED} m/s")
     return np.maximum(out, 0.0)  # a vehicle cannot reverse
 
 
