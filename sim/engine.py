@@ -163,10 +163,10 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     pos[n] = ROAD_MARGIN + lengths[n]
     for i in range(n - 1, -1, -1):
         pos[i] = pos[i + 1] + gaps0[i] + lengths[i]
-    leader_distance = float(np.sum(vl[:-1] + vl[1:]) * dt / 2)
-    net = road_network(pos[0] + leader_distance + ROAD_MARGIN)
     if vl.max() > LANE_SPEED:
         raise ValueError(f"leader speed {vl.max()} m/s exceeds the road's {LANE_SPEED} m/s")
+    leader_distance = float(np.sum(vl[:-1] + vl[1:]) * dt / 2)
+    net = road_network(pos[0] + leader_distance + ROAD_MARGIN)
 
     api = _api(backend, gui)
     binary = sumo_binary("sumo-gui" if gui else "sumo")
@@ -181,8 +181,12 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
         api.start(cmd)
     except Exception as exc:  # libsumo raises TraCIException / FatalTraCIError on a bad start
         raise SimulationError(f"SUMO failed to start ({binary}): {exc}") from None
+    sumo_errors = tuple(e for e in (getattr(api, "TraCIException", None), getattr(api, "FatalTraCIError", None))
+                        if isinstance(e, type))
     try:
         return _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings)
+    except sumo_errors as exc:
+        raise SimulationError(f"SUMO failed during the run: {exc}") from None
     finally:
         try:
             api.close()
@@ -190,7 +194,8 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
             pass
 
 
-def _insert(api, vl0: float, ids: list[str], lengths: np.ndarray, pos: np.ndarray, dt: float) -> None:
+def _insert(api, vl0: float, ids: list[str], labels: list[str], lengths: np.ndarray, pos: np.ndarray,
+            dt: float) -> None:
     api.route.add("r", [EDGE_ID])
     vtypes: dict[float, str] = {}
     for length in sorted(set(lengths.tolist())):
@@ -212,9 +217,10 @@ def _insert(api, vl0: float, ids: list[str], lengths: np.ndarray, pos: np.ndarra
                         departPos=repr(p), departSpeed=repr(vl0))
     api.simulationStep()
     present = set(api.vehicle.getIDList())
-    missing = [vid for vid in ids if vid not in present]
+    missing = [label for vid, label in zip(ids, labels) if vid not in present]
     if missing:
-        raise SimulationError(f"SUMO did not insert vehicle(s) {missing[:5]} at t=0 s (unsafe initial gap?)")
+        raise SimulationError(f"SUMO did not insert vehicle(s) {missing[:5]} at t=0 s: the initial gap must be "
+                              f"at least speed × step length (SUMO's insertion safety check)")
     for vid in ids:
         api.vehicle.setSpeedMode(vid, 32)
         api.vehicle.setLaneChangeMode(vid, 0)
@@ -234,7 +240,7 @@ def _groups(followers: Sequence[Follower]) -> list[tuple[Controller, np.ndarray 
 def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings):
     n = len(followers)
     ids = [LEADER_ID] + [str(i) for i in range(n)]
-    _insert(api, float(vl[0]), ids, lengths, pos, dt)
+    _insert(api, float(vl[0]), ids, ["leader", *names], lengths, pos, dt)
     _verify(api, ids, names, pos, np.full(n + 1, vl[0]), 0.0)
 
     # The loop tracks q = pos + Σ_{j<i} length_j: then gap_i = q_{i} − q_{i+1} in one
@@ -271,6 +277,7 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
     n_colliding, n_teleports, n_arrived = fast["colliding"], fast["teleports"], fast["arrived"]
     sim = api.simulation
     sink = collections.deque(maxlen=0)
+    label = dict(zip(ids, ["leader", *names]))
     trusted = [isinstance(ctrl, LinearACC) for ctrl, _ in groups]  # outputs finite speeds >= 0 by construction
     clock = _time.perf_counter
     spent = dict.fromkeys(("controller", "set_speed", "sumo_step", "bookkeeping", "checks"), 0.0)
@@ -326,10 +333,13 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
         elif colliding_before:
             colliding_before = set()
         if n_teleports():
-            raise SimulationError(f"SUMO teleported {list(sim.getStartingTeleportIDList())} at t={(k + 1) * dt:.2f} s")
+            who = [label[v] for v in sim.getStartingTeleportIDList()]
+            raise SimulationError(f"SUMO teleported {who} at t={(k + 1) * dt:.2f} s, gaps "
+                                  f"{[round(float(rec_gap[k + 1][max(ids.index(v) - 1, 0)]), 3) for v in sim.getStartingTeleportIDList()]} m")
         if n_arrived():
-            raise SimulationError(f"vehicle(s) {list(sim.getArrivedIDList())} reached the end of the road at "
-                                  f"t={(k + 1) * dt:.2f} s (road too short)")
+            who = [label[v] for v in sim.getArrivedIDList()]
+            raise SimulationError(f"vehicle(s) {who} reached the end of the road at t={(k + 1) * dt:.2f} s "
+                                  f"(a follower overtook its leader?)")
         if verify_every and (k + 1) % verify_every == 0:
             _verify(api, ids, names, q - offset, new_speed, (k + 1) * dt)
         if timings:

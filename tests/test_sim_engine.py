@@ -141,3 +141,9 @@ def test_platoon_stops_behind_a_stopping_leader():
     traj = simulate(leader, [Follower(f"p{i}", LinearACC(PASSIVE)) for i in range(3)], step_length=DT, verify_every=1)
     assert traj.speed.min() >= 0.0 and traj.gap.min() > 0.0
     np.testing.assert_allclose(traj.gap[-1], PASSIVE.delta, atol=0.3)  # still creeping in (slow pole −0.41 1/s)
+
+
+def test_unsafe_initial_gap_is_refused_with_the_follower_named():
+    with pytest.raises(SimulationError, match=r"did not insert vehicle\(s\) \['tailgater'\] at t=0 s"):
+        simulate(np.full(20, 15.0), [Follower("ok", LinearACC(ACC)), Follower("tailgater", LinearACC(ACC), initial_gap=0.5)],
+                 step_length=DT)
