@@ -333,9 +333,9 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
         elif colliding_before:
             colliding_before = set()
         if n_teleports():
-            who = [label[v] for v in sim.getStartingTeleportIDList()]
-            raise SimulationError(f"SUMO teleported {who} at t={(k + 1) * dt:.2f} s, gaps "
-                                  f"{[round(float(rec_gap[k + 1][max(ids.index(v) - 1, 0)]), 3) for v in sim.getStartingTeleportIDList()]} m")
+            gaps = {label[v]: round(float(rec_gap[k + 1, int(v)]), 3)
+                    for v in sim.getStartingTeleportIDList() if v != LEADER_ID}
+            raise SimulationError(f"SUMO teleported vehicle(s) at t={(k + 1) * dt:.2f} s (vehicle: gap m): {gaps}")
         if n_arrived():
             who = [label[v] for v in sim.getArrivedIDList()]
             raise SimulationError(f"vehicle(s) {who} reached the end of the road at t={(k + 1) * dt:.2f} s "
