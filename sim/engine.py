@@ -5,9 +5,13 @@ first ``simulationStep`` (row 0, t = 0: the insertion state). In each later step
 every controller for the speed its followers must have at the end of the step, sends
 those speeds (and the leader's profile speed) with ``setSpeed`` before
 ``simulationStep()``, and SUMO moves each vehicle by dt·(v_old + v_new)/2. Speed mode 32
-(every safety check off) makes SUMO execute the commanded speeds exactly; its collision
-detection stays on (``--collision.action warn``, ``--collision.mingap-factor 0``: only
-real bumper overlap counts) and is polled every step, teleports are off.
+(SUMO's "all checks off": no safe-speed, accel, decel or right-of-way checks) makes SUMO
+execute the commanded speeds exactly; mode 0 behaves the same on this junction-free road,
+while the default 31 overrides a follower that closes in (its safe speed brakes harder
+than commanded: the collision tests fail under it). The vType's accel/decel/emergencyDecel
+(1000 m/s²) and max speed (70 m/s) never clamp a command. SUMO's collision detection stays on
+(``--collision.action warn``, ``--collision.mingap-factor 0``: only real bumper overlap
+counts) and is polled every step, teleports are off.
 
 The engine keeps each vehicle's position by the same trapezoid update, so it does not read
 SUMO's state back on the hot path: every ``verify_every`` steps and at the end it compares
