@@ -16,14 +16,24 @@ Presets (:mod:`federated.features`):
   leader's speed at the end of the step (its acceleration is held over the step). The
   map ignores the gap, so closed-loop it drifts in gap: the replay reports that.
 
-GP fast path. A GP's posterior mean is m(z) + k(z, Z)·α with α = (K + σ²I)⁻¹(t − m(Z))
-fixed once the model is conditioned. At construction the adapter folds the fixed
-standardisation z = (x − c)/s and the inverse length scales into one affine map of the
-raw features, and the prior mean into raw-feature weights, so a step costs one
-(n × M) kernel block in numpy: no per-step dict building, standardising or torch calls.
-numpy beats torch at this size (n ≤ 8, M ≤ 512: torch's per-call dispatch overhead
-exceeds the arithmetic); ``benchmarks/bench_replay.py`` measures both paths. Models
-that are not GPs use their own batched ``predict``.
+GP fast path. A GP's posterior mean is m(z) + σ_o²·Σ_j exp(−½‖a − a_j‖²)·α_j with
+α = (K + σ²I)⁻¹(t − m(Z)) fixed once the model is conditioned, z = (x − c)/s the fixed
+standardisation, a = z/l and a_j the conditioning inputs scaled the same way. Writing
+a = x∘w − b (w = 1/(s∘l), b = c∘w) and expanding the square, every exponent and the
+linear prior mean are linear in the design row [x, x∘x, 1]:
+
+    −½‖a − a_j‖² = x·(w∘(a_j + b)) + (x∘x)·(−½ w∘w) + (−b·a_j − ½‖a_j‖² − ½‖b‖²).
+
+So at construction the adapter builds one (2d+1, M) matrix B of exponents and one
+(2d+1,) vector of the prior mean in raw units, and a step is: fill the design rows X of
+the n followers into a reused buffer, one product X·B, one in-place exp, one mat-vec
+with α (t_s·σ_o² and, for the dynamic preset, dt folded in) and one with the mean
+vector: about fifteen numpy calls a step, whatever n. At replay sizes (n ≤ 8, M ≤ 512)
+numpy's per-call overhead, not arithmetic, is the cost, and torch's dispatch overhead is
+larger still (``benchmarks/bench_replay.py`` measures the adapter, the model's own
+``predict`` and a torch version: about 13, 33 and 80 µs for 8 followers). The expansion loses nothing that
+matters: the exponent is a difference of terms of size ‖a‖², exact to ~1e-15·‖a‖².
+Models that are not GPs use their own batched ``predict``.
 """
 from __future__ import annotations
 
@@ -32,72 +42,44 @@ import numpy as np
 from sim.controllers import FollowerState
 
 
-def _state_features(state: FollowerState, dt: float, inputs: tuple[str, ...], leader_ahead: bool) -> np.ndarray:
-    """Raw feature matrix (n, d) of the followers, columns as named in ``inputs``.
-
-    ``leader_ahead``: use the leader's speed at the end of the step (paper preset).
-    """
-    leader_speed = state.leader_speed + state.leader_accel * dt if leader_ahead else state.leader_speed
-    columns = {
-        "gap": state.gap,
-        "dv": leader_speed - state.speed,
-        "speed": state.speed,
-        "leader_speed": leader_speed,
-        "leader_accel": state.leader_accel,
-        "accel": state.accel,
-    }
-    unknown = [name for name in inputs if name not in columns]
-    if unknown:
-        raise ValueError(f"learned controller: model reads feature(s) {unknown} that a follower state does not provide")
-    return np.column_stack([np.asarray(columns[name], dtype=np.float64) for name in inputs])
+STATE_COLUMNS = ("gap", "dv", "speed", "leader_speed", "leader_accel", "accel")
 
 
-class _AffineGP:
-    """Posterior mean of a conditioned GP in raw feature and target units (numpy).
-
-    With z = (x − c)/s and ARD length scales l, a = z/l = x·w − b (w = 1/(s·l), b = c·w)
-    and Z the conditioning inputs scaled the same way, the kernel exponent is
-    a·Z_j − ½‖Z_j‖² − ½‖a‖² = [x, 1, ‖a‖²] · [w∘Z_j, −b·Z_j − ½‖Z_j‖², −½]: one matrix
-    product of an (n, d+2) by a precomputed (d+2, M) matrix, then one exp and one
-    mat-vec with α. Output y = t_c + t_s·(m(z) + σ_o² k·α), m(z) = w₀ + Σ w_d z_d, with
-    t_s·σ_o² folded into α and the mean folded into raw-feature weights.
-    """
+class _GPDesign:
+    """Posterior mean of a conditioned GP from design rows [x, x∘x, 1] (see the module docstring)."""
 
     def __init__(self, model):
         features = model.features
         predictor = model.predictor()  # holds α = (K + σ²I)⁻¹(t − m(Z)) and Z/l, computed once
         centers = np.asarray(features.centers, dtype=np.float64)
         scales = np.asarray(features.scales, dtype=np.float64)
-        self.w = predictor.inv_l / scales
-        self.b = centers * self.w
-        cond = predictor.cond_scaled  # (M, d), Z/l
-        self.dim = cond.shape[1]
-        self.basis = np.vstack([
-            self.w[:, None] * cond.T,
-            (-(cond @ self.b) - 0.5 * predictor.cond_sq)[None, :],
-            np.full((1, cond.shape[0]), -0.5),
-        ])
-        self.alpha = predictor.alpha * predictor.var_o * features.target_scale
-        self.out_offset = float(features.target_center)
+        w = predictor.inv_l / scales
+        b = centers * w
+        cond = predictor.cond_scaled  # (M, d): a_j
+        d = cond.shape[1]
+        exponents = np.empty((2 * d + 1, cond.shape[0]))
+        exponents[:d] = w[:, None] * (cond + b).T
+        exponents[d:2 * d] = (-0.5 * w * w)[:, None]
+        exponents[2 * d] = -(cond @ b) - 0.5 * predictor.cond_sq - 0.5 * float(b @ b)
+        self.exponents = exponents  # contiguous: exp runs on a contiguous block
+        # t_c + t_s·m(z), m(z) = w₀ + Σ w_d (x_d − c_d)/s_d: linear in the design row too
+        mean = np.zeros(2 * d + 1)
+        mean[2 * d] = float(features.target_center)
         if predictor.weights is not None:
             mean_w = predictor.weights[1:] / scales
-            self.out_offset += features.target_scale * (predictor.weights[0] - float(centers @ mean_w))
-            self.mean_w = mean_w * features.target_scale
-        else:
-            self.mean_w = None
+            mean[:d] = features.target_scale * mean_w
+            mean[2 * d] += features.target_scale * (predictor.weights[0] - float(centers @ mean_w))
+        self.mean = mean
+        self.alpha = predictor.alpha * predictor.var_o * features.target_scale
+        self._scaled: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        a = x * self.w - self.b
-        aug = np.empty((x.shape[0], self.dim + 2))
-        aug[:, : self.dim] = x
-        aug[:, self.dim] = 1.0
-        aug[:, self.dim + 1] = (a * a).sum(axis=1)
-        exponent = aug @ self.basis
-        np.minimum(exponent, 0.0, out=exponent)  # −½‖a − Z_j‖² ≤ 0; clamps round-off
-        np.exp(exponent, out=exponent)
-        y = exponent @ self.alpha + self.out_offset
-        if self.mean_w is not None:
-            y += x @ self.mean_w
+    def __call__(self, design: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """scale·prediction for the design rows (``scale`` folded into cached α and mean)."""
+        alpha, mean = self._scaled.get(scale) or self._scaled.setdefault(scale, (self.alpha * scale, self.mean * scale))
+        kernel = design @ self.exponents
+        np.exp(kernel, out=kernel)
+        y = kernel @ alpha
+        y += design @ mean
         return y
 
 
@@ -115,23 +97,60 @@ class LearnedController:
         self.dynamic = bool(self.features.dynamic)
         if not self.dynamic and self.features.target != "speed":
             raise ValueError(f"learned controller: cannot drive with target {self.features.target!r}")
-        self._predict = _AffineGP(model) if fast and hasattr(model, "predictor") else model.predict
+        unknown = [name for name in self.features.inputs if name not in STATE_COLUMNS]
+        if unknown:
+            raise ValueError(f"learned controller: model reads feature(s) {unknown} that a follower state does not provide")
+        self._inputs = tuple(self.features.inputs)
+        self._dim = len(self._inputs)
+        self._gp = _GPDesign(model) if fast and hasattr(model, "predictor") else None
+        self._design: dict[int, np.ndarray] = {}  # n -> reused (n, 2d+1) buffer, last column 1
         self.accel: np.ndarray = np.zeros(0)
 
     def reset(self, state: FollowerState) -> None:
         self.accel = np.asarray(state.accel, dtype=np.float64).copy()
 
+    def design(self, state: FollowerState, dt: float) -> np.ndarray:
+        """Design rows [x, x∘x, 1] (n, 2d+1) of the followers; x the raw model inputs.
+
+        The buffer is reused by the next call: copy it to keep it.
+        """
+        n = state.speed.shape[0]
+        rows = self._design.get(n)
+        if rows is None:
+            rows = self._design[n] = np.ones((n, 2 * self._dim + 1))
+        d = self._dim
+        # paper preset: the leader's speed at the end of the step, v_L + a_L·dt
+        leader_speed = state.leader_speed if self.dynamic else state.leader_speed + state.leader_accel * dt
+        for j, name in enumerate(self._inputs):
+            if name == "dv":
+                np.subtract(leader_speed, state.speed, out=rows[:, j])
+            elif name == "leader_speed":
+                rows[:, j] = leader_speed
+            else:
+                rows[:, j] = getattr(state, name)
+        np.square(rows[:, :d], out=rows[:, d:2 * d])
+        return rows
+
     def predict(self, state: FollowerState, dt: float) -> np.ndarray:
         """The model's raw prediction for every follower: â (m/s²) or v(t+dt) (m/s)."""
-        x = _state_features(state, dt, self.features.inputs, leader_ahead=not self.dynamic)
-        return np.asarray(self._predict(x), dtype=np.float64)
+        rows = self.design(state, dt)
+        if self._gp is not None:
+            return self._gp(rows)
+        return np.asarray(self.model.predict(rows[:, : self._dim].copy()), dtype=np.float64)
 
     def command(self, state: FollowerState, dt: float) -> np.ndarray:
-        prediction = self.predict(state, dt)
-        speed = np.asarray(state.speed, dtype=np.float64)
-        if self.dynamic:
-            new_speed = np.maximum(speed + prediction * dt, 0.0)
+        speed = state.speed
+        if self.dynamic:  # v + â·dt, with dt folded into the GP's weights
+            rows = self.design(state, dt)
+            if self._gp is not None:
+                new_speed = self._gp(rows, dt)
+            else:
+                new_speed = np.asarray(self.model.predict(rows[:, : self._dim].copy()), dtype=np.float64) * dt
+            new_speed += speed
         else:
-            new_speed = np.maximum(prediction, 0.0)
-        self.accel = (new_speed - speed) / dt
+            new_speed = self.predict(state, dt)
+        np.maximum(new_speed, 0.0, out=new_speed)
+        accel = new_speed - speed
+        accel /= dt
+        self.accel = accel
         return new_speed

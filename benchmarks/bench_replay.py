@@ -1,0 +1,181 @@
+"""Replay benchmark: a learned GP driving a platoon vs Linear-ACC driving the same platoon, same run.
+
+A GP (preset ``dynamic``, linear mean, conditioned on the cap of 512 points: the costliest
+prediction the pipeline builds) is trained on a passive-class run. For N = 1 (a replay
+run), 8 (the string-stability platoon) and 64 followers behind a repeated oscillation,
+time the engine's step loop (``Trajectory.timings["loop"]``) of
+
+- ``linear_acc``: one batched :class:`~sim.controllers.LinearACC` of the passive class;
+- ``learned_gp``: one batched :class:`~federated.learned_controller.LearnedController`
+  of the GP (every follower's prediction in one call per step).
+
+Runs alternate ``REPEATS`` times (the machine is shared and noisy); medians are reported
+and the ratio learned/linear in vehicle-steps per second (target >= 0.5).
+
+A micro-benchmark times one prediction for 8 followers three ways: the adapter's folded
+numpy path, the model's own ``predict`` (numpy, standardises per call) and the same
+posterior mean in torch, to justify the choice of numpy. Writes ``<out>/replay.json``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from federated.client import ClientSettings, VehicleClient
+from federated.features import make_feature_spec, training_pairs
+from federated.gp import GPSpec
+from federated.learned_controller import LearnedController
+from federated.models import GPDriverModel
+from federated.training import SGDSettings
+from sim.config import VehicleClass
+from sim.controllers import FollowerState, LinearACC
+from sim.engine import Follower, simulate
+
+STEP = 0.1
+SIZES = (1, 8, 64)
+STEPS = {1: 3000, 8: 2000, 64: 600}
+REPEATS = 5
+TARGET = 0.5
+PASSIVE = VehicleClass(name="passive", K=(10.0, 0.01, -0.01), tau=2.5, delta=7.0, a_min=-5.0, a_max=3.0)
+
+
+def leader_profile(steps: int) -> np.ndarray:
+    """Repeated oscillations 15 → 5 → 15 m/s at ±1 m/s² (40 s period)."""
+    t = np.arange(steps) * STEP
+    return np.interp(t % 40.0, [0.0, 10.0, 20.0, 30.0, 40.0], [15.0, 15.0, 5.0, 5.0, 15.0])
+
+
+def trained_gp() -> GPDriverModel:
+    """A dynamic-preset GP trained on 80 s of the passive class (≥ 512 points to condition on)."""
+    features = make_feature_spec("dynamic")
+    run = simulate(leader_profile(800), [Follower("v", LinearACC(PASSIVE))], step_length=STEP)
+    cols = SimpleNamespace(gap=run.gap[:, 0], speed=run.speed[:, 0], leader_speed=run.leader_speed,
+                           accel=run.accel[:, 0], leader_accel=run.leader_accel)
+    x, y = training_pairs(features, cols, STEP)
+    template = GPDriverModel(GPSpec(features.dim, "linear", 512), features)
+    client = VehicleClient("v", template, features.standardize_x(x), features.standardize_y(y),
+                           ClientSettings(local_steps=25, sgd=SGDSettings(lr=0.05, batch_size=128), seed=0))
+    return client.train_local(4)
+
+
+def loop_seconds(controller, n: int, vl: np.ndarray) -> float:
+    followers = [Follower(str(i), controller, initial_gap=PASSIVE.equilibrium_gap(float(vl[0]))) for i in range(n)]
+    traj = simulate(vl, followers, step_length=STEP, on_collision="record")
+    if traj.collisions:
+        raise RuntimeError(f"benchmark platoon of {n} collided: {traj.collisions[0]}")
+    return traj.timings["loop"]
+
+
+def torch_predictor(model: GPDriverModel):
+    """The same posterior mean in torch float64 (α, scaled Z precomputed), for comparison."""
+    p = model.predictor()
+    f = model.features
+    inv_l = torch.as_tensor(p.inv_l)
+    centers, scales = torch.as_tensor(f.centers), torch.as_tensor(f.scales)
+    cond = torch.as_tensor(p.cond_scaled)
+    cond_sq = torch.as_tensor(p.cond_sq)
+    alpha = torch.as_tensor(p.alpha)
+    w = torch.as_tensor(p.weights)
+
+    def predict(x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            z = (torch.as_tensor(x) - centers) / scales
+            a = z * inv_l
+            sq = (a * a).sum(-1)[:, None] + cond_sq[None, :] - 2.0 * a @ cond.T
+            t = w[0] + z @ w[1:] + (p.var_o * torch.exp(-0.5 * sq.clamp_min(0.0))) @ alpha
+            return (t * f.target_scale + f.target_center).numpy()
+    return predict
+
+
+def prediction_micro(model: GPDriverModel, calls: int = 3000) -> dict[str, float]:
+    """Median µs per prediction for 8 followers: folded numpy, model.predict, torch."""
+    rng = np.random.default_rng(0)
+    n = 8
+    state = FollowerState(0.0, gap=rng.uniform(20, 50, n), speed=rng.uniform(5, 15, n), accel=np.zeros(n),
+                          leader_speed=rng.uniform(5, 15, n), leader_accel=rng.normal(0, 0.5, n))
+    x = np.column_stack([state.gap, state.leader_speed - state.speed, state.speed, state.leader_accel])
+    fast = LearnedController(model)
+    torch_fn = torch_predictor(model)
+    reference = model.predict(x)
+    for fn in (lambda: fast.predict(state, STEP), lambda: torch_fn(x)):
+        np.testing.assert_allclose(fn(), reference, rtol=1e-9, atol=1e-9)
+    paths = {"adapter_numpy_folded": lambda: fast.predict(state, STEP),
+             "model_predict_numpy": lambda: model.predict(x),
+             "torch": lambda: torch_fn(x)}
+    out = {}
+    for name, fn in paths.items():
+        samples = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            for _ in range(calls // 5):
+                fn()
+            samples.append((time.perf_counter() - t0) / (calls // 5) * 1e6)
+        out[name] = statistics.median(samples)
+    return out
+
+
+def _write_json(path: Path, record: dict) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(record, fh, indent=1, sort_keys=True)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def main(out_dir: Path) -> dict:
+    torch.set_num_threads(1)
+    model = trained_gp()
+    results = {}
+    bar = tqdm(total=len(SIZES) * REPEATS * 2, desc="replay bench", unit="run")
+    for n in SIZES:
+        vl = leader_profile(STEPS[n])
+        times = {"linear_acc": [], "learned_gp": []}
+        for _ in range(REPEATS):
+            times["linear_acc"].append(loop_seconds(LinearACC(PASSIVE), n, vl))
+            bar.update()
+            times["learned_gp"].append(loop_seconds(LearnedController(model), n, vl))
+            bar.update()
+        vehicle_steps = n * (STEPS[n] - 1)
+        rates = {k: vehicle_steps / statistics.median(v) for k, v in times.items()}
+        results[str(n)] = {
+            "followers": n,
+            "steps": STEPS[n],
+            "linear_acc_vehicle_steps_per_s": rates["linear_acc"],
+            "learned_gp_vehicle_steps_per_s": rates["learned_gp"],
+            "ratio": rates["learned_gp"] / rates["linear_acc"],
+            "seconds": {k: sorted(v) for k, v in times.items()},
+        }
+    bar.close()
+    record = {
+        "benchmark": "replay",
+        "what": "engine step-loop rate, learned GP (dynamic preset, 512 conditioning points) vs LinearACC, same platoon, same run",
+        "target_ratio": TARGET,
+        "repeats": REPEATS,
+        "platoons": results,
+        "met": all(r["ratio"] >= TARGET for r in results.values()),
+        "conditioning_points": int(model.cond_t.size),
+        "prediction_us_per_call_8_followers": prediction_micro(model),
+    }
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(out_dir / "replay.json", record)
+    for n, r in results.items():
+        print(f"  N={n:>3}: LinearACC {r['linear_acc_vehicle_steps_per_s']:,.0f} veh-steps/s, "
+              f"learned GP {r['learned_gp_vehicle_steps_per_s']:,.0f} veh-steps/s, ratio {r['ratio']:.2f} "
+              f"(target >= {TARGET})")
+    print("  prediction µs/call (8 followers): " + ", ".join(
+        f"{k} {v:.1f}" for k, v in record["prediction_us_per_call_8_followers"].items()))
+    return record
