@@ -1,0 +1,182 @@
+"""report.md sections from replay.json: closed-loop replay metrics and string stability.
+
+Registered with :func:`federated.report.register_section` on import (``federated.report``
+imports ``federated.replay``, which imports this, whenever replay.json exists). Each
+section returns None when replay.json is absent, so the report of a trained but not yet
+replayed experiment is unchanged.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from federated.report import register_section
+
+#: Issue 4 targets for the best personalized dynamic models (stated for Exp 2's oscillation).
+TARGET_SPEED_RMSE = 0.2  # m/s
+PERSONALIZED = ("personalized", "personalized_mean")
+
+
+def load_replay(exp_dir: Path) -> dict | None:
+    path = Path(exp_dir) / "replay.json"
+    if not path.is_file():
+        return None
+    return json.loads(path.read_text())
+
+
+def _num(x, digits: int = 3) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, float) and x == float("inf"):
+        return "∞"
+    return f"{x:.{digits}f}"
+
+
+def _yes(flag) -> str:
+    return "yes" if flag else "**no**"
+
+
+def _metric_row(label: str, vehicle: str, m: dict, with_rmse: bool) -> str:
+    if "error" in m:
+        return f"| {label} | {vehicle} | run failed: {m['error']} | | | | | |"
+    ttc = "never closes in" if m["min_ttc"] is None else _num(m["min_ttc"], 2)
+    collisions = str(m["collisions"]) if not m["collisions"] else f"**{m['collisions']}** (first at {m['first_collision']:.1f} s)"
+    rmse = (_num(m["speed_rmse"]), _num(m["gap_rmse"])) if with_rmse else ("—", "—")
+    return (f"| {label} | {vehicle} | {rmse[0]} | {rmse[1]} | {_num(m['min_gap'], 2)} | {ttc} | {collisions} | "
+            f"{_num(m['max_abs_jerk'], 2)} |")
+
+
+def _best_personalized(replay: dict, scenario: str) -> str | None:
+    """The personalized-family method with the lowest worst-vehicle speed RMSE on ``scenario``."""
+    scores = {}
+    for method in PERSONALIZED:
+        per_v = replay["replay"].get(method)
+        if not per_v:
+            continue
+        vals = [per_v[v].get(scenario, {}).get("speed_rmse") for v in per_v]
+        if vals and all(x is not None for x in vals):
+            scores[method] = max(vals)
+    return min(scores, key=scores.get) if scores else None
+
+
+def section_replay(exp_dir: Path, metrics: dict) -> str | None:
+    replay = load_replay(exp_dir)
+    if replay is None:
+        return None
+    dynamic = replay["preset"] == "dynamic"
+    out = [
+        "## Closed-loop replay in SUMO",
+        "",
+        "Every learned model drove its vehicle in SUMO behind the test leader, and the vehicle's true "
+        "Linear-ACC class drove the same setup (same leader, road, step, initial speed, and initial gap = the true "
+        "class's equilibrium gap v₀·τ* + δ*). RMSEs compare the two runs step by step. Minimum TTC is over the "
+        "steps where the follower closes in on its leader; collisions are SUMO's own detections; |jerk| is the "
+        "second difference of the speed trace over dt².",
+        "",
+    ]
+    if dynamic:
+        out += ["Preset `dynamic`: the model predicts the acceleration over each step from (gap, Δv, v, leader "
+                "acceleration) and drives with it; the gap it sees is SUMO's.", ""]
+    else:
+        worst_gap = max((m.get("gap_rmse", 0.0) for per_v in replay["replay"].values() for per_s in per_v.values()
+                         for m in per_s.values() if "gap_rmse" in m), default=0.0)
+        out += ["Preset `paper`: the model is a static map leader speed → own speed (the paper's model). Driving "
+                "with it, the follower never sees its gap, so every speed error integrates into a gap error that "
+                "nothing corrects: the gap drifts. A small speed RMSE does not make it a safe controller; the gap "
+                f"columns show the drift (worst gap RMSE here {worst_gap:.2f} m).", ""]
+    vehicles = list(replay["vehicles"])
+    for scenario in replay["scenarios"]:
+        out += [f"### {scenario}", "",
+                "| method | vehicle | speed RMSE (m/s) | gap RMSE (m) | min gap (m) | min TTC (s) | collisions | max abs jerk (m/s³) |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for v in vehicles:
+            out.append(_metric_row("true controller", v, replay["true"][v][scenario], with_rmse=False))
+        for method in replay["methods"]:
+            for v in vehicles:
+                out.append(_metric_row(method, v, replay["replay"][method][v][scenario], with_rmse=True))
+        out.append("")
+        figs = [f"![{v} on {scenario}](figures/replay/{v}__{scenario}.png)" for v in vehicles
+                if (Path(exp_dir) / "figures" / "replay" / f"{v}__{scenario}.png").is_file()]
+        if figs:
+            out += ["Speed and gap, learned vs true, per vehicle:", "", *figs, ""]
+    if dynamic:
+        out += _targets(replay)
+    return "\n".join(out).rstrip()
+
+
+def _targets(replay: dict) -> list[str]:
+    """Issue 4's targets, checked on the stability (oscillation) scenario."""
+    scenario = replay["string_stability"]["scenario"]
+    if scenario not in replay["scenarios"]:
+        return []
+    best = _best_personalized(replay, scenario)
+    if best is None:
+        return []
+    learned = replay["string_stability"]["learned"].get(best, {})
+    out = [f"### Targets (issue 4) on `{scenario}`, best personalized method `{best}`", "",
+           f"| vehicle | class | speed RMSE ≤ {TARGET_SPEED_RMSE} m/s | zero collisions | string-stability verdict = true class's |",
+           "| --- | --- | --- | --- | --- |"]
+    for v, spec in replay["vehicles"].items():
+        m = replay["replay"][best][v][scenario]
+        verdict = learned.get(v, {})
+        match = "—" if not verdict else f"{_yes(verdict['matches_true'])} (ratio {_num(verdict.get('amplitude_ratio'))})"
+        out.append(f"| {v} | {spec['class']} | {_yes(m['speed_rmse'] <= TARGET_SPEED_RMSE)} ({_num(m['speed_rmse'])}) | "
+                   f"{_yes(m['collisions'] == 0)} | {match} |")
+    return out + [""]
+
+
+def section_stability(exp_dir: Path, metrics: dict) -> str | None:
+    replay = load_replay(exp_dir)
+    if replay is None:
+        return None
+    st = replay["string_stability"]
+    tol = st["tolerance"]
+    out = [
+        "## String stability",
+        "",
+        "Analytic: the transfer function G(s) = V(s)/V_L(s) from leader speed to follower speed of the linearised "
+        "Eq. 1-2, G(s) = (k_v·s + k_s) / (τ_a·s³ + (1 − k_a)·s² + (k_v + k_s·τ*)·s + k_s) (τ_a the actuator lag), "
+        "and its peak gain max_ω |G(jω)|; a class is string-stable when the peak is ≤ 1 (G(0) = 1, so a stable "
+        "class peaks at ω = 0). With τ_a = k_a = 0 that is k_s·τ*² + 2·k_v·τ* ≥ 2.",
+        "",
+        f"Empirical: a platoon of {st['platoon_size']} followers of one controller behind the `{st['scenario']}` "
+        f"leader in SUMO ({st['settle']:g} s of cruise before, {st['tail']:g} s after); the ratio of the last "
+        "follower's speed-deviation amplitude max|v − v(t₀)| to the leader's, t₀ the start of the manoeuvre. "
+        f"Not amplifying when the ratio ≤ {1 + tol:g} and nobody collides. The true classes run noise-free; the "
+        "empirical test includes the acceleration limits, which the analytic one ignores, and a finite "
+        "manoeuvre excites a band of frequencies, so a class whose peak is barely above 1 at a low frequency can "
+        "still pass it.",
+        "",
+        "| class | K = [k_s, k_v, k_a] | τ* (s) | τ_a (s) | peak gain | at ω (rad/s) | analytic: string-stable | "
+        "empirical ratio | empirical: string-stable | platoon collisions |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, c in st["classes"].items():
+        p, a, e = c["parameters"], c["analytic"], c["empirical"]
+        ratio = e.get("amplitude_ratio")
+        peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
+        out.append(f"| {name} | {p['K']} | {p['tau']:g} | {p['actuator_lag']:g} | {peak} | "
+                   f"{_num(a['peak_frequency'], 3)} | {_yes(a['string_stable'])} | {_num(ratio)} | "
+                   f"{_yes(e['string_stable'])} | {e.get('collisions', e.get('error', ''))} |")
+    out.append("")
+    if replay["preset"] != "dynamic":
+        out.append("The learned models here are static maps (preset `paper`): they have no dynamics of their own "
+                   "to test in a platoon, so only the true classes are checked.")
+        return "\n".join(out)
+    out += ["Learned `dynamic` models, each vehicle's model driving all followers of the platoon (starting at the "
+            "true class's equilibrium gap):", "",
+            "| method | vehicle | class | empirical ratio | string-stable | true class string-stable | verdict matches | platoon collisions |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for method, per_v in st["learned"].items():
+        for v, e in per_v.items():
+            if "error" in e:
+                out.append(f"| {method} | {v} | {e['class']} | run failed: {e['error']} | **no** | "
+                           f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | |")
+                continue
+            out.append(f"| {method} | {v} | {e['class']} | {_num(e['amplitude_ratio'])} | {_yes(e['string_stable'])} | "
+                       f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | {e['collisions']} |")
+    return "\n".join(out)
+
+
+register_section("replay", section_replay, after="rounds")
+register_section("string_stability", section_stability, after="replay")
