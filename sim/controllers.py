@@ -194,10 +194,9 @@ class LinearACC:
         if d is None:
             d = self._discretisations[dt] = _discretise(self.vehicle_class, float(dt))
         k = d.n_state
-        n = state.speed.shape[0]
         z = self._z
-        if z is None or z.shape[1] != n:
-            z = self._z = np.zeros((k + 3, n))
+        if z is None or z.shape[1] != state.speed.shape[0]:
+            z = self._z = np.zeros((k + 3, state.speed.shape[0]))
             z[k + 1] = 1.0
         z[0] = state.gap
         z[1] = state.leader_speed
@@ -206,7 +205,7 @@ class LinearACC:
             z[3] = state.accel
         z[k] = state.leader_accel
         if self._noisy:
-            z[k + 2] = self._bias(n)
+            z[k + 2] = self._bias(z.shape[1])
         out = d.matrix @ z
         speed, accel = out[2], out[k]
         checks = out[k + 1:]

@@ -395,11 +395,9 @@ def _checked_command(cmd: Any, st: FollowerState, names: list[str], ix: np.ndarr
 
 def _state(t: float, gap: np.ndarray, speed: np.ndarray, accel: np.ndarray, ix: np.ndarray | None) -> FollowerState:
     """FollowerState of the followers ``ix`` (None: all); index 0 of speed/accel is the leader."""
-    if ix is None:
-        return FollowerState(time=t, gap=gap, speed=speed[1:], accel=accel[1:],
-                             leader_speed=speed[:-1], leader_accel=accel[:-1])
-    return FollowerState(time=t, gap=gap[ix], speed=speed[1:][ix], accel=accel[1:][ix],
-                         leader_speed=speed[:-1][ix], leader_accel=accel[:-1][ix])
+    if ix is None:  # positional: measurably cheaper than keywords on the hot path
+        return FollowerState(t, gap, speed[1:], accel[1:], speed[:-1], accel[:-1])
+    return FollowerState(t, gap[ix], speed[1:][ix], accel[1:][ix], speed[:-1][ix], accel[:-1][ix])
 
 
 def _collisions(sim, names, ids, gap, t, before, records, on_collision) -> set[str]:
