@@ -71,7 +71,9 @@ def prediction_figure(data, traces: dict, scenario: str, methods: tuple[str, ...
         ax.plot(traj.time, traj.speed, color="black", lw=1.6, label=f"{v} truth")
         for m in shown:
             color, ls = STYLE[m]
-            ax.plot(traj.time, traces[m][v][scenario], color=color, ls=ls, lw=1.2, label=m)
+            base = m.startswith(("local", "pooled"))  # baselines drawn wide underneath, so overlaps stay visible
+            ax.plot(traj.time, traces[m][v][scenario], color=color, ls=ls, lw=2.6 if base else 1.2,
+                    alpha=0.6 if base else 1.0, label=m)
         ax.set_ylabel("speed (m/s)")
         ax.legend(fontsize=7, ncol=3, loc="lower left")
     axes[-1].set_xlabel("time (s)")

@@ -112,6 +112,110 @@ def section_paper(exp_dir: Path, metrics: dict) -> str | None:
     return "\n".join(out)
 
 
+SHARING_METHODS = ("federated", "personalized", "federated_mean", "personalized_mean")
+
+
+def _exp1_targets(metrics: dict) -> list[str]:
+    """Exp. 1: with sharing, every vehicle ≤ its local RMSE; the cruise vehicle ≥ 3× lower."""
+    rmse = metrics["rmse"]
+    if "local" not in rmse:
+        return []
+    scenario = "oscillation"
+    vehicles = [v for v in _vehicles(metrics) if scenario in rmse["local"].get(v, {})]
+    cruise = next((v for v in vehicles if "cruise" in v), None)
+    out = ["| method | every vehicle ≤ its `local` | v1_cruise: local / method | met |", "| --- | --- | --- | --- |"]
+    for m in SHARING_METHODS:
+        if m not in rmse:
+            continue
+        worse = [v for v in vehicles if rmse[m][v][scenario] > rmse["local"][v][scenario]]
+        ratio = rmse["local"][cruise][scenario] / max(rmse[m][cruise][scenario], 1e-12) if cruise else None
+        met = not worse and (ratio is None or ratio >= 3.0)
+        out.append(f"| {m} | {'yes' if not worse else 'no: ' + ', '.join(worse)} | "
+                   f"{'—' if ratio is None else f'{ratio:.3g}×'} | {'**yes**' if met else 'no'} |")
+    return [f"Test scenario `{scenario}`; target: every vehicle ≤ its `local` RMSE and `v1_cruise` ≥ 3× lower.", ""] + out
+
+
+def _exp2_targets(metrics: dict) -> list[str]:
+    """Exp. 2: personalized ≤ 0.12 / 0.22 m/s; the best pooled ≥ 2× personalized for both classes."""
+    rmse = metrics["rmse"]
+    classes = {v: spec["class"] for v, spec in metrics["settings"]["vehicles"].items()}
+    agg = [v for v, c in classes.items() if c == "aggressive"]
+    pas = [v for v, c in classes.items() if c == "passive"]
+    if not agg or not pas:
+        return []
+    limits = PAPER_EXP2["personalized"]
+    pooled = [m for m in ("pooled", "pooled_mean") if m in rmse]
+    out = ["Target: `personalized*` ≤ 0.12 (aggressive) and ≤ 0.22 m/s (passive), and the better of "
+           "`pooled`/`pooled_mean` ≥ 2× the personalized RMSE for both classes.", "",
+           "| scenario | method | aggressive | passive | ≤ paper | best pooled / method (agg, pas) | pooled ≥ 2× | met |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for scenario in _scenarios(metrics):
+        for m in ("personalized", "personalized_mean"):
+            if m not in rmse or not pooled:
+                continue
+            a = max(rmse[m][v][scenario] for v in agg)
+            p = max(rmse[m][v][scenario] for v in pas)
+            pa = min(rmse[q][v][scenario] for q in pooled for v in agg)
+            pp = min(rmse[q][v][scenario] for q in pooled for v in pas)
+            below = a <= limits["aggressive"] and p <= limits["passive"]
+            ra, rp = pa / max(a, 1e-12), pp / max(p, 1e-12)
+            twice = ra >= 2.0 and rp >= 2.0
+            out.append(f"| {scenario} | {m} | {_fmt(a)} | {_fmt(p)} | {'yes' if below else 'no'} | "
+                       f"{ra:.3g}×, {rp:.3g}× | {'yes' if twice else 'no'} | {'**yes**' if below and twice else 'no'} |")
+    return out
+
+
+def section_targets(exp_dir: Path, metrics: dict) -> str | None:
+    """The issue's targets, evaluated on this experiment's metrics (exp1*/exp2* configs)."""
+    name = metrics["experiment"]
+    lines = _exp1_targets(metrics) if name.startswith("exp1") else _exp2_targets(metrics) if name.startswith("exp2") else []
+    if not lines:
+        return None
+    return "\n".join(["## Targets", ""] + lines)
+
+
+def section_findings(exp_dir: Path, metrics: dict) -> str:
+    """What transfers and why, in words (the same for every experiment of a preset)."""
+    feats = metrics["settings"]["features"]
+    dynamic = feats["target"] == "next_accel"
+    lines = [
+        "## Which sharing transfers knowledge, and why",
+        "",
+        "- `federated`/`personalized` are the paper's literal method: a zero-mean GP whose only shared "
+        "parameters are (σ_o, l, σ_ε). Predictions still condition on the vehicle's own data, so away from "
+        "it they revert to the prior mean. Sharing hyperparameters can change how far a vehicle's own "
+        "data reach, but it cannot tell a cruise-only vehicle what happens in a deceleration.",
+        "- `federated_mean`/`personalized_mean` also share the weights of a linear prior mean "
+        "m(x) = w₀ + wᵀx (in the fixed physical standardisation all vehicles use). These weights encode "
+        "the function itself, so a vehicle inherits the slope learned by vehicles that saw other "
+        "manoeuvres, and its GP models the residual locally. "
+        + ("For the dynamic preset the unsaturated ACC law is linear in (gap, Δv, v), so the shared mean "
+           "can carry the whole law." if dynamic else "For the paper preset the mean learns speed ≈ leader speed."),
+        "- `pooled` trains one model on everyone's raw data (the comparison the paper argues against); "
+        "it conditions on a capped, evenly spaced subset of the pooled data.",
+    ]
+    if metrics["experiment"].startswith("exp2"):
+        if not dynamic:
+            lines.append("- Paper preset in Exp. 2: a static map from leader speed to own speed cannot represent "
+                         "the passive AV's lag (its speed at a given leader speed differs between the "
+                         "deceleration and the acceleration), so every model, personalized or not, keeps an error "
+                         "near 1.3 m/s for it. The paper's 0.22 m/s is not reachable with this input.")
+        elif "gap" in feats["inputs"]:
+            lines.append("- With the gap as an input the two classes occupy different regions of the input "
+                         "space (time gaps 0.5 s vs 2.5 s), so a flexible pooled GP can fit both laws on the "
+                         "training wave; pooling only fails where it must extrapolate (the holdout wave). "
+                         "See the `nogap` variant for inputs that do not reveal the class.")
+        else:
+            lines.append("- Without the gap nothing in the input reveals the class, as with the paper's "
+                         "leader-speed input: a pooled model must average two different laws, while each "
+                         "personalized model learns its own.")
+    if dynamic:
+        lines.append("- Simulated data are noise-free and the law is linear: RMSEs of 1e-5 m/s mean the model "
+                     "reproduces the controller to numerical precision, not that the differences between such "
+                     "small numbers matter.")
+    return "\n".join(lines)
+
+
 def section_rounds(exp_dir: Path, metrics: dict) -> str | None:
     rounds = metrics.get("rounds") or {}
     if not rounds:
@@ -122,6 +226,11 @@ def section_rounds(exp_dir: Path, metrics: dict) -> str | None:
         shown = ", ".join(f"{x:.3f}" for x in losses[:: max(1, len(losses) // 10)])
         problems = [f"round {h['round']}: missing {h['missing']} rejected {h['rejected']}" for h in hist if h["missing"] or h["rejected"]]
         out.append(f"- `{method}`: {shown} (last {losses[-1]:.3f})" + ("; " + "; ".join(problems) if problems else ""))
+        if losses[-1] > losses[0]:
+            out.append(f"  The global loss of `{method}` ends above its start: under heterogeneous vehicles the "
+                       "average of locally trained parameters is a compromise that fits neither (client drift; "
+                       "with local Adam each vehicle's pull is normalised, so the average balances directions, not "
+                       "loss magnitudes). Personalization is what recovers each vehicle.")
     params = metrics.get("global_params") or {}
     for method, p in params.items():
         out.append(f"- `{method}` θ̂: " + ", ".join(f"{k} = {v}" for k, v in sorted(p.items())))
@@ -136,7 +245,7 @@ def section_figures(exp_dir: Path, metrics: dict) -> str | None:
 
 
 for _name, _fn in (("header", section_header), ("rmse", section_rmse), ("paper", section_paper),
-                   ("rounds", section_rounds), ("figures", section_figures)):
+                   ("targets", section_targets), ("findings", section_findings), ("rounds", section_rounds), ("figures", section_figures)):
     register_section(_name, _fn)
 
 
