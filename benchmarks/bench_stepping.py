@@ -13,6 +13,14 @@ platoon. Runs alternate native/engine ``REPEATS`` times (the machine is shared a
 medians are reported, with the ratio engine/native in vehicle-steps per second (target
 >= 0.5). One extra engine run per N with ``timings=True`` says where the time goes.
 Writes ``<out>/stepping.json`` atomically.
+
+Where the time goes (measured here, µs per vehicle-step): SUMO's own step for the
+externally driven platoon costs about what the native ACC step costs (within ~10%: SUMO
+still runs its car-following model before the speed override); one ``setSpeed`` per
+follower adds ~0.2-0.3; the Python side (one batched ZOH matrix product, bookkeeping,
+collision poll) is ~12-20 µs a step whatever N, i.e. ~0.04 at N=1000 but ~1-1.5 at N=10.
+So the ratio is bounded by native/(native·1.1 + setSpeed) ≈ 0.6 for large N, and falls at
+small N where SUMO's whole step for 10 vehicles (~7 µs) is less than the fixed Python cost.
 """
 from __future__ import annotations
 
@@ -128,6 +136,7 @@ def main(out_dir: Path) -> dict:
                     "meets_target": statistics.median(native) / statistics.median(engine) >= TARGET,
                 }
     report = {"benchmark": "stepping", "step_length": STEP, "repeats": REPEATS, "target_ratio": TARGET,
+              "load_average_1min_at_end": os.getloadavg()[0], "cpus": os.cpu_count(),
               "controller": "LinearACC " + json.dumps(ACC_CLASS.as_dict()), "native": "SUMO carFollowModel=ACC",
               "sumo_options": "ballistic, collision.action warn, mingap-factor 0, teleport off",
               "results": results}
