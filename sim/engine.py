@@ -41,6 +41,7 @@ POSITION_TOLERANCE = 1e-6  # m, SUMO vs engine
 SPEED_TOLERANCE = 1e-9  # m/s, SUMO vs engine
 WIDE_LIMIT = 1000.0  # m/s² for vType accel/decel/emergencyDecel: never clamps a command
 LEADER_ID = "L"
+TRACI_RETRIES = 10
 
 
 class SimulationError(RuntimeError):
@@ -181,8 +182,12 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     if gui:
         cmd += ["--start", "true", "--quit-on-end", "true", "--delay", str(gui_delay_ms)]
     os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
+    if gui and os.name == "posix" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise SimulationError("sumo-gui needs a display, and neither DISPLAY nor WAYLAND_DISPLAY is set")
     try:
-        api.start(cmd)
+        # traci retries a socket connection ~60 times by default; a SUMO that died at start
+        # (bad option, no display) should fail within seconds instead
+        api.start(cmd, numRetries=TRACI_RETRIES) if backend == "traci" else api.start(cmd)
     except Exception as exc:  # libsumo raises TraCIException / FatalTraCIError on a bad start
         raise SimulationError(f"SUMO failed to start ({binary}): {exc}") from None
     sumo_errors = tuple(e for e in (getattr(api, "TraCIException", None), getattr(api, "FatalTraCIError", None))
