@@ -364,11 +364,12 @@ def replay_experiment(config_path: Path, progress: bool = True) -> ReplayOutcome
         "experiment": exp.name,
         "config_hash": exp.config_hash,
         "preset": preset,
+        "inputs": list(any_model.features.inputs),
         "step_length": dt,
         "seed": exp.seed,
         "sumo_version": _sumo_version(),
         "methods": list(models),
-        "vehicles": {v: {"class": s.class_name} for v, s in exp.vehicles.items()},
+        "vehicles": {v: {"class": s.class_name, "train": list(s.train)} for v, s in exp.vehicles.items()},
         "scenarios": list(exp.test),
         "initial_gap": "the true class's equilibrium gap v0*tau + delta, both runs",
         "replay": replay,
@@ -383,7 +384,7 @@ def replay_experiment(config_path: Path, progress: bool = True) -> ReplayOutcome
             "learned": learned,
         },
     })
-    return ReplayOutcome(record=record, traces=traces, figures=_figures(exp, models, traces, dt))
+    return ReplayOutcome(record=record, traces=traces, figures=_figures(exp, models, traces, replay, dt))
 
 
 def _sumo_version() -> str:
@@ -420,8 +421,13 @@ def figure_name(vehicle: str, scenario: str) -> str:
     return f"{FIGURE_DIR}/{vehicle}__{scenario}.png"
 
 
-def _figures(exp: ExperimentConfig, models: dict, traces: dict, dt: float) -> dict[str, bytes]:
-    """Per vehicle and test scenario: speed and gap, learned (every method) vs true."""
+def _figures(exp: ExperimentConfig, models: dict, traces: dict, replay: dict, dt: float) -> dict[str, bytes]:
+    """Per vehicle and test scenario: speed and gap, learned (every method) vs true.
+
+    A collided run is marked with an x at its first collision and "(collided)" in the
+    legend; the gap axis is cut at twice the true run's largest gap so that a wreck the
+    leader drives away from does not flatten the rest.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -437,14 +443,21 @@ def _figures(exp: ExperimentConfig, models: dict, traces: dict, dt: float) -> di
             fig.suptitle(f"{exp.name}: {vehicle} ({exp.vehicle_class(vehicle).name}) replayed on {scenario}")
             ax_v.plot(t, trace["leader"]["speed"], color="0.6", ls="--", lw=1, label="leader")
             for ax, key in ((ax_v, "speed"), (ax_g, "gap")):
-                ax.plot(t, trace["true"][key], color="black", lw=2, label="true controller")
+                ax.plot(t, trace["true"][key], color="black", lw=3.5, alpha=0.35, label="true controller")
                 for method in models:
-                    if method in trace:
-                        ax.plot(t, trace[method][key], color=colours.get(method), lw=1.2,
-                                ls="--" if method.endswith("_mean") else "-", label=method)
+                    if method not in trace:
+                        continue
+                    hit = replay[method][vehicle][scenario].get("first_collision")
+                    label = method if hit is None else f"{method} (collided)"
+                    ax.plot(t, trace[method][key], color=colours.get(method), lw=1.2,
+                            ls="--" if method.endswith("_mean") else "-", label=label)
+                    if hit is not None and key == "gap":
+                        ax.plot([hit], [0.0], marker="x", ms=8, color=colours.get(method))
             ax_v.set_ylabel("speed (m/s)")
             ax_g.set_ylabel("gap (m)")
             ax_g.axhline(0.0, color="tab:red", lw=0.8, ls=":")
+            lowest = min(float(np.min(trace[m]["gap"])) for m in trace if m != "leader")
+            ax_g.set_ylim(min(-2.0, lowest), 2.0 * float(np.max(trace["true"]["gap"])))
             ax_g.set_xlabel("time (s)")
             ax_v.legend(fontsize=7, ncol=3, loc="best")
             fig.tight_layout()

@@ -39,7 +39,7 @@ def _yes(flag) -> str:
 def _metric_row(label: str, vehicle: str, m: dict, with_rmse: bool) -> str:
     if "error" in m:
         return f"| {label} | {vehicle} | run failed: {m['error']} | | | | | |"
-    ttc = "never closes in" if m["min_ttc"] is None else _num(m["min_ttc"], 2)
+    ttc = "never closes in" if m["min_ttc"] is None else "> 1000" if m["min_ttc"] > 1000 else _num(m["min_ttc"], 2)
     collisions = str(m["collisions"]) if not m["collisions"] else f"**{m['collisions']}** (first at {m['first_collision']:.1f} s)"
     rmse = (_num(m["speed_rmse"]), _num(m["gap_rmse"])) if with_rmse else ("—", "—")
     return (f"| {label} | {vehicle} | {rmse[0]} | {rmse[1]} | {_num(m['min_gap'], 2)} | {ttc} | {collisions} | "
@@ -75,8 +75,9 @@ def section_replay(exp_dir: Path, metrics: dict) -> str | None:
         "",
     ]
     if dynamic:
-        out += ["Preset `dynamic`: the model predicts the acceleration over each step from (gap, Δv, v, leader "
-                "acceleration) and drives with it; the gap it sees is SUMO's.", ""]
+        inputs = ", ".join(replay.get("inputs", []))
+        out += [f"Preset `dynamic`: the model predicts the acceleration over each step from ({inputs}) at its start "
+                "and drives with it; the state it sees is SUMO's.", ""]
     else:
         worst_gap = max((m.get("gap_rmse", 0.0) for per_v in replay["replay"].values() for per_s in per_v.values()
                          for m in per_s.values() if "gap_rmse" in m), default=0.0)
@@ -84,6 +85,14 @@ def section_replay(exp_dir: Path, metrics: dict) -> str | None:
                 "with it, the follower never sees its gap, so every speed error integrates into a gap error that "
                 "nothing corrects: the gap drifts. A small speed RMSE does not make it a safe controller; the gap "
                 f"columns show the drift (worst gap RMSE here {worst_gap:.2f} m).", ""]
+    runs = [m for per_v in replay["replay"].values() for per_s in per_v.values() for m in per_s.values()]
+    collided = sum(1 for m in runs if m.get("collisions"))
+    failed = sum(1 for m in runs if "error" in m)
+    out += [f"{len(runs)} learned runs ({len(replay['methods'])} methods × {len(replay['vehicles'])} vehicles × "
+            f"{len(replay['scenarios'])} scenario{'s' if len(replay['scenarios']) != 1 else ''}): **{collided} collided**"
+            + (f", {failed} could not finish" if failed else "") + "; the true controllers never collide"
+            + ("." if not any(m["collisions"] for per_s in replay["true"].values() for m in per_s.values())
+               else " — except as listed."), ""]
     vehicles = list(replay["vehicles"])
     for scenario in replay["scenarios"]:
         out += [f"### {scenario}", "",
@@ -105,7 +114,7 @@ def section_replay(exp_dir: Path, metrics: dict) -> str | None:
 
 
 def _targets(replay: dict) -> list[str]:
-    """Issue 4's targets, checked on the stability (oscillation) scenario."""
+    """Issue 4's targets for the best personalized method, on every test scenario."""
     scenario = replay["string_stability"]["scenario"]
     if scenario not in replay["scenarios"]:
         return []
@@ -113,15 +122,24 @@ def _targets(replay: dict) -> list[str]:
     if best is None:
         return []
     learned = replay["string_stability"]["learned"].get(best, {})
-    out = [f"### Targets (issue 4) on `{scenario}`, best personalized method `{best}`", "",
-           f"| vehicle | class | speed RMSE ≤ {TARGET_SPEED_RMSE} m/s | zero collisions | string-stability verdict = true class's |",
-           "| --- | --- | --- | --- | --- |"]
-    for v, spec in replay["vehicles"].items():
-        m = replay["replay"][best][v][scenario]
-        verdict = learned.get(v, {})
-        match = "—" if not verdict else f"{_yes(verdict['matches_true'])} (ratio {_num(verdict.get('amplitude_ratio'))})"
-        out.append(f"| {v} | {spec['class']} | {_yes(m['speed_rmse'] <= TARGET_SPEED_RMSE)} ({_num(m['speed_rmse'])}) | "
-                   f"{_yes(m['collisions'] == 0)} | {match} |")
+    out = [f"### Targets (issue 4): best personalized method `{best}`", "",
+           f"Best = the personalized method with the lowest worst-vehicle replay speed RMSE on `{scenario}`. "
+           "In sample: the vehicle trained on that scenario. The string-stability verdict is the platoon check "
+           "below (one per model).", "",
+           f"| scenario | vehicle | class | sample | speed RMSE ≤ {TARGET_SPEED_RMSE} m/s | zero collisions | "
+           "string-stability verdict = true class's |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
+    for scen in replay["scenarios"]:
+        for v, spec in replay["vehicles"].items():
+            m = replay["replay"][best][v][scen]
+            sample = "in" if scen in spec.get("train", []) else "out"
+            verdict = learned.get(v, {})
+            match = "—" if not verdict else f"{_yes(verdict['matches_true'])} (ratio {_num(verdict.get('amplitude_ratio'))})"
+            if "error" in m:
+                out.append(f"| {scen} | {v} | {spec['class']} | {sample} | **no** (run failed) | **no** | {match} |")
+                continue
+            out.append(f"| {scen} | {v} | {spec['class']} | {sample} | {_yes(m['speed_rmse'] <= TARGET_SPEED_RMSE)} "
+                       f"({_num(m['speed_rmse'])}) | {_yes(m['collisions'] == 0)} | {match} |")
     return out + [""]
 
 
@@ -137,7 +155,7 @@ def section_stability(exp_dir: Path, metrics: dict) -> str | None:
         "Analytic: the transfer function G(s) = V(s)/V_L(s) from leader speed to follower speed of the linearised "
         "Eq. 1-2, G(s) = (k_v·s + k_s) / (τ_a·s³ + (1 − k_a)·s² + (k_v + k_s·τ*)·s + k_s) (τ_a the actuator lag), "
         "and its peak gain max_ω |G(jω)|; a class is string-stable when the peak is ≤ 1 (G(0) = 1, so a stable "
-        "class peaks at ω = 0). With τ_a = k_a = 0 that is k_s·τ*² + 2·k_v·τ* ≥ 2.",
+        "class peaks at ω = 0). Without lag that is k_s·τ*² + 2·k_v·τ* ≥ 2·(1 − k_a) (≥ 2 when k_a = 0).",
         "",
         f"Empirical: a platoon of {st['platoon_size']} followers of one controller behind the `{st['scenario']}` "
         f"leader in SUMO ({st['settle']:g} s of cruise before, {st['tail']:g} s after); the ratio of the last "
@@ -148,7 +166,7 @@ def section_stability(exp_dir: Path, metrics: dict) -> str | None:
         "still pass it.",
         "",
         "| class | K = [k_s, k_v, k_a] | τ* (s) | τ_a (s) | peak gain | at ω (rad/s) | analytic: string-stable | "
-        "empirical ratio | empirical: string-stable | platoon collisions |",
+        "empirical ratio | empirical: string-stable | followers that collided |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, c in st["classes"].items():
@@ -157,7 +175,7 @@ def section_stability(exp_dir: Path, metrics: dict) -> str | None:
         peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
         out.append(f"| {name} | {p['K']} | {p['tau']:g} | {p['actuator_lag']:g} | {peak} | "
                    f"{_num(a['peak_frequency'], 3)} | {_yes(a['string_stable'])} | {_num(ratio)} | "
-                   f"{_yes(e['string_stable'])} | {e.get('collisions', e.get('error', ''))} |")
+                   f"{_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
     out.append("")
     if replay["preset"] != "dynamic":
         out.append("The learned models here are static maps (preset `paper`): they have no dynamics of their own "
@@ -165,7 +183,7 @@ def section_stability(exp_dir: Path, metrics: dict) -> str | None:
         return "\n".join(out)
     out += ["Learned `dynamic` models, each vehicle's model driving all followers of the platoon (starting at the "
             "true class's equilibrium gap):", "",
-            "| method | vehicle | class | empirical ratio | string-stable | true class string-stable | verdict matches | platoon collisions |",
+            "| method | vehicle | class | empirical ratio | string-stable | true class string-stable | verdict matches | followers that collided |",
             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for method, per_v in st["learned"].items():
         for v, e in per_v.items():
@@ -174,7 +192,7 @@ def section_stability(exp_dir: Path, metrics: dict) -> str | None:
                            f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | |")
                 continue
             out.append(f"| {method} | {v} | {e['class']} | {_num(e['amplitude_ratio'])} | {_yes(e['string_stable'])} | "
-                       f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | {e['collisions']} |")
+                       f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | {e['collided']} of {st['platoon_size']} |")
     return "\n".join(out)
 
 

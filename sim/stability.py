@@ -178,6 +178,7 @@ class EmpiricalStability:
     amplitudes: tuple[float, ...]      # m/s, followers in platoon order
     string_stable: bool                # amplitude_ratio ≤ 1 + tolerance and no collision
     collisions: int                    # collision onsets SUMO reported in the platoon
+    collided: int                      # followers that collided at least once
     min_gap: float                     # m, smallest bumper-to-bumper gap in the platoon
 
     def as_dict(self) -> dict:
@@ -187,6 +188,7 @@ class EmpiricalStability:
             "amplitudes": list(self.amplitudes),
             "string_stable": self.string_stable,
             "collisions": self.collisions,
+            "collided": self.collided,
             "min_gap": self.min_gap,
         }
 
@@ -244,5 +246,6 @@ def empirical_string_stability(
         amplitudes=tuple(float(a) for a in amplitudes),
         string_stable=bool(ratio <= 1.0 + tolerance and collisions == 0),
         collisions=collisions,
+        collided=len({c.vehicle for c in traj.collisions}),
         min_gap=float(traj.gap.min()),
     )

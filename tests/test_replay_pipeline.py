@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import textwrap
 from types import SimpleNamespace
 
@@ -154,6 +155,7 @@ def test_string_stability_record(replayed):
     # the cruiser platoon rams the braking leader: not string-stable, mismatching the truth
     assert not st["learned"]["cruiser"]["agg"]["string_stable"]
     assert not st["learned"]["cruiser"]["agg"]["matches_true"]
+    assert st["learned"]["cruiser"]["agg"]["collided"] == 4  # each cruiser runs into the wreck ahead
 
 
 def test_replay_is_deterministic_and_writes_figures(replayed, experiment):
@@ -168,6 +170,7 @@ def test_report_sections_render_replay_json(replayed, experiment):
     assert "| cruiser | agg |" in text and "**1** (first at" in text
     assert "figures/replay/agg__wave.png" in text
     assert "best personalized method `personalized_mean`" in text
+    assert re.search(r"\| wave \| pas \| passive \| in \| yes \(0\.0\d\d\) \| yes \| yes \(ratio 0\.\d+\) \|", text)
     stability = section_stability(experiment.exp_dir, {})
     assert "| aggressive | [0.01, 10.0, -0.01] |" in stability
     assert "| personalized_mean | pas | passive |" in stability

@@ -112,3 +112,12 @@ def test_unstable_closed_loop_is_reported_not_string_stable():
 def test_bad_parameters_name_the_parameter(kwargs, word):
     with pytest.raises(ValueError, match=word):
         analytic_stability(**kwargs)
+
+
+@pytest.mark.parametrize("k_a", [-0.2, -0.01, 0.3])
+@pytest.mark.parametrize("margin", [-0.05, 0.05])
+def test_boundary_with_k_a_is_two_times_one_minus_k_a(k_a, margin):
+    """Without lag a = (k_s Δd + k_v Δv)/(1 − k_a): string-stable iff k_s τ² + 2 k_v τ ≥ 2(1 − k_a)."""
+    k_s, tau = 0.8, 1.0
+    k_v = (2 * (1 - k_a) * (1 + margin) - k_s * tau**2) / (2 * tau)  # lands `margin` off the boundary
+    assert analytic_stability(k_s, k_v, k_a, tau, 0.0).string_stable == (margin > 0)

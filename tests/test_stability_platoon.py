@@ -34,6 +34,7 @@ def test_platoon_check_flags_a_class_known_to_amplify():
     assert result.leader_amplitude == pytest.approx(5.0)
     assert len(result.amplitudes) == 8
     assert result.amplitude_ratio > 1.5 and not result.string_stable
+    assert 1 <= result.collided <= 8 and result.collisions >= result.collided
     # the disturbance grows down the platoon
     assert result.amplitudes[-1] > result.amplitudes[3] > result.amplitudes[0]
 
@@ -43,7 +44,7 @@ def test_platoon_check_passes_the_paper_classes(vc):
     leader, start = padded_leader(oscillation(), DT, settle=5.0, tail=40.0)
     result = empirical_string_stability(leader, LinearACC(vc), step_length=DT, measure_from=start)
     assert class_stability(vc).string_stable
-    assert result.string_stable and result.collisions == 0
+    assert result.string_stable and result.collisions == 0 and result.collided == 0
     assert result.amplitude_ratio <= 1.0
     assert result.min_gap > 0
 
