@@ -5,8 +5,8 @@ each vehicle and each test scenario, two runs share one SUMO setup (the same lea
 profile, road, step, initial speed and initial gap = the true class's equilibrium gap
 v₀·τ* + δ*):
 
-- truth: the vehicle's class through ``sim.controllers.LinearACC`` (its own sensor noise,
-  seeded per vehicle and scenario);
+- truth: the vehicle's class through ``sim.controllers.LinearACC``, with the dataset's
+  noise seed (``sim.generate.pair_seed``), i.e. the recorded run itself, re-driven;
 - replay: the learned model through :class:`federated.learned_controller.LearnedController`.
 
 Metrics per method / vehicle / scenario (``results/<exp>/replay.json``), SI units:
@@ -48,7 +48,6 @@ import os
 import shutil
 import sys
 import tempfile
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import metadata
@@ -61,6 +60,7 @@ from tqdm import tqdm
 from sim.config import ConfigError, ExperimentConfig, VehicleClass, load_config
 from sim.controllers import LinearACC
 from sim.engine import Follower, SimulationError, Trajectory, simulate
+from sim.generate import pair_seed
 from sim.profiles import ProfileError, leader_speeds
 from sim.stability import (
     EMPIRICAL_TOLERANCE,
@@ -195,12 +195,6 @@ def replay_metrics(replay: Trajectory, truth: Trajectory) -> dict[str, Any]:
 # one experiment
 # ---------------------------------------------------------------------------------------
 
-def run_seed(seed: int, *names: str) -> int:
-    """A seed for one (vehicle, scenario) stream, independent of run order."""
-    ss = np.random.SeedSequence([seed, *(zlib.crc32(n.encode()) for n in names)])
-    return int(ss.generate_state(1, dtype=np.uint32)[0])
-
-
 def ordered_methods(names) -> list[str]:
     names = list(names)
     return [m for m in METHOD_ORDER if m in names] + sorted(m for m in names if m not in METHOD_ORDER)
@@ -318,7 +312,7 @@ def replay_experiment(config_path: Path, progress: bool = True) -> ReplayOutcome
         vc = exp.vehicle_class(vehicle)
         for scenario, leader in leaders.items():
             gap0 = float(vc.equilibrium_gap(float(leader[0])))
-            seed = run_seed(exp.seed, vehicle, scenario)
+            seed = pair_seed(exp.seed, vehicle, scenario)  # the dataset's seed: truth run = recorded run
             truth = drive(leader, vehicle, LinearACC(vc, seed=seed), gap0, dt, seed)
             bar.update()
             truth_metrics.setdefault(vehicle, {})[scenario] = safety_metrics(truth)
