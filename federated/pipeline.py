@@ -20,6 +20,7 @@ written atomically and the models folder is swapped in whole.
 """
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -273,8 +274,6 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
     outcome = train_experiment(setup, data)
     scores, traces = evaluate(outcome, data)
     record = metrics_record(setup, data, outcome, scores)
-    import json
-
     metrics_text = json.dumps(record, indent=1, sort_keys=True) + "\n"
     pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
     out = setup.out_dir

@@ -18,6 +18,8 @@ The norm runs over every shared parameter, in the space they are stored and aver
 from __future__ import annotations
 
 import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +37,24 @@ class SGDSettings:
     optimizer: str = "adam"  # "adam" | "sgd"
 
 
+@contextmanager
+def single_threaded() -> Iterator[None]:
+    """Run torch single-threaded inside the block, then restore the previous setting.
+
+    Minibatch GP steps work on b ≤ 256 matrices, where intra-op threads only add
+    synchronisation: measured here on the shared 2-core machine, 150 steps at b = 64 took
+    12-17 ms a step with 1 thread and 64-75 ms with 2.
+    """
+    previous = torch.get_num_threads()
+    if previous != 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if previous != 1:
+            torch.set_num_threads(previous)
+
+
 def stream_seed(seed: int, vehicle: str, round_index: int, phase: str) -> int:
     """A 63-bit seed for one (vehicle, round, phase) minibatch stream, independent of run order."""
     ss = np.random.SeedSequence([seed, zlib.crc32(vehicle.encode()), round_index, zlib.crc32(phase.encode())])
@@ -42,6 +62,27 @@ def stream_seed(seed: int, vehicle: str, round_index: int, phase: str) -> int:
 
 
 def sgd_steps(
+    model,
+    z: np.ndarray,
+    t: np.ndarray,
+    steps: int,
+    settings: SGDSettings,
+    seed: int,
+    anchor: dict[str, np.ndarray] | None = None,
+    omega: float = 0.0,
+) -> list[float]:
+    """Run ``steps`` minibatch steps from the model's current parameters; update the model.
+
+    ``z`` (n, d) and ``t`` (n,) are standardised data. Returns the minibatch losses (the
+    data term, without the penalty). After every step the parameters are projected onto the
+    model's ``train_box()`` (projected SGD). Raises ``FloatingPointError`` on a non-finite
+    loss. Runs single-threaded (:func:`single_threaded`).
+    """
+    with single_threaded():
+        return _sgd_steps(model, z, t, steps, settings, seed, anchor, omega)
+
+
+def _sgd_steps(
     model,
     z: np.ndarray,
     t: np.ndarray,
@@ -98,5 +139,5 @@ def evaluation_loss(model, z: np.ndarray, t: np.ndarray, cap: int) -> float:
     """Loss at the model's parameters on a fixed, evenly spaced subset of ≤ ``cap`` points."""
     idx = conditioning_indices(len(t), cap)
     params = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in model.get_shared().items()}
-    with torch.no_grad():
+    with torch.no_grad(), single_threaded():
         return float(model.loss(params, torch.as_tensor(z[idx], dtype=DTYPE), torch.as_tensor(t[idx], dtype=DTYPE)))
