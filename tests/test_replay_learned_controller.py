@@ -121,3 +121,25 @@ def test_learned_model_drives_close_to_its_true_class_in_sumo(dynamic_models):
     assert speed_rmse < 0.01 and gap_rmse < 0.05
     # and it is not trivially the leader's trace: the passive class lags its leader
     assert np.sqrt(np.mean((truth.speed[:, 0] - leader) ** 2)) > 0.3
+
+
+@pytest.mark.parametrize("vc", [
+    VehicleClass(name="amplifying", K=(1.0, 0.1, 0.0), tau=0.5, delta=5.0, a_min=-5.0, a_max=3.0),
+    VehicleClass(name="lagged", K=(0.2, 0.6, -0.01), tau=1.2, delta=5.0, a_min=-5.0, a_max=3.0, actuator_lag=0.5),
+], ids=lambda c: c.name)
+def test_learned_model_of_an_amplifying_class_amplifies_in_a_platoon(vc):
+    """Trained on one follower's run, the GP drives 8 followers: the platoon check flags it as it flags the class."""
+    from federated.replay import WreckStop
+    from sim.stability import class_stability, empirical_string_stability, padded_leader
+
+    assert not class_stability(vc).string_stable
+    features = make_feature_spec("dynamic")
+    x, y = training_pairs(features, as_columns(true_run(vc, oscillation())), DT)
+    template = GPDriverModel(GPSpec(features.dim, "linear", 512), features)
+    client = VehicleClient("v", template, features.standardize_x(x), features.standardize_y(y),
+                           ClientSettings(local_steps=25, sgd=SGDSettings(lr=0.05, batch_size=128), seed=1))
+    leader, start = padded_leader(oscillation(), DT, settle=5.0, tail=40.0)
+    learned = empirical_string_stability(leader, WreckStop(LearnedController(client.train_local(3))), step_length=DT,
+                                         measure_from=start, initial_gap=vc.equilibrium_gap(leader[0]))
+    assert learned.amplitude_ratio > 1.05 and not learned.string_stable
+    assert learned.amplitudes[-1] > learned.amplitudes[0]
