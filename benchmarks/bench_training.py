@@ -4,9 +4,10 @@
 synthesised in numpy: the benchmark measures training cost, not data realism). Both arms
 take the **same total number of minibatch gradient steps** of the same batch size b:
 federated = S rounds × U local steps × V vehicles (Alg. 1, in-process runner, FedAvg,
-per-round loss evaluation included); pooled = one model, S·U·V steps on all 10⁶ points in
-one optimiser run (the cheapest pooled baseline). Target: federated ≤ 1.5 × pooled.
-A second federated run with a quarter of the vehicles checks that cost grows linearly in V.
+per-round loss evaluation included); pooled = one model, U·V steps on all 10⁶ points per
+round. The two arms alternate round by round (federated round, then the pooled model's
+round), so both see the same machine load on a shared machine. Target: federated ≤ 1.5 ×
+pooled. A federated run with a quarter of the vehicles checks that cost grows linearly in V.
 """
 from __future__ import annotations
 
@@ -18,12 +19,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from federated.client import ClientSettings, VehicleClient
 from federated.features import make_feature_spec
 from federated.gp import GPSpec
 from federated.models import GPDriverModel
-from federated.runner import run_inprocess
+from federated.runner import run_round
 from federated.strategy import FedAvg
 from federated.training import SGDSettings, sgd_steps
 
@@ -52,24 +54,29 @@ def synthetic_fleet(vehicles: int, points: int, seed: int = 0) -> list[tuple[np.
     return fleet
 
 
-def _federated_seconds(fleet, settings) -> float:
+def _template() -> GPDriverModel:
     fs = make_feature_spec("dynamic")
-    template = GPDriverModel(GPSpec(fs.dim, "linear"), fs)
+    return GPDriverModel(GPSpec(fs.dim, "linear"), fs)
+
+
+def interleaved_seconds(fleet, settings, rounds: int) -> tuple[float, float]:
+    """Wall seconds of (federated, pooled), same total steps, alternating round by round."""
+    template = _template()
     clients = [VehicleClient(f"v{i:03d}", template, z, t, settings) for i, (z, t) in enumerate(fleet)]
     strategy = FedAvg(template.get_shared(), template.param_bounds())
-    start = time.perf_counter()
-    run_inprocess(clients, template.get_shared(), strategy, ROUNDS, desc=f"federated V={len(fleet)}")
-    return time.perf_counter() - start
-
-
-def _pooled_seconds(fleet, settings, steps: int) -> float:
-    fs = make_feature_spec("dynamic")
-    model = GPDriverModel(GPSpec(fs.dim, "linear"), fs)
+    pooled = _template()
     z = np.concatenate([f[0] for f in fleet])
     t = np.concatenate([f[1] for f in fleet])
-    start = time.perf_counter()
-    sgd_steps(model, z, t, steps, settings.sgd, seed=0)
-    return time.perf_counter() - start
+    params = template.get_shared()
+    fed_s = pooled_s = 0.0
+    for r in tqdm(range(rounds), desc=f"federated vs pooled, V={len(fleet)}"):
+        start = time.perf_counter()
+        params, _ = run_round(clients, params, strategy, r)
+        fed_s += time.perf_counter() - start
+        start = time.perf_counter()
+        sgd_steps(pooled, z, t, settings.local_steps * len(fleet), settings.sgd, seed=r)
+        pooled_s += time.perf_counter() - start
+    return fed_s, pooled_s
 
 
 def main(out_dir: Path) -> dict:
@@ -77,9 +84,8 @@ def main(out_dir: Path) -> dict:
     fleet = synthetic_fleet(VEHICLES, POINTS)
     settings = ClientSettings(local_steps=LOCAL_STEPS, sgd=SGDSettings(lr=0.05, batch_size=BATCH), seed=0)
     total_steps = ROUNDS * LOCAL_STEPS * VEHICLES
-    pooled = _pooled_seconds(fleet, settings, total_steps)
-    federated = _federated_seconds(fleet, settings)
-    quarter = _federated_seconds(fleet[: VEHICLES // 4], settings)
+    federated, pooled = interleaved_seconds(fleet, settings, ROUNDS)
+    quarter, _ = interleaved_seconds(fleet[: VEHICLES // 4], settings, ROUNDS)
     result = {
         "vehicles": VEHICLES,
         "points_per_vehicle": POINTS,

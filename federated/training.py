@@ -55,6 +55,29 @@ def single_threaded() -> Iterator[None]:
             torch.set_num_threads(previous)
 
 
+RANDPERM_MAX = 8192  # below this a full permutation is cheaper than rejection sampling
+
+
+def minibatch_indices(n: int, b: int, gen: torch.Generator) -> torch.Tensor:
+    """``b`` distinct indices drawn uniformly from ``range(n)`` (all of them if b ≥ n).
+
+    Small n: the first b of a random permutation. Large n: uniform draws with duplicates
+    rejected in order of first occurrence (the sequential definition of sampling without
+    replacement), O(b) instead of the O(n) permutation that would dominate a step on a
+    pooled 10⁶-point dataset.
+    """
+    if b >= n:
+        return torch.arange(n)
+    if n <= RANDPERM_MAX:
+        return torch.randperm(n, generator=gen)[:b]
+    chosen = np.empty(0, dtype=np.int64)
+    while chosen.size < b:
+        draws = np.concatenate([chosen, torch.randint(n, (2 * b,), generator=gen).numpy()])
+        _, first = np.unique(draws, return_index=True)
+        chosen = draws[np.sort(first)]
+    return torch.from_numpy(chosen[:b].copy())
+
+
 def stream_seed(seed: int, vehicle: str, round_index: int, phase: str) -> int:
     """A 63-bit seed for one (vehicle, round, phase) minibatch stream, independent of run order."""
     ss = np.random.SeedSequence([seed, zlib.crc32(vehicle.encode()), round_index, zlib.crc32(phase.encode())])
@@ -117,7 +140,7 @@ model's ``train_box()`` (projected SGD). Raises ``FloatingPointError`` on a non-
     b = min(settings.batch_size, n)
     losses: list[float] = []
     for _ in range(steps):
-        idx = torch.randperm(n, generator=gen)[:b] if b < n else torch.arange(n)
+        idx = minibatch_indices(n, b, gen)
         opt.zero_grad(set_to_none=True)
         data_loss = model.loss(params, zt[idx], tt[idx])
         loss = data_loss

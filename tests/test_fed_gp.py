@@ -117,3 +117,20 @@ def test_minibatch_sgd_is_seeded_and_lowers_the_loss():
     assert any(not np.array_equal(p1[k], p3[k]) for k in p1)
     assert np.mean(l1[-20:]) < np.mean(l1[:5]) - 0.4
     assert p1["mean_weights"][1] == pytest.approx(0.9, abs=0.15)
+
+
+def test_minibatch_indices_are_distinct_uniform_and_seeded():
+    from federated.training import minibatch_indices
+
+    for n in (50, 5_000, 1_000_000):
+        gen = torch.Generator().manual_seed(3)
+        idx = minibatch_indices(n, 128 if n > 128 else 200, gen).numpy()
+        assert len(np.unique(idx)) == len(idx) == min(n, 128 if n > 128 else 200)
+        assert idx.min() >= 0 and idx.max() < n
+        again = minibatch_indices(n, 128 if n > 128 else 200, torch.Generator().manual_seed(3)).numpy()
+        np.testing.assert_array_equal(idx, again)
+    # large-n path: every index equally likely (counts over many batches within 5 sigma)
+    gen = torch.Generator().manual_seed(0)
+    counts = np.bincount(np.concatenate([minibatch_indices(20_000, 128, gen).numpy() % 10 for _ in range(400)]), minlength=10)
+    expected = 400 * 128 / 10
+    assert np.all(np.abs(counts - expected) < 5 * np.sqrt(expected))
