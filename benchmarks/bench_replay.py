@@ -9,8 +9,16 @@ time the engine's step loop (``Trajectory.timings["loop"]``) of
 - ``learned_gp``: one batched :class:`~federated.learned_controller.LearnedController`
   of the GP (every follower's prediction in one call per step).
 
-Runs alternate ``REPEATS`` times (the machine is shared and noisy); medians are reported
-and the ratio learned/linear in vehicle-steps per second (target >= 0.5).
+Runs alternate ``REPEATS`` times (the machine is shared and noisy). The verdict uses the
+fastest of the repeats of each (the run least disturbed by other processes: the code is
+deterministic, so interference only ever adds time, as ``timeit`` argues); the ratio of
+medians is reported beside it. Ratio = learned/linear in vehicle-steps per second
+(target >= 0.5). Two pairings:
+
+- ``bare``: the controllers as they are; the engine trusts LinearACC's output and skips
+  its output checks, which it runs for any other controller (the stricter comparison);
+- ``as_replayed``: both wrapped in :class:`federated.replay.WreckStop`, exactly as
+  ``make replay`` drives the truth and the learned runs.
 
 A micro-benchmark times one prediction for 8 followers three ways: the adapter's folded
 numpy path, the model's own ``predict`` (numpy, standardises per call) and the same
@@ -35,6 +43,7 @@ from federated.features import make_feature_spec, training_pairs
 from federated.gp import GPSpec
 from federated.learned_controller import LearnedController
 from federated.models import GPDriverModel
+from federated.replay import WreckStop
 from federated.training import SGDSettings
 from sim.config import VehicleClass
 from sim.controllers import FollowerState, LinearACC
@@ -43,7 +52,7 @@ from sim.engine import Follower, simulate
 STEP = 0.1
 SIZES = (1, 8, 64)
 STEPS = {1: 3000, 8: 2000, 64: 600}
-REPEATS = 5
+REPEATS = 7
 TARGET = 0.5
 PASSIVE = VehicleClass(name="passive", K=(10.0, 0.01, -0.01), tau=2.5, delta=7.0, a_min=-5.0, a_max=3.0)
 
@@ -97,7 +106,7 @@ def torch_predictor(model: GPDriverModel):
 
 
 def prediction_micro(model: GPDriverModel, calls: int = 3000) -> dict[str, float]:
-    """Median µs per prediction for 8 followers: folded numpy, model.predict, torch."""
+    """Fastest-of-5 µs per prediction for 8 followers: folded numpy, model.predict, torch."""
     rng = np.random.default_rng(0)
     n = 8
     state = FollowerState(0.0, gap=rng.uniform(20, 50, n), speed=rng.uniform(5, 15, n), accel=np.zeros(n),
@@ -119,7 +128,7 @@ def prediction_micro(model: GPDriverModel, calls: int = 3000) -> dict[str, float
             for _ in range(calls // 5):
                 fn()
             samples.append((time.perf_counter() - t0) / (calls // 5) * 1e6)
-        out[name] = statistics.median(samples)
+        out[name] = min(samples)
     return out
 
 
@@ -138,26 +147,35 @@ def _write_json(path: Path, record: dict) -> None:
 def main(out_dir: Path) -> dict:
     torch.set_num_threads(1)
     model = trained_gp()
-    results = {}
-    bar = tqdm(total=len(SIZES) * REPEATS * 2, desc="replay bench", unit="run")
+    pairings = {
+        "bare": (lambda: LinearACC(PASSIVE), lambda: LearnedController(model)),
+        "as_replayed": (lambda: WreckStop(LinearACC(PASSIVE)), lambda: WreckStop(LearnedController(model))),
+    }
+    results: dict = {name: {} for name in pairings}
+    bar = tqdm(total=len(pairings) * len(SIZES) * REPEATS * 2, desc="replay bench", unit="run")
     for n in SIZES:
         vl = leader_profile(STEPS[n])
-        times = {"linear_acc": [], "learned_gp": []}
+        times = {(p, k): [] for p in pairings for k in ("linear_acc", "learned_gp")}
         for _ in range(REPEATS):
-            times["linear_acc"].append(loop_seconds(LinearACC(PASSIVE), n, vl))
-            bar.update()
-            times["learned_gp"].append(loop_seconds(LearnedController(model), n, vl))
-            bar.update()
+            for pairing, (make_linear, make_learned) in pairings.items():
+                times[pairing, "linear_acc"].append(loop_seconds(make_linear(), n, vl))
+                bar.update()
+                times[pairing, "learned_gp"].append(loop_seconds(make_learned(), n, vl))
+                bar.update()
         vehicle_steps = n * (STEPS[n] - 1)
-        rates = {k: vehicle_steps / statistics.median(v) for k, v in times.items()}
-        results[str(n)] = {
-            "followers": n,
-            "steps": STEPS[n],
-            "linear_acc_vehicle_steps_per_s": rates["linear_acc"],
-            "learned_gp_vehicle_steps_per_s": rates["learned_gp"],
-            "ratio": rates["learned_gp"] / rates["linear_acc"],
-            "seconds": {k: sorted(v) for k, v in times.items()},
-        }
+        for pairing in pairings:
+            lin = vehicle_steps / min(times[pairing, "linear_acc"])
+            gp = vehicle_steps / min(times[pairing, "learned_gp"])
+            results[pairing][str(n)] = {
+                "followers": n,
+                "steps": STEPS[n],
+                "linear_acc_vehicle_steps_per_s": lin,
+                "learned_gp_vehicle_steps_per_s": gp,
+                "ratio": gp / lin,
+                "ratio_of_medians": statistics.median(times[pairing, "linear_acc"])
+                / statistics.median(times[pairing, "learned_gp"]),
+                "seconds": {k: sorted(times[pairing, k]) for k in ("linear_acc", "learned_gp")},
+            }
     bar.close()
     record = {
         "benchmark": "replay",
@@ -165,17 +183,18 @@ def main(out_dir: Path) -> dict:
         "target_ratio": TARGET,
         "repeats": REPEATS,
         "platoons": results,
-        "met": all(r["ratio"] >= TARGET for r in results.values()),
+        "met": {pairing: {n: r["ratio"] >= TARGET for n, r in per_n.items()} for pairing, per_n in results.items()},
         "conditioning_points": int(model.cond_t.size),
         "prediction_us_per_call_8_followers": prediction_micro(model),
     }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_json(out_dir / "replay.json", record)
-    for n, r in results.items():
-        print(f"  N={n:>3}: LinearACC {r['linear_acc_vehicle_steps_per_s']:,.0f} veh-steps/s, "
-              f"learned GP {r['learned_gp_vehicle_steps_per_s']:,.0f} veh-steps/s, ratio {r['ratio']:.2f} "
-              f"(target >= {TARGET})")
+    for pairing, per_n in results.items():
+        for n, r in per_n.items():
+            print(f"  {pairing:>11} N={n:>3}: LinearACC {r['linear_acc_vehicle_steps_per_s']:,.0f} veh-steps/s, "
+                  f"learned GP {r['learned_gp_vehicle_steps_per_s']:,.0f} veh-steps/s, ratio {r['ratio']:.2f} "
+                  f"(medians {r['ratio_of_medians']:.2f}; target >= {TARGET})")
     print("  prediction µs/call (8 followers): " + ", ".join(
         f"{k} {v:.1f}" for k, v in record["prediction_us_per_call_8_followers"].items()))
     return record

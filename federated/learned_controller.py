@@ -71,11 +71,22 @@ class _GPDesign:
             mean[2 * d] += features.target_scale * (predictor.weights[0] - float(centers @ mean_w))
         self.mean = mean
         self.alpha = predictor.alpha * predictor.var_o * features.target_scale
-        self._scaled: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._scaled: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
-    def __call__(self, design: np.ndarray, scale: float = 1.0) -> np.ndarray:
-        """scale·prediction for the design rows (``scale`` folded into cached α and mean)."""
-        alpha, mean = self._scaled.get(scale) or self._scaled.setdefault(scale, (self.alpha * scale, self.mean * scale))
+    def __call__(self, design: np.ndarray, scale: float = 1.0, plus_column: int | None = None) -> np.ndarray:
+        """scale·prediction (+ design column ``plus_column``) for the design rows.
+
+        ``scale`` and the added column are folded into cached copies of α and the mean
+        vector, so neither costs a numpy call per step.
+        """
+        key = (scale, plus_column)
+        cached = self._scaled.get(key)
+        if cached is None:
+            mean = self.mean * scale
+            if plus_column is not None:
+                mean[plus_column] += 1.0
+            cached = self._scaled[key] = (self.alpha * scale, mean)
+        alpha, mean = cached
         kernel = design @ self.exponents
         np.exp(kernel, out=kernel)
         y = kernel @ alpha
@@ -102,6 +113,7 @@ class LearnedController:
             raise ValueError(f"learned controller: model reads feature(s) {unknown} that a follower state does not provide")
         self._inputs = tuple(self.features.inputs)
         self._dim = len(self._inputs)
+        self._speed_column = self._inputs.index("speed") if "speed" in self._inputs else None
         self._gp = _GPDesign(model) if fast and hasattr(model, "predictor") else None
         self._design: dict[int, np.ndarray] = {}  # n -> reused (n, 2d+1) buffer, last column 1
         self.accel: np.ndarray = np.zeros(0)
@@ -121,7 +133,7 @@ class LearnedController:
         d = self._dim
         # paper preset: the leader's speed at the end of the step, v_L + a_L·dt
         leader_speed = state.leader_speed if self.dynamic else state.leader_speed + state.leader_accel * dt
-        for j, name in enumerate(self._inputs):
+        for j, name in enumerate(self._inputs):  # column assignments: cheaper than np.stack
             if name == "dv":
                 np.subtract(leader_speed, state.speed, out=rows[:, j])
             elif name == "leader_speed":
@@ -142,11 +154,13 @@ class LearnedController:
         speed = state.speed
         if self.dynamic:  # v + â·dt, with dt folded into the GP's weights
             rows = self.design(state, dt)
-            if self._gp is not None:
-                new_speed = self._gp(rows, dt)
+            if self._gp is not None:  # the speed input column adds v inside the same mat-vec
+                new_speed = self._gp(rows, dt, self._speed_column)
+                if self._speed_column is None:
+                    new_speed += speed
             else:
                 new_speed = np.asarray(self.model.predict(rows[:, : self._dim].copy()), dtype=np.float64) * dt
-            new_speed += speed
+                new_speed += speed
         else:
             new_speed = self.predict(state, dt)
         np.maximum(new_speed, 0.0, out=new_speed)

@@ -235,24 +235,32 @@ class WreckStop:
     def __init__(self, controller):
         self.controller = controller
         self.wrecked: np.ndarray | None = None
-        self.accel = np.zeros(0)
+        self._any_wreck = False
+        self._accel: np.ndarray | None = None  # set only once a follower is wrecked
+
+    @property
+    def accel(self):
+        """Acceleration over the last step: the inner controller's until a wreck."""
+        return self._accel if self._any_wreck else getattr(self.controller, "accel", None)
 
     def reset(self, state) -> None:
         self.controller.reset(state)
         self.wrecked = np.zeros(state.speed.shape, dtype=bool)
-        self.accel = np.asarray(getattr(self.controller, "accel", np.zeros(state.speed.shape)), dtype=float)
+        self._any_wreck = False
+        self._accel = None
 
     def command(self, state, dt: float) -> np.ndarray:
-        speed = np.array(self.controller.command(state, dt), dtype=float)
-        inner_accel = getattr(self.controller, "accel", None)
-        accel = (speed - state.speed) / dt if inner_accel is None or np.shape(inner_accel) != speed.shape \
-            else np.array(inner_accel, dtype=float)
-        self.wrecked |= np.asarray(state.gap) < 0.0
-        if self.wrecked.any():
-            speed[self.wrecked] = 0.0
-            accel[self.wrecked] = -np.asarray(state.speed)[self.wrecked] / dt
-        self.accel = accel
-        return speed
+        speed = self.controller.command(state, dt)
+        if not self._any_wreck and state.gap.min() >= 0.0:  # the hot path: one reduction a step
+            return speed
+        speed = np.asarray(speed, dtype=float)
+        accel = getattr(self.controller, "accel", None)
+        if accel is None or np.shape(accel) != speed.shape:
+            accel = (speed - state.speed) / dt
+        np.logical_or(self.wrecked, state.gap < 0.0, out=self.wrecked)
+        self._any_wreck = True
+        self._accel = np.where(self.wrecked, -np.asarray(state.speed) / dt, accel)
+        return np.where(self.wrecked, 0.0, speed)
 
     def equilibrium_gap(self, speed):
         return self.controller.equilibrium_gap(speed)
