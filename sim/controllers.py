@@ -9,9 +9,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 
 from sim.config import VehicleClass
 
@@ -189,10 +190,14 @@ class LinearACC:
             e_v = e_lead = np.zeros(n)
         return vc.k_s * e_gap - vc.k_s * vc.tau * e_v + vc.k_v * (e_lead - e_v)
 
-    def command(self, state: FollowerState, dt: float) -> np.ndarray:
+    def _discretisation(self, dt: float) -> _Discretisation:
         d = self._discretisations.get(dt)
         if d is None:
             d = self._discretisations[dt] = _discretise(self.vehicle_class, float(dt))
+        return d
+
+    def command(self, state: FollowerState, dt: float) -> np.ndarray:
+        d = self._discretisation(dt)
         k = d.n_state
         z = self._z
         if z is None or z.shape[1] != state.speed.shape[0]:
@@ -254,3 +259,68 @@ class LinearACC:
         if lag:
             return v, np.where((v <= 0.0) & (a < 0.0), 0.0, a)
         return v, self._limit(c * s(g, vl, v), v)
+
+    def bind(self, gap: np.ndarray, speed: np.ndarray, accel: np.ndarray, dt: float) -> Callable[[int], None]:
+        """``command`` on the engine's record arrays in place: the engine's hot path.
+
+        ``gap`` (T, n), ``speed`` and ``accel`` (T, n+1; column 0 the vehicle ahead of the
+        first follower) are C-contiguous records of a platoon this controller drives
+        entirely. ``advance(k)`` reads row k and writes columns 1.. of row k+1 of ``speed``
+        and ``accel`` (and points ``self.accel`` at the latter): bit for bit what
+        ``command(FollowerState(row k), dt)`` returns, drawing the same noise. At small n
+        every numpy call costs ~0.3-2 µs whatever its size, so it saves calls (measured at
+        n = 10, per step: 3.1 vs 7.5 µs for FollowerState + command + the engine's copies):
+        no FollowerState (~2 µs); three strided-view copies fill z instead of five row
+        copies; ``np.dot`` into a preallocated block, out positional (~0.6 vs ~2.1 µs for
+        ``@``); the saturation test as ``checks[checks.argmin()] < 0`` on a 1-d view of
+        the check rows (~0.5 µs vs ~1.7 for the 2-d ``min()``; argmin skips the ufunc
+        reduction machinery, and finds a NaN first just as min propagates it).
+        """
+        d = self._discretisation(dt)
+        k, lag = d.n_state, d.n_state == 4
+        steps, n = gap.shape
+        if speed.shape != (steps, n + 1) or accel.shape != speed.shape:
+            raise ValueError(f"bind: speed/accel must be {(steps, n + 1)} for a gap record of {gap.shape}, "
+                             f"got {speed.shape}, {accel.shape}")
+        if not (gap.flags.c_contiguous and speed.flags.c_contiguous and accel.flags.c_contiguous):
+            raise ValueError("bind: the record arrays must be C-contiguous (strided views are built on them)")
+        # Only the rows command() reads: v(dt), a(dt), then the checks. Dropping/reordering
+        # rows of the map leaves every remaining entry of the product the same dot product.
+        matrix = np.ascontiguousarray(np.vstack([d.matrix[2], d.matrix[k], d.matrix[k + 1:]]))
+        z = np.zeros((k + 3, n))  # [gap; v_leader; v; (a); a_leader; 1; bias]
+        z[k + 1] = 1.0
+        out = np.empty((matrix.shape[0], n))
+        v_end, a_end, check_rows = out[0], out[1], out[2:]
+        checks = check_rows.reshape(-1)  # a view: out is contiguous
+        row, col = speed.strides
+        # speed_pairs[k] = [speed[k, :-1]; speed[k, 1:]] = [v_leader; v]: one copy fills z[1:3]
+        speed_pairs = as_strided(speed, shape=(steps, 2, n), strides=(row, col, col), writeable=False)
+        if lag:  # accel_pairs[k] = [accel[k, 1:]; accel[k, :-1]] = [a; a_leader] (a negative row stride)
+            accel_pairs = as_strided(accel[:, 1:], shape=(steps, 2, n), strides=(row, -col, col), writeable=False)
+        else:
+            leader_accel = accel[:, :-1]
+        speed_out, accel_out = speed[:, 1:], accel[:, 1:]
+        dot, rk4, substeps = np.dot, self._rk4, d.substeps
+        bias = self._bias if self._noisy else None
+        pairs, accel_rows = z[1:3], z[3:5]
+
+        def advance(step: int) -> None:
+            z[0] = gap[step]
+            pairs[...] = speed_pairs[step]
+            if lag:
+                accel_rows[...] = accel_pairs[step]
+            else:
+                z[3] = leader_accel[step]
+            if bias is not None:
+                z[k + 2] = bias(n)
+            dot(matrix, z, out)
+            if checks[checks.argmin()] < 0.0:  # some follower saturates or stops (or its leader does) within the step
+                sat = check_rows.min(axis=0) < 0.0
+                v_sat, a_sat = rk4(z[:, sat], substeps, dt, lag)
+                v_end[sat] = v_sat
+                a_end[sat] = a_sat
+            speed_out[step + 1] = v_end
+            accel_out[step + 1] = a_end
+            self.accel = accel_out[step + 1]
+
+        return advance

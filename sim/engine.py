@@ -265,7 +265,8 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
     rec_gap = np.empty((steps, n))
     rec_speed[0] = vl[0]
     rec_accel[0] = 0.0
-    rec_accel[0, 0] = al_row[0]
+    rec_speed[:, 0] = vl  # the leader's columns are known up front: no per-step writes
+    rec_accel[:, 0] = al_row
     rec_q[0] = pos + offset
     np.subtract(rec_q[0, :-1], rec_q[0, 1:], out=rec_gap[0])
     groups = _groups(followers)
@@ -275,10 +276,17 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
         a0 = getattr(ctrl, "accel", None)
         if a0 is not None and np.shape(a0) == st.speed.shape:
             rec_accel[0, 1:][slice(None) if ix is None else ix] = a0
+    # one advance(k) per controller: reads row k of the records, writes its followers' row k+1
+    steppers = [ctrl.bind(rec_gap, rec_speed, rec_accel, dt) if isinstance(ctrl, LinearACC) and ix is None
+                else _stepper(ctrl, ix, names, rec_gap, rec_speed, rec_accel, dt) for ctrl, ix in groups]
+    advance = steppers[0] if len(steppers) == 1 else lambda k: [adv(k) for adv in steppers]
 
-    vl_list, al_list = vl.tolist(), al_row.tolist()
-    half_dt = dt / 2
+    # The bookkeeping's ufuncs take out positionally and multiply by an array, not a Python
+    # float (measured, n = 10: ~0.2 µs less per call each; the same products bit for bit)
+    half_dt = np.full(n + 1, dt / 2)
     trapezoid = np.empty(n + 1)
+    q_front, q_back = rec_q[:, :-1], rec_q[:, 1:]  # gap row k = q_front[k] − q_back[k]
+    add, multiply, subtract = np.add, np.multiply, np.subtract
     collisions: list[CollisionRecord] = []
     colliding_before: set[str] = set()
     fast = _fast_calls(api)
@@ -287,35 +295,18 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
     sim = api.simulation
     sink = collections.deque(maxlen=0)
     label = dict(zip(ids, ["leader", *names]))
-    trusted = [isinstance(ctrl, LinearACC) for ctrl, _ in groups]  # outputs finite speeds >= 0 by construction
     clock = _time.perf_counter
     spent = dict.fromkeys(("controller", "set_speed", "sumo_step", "bookkeeping", "checks"), 0.0)
+    next_verify = verify_every if verify_every else steps
+    speed, q = rec_speed[0], rec_q[0]
     t_loop = clock()
 
     for k in range(steps - 1):
-        t = k * dt
+        k1 = k + 1
         if timings:
             t0 = clock()
-        speed, accel, gap = rec_speed[k], rec_accel[k], rec_gap[k]
-        new_speed, new_accel = rec_speed[k + 1], rec_accel[k + 1]
-        new_speed[0] = vl_list[k + 1]
-        new_accel[0] = al_list[k + 1]
-        for (ctrl, ix), ok in zip(groups, trusted):
-            st = _state(t, gap, speed, accel, ix)
-            cmd = ctrl.command(st, dt)
-            if ok:
-                a_ctrl = ctrl.accel
-            else:
-                cmd = _checked_command(cmd, st, names, ix, t)
-                a_ctrl = getattr(ctrl, "accel", None)
-                if a_ctrl is None or np.shape(a_ctrl) != cmd.shape:
-                    a_ctrl = (cmd - st.speed) / dt
-            if ix is None:
-                new_speed[1:] = cmd
-                new_accel[1:] = a_ctrl
-            else:
-                new_speed[1:][ix] = cmd
-                new_accel[1:][ix] = a_ctrl
+        advance(k)
+        new_speed = rec_speed[k1]
         if timings:
             t1 = clock()
             spent["controller"] += t1 - t0
@@ -328,29 +319,31 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
             t3 = clock()
             spent["sumo_step"] += t3 - t2
         # SUMO's ballistic update, x += dt·(v_old + v_new)/2
-        np.add(speed, new_speed, out=trapezoid)
-        trapezoid *= half_dt
-        q = rec_q[k + 1]
-        np.add(rec_q[k], trapezoid, out=q)
-        np.subtract(q[:-1], q[1:], out=rec_gap[k + 1])
+        add(speed, new_speed, trapezoid)
+        multiply(trapezoid, half_dt, trapezoid)
+        q_old, q = q, rec_q[k1]
+        add(q_old, trapezoid, q)
+        subtract(q_front[k1], q_back[k1], rec_gap[k1])
+        speed = new_speed
         if timings:
             t4 = clock()
             spent["bookkeeping"] += t4 - t3
         if n_colliding():
-            colliding_before = _collisions(sim, names, ids, rec_gap[k + 1], (k + 1) * dt, colliding_before,
+            colliding_before = _collisions(sim, names, ids, rec_gap[k1], k1 * dt, colliding_before,
                                            collisions, on_collision)
         elif colliding_before:
             colliding_before = set()
         if n_teleports():
-            gaps = {label[v]: round(float(rec_gap[k + 1, int(v)]), 3)
+            gaps = {label[v]: round(float(rec_gap[k1, int(v)]), 3)
                     for v in sim.getStartingTeleportIDList() if v != LEADER_ID}
-            raise SimulationError(f"SUMO teleported vehicle(s) at t={(k + 1) * dt:.2f} s (vehicle: gap m): {gaps}")
+            raise SimulationError(f"SUMO teleported vehicle(s) at t={k1 * dt:.2f} s (vehicle: gap m): {gaps}")
         if n_arrived():
             who = [label[v] for v in sim.getArrivedIDList()]
-            raise SimulationError(f"vehicle(s) {who} reached the end of the road at t={(k + 1) * dt:.2f} s "
+            raise SimulationError(f"vehicle(s) {who} reached the end of the road at t={k1 * dt:.2f} s "
                                   f"(a follower overtook its leader?)")
-        if verify_every and (k + 1) % verify_every == 0:
-            _verify(api, ids, names, q - offset, new_speed, (k + 1) * dt)
+        if k1 == next_verify:
+            _verify(api, ids, names, q - offset, new_speed, k1 * dt)
+            next_verify += verify_every
         if timings:
             spent["checks"] += clock() - t4
     loop_seconds = clock() - t_loop
@@ -378,6 +371,29 @@ def _fast_calls(api) -> dict[str, Any]:
             "colliding": api.simulation.getCollidingVehiclesNumber,
             "teleports": api.simulation.getStartingTeleportNumber,
             "arrived": api.simulation.getArrivedNumber}
+
+
+def _stepper(ctrl: Controller, ix: np.ndarray | None, names: list[str], rec_gap: np.ndarray,
+             rec_speed: np.ndarray, rec_accel: np.ndarray, dt: float):
+    """advance(k) for any controller: its FollowerState of row k, its command checked, row k+1 written."""
+    trusted = isinstance(ctrl, LinearACC)  # outputs finite speeds >= 0 by construction
+    cols = slice(None) if ix is None else ix
+
+    def advance(k: int) -> None:
+        t = k * dt
+        st = _state(t, rec_gap[k], rec_speed[k], rec_accel[k], ix)
+        cmd = ctrl.command(st, dt)
+        if trusted:
+            a_ctrl = ctrl.accel
+        else:
+            cmd = _checked_command(cmd, st, names, ix, t)
+            a_ctrl = getattr(ctrl, "accel", None)
+            if a_ctrl is None or np.shape(a_ctrl) != cmd.shape:
+                a_ctrl = (cmd - st.speed) / dt
+        rec_speed[k + 1, 1:][cols] = cmd
+        rec_accel[k + 1, 1:][cols] = a_ctrl
+
+    return advance
 
 
 def _checked_command(cmd: Any, st: FollowerState, names: list[str], ix: np.ndarray | None, t: float) -> np.ndarray:
