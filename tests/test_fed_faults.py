@@ -41,7 +41,7 @@ class Faulty(VehicleClient):
         if self.mode == "dropout":
             raise DroppedOut("link lost")
         if self.mode == "slow":
-            time.sleep(1.6)
+            time.sleep(3.2)
             return reply
         if self.mode == "nan":
             return Reply(reply.vehicle, {**reply.params, "log_sigma_o": np.array([np.nan])}, reply.num_examples, reply.metrics)
@@ -72,7 +72,9 @@ def test_faulty_vehicle_does_not_stop_the_round(mode, bucket, reason, caplog):
     bad = Faulty(_client("v3", 7, 12), mode)
     seen = {}
     with caplog.at_level(logging.WARNING, logger="federated.runner"):
-        result = run_inprocess(good + [bad], MODEL.get_shared(), _strategy(min_replies=2), 3, round_timeout=1.5,
+        # only the slow case needs a deadline; honest rounds take tens of ms, 100x below it
+        timeout = 3.0 if mode == "slow" else None
+        result = run_inprocess(good + [bad], MODEL.get_shared(), _strategy(min_replies=2), 3, round_timeout=timeout,
                                progress=False, on_round=lambda r, p: seen.__setitem__(r, p))
     record = result.history[1]
     assert record.replied == ["v1", "v2"]
