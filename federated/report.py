@@ -95,17 +95,24 @@ def section_rmse(exp_dir: Path, metrics: dict) -> str:
 
 
 def section_paper(exp_dir: Path, metrics: dict) -> str | None:
-    """Exp. 2 beside the paper's Table 1 (vehicles of class aggressive/passive)."""
+    """Exp. 2 beside the paper's Table 1 (vehicles of class aggressive/passive).
+
+    The paper scores on the oscillation it trained on: that scenario if present, else the first.
+    """
     classes = {v: spec["class"] for v, spec in metrics["settings"]["vehicles"].items()}
     if not {"aggressive", "passive"} <= set(classes.values()):
         return None
-    out = ["## Beside the paper (Table 1, Exp. 2)", "", "| method | aggressive | passive | paper aggressive | paper passive |",
+    scenarios = _scenarios(metrics)
+    scenario = "oscillation" if "oscillation" in scenarios else scenarios[0]
+    out = ["## Beside the paper (Table 1, Exp. 2)", "",
+           f"Speed RMSE (m/s) on `{scenario}` (the paper scores on its training oscillation).", "",
+           "| method | aggressive | passive | paper aggressive | paper passive |",
            "| --- | --- | --- | --- | --- |"]
     for m in _methods(metrics):
         kind = "pooled" if m.startswith("pooled") else "personalized" if m.startswith("personalized") else None
         vals = []
         for cls in ("aggressive", "passive"):
-            scores = [s for v, c in classes.items() if c == cls for s in metrics["rmse"][m].get(v, {}).values()]
+            scores = [metrics["rmse"][m][v][scenario] for v, c in classes.items() if c == cls and scenario in metrics["rmse"][m].get(v, {})]
             vals.append(sum(scores) / len(scores) if scores else None)
         paper = PAPER_EXP2.get(kind, {}) if kind else {}
         out.append(f"| {m} | {_fmt(vals[0])} | {_fmt(vals[1])} | {_fmt(paper.get('aggressive'))} | {_fmt(paper.get('passive'))} |")

@@ -137,3 +137,18 @@ def test_cli_exit_code(smoke_data, tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "manifest.json: manifest missing" in proc.stderr
+
+
+def test_report_takes_registered_sections(trained_twice):
+    from federated import report
+
+    out = trained_twice[0]
+    metrics = json.loads((out / "metrics.json").read_text())
+    report.register_section("extra", lambda exp_dir, m: f"## Extra\n\n{len(m['rmse'])} methods", after="rmse")
+    try:
+        text = report.write_report(out).read_text()
+    finally:
+        report.SECTIONS[:] = [(n, f) for n, f in report.SECTIONS if n != "extra"]
+    assert f"## Extra\n\n{len(metrics['rmse'])} methods" in text
+    assert text.index("## Speed RMSE") < text.index("## Extra") < text.index("## Federation rounds")
+    assert "## Extra" not in report.render_report(out)
