@@ -320,7 +320,7 @@ class LinearACC:
                 v_end[sat] = v_sat
                 a_end[sat] = a_sat
             speed_out[step + 1] = v_end
-            accel_out[step + 1] = a_end
-            self.accel = accel_out[step + 1]
+            self.accel = accel_row = accel_out[step + 1]
+            accel_row[...] = a_end
 
         return advance
