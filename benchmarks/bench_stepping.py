@@ -82,13 +82,13 @@ def run_native(n: int, vl: np.ndarray, vtype_file: Path) -> float:
         libsumo.simulationStep()
         assert libsumo.vehicle.getIDCount() == n + 1, "native platoon not fully inserted"
         libsumo.vehicle.setSpeedMode("L", 32)
-        set_speed = libsumo.libsumo._libsumo.vehicle_setSpeed  # same raw binding the engine uses
-        step = libsumo.simulationStep
+        raw = libsumo.libsumo._libsumo  # the same raw bindings the engine uses: the wrapper
+        set_speed, step = raw.vehicle_setSpeed, raw.simulation_step  # step adds a listener dispatch
         speeds = vl.tolist()
         t0 = time.perf_counter()
         for k in range(1, len(speeds)):
             set_speed("L", speeds[k])
-            step()
+            step(0.0)
         return time.perf_counter() - t0
     finally:
         libsumo.close()
@@ -133,6 +133,10 @@ def main(out_dir: Path) -> dict:
                     "ratio_per_pair": ratios,
                     "engine_breakdown_us_per_vehicle_step": {
                         k: 1e6 * v / veh_steps for k, v in parts.items() if k != "loop"},
+                    # the ratio if the Python side (controller, bookkeeping, checks) cost nothing:
+                    # native against the timed run's setSpeed calls + SUMO step alone
+                    "ratio_floor_python_free": statistics.median(native) * veh_steps
+                                               / (parts["set_speed"] + parts["sumo_step"]),
                     "meets_target": statistics.median(native) / statistics.median(engine) >= TARGET,
                 }
     report = {"benchmark": "stepping", "step_length": STEP, "repeats": REPEATS, "target_ratio": TARGET,
@@ -150,5 +154,6 @@ def main(out_dir: Path) -> dict:
         b = r["engine_breakdown_us_per_vehicle_step"]
         print(f"N={n:>5}: native {r['native_us_per_vehicle_step']:.3f} us/veh-step, engine "
               f"{r['engine_us_per_vehicle_step']:.3f} -> ratio {r['ratio']:.2f} (target {TARGET}); "
-              + ", ".join(f"{k} {v:.3f}" for k, v in b.items()))
+              + ", ".join(f"{k} {v:.3f}" for k, v in b.items())
+              + f"; ratio if Python were free {r['ratio_floor_python_free']:.2f}")
     return report
