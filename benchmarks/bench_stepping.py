@@ -14,13 +14,14 @@ medians are reported, with the ratio engine/native in vehicle-steps per second (
 >= 0.5). One extra engine run per N with ``timings=True`` says where the time goes.
 Writes ``<out>/stepping.json`` atomically.
 
-Where the time goes (measured here, µs per vehicle-step): SUMO's own step for the
-externally driven platoon costs about what the native ACC step costs (within ~10%: SUMO
-still runs its car-following model before the speed override); one ``setSpeed`` per
-follower adds ~0.2-0.3; the Python side (one batched ZOH matrix product, bookkeeping,
-collision poll) is ~12-20 µs a step whatever N, i.e. ~0.04 at N=1000 but ~1-1.5 at N=10.
-So the ratio is bounded by native/(native·1.1 + setSpeed) ≈ 0.6 for large N, and falls at
-small N where SUMO's whole step for 10 vehicles (~7 µs) is less than the fixed Python cost.
+Where the time goes (measured here, µs per vehicle-step, lightly loaded machine): SUMO's
+own step for the externally driven platoon costs ~1.15x the native ACC step (every vehicle
+carries a TraCI speed influence); one ``setSpeed`` per vehicle adds ~0.2; the Python side
+(LinearACC.bind: three row copies, one ``np.dot``, one argmin test, two row writes; the
+engine's four trapezoid/gap ufuncs; collision/teleport/arrival polls) is ~4.5 µs a step
+whatever N, down from ~10 µs with FollowerState + ``command``. So ``ratio_floor_python_free``
+= native/(setSpeed + SUMO step) is ~0.6 at N=100-1000 and ~0.65 at N=10; at N=10 the
+Python side (~0.45 per vehicle-step against a native 0.6) still holds the ratio at ~0.45.
 """
 from __future__ import annotations
 

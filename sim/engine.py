@@ -276,8 +276,11 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
         a0 = getattr(ctrl, "accel", None)
         if a0 is not None and np.shape(a0) == st.speed.shape:
             rec_accel[0, 1:][slice(None) if ix is None else ix] = a0
-    # one advance(k) per controller: reads row k of the records, writes its followers' row k+1
-    steppers = [ctrl.bind(rec_gap, rec_speed, rec_accel, dt) if isinstance(ctrl, LinearACC) and ix is None
+    # One advance(k) per controller: reads row k of the records, writes its followers' row k+1.
+    # A LinearACC driving the whole platoon (and not overriding command) binds to the records
+    # directly: the same numbers as command(), ~5 µs a step cheaper at N=10 (see LinearACC.bind).
+    steppers = [ctrl.bind(rec_gap, rec_speed, rec_accel, dt)
+                if ix is None and isinstance(ctrl, LinearACC) and type(ctrl).command is LinearACC.command
                 else _stepper(ctrl, ix, names, rec_gap, rec_speed, rec_accel, dt) for ctrl, ix in groups]
     advance = steppers[0] if len(steppers) == 1 else lambda k: [adv(k) for adv in steppers]
 
