@@ -1,0 +1,60 @@
+"""A Flower ``Grid`` that waits for replies with a short poll interval.
+
+Flower 1.42's deployment grid (``HttpGrid.send_and_receive``) sleeps 3 s between pulls,
+which adds up to 3 s to every round however fast the vehicles answer (measured here:
+~6 s per round with three trivial clients on 127.0.0.1). :class:`PollingGrid` delegates
+everything to the grid Flower hands the ServerApp and only replaces that loop, pulling
+every ``poll_interval`` seconds until every reply is in or the deadline passes.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+
+from flwr.app import Message, RecordDict
+from flwr.serverapp import Grid
+
+
+class PollingGrid(Grid):
+    """``grid`` with :meth:`send_and_receive` polling every ``poll_interval`` seconds."""
+
+    def __init__(self, grid: Grid, poll_interval: float = 0.1):
+        self.inner = grid
+        self.poll_interval = float(poll_interval)
+
+    def set_run(self, run) -> None:
+        self.inner.set_run(run)
+
+    @property
+    def run(self):
+        return self.inner.run
+
+    def create_message(self, content: RecordDict, message_type: str, dst_node_id: int, group_id: str,
+                       ttl: float | None = None) -> Message:
+        return self.inner.create_message(content, message_type, dst_node_id, group_id, ttl)
+
+    def get_node_ids(self) -> Iterable[int]:
+        return self.inner.get_node_ids()
+
+    def get_nodes(self):
+        return self.inner.get_nodes()
+
+    def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:
+        return self.inner.push_messages(messages)
+
+    def pull_messages(self, message_ids: Iterable[str]) -> Iterable[Message]:
+        return self.inner.pull_messages(message_ids)
+
+    def send_and_receive(self, messages: Iterable[Message], *, timeout: float | None = None) -> Iterable[Message]:
+        """Push ``messages``; return the replies received before ``timeout`` s (None: all)."""
+        pending = set(self.push_messages(list(messages)))
+        deadline = None if timeout is None else time.monotonic() + timeout
+        replies: list[Message] = []
+        while pending:
+            got = list(self.pull_messages(pending))
+            replies.extend(got)
+            pending.difference_update(m.metadata.reply_to_message_id for m in got)
+            if not pending or (deadline is not None and time.monotonic() >= deadline):
+                break
+            time.sleep(self.poll_interval if deadline is None else max(0.0, min(self.poll_interval, deadline - time.monotonic())))
+        return replies

@@ -1,0 +1,330 @@
+"""Real Flower runs on the smoke config (real SUMO data): equivalence, faults, deployment.
+
+- ``make train RUNNER=flower`` (Flower's simulation engine) reproduces the in-process
+  metrics, θ̂ after every round and the personalized parameters; no message carries data.
+- Faults on Flower (a ClientApp that errors, times out, drops out, sends NaN or wild
+  values) follow the in-process runner's rules round by round.
+- Deployment: a real ``flower-superlink`` and one ``flower-supernode`` per vehicle on
+  127.0.0.1, then the run; every process it started is gone afterwards.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import federated.flower_app as flower_app
+from federated.client import VehicleClient
+from federated.flower.launch import APP_DIR
+from federated.flower.processes import pids_with_env
+from federated.pipeline import client_settings, load_setup, make_strategy, make_template, train_main, vehicle_arrays
+from federated.data import load_experiment
+from federated.runner import DroppedOut, run_inprocess
+from federated.strategy import FederationError
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
+TOL = 1e-12  # absolute, on log-space parameters of order 1
+
+
+@contextlib.contextmanager
+def results_at(root: Path):
+    old = os.environ.get("DRIVEFED_RESULTS")
+    os.environ["DRIVEFED_RESULTS"] = str(root)
+    try:
+        yield root
+    finally:
+        if old is None:
+            os.environ.pop("DRIVEFED_RESULTS", None)
+        else:
+            os.environ["DRIVEFED_RESULTS"] = old
+
+
+@pytest.fixture(scope="module")
+def smoke_data(tmp_path_factory) -> Path:
+    """The smoke config's datasets, generated once by `python -m sim generate` (real SUMO)."""
+    root = tmp_path_factory.mktemp("flower_results")
+    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(SMOKE)], cwd=REPO, capture_output=True,
+                          text=True, timeout=300, env={**os.environ, "DRIVEFED_RESULTS": str(root)})
+    assert proc.returncode == 0, proc.stderr
+    return root
+
+
+def fleet(mean: str):
+    """The pipeline's clients, template and strategy for the smoke config (in-process view)."""
+    torch.set_num_threads(1)
+    setup = load_setup(SMOKE)
+    data = load_experiment(setup.data_dir, setup.experiment.name)
+    template = make_template(setup, mean)
+    settings = client_settings(setup.fed)
+    clients = [VehicleClient(v, template, *vehicle_arrays(setup.features, vd), settings) for v, vd in data.vehicles.items()]
+    return setup, data, clients, template, make_strategy(template, setup.fed)
+
+
+def assert_params_close(a: dict, b: dict) -> None:
+    assert set(a) == set(b)
+    for name in a:
+        np.testing.assert_allclose(b[name], a[name], rtol=0, atol=TOL, err_msg=name)
+
+
+def assert_no_flower_processes_left(work: Path) -> None:
+    """No live process runs with this run's FLWR_HOME (every Flower program gets it)."""
+    entry = f"FLWR_HOME={work / 'flwr-home'}"
+    left = pids_with_env(entry)
+    details = []
+    for pid in left:
+        with contextlib.suppress(OSError):
+            details.append(f"{pid}: {Path(f'/proc/{pid}/cmdline').read_bytes().replace(bytes(1), b' ').decode()[:200]}")
+    assert not left, "processes left running:\n" + "\n".join(details)
+
+
+# -- equivalence: make train RUNNER=flower ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def trained(smoke_data, tmp_path_factory):
+    """The smoke config trained in-process and on Flower; the Flower calls are recorded."""
+    metrics = {}
+    calls = []
+    real_run_flower = flower_app.run_flower
+
+    def recording_run_flower(clients, initial_params, strategy, rounds, **kwargs):
+        work = tmp_path_factory.mktemp(f"flower_work_{kwargs.get('mean')}")
+        result = real_run_flower(clients, initial_params, strategy, rounds, work_dir=work, **kwargs)
+        calls.append({"clients": clients, "initial": initial_params, "strategy": strategy, "rounds": rounds,
+                      "mean": kwargs.get("mean"), "result": result, "work": work})
+        return result
+
+    roots = {}
+    for runner in ("inprocess", "flower"):
+        roots[runner] = tmp_path_factory.mktemp(f"train_{runner}")
+        (roots[runner] / "smoke").mkdir()
+        os.symlink(smoke_data / "smoke" / "data", roots[runner] / "smoke" / "data")
+    # `make train` in-process, as a separate process while this one trains on Flower
+    # (whose run mostly waits on Flower's processes): the two share the 2 cores.
+    inprocess = subprocess.Popen([sys.executable, "-m", "federated", "train", str(SMOKE)], cwd=REPO,
+                                 env={**os.environ, "DRIVEFED_RESULTS": str(roots["inprocess"])},
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        flower_app.run_flower = recording_run_flower
+        with results_at(roots["flower"]):
+            assert train_main([SMOKE], runner="flower") == 0
+    finally:
+        flower_app.run_flower = real_run_flower
+        out, err = inprocess.communicate(timeout=600)
+    assert inprocess.returncode == 0, err
+    for runner, root in roots.items():
+        metrics[runner] = (root / "smoke" / "metrics.json").read_text()
+    return metrics, calls
+
+
+def test_train_on_flower_reproduces_the_inprocess_metrics(trained):
+    metrics, calls = trained
+    assert {c["mean"] for c in calls} == {"zero", "linear"}  # federated and federated_mean ran on Flower
+    inprocess, on_flower = json.loads(metrics["inprocess"]), json.loads(metrics["flower"])
+    assert inprocess["settings"]["federated"].pop("runner") == "inprocess"
+    assert on_flower["settings"]["federated"].pop("runner") == "flower"
+    assert on_flower == inprocess  # every RMSE, θ̂, round record; metrics.json rounds to 6 digits
+
+
+def test_global_params_after_every_round_match_inprocess(trained):
+    _, calls = trained
+    for call in calls:
+        seen = []
+        reference = run_inprocess(call["clients"], call["initial"], call["strategy"], call["rounds"], progress=False,
+                                  on_round=lambda r, p: seen.append(p))
+        result = call["result"]
+        assert len(result.round_params) == len(seen) == call["rounds"]
+        for ours, theirs in zip(seen, result.round_params):
+            assert_params_close(ours, theirs)
+        assert_params_close(reference.params, result.params)
+        for a, b in zip(reference.history, result.history):
+            assert (a.round, a.replied, a.missing, a.rejected) == (b.round, b.replied, b.missing, b.rejected)
+            assert b.global_loss == pytest.approx(a.global_loss, abs=TOL)
+
+
+def test_personalization_runs_on_the_nodes_and_matches(trained):
+    _, calls = trained
+    for call in calls:
+        result = call["result"]
+        assert result.personalize_failed == {}
+        assert set(result.personalized) == {c.vehicle for c in call["clients"]}
+        for client in call["clients"]:
+            assert_params_close(client.personalize(result.params).get_shared(), result.personalized[client.vehicle])
+
+
+def test_no_message_carries_data(trained):
+    _, calls = trained
+    for call in calls:
+        template = {k: list(np.shape(v)) for k, v in call["initial"].items()}
+        sizes = {c.num_examples for c in call["clients"]}
+        # θ as .npy (≤ 128-byte header + 8 bytes a value) plus a few scalars and names
+        max_bytes = sum(128 + 8 * int(np.size(v)) for v in call["initial"].values()) + 256
+        audit = call["result"].audit
+        vehicles = {c.vehicle for c in call["clients"]}
+        # every message in and out was audited: identify, every round, personalization
+        assert {e["from"] for e in audit if e["phase"] == "identify"} == vehicles
+        for v in vehicles:
+            assert sum(e.get("from") == v for e in audit if e["phase"] == "train") == call["rounds"]
+            assert sum(e.get("to") == v for e in audit if e["phase"] == "train") == call["rounds"]
+        for entry in audit:
+            for name, record in entry["records"].items():
+                if record["kind"] == "array":
+                    assert name == "params" and record["shapes"] == template  # only the shared parameters
+                    assert not any(d in sizes for shape in record["shapes"].values() for d in shape)
+                elif record["kind"] == "metric":
+                    assert all(n == 0 for n in record["list_lengths"].values())  # scalars only
+                else:
+                    assert set(record["keys"]) <= {"vehicle", "fingerprint", "round-index", "phase"}
+            assert entry["bytes"] <= max_bytes
+
+
+# -- faults ---------------------------------------------------------------------------------
+
+ROUND_DEADLINE = 10.0  # s, Flower round deadline in the fault run (healthy rounds: < 1 s idle, seconds under load)
+INPROCESS_TIMEOUT = 5.0  # s, in-process round_timeout for the same plan
+# (vehicle, round) -> what goes wrong; round 3 leaves no valid reply.
+PLAN = {("a1", 0): "error", ("p1", 1): "slow", ("a1", 2): "dropout", ("a1", 3): "nan", ("p1", 3): "wild"}
+
+FAULTY_CLIENT = '''
+"""A drivefed ClientApp with faults injected by (vehicle, round) (test only)."""
+import time
+
+import numpy as np
+from flwr.app import Message
+from flwr.clientapp import ClientApp
+
+from federated.client import Reply
+from federated.flower import client_app as base
+from federated.flower.records import INFO, PARAMS, ROUND, params_from_record, reply_content
+from federated.flower.run_config import RunSpec
+from federated.runner import DroppedOut
+
+PLAN = {plan!r}
+SLEEP = {sleep!r}
+
+app = ClientApp()
+app.query("identify")(base.identify)
+app.train("personalize")(base.personalize)
+
+
+@app.train()
+def train(msg, context):
+    vehicle = base.vehicle_of(context, RunSpec.from_run_config(context.run_config))
+    round_index = int(msg.content[INFO][ROUND])
+    fault = PLAN.get((vehicle, round_index))
+    if fault == "error":
+        raise RuntimeError(f"sensor failure on {{vehicle}}")
+    if fault == "dropout":
+        raise DroppedOut("link lost")
+    if fault == "slow":
+        time.sleep(SLEEP)
+    reply = base.node_client(context).fit(params_from_record(msg.content[PARAMS]), round_index)
+    if fault in ("nan", "wild"):
+        value = np.nan if fault == "nan" else 1e6
+        reply = Reply(reply.vehicle, {{k: np.full_like(v, value) for k, v in reply.params.items()}},
+                      reply.num_examples, reply.metrics)
+    return Message(reply_content(reply), reply_to=msg)
+'''
+
+
+class FaultyClient:
+    """The same plan in-process, around a real VehicleClient."""
+
+    def __init__(self, client: VehicleClient):
+        self.client = client
+        self.vehicle = client.vehicle
+
+    def fit(self, global_params, round_index):
+        fault = PLAN.get((self.vehicle, round_index))
+        if fault == "error":
+            raise RuntimeError(f"sensor failure on {self.vehicle}")
+        if fault == "dropout":
+            raise DroppedOut("link lost")
+        if fault == "slow":
+            time.sleep(INPROCESS_TIMEOUT * 1.25)
+        reply = self.client.fit(global_params, round_index)
+        if fault in ("nan", "wild"):
+            value = np.nan if fault == "nan" else 1e6
+            reply = type(reply)(reply.vehicle, {k: np.full_like(v, value) for k, v in reply.params.items()},
+                                reply.num_examples, reply.metrics)
+        return reply
+
+
+@pytest.fixture(scope="module")
+def faulty_app(tmp_path_factory) -> Path:
+    """A Flower App whose ClientApp misbehaves by PLAN; the ServerApp is drivefed's."""
+    app = tmp_path_factory.mktemp("faulty_app")
+    manifest = (APP_DIR / "pyproject.toml").read_text()
+    manifest = manifest.replace('name = "drivefed-flower"', 'name = "drivefed-faults"')
+    manifest = manifest.replace('clientapp = "federated.flower.client_app:app"', 'clientapp = "faulty_client:app"')
+    (app / "pyproject.toml").write_text(manifest)
+    (app / "faulty_client.py").write_text(textwrap.dedent(FAULTY_CLIENT.format(plan=PLAN, sleep=ROUND_DEADLINE * 1.5)))
+    return app
+
+
+def test_faults_on_flower_follow_the_inprocess_rules(smoke_data, faulty_app, tmp_path):
+    with results_at(smoke_data):
+        setup, _, clients, template, strategy = fleet("zero")
+        seen = []
+        with pytest.raises(FederationError) as inproc_error:
+            run_inprocess([FaultyClient(c) for c in clients], template.get_shared(), strategy, 4,
+                          round_timeout=INPROCESS_TIMEOUT, progress=False, on_round=lambda r, p: seen.append(p))
+        work = tmp_path / "work"
+        # Two Ray workers (client_cpus=1): the slow vehicle blocks one, not the other's reply.
+        with pytest.raises(FederationError) as flower_error:
+            flower_app.run_flower(clients, template.get_shared(), strategy, 4, round_timeout=ROUND_DEADLINE,
+                                  progress=False, setup=setup, mean="zero", app_dir=faulty_app, work_dir=work,
+                                  federation=flower_app.Simulation(client_cpus=1), personalize=False)
+    assert_no_flower_processes_left(work)
+    for error in (inproc_error.value, flower_error.value):
+        message = str(error)
+        assert "round 3: 0 valid replies of 2 vehicles, fewer than min_replies = 1" in message
+        assert "a1 rejected (parameter" in message and "non-finite" in message
+        assert "p1 rejected (parameter" in message and "out of range" in message
+    record = json.loads((work / "result.json").read_text())
+    rounds = record["rounds"]
+    assert len(rounds) == 3 and len(seen) == 3  # rounds 0-2 aggregated what they got
+    expected = [(["p1"], {"a1"}, set()), (["a1"], {"p1"}, set()), (["p1"], {"a1"}, set())]
+    for r, (replied, missing, rejected) in zip(rounds, expected):
+        assert (r["replied"], set(r["missing"]), set(r["rejected"])) == (replied, missing, rejected)
+    assert "sensor failure on a1" in rounds[0]["missing"]["a1"]
+    assert "no reply before the round deadline" in rounds[1]["missing"]["p1"]
+    assert "link lost" in rounds[2]["missing"]["a1"]
+    for ours, theirs in zip(seen, record["round_params"]):
+        assert_params_close(ours, {k: np.asarray(v) for k, v in theirs.items()})
+    log = (work / "logs" / "run.log").read_text()
+    assert "round 0: vehicle a1 missing" in log and "round 3: reply of vehicle p1 rejected" in log
+
+
+# -- deployment: real SuperLink + one SuperNode per vehicle -----------------------------------
+
+def test_deployment_on_real_superlink_and_supernodes(smoke_data, tmp_path):
+    with results_at(smoke_data):
+        setup, _, clients, template, strategy = fleet("linear")
+        seen = []
+        reference = run_inprocess(clients, template.get_shared(), strategy, 1, progress=False,
+                                  on_round=lambda r, p: seen.append(p))
+        work = tmp_path / "work"
+        result = flower_app.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
+                                       setup=setup, mean="linear", federation=flower_app.LocalDeployment(),
+                                       work_dir=work, connect_timeout=90)
+    assert_no_flower_processes_left(work)
+    assert len(set(result.fleet.values())) == len(clients)  # one node per vehicle
+    for client in clients:
+        node_log = (work / "logs" / f"supernode-{client.vehicle}.log").read_text()
+        assert "Receiving: train message" in node_log and "Receiving: train.personalize message" in node_log
+    run_log = (work / "logs" / "run.log").read_text()
+    assert "Start `flwr-serverapp` process" in run_log and "Simulation" not in run_log  # deployment runtime
+    assert_params_close(seen[0], result.round_params[0])
+    assert_params_close(reference.params, result.params)
+    for client in clients:
+        assert_params_close(client.personalize(result.params).get_shared(), result.personalized[client.vehicle])
