@@ -147,3 +147,25 @@ def test_unsafe_initial_gap_is_refused_with_the_follower_named():
     with pytest.raises(SimulationError, match=r"did not insert vehicle\(s\) \['tailgater'\] at t=0 s"):
         simulate(np.full(20, 15.0), [Follower("ok", LinearACC(ACC)), Follower("tailgater", LinearACC(ACC), initial_gap=0.5)],
                  step_length=DT)
+
+
+class CheckedLinearACC(LinearACC):
+    """LinearACC through the generic per-step ``command`` path (overriding ``command``
+    keeps the engine off the ``LinearACC.bind`` fast path)."""
+
+    def command(self, state: FollowerState, dt: float) -> np.ndarray:
+        return super().command(state, dt)
+
+
+@pytest.mark.parametrize("cls", [PASSIVE, dataclasses.replace(ACC, actuator_lag=0.3, noise_gap=0.2, noise_speed=0.05)])
+def test_bind_fast_path_is_bit_identical_to_command(cls):
+    """The engine's in-place fast path (LinearACC.bind) gives the same numbers, bit for bit,
+    as LinearACC.command stepped through FollowerState, noise draws included."""
+    runs = []
+    for controller_type in (LinearACC, CheckedLinearACC):
+        ctrl = controller_type(cls, seed=5)
+        followers = [Follower(f"f{i}", ctrl) for i in range(4)]
+        runs.append(simulate(wave(), followers, step_length=DT, seed=5))
+    fast, checked = runs
+    for field in ("speed", "accel", "gap", "pos"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(checked, field), err_msg=field)
