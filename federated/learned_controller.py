@@ -34,8 +34,16 @@ larger still (``benchmarks/bench_replay.py`` measures the adapter, the model's o
 ``predict`` and a torch version: about 13, 33 and 80 µs for 8 followers). The expansion loses nothing that
 matters: the exponent is a difference of terms of size ‖a‖², exact to ~1e-15·‖a‖².
 Models that are not GPs use their own batched ``predict``.
+
+``bind`` is the same computation on the engine's record arrays (the protocol of
+``sim.controllers.LinearACC.bind``): no FollowerState and no output copies per step.
+The engine currently binds only LinearACC; dispatching on ``bind`` for any controller
+that drives a whole platoon would let it bind this one too (measured: ~0.35× → ~0.5× the
+bound LinearACC's rate, ``benchmarks/bench_replay.py``).
 """
 from __future__ import annotations
+
+from math import isfinite
 
 import numpy as np
 
@@ -99,7 +107,12 @@ class LearnedController:
 
     ``model``: a driver model (:mod:`federated.models` interface: ``features`` and a
     batched ``predict(x_raw)``). ``fast``: use the folded GP path when the model is a GP.
-    After each ``command``, ``accel`` holds the acceleration over that step (m/s²).
+    After each step, ``accel`` holds the acceleration applied over it (m/s²).
+
+    Two entry points give the same numbers: ``command(FollowerState, dt)`` (the
+    controller protocol) and ``bind(gap, speed, accel, dt) -> advance(k)``, the engine's
+    record-array hot path with the signature of ``sim.controllers.LinearACC.bind``: no
+    FollowerState per step, results written straight into row k+1 of the records.
     """
 
     def __init__(self, model, fast: bool = True):
@@ -121,50 +134,141 @@ class LearnedController:
     def reset(self, state: FollowerState) -> None:
         self.accel = np.asarray(state.accel, dtype=np.float64).copy()
 
+    def _rows(self, n: int) -> np.ndarray:
+        rows = self._design.get(n)
+        if rows is None:
+            rows = self._design[n] = np.ones((n, 2 * self._dim + 1))
+        return rows
+
+    def _fill(self, rows: np.ndarray, dt: float, gap, speed, leader_speed, leader_accel, accel) -> np.ndarray:
+        """Design rows [x, x∘x, 1] from the state arrays (any (n,) views), in place."""
+        d = self._dim
+        if not self.dynamic:  # paper preset: the leader's speed at the end of the step, v_L + a_L·dt
+            leader_speed = leader_speed + leader_accel * dt
+        for j, name in enumerate(self._inputs):  # column assignments: cheaper than np.stack
+            if name == "dv":
+                np.subtract(leader_speed, speed, out=rows[:, j])
+            elif name == "gap":
+                rows[:, j] = gap
+            elif name == "speed":
+                rows[:, j] = speed
+            elif name == "leader_speed":
+                rows[:, j] = leader_speed
+            elif name == "leader_accel":
+                rows[:, j] = leader_accel
+            else:
+                rows[:, j] = accel
+        np.square(rows[:, :d], out=rows[:, d:2 * d])
+        return rows
+
     def design(self, state: FollowerState, dt: float) -> np.ndarray:
         """Design rows [x, x∘x, 1] (n, 2d+1) of the followers; x the raw model inputs.
 
         The buffer is reused by the next call: copy it to keep it.
         """
-        n = state.speed.shape[0]
-        rows = self._design.get(n)
-        if rows is None:
-            rows = self._design[n] = np.ones((n, 2 * self._dim + 1))
-        d = self._dim
-        # paper preset: the leader's speed at the end of the step, v_L + a_L·dt
-        leader_speed = state.leader_speed if self.dynamic else state.leader_speed + state.leader_accel * dt
-        for j, name in enumerate(self._inputs):  # column assignments: cheaper than np.stack
-            if name == "dv":
-                np.subtract(leader_speed, state.speed, out=rows[:, j])
-            elif name == "leader_speed":
-                rows[:, j] = leader_speed
-            else:
-                rows[:, j] = getattr(state, name)
-        np.square(rows[:, :d], out=rows[:, d:2 * d])
-        return rows
+        return self._fill(self._rows(state.speed.shape[0]), dt, state.gap, state.speed, state.leader_speed,
+                          state.leader_accel, state.accel)
 
-    def predict(self, state: FollowerState, dt: float) -> np.ndarray:
-        """The model's raw prediction for every follower: â (m/s²) or v(t+dt) (m/s)."""
-        rows = self.design(state, dt)
+    def _unclipped(self, rows: np.ndarray, speed: np.ndarray, dt: float) -> np.ndarray:
+        """Next speeds before the v ≥ 0 clip, a fresh array: v + â·dt (dynamic) or f(v_L(t+dt))."""
+        if not self.dynamic:
+            return self._predict_rows(rows)
+        if self._gp is not None:  # dt folded into the weights; the speed input column adds v
+            y = self._gp(rows, dt, self._speed_column)
+            if self._speed_column is None:
+                y += speed
+            return y
+        y = self._predict_rows(rows) * dt
+        y += speed
+        return y
+
+    def _predict_rows(self, rows: np.ndarray) -> np.ndarray:
         if self._gp is not None:
             return self._gp(rows)
         return np.asarray(self.model.predict(rows[:, : self._dim].copy()), dtype=np.float64)
 
+    def predict(self, state: FollowerState, dt: float) -> np.ndarray:
+        """The model's raw prediction for every follower: â (m/s²) or v(t+dt) (m/s)."""
+        return self._predict_rows(self.design(state, dt))
+
     def command(self, state: FollowerState, dt: float) -> np.ndarray:
         speed = state.speed
-        if self.dynamic:  # v + â·dt, with dt folded into the GP's weights
-            rows = self.design(state, dt)
-            if self._gp is not None:  # the speed input column adds v inside the same mat-vec
-                new_speed = self._gp(rows, dt, self._speed_column)
-                if self._speed_column is None:
-                    new_speed += speed
-            else:
-                new_speed = np.asarray(self.model.predict(rows[:, : self._dim].copy()), dtype=np.float64) * dt
-                new_speed += speed
-        else:
-            new_speed = self.predict(state, dt)
+        new_speed = self._unclipped(self.design(state, dt), speed, dt)
         np.maximum(new_speed, 0.0, out=new_speed)
         accel = new_speed - speed
         accel /= dt
         self.accel = accel
         return new_speed
+
+    def bind(self, gap: np.ndarray, speed: np.ndarray, accel: np.ndarray, dt: float):
+        """``command`` on the engine's records in place: ``advance(k)`` reads row k and writes row k+1.
+
+        ``gap`` (T, n); ``speed``, ``accel`` (T, n+1), column 0 the vehicle ahead of the
+        first follower (this controller drives the whole platoon). Writes columns 1.. of
+        row k+1 of ``speed`` and ``accel`` and points ``accel`` of the controller at them.
+        A model other than the folded GP that returns a non-finite command raises
+        ``FloatingPointError`` naming the step (the GP cannot, from finite states).
+        """
+        steps, n = gap.shape
+        if speed.shape != (steps, n + 1) or accel.shape != speed.shape:
+            raise ValueError(f"bind: speed/accel must be {(steps, n + 1)} for a gap record of {gap.shape}, "
+                             f"got {speed.shape}, {accel.shape}")
+        rows = self._rows(n)
+        own_speed, ahead_speed = speed[:, 1:], speed[:, :-1]
+        own_accel, ahead_accel = accel[:, 1:], accel[:, :-1]
+        inv_dt = 1.0 / dt
+        maximum, subtract, multiply, square, exp, dot = np.maximum, np.subtract, np.multiply, np.square, np.exp, np.dot
+
+        def write(k: int, y: np.ndarray) -> None:
+            out_v, out_a = own_speed[k + 1], own_accel[k + 1]
+            maximum(y, 0.0, out=out_v)
+            subtract(out_v, own_speed[k], out=out_a)
+            multiply(out_a, inv_dt, out=out_a)
+            self.accel = out_a
+
+        if self._gp is None or not self.dynamic:
+            def advance(k: int) -> None:
+                v = own_speed[k]
+                self._fill(rows, dt, gap[k], v, ahead_speed[k], ahead_accel[k], own_accel[k])
+                y = self._unclipped(rows, v, dt)
+                # two scalar reads instead of isfinite(y).all(): argmin/argmax land on a NaN first
+                if not (isfinite(y[y.argmin()]) and isfinite(y[y.argmax()])):
+                    raise FloatingPointError(f"learned controller: non-finite speed command at t={k * dt:.2f} s")
+                write(k, y)
+
+            return advance
+
+        # The GP dynamic path, specialised: the record view of every input column, dt and
+        # the +v folded into α and the mean once. No finiteness test: with finite states
+        # (the engine's records) every exponent is ≤ 0, so each kernel value is in [0, 1]
+        # and the command is a finite sum.
+        d = self._dim
+        columns = {"gap": gap, "speed": own_speed, "leader_speed": ahead_speed, "leader_accel": ahead_accel,
+                   "accel": own_accel}
+        plain = [(j, columns[name]) for j, name in enumerate(self._inputs) if name != "dv"]
+        dv = [j for j, name in enumerate(self._inputs) if name == "dv"]
+        exponents = self._gp.exponents
+        self._gp(rows[:1], dt, self._speed_column)  # builds the scaled α and mean for this dt
+        alpha, mean = self._gp._scaled[(dt, self._speed_column)]
+        plus_speed = self._speed_column is None
+        x, x2 = rows[:, :d], rows[:, d:2 * d]
+
+        def advance_gp(k: int) -> None:
+            for j, source in plain:
+                rows[:, j] = source[k]
+            for j in dv:
+                subtract(ahead_speed[k], own_speed[k], out=rows[:, j])
+            square(x, out=x2)
+            kernel = dot(rows, exponents)
+            exp(kernel, out=kernel)
+            y = dot(kernel, alpha)
+            y += dot(rows, mean)
+            v, out_v, out_a = own_speed[k], own_speed[k + 1], own_accel[k + 1]
+            if plus_speed:
+                y += v
+            maximum(y, 0.0, out=out_v)
+            subtract(out_v, v, out=out_a)
+            multiply(out_a, inv_dt, out=out_a)
+            self.accel = out_a
+
+        return advance_gp

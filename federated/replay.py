@@ -328,7 +328,7 @@ def replay_experiment(config_path: Path, progress: bool = True) -> ReplayOutcome
             for method, per_vehicle in models.items():
                 try:
                     run = drive(leader, vehicle, LearnedController(per_vehicle[vehicle]), gap0, dt, seed)
-                except SimulationError as exc:  # e.g. a runaway model left the road: a result too
+                except (SimulationError, FloatingPointError) as exc:  # a runaway model: a result too
                     replay[method].setdefault(vehicle, {})[scenario] = {"error": str(exc)}
                 else:
                     replay[method].setdefault(vehicle, {})[scenario] = replay_metrics(run, truth)
@@ -341,7 +341,7 @@ def replay_experiment(config_path: Path, progress: bool = True) -> ReplayOutcome
             result = empirical_string_stability(stab_leader, WreckStop(controller), step_length=dt,
                                                 followers=settings.platoon_size, initial_gap=initial_gap,
                                                 measure_from=stab_start, seed=exp.seed, tolerance=settings.tolerance)
-        except SimulationError as exc:
+        except (SimulationError, FloatingPointError) as exc:
             return {"error": str(exc), "string_stable": False}
         return result.as_dict()
 

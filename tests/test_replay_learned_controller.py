@@ -143,3 +143,38 @@ def test_learned_model_of_an_amplifying_class_amplifies_in_a_platoon(vc):
                                          measure_from=start, initial_gap=vc.equilibrium_gap(leader[0]))
     assert learned.amplitude_ratio > 1.05 and not learned.string_stable
     assert learned.amplitudes[-1] > learned.amplitudes[0]
+
+
+@pytest.mark.parametrize("preset,fast", [("dynamic", True), ("dynamic", False), ("paper", True)])
+def test_bind_on_records_equals_command(dynamic_models, preset, fast):
+    """advance(k) on record arrays writes row k+1 exactly as command() on row k's FollowerState."""
+    model = dynamic_models["linear"] if preset == "dynamic" else trained_model("paper", "linear", vc=AGGRESSIVE)
+    leader = oscillation()
+    driver = LearnedController(model)  # one controller for the three followers: batched
+    platoon = [Follower(f"f{i}", driver, initial_gap=PASSIVE.equilibrium_gap(leader[0])) for i in range(3)]
+    traj = simulate(leader, platoon, step_length=DT, on_collision="record")  # realistic SUMO records
+    speed = np.column_stack([traj.leader_speed, traj.speed])
+    accel = np.column_stack([traj.leader_accel, traj.accel])
+    gap = np.ascontiguousarray(traj.gap)
+    bound, reference = LearnedController(model, fast=fast), LearnedController(model)
+    rec_speed, rec_accel = speed.copy(), accel.copy()
+    advance = bound.bind(gap, rec_speed, rec_accel, DT)
+    for k in range(traj.time.size - 1):
+        rec_speed[k], rec_accel[k] = speed[k], accel[k]  # row k as SUMO had it
+        advance(k)
+        state = FollowerState(k * DT, gap[k], speed[k, 1:], accel[k, 1:], speed[k, :-1], accel[k, :-1])
+        np.testing.assert_allclose(rec_speed[k + 1, 1:], reference.command(state, DT), rtol=1e-13, atol=1e-12)
+        np.testing.assert_allclose(rec_accel[k + 1, 1:], reference.accel, rtol=1e-12, atol=1e-10)
+        assert np.shares_memory(bound.accel, rec_accel)  # a view of the record row, not a copy
+
+
+def test_bind_rejects_a_non_finite_command():
+    features = make_feature_spec("dynamic")
+    model = GPDriverModel(GPSpec(features.dim, "linear", 512), features)
+    model.condition(np.zeros((2, features.dim)), np.zeros(2))
+    ctrl = LearnedController(model, fast=False)  # the model's own predict: no finiteness guarantee
+    gap = np.array([[10.0], [10.0]])
+    speed = np.array([[10.0, np.nan], [10.0, 0.0]])  # a NaN own speed poisons the prediction
+    accel = np.zeros((2, 2))
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        ctrl.bind(gap, speed, accel, DT)(0)
