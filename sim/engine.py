@@ -277,10 +277,10 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
         if a0 is not None and np.shape(a0) == st.speed.shape:
             rec_accel[0, 1:][slice(None) if ix is None else ix] = a0
     # One advance(k) per controller: reads row k of the records, writes its followers' row k+1.
-    # A LinearACC driving the whole platoon (and not overriding command) binds to the records
-    # directly: the same numbers as command(), ~5 µs a step cheaper at N=10 (see LinearACC.bind).
-    steppers = [ctrl.bind(rec_gap, rec_speed, rec_accel, dt)
-                if ix is None and isinstance(ctrl, LinearACC) and type(ctrl).command is LinearACC.command
+    # A controller driving the whole platoon that has a bind() fast path (LinearACC, the
+    # learned controller) writes the records directly: the same numbers as command(), ~5 µs
+    # a step cheaper at N=10 (see LinearACC.bind).
+    steppers = [ctrl.bind(rec_gap, rec_speed, rec_accel, dt) if ix is None and _binds(ctrl)
                 else _stepper(ctrl, ix, names, rec_gap, rec_speed, rec_accel, dt) for ctrl, ix in groups]
     advance = steppers[0] if len(steppers) == 1 else lambda k: [adv(k) for adv in steppers]
 
@@ -374,6 +374,20 @@ def _fast_calls(api) -> dict[str, Any]:
             "colliding": api.simulation.getCollidingVehiclesNumber,
             "teleports": api.simulation.getStartingTeleportNumber,
             "arrived": api.simulation.getArrivedNumber}
+
+
+def _binds(ctrl: Controller) -> bool:
+    """Whether ``ctrl`` drives through its own ``bind(gap, speed, accel, dt)`` fast path.
+
+    It must have one, and its ``command`` must be the one that ``bind`` mirrors: a subclass
+    that overrides ``command`` (a wrapper, a test probe) or sets ``bind = None`` takes the
+    generic checked path.
+    """
+    cls = type(ctrl)
+    if not callable(getattr(cls, "bind", None)):
+        return False
+    owner = next(c for c in cls.__mro__ if "bind" in c.__dict__)
+    return getattr(cls, "command", None) is getattr(owner, "command", None)
 
 
 def _stepper(ctrl: Controller, ix: np.ndarray | None, names: list[str], rec_gap: np.ndarray,
