@@ -307,15 +307,30 @@ def test_faults_on_flower_follow_the_inprocess_rules(smoke_data, faulty_app, tmp
 
 # -- deployment: real SuperLink + one SuperNode per vehicle -----------------------------------
 
+def own_data_only(smoke_data: Path, vehicle: str, root: Path) -> Path:
+    """A results folder holding only ``vehicle``'s datasets (and the manifest), as on its machine."""
+    source, target = smoke_data / "smoke" / "data", root / "smoke" / "data"
+    target.mkdir(parents=True)
+    (target / "manifest.json").write_bytes((source / "manifest.json").read_bytes())
+    for csv in source.glob(f"{vehicle}__*.csv"):
+        (target / csv.name).write_bytes(csv.read_bytes())
+    return root
+
+
 def test_deployment_on_real_superlink_and_supernodes(smoke_data, tmp_path):
     with results_at(smoke_data):
         setup, _, clients, template, strategy = fleet("linear")
         seen = []
         reference = run_inprocess(clients, template.get_shared(), strategy, 1, progress=False,
                                   on_round=lambda r, p: seen.append(p))
-        work = tmp_path / "work"
+        # every SuperNode reads its own results folder, which holds only its vehicle's data
+        own = {c.vehicle: {"results-dir": str(own_data_only(smoke_data, c.vehicle, tmp_path / f"node_{c.vehicle}"))}
+               for c in clients}
+    work = tmp_path / "work"
+    # the coordinator's own results folder is empty: a node that looked there would fail
+    with results_at(tmp_path / "coordinator"):
         result = flower_app.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
-                                       setup=setup, mean="linear", federation=flower_app.LocalDeployment(),
+                                       setup=setup, mean="linear", federation=flower_app.LocalDeployment(per_vehicle=own),
                                        work_dir=work, connect_timeout=90)
     assert_no_flower_processes_left(work)
     assert len(set(result.fleet.values())) == len(clients)  # one node per vehicle

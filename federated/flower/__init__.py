@@ -13,7 +13,7 @@
 | ``launch`` | starting ``flower-superlink``/``flower-supernode``, ``flwr run``/``log``/``ls`` |
 | ``processes`` | process sets: tagged sessions, readiness waits, stop everything |
 | ``runner`` | ``run_flower``: the coordinator side, same call and result as ``run_inprocess`` |
-| ``__main__`` | ``python -m federated.flower``: start a local deployment by hand |
+| ``__main__`` | ``python -m federated.flower run|local CONFIG``: the federation alone (coordinator needs no data) |
 
 Importing it needs the ``flower`` extra (``pip install -e '.[flower]'``).
 """

@@ -132,7 +132,11 @@ def error_replies(handler):
             return handler(msg, context)
         except Exception as exc:  # every failure goes back to the ServerApp, which decides
             log.exception("%s failed", handler.__name__)
-            return Message(Error(code=CLIENT_ERROR, reason=f"{type(exc).__name__}: {exc}"), reply_to=msg)
+            try:
+                who = f"vehicle {vehicle_of(context, RunSpec.from_run_config(context.run_config))}: "
+            except Exception:  # noqa: BLE001 (the node may not even know which vehicle it is)
+                who = ""
+            return Message(Error(code=CLIENT_ERROR, reason=f"{who}{type(exc).__name__}: {exc}"), reply_to=msg)
 
     return wrapper
 

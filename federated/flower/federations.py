@@ -79,11 +79,12 @@ class Simulation:
 class LocalDeployment:
     """A deployment SuperLink and one SuperNode per vehicle on 127.0.0.1 (insecure).
 
-    ``node_config`` adds keys to every node's config (e.g. ``results-dir``); each node
-    gets ``vehicle = "<name>"``.
+    Each node's config is ``vehicle = "<name>"`` plus ``node_config`` (keys for every
+    node) plus ``per_vehicle[name]`` (e.g. its own ``results-dir``, as on its own machine).
     """
 
     node_config: Mapping[str, str] = field(default_factory=dict)
+    per_vehicle: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
     ready_timeout: float = 60.0
 
     def start(self, procs: ProcessSet, home: Path, vehicles: Sequence[str]) -> Connection:
@@ -92,7 +93,8 @@ class LocalDeployment:
             superlink = f"127.0.0.1:{ports[0]}"
             for vehicle, port in zip(vehicles, ports[1:]):
                 start_supernode(procs, name=f"supernode-{vehicle}", superlink=superlink, port=port,
-                                node_config={**self.node_config, "vehicle": vehicle}, ready_timeout=self.ready_timeout)
+                                node_config={**self.node_config, **self.per_vehicle.get(vehicle, {}), "vehicle": vehicle},
+                                ready_timeout=self.ready_timeout)
             return superlink
 
         address = _with_free_ports(procs, 1 + len(vehicles), launch)

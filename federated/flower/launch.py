@@ -21,10 +21,11 @@ import re
 import shutil
 import subprocess
 import sys
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+from sim.recorder import write_text_atomic
 
 from federated.flower.processes import Managed, ProcessError, ProcessSet
 from federated.strategy import FederationError
@@ -106,17 +107,8 @@ def config_arg(values: Mapping[str, str | int | float | bool]) -> str:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``text`` to ``path`` via a temporary file and ``os.replace`` (sim's writer)."""
+    write_text_atomic(Path(path), text)
 
 
 def write_connection(

@@ -32,7 +32,17 @@ from flwr.serverapp import Grid, ServerApp
 from federated.flower.client_app import FINGERPRINT
 from federated.flower.grid import PollingGrid
 from federated.flower.launch import write_atomic
-from federated.flower.records import INFO, METRICS, NUM_EXAMPLES, PARAMS, VEHICLE, content_summary, params_record, reply_from_content, MalformedReply
+from federated.flower.records import (
+    INFO,
+    METRICS,
+    NUM_EXAMPLES,
+    PARAMS,
+    VEHICLE,
+    MalformedReply,
+    content_summary,
+    params_record,
+    reply_from_content,
+)
 from federated.flower.run_config import RunSpec
 from federated.flower.strategy import FleetFedAvg, short_reason
 from federated.runner import RoundRecord
@@ -170,11 +180,9 @@ def run_federation(grid: Grid, spec: RunSpec) -> dict:
 
         strategy = FleetFedAvg(fedavg, fleet, spec.round_timeout, on_round=on_round, audit=audit)
         rounds_started = time.monotonic()
-        outcome = strategy.start(grid, params_record(spec.initial_params), num_rounds=spec.rounds,
-                                 timeout=spec.round_timeout)
+        strategy.start(grid, params_record(spec.initial_params), num_rounds=spec.rounds, timeout=spec.round_timeout)
         result["seconds_rounds"] = time.monotonic() - rounds_started
-        final = strategy.round_params[-1] if strategy.round_params else spec.initial_params
-        assert outcome.arrays is None or set(outcome.arrays.keys()) == set(final)
+        final = strategy.round_params[-1]  # every round aggregated (else FederationError)
         result["params"] = _jsonable_params(final)
         if spec.personalize:
             personal, failed = personalize_fleet(grid, fleet, fedavg, final, spec, audit)
