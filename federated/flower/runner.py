@@ -218,6 +218,10 @@ def run_spec(
     from federated.pipeline import results_dir
 
     env["DRIVEFED_RESULTS"] = str(results_dir().resolve())  # nodes may run in another cwd
+    # Ray's session files (sockets, logs) in a folder of this run, removed with it; short,
+    # as Ray's Unix socket paths must stay under 108 characters.
+    ray_dir = Path(tempfile.mkdtemp(prefix="dfray-", dir="/tmp" if Path("/tmp").is_dir() else None))
+    env["RAY_TMPDIR"] = str(ray_dir)
     budget = STARTUP_BUDGET + spec.connect_timeout + spec.round_timeout * (spec.rounds + 1)
     keep = keep_work_dir or not own_dir
     try:
@@ -229,6 +233,8 @@ def run_spec(
         if own_dir:
             exc.add_note(f"Flower logs kept in {work / 'logs'}")
         raise
+    finally:
+        shutil.rmtree(ray_dir, ignore_errors=True)
     if not keep:
         shutil.rmtree(work, ignore_errors=True)
     return result
