@@ -181,7 +181,12 @@ def train_experiment(setup: TrainSetup, data: ExperimentData) -> TrainOutcome:
             out.histories[name] = [r.to_dict() for r in result.history]
             out.models[name] = {c.vehicle: c.conditioned(result.params) for c in clients}
             if "personalized" in family:
-                out.models[family["personalized"]] = {c.vehicle: c.personalize(result.params) for c in clients}
+                # On Flower each node personalizes on its own data and returns θ_personal;
+                # in-process the vehicle client runs Eq. 8 here. Both give the same θ (tested).
+                done = getattr(result, "personalized", None) or {}
+                out.models[family["personalized"]] = {
+                    c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else c.personalize(result.params)
+                    for c in clients}
     return out
 
 
