@@ -27,9 +27,7 @@ posterior mean in torch, to justify the choice of numpy. Writes ``<out>/replay.j
 from __future__ import annotations
 
 import json
-import os
 import statistics
-import tempfile
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -38,6 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from sim.atomic import write_atomic
 from federated.client import ClientSettings, VehicleClient
 from federated.features import make_feature_spec, training_pairs
 from federated.gp import GPSpec
@@ -133,15 +132,7 @@ def prediction_micro(model: GPDriverModel, calls: int = 3000) -> dict[str, float
 
 
 def _write_json(path: Path, record: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(record, fh, indent=1, sort_keys=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
 
 
 def main(out_dir: Path) -> dict:

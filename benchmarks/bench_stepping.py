@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from sim.atomic import write_atomic
 from sim.config import VehicleClass
 from sim.controllers import LinearACC
 from sim.engine import Follower, simulate
@@ -146,11 +147,7 @@ def main(out_dir: Path) -> dict:
               "sumo_options": "ballistic, collision.action warn, mingap-factor 0, teleport off",
               "results": results}
     out_dir.mkdir(parents=True, exist_ok=True)
-    target = out_dir / "stepping.json"
-    fd, tmp_path = tempfile.mkstemp(dir=out_dir, prefix=".stepping-", suffix=".json")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(report, fh, indent=2)
-    os.replace(tmp_path, target)
+    write_atomic(out_dir / "stepping.json", json.dumps(report, indent=2) + "\n")
     for n, r in results.items():
         b = r["engine_breakdown_us_per_vehicle_step"]
         print(f"N={n:>5}: native {r['native_us_per_vehicle_step']:.3f} us/veh-step, engine "

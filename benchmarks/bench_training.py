@@ -12,8 +12,6 @@ pooled. A federated run with a quarter of the vehicles checks that cost grows li
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -21,6 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from sim.atomic import write_atomic
 from federated.client import ClientSettings, VehicleClient
 from federated.features import make_feature_spec
 from federated.gp import GPSpec
@@ -103,11 +102,6 @@ def main(out_dir: Path) -> dict:
         "torch_threads": torch.get_num_threads(),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "training.json"
-    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=".training.json.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(result, fh, indent=1, sort_keys=True)
-        fh.write("\n")
-    os.replace(tmp, path)
+    write_atomic(out_dir / "training.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
     print(json.dumps(result, indent=1, sort_keys=True))
     return result

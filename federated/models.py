@@ -21,12 +21,13 @@ list, so :func:`load_model` reads it with ``torch.load(path, weights_only=True)`
 """
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from sim.atomic import write_atomic
 
 from federated.features import FeatureSpec, inputs_from_state
 from federated.gp import DTYPE, GPPredictor, GPSpec, conditioning_indices, initial_params, param_bounds, scaled_nll, train_box
@@ -133,16 +134,9 @@ MODEL_KINDS = {"gp": GPDriverModel}
 
 def save_model(model: GPDriverModel, path: Path) -> None:
     """Write a model file atomically (temp file + os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(model.to_payload(), tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buffer = io.BytesIO()
+    torch.save(model.to_payload(), buffer)
+    write_atomic(Path(path), buffer.getvalue())
 
 
 def load_model(path: Path) -> GPDriverModel:

@@ -23,9 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sim.atomic import replace_folder, write_atomic
 from sim.config import ConfigError, ExperimentConfig, load_config
 
 from federated.client import ClientSettings, VehicleClient
@@ -239,35 +238,15 @@ def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcom
     })
 
 
-def _write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _write_models(out_dir: Path, models: dict[str, dict[str, GPDriverModel]]) -> None:
     """Write every model into a fresh folder, then swap it in for ``models/``."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=out_dir, prefix=".models."))
-    try:
+
+    def fill(staging: Path) -> None:
         for method, per_vehicle in models.items():
             for vehicle, model in per_vehicle.items():
                 save_model(model, staging / method / f"{vehicle}.pt")
-        final = out_dir / "models"
-        old = out_dir / f".models.old.{os.getpid()}"
-        if final.exists():
-            os.replace(final, old)
-        os.replace(staging, final)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+
+    replace_folder(out_dir / "models", fill)
 
 
 def train_one(config_path: Path, runner: str | None = None) -> Path:
@@ -284,8 +263,8 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
     out = setup.out_dir
     _write_models(out, outcome.models)
     for name, png in pngs.items():
-        figures.write_png(out / "figures" / name, png)
-    _write_text(out / "metrics.json", metrics_text)
+        write_atomic(out / "figures" / name, png)
+    write_atomic(out / "metrics.json", metrics_text)
     report.write_report(out)
     return out
 

@@ -45,9 +45,7 @@ import json
 import logging
 import math
 import os
-import shutil
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import metadata
@@ -57,6 +55,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from sim.atomic import replace_folder, write_atomic
 from sim.config import ConfigError, ExperimentConfig, VehicleClass, load_config
 from sim.controllers import LinearACC
 from sim.engine import Follower, SimulationError, Trajectory, simulate
@@ -474,36 +473,15 @@ def _figures(exp: ExperimentConfig, models: dict, traces: dict, replay: dict, dt
 # writing
 # ---------------------------------------------------------------------------------------
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_outputs(exp_dir: Path, outcome: ReplayOutcome) -> None:
     """Figures (the replay folder swapped in whole), replay.json, then report.md."""
-    figures_dir = exp_dir / "figures"
-    figures_dir.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=figures_dir, prefix=f".{FIGURE_DIR}."))
-    try:
+
+    def fill(staging: Path) -> None:
         for name, png in outcome.figures.items():
-            _write_bytes(staging / Path(name).relative_to(FIGURE_DIR), png)
-        final = figures_dir / FIGURE_DIR
-        old = figures_dir / f".{FIGURE_DIR}.old.{os.getpid()}"
-        if final.exists():
-            os.replace(final, old)
-        os.replace(staging, final)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    _write_bytes(exp_dir / "replay.json", (json.dumps(outcome.record, indent=1, sort_keys=True) + "\n").encode())
+            write_atomic(staging / Path(name).relative_to(FIGURE_DIR), png)
+
+    replace_folder(exp_dir / "figures" / FIGURE_DIR, fill)
+    write_atomic(exp_dir / "replay.json", json.dumps(outcome.record, indent=1, sort_keys=True) + "\n")
     if (exp_dir / "metrics.json").is_file():
         from federated.report import write_report
 

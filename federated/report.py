@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
+
+from sim.atomic import write_atomic
 
 Section = Callable[[Path, dict], "str | None"]
 SECTIONS: list[tuple[str, Section]] = []
@@ -273,12 +273,5 @@ def write_report(exp_dir: Path) -> Path:
     exp_dir = Path(exp_dir)
     text = render_report(exp_dir)
     path = exp_dir / "report.md"
-    fd, tmp = tempfile.mkstemp(dir=exp_dir, prefix=".report.md.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, text)
     return path

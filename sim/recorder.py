@@ -9,12 +9,10 @@ from __future__ import annotations
 import io
 import json
 import os
-import shutil
-import tempfile
-import uuid
 from pathlib import Path
 from typing import Any, Mapping
 
+from sim.atomic import replace_folder
 from sim.engine import Trajectory
 
 COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap", "leader_pos", "pos")
@@ -40,44 +38,19 @@ def trajectory_csv(traj: Trajectory, follower: int | str = 0) -> str:
     return out.getvalue()
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write one file via a temp file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_dataset(folder: Path, files: Mapping[str, str], manifest: Mapping[str, Any]) -> None:
     """Replace ``folder`` by one holding ``files`` (name → text) and ``manifest.json``.
 
-    Everything is written into ``.<name>.tmp-*`` beside ``folder`` first; the old folder is
-    moved aside, the new one renamed in, and the old one deleted. If this process dies
-    between the two renames, the previous data survive as ``.<name>.old-*``.
+    The whole folder is swapped in at once (:func:`sim.atomic.replace_folder`): a failing
+    run leaves the previous data intact.
     """
-    folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tag = uuid.uuid4().hex[:8]
-    tmp = folder.parent / f".{folder.name}.tmp-{tag}"
-    old = folder.parent / f".{folder.name}.old-{tag}"
-    try:
-        tmp.mkdir()
+    for name in files:
+        if "/" in name or name.startswith("."):
+            raise ValueError(f"dataset file name {name!r} must be a plain name")
+
+    def fill(staging: Path) -> None:
         for name, text in files.items():
-            if "/" in name or name.startswith("."):
-                raise ValueError(f"dataset file name {name!r} must be a plain name")
-            (tmp / name).write_text(text, newline="")
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=False) + "\n")
-        if folder.exists():
-            os.replace(folder, old)
-        os.replace(tmp, folder)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old.exists() and not folder.exists():
-            os.replace(old, folder)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
+            (staging / name).write_text(text, newline="")
+        (staging / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=False) + "\n")
+
+    replace_folder(Path(folder), fill)

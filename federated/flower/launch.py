@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.recorder import write_text_atomic
+from sim.atomic import write_atomic as _write_atomic
 
 from federated.flower.processes import Managed, ProcessError, ProcessSet
 from federated.strategy import FederationError
@@ -108,7 +108,7 @@ def config_arg(values: Mapping[str, str | int | float | bool]) -> str:
 
 def write_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file and ``os.replace`` (sim's writer)."""
-    write_text_atomic(Path(path), text)
+    _write_atomic(Path(path), text)
 
 
 def write_connection(
