@@ -115,12 +115,7 @@ def _sgd_steps(
     anchor: dict[str, np.ndarray] | None = None,
     omega: float = 0.0,
 ) -> list[float]:
-    """Run ``steps`` minibatch steps from the model's current parameters; update the model.
-
-    ``z`` (n, d) and ``t`` (n,) are standardised data. Returns the minibatch losses (the
-    data term, without the penalty). After every step the parameters are projected onto the
-model's ``train_box()`` (projected SGD). Raises ``FloatingPointError`` on a non-finite loss.
-    """
+    """:func:`sgd_steps` with the thread setting already made."""
     n = len(t)
     if n == 0:
         raise ValueError("no training data")
