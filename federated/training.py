@@ -84,6 +84,7 @@ def stream_seed(seed: int, vehicle: str, round_index: int, phase: str) -> int:
     return int(ss.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
 
 
+@single_threaded()  # a contextmanager is also a decorator: every call runs single-threaded
 def sgd_steps(
     model,
     z: np.ndarray,
@@ -101,21 +102,6 @@ def sgd_steps(
     model's ``train_box()`` (projected SGD). Raises ``FloatingPointError`` on a non-finite
     loss. Runs single-threaded (:func:`single_threaded`).
     """
-    with single_threaded():
-        return _sgd_steps(model, z, t, steps, settings, seed, anchor, omega)
-
-
-def _sgd_steps(
-    model,
-    z: np.ndarray,
-    t: np.ndarray,
-    steps: int,
-    settings: SGDSettings,
-    seed: int,
-    anchor: dict[str, np.ndarray] | None = None,
-    omega: float = 0.0,
-) -> list[float]:
-    """:func:`sgd_steps` with the thread setting already made."""
     n = len(t)
     if n == 0:
         raise ValueError("no training data")
