@@ -28,7 +28,8 @@ def predicted_speed(model, traj: Trajectory) -> np.ndarray:
 
 
 def rmse(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.sqrt(np.mean((np.asarray(a) - np.asarray(b)) ** 2)))
+    """Root-mean-square difference of two equal-length series (their units)."""
+    return float(np.sqrt(np.mean((np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) ** 2)))
 
 
 def speed_rmse(model, traj: Trajectory) -> float:

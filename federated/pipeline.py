@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -33,6 +32,7 @@ import torch
 
 from sim.atomic import replace_folder, write_atomic
 from sim.config import ConfigError, ExperimentConfig, load_config
+from sim.recorder import results_dir
 
 from federated.client import ClientSettings, VehicleClient
 from federated.config import METHOD_FAMILIES, FederatedConfig, ModelConfig, parse_federated, parse_model
@@ -46,11 +46,6 @@ from federated.strategy import FedAvg, FederationError
 from federated.training import SGDSettings
 
 log = logging.getLogger("federated.pipeline")
-
-
-def results_dir() -> Path:
-    """``$DRIVEFED_RESULTS`` or ``results/`` (docs/ARCHITECTURE.md)."""
-    return Path(os.environ.get("DRIVEFED_RESULTS", "results"))
 
 
 @dataclass(frozen=True)
@@ -108,10 +103,14 @@ def make_template(setup: TrainSetup, mean: str) -> GPDriverModel:
     return GPDriverModel(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features)
 
 
-def make_client(config_path: Path, vehicle: str, mean: str = "zero") -> VehicleClient:
-    """One vehicle's client from its config, reading only that vehicle's datasets (a node's view)."""
+def make_client(config_path: Path, vehicle: str, mean: str = "zero", results_root: Path | None = None) -> VehicleClient:
+    """One vehicle's client from its config, reading only that vehicle's datasets (a node's view).
+
+    ``results_root``: where the node keeps ``<experiment>/data`` (default :func:`results_dir`).
+    """
     setup = load_setup(config_path)
-    data = load_experiment(setup.data_dir, setup.experiment.name, vehicles={vehicle})
+    data_dir = setup.data_dir if results_root is None else Path(results_root) / setup.experiment.name / "data"
+    data = load_experiment(data_dir, setup.experiment.name, vehicles={vehicle})
     z, t = vehicle_arrays(setup.features, data.vehicles[vehicle])
     return VehicleClient(vehicle, make_template(setup, mean), z, t, client_settings(setup.fed))
 

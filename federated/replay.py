@@ -44,7 +44,6 @@ import io
 import json
 import logging
 import math
-import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -61,6 +60,7 @@ from sim.controllers import LinearACC
 from sim.engine import Follower, SimulationError, Trajectory, simulate
 from sim.generate import pair_seed
 from sim.profiles import ProfileError, leader_speeds
+from sim.recorder import results_dir
 from sim.stability import (
     EMPIRICAL_TOLERANCE,
     PLATOON_SIZE,
@@ -70,6 +70,7 @@ from sim.stability import (
 )
 
 from federated import replay_report  # noqa: F401  (registers the report sections)
+from federated.evaluate import rmse
 from federated.learned_controller import LearnedController
 from federated.models import load_model
 
@@ -81,11 +82,6 @@ METHOD_ORDER = ("local", "local_mean", "pooled", "pooled_mean", "federated", "fe
 
 class ReplayError(RuntimeError):
     """Replay cannot start (missing models, bad model file); the message names the file."""
-
-
-def results_dir() -> Path:
-    """``$DRIVEFED_RESULTS`` or ``results/`` (docs/ARCHITECTURE.md)."""
-    return Path(os.environ.get("DRIVEFED_RESULTS", "results"))
 
 
 # ---------------------------------------------------------------------------------------
@@ -141,10 +137,6 @@ def parse_replay(raw: dict | None, exp: ExperimentConfig) -> ReplaySettings:
 # ---------------------------------------------------------------------------------------
 # metrics of one run
 # ---------------------------------------------------------------------------------------
-
-def rmse(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.sqrt(np.mean((np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) ** 2)))
-
 
 def min_time_to_collision(gap: np.ndarray, speed: np.ndarray, leader_speed: np.ndarray) -> float | None:
     """min over closing steps of max(gap, 0)/(v − v_leader) (s); None if never closing."""

@@ -103,7 +103,7 @@ class VehicleClass:
         return self.K[2]
 
     def equilibrium_gap(self, speed: float) -> float:
-        """d* = v·τ* + δ* (m)."""
+        """d* = v·τ* + δ* (m) at ``speed`` (m/s); arrays work elementwise."""
         return speed * self.tau + self.delta
 
     def as_dict(self) -> dict[str, Any]:

@@ -159,8 +159,8 @@ class LinearACC:
         self.accel: np.ndarray = np.zeros(0)
 
     def equilibrium_gap(self, speed: float | np.ndarray) -> float | np.ndarray:
-        """d* = v·τ* + δ* (m) at ``speed`` (m/s)."""
-        return speed * self.vehicle_class.tau + self.vehicle_class.delta
+        """d* = v·τ* + δ* (m) at ``speed`` (m/s): the class's own (arrays work too)."""
+        return self.vehicle_class.equilibrium_gap(speed)
 
     def current_accel(self, state: FollowerState) -> np.ndarray:
         """Acceleration (m/s²) at ``state``: without lag the algebraic clip(u), with lag the state's own a."""

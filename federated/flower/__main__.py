@@ -60,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from federated.flower.runner import run_fleet
-    from federated.pipeline import load_setup, results_dir
+    from federated.pipeline import load_setup
+    from sim.recorder import results_dir
 
     try:
         setup = load_setup(args.config)

@@ -21,7 +21,6 @@ simulation engine a process keeps the clients it built (:data:`_CLIENTS`).
 """
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
 import json
@@ -79,23 +78,6 @@ def vehicle_of(context: Context, spec: RunSpec) -> str:
     raise NodeConfigError("node config names no vehicle: start the SuperNode with --node-config 'vehicle=\"<name>\"'")
 
 
-@contextlib.contextmanager
-def _results_dir(path: str | None):
-    """Point ``DRIVEFED_RESULTS`` at ``path`` while the client loads (node config ``results-dir``)."""
-    if not path:
-        yield
-        return
-    old = os.environ.get("DRIVEFED_RESULTS")
-    os.environ["DRIVEFED_RESULTS"] = path
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("DRIVEFED_RESULTS", None)
-        else:
-            os.environ["DRIVEFED_RESULTS"] = old
-
-
 def node_client(context: Context) -> VehicleClient:
     """This node's :class:`VehicleClient` (built once per process and run setting)."""
     import torch
@@ -114,8 +96,7 @@ def node_client(context: Context) -> VehicleClient:
     key = (str(path.resolve()), stamp, vehicle, spec.mean, results_dir or os.environ.get("DRIVEFED_RESULTS", ""))
     if key not in _CLIENTS:
         torch.set_num_threads(1)  # as the pipeline: small Cholesky steps, deterministic
-        with _results_dir(results_dir):
-            _CLIENTS[key] = make_client(path, vehicle, spec.mean)
+        _CLIENTS[key] = make_client(path, vehicle, spec.mean, results_root=Path(results_dir) if results_dir else None)
     return _CLIENTS[key]
 
 
