@@ -4,8 +4,8 @@ A benchmark experiment of 100 vehicles (one 2 s cruise each, generated with SUMO
 temporary results folder) with trivial local work (U = 1 step, b = 8) is federated for
 ``ROUNDS`` rounds by
 
-- ``inprocess``: :func:`federated.runner.run_inprocess` (median of ``REPEATS`` runs);
-- ``flower``: :func:`federated.flower_app.run_flower` on Flower's simulation engine
+- ``inprocess``: :func:`federated.federation.inprocess.run_inprocess` (median of ``REPEATS`` runs);
+- ``flower``: :func:`federated.federation.flower.runner.run_flower` on Flower's simulation engine
   (a SuperLink started for the run; Ray runs the ClientApps), for the first 10 and all
   100 vehicles, without personalization;
 - ``deployment``: the same on a real SuperLink + one SuperNode per vehicle on
@@ -52,9 +52,10 @@ def bench_config(n: int) -> str:
 def _fleet(config: Path):
     import torch
 
-    from federated.client import VehicleClient
+    from federated.federation.client import VehicleClient
     from federated.data import load_experiment
-    from federated.pipeline import client_settings, load_setup, make_strategy, make_template, vehicle_arrays
+    from federated.config import load_setup
+    from federated.federation.builders import client_settings, make_strategy, make_template, vehicle_arrays
 
     torch.set_num_threads(1)
     setup = load_setup(config)
@@ -66,7 +67,7 @@ def _fleet(config: Path):
 
 
 def _inprocess_round(clients, template, strategy) -> float:
-    from federated.runner import run_inprocess
+    from federated.federation.inprocess import run_inprocess
 
     times = []
     for _ in range(REPEATS):
@@ -77,7 +78,7 @@ def _inprocess_round(clients, template, strategy) -> float:
 
 
 def _flower_run(setup, clients, template, strategy, rounds: int, federation) -> dict:
-    from federated.flower_app import run_flower
+    from federated.federation.flower.runner import run_flower
 
     started = time.perf_counter()
     result = run_flower(clients, template.get_shared(), strategy, rounds, setup=setup, mean="zero",
@@ -91,8 +92,8 @@ def _flower_run(setup, clients, template, strategy, rounds: int, federation) -> 
 def main(out_dir: Path) -> dict:
     import flwr
 
-    from federated.flower.launch import write_atomic
-    from federated.flower_app import LocalDeployment, Simulation
+    from federated.federation.flower.launch import write_atomic
+    from federated.federation.flower.federations import LocalDeployment, Simulation
 
     old_results = os.environ.get("DRIVEFED_RESULTS")
     with tempfile.TemporaryDirectory(prefix="drivefed-bench-flower-") as tmp:

@@ -6,7 +6,7 @@ run), 8 (the string-stability platoon) and 64 followers behind a repeated oscill
 time the engine's step loop (``Trajectory.timings["loop"]``) of
 
 - ``linear_acc``: one batched :class:`~sim.controllers.LinearACC` of the passive class;
-- ``learned_gp``: one batched :class:`~federated.learned_controller.LearnedController`
+- ``learned_gp``: one batched :class:`~federated.replay.learned_controller.LearnedController`
   of the GP (every follower's prediction in one call per step).
 
 Runs alternate ``REPEATS`` times (the machine is shared and noisy). The verdict uses the
@@ -17,7 +17,7 @@ medians is reported beside it. Ratio = learned/linear in vehicle-steps per secon
 
 - ``bare``: the controllers as they are; the engine trusts LinearACC's output and skips
   its output checks, which it runs for any other controller (the stricter comparison);
-- ``as_replayed``: both wrapped in :class:`federated.replay.WreckStop`, exactly as
+- ``as_replayed``: both wrapped in :class:`federated.replay.closed_loop.WreckStop`, exactly as
   ``make replay`` drives the truth and the learned runs.
 
 A micro-benchmark times one prediction for 8 followers three ways: the adapter's folded
@@ -37,13 +37,13 @@ import torch
 from tqdm import tqdm
 
 from sim.atomic import write_atomic
-from federated.client import ClientSettings, VehicleClient
-from federated.features import make_feature_spec, training_pairs
-from federated.gp import GPSpec
-from federated.learned_controller import LearnedController
-from federated.models import GPDriverModel
-from federated.replay import WreckStop
-from federated.training import SGDSettings
+from federated.federation.client import ClientSettings, VehicleClient
+from federated.model.features import make_feature_spec, training_pairs
+from federated.model.gp import GPSpec
+from federated.replay.learned_controller import LearnedController
+from federated.model.driver_model import GPDriverModel
+from federated.replay.closed_loop import WreckStop
+from federated.model.training import SGDSettings
 from sim.config import VehicleClass
 from sim.controllers import FollowerState, LinearACC
 from sim.engine import Follower, simulate

@@ -20,13 +20,13 @@ import torch
 from tqdm import tqdm
 
 from sim.atomic import write_atomic
-from federated.client import ClientSettings, VehicleClient
-from federated.features import make_feature_spec
-from federated.gp import GPSpec
-from federated.models import GPDriverModel
-from federated.runner import run_round
-from federated.strategy import FedAvg
-from federated.training import SGDSettings, sgd_steps
+from federated.federation.client import ClientSettings, VehicleClient
+from federated.model.features import make_feature_spec
+from federated.model.gp import GPSpec
+from federated.model.driver_model import GPDriverModel
+from federated.federation.inprocess import run_round
+from federated.federation.strategy import FedAvg
+from federated.model.training import SGDSettings, sgd_steps
 
 VEHICLES = 100
 POINTS = 10_000

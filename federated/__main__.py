@@ -1,4 +1,4 @@
-"""Command line: ``python -m federated {train,replay} CONFIG...``."""
+"""Command line: ``python -m federated {train,replay} CONFIG...`` and ``python -m federated flower {run,local} CONFIG``."""
 from __future__ import annotations
 
 import argparse
@@ -14,12 +14,19 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--runner", default=None, help="inprocess (default) or flower; overrides the config")
     replay = sub.add_parser("replay", help="closed-loop replay of the learned models in SUMO")
     replay.add_argument("configs", nargs="+", type=Path)
+    flower = sub.add_parser("flower", add_help=False,
+                            help="the federation alone on Flower: flower {run,local} CONFIG ... (flower --help)")
+    flower.add_argument("args", nargs=argparse.REMAINDER)
     args = parser.parse_args(argv)
+    if args.command == "flower":
+        from federated.federation.flower.__main__ import main as flower_main
+
+        return flower_main(args.args)
     if args.command == "train":
-        from federated.pipeline import train_main
+        from federated.pipelines.train import train_main
 
         return train_main(args.configs, runner=args.runner)
-    from federated.replay import replay_main
+    from federated.pipelines.replay import replay_main
 
     return replay_main(args.configs)
 

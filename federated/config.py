@@ -1,19 +1,22 @@
-"""The ``[model]`` and ``[federated]`` tables of an experiment config (typed, validated).
+"""The ``[model]`` and ``[federated]`` tables of an experiment config, and the parsed setup.
 
 ``sim.config.load_config`` keeps these tables raw in ``ExperimentConfig.extra``; this
-module turns them into frozen dataclasses. Errors are ``sim.config.ConfigError`` naming the
-file and the dotted key, like the sim part's. Defaults are listed in the dataclasses.
+module turns them into frozen dataclasses and :func:`load_setup` bundles them with the
+experiment and its feature spec (:class:`TrainSetup`), what every stage below the CLI
+builds from. Errors are ``sim.config.ConfigError`` naming the file and the dotted key,
+like the sim part's. Defaults are listed in the dataclasses.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from sim.config import ConfigError
+from sim.config import ConfigError, ExperimentConfig, load_config
+from sim.recorder import results_dir
 
-from federated.features import INPUT_FEATURES, PRESETS
+from federated.model.features import INPUT_FEATURES, PRESETS, FeatureSpec, make_feature_spec
 
 METHOD_FAMILIES = {
     # method name -> (kind, GP prior mean)
@@ -26,7 +29,16 @@ METHOD_FAMILIES = {
     "federated_mean": ("federated", "linear"),
     "personalized_mean": ("personalized", "linear"),
 }
+#: The order methods appear in tables, figures and replay.json.
+METHOD_ORDER = ("local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
+                "personalized_mean")
 RUNNERS = ("inprocess", "flower")
+
+
+def ordered_methods(names) -> list[str]:
+    """``names`` in :data:`METHOD_ORDER`, unknown ones after it, sorted."""
+    names = list(names)
+    return [m for m in METHOD_ORDER if m in names] + sorted(m for m in names if m not in METHOD_ORDER)
 
 
 @dataclass(frozen=True)
@@ -135,3 +147,33 @@ def parse_federated(raw: dict | None, path: Path, default_seed: int) -> Federate
         round_timeout=_float(path, "federated.round_timeout", raw.get("round_timeout", d.round_timeout), 0.0, strict=False),
         runner=_choice(path, "federated.runner", raw.get("runner", d.runner), RUNNERS),
     )
+
+
+@dataclass(frozen=True)
+class TrainSetup:
+    """A parsed experiment with its model and federated settings."""
+
+    experiment: ExperimentConfig
+    model: ModelConfig
+    fed: FederatedConfig
+    features: FeatureSpec
+
+    @property
+    def data_dir(self) -> Path:
+        return results_dir() / self.experiment.name / "data"
+
+    @property
+    def out_dir(self) -> Path:
+        return results_dir() / self.experiment.name
+
+
+def load_setup(config_path: Path, runner: str | None = None) -> TrainSetup:
+    """Parse a config; ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
+    exp = load_config(config_path)
+    model = parse_model(exp.extra.get("model"), exp.path)
+    fed = parse_federated(exp.extra.get("federated"), exp.path, exp.seed)
+    if runner is not None:
+        if runner not in RUNNERS:
+            raise ConfigError(f"--runner must be inprocess or flower, got {runner!r}")
+        fed = FederatedConfig(**{**asdict(fed), "runner": runner})
+    return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs))

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from federated.pipeline import load_setup
+from federated.config import load_setup
 from sim.config import load_config
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from federated.data import DataError, load_experiment, read_trajectory
-from federated.features import make_feature_spec, training_pairs
+from federated.model.features import make_feature_spec, training_pairs
 
 HEADER = "time,leader_speed,leader_accel,speed,accel,gap"
 

@@ -7,13 +7,13 @@ import time
 import numpy as np
 import pytest
 
-from federated.client import ClientSettings, Reply, VehicleClient
-from federated.features import make_feature_spec
-from federated.gp import GPSpec
-from federated.models import GPDriverModel
-from federated.runner import DroppedOut, run_inprocess
-from federated.strategy import FedAvg, FederationError, check_reply
-from federated.training import SGDSettings
+from federated.federation.client import ClientSettings, Reply, VehicleClient
+from federated.model.features import make_feature_spec
+from federated.model.gp import GPSpec
+from federated.model.driver_model import GPDriverModel
+from federated.federation.inprocess import DroppedOut, run_inprocess
+from federated.federation.strategy import FedAvg, FederationError, check_reply
+from federated.model.training import SGDSettings
 
 FS = make_feature_spec("paper")
 SETTINGS = ClientSettings(local_steps=5, sgd=SGDSettings(batch_size=32), seed=2)
@@ -71,7 +71,7 @@ def test_faulty_vehicle_does_not_stop_the_round(mode, bucket, reason, caplog):
     good = [_client("v1", 5, 10), _client("v2", 10, 15, n=120)]
     bad = Faulty(_client("v3", 7, 12), mode)
     seen = {}
-    with caplog.at_level(logging.WARNING, logger="federated.runner"):
+    with caplog.at_level(logging.WARNING, logger="federated.federation.inprocess"):
         # only the slow case needs a deadline; honest rounds take tens of ms, 100x below it
         timeout = 3.0 if mode == "slow" else None
         result = run_inprocess(good + [bad], MODEL.get_shared(), _strategy(min_replies=2), 3, round_timeout=timeout,

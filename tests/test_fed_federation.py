@@ -4,13 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from federated.client import ClientSettings, Reply, VehicleClient
-from federated.features import make_feature_spec
-from federated.gp import GPSpec
-from federated.models import GPDriverModel
-from federated.runner import run_inprocess
-from federated.strategy import FedAvg, fedavg_weights
-from federated.training import SGDSettings
+from federated.federation.client import ClientSettings, Reply, VehicleClient
+from federated.model.features import make_feature_spec
+from federated.model.gp import GPSpec
+from federated.model.driver_model import GPDriverModel
+from federated.federation.inprocess import run_inprocess
+from federated.federation.strategy import FedAvg, fedavg_weights
+from federated.model.training import SGDSettings
 
 FS = make_feature_spec("paper")
 SETTINGS = ClientSettings(local_steps=10, sgd=SGDSettings(lr=0.05, batch_size=32), personalization_steps=60, seed=5)

@@ -8,10 +8,10 @@ import pytest
 import torch
 from scipy.stats import multivariate_normal
 
-from federated.features import make_feature_spec
-from federated.gp import GPSpec, conditioning_indices, scaled_nll
-from federated.models import GPDriverModel, load_model, save_model
-from federated.training import SGDSettings, sgd_steps
+from federated.model.features import make_feature_spec
+from federated.model.gp import GPSpec, conditioning_indices, scaled_nll
+from federated.model.driver_model import GPDriverModel, load_model, save_model
+from federated.model.training import SGDSettings, sgd_steps
 
 
 def _reference_nll(z, t, sigma_o, lengthscales, sigma_eps, weights=None):
@@ -120,7 +120,7 @@ def test_minibatch_sgd_is_seeded_and_lowers_the_loss():
 
 
 def test_minibatch_indices_are_distinct_uniform_and_seeded():
-    from federated.training import minibatch_indices
+    from federated.model.training import minibatch_indices
 
     for n in (50, 5_000, 1_000_000):
         gen = torch.Generator().manual_seed(3)

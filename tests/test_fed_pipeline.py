@@ -13,9 +13,9 @@ import pytest
 import torch
 
 from federated.data import load_experiment
-from federated.evaluate import speed_rmse
-from federated.models import load_model
-from federated.pipeline import train_main
+from federated.model.scoring import speed_rmse
+from federated.model.driver_model import load_model
+from federated.pipelines.train import train_main
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
@@ -139,16 +139,21 @@ def test_cli_exit_code(smoke_data, tmp_path):
     assert "manifest.json: manifest missing" in proc.stderr
 
 
-def test_report_takes_registered_sections(trained_twice):
-    from federated import report
+def test_report_is_a_function_of_the_results_folder_and_its_section_list(trained_twice):
+    from federated.report import document, train_sections
 
     out = trained_twice[0]
     metrics = json.loads((out / "metrics.json").read_text())
-    report.register_section("extra", lambda exp_dir, m: f"## Extra\n\n{len(m['rmse'])} methods", after="rmse")
-    try:
-        text = report.write_report(out).read_text()
-    finally:
-        report.SECTIONS[:] = [(n, f) for n, f in report.SECTIONS if n != "extra"]
+    before = (out / "report.md").read_bytes()
+    assert document.render_report(out).encode() == before  # nothing but the folder's files goes in
+
+    def extra(results):
+        return f"## Extra\n\n{len(results.metrics['rmse'])} methods"
+
+    sections = list(document.SECTIONS)
+    sections.insert(sections.index(train_sections.section_rmse) + 1, extra)
+    text = document.render_report(out, sections)
     assert f"## Extra\n\n{len(metrics['rmse'])} methods" in text
     assert text.index("## Speed RMSE") < text.index("## Extra") < text.index("## Federation rounds")
-    assert "## Extra" not in report.render_report(out)
+    assert "## Extra" not in document.render_report(out)  # the default list is not changed by a caller
+    assert isinstance(document.SECTIONS, tuple)

@@ -1,4 +1,4 @@
-"""``python -m federated.flower``: bad input and a failing federation end with one clear message."""
+"""``python -m federated flower``: bad input and a failing federation end with one clear message."""
 from __future__ import annotations
 
 import os
@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from federated.flower.processes import pids_with_env
+from federated.federation.flower.processes import pids_with_env
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
@@ -15,7 +15,7 @@ SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
 
 def _cli(*args: str, results: Path, timeout: float = 300) -> subprocess.CompletedProcess:
     env = {**os.environ, "DRIVEFED_RESULTS": str(results)}
-    return subprocess.run([sys.executable, "-m", "federated.flower", *args], cwd=REPO, env=env,
+    return subprocess.run([sys.executable, "-m", "federated", "flower", *args], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 

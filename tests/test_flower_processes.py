@@ -7,8 +7,8 @@ import time
 
 import pytest
 
-from federated.flower.launch import config_arg, flower_environment, start_superlink, start_supernode
-from federated.flower.processes import ProcessError, ProcessSet, free_ports, tagged_pids
+from federated.federation.flower.launch import config_arg, flower_environment, start_superlink, start_supernode
+from federated.federation.flower.processes import ProcessError, ProcessSet, free_ports, tagged_pids
 
 
 @pytest.fixture

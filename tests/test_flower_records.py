@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from flwr.app import Array, ArrayRecord, ConfigRecord, MetricRecord, RecordDict
 
-from federated.client import Reply
-from federated.flower.records import (
+from federated.federation.client import Reply
+from federated.federation.flower.records import (
     INFO,
     METRICS,
     PARAMS,
@@ -19,8 +19,8 @@ from federated.flower.records import (
     reply_content,
     reply_from_content,
 )
-from federated.flower.run_config import RunConfigError, RunSpec
-from federated.flower.strategy import short_reason
+from federated.federation.flower.run_config import RunConfigError, RunSpec
+from federated.federation.flower.strategy import short_reason
 
 
 def _reply() -> Reply:

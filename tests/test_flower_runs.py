@@ -22,14 +22,17 @@ import numpy as np
 import pytest
 import torch
 
-import federated.flower_app as flower_app
-from federated.client import VehicleClient
-from federated.flower.launch import APP_DIR
-from federated.flower.processes import pids_with_env
-from federated.pipeline import client_settings, load_setup, make_strategy, make_template, train_main, vehicle_arrays
+import federated.federation.flower.runner as flower_runner
+from federated.federation.flower.federations import LocalDeployment, Simulation
+from federated.federation.client import VehicleClient
+from federated.federation.flower.launch import APP_DIR
+from federated.federation.flower.processes import pids_with_env
+from federated.config import load_setup
+from federated.federation.builders import client_settings, make_strategy, make_template, vehicle_arrays
+from federated.pipelines.train import train_main
 from federated.data import load_experiment
-from federated.runner import DroppedOut, run_inprocess
-from federated.strategy import FederationError
+from federated.federation.inprocess import DroppedOut, run_inprocess
+from federated.federation.strategy import FederationError
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
@@ -94,7 +97,7 @@ def trained(smoke_data, tmp_path_factory):
     """The smoke config trained in-process and on Flower; the Flower calls are recorded."""
     metrics = {}
     calls = []
-    real_run_flower = flower_app.run_flower
+    real_run_flower = flower_runner.run_flower
 
     def recording_run_flower(clients, initial_params, strategy, rounds, **kwargs):
         work = tmp_path_factory.mktemp(f"flower_work_{kwargs.get('mean')}")
@@ -114,11 +117,11 @@ def trained(smoke_data, tmp_path_factory):
                                  env={**os.environ, "DRIVEFED_RESULTS": str(roots["inprocess"])},
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        flower_app.run_flower = recording_run_flower
+        flower_runner.run_flower = recording_run_flower
         with results_at(roots["flower"]):
             assert train_main([SMOKE], runner="flower") == 0
     finally:
-        flower_app.run_flower = real_run_flower
+        flower_runner.run_flower = real_run_flower
         out, err = inprocess.communicate(timeout=600)
     assert inprocess.returncode == 0, err
     for runner, root in roots.items():
@@ -202,11 +205,11 @@ import numpy as np
 from flwr.app import Message
 from flwr.clientapp import ClientApp
 
-from federated.client import Reply
-from federated.flower import client_app as base
-from federated.flower.records import INFO, PARAMS, ROUND, params_from_record, reply_content
-from federated.flower.run_config import RunSpec
-from federated.runner import DroppedOut
+from federated.federation.client import Reply
+from federated.federation.flower import client_app as base
+from federated.federation.flower.records import INFO, PARAMS, ROUND, params_from_record, reply_content
+from federated.federation.flower.run_config import RunSpec
+from federated.federation.inprocess import DroppedOut
 
 PLAN = {plan!r}
 SLEEP = {sleep!r}
@@ -265,7 +268,7 @@ def faulty_app(tmp_path_factory) -> Path:
     app = tmp_path_factory.mktemp("faulty_app")
     manifest = (APP_DIR / "pyproject.toml").read_text()
     manifest = manifest.replace('name = "drivefed-flower"', 'name = "drivefed-faults"')
-    manifest = manifest.replace('clientapp = "federated.flower.client_app:app"', 'clientapp = "faulty_client:app"')
+    manifest = manifest.replace('clientapp = "federated.federation.flower.client_app:app"', 'clientapp = "faulty_client:app"')
     (app / "pyproject.toml").write_text(manifest)
     (app / "faulty_client.py").write_text(textwrap.dedent(FAULTY_CLIENT.format(plan=PLAN, sleep=ROUND_DEADLINE * 1.5)))
     return app
@@ -281,9 +284,9 @@ def test_faults_on_flower_follow_the_inprocess_rules(smoke_data, faulty_app, tmp
         work = tmp_path / "work"
         # Two Ray workers (client_cpus=1): the slow vehicle blocks one, not the other's reply.
         with pytest.raises(FederationError) as flower_error:
-            flower_app.run_flower(clients, template.get_shared(), strategy, 4, round_timeout=ROUND_DEADLINE,
+            flower_runner.run_flower(clients, template.get_shared(), strategy, 4, round_timeout=ROUND_DEADLINE,
                                   progress=False, setup=setup, mean="zero", app_dir=faulty_app, work_dir=work,
-                                  federation=flower_app.Simulation(client_cpus=1), personalize=False)
+                                  federation=Simulation(client_cpus=1), personalize=False)
     assert_no_flower_processes_left(work)
     for error in (inproc_error.value, flower_error.value):
         message = str(error)
@@ -329,8 +332,8 @@ def test_deployment_on_real_superlink_and_supernodes(smoke_data, tmp_path):
     work = tmp_path / "work"
     # the coordinator's own results folder is empty: a node that looked there would fail
     with results_at(tmp_path / "coordinator"):
-        result = flower_app.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
-                                       setup=setup, mean="linear", federation=flower_app.LocalDeployment(per_vehicle=own),
+        result = flower_runner.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
+                                       setup=setup, mean="linear", federation=LocalDeployment(per_vehicle=own),
                                        work_dir=work, connect_timeout=90)
     assert_no_flower_processes_left(work)
     assert len(set(result.fleet.values())) == len(clients)  # one node per vehicle

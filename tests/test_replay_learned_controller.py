@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from federated.client import ClientSettings, VehicleClient
-from federated.features import make_feature_spec, training_pairs
-from federated.gp import GPSpec
-from federated.learned_controller import LearnedController
-from federated.models import GPDriverModel
-from federated.training import SGDSettings
+from federated.federation.client import ClientSettings, VehicleClient
+from federated.model.features import make_feature_spec, training_pairs
+from federated.model.gp import GPSpec
+from federated.replay.learned_controller import LearnedController
+from federated.model.driver_model import GPDriverModel
+from federated.model.training import SGDSettings
 from sim.config import VehicleClass
 from sim.controllers import FollowerState, LinearACC
 from sim.engine import Follower, simulate
@@ -129,7 +129,7 @@ def test_learned_model_drives_close_to_its_true_class_in_sumo(dynamic_models):
 ], ids=lambda c: c.name)
 def test_learned_model_of_an_amplifying_class_amplifies_in_a_platoon(vc):
     """Trained on one follower's run, the GP drives 8 followers: the platoon check flags it as it flags the class."""
-    from federated.replay import WreckStop
+    from federated.replay.closed_loop import WreckStop
     from sim.stability import class_stability, empirical_string_stability, padded_leader
 
     assert not class_stability(vc).string_stable

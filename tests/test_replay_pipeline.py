@@ -10,13 +10,14 @@ import pytest
 import torch
 
 from federated.__main__ import main as federated_cli
-from federated.client import ClientSettings, VehicleClient
-from federated.features import make_feature_spec, training_pairs
-from federated.gp import GPSpec
-from federated.models import GPDriverModel, save_model
-from federated.replay import max_abs_jerk, min_time_to_collision
-from federated.replay_report import section_replay, section_stability
-from federated.training import SGDSettings
+from federated.federation.client import ClientSettings, VehicleClient
+from federated.model.features import make_feature_spec, training_pairs
+from federated.model.gp import GPSpec
+from federated.model.driver_model import GPDriverModel, save_model
+from federated.replay.safety import max_abs_jerk, min_time_to_collision
+from federated.report.replay_sections import section_replay, section_stability
+from federated.report.results import ExperimentResults
+from federated.model.training import SGDSettings
 from sim.config import load_config
 from sim.controllers import LinearACC
 from sim.engine import Follower, simulate
@@ -165,12 +166,12 @@ def test_replay_is_deterministic_and_writes_figures(replayed, experiment):
 
 
 def test_report_sections_render_replay_json(replayed, experiment):
-    text = section_replay(experiment.exp_dir, {})
+    text = section_replay(ExperimentResults(experiment.exp_dir))
     assert "| cruiser | agg |" in text and "**1** (first at" in text
     assert "figures/replay/agg__wave.png" in text
     assert "best personalized method `personalized_mean`" in text
     assert re.search(r"\| wave \| pas \| passive \| in \| yes \(0\.0\d\d\) \| yes \| yes \(ratio 0\.\d+\) \|", text)
-    stability = section_stability(experiment.exp_dir, {})
+    stability = section_stability(ExperimentResults(experiment.exp_dir))
     assert "| aggressive | [0.01, 10.0, -0.01] |" in stability
     assert "| personalized_mean | pas | passive |" in stability
 

@@ -1,0 +1,61 @@
+"""What every runner builds a federation from: the template model, the strategy, a vehicle's client.
+
+These sit below the runners (in-process and Flower), so a runner never calls back into
+the training pipeline for them.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from federated.config import FederatedConfig, TrainSetup, load_setup
+from federated.data import VehicleData, load_experiment
+from federated.federation.client import ClientSettings, VehicleClient
+from federated.federation.strategy import FedAvg
+from federated.model.driver_model import GPDriverModel
+from federated.model.features import FeatureSpec, training_pairs
+from federated.model.gp import GPSpec
+from federated.model.training import SGDSettings
+
+
+def vehicle_arrays(features: FeatureSpec, vehicle: VehicleData) -> tuple[np.ndarray, np.ndarray]:
+    """Standardised (z, t) of a vehicle's training scenarios, concatenated in name order."""
+    xs, ys = [], []
+    for scenario in sorted(vehicle.train):
+        traj = vehicle.train[scenario]
+        x, y = training_pairs(features, traj, traj.step_length)
+        xs.append(x)
+        ys.append(y)
+    return features.standardize_x(np.concatenate(xs)), features.standardize_y(np.concatenate(ys))
+
+
+def client_settings(fed: FederatedConfig) -> ClientSettings:
+    return ClientSettings(
+        local_steps=fed.local_steps,
+        sgd=SGDSettings(lr=fed.lr, batch_size=fed.batch_size, optimizer=fed.optimizer),
+        personalization_steps=fed.personalization_steps,
+        omega=fed.omega,
+        seed=fed.seed,
+    )
+
+
+def make_template(setup: TrainSetup, mean: str) -> GPDriverModel:
+    """θ₀ and the parameter layout every vehicle shares (GP prior mean ``zero`` or ``linear``)."""
+    return GPDriverModel(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features)
+
+
+def make_strategy(template: GPDriverModel, fed: FederatedConfig) -> FedAvg:
+    return FedAvg(template.get_shared(), template.param_bounds(), min_replies=fed.min_replies)
+
+
+def make_client(config_path: Path, vehicle: str, mean: str = "zero", results_root: Path | None = None) -> VehicleClient:
+    """One vehicle's client from its config, reading only that vehicle's datasets (a node's view).
+
+    ``results_root``: where the node keeps ``<experiment>/data`` (default :func:`sim.recorder.results_dir`).
+    """
+    setup = load_setup(config_path)
+    data_dir = setup.data_dir if results_root is None else Path(results_root) / setup.experiment.name / "data"
+    data = load_experiment(data_dir, setup.experiment.name, vehicles={vehicle})
+    z, t = vehicle_arrays(setup.features, data.vehicles[vehicle])
+    return VehicleClient(vehicle, make_template(setup, mean), z, t, client_settings(setup.fed))

@@ -1,0 +1,93 @@
+"""``python -m federated flower {run,local} CONFIG``: the federation alone, on Flower.
+
+- ``run``: Algorithm 1 and personalization for the config's fleet on a running SuperLink
+  (``--superlink HOST:PORT``, TLS with ``--root-certificates CA.pem``) whose SuperNodes
+  (one per vehicle) hold the data; without ``--superlink``, on the simulation engine.
+  The coordinator needs the config only, no dataset.
+- ``local``: the same on a SuperLink and one SuperNode per vehicle started here on
+  127.0.0.1 (what ``run`` does across machines, on one), all stopped afterwards.
+
+Writes ``--out`` (default ``$DRIVEFED_RESULTS/<experiment>/flower/<method>.json``): θ̂
+after every round, the round records (who replied, was missing, rejected and why), θ_personal
+per vehicle, the message audit, timings. Exit status 0 done, 2 bad input, 1 failed run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from sim.config import ConfigError
+
+from federated.federation.flower.federations import ExistingSuperLink, LocalDeployment, Simulation
+from federated.federation.flower.launch import write_atomic
+from federated.federation.strategy import FederationError
+
+MEANS = {"zero": "federated", "linear": "federated_mean"}
+
+
+def _record(result) -> dict:
+    as_lists = lambda params: {k: v.tolist() for k, v in params.items()}  # noqa: E731
+    return {
+        "params": as_lists(result.params),
+        "rounds": [r.to_dict() for r in result.history],
+        "round_params": [as_lists(p) for p in result.round_params],
+        "personalized": {v: as_lists(p) for v, p in result.personalized.items()},
+        "personalize_failed": result.personalize_failed,
+        "fleet": result.fleet,
+        "seconds": result.seconds,
+        "audit": result.audit,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m federated flower", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, text in (("run", "on a running SuperLink (or the simulation engine)"),
+                       ("local", "on a SuperLink + one SuperNode per vehicle started on 127.0.0.1")):
+        cmd = sub.add_parser(name, help=f"federate the config's fleet {text}")
+        cmd.add_argument("config", type=Path)
+        cmd.add_argument("--mean", choices=sorted(MEANS), default="zero",
+                         help="GP prior mean: zero (method federated) or linear (federated_mean)")
+        cmd.add_argument("--out", type=Path, default=None, help="result JSON")
+        cmd.add_argument("--round-timeout", type=float, default=None, help="s per round (default: config, else 600)")
+        cmd.add_argument("--connect-timeout", type=float, default=120.0, help="s for every vehicle to connect")
+        if name == "run":
+            cmd.add_argument("--superlink", default=None, help="HOST:PORT of the SuperLink")
+            cmd.add_argument("--root-certificates", type=Path, default=None, help="CA certificate (TLS)")
+    args = parser.parse_args(argv)
+
+    from federated.federation.flower.runner import run_fleet
+    from federated.config import load_setup
+    from sim.recorder import results_dir
+
+    try:
+        setup = load_setup(args.config)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.command == "local":
+        federation = LocalDeployment()
+    elif args.superlink:
+        federation = ExistingSuperLink(args.superlink, args.root_certificates)
+    else:
+        federation = Simulation()
+    out = args.out or results_dir() / setup.experiment.name / "flower" / f"{MEANS[args.mean]}.json"
+    try:
+        result = run_fleet(setup, args.mean, federation, round_timeout=args.round_timeout,
+                           connect_timeout=args.connect_timeout, desc=f"{setup.experiment.name} {MEANS[args.mean]}")
+    except FederationError as exc:
+        print(f"error: {args.config}: federation failed: {exc}", file=sys.stderr)
+        for note in getattr(exc, "__notes__", []):
+            print(note, file=sys.stderr)
+        return 1
+    write_atomic(out, json.dumps(_record(result), indent=1, sort_keys=True) + "\n")
+    print(f"{setup.experiment.name}: wrote {out} ({len(result.history)} rounds, "
+          f"{len(result.personalized)} personalized vehicles)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""Algorithm 1 in one process: S rounds of broadcast → local SGD → FedAvg.
+
+Fault rules (the same as the Flower runner's, issue 5):
+- a vehicle whose ``fit`` raises (an error, or :class:`DroppedOut`), returns nothing, or
+  takes longer than ``round_timeout`` seconds is *missing* this round; an in-process call
+  cannot be preempted, so a late reply is discarded when it arrives, as a server drops a
+  reply after its deadline;
+- a reply that fails :func:`federated.federation.strategy.check_reply` (NaN/inf, wrong names or
+  shapes, outside the model's plausible box) is *rejected*;
+- the round aggregates the replies it got if there are at least ``strategy.min_replies``,
+  else :class:`FederationError` names the round and every missing/rejected vehicle;
+- who was missing or rejected, and why, is logged (logger ``federated.federation.inprocess``) and kept
+  in the round history.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from federated.federation.client import Reply
+from federated.federation.strategy import FedAvg, FederationError
+
+log = logging.getLogger("federated.federation.inprocess")
+
+
+class DroppedOut(Exception):
+    """Raised by a vehicle that leaves a round (lost link, switched off)."""
+
+
+@dataclass
+class RoundRecord:
+    """What happened in one round; ``global_loss`` = Σ α_v L_v(θ̂ at round start)."""
+
+    round: int
+    global_loss: float
+    replied: list[str]
+    missing: dict[str, str] = field(default_factory=dict)
+    rejected: dict[str, str] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "round": self.round,
+            "global_loss": self.global_loss,
+            "replied": list(self.replied),
+            "missing": dict(self.missing),
+            "rejected": dict(self.rejected),
+        }
+
+
+@dataclass
+class FederationResult:
+    params: dict[str, np.ndarray]
+    history: list[RoundRecord]
+
+
+def collect_replies(
+    clients: Sequence, global_params: dict[str, np.ndarray], round_index: int, round_timeout: float | None
+) -> tuple[list[Reply], dict[str, str]]:
+    """Ask every client for a reply; returns the replies and {vehicle: why missing}."""
+    replies: list[Reply] = []
+    missing: dict[str, str] = {}
+    for client in clients:
+        name = client.vehicle
+        start = time.perf_counter()
+        try:
+            reply = client.fit({k: v.copy() for k, v in global_params.items()}, round_index)
+        except DroppedOut as exc:
+            missing[name] = f"dropped out ({exc})" if str(exc) else "dropped out"
+            continue
+        except Exception as exc:  # a failing vehicle must not stop the federation
+            missing[name] = f"error: {type(exc).__name__}: {exc}"
+            continue
+        elapsed = time.perf_counter() - start
+        if reply is None:
+            missing[name] = "no reply"
+        elif round_timeout is not None and elapsed > round_timeout:
+            missing[name] = f"timed out ({elapsed:.2f} s > {round_timeout:g} s)"
+        else:
+            replies.append(reply)
+    return replies, missing
+
+
+def run_round(
+    clients: Sequence, global_params: dict[str, np.ndarray], strategy: FedAvg, round_index: int,
+    round_timeout: float | None = None,
+) -> tuple[dict[str, np.ndarray], RoundRecord]:
+    """One round of Algorithm 1 with the fault rules; returns θ̂ and the round record."""
+    replies, missing = collect_replies(clients, global_params, round_index, round_timeout)
+    accepted: list[Reply] = []
+    rejected: dict[str, str] = {}
+    for reply in replies:
+        reason = strategy.check(reply)
+        if reason is None:
+            accepted.append(reply)
+        else:
+            rejected[reply.vehicle] = reason
+    for name, why in missing.items():
+        log.warning("round %d: vehicle %s missing: %s", round_index, name, why)
+    for name, why in rejected.items():
+        log.warning("round %d: reply of vehicle %s rejected: %s", round_index, name, why)
+    if len(accepted) < strategy.min_replies:
+        problems = "; ".join([f"{n} missing ({w})" for n, w in missing.items()] + [f"{n} rejected ({w})" for n, w in rejected.items()])
+        raise FederationError(
+            f"round {round_index}: {len(accepted)} valid replies of {len(clients)} vehicles, "
+            f"fewer than min_replies = {strategy.min_replies}: {problems or 'no vehicles'}"
+        )
+    new_params = strategy.aggregate(accepted)
+    record = RoundRecord(
+        round=round_index,
+        global_loss=FedAvg.global_loss(accepted),
+        replied=[r.vehicle for r in accepted],
+        missing=missing,
+        rejected=rejected,
+    )
+    return new_params, record
+
+
+def run_inprocess(
+    clients: Sequence,
+    initial_params: dict[str, np.ndarray],
+    strategy: FedAvg,
+    rounds: int,
+    round_timeout: float | None = None,
+    progress: bool = True,
+    desc: str = "federation",
+    on_round: Callable[[int, dict[str, np.ndarray]], None] | None = None,
+) -> FederationResult:
+    """Algorithm 1: ``rounds`` rounds; returns θ̂_S and the per-round history.
+
+    ``on_round(round, params)`` (optional) sees θ̂ after every round (equivalence tests).
+    """
+    params = {k: np.array(v, dtype=np.float64) for k, v in initial_params.items()}
+    history: list[RoundRecord] = []
+    bar = tqdm(range(rounds), desc=desc, disable=not progress, leave=False)
+    for r in bar:
+        params, record = run_round(clients, params, strategy, r, round_timeout)
+        history.append(record)
+        bar.set_postfix(loss=f"{record.global_loss:.4f}", replies=len(record.replied))
+        if on_round is not None:
+            on_round(r, {k: v.copy() for k, v in params.items()})
+    return FederationResult(params=params, history=history)

@@ -1,0 +1,93 @@
+"""Aggregation of vehicle replies (Algorithm 1, Eq. 6) and reply validation.
+
+FedAvg: θ̂ = Σ_v α_v θ_v with α_v = N_v / Σ_u N_u over the replies accepted this round,
+applied to every entry of the shared-parameter record, in the space the model stores
+them (for the GP: log σ_o, log l, log σ_ε and the mean weights; see :mod:`federated.model.gp`).
+
+:func:`check_reply` is the one rule for what a coordinator accepts, whatever carries the
+replies (in-process runner or Flower): the declared names and shapes, finite values
+inside the model's plausible box, a positive integer count.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from federated.federation.client import Reply
+
+
+class FederationError(RuntimeError):
+    """A round could not aggregate (too few valid replies)."""
+
+
+def check_reply(
+    reply: Reply,
+    template: Mapping[str, np.ndarray],
+    bounds: Mapping[str, tuple[float, float]],
+) -> str | None:
+    """Why ``reply`` must be rejected, or ``None`` if it is acceptable.
+
+    ``template`` gives the expected names and shapes; ``bounds`` the plausible closed
+    interval of each parameter's entries (a reply outside it is "wildly out of range").
+    """
+    n = reply.num_examples
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
+        return f"num_examples must be a positive integer, got {n!r}"
+    names, expected = set(reply.params), set(template)
+    if names != expected:
+        missing, extra = sorted(expected - names), sorted(names - expected)
+        return f"parameter names differ from the model's (missing {missing}, unexpected {extra})"
+    for name in sorted(template):
+        value = np.asarray(reply.params[name])
+        if value.shape != np.shape(template[name]):
+            return f"parameter {name!r} has shape {value.shape}, expected {np.shape(template[name])}"
+        if not np.issubdtype(value.dtype, np.number):
+            return f"parameter {name!r} is not numeric ({value.dtype})"
+        if not np.all(np.isfinite(value)):
+            return f"parameter {name!r} has non-finite values (NaN/inf)"
+        lo, hi = bounds[name]
+        if np.any(value < lo) or np.any(value > hi):
+            return f"parameter {name!r} out of range [{lo:g}, {hi:g}]: min {value.min():.4g}, max {value.max():.4g}"
+    return None
+
+
+def fedavg_weights(replies: Sequence[Reply]) -> np.ndarray:
+    """α_v = N_v / Σ N (Algorithm 1), in the order of ``replies``."""
+    counts = np.array([r.num_examples for r in replies], dtype=np.float64)
+    return counts / counts.sum()
+
+
+class FedAvg:
+    """Weighted parameter averaging with reply validation and a minimum reply count."""
+
+    def __init__(
+        self,
+        template: Mapping[str, np.ndarray],
+        bounds: Mapping[str, tuple[float, float]],
+        min_replies: int = 1,
+    ):
+        if min_replies < 1:
+            raise ValueError("min_replies must be >= 1")
+        self.template = {k: np.asarray(v, dtype=np.float64) for k, v in template.items()}
+        self.bounds = dict(bounds)
+        self.min_replies = int(min_replies)
+
+    def check(self, reply: Reply) -> str | None:
+        return check_reply(reply, self.template, self.bounds)
+
+    def aggregate(self, replies: Sequence[Reply]) -> dict[str, np.ndarray]:
+        """θ̂ = Σ α_v θ_v over ``replies`` (assumed checked); FederationError if too few."""
+        if len(replies) < self.min_replies:
+            raise FederationError(f"{len(replies)} valid replies, fewer than min_replies = {self.min_replies}")
+        alpha = fedavg_weights(replies)
+        return {
+            name: np.einsum("v,v...->...", alpha, np.stack([np.asarray(r.params[name], dtype=np.float64) for r in replies]))
+            for name in sorted(self.template)
+        }
+
+    @staticmethod
+    def global_loss(replies: Sequence[Reply], key: str = "loss_at_global") -> float:
+        """Σ α_v L_v(θ̂): the global loss of Eq. 4 at the parameters the round started from."""
+        alpha = fedavg_weights(replies)
+        return float(sum(a * r.metrics[key] for a, r in zip(alpha, replies)))

@@ -1,0 +1,171 @@
+"""Gaussian-process driver model (paper §4.1), hand-written in torch float64.
+
+Model, in standardised coordinates (:mod:`federated.model.features`):
+
+    f ~ GP(m, c),   c(z, z') = σ_o² · exp(−½ Σ_d (z_d − z'_d)² / l_d²),   t = f(z) + ε,  ε ~ N(0, σ_ε²)
+
+with ARD length scales l (one per input) and a prior mean m that is either
+- ``zero``: m = 0, the paper's literal model; or
+- ``linear``: m(z) = w₀ + Σ_d w_d z_d, weights shared by the federation so that the
+  function itself (e.g. the linear ACC law, or speed ≈ leader speed) transfers between
+  vehicles while the GP models each vehicle's residual locally.
+
+Parameters (``dict[str, torch.Tensor]``, the record that is trained, shared and averaged):
+``log_sigma_o`` (1,), ``log_lengthscale`` (d,), ``log_sigma_eps`` (1,) and, for the linear
+mean, ``mean_weights`` (d+1,). Hyperparameters are kept and **averaged in log space**:
+that is the unconstrained space the optimiser steps in, so FedAvg averages exactly the
+iterates of Algorithm 2; an average of logs is a geometric mean, always a valid positive
+value and invariant to the units of σ and l. Nothing else (no cached matrices) is shared.
+
+Loss: the scaled negative log marginal likelihood of a (mini)batch of n points,
+
+    L(θ) = −(1/n) log p(t | Z, θ) = (1/n) [½ rᵀ K⁻¹ r + Σ log diag(chol K) + (n/2) log 2π],
+
+with r = t − m(Z) and K = C(Z, Z) + (σ_ε² + jitter) I, computed by Cholesky (O(n³)).
+
+Prediction conditions on a **capped** set of at most ``cond_cap`` (default 512) of the
+vehicle's own training points, chosen deterministically as evenly spaced indices over the
+time-ordered data (``np.linspace``). The Cholesky factor and K⁻¹r are computed once when
+the set is fixed, so a prediction costs O(cond_cap · d) per point.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+DTYPE = torch.float64
+JITTER = 1e-6  # added to the noise variance for numerical safety (standardised units²)
+# Box in which a parameter is plausible at all; a reply outside is rejected (strategy).
+LOG_BOUND = 12.0  # |log σ|, |log l| ≤ 12 (a factor e¹² ≈ 1.6e5 in standardised units)
+WEIGHT_BOUND = 1.0e3  # |w| in standardised units
+# Box that training projects onto after every step (strictly inside the one above, so an
+# honest vehicle never sends a rejected reply). The noise floor σ_ε ≥ 1e-3 (standardised:
+# 5 mm/s of speed, 1e-3 m/s² of acceleration) matters on noise-free simulated data: there
+# the likelihood keeps improving as σ_ε → 0 until the jitter dominates, and Adam, which
+# normalises the vanishing gradient, would walk log σ_ε down without end.
+TRAIN_BOX = {
+    "log_sigma_o": (-7.0, 7.0),
+    "log_lengthscale": (-7.0, 7.0),
+    "log_sigma_eps": (math.log(1e-3), math.log(10.0)),
+    "mean_weights": (-100.0, 100.0),
+}
+
+
+@dataclass(frozen=True)
+class GPSpec:
+    """Structure of a GP model: input dimension, mean kind, prediction cap."""
+
+    input_dim: int
+    mean: str = "zero"  # "zero" | "linear"
+    cond_cap: int = 512
+
+    def __post_init__(self) -> None:
+        if self.mean not in ("zero", "linear"):
+            raise ValueError(f"GP mean must be 'zero' or 'linear', got {self.mean!r}")
+        if self.input_dim < 1 or self.cond_cap < 1:
+            raise ValueError("GP input_dim and cond_cap must be >= 1")
+
+
+def initial_params(spec: GPSpec) -> dict[str, np.ndarray]:
+    """θ₀: σ_o = 1, l = 1, σ_ε = 0.1 (standardised units), zero mean weights."""
+    params = {
+        "log_sigma_o": np.zeros(1),
+        "log_lengthscale": np.zeros(spec.input_dim),
+        "log_sigma_eps": np.full(1, math.log(0.1)),
+    }
+    if spec.mean == "linear":
+        params["mean_weights"] = np.zeros(spec.input_dim + 1)
+    return params
+
+
+def param_bounds(spec: GPSpec) -> dict[str, tuple[float, float]]:
+    """Plausible range of every shared parameter (used to reject wild replies)."""
+    bounds = {name: (-LOG_BOUND, LOG_BOUND) for name in ("log_sigma_o", "log_lengthscale", "log_sigma_eps")}
+    if spec.mean == "linear":
+        bounds["mean_weights"] = (-WEIGHT_BOUND, WEIGHT_BOUND)
+    return bounds
+
+
+def train_box(spec: GPSpec) -> dict[str, tuple[float, float]]:
+    """The box training projects every parameter onto (see TRAIN_BOX)."""
+    return {k: TRAIN_BOX[k] for k in initial_params(spec)}
+
+
+def rbf(z1: torch.Tensor, z2: torch.Tensor, log_sigma_o: torch.Tensor, log_lengthscale: torch.Tensor) -> torch.Tensor:
+    """σ_o² exp(−½ ‖(z1 − z2)/l‖²) for all pairs, shape (n1, n2)."""
+    a = z1 / torch.exp(log_lengthscale)
+    b = z2 / torch.exp(log_lengthscale)
+    sq = (a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T
+    return torch.exp(2.0 * log_sigma_o) * torch.exp(-0.5 * sq.clamp_min(0.0))
+
+
+def prior_mean(z: torch.Tensor, params: dict[str, torch.Tensor]) -> torch.Tensor:
+    """m(z): 0, or w₀ + wᵀz for the linear mean."""
+    w = params.get("mean_weights")
+    if w is None:
+        return torch.zeros(z.shape[0], dtype=z.dtype)
+    return w[0] + z @ w[1:]
+
+
+def noise_var(params: dict[str, torch.Tensor]) -> torch.Tensor:
+    return torch.exp(2.0 * params["log_sigma_eps"]) + JITTER
+
+
+def scaled_nll(params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """−(1/n) log p(t | z, θ), a scalar tensor (differentiable in ``params``)."""
+    n = z.shape[0]
+    K = rbf(z, z, params["log_sigma_o"], params["log_lengthscale"])
+    K = K + noise_var(params) * torch.eye(n, dtype=z.dtype)
+    L = torch.linalg.cholesky(K)
+    r = (t - prior_mean(z, params))[:, None]
+    alpha = torch.cholesky_solve(r, L)
+    quad = (r * alpha).sum()
+    logdet_half = torch.log(torch.diagonal(L)).sum()
+    return (0.5 * quad + logdet_half + 0.5 * n * math.log(2.0 * math.pi)) / n
+
+
+def conditioning_indices(n: int, cap: int) -> np.ndarray:
+    """Deterministic capped subset: ``cap`` evenly spaced indices of ``range(n)`` (all if n ≤ cap)."""
+    if n <= cap:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, cap)).astype(np.int64))
+
+
+class GPPredictor:
+    """Posterior mean of a fitted GP, numpy only, cheap per call (O(M·d) per point).
+
+    Built from parameters and a conditioning set; ``__call__(z)`` returns the posterior
+    mean in standardised target units for standardised inputs ``z`` (n, d).
+    """
+
+    def __init__(self, params: dict[str, np.ndarray], cond_z: np.ndarray, cond_t: np.ndarray):
+        self.log_sigma_o = float(params["log_sigma_o"][0])
+        self.inv_l = np.exp(-np.asarray(params["log_lengthscale"], dtype=np.float64))
+        self.weights = None if "mean_weights" not in params else np.asarray(params["mean_weights"], dtype=np.float64)
+        tp = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in params.items()}
+        z = torch.as_tensor(cond_z, dtype=DTYPE)
+        t = torch.as_tensor(cond_t, dtype=DTYPE)
+        with torch.no_grad():
+            K = rbf(z, z, tp["log_sigma_o"], tp["log_lengthscale"]) + noise_var(tp) * torch.eye(z.shape[0], dtype=DTYPE)
+            L = torch.linalg.cholesky(K)
+            r = (t - prior_mean(z, tp))[:, None]
+            self.alpha = torch.cholesky_solve(r, L)[:, 0].numpy()
+        self.cond_scaled = np.asarray(cond_z, dtype=np.float64) * self.inv_l
+        self.cond_sq = (self.cond_scaled**2).sum(-1)
+        self.var_o = math.exp(2.0 * self.log_sigma_o)
+
+    def mean(self, z: np.ndarray) -> np.ndarray:
+        z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+        if self.weights is None:
+            return np.zeros(z.shape[0])
+        return self.weights[0] + z @ self.weights[1:]
+
+    def __call__(self, z: np.ndarray) -> np.ndarray:
+        z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+        a = z * self.inv_l
+        sq = (a * a).sum(-1)[:, None] + self.cond_sq[None, :] - 2.0 * a @ self.cond_scaled.T
+        k = self.var_o * np.exp(-0.5 * np.maximum(sq, 0.0))
+        return self.mean(z) + k @ self.alpha

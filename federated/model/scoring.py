@@ -1,0 +1,36 @@
+"""Offline scores of a driver model on a recorded test trajectory (speed RMSE, m/s).
+
+- ``paper`` preset (a static leader speed → speed map): the model's speed prediction at
+  every recorded leader speed.
+- ``dynamic`` preset (acceleration from the state): the speed of an open-loop rollout
+  along the recorded leader (:func:`federated.model.rollout.open_loop_rollout`) from the
+  recorded initial speed and gap. Never one-step-ahead.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from federated.data import Trajectory
+from federated.model.rollout import open_loop_rollout
+
+
+def predicted_speed(model, traj: Trajectory) -> np.ndarray:
+    """The model's speed trace (m/s) on a recorded trajectory, one value per row."""
+    if model.features.dynamic:
+        result = open_loop_rollout(
+            model.accel_command, traj.leader_speed, traj.leader_accel, traj.step_length,
+            speed0=float(traj.speed[0]), gap0=float(traj.gap[0]), accel0=float(traj.accel[0]),
+        )
+        return result.speed
+    if model.features.inputs != ("leader_speed",) or model.features.target != "speed":
+        raise ValueError(f"cannot score preset {model.features.preset!r} inputs {model.features.inputs}")
+    return model.predict(traj.leader_speed[:, None])
+
+
+def rmse(a: np.ndarray, b: np.ndarray) -> float:
+    """Root-mean-square difference of two equal-length series (their units)."""
+    return float(np.sqrt(np.mean((np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) ** 2)))
+
+
+def speed_rmse(model, traj: Trajectory) -> float:
+    return rmse(predicted_speed(model, traj), traj.speed)

@@ -1,0 +1,1 @@
+"""The pipelines the CLI runs: ``train`` (make train) and ``replay`` (make replay)."""

@@ -1,0 +1,175 @@
+"""``make train``: every method on every vehicle of an experiment, scored and reported.
+
+Methods (``[model].methods``; the ``_mean`` family uses the GP's shared linear mean):
+
+| method | what | prediction conditions on |
+| --- | --- | --- |
+| ``local``/``local_mean`` | Alg. 2 on the vehicle's own data, S blocks of U steps | own data |
+| ``pooled``/``pooled_mean`` | one model, Alg. 2 on every vehicle's raw data (the baseline the paper argues against), S blocks of U steps | pooled data |
+| ``federated``/``federated_mean`` | Alg. 1: S rounds × U local steps, FedAvg; θ̂_S | own data |
+| ``personalized``/``personalized_mean`` | Eq. 8 from θ̂_S on own data | own data |
+
+Every method takes S·U minibatch steps of size b from θ₀ (personalization adds its own
+steps), so the comparisons differ by sharing, not by budget. ``federated`` and
+``personalized`` are the paper's literal method (zero-mean GP, θ = (σ_o, l, σ_ε) shared).
+
+Outputs, per experiment, under ``$DRIVEFED_RESULTS`` (default ``results/``):
+``<exp>/metrics.json``, ``<exp>/models/<method>/<vehicle>.pt``, ``<exp>/figures/*.png``,
+``<exp>/report.md``. Everything is computed before anything is written; every file is
+written atomically and the models folder is swapped in whole.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sim.atomic import replace_folder, write_atomic
+from sim.config import ConfigError
+
+from federated.config import METHOD_FAMILIES, TrainSetup, load_setup
+from federated.data import DataError, ExperimentData, load_experiment
+from federated.federation.builders import client_settings, make_template, vehicle_arrays
+from federated.federation.client import VehicleClient
+from federated.federation.runners import run_federation
+from federated.federation.strategy import FederationError
+from federated.model.driver_model import GPDriverModel, save_model
+from federated.model.scoring import predicted_speed, rmse
+from federated.records import record_text, rounded
+from federated.report import figures
+from federated.report.document import write_report
+
+log = logging.getLogger("federated.pipelines.train")
+
+
+@dataclass
+class TrainOutcome:
+    """Trained models ``{method: {vehicle: model}}``, θ̂ and round histories of federated methods."""
+
+    models: dict[str, dict[str, GPDriverModel]] = field(default_factory=dict)
+    global_params: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    histories: dict[str, list[dict]] = field(default_factory=dict)
+    num_examples: dict[str, int] = field(default_factory=dict)
+
+
+def train_experiment(setup: TrainSetup, data: ExperimentData) -> TrainOutcome:
+    """Train every configured method (see the module table)."""
+    out = TrainOutcome()
+    fed = setup.fed
+    arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
+    out.num_examples = {v: int(len(t)) for v, (_, t) in arrays.items()}
+    settings = client_settings(fed)
+    methods = setup.model.methods
+    for mean in ("zero", "linear"):
+        family = {METHOD_FAMILIES[m][0]: m for m in methods if METHOD_FAMILIES[m][1] == mean}
+        if not family:
+            continue
+        template = make_template(setup, mean)
+        clients = [VehicleClient(v, template, z, t, settings) for v, (z, t) in arrays.items()]
+        if "local" in family:
+            out.models[family["local"]] = {c.vehicle: c.train_local(fed.rounds) for c in clients}
+        if "pooled" in family:
+            z = np.concatenate([arrays[v][0] for v in arrays])
+            t = np.concatenate([arrays[v][1] for v in arrays])
+            pooled = VehicleClient("pooled", template, z, t, settings).train_local(fed.rounds)
+            out.models[family["pooled"]] = {v: pooled for v in arrays}
+        if "federated" in family:
+            name = family["federated"]
+            result = run_federation(fed.runner, clients, template, fed, desc=f"{setup.experiment.name} {name}",
+                                    setup=setup, mean=mean)
+            out.global_params[name] = result.params
+            out.histories[name] = [r.to_dict() for r in result.history]
+            out.models[name] = {c.vehicle: c.conditioned(result.params) for c in clients}
+            if "personalized" in family:
+                # On Flower each node personalizes on its own data and returns θ_personal;
+                # in-process the vehicle client runs Eq. 8 here. Both give the same θ (tested).
+                done = getattr(result, "personalized", None) or {}
+                out.models[family["personalized"]] = {
+                    c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else c.personalize(result.params)
+                    for c in clients}
+    return out
+
+
+def evaluate(outcome: TrainOutcome, data: ExperimentData) -> tuple[dict, dict]:
+    """RMSE ``{method: {vehicle: {scenario: m/s}}}`` and the predicted speed traces."""
+    scores: dict = {}
+    traces: dict = {}
+    for method, models in outcome.models.items():
+        for vehicle, model in models.items():
+            for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
+                pred = predicted_speed(model, traj)
+                scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = rmse(pred, traj.speed)
+                traces.setdefault(method, {}).setdefault(vehicle, {})[scenario] = pred
+    return scores, traces
+
+
+def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcome, scores: dict) -> dict:
+    """The content of metrics.json (no paths, no timings: byte-identical for a seed)."""
+    return rounded({
+        "experiment": setup.experiment.name,
+        "rmse": scores,
+        "settings": {
+            "model": {**asdict(setup.model), "inputs": list(setup.features.inputs)},
+            "federated": asdict(setup.fed),
+            "features": setup.features.to_dict(),
+            "averaged": "log sigma_o, log lengthscale (per input), log sigma_eps; mean_weights (linear mean) as is",
+            "step_length": data.step_length,
+            "vehicles": {v: {"class": vd.class_name, "train": sorted(vd.train), "test": sorted(vd.test)}
+                         for v, vd in data.vehicles.items()},
+        },
+        "num_examples": outcome.num_examples,
+        "global_params": outcome.global_params,
+        "rounds": outcome.histories,
+        "data": {k: data.manifest.get(k) for k in ("config_hash", "seed", "sumo_version")},
+    })
+
+
+def _write_models(out_dir: Path, models: dict[str, dict[str, GPDriverModel]]) -> None:
+    """Write every model into a fresh folder, then swap it in for ``models/``."""
+
+    def fill(staging: Path) -> None:
+        for method, per_vehicle in models.items():
+            for vehicle, model in per_vehicle.items():
+                save_model(model, staging / method / f"{vehicle}.pt")
+
+    replace_folder(out_dir / "models", fill)
+
+
+def train_one(config_path: Path, runner: str | None = None) -> Path:
+    """Train, score and report one experiment; returns its results folder."""
+    setup = load_setup(config_path, runner)
+    data = load_experiment(setup.data_dir, setup.experiment.name)
+    outcome = train_experiment(setup, data)
+    scores, traces = evaluate(outcome, data)
+    record = metrics_record(setup, data, outcome, scores)
+    metrics_text = record_text(record)
+    pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
+    out = setup.out_dir
+    _write_models(out, outcome.models)
+    for name, png in pngs.items():
+        write_atomic(out / "figures" / name, png)
+    write_atomic(out / "metrics.json", metrics_text)
+    write_report(out)
+    return out
+
+
+def train_main(configs: Sequence[Path], runner: str | None = None) -> int:
+    """CLI entry (``python -m federated train``): 0 on success, 2 on bad input, 1 on failure."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    torch.set_num_threads(1)  # b ≤ 256 Cholesky steps: one thread is fastest and deterministic
+    for path in configs:
+        try:
+            out = train_one(Path(path), runner)
+        except (ConfigError, DataError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        except (FederationError, FloatingPointError) as exc:
+            print(f"error: {path}: training failed: {exc}", file=sys.stderr)
+            return 1
+        print(f"{Path(path).stem}: wrote {out}/metrics.json, report.md, figures/, models/")
+    return 0

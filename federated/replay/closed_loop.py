@@ -1,0 +1,269 @@
+"""``make replay``: every learned model drives in SUMO, against its vehicle's true controller.
+
+For each experiment config, each method with saved models (``models/<method>/<vehicle>.pt``),
+each vehicle and each test scenario, two runs share one SUMO setup (the same leader
+profile, road, step, initial speed and initial gap = the true class's equilibrium gap
+v₀·τ* + δ*):
+
+- truth: the vehicle's class through ``sim.controllers.LinearACC``, with the dataset's
+  noise seed (``sim.generate.pair_seed``), i.e. the recorded run itself, re-driven;
+- replay: the learned model through :class:`federated.replay.learned_controller.LearnedController`.
+
+Metrics per method / vehicle / scenario (``results/<exp>/replay.json``), SI units:
+
+- ``speed_rmse``, ``gap_rmse``: √mean((x_replay − x_truth)²) over every step (m/s, m);
+- ``min_gap`` (m, bumper to bumper; < 0 after a collision);
+- ``min_ttc`` (s): min over closing steps (v > v_leader) of max(gap, 0)/(v − v_leader),
+  null if the follower never closes in;
+- ``collisions``: collision onsets SUMO itself detected (the engine polls
+  ``getCollisions``; ``on_collision="record"``), ``first_collision`` (s) or null;
+- ``max_abs_jerk`` (m/s³): max |Δ²v|/dt², from the speed trace (the same definition for
+  every controller, what a 10 Hz speed log shows).
+
+A collision is a result, not a failure: the collided vehicle becomes a wreck and stops
+(:class:`WreckStop`); TTC and jerk cover the steps up to the first collision. A run SUMO
+still cannot finish is recorded with its ``error`` message and no metrics.
+
+String stability (see :mod:`sim.stability`): the analytic peak gain of every class, and
+the empirical amplitude ratio of an 8-follower platoon behind the stability scenario
+(default: the first test scenario whose profile is an oscillation), padded with a
+settling cruise before and a tail after. True classes run noise-free (the check is of
+the law, not of the noise); learned ``dynamic`` models run as 8 copies of the vehicle's
+model, starting at the true class's equilibrium gap. A ``paper``-preset model (a static
+leader-speed → speed map) has no dynamics to test and is skipped.
+
+``[replay]`` table of the config (all optional): ``methods`` (list; default every method
+with models), ``platoon_size`` (8), ``settle`` (s, 10), ``tail`` (s, 60),
+``stability_scenario`` (profile name), ``tolerance`` (0.01: a ratio ≤ 1.01 is not
+amplifying).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import sys
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.config import ExperimentConfig, VehicleClass, load_config
+from sim.controllers import LinearACC
+from sim.engine import Follower, SimulationError, Trajectory, simulate
+from sim.generate import pair_seed
+from sim.profiles import leader_speeds
+from sim.recorder import results_dir
+from sim.stability import class_stability, empirical_string_stability, padded_leader
+
+from federated.config import ordered_methods
+from federated.model.driver_model import load_model
+from federated.records import rounded
+from federated.replay.learned_controller import LearnedController
+from federated.replay.safety import replay_metrics, safety_metrics
+from federated.replay.settings import ReplaySettings, parse_replay
+
+log = logging.getLogger("federated.replay.closed_loop")
+
+
+class ReplayError(RuntimeError):
+    """Replay cannot start (missing models, bad model file); the message names the file."""
+
+
+def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...] | None) -> dict[str, dict[str, Any]]:
+    """``{method: {vehicle: model}}`` from ``models/<method>/<vehicle>.pt``; every vehicle must be there."""
+    if not models_dir.is_dir():
+        raise ReplayError(f"{models_dir}: no trained models (run `make train CONFIG={exp.path}` first)")
+    found = sorted(p.name for p in models_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
+    chosen = list(methods) if methods is not None else found
+    if not chosen:
+        raise ReplayError(f"{models_dir}: no method folders (run `make train CONFIG={exp.path}` first)")
+    out: dict[str, dict[str, Any]] = {}
+    for method in ordered_methods(chosen):
+        out[method] = {}
+        for vehicle in exp.vehicles:
+            path = models_dir / method / f"{vehicle}.pt"
+            if not path.is_file():
+                raise ReplayError(f"{path}: model file missing (method {method!r}, vehicle {vehicle!r})")
+            try:
+                out[method][vehicle] = load_model(path)
+            except (ValueError, RuntimeError, KeyError, OSError) as exc:
+                raise ReplayError(f"{path}: cannot load model: {exc}") from None
+    return out
+
+
+class WreckStop:
+    """Wraps a controller: a follower whose gap has gone negative (it collided) stops dead.
+
+    SUMO reports the collision and, with every safety check off, would let the follower
+    drive on through its leader and off the end of the road, which ends the run with an
+    error instead of a result. A collided vehicle is a wreck: from the step after the
+    collision it stands still (speed 0) for the rest of the run. Followers behind it
+    must brake for it or collide in turn.
+    """
+
+    def __init__(self, controller):
+        self.controller = controller
+        self.wrecked: np.ndarray | None = None
+        self._any_wreck = False
+        self._accel: np.ndarray | None = None  # set only once a follower is wrecked
+
+    @property
+    def accel(self):
+        """Acceleration over the last step: the inner controller's until a wreck."""
+        return self._accel if self._any_wreck else getattr(self.controller, "accel", None)
+
+    def reset(self, state) -> None:
+        self.controller.reset(state)
+        self.wrecked = np.zeros(state.speed.shape, dtype=bool)
+        self._any_wreck = False
+        self._accel = None
+
+    def command(self, state, dt: float) -> np.ndarray:
+        speed = self.controller.command(state, dt)
+        if not self._any_wreck and state.gap.min() >= 0.0:  # the hot path: one reduction a step
+            return speed
+        speed = np.asarray(speed, dtype=float)
+        accel = getattr(self.controller, "accel", None)
+        if accel is None or np.shape(accel) != speed.shape:
+            accel = (speed - state.speed) / dt
+        np.logical_or(self.wrecked, state.gap < 0.0, out=self.wrecked)
+        self._any_wreck = True
+        self._accel = np.where(self.wrecked, -np.asarray(state.speed) / dt, accel)
+        return np.where(self.wrecked, 0.0, speed)
+
+    def equilibrium_gap(self, speed):
+        return self.controller.equilibrium_gap(speed)
+
+
+def drive(leader: np.ndarray, vehicle: str, controller, initial_gap: float, dt: float, seed: int) -> Trajectory:
+    """One follower behind the leader in SUMO; collisions recorded (a wreck stops)."""
+    return simulate(leader, [Follower(vehicle, WreckStop(controller), initial_gap=initial_gap)], step_length=dt,
+                    seed=seed, on_collision="record")
+
+
+def stability_scenario(exp: ExperimentConfig, settings: ReplaySettings) -> str:
+    """The profile the platoons drive behind: configured, else the first oscillation test scenario."""
+    if settings.stability_scenario is not None:
+        return settings.stability_scenario
+    for name in exp.test:
+        if exp.profiles[name].kind == "oscillation":
+            return name
+    return exp.test[0]
+
+
+def noise_free(vc: VehicleClass) -> VehicleClass:
+    return dataclasses.replace(vc, noise_gap=0.0, noise_speed=0.0)
+
+
+@dataclass
+class ReplayOutcome:
+    """Everything replay computed for one experiment, before anything is written."""
+
+    experiment: ExperimentConfig
+    record: dict  # the content of replay.json
+    runs: dict  # {method: {vehicle: {scenario: metrics}}} before rounding
+    traces: dict  # {vehicle: {scenario: {"leader", "true", method...: {"speed", "gap"}}}}
+
+
+def replay_experiment(config_path: Path, progress: bool = True) -> ReplayOutcome:
+    """Run every replay and stability check of one experiment (nothing written)."""
+    exp = load_config(config_path)
+    settings = parse_replay(exp.extra.get("replay"), exp)
+    exp_dir = results_dir() / exp.name
+    models = load_models(exp_dir / "models", exp, settings.methods)
+    dt = exp.step_length
+    leaders = {s: leader_speeds(exp.profiles[s], dt) for s in exp.test}
+    stab_name = stability_scenario(exp, settings)
+    stab_leader, stab_start = padded_leader(leader_speeds(exp.profiles[stab_name], dt), dt,
+                                            settings.settle, settings.tail)
+    any_model = next(iter(next(iter(models.values())).values()))
+    preset = any_model.features.preset
+    dynamic_methods = [m for m, per_v in models.items() if all(mod.features.dynamic for mod in per_v.values())]
+    runs = len(exp.vehicles) * len(exp.test) * (1 + len(models))
+    checks = len(exp.classes) + len(dynamic_methods) * len(exp.vehicles)
+    bar = tqdm(total=runs + checks, desc=f"{exp.name} replay", unit="run", disable=not progress, file=sys.stderr)
+
+    truth_metrics: dict = {}
+    replay: dict = {m: {} for m in models}
+    traces: dict = {}
+    for vehicle in exp.vehicles:
+        vc = exp.vehicle_class(vehicle)
+        for scenario, leader in leaders.items():
+            gap0 = float(vc.equilibrium_gap(float(leader[0])))
+            seed = pair_seed(exp.seed, vehicle, scenario)  # the dataset's seed: truth run = recorded run
+            truth = drive(leader, vehicle, LinearACC(vc, seed=seed), gap0, dt, seed)
+            bar.update()
+            truth_metrics.setdefault(vehicle, {})[scenario] = safety_metrics(truth)
+            trace = {"leader": {"speed": leader}, "true": {"speed": truth.speed[:, 0], "gap": truth.gap[:, 0]}}
+            for method, per_vehicle in models.items():
+                try:
+                    run = drive(leader, vehicle, LearnedController(per_vehicle[vehicle]), gap0, dt, seed)
+                except (SimulationError, FloatingPointError) as exc:  # a runaway model: a result too
+                    replay[method].setdefault(vehicle, {})[scenario] = {"error": str(exc)}
+                else:
+                    replay[method].setdefault(vehicle, {})[scenario] = replay_metrics(run, truth)
+                    trace[method] = {"speed": run.speed[:, 0], "gap": run.gap[:, 0]}
+                bar.update()
+            traces.setdefault(vehicle, {})[scenario] = trace
+
+    def platoon(controller, initial_gap=None) -> dict:
+        try:
+            result = empirical_string_stability(stab_leader, WreckStop(controller), step_length=dt,
+                                                followers=settings.platoon_size, initial_gap=initial_gap,
+                                                measure_from=stab_start, seed=exp.seed, tolerance=settings.tolerance)
+        except (SimulationError, FloatingPointError) as exc:
+            return {"error": str(exc), "string_stable": False}
+        return result.as_dict()
+
+    classes: dict = {}
+    for name, vc in exp.classes.items():
+        classes[name] = {"parameters": vc.as_dict(), "analytic": class_stability(vc).as_dict(),
+                         "empirical": platoon(LinearACC(noise_free(vc)))}
+        bar.update()
+    learned: dict = {}
+    for method in dynamic_methods:
+        for vehicle, model in models[method].items():
+            vc = exp.vehicle_class(vehicle)
+            entry = platoon(LearnedController(model), float(vc.equilibrium_gap(float(stab_leader[0]))))
+            true_verdict = classes[vc.name]["empirical"]["string_stable"]
+            entry.update({"class": vc.name, "true_string_stable": true_verdict,
+                          "matches_true": entry["string_stable"] == true_verdict})
+            learned.setdefault(method, {})[vehicle] = entry
+            bar.update()
+    bar.close()
+
+    record = rounded({
+        "experiment": exp.name,
+        "config_hash": exp.config_hash,
+        "preset": preset,
+        "inputs": list(any_model.features.inputs),
+        "step_length": dt,
+        "seed": exp.seed,
+        "sumo_version": _sumo_version(),
+        "methods": list(models),
+        "vehicles": {v: {"class": s.class_name, "train": list(s.train)} for v, s in exp.vehicles.items()},
+        "scenarios": list(exp.test),
+        "initial_gap": "the true class's equilibrium gap v0*tau + delta, both runs",
+        "replay": replay,
+        "true": truth_metrics,
+        "string_stability": {
+            "scenario": stab_name,
+            "platoon_size": settings.platoon_size,
+            "settle": settings.settle,
+            "tail": settings.tail,
+            "tolerance": settings.tolerance,
+            "classes": classes,
+            "learned": learned,
+        },
+    })
+    return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces)
+
+
+def _sumo_version() -> str:
+    try:
+        return metadata.version("eclipse-sumo")
+    except metadata.PackageNotFoundError:
+        return "unknown"

@@ -1,0 +1,1 @@
+"""Reporting: report.md from the results folder (``document``, its sections), and the figures."""

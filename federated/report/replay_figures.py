@@ -1,0 +1,66 @@
+"""Figures of a replay: per vehicle and test scenario, speed and gap of every learned model vs the true controller."""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+from sim.config import ExperimentConfig
+
+from federated.config import METHOD_ORDER
+
+FIGURE_DIR = "replay"  # results/<exp>/figures/replay/<vehicle>__<scenario>.png
+
+
+def figure_name(vehicle: str, scenario: str) -> str:
+    return f"{FIGURE_DIR}/{vehicle}__{scenario}.png"
+
+
+def render_replay_figures(exp: ExperimentConfig, methods, traces: dict, replay: dict, dt: float) -> dict[str, bytes]:
+    """Per vehicle and test scenario: speed and gap, learned (every method in ``methods``) vs true.
+
+    ``traces`` and ``replay`` (the unrounded runs) as in ``federated.replay.closed_loop.ReplayOutcome``;
+    returns {``replay/<vehicle>__<scenario>.png``: PNG bytes}.
+
+    A collided run is marked with an x at its first collision and "(collided)" in the
+    legend; the gap axis is cut at twice the true run's largest gap so that a wreck the
+    leader drives away from does not flatten the rest.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = dict(zip(METHOD_ORDER, ("tab:red", "tab:orange", "tab:cyan", "tab:purple", "tab:blue", "tab:olive",
+                                      "tab:green", "tab:pink")))
+    out: dict[str, bytes] = {}
+    for vehicle, per_scenario in traces.items():
+        for scenario, trace in per_scenario.items():
+            t = np.arange(trace["leader"]["speed"].size) * dt
+            fig, (ax_v, ax_g) = plt.subplots(2, 1, figsize=(8, 5.6), sharex=True)
+            fig.suptitle(f"{exp.name}: {vehicle} ({exp.vehicle_class(vehicle).name}) replayed on {scenario}")
+            ax_v.plot(t, trace["leader"]["speed"], color="0.6", ls="--", lw=1, label="leader")
+            for ax, key in ((ax_v, "speed"), (ax_g, "gap")):
+                ax.plot(t, trace["true"][key], color="black", lw=3.5, alpha=0.35, label="true controller")
+                for method in methods:
+                    if method not in trace:
+                        continue
+                    hit = replay[method][vehicle][scenario].get("first_collision")
+                    label = method if hit is None else f"{method} (collided)"
+                    ax.plot(t, trace[method][key], color=colours.get(method), lw=1.2,
+                            ls="--" if method.endswith("_mean") else "-", label=label)
+                    if hit is not None and key == "gap":
+                        ax.plot([hit], [0.0], marker="x", ms=8, color=colours.get(method))
+            ax_v.set_ylabel("speed (m/s)")
+            ax_g.set_ylabel("gap (m)")
+            ax_g.axhline(0.0, color="tab:red", lw=0.8, ls=":")
+            lowest = min(float(np.min(trace[m]["gap"])) for m in trace if m != "leader")
+            ax_g.set_ylim(min(-2.0, lowest), 2.0 * float(np.max(trace["true"]["gap"])))
+            ax_g.set_xlabel("time (s)")
+            ax_v.legend(fontsize=7, ncol=3, loc="best")
+            fig.tight_layout()
+            buf = io.BytesIO()
+            fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
+            plt.close(fig)
+            out[figure_name(vehicle, scenario)] = buf.getvalue()
+    return out

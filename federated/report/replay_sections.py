@@ -1,0 +1,184 @@
+"""report.md sections from replay.json: closed-loop replay metrics and string stability.
+
+Each section returns None when replay.json is absent, so the report of a trained but not
+yet replayed experiment is unchanged.
+"""
+from __future__ import annotations
+
+from federated.report.results import ExperimentResults
+
+#: Issue 4 targets for the best personalized dynamic models (stated for Exp 2's oscillation).
+TARGET_SPEED_RMSE = 0.2  # m/s
+PERSONALIZED = ("personalized", "personalized_mean")
+
+
+def _num(x, digits: int = 3) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, float) and x == float("inf"):
+        return "∞"
+    return f"{x:.{digits}f}"
+
+
+def _yes(flag) -> str:
+    return "yes" if flag else "**no**"
+
+
+def _metric_row(label: str, vehicle: str, m: dict, with_rmse: bool) -> str:
+    if "error" in m:
+        return f"| {label} | {vehicle} | run failed: {m['error']} | | | | | |"
+    ttc = "never closes in" if m["min_ttc"] is None else "> 1000" if m["min_ttc"] > 1000 else _num(m["min_ttc"], 2)
+    collisions = str(m["collisions"]) if not m["collisions"] else f"**{m['collisions']}** (first at {m['first_collision']:.1f} s)"
+    rmse = (_num(m["speed_rmse"]), _num(m["gap_rmse"])) if with_rmse else ("—", "—")
+    return (f"| {label} | {vehicle} | {rmse[0]} | {rmse[1]} | {_num(m['min_gap'], 2)} | {ttc} | {collisions} | "
+            f"{_num(m['max_abs_jerk'], 2)} |")
+
+
+def _best_personalized(replay: dict, scenario: str) -> str | None:
+    """The personalized-family method with the lowest worst-vehicle speed RMSE on ``scenario``."""
+    scores = {}
+    for method in PERSONALIZED:
+        per_v = replay["replay"].get(method)
+        if not per_v:
+            continue
+        vals = [per_v[v].get(scenario, {}).get("speed_rmse") for v in per_v]
+        if vals and all(x is not None for x in vals):
+            scores[method] = max(vals)
+    return min(scores, key=scores.get) if scores else None
+
+
+def section_replay(results: ExperimentResults) -> str | None:
+    replay = results.replay
+    if replay is None:
+        return None
+    dynamic = replay["preset"] == "dynamic"
+    out = [
+        "## Closed-loop replay in SUMO",
+        "",
+        "Every learned model drove its vehicle in SUMO behind the test leader, and the vehicle's true "
+        "Linear-ACC class drove the same setup (same leader, road, step, initial speed, and initial gap = the true "
+        "class's equilibrium gap v₀·τ* + δ*). RMSEs compare the two runs step by step. Minimum TTC is over the "
+        "steps where the follower closes in on its leader; collisions are SUMO's own detections; |jerk| is the "
+        "second difference of the speed trace over dt².",
+        "",
+    ]
+    if dynamic:
+        inputs = ", ".join(replay.get("inputs", []))
+        out += [f"Preset `dynamic`: the model predicts the acceleration over each step from ({inputs}) at its start "
+                "and drives with it; the state it sees is SUMO's.", ""]
+    else:
+        worst_gap = max((m.get("gap_rmse", 0.0) for per_v in replay["replay"].values() for per_s in per_v.values()
+                         for m in per_s.values() if "gap_rmse" in m), default=0.0)
+        out += ["Preset `paper`: the model is a static map leader speed → own speed (the paper's model). Driving "
+                "with it, the follower never sees its gap, so every speed error integrates into a gap error that "
+                "nothing corrects: the gap drifts. A small speed RMSE does not make it a safe controller; the gap "
+                f"columns show the drift (worst gap RMSE here {worst_gap:.2f} m).", ""]
+    runs = [m for per_v in replay["replay"].values() for per_s in per_v.values() for m in per_s.values()]
+    collided = sum(1 for m in runs if m.get("collisions"))
+    failed = sum(1 for m in runs if "error" in m)
+    out += [f"{len(runs)} learned runs ({len(replay['methods'])} methods × {len(replay['vehicles'])} vehicles × "
+            f"{len(replay['scenarios'])} scenario{'s' if len(replay['scenarios']) != 1 else ''}): **{collided} collided**"
+            + (f", {failed} could not finish" if failed else "") + "; the true controllers never collide"
+            + ("." if not any(m["collisions"] for per_s in replay["true"].values() for m in per_s.values())
+               else " — except as listed."), ""]
+    vehicles = list(replay["vehicles"])
+    for scenario in replay["scenarios"]:
+        out += [f"### {scenario}", "",
+                "| method | vehicle | speed RMSE (m/s) | gap RMSE (m) | min gap (m) | min TTC (s) | collisions | max abs jerk (m/s³) |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for v in vehicles:
+            out.append(_metric_row("true controller", v, replay["true"][v][scenario], with_rmse=False))
+        for method in replay["methods"]:
+            for v in vehicles:
+                out.append(_metric_row(method, v, replay["replay"][method][v][scenario], with_rmse=True))
+        out.append("")
+        figs = [f"![{v} on {scenario}](figures/replay/{v}__{scenario}.png)" for v in vehicles
+                if results.figure(f"replay/{v}__{scenario}.png")]
+        if figs:
+            out += ["Speed and gap, learned vs true, per vehicle:", "", *figs, ""]
+    if dynamic:
+        out += _targets(replay)
+    return "\n".join(out).rstrip()
+
+
+def _targets(replay: dict) -> list[str]:
+    """Issue 4's targets for the best personalized method, on every test scenario."""
+    scenario = replay["string_stability"]["scenario"]
+    if scenario not in replay["scenarios"]:
+        return []
+    best = _best_personalized(replay, scenario)
+    if best is None:
+        return []
+    learned = replay["string_stability"]["learned"].get(best, {})
+    out = [f"### Targets (issue 4): best personalized method `{best}`", "",
+           f"Best = the personalized method with the lowest worst-vehicle replay speed RMSE on `{scenario}`. "
+           "In sample: the vehicle trained on that scenario. The string-stability verdict is the platoon check "
+           "below (one per model).", "",
+           f"| scenario | vehicle | class | sample | speed RMSE ≤ {TARGET_SPEED_RMSE} m/s | zero collisions | "
+           "string-stability verdict = true class's |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
+    for scen in replay["scenarios"]:
+        for v, spec in replay["vehicles"].items():
+            m = replay["replay"][best][v][scen]
+            sample = "in" if scen in spec.get("train", []) else "out"
+            verdict = learned.get(v, {})
+            match = "—" if not verdict else f"{_yes(verdict['matches_true'])} (ratio {_num(verdict.get('amplitude_ratio'))})"
+            if "error" in m:
+                out.append(f"| {scen} | {v} | {spec['class']} | {sample} | **no** (run failed) | **no** | {match} |")
+                continue
+            out.append(f"| {scen} | {v} | {spec['class']} | {sample} | {_yes(m['speed_rmse'] <= TARGET_SPEED_RMSE)} "
+                       f"({_num(m['speed_rmse'])}) | {_yes(m['collisions'] == 0)} | {match} |")
+    return out + [""]
+
+
+def section_stability(results: ExperimentResults) -> str | None:
+    replay = results.replay
+    if replay is None:
+        return None
+    st = replay["string_stability"]
+    tol = st["tolerance"]
+    out = [
+        "## String stability",
+        "",
+        "Analytic: the transfer function G(s) = V(s)/V_L(s) from leader speed to follower speed of the linearised "
+        "Eq. 1-2, G(s) = (k_v·s + k_s) / (τ_a·s³ + (1 − k_a)·s² + (k_v + k_s·τ*)·s + k_s) (τ_a the actuator lag), "
+        "and its peak gain max_ω |G(jω)|; a class is string-stable when the peak is ≤ 1 (G(0) = 1, so a stable "
+        "class peaks at ω = 0). Without lag that is k_s·τ*² + 2·k_v·τ* ≥ 2·(1 − k_a) (≥ 2 when k_a = 0).",
+        "",
+        f"Empirical: a platoon of {st['platoon_size']} followers of one controller behind the `{st['scenario']}` "
+        f"leader in SUMO ({st['settle']:g} s of cruise before, {st['tail']:g} s after); the ratio of the last "
+        "follower's speed-deviation amplitude max|v − v(t₀)| to the leader's, t₀ the start of the manoeuvre. "
+        f"Not amplifying when the ratio ≤ {1 + tol:g} and nobody collides. The true classes run noise-free; the "
+        "empirical test includes the acceleration limits, which the analytic one ignores, and a finite "
+        "manoeuvre excites a band of frequencies, so a class whose peak is barely above 1 at a low frequency can "
+        "still pass it.",
+        "",
+        "| class | K = [k_s, k_v, k_a] | τ* (s) | τ_a (s) | peak gain | at ω (rad/s) | analytic: string-stable | "
+        "empirical ratio | empirical: string-stable | followers that collided |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, c in st["classes"].items():
+        p, a, e = c["parameters"], c["analytic"], c["empirical"]
+        ratio = e.get("amplitude_ratio")
+        peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
+        out.append(f"| {name} | {p['K']} | {p['tau']:g} | {p['actuator_lag']:g} | {peak} | "
+                   f"{_num(a['peak_frequency'], 3)} | {_yes(a['string_stable'])} | {_num(ratio)} | "
+                   f"{_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+    out.append("")
+    if replay["preset"] != "dynamic":
+        out.append("The learned models here are static maps (preset `paper`): they have no dynamics of their own "
+                   "to test in a platoon, so only the true classes are checked.")
+        return "\n".join(out)
+    out += ["Learned `dynamic` models, each vehicle's model driving all followers of the platoon (starting at the "
+            "true class's equilibrium gap):", "",
+            "| method | vehicle | class | empirical ratio | string-stable | true class string-stable | verdict matches | followers that collided |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for method, per_v in st["learned"].items():
+        for v, e in per_v.items():
+            if "error" in e:
+                out.append(f"| {method} | {v} | {e['class']} | run failed: {e['error']} | **no** | "
+                           f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | |")
+                continue
+            out.append(f"| {method} | {v} | {e['class']} | {_num(e['amplitude_ratio'])} | {_yes(e['string_stable'])} | "
+                       f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | {e['collided']} of {st['platoon_size']} |")
+    return "\n".join(out)

@@ -1,0 +1,143 @@
+"""The house rules of docs/ARCHITECTURE.md, checked on the source: no import circle, and
+dependencies that point one way (CLI → pipelines → {federation, replay, report} → driver
+model → sim).
+
+Imports are read from the AST, so an import inside a function (a lazy import) counts as
+much as one at the top of a module.
+"""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("sim", "federated", "benchmarks")
+
+
+def module_files(root: Path, packages=PACKAGES) -> dict[str, Path]:
+    """{dotted module name: file} of every module below ``root``'s ``packages``."""
+    out = {}
+    for package in packages:
+        for path in sorted((root / package).rglob("*.py")):
+            parts = list(path.relative_to(root).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = path
+    return out
+
+
+def import_graph(root: Path, packages=PACKAGES) -> dict[str, set[str]]:
+    """{module: modules of the tree it imports}. ``from a.b import c`` is an edge to
+    ``a.b.c`` when that is a module of the tree, else to ``a.b``; relative imports resolved."""
+    modules = module_files(root, packages)
+    graph: dict[str, set[str]] = {name: set() for name in modules}
+    for name, path in modules.items():
+        is_package = path.name == "__init__.py"
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            targets: list[str] = []
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    anchor = name.split(".") if is_package else name.split(".")[:-1]
+                    anchor = anchor[: len(anchor) - (node.level - 1)]
+                    base = ".".join(anchor + ([base] if base else []))
+                targets = [f"{base}.{alias.name}" if f"{base}.{alias.name}" in modules else base for alias in node.names]
+            for target in targets:
+                while target and target not in modules:  # `import a.b.c` of a non-module attribute
+                    target = target.rpartition(".")[0]
+                if target and target != name:
+                    graph[name].add(target)
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import circle as [m0, m1, ..., m0], or None (iterative depth-first search)."""
+    state: dict[str, int] = {}  # 1 on the current path, 2 done
+    for start in sorted(graph):
+        if state.get(start):
+            continue
+        path, stack = [start], [iter(sorted(graph[start]))]
+        state[start] = 1
+        while stack:
+            nxt = next(stack[-1], None)
+            if nxt is None:
+                state[path.pop()] = 2
+                stack.pop()
+            elif state.get(nxt) == 1:
+                return path[path.index(nxt):] + [nxt]
+            elif not state.get(nxt):
+                state[nxt] = 1
+                path.append(nxt)
+                stack.append(iter(sorted(graph.get(nxt, ()))))
+    return None
+
+
+def test_no_import_circle_in_the_tree():
+    graph = import_graph(REPO)
+    assert len(graph) > 50  # the walk found the tree
+    assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+
+
+def test_a_planted_circle_is_found(tmp_path):
+    pkg = tmp_path / "federated"
+    (pkg / "room").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "room" / "__init__.py").write_text("")
+    (pkg / "room" / "a.py").write_text("from federated.room import b\n")
+    (pkg / "room" / "b.py").write_text("def f():\n    from . import c\n")  # lazy and relative: still an edge
+    (pkg / "room" / "c.py").write_text("import federated.room.a\n")
+    (pkg / "d.py").write_text("from federated.room.a import something\n")
+    graph = import_graph(tmp_path, packages=("federated",))
+    assert graph["federated.d"] == {"federated.room.a"}
+    cycle = find_cycle(graph)
+    assert cycle is not None and set(cycle) == {"federated.room.a", "federated.room.b", "federated.room.c"}
+    (pkg / "room" / "c.py").write_text("import os\n")
+    assert find_cycle(import_graph(tmp_path, packages=("federated",))) is None
+
+
+# The layers, top to bottom; a module may import only from its own layer or below.
+LAYERS = (
+    ("benchmarks",),
+    ("federated.__main__",),
+    ("federated.pipelines",),
+    ("federated.federation", "federated.replay", "federated.report"),
+    ("federated.config",),
+    ("federated.model",),
+    ("federated.data", "federated.records"),
+    ("sim",),
+)
+
+
+def layer_of(module: str) -> int:
+    for rank, prefixes in enumerate(LAYERS):
+        if any(module == p or module.startswith(p + ".") for p in prefixes):
+            return rank
+    raise AssertionError(f"{module} belongs to no layer of LAYERS: add it")
+
+
+def room_of(module: str) -> str:
+    return next(p for prefixes in LAYERS for p in prefixes if module == p or module.startswith(p + "."))
+
+
+def test_dependencies_point_down():
+    graph = import_graph(REPO)
+    wrong = []
+    for module, targets in graph.items():
+        if module in ("federated", "federated.__init__"):
+            continue
+        for target in targets:
+            if target == "federated":
+                continue
+            up = layer_of(target) < layer_of(module)
+            sideways = (layer_of(target) == layer_of(module) and room_of(target) != room_of(module)
+                        and not module.startswith("benchmarks"))
+            if up or sideways:
+                wrong.append(f"{module} -> {target}")
+    assert not wrong, "imports against the layering:\n" + "\n".join(sorted(wrong))
+
+
+def test_sim_never_imports_federated():
+    graph = import_graph(REPO)
+    assert not [(m, t) for m, ts in graph.items() if m.startswith("sim") for t in ts if t.startswith("federated")]
