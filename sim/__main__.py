@@ -3,16 +3,22 @@
 ``generate`` validates every config (and builds every leader profile) before it runs
 SUMO, then writes ``$DRIVEFED_RESULTS/<experiment>/data/`` per experiment, atomically.
 ``watch`` replays one (vehicle, scenario) pair in sumo-gui through TraCI.
-Exit status: 0 done, 2 bad input (config or profile file), 1 simulation failure.
+Exit status: 0 done, 2 bad input (config or profile file), 1 simulation failure or a
+results folder that cannot be written (:class:`sim.atomic.WriteError`: one line naming the
+path and the OS reason), 130 interrupted (SIGINT), 143 terminated (SIGTERM). Every failure
+is one ``error:`` line on stderr, and the previous results stay as they were.
 """
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from tqdm import tqdm
 
+from sim.atomic import WriteError, check_folder
 from sim.config import ConfigError, load_config
 from sim.engine import SimulationError
 from sim.network import NetworkError
@@ -26,6 +32,7 @@ def _fail(message: str, code: int) -> int:
 
 def cmd_generate(paths: list[Path], backend: str) -> int:
     from sim.generate import generate, jobs, leader_profiles
+    from sim.recorder import results_dir
 
     try:
         configs = [load_config(p) for p in paths]
@@ -36,6 +43,11 @@ def cmd_generate(paths: list[Path], backend: str) -> int:
     names = [c.name for c in configs]
     if len(set(names)) != len(names):
         return _fail(f"two configs name the same experiment: {names}", 2)
+    try:
+        for cfg in configs:
+            check_folder(results_dir() / cfg.name / "data")
+    except WriteError as exc:
+        return _fail(str(exc), 1)
     total = sum(len(jobs(c)) for c in configs)
     with tqdm(total=total, desc="scenarios", unit="run") as bar:
         for cfg in configs:
@@ -44,7 +56,7 @@ def cmd_generate(paths: list[Path], backend: str) -> int:
                 bar.update()
             try:
                 folder = generate(cfg, backend=backend, on_job_done=done)
-            except (SimulationError, NetworkError) as exc:
+            except (SimulationError, NetworkError, WriteError) as exc:
                 return _fail(f"{cfg.path}: {exc} (previous results of {cfg.name!r} left as they were)", 1)
             tqdm.write(f"{cfg.name}: wrote {folder}")
     return 0
@@ -74,7 +86,30 @@ def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
     return 0
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that cleanup (staging folders) runs as for SIGINT."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` and run the command; interrupts end in one line and exit 130 / 143."""
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        return _fail("interrupted (SIGINT); previous results left as they were", 130)
+    except Terminated:
+        return _fail("terminated (SIGTERM); previous results left as they were", 143)
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)

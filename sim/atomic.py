@@ -1,15 +1,49 @@
 """Atomic writes: a reader sees the old file (or folder) or the new one, never half of one.
 
 Every file the project writes under ``results/`` goes through these two functions, so a
-failing run leaves the previous results intact (DESIGN.md, "Errors").
+failing run leaves the previous results intact (DESIGN.md, "Errors"). An OS failure
+(read-only folder, full disk, file-size limit, a file where a folder should be) is raised
+as :class:`WriteError`, naming the path the caller asked for and the OS reason; every CLI
+maps it to one line and exit status 1.
 """
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+
+
+class WriteError(OSError):
+    """Writing ``path`` failed; ``str()`` is one line: the path and the OS reason.
+
+    An :class:`OSError` (``errno``, ``strerror``, ``filename`` = the target path), so code
+    catching ``OSError`` keeps working.
+    """
+
+    def __init__(self, path: Path | str, exc: OSError):
+        super().__init__(exc.errno, exc.strerror or str(exc), str(path))
+        self.path = Path(path)
+        self.detail = exc.filename if exc.filename not in (None, str(path)) else None
+
+    def __str__(self) -> str:
+        where = f" ({self.detail})" if self.detail and self.errno == errno.ENOTDIR else ""
+        return f"cannot write {self.path}: {self.strerror}{where}"
+
+
+def check_folder(folder: Path) -> None:
+    """Raise :class:`WriteError` if ``folder`` cannot be a folder: it or an ancestor is a file.
+
+    Cheap pre-flight for CLIs, before the work whose result would be written there.
+    """
+    folder = Path(folder)
+    for p in (folder, *folder.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise WriteError(folder, NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(p)))
+            return
 
 
 def _umask() -> int:
@@ -22,11 +56,15 @@ def _umask() -> int:
 def write_atomic(path: Path, data: str | bytes) -> None:
     """Write ``data`` to ``path`` via a temp file in the same folder and ``os.replace``.
 
-    Text is written as UTF-8 with ``\\n`` line endings exactly as given.
+    Text is written as UTF-8 with ``\\n`` line endings exactly as given. An OS failure
+    raises :class:`WriteError` and leaves ``path`` as it was.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise WriteError(path, exc) from None
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; results are for everyone to read
         if isinstance(data, str):
@@ -36,8 +74,10 @@ def write_atomic(path: Path, data: str | bytes) -> None:
             with os.fdopen(fd, "wb") as fh:
                 fh.write(data)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and not isinstance(exc, WriteError):
+            raise WriteError(path, exc) from None
         raise
 
 
@@ -47,11 +87,15 @@ def replace_folder(folder: Path, fill: Callable[[Path], None]) -> None:
     ``fill`` writes into a hidden staging folder beside ``folder``; only when it returns is
     the old folder moved aside, the new one renamed in and the old one deleted. If ``fill``
     raises, the staging folder is removed and ``folder`` is untouched. If the process dies
-    between the two renames, the previous folder survives as ``.<name>.old-*``.
+    between the two renames, the previous folder survives as ``.<name>.old-*``. An OS
+    failure (also inside ``fill``) raises :class:`WriteError` naming ``folder``.
     """
     folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.tmp-"))
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.tmp-"))
+    except OSError as exc:
+        raise WriteError(folder, exc) from None
     old = staging.with_name(staging.name.replace(".tmp-", ".old-", 1))
     try:
         os.chmod(staging, 0o777 & ~_umask())  # mkdtemp makes 0700
@@ -59,9 +103,11 @@ def replace_folder(folder: Path, fill: Callable[[Path], None]) -> None:
         if folder.exists():
             os.replace(folder, old)
         os.replace(staging, folder)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(staging, ignore_errors=True)
         if old.exists() and not folder.exists():
             os.replace(old, folder)
+        if isinstance(exc, OSError) and not isinstance(exc, WriteError):
+            raise WriteError(folder, exc) from None
         raise
     shutil.rmtree(old, ignore_errors=True)

@@ -21,8 +21,12 @@ _FORMATS = ("%.3f",) + ("%.6f",) * (len(COLUMNS) - 1)
 
 
 def results_dir() -> Path:
-    """``$DRIVEFED_RESULTS`` or ``results/`` (relative to the working directory)."""
-    return Path(os.environ.get("DRIVEFED_RESULTS", "results"))
+    """``$DRIVEFED_RESULTS`` or ``results/`` (relative to the working directory).
+
+    An empty ``DRIVEFED_RESULTS=`` counts as unset (as the XDG base-directory variables
+    do): ``results/``, never the working directory itself.
+    """
+    return Path(os.environ.get("DRIVEFED_RESULTS") or "results")
 
 
 def trajectory_csv(traj: Trajectory, follower: int | str = 0) -> str:
