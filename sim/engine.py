@@ -26,8 +26,11 @@ from __future__ import annotations
 
 import collections
 import os
+import sys
+import tempfile
 import time as _time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -185,9 +188,7 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     if gui and os.name == "posix" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise SimulationError("sumo-gui needs a display, and neither DISPLAY nor WAYLAND_DISPLAY is set")
     try:
-        # traci retries a socket connection ~60 times by default; a SUMO that died at start
-        # (bad option, no display) should fail within seconds instead
-        api.start(cmd, numRetries=TRACI_RETRIES) if backend == "traci" else api.start(cmd)
+        _start(api, backend, binary, cmd)
     except Exception as exc:  # libsumo raises TraCIException / FatalTraCIError on a bad start
         raise SimulationError(f"SUMO failed to start ({binary}): {exc}") from None
     sumo_errors = tuple(e for e in (getattr(api, "TraCIException", None), getattr(api, "FatalTraCIError", None))
@@ -201,6 +202,50 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
             api.close()
         except Exception:  # already closed by a SUMO failure; nothing left to release
             pass
+
+
+def _start(api, backend: str, binary: str, cmd: list[str]) -> None:
+    """Start SUMO; on failure raise with SUMO's own message, not libsumo's bare "Process Error".
+
+    libsumo runs SUMO in this process, which prints why it cannot start on fd 2: that fd is
+    captured during the start (and passed on unchanged if SUMO starts). TraCI runs SUMO as
+    a child, whose ``--error-log`` is complete once it has exited.
+    """
+    if backend == "traci":
+        with tempfile.TemporaryDirectory(prefix="drivefed-sumo-") as logdir:
+            log = Path(logdir) / "errors.log"
+            try:
+                # traci retries a socket connection ~60 times by default; a SUMO that died at
+                # start (bad option, no display) should fail within seconds instead
+                api.start([binary, "--error-log", str(log), *cmd[1:]], numRetries=TRACI_RETRIES)
+            except Exception as exc:
+                raise SimulationError(_one_line(log.read_bytes() if log.exists() else b"") or str(exc)) from None
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            api.start(cmd)
+        except Exception as exc:
+            failure = exc
+        else:
+            failure = None
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read()
+    if failure is not None:
+        raise SimulationError(_one_line(text) or str(failure))
+    if text:
+        os.write(2, text)
+
+
+def _one_line(text: bytes) -> str:
+    """SUMO's messages on one line ("Error: ... In file ... At line/column ..."), at most 1000 characters."""
+    lines = text.decode("utf-8", errors="replace").splitlines()
+    return " ".join(line.strip() for line in lines if line.strip())[:1000]
 
 
 def _insert(api, vl0: float, ids: list[str], labels: list[str], lengths: np.ndarray, pos: np.ndarray,
