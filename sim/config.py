@@ -11,12 +11,23 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sim.network import LANE_SPEED
+
 PROFILE_KINDS = ("cruise", "decel", "accel", "oscillation", "csv")
+MAX_SAMPLES_PER_RUN = 1_000_000  # rows of one simulation (27.8 h at 0.1 s; ~80 MB of CSV)
+MIN_STEP_LENGTH = 0.001  # s: SUMO's time resolution (steps are whole milliseconds)
+MAX_NAME_LENGTH = 64
+# Vehicle, class and profile names name files (<vehicle>__<scenario>.csv): ASCII letters,
+# digits, '.', '-', '_', starting with a letter or digit, no '__' and no trailing '_' (so
+# the '__' separator splits a file name one way only).
+_NAME = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9.-]|_(?!_))*(?<!_)")
+SPEED_KEYS = ("speed", "speed_start", "speed_end", "speed_high", "speed_low")
 EXTRA_TABLES = ("model", "federated", "replay")
 
 # Allowed keys per profile kind: key -> (type, default or REQUIRED). Units in ProfileSpec.
@@ -181,6 +192,29 @@ class _Reader:
                 raise self.fail(where, f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
 
+def name_problem(name: Any) -> str | None:
+    """Why ``name`` cannot name a vehicle, class or scenario (None if it can)."""
+    if not isinstance(name, str) or not name:
+        return "must be a non-empty string"
+    if len(name) > MAX_NAME_LENGTH:
+        return f"is {len(name)} characters long, the limit is {MAX_NAME_LENGTH} (names name files)"
+    if not _NAME.fullmatch(name):
+        return ("names use ASCII letters, digits, '.', '-' and single '_', start with a letter or digit "
+                "and do not end with '_' (they name files <vehicle>__<scenario>.csv)")
+    return None
+
+
+def _shown(name: str) -> str:
+    """A name as it appears in a dotted key of a message (long names cut)."""
+    return name if len(name) <= 40 else f"{name[:40]}…"
+
+
+def _check_name(r: "_Reader", table: str, name: str) -> None:
+    problem = name_problem(name)
+    if problem:
+        raise r.fail(f"{table}.{_shown(name)}", f"bad name {_shown(name)!r}: {problem}")
+
+
 def _type_name(value: Any) -> str:
     return "missing" if value is None else type(value).__name__
 
@@ -215,10 +249,15 @@ def _parse_profile(r: _Reader, name: str, raw: Any) -> ProfileSpec:
             raise r.fail(where, f"must be a non-empty string, got {_type_name(value)} {value!r}")
         else:
             params[key] = value
+    for key in SPEED_KEYS:
+        if key in params and params[key] > LANE_SPEED:
+            raise r.fail(f"{prefix}.{key}", f"{params[key]} m/s is above the road's speed limit of {LANE_SPEED} m/s")
     _check_profile_shape(r, prefix, kind, params)
     if kind == "csv":
         csv_path = Path(params["path"])
         params["path"] = csv_path if csv_path.is_absolute() else (r.path.parent / csv_path)
+        if params["path"].is_dir():
+            raise r.fail(f"{prefix}.path", f"{params['path']} is a folder, not a CSV file")
         if not params["path"].is_file():
             raise r.fail(f"{prefix}.path", f"file not found: {params['path']}")
     return ProfileSpec(name=name, kind=kind, params=tuple(sorted(params.items())), source=r.path)
@@ -310,6 +349,10 @@ def load_config(path: str | Path) -> ExperimentConfig:
     step_length = _positive(r, r.number(raw.get("step_length", 0.1), "step_length"), "step_length")
     if step_length > 1.0:
         raise r.fail("step_length", f"must be <= 1 s, got {step_length}")
+    if step_length < MIN_STEP_LENGTH:
+        raise r.fail("step_length", f"must be >= {MIN_STEP_LENGTH} s (SUMO's time resolution), got {step_length}")
+    if abs(step_length / MIN_STEP_LENGTH - round(step_length / MIN_STEP_LENGTH)) > 1e-6:
+        raise r.fail("step_length", f"must be a whole number of milliseconds (SUMO's time resolution), got {step_length}")
     description = raw.get("description", "")
     if not isinstance(description, str):
         raise r.fail("description", f"must be a string, got {_type_name(description)}")
@@ -319,28 +362,32 @@ def load_config(path: str | Path) -> ExperimentConfig:
             raise r.fail(key, "missing")
         if not r.table(raw, key):
             raise r.fail(key, "must define at least one entry")
+    for key in ("profiles", "classes", "vehicles"):
+        for name in raw[key]:
+            _check_name(r, key, name)
     profiles = {n: _parse_profile(r, n, v) for n, v in raw["profiles"].items()}
     for name, spec in profiles.items():
-        if spec.duration is not None and round(spec.duration / step_length) < 2:
-            raise r.fail(f"profiles.{name}.duration", f"{spec.duration} s gives {round(spec.duration / step_length)} "
+        if spec.duration is None:
+            continue
+        samples = spec.duration / step_length
+        if round(samples) < 2:
+            raise r.fail(f"profiles.{name}.duration", f"{spec.duration} s gives {round(samples)} "
                          f"sample(s) at step_length {step_length} s; need at least 2 samples")
+        if samples > MAX_SAMPLES_PER_RUN:
+            raise r.fail(f"profiles.{name}.duration", f"{spec.duration:g} s gives {samples:.3g} samples at step_length "
+                         f"{step_length} s, above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
     classes = {n: _parse_class(r, n, v) for n, v in raw["classes"].items()}
     vehicles: dict[str, VehicleSpec] = {}
     for name, v in raw["vehicles"].items():
         prefix = f"vehicles.{name}"
         if not isinstance(v, dict):
             raise r.fail(prefix, f"must be a table, got {_type_name(v)}")
-        if "__" in name or not name.replace("_", "").replace("-", "").isalnum():
-            raise r.fail(prefix, "vehicle names use letters, digits, '-' and single '_' only (they name files)")
         r.check_keys(v, {"class", "train"}, prefix)
         cls = v.get("class")
         if cls not in classes:
             raise r.fail(f"{prefix}.class", f"class {cls!r} is not defined under [classes] (defined: {', '.join(classes)})")
         train = _names(r, v.get("train"), f"{prefix}.train", profiles, allow_empty=False)
         vehicles[name] = VehicleSpec(name=name, class_name=cls, train=train)
-    for name in profiles:
-        if "__" in name or not name.replace("_", "").replace("-", "").isalnum():
-            raise r.fail(f"profiles.{name}", "profile names use letters, digits, '-' and single '_' only (they name files)")
     test = _names(r, raw.get("test", []), "test", profiles, allow_empty=True)
     extra = {}
     for key in EXTRA_TABLES:

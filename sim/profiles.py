@@ -9,12 +9,14 @@ starting or ending off the grid is sampled, not rounded.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from pathlib import Path
 
 import numpy as np
 
-from sim.config import ProfileSpec
+from sim.config import MAX_SAMPLES_PER_RUN, ProfileSpec
+from sim.network import LANE_SPEED
 
 
 class ProfileError(ValueError):
@@ -38,7 +40,8 @@ def leader_speeds(spec: ProfileSpec, step_length: float) -> np.ndarray:
     """Leader speed (m/s) at t_k = k·step_length for the profile ``spec``."""
     p = dict(spec.params)
     if spec.kind == "csv":
-        return _csv_speeds(Path(p["path"]), p["time_column"], p["speed_column"], p["duration"], step_length)
+        return _csv_speeds(Path(p["path"]), p["time_column"], p["speed_column"], p["duration"], step_length,
+                           key=f"profiles.{spec.name}")
     duration = p["duration"]
     n = sample_count(duration, step_length)
     end = (n - 1) * step_length + 1.0  # np.interp holds the last knot beyond it
@@ -61,49 +64,70 @@ def leader_speeds(spec: ProfileSpec, step_length: float) -> np.ndarray:
     return _piecewise_linear(list(kt), list(kv), n, step_length)
 
 
+def _read_text(path: Path) -> str:
+    """A CSV file's text: UTF-8, a leading BOM (Excel writes one) dropped; errors name file and row."""
+    if path.is_dir():
+        raise ProfileError(f"{path}: is a folder, not a CSV file")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ProfileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        row = data.count(b"\n", 0, exc.start) + 1
+        raise ProfileError(f"{path}: row {row}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+
+
 def _csv_speeds(path: Path, time_column: str, speed_column: str, duration: float | None,
-                step_length: float) -> np.ndarray:
+                step_length: float, key: str = "profile") -> np.ndarray:
     """Read a recorded (time s, speed m/s) profile and resample it linearly to the step grid.
 
     Time is shifted to start at 0. Rows must have strictly increasing finite time and a
-    finite speed >= 0; the first offending row is named (row 1 is the header).
+    finite speed in [0, the road's limit]; the first offending row is named (row 1 is the
+    header). The resampled run may have at most ``MAX_SAMPLES_PER_RUN`` samples.
     """
-    try:
-        with path.open(newline="") as fh:
-            reader = csv.reader(fh)
-            header = next(reader, None)
-            if header is None:
-                raise ProfileError(f"{path}: empty file (expected a header with {time_column!r} and {speed_column!r})")
-            header = [h.strip() for h in header]
-            for col in (time_column, speed_column):
-                if col not in header:
-                    raise ProfileError(f"{path}: row 1: no column {col!r} in header {header}")
-            it, iv = header.index(time_column), header.index(speed_column)
-            times: list[float] = []
-            speeds: list[float] = []
-            for row_number, row in enumerate(reader, start=2):
-                if not row or all(not c.strip() for c in row):
-                    continue
-                try:
-                    t = float(row[it])
-                    v = float(row[iv])
-                except (ValueError, IndexError):
-                    raise ProfileError(f"{path}: row {row_number}: not a number in {row!r}") from None
-                if not math.isfinite(t) or not math.isfinite(v):
-                    raise ProfileError(f"{path}: row {row_number}: NaN or infinite value (time={row[it]}, speed={row[iv]})")
-                if v < 0:
-                    raise ProfileError(f"{path}: row {row_number}: negative speed {v} m/s")
-                if times and t <= times[-1]:
-                    raise ProfileError(f"{path}: row {row_number}: time {t} s is not after the previous row's {times[-1]} s")
-                times.append(t)
-                speeds.append(v)
-    except OSError as exc:
-        raise ProfileError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    text = _read_text(path)
+    with io.StringIO(text, newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None:
+            raise ProfileError(f"{path}: empty file (expected a header with {time_column!r} and {speed_column!r})")
+        header = [h.strip() for h in header]
+        for col in (time_column, speed_column):
+            if col not in header:
+                raise ProfileError(f"{path}: row 1: no column {col!r} in header {header}")
+        it, iv = header.index(time_column), header.index(speed_column)
+        times: list[float] = []
+        speeds: list[float] = []
+        for row_number, row in enumerate(reader, start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            try:
+                t = float(row[it])
+                v = float(row[iv])
+            except (ValueError, IndexError):
+                raise ProfileError(f"{path}: row {row_number}: not a number in {row!r}") from None
+            if not math.isfinite(t) or not math.isfinite(v):
+                raise ProfileError(f"{path}: row {row_number}: NaN or infinite value (time={row[it]}, speed={row[iv]})")
+            if v < 0:
+                raise ProfileError(f"{path}: row {row_number}: negative speed {v} m/s")
+            if v > LANE_SPEED:
+                raise ProfileError(f"{path}: row {row_number}: speed {v} m/s is above the road's speed limit "
+                                   f"of {LANE_SPEED} m/s")
+            if times and t <= times[-1]:
+                raise ProfileError(f"{path}: row {row_number}: time {t} s is not after the previous row's {times[-1]} s")
+            times.append(t)
+            speeds.append(v)
     if len(times) < 2:
         raise ProfileError(f"{path}: needs at least 2 data rows, has {len(times)}")
     t = np.asarray(times) - times[0]
     span = float(t[-1])
     if duration is None:
+        if span / step_length >= MAX_SAMPLES_PER_RUN:
+            raise ProfileError(f"{path}: the recording spans {span:g} s, {span / step_length:.3g} samples at step "
+                               f"{step_length} s, above the limit of {MAX_SAMPLES_PER_RUN} samples per run "
+                               f"(set {key}.duration to use part of it)")
         n = int(math.floor(span / step_length + 1e-9)) + 1  # every grid time inside the recording
     else:
         n = sample_count(duration, step_length)
