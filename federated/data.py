@@ -5,10 +5,12 @@ columns are ``time, leader_speed, leader_accel, speed, accel, gap`` (optionally 
 by ``leader_pos, pos``), SI units, one row per step; ``manifest.json`` lists every file
 with its vehicle, scenario, role(s) and row count. Every problem is a :class:`DataError`
 naming the file and, for values, the line (1-based, the header is line 1) and column.
+Files are UTF-8; a leading BOM (Excel writes one) is accepted.
 """
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,12 +60,7 @@ class ExperimentData:
 def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float, expected_rows: int | None = None) -> Trajectory:
     """Parse and validate one CSV file."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DataError(f"{path}: dataset file missing (run `make scenarios` for this experiment)") from None
-    except OSError as exc:
-        raise DataError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    text = _read_text(path, "dataset file")
     lines = text.splitlines()
     if not lines:
         raise DataError(f"{path}: empty file (no header)")
@@ -110,6 +107,67 @@ def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float,
                       col["speed"], col["accel"], col["gap"])
 
 
+def _read_text(path: Path, what: str) -> str:
+    """A file's UTF-8 text (a leading BOM dropped); a DataError names the file and, for bad bytes, the line."""
+    if path.is_dir():
+        raise DataError(f"{path}: is a folder, not a {what}")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(f"{path}: {what} missing (run `make scenarios` for this experiment)") from None
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise DataError(f"{path}: line {line}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+
+
+def _check_manifest(manifest: object, mpath: Path) -> dict:
+    """The manifest's schema (the keys this reader uses); a DataError names the file and the key."""
+    def fail(key: str, message: str) -> DataError:
+        return DataError(f"{mpath}: {key}: {message}")
+
+    def kind(value: object) -> str:
+        return type(value).__name__
+
+    if not isinstance(manifest, dict):
+        raise DataError(f"{mpath}: must be a JSON object, got {kind(manifest)}")
+    for key in ("experiment", "step_length", "vehicles", "files"):
+        if key not in manifest:
+            raise fail(key, "missing")
+    if not isinstance(manifest["experiment"], str):
+        raise fail("experiment", f"must be a string, got {kind(manifest['experiment'])}")
+    dt = manifest["step_length"]
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+        raise fail("step_length", f"must be a number > 0 (s), got {dt!r}")
+    for key in ("vehicles", "files"):
+        if not isinstance(manifest[key], dict):
+            raise fail(key, f"must be an object, got {kind(manifest[key])}")
+    for name, spec in manifest["vehicles"].items():
+        if not isinstance(spec, dict):
+            raise fail(f"vehicles.{name}", f"must be an object, got {kind(spec)}")
+        if not isinstance(spec.get("class", ""), str):
+            raise fail(f"vehicles.{name}.class", f"must be a string, got {kind(spec['class'])}")
+        for role in ("train", "test"):
+            names = spec.get(role, [])
+            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+                raise fail(f"vehicles.{name}.{role}", f"must be a list of scenario names, got {names!r}")
+    for fname, entry in manifest["files"].items():
+        where = f"files.{fname}"
+        if not isinstance(entry, dict):
+            raise fail(where, f"must be an object, got {kind(entry)}")
+        for key in ("vehicle", "scenario"):
+            value = entry.get(key)
+            if not isinstance(value, str) or not value or "/" in value or "\\" in value or value.startswith("."):
+                raise fail(f"{where}.{key}", f"must be a plain name, got {value!r}")
+        rows = entry.get("rows")
+        if rows is not None and (isinstance(rows, bool) or not isinstance(rows, int) or rows < 0):
+            raise fail(f"{where}.rows", f"must be an integer >= 0, got {rows!r}")
+    return manifest
+
+
 def _roles(entry: dict, where: str) -> set[str]:
     role = entry.get("roles", entry.get("role"))
     roles = {role} if isinstance(role, str) else set(role) if isinstance(role, list) else None
@@ -125,15 +183,11 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
     """
     data_dir = Path(data_dir)
     mpath = data_dir / "manifest.json"
+    text = _read_text(mpath, "manifest")
     try:
-        manifest = json.loads(mpath.read_text())
-    except FileNotFoundError:
-        raise DataError(f"{mpath}: manifest missing (run `make scenarios` for this experiment)") from None
+        manifest = _check_manifest(json.loads(text), mpath)
     except json.JSONDecodeError as exc:
         raise DataError(f"{mpath}: not valid JSON: {exc}") from None
-    for key in ("experiment", "step_length", "vehicles", "files"):
-        if key not in manifest:
-            raise DataError(f"{mpath}: key {key!r} missing")
     if experiment is not None and manifest["experiment"] != experiment:
         raise DataError(f"{mpath}: experiment is {manifest['experiment']!r}, expected {experiment!r}")
     dt = float(manifest["step_length"])
