@@ -39,11 +39,16 @@ def check_folder(folder: Path) -> None:
     Cheap pre-flight for CLIs, before the work whose result would be written there.
     """
     folder = Path(folder)
-    for p in (folder, *folder.parents):
-        if p.exists():
-            if not p.is_dir():
-                raise WriteError(folder, NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(p)))
-            return
+    if folder.exists() and not folder.is_dir():
+        raise WriteError(folder, NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(folder)))
+    _check_parent(folder)
+
+
+def _check_parent(target: Path) -> None:
+    """``target``'s folder cannot be made when a file stands in its place (mkdir says only "File exists")."""
+    parents = [p for p in target.parents if p.exists()][:1]
+    if parents and not parents[0].is_dir():
+        raise WriteError(target, NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(parents[0])))
 
 
 def _umask() -> int:
@@ -60,6 +65,7 @@ def write_atomic(path: Path, data: str | bytes) -> None:
     raises :class:`WriteError` and leaves ``path`` as it was.
     """
     path = Path(path)
+    _check_parent(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -91,6 +97,7 @@ def replace_folder(folder: Path, fill: Callable[[Path], None]) -> None:
     failure (also inside ``fill``) raises :class:`WriteError` naming ``folder``.
     """
     folder = Path(folder)
+    _check_parent(folder)
     try:
         folder.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.tmp-"))

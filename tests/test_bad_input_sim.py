@@ -307,3 +307,26 @@ def test_signal_during_generate(earlier, sig, code, word):
     config = write_case(root, f"signal_{code}", sub("duration = 3.0", "duration = 20000.0"))
     outcome = run_cli([*GENERATE, config], env=env, signal=sig, signal_after="scenarios", signal_delay=1.0)
     check_failure(outcome, code, [word], before=before, results=results)
+
+
+def test_write_error_is_an_oserror_naming_the_target(tmp_path):
+    """sim.atomic.WriteError: an OSError whose one-line str names the path asked for and the reason."""
+    from sim.atomic import WriteError, replace_folder, write_atomic
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(WriteError) as caught:
+        write_atomic(blocker / "metrics.json", "{}")
+    exc = caught.value
+    assert isinstance(exc, OSError) and exc.filename == str(blocker / "metrics.json")
+    assert str(exc) == f"cannot write {blocker / 'metrics.json'}: Not a directory ({blocker})"
+
+    def fill(staging: Path) -> None:
+        (staging / "a.csv").write_text("new")
+        raise FileNotFoundError(2, "No such file or directory", str(staging / "b.csv"))
+
+    replace_folder(tmp_path / "data", lambda d: (d / "a.csv").write_text("old"))
+    with pytest.raises(WriteError, match=r"cannot write .*/data: No such file or directory$"):
+        replace_folder(tmp_path / "data", fill)
+    assert (tmp_path / "data" / "a.csv").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "file"]
