@@ -169,12 +169,14 @@ def start_supernode(
     host: str = "127.0.0.1",
     root_certificates: Path | None = None,
     auth_private_key: Path | None = None,
+    max_retries: int | None = None,
     ready_timeout: float = 60.0,
 ) -> Managed:
     """Start one ``flower-supernode`` connecting to ``superlink`` (``host:port``).
 
     ``port`` is the node's own local Runtime API port (distinct per node on a machine);
-    ``node_config`` tells the ClientApp which vehicle this node is.
+    ``node_config`` tells the ClientApp which vehicle this node is. ``max_retries``: give
+    up connecting after that many retries (Flower's default: retry forever).
     """
     argv = [flower_executable("flower-supernode"), "--superlink", superlink]
     argv += ["--host", host, "--port", str(port), "--node-config", config_arg(node_config)]
@@ -184,6 +186,8 @@ def start_supernode(
         argv += ["--root-certificates", str(root_certificates)]
     if auth_private_key is not None:
         argv += ["--auth-supernode-private-key", str(auth_private_key)]
+    if max_retries is not None:
+        argv += ["--max-retries", str(max_retries)]
     proc = procs.start(name, argv)
     procs.wait_log(proc, "Starting Flower SuperNode", ready_timeout)
     return proc

@@ -1,0 +1,179 @@
+"""TLS and SuperNode authentication with real Flower processes on 127.0.0.1 (smoke config).
+
+One authenticated TLS deployment (``SecureLocalDeployment``: ``--enable-supernode-auth``,
+keys registered with ``flwr supernode register``) runs a round and personalization and must
+equal the in-process runner. Before the run, three intruder SuperNodes dial the same
+SuperLink and must be refused: one impersonating vehicle a1 with an unregistered key, one
+without TLS, one trusting another CA. A second SuperLink with an expired certificate is
+refused by a SuperNode and by the ``flwr`` CLI. Certificates are made in the test.
+"""
+from __future__ import annotations
+
+import datetime as dt
+from pathlib import Path
+
+import pytest
+
+import federated.flower_app as flower_app
+from federated.flower import tls
+from federated.flower.deploy import SecureLocalDeployment, register_supernode
+from federated.flower.launch import FlowerError, flower_environment, start_superlink, start_supernode, write_connection
+from federated.flower.processes import ProcessSet, free_ports, pids_with_env
+from federated.runner import run_inprocess
+from test_flower_runs import (  # noqa: F401 (smoke_data is a fixture)
+    assert_no_flower_processes_left, assert_params_close, fleet, own_data_only, results_at, smoke_data)
+
+REFUSED_WITHIN = 60.0  # s for a refused SuperNode to give up and exit
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> tls.CertFolder:
+    """CA, server certificate for 127.0.0.1/localhost, keys for a1, p1 and an intruder."""
+    return tls.generate(tmp_path_factory.mktemp("certs"), ["a1", "p1", "intruder"])
+
+
+@pytest.fixture(scope="module")
+def wrong_ca(tmp_path_factory) -> Path:
+    """The certificate of a second CA, which did not sign the SuperLink's certificate."""
+    _, cert = tls.certificate_authority("another CA")
+    return tls.write_cert_pem(tmp_path_factory.mktemp("wrong_ca") / "ca.crt", cert)
+
+
+class WithIntruders:
+    """A :class:`SecureLocalDeployment` plus SuperNodes that dial it before the run is
+    submitted and must have exited (refused) by then."""
+
+    def __init__(self, deployment: SecureLocalDeployment, intruders: dict[str, dict]):
+        self.deployment, self.intruders = deployment, intruders
+        self.exit_codes: dict[str, int] = {}
+
+    def start(self, procs, home, vehicles):
+        connection = self.deployment.start(procs, home, vehicles)
+        started = {name: start_supernode(procs, name=name, superlink=connection.address, port=free_ports(1)[0],
+                                         node_config={"vehicle": "a1"}, max_retries=0, **options)
+                   for name, options in self.intruders.items()}
+        for name, proc in started.items():
+            self.exit_codes[name] = proc.popen.wait(timeout=REFUSED_WITHIN)
+        return connection
+
+
+@pytest.fixture(scope="module")
+def secure_run(smoke_data, certs, wrong_ca, tmp_path_factory):
+    """In-process reference and the authenticated TLS run (1 round + personalization)."""
+    work = tmp_path_factory.mktemp("tls_work")
+    with results_at(smoke_data):
+        setup, _, clients, template, strategy = fleet("linear")
+        seen = []
+        reference = run_inprocess(clients, template.get_shared(), strategy, 1, progress=False,
+                                  on_round=lambda r, p: seen.append(p))
+        own = {c.vehicle: {"results-dir": str(own_data_only(smoke_data, c.vehicle, work.parent / f"tls_node_{c.vehicle}"))}
+               for c in clients}
+    federation = WithIntruders(SecureLocalDeployment(certs, per_vehicle=own), {
+        "unregistered": {"root_certificates": certs.ca_cert, "auth_private_key": certs.node_private_key("intruder")},
+        "insecure": {},  # plain HTTP and no key: Flower would self-register it if the link allowed
+        "insecure-with-key": {"auth_private_key": certs.node_private_key("a1")},
+        "wrong-ca": {"root_certificates": wrong_ca, "auth_private_key": certs.node_private_key("a1")},
+    })
+    with results_at(work.parent / "tls_coordinator"):
+        result = flower_app.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
+                                       setup=setup, mean="linear", federation=federation, work_dir=work,
+                                       connect_timeout=90)
+    return {"clients": clients, "seen": seen, "reference": reference, "result": result, "work": work,
+            "exit_codes": federation.exit_codes}
+
+
+def _log(work: Path, name: str) -> str:
+    return (work / "logs" / f"{name}.log").read_text()
+
+
+@pytest.mark.slow
+def test_authenticated_tls_federation_matches_inprocess(secure_run):
+    work, result = secure_run["work"], secure_run["result"]
+    assert_no_flower_processes_left(work)
+    superlink = _log(work, "superlink")
+    assert "Uvicorn running on https://127.0.0.1:" in superlink  # TLS on the one port
+    assert "SuperNode authentication is disabled" not in superlink
+    registered = dict(line.split() for line in _log(work, "registered").splitlines())
+    # the fleet is exactly the registered nodes, one per vehicle
+    assert {v: str(n) for v, n in result.fleet.items()} == registered
+    for vehicle in ("a1", "p1"):
+        assert f"SuperNode ID: {registered[vehicle]}" in _log(work, f"supernode-{vehicle}")
+    assert_params_close(secure_run["seen"][0], result.round_params[0])
+    assert_params_close(secure_run["reference"].params, result.params)
+    for client in secure_run["clients"]:
+        assert_params_close(client.personalize(result.params).get_shared(), result.personalized[client.vehicle])
+
+
+@pytest.mark.slow
+def test_a_supernode_with_an_unregistered_key_is_refused(secure_run):
+    """It claims to be a1; had it got in, a1 would have identified twice and the run failed."""
+    work = secure_run["work"]
+    assert secure_run["exit_codes"]["unregistered"] != 0
+    log = _log(work, "unregistered")
+    assert "Failed to initialize the connection to the SuperLink" in log
+    assert "[code: 2004] Failed to activate SuperNode" in log
+    assert "No SuperNode found with the given public key" in _log(work, "superlink")
+    assert "SuperNode ID:" not in log
+    assert [r.replied for r in secure_run["result"].history] == [["a1", "p1"]]  # the round went on without it
+
+
+@pytest.mark.slow
+def test_a_supernode_without_tls_is_refused(secure_run):
+    work = secure_run["work"]
+    assert secure_run["exit_codes"]["insecure"] != 0
+    log = _log(work, "insecure")
+    assert "Starting insecure channel" in log  # it really tried plain HTTP
+    assert "Failed to initialize the connection to the SuperLink" in log
+    assert "Server disconnected without sending a response" in log  # the TLS port, not an API error
+    assert "[code:" not in log and "SuperNode ID:" not in log
+
+
+@pytest.mark.slow
+def test_a_supernode_with_a_key_but_without_tls_refuses_to_start(secure_run):
+    """Flower's SuperNode itself will not send an authenticated identity over plain HTTP."""
+    assert secure_run["exit_codes"]["insecure-with-key"] != 0
+    log = _log(secure_run["work"], "insecure-with-key")
+    assert "Exit Code: 303" in log  # SUPERNODE_STARTED_WITHOUT_TLS_BUT_NODE_AUTH_ENABLED
+    assert "the SuperNode's private key is provided for authentication" in log
+    assert "requires a secure TLS connection" in log and "SuperNode ID:" not in log
+
+
+@pytest.mark.slow
+def test_a_supernode_trusting_another_ca_is_refused(secure_run):
+    work = secure_run["work"]
+    assert secure_run["exit_codes"]["wrong-ca"] != 0
+    log = _log(work, "wrong-ca")
+    assert "Failed to initialize the connection to the SuperLink" in log
+    assert "CERTIFICATE_VERIFY_FAILED" in log and "unable to get local issuer certificate" in log
+    assert "SuperNode ID:" not in log
+
+
+@pytest.mark.slow
+def test_an_expired_server_certificate_is_refused(certs, tmp_path):
+    """A SuperLink whose certificate (signed by the CA the clients trust) expired yesterday:
+    a SuperNode refuses it naming the expiry; the flwr CLI cannot register a key with it."""
+    ca_key, ca_cert = tls.certificate_authority()
+    expired = tls.CertFolder(tmp_path / "expired")
+    tls.write_key_pem(expired.ca_key, ca_key)
+    tls.write_cert_pem(expired.ca_cert, ca_cert)
+    key, cert = tls.server_certificate(ca_key, ca_cert, days=1,
+                                       not_before=dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=2))
+    tls.write_key_pem(expired.server_key, key)
+    tls.write_cert_pem(expired.server_cert, cert)
+    home = tmp_path / "flwr-home"
+    env = flower_environment(home)
+    port, node_port = free_ports(2)
+    with ProcessSet(tmp_path / "logs", env=env, also_marked_by=[f"FLWR_HOME={home}"]) as procs:
+        start_superlink(procs, port=port, tls=expired.tls, enable_supernode_auth=True)
+        write_connection(home, "expired", f"127.0.0.1:{port}", insecure=False, root_certificates=expired.ca_cert)
+        with pytest.raises(FlowerError, match="Connection to the SuperLink is unavailable"):
+            register_supernode(procs.env, "expired", certs.node_public_key("a1"))
+        node = start_supernode(procs, name="supernode-a1", superlink=f"127.0.0.1:{port}", port=node_port,
+                               node_config={"vehicle": "a1"}, root_certificates=expired.ca_cert,
+                               auth_private_key=certs.node_private_key("a1"), max_retries=0)
+        assert node.popen.wait(timeout=REFUSED_WITHIN) != 0
+    log = node.log_path.read_text()
+    assert "Exit Code: 305" in log and "Failed to initialize the connection to the SuperLink" in log
+    assert "CERTIFICATE_VERIFY_FAILED" in log and "certificate has expired" in log
+    assert "SuperNode ID:" not in log
+    assert not pids_with_env(f"FLWR_HOME={home}")
