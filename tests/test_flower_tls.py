@@ -2,9 +2,10 @@
 
 One authenticated TLS deployment (``SecureLocalDeployment``: ``--enable-supernode-auth``,
 keys registered with ``flwr supernode register``) runs a round and personalization and must
-equal the in-process runner. Before the run, three intruder SuperNodes dial the same
-SuperLink and must be refused: one impersonating vehicle a1 with an unregistered key, one
-without TLS, one trusting another CA. A second SuperLink with an expired certificate is
+equal the in-process runner. Before the run, intruder SuperNodes, all claiming to be vehicle
+a1, dial the same SuperLink and must be refused: one with an unregistered key, one with no
+key (self-registration, which only ``--enable-supernode-auth`` refuses: without the flag it
+joins), two without TLS, one trusting another CA. A second SuperLink with an expired certificate is
 refused by a SuperNode and by the ``flwr`` CLI. Certificates are made in the test.
 """
 from __future__ import annotations
@@ -13,6 +14,8 @@ import datetime as dt
 from pathlib import Path
 
 import pytest
+from cryptography import x509
+from cryptography.hazmat.primitives import serialization
 
 import federated.flower_app as flower_app
 from federated.flower import tls
@@ -20,8 +23,9 @@ from federated.flower.deploy import SecureLocalDeployment, register_supernode
 from federated.flower.launch import FlowerError, flower_environment, start_superlink, start_supernode, write_connection
 from federated.flower.processes import ProcessSet, free_ports, pids_with_env
 from federated.runner import run_inprocess
+from test_flower_cli import _cli
 from test_flower_runs import (  # noqa: F401 (smoke_data is a fixture)
-    assert_no_flower_processes_left, assert_params_close, fleet, own_data_only, results_at, smoke_data)
+    SMOKE, assert_no_flower_processes_left, assert_params_close, fleet, own_data_only, results_at, smoke_data)
 
 REFUSED_WITHIN = 60.0  # s for a refused SuperNode to give up and exit
 
@@ -70,6 +74,7 @@ def secure_run(smoke_data, certs, wrong_ca, tmp_path_factory):
                for c in clients}
     federation = WithIntruders(SecureLocalDeployment(certs, per_vehicle=own), {
         "unregistered": {"root_certificates": certs.ca_cert, "auth_private_key": certs.node_private_key("intruder")},
+        "self-registering": {"root_certificates": certs.ca_cert},  # no key: asks the Fleet API to register it
         "insecure": {},  # plain HTTP and no key: Flower would self-register it if the link allowed
         "insecure-with-key": {"auth_private_key": certs.node_private_key("a1")},
         "wrong-ca": {"root_certificates": wrong_ca, "auth_private_key": certs.node_private_key("a1")},
@@ -115,6 +120,16 @@ def test_a_supernode_with_an_unregistered_key_is_refused(secure_run):
     assert "No SuperNode found with the given public key" in _log(work, "superlink")
     assert "SuperNode ID:" not in log
     assert [r.replied for r in secure_run["result"].history] == [["a1", "p1"]]  # the round went on without it
+
+
+@pytest.mark.slow
+def test_a_supernode_registering_itself_is_refused(secure_run):
+    """Without --enable-supernode-auth Flower lets a keyless node register itself and join."""
+    assert secure_run["exit_codes"]["self-registering"] != 0
+    log = _log(secure_run["work"], "self-registering")
+    assert "Failed to initialize the connection to the SuperLink" in log
+    assert "[code: 2001] SuperNode authentication is enabled. All SuperNodes must be registered via the CLI" in log
+    assert "SuperNode ID:" not in log
 
 
 @pytest.mark.slow
@@ -177,3 +192,45 @@ def test_an_expired_server_certificate_is_refused(certs, tmp_path):
     assert "CERTIFICATE_VERIFY_FAILED" in log and "certificate has expired" in log
     assert "SuperNode ID:" not in log
     assert not pids_with_env(f"FLWR_HOME={home}")
+
+
+# -- certificates and the user command (no Flower process) ------------------------------------
+
+def test_generated_certificates_chain_to_the_ca_and_name_the_hosts(tmp_path):
+    folder = tls.generate(tmp_path / "certs", ["a1"], hosts=["10.0.0.5", "coordinator.lan"])
+    ca = x509.load_pem_x509_certificate(folder.ca_cert.read_bytes())
+    server = x509.load_pem_x509_certificate(folder.server_cert.read_bytes())
+    server.verify_directly_issued_by(ca)
+    assert tls.server_hosts(folder.server_cert) == ["10.0.0.5", "coordinator.lan"]
+    for private in (folder.ca_key, folder.server_key, folder.node_private_key("a1")):
+        assert private.stat().st_mode & 0o077 == 0, private  # private keys: owner only
+    key = serialization.load_ssh_private_key(folder.node_private_key("a1").read_bytes(), None)
+    public = serialization.load_ssh_public_key(folder.node_public_key("a1").read_bytes())
+    assert key.curve.name == public.curve.name == "secp384r1"
+    assert key.public_key().public_numbers() == public.public_numbers()
+    before = {p: p.read_bytes() for p in folder.root.rglob("*") if p.is_file()}
+    tls.generate(folder.root, ["a1", "p1"])  # a second call keeps every file, adds p1
+    assert all(p.read_bytes() == data for p, data in before.items())
+    assert folder.node_public_key("p1").is_file()
+    folder.ca_key.unlink()
+    folder.server_cert.unlink()
+    with pytest.raises(FileNotFoundError, match="ca.crt and ca.key go together"):
+        tls.generate(folder.root, ["a1"])
+
+
+def test_certs_command_writes_the_folder_and_prints_the_deployment(tmp_path):
+    done = _cli("certs", str(SMOKE), "--certs", str(tmp_path / "certs"), "--host", "10.0.0.5", results=tmp_path / "r",
+                timeout=120)
+    assert done.returncode == 0, done.stderr
+    folder = tls.CertFolder(tmp_path / "certs")
+    folder.check(["a1", "p1"])
+    out = done.stdout
+    assert f"--ssl-ca-certfile {folder.ca_cert} \\\n    --ssl-certfile {folder.server_cert} --ssl-keyfile {folder.server_key}" in out
+    assert "--enable-supernode-auth" in out
+    assert f"flwr supernode register {folder.node_public_key('p1')} drivefed" in out
+    assert f"--superlink 10.0.0.5:9092 --root-certificates {folder.ca_cert}" in out
+    assert f"--auth-supernode-private-key {folder.node_private_key('a1')}" in out
+    # a local deployment dials 127.0.0.1, which this certificate does not name
+    local = _cli("secure-local", str(SMOKE), "--certs", str(folder.root), results=tmp_path / "r", timeout=120)
+    assert local.returncode == 1
+    assert f"{folder.server_cert}: the certificate names ['10.0.0.5'], not 127.0.0.1" in local.stderr

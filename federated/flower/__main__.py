@@ -1,4 +1,4 @@
-"""``python -m federated.flower {run,local} CONFIG``: the federation alone, on Flower.
+"""``python -m federated.flower {run,local,secure-local,certs} CONFIG``: the federation alone, on Flower.
 
 - ``run``: Algorithm 1 and personalization for the config's fleet on a running SuperLink
   (``--superlink HOST:PORT``, TLS with ``--root-certificates CA.pem``) whose SuperNodes
@@ -6,6 +6,10 @@
   The coordinator needs the config only, no dataset.
 - ``local``: the same on a SuperLink and one SuperNode per vehicle started here on
   127.0.0.1 (what ``run`` does across machines, on one), all stopped afterwards.
+- ``secure-local``: ``local`` with TLS and SuperNode authentication, certificates and keys
+  in ``--certs DIR`` (made there if missing; see ``federated.flower.deploy``).
+- ``certs``: make CA, server certificate (``--host``, repeatable) and one key pair per
+  vehicle in ``--certs DIR`` and print the commands for a deployment across machines.
 
 Writes ``--out`` (default ``$DRIVEFED_RESULTS/<experiment>/flower/<method>.json``): θ̂
 after every round, the round records (who replied, was missing, rejected and why), θ_personal
@@ -20,6 +24,8 @@ from pathlib import Path
 
 from sim.config import ConfigError
 
+from federated.flower import tls
+from federated.flower.deploy import SecureLocalDeployment, deployment_commands
 from federated.flower.federations import ExistingSuperLink, LocalDeployment, Simulation
 from federated.flower.launch import write_atomic
 from federated.strategy import FederationError
@@ -46,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     for name, text in (("run", "on a running SuperLink (or the simulation engine)"),
-                       ("local", "on a SuperLink + one SuperNode per vehicle started on 127.0.0.1")):
+                       ("local", "on a SuperLink + one SuperNode per vehicle started on 127.0.0.1"),
+                       ("secure-local", "as local, with TLS and SuperNode authentication")):
         cmd = sub.add_parser(name, help=f"federate the config's fleet {text}")
         cmd.add_argument("config", type=Path)
         cmd.add_argument("--mean", choices=sorted(MEANS), default="zero",
@@ -57,6 +64,14 @@ def main(argv: list[str] | None = None) -> int:
         if name == "run":
             cmd.add_argument("--superlink", default=None, help="HOST:PORT of the SuperLink")
             cmd.add_argument("--root-certificates", type=Path, default=None, help="CA certificate (TLS)")
+        if name == "secure-local":
+            cmd.add_argument("--certs", type=Path, required=True, help="certificate folder (what is missing is made)")
+    certs = sub.add_parser("certs", help="make certificates and vehicle keys, print the deployment commands")
+    certs.add_argument("config", type=Path)
+    certs.add_argument("--certs", type=Path, required=True, help="folder for CA, server certificate, node keys")
+    certs.add_argument("--host", action="append", default=None,
+                       help="address vehicles dial, for the server certificate (repeat; default 127.0.0.1, localhost)")
+    certs.add_argument("--port", type=int, default=9092, help="SuperLink port in the printed commands")
     args = parser.parse_args(argv)
 
     from federated.flower.runner import run_fleet
@@ -68,8 +83,20 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if args.command in ("certs", "secure-local"):
+        hosts = (args.host or tls.DEFAULT_HOSTS) if args.command == "certs" else tls.DEFAULT_HOSTS
+        try:
+            folder = tls.generate(args.certs, setup.experiment.vehicles, hosts)
+        except (OSError, ValueError) as exc:
+            print(f"error: {args.certs}: {exc}", file=sys.stderr)
+            return 2
+        if args.command == "certs":
+            print(deployment_commands(folder, setup.experiment.vehicles, args.config.resolve(), hosts[0], args.port))
+            return 0
     if args.command == "local":
         federation = LocalDeployment()
+    elif args.command == "secure-local":
+        federation = SecureLocalDeployment(folder)
     elif args.superlink:
         federation = ExistingSuperLink(args.superlink, args.root_certificates)
     else:

@@ -21,7 +21,7 @@ from federated.flower.federations import CONNECTION, Connection, _with_free_port
 from federated.flower.launch import (FlowerError, _cli, _json_output, config_arg, start_superlink, start_supernode,
                                      write_connection)
 from federated.flower.processes import ProcessSet
-from federated.flower.tls import CertFolder
+from federated.flower.tls import CertFolder, server_hosts
 
 
 def register_supernode(env: Mapping[str, str], connection: str, public_key: Path, name: str | None = None) -> int:
@@ -54,6 +54,10 @@ class SecureLocalDeployment:
 
     def start(self, procs: ProcessSet, home: Path, vehicles: Sequence[str]) -> Connection:
         self.certs.check(vehicles)
+        hosts = server_hosts(self.certs.server_cert)
+        if "127.0.0.1" not in hosts:
+            raise FlowerError(f"{self.certs.server_cert}: the certificate names {hosts}, not 127.0.0.1, which a local"
+                              " deployment dials; make one for 127.0.0.1 in another folder")
 
         def launch(ports):
             start_superlink(procs, port=ports[0], tls=self.certs.tls, enable_supernode_auth=True,
@@ -101,9 +105,10 @@ def deployment_commands(certs: CertFolder, vehicles: Sequence[str], config: Path
         f'#   root-certificates = "{certs.ca_cert}"',
     ]
     lines += [f"flwr supernode register {q(certs.node_public_key(v))} drivefed --name {q(v)}" for v in vehicles]
-    lines += ["", "# 3 - on each vehicle's machine (its own config and results paths there)"]
+    lines += ["", "# 3 - on each vehicle's machine, with ca.crt and its own key (paths there); its data in",
+              '#     results-dir (absolute; add results-dir="..." to --node-config), else $DRIVEFED_RESULTS or ./results']
     for vehicle in vehicles:
-        node_config = config_arg({"vehicle": vehicle, "experiment": str(config), "results-dir": "results"})
+        node_config = config_arg({"vehicle": vehicle, "experiment": str(config)})
         lines += [f"flower-supernode --superlink {address} --root-certificates {q(certs.ca_cert)} \\",
                   f"    --auth-supernode-private-key {q(certs.node_private_key(vehicle))} \\",
                   f"    --node-config {q(node_config)}"]
