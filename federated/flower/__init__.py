@@ -12,8 +12,10 @@
 | ``federations`` | simulation engine, local SuperLink + SuperNodes, or an existing SuperLink |
 | ``launch`` | starting ``flower-superlink``/``flower-supernode``, ``flwr run``/``log``/``ls`` |
 | ``processes`` | process sets: tagged sessions, readiness waits, stop everything |
+| ``tls`` | CA, SuperLink certificate and SuperNode key pairs (``cryptography``), a certificate folder |
+| ``deploy`` | ``SecureLocalDeployment`` (TLS + SuperNode authentication), key registration, multi-machine commands |
 | ``runner`` | ``run_flower``: the coordinator side, same call and result as ``run_inprocess`` |
-| ``__main__`` | ``python -m federated.flower run|local CONFIG``: the federation alone (coordinator needs no data) |
+| ``__main__`` | ``python -m federated.flower run|local|secure-local|certs CONFIG``: the federation alone (coordinator needs no data) |
 
 Importing it needs the ``flower`` extra (``pip install -e '.[flower]'``).
 """

@@ -10,6 +10,7 @@ returns the :class:`Connection` that ``flwr run`` uses.
 - :class:`LocalDeployment`: a deployment SuperLink plus one ``flower-supernode`` process
   per vehicle, all on 127.0.0.1 with free ports, insecure (what the deployment test
   runs; a multi-machine fleet runs the same programs with other addresses and TLS).
+  With TLS and SuperNode authentication: :class:`federated.flower.deploy.SecureLocalDeployment`.
 - :class:`ExistingSuperLink`: a SuperLink (and SuperNodes) someone else runs; nothing
   is started.
 """
