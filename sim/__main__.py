@@ -1,7 +1,8 @@
 """Command line: ``python -m sim generate CONFIG...`` and ``python -m sim watch CONFIG VEHICLE SCENARIO``.
 
-``generate`` validates every config (and builds every leader profile) before it runs
-SUMO, then writes ``$DRIVEFED_RESULTS/<experiment>/data/`` per experiment, atomically.
+``generate`` validates every config (builds every leader profile, imports every
+``[recorded]`` file) before it runs SUMO, then writes ``$DRIVEFED_RESULTS/<experiment>/data/``
+per experiment, atomically; an experiment on recorded data runs no SUMO.
 ``watch`` replays one (vehicle, scenario) pair in sumo-gui through TraCI.
 Exit status: 0 done, 2 bad input (config or profile file), 1 simulation failure.
 """
@@ -26,12 +27,16 @@ def _fail(message: str, code: int) -> int:
 
 def cmd_generate(paths: list[Path], backend: str) -> int:
     from sim.generate import generate, jobs, leader_profiles
+    from sim.recorded import load_recorded
 
+    recorded = {}
     try:
         configs = [load_config(p) for p in paths]
         for cfg in configs:
             leader_profiles(cfg)
-    except (ConfigError, ProfileError) as exc:
+            if cfg.recorded is not None:  # import (and refuse) every recorded file before writing anything
+                recorded[cfg.path] = load_recorded(cfg)
+    except (ConfigError, ProfileError) as exc:  # sim.openacc.OpenACCError is a ConfigError
         return _fail(str(exc), 2)
     names = [c.name for c in configs]
     if len(set(names)) != len(names):
@@ -43,7 +48,7 @@ def cmd_generate(paths: list[Path], backend: str) -> int:
                 bar.set_postfix_str(f"{cfg.name}: {job.vehicle}/{job.scenario}")
                 bar.update()
             try:
-                folder = generate(cfg, backend=backend, on_job_done=done)
+                folder = generate(cfg, backend=backend, on_job_done=done, recorded=recorded.get(cfg.path))
             except (SimulationError, NetworkError) as exc:
                 return _fail(f"{cfg.path}: {exc} (previous results of {cfg.name!r} left as they were)", 1)
             tqdm.write(f"{cfg.name}: wrote {folder}")

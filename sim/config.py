@@ -18,6 +18,8 @@ from typing import Any
 
 PROFILE_KINDS = ("cruise", "decel", "accel", "oscillation", "csv")
 EXTRA_TABLES = ("model", "federated", "replay")
+RECORDED_FORMATS = ("openacc",)
+RECORDED_STEP = {"openacc": 0.1}  # s, the recording's sampling period per format
 
 # Allowed keys per profile kind: key -> (type, default or REQUIRED). Units in ProfileSpec.
 _REQUIRED = object()
@@ -122,6 +124,20 @@ class VehicleSpec:
 
 
 @dataclass(frozen=True)
+class RecordedSpec:
+    """``[recorded]``: datasets imported from recorded files instead of SUMO runs.
+
+    ``train``/``test`` are resolved paths (relative ones are relative to the config);
+    ``vehicles`` the car names to keep (None: every follower with training data).
+    """
+
+    format: str
+    train: tuple[Path, ...]
+    test: tuple[Path, ...]
+    vehicles: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """A parsed experiment; ``name`` is the file stem, ``config_hash`` a sha256 of its content."""
 
@@ -136,6 +152,7 @@ class ExperimentConfig:
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     config_hash: str = ""
     description: str = ""
+    recorded: RecordedSpec | None = None  # set: profiles/classes/vehicles/test are empty
 
     def vehicle_class(self, vehicle: str) -> VehicleClass:
         return self.classes[self.vehicles[vehicle].class_name]
@@ -302,7 +319,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
         raw = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", *EXTRA_TABLES}
+    top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", "recorded", *EXTRA_TABLES}
     r.check_keys(raw, top, "")
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -314,6 +331,13 @@ def load_config(path: str | Path) -> ExperimentConfig:
     if not isinstance(description, str):
         raise r.fail("description", f"must be a string, got {_type_name(description)}")
 
+    extra = {key: r.table(raw, key) for key in EXTRA_TABLES if key in raw}
+    if "recorded" in raw:
+        recorded = _parse_recorded(r, raw, step_length)
+        return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length, profiles={},
+                                classes={}, vehicles={}, test=(), extra=extra,
+                                config_hash=_config_hash(raw, {}, recorded), description=description,
+                                recorded=recorded)
     for key in ("profiles", "classes", "vehicles"):
         if key not in raw:
             raise r.fail(key, "missing")
@@ -342,19 +366,71 @@ def load_config(path: str | Path) -> ExperimentConfig:
         if "__" in name or not name.replace("_", "").replace("-", "").isalnum():
             raise r.fail(f"profiles.{name}", "profile names use letters, digits, '-' and single '_' only (they name files)")
     test = _names(r, raw.get("test", []), "test", profiles, allow_empty=True)
-    extra = {}
-    for key in EXTRA_TABLES:
-        if key in raw:
-            extra[key] = r.table(raw, key)
     return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length,
                             profiles=profiles, classes=classes, vehicles=vehicles, test=test,
                             extra=extra, config_hash=_config_hash(raw, profiles), description=description)
 
 
-def _config_hash(raw: dict, profiles: dict[str, ProfileSpec]) -> str:
-    """sha256 of the parsed config (canonical JSON) plus the bytes of every csv profile it reads."""
+def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
+    """``[recorded]``: format, train/test file lists (relative to the config), optional vehicles."""
+    mixed = [k for k in ("profiles", "classes", "vehicles", "test") if k in raw]
+    if mixed:
+        raise r.fail("recorded", f"an experiment on recorded data has no {', '.join(mixed)} "
+                                 f"(its vehicles are the recorded cars, its scenarios the files; put test files in recorded.test)")
+    rec = r.table(raw, "recorded")
+    r.check_keys(rec, {"format", "train", "test", "vehicles"}, "recorded")
+    fmt = rec.get("format")
+    if fmt not in RECORDED_FORMATS:
+        raise r.fail("recorded.format", f"must be one of {', '.join(RECORDED_FORMATS)}, got {fmt!r}")
+    if abs(step_length - RECORDED_STEP[fmt]) > 1e-12:
+        raise r.fail("step_length", f"must be {RECORDED_STEP[fmt]} s (the {fmt} recording's step), got {step_length}")
+    files: dict[str, tuple[Path, ...]] = {}
+    for role in ("train", "test"):
+        key = f"recorded.{role}"
+        value = rec.get(role, [] if role == "test" else None)
+        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+            raise r.fail(key, f"must be a list of file paths, got {_type_name(value)} {value!r}")
+        if role == "train" and not value:
+            raise r.fail(key, "must name at least one file")
+        paths = []
+        for i, v in enumerate(value):
+            p = Path(v)
+            p = p if p.is_absolute() else r.path.parent / p
+            if not p.is_file():
+                raise r.fail(f"{key}[{i}]", f"file not found: {p}")
+            paths.append(p)
+        files[role] = tuple(paths)
+    stems = [recorded_stem(p) for p in (*files["train"], *files["test"])]
+    dup = sorted({s for s in stems if stems.count(s) > 1})
+    if dup:
+        where = "recorded.test" if set(dup) & {recorded_stem(p) for p in files["test"]} else "recorded.train"
+        raise r.fail(where, f"names file(s) {dup} twice (a file is either training or test data, once)")
+    vehicles = rec.get("vehicles")
+    if vehicles is not None:
+        if not isinstance(vehicles, list) or not vehicles or not all(isinstance(v, str) and v for v in vehicles):
+            raise r.fail("recorded.vehicles", f"must be a non-empty list of car names, got {vehicles!r}")
+        if len(set(vehicles)) != len(vehicles):
+            raise r.fail("recorded.vehicles", f"names a car twice: {vehicles}")
+        vehicles = tuple(vehicles)
+    return RecordedSpec(format=fmt, train=files["train"], test=files["test"], vehicles=vehicles)
+
+
+def recorded_stem(path: Path) -> str:
+    """A recorded file's scenario key: its name without ``.gz`` and ``.csv``."""
+    name = path.name
+    for suffix in (".csv.gz", ".csv"):
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return path.stem
+
+
+def _config_hash(raw: dict, profiles: dict[str, ProfileSpec], recorded: RecordedSpec | None = None) -> str:
+    """sha256 of the parsed config (canonical JSON) plus the bytes of every csv profile / recorded file it reads."""
     h = hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode())
     for name in sorted(profiles):
         if profiles[name].kind == "csv":
             h.update(Path(profiles[name].get("path")).read_bytes())
+    if recorded is not None:
+        for p in (*recorded.train, *recorded.test):
+            h.update(Path(p).read_bytes())
     return h.hexdigest()

@@ -87,8 +87,16 @@ def manifest(cfg: ExperimentConfig, job_list: list[Job], rows: dict[str, int],
 
 
 def generate(cfg: ExperimentConfig, *, backend: str = "libsumo", out_root: Path | None = None,
-             on_job_done: Callable[[Job], None] | None = None) -> Path:
-    """Simulate every pair of ``cfg`` and write ``<results>/<experiment>/data/`` atomically."""
+             on_job_done: Callable[[Job], None] | None = None, recorded=None) -> Path:
+    """Simulate every pair of ``cfg`` and write ``<results>/<experiment>/data/`` atomically.
+
+    An experiment with ``[recorded]`` imports its files instead (:mod:`sim.recorded`; no
+    SUMO); ``recorded`` may pass an already loaded :class:`~sim.recorded.RecordedImport`.
+    """
+    if cfg.recorded is not None:
+        from sim.recorded import write_recorded
+
+        return write_recorded(cfg, recorded, out_root)
     profiles = leader_profiles(cfg)
     job_list = jobs(cfg)
     texts: dict[str, str] = {}

@@ -31,6 +31,11 @@ def trajectory_csv(traj: Trajectory, follower: int | str = 0) -> str:
     lead_pos = traj.leader_pos if i == 0 else traj.pos[:, i - 1]
     cols = (traj.time, traj.predecessor_speed(i), traj.predecessor_accel(i), traj.speed[:, i],
             traj.accel[:, i], traj.gap[:, i], lead_pos, traj.pos[:, i])
+    return columns_csv(cols)
+
+
+def columns_csv(cols) -> str:
+    """CSV text of the eight :data:`COLUMNS` arrays (in that order), formatted as every dataset is."""
     out = io.StringIO()
     out.write(",".join(COLUMNS) + "\n")
     for row in zip(*(c.tolist() for c in cols)):
