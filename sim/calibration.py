@@ -223,6 +223,7 @@ def _rollout_modal(m: np.ndarray, batch: dict[str, np.ndarray], dt: float, lag: 
     for j in range(n):
         q[j, :, 1:] = lfilter([1.0], [1.0, -lam[j]], f[j], axis=1, zi=(lam[j] * q0[j])[:, None])[0]
     s = (V @ q.reshape(n, -1)).real.reshape(n, B, T).transpose(0, 2, 1)  # (n, T, B)
+    s[:, 0] = s0  # the recorded start exactly (V·W·s0 rounds)
     gaps, speeds = s[0], s[1]
     if lag:  # a(t_k+1), k = 0..T−2: what rollout_steps checks against the limits
         a = s[2][1:]
