@@ -341,13 +341,14 @@ class Calibration:
     starts: int
     nfev: int  # rollouts evaluated (Jacobian columns included)
     start_costs: tuple[float, ...]  # final cost from each refined start, in start order
+    at_bounds: tuple[str, ...] = ()  # fitted parameters that ended on a bound (LOWER/UPPER)
 
     def as_dict(self) -> dict:
         vc = self.vehicle_class
         return {"K": list(vc.K), "tau": vc.tau, "delta": vc.delta, "actuator_lag": vc.actuator_lag,
                 "a_min": vc.a_min, "a_max": vc.a_max, "speed_rmse": self.speed_rmse, "gap_rmse": self.gap_rmse,
                 "cost": self.cost, "fit_on": self.fit_on, "starts": self.starts, "nfev": self.nfev,
-                "start_costs": list(self.start_costs)}
+                "start_costs": list(self.start_costs), "at_bounds": list(self.at_bounds)}
 
 
 def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated", lag: bool = False,
@@ -405,7 +406,9 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
         if best is None or res.cost < best.cost:
             best = res
     vc = vehicle_class(name, full(best.x)[0], lag)
+    tol = 1e-6 * (hi - lo)
+    at_bounds = tuple(PARAMS[i] for i, x, a, b, e in zip(free, best.x, lo, hi, tol) if x <= a + e or x >= b - e)
     fitted = score(vc, windows(tracks, fit_on, dt), dt)
     return Calibration(vehicle_class=vc, speed_rmse=fitted.speed_rmse, gap_rmse=fitted.gap_rmse,
                        cost=float(best.cost), fit_on="segments" if not np.isfinite(fit_on) else f"windows:{fit_on:g}",
-                       starts=len(finals), nfev=evals, start_costs=tuple(finals))
+                       starts=len(finals), nfev=evals, start_costs=tuple(finals), at_bounds=at_bounds)

@@ -116,3 +116,56 @@ def test_crash_counting_on_a_braking_leader():
     assert first == pytest.approx(10 + np.sqrt(30 / 1.5), abs=0.3)
     alert = klass(0.5, 1.5, 0.6, 2.0)
     assert cal.score(alert, [track], DT, 60.0).crashes == 0
+
+
+def test_calibrate_cli_on_recorded_excerpts(write_config, results_dir, capsys):
+    import json
+    from pathlib import Path
+
+    from sim.__main__ import main
+
+    data = Path(__file__).resolve().parent / "data" / "openacc"
+    cfg = write_config(f"""
+        seed = 1
+        [recorded]
+        format = "openacc"
+        train = ["{data / 'mixed_dynamic_part7_excerpt.csv.gz'}"]
+        test = ["{data / 'short_setting_dynamic_part26_excerpt.csv.gz'}"]
+        vehicles = ["TESLA_MODELS", "TOYOTA_RAV4"]
+        """)
+    assert main(["calibrate", str(cfg), "--starts", "2"]) == 0
+    report = json.loads((results_dir / "exp" / "calibration.json").read_text())
+    assert sorted(report["cars"]) == ["TESLA_MODELS", "TOYOTA_RAV4"]
+    models = report["cars"]["TESLA_MODELS"]
+    assert list(models["test"]) == ["short_setting_dynamic_part26_excerpt"]  # RAV4 does not follow there
+    assert report["cars"]["TOYOTA_RAV4"]["test"] == {}
+    for kind in ("whole", "windows"):
+        s = models["test"]["short_setting_dynamic_part26_excerpt"][kind]
+        assert 0 < s["speed_rmse"] < 2.0 and s["crashes"] == 0
+    assert "TESLA_MODELS" in capsys.readouterr().out
+    not_recorded = write_config('seed = 1\n[profiles.c]\nkind = "cruise"\nspeed = 10.0\nduration = 5.0\n'
+                                '[classes.a]\nK = [0.1, 0.5, 0.0]\ntau = 1.0\ndelta = 2.0\na_min = -3.0\na_max = 2.0\n'
+                                '[vehicles.v]\nclass = "a"\ntrain = ["c"]\n', name="sumo")
+    assert main(["calibrate", str(not_recorded)]) == 2
+
+
+def test_leave_one_file_out_scores_each_held_out_training_file(write_config):
+    from pathlib import Path
+
+    from sim.calibrated import Variant, leave_one_file_out
+    from sim.config import load_config
+    from sim.recorded import load_recorded
+
+    data = Path(__file__).resolve().parent / "data" / "openacc"
+    cfg = load_config(write_config(f"""
+        seed = 1
+        [recorded]
+        format = "openacc"
+        train = ["{data / 'mixed_dynamic_part7_excerpt.csv.gz'}", "{data / 'short_setting_dynamic_part26_excerpt.csv.gz'}"]
+        vehicles = ["TESLA_MODELS", "TOYOTA_RAV4"]
+        """))
+    out = leave_one_file_out(load_recorded(cfg), 0.1, [Variant(lag=False)], starts=1)
+    cars = out["nolag-segments-w0.1"]["cars"]
+    assert list(cars) == ["TESLA_MODELS"]  # RAV4 has one training file: nothing to hold out
+    assert sorted(cars["TESLA_MODELS"]["folds"]) == ["mixed_dynamic_part7_excerpt", "short_setting_dynamic_part26_excerpt"]
+    assert all(f["speed_rmse"] > 0 for f in cars["TESLA_MODELS"]["folds"].values())
