@@ -9,7 +9,7 @@ like the sim part's. Defaults are listed in the dataclasses.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +52,38 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class DPConfig:
+    """``[federated] dp``: vehicle-level DP of every federated method (federated.federation.privacy).
+
+    clip C (L2 norm of a round's update, flattened shared record: log-hyperparameters and
+    mean weights), noise_multiplier z (noise N(0, (z·C)²) on the sum of clipped updates),
+    delta δ at which ε is reported, noise_seed (default: the federation's seed).
+    """
+
+    clip: float
+    noise_multiplier: float
+    delta: float = 1e-5
+    noise_seed: int | None = None
+
+
+@dataclass(frozen=True)
+class PrivacySweepConfig:
+    """``[federated] privacy_sweep``: the cost of privacy, ``make train`` retrains ``methods``
+    under each noise multiplier (federated.pipelines.privacy_sweep).
+
+    clip: a number, or "median" (the median update norm of a non-private run's rounds);
+    repeats: noise seeds per level (RMSE averaged); methods: default the configured
+    federated and personalized methods.
+    """
+
+    noise_multipliers: tuple[float, ...]
+    clip: float | str = "median"
+    delta: float = 1e-5
+    repeats: int = 1
+    methods: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class FederatedConfig:
     """``[federated]``: Algorithm 1-2 and Eq. 8 settings.
 
@@ -71,6 +103,8 @@ class FederatedConfig:
     min_replies: int = 1
     round_timeout: float = 0.0
     runner: str = "inprocess"
+    dp: DPConfig | None = None
+    privacy_sweep: PrivacySweepConfig | None = None
 
 
 def _fail(path: Path, key: str, message: str) -> ConfigError:
@@ -130,7 +164,69 @@ def parse_model(raw: dict | None, path: Path) -> ModelConfig:
                        methods=tuple(methods))
 
 
-def parse_federated(raw: dict | None, path: Path, default_seed: int) -> FederatedConfig:
+def _table(path: Path, key: str, value: Any, cls, required: tuple[str, ...]) -> dict:
+    if not isinstance(value, dict):
+        raise _fail(path, key, f"must be a table, e.g. {{{', '.join(f'{r} = ...' for r in required)}}}, got {value!r}")
+    _check_keys(path, value, cls, key)
+    for name in required:
+        if name not in value:
+            raise _fail(path, f"{key}.{name}", "missing")
+    return value
+
+
+def parse_dp(value: Any, path: Path) -> DPConfig | None:
+    """``[federated] dp = {clip = C, noise_multiplier = z, delta = 1e-5}``."""
+    if value is None:
+        return None
+    raw = _table(path, "federated.dp", value, DPConfig, ("clip", "noise_multiplier"))
+    return DPConfig(clip=_float(path, "federated.dp.clip", raw["clip"], 0.0, strict=True),
+                    noise_multiplier=_float(path, "federated.dp.noise_multiplier", raw["noise_multiplier"], 0.0, strict=True),
+                    delta=_delta(path, "federated.dp.delta", raw.get("delta", 1e-5)),
+                    noise_seed=None if raw.get("noise_seed") is None else _int(path, "federated.dp.noise_seed", raw["noise_seed"], 0))
+
+
+def _delta(path: Path, key: str, value: Any) -> float:
+    value = _float(path, key, value, 0.0, strict=True)
+    if value >= 1:
+        raise _fail(path, key, f"must be < 1, got {value!r}")
+    return value
+
+
+def parse_privacy_sweep(value: Any, path: Path, model: ModelConfig) -> PrivacySweepConfig | None:
+    """``[federated] privacy_sweep = {noise_multipliers = [...], clip = "median", repeats = 1, methods = [...]}``."""
+    if value is None:
+        return None
+    key = "federated.privacy_sweep"
+    raw = _table(path, key, value, PrivacySweepConfig, ("noise_multipliers",))
+    levels = raw["noise_multipliers"]
+    if not isinstance(levels, list) or not levels:
+        raise _fail(path, f"{key}.noise_multipliers", f"must be a non-empty list of numbers > 0, got {levels!r}")
+    levels = tuple(_float(path, f"{key}.noise_multipliers", z, 0.0, strict=True) for z in levels)
+    if len(set(levels)) != len(levels):
+        raise _fail(path, f"{key}.noise_multipliers", f"has repeated values: {list(levels)}")
+    clip = raw.get("clip", "median")
+    if clip != "median":
+        if isinstance(clip, str):
+            raise _fail(path, f"{key}.clip", f'must be a number > 0 or "median", got {clip!r}')
+        clip = _float(path, f"{key}.clip", clip, 0.0, strict=True)
+    private = [m for m in model.methods if METHOD_FAMILIES[m][0] in ("federated", "personalized")]
+    if not private:
+        raise _fail(path, key, "model.methods has no federated method to make private")
+    methods = raw.get("methods", private)
+    if not isinstance(methods, list) or not methods:
+        raise _fail(path, f"{key}.methods", f"must be a non-empty list of federated/personalized methods, got {methods!r}")
+    for m in methods:
+        if m not in private:
+            raise _fail(path, f"{key}.methods", f"{m!r} is not a federated or personalized method of model.methods {private}")
+    for m in methods:
+        kind, mean = METHOD_FAMILIES[m]
+        if kind == "personalized" and (("federated" if mean == "zero" else "federated_mean") not in methods):
+            raise _fail(path, f"{key}.methods", f"{m!r} personalizes its federated method's private model: list that too")
+    return PrivacySweepConfig(noise_multipliers=levels, clip=clip, delta=_delta(path, f"{key}.delta", raw.get("delta", 1e-5)),
+                              repeats=_int(path, f"{key}.repeats", raw.get("repeats", 1), 1), methods=tuple(methods))
+
+
+def parse_federated(raw: dict | None, path: Path, default_seed: int, model: ModelConfig | None = None) -> FederatedConfig:
     raw = dict(raw or {})
     _check_keys(path, raw, FederatedConfig, "federated")
     d = FederatedConfig()
@@ -146,6 +242,8 @@ def parse_federated(raw: dict | None, path: Path, default_seed: int) -> Federate
         min_replies=_int(path, "federated.min_replies", raw.get("min_replies", d.min_replies), 1),
         round_timeout=_float(path, "federated.round_timeout", raw.get("round_timeout", d.round_timeout), 0.0, strict=False),
         runner=_choice(path, "federated.runner", raw.get("runner", d.runner), RUNNERS),
+        dp=parse_dp(raw.get("dp"), path),
+        privacy_sweep=parse_privacy_sweep(raw.get("privacy_sweep"), path, model or ModelConfig()),
     )
 
 
@@ -171,9 +269,9 @@ def load_setup(config_path: Path, runner: str | None = None) -> TrainSetup:
     """Parse a config; ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
     exp = load_config(config_path)
     model = parse_model(exp.extra.get("model"), exp.path)
-    fed = parse_federated(exp.extra.get("federated"), exp.path, exp.seed)
+    fed = parse_federated(exp.extra.get("federated"), exp.path, exp.seed, model)
     if runner is not None:
         if runner not in RUNNERS:
             raise ConfigError(f"--runner must be inprocess or flower, got {runner!r}")
-        fed = FederatedConfig(**{**asdict(fed), "runner": runner})
+        fed = replace(fed, runner=runner)
     return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs))

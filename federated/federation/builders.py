@@ -12,6 +12,7 @@ import numpy as np
 from federated.config import FederatedConfig, TrainSetup, load_setup
 from federated.data import VehicleData, load_experiment
 from federated.federation.client import ClientSettings, VehicleClient
+from federated.federation.privacy import DPFedAvg, Mechanism
 from federated.federation.strategy import FedAvg
 from federated.model.driver_model import GPDriverModel
 from federated.model.features import FeatureSpec, training_pairs
@@ -45,8 +46,15 @@ def make_template(setup: TrainSetup, mean: str) -> GPDriverModel:
     return GPDriverModel(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features)
 
 
-def make_strategy(template: GPDriverModel, fed: FederatedConfig) -> FedAvg:
-    return FedAvg(template.get_shared(), template.param_bounds(), min_replies=fed.min_replies)
+def make_strategy(template: GPDriverModel, fed: FederatedConfig, fleet_size: int | None = None) -> FedAvg:
+    """FedAvg, or with ``[federated] dp`` the private :class:`DPFedAvg` over a fleet of ``fleet_size`` (n of 1/n)."""
+    if fed.dp is None:
+        return FedAvg(template.get_shared(), template.param_bounds(), min_replies=fed.min_replies)
+    if fleet_size is None:
+        raise ValueError("a private federation needs fleet_size (the 1/n of its aggregation, fixed in advance)")
+    mechanism = Mechanism(fed.dp.clip, fed.dp.noise_multiplier, fleet_size,
+                          fed.seed if fed.dp.noise_seed is None else fed.dp.noise_seed)
+    return DPFedAvg(template.get_shared(), template.param_bounds(), mechanism, min_replies=fed.min_replies)
 
 
 def make_client(config_path: Path, vehicle: str, mean: str = "zero", results_root: Path | None = None) -> VehicleClient:

@@ -109,10 +109,10 @@ def run_round(
             f"round {round_index}: {len(accepted)} valid replies of {len(clients)} vehicles, "
             f"fewer than min_replies = {strategy.min_replies}: {problems or 'no vehicles'}"
         )
-    new_params = strategy.aggregate(accepted)
+    new_params = strategy.aggregate(accepted, start=global_params, round_index=round_index)
     record = RoundRecord(
         round=round_index,
-        global_loss=FedAvg.global_loss(accepted),
+        global_loss=strategy.global_loss(accepted),
         replied=[r.vehicle for r in accepted],
         missing=missing,
         rejected=rejected,

@@ -46,5 +46,5 @@ def run_federation(
     if runner not in RUNNERS:
         raise ConfigError(f"unknown runner {runner!r} (known: {', '.join(RUNNERS)})")
     run = RUNNERS[runner]()
-    return run(clients, template.get_shared(), make_strategy(template, fed), fed.rounds,
+    return run(clients, template.get_shared(), make_strategy(template, fed, len(clients)), fed.rounds,
                round_timeout=fed.round_timeout or None, progress=True, desc=desc, setup=setup, mean=mean)

@@ -76,8 +76,12 @@ class FedAvg:
     def check(self, reply: Reply) -> str | None:
         return check_reply(reply, self.template, self.bounds)
 
-    def aggregate(self, replies: Sequence[Reply]) -> dict[str, np.ndarray]:
-        """θ̂ = Σ α_v θ_v over ``replies`` (assumed checked); FederationError if too few."""
+    def aggregate(self, replies: Sequence[Reply], start=None, round_index: int = 0) -> dict[str, np.ndarray]:
+        """θ̂ = Σ α_v θ_v over ``replies`` (assumed checked); FederationError if too few.
+
+        ``start`` (θ̂ the round began from) and ``round_index`` are unused here; a private
+        strategy (:class:`federated.federation.privacy.DPFedAvg`) needs them.
+        """
         if len(replies) < self.min_replies:
             raise FederationError(f"{len(replies)} valid replies, fewer than min_replies = {self.min_replies}")
         alpha = fedavg_weights(replies)

@@ -40,6 +40,7 @@ from federated.federation.runners import run_federation
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import GPDriverModel, save_model
 from federated.model.scoring import predicted_speed, rmse
+from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import record_text, rounded
 from federated.report import figures
 from federated.report.document import write_report
@@ -108,14 +109,16 @@ def evaluate(outcome: TrainOutcome, data: ExperimentData) -> tuple[dict, dict]:
     return scores, traces
 
 
-def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcome, scores: dict) -> dict:
+def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcome, scores: dict,
+                   privacy: dict | None = None) -> dict:
     """The content of metrics.json (no paths, no timings: byte-identical for a seed)."""
     return rounded({
+        **({"privacy": privacy} if privacy is not None else {}),
         "experiment": setup.experiment.name,
         "rmse": scores,
         "settings": {
             "model": {**asdict(setup.model), "inputs": list(setup.features.inputs)},
-            "federated": asdict(setup.fed),
+            "federated": {k: v for k, v in asdict(setup.fed).items() if v is not None},  # dp: only when on
             "features": setup.features.to_dict(),
             "averaged": "log sigma_o, log lengthscale (per input), log sigma_eps; mean_weights (linear mean) as is",
             "step_length": data.step_length,
@@ -146,7 +149,8 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
     data = load_experiment(setup.data_dir, setup.experiment.name)
     outcome = train_experiment(setup, data)
     scores, traces = evaluate(outcome, data)
-    record = metrics_record(setup, data, outcome, scores)
+    arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
+    record = metrics_record(setup, data, outcome, scores, privacy_record(setup, data, arrays))
     metrics_text = record_text(record)
     pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
     out = setup.out_dir

@@ -45,6 +45,7 @@ class RunSpec:
     personalize: bool
     result: str
     progress: str
+    dp: str = ""  # federated.federation.privacy.Mechanism as JSON; "" = no differential privacy
 
     def to_toml(self) -> str:
         """The ``--run-config`` file (TOML; strings escaped as JSON, which TOML accepts)."""
@@ -63,6 +64,7 @@ class RunSpec:
             "personalize": bool(self.personalize),
             "result": self.result,
             "progress": self.progress,
+            "dp": self.dp,
         }
         lines = []
         for key, value in values.items():
@@ -113,6 +115,7 @@ class RunSpec:
             personalize=get("personalize", bool),
             result=get("result", str),
             progress=get("progress", str),
+            dp=get("dp", str) if "dp" in config else "",
         )
         if not spec.experiment:
             raise RunConfigError("run config 'experiment' is empty: name the experiment TOML")

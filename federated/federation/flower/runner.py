@@ -44,6 +44,7 @@ from federated.federation.flower.launch import APP_DIR, FlowerError, flower_envi
 from federated.federation.flower.processes import ProcessSet
 from federated.federation.flower.run_config import RunSpec
 from federated.federation.inprocess import FederationResult, RoundRecord
+from federated.federation.privacy import DPFedAvg
 from federated.federation.strategy import FedAvg, FederationError
 
 DEFAULT_ROUND_TIMEOUT = 600.0  # s: a distributed round always has a deadline
@@ -157,6 +158,7 @@ def run_flower(
         personalize=bool(personalize),
         result="",
         progress="",
+        dp=strategy.mechanism.to_json() if isinstance(strategy, DPFedAvg) else "",
     )
     return run_spec(spec, federation or federation_from_environment(), app_dir=app_dir, work_dir=work_dir,
                     keep_work_dir=keep_work_dir, progress=progress, desc=desc)
@@ -174,7 +176,7 @@ def run_fleet(setup, mean: str = "zero", federation=None, **options) -> FlowerRe
     from federated.federation.builders import make_strategy, make_template
 
     template = make_template(setup, mean)
-    strategy = make_strategy(template, setup.fed)
+    strategy = make_strategy(template, setup.fed, len(setup.experiment.vehicles))
     spec = RunSpec(
         experiment=str(Path(setup.experiment.path).resolve()),
         mean=mean,
@@ -190,6 +192,7 @@ def run_fleet(setup, mean: str = "zero", federation=None, **options) -> FlowerRe
         personalize=True,
         result="",
         progress="",
+        dp=strategy.mechanism.to_json() if isinstance(strategy, DPFedAvg) else "",
     )
     return run_spec(spec, federation or federation_from_environment(), **options)
 

@@ -46,6 +46,7 @@ from federated.federation.flower.records import (
 from federated.federation.flower.run_config import RunSpec
 from federated.federation.flower.strategy import FleetFedAvg, short_reason
 from federated.federation.inprocess import RoundRecord
+from federated.federation.privacy import DPFedAvg, Mechanism
 from federated.federation.strategy import FedAvg
 
 log = logging.getLogger("federated.federation.flower")
@@ -165,7 +166,9 @@ def run_federation(grid: Grid, spec: RunSpec) -> dict:
     grid = PollingGrid(grid, spec.poll_interval)
     audit: list[dict] = []
     result: dict = {"rounds": [], "round_params": [], "vehicles": list(spec.vehicles), "audit": audit}
-    fedavg = FedAvg(spec.initial_params, spec.bounds, min_replies=spec.min_replies)
+    mechanism = Mechanism.from_json(spec.dp)
+    fedavg = (FedAvg(spec.initial_params, spec.bounds, min_replies=spec.min_replies) if mechanism is None
+              else DPFedAvg(spec.initial_params, spec.bounds, mechanism, min_replies=spec.min_replies))
     try:
         fleet = identify_fleet(grid, spec, audit)
         result["fleet"] = {v: int(n) for v, n in fleet.items()}

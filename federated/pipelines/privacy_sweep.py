@@ -1,0 +1,145 @@
+"""What privacy costs: ``[federated] privacy_sweep`` retrains the federated methods under DP.
+
+For each GP mean family with a swept method:
+
+1. the clip norm C: the configured number, or ``"median"``, the median of ‖θ_v − θ̂‖₂ over
+   every (vehicle, round) of a non-private in-process run (the same θ̂ as the method's
+   ordinary run). A training-side quantity, never a test score; choosing it from the
+   private data is itself not private (a deployment fixes C in advance, e.g. from a pilot
+   fleet or by private quantile estimation), which the report states;
+2. for every noise multiplier z and repeat k: Algorithm 1 with
+   :class:`federated.federation.privacy.DPFedAvg` (noise seed = federation seed + k) on the
+   configured runner, then personalization (Eq. 8) on each vehicle from the private θ̂;
+3. test RMSE of every swept method (mean over repeats) and ε at δ
+   (:mod:`federated.federation.accountant`) for the S rounds.
+
+Returns the ``"sweep"`` part of metrics.json's ``"privacy"`` record.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from federated.config import METHOD_FAMILIES, DPConfig, TrainSetup
+from federated.data import ExperimentData
+from federated.federation import accountant
+from federated.federation.builders import client_settings, make_template
+from federated.federation.client import VehicleClient
+from federated.federation.inprocess import run_inprocess
+from federated.federation.privacy import NormRecorder
+from federated.federation.runners import run_federation
+from federated.model.scoring import predicted_speed, rmse
+
+
+def _scores(models: dict, data: ExperimentData) -> dict:
+    """{vehicle: {scenario: RMSE m/s}} of one method's per-vehicle models."""
+    return {v: {s: rmse(predicted_speed(m, traj), traj.speed) for s, traj in sorted(data.vehicles[v].test.items())}
+            for v, m in models.items()}
+
+
+def _family_models(family: dict, clients, result) -> dict[str, dict]:
+    """{method: {vehicle: model}} for the swept methods of one family from a federation result."""
+    out = {}
+    if "federated" in family:
+        out[family["federated"]] = {c.vehicle: c.conditioned(result.params) for c in clients}
+    if "personalized" in family:
+        done = getattr(result, "personalized", None) or {}
+        out[family["personalized"]] = {
+            c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else c.personalize(result.params)
+            for c in clients}
+    return out
+
+
+def _mean_scores(runs: list[dict]) -> tuple[dict, dict]:
+    """Mean and std over repeats of {vehicle: {scenario: RMSE}}."""
+    mean: dict = {}
+    std: dict = {}
+    for v in runs[0]:
+        for s in runs[0][v]:
+            values = np.array([r[v][s] for r in runs])
+            mean.setdefault(v, {})[s] = float(values.mean())
+            std.setdefault(v, {})[s] = float(values.std())
+    return mean, std
+
+
+def calibration_norms(clients, template, setup: TrainSetup) -> tuple[list[float], object]:
+    """‖θ_v − θ̂‖₂ of every (vehicle, round) of a non-private in-process run, and its result."""
+    fed = setup.fed
+    recorder = NormRecorder(template.get_shared(), template.param_bounds(), min_replies=fed.min_replies)
+    result = run_inprocess(clients, template.get_shared(), recorder, fed.rounds, progress=False)
+    return recorder.norms, result
+
+
+def run_sweep(setup: TrainSetup, data: ExperimentData, arrays: dict) -> dict | None:
+    """The sweep of the module docstring; ``arrays`` = {vehicle: (z, t)}. None if not configured."""
+    sweep = setup.fed.privacy_sweep
+    if sweep is None:
+        return None
+    fed = setup.fed
+    settings = client_settings(fed)
+    record: dict = {"noise_multipliers": list(sweep.noise_multipliers), "repeats": sweep.repeats, "delta": sweep.delta,
+                    "methods": list(sweep.methods), "rounds": fed.rounds, "fleet_size": len(arrays),
+                    "clip": {}, "clip_source": {}, "update_norms": {}, "non_private": {}, "levels": []}
+    levels = [{"noise_multiplier": z, "epsilon": accountant.epsilon_rdp(z, fed.rounds, sweep.delta),
+               "epsilon_exact": accountant.epsilon_exact(z, fed.rounds, sweep.delta),
+               "noise_std": {}, "rmse": {}, "rmse_std": {}} for z in sweep.noise_multipliers]
+    for mean in ("zero", "linear"):
+        family = {METHOD_FAMILIES[m][0]: m for m in sweep.methods if METHOD_FAMILIES[m][1] == mean}
+        if not family:
+            continue
+        key = family.get("federated")
+        template = make_template(setup, mean)
+        clients = [VehicleClient(v, template, z, t, settings) for v, (z, t) in arrays.items()]
+        norms, plain = calibration_norms(clients, template, setup)
+        for method, models in _family_models(family, clients, plain).items():
+            record["non_private"][method] = _scores(models, data)
+        clip = float(np.median(norms)) if sweep.clip == "median" else float(sweep.clip)
+        record["clip"][key] = clip
+        record["clip_source"][key] = ("median update norm of a non-private run" if sweep.clip == "median"
+                                      else "configured")
+        record["update_norms"][key] = {q: float(np.quantile(norms, p)) for q, p in
+                                       (("p10", 0.1), ("median", 0.5), ("p90", 0.9), ("max", 1.0))}
+        for level in levels:
+            z = level["noise_multiplier"]
+            runs: dict[str, list] = {}
+            for k in range(sweep.repeats):
+                dp = DPConfig(clip=clip, noise_multiplier=z, delta=sweep.delta, noise_seed=fed.seed + k)
+                private = replace(fed, dp=dp)
+                result = run_federation(fed.runner, clients, template, private, setup=setup, mean=mean,
+                                        desc=f"{setup.experiment.name} {key} z={z:g} #{k}")
+                for method, models in _family_models(family, clients, result).items():
+                    runs.setdefault(method, []).append(_scores(models, data))
+            for method, method_runs in runs.items():
+                level["rmse"][method], level["rmse_std"][method] = _mean_scores(method_runs)
+            level["noise_std"][key] = z * clip / len(arrays)
+    record["levels"] = levels
+    return record
+
+
+GUARANTEE = ("vehicle-level (user-level) (epsilon, delta)-DP of the published global parameters of every round: "
+             "adjacent fleets differ by one vehicle's whole dataset (add/remove one vehicle); central DP, the "
+             "aggregator is trusted to clip and add the noise; personalization and conditioning stay on the vehicle "
+             "(post-processing). The per-round global_loss diagnostic and N_v are not privatized.")
+MECHANISM = ("DP-FedAvg with fixed clipping: each update theta_v - theta_hat (flattened log-hyperparameters and "
+             "mean weights) clipped to L2 norm C, summed, N(0, (z C)^2) added once, divided by the fleet size n "
+             "(uniform weights fixed in advance, not N_v/sum N)")
+
+
+def privacy_record(setup: TrainSetup, data: ExperimentData, arrays: dict) -> dict | None:
+    """metrics.json's ``"privacy"``: the guarantee, the accountant, ε of ``[federated] dp`` and the sweep."""
+    fed = setup.fed
+    if fed.dp is None and fed.privacy_sweep is None:
+        return None
+    record: dict = {"guarantee": GUARANTEE, "mechanism": MECHANISM, "accountant": accountant.ACCOUNTANT}
+    if fed.dp is not None:
+        dp = fed.dp
+        record["dp"] = {"clip": dp.clip, "noise_multiplier": dp.noise_multiplier, "delta": dp.delta,
+                        "rounds": fed.rounds, "fleet_size": len(arrays),
+                        "noise_std": dp.noise_multiplier * dp.clip / len(arrays),
+                        "epsilon": accountant.epsilon_rdp(dp.noise_multiplier, fed.rounds, dp.delta),
+                        "epsilon_exact": accountant.epsilon_exact(dp.noise_multiplier, fed.rounds, dp.delta)}
+    sweep = run_sweep(setup, data, arrays)
+    if sweep is not None:
+        record["sweep"] = sweep
+    return record
