@@ -10,7 +10,7 @@ For each GP mean family with a swept method:
 2. for every noise multiplier z and repeat k: Algorithm 1 with
    :class:`federated.federation.privacy.DPFedAvg` (noise seed = federation seed + k) on the
    configured runner, then personalization (Eq. 8) on each vehicle from the private θ̂;
-3. test RMSE of every swept method (mean over repeats) and ε at δ
+3. test RMSE of every swept method (mean, std and each repeat) and ε at δ
    (:mod:`federated.federation.accountant`) for the S rounds.
 
 Returns the ``"sweep"`` part of metrics.json's ``"privacy"`` record.
@@ -51,16 +51,18 @@ def _family_models(family: dict, clients, result) -> dict[str, dict]:
     return out
 
 
-def _mean_scores(runs: list[dict]) -> tuple[dict, dict]:
-    """Mean and std over repeats of {vehicle: {scenario: RMSE}}."""
+def _over_repeats(runs: list[dict]) -> tuple[dict, dict, dict]:
+    """Mean, std and the list over repeats of {vehicle: {scenario: RMSE}}."""
     mean: dict = {}
     std: dict = {}
+    each: dict = {}
     for v in runs[0]:
         for s in runs[0][v]:
             values = np.array([r[v][s] for r in runs])
             mean.setdefault(v, {})[s] = float(values.mean())
             std.setdefault(v, {})[s] = float(values.std())
-    return mean, std
+            each.setdefault(v, {})[s] = values.tolist()
+    return mean, std, each
 
 
 def calibration_norms(clients, template, setup: TrainSetup) -> tuple[list[float], object]:
@@ -83,7 +85,7 @@ def run_sweep(setup: TrainSetup, data: ExperimentData, arrays: dict) -> dict | N
                     "clip": {}, "clip_source": {}, "update_norms": {}, "non_private": {}, "levels": []}
     levels = [{"noise_multiplier": z, "epsilon": accountant.epsilon_rdp(z, fed.rounds, sweep.delta),
                "epsilon_exact": accountant.epsilon_exact(z, fed.rounds, sweep.delta),
-               "noise_std": {}, "rmse": {}, "rmse_std": {}} for z in sweep.noise_multipliers]
+               "noise_std": {}, "rmse": {}, "rmse_std": {}, "rmse_runs": {}} for z in sweep.noise_multipliers]
     for mean in ("zero", "linear"):
         family = {METHOD_FAMILIES[m][0]: m for m in sweep.methods if METHOD_FAMILIES[m][1] == mean}
         if not family:
@@ -111,7 +113,7 @@ def run_sweep(setup: TrainSetup, data: ExperimentData, arrays: dict) -> dict | N
                 for method, models in _family_models(family, clients, result).items():
                     runs.setdefault(method, []).append(_scores(models, data))
             for method, method_runs in runs.items():
-                level["rmse"][method], level["rmse_std"][method] = _mean_scores(method_runs)
+                level["rmse"][method], level["rmse_std"][method], level["rmse_runs"][method] = _over_repeats(method_runs)
             level["noise_std"][key] = z * clip / len(arrays)
     record["levels"] = levels
     return record
