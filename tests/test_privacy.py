@@ -172,3 +172,11 @@ def test_dp_off_is_plain_fedavg():
     assert setup.fed.dp is None and setup.fed.privacy_sweep is None
     strategy = make_strategy(make_template(setup, "linear"), setup.fed)
     assert type(strategy) is FedAvg
+
+
+def test_no_privacy_section_without_dp(tmp_path):
+    from federated.report.privacy_sections import section_privacy
+    from federated.report.results import ExperimentResults
+
+    (tmp_path / "metrics.json").write_text('{"rmse": {}}')
+    assert section_privacy(ExperimentResults(tmp_path)) is None

@@ -7,6 +7,8 @@ the sweep, over noise seeds); the 3× target is the issue's knowledge-sharing ta
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from federated.report.results import ExperimentResults
@@ -76,12 +78,24 @@ def _verdict(method: str, sweep: dict, local: dict | None, vehicles: list[str]) 
         if within:
             e, g, k = max(within, key=lambda t: t[0])
             text += (f"at ε = {e:.3g} ≤ {TARGET_EPSILON:g} the mean gain is {g:.2f}× "
-                     f"({'meets' if g >= TARGET_GAIN else f'misses by {TARGET_GAIN / g:.2f}× (RMSE {TARGET_GAIN / g:.2f}× too high)'} "
-                     f"the {TARGET_GAIN:g}× target; {k} of {sweep['repeats']} noise seeds reach it); ")
+                     f"({'meets' if g >= TARGET_GAIN else 'misses'} the {TARGET_GAIN:g}× target"
+                     f"{'' if g >= TARGET_GAIN else f' by a factor {TARGET_GAIN / g:.3g} in RMSE'}; "
+                     f"{k} of {sweep['repeats']} noise seeds reach it); ")
         else:
             text += f"no level has ε ≤ {TARGET_EPSILON:g}; "
         text += (f"the target holds on average from ε = {min(holds):.3g} up" if holds
                  else f"the target holds at no swept ε (largest swept ε = {by_eps[-1]['epsilon']:.3g})") + "."
+        private = [lv for lv in sweep["levels"] if lv["epsilon"] <= TARGET_EPSILON]
+        good = [lv for lv in sweep["levels"] if _gain(local, v, _mean_rmse(lv["rmse"][method][v])) >= TARGET_GAIN]
+        if private and good and not any(lv in good for lv in private):
+            # noise on θ̂ is z·C/n: n vehicles with updates of this size bring the ε ≤ 8 level's
+            # noise down to the largest noise at which the target held
+            z = min(lv["noise_multiplier"] for lv in private)  # the largest ε ≤ 8
+            sigma = max(next(iter(lv["noise_std"].values())) for lv in good)
+            clip = next(iter(sweep["clip"].values()))
+            text += (f" Noise on θ̂ is z·C/n: at z = {z:g} it falls to {sigma:.3g} (the largest noise at which the "
+                     f"target held here) with n ≈ {math.ceil(z * clip / sigma)} vehicles of similar updates, "
+                     f"not {sweep['fleet_size']}.")
         out.append(text)
     return out
 
@@ -92,7 +106,7 @@ def section_privacy(results: ExperimentResults) -> str | None:
     if not privacy:
         return None
     lines = ["## Differential privacy", "",
-             f"- Guarantee: {privacy['guarantee']}.",
+             f"- Guarantee: {privacy['guarantee'].rstrip('.')}.",
              f"- Mechanism: {privacy['mechanism']}.",
              f"- Accountant: {privacy['accountant']}; 'exact' is the tight value for S composed Gaussian releases "
              "(analytic Gaussian mechanism, mu = sqrt(S)/z), a lower bound the RDP number stays above.", ""]
