@@ -8,6 +8,7 @@ Exit status: 0 done, 2 bad input (config or profile file), 1 simulation failure.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -24,8 +25,9 @@ def _fail(message: str, code: int) -> int:
     return code
 
 
-def cmd_generate(paths: list[Path], backend: str) -> int:
-    from sim.generate import generate, jobs, leader_profiles
+def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, runner: str = "local") -> int:
+    from sim.generate import jobs, leader_profiles
+    from sim.sweep import sweep
 
     try:
         configs = [load_config(p) for p in paths]
@@ -37,17 +39,23 @@ def cmd_generate(paths: list[Path], backend: str) -> int:
     if len(set(names)) != len(names):
         return _fail(f"two configs name the same experiment: {names}", 2)
     total = sum(len(jobs(c)) for c in configs)
+    n_jobs = n_jobs or os.cpu_count() or 1
     with tqdm(total=total, desc="scenarios", unit="run") as bar:
-        for cfg in configs:
-            def done(job, cfg=cfg):
-                bar.set_postfix_str(f"{cfg.name}: {job.vehicle}/{job.scenario}")
-                bar.update()
-            try:
-                folder = generate(cfg, backend=backend, on_job_done=done)
-            except (SimulationError, NetworkError) as exc:
-                return _fail(f"{cfg.path}: {exc} (previous results of {cfg.name!r} left as they were)", 1)
-            tqdm.write(f"{cfg.name}: wrote {folder}")
-    return 0
+        def done(batch):
+            bar.set_postfix_str(f"{batch.experiment}#{batch.index}")
+            bar.update(sum(len(f) for f in batch.files))
+        try:
+            outcome = sweep(configs, jobs=n_jobs, runner=runner, backend=backend, on_batch_done=done)
+        except (SimulationError, NetworkError) as exc:
+            return _fail(f"{exc}", 1)
+    status = 0
+    for cfg in configs:
+        result = outcome[cfg.name]
+        if isinstance(result, str):
+            status = _fail(f"{cfg.path}: {result} (previous results of {cfg.name!r} left as they were)", 1)
+        else:
+            tqdm.write(f"{cfg.name}: wrote {result}")
+    return status
 
 
 def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
@@ -81,6 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     gen = sub.add_parser("generate", help="simulate every (vehicle, scenario) pair, write datasets")
     gen.add_argument("configs", nargs="+", type=Path)
     gen.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
+    gen.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    gen.add_argument("--runner", choices=("local", "ray"), default="local",
+                     help="local process pool, or Ray ($RAY_ADDRESS, else a local instance)")
     watch = sub.add_parser("watch", help="watch one (vehicle, scenario) pair in sumo-gui (TraCI)")
     watch.add_argument("config", type=Path)
     watch.add_argument("vehicle")
@@ -88,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     watch.add_argument("--delay", type=int, default=100, help="ms between steps in the GUI")
     args = parser.parse_args(argv)
     if args.command == "generate":
-        return cmd_generate(args.configs, args.backend)
+        return cmd_generate(args.configs, args.backend, args.jobs, args.runner)
     return cmd_watch(args.config, args.vehicle, args.scenario, args.delay)
 
 

@@ -371,6 +371,7 @@ def _run(api, runs, dt, T, lengths_t, leader_speeds, lead_col, fol_col, pred_col
     labels = {ids[g]: (runs[run_index[g]].key, "leader") for g in lead_col.tolist()}
     for j, g in enumerate(fol_col):
         labels[ids[g]] = (runs[run_of[j]].key, members[j].name)
+    follower_of = {ids[g]: j for j, g in enumerate(fol_col)}
     clock = _time.perf_counter
     t_loop = clock()
     for k in range(T - 1):
@@ -387,8 +388,12 @@ def _run(api, runs, dt, T, lengths_t, leader_speeds, lead_col, fol_col, pred_col
         read_native(k1)
         np.subtract(rec_q[k1, pred_col], rec_q[k1, fol_col], out=rec_gap[k1])
         if n_colliding():
-            who = sorted({labels[c.collider] for c in api.simulation.getCollisions() if c.collider in labels})
-            raise SimulationError(f"collision at t={k1 * dt:.2f} s: (run, follower) {who[:5]}")
+            for c in api.simulation.getCollisions():
+                if c.collider in follower_of:
+                    j = follower_of[c.collider]
+                    victim = labels.get(c.victim, ("", "?"))[1]
+                    raise SimulationError(f"collision: follower {members[j].name!r} ran into {victim!r} at "
+                                          f"t={k1 * dt:.2f} s, gap {rec_gap[k1, j]:.3f} m (run {runs[run_of[j]].key})")
         if n_teleports():
             who = [labels.get(v) for v in api.simulation.getStartingTeleportIDList()]
             raise SimulationError(f"SUMO teleported (run, vehicle) {who[:5]} at t={k1 * dt:.2f} s")

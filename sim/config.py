@@ -136,6 +136,8 @@ class ExperimentConfig:
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     config_hash: str = ""
     description: str = ""
+    platoons: dict[str, tuple[str, ...]] = field(default_factory=dict)  # sim.fleet: name -> followers, front first
+    fleet: Any = None  # sim.fleet.FleetInfo when the vehicles were drawn from a [fleet]
 
     def vehicle_class(self, vehicle: str) -> VehicleClass:
         return self.classes[self.vehicles[vehicle].class_name]
@@ -246,6 +248,12 @@ def _parse_class(r: _Reader, name: str, raw: Any) -> VehicleClass:
     prefix = f"classes.{name}"
     if not isinstance(raw, dict):
         raise r.fail(prefix, f"must be a table, got {_type_name(raw)}")
+    if raw.get("model", "linear_acc") != "linear_acc":  # sim.native: SUMO's own car-following models
+        from sim.native import parse_native_class
+        if raw["model"] != "sumo":
+            raise r.fail(f"{prefix}.model", f"must be 'linear_acc' or 'sumo', got {raw['model']!r}")
+        return parse_native_class(r, name, raw)
+    raw = {k: v for k, v in raw.items() if k != "model"}
     required = ("K", "tau", "delta", "a_min", "a_max")
     optional = ("actuator_lag", "noise_gap", "noise_speed")
     r.check_keys(raw, {*required, *optional}, prefix)
@@ -302,7 +310,8 @@ def load_config(path: str | Path) -> ExperimentConfig:
         raw = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", *EXTRA_TABLES}
+    top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", "platoons", "fleet",
+           *EXTRA_TABLES}
     r.check_keys(raw, top, "")
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -315,6 +324,8 @@ def load_config(path: str | Path) -> ExperimentConfig:
         raise r.fail("description", f"must be a string, got {_type_name(description)}")
 
     for key in ("profiles", "classes", "vehicles"):
+        if key != "profiles" and "fleet" in raw and key not in raw:
+            continue  # a [fleet] draws them (sim.fleet)
         if key not in raw:
             raise r.fail(key, "missing")
         if not r.table(raw, key):
@@ -324,9 +335,9 @@ def load_config(path: str | Path) -> ExperimentConfig:
         if spec.duration is not None and round(spec.duration / step_length) < 2:
             raise r.fail(f"profiles.{name}.duration", f"{spec.duration} s gives {round(spec.duration / step_length)} "
                          f"sample(s) at step_length {step_length} s; need at least 2 samples")
-    classes = {n: _parse_class(r, n, v) for n, v in raw["classes"].items()}
+    classes = {n: _parse_class(r, n, v) for n, v in raw.get("classes", {}).items()}
     vehicles: dict[str, VehicleSpec] = {}
-    for name, v in raw["vehicles"].items():
+    for name, v in raw.get("vehicles", {}).items():
         prefix = f"vehicles.{name}"
         if not isinstance(v, dict):
             raise r.fail(prefix, f"must be a table, got {_type_name(v)}")
@@ -342,13 +353,20 @@ def load_config(path: str | Path) -> ExperimentConfig:
         if "__" in name or not name.replace("_", "").replace("-", "").isalnum():
             raise r.fail(f"profiles.{name}", "profile names use letters, digits, '-' and single '_' only (they name files)")
     test = _names(r, raw.get("test", []), "test", profiles, allow_empty=True)
+    fleet = platoons = None
+    if "fleet" in raw or "platoons" in raw:
+        from sim.fleet import expand_fleet, parse_platoons
+        if "fleet" in raw:
+            fleet = expand_fleet(r, r.table(raw, "fleet"), profiles, classes, vehicles, step_length)
+        platoons = parse_platoons(r, raw.get("platoons", {}), vehicles, classes)
     extra = {}
     for key in EXTRA_TABLES:
         if key in raw:
             extra[key] = r.table(raw, key)
     return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length,
                             profiles=profiles, classes=classes, vehicles=vehicles, test=test,
-                            extra=extra, config_hash=_config_hash(raw, profiles), description=description)
+                            extra=extra, config_hash=_config_hash(raw, profiles), description=description,
+                            platoons=platoons or {}, fleet=fleet)
 
 
 def _config_hash(raw: dict, profiles: dict[str, ProfileSpec]) -> str:

@@ -83,24 +83,43 @@ def manifest(cfg: ExperimentConfig, job_list: list[Job], rows: dict[str, int],
                      for name, v in cfg.vehicles.items()},
         "scenarios": scenarios,
         "files": files,
+        **_fleet_manifest(cfg),
     }
 
 
+def _fleet_manifest(cfg: ExperimentConfig) -> dict:
+    """Manifest additions of sim.fleet (only when the config has platoons or a fleet): ``platoons``, ``fleet``."""
+    out: dict = {}
+    if cfg.platoons:
+        out["platoons"] = {name: list(order) for name, order in cfg.platoons.items()}
+    if cfg.fleet is not None:
+        out["fleet"] = cfg.fleet.as_dict()
+    return out
+
+
 def generate(cfg: ExperimentConfig, *, backend: str = "libsumo", out_root: Path | None = None,
-             on_job_done: Callable[[Job], None] | None = None) -> Path:
-    """Simulate every pair of ``cfg`` and write ``<results>/<experiment>/data/`` atomically."""
-    profiles = leader_profiles(cfg)
-    job_list = jobs(cfg)
-    texts: dict[str, str] = {}
-    rows: dict[str, int] = {}
-    for job in job_list:
-        ctrl = LinearACC(cfg.vehicle_class(job.vehicle), seed=job.seed)
-        traj = simulate(profiles[job.scenario], [Follower(job.vehicle, ctrl)], step_length=cfg.step_length,
-                        seed=job.seed, backend=backend, verify_every=1)
-        texts[job.file_name] = trajectory_csv(traj, 0)
-        rows[job.file_name] = int(traj.time.size)
+             on_job_done: Callable[[Job], None] | None = None, jobs: int = 1, runner: str = "local") -> Path:
+    """Simulate every pair of ``cfg`` and write ``<results>/<experiment>/data/`` atomically.
+
+    The pairs run batched (:mod:`sim.sweep`, :mod:`sim.batch`: many runs in one SUMO
+    instance, ``jobs`` processes or Ray); raises :class:`~sim.engine.SimulationError`
+    naming the failed pairs.
+    """
+    from sim.engine import SimulationError
+    from sim.sweep import sweep
+
+    by_file = {j.file_name: j for j in jobs_of(cfg)}
+
+    def done(batch) -> None:
         if on_job_done is not None:
-            on_job_done(job)
-    folder = (out_root or results_dir()) / cfg.name / "data"
-    write_dataset(folder, texts, manifest(cfg, job_list, rows, profiles))
-    return folder
+            for files in batch.files:
+                for name in files:
+                    on_job_done(by_file[name])
+
+    result = sweep([cfg], jobs=jobs, runner=runner, backend=backend, out_root=out_root, on_batch_done=done)[cfg.name]
+    if isinstance(result, str):
+        raise SimulationError(result)
+    return result
+
+
+jobs_of = jobs
