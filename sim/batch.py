@@ -51,6 +51,8 @@ from sim.network import LANE_SPEED, LENGTH_QUANTUM, NetworkError, cache_dir, sum
 
 ROAD_SPACING = 20.0  # m between the parallel roads (they share no node, so never interact)
 LEADER_LENGTH = 5.0  # m
+SUMO_DEFAULT_DECEL = 4.5  # m/s², SUMO's passenger-car decel: what a native follower assumes its leader can brake
+SUMO_DEFAULT_EMERGENCY_DECEL = 9.0  # m/s²
 
 
 @dataclass(frozen=True)
@@ -233,6 +235,16 @@ def _insert(api, runs, ids, lengths, pos, v0s, lead_col, fol_col, members, nativ
         if native[j]:
             m = members[j]
             type_of[f] = vtypes[repr((m.vehicle_class, m.length))]
+            p = f - 1  # the vehicle ahead of a native follower: SUMO's default decelerations, which
+            if type_of[p].startswith("t"):  # its model reads as the leader's braking ability
+                seen = type_of[p].replace("t", "p", 1)
+                if seen not in types.values():
+                    api.vehicletype.copy(type_of[p], seen)
+                    api.vehicletype.setDecel(seen, SUMO_DEFAULT_DECEL)
+                    api.vehicletype.setEmergencyDecel(seen, SUMO_DEFAULT_EMERGENCY_DECEL)
+                    api.vehicletype.setApparentDecel(seen, SUMO_DEFAULT_DECEL)
+                    types[-len(types) - 1] = seen
+                type_of[p] = seen
     run_index = np.zeros(len(ids), dtype=int)
     bounds = list(lead_col) + [len(ids)]
     for ri in range(len(runs)):

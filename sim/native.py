@@ -15,8 +15,11 @@ given (SUMO 1.28 names, SI units: ``accel``/``decel``/``emergencyDecel`` m/s²,
 SUMO steps such a follower itself (no ``setSpeed``, its default speed mode 31); the
 batched harness (:mod:`sim.batch`) reads its speed, acceleration and lane position every
 step and logs them in the dataset schema of :mod:`sim.recorder`. It is inserted at
-``minGap + tau·v0`` behind its predecessor (SUMO's defaults 2.5 m and 1 s where not
-given). Krauss with ``sigma > 0`` (SUMO's default 0.5) dawdles from SUMO's random
+``minGap + tau·v0 + 2 m`` behind its predecessor (SUMO's defaults 2.5 m and 1 s where
+not given; without the 2 m SUMO's insertion check refuses some models). The vehicle
+ahead of a native follower gets SUMO's default decelerations (4.5, emergency 9 m/s²) in
+its vType, since a native model reads them as its leader's braking ability (the
+commanded vehicles ignore them: speed mode 32). Krauss with ``sigma > 0`` (SUMO's default 0.5) dawdles from SUMO's random
 numbers, which are drawn per lane: such a run gets a SUMO instance of its own, seeded
 with the pair seed, so its data do not depend on what else is simulated.
 """
@@ -46,6 +49,9 @@ _NON_NEGATIVE = {"minGap", "sigma", "speedControlMinGap"}
 SUMO_DEFAULT_TAU = 1.0  # s
 SUMO_DEFAULT_MIN_GAP = 2.5  # m
 SUMO_DEFAULT_SIGMA = 0.5  # Krauss driver imperfection
+# m beyond minGap + tau·v: SUMO's insertion check refuses ACC/CACC at low speed and Krauss/CACC at
+# exactly minGap + tau·v (measured at 0-40 m/s with the defaults; 2 m passes all four)
+INSERTION_MARGIN = 2.0
 
 
 @dataclass(frozen=True)
@@ -62,8 +68,8 @@ class NativeClass:
         return dict(self.params).get(key, default)
 
     def initial_gap(self, speed: float) -> float:
-        """Insertion gap (m) behind the predecessor at ``speed`` (m/s): minGap + tau·v."""
-        return self.get("minGap", SUMO_DEFAULT_MIN_GAP) + self.get("tau", SUMO_DEFAULT_TAU) * speed
+        """Insertion gap (m) behind the predecessor at ``speed`` (m/s): minGap + tau·v + INSERTION_MARGIN."""
+        return self.get("minGap", SUMO_DEFAULT_MIN_GAP) + self.get("tau", SUMO_DEFAULT_TAU) * speed + INSERTION_MARGIN
 
     @property
     def stochastic(self) -> bool:
