@@ -54,10 +54,11 @@ class Batch:
 
 
 def plan(cfg: ExperimentConfig, profiles: dict, backend: str = "libsumo",
-         batch_followers: int = BATCH_FOLLOWERS) -> list[Batch]:
-    """The batches of one experiment (see the module doc)."""
+         batch_followers: int | None = None) -> list[Batch]:
+    """The batches of one experiment (see the module doc); ``batch_followers`` default BATCH_FOLLOWERS."""
     from sim.generate import jobs
 
+    batch_followers = batch_followers or BATCH_FOLLOWERS
     platoon_of = {v: p for p, order in cfg.platoons.items() for v in order}
     by_pair = {(j.vehicle, j.scenario): j for j in jobs(cfg)}
     runs: list[tuple[Run, tuple[str, ...]]] = []
