@@ -6,11 +6,12 @@ a half-written one.
 """
 from __future__ import annotations
 
-import io
 import json
 import os
 from pathlib import Path
 from typing import Any, Mapping
+
+import numpy as np
 
 from sim.atomic import replace_folder
 from sim.engine import Trajectory
@@ -18,6 +19,7 @@ from sim.engine import Trajectory
 COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap", "leader_pos", "pos")
 # time in s to the ms; speeds m/s, accelerations m/s², gap and positions m to 1e-6
 _FORMATS = ("%.3f",) + ("%.6f",) * (len(COLUMNS) - 1)
+_ROW_FORMAT = ",".join(_FORMATS) + "\n"
 
 
 def results_dir() -> Path:
@@ -31,11 +33,9 @@ def trajectory_csv(traj: Trajectory, follower: int | str = 0) -> str:
     lead_pos = traj.leader_pos if i == 0 else traj.pos[:, i - 1]
     cols = (traj.time, traj.predecessor_speed(i), traj.predecessor_accel(i), traj.speed[:, i],
             traj.accel[:, i], traj.gap[:, i], lead_pos, traj.pos[:, i])
-    out = io.StringIO()
-    out.write(",".join(COLUMNS) + "\n")
-    for row in zip(*(c.tolist() for c in cols)):
-        out.write(",".join(f % (0.0 if abs(x) < 5e-7 else x) for f, x in zip(_FORMATS, row)) + "\n")
-    return out.getvalue()
+    values = np.column_stack(cols)
+    values[np.abs(values) < 5e-7] = 0.0  # no "-0.000000"; one %-format per row (~2x faster than per value)
+    return ",".join(COLUMNS) + "\n" + "".join(map(_ROW_FORMAT.__mod__, map(tuple, values.tolist())))
 
 
 def write_dataset(folder: Path, files: Mapping[str, str], manifest: Mapping[str, Any]) -> None:

@@ -101,7 +101,7 @@ def _describe(batch: Batch, why: str) -> str:
     return f"batch {batch.experiment}#{batch.index} failed ({why}); its pairs: {shown}"
 
 
-def _worker(conn) -> None:
+def _worker(conn, task=run_task) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; Ctrl-C reaches it
     while True:
         msg = conn.recv()
@@ -109,20 +109,20 @@ def _worker(conn) -> None:
             return
         key, batch = msg
         try:
-            result = ("ok", run_task(batch))
+            result = ("ok", task(batch))
         except Exception as exc:  # reported to the parent, which names the pairs
             result = ("error", f"{type(exc).__name__}: {exc}")
         conn.send((key, *result))
 
 
-def _local_pool(batches: list[Batch], jobs: int, on_done: Callable) -> None:
+def _local_pool(batches: list[Batch], jobs: int, on_done: Callable, task: Callable = run_task) -> None:
     ctx = mp.get_context("fork")
     todo = list(range(len(batches)))
     workers: dict = {}  # conn -> [process, batch key or None]
 
     def spawn() -> None:
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_worker, args=(child,), daemon=True)
+        proc = ctx.Process(target=_worker, args=(child, task), daemon=True)
         proc.start()
         child.close()
         workers[parent] = [proc, None]
