@@ -103,16 +103,18 @@ def _closed_loop(vc: VehicleClass) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
 @lru_cache(maxsize=128)
 def _discretise(vc: VehicleClass, dt: float) -> _Discretisation:
     """Computed once per (class, step length); LinearACC instances keep their own lookup too."""
-    import control  # python-control's exact ZOH; imported here because it is slow to import
+    # the exact ZOH that python-control's sample_system runs (scipy's cont2discrete), called
+    # directly: the same matrices bit for bit, ~30x faster (a fleet has a class per vehicle)
+    from scipy.signal import cont2discrete
 
     A, B, c_u, d_u = _closed_loop(vc)
     k = A.shape[0]
     one = k + 1  # column of the constant input 1 in z
-    sys = control.ss(A, B, np.eye(k), np.zeros((k, 3)))
+    sys = (A, B, np.eye(k), np.zeros((k, 3)))
     maps = [np.hstack([np.eye(k), np.zeros((k, 3))])]
     for j in range(1, CHECK_POINTS + 1):
-        sd = control.sample_system(sys, dt * j / CHECK_POINTS, method="zoh")
-        maps.append(np.hstack([np.asarray(sd.A), np.asarray(sd.B)]))
+        ad, bd = cont2discrete(sys, dt * j / CHECK_POINTS, method="zoh")[:2]
+        maps.append(np.hstack([ad, bd]))
     u_rows = []
     for M in maps:  # u(t) = C_u x(t) + D_u w
         row = c_u @ M

@@ -2,8 +2,9 @@
 
 Plan: each experiment's pairs become runs (:class:`sim.batch.Run`: one vehicle alone
 behind the leader, or a whole ``[platoons]`` entry for one scenario), and the runs are
-packed into batches of at most ``BATCH_FOLLOWERS`` followers, longest runs first, in
-config order; a run whose follower draws SUMO's random numbers (Krauss, sigma > 0) is a
+packed into batches of at most ``BATCH_FOLLOWERS`` followers and ``BATCH_FOLLOWER_STEPS``
+follower-steps (every run of a batch is stepped as long as its longest), longest runs
+first, in config order; a run whose follower draws SUMO's random numbers (Krauss, sigma > 0) is a
 batch of its own, seeded with its pair seed. The plan depends only on the configs, and
 every run's numbers are independent of its batch (:mod:`sim.batch`), so the datasets are
 byte-identical whatever ``jobs`` or runner.
@@ -30,7 +31,8 @@ from sim.batch import Member, Run, run_batch
 from sim.config import ExperimentConfig
 from sim.recorder import results_dir, trajectory_csv
 
-BATCH_FOLLOWERS = 250  # followers a SUMO instance (measured: most of the batching gain is reached by ~100)
+BATCH_FOLLOWERS = 250  # followers a SUMO instance at most (most of the batching gain is reached by ~100-250)
+BATCH_FOLLOWER_STEPS = 200_000  # and at most this many follower-steps (padded), so long runs spread over workers
 RUNNERS = ("local", "ray")
 
 
@@ -76,7 +78,10 @@ def plan(cfg: ExperimentConfig, profiles: dict, backend: str = "libsumo",
     shared = sorted((x for x in runs if not x[0].stochastic), key=lambda x: -len(x[0].leader_speeds))
     groups: list[list[tuple[Run, tuple[str, ...]]]] = []
     for item in shared:
-        if not groups or sum(len(r.members) for r, _ in groups[-1]) + len(item[0].members) > batch_followers:
+        if groups:
+            followers = sum(len(r.members) for r, _ in groups[-1]) + len(item[0].members)
+            padded = len(groups[-1][0][0].leader_speeds)  # the batch's longest run: it sets the steps
+        if not groups or followers > batch_followers or followers * padded > BATCH_FOLLOWER_STEPS:
             groups.append([])
         groups[-1].append(item)
     groups += [[x] for x in solo]
