@@ -16,7 +16,9 @@ interleaved ``REPEATS`` times (the machine is shared; medians reported):
 Ratios in vehicle-steps per second (follower-steps): ``stepping`` compares the step
 loops alone (what SUMO and the controllers do per step; target ≥ 0.5); ``end_to_end``
 adds SUMO start-up, insertion and the CSV text per dataset (which native, not logging,
-does not do); ``jobs2_over_jobs1`` compares end-to-end wall times (target ≥ 1.7). Peak
+does not do); ``jobs2_over_jobs1`` compares end-to-end wall times (target ≥ 1.7; on a machine
+others load it cannot exceed the free cores, so ``jobs2_over_jobs1_cpu_bound`` adds
+jobs=1's CPU seconds over the busiest jobs=2 worker's: the ratio on idle cores). Peak
 RSS per worker: ``ru_maxrss`` of each worker process after its batches. Writes
 ``<out>/sweep.json``.
 """
@@ -68,7 +70,8 @@ def timed_task(batch: Batch) -> dict:
     texts = [trajectory_csv(t, 0) for t in trajs]
     return {"loop": trajs[0].timings["loop"], "simulate": stepped - t0, "csv": time.perf_counter() - stepped,
             "bytes": sum(map(len, texts)), "pid": os.getpid(),
-            "maxrss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}
+            "maxrss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+            "cpu": time.process_time()}  # the worker's CPU seconds so far (a forked worker starts at 0)
 
 
 def run_native(bs: list[Batch], record: bool) -> tuple[float, float]:
@@ -79,10 +82,10 @@ def run_native(bs: list[Batch], record: bool) -> tuple[float, float]:
     return loop, time.perf_counter() - t0
 
 
-def run_jobs(bs: list[Batch], jobs: int) -> tuple[float, float, dict[int, int]]:
-    """(loop seconds summed over batches, wall seconds, {worker pid: peak RSS KiB})."""
+def run_jobs(bs: list[Batch], jobs: int) -> tuple[float, float, dict[int, int], float]:
+    """(loop seconds summed over batches, wall seconds, {worker pid: peak RSS KiB}, CPU s of the busiest process)."""
     results = []
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     if jobs == 1:
         results = [timed_task(b) for b in bs]
     else:
@@ -93,9 +96,12 @@ def run_jobs(bs: list[Batch], jobs: int) -> tuple[float, float, dict[int, int]]:
         _local_pool(bs, jobs, done, task=timed_task)
     wall = time.perf_counter() - t0
     rss: dict[int, int] = {}
+    cpu: dict[int, float] = {}
     for r in results:
         rss[r["pid"]] = max(rss.get(r["pid"], 0), r["maxrss_kib"])
-    return sum(r["loop"] for r in results), wall, rss
+        cpu[r["pid"]] = max(cpu.get(r["pid"], 0.0), r["cpu"])
+    busiest = time.process_time() - cpu0 if jobs == 1 else max(cpu.values())
+    return sum(r["loop"] for r in results), wall, rss, busiest
 
 
 def main(out_dir: Path) -> dict:
@@ -104,7 +110,7 @@ def main(out_dir: Path) -> dict:
     run_jobs(linear[:1], 1)  # warm-up: network cache, python-control discretisation
     run_native(native[:1], False)
     rec = {k: [] for k in ("native_loop", "native_wall", "native_rec_loop", "native_rec_wall",
-                           "j1_loop", "j1_wall", "j2_wall")}
+                           "j1_loop", "j1_wall", "j2_wall", "j1_cpu", "j2_busiest_worker_cpu")}
     rss1: dict[int, int] = {}
     rss2: dict[int, int] = {}
     with tqdm(total=4 * REPEATS, desc="sweep benchmark", unit="run") as bar:
@@ -113,13 +119,15 @@ def main(out_dir: Path) -> dict:
             rec["native_loop"].append(a)
             rec["native_wall"].append(b)
             bar.update()
-            a, b, r = run_jobs(linear, 1)
+            a, b, r, c = run_jobs(linear, 1)
             rec["j1_loop"].append(a)
             rec["j1_wall"].append(b)
+            rec["j1_cpu"].append(c)
             rss1.update(r)
             bar.update()
-            _, b, r = run_jobs(linear, 2)
+            _, b, r, c = run_jobs(linear, 2)
             rec["j2_wall"].append(b)
+            rec["j2_busiest_worker_cpu"].append(c)
             rss2.update(r)
             bar.update()
             a, b = run_native(native, True)
@@ -140,6 +148,9 @@ def main(out_dir: Path) -> dict:
         "ratio_stepping_jobs1_over_native": med["native_loop"] / med["j1_loop"],
         "ratio_end_to_end_jobs1_over_native": med["native_wall"] / med["j1_wall"],
         "ratio_jobs2_over_jobs1": med["j1_wall"] / med["j2_wall"],
+        # what two otherwise idle cores would give: jobs=1 CPU time over the busiest jobs=2 worker's
+        # (a shared machine's other load slows the wall-clock ratio, not this one)
+        "ratio_jobs2_over_jobs1_cpu_bound": med["j1_cpu"] / med["j2_busiest_worker_cpu"],
         "target_stepping": TARGET_STEPPING, "target_jobs2_over_jobs1": TARGET_JOBS,
         "meets_target_stepping": med["native_loop"] / med["j1_loop"] >= TARGET_STEPPING,
         "meets_target_end_to_end": med["native_wall"] / med["j1_wall"] >= TARGET_STEPPING,
@@ -154,7 +165,7 @@ def main(out_dir: Path) -> dict:
     print(f"stepping: jobs=1 {rate['j1_loop'] / 1e6:.3f} M veh-steps/s vs native ACC {rate['native_loop'] / 1e6:.3f} "
           f"-> {report['ratio_stepping_jobs1_over_native']:.2f} (target {TARGET_STEPPING}); end to end "
           f"{report['ratio_end_to_end_jobs1_over_native']:.2f}; jobs=2/jobs=1 {report['ratio_jobs2_over_jobs1']:.2f} "
-          f"(target {TARGET_JOBS}); peak RSS MiB {report['peak_rss_mib_per_worker']}; load {report['load_average_1min_at_start_and_end']}")
+          f"(target {TARGET_JOBS}; CPU-bound {report['ratio_jobs2_over_jobs1_cpu_bound']:.2f}); peak RSS MiB {report['peak_rss_mib_per_worker']}; load {report['load_average_1min_at_start_and_end']}")
     return report
 
 

@@ -71,6 +71,8 @@ def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
         if scenario not in cfg.profiles:
             raise ConfigError(f"{path}: profiles: no scenario {scenario!r} (defined: {', '.join(cfg.profiles)})")
         speeds = leader_speeds(cfg.profiles[scenario], cfg.step_length)
+        if getattr(cfg.vehicle_class(vehicle), "model", "linear_acc") == "sumo":
+            raise ConfigError(f"{path}: vehicles.{vehicle}: watch drives Eq. 1-2 classes only (its class is SUMO-native)")
     except (ConfigError, ProfileError) as exc:
         return _fail(str(exc), 2)
     seed = pair_seed(cfg.seed, vehicle, scenario)

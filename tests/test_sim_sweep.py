@@ -208,3 +208,36 @@ def test_live_process_staging_is_left_alone(tmp_path):
 def test_unknown_runner(runner):
     with pytest.raises(ValueError, match="runner must be one of"):
         sweep([], runner=runner)
+
+
+def test_one_batch_equals_the_engine_run_by_run():
+    """Runs sharing one SUMO instance give sim.engine.simulate's datasets byte for byte
+    (noise, actuator lag, the stiff passive class, saturation and stops, mixed lengths)."""
+    import numpy as np
+    from conftest import ACC, AGGRESSIVE, PASSIVE, wave
+
+    from sim.batch import Member, Run, run_batch
+    from sim.config import VehicleClass
+    from sim.controllers import LinearACC
+    from sim.engine import Follower, simulate
+    from sim.recorder import trajectory_csv
+
+    noisy = VehicleClass(name="noisy", K=(0.3, 0.6, -0.01), tau=1.5, delta=5.0, a_min=-2.0, a_max=1.0,
+                         actuator_lag=0.2, noise_gap=0.1, noise_speed=0.05)
+    stop = np.concatenate([np.full(20, 12.0), np.linspace(12.0, 0.0, 41), np.zeros(30), np.linspace(0, 8, 41)])
+    profiles = {"wave": wave(rate=2.5), "stop": stop, "short": wave()[:57]}
+    runs, refs = [], []
+    for i, (vc, scen) in enumerate([(noisy, "stop"), (PASSIVE, "stop"), (AGGRESSIVE, "wave"), (ACC, "short"),
+                                    (noisy, "wave"), (PASSIVE, "short")]):
+        runs.append(Run(f"r{i}", profiles[scen], (Member(f"v{i}", vc, seed=100 + i),)))
+        refs.append(simulate(profiles[scen], [Follower(f"v{i}", LinearACC(vc, seed=100 + i))], step_length=0.1,
+                             seed=100 + i, verify_every=1))
+    platoon = (Member("a", noisy, 7), Member("b", PASSIVE, 8), Member("c", AGGRESSIVE, 9))
+    runs.append(Run("platoon", stop, platoon))
+    refs.append(simulate(stop, [Follower(m.name, LinearACC(m.vehicle_class, seed=m.seed)) for m in platoon],
+                         step_length=0.1, verify_every=1))
+    got = run_batch(runs, step_length=0.1)
+    assert any(ref.accel.min() <= -2.0 + 1e-9 for ref in refs[:1])  # the noisy class saturates at a_min
+    for run, mine, ref in zip(runs, got, refs):
+        for i in range(len(run.members)):
+            assert trajectory_csv(mine, i) == trajectory_csv(ref, i), (run.key, i)
