@@ -104,13 +104,37 @@ def run_jobs(bs: list[Batch], jobs: int) -> tuple[float, float, dict[int, int], 
     return sum(r["loop"] for r in results), wall, rss, busiest
 
 
+def _burn(_: int = 0) -> int:
+    """~0.2 s of pure-Python CPU work (no I/O, no memory traffic)."""
+    s = 0
+    for i in range(4_000_000):
+        s += i
+    return s
+
+
+def machine_parallelism() -> float:
+    """Wall time of two burns in one process over two burns on two forked processes:
+    the speedup the machine's free cores allow right now (2.0 on two idle cores)."""
+    import multiprocessing as mp
+
+    t0 = time.perf_counter()
+    _burn(), _burn()
+    serial = time.perf_counter() - t0
+    with mp.get_context("fork").Pool(2) as pool:
+        pool.map(_burn, [0])  # workers started before timing
+        t0 = time.perf_counter()
+        pool.map(_burn, [0, 1], chunksize=1)
+        parallel = time.perf_counter() - t0
+    return serial / parallel
+
+
 def main(out_dir: Path) -> dict:
     linear, native = batches("linear"), batches("native")
     veh_steps = PAIRS * (STEPS - 1)
     run_jobs(linear[:1], 1)  # warm-up: network cache, python-control discretisation
     run_native(native[:1], False)
     rec = {k: [] for k in ("native_loop", "native_wall", "native_rec_loop", "native_rec_wall",
-                           "j1_loop", "j1_wall", "j2_wall", "j1_cpu", "j2_busiest_worker_cpu")}
+                           "j1_loop", "j1_wall", "j2_wall", "j1_cpu", "j2_busiest_worker_cpu", "machine_2proc")}
     rss1: dict[int, int] = {}
     rss2: dict[int, int] = {}
     with tqdm(total=4 * REPEATS, desc="sweep benchmark", unit="run") as bar:
@@ -125,6 +149,7 @@ def main(out_dir: Path) -> dict:
             rec["j1_cpu"].append(c)
             rss1.update(r)
             bar.update()
+            rec["machine_2proc"].append(machine_parallelism())
             _, b, r, c = run_jobs(linear, 2)
             rec["j2_wall"].append(b)
             rec["j2_busiest_worker_cpu"].append(c)
@@ -151,6 +176,9 @@ def main(out_dir: Path) -> dict:
         # what two otherwise idle cores would give: jobs=1 CPU time over the busiest jobs=2 worker's
         # (a shared machine's other load slows the wall-clock ratio, not this one)
         "ratio_jobs2_over_jobs1_cpu_bound": med["j1_cpu"] / med["j2_busiest_worker_cpu"],
+        # two pure-Python burns on 2 processes vs 1, measured just before each jobs=2 run
+        "machine_two_process_speedup": med["machine_2proc"],
+        "ratio_jobs2_over_jobs1_per_repeat": [a / b for a, b in zip(rec["j1_wall"], rec["j2_wall"])],
         "target_stepping": TARGET_STEPPING, "target_jobs2_over_jobs1": TARGET_JOBS,
         "meets_target_stepping": med["native_loop"] / med["j1_loop"] >= TARGET_STEPPING,
         "meets_target_end_to_end": med["native_wall"] / med["j1_wall"] >= TARGET_STEPPING,
@@ -165,7 +193,7 @@ def main(out_dir: Path) -> dict:
     print(f"stepping: jobs=1 {rate['j1_loop'] / 1e6:.3f} M veh-steps/s vs native ACC {rate['native_loop'] / 1e6:.3f} "
           f"-> {report['ratio_stepping_jobs1_over_native']:.2f} (target {TARGET_STEPPING}); end to end "
           f"{report['ratio_end_to_end_jobs1_over_native']:.2f}; jobs=2/jobs=1 {report['ratio_jobs2_over_jobs1']:.2f} "
-          f"(target {TARGET_JOBS}; CPU-bound {report['ratio_jobs2_over_jobs1_cpu_bound']:.2f}); peak RSS MiB {report['peak_rss_mib_per_worker']}; load {report['load_average_1min_at_start_and_end']}")
+          f"(target {TARGET_JOBS}; CPU-bound {report['ratio_jobs2_over_jobs1_cpu_bound']:.2f}; the machine's own 2-process speedup {report['machine_two_process_speedup']:.2f}); peak RSS MiB {report['peak_rss_mib_per_worker']}; load {report['load_average_1min_at_start_and_end']}")
     return report
 
 
