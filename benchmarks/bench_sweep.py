@@ -24,21 +24,23 @@ RSS per worker: ``ru_maxrss`` of each worker process after its batches. Writes
 """
 from __future__ import annotations
 
-import json
 import os
-import resource
-import statistics
-import time
-from pathlib import Path
 
-import numpy as np
-from tqdm import tqdm
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `python -m sim` does (effective if numpy is not loaded yet)
 
-from benchmarks.bench_stepping import ACC_CLASS, leader_profile
-from sim.atomic import write_atomic
-from sim.batch import Member, Run, run_batch
-from sim.native import NativeClass
-from sim.sweep import BATCH_FOLLOWERS, Batch, _local_pool
+import json  # noqa: E402
+import resource  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from tqdm import tqdm  # noqa: E402
+
+from benchmarks.bench_stepping import ACC_CLASS, leader_profile  # noqa: E402
+from sim.atomic import write_atomic  # noqa: E402
+from sim.batch import Member, Run, run_batch  # noqa: E402
+from sim.native import NativeClass  # noqa: E402
+from sim.sweep import BATCH_FOLLOWERS, Batch, _local_pool  # noqa: E402
 
 PAIRS = 1000
 STEPS = 600  # 60 s at 0.1 s
@@ -198,4 +200,3 @@ def main(out_dir: Path) -> dict:
 
 
 LOAD_AT_IMPORT = os.getloadavg()[0]
-_ = np  # numpy is imported for the leader profile's dtype (bench_stepping)

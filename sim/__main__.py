@@ -7,17 +7,23 @@ Exit status: 0 done, 2 bad input (config or profile file), 1 simulation failure.
 """
 from __future__ import annotations
 
-import argparse
 import os
-import sys
-from pathlib import Path
 
-from tqdm import tqdm
+# sim's matrices are tiny (one follower's 7x22 map): BLAS threads only spin, and with
+# --jobs N worker processes each process's spinning threads took ~2x the CPU (measured
+# on exp4_fleet: 13.5 vs 6.2 s user). Set before numpy is imported; same results.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from sim.config import ConfigError, load_config
-from sim.engine import SimulationError
-from sim.network import NetworkError
-from sim.profiles import ProfileError
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from tqdm import tqdm  # noqa: E402
+
+from sim.config import ConfigError, load_config  # noqa: E402
+from sim.engine import SimulationError  # noqa: E402
+from sim.network import NetworkError  # noqa: E402
+from sim.profiles import ProfileError  # noqa: E402
 
 
 def _fail(message: str, code: int) -> int:
