@@ -14,7 +14,8 @@ interleaved ``REPEATS`` times (the machine is shared; medians reported):
 - ``jobs2``: the same batches on 2 worker processes (``sim.sweep._local_pool``).
 
 Ratios in vehicle-steps per second (follower-steps): ``stepping`` compares the step
-loops alone (what SUMO and the controllers do per step; target ≥ 0.5); ``end_to_end``
+loops alone (what SUMO and the controllers do per step; target ≥ 0.5), in wall and in
+CPU seconds (``stepping_cpu``: the shared machine's waiting for a core left out); ``end_to_end``
 adds SUMO start-up, insertion and the CSV text per dataset (which native, not logging,
 does not do); ``jobs2_over_jobs1`` compares end-to-end wall times (target ≥ 1.7; on a machine
 others load it cannot exceed the free cores, so ``jobs2_over_jobs1_cpu_bound`` adds
@@ -70,22 +71,24 @@ def timed_task(batch: Batch) -> dict:
     trajs = run_batch(batch.runs, step_length=batch.step_length, timings=True)
     stepped = time.perf_counter()
     texts = [trajectory_csv(t, 0) for t in trajs]
-    return {"loop": trajs[0].timings["loop"], "simulate": stepped - t0, "csv": time.perf_counter() - stepped,
+    return {"loop": trajs[0].timings["loop"], "loop_cpu": trajs[0].timings["loop_cpu"], "simulate": stepped - t0, "csv": time.perf_counter() - stepped,
             "bytes": sum(map(len, texts)), "pid": os.getpid(),
             "maxrss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
             "cpu": time.process_time()}  # the worker's CPU seconds so far (a forked worker starts at 0)
 
 
-def run_native(bs: list[Batch], record: bool) -> tuple[float, float]:
-    """(loop seconds, wall seconds) of the native batches in this process."""
-    loop, t0 = 0.0, time.perf_counter()
+def run_native(bs: list[Batch], record: bool) -> tuple[float, float, float]:
+    """(loop seconds, wall seconds, loop CPU seconds) of the native batches in this process."""
+    loop, cpu, t0 = 0.0, 0.0, time.perf_counter()
     for b in bs:
-        loop += run_batch(b.runs, step_length=STEP, record=record, timings=True)[0].timings["loop"]
-    return loop, time.perf_counter() - t0
+        t = run_batch(b.runs, step_length=STEP, record=record, timings=True)[0].timings
+        loop, cpu = loop + t["loop"], cpu + t["loop_cpu"]
+    return loop, time.perf_counter() - t0, cpu
 
 
-def run_jobs(bs: list[Batch], jobs: int) -> tuple[float, float, dict[int, int], float]:
-    """(loop seconds summed over batches, wall seconds, {worker pid: peak RSS KiB}, CPU s of the busiest process)."""
+def run_jobs(bs: list[Batch], jobs: int) -> tuple[float, float, dict[int, int], float, float]:
+    """(loop seconds summed over batches, wall seconds, {worker pid: peak RSS KiB}, CPU s of the busiest
+    process, loop CPU seconds summed)."""
     results = []
     t0, cpu0 = time.perf_counter(), time.process_time()
     if jobs == 1:
@@ -103,7 +106,7 @@ def run_jobs(bs: list[Batch], jobs: int) -> tuple[float, float, dict[int, int], 
         rss[r["pid"]] = max(rss.get(r["pid"], 0), r["maxrss_kib"])
         cpu[r["pid"]] = max(cpu.get(r["pid"], 0.0), r["cpu"])
     busiest = time.process_time() - cpu0 if jobs == 1 else max(cpu.values())
-    return sum(r["loop"] for r in results), wall, rss, busiest
+    return sum(r["loop"] for r in results), wall, rss, busiest, sum(r["loop_cpu"] for r in results)
 
 
 def _burn(_: int = 0) -> int:
@@ -136,28 +139,31 @@ def main(out_dir: Path) -> dict:
     run_jobs(linear[:1], 1)  # warm-up: network cache, python-control discretisation
     run_native(native[:1], False)
     rec = {k: [] for k in ("native_loop", "native_wall", "native_rec_loop", "native_rec_wall",
-                           "j1_loop", "j1_wall", "j2_wall", "j1_cpu", "j2_busiest_worker_cpu", "machine_2proc")}
+                           "j1_loop", "j1_wall", "j2_wall", "j1_cpu", "j2_busiest_worker_cpu", "machine_2proc",
+                           "native_loop_cpu", "j1_loop_cpu")}
     rss1: dict[int, int] = {}
     rss2: dict[int, int] = {}
     with tqdm(total=4 * REPEATS, desc="sweep benchmark", unit="run") as bar:
         for _ in range(REPEATS):
-            a, b = run_native(native, False)
+            a, b, c = run_native(native, False)
             rec["native_loop"].append(a)
             rec["native_wall"].append(b)
+            rec["native_loop_cpu"].append(c)
             bar.update()
-            a, b, r, c = run_jobs(linear, 1)
+            a, b, r, c, d = run_jobs(linear, 1)
+            rec["j1_loop_cpu"].append(d)
             rec["j1_loop"].append(a)
             rec["j1_wall"].append(b)
             rec["j1_cpu"].append(c)
             rss1.update(r)
             bar.update()
             rec["machine_2proc"].append(machine_parallelism())
-            _, b, r, c = run_jobs(linear, 2)
+            _, b, r, c, _ = run_jobs(linear, 2)
             rec["j2_wall"].append(b)
             rec["j2_busiest_worker_cpu"].append(c)
             rss2.update(r)
             bar.update()
-            a, b = run_native(native, True)
+            a, b, _ = run_native(native, True)
             rec["native_rec_loop"].append(a)
             rec["native_rec_wall"].append(b)
             bar.update()
@@ -173,6 +179,8 @@ def main(out_dir: Path) -> dict:
             "native_recorded_loop": rate["native_rec_loop"], "native_recorded_wall": rate["native_rec_wall"],
             "jobs1_loop": rate["j1_loop"], "jobs1_wall": rate["j1_wall"], "jobs2_wall": rate["j2_wall"]},
         "ratio_stepping_jobs1_over_native": med["native_loop"] / med["j1_loop"],
+        # the same loops in CPU seconds (libsumo runs in-process): not inflated by waiting for a core
+        "ratio_stepping_cpu_jobs1_over_native": med["native_loop_cpu"] / med["j1_loop_cpu"],
         "ratio_end_to_end_jobs1_over_native": med["native_wall"] / med["j1_wall"],
         "ratio_jobs2_over_jobs1": med["j1_wall"] / med["j2_wall"],
         # what two otherwise idle cores would give: jobs=1 CPU time over the busiest jobs=2 worker's
@@ -193,7 +201,7 @@ def main(out_dir: Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(out_dir / "sweep.json", json.dumps(report, indent=2) + "\n")
     print(f"stepping: jobs=1 {rate['j1_loop'] / 1e6:.3f} M veh-steps/s vs native ACC {rate['native_loop'] / 1e6:.3f} "
-          f"-> {report['ratio_stepping_jobs1_over_native']:.2f} (target {TARGET_STEPPING}); end to end "
+          f"-> {report['ratio_stepping_jobs1_over_native']:.2f} (CPU time {report['ratio_stepping_cpu_jobs1_over_native']:.2f}; target {TARGET_STEPPING}); end to end "
           f"{report['ratio_end_to_end_jobs1_over_native']:.2f}; jobs=2/jobs=1 {report['ratio_jobs2_over_jobs1']:.2f} "
           f"(target {TARGET_JOBS}; CPU-bound {report['ratio_jobs2_over_jobs1_cpu_bound']:.2f}; the machine's own 2-process speedup {report['machine_two_process_speedup']:.2f}); peak RSS MiB {report['peak_rss_mib_per_worker']}; load {report['load_average_1min_at_start_and_end']}")
     return report

@@ -385,7 +385,7 @@ def _run(api, runs, dt, T, lengths_t, leader_speeds, lead_col, fol_col, pred_col
         labels[ids[g]] = (runs[run_of[j]].key, members[j].name)
     follower_of = {ids[g]: j for j, g in enumerate(fol_col)}
     clock = _time.perf_counter
-    t_loop = clock()
+    t_loop, cpu_loop = clock(), _time.process_time()
     for k in range(T - 1):
         k1 = k + 1
         for g, cols, preds in groups:
@@ -414,7 +414,7 @@ def _run(api, runs, dt, T, lengths_t, leader_speeds, lead_col, fol_col, pred_col
             raise SimulationError(f"(run, vehicle) {who[:5]} reached the end of the road at t={k1 * dt:.2f} s")
         if k1 in verify_at:
             _verify(api, cmd_ids, cmd_cols, rec_q[k1] - offset, rec_speed[k1], labels, k1 * dt)
-    loop = clock() - t_loop
+    loop, loop_cpu = clock() - t_loop, _time.process_time() - cpu_loop
     if T == 1:
         _verify(api, cmd_ids, cmd_cols, rec_q[0] - offset, rec_speed[0], labels, 0.0)
     rec_pos = rec_q - offset
@@ -430,7 +430,7 @@ def _run(api, runs, dt, T, lengths_t, leader_speeds, lead_col, fol_col, pred_col
                               follower_names=tuple(m.name for m in run.members),
                               speed=rec_speed[:n_rows, cols].copy(), accel=rec_accel[:n_rows, cols].copy(),
                               gap=rec_gap[:n_rows, fj].copy(), pos=rec_pos[:n_rows, cols].copy(),
-                              timings={"loop": loop} if timings else {}))
+                              timings={"loop": loop, "loop_cpu": loop_cpu} if timings else {}))
     return out
 
 
