@@ -45,7 +45,7 @@ def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, run
     if len(set(names)) != len(names):
         return _fail(f"two configs name the same experiment: {names}", 2)
     total = sum(len(jobs(c)) for c in configs)
-    n_jobs = n_jobs or os.cpu_count() or 1
+    n_jobs = n_jobs or len(os.sched_getaffinity(0)) or 1  # all cores this process may use
     with tqdm(total=total, desc="scenarios", unit="run") as bar:
         def done(batch):
             bar.set_postfix_str(f"{batch.experiment}#{batch.index}")

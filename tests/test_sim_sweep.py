@@ -241,3 +241,15 @@ def test_one_batch_equals_the_engine_run_by_run():
     for run, mine, ref in zip(runs, got, refs):
         for i in range(len(run.members)):
             assert trajectory_csv(mine, i) == trajectory_csv(ref, i), (run.key, i)
+
+
+def test_stale_leftovers_of_dead_processes_are_removed(tmp_path):
+    folder = tmp_path / "data"
+    folder.mkdir()
+    (folder / "x").write_text("current")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)  # a pid that has exited
+    for name in (f".data.tmp-{pid}-aaa", f".data.old-{pid}-bbb", ".data.tmp-legacy1", ".data.old-legacy2"):
+        (tmp_path / name).mkdir()
+    recover_folder(folder)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"] and (folder / "x").read_text() == "current"
