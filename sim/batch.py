@@ -37,7 +37,7 @@ import tempfile
 import time as _time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 import sumo
@@ -165,7 +165,6 @@ def run_batch(runs: Sequence[Run], *, step_length: float, backend: str = "libsum
         lengths_all.extend(lengths.tolist())
         ext = np.concatenate([vl, np.full(T - vl.size, vl[-1])])
         speeds_all.append(ext)
-    V, F = len(pos0), len(fol_col)
     lead_col, fol_col, pred_col = map(np.asarray, (lead_col, fol_col, pred_col))
     offset = np.asarray(offset0)
     road = max(p + float(np.sum(s[:-1] + s[1:]) * dt / 2) for p, s in zip(np.asarray(pos0)[lead_col], speeds_all))

@@ -1,10 +1,14 @@
 """Dataset generation: every (vehicle, scenario) pair of an experiment through SUMO.
 
-Each pair is one simulation: the scenario's leader profile with the vehicle alone behind
-it, driven by :class:`~sim.controllers.LinearACC` of its class, inserted at the
-equilibrium gap of the initial speed. Its noise seed derives from the experiment seed and
-the two names, so a pair's data do not depend on which other pairs run. The CSV numbers
-are the engine's, equal to SUMO's state (checked every step here, ``verify_every=1``).
+Each pair is the scenario's leader profile with the vehicle alone behind it (or its
+``[platoons]`` entry), driven by :class:`~sim.controllers.LinearACC` of its class (or
+stepped by SUMO for a native class, :mod:`sim.native`), inserted at the equilibrium gap of
+the initial speed. Its noise seed derives from the experiment seed and the two names, so
+a pair's data do not depend on which other pairs run. Pairs run batched, many in one SUMO
+instance (:mod:`sim.sweep`, :mod:`sim.batch`), each bit-identical to its own
+:func:`sim.engine.simulate` run; the CSV numbers are the engine's, equal to SUMO's state
+(checked every 10 steps and at each run's end: positions accumulate, so a divergence
+persists until a check sees it).
 """
 from __future__ import annotations
 
@@ -17,10 +21,8 @@ from typing import Callable
 import numpy as np
 
 from sim.config import ExperimentConfig
-from sim.controllers import LinearACC
-from sim.engine import Follower, simulate
 from sim.profiles import leader_speeds
-from sim.recorder import COLUMNS, results_dir, trajectory_csv, write_dataset
+from sim.recorder import COLUMNS
 
 
 @dataclass(frozen=True)
