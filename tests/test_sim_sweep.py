@@ -117,7 +117,7 @@ def test_killed_worker_fails_its_batch_others_written_rerun_recovers(tmp_path, w
         [profiles.long]
         kind = "cruise"
         speed = 5.0
-        duration = 4000.0
+        duration = 12000.0  # long enough to outlast the good experiment's batches on a loaded machine
         [classes.acc]
         K = [0.3, 0.6, -0.01]
         tau = 1.5
