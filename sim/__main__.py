@@ -14,16 +14,16 @@ import os
 # on exp4_fleet: 13.5 vs 6.2 s user). Set before numpy is imported; same results.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import sys
+from pathlib import Path
 
-from tqdm import tqdm  # noqa: E402
+from tqdm import tqdm
 
-from sim.config import ConfigError, load_config  # noqa: E402
-from sim.engine import SimulationError  # noqa: E402
-from sim.network import NetworkError  # noqa: E402
-from sim.profiles import ProfileError  # noqa: E402
+from sim.config import ConfigError, load_config
+from sim.engine import SimulationError
+from sim.network import NetworkError
+from sim.profiles import ProfileError
 
 
 def _fail(message: str, code: int) -> int:
