@@ -133,13 +133,18 @@ def _local_pool(batches: list[Batch], jobs: int, on_done: Callable, task: Callab
         workers[parent] = [proc, None]
 
     def feed(conn) -> None:
-        if todo:
-            key = todo.pop(0)
-            workers[conn][1] = key
-            conn.send((key, batches[key]))
-        else:
-            workers[conn][1] = None
-            conn.send(None)
+        key = todo.pop(0) if todo else None
+        workers[conn][1] = key
+        try:
+            conn.send(None if key is None else (key, batches[key]))
+        except OSError:  # the worker died after its last reply: the batch goes to a fresh one
+            proc = workers.pop(conn)[0]
+            proc.join()
+            conn.close()
+            if key is not None:
+                todo.insert(0, key)
+                spawn()
+                feed(list(workers)[-1])
 
     for _ in range(min(jobs, len(batches))):
         spawn()
