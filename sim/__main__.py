@@ -12,6 +12,13 @@ is one ``error:`` line on stderr, and the previous results stay as they were.
 """
 from __future__ import annotations
 
+import os
+
+# sim's matrices are tiny (one follower's 7x22 map): BLAS threads only spin, and with
+# --jobs N worker processes each process's spinning threads took ~2x the CPU (measured
+# on exp4_fleet: 13.5 vs 6.2 s user). Set before numpy is imported; same results.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import signal
 import sys
@@ -32,10 +39,11 @@ def _fail(message: str, code: int) -> int:
     return code
 
 
-def cmd_generate(paths: list[Path], backend: str) -> int:
+def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, runner: str = "local") -> int:
     from sim.generate import generate, jobs, leader_profiles
-    from sim.recorder import results_dir
     from sim.recorded import load_recorded
+    from sim.recorder import results_dir
+    from sim.sweep import sweep
 
     recorded = {}
     try:
@@ -55,17 +63,35 @@ def cmd_generate(paths: list[Path], backend: str) -> int:
     except WriteError as exc:
         return _fail(str(exc), 1)
     total = sum(len(jobs(c)) for c in configs)
+    n_jobs = n_jobs or len(os.sched_getaffinity(0)) or 1  # all cores this process may use
     with tqdm(total=total, desc="scenarios", unit="run") as bar:
-        for cfg in configs:
-            def done(job, cfg=cfg):
-                bar.set_postfix_str(f"{cfg.name}: {job.vehicle}/{job.scenario}")
-                bar.update()
+        def done(batch):
+            bar.set_postfix_str(f"{batch.experiment}#{batch.index}")
+            bar.update(sum(len(f) for f in batch.files))
+        status = 0
+        for cfg in configs:  # recorded experiments import their files: no SUMO
+            if cfg.recorded is None:
+                continue
             try:
-                folder = generate(cfg, backend=backend, on_job_done=done, recorded=recorded.get(cfg.path))
-            except (SimulationError, NetworkError, WriteError) as exc:
-                return _fail(f"{cfg.path}: {exc} (previous results of {cfg.name!r} left as they were)", 1)
-            tqdm.write(f"{cfg.name}: wrote {folder}")
-    return 0
+                folder = generate(cfg, recorded=recorded.get(cfg.path))
+            except WriteError as exc:
+                status = _fail(f"{cfg.path}: {exc} (previous results of {cfg.name!r} left as they were)", 1)
+            else:
+                tqdm.write(f"{cfg.name}: wrote {folder}")
+        simulated = [cfg for cfg in configs if cfg.recorded is None]
+        if not simulated:
+            return status
+        try:
+            outcome = sweep(simulated, jobs=n_jobs, runner=runner, backend=backend, on_batch_done=done)
+        except (SimulationError, NetworkError, WriteError) as exc:
+            return _fail(f"{exc}", 1)
+    for cfg in simulated:
+        result = outcome[cfg.name]
+        if isinstance(result, str):
+            status = _fail(f"{cfg.path}: {result} (previous results of {cfg.name!r} left as they were)", 1)
+        else:
+            tqdm.write(f"{cfg.name}: wrote {result}")
+    return status
 
 
 def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
@@ -81,6 +107,8 @@ def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
         if scenario not in cfg.profiles:
             raise ConfigError(f"{path}: profiles: no scenario {scenario!r} (defined: {', '.join(cfg.profiles)})")
         speeds = leader_speeds(cfg.profiles[scenario], cfg.step_length)
+        if getattr(cfg.vehicle_class(vehicle), "model", "linear_acc") == "sumo":
+            raise ConfigError(f"{path}: vehicles.{vehicle}: watch drives Eq. 1-2 classes only (its class is SUMO-native)")
     except (ConfigError, ProfileError) as exc:
         return _fail(str(exc), 2)
     seed = pair_seed(cfg.seed, vehicle, scenario)
@@ -152,6 +180,9 @@ def _main(argv: list[str] | None) -> int:
     gen = sub.add_parser("generate", help="simulate every (vehicle, scenario) pair, write datasets")
     gen.add_argument("configs", nargs="+", type=Path)
     gen.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
+    gen.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    gen.add_argument("--runner", choices=("local", "ray"), default="local",
+                     help="local process pool, or Ray ($RAY_ADDRESS, else a local instance)")
     watch = sub.add_parser("watch", help="watch one (vehicle, scenario) pair in sumo-gui (TraCI)")
     watch.add_argument("config", type=Path)
     watch.add_argument("vehicle")
@@ -165,7 +196,7 @@ def _main(argv: list[str] | None) -> int:
     cal.add_argument("--starts", type=int, default=8)
     args = parser.parse_args(argv)
     if args.command == "generate":
-        return cmd_generate(args.configs, args.backend)
+        return cmd_generate(args.configs, args.backend, args.jobs, args.runner)
     if args.command == "calibrate":
         return cmd_calibrate(args.config, args.lag, args.fit_on, args.gap_weight, args.starts)
     return cmd_watch(args.config, args.vehicle, args.scenario, args.delay)

@@ -164,6 +164,8 @@ class ExperimentConfig:
     config_hash: str = ""
     description: str = ""
     recorded: RecordedSpec | None = None  # set: profiles/classes/vehicles/test are empty
+    platoons: dict[str, tuple[str, ...]] = field(default_factory=dict)  # sim.fleet: name -> followers, front first
+    fleet: Any = None  # sim.fleet.FleetInfo when the vehicles were drawn from a [fleet]
 
     def vehicle_class(self, vehicle: str) -> VehicleClass:
         return self.classes[self.vehicles[vehicle].class_name]
@@ -302,6 +304,12 @@ def _parse_class(r: _Reader, name: str, raw: Any) -> VehicleClass:
     prefix = f"classes.{name}"
     if not isinstance(raw, dict):
         raise r.fail(prefix, f"must be a table, got {_type_name(raw)}")
+    if raw.get("model", "linear_acc") != "linear_acc":  # sim.native: SUMO's own car-following models
+        from sim.native import parse_native_class
+        if raw["model"] != "sumo":
+            raise r.fail(f"{prefix}.model", f"must be 'linear_acc' or 'sumo', got {raw['model']!r}")
+        return parse_native_class(r, name, raw)
+    raw = {k: v for k, v in raw.items() if k != "model"}
     required = ("K", "tau", "delta", "a_min", "a_max")
     optional = ("actuator_lag", "noise_gap", "noise_speed")
     r.check_keys(raw, {*required, *optional}, prefix)
@@ -358,7 +366,8 @@ def load_config(path: str | Path) -> ExperimentConfig:
         raw = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", "recorded", *EXTRA_TABLES}
+    top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", "recorded", "platoons",
+           "fleet", *EXTRA_TABLES}
     r.check_keys(raw, top, "")
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -382,12 +391,14 @@ def load_config(path: str | Path) -> ExperimentConfig:
                                 config_hash=_config_hash(raw, {}, recorded), description=description,
                                 recorded=recorded)
     for key in ("profiles", "classes", "vehicles"):
+        if key != "profiles" and "fleet" in raw and key not in raw:
+            continue  # a [fleet] draws them (sim.fleet)
         if key not in raw:
             raise r.fail(key, "missing")
         if not r.table(raw, key):
             raise r.fail(key, "must define at least one entry")
     for key in ("profiles", "classes", "vehicles"):
-        for name in raw[key]:
+        for name in raw.get(key, {}):
             _check_name(r, key, name)
     profiles = {n: _parse_profile(r, n, v) for n, v in raw["profiles"].items()}
     for name, spec in profiles.items():
@@ -400,9 +411,9 @@ def load_config(path: str | Path) -> ExperimentConfig:
         if samples > MAX_SAMPLES_PER_RUN:
             raise r.fail(f"profiles.{name}.duration", f"{spec.duration:g} s gives {samples:.3g} samples at step_length "
                          f"{step_length} s, above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
-    classes = {n: _parse_class(r, n, v) for n, v in raw["classes"].items()}
+    classes = {n: _parse_class(r, n, v) for n, v in raw.get("classes", {}).items()}
     vehicles: dict[str, VehicleSpec] = {}
-    for name, v in raw["vehicles"].items():
+    for name, v in raw.get("vehicles", {}).items():
         prefix = f"vehicles.{name}"
         if not isinstance(v, dict):
             raise r.fail(prefix, f"must be a table, got {_type_name(v)}")
@@ -413,14 +424,21 @@ def load_config(path: str | Path) -> ExperimentConfig:
         train = _names(r, v.get("train"), f"{prefix}.train", profiles, allow_empty=False)
         vehicles[name] = VehicleSpec(name=name, class_name=cls, train=train)
     test = _names(r, raw.get("test", []), "test", profiles, allow_empty=True)
+    fleet = platoons = None
+    if "fleet" in raw or "platoons" in raw:
+        from sim.fleet import expand_fleet, parse_platoons
+        if "fleet" in raw:
+            fleet = expand_fleet(r, r.table(raw, "fleet"), profiles, classes, vehicles, step_length)
+        platoons = parse_platoons(r, raw.get("platoons", {}), vehicles, classes)
     return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length,
                             profiles=profiles, classes=classes, vehicles=vehicles, test=test,
-                            extra=extra, config_hash=_config_hash(raw, profiles), description=description)
+                            extra=extra, config_hash=_config_hash(raw, profiles), description=description,
+                            platoons=platoons or {}, fleet=fleet)
 
 
 def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
     """``[recorded]``: format, train/test file lists (relative to the config), optional vehicles."""
-    mixed = [k for k in ("profiles", "classes", "vehicles", "test") if k in raw]
+    mixed = [k for k in ("profiles", "classes", "vehicles", "test", "fleet", "platoons") if k in raw]
     if mixed:
         raise r.fail("recorded", f"an experiment on recorded data has no {', '.join(mixed)} "
                                  f"(its vehicles are the recorded cars, its scenarios the files; put test files in recorded.test)")

@@ -1,10 +1,14 @@
 """Dataset generation: every (vehicle, scenario) pair of an experiment through SUMO.
 
-Each pair is one simulation: the scenario's leader profile with the vehicle alone behind
-it, driven by :class:`~sim.controllers.LinearACC` of its class, inserted at the
-equilibrium gap of the initial speed. Its noise seed derives from the experiment seed and
-the two names, so a pair's data do not depend on which other pairs run. The CSV numbers
-are the engine's, equal to SUMO's state (checked every step here, ``verify_every=1``).
+Each pair is the scenario's leader profile with the vehicle alone behind it (or its
+``[platoons]`` entry), driven by :class:`~sim.controllers.LinearACC` of its class (or
+stepped by SUMO for a native class, :mod:`sim.native`), inserted at the equilibrium gap of
+the initial speed. Its noise seed derives from the experiment seed and the two names, so
+a pair's data do not depend on which other pairs run. Pairs run batched, many in one SUMO
+instance (:mod:`sim.sweep`, :mod:`sim.batch`), each bit-identical to its own
+:func:`sim.engine.simulate` run; the CSV numbers are the engine's, equal to SUMO's state
+(checked every 10 steps and at each run's end: positions accumulate, so a divergence
+persists until a check sees it).
 """
 from __future__ import annotations
 
@@ -17,10 +21,8 @@ from typing import Callable
 import numpy as np
 
 from sim.config import ExperimentConfig
-from sim.controllers import LinearACC
-from sim.engine import Follower, simulate
 from sim.profiles import leader_speeds
-from sim.recorder import COLUMNS, results_dir, trajectory_csv, write_dataset
+from sim.recorder import COLUMNS
 
 
 @dataclass(frozen=True)
@@ -83,32 +85,50 @@ def manifest(cfg: ExperimentConfig, job_list: list[Job], rows: dict[str, int],
                      for name, v in cfg.vehicles.items()},
         "scenarios": scenarios,
         "files": files,
+        **_fleet_manifest(cfg),
     }
 
 
+def _fleet_manifest(cfg: ExperimentConfig) -> dict:
+    """Manifest additions of sim.fleet (only when the config has platoons or a fleet): ``platoons``, ``fleet``."""
+    out: dict = {}
+    if cfg.platoons:
+        out["platoons"] = {name: list(order) for name, order in cfg.platoons.items()}
+    if cfg.fleet is not None:
+        out["fleet"] = cfg.fleet.as_dict()
+    return out
+
+
 def generate(cfg: ExperimentConfig, *, backend: str = "libsumo", out_root: Path | None = None,
-             on_job_done: Callable[[Job], None] | None = None, recorded=None) -> Path:
+             on_job_done: Callable[[Job], None] | None = None, recorded=None, jobs: int = 1,
+             runner: str = "local") -> Path:
     """Simulate every pair of ``cfg`` and write ``<results>/<experiment>/data/`` atomically.
 
-    An experiment with ``[recorded]`` imports its files instead (:mod:`sim.recorded`; no
-    SUMO); ``recorded`` may pass an already loaded :class:`~sim.recorded.RecordedImport`.
+    The pairs run batched (:mod:`sim.sweep`, :mod:`sim.batch`: many runs in one SUMO
+    instance, ``jobs`` processes or Ray); raises :class:`~sim.engine.SimulationError`
+    naming the failed pairs. An experiment with ``[recorded]`` imports its files instead
+    (:mod:`sim.recorded`; no SUMO); ``recorded`` may pass an already loaded
+    :class:`~sim.recorded.RecordedImport`.
     """
     if cfg.recorded is not None:
         from sim.recorded import write_recorded
 
         return write_recorded(cfg, recorded, out_root)
-    profiles = leader_profiles(cfg)
-    job_list = jobs(cfg)
-    texts: dict[str, str] = {}
-    rows: dict[str, int] = {}
-    for job in job_list:
-        ctrl = LinearACC(cfg.vehicle_class(job.vehicle), seed=job.seed)
-        traj = simulate(profiles[job.scenario], [Follower(job.vehicle, ctrl)], step_length=cfg.step_length,
-                        seed=job.seed, backend=backend, verify_every=1)
-        texts[job.file_name] = trajectory_csv(traj, 0)
-        rows[job.file_name] = int(traj.time.size)
+    from sim.engine import SimulationError
+    from sim.sweep import sweep
+
+    by_file = {j.file_name: j for j in jobs_of(cfg)}
+
+    def done(batch) -> None:
         if on_job_done is not None:
-            on_job_done(job)
-    folder = (out_root or results_dir()) / cfg.name / "data"
-    write_dataset(folder, texts, manifest(cfg, job_list, rows, profiles))
-    return folder
+            for files in batch.files:
+                for name in files:
+                    on_job_done(by_file[name])
+
+    result = sweep([cfg], jobs=jobs, runner=runner, backend=backend, out_root=out_root, on_batch_done=done)[cfg.name]
+    if isinstance(result, str):
+        raise SimulationError(result)
+    return result
+
+
+jobs_of = jobs
