@@ -44,7 +44,7 @@ import sumo
 
 from sim.config import VehicleClass
 from sim.controllers import FollowerState, LinearACC
-from sim.engine import (POSITION_TOLERANCE, ROAD_MARGIN, SPEED_TOLERANCE, WIDE_LIMIT, SimulationError,
+from sim.engine import (POSITION_TOLERANCE, _start, ROAD_MARGIN, SPEED_TOLERANCE, WIDE_LIMIT, SimulationError,
                         Trajectory, _api)
 from sim.native import NativeClass
 from sim.network import LANE_SPEED, LENGTH_QUANTUM, NetworkError, cache_dir, sumo_binary
@@ -193,10 +193,10 @@ def run_batch(runs: Sequence[Run], *, step_length: float, backend: str = "libsum
         cmd += ["--fcd-output", str(fcd_output), "--fcd-output.acceleration", "true", "--precision", "6"]
     os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
     try:
-        api.start(cmd)
-    except Exception as exc:
+        _start(api, backend, cmd[0], cmd)  # the engine's start: SUMO's own message if it cannot start
+    except SimulationError as exc:
         tmp.cleanup()
-        raise SimulationError(f"SUMO failed to start: {exc}") from None
+        raise SimulationError(f"SUMO failed to start ({net.name}): {exc}") from None
     errors = tuple(e for e in (getattr(api, "TraCIException", None), getattr(api, "FatalTraCIError", None))
                    if isinstance(e, type))
     try:

@@ -50,7 +50,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from sim.config import ProfileSpec, VehicleSpec, _parse_class
+from sim.specs import ProfileSpec, VehicleSpec, _parse_class
 
 FAMILY_MODELS = ("linear_acc", "sumo")
 LINEAR_KEYS = ("k_s", "k_v", "k_a", "tau", "delta", "a_min", "a_max", "actuator_lag", "noise_gap", "noise_speed")
@@ -81,17 +81,6 @@ class RepeatProfile(ProfileSpec):
 
     def as_dict(self) -> dict[str, Any]:
         return {"kind": "repeat", "base": self.get("base"), "duration": self.get("duration")}
-
-
-def repeat_speeds(spec: RepeatProfile, step_length: float) -> np.ndarray:
-    """Leader speeds (m/s) of a derived profile: base samples at i mod 2(N−1), mirrored past N−1."""
-    from sim.profiles import leader_speeds, sample_count
-
-    base = leader_speeds(spec.base_spec, step_length)
-    n = sample_count(spec.get("duration"), step_length)
-    period = 2 * (base.size - 1)
-    j = np.arange(n) % period
-    return base[np.where(j < base.size, j, period - j)]
 
 
 def _round6(x: float) -> float:

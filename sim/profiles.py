@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.config import MAX_SAMPLES_PER_RUN, ProfileSpec
+from sim.specs import MAX_SAMPLES_PER_RUN, ProfileSpec
 from sim.network import LANE_SPEED
 
 
@@ -38,8 +38,7 @@ def _piecewise_linear(knots_t: list[float], knots_v: list[float], n: int, dt: fl
 
 def leader_speeds(spec: ProfileSpec, step_length: float) -> np.ndarray:
     """Leader speed (m/s) at t_k = k·step_length for the profile ``spec``."""
-    if spec.kind == "repeat":  # a fleet's derived profile (sim.fleet)
-        from sim.fleet import repeat_speeds
+    if spec.kind == "repeat":  # a fleet's derived profile (sim.fleet.RepeatProfile)
         return repeat_speeds(spec, step_length)
     p = dict(spec.params)
     if spec.kind == "csv":
@@ -151,3 +150,13 @@ def leader_accels(speeds: np.ndarray, step_length: float) -> np.ndarray:
 def distance(speeds: np.ndarray, step_length: float) -> float:
     """Distance (m) the leader covers over the profile (trapezoid, exact for uniform acceleration)."""
     return float(np.sum(speeds[:-1] + speeds[1:]) * step_length / 2)
+
+
+def repeat_speeds(spec, step_length: float) -> np.ndarray:
+    """Leader speeds (m/s) of a derived profile (``spec.base_spec`` played forward, backward, forward, ...
+    for ``spec``'s duration): base samples at i mod 2(N−1), mirrored past N−1, so the speed stays continuous."""
+    base = leader_speeds(spec.base_spec, step_length)
+    n = sample_count(spec.get("duration"), step_length)
+    period = 2 * (base.size - 1)
+    j = np.arange(n) % period
+    return base[np.where(j < base.size, j, period - j)]

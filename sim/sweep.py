@@ -58,7 +58,7 @@ class Batch:
 def plan(cfg: ExperimentConfig, profiles: dict, backend: str = "libsumo",
          batch_followers: int | None = None) -> list[Batch]:
     """The batches of one experiment (see the module doc); ``batch_followers`` default BATCH_FOLLOWERS."""
-    from sim.generate import jobs
+    from sim.pairs import jobs
 
     batch_followers = batch_followers or BATCH_FOLLOWERS
     platoon_of = {v: p for p, order in cfg.platoons.items() for v in order}
@@ -225,7 +225,7 @@ def sweep(configs: Sequence[ExperimentConfig], *, jobs: int = 1, runner: str = "
     An experiment is written (atomically, :func:`sim.recorder.write_dataset`) as soon as
     all of its batches have finished; one with a failed batch keeps its previous data.
     """
-    from sim.generate import jobs as cfg_jobs, leader_profiles, manifest
+    from sim.pairs import jobs as cfg_jobs, leader_profiles, manifest
     from sim.recorder import write_dataset
 
     if runner not in RUNNERS:

@@ -292,10 +292,14 @@ def test_sumo_start_failure_shows_sumos_message(earlier):
     """A corrupt cached road network: SUMO's own message (file, line) on the one error line, exit 1."""
     root, env, results, before = earlier
     cache = case_dir(root, "bad_cache")
-    (cache / "sumo").mkdir()
-    (cache / "sumo" / "road_500m.net.xml").write_text("garbage\n")
+    scratch = {**env, "DRIVEFED_CACHE": str(cache), "DRIVEFED_RESULTS": str(root / "bad_cache_results")}
+    assert run_cli([*GENERATE, SMOKE], env=scratch).code == 0  # builds the networks this run uses
+    nets = sorted((cache / "sumo").glob("*.net.xml"))
+    assert nets
+    for net in nets:
+        net.write_text("garbage\n")
     outcome = run_cli([*GENERATE, SMOKE], env={**env, "DRIVEFED_CACHE": str(cache)})
-    check_failure(outcome, 1, ["SUMO failed to start", "road_500m.net.xml", "invalid document structure"],
+    check_failure(outcome, 1, ["SUMO failed to start", nets[0].name, "invalid document structure"],
                   before=before, results=results)
 
 
