@@ -11,23 +11,17 @@ is one ``error:`` line on stderr, and the previous results stay as they were.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from tqdm import tqdm
 
 from sim.atomic import WriteError, check_folder
+from sim.cli import fail as _fail, run_main
 from sim.config import ConfigError, load_config
 from sim.engine import SimulationError
 from sim.network import NetworkError
 from sim.profiles import ProfileError
-
-
-def _fail(message: str, code: int) -> int:
-    tqdm.write(f"error: {message}", file=sys.stderr)
-    return code
 
 
 def cmd_generate(paths: list[Path], backend: str) -> int:
@@ -86,27 +80,9 @@ def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
     return 0
 
 
-class Terminated(BaseException):
-    """SIGTERM, raised in the main thread so that cleanup (staging folders) runs as for SIGINT."""
-
-
-def _on_sigterm(signum, frame) -> None:
-    raise Terminated()
-
-
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the command; interrupts end in one line and exit 130 / 143."""
-    in_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
-    try:
-        return _main(argv)
-    except KeyboardInterrupt:
-        return _fail("interrupted (SIGINT); previous results left as they were", 130)
-    except Terminated:
-        return _fail("terminated (SIGTERM); previous results left as they were", 143)
-    finally:
-        if in_main_thread:
-            signal.signal(signal.SIGTERM, previous)
+    return run_main(lambda: _main(argv))
 
 
 def _main(argv: list[str] | None) -> int:

@@ -134,7 +134,12 @@ class VehicleSpec:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """A parsed experiment; ``name`` is the file stem, ``config_hash`` a sha256 of its content."""
+    """A parsed experiment; ``name`` is the file stem, ``config_hash`` a sha256 of its content.
+
+    ``sim_hash``: a sha256 of the simulation part only (every table but ``model``,
+    ``federated``, ``replay`` and ``description``, plus csv profile bytes): what the datasets
+    depend on, recorded in their manifest so that stale data are refused.
+    """
 
     name: str
     path: Path
@@ -147,6 +152,7 @@ class ExperimentConfig:
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     config_hash: str = ""
     description: str = ""
+    sim_hash: str = ""
 
     def vehicle_class(self, vehicle: str) -> VehicleClass:
         return self.classes[self.vehicles[vehicle].class_name]
@@ -395,7 +401,9 @@ def load_config(path: str | Path) -> ExperimentConfig:
             extra[key] = r.table(raw, key)
     return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length,
                             profiles=profiles, classes=classes, vehicles=vehicles, test=test,
-                            extra=extra, config_hash=_config_hash(raw, profiles), description=description)
+                            extra=extra, config_hash=_config_hash(raw, profiles), description=description,
+                            sim_hash=_config_hash({k: v for k, v in raw.items() if k not in (*EXTRA_TABLES, "description")},
+                                                  profiles))
 
 
 def _config_hash(raw: dict, profiles: dict[str, ProfileSpec]) -> str:
