@@ -15,6 +15,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from federated.federation.client import Reply
+from federated.model.params import params_problem
 
 
 class FederationError(RuntimeError):
@@ -34,22 +35,7 @@ def check_reply(
     n = reply.num_examples
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n <= 0:
         return f"num_examples must be a positive integer, got {n!r}"
-    names, expected = set(reply.params), set(template)
-    if names != expected:
-        missing, extra = sorted(expected - names), sorted(names - expected)
-        return f"parameter names differ from the model's (missing {missing}, unexpected {extra})"
-    for name in sorted(template):
-        value = np.asarray(reply.params[name])
-        if value.shape != np.shape(template[name]):
-            return f"parameter {name!r} has shape {value.shape}, expected {np.shape(template[name])}"
-        if not np.issubdtype(value.dtype, np.number):
-            return f"parameter {name!r} is not numeric ({value.dtype})"
-        if not np.all(np.isfinite(value)):
-            return f"parameter {name!r} has non-finite values (NaN/inf)"
-        lo, hi = bounds[name]
-        if np.any(value < lo) or np.any(value > hi):
-            return f"parameter {name!r} out of range [{lo:g}, {hi:g}]: min {value.min():.4g}, max {value.max():.4g}"
-    return None
+    return params_problem(reply.params, template, bounds)
 
 
 def fedavg_weights(replies: Sequence[Reply]) -> np.ndarray:

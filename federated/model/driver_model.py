@@ -15,13 +15,19 @@ replay rely on; another model kind joins by providing the same methods):
   for dynamic presets: the model as a controller law (batched arrays)
 
 Files: :func:`save_model` writes ``torch.save({"format", "kind", "spec", "features",
-"state_dict"})`` where ``state_dict`` maps parameter names and ``cond_z``/``cond_t`` (the
-standardised conditioning set) to float64 tensors; everything else is plain str/int/float/
-list, so :func:`load_model` reads it with ``torch.load(path, weights_only=True)``.
+"about", "state_dict"})`` where ``state_dict`` maps parameter names and ``cond_z``/``cond_t``
+(the standardised conditioning set) to float64 tensors; ``about`` records what the file
+belongs to (:data:`ABOUT_KEYS`: experiment, vehicle, method, preset, sim_hash, model_hash);
+everything else is plain str/int/float/list, so :func:`load_model` reads it with
+``torch.load(path, weights_only=True)``. :func:`load_model` refuses (:class:`ModelFileError`,
+naming the file) a damaged file, another format, an ``about`` that differs from what the
+caller expects, and parameters or conditioning data that are non-finite or outside the
+model's :meth:`GPDriverModel.param_bounds`.
 """
 from __future__ import annotations
 
 import io
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +37,14 @@ from sim.atomic import write_atomic
 
 from federated.model.features import FeatureSpec, inputs_from_state
 from federated.model.gp import DTYPE, GPPredictor, GPSpec, conditioning_indices, initial_params, param_bounds, scaled_nll, train_box
+from federated.model.params import params_problem
 
-FORMAT = "drivefed-model/1"
+FORMAT = "drivefed-model/2"  # /2 adds "about"; /1 files (before it) are refused: rerun `make train`
+ABOUT_KEYS = ("experiment", "vehicle", "method", "preset", "sim_hash", "model_hash")
+
+
+class ModelFileError(ValueError):
+    """A model file is damaged, of another format or experiment, or holds bad parameters; names the file."""
 
 
 class GPDriverModel:
@@ -49,6 +61,7 @@ class GPDriverModel:
         self.cond_z: np.ndarray | None = None
         self.cond_t: np.ndarray | None = None
         self._predictor: GPPredictor | None = None
+        self.about: dict = {}  # what the file it was loaded from belongs to (ABOUT_KEYS)
 
     # -- shared parameters -------------------------------------------------------------
     def get_shared(self) -> dict[str, np.ndarray]:
@@ -103,7 +116,8 @@ class GPDriverModel:
         return self.predict(inputs_from_state(self.features, **state))
 
     # -- files ---------------------------------------------------------------------------
-    def to_payload(self) -> dict:
+    def to_payload(self, about: dict | None = None) -> dict:
+        """The file's content; ``about`` (str values of :data:`ABOUT_KEYS`) says what it belongs to."""
         state = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in self._params.items()}
         if self.cond_z is not None and self.cond_t is not None:
             state["cond_z"] = torch.as_tensor(self.cond_z, dtype=DTYPE)
@@ -113,6 +127,7 @@ class GPDriverModel:
             "kind": self.kind,
             "spec": {"input_dim": self.spec.input_dim, "mean": self.spec.mean, "cond_cap": self.spec.cond_cap},
             "features": self.features.to_dict(),
+            "about": dict(about or {}),
             "state_dict": state,
         }
 
@@ -132,19 +147,64 @@ class GPDriverModel:
 MODEL_KINDS = {"gp": GPDriverModel}
 
 
-def save_model(model: GPDriverModel, path: Path) -> None:
-    """Write a model file atomically (temp file + os.replace)."""
+def save_model(model: GPDriverModel, path: Path, about: dict | None = None) -> None:
+    """Write a model file atomically (temp file + os.replace); ``about``: see :data:`ABOUT_KEYS`."""
     buffer = io.BytesIO()
-    torch.save(model.to_payload(), buffer)
+    torch.save(model.to_payload(about), buffer)
     write_atomic(Path(path), buffer.getvalue())
 
 
-def load_model(path: Path) -> GPDriverModel:
-    """Rebuild a driver model from a file written by :func:`save_model` (``weights_only=True``)."""
-    payload = torch.load(Path(path), weights_only=True)
+def _read_payload(path: Path) -> dict:
+    if not path.is_file():
+        raise ModelFileError(f"{path}: model file missing" + (" (a folder)" if path.is_dir() else ""))
+    with open(path, "rb") as fh:
+        magic = fh.read(4)
+    if magic != b"PK\x03\x04":
+        raise ModelFileError(f"{path}: not a drivefed model file (not a zip archive as torch.save writes; damaged?)")
+    if not zipfile.is_zipfile(path):
+        raise ModelFileError(f"{path}: damaged model file (truncated: the zip archive has no central directory)")
+    try:
+        payload = torch.load(path, weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError, UnpicklingError, KeyError, EOFError... for damage
+        reason = str(exc).split(". ")[0] or type(exc).__name__
+        raise ModelFileError(f"{path}: damaged model file ({type(exc).__name__}: {reason})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a drivefed model file (format {FORMAT!r} expected)")
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ModelFileError(f"{path}: format {found!r}, expected {FORMAT!r} (rerun `make train` to rewrite it)")
+    return payload
+
+
+def load_model(path: Path, expect: dict | None = None) -> GPDriverModel:
+    """Rebuild a driver model from a file written by :func:`save_model` (``weights_only=True``).
+
+    ``expect``: values the file's ``about`` must have (e.g. experiment, vehicle, method,
+    model_hash); a difference raises :class:`ModelFileError` naming the file and the key.
+    """
+    path = Path(path)
+    payload = _read_payload(path)
     kind = payload.get("kind")
     if kind not in MODEL_KINDS:
-        raise ValueError(f"{path}: unknown model kind {kind!r}; known: {sorted(MODEL_KINDS)}")
-    return MODEL_KINDS[kind].from_payload(payload)
+        raise ModelFileError(f"{path}: unknown model kind {kind!r}; known: {sorted(MODEL_KINDS)}")
+    about = payload.get("about")
+    if not isinstance(about, dict):
+        raise ModelFileError(f"{path}: about: missing (a model file records what it belongs to)")
+    for key, want in (expect or {}).items():
+        if about.get(key) != want:
+            raise ModelFileError(f"{path}: about.{key} is {about.get(key)!r}, expected {want!r}"
+                                 " (the file belongs to another experiment, vehicle, method or training)")
+    try:
+        model = MODEL_KINDS[kind].from_payload(payload)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ModelFileError(f"{path}: malformed model file ({type(exc).__name__}: {exc})") from None
+    model.about = dict(about)
+    problem = params_problem(model.get_shared(), initial_params(model.spec), model.param_bounds())
+    if problem is not None:
+        raise ModelFileError(f"{path}: {problem}")
+    if model.cond_z is not None:
+        n, dim = len(model.cond_t), model.spec.input_dim
+        if model.cond_z.shape != (n, dim) or model.cond_t.shape != (n,):
+            raise ModelFileError(f"{path}: cond_z/cond_t have shapes {model.cond_z.shape}/{model.cond_t.shape}, "
+                                 f"expected (n, {dim})/(n,)")
+        if not (np.all(np.isfinite(model.cond_z)) and np.all(np.isfinite(model.cond_t))):
+            raise ModelFileError(f"{path}: cond_z/cond_t (conditioning data) have non-finite values (NaN/inf)")
+    return model
