@@ -1,12 +1,24 @@
-"""Command line: ``python -m federated {train,replay} CONFIG...`` and ``python -m federated flower {run,local} CONFIG``."""
+"""Command line: ``python -m federated {train,replay} CONFIG...`` and ``python -m federated flower {run,local} CONFIG``.
+
+Exit status (as ``python -m sim``, :mod:`sim.cli`): 0 done, 2 bad input, 1 a failure
+(training, SUMO, or results that cannot be written), 130 SIGINT, 143 SIGTERM; every
+failure is one ``error:`` line on stderr and leaves the previous results as they were.
+"""
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
 
+from sim.cli import run_main
+
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` and run the command; interrupts end in one line and exit 130 / 143."""
+    return run_main(lambda: _main(argv))
+
+
+def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(prog="python -m federated")
     sub = parser.add_subparsers(dest="command", required=True)
     train = sub.add_parser("train", help="train local, pooled, federated and personalized models")

@@ -8,6 +8,8 @@ like the sim part's. Defaults are listed in the dataclasses.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -166,6 +168,15 @@ class TrainSetup:
     def out_dir(self) -> Path:
         return results_dir() / self.experiment.name
 
+    @property
+    def model_hash(self) -> str:
+        """sha256 of what the models depend on: [model], [federated] (but the runner, which
+        gives the same parameters), the feature spec and the simulation part's ``sim_hash``."""
+        fed = {k: v for k, v in asdict(self.fed).items() if k != "runner"}
+        part = {"model": asdict(self.model), "federated": fed, "features": self.features.to_dict(),
+                "sim_hash": self.experiment.sim_hash}
+        return hashlib.sha256(json.dumps(part, sort_keys=True, default=list).encode()).hexdigest()
+
 
 def load_setup(config_path: Path, runner: str | None = None) -> TrainSetup:
     """Parse a config; ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
@@ -176,4 +187,7 @@ def load_setup(config_path: Path, runner: str | None = None) -> TrainSetup:
         if runner not in RUNNERS:
             raise ConfigError(f"--runner must be inprocess or flower, got {runner!r}")
         fed = FederatedConfig(**{**asdict(fed), "runner": runner})
+    if fed.min_replies > len(exp.vehicles):
+        raise _fail(exp.path, "federated.min_replies", f"{fed.min_replies} is more than the experiment's "
+                    f"{len(exp.vehicles)} vehicle(s): no round could aggregate")
     return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs))

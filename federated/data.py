@@ -221,3 +221,38 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
             raise DataError(f"{mpath}: vehicle {name!r} has no training data")
         out[name] = VehicleData(name, str(spec.get("class", "")), got["train"], got["test"])
     return ExperimentData(str(manifest["experiment"]), dt, manifest, out)
+
+
+def _changes(kind: str, old: dict, new: dict) -> list[str]:
+    """'<kind>.<name> added/removed/changed' for two {name: description} maps."""
+    out = [f"{kind}.{n} added" for n in new if n not in old]
+    out += [f"{kind}.{n} removed" for n in old if n not in new]
+    out += [f"{kind}.{n} changed" for n in new if n in old and old[n] != new[n]]
+    return out
+
+
+def check_fresh(data: ExperimentData, cfg, data_dir: Path) -> None:
+    """Refuse datasets made from another version of the config's simulation part.
+
+    ``cfg`` is the :class:`sim.config.ExperimentConfig`; the manifest's ``sim_hash`` must be
+    ``cfg.sim_hash``. The DataError names the manifest, what changed and the command to rerun.
+    """
+    m = data.manifest
+    if m.get("sim_hash") == cfg.sim_hash:
+        return
+    if "sim_hash" not in m:
+        what = ["the manifest has no sim_hash (written by an older drivefed)"]
+    else:
+        what = [f"{key} changed" for key in ("seed", "step_length") if m.get(key) != getattr(cfg, key)]
+        what += _changes("classes", m.get("classes", {}), {n: c.as_dict() for n, c in cfg.classes.items()})
+        old_v = {n: {"class": v.get("class"), "train": list(v.get("train", []))} for n, v in m["vehicles"].items()}
+        what += _changes("vehicles", old_v, {n: {"class": v.class_name, "train": list(v.train)}
+                                             for n, v in cfg.vehicles.items()})
+        old_test = next((list(v.get("test", [])) for v in m["vehicles"].values()), list(cfg.test))
+        what += ["test changed"] if old_test != list(cfg.test) else []
+        old_p = {n: {k: v for k, v in p.items() if k not in ("samples", "path")} for n, p in m.get("scenarios", {}).items()}
+        what += _changes("profiles", old_p, {n: {k: v for k, v in p.as_dict().items() if k != "path"}
+                                             for n, p in cfg.profiles.items()})
+        what = what or ["the simulation part (e.g. a csv profile's file)"]
+    raise DataError(f"{Path(data_dir) / 'manifest.json'}: stale datasets, made from another version of "
+                    f"{cfg.path}: {', '.join(what)}; rerun `make scenarios CONFIG={cfg.path}`")

@@ -105,7 +105,7 @@ LAYERS = (
     ("federated.federation", "federated.replay", "federated.report"),
     ("federated.config",),
     ("federated.model",),
-    ("federated.data", "federated.records"),
+    ("federated.data", "federated.records", "federated.outputs"),
     ("sim",),
 )
 

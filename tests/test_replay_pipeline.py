@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from federated.__main__ import main as federated_cli
+from federated.config import load_setup
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec, training_pairs
 from federated.model.gp import GPSpec
@@ -89,6 +90,11 @@ def experiment(tmp_path_factory):
     features = make_feature_spec("dynamic")
     leader = leader_speeds(exp.profiles["wave"], 0.1)
     models_dir = root / "results" / "tiny" / "models"
+    setup = load_setup(config)
+
+    def about(method, vehicle):
+        return {"experiment": "tiny", "vehicle": vehicle, "method": method, "preset": "dynamic",
+                "sim_hash": exp.sim_hash, "model_hash": setup.model_hash}
     for vehicle in exp.vehicles:
         vc = exp.vehicle_class(vehicle)
         run = simulate(leader, [Follower(vehicle, LinearACC(vc))], step_length=0.1)
@@ -98,8 +104,9 @@ def experiment(tmp_path_factory):
         template = GPDriverModel(GPSpec(features.dim, "linear", 512), features)
         client = VehicleClient(vehicle, template, features.standardize_x(x), features.standardize_y(y),
                                ClientSettings(local_steps=25, sgd=SGDSettings(lr=0.05, batch_size=128), seed=1))
-        save_model(client.train_local(3), models_dir / "personalized_mean" / f"{vehicle}.pt")
-        save_model(cruise_model(features), models_dir / "cruiser" / f"{vehicle}.pt")
+        save_model(client.train_local(3), models_dir / "personalized_mean" / f"{vehicle}.pt",
+                   about("personalized_mean", vehicle))
+        save_model(cruise_model(features), models_dir / "cruiser" / f"{vehicle}.pt", about("cruiser", vehicle))
     return SimpleNamespace(root=root, config=config, results=root / "results", exp_dir=root / "results" / "tiny")
 
 

@@ -1,20 +1,24 @@
 """``make replay``: closed-loop replay of every learned model (:mod:`federated.replay.closed_loop`),
-its figures, replay.json and the rebuilt report.md."""
+its figures, replay.json and the rebuilt report.md, swapped in together with the rest of
+the experiment's outputs (:mod:`federated.outputs`). ``test = []``: nothing to replay, a
+note on stdout and exit 0, results untouched."""
 from __future__ import annotations
 
 import logging
-import sys
+import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
-from sim.atomic import replace_folder, write_atomic
+from sim.atomic import WriteError, write_atomic
+from sim.cli import fail
 from sim.config import ConfigError
 from sim.engine import SimulationError
 from sim.profiles import ProfileError
 from sim.recorder import results_dir
 
+from federated.outputs import check_writable, staged_outputs
 from federated.records import record_text
-from federated.replay.closed_loop import ReplayError, ReplayOutcome, replay_experiment
+from federated.replay.closed_loop import NothingToReplay, ReplayError, ReplayOutcome, replay_experiment
 from federated.report.document import write_report
 from federated.report.replay_figures import FIGURE_DIR, render_replay_figures
 
@@ -22,40 +26,42 @@ log = logging.getLogger("federated.pipelines.replay")
 
 
 def write_outputs(exp_dir: Path, outcome: ReplayOutcome) -> None:
-    """Figures (the replay folder swapped in whole), replay.json, then report.md."""
+    """figures/replay/ (new), replay.json, then report.md: staged with the rest, swapped in with one rename."""
     pngs = render_replay_figures(outcome.experiment, outcome.record["methods"], outcome.traces, outcome.runs,
                                  outcome.experiment.step_length)
-
-    def fill(staging: Path) -> None:
+    with staged_outputs(exp_dir) as stage:
+        shutil.rmtree(stage / "figures" / FIGURE_DIR, ignore_errors=True)
         for name, png in pngs.items():
-            write_atomic(staging / Path(name).relative_to(FIGURE_DIR), png)
-
-    replace_folder(exp_dir / "figures" / FIGURE_DIR, fill)
-    write_atomic(exp_dir / "replay.json", record_text(outcome.record))
-    if (exp_dir / "metrics.json").is_file():
-        write_report(exp_dir)
-    else:
-        log.warning("%s: no metrics.json, report.md not rebuilt", exp_dir)
+            write_atomic(stage / "figures" / name, png)
+        write_atomic(stage / "replay.json", record_text(outcome.record))
+        if (stage / "metrics.json").is_file():
+            write_report(stage)
+        else:
+            log.warning("%s: no metrics.json, report.md not rebuilt", exp_dir)
 
 
 def replay_one(config_path: Path, progress: bool = True) -> Path:
-    outcome = replay_experiment(Path(config_path), progress=progress)
-    exp_dir = results_dir() / outcome.record["experiment"]
+    exp_dir = results_dir() / Path(config_path).stem
+    outcome = replay_experiment(Path(config_path), progress=progress, before_runs=lambda: check_writable(exp_dir))
     write_outputs(exp_dir, outcome)
     return exp_dir
 
 
 def replay_main(configs: Sequence[Path]) -> int:
-    """CLI entry (``python -m federated replay``): 0 on success, 2 on bad input, 1 on a SUMO failure."""
+    """CLI entry (``python -m federated replay``): 0 on success or nothing to replay, 2 on bad
+    input, 1 on a SUMO failure or results that cannot be written."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     for path in configs:
         try:
             out = replay_one(Path(path))
+        except NothingToReplay as exc:
+            print(f"{Path(path).stem}: {exc}")
+            continue
         except (ConfigError, ProfileError, ReplayError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+            return fail(str(exc), 2)
         except SimulationError as exc:
-            print(f"error: {path}: SUMO failed during replay: {exc}", file=sys.stderr)
-            return 1
+            return fail(f"{path}: SUMO failed during replay: {exc}", 1)
+        except WriteError as exc:
+            return fail(f"{exc} (previous results of {Path(path).stem!r} left as they were)", 1)
         print(f"{Path(path).stem}: wrote {out}/replay.json, figures/{FIGURE_DIR}/, report.md")
     return 0

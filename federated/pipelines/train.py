@@ -15,13 +15,15 @@ steps), so the comparisons differ by sharing, not by budget. ``federated`` and
 
 Outputs, per experiment, under ``$DRIVEFED_RESULTS`` (default ``results/``):
 ``<exp>/metrics.json``, ``<exp>/models/<method>/<vehicle>.pt``, ``<exp>/figures/*.png``,
-``<exp>/report.md``. Everything is computed before anything is written; every file is
-written atomically and the models folder is swapped in whole.
+``<exp>/report.md``. Everything is computed before anything is written; then the
+outputs are staged together and swapped in with one rename (:mod:`federated.outputs`),
+so a failure or a kill at any instant leaves the previous outputs. Data made from another
+version of the config's simulation part are refused (:func:`federated.data.check_fresh`).
 """
 from __future__ import annotations
 
 import logging
-import sys
+import shutil
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -29,17 +31,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sim.atomic import replace_folder, write_atomic
+from sim.atomic import WriteError, write_atomic
+from sim.cli import fail
 from sim.config import ConfigError
 
 from federated.config import METHOD_FAMILIES, TrainSetup, load_setup
-from federated.data import DataError, ExperimentData, load_experiment
+from federated.data import DataError, ExperimentData, check_fresh, load_experiment
 from federated.federation.builders import client_settings, make_template, vehicle_arrays
 from federated.federation.client import VehicleClient
 from federated.federation.runners import run_federation
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import GPDriverModel, save_model
 from federated.model.scoring import predicted_speed, rmse
+from federated.outputs import check_writable, staged_outputs
 from federated.records import record_text, rounded
 from federated.report import figures
 from federated.report.document import write_report
@@ -125,36 +129,45 @@ def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcom
         "num_examples": outcome.num_examples,
         "global_params": outcome.global_params,
         "rounds": outcome.histories,
-        "data": {k: data.manifest.get(k) for k in ("config_hash", "seed", "sumo_version")},
+        "data": {k: data.manifest.get(k) for k in ("config_hash", "seed", "sumo_version", "sim_hash")},
+        "model_hash": setup.model_hash,
     })
 
 
-def _write_models(out_dir: Path, models: dict[str, dict[str, GPDriverModel]]) -> None:
-    """Write every model into a fresh folder, then swap it in for ``models/``."""
+def model_about(setup: TrainSetup, method: str, vehicle: str) -> dict:
+    """What a model file records it belongs to (``federated.model.driver_model.ABOUT_KEYS``)."""
+    return {"experiment": setup.experiment.name, "vehicle": vehicle, "method": method,
+            "preset": setup.model.preset, "sim_hash": setup.experiment.sim_hash, "model_hash": setup.model_hash}
 
-    def fill(staging: Path) -> None:
-        for method, per_vehicle in models.items():
-            for vehicle, model in per_vehicle.items():
-                save_model(model, staging / method / f"{vehicle}.pt")
 
-    replace_folder(out_dir / "models", fill)
+def write_outputs(setup: TrainSetup, stage: Path, models: dict[str, dict[str, GPDriverModel]],
+                  pngs: dict[str, bytes], metrics_text: str) -> None:
+    """Into the staging folder: models/ (new), figures/*.png (figures/replay/ kept), metrics.json, report.md."""
+    shutil.rmtree(stage / "models", ignore_errors=True)
+    for method, per_vehicle in models.items():
+        for vehicle, model in per_vehicle.items():
+            save_model(model, stage / "models" / method / f"{vehicle}.pt", model_about(setup, method, vehicle))
+    for old in (stage / "figures").glob("*.png"):
+        old.unlink()
+    for name, png in pngs.items():
+        write_atomic(stage / "figures" / name, png)
+    write_atomic(stage / "metrics.json", metrics_text)
+    write_report(stage)
 
 
 def train_one(config_path: Path, runner: str | None = None) -> Path:
     """Train, score and report one experiment; returns its results folder."""
     setup = load_setup(config_path, runner)
     data = load_experiment(setup.data_dir, setup.experiment.name)
+    check_fresh(data, setup.experiment, setup.data_dir)
+    out = setup.out_dir
+    check_writable(out)  # before minutes of training
     outcome = train_experiment(setup, data)
     scores, traces = evaluate(outcome, data)
-    record = metrics_record(setup, data, outcome, scores)
-    metrics_text = record_text(record)
+    metrics_text = record_text(metrics_record(setup, data, outcome, scores))
     pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
-    out = setup.out_dir
-    _write_models(out, outcome.models)
-    for name, png in pngs.items():
-        write_atomic(out / "figures" / name, png)
-    write_atomic(out / "metrics.json", metrics_text)
-    write_report(out)
+    with staged_outputs(out) as stage:
+        write_outputs(setup, stage, outcome.models, pngs, metrics_text)
     return out
 
 
@@ -166,10 +179,10 @@ def train_main(configs: Sequence[Path], runner: str | None = None) -> int:
         try:
             out = train_one(Path(path), runner)
         except (ConfigError, DataError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+            return fail(str(exc), 2)
         except (FederationError, FloatingPointError) as exc:
-            print(f"error: {path}: training failed: {exc}", file=sys.stderr)
-            return 1
+            return fail(f"{path}: training failed: {exc}", 1)
+        except WriteError as exc:
+            return fail(f"{exc} (previous results of {Path(path).stem!r} left as they were)", 1)
         print(f"{Path(path).stem}: wrote {out}/metrics.json, report.md, figures/, models/")
     return 0

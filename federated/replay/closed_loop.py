@@ -40,6 +40,7 @@ amplifying).
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import sys
 from dataclasses import dataclass
@@ -50,7 +51,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from sim.config import ExperimentConfig, VehicleClass, load_config
+from sim.config import ConfigError, ExperimentConfig, VehicleClass
 from sim.controllers import LinearACC
 from sim.engine import Follower, SimulationError, Trajectory, simulate
 from sim.generate import pair_seed
@@ -58,7 +59,7 @@ from sim.profiles import leader_speeds
 from sim.recorder import results_dir
 from sim.stability import class_stability, empirical_string_stability, padded_leader
 
-from federated.config import ordered_methods
+from federated.config import METHOD_FAMILIES, TrainSetup, load_setup, ordered_methods
 from federated.model.driver_model import load_model
 from federated.records import rounded
 from federated.replay.learned_controller import LearnedController
@@ -69,14 +70,45 @@ log = logging.getLogger("federated.replay.closed_loop")
 
 
 class ReplayError(RuntimeError):
-    """Replay cannot start (missing models, bad model file); the message names the file."""
+    """Replay cannot start (missing, damaged or stale models); the message names the file."""
 
 
-def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...] | None) -> dict[str, dict[str, Any]]:
-    """``{method: {vehicle: model}}`` from ``models/<method>/<vehicle>.pt``; every vehicle must be there."""
+class NothingToReplay(Exception):
+    """The config has no test scenarios (``test = []``): there is nothing to replay."""
+
+
+def _changed_keys(metrics_path: Path, setup: TrainSetup) -> str:
+    """' ([model].x, [federated].y changed)' from metrics.json's settings, or ''."""
+    try:
+        settings = json.loads(metrics_path.read_text())["settings"]
+        now = json.loads(json.dumps({"model": {**dataclasses.asdict(setup.model), "inputs": list(setup.features.inputs)},
+                                     "federated": dataclasses.asdict(setup.fed)}))
+        keys = [f"{t}.{k}" for t in ("model", "federated") for k in sorted(set(now[t]) | set(settings[t]))
+                if k != "runner" and rounded(now[t].get(k)) != settings[t].get(k)]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+    return f" ({', '.join(keys)} changed)" if keys else ""
+
+
+def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...] | None,
+                setup: TrainSetup | None = None) -> dict[str, dict[str, Any]]:
+    """``{method: {vehicle: model}}`` from ``models/<method>/<vehicle>.pt``; every vehicle must be there.
+
+    Each file must belong to this experiment, vehicle and method and, given ``setup``, to
+    the config as it is now (its ``sim_hash`` and ``model_hash``); else a ReplayError names
+    the file, the mismatch and the command to rerun. An unknown or untrained method in
+    ``methods`` (``[replay].methods``) is a ConfigError naming the key.
+    """
     if not models_dir.is_dir():
         raise ReplayError(f"{models_dir}: no trained models (run `make train CONFIG={exp.path}` first)")
     found = sorted(p.name for p in models_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
+    for method in methods or ():
+        if method not in found:
+            trained = ", ".join(ordered_methods(found)) or "none"
+            if method not in METHOD_FAMILIES:
+                raise ConfigError(f"{exp.path}: replay.methods: unknown method {method!r} (trained: {trained})")
+            raise ConfigError(f"{exp.path}: replay.methods: {method!r} was not trained (trained: {trained}); "
+                              f"add it to [model].methods and rerun `make train CONFIG={exp.path}`")
     chosen = list(methods) if methods is not None else found
     if not chosen:
         raise ReplayError(f"{models_dir}: no method folders (run `make train CONFIG={exp.path}` first)")
@@ -86,11 +118,20 @@ def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...
         for vehicle in exp.vehicles:
             path = models_dir / method / f"{vehicle}.pt"
             if not path.is_file():
-                raise ReplayError(f"{path}: model file missing (method {method!r}, vehicle {vehicle!r})")
+                raise ReplayError(f"{path}: model file missing (method {method!r}, vehicle {vehicle!r}; "
+                                  f"rerun `make train CONFIG={exp.path}`)")
             try:
-                out[method][vehicle] = load_model(path)
+                model = load_model(path, {"experiment": exp.name, "vehicle": vehicle, "method": method})
             except (ValueError, RuntimeError, KeyError, OSError) as exc:
-                raise ReplayError(f"{path}: cannot load model: {exc}") from None
+                raise ReplayError(str(exc) if str(path) in str(exc) else f"{path}: cannot load model: {exc}") from None
+            if setup is not None and model.about.get("sim_hash") != exp.sim_hash:
+                raise ReplayError(f"{path}: trained on datasets of another version of {exp.path}'s simulation part; "
+                                  f"rerun `make scenarios CONFIG={exp.path}` and `make train CONFIG={exp.path}`")
+            if setup is not None and model.about.get("model_hash") != setup.model_hash:
+                raise ReplayError(f"{path}: trained from another version of {exp.path}'s [model]/[federated] tables"
+                                  f"{_changed_keys(models_dir.parent / 'metrics.json', setup)}; "
+                                  f"rerun `make train CONFIG={exp.path}`")
+            out[method][vehicle] = model
     return out
 
 
@@ -168,12 +209,21 @@ class ReplayOutcome:
     traces: dict  # {vehicle: {scenario: {"leader", "true", method...: {"speed", "gap"}}}}
 
 
-def replay_experiment(config_path: Path, progress: bool = True) -> ReplayOutcome:
-    """Run every replay and stability check of one experiment (nothing written)."""
-    exp = load_config(config_path)
+def replay_experiment(config_path: Path, progress: bool = True, before_runs=None) -> ReplayOutcome:
+    """Run every replay and stability check of one experiment (nothing written).
+
+    ``before_runs()``: called once the inputs are checked, before the first run (a pre-flight).
+    """
+    setup = load_setup(config_path)
+    exp = setup.experiment
     settings = parse_replay(exp.extra.get("replay"), exp)
+    if not exp.test:
+        raise NothingToReplay(f"{exp.path}: test = []: no test scenarios, nothing to replay "
+                              "(replay.json and the report left as they were)")
     exp_dir = results_dir() / exp.name
-    models = load_models(exp_dir / "models", exp, settings.methods)
+    models = load_models(exp_dir / "models", exp, settings.methods, setup)
+    if before_runs is not None:
+        before_runs()
     dt = exp.step_length
     leaders = {s: leader_speeds(exp.profiles[s], dt) for s in exp.test}
     stab_name = stability_scenario(exp, settings)

@@ -3,7 +3,9 @@
 ``methods`` (list; default every method with models), ``platoon_size`` (8), ``settle``
 (s, 10), ``tail`` (s, 60), ``stability_scenario`` (profile name), ``tolerance`` (0.01: a
 ratio ≤ 1.01 is not amplifying). Errors are ``sim.config.ConfigError`` naming the file
-and the key.
+and the key. Sizes are bounded by ``sim.config.MAX_SAMPLES_PER_RUN``: ``settle`` and
+``tail`` each, and the platoon run's vehicle-samples, platoon_size × (settle + scenario +
+tail) / step_length.
 """
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from sim.config import ConfigError, ExperimentConfig
+from sim.config import MAX_SAMPLES_PER_RUN, ConfigError, ExperimentConfig
 from sim.stability import EMPIRICAL_TOLERANCE, PLATOON_SIZE
 
 
@@ -56,6 +58,17 @@ def parse_replay(raw: dict | None, exp: ExperimentConfig) -> ReplaySettings:
     if scenario is not None and scenario not in exp.profiles:
         raise ConfigError(f"{path}: replay.stability_scenario: unknown profile {scenario!r} "
                           f"(profiles: {', '.join(exp.profiles)})")
-    return ReplaySettings(methods=methods, platoon_size=size, settle=number("settle", 0.0, False),
-                          tail=number("tail", 0.0, False), stability_scenario=scenario,
+    settle, tail = number("settle", 0.0, False), number("tail", 0.0, False)
+    dt = exp.step_length
+    for key, value in (("settle", settle), ("tail", tail)):
+        if value / dt > MAX_SAMPLES_PER_RUN:
+            raise ConfigError(f"{path}: replay.{key}: {value:g} s gives {value / dt:.3g} samples at step_length {dt} s, "
+                              f"above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
+    name = scenario if scenario is not None else next(iter(exp.test), None)
+    duration = (exp.profiles[name].duration or 0.0) if name is not None else 0.0
+    samples = size * (settle + duration + tail) / dt
+    if samples > MAX_SAMPLES_PER_RUN:
+        raise ConfigError(f"{path}: replay.platoon_size: {size} followers × (settle + {name} + tail) gives {samples:.3g} "
+                          f"vehicle-samples, above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
+    return ReplaySettings(methods=methods, platoon_size=size, settle=settle, tail=tail, stability_scenario=scenario,
                           tolerance=number("tolerance", 0.0, False))
