@@ -9,14 +9,14 @@ import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
-from sim.atomic import WriteError, write_atomic
+from sim.atomic import WriteError, check_folder, write_atomic
 from sim.cli import fail
 from sim.config import ConfigError
 from sim.engine import SimulationError
 from sim.profiles import ProfileError
 from sim.recorder import results_dir
 
-from federated.outputs import check_writable, staged_outputs
+from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.records import record_text
 from federated.replay.closed_loop import NothingToReplay, ReplayError, ReplayOutcome, replay_experiment
 from federated.report.document import write_report
@@ -42,6 +42,7 @@ def write_outputs(exp_dir: Path, outcome: ReplayOutcome) -> None:
 
 def replay_one(config_path: Path, progress: bool = True) -> Path:
     exp_dir = results_dir() / Path(config_path).stem
+    check_folder(exp_dir / OUTPUTS_FOLDER)  # a file where the results folder should be: exit 1, not "no models"
     outcome = replay_experiment(Path(config_path), progress=progress, before_runs=lambda: check_writable(exp_dir))
     write_outputs(exp_dir, outcome)
     return exp_dir

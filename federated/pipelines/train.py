@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sim.atomic import WriteError, write_atomic
+from sim.atomic import WriteError, check_folder, write_atomic
 from sim.cli import fail
 from sim.config import ConfigError
 
@@ -43,7 +43,7 @@ from federated.federation.runners import run_federation
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import GPDriverModel, save_model
 from federated.model.scoring import predicted_speed, rmse
-from federated.outputs import check_writable, staged_outputs
+from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.records import record_text, rounded
 from federated.report import figures
 from federated.report.document import write_report
@@ -158,6 +158,7 @@ def write_outputs(setup: TrainSetup, stage: Path, models: dict[str, dict[str, GP
 def train_one(config_path: Path, runner: str | None = None) -> Path:
     """Train, score and report one experiment; returns its results folder."""
     setup = load_setup(config_path, runner)
+    check_folder(setup.out_dir / OUTPUTS_FOLDER)  # a file where the results folder should be: exit 1, not "no data"
     data = load_experiment(setup.data_dir, setup.experiment.name)
     check_fresh(data, setup.experiment, setup.data_dir)
     out = setup.out_dir
