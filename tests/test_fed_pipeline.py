@@ -92,6 +92,25 @@ def test_train_writes_metrics_models_report_figures(trained_twice, smoke_data):
     assert all(np.array_equal(pa.get_shared()[k], pp.get_shared()[k]) for k in pa.get_shared())
 
 
+def test_outputs_record_their_hashes(trained_twice, smoke_data):
+    """metrics.json and every model file carry sim_hash (= the manifest's) and model_hash (= the config's)."""
+    from federated.config import load_setup
+
+    out = trained_twice[0]
+    setup = load_setup(SMOKE)
+    metrics = json.loads((out / "metrics.json").read_text())
+    manifest = json.loads((smoke_data / "smoke" / "data" / "manifest.json").read_text())
+    assert metrics["data"]["sim_hash"] == manifest["sim_hash"] == setup.experiment.sim_hash
+    assert metrics["data"]["config_hash"] == manifest["config_hash"]
+    assert metrics["model_hash"] == setup.model_hash
+    for method in METHODS:
+        for vehicle in ("a1", "p1"):
+            about = load_model(out / "models" / method / f"{vehicle}.pt").about
+            assert about == {"experiment": "smoke", "vehicle": vehicle, "method": method, "preset": "paper",
+                             "sim_hash": setup.experiment.sim_hash, "model_hash": setup.model_hash}
+    assert (out / "metrics.json").is_symlink() and (out / ".outputs" / "current").is_symlink()
+
+
 def test_seeded_metrics_are_byte_identical(trained_twice):
     first, second = ((root / "metrics.json").read_bytes() for root in trained_twice)
     assert first == second
