@@ -399,3 +399,16 @@ def test_leftovers_of_killed_runs_are_removed(earlier):
     assert done.code == 0, done.stderr[-2000:]
     names = sorted(p.name for p in out.iterdir())
     assert names == ["current", "lock", (out / "current").readlink().name]
+
+
+def test_replay_method_not_trained(earlier, monkeypatch):
+    """A known method without models: 'not trained', naming replay.methods and what to rerun."""
+    root, _, results, _ = earlier
+    copy = copy_results(root, results, "untrained")
+    shutil.rmtree((copy / "smoke" / "models" / "local").resolve())
+    config = write_case(root, "untrained_config", add('[replay]\nmethods = ["local"]'))
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(copy))
+    before = snapshot(copy)
+    check_failure(run_inprocess(federated_main, ["replay", str(config)]), 2,
+                  [config, "replay.methods", "'local' was not trained", "[model].methods", "make train"],
+                  before=before, results=copy)
