@@ -48,7 +48,12 @@ __all__ = ["PROFILE_KINDS", "MAX_SAMPLES_PER_RUN", "MIN_STEP_LENGTH", "MAX_NAME_
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """A parsed experiment; ``name`` is the file stem, ``config_hash`` a sha256 of its content."""
+    """A parsed experiment; ``name`` is the file stem, ``config_hash`` a sha256 of its content.
+
+    ``sim_hash``: a sha256 of the simulation part only (every table but ``model``,
+    ``federated``, ``replay`` and ``description``, plus csv profile bytes): what the datasets
+    depend on, recorded in their manifest so that stale data are refused.
+    """
 
     name: str
     path: Path
@@ -64,6 +69,7 @@ class ExperimentConfig:
     recorded: RecordedSpec | None = None  # set: profiles/classes/vehicles/test are empty
     platoons: dict[str, tuple[str, ...]] = field(default_factory=dict)  # sim.fleet: name -> followers, front first
     fleet: Any = None  # sim.fleet.FleetInfo when the vehicles were drawn from a [fleet]
+    sim_hash: str = ""
 
     def vehicle_class(self, vehicle: str) -> VehicleClass:
         return self.classes[self.vehicles[vehicle].class_name]
@@ -114,7 +120,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
         return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length, profiles={},
                                 classes={}, vehicles={}, test=(), extra=extra,
                                 config_hash=_config_hash(raw, {}, recorded), description=description,
-                                recorded=recorded)
+                                recorded=recorded, sim_hash=_config_hash(_sim_part(raw), {}, recorded))
     for key in ("profiles", "classes", "vehicles"):
         if key != "profiles" and "fleet" in raw and key not in raw:
             continue  # a [fleet] draws them (sim.fleet)
@@ -158,7 +164,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
     return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length,
                             profiles=profiles, classes=classes, vehicles=vehicles, test=test,
                             extra=extra, config_hash=_config_hash(raw, profiles), description=description,
-                            platoons=platoons or {}, fleet=fleet)
+                            platoons=platoons or {}, fleet=fleet, sim_hash=_config_hash(_sim_part(raw), profiles))
 
 
 def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
@@ -212,6 +218,11 @@ def recorded_stem(path: Path) -> str:
         if name.endswith(suffix):
             return name[: -len(suffix)]
     return path.stem
+
+
+def _sim_part(raw: dict) -> dict:
+    """The tables that decide the datasets: everything but [model], [federated], [replay] and the description."""
+    return {k: v for k, v in raw.items() if k not in (*EXTRA_TABLES, "description")}
 
 
 def _config_hash(raw: dict, profiles: dict[str, ProfileSpec], recorded: RecordedSpec | None = None) -> str:

@@ -145,6 +145,7 @@ def recorded_dataset(cfg: ExperimentConfig, imp: RecordedImport) -> tuple[dict[s
         "experiment": cfg.name,
         "config": str(cfg.path),
         "config_hash": cfg.config_hash,
+        "sim_hash": cfg.sim_hash,
         "seed": cfg.seed,
         "step_length": dt,
         "sumo_version": SOURCE,
