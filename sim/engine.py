@@ -53,15 +53,18 @@ class SimulationError(RuntimeError):
 
 @dataclass(frozen=True)
 class Follower:
-    """One controlled follower: its name, controller, length (m) and initial gap (m).
+    """One controlled follower: its name, controller, length (m), initial gap (m) and initial speed (m/s).
 
-    ``initial_gap`` None: the controller's ``equilibrium_gap(v0)`` at the leader's initial speed.
+    ``initial_speed`` None: the leader's initial speed v_L(0) (a replay of a recording
+    starts from the recorded speed instead). ``initial_gap`` None: the controller's
+    ``equilibrium_gap(v0)`` at the follower's initial speed v0.
     """
 
     name: str
     controller: Controller
     length: float = 5.0
     initial_gap: float | None = None
+    initial_speed: float | None = None
 
 
 @dataclass(frozen=True)
@@ -127,9 +130,21 @@ def _check_leader(leader_speeds: Any) -> np.ndarray:
     return v
 
 
-def _initial_gaps(followers: Sequence[Follower], v0: float) -> np.ndarray:
-    gaps = []
+def _initial_speeds(followers: Sequence[Follower], vl0: float) -> np.ndarray:
+    """[v_L(0), v_1(0), …] (m/s): each follower's ``initial_speed``, else the leader's."""
+    speeds = [vl0]
     for f in followers:
+        v = vl0 if f.initial_speed is None else float(f.initial_speed)
+        if not np.isfinite(v) or v < 0 or v > LANE_SPEED:
+            raise ValueError(f"follower {f.name!r}: initial speed must be a finite value in [0, {LANE_SPEED}] m/s, "
+                             f"got {f.initial_speed}")
+        speeds.append(v)
+    return np.asarray(speeds, dtype=float)
+
+
+def _initial_gaps(followers: Sequence[Follower], speeds0: np.ndarray) -> np.ndarray:
+    gaps = []
+    for f, v0 in zip(followers, speeds0[1:].tolist()):
         if f.initial_gap is not None:
             gap = float(f.initial_gap)
         elif hasattr(f.controller, "equilibrium_gap"):
@@ -164,7 +179,8 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     dt = float(step_length)
     n, steps = len(followers), vl.size
     lengths = np.array([leader_length] + [f.length for f in followers], dtype=float)
-    gaps0 = _initial_gaps(followers, float(vl[0]))
+    speeds0 = _initial_speeds(followers, float(vl[0]))
+    gaps0 = _initial_gaps(followers, speeds0)
 
     # front-bumper positions: the last follower starts ROAD_MARGIN + its length from the road start
     pos = np.empty(n + 1)
@@ -194,7 +210,7 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     sumo_errors = tuple(e for e in (getattr(api, "TraCIException", None), getattr(api, "FatalTraCIError", None))
                         if isinstance(e, type))
     try:
-        return _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings)
+        return _run(api, vl, speeds0, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings)
     except sumo_errors as exc:
         raise SimulationError(f"SUMO failed during the run: {exc}") from None
     finally:
@@ -248,7 +264,7 @@ def _one_line(text: bytes) -> str:
     return " ".join(line.strip() for line in lines if line.strip())[:1000]
 
 
-def _insert(api, vl0: float, ids: list[str], labels: list[str], lengths: np.ndarray, pos: np.ndarray,
+def _insert(api, speeds0: np.ndarray, ids: list[str], labels: list[str], lengths: np.ndarray, pos: np.ndarray,
             dt: float) -> None:
     api.route.add("r", [EDGE_ID])
     vtypes: dict[float, str] = {}
@@ -266,9 +282,9 @@ def _insert(api, vl0: float, ids: list[str], labels: list[str], lengths: np.ndar
         api.vehicletype.setTau(vt, dt)  # insertion's safe-speed check only; the controller drives
         api.vehicletype.setImperfection(vt, 0.0)  # no Krauss dawdling draws: SUMO's model is overridden anyway
         vtypes[length] = vt
-    for vid, length, p in zip(ids, lengths.tolist(), pos.tolist()):
+    for vid, length, p, v0 in zip(ids, lengths.tolist(), pos.tolist(), speeds0.tolist()):
         api.vehicle.add(vid, "r", typeID=vtypes[length], depart="now", departLane="0",
-                        departPos=repr(p), departSpeed=repr(vl0))
+                        departPos=repr(p), departSpeed=repr(v0))
     api.simulationStep()
     present = set(api.vehicle.getIDList())
     missing = [label for vid, label in zip(ids, labels) if vid not in present]
@@ -291,11 +307,11 @@ def _groups(followers: Sequence[Follower]) -> list[tuple[Controller, np.ndarray 
     return groups
 
 
-def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings):
+def _run(api, vl, speeds0, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings):
     n = len(followers)
     ids = [LEADER_ID] + [str(i) for i in range(n)]
-    _insert(api, float(vl[0]), ids, ["leader", *names], lengths, pos, dt)
-    _verify(api, ids, names, pos, np.full(n + 1, vl[0]), 0.0)
+    _insert(api, speeds0, ids, ["leader", *names], lengths, pos, dt)
+    _verify(api, ids, names, pos, speeds0, 0.0)
 
     # The loop tracks q = pos + Σ_{j<i} length_j: then gap_i = q_{i} − q_{i+1} in one
     # subtraction, and q moves by the same trapezoid as pos. Every row of the record
@@ -308,7 +324,7 @@ def _run(api, vl, followers, names, lengths, pos, dt, steps, on_collision, verif
     rec_accel = np.empty((steps, n + 1))
     rec_q = np.empty((steps, n + 1))
     rec_gap = np.empty((steps, n))
-    rec_speed[0] = vl[0]
+    rec_speed[0] = speeds0
     rec_accel[0] = 0.0
     rec_speed[:, 0] = vl  # the leader's columns are known up front: no per-step writes
     rec_accel[:, 0] = al_row

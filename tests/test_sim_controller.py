@@ -13,15 +13,18 @@ from sim.engine import Follower, simulate
 DT = 0.1
 
 
-def reference(vc, leader: np.ndarray, dt: float, gap0: float, h: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+def reference(vc, leader: np.ndarray, dt: float, gap0: float, h: float = 1e-3,
+              v0: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(speed, accel) at the samples: 1 ms explicit steps of Eq. 1-2, leader speed linear between samples.
+
+    The follower starts at ``v0`` (None: the leader's first speed), acceleration 0.
 
     Written out by hand (no sim code): a = clip((k_s·Δd + k_v·Δv)/(1 − k_a)) without lag,
     ȧ = (clip(k_s·Δd + k_v·Δv + k_a·a) − a)/τ_a with lag; v >= 0.
     """
     ks, kv, ka = vc.K
     sub = int(round(dt / h))
-    g, v, a = gap0, float(leader[0]), 0.0
+    g, v, a = gap0, float(leader[0] if v0 is None else v0), 0.0
     speeds, accels = [v], [0.0]
     for k in range(len(leader) - 1):
         vl0, al = float(leader[k]), (float(leader[k + 1]) - float(leader[k])) / dt

@@ -60,6 +60,34 @@ def test_insertion_state_is_row_zero():
     np.testing.assert_allclose(traj.gap, np.column_stack([traj.leader_pos, traj.pos[:, :-1]]) - 5.0 - traj.pos)
 
 
+def test_initial_speed_starts_the_follower_from_a_recorded_state():
+    """A follower 3.6 m/s slower than its leader at t = 0 (the largest offset in OpenACC's starts)."""
+    leader = wave()
+    lagged = dataclasses.replace(ACC, actuator_lag=0.3)
+    traj = simulate(leader, [Follower("rec", LinearACC(lagged), initial_gap=25.0, initial_speed=11.4),
+                             Follower("eq", LinearACC(PASSIVE), initial_speed=9.0)], step_length=DT, verify_every=1)
+    assert traj.speed[0].tolist() == [11.4, 9.0]  # SUMO was checked to hold these too (verify at t = 0)
+    assert traj.gap[0, 0] == 25.0 and traj.gap[0, 1] == pytest.approx(PASSIVE.equilibrium_gap(9.0))
+    speed, _ = reference(lagged, leader, DT, 25.0, v0=11.4)
+    assert np.max(np.abs(traj.speed[:, 0] - speed)) < 0.02  # the convention of test_sim_controller
+    assert abs(traj.speed[1, 0] - traj.speed[0, 0]) < 0.2  # it starts from 11.4 m/s, it does not jump to 15
+
+
+def test_initial_speed_none_is_the_leader_speed_bit_for_bit():
+    leader = wave()
+    plain = simulate(leader, [Follower("a", LinearACC(ACC), initial_gap=20.0)], step_length=DT)
+    given = simulate(leader, [Follower("a", LinearACC(ACC), initial_gap=20.0, initial_speed=float(leader[0]))],
+                     step_length=DT)
+    for key in ("speed", "accel", "gap", "pos", "leader_pos"):
+        assert np.array_equal(getattr(plain, key), getattr(given, key)), key
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), 1e4])
+def test_bad_initial_speed_names_the_follower(bad):
+    with pytest.raises(ValueError, match=r"follower 'odd': initial speed must be a finite value"):
+        simulate(np.full(5, 10.0), [Follower("odd", LinearACC(ACC), initial_speed=bad)], step_length=DT)
+
+
 WEAK = dataclasses.replace(ACC, name="weak", a_min=-0.5)
 EMERGENCY_STOP = np.concatenate([np.full(10, 15.0), np.linspace(15.0, 0.0, 31), np.zeros(60)])
 
