@@ -72,8 +72,12 @@ class ReplayError(RuntimeError):
     """Replay cannot start (missing models, bad model file); the message names the file."""
 
 
-def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...] | None) -> dict[str, dict[str, Any]]:
-    """``{method: {vehicle: model}}`` from ``models/<method>/<vehicle>.pt``; every vehicle must be there."""
+def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...] | None,
+                vehicles=None) -> dict[str, dict[str, Any]]:
+    """``{method: {vehicle: model}}`` from ``models/<method>/<vehicle>.pt``; every vehicle must be there.
+
+    ``vehicles``: the names to load (None: the config's; a recorded experiment's come from its manifest).
+    """
     if not models_dir.is_dir():
         raise ReplayError(f"{models_dir}: no trained models (run `make train CONFIG={exp.path}` first)")
     found = sorted(p.name for p in models_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
@@ -83,7 +87,7 @@ def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...
     out: dict[str, dict[str, Any]] = {}
     for method in ordered_methods(chosen):
         out[method] = {}
-        for vehicle in exp.vehicles:
+        for vehicle in (exp.vehicles if vehicles is None else vehicles):
             path = models_dir / method / f"{vehicle}.pt"
             if not path.is_file():
                 raise ReplayError(f"{path}: model file missing (method {method!r}, vehicle {vehicle!r})")
@@ -242,7 +246,7 @@ def replay_experiment(config_path: Path, progress: bool = True) -> ReplayOutcome
         "inputs": list(any_model.features.inputs),
         "step_length": dt,
         "seed": exp.seed,
-        "sumo_version": _sumo_version(),
+        "sumo_version": sumo_version(),
         "methods": list(models),
         "vehicles": {v: {"class": s.class_name, "train": list(s.train)} for v, s in exp.vehicles.items()},
         "scenarios": list(exp.test),
@@ -262,7 +266,7 @@ def replay_experiment(config_path: Path, progress: bool = True) -> ReplayOutcome
     return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces)
 
 
-def _sumo_version() -> str:
+def sumo_version() -> str:
     try:
         return metadata.version("eclipse-sumo")
     except metadata.PackageNotFoundError:

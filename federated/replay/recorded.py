@@ -1,0 +1,227 @@
+"""Closed-loop replay of a ``[recorded]`` experiment: every model drives behind the RECORDED leader.
+
+For each method with saved models (``calibrated`` included), car and test file, every
+segment of the file (``<car>__<stem>.csv`` or ``<car>__<stem>~s<k>.csv``, read with
+:func:`federated.data.read_trajectory`) is driven in SUMO (``sim.engine.simulate``,
+``on_collision="record"``, a collided car stops: :class:`~federated.replay.closed_loop.WreckStop`):
+
+- the leader follows the recorded leader speed v_L[k] exactly (the engine's leader);
+- the follower starts from the recorded state: speed v[0] (``Follower.initial_speed``)
+  and bumper-to-bumper gap g[0], acceleration 0 (the engine's convention), and is then
+  driven by the model alone, the state it sees being SUMO's.
+
+Scores against the recorded follower, segments of one file pooled under the file's stem:
+
+- whole segments: speed/gap RMSE √(Σ_k (x_sim[k] − x_rec[k])² / N) over every sample of every segment;
+- 60 s windows (:func:`sim.calibration.windows`: consecutive, a remainder < 30 s joins the
+  last), each a fresh SUMO run started from the recorded state at the window's start.
+  The recorded spacing (a sensor) drifts against the integral of the recorded speeds by
+  tens of metres over a long file, so a whole-segment gap RMSE partly measures that
+  drift: the windows are the HEADLINE (``speed_rmse``/``gap_rmse`` of the entry),
+  ``whole`` beside them;
+- safety of the whole-segment runs (:func:`federated.replay.safety.safety_metrics`):
+  min gap, min TTC, SUMO's collisions (and those of the window runs), max |jerk|.
+
+``true`` = the recorded car's own safety metrics over the same segments (min gap, min
+TTC, gap-below-zero onsets as collisions, max |jerk| from the 10 Hz speed log).
+
+String stability per car: see :mod:`federated.replay.recorded_stability`.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.calibration import Track, windows
+from sim.config import ExperimentConfig
+from sim.engine import Follower, SimulationError, Trajectory, simulate
+from sim.generate import pair_seed
+from sim.recorder import results_dir
+
+from federated.data import DataError, read_trajectory
+from federated.records import rounded
+from federated.replay.closed_loop import ReplayOutcome, WreckStop, load_models, sumo_version
+from federated.replay.drivers import controller_for, is_physics
+from federated.replay.recorded_stability import recorded_string_stability
+from federated.replay.safety import max_abs_jerk, min_time_to_collision, safety_metrics
+from federated.replay.settings import parse_replay
+
+WINDOW = 60.0  # s, the headline scoring windows (as sim.calibrated.WINDOW)
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One recorded stretch a car follows in: arrays (T,) in SI units, ``start`` s into the file."""
+
+    index: int
+    start: float
+    leader_speed: np.ndarray
+    leader_accel: np.ndarray  # over [t_k, t_k+1]
+    speed: np.ndarray
+    accel: np.ndarray
+    gap: np.ndarray
+
+    @property
+    def track(self) -> Track:
+        return Track(self.leader_speed, self.leader_accel, self.speed, self.accel, self.gap)
+
+
+def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, list[Segment]]]]:
+    """(every car of the manifest, {car: {stem: [segments in order]}}) of the test files.
+
+    Files come from ``manifest.json`` (``vehicle``, ``scenario`` = stem, ``segment``,
+    ``start``); any problem is a :class:`federated.data.DataError` naming the file.
+    """
+    mpath = Path(data_dir) / "manifest.json"
+    try:
+        manifest = json.loads(mpath.read_text())
+    except FileNotFoundError:
+        raise DataError(f"{mpath}: manifest missing (run `make scenarios` for this experiment)") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DataError(f"{mpath}: cannot read: {exc}") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), dict) \
+            or not isinstance(manifest.get("vehicles"), dict):
+        raise DataError(f"{mpath}: needs objects 'vehicles' and 'files'")
+    dt = float(manifest["step_length"])
+    out: dict[str, dict[str, list[Segment]]] = {}
+    for fname, entry in sorted(manifest["files"].items()):
+        roles = entry.get("roles", [entry.get("role")])
+        if "test" not in roles:
+            continue
+        car, stem = entry["vehicle"], entry["scenario"]
+        traj = read_trajectory(Path(data_dir) / fname, car, stem, dt, entry.get("rows"))
+        seg = Segment(int(entry.get("segment", 0)), float(entry.get("start", 0.0)), traj.leader_speed,
+                      traj.leader_accel, traj.speed, traj.accel, traj.gap)
+        out.setdefault(car, {}).setdefault(stem, []).append(seg)
+    for per_file in out.values():
+        for segs in per_file.values():
+            segs.sort(key=lambda s: s.index)
+    return sorted(manifest["vehicles"]), dict(sorted(out.items()))
+
+
+def drive_from(leader: np.ndarray, speed0: float, gap0: float, controller, dt: float, seed: int) -> Trajectory:
+    """One follower behind ``leader`` from the recorded (speed0, gap0); collisions recorded, a wreck stops."""
+    follower = Follower("car", WreckStop(controller), initial_gap=float(gap0), initial_speed=float(speed0))
+    return simulate(leader, [follower], step_length=dt, seed=seed, on_collision="record")
+
+
+def _pooled_rmse(errors: list[np.ndarray]) -> float:
+    e = np.concatenate(errors)
+    return float(np.sqrt(np.mean(e * e)))
+
+
+def combine_safety(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Safety metrics of several runs (segments) as one: minima, maxima, collision counts summed.
+
+    ``first_collision`` is s from the start of the first segment that collided
+    (``first_collision_segment``).
+    """
+    ttc = [p["min_ttc"] for p in parts if p["min_ttc"] is not None]
+    hit = next(((i, p["first_collision"]) for i, p in enumerate(parts) if p["first_collision"] is not None), None)
+    return {"min_gap": min(p["min_gap"] for p in parts), "min_ttc": min(ttc) if ttc else None,
+            "collisions": sum(p["collisions"] for p in parts),
+            "first_collision": None if hit is None else hit[1],
+            "first_collision_segment": None if hit is None else hit[0],
+            "max_abs_jerk": max(p["max_abs_jerk"] for p in parts)}
+
+
+def recorded_safety(seg: Segment, dt: float) -> dict[str, Any]:
+    """The recorded car's own safety metrics on one segment (collisions = onsets of gap < 0)."""
+    below = seg.gap < 0.0
+    onsets = np.flatnonzero(below & ~np.concatenate([[False], below[:-1]]))
+    end = seg.gap.size if not onsets.size else int(onsets[0]) + 1
+    return {"min_gap": float(seg.gap.min()),
+            "min_ttc": min_time_to_collision(seg.gap[:end], seg.speed[:end], seg.leader_speed[:end]),
+            "collisions": int(onsets.size), "first_collision": float(onsets[0] * dt) if onsets.size else None,
+            "max_abs_jerk": max_abs_jerk(seg.speed[:end], dt)}
+
+
+def replay_file(segments: list[Segment], model, dt: float, seed: int,
+                window: float = WINDOW) -> tuple[dict[str, Any], list[dict]]:
+    """One model on one file (all its segments): (metrics, per-segment traces {"speed", "gap", "first_collision"}).
+
+    ``window`` (s): length of the restarted windows (the module docstring).
+    """
+    whole_v, whole_g, safety, traces = [], [], [], []
+    for seg in segments:
+        run = drive_from(seg.leader_speed, seg.speed[0], seg.gap[0], controller_for(model, seed), dt, seed)
+        whole_v.append(run.speed[:, 0] - seg.speed)
+        whole_g.append(run.gap[:, 0] - seg.gap)
+        safety.append(safety_metrics(run))
+        traces.append({"speed": run.speed[:, 0], "gap": run.gap[:, 0],
+                       "first_collision": safety[-1]["first_collision"]})
+    win_v, win_g, win_collisions, runs = [], [], 0, 0
+    for w in windows([s.track for s in segments], window, dt):
+        run = drive_from(w.leader_speed, w.speed[0], w.gap[0], controller_for(model, seed), dt, seed)
+        win_v.append(run.speed[:, 0] - w.speed)
+        win_g.append(run.gap[:, 0] - w.gap)
+        win_collisions += len(run.collisions)
+        runs += 1
+    windows_entry = {"speed_rmse": _pooled_rmse(win_v), "gap_rmse": _pooled_rmse(win_g), "runs": runs,
+                     "collisions": win_collisions, "window": window}
+    metrics = {"speed_rmse": windows_entry["speed_rmse"], "gap_rmse": windows_entry["gap_rmse"],
+               "whole": {"speed_rmse": _pooled_rmse(whole_v), "gap_rmse": _pooled_rmse(whole_g)},
+               "windows": windows_entry, "segments": len(segments),
+               "samples": int(sum(s.speed.size for s in segments)), **combine_safety(safety)}
+    return metrics, traces
+
+
+def replay_recorded(exp: ExperimentConfig, progress: bool = True) -> ReplayOutcome:
+    """Every replay and string-stability check of a ``[recorded]`` experiment (nothing written)."""
+    settings = parse_replay(exp.extra.get("replay"), exp)
+    exp_dir = results_dir() / exp.name
+    dt = exp.step_length
+    cars, tests = read_test_segments(exp_dir / "data")
+    models = load_models(exp_dir / "models", exp, settings.methods, vehicles=cars)
+    learned = [model for per_car in models.values() for model in per_car.values() if not is_physics(model)]
+    runs = sum(len(per_file) for per_file in tests.values()) * len(models)
+    bar = tqdm(total=runs, desc=f"{exp.name} replay", unit="file", disable=not progress, file=sys.stderr)
+    replay: dict = {m: {} for m in models}
+    truth: dict = {}
+    traces: dict = {}
+    for car, per_file in tests.items():
+        for stem, segments in per_file.items():
+            truth.setdefault(car, {})[stem] = {**combine_safety([recorded_safety(s, dt) for s in segments]),
+                                               "segments": len(segments),
+                                               "samples": int(sum(s.speed.size for s in segments))}
+            trace = {"segments": [{"start": s.start, "leader": s.leader_speed, "speed": s.speed, "gap": s.gap}
+                                  for s in segments], "methods": {}}
+            seed = pair_seed(exp.seed, car, stem)
+            for method, per_car in models.items():
+                try:
+                    metrics, seg_traces = replay_file(segments, per_car[car], dt, seed)
+                except (SimulationError, FloatingPointError) as exc:  # a runaway model: a result too
+                    replay[method].setdefault(car, {})[stem] = {"error": str(exc)}
+                else:
+                    replay[method].setdefault(car, {})[stem] = metrics
+                    trace["methods"][method] = seg_traces
+                bar.update()
+            traces.setdefault(car, {})[stem] = trace
+    bar.close()
+    stability = recorded_string_stability(models, settings, dt, exp.seed, progress=progress)
+    any_learned = learned[0] if learned else None
+    record = rounded({
+        "experiment": exp.name,
+        "kind": "recorded",
+        "config_hash": exp.config_hash,
+        "preset": None if any_learned is None else any_learned.features.preset,
+        "inputs": [] if any_learned is None else list(any_learned.features.inputs),
+        "step_length": dt,
+        "seed": exp.seed,
+        "sumo_version": sumo_version(),
+        "methods": list(models),
+        "vehicles": {c: {"class": "recorded", "test": list(tests.get(c, {}))} for c in cars},
+        "scenarios": sorted({stem for per_file in tests.values() for stem in per_file}),
+        "headline": f"{WINDOW:g} s windows, each from the recorded state",
+        "initial_state": "the recorded speed and gap at the start of each segment / window; acceleration 0",
+        "replay": replay,
+        "true": truth,
+        "string_stability": stability,
+    })
+    return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces)

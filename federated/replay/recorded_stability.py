@@ -1,0 +1,112 @@
+"""String stability per recorded car: its calibrated Eq. 1-2 class and its learned models in a platoon.
+
+Per car with a ``calibrated`` model (``models/calibrated/<car>.pt``, a class fitted to the
+car's own training files):
+
+- analytic: :func:`sim.stability.class_stability`, the exact peak gain max_ω |G(jω)| of
+  G(s) = (k_v·s + k_s) / (τ_a·s³ + (1 − k_a)·s² + (k_v + k_s·τ*)·s + k_s);
+- empirical: :func:`sim.stability.empirical_string_stability`, ``platoon_size`` copies of
+  the class (LinearACC, noise-free) in SUMO behind :data:`MANOEUVRE`, each starting at the
+  class's equilibrium gap v₀·τ* + δ*; amplitude ratio last follower / leader of
+  max_t |v(t) − v(t₀)|.
+
+Per learned ``dynamic`` method and car: the same platoon of copies of the car's model,
+starting at the calibrated class's equilibrium gap (the same start for every method of
+a car), or, without a calibrated model, at the model's own equilibrium gap
+(:func:`federated.replay.drivers.model_equilibrium_gap`).
+
+The manoeuvre. A recorded leader trace drifts in speed over minutes (and differs per
+car and file, and some cars have no test file), so max|v − v(t₀)| would measure the
+drift rather than an amplified disturbance. The platoons therefore drive one synthetic
+braking-and-recovery wave inside the recorded envelope, the same for every car: cruise
+at 12 m/s, brake at 1.5 m/s² to 8 m/s, hold 5 s, accelerate at 1 m/s² back to 12 m/s
+(the exp3 test leaders drive 2-14 m/s with 1st/99th-percentile accelerations of −3.1
+and +1.7 m/s²), with ``[replay] settle`` s of cruise before and ``tail`` s after. A
+4 m/s dip leaves room to measure amplification: a follower cannot drop more than 12 m/s
+(to a standstill), so the ratio is capped at 12/4 = 3, reached when the last follower stops.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.controllers import LinearACC
+from sim.engine import SimulationError
+from sim.stability import class_stability, empirical_string_stability, padded_leader
+
+from federated.replay.closed_loop import WreckStop
+from federated.replay.drivers import controller_for, is_dynamic, is_physics, model_equilibrium_gap
+from federated.replay.settings import ReplaySettings
+
+#: The leader manoeuvre of every recorded car's platoons (m/s, m/s², s).
+MANOEUVRE = {"kind": "oscillation", "speed_high": 12.0, "speed_low": 8.0, "decel_rate": 1.5, "accel_rate": 1.0,
+             "hold_low": 5.0}
+
+#: The published finding the verdicts are set beside.
+PUBLISHED = ("Commercial ACC systems were found string-unstable: Makridis et al. (2021), OpenACC, Transportation "
+             "Research Part C 125, 103047; Gunter et al. (2020), 'Are commercially implemented adaptive cruise "
+             "control systems string stable?', IEEE Transactions on Intelligent Transportation Systems.")
+
+
+def manoeuvre_speeds(dt: float) -> np.ndarray:
+    """Leader speeds (m/s) of :data:`MANOEUVRE` on the step grid, t_k = k·dt, from the start of the braking."""
+    m = MANOEUVRE
+    hi, lo = m["speed_high"], m["speed_low"]
+    t1 = (hi - lo) / m["decel_rate"]
+    t2 = t1 + m["hold_low"]
+    t3 = t2 + (hi - lo) / m["accel_rate"]
+    n = int(round(t3 / dt)) + 1
+    return np.interp(np.arange(n) * dt, [0.0, t1, t2, t3], [hi, lo, lo, hi])
+
+
+def recorded_string_stability(models: dict, settings: ReplaySettings, dt: float, seed: int,
+                              progress: bool = True) -> dict:
+    """The ``string_stability`` entry of a recorded experiment's replay.json (see the module docstring)."""
+    leader, start = padded_leader(manoeuvre_speeds(dt), dt, settings.settle, settings.tail)
+    v0 = float(leader[0])
+    calibrated = {car: m for car, m in models.get("calibrated", {}).items() if is_physics(m)}
+    dynamic = {method: per_car for method, per_car in models.items()
+               if all(is_dynamic(m) for m in per_car.values())}
+    bar = tqdm(total=len(calibrated) + sum(len(p) for p in dynamic.values()), desc="string stability", unit="platoon",
+               disable=not progress, file=sys.stderr)
+
+    def platoon(controller, initial_gap=None) -> dict:
+        try:
+            result = empirical_string_stability(leader, WreckStop(controller), step_length=dt,
+                                                followers=settings.platoon_size, initial_gap=initial_gap,
+                                                measure_from=start, seed=seed, tolerance=settings.tolerance)
+        except (SimulationError, FloatingPointError) as exc:
+            return {"error": str(exc), "string_stable": False}
+        finally:
+            bar.update()
+        return result.as_dict()
+
+    cars: dict = {}
+    for car, model in calibrated.items():
+        vc = model.vehicle_class
+        cars[car] = {"parameters": vc.as_dict(), "analytic": class_stability(vc).as_dict(),
+                     "empirical": platoon(LinearACC(vc, seed=seed)),
+                     "initial_gap": float(vc.equilibrium_gap(v0))}
+    learned: dict = {}
+    for method, per_car in dynamic.items():
+        for car, model in per_car.items():
+            if car in cars:
+                gap0, source = cars[car]["initial_gap"], "calibrated equilibrium"
+            else:
+                gap0, source = model_equilibrium_gap(model, v0), "model equilibrium"
+            if gap0 is None:
+                entry = {"error": f"no calibrated class and the model has no equilibrium gap at {v0:g} m/s",
+                         "string_stable": False}
+                bar.update()
+            else:
+                entry = platoon(controller_for(model, seed), gap0)
+            ref = cars.get(car, {}).get("empirical", {}).get("string_stable")
+            entry.update({"initial_gap": gap0, "initial_gap_from": source, "calibrated_string_stable": ref,
+                          "matches_calibrated": None if ref is None else entry["string_stable"] == ref})
+            learned.setdefault(method, {})[car] = entry
+    bar.close()
+    return {"manoeuvre": MANOEUVRE, "platoon_size": settings.platoon_size, "settle": settings.settle,
+            "tail": settings.tail, "tolerance": settings.tolerance, "cars": cars, "learned": learned,
+            "published": PUBLISHED}
