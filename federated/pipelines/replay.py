@@ -8,13 +8,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sim.atomic import replace_folder, write_atomic
-from sim.config import ConfigError
+from sim.config import ConfigError, load_config
 from sim.engine import SimulationError
 from sim.profiles import ProfileError
 from sim.recorder import results_dir
 
+from federated.data import DataError
 from federated.records import record_text
 from federated.replay.closed_loop import ReplayError, ReplayOutcome, replay_experiment
+from federated.replay.recorded import replay_recorded
 from federated.report.document import write_report
 from federated.report.replay_figures import FIGURE_DIR, render_replay_figures
 
@@ -39,7 +41,11 @@ def write_outputs(exp_dir: Path, outcome: ReplayOutcome) -> None:
 
 
 def replay_one(config_path: Path, progress: bool = True) -> Path:
-    outcome = replay_experiment(Path(config_path), progress=progress)
+    exp = load_config(Path(config_path))
+    if exp.recorded is not None:  # a [recorded] experiment: behind the recorded leaders
+        outcome = replay_recorded(exp, progress=progress)
+    else:
+        outcome = replay_experiment(Path(config_path), progress=progress)
     exp_dir = results_dir() / outcome.record["experiment"]
     write_outputs(exp_dir, outcome)
     return exp_dir
@@ -51,7 +57,7 @@ def replay_main(configs: Sequence[Path]) -> int:
     for path in configs:
         try:
             out = replay_one(Path(path))
-        except (ConfigError, ProfileError, ReplayError) as exc:
+        except (ConfigError, ProfileError, ReplayError, DataError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         except SimulationError as exc:
