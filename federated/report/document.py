@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sim.atomic import write_atomic
 
-from federated.report import replay_sections, train_sections
+from federated.report import replay_recorded_sections, replay_sections, train_sections
 from federated.report.results import ExperimentResults
 
 Section = Callable[[ExperimentResults], "str | None"]
@@ -27,6 +27,8 @@ SECTIONS: tuple[Section, ...] = (
     train_sections.section_rounds,
     replay_sections.section_replay,
     replay_sections.section_stability,
+    replay_recorded_sections.section_recorded_replay,
+    replay_recorded_sections.section_recorded_stability,
     train_sections.section_figures,
 )
 

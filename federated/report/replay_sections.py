@@ -49,7 +49,7 @@ def _best_personalized(replay: dict, scenario: str) -> str | None:
 
 def section_replay(results: ExperimentResults) -> str | None:
     replay = results.replay
-    if replay is None:
+    if replay is None or replay.get("kind") == "recorded":  # recorded: federated.report.replay_recorded_sections
         return None
     dynamic = replay["preset"] == "dynamic"
     out = [
@@ -133,7 +133,7 @@ def _targets(replay: dict) -> list[str]:
 
 def section_stability(results: ExperimentResults) -> str | None:
     replay = results.replay
-    if replay is None:
+    if replay is None or replay.get("kind") == "recorded":
         return None
     st = replay["string_stability"]
     tol = st["tolerance"]

@@ -1,0 +1,179 @@
+"""report.md sections of a ``[recorded]`` experiment's replay.json: closed loop behind the recorded
+leaders, and string stability per car beside the published finding.
+
+Both return None unless replay.json exists and is a recorded experiment's (``"kind":
+"recorded"``); the simulated experiments' sections (:mod:`federated.report.replay_sections`)
+return None for those.
+"""
+from __future__ import annotations
+
+import math
+import statistics
+
+from federated.report.results import ExperimentResults
+
+
+def _recorded(results: ExperimentResults) -> dict | None:
+    replay = results.replay
+    return replay if replay is not None and replay.get("kind") == "recorded" else None
+
+
+def _num(x, digits: int = 3) -> str:
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def _yes(flag) -> str:
+    return "—" if flag is None else "yes" if flag else "**no**"
+
+
+def _ttc(x) -> str:
+    return "never closes in" if x is None else "> 1000" if x > 1000 else _num(x, 2)
+
+
+def _collisions(m: dict) -> str:
+    """"whole / windows" collision counts, bold when not 0, with the first whole-run collision."""
+    whole, win = m["collisions"], m["windows"]["collisions"]
+    text = str(whole) if not whole else \
+        f"**{whole}** (first at {m['first_collision']:.1f} s of segment {m['first_collision_segment']})"
+    return f"{text} / {win if not win else f'**{win}**'}"
+
+
+def per_car_rmse(replay: dict, method: str, kind: str) -> dict[str, tuple[float, float]]:
+    """{car: (speed RMSE m/s, gap RMSE m)} over all its test files, pooled by samples; kind "windows" or "whole"."""
+    out = {}
+    for car, per_file in replay["replay"].get(method, {}).items():
+        ok = [m for m in per_file.values() if "error" not in m]
+        if not ok or len(ok) != len(per_file):
+            continue
+        n = sum(m["samples"] for m in ok)
+        out[car] = tuple(math.sqrt(sum(m[kind][key] ** 2 * m["samples"] for m in ok) / n)
+                         for key in ("speed_rmse", "gap_rmse"))
+    return out
+
+
+def section_recorded_replay(results: ExperimentResults) -> str | None:
+    replay = _recorded(results)
+    if replay is None:
+        return None
+    out = [
+        "## Closed-loop replay in SUMO behind the recorded leaders",
+        "",
+        "Every model drove each car in SUMO behind the recorded leader speed of each of the car's test files, from "
+        "the recorded speed and gap (acceleration 0): learned models through their predicted acceleration, "
+        "`calibrated` as Eq. 1-2 (LinearACC). Scores compare the replayed car with the recorded one, the segments "
+        "of a file pooled. **Headline: 60 s windows**, each a fresh SUMO run from the recorded state at its start "
+        "(the recorded spacing drifts against the integrated recorded speeds over a long file, so a whole-segment "
+        "gap RMSE partly measures that drift); the whole segments (the closed loop left alone for the whole "
+        "recording) beside them. Minimum gap, TTC and |jerk| are of the whole-segment runs; collisions are "
+        "SUMO's own detections (whole-segment runs / window runs). `recorded car` rows are the real car's own "
+        "safety numbers on the same segments.",
+        "",
+    ]
+    methods = replay["methods"]
+    runs = [m for per_c in replay["replay"].values() for per_f in per_c.values() for m in per_f.values()]
+    collided = sum(1 for m in runs if "error" not in m and (m["collisions"] or m["windows"]["collisions"]))
+    failed = sum(1 for m in runs if "error" in m)
+    out += [f"{len(runs)} (method, car, file) replays: **{collided} with a SUMO collision**"
+            + (f", {failed} could not finish" if failed else "") + ".", ""]
+    out += ["| method | median car: speed RMSE (m/s), windows | gap RMSE (m), windows | speed RMSE, whole | "
+            "gap RMSE, whole | cars | replays with a collision |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+    for method in methods:
+        win, whole = per_car_rmse(replay, method, "windows"), per_car_rmse(replay, method, "whole")
+        hits = sum(1 for per_f in replay["replay"][method].values() for m in per_f.values()
+                   if "error" in m or m["collisions"] or m["windows"]["collisions"])
+        if not win:
+            out.append(f"| {method} | — | — | — | — | 0 | {hits} |")
+            continue
+        med = [statistics.median(v[i] for v in d.values()) for d in (win, whole) for i in (0, 1)]
+        out.append(f"| {method} | {_num(med[0])} | {_num(med[1], 2)} | {_num(med[2])} | {_num(med[3], 2)} | "
+                   f"{len(win)} | {hits} |")
+    out += ["", "Per car: speed and gap RMSE pooled over the car's test files (samples-weighted); median over cars.", ""]
+    for stem in replay["scenarios"]:
+        cars = [c for c in replay["vehicles"] if stem in replay["true"].get(c, {})]
+        out += [f"### {stem}", "",
+                "| method | car | speed RMSE (m/s), windows | gap RMSE (m), windows | speed RMSE, whole | gap RMSE, whole "
+                "| min gap (m) | min TTC (s) | collisions (whole / windows) | max abs jerk (m/s³) |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for car in cars:
+            t = replay["true"][car][stem]
+            out.append(f"| recorded car | {car} | — | — | — | — | {_num(t['min_gap'], 2)} | {_ttc(t['min_ttc'])} | "
+                       f"{t['collisions']} | {_num(t['max_abs_jerk'], 2)} |")
+        for method in methods:
+            for car in cars:
+                m = replay["replay"][method][car][stem]
+                if "error" in m:
+                    out.append(f"| {method} | {car} | run failed: {m['error']} | | | | | | | |")
+                    continue
+                out.append(f"| {method} | {car} | {_num(m['speed_rmse'])} | {_num(m['gap_rmse'], 2)} | "
+                           f"{_num(m['whole']['speed_rmse'])} | {_num(m['whole']['gap_rmse'], 2)} | "
+                           f"{_num(m['min_gap'], 2)} | {_ttc(m['min_ttc'])} | {_collisions(m)} | "
+                           f"{_num(m['max_abs_jerk'], 2)} |")
+        out.append("")
+        figs = [f"![{car} on {stem}](figures/replay/{car}__{stem}.png)" for car in cars
+                if results.figure(f"replay/{car}__{stem}.png")]
+        if figs:
+            out += ["Recorded vs replayed speed and gap, per car:", "", *figs, ""]
+    return "\n".join(out).rstrip()
+
+
+def section_recorded_stability(results: ExperimentResults) -> str | None:
+    replay = _recorded(results)
+    if replay is None:
+        return None
+    st = replay["string_stability"]
+    m = st["manoeuvre"]
+    out = [
+        "## String stability per car",
+        "",
+        "Each car's `calibrated` Eq. 1-2 class (fitted to its own training files): the analytic peak gain "
+        "max_ω |G(jω)| of G(s) = (k_v·s + k_s) / (τ_a·s³ + (1 − k_a)·s² + (k_v + k_s·τ*)·s + k_s) (string-stable "
+        f"when ≤ 1), and an empirical platoon of {st['platoon_size']} copies in SUMO behind one leader wave inside "
+        f"the recorded envelope, the same for every car: {m['speed_high']:g} m/s, braking at {m['decel_rate']:g} "
+        f"m/s² to {m['speed_low']:g} m/s, {m['hold_low']:g} s there, {m['accel_rate']:g} m/s² back "
+        f"({st['settle']:g} s of cruise before, {st['tail']:g} s after). The ratio is the last follower's "
+        "speed-deviation amplitude max|v − v(t₀)| over the leader's; not amplifying when ≤ "
+        f"{1 + st['tolerance']:g} and nobody collides; a follower cannot slow below 0, so the ratio is capped at "
+        f"{m['speed_high'] / (m['speed_high'] - m['speed_low']):.3g}, reached when the last follower comes to a stop. "
+        "A synthetic wave rather than a recorded leader trace: "
+        "a recorded trace drifts in speed over minutes, which max|v − v(t₀)| would count as amplitude, and differs "
+        "per car.",
+        "",
+        f"Published: {st['published']}",
+        "",
+    ]
+    cars = st["cars"]
+    if not cars:
+        out += ["No `calibrated` models were replayed: no per-car class to check.", ""]
+    else:
+        unstable_a = sum(1 for c in cars.values() if not c["analytic"]["string_stable"])
+        unstable_e = sum(1 for c in cars.values() if not c["empirical"]["string_stable"])
+        out += [f"Calibrated classes string-unstable: **{unstable_a} of {len(cars)}** analytically, "
+                f"**{unstable_e} of {len(cars)}** in the platoon.", "",
+                "| car | K = [k_s, k_v, k_a] | τ* (s) | δ* (m) | τ_a (s) | peak gain | at ω (rad/s) | analytic: string-stable "
+                "| empirical ratio | empirical: string-stable | followers that collided |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for car, c in cars.items():
+            p, a, e = c["parameters"], c["analytic"], c["empirical"]
+            k = "[" + ", ".join(f"{x:.4g}" for x in p["K"]) + "]"
+            peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
+            out.append(f"| {car} | {k} | {p['tau']:.3g} | {p['delta']:.3g} | {p['actuator_lag']:.3g} | {peak} | "
+                       f"{_num(a['peak_frequency'])} | {_yes(a['string_stable'])} | {_num(e.get('amplitude_ratio'))} | "
+                       f"{_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+        out.append("")
+    if st["learned"]:
+        out += ["Learned `dynamic` models, each car's model driving every follower of the same platoon (starting at "
+                "the calibrated class's equilibrium gap, else the model's own):", "",
+                "| method | car | empirical ratio | string-stable | calibrated class string-stable | same verdict | "
+                "followers that collided |",
+                "| --- | --- | --- | --- | --- | --- | --- |"]
+        for method, per_car in st["learned"].items():
+            for car, e in per_car.items():
+                if "error" in e:
+                    out.append(f"| {method} | {car} | run failed: {e['error']} | **no** | "
+                               f"{_yes(e['calibrated_string_stable'])} | {_yes(e['matches_calibrated'])} | |")
+                    continue
+                out.append(f"| {method} | {car} | {_num(e['amplitude_ratio'])} | {_yes(e['string_stable'])} | "
+                           f"{_yes(e['calibrated_string_stable'])} | {_yes(e['matches_calibrated'])} | "
+                           f"{e['collided']} of {st['platoon_size']} |")
+    return "\n".join(out).rstrip()
