@@ -243,3 +243,21 @@ def test_deterministic_figures_and_report(experiment):
     assert "| TOYOTA_RAV4 | [" in stability and "Makridis et al. (2021)" in stability
     report = (experiment.exp_dir / "report.md").read_text()
     assert "## String stability per car" in report and "## Closed-loop replay in SUMO behind the recorded leaders" in report
+
+
+def test_bad_input_is_one_message_naming_the_file(write_config, results_dir, capsys):
+    config = write_config(CONFIG, name="unprepared")
+    assert federated_cli(["replay", str(config)]) == 2
+    assert f"{results_dir / 'unprepared' / 'data' / 'manifest.json'}: manifest missing" in capsys.readouterr().err
+    assert sim_cli(["generate", str(config)]) == 0
+    capsys.readouterr()
+    assert federated_cli(["replay", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert "unprepared/models" in err and "make train" in err
+    manifest = results_dir / "unprepared" / "data" / "manifest.json"
+    m = json.loads(manifest.read_text())
+    m["files"][f"TESLA_MODELS__{TEST_STEM}.csv"]["segment"] = -1
+    manifest.write_text(json.dumps(m))
+    assert federated_cli(["replay", str(config)]) == 2
+    assert f"files.TESLA_MODELS__{TEST_STEM}.csv.segment: must be an integer >= 0" in capsys.readouterr().err
+    assert not (results_dir / "unprepared" / "replay.json").exists()

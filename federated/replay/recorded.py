@@ -88,15 +88,25 @@ def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, l
     if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), dict) \
             or not isinstance(manifest.get("vehicles"), dict):
         raise DataError(f"{mpath}: needs objects 'vehicles' and 'files'")
-    dt = float(manifest["step_length"])
+    dt = manifest.get("step_length")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not dt > 0:
+        raise DataError(f"{mpath}: step_length: must be a number > 0 (s), got {dt!r}")
     out: dict[str, dict[str, list[Segment]]] = {}
     for fname, entry in sorted(manifest["files"].items()):
+        where = f"{mpath}: files.{fname}"
+        if not isinstance(entry, dict):
+            raise DataError(f"{where}: must be an object")
         roles = entry.get("roles", [entry.get("role")])
         if "test" not in roles:
             continue
-        car, stem = entry["vehicle"], entry["scenario"]
-        traj = read_trajectory(Path(data_dir) / fname, car, stem, dt, entry.get("rows"))
-        seg = Segment(int(entry.get("segment", 0)), float(entry.get("start", 0.0)), traj.leader_speed,
+        car, stem, index = entry.get("vehicle"), entry.get("scenario"), entry.get("segment", 0)
+        if car not in manifest["vehicles"] or not isinstance(stem, str) or not stem:
+            raise DataError(f"{where}: needs a 'vehicle' of the manifest's vehicles and a 'scenario', "
+                            f"got {car!r}, {stem!r}")
+        if isinstance(index, bool) or not isinstance(index, int) or index < 0:
+            raise DataError(f"{where}.segment: must be an integer >= 0, got {index!r}")
+        traj = read_trajectory(Path(data_dir) / fname, car, stem, float(dt), entry.get("rows"))
+        seg = Segment(index, float(entry.get("start", 0.0)), traj.leader_speed,
                       traj.leader_accel, traj.speed, traj.accel, traj.gap)
         out.setdefault(car, {}).setdefault(stem, []).append(seg)
     for per_file in out.values():
