@@ -207,7 +207,6 @@ def test_string_stability_per_car(experiment):
     st = experiment.record["string_stability"]
     assert st["manoeuvre"] == MANOEUVRE and st["platoon_size"] == 4
     assert sorted(st["cars"]) == ["TESLA_MODELS", "TOYOTA_RAV4"]  # a car without test files too
-    cap = MANOEUVRE["speed_high"] / (MANOEUVRE["speed_high"] - MANOEUVRE["speed_low"])
     for car, c in st["cars"].items():
         vc = experiment.classes[car]
         a = class_stability(vc)
@@ -215,7 +214,7 @@ def test_string_stability_per_car(experiment):
         assert c["analytic"]["peak_gain"] == pytest.approx(a.peak_gain, rel=1e-5)
         assert c["initial_gap"] == pytest.approx(vc.equilibrium_gap(MANOEUVRE["speed_high"]), rel=1e-5)
         e = c["empirical"]
-        assert len(e["amplitudes"]) == 4 and 0 < e["amplitude_ratio"] <= cap + 1e-6
+        assert len(e["amplitudes"]) == 4 and e["amplitude_ratio"] > 0
         if e["collisions"] == 0:
             assert e["string_stable"] == (e["amplitude_ratio"] <= 1 + st["tolerance"])
     for method in ("local_mean", "pusher"):

@@ -159,6 +159,7 @@ def replay_file(segments: list[Segment], model, dt: float, seed: int,
     ``window`` (s): length of the restarted windows (the module docstring).
     """
     whole_v, whole_g, safety, traces = [], [], [], []
+    win_v, win_g, win_collisions, runs = [], [], 0, 0
     for seg in segments:
         run = drive_from(seg.leader_speed, seg.speed[0], seg.gap[0], controller_for(model, seed), dt, seed)
         whole_v.append(run.speed[:, 0] - seg.speed)
@@ -166,13 +167,19 @@ def replay_file(segments: list[Segment], model, dt: float, seed: int,
         safety.append(safety_metrics(run))
         traces.append({"speed": run.speed[:, 0], "gap": run.gap[:, 0],
                        "first_collision": safety[-1]["first_collision"]})
-    win_v, win_g, win_collisions, runs = [], [], 0, 0
-    for w in windows([s.track for s in segments], window, dt):
-        run = drive_from(w.leader_speed, w.speed[0], w.gap[0], controller_for(model, seed), dt, seed)
-        win_v.append(run.speed[:, 0] - w.speed)
-        win_g.append(run.gap[:, 0] - w.gap)
-        win_collisions += len(run.collisions)
-        runs += 1
+        parts = windows([seg.track], window, dt)
+        if len(parts) == 1:  # the one window is the whole segment, from the same state: the same run
+            win_v.append(whole_v[-1])
+            win_g.append(whole_g[-1])
+            win_collisions += len(run.collisions)
+            runs += 1
+            continue
+        for w in parts:
+            part = drive_from(w.leader_speed, w.speed[0], w.gap[0], controller_for(model, seed), dt, seed)
+            win_v.append(part.speed[:, 0] - w.speed)
+            win_g.append(part.gap[:, 0] - w.gap)
+            win_collisions += len(part.collisions)
+            runs += 1
     windows_entry = {"speed_rmse": _pooled_rmse(win_v), "gap_rmse": _pooled_rmse(win_g), "runs": runs,
                      "collisions": win_collisions, "window": window}
     metrics = {"speed_rmse": windows_entry["speed_rmse"], "gap_rmse": windows_entry["gap_rmse"],

@@ -22,8 +22,8 @@ braking-and-recovery wave inside the recorded envelope, the same for every car: 
 at 12 m/s, brake at 1.5 m/s² to 8 m/s, hold 5 s, accelerate at 1 m/s² back to 12 m/s
 (the exp3 test leaders drive 2-14 m/s with 1st/99th-percentile accelerations of −3.1
 and +1.7 m/s²), with ``[replay] settle`` s of cruise before and ``tail`` s after. A
-4 m/s dip leaves room to measure amplification: a follower cannot drop more than 12 m/s
-(to a standstill), so the ratio is capped at 12/4 = 3, reached when the last follower stops.
+4 m/s dip leaves room to measure amplification downwards (a follower can drop 12 m/s,
+3× the dip, before it stands still); an overshoot above 12 m/s counts too.
 """
 from __future__ import annotations
 

@@ -133,8 +133,8 @@ def section_recorded_stability(results: ExperimentResults) -> str | None:
         f"m/s² to {m['speed_low']:g} m/s, {m['hold_low']:g} s there, {m['accel_rate']:g} m/s² back "
         f"({st['settle']:g} s of cruise before, {st['tail']:g} s after). The ratio is the last follower's "
         "speed-deviation amplitude max|v − v(t₀)| over the leader's; not amplifying when ≤ "
-        f"{1 + st['tolerance']:g} and nobody collides; a follower cannot slow below 0, so the ratio is capped at "
-        f"{m['speed_high'] / (m['speed_high'] - m['speed_low']):.3g}, reached when the last follower comes to a stop. "
+        f"{1 + st['tolerance']:g} and nobody collides (a follower that stops dead shows a ratio of "
+        f"{m['speed_high'] / (m['speed_high'] - m['speed_low']):.3g} from the dip alone; an overshoot counts too). "
         "A synthetic wave rather than a recorded leader trace: "
         "a recorded trace drifts in speed over minutes, which max|v − v(t₀)| would count as amplitude, and differs "
         "per car.",
