@@ -11,14 +11,16 @@ from pathlib import Path
 
 from sim.atomic import WriteError, check_folder, write_atomic
 from sim.cli import fail
-from sim.config import ConfigError
+from sim.config import ConfigError, load_config
 from sim.engine import SimulationError
 from sim.profiles import ProfileError
 from sim.recorder import results_dir
 
+from federated.data import DataError
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.records import record_text
 from federated.replay.closed_loop import NothingToReplay, ReplayError, ReplayOutcome, replay_experiment
+from federated.replay.recorded import replay_recorded
 from federated.report.document import write_report
 from federated.report.replay_figures import FIGURE_DIR, render_replay_figures
 
@@ -43,7 +45,12 @@ def write_outputs(exp_dir: Path, outcome: ReplayOutcome) -> None:
 def replay_one(config_path: Path, progress: bool = True) -> Path:
     exp_dir = results_dir() / Path(config_path).stem
     check_folder(exp_dir / OUTPUTS_FOLDER)  # a file where the results folder should be: exit 1, not "no models"
-    outcome = replay_experiment(Path(config_path), progress=progress, before_runs=lambda: check_writable(exp_dir))
+    exp = load_config(Path(config_path))
+    if exp.recorded is not None:  # a [recorded] experiment: behind the recorded leaders
+        check_writable(exp_dir)
+        outcome = replay_recorded(exp, progress=progress)
+    else:
+        outcome = replay_experiment(Path(config_path), progress=progress, before_runs=lambda: check_writable(exp_dir))
     write_outputs(exp_dir, outcome)
     return exp_dir
 
@@ -58,7 +65,7 @@ def replay_main(configs: Sequence[Path]) -> int:
         except NothingToReplay as exc:
             print(f"{Path(path).stem}: {exc}")
             continue
-        except (ConfigError, ProfileError, ReplayError) as exc:
+        except (ConfigError, ProfileError, ReplayError, DataError) as exc:
             return fail(str(exc), 2)
         except SimulationError as exc:
             return fail(f"{path}: SUMO failed during replay: {exc}", 1)

@@ -91,13 +91,14 @@ def _changed_keys(metrics_path: Path, setup: TrainSetup) -> str:
 
 
 def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...] | None,
-                setup: TrainSetup | None = None) -> dict[str, dict[str, Any]]:
+                setup: TrainSetup | None = None, vehicles=None) -> dict[str, dict[str, Any]]:
     """``{method: {vehicle: model}}`` from ``models/<method>/<vehicle>.pt``; every vehicle must be there.
 
-    Each file must belong to this experiment, vehicle and method and, given ``setup``, to
-    the config as it is now (its ``sim_hash`` and ``model_hash``); else a ReplayError names
-    the file, the mismatch and the command to rerun. An unknown or untrained method in
-    ``methods`` (``[replay].methods``) is a ConfigError naming the key.
+    ``vehicles``: the names to load (None: the config's; a recorded experiment's come from its
+    manifest). Each file must belong to this experiment, vehicle and method and, given
+    ``setup``, to the config as it is now (its ``sim_hash`` and ``model_hash``); else a
+    ReplayError names the file, the mismatch and the command to rerun. An unknown or
+    untrained method in ``methods`` (``[replay].methods``) is a ConfigError naming the key.
     """
     if not models_dir.is_dir():
         raise ReplayError(f"{models_dir}: no trained models (run `make train CONFIG={exp.path}` first)")
@@ -115,7 +116,7 @@ def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...
     out: dict[str, dict[str, Any]] = {}
     for method in ordered_methods(chosen):
         out[method] = {}
-        for vehicle in exp.vehicles:
+        for vehicle in (exp.vehicles if vehicles is None else vehicles):
             path = models_dir / method / f"{vehicle}.pt"
             if not path.is_file():
                 raise ReplayError(f"{path}: model file missing (method {method!r}, vehicle {vehicle!r}; "
@@ -292,7 +293,7 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
         "inputs": list(any_model.features.inputs),
         "step_length": dt,
         "seed": exp.seed,
-        "sumo_version": _sumo_version(),
+        "sumo_version": sumo_version(),
         "methods": list(models),
         "vehicles": {v: {"class": s.class_name, "train": list(s.train)} for v, s in exp.vehicles.items()},
         "scenarios": list(exp.test),
@@ -312,7 +313,7 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
     return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces)
 
 
-def _sumo_version() -> str:
+def sumo_version() -> str:
     try:
         return metadata.version("eclipse-sumo")
     except metadata.PackageNotFoundError:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sim.atomic import write_atomic
 
-from federated.report import privacy_sections, replay_sections, train_sections
+from federated.report import privacy_sections, replay_recorded_sections, replay_sections, train_sections
 from federated.report.results import ExperimentResults
 
 Section = Callable[[ExperimentResults], "str | None"]
@@ -28,6 +28,8 @@ SECTIONS: tuple[Section, ...] = (
     privacy_sections.section_privacy,
     replay_sections.section_replay,
     replay_sections.section_stability,
+    replay_recorded_sections.section_recorded_replay,
+    replay_recorded_sections.section_recorded_stability,
     train_sections.section_figures,
 )
 
