@@ -119,10 +119,11 @@ def experiment(tmp_path_factory):
             vc = calibrate([track], DT, name=car, lag=False, starts=2, seed=0).vehicle_class
             classes[car] = vc
             buf = io.BytesIO()
+            about = {"experiment": "tiny_openacc", "vehicle": car}
             torch.save({"format": driver_model.FORMAT, "kind": "linear_acc", "name": car,
-                        "vehicle_class": vc.as_dict()}, buf)
+                        "vehicle_class": vc.as_dict(), "about": {**about, "method": "calibrated"}}, buf)
             write_atomic(exp_dir / "models" / "calibrated" / f"{car}.pt", buf.getvalue())
-            save_model(pusher(features), exp_dir / "models" / "pusher" / f"{car}.pt")
+            save_model(pusher(features), exp_dir / "models" / "pusher" / f"{car}.pt", {**about, "method": "pusher"})
         assert federated_cli(["replay", str(config)]) == 0
         first = (exp_dir / "replay.json").read_bytes()
         assert federated_cli(["replay", str(config)]) == 0

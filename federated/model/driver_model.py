@@ -197,6 +197,8 @@ def load_model(path: Path, expect: dict | None = None) -> GPDriverModel:
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ModelFileError(f"{path}: malformed model file ({type(exc).__name__}: {exc})") from None
     model.about = dict(about)
+    if kind != "gp":  # another kind (e.g. the calibrated physics law) checks its own payload
+        return model
     problem = params_problem(model.get_shared(), initial_params(model.spec), model.param_bounds())
     if problem is not None:
         raise ModelFileError(f"{path}: {problem}")
