@@ -29,8 +29,8 @@ METHOD_FAMILIES = {
     "federated_mean": ("federated", "linear"),
     "personalized_mean": ("personalized", "linear"),
 }
-#: The order methods appear in tables, figures and replay.json.
-METHOD_ORDER = ("local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
+#: The order methods appear in tables, figures and replay.json (``calibrated``: recorded experiments).
+METHOD_ORDER = ("calibrated", "local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
                 "personalized_mean")
 RUNNERS = ("inprocess", "flower")
 
@@ -150,13 +150,55 @@ def parse_federated(raw: dict | None, path: Path, default_seed: int) -> Federate
 
 
 @dataclass(frozen=True)
+class PriorConfig:
+    """``[model]`` keys of a recorded experiment: the ``calibrated`` baseline and the GP prior built on it.
+
+    prior: "calibrated" (every GP method models the residual of its car's calibrated law,
+    :mod:`federated.model.physics_mean`) or "none"; residual_scale: "per_car" | "fleet" |
+    a number c_r ≥ 0 (:mod:`federated.model.residual_scale`); residual_scales: the candidate
+    grid; calibration_lag (actuator lag in the fitted law), calibration_starts (refined
+    starts of ``sim.calibration.calibrate``).
+    """
+
+    prior: str = "calibrated"
+    residual_scale: str | float = "per_car"
+    residual_scales: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+    calibration_lag: bool = True
+    calibration_starts: int = 2
+
+
+PRIOR_KEYS = {f.name for f in fields(PriorConfig)}
+
+
+def parse_prior(raw: dict, path: Path) -> PriorConfig:
+    """The :class:`PriorConfig` keys of ``[model]`` (the others are :func:`parse_model`'s)."""
+    d = PriorConfig()
+    prior = _choice(path, "model.prior", raw.get("prior", d.prior), ("calibrated", "none"))
+    scale = raw.get("residual_scale", d.residual_scale)
+    if not (scale in ("per_car", "fleet") or (not isinstance(scale, (bool, str)) and isinstance(scale, (int, float)))):
+        raise _fail(path, "model.residual_scale", f"must be per_car, fleet or a number >= 0, got {scale!r}")
+    if not isinstance(scale, str):
+        scale = _float(path, "model.residual_scale", scale, 0.0, strict=False)
+    grid = raw.get("residual_scales", list(d.residual_scales))
+    if not isinstance(grid, list) or not grid:
+        raise _fail(path, "model.residual_scales", f"must be a non-empty list of numbers >= 0, got {grid!r}")
+    grid = tuple(sorted({_float(path, "model.residual_scales", g, 0.0, strict=False) for g in grid}))
+    lag = raw.get("calibration_lag", d.calibration_lag)
+    if not isinstance(lag, bool):
+        raise _fail(path, "model.calibration_lag", f"must be true or false, got {lag!r}")
+    starts = _int(path, "model.calibration_starts", raw.get("calibration_starts", d.calibration_starts), 1)
+    return PriorConfig(prior, scale, grid, lag, starts)
+
+
+@dataclass(frozen=True)
 class TrainSetup:
-    """A parsed experiment with its model and federated settings."""
+    """A parsed experiment with its model and federated settings (``prior``: recorded experiments only)."""
 
     experiment: ExperimentConfig
     model: ModelConfig
     fed: FederatedConfig
     features: FeatureSpec
+    prior: PriorConfig | None = None
 
     @property
     def data_dir(self) -> Path:
@@ -170,10 +212,17 @@ class TrainSetup:
 def load_setup(config_path: Path, runner: str | None = None) -> TrainSetup:
     """Parse a config; ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
     exp = load_config(config_path)
-    model = parse_model(exp.extra.get("model"), exp.path)
+    raw_model = dict(exp.extra.get("model") or {})
+    raw_prior = {k: raw_model.pop(k) for k in list(raw_model) if k in PRIOR_KEYS}
+    if raw_prior and exp.recorded is None:
+        raise _fail(exp.path, f"model.{sorted(raw_prior)[0]}", "only an experiment on [recorded] data has a calibrated baseline")
+    prior = parse_prior(raw_prior, exp.path) if exp.recorded is not None else None
+    model = parse_model(raw_model, exp.path)
     fed = parse_federated(exp.extra.get("federated"), exp.path, exp.seed)
     if runner is not None:
         if runner not in RUNNERS:
             raise ConfigError(f"--runner must be inprocess or flower, got {runner!r}")
         fed = FederatedConfig(**{**asdict(fed), "runner": runner})
-    return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs))
+    if prior is not None and prior.prior == "calibrated" and model.preset != "dynamic":
+        raise _fail(exp.path, "model.prior", "the calibrated prior mean needs preset = \"dynamic\"")
+    return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior)

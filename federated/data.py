@@ -3,7 +3,11 @@
 Schema (docs/ARCHITECTURE.md): ``<vehicle>__<scenario>.csv`` with a header whose first
 columns are ``time, leader_speed, leader_accel, speed, accel, gap`` (optionally followed
 by ``leader_pos, pos``), SI units, one row per step; ``manifest.json`` lists every file
-with its vehicle, scenario, role(s) and row count. Every problem is a :class:`DataError`
+with its vehicle, scenario, role(s) and row count. A recorded experiment (``sim.recorded``)
+may hold several segments of one (vehicle, scenario): files ``<vehicle>__<scenario>~s<k>.csv``
+whose manifest entries say ``"segment": k, "segments": n``; they are read as separate
+trajectories keyed ``<scenario>~s<k>`` and grouped back by :meth:`VehicleData.segments`.
+Every problem is a :class:`DataError`
 naming the file and, for values, the line (1-based, the header is line 1) and column.
 Files are UTF-8; a leading BOM (Excel writes one) is accepted.
 """
@@ -37,16 +41,28 @@ class Trajectory:
     speed: np.ndarray
     accel: np.ndarray
     gap: np.ndarray
+    segment: int = 0  # index of this segment within (vehicle, scenario); 0 for simulated runs
 
 
 @dataclass(frozen=True)
 class VehicleData:
-    """A vehicle's own datasets: training scenarios and test scenarios (name → trajectory)."""
+    """A vehicle's own datasets: training and test trajectories by key.
+
+    The key is the scenario name, or ``<scenario>~s<k>`` for segment k of a multi-segment
+    recorded pair; ``Trajectory.scenario`` is always the scenario (the file stem).
+    """
 
     vehicle: str
     class_name: str
     train: dict[str, Trajectory]
     test: dict[str, Trajectory]
+
+    def segments(self, role: str) -> dict[str, list[Trajectory]]:
+        """scenario → its trajectories of ``role`` ("train" | "test"), in segment order."""
+        out: dict[str, list[Trajectory]] = {}
+        for traj in sorted(getattr(self, role).values(), key=lambda t: (t.scenario, t.segment)):
+            out.setdefault(traj.scenario, []).append(traj)
+        return out
 
 
 @dataclass(frozen=True)
@@ -57,7 +73,8 @@ class ExperimentData:
     vehicles: dict[str, VehicleData]
 
 
-def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float, expected_rows: int | None = None) -> Trajectory:
+def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float, expected_rows: int | None = None,
+                    segment: int = 0) -> Trajectory:
     """Parse and validate one CSV file."""
     path = Path(path)
     text = _read_text(path, "dataset file")
@@ -104,7 +121,7 @@ def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float,
         if neg.size:
             raise DataError(f"{path}: line {int(neg[0]) + 2}, column {name!r}: negative speed {col[name][neg[0]]}")
     return Trajectory(vehicle, scenario, step_length, col["time"], col["leader_speed"], col["leader_accel"],
-                      col["speed"], col["accel"], col["gap"])
+                      col["speed"], col["accel"], col["gap"], segment)
 
 
 def _read_text(path: Path, what: str) -> str:
@@ -176,6 +193,17 @@ def _roles(entry: dict, where: str) -> set[str]:
     return roles
 
 
+def _segment(entry: dict, where: str) -> tuple[int, str]:
+    """(segment index, file-name suffix): (0, "") for a lone file, (k, "~s<k>") when ``segments`` > 1."""
+    k, n = entry.get("segment", 0), entry.get("segments", 1)
+    for name, value, lo in (("segment", k, 0), ("segments", n, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+            raise DataError(f"{where}.{name}: must be an integer >= {lo}, got {value!r}")
+    if n > 1 and k >= n:
+        raise DataError(f"{where}.segment: {k} is not below segments = {n}")
+    return (k, f"~s{k}") if n > 1 else (0, "")
+
+
 def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set[str] | None = None) -> ExperimentData:
     """Read ``manifest.json`` and every file it lists; validate everything.
 
@@ -197,15 +225,17 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
         if not isinstance(entry, dict) or "vehicle" not in entry or "scenario" not in entry:
             raise DataError(f"{where}: needs 'vehicle', 'scenario', 'role', 'rows'")
         vehicle, scenario = entry["vehicle"], entry["scenario"]
-        if fname != f"{vehicle}__{scenario}.csv":
-            raise DataError(f"{where}: file name does not match vehicle {vehicle!r} and scenario {scenario!r}")
+        segment, key = _segment(entry, where)
+        if fname != f"{vehicle}__{scenario}{key}.csv":
+            raise DataError(f"{where}: file name does not match vehicle {vehicle!r}, scenario {scenario!r}"
+                            + (f" and segment {segment}" if key else ""))
         if vehicle not in manifest["vehicles"]:
             raise DataError(f"{where}: vehicle {vehicle!r} not in the manifest's vehicles")
         if vehicles is not None and vehicle not in vehicles:
             continue
-        traj = read_trajectory(data_dir / fname, vehicle, scenario, dt, entry.get("rows"))
+        traj = read_trajectory(data_dir / fname, vehicle, scenario, dt, entry.get("rows"), segment)
         for role in sorted(_roles(entry, where)):
-            per_vehicle.setdefault(vehicle, {"train": {}, "test": {}})[role][scenario] = traj
+            per_vehicle.setdefault(vehicle, {"train": {}, "test": {}})[role][scenario + key] = traj
     if vehicles is not None and not vehicles <= set(manifest["vehicles"]):
         raise DataError(f"{mpath}: no vehicle(s) {sorted(vehicles - set(manifest['vehicles']))} in this experiment")
     out: dict[str, VehicleData] = {}
@@ -215,7 +245,7 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
         got = per_vehicle.get(name, {"train": {}, "test": {}})
         for role in ("train", "test"):
             for scenario in spec.get(role, []):
-                if scenario not in got[role]:
+                if not any(t.scenario == scenario for t in got[role].values()):
                     raise DataError(f"{data_dir / f'{name}__{scenario}.csv'}: listed as {role} data of {name} but not in manifest files")
         if not got["train"]:
             raise DataError(f"{mpath}: vehicle {name!r} has no training data")

@@ -132,6 +132,15 @@ class GPDriverModel:
 MODEL_KINDS = {"gp": GPDriverModel}
 
 
+def _model_kinds() -> dict:
+    """Every model kind a file may hold: the GP here, and (imported on use, they build on it)
+    ``linear_acc`` (:mod:`federated.model.physics_model`) and ``gp_physics`` (:mod:`federated.model.physics_mean`)."""
+    from federated.model.physics_mean import PhysicsMeanGP
+    from federated.model.physics_model import PhysicsDriverModel
+
+    return {**MODEL_KINDS, PhysicsDriverModel.kind: PhysicsDriverModel, PhysicsMeanGP.kind: PhysicsMeanGP}
+
+
 def save_model(model: GPDriverModel, path: Path) -> None:
     """Write a model file atomically (temp file + os.replace)."""
     buffer = io.BytesIO()
@@ -145,6 +154,7 @@ def load_model(path: Path) -> GPDriverModel:
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not a drivefed model file (format {FORMAT!r} expected)")
     kind = payload.get("kind")
-    if kind not in MODEL_KINDS:
-        raise ValueError(f"{path}: unknown model kind {kind!r}; known: {sorted(MODEL_KINDS)}")
-    return MODEL_KINDS[kind].from_payload(payload)
+    kinds = _model_kinds()
+    if kind not in kinds:
+        raise ValueError(f"{path}: unknown model kind {kind!r}; known: {sorted(kinds)}")
+    return kinds[kind].from_payload(payload)

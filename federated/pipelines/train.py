@@ -144,6 +144,9 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
     """Train, score and report one experiment; returns its results folder."""
     setup = load_setup(config_path, runner)
     data = load_experiment(setup.data_dir, setup.experiment.name)
+    if setup.prior is not None:  # a [recorded] experiment: calibrated baseline + rollout scores
+        from federated.pipelines.recorded import train_recorded_one
+        return train_recorded_one(setup, data)
     outcome = train_experiment(setup, data)
     scores, traces = evaluate(outcome, data)
     record = metrics_record(setup, data, outcome, scores)

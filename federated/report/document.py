@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sim.atomic import write_atomic
 
-from federated.report import replay_sections, train_sections
+from federated.report import recorded_sections, replay_sections, train_sections
 from federated.report.results import ExperimentResults
 
 Section = Callable[[ExperimentResults], "str | None"]
@@ -21,6 +21,10 @@ Section = Callable[[ExperimentResults], "str | None"]
 SECTIONS: tuple[Section, ...] = (
     train_sections.section_header,
     train_sections.section_rmse,
+    recorded_sections.section_recorded_scores,
+    recorded_sections.section_recorded_targets,
+    recorded_sections.section_calibrated,
+    recorded_sections.section_residual_scale,
     train_sections.section_paper,
     train_sections.section_targets,
     train_sections.section_findings,

@@ -1,0 +1,165 @@
+"""``make train`` of an experiment on recorded data (``[recorded]``): calibrated baseline + learned models.
+
+1. ``calibrated``: per car, Eq. 1-2 fitted on its own training files only
+   (:func:`federated.model.physics_model.calibrate_model`; the variant ``sim.calibrated``
+   chose by leave-one-training-file-out: actuator lag, whole segments, gap weight 0.1),
+   saved as ``models/calibrated/<car>.pt`` (kind ``linear_acc``).
+2. The GP methods of ``[model].methods`` with ``[model] prior = "calibrated"``: every car's
+   model is a GP on the residual of its own calibrated law
+   (:class:`federated.model.physics_mean.PhysicsMeanGP`; zero residual mean for ``local``,
+   ``pooled``, ``federated``, ``personalized``, the shared linear residual mean for the
+   ``_mean`` family). The federation shares only the residual GP's record (log σ_o, log l,
+   log σ_ε, + mean_weights); the laws never leave the car. ``pooled`` trains one residual GP
+   on every car's residuals (each car's data minus its own law) and adds it to each car's
+   law. With ``prior = "none"`` they are the plain GPs of :mod:`federated.pipelines.train`.
+3. The residual scale c_r of every (method, car) chosen on training files only
+   (:mod:`federated.model.residual_scale`; ``[model] residual_scale``).
+4. Scores (:mod:`federated.model.recorded_scoring`): metrics.json ``rmse`` = the 60 s window
+   speed RMSE (the headline), ``recorded`` = every score, ``calibrated`` = each car's law.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from sim.atomic import write_atomic
+from sim.config import ConfigError
+from sim.stability import class_stability
+
+from federated.config import METHOD_FAMILIES, TrainSetup
+from federated.data import ExperimentData
+from federated.federation.builders import client_settings, vehicle_arrays
+from federated.federation.client import VehicleClient
+from federated.federation.runners import run_federation
+from federated.model.gp import GPSpec
+from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.physics_model import PhysicsDriverModel, calibrate_model
+from federated.model.recorded_scoring import WINDOW, score_files
+from federated.model import residual_scale
+from federated.records import record_text, rounded
+from federated.report import recorded_figures
+from federated.report.document import write_report
+
+
+def calibrate_cars(setup: TrainSetup, data: ExperimentData) -> dict[str, PhysicsDriverModel]:
+    """car → its calibrated law, fitted on its training trajectories only."""
+    prior = setup.prior
+    return {car: calibrate_model(car, [vd.train[k] for k in sorted(vd.train)], data.step_length,
+                                 lag=prior.calibration_lag, starts=prior.calibration_starts, seed=setup.experiment.seed)
+            for car, vd in data.vehicles.items()}
+
+
+def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, PhysicsDriverModel]):
+    """The GP methods on the residual of each car's law (see the module docstring); a ``TrainOutcome``."""
+    from federated.pipelines.train import TrainOutcome  # same room; train.py dispatches here lazily
+
+    fed = setup.fed
+    if fed.runner != "inprocess":
+        raise ConfigError(f"{setup.experiment.path}: federated.runner: the calibrated prior runs in-process only "
+                          f"(each Flower node would need its own law), got {fed.runner!r}")
+    out = TrainOutcome()
+    dt = data.step_length
+    arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
+    out.num_examples = {v: int(len(t)) for v, (_, t) in arrays.items()}
+    settings = client_settings(fed)
+    for mean in ("zero", "linear"):
+        family = {METHOD_FAMILIES[m][0]: m for m in setup.model.methods if METHOD_FAMILIES[m][1] == mean}
+        if not family:
+            continue
+        spec = GPSpec(setup.features.dim, mean, setup.model.cond_cap)
+        templates = {v: PhysicsMeanGP(spec, setup.features, laws[v].vehicle_class, dt) for v in arrays}
+        clients = [VehicleClient(v, templates[v], z, t, settings) for v, (z, t) in arrays.items()]
+        if "local" in family:
+            out.models[family["local"]] = {c.vehicle: c.train_local(fed.rounds) for c in clients}
+        if "pooled" in family:
+            z = np.concatenate([arrays[v][0] for v in arrays])
+            r = np.concatenate([t - templates[v].law_mean(z_v) for v, (z_v, t) in arrays.items()])
+            blank = PhysicsMeanGP(spec, setup.features, None, dt)
+            pooled = VehicleClient("pooled", blank, z, r, settings).train_local(fed.rounds)
+            out.models[family["pooled"]] = {v: pooled.with_law(laws[v].vehicle_class) for v in arrays}
+        if "federated" in family:
+            name = family["federated"]
+            result = run_federation(fed.runner, clients, clients[0].model, fed, desc=f"{setup.experiment.name} {name}",
+                                    setup=setup, mean=mean)
+            out.global_params[name] = result.params
+            out.histories[name] = [h.to_dict() for h in result.history]
+            out.models[name] = {c.vehicle: c.conditioned(result.params) for c in clients}
+            if "personalized" in family:
+                out.models[family["personalized"]] = {c.vehicle: c.personalize(result.params) for c in clients}
+    return out
+
+
+def choose_scales(setup: TrainSetup, data: ExperimentData, models: dict) -> tuple[dict, dict]:
+    """Set c_r on every physics-mean model; returns ({method: {car: c_r}}, {method: {car: {c_r: fold scores}}})."""
+    prior = setup.prior
+    chosen, tables = {}, {}
+    for method, per_car in models.items():
+        if not all(isinstance(m, PhysicsMeanGP) for m in per_car.values()):
+            continue
+        if isinstance(prior.residual_scale, str):
+            tab = {car: residual_scale.scale_table(m, data.vehicles[car], data.step_length, prior.residual_scales)
+                   for car, m in per_car.items()}
+            tables[method] = {car: {f"{c:g}": s for c, s in t.items()} for car, t in tab.items()}
+            scales = residual_scale.choose(tab, prior.residual_scale)
+        else:
+            scales = {car: float(prior.residual_scale) for car in per_car}
+        models[method] = {car: m.with_law(m.law, scales[car]) for car, m in per_car.items()}
+        chosen[method] = scales
+    return chosen, tables
+
+
+def evaluate_recorded(models: dict, data: ExperimentData) -> tuple[dict, dict, dict]:
+    """(rmse {method: {car: {stem: m/s}}} = 60 s window speed RMSE, recorded scores, whole-segment rollouts)."""
+    rmse, recorded, traces = {}, {}, {}
+    for method, per_car in models.items():
+        for car, model in per_car.items():
+            for stem, (entry, whole) in score_files(model, data.vehicles[car].segments("test"), data.step_length).items():
+                rmse.setdefault(method, {}).setdefault(car, {})[stem] = entry["speed_rmse_windows"]
+                recorded.setdefault(method, {}).setdefault(car, {})[stem] = entry
+                traces.setdefault(method, {}).setdefault(car, {})[stem] = whole
+    return rmse, recorded, traces
+
+
+def calibrated_record(laws: dict[str, PhysicsDriverModel]) -> dict:
+    """car → the calibrated law's parameters, residual_std (m/s²) and analytic string stability."""
+    out = {}
+    for car, m in laws.items():
+        vc = m.vehicle_class
+        stab = class_stability(vc)
+        out[car] = {"K": list(vc.K), "tau": vc.tau, "delta": vc.delta, "actuator_lag": vc.actuator_lag,
+                    "a_min": vc.a_min, "a_max": vc.a_max, "residual_std": m.residual_std,
+                    "peak_gain": stab.peak_gain, "string_stable": bool(stab.string_stable)}
+    return out
+
+
+def train_recorded_one(setup: TrainSetup, data: ExperimentData) -> Path:
+    """Train, score and report one recorded experiment (everything computed before anything is written)."""
+    from federated.pipelines.train import _write_models, metrics_record, train_experiment
+
+    laws = calibrate_cars(setup, data)
+    if setup.prior.prior == "calibrated":
+        outcome = train_physics(setup, data, laws)
+    else:
+        outcome = train_experiment(setup, data)
+    models = {"calibrated": laws, **outcome.models}
+    scales, tables = choose_scales(setup, data, models)
+    outcome = copy.copy(outcome)
+    outcome.models = models
+    rmse, recorded, traces = evaluate_recorded(models, data)
+    record = metrics_record(setup, data, outcome, rmse)
+    record["settings"]["prior"] = rounded({**asdict(setup.prior), "window": WINDOW,
+                                           "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
+    record.update(rounded({"recorded": recorded, "calibrated": calibrated_record(laws),
+                           "residual_scale": scales, "residual_scale_folds": tables}))
+    text = record_text(record)
+    pngs = recorded_figures.render_all(data, traces)
+    out = setup.out_dir
+    _write_models(out, models)
+    for name, png in pngs.items():
+        write_atomic(out / "figures" / name, png)
+    write_atomic(out / "metrics.json", text)
+    write_report(out)
+    return out

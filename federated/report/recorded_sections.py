@@ -1,0 +1,177 @@
+"""report.md sections of an experiment on recorded data (metrics.json ``recorded``); None otherwise.
+
+- :func:`section_recorded_scores`: per car and method, speed / gap RMSE of open-loop
+  rollouts on the held-out files, 60 s windows (headline) and whole segments, crashes.
+- :func:`section_calibrated`: each car's calibrated Eq. 1-2, its analytic peak gain, the
+  empirical 8-follower platoon verdict (replay.json, after ``make replay``) beside the
+  published finding that commercial ACC is string-unstable.
+- :func:`section_residual_scale`: the residual scale c_r each (method, car) was given, and how.
+- :func:`section_recorded_targets`: the issue's targets, evaluated from metrics.json.
+
+A car's score over its test files pools the files' samples: RMSE² weighted by the number
+of 60 s windows (windows, and whole segments alike; every window is ≤ 90 s).
+"""
+from __future__ import annotations
+
+import math
+import statistics
+
+from federated.config import ordered_methods
+from federated.report.results import ExperimentResults
+
+PERSONALIZED = ("personalized", "personalized_mean")
+LOCAL = ("local", "local_mean")
+POOLED = ("pooled", "pooled_mean")
+
+
+def car_score(metrics: dict, method: str, car: str, kind: str) -> tuple[float, float, int] | None:
+    """(speed RMSE m/s, gap RMSE m, crashes) of a car over its test files; ``kind`` "windows" | "whole"."""
+    files = metrics["recorded"].get(method, {}).get(car)
+    if not files:
+        return None
+    w = sum(e["windows"] for e in files.values())
+    sp = math.sqrt(sum(e[f"speed_rmse_{kind}"] ** 2 * e["windows"] for e in files.values()) / w)
+    gp = math.sqrt(sum(e[f"gap_rmse_{kind}"] ** 2 * e["windows"] for e in files.values()) / w)
+    return sp, gp, sum(e[f"crashes_{kind}"] for e in files.values())
+
+
+def _cars(metrics: dict) -> list[str]:
+    return sorted(metrics["recorded"].get("calibrated", {}))
+
+
+def _median(metrics: dict, method: str, kind: str, index: int) -> float:
+    return statistics.median(car_score(metrics, method, c, kind)[index] for c in _cars(metrics))
+
+
+def section_recorded_scores(results: ExperimentResults) -> str | None:
+    metrics = results.metrics
+    if "recorded" not in metrics:
+        return None
+    methods = ordered_methods(metrics["recorded"])
+    cars = _cars(metrics)
+    out = ["## Recorded cars: open-loop rollouts on the held-out files", "",
+           "Each model is rolled out along the recorded leader from the recorded state, its own speed and gap fed "
+           "back, against the recorded follower. Headline: 60 s windows, each started from the recorded state "
+           "(the recorded spacing drifts against the integrated speeds over a whole file). Cells: speed RMSE m/s / "
+           "gap RMSE m (crashed rollouts, gap < 0, in brackets). `rmse` in metrics.json is the window speed RMSE."]
+    for kind, title in (("windows", "60 s windows"), ("whole", "whole segments")):
+        out += ["", f"### {title}", "", "| car | " + " | ".join(methods) + " |", "| --- |" + " --- |" * len(methods)]
+        for car in cars + ["median"]:
+            cells = []
+            for m in methods:
+                if car == "median":
+                    cells.append(f"{_median(metrics, m, kind, 0):.3f} / {_median(metrics, m, kind, 1):.2f}")
+                    continue
+                s = car_score(metrics, m, car, kind)
+                cells.append("—" if s is None else f"{s[0]:.3f} / {s[1]:.2f}" + (f" ({s[2]})" if s[2] else ""))
+            out.append(f"| {'**median**' if car == 'median' else car} | " + " | ".join(cells) + " |")
+    figs = results.figures("recorded")
+    if figs:
+        out += ["", "Recorded vs rollout speed and gap, per method (first segment of each test file): "
+                + ", ".join(f"[{p.stem}](figures/recorded/{p.name})" for p in figs) + "."]
+    return "\n".join(out)
+
+
+def _empirical(results: ExperimentResults, car: str) -> str:
+    replay = results.replay or {}
+    learned = (replay.get("string_stability") or {}).get("learned") or {}
+    entry = (learned.get("calibrated") or {}).get(car)
+    if not isinstance(entry, dict) or "string_stable" not in entry:
+        return "— (run `make replay`)"
+    ratio = entry.get("amplitude_ratio")
+    verdict = "stable" if entry["string_stable"] else "**unstable**"
+    return verdict + (f" (ratio {ratio:.3g})" if isinstance(ratio, (int, float)) else "")
+
+
+def section_calibrated(results: ExperimentResults) -> str | None:
+    metrics = results.metrics
+    cal = metrics.get("calibrated")
+    if not cal:
+        return None
+    out = ["## Calibrated Eq. 1-2 per car, and string stability", "",
+           "Fitted on the car's training files only (open-loop rollouts of whole segments, actuator lag, "
+           "`sim.calibration`); k_a is held at 0 (not identifiable beside k_s, k_v, τ_a). Analytic peak gain of "
+           "G(s) = (k_v·s + k_s)/(τ_a·s³ + (1 − k_a)·s² + (k_v + k_s·τ*)·s + k_s) (`sim.stability`); > 1 means a "
+           "disturbance grows along a platoon. Empirical: 8 followers of this law behind the oscillation "
+           "(`make replay`, replay.json).", "",
+           "| car | k_s (1/s²) | k_v (1/s) | τ* (s) | δ* (m) | τ_a (s) | one-step residual σ (m/s²) | peak gain | analytic | empirical |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    unstable = 0
+    for car, c in sorted(cal.items()):
+        unstable += not c["string_stable"]
+        out.append(f"| {car} | {c['K'][0]:.4f} | {c['K'][1]:.3f} | {c['tau']:.2f} | {c['delta']:.1f} | "
+                   f"{c['actuator_lag']:.2f} | {c['residual_std']:.3f} | {c['peak_gain']:.3f} | "
+                   f"{'stable' if c['string_stable'] else '**unstable**'} | {_empirical(results, car)} |")
+    out += ["", f"{unstable} of {len(cal)} calibrated laws are string-unstable analytically. The published "
+            "finding for the same campaign and for other production systems is that commercial ACC is "
+            "string-unstable (Makridis et al. 2021, OpenACC; Gunter et al. 2020, seven 2018 models): "
+            + ("our calibrations agree." if unstable == len(cal) else
+               "where a calibration here says stable, the fitted laws (large τ_a, small k_s) are "
+               "the cause to examine; the empirical platoon verdict is the check.")]
+    return "\n".join(out)
+
+
+def section_residual_scale(results: ExperimentResults) -> str | None:
+    metrics = results.metrics
+    scales = metrics.get("residual_scale")
+    if not scales:
+        return None
+    prior = metrics["settings"].get("prior", {})
+    out = ["## Residual scale c_r (chosen on training files only)", "",
+           f"Prior mean: each car's calibrated law; prediction = law + c_r·(residual GP). Mode "
+           f"`{prior.get('residual_scale')}`, grid {prior.get('residual_scales')}: per (method, car), the residual GP "
+           "(its trained θ) is conditioned on all but one training file and rolled out in 60 s windows of the held-out "
+           "file (a car with one training file: its halves); the c_r with the lowest pooled speed RMSE among those "
+           "without a crash and with gap RMSE within 10 % of c_r = 0 wins. Test files are never read.", "",
+           "| method | " + " | ".join(_cars(metrics)) + " |", "| --- |" + " --- |" * len(_cars(metrics))]
+    for m in ordered_methods(scales):
+        out.append(f"| {m} | " + " | ".join(f"{scales[m].get(c, float('nan')):g}" for c in _cars(metrics)) + " |")
+    return "\n".join(out)
+
+
+def targets(metrics: dict) -> list[tuple[str, bool, str]]:
+    """The issue's targets: (what, met, the numbers). Headline = 60 s windows; one-file targets when the
+    experiment name says ``onefile``."""
+    cars = _cars(metrics)
+    out = []
+    for m in [p for p in PERSONALIZED if p in metrics["recorded"]]:
+        cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
+        own = {c: car_score(metrics, m, c, "windows") for c in cars}
+        med_m, med_c = _median(metrics, m, "windows", 0), _median(metrics, "calibrated", "windows", 0)
+        better = sum(own[c][0] <= cal[c][0] for c in cars)
+        gap_m, gap_c = _median(metrics, m, "windows", 1), _median(metrics, "calibrated", "windows", 1)
+        out.append((f"`{m}` ≤ `calibrated` speed RMSE, median car", med_m <= med_c,
+                    f"{med_m:.3f} vs {med_c:.3f} m/s ({(med_m - med_c) / med_c:+.1%})"))
+        need = math.ceil(0.6 * len(cars))  # 6 of 10
+        out.append((f"`{m}` ≤ `calibrated` speed RMSE for ≥ {need} of {len(cars)} cars", better >= need,
+                    f"{better} of {len(cars)}"))
+        out.append((f"`{m}` gap RMSE within 10 % of `calibrated`'s, median car", gap_m <= 1.1 * gap_c,
+                    f"{gap_m:.2f} vs {gap_c:.2f} m ({(gap_m - gap_c) / gap_c:+.1%})"))
+    for m in [p for p in ("calibrated",) + PERSONALIZED if p in metrics["recorded"]]:
+        crashes = sum(car_score(metrics, m, c, k)[2] for c in cars for k in ("windows", "whole"))
+        out.append((f"no rollout of `{m}` crashes", crashes == 0, f"{crashes} crashed rollouts (windows + whole)"))
+    if "onefile" in metrics["experiment"]:
+        for m, loc, poo in (("personalized", "local", "pooled"), ("personalized_mean", "local_mean", "pooled_mean")):
+            rec = metrics["recorded"]
+            if m not in rec:
+                continue
+            if loc in rec:
+                n = sum(car_score(metrics, m, c, "windows")[0] < car_score(metrics, loc, c, "windows")[0] for c in cars)
+                need = math.ceil(0.7 * len(cars))  # 7 of 10
+                out.append((f"one file: `{m}` beats `{loc}` for ≥ {need} of {len(cars)} cars", n >= need, f"{n} of {len(cars)}"))
+            if poo in rec:
+                a, b = _median(metrics, m, "windows", 0), _median(metrics, poo, "windows", 0)
+                out.append((f"one file: `{m}` beats `{poo}` for the median car", a < b, f"{a:.3f} vs {b:.3f} m/s"))
+    return out
+
+
+def section_recorded_targets(results: ExperimentResults) -> str | None:
+    metrics = results.metrics
+    if "recorded" not in metrics or "calibrated" not in metrics["recorded"]:
+        return None
+    rows = targets(metrics)
+    out = ["## Targets (issue 9; 60 s windows on the held-out files)", "",
+           "\"Beats\" is strict, \"≤\" is not. SUMO replay collisions: see the replay sections.", "",
+           "| target | met | measured |", "| --- | --- | --- |"]
+    out += [f"| {what} | {'**yes**' if ok else 'no'} | {numbers} |" for what, ok, numbers in rows]
+    return "\n".join(out)
