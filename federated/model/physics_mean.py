@@ -17,7 +17,9 @@ t = (y − 0)/1, y the next-step acceleration (m/s²):
   (:mod:`federated.model.residual_scale`).
 
 Because m_v is fixed, a GP with prior mean m_v on t is the same model as a GP with prior
-mean 0 (or linear) on t − m_v(z): :mod:`federated.model.gp` is used unchanged. File:
+mean 0 (or linear) on t − m_v(z): :mod:`federated.model.gp` is used unchanged (its
+parameters, loss, capped conditioning set and predictor). With no law (``law`` None) the
+model is the plain GP. File:
 ``{"format", "kind": "gp_physics", "spec", "features", "state_dict", "law": {"class",
 "vehicle", "step_length"}, "residual_scale"}`` (plain values and float64 tensors, read
 with ``weights_only=True``).
@@ -31,10 +33,12 @@ import torch
 
 from sim.config import VehicleClass
 
-from federated.model.driver_model import GPDriverModel
 from federated.model.features import FeatureSpec, inputs_from_state
-from federated.model.gp import GPSpec
+from federated.model.gp import (DTYPE, GPPredictor, GPSpec, conditioning_indices, initial_params, param_bounds,
+                                scaled_nll, train_box)
 from federated.model.physics_model import PhysicsDriverModel, law_coefficients
+
+FORMAT = "drivefed-model/1"
 
 
 def standardized_law(features: FeatureSpec, vc: VehicleClass | None, dt: float) -> tuple[float, np.ndarray]:
@@ -57,7 +61,7 @@ def standardized_law(features: FeatureSpec, vc: VehicleClass | None, dt: float) 
 
 
 class PhysicsMeanGP:
-    """GP on the residual of a fixed calibrated law; the driver-model interface of GPDriverModel."""
+    """GP on the residual of a fixed calibrated law; the driver-model interface of ``GPDriverModel``."""
 
     kind = "gp_physics"
 
@@ -65,26 +69,38 @@ class PhysicsMeanGP:
                  residual_scale: float = 1.0, params: dict[str, np.ndarray] | None = None):
         if not features.dynamic:
             raise ValueError("the calibrated prior mean needs the dynamic preset")
-        self.gp = GPDriverModel(spec, features, params)
-        self.features = features
+        if spec.input_dim != features.dim:
+            raise ValueError(f"GP input_dim {spec.input_dim} != number of features {features.dim}")
         self.spec = spec
+        self.features = features
         self.law = law
         self.step_length = float(step_length)
         self.residual_scale = float(residual_scale)
         self.b0, self.b = standardized_law(features, law, self.step_length)
+        self._params = {k: np.array(v, dtype=np.float64) for k, v in (params or initial_params(spec)).items()}
+        self.cond_z: np.ndarray | None = None
+        self.cond_r: np.ndarray | None = None  # residuals t − m_v(z) of the conditioning set
+        self._predictor: GPPredictor | None = None
 
-    # -- the GP's interface, on the residual ---------------------------------------------
+    # -- the residual GP's record (what the federation trains, sends, averages) --------------
     def get_shared(self) -> dict[str, np.ndarray]:
-        return self.gp.get_shared()
+        return {k: v.copy() for k, v in self._params.items()}
 
     def set_shared(self, params: dict[str, np.ndarray]) -> None:
-        self.gp.set_shared(params)
+        template = initial_params(self.spec)
+        if set(params) != set(template):
+            raise ValueError(f"parameter names {sorted(params)} != expected {sorted(template)}")
+        for k, v in params.items():
+            if np.shape(v) != template[k].shape:
+                raise ValueError(f"parameter {k!r} has shape {np.shape(v)}, expected {template[k].shape}")
+        self._params = {k: np.array(v, dtype=np.float64) for k, v in params.items()}
+        self._predictor = None
 
     def param_bounds(self):
-        return self.gp.param_bounds()
+        return param_bounds(self.spec)
 
     def train_box(self):
-        return self.gp.train_box()
+        return train_box(self.spec)
 
     def law_mean(self, z: np.ndarray) -> np.ndarray:
         """m_v(z) (standardised target units)."""
@@ -92,16 +108,18 @@ class PhysicsMeanGP:
 
     def loss(self, params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Scaled NLL of the residual t − m_v(z)."""
-        m = self.b0 + z @ torch.as_tensor(self.b, dtype=z.dtype)
-        return self.gp.loss(params, z, t - m)
+        return scaled_nll(params, z, t - (self.b0 + z @ torch.as_tensor(self.b, dtype=z.dtype)))
 
     def condition(self, z: np.ndarray, t: np.ndarray) -> None:
-        """Condition the residual GP on (z, t − m_v(z))."""
-        self.gp.condition(z, np.asarray(t, dtype=np.float64) - self.law_mean(z))
+        """Condition the residual GP on (a capped, evenly spaced subset of) (z, t − m_v(z))."""
+        self.condition_residual(z, np.asarray(t, dtype=np.float64) - self.law_mean(z))
 
     def condition_residual(self, z: np.ndarray, r: np.ndarray) -> None:
         """Condition on given residuals (pooled: each car's data minus its own law)."""
-        self.gp.condition(z, r)
+        idx = conditioning_indices(len(r), self.spec.cond_cap)
+        self.cond_z = np.array(np.asarray(z, dtype=np.float64)[idx], copy=True)
+        self.cond_r = np.array(np.asarray(r, dtype=np.float64)[idx], copy=True)
+        self._predictor = None
 
     def with_law(self, law: VehicleClass | None, residual_scale: float | None = None) -> "PhysicsMeanGP":
         """A copy with another car's law (same GP record and conditioning set)."""
@@ -115,7 +133,11 @@ class PhysicsMeanGP:
     # -- prediction ------------------------------------------------------------------------
     def residual_standardized(self, z: np.ndarray) -> np.ndarray:
         """r̄(z), the residual GP's posterior mean (standardised)."""
-        return self.gp.predict_standardized(z)
+        if self.cond_z is None:
+            raise RuntimeError("model has no conditioning data: call condition(z, t) first")
+        if self._predictor is None:
+            self._predictor = GPPredictor(self._params, self.cond_z, self.cond_r)
+        return self._predictor(z)
 
     def predict_standardized(self, z: np.ndarray) -> np.ndarray:
         return self.law_mean(z) + self.residual_scale * self.residual_standardized(z)
@@ -126,24 +148,36 @@ class PhysicsMeanGP:
         return self.features.unstandardize_y(self.predict_standardized(z))
 
     def accel_command(self, **state: np.ndarray) -> np.ndarray:
+        """Acceleration (m/s²) over the next step from follower-state arrays (``accel`` = ā, the last applied)."""
         return self.predict(inputs_from_state(self.features, **state))
 
     # -- files -----------------------------------------------------------------------------
     def to_payload(self) -> dict:
-        payload = self.gp.to_payload()
-        law = None if self.law is None else PhysicsDriverModel(self.law, self.step_length).to_payload()
-        payload.update(kind=self.kind, residual_scale=self.residual_scale, step_length=self.step_length,
-                       law=None if law is None else {"class": law["class"], "vehicle": law["vehicle"]})
-        return payload
+        state = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in self._params.items()}
+        if self.cond_z is not None:
+            state["cond_z"] = torch.as_tensor(self.cond_z, dtype=DTYPE)
+            state["cond_r"] = torch.as_tensor(self.cond_r, dtype=DTYPE)
+        law = None
+        if self.law is not None:
+            law = {"class": self.law.as_dict(), "vehicle": self.law.name}
+        return {"format": FORMAT, "kind": self.kind,
+                "spec": {"input_dim": self.spec.input_dim, "mean": self.spec.mean, "cond_cap": self.spec.cond_cap},
+                "features": self.features.to_dict(), "state_dict": state, "law": law,
+                "step_length": self.step_length, "residual_scale": self.residual_scale}
 
     @classmethod
     def from_payload(cls, payload: dict) -> "PhysicsMeanGP":
-        gp = GPDriverModel.from_payload({**payload, "kind": "gp"})
+        spec = GPSpec(**payload["spec"])
+        features = FeatureSpec.from_dict(payload["features"])
         law = payload.get("law")
         vc = None
         if law is not None:
             vc = PhysicsDriverModel.from_payload({**law, "features": payload["features"], "residual_std": 0.0,
                                                   "step_length": payload["step_length"]}).vehicle_class
-        model = cls(gp.spec, gp.features, vc, float(payload["step_length"]), float(payload["residual_scale"]))
-        model.gp = gp
+        state = dict(payload["state_dict"])
+        cond_z, cond_r = state.pop("cond_z", None), state.pop("cond_r", None)
+        model = cls(spec, features, vc, float(payload["step_length"]), float(payload["residual_scale"]),
+                    {k: v.numpy() for k, v in state.items()})
+        if cond_z is not None:
+            model.cond_z, model.cond_r = cond_z.numpy().copy(), cond_r.numpy().copy()
         return model

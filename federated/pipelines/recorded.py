@@ -19,13 +19,10 @@
 """
 from __future__ import annotations
 
-import copy
-from dataclasses import asdict
-from pathlib import Path
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from sim.atomic import write_atomic
 from sim.config import ConfigError
 from sim.stability import class_stability
 
@@ -39,9 +36,28 @@ from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel, calibrate_model
 from federated.model.recorded_scoring import WINDOW, score_files
 from federated.model import residual_scale
-from federated.records import record_text, rounded
+from federated.records import rounded
 from federated.report import recorded_figures
-from federated.report.document import write_report
+
+
+@dataclass
+class RecordedOutcome:
+    """Everything ``make train`` of a recorded experiment computed, before anything is written.
+
+    ``models`` {method: {car: model}} (``calibrated`` first); ``global_params``, ``histories``,
+    ``num_examples`` as :class:`federated.pipelines.train.TrainOutcome`; ``rmse`` the headline;
+    ``record`` the metrics.json keys added for recorded data; ``prior_settings`` its
+    ``settings.prior``; ``figures`` {file name: PNG bytes}.
+    """
+
+    models: dict = field(default_factory=dict)
+    global_params: dict = field(default_factory=dict)
+    histories: dict = field(default_factory=dict)
+    num_examples: dict = field(default_factory=dict)
+    rmse: dict = field(default_factory=dict)
+    record: dict = field(default_factory=dict)
+    prior_settings: dict = field(default_factory=dict)
+    figures: dict = field(default_factory=dict)
 
 
 def calibrate_cars(setup: TrainSetup, data: ExperimentData) -> dict[str, PhysicsDriverModel]:
@@ -52,15 +68,13 @@ def calibrate_cars(setup: TrainSetup, data: ExperimentData) -> dict[str, Physics
             for car, vd in data.vehicles.items()}
 
 
-def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, PhysicsDriverModel]):
-    """The GP methods on the residual of each car's law (see the module docstring); a ``TrainOutcome``."""
-    from federated.pipelines.train import TrainOutcome  # same room; train.py dispatches here lazily
-
+def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, PhysicsDriverModel | None]) -> RecordedOutcome:
+    """The GP methods on the residual of each car's law (a law None: the plain GP; see the module docstring)."""
     fed = setup.fed
     if fed.runner != "inprocess":
         raise ConfigError(f"{setup.experiment.path}: federated.runner: the calibrated prior runs in-process only "
                           f"(each Flower node would need its own law), got {fed.runner!r}")
-    out = TrainOutcome()
+    out = RecordedOutcome()
     dt = data.step_length
     arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
     out.num_examples = {v: int(len(t)) for v, (_, t) in arrays.items()}
@@ -70,7 +84,8 @@ def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, Physi
         if not family:
             continue
         spec = GPSpec(setup.features.dim, mean, setup.model.cond_cap)
-        templates = {v: PhysicsMeanGP(spec, setup.features, laws[v].vehicle_class, dt) for v in arrays}
+        law = {v: None if laws[v] is None else laws[v].vehicle_class for v in arrays}
+        templates = {v: PhysicsMeanGP(spec, setup.features, law[v], dt) for v in arrays}
         clients = [VehicleClient(v, templates[v], z, t, settings) for v, (z, t) in arrays.items()]
         if "local" in family:
             out.models[family["local"]] = {c.vehicle: c.train_local(fed.rounds) for c in clients}
@@ -79,7 +94,7 @@ def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, Physi
             r = np.concatenate([t - templates[v].law_mean(z_v) for v, (z_v, t) in arrays.items()])
             blank = PhysicsMeanGP(spec, setup.features, None, dt)
             pooled = VehicleClient("pooled", blank, z, r, settings).train_local(fed.rounds)
-            out.models[family["pooled"]] = {v: pooled.with_law(laws[v].vehicle_class) for v in arrays}
+            out.models[family["pooled"]] = {v: pooled.with_law(law[v]) for v in arrays}
         if "federated" in family:
             name = family["federated"]
             result = run_federation(fed.runner, clients, clients[0].model, fed, desc=f"{setup.experiment.name} {name}",
@@ -135,31 +150,17 @@ def calibrated_record(laws: dict[str, PhysicsDriverModel]) -> dict:
     return out
 
 
-def train_recorded_one(setup: TrainSetup, data: ExperimentData) -> Path:
-    """Train, score and report one recorded experiment (everything computed before anything is written)."""
-    from federated.pipelines.train import _write_models, metrics_record, train_experiment
-
+def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
+    """Calibrate, train, choose c_r, score and draw one recorded experiment (nothing written)."""
     laws = calibrate_cars(setup, data)
-    if setup.prior.prior == "calibrated":
-        outcome = train_physics(setup, data, laws)
-    else:
-        outcome = train_experiment(setup, data)
-    models = {"calibrated": laws, **outcome.models}
-    scales, tables = choose_scales(setup, data, models)
-    outcome = copy.copy(outcome)
-    outcome.models = models
-    rmse, recorded, traces = evaluate_recorded(models, data)
-    record = metrics_record(setup, data, outcome, rmse)
-    record["settings"]["prior"] = rounded({**asdict(setup.prior), "window": WINDOW,
-                                           "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
-    record.update(rounded({"recorded": recorded, "calibrated": calibrated_record(laws),
-                           "residual_scale": scales, "residual_scale_folds": tables}))
-    text = record_text(record)
-    pngs = recorded_figures.render_all(data, traces)
-    out = setup.out_dir
-    _write_models(out, models)
-    for name, png in pngs.items():
-        write_atomic(out / "figures" / name, png)
-    write_atomic(out / "metrics.json", text)
-    write_report(out)
-    return out
+    use = setup.prior.prior == "calibrated"
+    outcome = train_physics(setup, data, {car: laws[car] if use else None for car in laws})
+    outcome.models = {"calibrated": laws, **outcome.models}
+    scales, tables = choose_scales(setup, data, outcome.models) if use else ({}, {})
+    outcome.rmse, recorded, traces = evaluate_recorded(outcome.models, data)
+    outcome.prior_settings = rounded({**asdict(setup.prior), "window": WINDOW,
+                                      "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
+    outcome.record = rounded({"recorded": recorded, "calibrated": calibrated_record(laws),
+                              "residual_scale": scales, "residual_scale_folds": tables})
+    outcome.figures = recorded_figures.render_all(data, traces)
+    return outcome

@@ -40,6 +40,7 @@ from federated.federation.runners import run_federation
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import GPDriverModel, save_model
 from federated.model.scoring import predicted_speed, rmse
+from federated.pipelines import recorded
 from federated.records import record_text, rounded
 from federated.report import figures
 from federated.report.document import write_report
@@ -145,13 +146,16 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
     setup = load_setup(config_path, runner)
     data = load_experiment(setup.data_dir, setup.experiment.name)
     if setup.prior is not None:  # a [recorded] experiment: calibrated baseline + rollout scores
-        from federated.pipelines.recorded import train_recorded_one
-        return train_recorded_one(setup, data)
-    outcome = train_experiment(setup, data)
-    scores, traces = evaluate(outcome, data)
-    record = metrics_record(setup, data, outcome, scores)
-    metrics_text = record_text(record)
-    pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
+        outcome = recorded.train_recorded(setup, data)
+        record = metrics_record(setup, data, outcome, outcome.rmse)
+        record["settings"]["prior"] = outcome.prior_settings
+        metrics_text = record_text({**record, **outcome.record})
+        pngs = outcome.figures
+    else:
+        outcome = train_experiment(setup, data)
+        scores, traces = evaluate(outcome, data)
+        metrics_text = record_text(metrics_record(setup, data, outcome, scores))
+        pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
     out = setup.out_dir
     _write_models(out, outcome.models)
     for name, png in pngs.items():

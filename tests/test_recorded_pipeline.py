@@ -1,0 +1,53 @@
+"""The real-data experiment end to end on the OpenACC excerpts: `python -m sim generate` →
+`python -m federated train` (tests/data/openacc/recorded_smoke.toml: trains on one excerpt,
+tests on the other, a short schedule)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from federated.model.driver_model import load_model
+from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.physics_model import PhysicsDriverModel
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "tests" / "data" / "openacc" / "recorded_smoke.toml"
+SCORES = {"speed_rmse_whole", "gap_rmse_whole", "speed_rmse_windows", "gap_rmse_windows", "crashes_whole",
+          "crashes_windows", "windows"}
+
+
+def test_recorded_experiment_end_to_end(tmp_path):
+    env = {**os.environ, "DRIVEFED_RESULTS": str(tmp_path)}
+    for cmd in (["sim", "generate"], ["federated", "train"]):
+        proc = subprocess.run([sys.executable, "-m", *cmd, str(CONFIG)], env=env, cwd=REPO, capture_output=True,
+                              text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    out = tmp_path / "recorded_smoke"
+    metrics = json.loads((out / "metrics.json").read_text())
+    methods = {"calibrated", "local", "pooled", "federated", "personalized", "federated_mean", "personalized_mean"}
+    assert set(metrics["recorded"]) == methods and set(metrics["rmse"]) == methods
+    test_cars = {car for car, spec in metrics["settings"]["vehicles"].items() if spec["test"]}
+    assert test_cars and set(metrics["recorded"]["calibrated"]) == test_cars
+    for method, per_car in metrics["recorded"].items():
+        for car, files in per_car.items():
+            for stem, entry in files.items():
+                assert set(entry) == SCORES
+                assert metrics["rmse"][method][car][stem] == entry["speed_rmse_windows"]  # the headline
+    cars = set(metrics["settings"]["vehicles"])
+    assert set(metrics["calibrated"]) == cars
+    assert {"K", "tau", "delta", "actuator_lag", "residual_std", "peak_gain", "string_stable"} <= set(
+        metrics["calibrated"]["TESLA_MODELS"])
+    assert set(metrics["residual_scale"]["personalized"]) == cars
+    assert metrics["settings"]["prior"]["prior"] == "calibrated"
+    cal = load_model(out / "models" / "calibrated" / "TESLA_MODELS.pt")
+    assert isinstance(cal, PhysicsDriverModel)
+    assert abs(cal.vehicle_class.K[0] / metrics["calibrated"]["TESLA_MODELS"]["K"][0] - 1) < 1e-5
+    pers = load_model(out / "models" / "personalized" / "TESLA_MODELS.pt")
+    assert isinstance(pers, PhysicsMeanGP) and pers.residual_scale == metrics["residual_scale"]["personalized"]["TESLA_MODELS"]
+    report = (out / "report.md").read_text()
+    for title in ("## Recorded cars", "## Targets (issue 9", "## Calibrated Eq. 1-2 per car", "## Residual scale"):
+        assert title in report
+    assert list((out / "figures" / "recorded").glob("*.png"))
