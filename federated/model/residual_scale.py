@@ -11,7 +11,8 @@ halves vs second halves). Test files are never read here.
 What the fold does not hold out: θ (trained on all training files) and the car's law
 (calibrated on all training files) have seen the held-out file; only the posterior mean's
 conditioning set has not. Both biases favour c_r = 0 (the law fits the held-out file in
-sample), so the chosen c_r is conservative.
+sample), so the chosen c_r is conservative. For ``pooled`` the folds condition on the
+car's own other files, not on the pool its final model conditions on.
 
 :func:`choose` picks, among the c_r without a crash whose gap RMSE is within
 ``gap_tolerance`` (10 %) of the law's (c_r = 0), the one with the lowest speed RMSE (c_r = 0

@@ -192,7 +192,7 @@ def section_findings(results: ExperimentResults) -> str:
             lines.append("- Without the gap nothing in the input reveals the class, as with the paper's "
                          "leader-speed input: a pooled model must average two different laws, while each "
                          "personalized model learns its own.")
-    if dynamic:
+    if dynamic and "recorded" not in metrics:
         lines.append("- Simulated data are noise-free and the law is linear: RMSEs of 1e-5 m/s mean the model "
                      "reproduces the controller to numerical precision, not that the differences between such "
                      "small numbers matter.")
