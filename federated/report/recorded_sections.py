@@ -122,7 +122,10 @@ def section_residual_scale(results: ExperimentResults) -> str | None:
            f"`{prior.get('residual_scale')}`, grid {prior.get('residual_scales')}: per (method, car), the residual GP "
            "(its trained θ) is conditioned on all but one training file and rolled out in 60 s windows of the held-out "
            "file (a car with one training file: its halves); the c_r with the lowest pooled speed RMSE among those "
-           "without a crash and with gap RMSE within 10 % of c_r = 0 wins. Test files are never read.", "",
+           "without a crash and with gap RMSE within 10 % of c_r = 0 wins. Test files are never read. A model with "
+           "c_r = 0 is its car's law alone, in the memoryless form (actuator state estimated from the last applied "
+           "acceleration): its difference from `calibrated` (exact rollout carrying the actuator state) is that "
+           "estimate's, not learning.", "",
            "| method | " + " | ".join(_cars(metrics)) + " |", "| --- |" + " --- |" * len(_cars(metrics))]
     for m in ordered_methods(scales):
         out.append(f"| {m} | " + " | ".join(f"{scales[m].get(c, float('nan')):g}" for c in _cars(metrics)) + " |")
