@@ -51,3 +51,24 @@ def test_recorded_experiment_end_to_end(tmp_path):
     for title in ("## Recorded cars", "## Targets (issue 9", "## Calibrated Eq. 1-2 per car", "## Residual scale"):
         assert title in report
     assert list((out / "figures" / "recorded").glob("*.png"))
+
+
+def test_prior_keys_are_checked(tmp_path):
+    import pytest
+    from sim.config import ConfigError
+    from federated.config import load_setup
+
+    text = CONFIG.read_text().replace('"mixed_dynamic', f'"{CONFIG.parent}/mixed_dynamic').replace(
+        '"short_setting', f'"{CONFIG.parent}/short_setting')
+    path = tmp_path / "rec.toml"
+    path.write_text(text)
+    assert load_setup(path).prior.residual_scale == "per_car"
+    path.write_text(text.replace('residual_scale = "per_car"', 'residual_scale = "sometimes"'))
+    with pytest.raises(ConfigError, match=r"rec\.toml: model\.residual_scale: must be per_car, fleet or a number"):
+        load_setup(path)
+    path.write_text(text.replace('residual_scale = "per_car"', 'residual_scale = 0.5'))
+    assert load_setup(path).prior.residual_scale == 0.5
+    smoke = (REPO / "scenarios" / "smoke" / "smoke.toml").read_text()
+    (tmp_path / "sim.toml").write_text(smoke + '\n[model]\nprior = "calibrated"\n')
+    with pytest.raises(ConfigError, match=r"model\.prior: only an experiment on \[recorded\] data"):
+        load_setup(tmp_path / "sim.toml")
