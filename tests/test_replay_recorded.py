@@ -56,7 +56,10 @@ vehicles = ["TESLA_MODELS", "TOYOTA_RAV4"]
 
 [model]
 preset = "dynamic"
+inputs = ["gap", "dv", "speed", "leader_accel", "accel"]
 methods = ["local_mean"]
+calibration_starts = 1
+residual_scales = [0.0, 0.5]
 
 [federated]
 rounds = 2
@@ -200,7 +203,7 @@ def test_true_entry_is_the_recorded_cars_own_safety(experiment):
 def test_learned_model_replays_from_the_recorded_speed(experiment):
     m = experiment.record["replay"]["local_mean"]["TESLA_MODELS"][TEST_STEM]
     assert "error" not in m and np.isfinite(m["speed_rmse"]) and np.isfinite(m["gap_rmse"])
-    assert experiment.record["methods"] == ["local_mean", "calibrated", "pusher"]
+    assert experiment.record["methods"] == ["calibrated", "local_mean", "pusher"]  # config.METHOD_ORDER, then by name
     assert experiment.record["kind"] == "recorded" and experiment.record["preset"] == "dynamic"
 
 

@@ -38,6 +38,8 @@ from sim.atomic import write_atomic
 from federated.model.features import FeatureSpec, inputs_from_state
 from federated.model.gp import DTYPE, GPPredictor, GPSpec, conditioning_indices, initial_params, param_bounds, scaled_nll, train_box
 from federated.model.params import params_problem
+from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.physics_model import PhysicsDriverModel
 
 FORMAT = "drivefed-model/2"  # /2 adds "about"; /1 files (before it) are refused: rerun `make train`
 ABOUT_KEYS = ("experiment", "vehicle", "method", "preset", "sim_hash", "model_hash")
@@ -144,13 +146,18 @@ class GPDriverModel:
         return model
 
 
-MODEL_KINDS = {"gp": GPDriverModel}
+#: Every model kind a file may hold: the GP, the calibrated Eq. 1-2 law (``linear_acc``), the
+#: GP on the residual of that law (``gp_physics``).
+MODEL_KINDS = {"gp": GPDriverModel, PhysicsDriverModel.kind: PhysicsDriverModel, PhysicsMeanGP.kind: PhysicsMeanGP}
 
 
-def save_model(model: GPDriverModel, path: Path, about: dict | None = None) -> None:
-    """Write a model file atomically (temp file + os.replace); ``about``: see :data:`ABOUT_KEYS`."""
+def save_model(model, path: Path, about: dict | None = None) -> None:
+    """Write a model file (any kind of :data:`MODEL_KINDS`) atomically (temp file + os.replace);
+    ``about``: see :data:`ABOUT_KEYS`."""
     buffer = io.BytesIO()
-    torch.save(model.to_payload(about), buffer)
+    payload = model.to_payload()
+    payload.update(format=FORMAT, about=dict(about or {}))
+    torch.save(payload, buffer)
     write_atomic(Path(path), buffer.getvalue())
 
 
@@ -197,7 +204,7 @@ def load_model(path: Path, expect: dict | None = None) -> GPDriverModel:
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ModelFileError(f"{path}: malformed model file ({type(exc).__name__}: {exc})") from None
     model.about = dict(about)
-    if kind != "gp":  # another kind (e.g. the calibrated physics law) checks its own payload
+    if kind != "gp":  # the physics kinds carry a fixed law (and, gp_physics, a residual GP checked by its loss)
         return model
     problem = params_problem(model.get_shared(), initial_params(model.spec), model.param_bounds())
     if problem is not None:

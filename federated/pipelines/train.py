@@ -43,8 +43,9 @@ from federated.federation.runners import run_federation
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import GPDriverModel, save_model
 from federated.model.scoring import predicted_speed, rmse
-from federated.pipelines.privacy_sweep import privacy_record
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
+from federated.pipelines import recorded
+from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import record_text, rounded
 from federated.report import figures
 from federated.report.document import write_report
@@ -150,6 +151,7 @@ def write_outputs(setup: TrainSetup, stage: Path, models: dict[str, dict[str, GP
     for method, per_vehicle in models.items():
         for vehicle, model in per_vehicle.items():
             save_model(model, stage / "models" / method / f"{vehicle}.pt", model_about(setup, method, vehicle))
+    shutil.rmtree(stage / "figures" / "recorded", ignore_errors=True)  # a [recorded] experiment's figures
     for old in (stage / "figures").glob("*.png"):
         old.unlink()
     for name, png in pngs.items():
@@ -166,12 +168,19 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
     check_fresh(data, setup.experiment, setup.data_dir)
     out = setup.out_dir
     check_writable(out)  # before minutes of training
-    outcome = train_experiment(setup, data)
-    scores, traces = evaluate(outcome, data)
-    arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
-    record = metrics_record(setup, data, outcome, scores, privacy_record(setup, data, arrays))
-    metrics_text = record_text(record)
-    pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
+    if setup.prior is not None:  # a [recorded] experiment: calibrated baseline + rollout scores
+        outcome = recorded.train_recorded(setup, data)
+        record = metrics_record(setup, data, outcome, outcome.rmse)
+        record["settings"]["prior"] = outcome.prior_settings
+        metrics_text = record_text({**record, **outcome.record})
+        pngs = outcome.figures
+    else:
+        outcome = train_experiment(setup, data)
+        scores, traces = evaluate(outcome, data)
+        arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
+        record = metrics_record(setup, data, outcome, scores, privacy_record(setup, data, arrays))
+        metrics_text = record_text(record)
+        pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
     with staged_outputs(out) as stage:
         write_outputs(setup, stage, outcome.models, pngs, metrics_text)
     return out
