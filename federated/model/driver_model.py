@@ -11,6 +11,8 @@ replay rely on; another model kind joins by providing the same methods):
 - ``train_box() -> dict[str, (lo, hi)]``: the (narrower) box training projects onto
 - ``condition(z, t)``: fix the data predictions condition on (capped, copied)
 - ``predict(x_raw) -> y_raw``: physical units in and out
+- ``predict_dist(x_raw, noise=True) -> (mean, variance)``: the Gaussian predictive in
+  physical units (variance in units²), the interface uncertainty scoring reads
 - ``accel_command(gap=, speed=, leader_speed=, accel=, leader_accel=) -> accel`` (m/s²),
   for dynamic presets: the model as a controller law (batched arrays)
 
@@ -95,6 +97,12 @@ class GPDriverModel:
         """Posterior mean in physical units for raw inputs ``(n, dim)``."""
         z = self.features.standardize_x(np.atleast_2d(x_raw))
         return self.features.unstandardize_y(self.predictor()(z))
+
+    def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Predictive mean (target units) and variance (units², of y if ``noise`` else of f) for raw inputs."""
+        z = self.features.standardize_x(np.atleast_2d(x_raw))
+        mean, var = self.predictor().mean_and_variance(z, noise)
+        return self.features.unstandardize_y(mean), var * self.features.target_scale**2
 
     def accel_command(self, **state: np.ndarray) -> np.ndarray:
         """Acceleration (m/s²) over the next step from follower-state arrays (dynamic presets)."""

@@ -27,6 +27,16 @@ Prediction conditions on a **capped** set of at most ``cond_cap`` (default 512) 
 vehicle's own training points, chosen deterministically as evenly spaced indices over the
 time-ordered data (``np.linspace``). The Cholesky factor and K⁻¹r are computed once when
 the set is fixed, so a prediction costs O(cond_cap · d) per point.
+
+Predictive variance (:meth:`GPPredictor.variance`), exact for the same conditioning set Z
+(M points), with K = C(Z, Z) + (σ_ε² + jitter) I = L Lᵀ and k* = C(z*, Z):
+
+    var f(z*) = σ_o² − k*ᵀ K⁻¹ k* = σ_o² − ‖L⁻¹ k*‖²,      var y(z*) = var f(z*) + σ_ε² + jitter,
+
+one triangular solve against the stored factor, O(M²) per point, vectorised over points
+(torch, so ``torch.set_num_threads(1)`` holds: on the shared 2-core machine numpy's
+threaded OpenBLAS took 16 ms for a 512 × 32 solve, single-threaded torch 0.43 ms).
+The mean path (``__call__``, the replay's fast path) never touches it.
 """
 from __future__ import annotations
 
@@ -135,10 +145,11 @@ def conditioning_indices(n: int, cap: int) -> np.ndarray:
 
 
 class GPPredictor:
-    """Posterior mean of a fitted GP, numpy only, cheap per call (O(M·d) per point).
+    """Posterior of a fitted GP, numpy only: mean cheap per call (O(M·d) per point).
 
     Built from parameters and a conditioning set; ``__call__(z)`` returns the posterior
-    mean in standardised target units for standardised inputs ``z`` (n, d).
+    mean in standardised target units for standardised inputs ``z`` (n, d);
+    ``variance(z, noise=)`` the predictive variance (standardised units², O(M²) per point).
     """
 
     def __init__(self, params: dict[str, np.ndarray], cond_z: np.ndarray, cond_t: np.ndarray):
@@ -153,6 +164,8 @@ class GPPredictor:
             L = torch.linalg.cholesky(K)
             r = (t - prior_mean(z, tp))[:, None]
             self.alpha = torch.cholesky_solve(r, L)[:, 0].numpy()
+        self.chol = L  # lower Cholesky factor of K (M, M), torch: the variance's solve obeys torch's thread count
+        self.noise_var = float(noise_var(tp)[0])  # σ_ε² + jitter, standardised units²
         self.cond_scaled = np.asarray(cond_z, dtype=np.float64) * self.inv_l
         self.cond_sq = (self.cond_scaled**2).sum(-1)
         self.var_o = math.exp(2.0 * self.log_sigma_o)
@@ -169,3 +182,25 @@ class GPPredictor:
         sq = (a * a).sum(-1)[:, None] + self.cond_sq[None, :] - 2.0 * a @ self.cond_scaled.T
         k = self.var_o * np.exp(-0.5 * np.maximum(sq, 0.0))
         return self.mean(z) + k @ self.alpha
+
+    def cross_kernel(self, z: np.ndarray) -> np.ndarray:
+        """k* = C(z, Z) for standardised inputs ``z`` (n, d): shape (n, M)."""
+        a = np.atleast_2d(np.asarray(z, dtype=np.float64)) * self.inv_l
+        sq = (a * a).sum(-1)[:, None] + self.cond_sq[None, :] - 2.0 * a @ self.cond_scaled.T
+        return self.var_o * np.exp(-0.5 * np.maximum(sq, 0.0))
+
+    def variance(self, z: np.ndarray, noise: bool = True) -> np.ndarray:
+        """Predictive variance (standardised units², shape (n,)): of y = f + ε if ``noise``, else of f.
+
+        var f = σ_o² − ‖L⁻¹k*‖² (clipped at 0 against round-off), var y = var f + σ_ε² + jitter.
+        """
+        return self.mean_and_variance(z, noise)[1]
+
+    def mean_and_variance(self, z: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(posterior mean, predictive variance) in standardised units, one kernel evaluation."""
+        z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+        k = self.cross_kernel(z)
+        with torch.no_grad():
+            v = torch.linalg.solve_triangular(self.chol, torch.from_numpy(np.ascontiguousarray(k.T)), upper=False)
+            latent = np.maximum(self.var_o - (v * v).sum(0).numpy(), 0.0)
+        return self.mean(z) + k @ self.alpha, latent + self.noise_var if noise else latent

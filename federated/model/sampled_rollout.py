@@ -1,0 +1,79 @@
+"""Sampled open-loop rollouts of a Gaussian acceleration model, and their 5-95 % speed band.
+
+The rollout of :mod:`federated.model.rollout` with the acceleration *drawn* each step
+instead of taken at its mean. S samples run side by side (one batched ``predict_dist``
+call of S rows per step), each feeding back its own speed and gap (dt s per step):
+
+    a_k^s   = μ(x_k^s) + σ(x_k^s)·ε_k^s,   ε_k^s ~ N(0, 1) iid (seeded),  σ² the predictive
+              variance *with* noise (the recorded trace carries process noise too)
+    v_{k+1} = max(0, v_k + a_k·dt),   gap_{k+1} = gap_k + dt·((vL_k + vL_{k+1}) − (v_k + v_{k+1}))/2
+
+Draws are independent across steps (the marginal predictive at each visited state, not a
+joint GP sample path): the band is the spread of the closed feedback loop under the
+model's own one-step uncertainty. ``predictor`` is anything with ``features`` (a dynamic
+:class:`~federated.model.features.FeatureSpec`) and ``predict_dist(x_raw) -> (mean m/s²,
+variance (m/s²)²)``; a GP costs O(S·M²) a step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from federated.model.features import inputs_from_state
+
+BAND = (0.05, 0.95)  # quantiles of the sampled speeds that bound the band
+
+
+@dataclass(frozen=True)
+class RolloutBand:
+    """Per-row quantiles of S sampled speed traces (m/s, shape (T,)) and the samples (S, T)."""
+
+    low: np.ndarray
+    median: np.ndarray
+    high: np.ndarray
+    speeds: np.ndarray
+
+    def inside(self, speed: np.ndarray) -> float:
+        """Fraction of rows 1..T-1 (row 0 is the shared initial state) with low ≤ speed ≤ high."""
+        s = np.asarray(speed, dtype=np.float64)[1:]
+        return float(np.mean((s >= self.low[1:]) & (s <= self.high[1:])))
+
+    def mean_width(self) -> float:
+        """Mean of high − low over rows 1..T-1 (m/s)."""
+        return float(np.mean(self.high[1:] - self.low[1:]))
+
+
+def sampled_rollouts(
+    predictor,
+    leader_speed: np.ndarray,
+    leader_accel: np.ndarray,
+    dt: float,
+    speed0: float,
+    gap0: float,
+    accel0: float = 0.0,
+    samples: int = 32,
+    seed: int = 0,
+) -> RolloutBand:
+    """S = ``samples`` seeded rollouts along the recorded leader; their 5 %/50 %/95 % speed quantiles."""
+    if not predictor.features.dynamic:
+        raise ValueError(f"preset {predictor.features.preset!r} does not predict acceleration")
+    vl = np.asarray(leader_speed, dtype=np.float64)
+    al = np.asarray(leader_accel, dtype=np.float64)
+    steps = vl.size
+    eps = np.random.default_rng(seed).standard_normal((max(steps - 1, 0), samples))
+    speed = np.empty((steps, samples))
+    gap = np.empty((steps, samples))
+    speed[0], gap[0] = float(speed0), float(gap0)
+    a_prev = np.full(samples, float(accel0))
+    for k in range(steps - 1):
+        x = inputs_from_state(predictor.features, gap=gap[k], speed=speed[k], leader_speed=np.full(samples, vl[k]),
+                              accel=a_prev, leader_accel=np.full(samples, al[k]))
+        mean, var = predictor.predict_dist(x)
+        a = np.asarray(mean, dtype=np.float64) + np.sqrt(np.asarray(var, dtype=np.float64)) * eps[k]
+        v_next = np.maximum(0.0, speed[k] + a * dt)
+        a_prev = (v_next - speed[k]) / dt
+        speed[k + 1] = v_next
+        gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (speed[k] + v_next)) / 2.0
+    low, median, high = np.quantile(speed, (BAND[0], 0.5, BAND[1]), axis=1)
+    return RolloutBand(low=low, median=median, high=high, speeds=speed.T.copy())

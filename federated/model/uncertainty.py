@@ -1,0 +1,125 @@
+"""Uncertainty scores of a Gaussian predictive on recorded test data (metrics.json ``uncertainty``).
+
+A *Gaussian predictor* is anything with ``features`` (a
+:class:`~federated.model.features.FeatureSpec`) and ``predict_dist(x_raw) -> (mean,
+variance)`` in physical units, the variance that of an observation y (noise included):
+every GP driver model (``GPDriverModel.predict_dist``), and any baseline wrapped in
+:class:`~federated.model.residual_gaussian.ResidualGaussian` (mean = its law, variance =
+its training residual variance). Nothing here knows which kind it scores.
+
+One-step predictions (the test trajectory's (x, y) rows, :func:`features.training_pairs`):
+
+- ``paper`` preset: the static prediction at every recorded leader speed, y = the
+  recorded speed in the same row (m/s);
+- ``dynamic`` preset: the next-step acceleration from the recorded state at row k,
+  y = (v[k+1] − v[k])/dt (m/s², rows 0..T-2), i.e. the model's own training pairing.
+
+Per point i with predictive N(μ_i, σ_i²), mean over the n points:
+
+    NLPD       = (1/n) Σ ½ log(2π σ_i²) + (y_i − μ_i)² / (2σ_i²)       nats/point (units of y)
+    coverage_p = (1/n) #{ |y_i − μ_i| ≤ z_p σ_i },   z_p = Φ⁻¹((1 + p)/2)
+    width_p    = (1/n) Σ 2 z_p σ_i                                       units of y
+
+Coverage above p: intervals too wide (under-confident); below p: too narrow
+(over-confident). Dynamic preset also: the 5-95 % band of sampled rollouts
+(:mod:`federated.model.sampled_rollout`) and the fraction of the recorded speed inside.
+"""
+from __future__ import annotations
+
+from statistics import NormalDist
+
+import numpy as np
+
+from federated.data import Trajectory
+from federated.model.features import training_pairs
+from federated.model.sampled_rollout import RolloutBand, sampled_rollouts
+from federated.model.training import single_threaded, stream_seed
+
+LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)  # nominal coverages of the reliability diagram
+ROLLOUT_SAMPLES = 32  # sampled rollouts per (method, vehicle, scenario), dynamic preset
+
+
+def z_value(level: float) -> float:
+    """z_p = Φ⁻¹((1 + p)/2): the half-width of the central p interval in σ."""
+    return NormalDist().inv_cdf(0.5 + level / 2.0)
+
+
+def nlpd(mean: np.ndarray, var: np.ndarray, y: np.ndarray) -> float:
+    """Mean negative log predictive density of y under N(mean, var), nats/point."""
+    mean, var, y = (np.asarray(a, dtype=np.float64) for a in (mean, var, y))
+    return float(np.mean(0.5 * np.log(2.0 * np.pi * var) + 0.5 * (y - mean) ** 2 / var))
+
+
+def coverage(mean: np.ndarray, var: np.ndarray, y: np.ndarray, level: float) -> float:
+    """Fraction of y inside the central ``level`` interval mean ± z_p·σ."""
+    sd = np.sqrt(np.asarray(var, dtype=np.float64))
+    return float(np.mean(np.abs(np.asarray(y, dtype=np.float64) - np.asarray(mean, dtype=np.float64)) <= z_value(level) * sd))
+
+
+def interval_width(var: np.ndarray, level: float) -> float:
+    """Mean width 2·z_p·σ of the central ``level`` intervals (units of y)."""
+    return float(np.mean(2.0 * z_value(level) * np.sqrt(np.asarray(var, dtype=np.float64))))
+
+
+def gaussian_scores(mean: np.ndarray, var: np.ndarray, y: np.ndarray) -> dict:
+    """NLPD, 90/95 % coverage and width, and coverage at every level of :data:`LEVELS`."""
+    return {
+        "points": int(np.size(y)),
+        "nlpd": nlpd(mean, var, y),
+        "coverage_90": coverage(mean, var, y, 0.90),
+        "coverage_95": coverage(mean, var, y, 0.95),
+        "width_90": interval_width(var, 0.90),
+        "width_95": interval_width(var, 0.95),
+        "reliability": {f"{p:g}": coverage(mean, var, y, p) for p in LEVELS},
+    }
+
+
+def one_step(predictor, traj: Trajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(mean, variance, y) of the one-step predictions on a recorded trajectory (module docstring)."""
+    x, y = training_pairs(predictor.features, traj, traj.step_length)
+    mean, var = predictor.predict_dist(x)
+    return np.asarray(mean, dtype=np.float64), np.asarray(var, dtype=np.float64), y
+
+
+def rollout_band(predictor, traj: Trajectory, samples: int, seed: int) -> RolloutBand:
+    """The sampled-rollout band along a recorded trajectory, from its recorded initial state."""
+    return sampled_rollouts(predictor, traj.leader_speed, traj.leader_accel, traj.step_length,
+                            speed0=float(traj.speed[0]), gap0=float(traj.gap[0]), accel0=float(traj.accel[0]),
+                            samples=samples, seed=seed)
+
+
+def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLOUT_SAMPLES) -> tuple[dict, tuple]:
+    """One (predictor, test trajectory): its score record and a speed band (low, mid, high) for figures.
+
+    Band: dynamic preset, the 5/50/95 % quantiles of the sampled rollouts; paper preset, the
+    one-step mean ± 2σ (the static map's speeds).
+    """
+    mean, var, y = one_step(predictor, traj)
+    record = {"one_step": gaussian_scores(mean, var, y)}
+    if predictor.features.dynamic:
+        band = rollout_band(predictor, traj, samples, seed)
+        record["rollout"] = {"samples": samples, "inside_5_95": band.inside(traj.speed),
+                             "width_5_95": band.mean_width()}
+        return record, (band.low, band.median, band.high)
+    sd = np.sqrt(var)
+    return record, (mean - 2.0 * sd, mean, mean + 2.0 * sd)
+
+
+@single_threaded()  # the variance's triangular solves: one thread is fastest on a shared machine
+def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES) -> tuple[dict, dict]:
+    """``{method: {vehicle: {scenario: record}}}`` over every test scenario, and the bands alike.
+
+    ``models`` is ``{method: {vehicle: Gaussian predictor}}`` (what ``make train`` holds);
+    the rollout seed of (method, vehicle, scenario) comes from ``seed`` alone
+    (:func:`federated.model.training.stream_seed`), independent of run order.
+    """
+    scores: dict = {}
+    bands: dict = {}
+    for method, per_vehicle in models.items():
+        for vehicle, predictor in per_vehicle.items():
+            for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
+                s = stream_seed(seed, f"{method}/{vehicle}", 0, f"rollout/{scenario}")
+                record, band = score_predictor(predictor, traj, s, samples)
+                scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = record
+                bands.setdefault(method, {}).setdefault(vehicle, {})[scenario] = band
+    return scores, bands

@@ -1,0 +1,170 @@
+"""Predictive variance of the GP models and the uncertainty scores (issue 10), on constructed cases."""
+from __future__ import annotations
+
+import math
+from statistics import NormalDist
+
+import numpy as np
+import pytest
+
+from federated.data import Trajectory
+from federated.model.driver_model import GPDriverModel
+from federated.model.features import make_feature_spec
+from federated.model.gp import JITTER, GPPredictor, GPSpec
+from federated.model.residual_gaussian import ResidualGaussian
+from federated.model.sampled_rollout import sampled_rollouts
+from federated.model.uncertainty import coverage, gaussian_scores, interval_width, nlpd, score_predictor, z_value
+
+
+def _params(d: int, sigma_o: float, lengthscale, sigma_eps: float, weights=None) -> dict:
+    p = {"log_sigma_o": np.array([math.log(sigma_o)]), "log_lengthscale": np.log(np.asarray(lengthscale, dtype=float)),
+         "log_sigma_eps": np.array([math.log(sigma_eps)])}
+    if weights is not None:
+        p["mean_weights"] = np.asarray(weights, dtype=float)
+    return p
+
+
+def _dense(params, Z, t, Zs):
+    """Independent posterior: dense K, numpy.linalg.solve, kernel written out point by point."""
+    so2 = math.exp(2 * params["log_sigma_o"][0])
+    ell = np.exp(params["log_lengthscale"])
+    noise = math.exp(2 * params["log_sigma_eps"][0]) + JITTER
+
+    def c(a, b):
+        return np.array([[so2 * math.exp(-0.5 * float(np.sum(((x - y) / ell) ** 2))) for y in b] for x in a])
+
+    w = params.get("mean_weights")
+    m = (lambda X: w[0] + X @ w[1:]) if w is not None else (lambda X: np.zeros(len(X)))
+    K = c(Z, Z) + noise * np.eye(len(Z))
+    Ks = c(Zs, Z)
+    mean = m(Zs) + Ks @ np.linalg.solve(K, t - m(Z))
+    latent = so2 - np.einsum("ij,ji->i", Ks, np.linalg.solve(K, Ks.T))
+    return mean, latent, latent + noise
+
+
+@pytest.mark.parametrize("weights", [None, [0.3, -1.0, 0.5]])
+def test_variance_matches_a_dense_solve_on_the_same_set(weights):
+    rng = np.random.default_rng(0)
+    Z = rng.uniform(-2, 2, (60, 2))
+    t = np.sin(Z[:, 0]) + 0.1 * rng.standard_normal(60)
+    Zs = rng.uniform(-3, 3, (25, 2))
+    params = _params(2, 1.3, [0.7, 1.5], 0.2, weights)
+    gp = GPPredictor(params, Z, t)
+    mean, var_y = gp.mean_and_variance(Zs)
+    ref_mean, ref_latent, ref_y = _dense(params, Z, t, Zs)
+    np.testing.assert_allclose(mean, ref_mean, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(mean, gp(Zs), rtol=1e-12, atol=1e-12)  # same mean as the replay's path
+    np.testing.assert_allclose(var_y, ref_y, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(gp.variance(Zs, noise=False), ref_latent, rtol=1e-8, atol=1e-12)
+
+
+def test_variance_limits_far_from_data_and_at_a_conditioning_point():
+    sigma_o, sigma_eps = 1.7, 1e-2
+    Z = np.array([[0.0], [5.0], [10.0]])  # isolated points (l = 0.5)
+    gp = GPPredictor(_params(1, sigma_o, [0.5], sigma_eps), Z, np.array([0.1, -0.2, 0.3]))
+    far = gp.variance(np.array([[100.0]]))[0]
+    assert far == pytest.approx(sigma_o**2 + sigma_eps**2 + JITTER, rel=1e-12)
+    assert gp.variance(np.array([[100.0]]), noise=False)[0] == pytest.approx(sigma_o**2, rel=1e-12)
+    at = gp.variance(Z[1:2], noise=False)[0]
+    eps2 = sigma_eps**2 + JITTER
+    assert at == pytest.approx(sigma_o**2 * eps2 / (sigma_o**2 + eps2), rel=1e-6)  # one isolated point
+    assert at == pytest.approx(sigma_eps**2, rel=0.02)
+    # many repeated conditioning points: the latent variance shrinks, y's tends to σ_ε²
+    Zr = np.zeros((50, 1))
+    gr = GPPredictor(_params(1, sigma_o, [0.5], sigma_eps), Zr, np.zeros(50))
+    assert gr.variance(Zr[:1])[0] == pytest.approx(eps2 * (1 + 1 / 50), rel=0.01)
+
+
+def test_predict_dist_is_in_raw_units():
+    features = make_feature_spec("dynamic")
+    model = GPDriverModel(GPSpec(input_dim=4, mean="linear"), features,
+                          _params(4, 0.8, [1, 2, 1, 3], 0.1, [0.1, 0.2, -0.3, 0.0, 0.5]))
+    rng = np.random.default_rng(1)
+    z = rng.standard_normal((40, 4))
+    model.condition(z, rng.standard_normal(40))
+    x = np.array([[25.0, 1.0, 12.0, 0.3], [40.0, -2.0, 20.0, -1.0]])
+    mean, var = model.predict_dist(x)
+    zs = features.standardize_x(x)
+    np.testing.assert_allclose(mean, model.predict(x))
+    np.testing.assert_allclose(var, model.predictor().variance(zs) * features.target_scale**2)
+
+
+def test_a_calibrated_gaussian_gets_nominal_coverage_and_the_known_nlpd():
+    rng = np.random.default_rng(2)
+    n, sd = 200_000, 0.3
+    mean = rng.uniform(-1, 1, n)
+    y = mean + sd * rng.standard_normal(n)
+    var = np.full(n, sd**2)
+    for level in (0.5, 0.9, 0.95):
+        assert coverage(mean, var, y, level) == pytest.approx(level, abs=0.004)
+    # E[NLPD] = ½ log(2π σ²) + ½ for the true distribution
+    assert nlpd(mean, var, y) == pytest.approx(0.5 * math.log(2 * math.pi * sd**2) + 0.5, abs=0.01)
+    assert interval_width(var, 0.95) == pytest.approx(2 * 1.959964 * sd, rel=1e-6)
+    # over-confident (σ halved): coverage falls below nominal, NLPD worse; under-confident: above
+    tight, wide = gaussian_scores(mean, var / 4, y), gaussian_scores(mean, var * 4, y)
+    calibrated = gaussian_scores(mean, var, y)
+    assert tight["coverage_95"] < 0.75 and wide["coverage_95"] > 0.999
+    assert tight["nlpd"] > calibrated["nlpd"] and wide["nlpd"] > calibrated["nlpd"]
+    assert z_value(0.95) == pytest.approx(NormalDist().inv_cdf(0.975))
+
+
+def _trajectory(steps=120, dt=0.1, noise=0.0, seed=0, k_v=1.0):
+    """A follower of gain k_v on Δv (a = k_v·Δv + noise) behind a braking leader, exact Euler steps."""
+    rng = np.random.default_rng(seed)
+    vl = np.interp(np.arange(steps) * dt, [0, 3, 6, 12], [15, 15, 10, 10])
+    al = np.append(np.diff(vl) / dt, 0.0)
+    v, gap = np.empty(steps), np.empty(steps)
+    v[0], gap[0] = 15.0, 25.0
+    for k in range(steps - 1):
+        a = k_v * (vl[k] - v[k]) + noise * rng.standard_normal()
+        v[k + 1] = v[k] + a * dt
+        gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (v[k] + v[k + 1])) / 2
+    accel = np.append(np.diff(v) / dt, 0.0)
+    return Trajectory("v", "s", dt, np.arange(steps) * dt, vl, al, v, accel, gap)
+
+
+def _law(features, k_v=1.0):
+    i = features.inputs.index("dv")
+    return lambda x: k_v * np.atleast_2d(x)[:, i]
+
+
+def test_residual_gaussian_is_a_pluggable_calibrated_baseline():
+    features = make_feature_spec("dynamic")
+    from federated.model.features import training_pairs
+
+    train = _trajectory(steps=3000, noise=0.4, seed=3)
+    x, y = training_pairs(features, train, train.step_length)
+    baseline = ResidualGaussian(features, _law(features), x, y)
+    assert baseline.residual_var == pytest.approx(0.16, rel=0.06)
+    record, band = score_predictor(baseline, _trajectory(steps=3000, noise=0.4, seed=4), seed=0, samples=24)
+    one = record["one_step"]
+    assert one["coverage_95"] == pytest.approx(0.95, abs=0.015) and one["coverage_90"] == pytest.approx(0.90, abs=0.02)
+    assert one["nlpd"] == pytest.approx(0.5 * math.log(2 * math.pi * 0.16) + 0.5, abs=0.05)
+    assert record["rollout"]["samples"] == 24 and 0.0 <= record["rollout"]["inside_5_95"] <= 1.0
+    assert len(band) == 3 and all(b.shape == (3000,) for b in band)
+    # an over-confident version of the same law (variance / 9) covers far less
+    tight = ResidualGaussian(features, _law(features), x, y)
+    tight.residual_var /= 9
+    assert score_predictor(tight, _trajectory(steps=3000, noise=0.4, seed=4), 0, 24)[0]["one_step"]["coverage_95"] < 0.6
+
+
+def test_sampled_rollouts_are_seeded_batched_and_bracket_a_noisy_trace():
+    features = make_feature_spec("dynamic")
+    from federated.model.features import training_pairs
+
+    train = _trajectory(steps=2000, noise=0.3, seed=5)
+    baseline = ResidualGaussian(features, _law(features), *training_pairs(features, train, 0.1))
+    test = _trajectory(noise=0.3, seed=6)
+    args = (baseline, test.leader_speed, test.leader_accel, 0.1, float(test.speed[0]), float(test.gap[0]))
+    a = sampled_rollouts(*args, samples=20, seed=11)
+    b = sampled_rollouts(*args, samples=20, seed=11)
+    c = sampled_rollouts(*args, samples=20, seed=12)
+    assert a.speeds.shape == (20, test.speed.size)
+    np.testing.assert_array_equal(a.speeds, b.speeds)  # deterministic for a seed
+    assert not np.array_equal(a.speeds, c.speeds)
+    assert np.all(a.low <= a.median) and np.all(a.median <= a.high)
+    assert a.inside(test.speed) >= 0.8  # the true law with the true noise brackets its own trace
+    # a zero-variance predictor collapses the band onto the deterministic rollout
+    baseline.residual_var = 1e-12
+    z = sampled_rollouts(*args, samples=20, seed=11)
+    assert z.mean_width() < 1e-4
