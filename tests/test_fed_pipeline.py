@@ -157,3 +157,27 @@ def test_report_is_a_function_of_the_results_folder_and_its_section_list(trained
     assert text.index("## Speed RMSE") < text.index("## Extra") < text.index("## Federation rounds")
     assert "## Extra" not in document.render_report(out)  # the default list is not changed by a caller
     assert isinstance(document.SECTIONS, tuple)
+
+
+def test_uncertainty_scores_sit_beside_the_rmse_and_are_reproducible_from_the_models(trained_twice, smoke_data):
+    from federated.model.uncertainty import LEVELS, gaussian_scores, one_step
+
+    out = trained_twice[0]
+    metrics = json.loads((out / "metrics.json").read_text())
+    unc = metrics["uncertainty"]
+    assert set(unc) == METHODS
+    data = load_experiment(smoke_data / "smoke" / "data")
+    for method in METHODS:
+        for vehicle in ("a1", "p1"):
+            score = unc[method][vehicle]["wave"]["one_step"]
+            assert set(score) == {"points", "nlpd", "coverage_90", "coverage_95", "width_90", "width_95", "reliability"}
+            assert len(score["reliability"]) == len(LEVELS) and 0 <= score["coverage_90"] <= score["coverage_95"] <= 1
+            assert "rollout" not in unc[method][vehicle]["wave"]  # the smoke config is the paper preset
+            again = gaussian_scores(*one_step(load_model(out / "models" / method / f"{vehicle}.pt"),
+                                              data.vehicles[vehicle].test["wave"]))
+            assert again["nlpd"] == pytest.approx(score["nlpd"], rel=1e-5)
+            assert again["coverage_95"] == pytest.approx(score["coverage_95"], abs=1e-6)
+    report = (out / "report.md").read_text()
+    assert "## Predictive uncertainty" in report and "## Uncertainty targets" in report
+    for fig in ("uncertainty/reliability.png", "uncertainty/bands_wave.png"):
+        assert (out / "figures" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"figures/{fig}" in report

@@ -40,8 +40,9 @@ from federated.federation.runners import run_federation
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import GPDriverModel, save_model
 from federated.model.scoring import predicted_speed, rmse
+from federated.model.uncertainty import score_models
 from federated.records import record_text, rounded
-from federated.report import figures
+from federated.report import figures, uncertainty_figures
 from federated.report.document import write_report
 
 log = logging.getLogger("federated.pipelines.train")
@@ -146,9 +147,11 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
     data = load_experiment(setup.data_dir, setup.experiment.name)
     outcome = train_experiment(setup, data)
     scores, traces = evaluate(outcome, data)
-    record = metrics_record(setup, data, outcome, scores)
+    uncertainty, bands = score_models(outcome.models, data, setup.fed.seed)  # NLPD, coverage, rollout bands
+    record = {**metrics_record(setup, data, outcome, scores), "uncertainty": rounded(uncertainty)}
     metrics_text = record_text(record)
     pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
+    pngs.update(uncertainty_figures.render_all(data, record["uncertainty"], bands, setup.features.dynamic))
     out = setup.out_dir
     _write_models(out, outcome.models)
     for name, png in pngs.items():

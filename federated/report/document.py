@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sim.atomic import write_atomic
 
-from federated.report import replay_sections, train_sections
+from federated.report import replay_sections, train_sections, uncertainty_sections
 from federated.report.results import ExperimentResults
 
 Section = Callable[[ExperimentResults], "str | None"]
@@ -25,6 +25,9 @@ SECTIONS: tuple[Section, ...] = (
     train_sections.section_targets,
     train_sections.section_findings,
     train_sections.section_rounds,
+    uncertainty_sections.section_uncertainty,
+    uncertainty_sections.section_uncertainty_targets,
+    uncertainty_sections.section_uncertainty_sharing,
     replay_sections.section_replay,
     replay_sections.section_stability,
     train_sections.section_figures,

@@ -1,0 +1,90 @@
+"""Uncertainty figures (PNG bytes), under ``figures/uncertainty/`` so the generic list skips them.
+
+- ``reliability.png``: observed vs nominal coverage of the one-step predictive intervals,
+  one line per method, pooled over the vehicles (point-weighted), one panel per test
+  scenario. Above the diagonal: intervals too wide (under-confident); below: too narrow.
+- ``bands_<scenario>.png``: per vehicle (rows) and method (columns) the recorded speed and
+  the model's band: the 5-95 % envelope of the sampled rollouts (dynamic preset) or the
+  static prediction ± 2σ (paper preset).
+"""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from federated.config import ordered_methods
+from federated.report.figures import STYLE, _png
+
+FOLDER = "uncertainty"
+BAND_METHODS = ("local", "local_mean", "pooled", "personalized", "personalized_mean", "calibrated")
+
+
+def pooled_reliability(per_vehicle: dict, scenario: str) -> tuple[list[float], list[float]]:
+    """(nominal levels, observed coverage) of one method on a scenario, point-weighted over vehicles."""
+    rows = [r[scenario]["one_step"] for r in per_vehicle.values() if scenario in r]
+    if not rows:
+        return [], []
+    levels = sorted(rows[0]["reliability"], key=float)
+    total = sum(r["points"] for r in rows)
+    return ([float(p) for p in levels],
+            [sum(r["reliability"][p] * r["points"] for r in rows) / total for p in levels])
+
+
+def reliability_figure(experiment: str, uncertainty: dict) -> bytes:
+    scenarios = sorted({s for per_v in uncertainty.values() for per_s in per_v.values() for s in per_s})
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(4.2 * len(scenarios), 4.2), squeeze=False)
+    fig.suptitle(f"{experiment}: reliability of the one-step intervals")
+    for ax, scenario in zip(axes[0], scenarios):
+        ax.plot([0, 1], [0, 1], color="black", lw=0.8, ls=":", label="calibrated")
+        for m in ordered_methods(uncertainty):
+            nominal, observed = pooled_reliability(uncertainty[m], scenario)
+            color, ls = STYLE.get(m, ("tab:gray", "-"))
+            ax.plot(nominal, observed, color=color, ls=ls, marker=".", lw=1.2, label=m)
+        ax.set_title(scenario, fontsize=9)
+        ax.set_xlabel("nominal coverage")
+        ax.set_ylabel("observed coverage")
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1.02)
+    axes[0][0].legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None:
+    methods = [m for m in BAND_METHODS if m in bands]
+    vehicles = [v for v in data.vehicles if scenario in data.vehicles[v].test]
+    if not methods or not vehicles:
+        return None
+    fig, axes = plt.subplots(len(vehicles), len(methods), figsize=(3.2 * len(methods), 2.4 * len(vehicles)),
+                             squeeze=False, sharex=True)
+    kind = "5-95 % envelope of sampled rollouts" if dynamic else "prediction ± 2σ"
+    fig.suptitle(f"{data.experiment}: {kind} on '{scenario}'")
+    for i, v in enumerate(vehicles):
+        traj = data.vehicles[v].test[scenario]
+        for j, m in enumerate(methods):
+            ax = axes[i][j]
+            low, mid, high = bands[m][v][scenario]
+            color = STYLE.get(m, ("tab:gray", "-"))[0]
+            ax.fill_between(traj.time, low, high, color=color, alpha=0.3, lw=0)
+            ax.plot(traj.time, mid, color=color, lw=0.9)
+            ax.plot(traj.time, traj.speed, color="black", lw=0.7)
+            ax.set_title(f"{v}, {m}", fontsize=8)
+            ax.tick_params(labelsize=7)
+            if j == 0:
+                ax.set_ylabel("speed (m/s)", fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)", fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def render_all(data, uncertainty: dict, bands: dict, dynamic: bool) -> dict[str, bytes]:
+    """{``uncertainty/<name>.png``: PNG bytes}: the reliability diagram and a band figure per test scenario."""
+    out = {f"{FOLDER}/reliability.png": reliability_figure(data.experiment, uncertainty)}
+    for s in sorted({s for vd in data.vehicles.values() for s in vd.test}):
+        png = band_figure(data, bands, s, dynamic)
+        if png is not None:
+            out[f"{FOLDER}/bands_{s}.png"] = png
+    return out

@@ -1,0 +1,150 @@
+"""report.md sections from metrics.json's ``uncertainty``: scores, calibration verdicts, sharing vs local, targets.
+
+A method's 95 % intervals on a (vehicle, scenario) are called *calibrated* when their
+coverage lies in [0.90, 0.98] (the issue's target band), *under-confident* (too wide)
+above it and *over-confident* (too narrow) below it. Every number is read from
+metrics.json; nothing here is fixed in advance.
+"""
+from __future__ import annotations
+
+import statistics
+
+from federated.config import ordered_methods
+from federated.report.results import ExperimentResults
+
+CALIBRATED = (0.90, 0.98)  # 95 % coverage band called calibrated
+ROLLOUT_TARGET = 0.80  # fraction of the recorded speed inside the 5-95 % rollout band
+LOCAL_OF = {"federated": "local", "personalized": "local", "federated_mean": "local_mean",
+            "personalized_mean": "local_mean"}  # the local model of the same GP family
+
+
+def verdict(coverage_95: float) -> str:
+    lo, hi = CALIBRATED
+    return "calibrated" if lo <= coverage_95 <= hi else "under-confident" if coverage_95 > hi else "over-confident"
+
+
+def _unc(metrics: dict) -> dict:
+    return metrics.get("uncertainty") or {}
+
+
+def _scenarios(unc: dict) -> list[str]:
+    return sorted({s for per_v in unc.values() for per_s in per_v.values() for s in per_s})
+
+
+def _held_out(metrics: dict, vehicle: str, scenario: str) -> bool:
+    return scenario not in metrics["settings"]["vehicles"].get(vehicle, {}).get("train", [])
+
+
+def _dynamic(metrics: dict) -> bool:
+    return metrics["settings"]["features"]["target"] == "next_accel"
+
+
+def section_uncertainty(results: ExperimentResults) -> str | None:
+    metrics = results.metrics
+    unc = _unc(metrics)
+    if not unc:
+        return None
+    dynamic = _dynamic(metrics)
+    unit = "m/s²" if dynamic else "m/s"
+    one_step = ("the next-step acceleration predicted from the recorded state at each row "
+                "(y = (v[k+1] − v[k])/dt, the training pairing)" if dynamic else
+                "the static prediction at every recorded leader speed (y = the recorded speed)")
+    out = ["## Predictive uncertainty", "",
+           f"One-step predictions: {one_step}, Gaussian predictive with noise N(μ, σ_f² + σ_ε²) from the same "
+           f"capped conditioning set as the mean. NLPD in nats/point (y in {unit}); coverage = fraction of y in the "
+           f"central 90 % / 95 % interval μ ± z·σ; width = mean 95 % interval width ({unit}). "
+           f"Verdict on the 95 % coverage: calibrated in [{CALIBRATED[0]:.2f}, {CALIBRATED[1]:.2f}], "
+           "under-confident (intervals too wide) above, over-confident (too narrow) below."]
+    if dynamic:
+        out.append("Rollout band: the 5-95 % envelope of seeded sampled open-loop rollouts (each step's "
+                   "acceleration drawn from the predictive); *inside* = fraction of the recorded speed trace "
+                   "within it, *band* = its mean width (m/s).")
+    reliability = results.figure("uncertainty/reliability.png")
+    if reliability:
+        out += ["", "![reliability](figures/uncertainty/reliability.png)"]
+    head = "| method | vehicle | NLPD | cov. 90 % | cov. 95 % | width 95 % |" + (" inside | band |" if dynamic else "")
+    for scenario in _scenarios(unc):
+        out += ["", f"### {scenario}", "", head + " verdict |", "| --- " * (head.count("|") - 1 + 1) + "|"]
+        for m in ordered_methods(unc):
+            for v, per_s in unc[m].items():
+                if scenario not in per_s:
+                    continue
+                r = per_s[scenario]
+                o = r["one_step"]
+                cells = [m, v, f"{o['nlpd']:.3f}", f"{o['coverage_90']:.3f}", f"{o['coverage_95']:.3f}",
+                         f"{o['width_95']:.3g}"]
+                if dynamic:
+                    ro = r.get("rollout", {})
+                    cells += [f"{ro.get('inside_5_95', float('nan')):.3f}", f"{ro.get('width_5_95', float('nan')):.3g}"]
+                out.append("| " + " | ".join(cells + [verdict(o["coverage_95"])]) + " |")
+        band = results.figure(f"uncertainty/bands_{scenario}.png")
+        if band:
+            out += ["", f"![bands {scenario}](figures/uncertainty/bands_{scenario}.png)"]
+    out += ["", "Summary (95 % coverage over every vehicle and test scenario):", ""]
+    for m in ordered_methods(unc):
+        cov = [r["one_step"]["coverage_95"] for per_s in unc[m].values() for r in per_s.values()]
+        kinds = [verdict(c) for c in cov]
+        tally = ", ".join(f"{kinds.count(k)} {k}" for k in ("calibrated", "over-confident", "under-confident") if kinds.count(k))
+        out.append(f"- `{m}`: coverage {min(cov):.3f}-{max(cov):.3f}; {tally} (of {len(cov)}).")
+    return "\n".join(out)
+
+
+def section_uncertainty_sharing(results: ExperimentResults) -> str | None:
+    """Where the shared hyperparameters make a vehicle's intervals better or worse than its local model's."""
+    metrics = results.metrics
+    unc = _unc(metrics)
+    pairs = [(m, LOCAL_OF[m]) for m in ordered_methods(unc) if m in LOCAL_OF and LOCAL_OF[m] in unc]
+    if not pairs:
+        return None
+    out = ["## Sharing vs the local model's intervals", "",
+           "Per vehicle and test scenario: NLPD (lower is better; a proper score of the whole predictive) and "
+           "95 % coverage of each sharing method against the local model of its GP family "
+           "(`local` for the zero-mean GP, `local_mean` for the linear mean).", ""]
+    for m, base in pairs:
+        for v in unc[m]:
+            parts = []
+            for s in sorted(unc[m][v]):
+                if s not in unc[base].get(v, {}):
+                    continue
+                a, b = unc[m][v][s]["one_step"], unc[base][v][s]["one_step"]
+                d = a["nlpd"] - b["nlpd"]
+                word = "better" if d < 0 else "worse" if d > 0 else "equal"
+                parts.append(f"`{s}` {word} (NLPD {a['nlpd']:.3f} vs {b['nlpd']:.3f}, Δ {d:+.3f}; "
+                             f"cov. 95 % {a['coverage_95']:.3f} vs {b['coverage_95']:.3f}, {verdict(a['coverage_95'])})")
+            if parts:
+                out.append(f"- `{m}` vs `{base}`, {v}: " + "; ".join(parts) + ".")
+    return "\n".join(out)
+
+
+def section_uncertainty_targets(results: ExperimentResults) -> str | None:
+    """Issue 10's targets for `personalized*`: 95 % coverage in [0.90, 0.98] for every vehicle,
+    NLPD ≤ local's for the median vehicle, held-out rollout bands ≥ 80 % inside (dynamic)."""
+    metrics = results.metrics
+    unc = _unc(metrics)
+    methods = [m for m in ("personalized", "personalized_mean") if m in unc and LOCAL_OF[m] in unc]
+    if not methods:
+        return None
+    dynamic = _dynamic(metrics)
+    out = ["## Uncertainty targets", "",
+           f"`personalized*`: 95 % coverage in [{CALIBRATED[0]:.2f}, {CALIBRATED[1]:.2f}] for every vehicle; "
+           "median over vehicles of NLPD − NLPD(local of the same family) ≤ 0"
+           + (f"; on held-out tests ≥ {ROLLOUT_TARGET:.0%} of the recorded speed inside the rollout band." if dynamic else "."),
+           "", "| scenario | method | cov. 95 % (min-max) | in band | median ΔNLPD | NLPD ≤ local | rollout inside (min) | met |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for s in _scenarios(unc):
+        for m in methods:
+            vehicles = [v for v in unc[m] if s in unc[m][v] and s in unc[LOCAL_OF[m]].get(v, {})]
+            if not vehicles:
+                continue
+            cov = [unc[m][v][s]["one_step"]["coverage_95"] for v in vehicles]
+            ok_cov = all(CALIBRATED[0] <= c <= CALIBRATED[1] for c in cov)
+            dn = statistics.median(unc[m][v][s]["one_step"]["nlpd"] - unc[LOCAL_OF[m]][v][s]["one_step"]["nlpd"]
+                                   for v in vehicles)
+            held = [v for v in vehicles if _held_out(metrics, v, s)]
+            inside = [unc[m][v][s]["rollout"]["inside_5_95"] for v in held if "rollout" in unc[m][v][s]]
+            ok_roll = not inside or min(inside) >= ROLLOUT_TARGET
+            roll = f"{min(inside):.3f}" if inside else ("— (in-sample)" if dynamic else "—")
+            met = ok_cov and dn <= 0 and ok_roll
+            out.append(f"| {s} | {m} | {min(cov):.3f}-{max(cov):.3f} | {'yes' if ok_cov else 'no'} | {dn:+.3f} | "
+                       f"{'yes' if dn <= 0 else 'no'} | {roll} | {'**yes**' if met else 'no'} |")
+    return "\n".join(out)
