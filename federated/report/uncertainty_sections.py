@@ -13,6 +13,7 @@ from federated.config import ordered_methods
 from federated.report.results import ExperimentResults
 
 CALIBRATED = (0.90, 0.98)  # 95 % coverage band called calibrated
+TIE = 0.01  # nats/point: an NLPD difference below this is reported as "about equal"
 ROLLOUT_TARGET = 0.80  # fraction of the recorded speed inside the 5-95 % rollout band
 LOCAL_OF = {"federated": "local", "personalized": "local", "federated_mean": "local_mean",
             "personalized_mean": "local_mean"}  # the local model of the same GP family
@@ -96,10 +97,7 @@ def section_uncertainty_sharing(results: ExperimentResults) -> str | None:
     pairs = [(m, LOCAL_OF[m]) for m in ordered_methods(unc) if m in LOCAL_OF and LOCAL_OF[m] in unc]
     if not pairs:
         return None
-    out = ["## Sharing vs the local model's intervals", "",
-           "Per vehicle and test scenario: NLPD (lower is better; a proper score of the whole predictive) and "
-           "95 % coverage of each sharing method against the local model of its GP family "
-           "(`local` for the zero-mean GP, `local_mean` for the linear mean).", ""]
+    lines, tally = [], {"better": 0, "worse": 0, "about equal": 0}
     for m, base in pairs:
         for v in unc[m]:
             parts = []
@@ -108,12 +106,20 @@ def section_uncertainty_sharing(results: ExperimentResults) -> str | None:
                     continue
                 a, b = unc[m][v][s]["one_step"], unc[base][v][s]["one_step"]
                 d = a["nlpd"] - b["nlpd"]
-                word = "better" if d < 0 else "worse" if d > 0 else "equal"
+                word = "better" if d < -TIE else "worse" if d > TIE else "about equal"
+                tally[word] += 1
                 parts.append(f"`{s}` {word} (NLPD {a['nlpd']:.3f} vs {b['nlpd']:.3f}, Δ {d:+.3f}; "
                              f"cov. 95 % {a['coverage_95']:.3f} vs {b['coverage_95']:.3f}, {verdict(a['coverage_95'])})")
             if parts:
-                out.append(f"- `{m}` vs `{base}`, {v}: " + "; ".join(parts) + ".")
-    return "\n".join(out)
+                lines.append(f"- `{m}` vs `{base}`, {v}: " + "; ".join(parts) + ".")
+    total = sum(tally.values())
+    out = ["## Sharing vs the local model's intervals", "",
+           "Per vehicle and test scenario: NLPD (lower is better; a proper score of the whole predictive) and "
+           "95 % coverage of each sharing method against the local model of its GP family "
+           f"(`local` for the zero-mean GP, `local_mean` for the linear mean); |ΔNLPD| < {TIE} nats/point counts "
+           f"as about equal. Over the {total} comparisons sharing made the intervals better in {tally['better']}, "
+           f"worse in {tally['worse']} and about equal in {tally['about equal']}.", ""]
+    return "\n".join(out + lines)
 
 
 def section_uncertainty_targets(results: ExperimentResults) -> str | None:
