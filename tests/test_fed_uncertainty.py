@@ -168,3 +168,36 @@ def test_sampled_rollouts_are_seeded_batched_and_bracket_a_noisy_trace():
     baseline.residual_var = 1e-12
     z = sampled_rollouts(*args, samples=20, seed=11)
     assert z.mean_width() < 1e-4
+
+
+def _metrics_with(unc: dict) -> dict:
+    return {"experiment": "exp2_x", "uncertainty": unc,
+            "settings": {"features": {"target": "next_accel"},
+                         "vehicles": {"a": {"train": ["osc"]}, "b": {"train": ["osc"]}}}}
+
+
+def _entry(nlpd_value: float, cov95: float, inside: float = 0.9) -> dict:
+    return {"one_step": {"points": 100, "nlpd": nlpd_value, "coverage_90": cov95 - 0.04, "coverage_95": cov95,
+                         "width_90": 1.0, "width_95": 1.2, "reliability": {"0.5": 0.5, "0.95": cov95}},
+            "rollout": {"samples": 32, "inside_5_95": inside, "width_5_95": 0.1}}
+
+
+def test_report_sections_read_verdicts_and_comparisons_from_the_numbers(tmp_path):
+    import json
+
+    from federated.report import uncertainty_sections as sections
+    from federated.report.results import ExperimentResults
+
+    assert [sections.verdict(c) for c in (0.5, 0.95, 0.999)] == ["over-confident", "calibrated", "under-confident"]
+    unc = {"local": {"a": {"hold": _entry(0.30, 0.95)}, "b": {"hold": _entry(0.10, 0.95)}},
+           "personalized": {"a": {"hold": _entry(0.20, 0.93, 0.85)}, "b": {"hold": _entry(0.50, 0.70, 0.5)}}}
+    (tmp_path / "metrics.json").write_text(json.dumps(_metrics_with(unc)))
+    results = ExperimentResults(tmp_path)
+    table = sections.section_uncertainty(results)
+    assert "| personalized | b | 0.500 | 0.660 | 0.700 |" in table and "over-confident" in table
+    sharing = sections.section_uncertainty_sharing(results)
+    assert "better in 1, worse in 1 and about equal in 0" in sharing
+    assert "`hold` worse (NLPD 0.500 vs 0.100, Δ +0.400" in sharing
+    targets = sections.section_uncertainty_targets(results)
+    # coverage 0.70 for b fails the band; median ΔNLPD = (−0.1 + 0.4)/2 = +0.15; min inside 0.5 (held out)
+    assert "| hold | personalized | 0.700-0.930 | no | +0.150 | no | 0.500 | no |" in targets
