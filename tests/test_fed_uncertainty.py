@@ -201,3 +201,26 @@ def test_report_sections_read_verdicts_and_comparisons_from_the_numbers(tmp_path
     targets = sections.section_uncertainty_targets(results)
     # coverage 0.70 for b fails the band; median ΔNLPD = (−0.1 + 0.4)/2 = +0.15; min inside 0.5 (held out)
     assert "| hold | personalized | 0.700-0.930 | no | +0.150 | no | 0.500 | no |" in targets
+
+
+def test_score_models_rolls_out_on_held_out_scenarios_and_is_deterministic():
+    from types import SimpleNamespace
+
+    from federated.model.features import training_pairs
+    from federated.model.uncertainty import score_models
+
+    features = make_feature_spec("dynamic")
+    train = _trajectory(steps=600, noise=0.3, seed=7)
+    baseline = ResidualGaussian(features, _law(features), *training_pairs(features, train, 0.1))
+    vehicle = SimpleNamespace(train={"seen": train}, test={"seen": train, "new": _trajectory(noise=0.3, seed=8)})
+    data = SimpleNamespace(vehicles={"v": vehicle})
+    models = {"calibrated": {"v": baseline}}
+    first, bands = score_models(models, data, seed=5)
+    again, _ = score_models(models, data, seed=5)
+    other, _ = score_models(models, data, seed=6)
+    assert first == again and first != other
+    assert "rollout" in first["calibrated"]["v"]["new"] and "rollout" not in first["calibrated"]["v"]["seen"]
+    assert bands["calibrated"]["v"]["seen"] is None and first["calibrated"]["v"]["new"]["rollout"]["samples"] == 20
+    everywhere, _ = score_models(models, data, seed=5, rollouts="all")
+    assert "rollout" in everywhere["calibrated"]["v"]["seen"]
+    assert everywhere["calibrated"]["v"]["new"] == first["calibrated"]["v"]["new"]  # seeds independent of order

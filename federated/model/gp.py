@@ -169,6 +169,7 @@ class GPPredictor:
         self.cond_scaled = np.asarray(cond_z, dtype=np.float64) * self.inv_l
         self.cond_sq = (self.cond_scaled**2).sum(-1)
         self.var_o = math.exp(2.0 * self.log_sigma_o)
+        self._torch: tuple | None = None
 
     def mean(self, z: np.ndarray) -> np.ndarray:
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
@@ -183,12 +184,6 @@ class GPPredictor:
         k = self.var_o * np.exp(-0.5 * np.maximum(sq, 0.0))
         return self.mean(z) + k @ self.alpha
 
-    def cross_kernel(self, z: np.ndarray) -> np.ndarray:
-        """k* = C(z, Z) for standardised inputs ``z`` (n, d): shape (n, M)."""
-        a = np.atleast_2d(np.asarray(z, dtype=np.float64)) * self.inv_l
-        sq = (a * a).sum(-1)[:, None] + self.cond_sq[None, :] - 2.0 * a @ self.cond_scaled.T
-        return self.var_o * np.exp(-0.5 * np.maximum(sq, 0.0))
-
     def variance(self, z: np.ndarray, noise: bool = True) -> np.ndarray:
         """Predictive variance (standardised units², shape (n,)): of y = f + ε if ``noise``, else of f.
 
@@ -197,10 +192,17 @@ class GPPredictor:
         return self.mean_and_variance(z, noise)[1]
 
     def mean_and_variance(self, z: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """(posterior mean, predictive variance) in standardised units, one kernel evaluation."""
+        """(posterior mean, predictive variance) in standardised units, one kernel evaluation (torch)."""
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
-        k = self.cross_kernel(z)
+        if self._torch is None:  # the conditioning set as torch tensors, made on first use
+            self._torch = tuple(torch.from_numpy(np.ascontiguousarray(a)) for a in
+                                (self.inv_l, self.cond_scaled.T, self.cond_sq, self.alpha))
+        inv_l, cond_t, cond_sq, alpha = self._torch
         with torch.no_grad():
-            v = torch.linalg.solve_triangular(self.chol, torch.from_numpy(np.ascontiguousarray(k.T)), upper=False)
-            latent = np.maximum(self.var_o - (v * v).sum(0).numpy(), 0.0)
-        return self.mean(z) + k @ self.alpha, latent + self.noise_var if noise else latent
+            a = torch.from_numpy(z) * inv_l
+            sq = (a * a).sum(-1)[:, None] + cond_sq[None, :] - 2.0 * (a @ cond_t)
+            k = self.var_o * torch.exp(-0.5 * sq.clamp_min(0.0))  # (n, M)
+            v = torch.linalg.solve_triangular(self.chol, k.T, upper=False)
+            latent = (self.var_o - (v * v).sum(0)).clamp_min(0.0).numpy()
+            mean = self.mean(z) + (k @ alpha).numpy()
+        return mean, latent + self.noise_var if noise else latent

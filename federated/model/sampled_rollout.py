@@ -52,7 +52,7 @@ def sampled_rollouts(
     speed0: float,
     gap0: float,
     accel0: float = 0.0,
-    samples: int = 32,
+    samples: int = 20,
     seed: int = 0,
 ) -> RolloutBand:
     """S = ``samples`` seeded rollouts along the recorded leader; their 5 %/50 %/95 % speed quantiles."""

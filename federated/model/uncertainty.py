@@ -21,8 +21,9 @@ Per point i with predictive N(μ_i, σ_i²), mean over the n points:
     width_p    = (1/n) Σ 2 z_p σ_i                                       units of y
 
 Coverage above p: intervals too wide (under-confident); below p: too narrow
-(over-confident). Dynamic preset also: the 5-95 % band of sampled rollouts
-(:mod:`federated.model.sampled_rollout`) and the fraction of the recorded speed inside.
+(over-confident). Dynamic preset also, on held-out test scenarios: the 5-95 % band of
+S = 20 sampled rollouts (:mod:`federated.model.sampled_rollout`) and the fraction of the
+recorded speed inside it.
 """
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ from federated.model.sampled_rollout import RolloutBand, sampled_rollouts
 from federated.model.training import single_threaded, stream_seed
 
 LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)  # nominal coverages of the reliability diagram
-ROLLOUT_SAMPLES = 32  # sampled rollouts per (method, vehicle, scenario), dynamic preset
+ROLLOUT_SAMPLES = 20  # sampled rollouts per (method, vehicle, scenario), dynamic preset (O(S·M²) a step)
 
 
 def z_value(level: float) -> float:
@@ -88,15 +89,18 @@ def rollout_band(predictor, traj: Trajectory, samples: int, seed: int) -> Rollou
                             samples=samples, seed=seed)
 
 
-def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLOUT_SAMPLES) -> tuple[dict, tuple]:
+def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLOUT_SAMPLES,
+                    rollout: bool = True) -> tuple[dict, tuple | None]:
     """One (predictor, test trajectory): its score record and a speed band (low, mid, high) for figures.
 
-    Band: dynamic preset, the 5/50/95 % quantiles of the sampled rollouts; paper preset, the
-    one-step mean ± 2σ (the static map's speeds).
+    Band: dynamic preset, the 5/50/95 % quantiles of the sampled rollouts (None without
+    ``rollout``); paper preset, the one-step mean ± 2σ (the static map's speeds).
     """
     mean, var, y = one_step(predictor, traj)
     record = {"one_step": gaussian_scores(mean, var, y)}
     if predictor.features.dynamic:
+        if not rollout:
+            return record, None
         band = rollout_band(predictor, traj, samples, seed)
         record["rollout"] = {"samples": samples, "inside_5_95": band.inside(traj.speed),
                              "width_5_95": band.mean_width()}
@@ -106,20 +110,27 @@ def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLO
 
 
 @single_threaded()  # the variance's triangular solves: one thread is fastest on a shared machine
-def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES) -> tuple[dict, dict]:
+def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
+                 rollouts: str = "held_out") -> tuple[dict, dict]:
     """``{method: {vehicle: {scenario: record}}}`` over every test scenario, and the bands alike.
 
     ``models`` is ``{method: {vehicle: Gaussian predictor}}`` (what ``make train`` holds);
     the rollout seed of (method, vehicle, scenario) comes from ``seed`` alone
-    (:func:`federated.model.training.stream_seed`), independent of run order.
+    (:func:`federated.model.training.stream_seed`), independent of run order. Sampled
+    rollouts (dynamic preset) run on the vehicle's held-out test scenarios (``rollouts=
+    "held_out"``, not among its training scenarios: a rollout band costs O(S·M²) a step,
+    and on its own training data a model's band says little) or on all (``"all"``).
     """
+    if rollouts not in ("held_out", "all"):
+        raise ValueError(f"rollouts must be 'held_out' or 'all', got {rollouts!r}")
     scores: dict = {}
     bands: dict = {}
     for method, per_vehicle in models.items():
         for vehicle, predictor in per_vehicle.items():
             for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
                 s = stream_seed(seed, f"{method}/{vehicle}", 0, f"rollout/{scenario}")
-                record, band = score_predictor(predictor, traj, s, samples)
+                sampled = rollouts == "all" or scenario not in data.vehicles[vehicle].train
+                record, band = score_predictor(predictor, traj, s, samples, rollout=sampled)
                 scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = record
                 bands.setdefault(method, {}).setdefault(vehicle, {})[scenario] = band
     return scores, bands

@@ -4,8 +4,8 @@
   one line per method, pooled over the vehicles (point-weighted), one panel per test
   scenario. Above the diagonal: intervals too wide (under-confident); below: too narrow.
 - ``bands_<scenario>.png``: per vehicle (rows) and method (columns) the recorded speed and
-  the model's band: the 5-95 % envelope of the sampled rollouts (dynamic preset) or the
-  static prediction ± 2σ (paper preset).
+  the model's band: the 5-95 % envelope of the sampled rollouts (dynamic preset, vehicles
+  for which the scenario is held out) or the static prediction ± 2σ (paper preset).
 """
 from __future__ import annotations
 
@@ -54,7 +54,8 @@ def reliability_figure(experiment: str, uncertainty: dict) -> bytes:
 
 def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None:
     methods = [m for m in BAND_METHODS if m in bands]
-    vehicles = [v for v in data.vehicles if scenario in data.vehicles[v].test]
+    vehicles = [v for v in data.vehicles if scenario in data.vehicles[v].test
+                and all(bands[m].get(v, {}).get(scenario) is not None for m in methods)]
     if not methods or not vehicles:
         return None
     fig, axes = plt.subplots(len(vehicles), len(methods), figsize=(3.2 * len(methods), 2.4 * len(vehicles)),

@@ -57,9 +57,10 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
            f"Verdict on the 95 % coverage: calibrated in [{CALIBRATED[0]:.2f}, {CALIBRATED[1]:.2f}], "
            "under-confident (intervals too wide) above, over-confident (too narrow) below."]
     if dynamic:
-        out.append("Rollout band: the 5-95 % envelope of seeded sampled open-loop rollouts (each step's "
-                   "acceleration drawn from the predictive); *inside* = fraction of the recorded speed trace "
-                   "within it, *band* = its mean width (m/s).")
+        out.append("Rollout band (held-out test scenarios; — where the vehicle trained on the scenario): the "
+                   "5-95 % envelope of seeded sampled open-loop rollouts (each step's acceleration drawn from the "
+                   "predictive); *inside* = fraction of the recorded speed trace within it, *band* = its mean "
+                   "width (m/s).")
     reliability = results.figure("uncertainty/reliability.png")
     if reliability:
         out += ["", "![reliability](figures/uncertainty/reliability.png)"]
@@ -75,8 +76,8 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
                 cells = [m, v, f"{o['nlpd']:.3f}", f"{o['coverage_90']:.3f}", f"{o['coverage_95']:.3f}",
                          f"{o['width_95']:.3g}"]
                 if dynamic:
-                    ro = r.get("rollout", {})
-                    cells += [f"{ro.get('inside_5_95', float('nan')):.3f}", f"{ro.get('width_5_95', float('nan')):.3g}"]
+                    ro = r.get("rollout")
+                    cells += [f"{ro['inside_5_95']:.3f}", f"{ro['width_5_95']:.3g}"] if ro else ["—", "—"]
                 out.append("| " + " | ".join(cells + [verdict(o["coverage_95"])]) + " |")
         band = results.figure(f"uncertainty/bands_{scenario}.png")
         if band:
