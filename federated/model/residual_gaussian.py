@@ -7,6 +7,13 @@ fitted gains) and the training pairs (x_v, y_v) of its vehicle:
 
 It is a Gaussian predictor in the sense of :mod:`federated.model.uncertainty` (``features``
 and ``predict_dist``), so it is scored, banded and plotted beside the GP models.
+
+A ``calibrated`` physics baseline plugs in by being one: wrap its law,
+``ResidualGaussian(features, lambda x: law_accel(coef, x, features.inputs), x_v, y_v)``
+with (x_v, y_v) = ``training_pairs`` of the vehicle's *training* trajectories, and put
+``{vehicle: that}`` under ``"calibrated"`` in the models dict that
+``uncertainty.score_models`` receives (``TrainOutcome.models`` in ``make train``); or give
+the baseline's own class ``features`` and ``predict_dist(x) -> (law mean, residual_std²)``.
 """
 from __future__ import annotations
 
