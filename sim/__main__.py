@@ -1,7 +1,9 @@
-"""Command line: ``python -m sim generate CONFIG...`` and ``python -m sim watch CONFIG VEHICLE SCENARIO``.
+"""Command line: ``python -m sim generate CONFIG...``, ``python -m sim watch CONFIG VEHICLE SCENARIO``
+and ``python -m sim calibrate CONFIG`` (the calibrated Eq. 1-2 baseline of a [recorded] experiment).
 
-``generate`` validates every config (and builds every leader profile) before it runs
-SUMO, then writes ``$DRIVEFED_RESULTS/<experiment>/data/`` per experiment, atomically.
+``generate`` validates every config (builds every leader profile, imports every
+``[recorded]`` file) before it runs SUMO, then writes ``$DRIVEFED_RESULTS/<experiment>/data/``
+per experiment, atomically; an experiment on recorded data runs no SUMO.
 ``watch`` replays one (vehicle, scenario) pair in sumo-gui through TraCI.
 Exit status: 0 done, 2 bad input (config or profile file), 1 simulation failure or a
 results folder that cannot be written (:class:`sim.atomic.WriteError`: one line naming the
@@ -10,35 +12,41 @@ is one ``error:`` line on stderr, and the previous results stay as they were.
 """
 from __future__ import annotations
 
+import os
+
+# sim's matrices are tiny (one follower's 7x22 map): BLAS threads only spin, and with
+# --jobs N worker processes each process's spinning threads took ~2x the CPU (measured
+# on exp4_fleet: 13.5 vs 6.2 s user). Set before numpy is imported; same results.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from tqdm import tqdm
 
 from sim.atomic import WriteError, check_folder
+from sim.cli import fail as _fail, run_main
 from sim.config import ConfigError, load_config
 from sim.engine import SimulationError
 from sim.network import NetworkError
 from sim.profiles import ProfileError
 
 
-def _fail(message: str, code: int) -> int:
-    tqdm.write(f"error: {message}", file=sys.stderr)
-    return code
-
-
-def cmd_generate(paths: list[Path], backend: str) -> int:
+def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, runner: str = "local") -> int:
     from sim.generate import generate, jobs, leader_profiles
+    from sim.recorded import load_recorded
     from sim.recorder import results_dir
+    from sim.sweep import sweep
 
+    recorded = {}
     try:
         configs = [load_config(p) for p in paths]
         for cfg in configs:
             leader_profiles(cfg)
-    except (ConfigError, ProfileError) as exc:
+            if cfg.recorded is not None:  # import (and refuse) every recorded file before writing anything
+                recorded[cfg.path] = load_recorded(cfg)
+    except (ConfigError, ProfileError) as exc:  # sim.openacc.OpenACCError is a ConfigError
         return _fail(str(exc), 2)
     names = [c.name for c in configs]
     if len(set(names)) != len(names):
@@ -49,17 +57,35 @@ def cmd_generate(paths: list[Path], backend: str) -> int:
     except WriteError as exc:
         return _fail(str(exc), 1)
     total = sum(len(jobs(c)) for c in configs)
+    n_jobs = n_jobs or len(os.sched_getaffinity(0)) or 1  # all cores this process may use
     with tqdm(total=total, desc="scenarios", unit="run") as bar:
-        for cfg in configs:
-            def done(job, cfg=cfg):
-                bar.set_postfix_str(f"{cfg.name}: {job.vehicle}/{job.scenario}")
-                bar.update()
+        def done(batch):
+            bar.set_postfix_str(f"{batch.experiment}#{batch.index}")
+            bar.update(sum(len(f) for f in batch.files))
+        status = 0
+        for cfg in configs:  # recorded experiments import their files: no SUMO
+            if cfg.recorded is None:
+                continue
             try:
-                folder = generate(cfg, backend=backend, on_job_done=done)
-            except (SimulationError, NetworkError, WriteError) as exc:
-                return _fail(f"{cfg.path}: {exc} (previous results of {cfg.name!r} left as they were)", 1)
-            tqdm.write(f"{cfg.name}: wrote {folder}")
-    return 0
+                folder = generate(cfg, recorded=recorded.get(cfg.path))
+            except WriteError as exc:
+                status = _fail(f"{cfg.path}: {exc} (previous results of {cfg.name!r} left as they were)", 1)
+            else:
+                tqdm.write(f"{cfg.name}: wrote {folder}")
+        simulated = [cfg for cfg in configs if cfg.recorded is None]
+        if not simulated:
+            return status
+        try:
+            outcome = sweep(simulated, jobs=n_jobs, runner=runner, backend=backend, on_batch_done=done)
+        except (SimulationError, NetworkError, WriteError) as exc:
+            return _fail(f"{exc}", 1)
+    for cfg in simulated:
+        result = outcome[cfg.name]
+        if isinstance(result, str):
+            status = _fail(f"{cfg.path}: {result} (previous results of {cfg.name!r} left as they were)", 1)
+        else:
+            tqdm.write(f"{cfg.name}: wrote {result}")
+    return status
 
 
 def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
@@ -75,6 +101,8 @@ def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
         if scenario not in cfg.profiles:
             raise ConfigError(f"{path}: profiles: no scenario {scenario!r} (defined: {', '.join(cfg.profiles)})")
         speeds = leader_speeds(cfg.profiles[scenario], cfg.step_length)
+        if getattr(cfg.vehicle_class(vehicle), "model", "linear_acc") == "sumo":
+            raise ConfigError(f"{path}: vehicles.{vehicle}: watch drives Eq. 1-2 classes only (its class is SUMO-native)")
     except (ConfigError, ProfileError) as exc:
         return _fail(str(exc), 2)
     seed = pair_seed(cfg.seed, vehicle, scenario)
@@ -86,27 +114,39 @@ def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
     return 0
 
 
-class Terminated(BaseException):
-    """SIGTERM, raised in the main thread so that cleanup (staging folders) runs as for SIGINT."""
+def cmd_calibrate(path: Path, lag: bool, fit_on: float, gap_weight: float, starts: int) -> int:
+    """Calibrate Eq. 1-2 per car of a [recorded] experiment, print the table, write calibration.json."""
+    from sim.calibrated import Variant, calibrate_experiment, write_calibration
+    from sim.recorded import load_recorded
 
-
-def _on_sigterm(signum, frame) -> None:
-    raise Terminated()
+    try:
+        cfg = load_config(path)
+        if cfg.recorded is None:
+            raise ConfigError(f"{path}: recorded: missing (calibrate needs an experiment on recorded data)")
+        imp = load_recorded(cfg)
+    except ConfigError as exc:
+        return _fail(str(exc), 2)
+    report = calibrate_experiment(cfg, Variant(lag=lag, fit_on=fit_on, gap_weight=gap_weight), imp, starts=starts)
+    print(f"{'car':16} {'k_s':>7} {'k_v':>7} {'tau':>6} {'delta':>6} {'tau_a':>6} {'peak':>6} "
+          f"{'v whole':>8} {'g whole':>8} {'v 60s':>7} {'g 60s':>7} crashes")
+    for car, c in report["cars"].items():
+        f = c["fit"]
+        test = c["test"].values()
+        n = {k: sum(s[k]["samples"] for s in test) or 1 for k in ("whole", "windows")}
+        rm = {(k, m): (sum(s[k][m] ** 2 * s[k]["samples"] for s in test) / n[k]) ** 0.5
+              for k in ("whole", "windows") for m in ("speed_rmse", "gap_rmse")}
+        crashes = sum(s["windows"]["crashes"] + s["whole"]["crashes"] for s in test)
+        print(f"{car:16} {f['K'][0]:7.4f} {f['K'][1]:7.4f} {f['tau']:6.3f} {f['delta']:6.2f} {f['actuator_lag']:6.3f} "
+              f"{c['analytic']['peak_gain']:6.3f} {rm['whole', 'speed_rmse']:8.3f} {rm['whole', 'gap_rmse']:8.2f} "
+              f"{rm['windows', 'speed_rmse']:7.3f} {rm['windows', 'gap_rmse']:7.2f} {crashes}")
+    print("median over cars:", {k: round(v, 3) for k, v in report["median_over_cars"].items() if v is not None})
+    print(f"wrote {write_calibration(cfg, report)}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the command; interrupts end in one line and exit 130 / 143."""
-    in_main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
-    try:
-        return _main(argv)
-    except KeyboardInterrupt:
-        return _fail("interrupted (SIGINT); previous results left as they were", 130)
-    except Terminated:
-        return _fail("terminated (SIGTERM); previous results left as they were", 143)
-    finally:
-        if in_main_thread:
-            signal.signal(signal.SIGTERM, previous)
+    return run_main(lambda: _main(argv))
 
 
 def _main(argv: list[str] | None) -> int:
@@ -116,14 +156,25 @@ def _main(argv: list[str] | None) -> int:
     gen = sub.add_parser("generate", help="simulate every (vehicle, scenario) pair, write datasets")
     gen.add_argument("configs", nargs="+", type=Path)
     gen.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
+    gen.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    gen.add_argument("--runner", choices=("local", "ray"), default="local",
+                     help="local process pool, or Ray ($RAY_ADDRESS, else a local instance)")
     watch = sub.add_parser("watch", help="watch one (vehicle, scenario) pair in sumo-gui (TraCI)")
     watch.add_argument("config", type=Path)
     watch.add_argument("vehicle")
     watch.add_argument("scenario")
     watch.add_argument("--delay", type=int, default=100, help="ms between steps in the GUI")
+    cal = sub.add_parser("calibrate", help="fit Eq. 1-2 per car of a [recorded] experiment, write calibration.json")
+    cal.add_argument("config", type=Path)
+    cal.add_argument("--no-lag", dest="lag", action="store_false", help="fit without the first-order actuator lag")
+    cal.add_argument("--fit-on", type=float, default=float("inf"), help="window length (s) of the fitted rollouts")
+    cal.add_argument("--gap-weight", type=float, default=0.1, help="weight (m/s per m) of gap errors in the fit")
+    cal.add_argument("--starts", type=int, default=8)
     args = parser.parse_args(argv)
     if args.command == "generate":
-        return cmd_generate(args.configs, args.backend)
+        return cmd_generate(args.configs, args.backend, args.jobs, args.runner)
+    if args.command == "calibrate":
+        return cmd_calibrate(args.config, args.lag, args.fit_on, args.gap_weight, args.starts)
     return cmd_watch(args.config, args.vehicle, args.scenario, args.delay)
 
 

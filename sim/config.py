@@ -10,131 +10,50 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
-import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sim.network import LANE_SPEED
 
-PROFILE_KINDS = ("cruise", "decel", "accel", "oscillation", "csv")
-MAX_SAMPLES_PER_RUN = 1_000_000  # rows of one simulation (27.8 h at 0.1 s; ~80 MB of CSV)
-MIN_STEP_LENGTH = 0.001  # s: SUMO's time resolution (steps are whole milliseconds)
-MAX_NAME_LENGTH = 64
-# Vehicle, class and profile names name files (<vehicle>__<scenario>.csv): ASCII letters,
-# digits, '.', '-', '_', starting with a letter or digit, no '__' and no trailing '_' (so
-# the '__' separator splits a file name one way only).
-_NAME = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9.-]|_(?!_))*(?<!_)")
-SPEED_KEYS = ("speed", "speed_start", "speed_end", "speed_high", "speed_low")
+from sim.specs import (  # the parts, re-exported (__all__): sim.config is where users import them from
+    PROFILE_KINDS,
+    MAX_SAMPLES_PER_RUN,
+    MIN_STEP_LENGTH,
+    MAX_NAME_LENGTH,
+    SPEED_KEYS,
+    ConfigError,
+    ProfileSpec,
+    VehicleClass,
+    VehicleSpec,
+    RecordedSpec,
+    name_problem,
+    _Reader,
+    _check_name,
+    _names,
+    _parse_class,
+    _parse_profile,
+    _positive,
+    _type_name,
+)
+
 EXTRA_TABLES = ("model", "federated", "replay")
+RECORDED_FORMATS = ("openacc",)
+RECORDED_STEP = {"openacc": 0.1}  # s, the recording's sampling period per format
 
-# Allowed keys per profile kind: key -> (type, default or REQUIRED). Units in ProfileSpec.
-_REQUIRED = object()
-_PROFILE_KEYS: dict[str, dict[str, tuple[type, Any]]] = {
-    "cruise": {"speed": (float, _REQUIRED), "duration": (float, _REQUIRED)},
-    "decel": {"speed_start": (float, _REQUIRED), "speed_end": (float, _REQUIRED),
-              "rate": (float, _REQUIRED), "start": (float, 0.0), "duration": (float, _REQUIRED)},
-    "accel": {"speed_start": (float, _REQUIRED), "speed_end": (float, _REQUIRED),
-              "rate": (float, _REQUIRED), "start": (float, 0.0), "duration": (float, _REQUIRED)},
-    "oscillation": {"speed_high": (float, _REQUIRED), "speed_low": (float, _REQUIRED),
-                    "decel_rate": (float, _REQUIRED), "accel_rate": (float, _REQUIRED),
-                    "cruise_before": (float, _REQUIRED), "hold_low": (float, _REQUIRED),
-                    "duration": (float, _REQUIRED)},
-    "csv": {"path": (str, _REQUIRED), "time_column": (str, "time"),
-            "speed_column": (str, "speed"), "duration": (float, None)},
-}
-
-
-class ConfigError(ValueError):
-    """A config is malformed; the message names the file and the key."""
-
-
-@dataclass(frozen=True)
-class ProfileSpec:
-    """One leader speed profile (all speeds m/s, rates m/s² as positive magnitudes, times s).
-
-    ``cruise``: constant ``speed`` for ``duration``.
-    ``decel``/``accel``: ``speed_start`` until ``start``, then a constant ``rate`` ramp to
-    ``speed_end``, held until ``duration``.
-    ``oscillation``: ``speed_high`` for ``cruise_before``, ramp down at ``decel_rate`` to
-    ``speed_low``, hold ``hold_low``, ramp up at ``accel_rate`` to ``speed_high``, cruise
-    until ``duration``.
-    ``csv``: a recorded ``time_column``/``speed_column`` file (``path`` relative to the
-    config), linearly resampled to the step; ``duration`` defaults to the recorded span.
-    """
-
-    name: str
-    kind: str
-    params: tuple[tuple[str, Any], ...]  # sorted (key, value) pairs, validated per kind
-    source: Path  # the config file the profile came from (for messages, csv paths)
-
-    def get(self, key: str) -> Any:
-        return dict(self.params)[key]
-
-    @property
-    def duration(self) -> float | None:
-        """Total time (s), or None for a csv profile that spans its whole file."""
-        return dict(self.params).get("duration")
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, **{k: (str(v) if isinstance(v, Path) else v) for k, v in self.params}}
-
-
-@dataclass(frozen=True)
-class VehicleClass:
-    """An AV class of Eq. 1-2: u = k_s·(gap − v·tau − delta) + k_v·(v_leader − v) + k_a·a.
-
-    ``K`` = (k_s 1/s², k_v 1/s, k_a −), ``tau`` s, ``delta`` m, ``a_min`` < 0 < ``a_max``
-    m/s², ``actuator_lag`` τ_a s (0: a = clip(u)), noise σ on the measured gap (m) and
-    speeds (m/s), drawn once per step.
-    """
-
-    name: str
-    K: tuple[float, float, float]
-    tau: float
-    delta: float
-    a_min: float
-    a_max: float
-    actuator_lag: float = 0.0
-    noise_gap: float = 0.0
-    noise_speed: float = 0.0
-
-    @property
-    def k_s(self) -> float:
-        return self.K[0]
-
-    @property
-    def k_v(self) -> float:
-        return self.K[1]
-
-    @property
-    def k_a(self) -> float:
-        return self.K[2]
-
-    def equilibrium_gap(self, speed: float) -> float:
-        """d* = v·τ* + δ* (m) at ``speed`` (m/s); arrays work elementwise."""
-        return speed * self.tau + self.delta
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"K": list(self.K), "tau": self.tau, "delta": self.delta, "a_min": self.a_min,
-                "a_max": self.a_max, "actuator_lag": self.actuator_lag,
-                "noise_gap": self.noise_gap, "noise_speed": self.noise_speed}
-
-
-@dataclass(frozen=True)
-class VehicleSpec:
-    """One AV follower: its class name and the scenarios (profile names) it trains on."""
-
-    name: str
-    class_name: str
-    train: tuple[str, ...]
+__all__ = ["PROFILE_KINDS", "MAX_SAMPLES_PER_RUN", "MIN_STEP_LENGTH", "MAX_NAME_LENGTH", "SPEED_KEYS", "EXTRA_TABLES",
+           "RECORDED_FORMATS", "ConfigError", "ProfileSpec", "VehicleClass", "VehicleSpec", "RecordedSpec",
+           "ExperimentConfig", "load_config", "name_problem", "recorded_stem"]
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """A parsed experiment; ``name`` is the file stem, ``config_hash`` a sha256 of its content."""
+    """A parsed experiment; ``name`` is the file stem, ``config_hash`` a sha256 of its content.
+
+    ``sim_hash``: a sha256 of the simulation part only (every table but ``model``,
+    ``federated``, ``replay`` and ``description``, plus csv profile bytes): what the datasets
+    depend on, recorded in their manifest so that stale data are refused.
+    """
 
     name: str
     path: Path
@@ -147,6 +66,10 @@ class ExperimentConfig:
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     config_hash: str = ""
     description: str = ""
+    recorded: RecordedSpec | None = None  # set: profiles/classes/vehicles/test are empty
+    platoons: dict[str, tuple[str, ...]] = field(default_factory=dict)  # sim.fleet: name -> followers, front first
+    fleet: Any = None  # sim.fleet.FleetInfo when the vehicles were drawn from a [fleet]
+    sim_hash: str = ""
 
     def vehicle_class(self, vehicle: str) -> VehicleClass:
         return self.classes[self.vehicles[vehicle].class_name]
@@ -162,173 +85,6 @@ class ExperimentConfig:
         return out
 
 
-class _Reader:
-    """Typed access to one TOML table with messages naming file and dotted key."""
-
-    def __init__(self, path: Path):
-        self.path = path
-
-    def fail(self, key: str, message: str) -> ConfigError:
-        return ConfigError(f"{self.path}: {key}: {message}")
-
-    def table(self, raw: dict, key: str) -> dict:
-        value = raw.get(key.rsplit(".", 1)[-1])
-        if not isinstance(value, dict):
-            raise self.fail(key, f"must be a table, got {_type_name(value)}")
-        return value
-
-    def number(self, value: Any, key: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(key, f"must be a number, got {_type_name(value)} {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise self.fail(key, f"must be finite, got {value}")
-        return value
-
-    def check_keys(self, raw: dict, allowed: set[str] | dict, prefix: str) -> None:
-        for key in raw:
-            if key not in allowed:
-                where = f"{prefix}.{key}" if prefix else key
-                raise self.fail(where, f"unknown key (allowed: {', '.join(sorted(allowed))})")
-
-
-def name_problem(name: Any) -> str | None:
-    """Why ``name`` cannot name a vehicle, class or scenario (None if it can)."""
-    if not isinstance(name, str) or not name:
-        return "must be a non-empty string"
-    if len(name) > MAX_NAME_LENGTH:
-        return f"is {len(name)} characters long, the limit is {MAX_NAME_LENGTH} (names name files)"
-    if not _NAME.fullmatch(name):
-        return ("names use ASCII letters, digits, '.', '-' and single '_', start with a letter or digit "
-                "and do not end with '_' (they name files <vehicle>__<scenario>.csv)")
-    return None
-
-
-def _shown(name: str) -> str:
-    """A name as it appears in a dotted key of a message (long names cut)."""
-    return name if len(name) <= 40 else f"{name[:40]}…"
-
-
-def _check_name(r: "_Reader", table: str, name: str) -> None:
-    problem = name_problem(name)
-    if problem:
-        raise r.fail(f"{table}.{_shown(name)}", f"bad name {_shown(name)!r}: {problem}")
-
-
-def _type_name(value: Any) -> str:
-    return "missing" if value is None else type(value).__name__
-
-
-def _positive(r: _Reader, value: float, key: str, *, strict: bool = True) -> float:
-    if (value <= 0) if strict else (value < 0):
-        raise r.fail(key, f"must be {'>' if strict else '>='} 0, got {value}")
-    return value
-
-
-def _parse_profile(r: _Reader, name: str, raw: Any) -> ProfileSpec:
-    prefix = f"profiles.{name}"
-    if not isinstance(raw, dict):
-        raise r.fail(prefix, f"must be a table, got {_type_name(raw)}")
-    kind = raw.get("kind")
-    if kind not in PROFILE_KINDS:
-        raise r.fail(f"{prefix}.kind", f"must be one of {', '.join(PROFILE_KINDS)}, got {kind!r}")
-    spec = _PROFILE_KEYS[kind]
-    r.check_keys(raw, {"kind", *spec}, prefix)
-    params: dict[str, Any] = {}
-    for key, (typ, default) in spec.items():
-        where = f"{prefix}.{key}"
-        if key not in raw:
-            if default is _REQUIRED:
-                raise r.fail(where, f"missing (required for kind {kind!r})")
-            params[key] = default
-            continue
-        value = raw[key]
-        if typ is float:
-            params[key] = _positive(r, r.number(value, where), where, strict=key in ("duration", "rate", "decel_rate", "accel_rate"))
-        elif not isinstance(value, str) or not value:
-            raise r.fail(where, f"must be a non-empty string, got {_type_name(value)} {value!r}")
-        else:
-            params[key] = value
-    for key in SPEED_KEYS:
-        if key in params and params[key] > LANE_SPEED:
-            raise r.fail(f"{prefix}.{key}", f"{params[key]} m/s is above the road's speed limit of {LANE_SPEED} m/s")
-    _check_profile_shape(r, prefix, kind, params)
-    if kind == "csv":
-        csv_path = Path(params["path"])
-        params["path"] = csv_path if csv_path.is_absolute() else (r.path.parent / csv_path)
-        if params["path"].is_dir():
-            raise r.fail(f"{prefix}.path", f"{params['path']} is a folder, not a CSV file")
-        if not params["path"].is_file():
-            raise r.fail(f"{prefix}.path", f"file not found: {params['path']}")
-    return ProfileSpec(name=name, kind=kind, params=tuple(sorted(params.items())), source=r.path)
-
-
-def _check_profile_shape(r: _Reader, prefix: str, kind: str, p: dict[str, Any]) -> None:
-    """Speeds ordered as the kind says and every phase fits inside ``duration``."""
-    if kind in ("decel", "accel"):
-        lower, higher = ("speed_end", "speed_start") if kind == "decel" else ("speed_start", "speed_end")
-        if not p[lower] < p[higher]:
-            raise r.fail(f"{prefix}.speed_end", f"{kind} needs {lower} < {higher}, got {p[lower]} and {p[higher]}")
-        end = p["start"] + abs(p["speed_end"] - p["speed_start"]) / p["rate"]
-        if end > p["duration"] + 1e-9:
-            raise r.fail(f"{prefix}.duration", f"the ramp ends at {end:g} s, after duration {p['duration']:g} s")
-    elif kind == "oscillation":
-        if not p["speed_low"] < p["speed_high"]:
-            raise r.fail(f"{prefix}.speed_low", f"must be < speed_high, got {p['speed_low']} and {p['speed_high']}")
-        span = p["speed_high"] - p["speed_low"]
-        end = p["cruise_before"] + span / p["decel_rate"] + p["hold_low"] + span / p["accel_rate"]
-        if end > p["duration"] + 1e-9:
-            raise r.fail(f"{prefix}.duration", f"the oscillation ends at {end:g} s, after duration {p['duration']:g} s")
-
-
-def _parse_class(r: _Reader, name: str, raw: Any) -> VehicleClass:
-    prefix = f"classes.{name}"
-    if not isinstance(raw, dict):
-        raise r.fail(prefix, f"must be a table, got {_type_name(raw)}")
-    required = ("K", "tau", "delta", "a_min", "a_max")
-    optional = ("actuator_lag", "noise_gap", "noise_speed")
-    r.check_keys(raw, {*required, *optional}, prefix)
-    for key in required:
-        if key not in raw:
-            raise r.fail(f"{prefix}.{key}", "missing")
-    K = raw["K"]
-    if not isinstance(K, list) or len(K) != 3:
-        raise r.fail(f"{prefix}.K", f"must be a list [k_s, k_v, k_a] of 3 numbers, got {K!r}")
-    gains = tuple(r.number(k, f"{prefix}.K[{i}]") for i, k in enumerate(K))
-    if gains[0] < 0 or gains[1] < 0:
-        raise r.fail(f"{prefix}.K", f"k_s and k_v must be >= 0, got {list(gains)}")
-    if gains[0] == 0 and gains[1] == 0:
-        raise r.fail(f"{prefix}.K", "k_s and k_v cannot both be 0 (the follower would ignore its leader)")
-    if gains[2] >= 1:
-        raise r.fail(f"{prefix}.K[2]", f"k_a must be < 1 (a = u/(1 − k_a) has no solution otherwise), got {gains[2]}")
-    num = {k: r.number(raw[k], f"{prefix}.{k}") for k in (*required[1:], *[o for o in optional if o in raw])}
-    _positive(r, num["tau"], f"{prefix}.tau")
-    _positive(r, num["delta"], f"{prefix}.delta", strict=False)
-    if num["a_min"] >= 0:
-        raise r.fail(f"{prefix}.a_min", f"must be < 0, got {num['a_min']}")
-    if num["a_max"] <= 0:
-        raise r.fail(f"{prefix}.a_max", f"must be > 0, got {num['a_max']}")
-    for key in optional:
-        if key in num:
-            _positive(r, num[key], f"{prefix}.{key}", strict=False)
-    return VehicleClass(name=name, K=gains, tau=num["tau"], delta=num["delta"], a_min=num["a_min"],
-                        a_max=num["a_max"], actuator_lag=num.get("actuator_lag", 0.0),
-                        noise_gap=num.get("noise_gap", 0.0), noise_speed=num.get("noise_speed", 0.0))
-
-
-def _names(r: _Reader, value: Any, key: str, known: dict, *, allow_empty: bool) -> tuple[str, ...]:
-    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-        raise r.fail(key, f"must be a list of profile names, got {value!r}")
-    if not value and not allow_empty:
-        raise r.fail(key, "must name at least one scenario")
-    if len(set(value)) != len(value):
-        raise r.fail(key, f"names a scenario twice: {value}")
-    for v in value:
-        if v not in known:
-            raise r.fail(key, f"scenario {v!r} is not defined under [profiles] (defined: {', '.join(known)})")
-    return tuple(value)
-
-
 def load_config(path: str | Path) -> ExperimentConfig:
     """Parse and validate one experiment file (see docs/ARCHITECTURE.md)."""
     path = Path(path)
@@ -341,7 +97,8 @@ def load_config(path: str | Path) -> ExperimentConfig:
         raw = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", *EXTRA_TABLES}
+    top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", "recorded", "platoons",
+           "fleet", *EXTRA_TABLES}
     r.check_keys(raw, top, "")
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -357,13 +114,22 @@ def load_config(path: str | Path) -> ExperimentConfig:
     if not isinstance(description, str):
         raise r.fail("description", f"must be a string, got {_type_name(description)}")
 
+    extra = {key: r.table(raw, key) for key in EXTRA_TABLES if key in raw}
+    if "recorded" in raw:
+        recorded = _parse_recorded(r, raw, step_length)
+        return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length, profiles={},
+                                classes={}, vehicles={}, test=(), extra=extra,
+                                config_hash=_config_hash(raw, {}, recorded), description=description,
+                                recorded=recorded, sim_hash=_config_hash(_sim_part(raw), {}, recorded))
     for key in ("profiles", "classes", "vehicles"):
+        if key != "profiles" and "fleet" in raw and key not in raw:
+            continue  # a [fleet] draws them (sim.fleet)
         if key not in raw:
             raise r.fail(key, "missing")
         if not r.table(raw, key):
             raise r.fail(key, "must define at least one entry")
     for key in ("profiles", "classes", "vehicles"):
-        for name in raw[key]:
+        for name in raw.get(key, {}):
             _check_name(r, key, name)
     profiles = {n: _parse_profile(r, n, v) for n, v in raw["profiles"].items()}
     for name, spec in profiles.items():
@@ -376,9 +142,9 @@ def load_config(path: str | Path) -> ExperimentConfig:
         if samples > MAX_SAMPLES_PER_RUN:
             raise r.fail(f"profiles.{name}.duration", f"{spec.duration:g} s gives {samples:.3g} samples at step_length "
                          f"{step_length} s, above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
-    classes = {n: _parse_class(r, n, v) for n, v in raw["classes"].items()}
+    classes = {n: _parse_class(r, n, v) for n, v in raw.get("classes", {}).items()}
     vehicles: dict[str, VehicleSpec] = {}
-    for name, v in raw["vehicles"].items():
+    for name, v in raw.get("vehicles", {}).items():
         prefix = f"vehicles.{name}"
         if not isinstance(v, dict):
             raise r.fail(prefix, f"must be a table, got {_type_name(v)}")
@@ -389,19 +155,83 @@ def load_config(path: str | Path) -> ExperimentConfig:
         train = _names(r, v.get("train"), f"{prefix}.train", profiles, allow_empty=False)
         vehicles[name] = VehicleSpec(name=name, class_name=cls, train=train)
     test = _names(r, raw.get("test", []), "test", profiles, allow_empty=True)
-    extra = {}
-    for key in EXTRA_TABLES:
-        if key in raw:
-            extra[key] = r.table(raw, key)
+    fleet = platoons = None
+    if "fleet" in raw or "platoons" in raw:
+        from sim.fleet import expand_fleet, parse_platoons
+        if "fleet" in raw:
+            fleet = expand_fleet(r, r.table(raw, "fleet"), profiles, classes, vehicles, step_length)
+        platoons = parse_platoons(r, raw.get("platoons", {}), vehicles, classes)
     return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length,
                             profiles=profiles, classes=classes, vehicles=vehicles, test=test,
-                            extra=extra, config_hash=_config_hash(raw, profiles), description=description)
+                            extra=extra, config_hash=_config_hash(raw, profiles), description=description,
+                            platoons=platoons or {}, fleet=fleet, sim_hash=_config_hash(_sim_part(raw), profiles))
 
 
-def _config_hash(raw: dict, profiles: dict[str, ProfileSpec]) -> str:
-    """sha256 of the parsed config (canonical JSON) plus the bytes of every csv profile it reads."""
+def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
+    """``[recorded]``: format, train/test file lists (relative to the config), optional vehicles."""
+    mixed = [k for k in ("profiles", "classes", "vehicles", "test", "fleet", "platoons") if k in raw]
+    if mixed:
+        raise r.fail("recorded", f"an experiment on recorded data has no {', '.join(mixed)} "
+                                 f"(its vehicles are the recorded cars, its scenarios the files; put test files in recorded.test)")
+    rec = r.table(raw, "recorded")
+    r.check_keys(rec, {"format", "train", "test", "vehicles"}, "recorded")
+    fmt = rec.get("format")
+    if fmt not in RECORDED_FORMATS:
+        raise r.fail("recorded.format", f"must be one of {', '.join(RECORDED_FORMATS)}, got {fmt!r}")
+    if abs(step_length - RECORDED_STEP[fmt]) > 1e-12:
+        raise r.fail("step_length", f"must be {RECORDED_STEP[fmt]} s (the {fmt} recording's step), got {step_length}")
+    files: dict[str, tuple[Path, ...]] = {}
+    for role in ("train", "test"):
+        key = f"recorded.{role}"
+        value = rec.get(role, [] if role == "test" else None)
+        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+            raise r.fail(key, f"must be a list of file paths, got {_type_name(value)} {value!r}")
+        if role == "train" and not value:
+            raise r.fail(key, "must name at least one file")
+        paths = []
+        for i, v in enumerate(value):
+            p = Path(v)
+            p = p if p.is_absolute() else r.path.parent / p
+            if not p.is_file():
+                raise r.fail(f"{key}[{i}]", f"file not found: {p}")
+            paths.append(p)
+        files[role] = tuple(paths)
+    stems = [recorded_stem(p) for p in (*files["train"], *files["test"])]
+    dup = sorted({s for s in stems if stems.count(s) > 1})
+    if dup:
+        where = "recorded.test" if set(dup) & {recorded_stem(p) for p in files["test"]} else "recorded.train"
+        raise r.fail(where, f"names file(s) {dup} twice (a file is either training or test data, once)")
+    vehicles = rec.get("vehicles")
+    if vehicles is not None:
+        if not isinstance(vehicles, list) or not vehicles or not all(isinstance(v, str) and v for v in vehicles):
+            raise r.fail("recorded.vehicles", f"must be a non-empty list of car names, got {vehicles!r}")
+        if len(set(vehicles)) != len(vehicles):
+            raise r.fail("recorded.vehicles", f"names a car twice: {vehicles}")
+        vehicles = tuple(vehicles)
+    return RecordedSpec(format=fmt, train=files["train"], test=files["test"], vehicles=vehicles)
+
+
+def recorded_stem(path: Path) -> str:
+    """A recorded file's scenario key: its name without ``.gz`` and ``.csv``."""
+    name = path.name
+    for suffix in (".csv.gz", ".csv"):
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return path.stem
+
+
+def _sim_part(raw: dict) -> dict:
+    """The tables that decide the datasets: everything but [model], [federated], [replay] and the description."""
+    return {k: v for k, v in raw.items() if k not in (*EXTRA_TABLES, "description")}
+
+
+def _config_hash(raw: dict, profiles: dict[str, ProfileSpec], recorded: RecordedSpec | None = None) -> str:
+    """sha256 of the parsed config (canonical JSON) plus the bytes of every csv profile / recorded file it reads."""
     h = hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode())
     for name in sorted(profiles):
         if profiles[name].kind == "csv":
             h.update(Path(profiles[name].get("path")).read_bytes())
+    if recorded is not None:
+        for p in (*recorded.train, *recorded.test):
+            h.update(Path(p).read_bytes())
     return h.hexdigest()

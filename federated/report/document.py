@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sim.atomic import write_atomic
 
-from federated.report import replay_sections, train_sections, uncertainty_sections
+from federated.report import privacy_sections, replay_sections, train_sections, uncertainty_sections
 from federated.report.results import ExperimentResults
 
 Section = Callable[[ExperimentResults], "str | None"]
@@ -28,6 +28,7 @@ SECTIONS: tuple[Section, ...] = (
     uncertainty_sections.section_uncertainty,
     uncertainty_sections.section_uncertainty_targets,
     uncertainty_sections.section_uncertainty_sharing,
+    privacy_sections.section_privacy,
     replay_sections.section_replay,
     replay_sections.section_stability,
     train_sections.section_figures,
