@@ -43,11 +43,12 @@ from federated.federation.runners import run_federation
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import GPDriverModel, save_model
 from federated.model.scoring import predicted_speed, rmse
+from federated.model.uncertainty import score_models
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.pipelines import recorded
 from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import record_text, rounded
-from federated.report import figures
+from federated.report import figures, uncertainty_figures
 from federated.report.document import write_report
 
 log = logging.getLogger("federated.pipelines.train")
@@ -179,8 +180,11 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
         scores, traces = evaluate(outcome, data)
         arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
         record = metrics_record(setup, data, outcome, scores, privacy_record(setup, data, arrays))
+        uncertainty, bands = score_models(outcome.models, data, setup.fed.seed)  # NLPD, coverage, rollout bands
+        record = {**record, "uncertainty": rounded(uncertainty)}
         metrics_text = record_text(record)
         pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
+        pngs.update(uncertainty_figures.render_all(data, record["uncertainty"], bands, setup.features.dynamic))
     with staged_outputs(out) as stage:
         write_outputs(setup, stage, outcome.models, pngs, metrics_text)
     return out
