@@ -264,3 +264,15 @@ def test_bad_input_is_one_message_naming_the_file(write_config, results_dir, cap
     assert federated_cli(["replay", str(config)]) == 2
     assert f"files.TESLA_MODELS__{TEST_STEM}.csv.segment: must be an integer >= 0" in capsys.readouterr().err
     assert not (results_dir / "unprepared" / "replay.json").exists()
+
+
+def test_calibrated_table_shows_each_cars_platoon_verdict_from_replay_json(experiment):
+    from federated.report.recorded_sections import section_calibrated
+
+    text = section_calibrated(ExperimentResults(experiment.exp_dir))
+    cars = experiment.record["string_stability"]["cars"]
+    assert cars and "run `make replay`" not in text
+    for car, entry in cars.items():
+        e = entry["empirical"]
+        verdict = "stable" if e["string_stable"] else "**unstable**"
+        assert f"{verdict} (ratio {e['amplitude_ratio']:.3g})" in text, car

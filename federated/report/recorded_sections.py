@@ -74,8 +74,8 @@ def section_recorded_scores(results: ExperimentResults) -> str | None:
 
 def _empirical(results: ExperimentResults, car: str) -> str:
     replay = results.replay or {}
-    learned = (replay.get("string_stability") or {}).get("learned") or {}
-    entry = (learned.get("calibrated") or {}).get(car)
+    cars = (replay.get("string_stability") or {}).get("cars") or {}  # federated.replay.recorded_stability
+    entry = (cars.get(car) or {}).get("empirical")
     if not isinstance(entry, dict) or "string_stable" not in entry:
         return "— (run `make replay`)"
     ratio = entry.get("amplitude_ratio")
