@@ -47,6 +47,7 @@ from federated.pipelines.privacy_sweep import privacy_record
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.records import record_text, rounded
 from federated.report import figures
+from federated.report.fleet_figures import FIGURE as CURVES_FIGURE, learning_curve_figure
 from federated.report.document import write_report
 
 log = logging.getLogger("federated.pipelines.train")
@@ -134,7 +135,14 @@ def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcom
         "rounds": outcome.histories,
         "data": {k: data.manifest.get(k) for k in ("config_hash", "seed", "sumo_version", "sim_hash")},
         "model_hash": setup.model_hash,
+        **({"fleet": fleet_record(setup)} if setup.experiment.fleet is not None else {}),
     })
+
+
+def fleet_record(setup: TrainSetup) -> dict:
+    """metrics.json ``fleet`` (a [fleet] config only): its families and every vehicle's family."""
+    info = setup.experiment.fleet.as_dict()
+    return {"families": info["families"], "vehicle_family": info["vehicle_family"]}
 
 
 def model_about(setup: TrainSetup, method: str, vehicle: str) -> dict:
@@ -172,6 +180,8 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
     record = metrics_record(setup, data, outcome, scores, privacy_record(setup, data, arrays))
     metrics_text = record_text(record)
     pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
+    if (curves_png := learning_curve_figure(record)) is not None:  # a fleet: rmse vs minutes of data
+        pngs[CURVES_FIGURE] = curves_png
     with staged_outputs(out) as stage:
         write_outputs(setup, stage, outcome.models, pngs, metrics_text)
     return out

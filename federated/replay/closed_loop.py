@@ -6,7 +6,8 @@ profile, road, step, initial speed and initial gap = the true class's equilibriu
 v₀·τ* + δ*):
 
 - truth: the vehicle's class through ``sim.controllers.LinearACC``, with the dataset's
-  noise seed (``sim.generate.pair_seed``), i.e. the recorded run itself, re-driven;
+  noise seed (``sim.generate.pair_seed``), i.e. the recorded run itself, re-driven; a
+  native class (``model = "sumo"``) is stepped by SUMO itself (:mod:`federated.replay.truth`);
 - replay: the learned model through :class:`federated.replay.learned_controller.LearnedController`.
 
 Metrics per method / vehicle / scenario (``results/<exp>/replay.json``), SI units:
@@ -35,7 +36,9 @@ leader-speed → speed map) has no dynamics to test and is skipped.
 ``[replay]`` table of the config (all optional): ``methods`` (list; default every method
 with models), ``platoon_size`` (8), ``settle`` (s, 10), ``tail`` (s, 60),
 ``stability_scenario`` (profile name), ``tolerance`` (0.01: a ratio ≤ 1.01 is not
-amplifying).
+amplifying), ``sample`` (replay a seeded, family-stratified sample of that many vehicles,
+:mod:`federated.replay.sample`; only their classes' platoons run; replay.json then has
+``"sample"``).
 """
 from __future__ import annotations
 
@@ -64,7 +67,9 @@ from federated.model.driver_model import load_model
 from federated.records import rounded
 from federated.replay.learned_controller import LearnedController
 from federated.replay.safety import replay_metrics, safety_metrics
+from federated.replay.sample import replay_vehicles, vehicle_families
 from federated.replay.settings import ReplaySettings, parse_replay
+from federated.replay.truth import is_native, native_platoon, native_run, start_gap
 
 log = logging.getLogger("federated.replay.closed_loop")
 
@@ -91,8 +96,9 @@ def _changed_keys(metrics_path: Path, setup: TrainSetup) -> str:
 
 
 def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...] | None,
-                setup: TrainSetup | None = None) -> dict[str, dict[str, Any]]:
-    """``{method: {vehicle: model}}`` from ``models/<method>/<vehicle>.pt``; every vehicle must be there.
+                setup: TrainSetup | None = None, vehicles=None) -> dict[str, dict[str, Any]]:
+    """``{method: {vehicle: model}}`` from ``models/<method>/<vehicle>.pt``; every vehicle
+    (of ``vehicles``, default all) must be there.
 
     Each file must belong to this experiment, vehicle and method and, given ``setup``, to
     the config as it is now (its ``sim_hash`` and ``model_hash``); else a ReplayError names
@@ -115,7 +121,7 @@ def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...
     out: dict[str, dict[str, Any]] = {}
     for method in ordered_methods(chosen):
         out[method] = {}
-        for vehicle in exp.vehicles:
+        for vehicle in (exp.vehicles if vehicles is None else vehicles):
             path = models_dir / method / f"{vehicle}.pt"
             if not path.is_file():
                 raise ReplayError(f"{path}: model file missing (method {method!r}, vehicle {vehicle!r}; "
@@ -221,7 +227,8 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
         raise NothingToReplay(f"{exp.path}: test = []: no test scenarios, nothing to replay "
                               "(replay.json and the report left as they were)")
     exp_dir = results_dir() / exp.name
-    models = load_models(exp_dir / "models", exp, settings.methods, setup)
+    chosen = replay_vehicles(exp, settings.sample)
+    models = load_models(exp_dir / "models", exp, settings.methods, setup, chosen)
     if before_runs is not None:
         before_runs()
     dt = exp.step_length
@@ -232,19 +239,22 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
     any_model = next(iter(next(iter(models.values())).values()))
     preset = any_model.features.preset
     dynamic_methods = [m for m, per_v in models.items() if all(mod.features.dynamic for mod in per_v.values())]
-    runs = len(exp.vehicles) * len(exp.test) * (1 + len(models))
-    checks = len(exp.classes) + len(dynamic_methods) * len(exp.vehicles)
+    class_names = exp.classes if settings.sample is None else list(dict.fromkeys(exp.vehicles[v].class_name
+                                                                                 for v in chosen))
+    runs = len(chosen) * len(exp.test) * (1 + len(models))
+    checks = len(class_names) + len(dynamic_methods) * len(chosen)
     bar = tqdm(total=runs + checks, desc=f"{exp.name} replay", unit="run", disable=not progress, file=sys.stderr)
 
     truth_metrics: dict = {}
     replay: dict = {m: {} for m in models}
     traces: dict = {}
-    for vehicle in exp.vehicles:
+    for vehicle in chosen:
         vc = exp.vehicle_class(vehicle)
         for scenario, leader in leaders.items():
-            gap0 = float(vc.equilibrium_gap(float(leader[0])))
+            gap0 = start_gap(vc, leader[0])
             seed = pair_seed(exp.seed, vehicle, scenario)  # the dataset's seed: truth run = recorded run
-            truth = drive(leader, vehicle, LinearACC(vc, seed=seed), gap0, dt, seed)
+            truth = (native_run(leader, vehicle, vc, dt, seed) if is_native(vc)
+                     else drive(leader, vehicle, LinearACC(vc, seed=seed), gap0, dt, seed))
             bar.update()
             truth_metrics.setdefault(vehicle, {})[scenario] = safety_metrics(truth)
             trace = {"leader": {"speed": leader}, "true": {"speed": truth.speed[:, 0], "gap": truth.gap[:, 0]}}
@@ -268,16 +278,27 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
             return {"error": str(exc), "string_stable": False}
         return result.as_dict()
 
+    def native(vc) -> dict:
+        try:
+            return native_platoon(stab_leader, vc, step_length=dt, measure_from=stab_start,
+                                  followers=settings.platoon_size, seed=exp.seed, tolerance=settings.tolerance)
+        except SimulationError as exc:
+            return {"error": str(exc), "string_stable": False}
+
     classes: dict = {}
-    for name, vc in exp.classes.items():
-        classes[name] = {"parameters": vc.as_dict(), "analytic": class_stability(vc).as_dict(),
-                         "empirical": platoon(LinearACC(noise_free(vc)))}
+    for name in class_names:
+        vc = exp.classes[name]
+        if is_native(vc):  # no transfer function: the platoon SUMO steps is the verdict
+            classes[name] = {"parameters": vc.as_dict(), "analytic": None, "empirical": native(vc)}
+        else:
+            classes[name] = {"parameters": vc.as_dict(), "analytic": class_stability(vc).as_dict(),
+                             "empirical": platoon(LinearACC(noise_free(vc)))}
         bar.update()
     learned: dict = {}
     for method in dynamic_methods:
         for vehicle, model in models[method].items():
             vc = exp.vehicle_class(vehicle)
-            entry = platoon(LearnedController(model), float(vc.equilibrium_gap(float(stab_leader[0]))))
+            entry = platoon(LearnedController(model), start_gap(vc, stab_leader[0]))
             true_verdict = classes[vc.name]["empirical"]["string_stable"]
             entry.update({"class": vc.name, "true_string_stable": true_verdict,
                           "matches_true": entry["string_stable"] == true_verdict})
@@ -294,7 +315,8 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
         "seed": exp.seed,
         "sumo_version": _sumo_version(),
         "methods": list(models),
-        "vehicles": {v: {"class": s.class_name, "train": list(s.train)} for v, s in exp.vehicles.items()},
+        "vehicles": {v: {"class": exp.vehicles[v].class_name, "train": list(exp.vehicles[v].train)} for v in chosen},
+        **({"sample": sample_record(exp, chosen)} if settings.sample is not None else {}),
         "scenarios": list(exp.test),
         "initial_gap": "the true class's equilibrium gap v0*tau + delta, both runs",
         "replay": replay,
@@ -310,6 +332,16 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
         },
     })
     return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces)
+
+
+def sample_record(exp: ExperimentConfig, chosen: tuple[str, ...]) -> dict:
+    """replay.json ``sample``: fleet size, the sample's size and its vehicles per family."""
+    families = vehicle_families(exp)
+    by_family: dict = {}
+    for v in chosen:
+        by_family.setdefault(families[v], []).append(v)
+    return {"fleet_size": len(exp.vehicles), "size": len(chosen), "stratified_by": "family",
+            "families": {f: vs for f, vs in sorted(by_family.items())}}
 
 
 def _sumo_version() -> str:

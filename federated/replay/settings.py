@@ -2,7 +2,8 @@
 
 ``methods`` (list; default every method with models), ``platoon_size`` (8), ``settle``
 (s, 10), ``tail`` (s, 60), ``stability_scenario`` (profile name), ``tolerance`` (0.01: a
-ratio ≤ 1.01 is not amplifying). Errors are ``sim.config.ConfigError`` naming the file
+ratio ≤ 1.01 is not amplifying), ``sample`` (replay this many vehicles, a seeded sample
+stratified by family; default all). Errors are ``sim.config.ConfigError`` naming the file
 and the key. Sizes are bounded by ``sim.config.MAX_SAMPLES_PER_RUN``: ``settle`` and
 ``tail`` each, and the platoon run's vehicle-samples, platoon_size × (settle + scenario +
 tail) / step_length.
@@ -27,6 +28,7 @@ class ReplaySettings:
     tail: float = 60.0
     stability_scenario: str | None = None
     tolerance: float = EMPIRICAL_TOLERANCE
+    sample: int | None = None  # vehicles replayed (federated.replay.sample); None: all
 
 
 def parse_replay(raw: dict | None, exp: ExperimentConfig) -> ReplaySettings:
@@ -54,6 +56,9 @@ def parse_replay(raw: dict | None, exp: ExperimentConfig) -> ReplaySettings:
     size = raw.get("platoon_size", d.platoon_size)
     if isinstance(size, bool) or not isinstance(size, int) or size < 1:
         raise ConfigError(f"{path}: replay.platoon_size: must be an integer >= 1, got {size!r}")
+    sample = raw.get("sample", d.sample)
+    if sample is not None and (isinstance(sample, bool) or not isinstance(sample, int) or sample < 1):
+        raise ConfigError(f"{path}: replay.sample: must be an integer >= 1 (vehicles replayed), got {sample!r}")
     scenario = raw.get("stability_scenario", d.stability_scenario)
     if scenario is not None and scenario not in exp.profiles:
         raise ConfigError(f"{path}: replay.stability_scenario: unknown profile {scenario!r} "
@@ -71,4 +76,4 @@ def parse_replay(raw: dict | None, exp: ExperimentConfig) -> ReplaySettings:
         raise ConfigError(f"{path}: replay.platoon_size: {size} followers × (settle + {name} + tail) gives {samples:.3g} "
                           f"vehicle-samples, above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
     return ReplaySettings(methods=methods, platoon_size=size, settle=settle, tail=tail, stability_scenario=scenario,
-                          tolerance=number("tolerance", 0.0, False))
+                          tolerance=number("tolerance", 0.0, False), sample=sample)

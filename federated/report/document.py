@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sim.atomic import write_atomic
 
-from federated.report import privacy_sections, replay_sections, train_sections
+from federated.report import fleet_sections, privacy_sections, replay_sections, train_sections
 from federated.report.results import ExperimentResults
 
 Section = Callable[[ExperimentResults], "str | None"]
@@ -24,8 +24,10 @@ SECTIONS: tuple[Section, ...] = (
     train_sections.section_paper,
     train_sections.section_targets,
     train_sections.section_findings,
+    fleet_sections.section_learning_curves,
     train_sections.section_rounds,
     privacy_sections.section_privacy,
+    fleet_sections.section_replay_sample,
     replay_sections.section_replay,
     replay_sections.section_stability,
     train_sections.section_figures,

@@ -38,8 +38,13 @@ def _grid(n: int, title: str):
     return fig, axes[:, 0]
 
 
+#: Vehicles drawn in the per-vehicle figures (a fleet shows its first few; its learning curves are
+#: in ``learning_curves.png``, federated.report.fleet_figures).
+MAX_VEHICLES = 6
+
+
 def training_figure(data) -> bytes:
-    vehicles = list(data.vehicles)
+    vehicles = list(data.vehicles)[:MAX_VEHICLES]
     fig, axes = _grid(len(vehicles), f"{data.experiment}: training scenarios")
     for ax, v in zip(axes, vehicles):
         offset = 0.0
@@ -58,7 +63,7 @@ def training_figure(data) -> bytes:
 
 def prediction_figure(data, traces: dict, scenario: str, methods: tuple[str, ...], title: str) -> bytes | None:
     shown = [m for m in methods if m in traces]
-    vehicles = [v for v in data.vehicles if scenario in data.vehicles[v].test]
+    vehicles = [v for v in data.vehicles if scenario in data.vehicles[v].test][:MAX_VEHICLES]
     if not shown or not vehicles:
         return None
     fig, axes = _grid(len(vehicles), f"{data.experiment}: {title} on '{scenario}'")
