@@ -7,8 +7,7 @@ PY := $(VENV)/bin/python
 # Extras installed by every target: the test tools and the Flower runner (its tests run in CI).
 # A lighter install without Flower: make setup EXTRAS=test
 EXTRAS ?= test,flower
-# exp4_fleet.toml has no learning tables yet: only its data part (make scenarios CONFIG=scenarios/exp4_fleet.toml)
-CONFIG ?= $(filter-out scenarios/exp4_fleet.toml,$(sort $(wildcard scenarios/*.toml)))
+CONFIG ?= $(sort $(wildcard scenarios/*.toml))
 # Scenario sweep: worker processes (default all cores); RUNNER=ray runs the batches on Ray.
 JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
