@@ -1,11 +1,12 @@
 """Training at fleet scale (results/bench/fleet.json): 1000 vehicles × 10³ points.
 
 - **In-process round vs pooled budget.** One federated round (Alg. 1, in-process runner,
-  FedAvg, per-round loss evaluation included) of V = 1000 vehicles × U local steps
-  against one pooled model taking the same U·V minibatch steps of the same b on all
-  V·10³ points (as ``training.json``), alternated ``REPEATS`` times so both arms see the
-  same load; medians. Target: federated ≤ 1.5 × pooled. A round with V/4 vehicles
-  checks that the cost is linear in V (``linearity`` = full / (4 × quarter), ≈ 1).
+  FedAvg, per-round loss evaluation included) of V = 1000 vehicles × U = 20 local steps
+  (as ``training.json``) against one pooled model taking the same U·V minibatch steps of
+  the same b on all V·10³ points; a round of V/4 vehicles checks that the cost is linear
+  in V (``linearity`` = full / (4 × quarter), ≈ 1). The three arms alternate
+  ``REPEATS`` times; medians of CPU seconds (``time.process_time``, one thread: the
+  machine is shared, wall time is recorded beside). Target: federated ≤ 1.5 × pooled.
 - **Peak RSS** of this process (``ru_maxrss``) after both arms, target ≤ 4 GiB.
 - **Flower's simulation engine with 1000 virtual nodes** (one per vehicle; SUMO-generated
   one-cruise datasets in a temporary results folder, trivial local work U = 1, b = 8)
@@ -40,7 +41,7 @@ from benchmarks.bench_training import _template, synthetic_fleet
 
 VEHICLES = 1000
 POINTS = 1000
-LOCAL_STEPS = 5
+LOCAL_STEPS = 20
 BATCH = 128
 REPEATS = 3
 TARGET_RATIO = 1.5
@@ -49,24 +50,32 @@ FLOWER_NODES = 1000
 FLOWER_ROUNDS = 1
 
 
-def _round_vs_pooled(fleet, settings) -> tuple[list[float], list[float]]:
-    """Seconds of one federated round and of the pooled model's U·V steps, ``REPEATS`` times interleaved."""
+def _arms(fleet, settings) -> dict[str, list[tuple[float, float]]]:
+    """(CPU s, wall s) of a federated round of the fleet, of its quarter, and of the pooled
+    model's U·V steps, ``REPEATS`` times interleaved."""
     template = _template()
     clients = [VehicleClient(f"v{i:04d}", template, z, t, settings) for i, (z, t) in enumerate(fleet)]
     strategy = FedAvg(template.get_shared(), template.param_bounds())
     pooled = _template()
     z = np.concatenate([f[0] for f in fleet])
     t = np.concatenate([f[1] for f in fleet])
-    params = template.get_shared()
-    fed, pool = [], []
+    params = {"full": template.get_shared(), "quarter": template.get_shared()}
+    fleets = {"full": clients, "quarter": clients[: len(clients) // 4]}
+    out: dict[str, list[tuple[float, float]]] = {"full": [], "quarter": [], "pooled": []}
+
+    def timed(fn) -> tuple[float, float]:
+        cpu, wall = time.process_time(), time.perf_counter()
+        fn()
+        return time.process_time() - cpu, time.perf_counter() - wall
+
     for r in range(REPEATS):
-        start = time.perf_counter()
-        params, _ = run_round(clients, params, strategy, r)
-        fed.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        sgd_steps(pooled, z, t, settings.local_steps * len(fleet), settings.sgd, seed=r)
-        pool.append(time.perf_counter() - start)
-    return fed, pool
+        for arm in ("full", "quarter"):
+            def one_round(arm=arm, r=r):
+                params[arm], _ = run_round(fleets[arm], params[arm], strategy, r)
+            out[arm].append(timed(one_round))
+        out["pooled"].append(timed(lambda r=r: sgd_steps(pooled, z, t, settings.local_steps * len(fleet),
+                                                         settings.sgd, seed=r)))
+    return out
 
 
 def _peak_rss_gib() -> float:
@@ -120,9 +129,9 @@ def main(out_dir: Path) -> dict:
     torch.set_num_threads(1)
     fleet = synthetic_fleet(VEHICLES, POINTS)
     settings = ClientSettings(local_steps=LOCAL_STEPS, sgd=SGDSettings(lr=0.05, batch_size=BATCH), seed=0)
-    fed, pool = _round_vs_pooled(fleet, settings)
-    quarter, _ = _round_vs_pooled(fleet[: VEHICLES // 4], settings)
-    fed_s, pool_s, quarter_s = statistics.median(fed), statistics.median(pool), statistics.median(quarter)
+    arms = _arms(fleet, settings)
+    cpu = {k: statistics.median(c for c, _ in v) for k, v in arms.items()}
+    wall = {k: statistics.median(w for _, w in v) for k, v in arms.items()}
     rss = _peak_rss_gib()
     result = {
         "benchmark": "fleet",
@@ -132,13 +141,15 @@ def main(out_dir: Path) -> dict:
         "batch_size": BATCH,
         "repeats": REPEATS,
         "gradient_steps_each_arm": LOCAL_STEPS * VEHICLES,
-        "federated_round_s": fed_s,
-        "pooled_budget_s": pool_s,
-        "ratio_federated_over_pooled": fed_s / pool_s,
+        "federated_round_cpu_s": cpu["full"],
+        "pooled_budget_cpu_s": cpu["pooled"],
+        "ratio_federated_over_pooled": cpu["full"] / cpu["pooled"],
         "target_ratio": TARGET_RATIO,
-        "target_met": fed_s / pool_s <= TARGET_RATIO,
-        "quarter_fleet_round_s": quarter_s,
-        "linearity_full_over_4x_quarter": fed_s / (4 * quarter_s),
+        "target_met": cpu["full"] / cpu["pooled"] <= TARGET_RATIO,
+        "quarter_fleet_round_cpu_s": cpu["quarter"],
+        "linearity_full_over_4x_quarter": cpu["full"] / (4 * cpu["quarter"]),
+        "wall_s": wall,
+        "ratio_wall": wall["full"] / wall["pooled"],
         "peak_rss_gib": rss,
         "target_rss_gib": TARGET_RSS_GIB,
         "rss_met": rss <= TARGET_RSS_GIB,

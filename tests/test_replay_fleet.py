@@ -21,6 +21,7 @@ from federated.model.driver_model import save_model
 from federated.replay.sample import replay_vehicles
 from federated.replay.truth import native_run, start_gap
 from federated.report.fleet_sections import section_replay_sample
+from federated.report.replay_sections import section_stability
 from federated.report.results import ExperimentResults
 from sim.__main__ import main as sim_cli
 from sim.config import load_config
@@ -163,6 +164,8 @@ def test_report_counts_sample_collisions(fleet):
     text = section_replay_sample(ExperimentResults(fleet.exp_dir))
     assert "2 of 6 vehicles" in text and "| true controller | 0 (0) | 0 (0) | 0 (0) |" in text
     assert "| `local_mean` |" in text
+    stability = section_stability(ExperimentResults(fleet.exp_dir))
+    assert "| SUMO IDM |" in stability
 
 
 def test_bad_sample_value_names_key(fleet, tmp_path, capsys, monkeypatch):
@@ -171,3 +174,23 @@ def test_bad_sample_value_names_key(fleet, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("DRIVEFED_RESULTS", str(fleet.exp_dir.parent))
     assert federated_cli(["replay", str(bad)]) == 2
     assert "replay.sample" in capsys.readouterr().err
+
+
+def test_exp4_ships_a_fleet_with_learning_and_replay_tables():
+    """scenarios/exp4_fleet.toml: ≥ 200 vehicles, ≥ 3 families (one SUMO-native), the methods the
+    learning curves compare, and a replay sample that covers every family."""
+    from pathlib import Path
+
+    from federated.replay.settings import parse_replay
+
+    path = Path(__file__).resolve().parents[1] / "scenarios" / "exp4_fleet.toml"
+    setup = load_setup(path)
+    exp = setup.experiment
+    families = {name: model for name, _, model, _ in exp.fleet.families}
+    assert len(exp.vehicles) >= 200 and len(families) >= 3 and "sumo" in families.values()
+    assert setup.model.preset == "dynamic"
+    assert {"local", "pooled", "federated", "federated_mean", "personalized", "personalized_mean"} <= set(setup.model.methods)
+    settings = parse_replay(exp.extra.get("replay"), exp)
+    chosen = replay_vehicles(exp, settings.sample)
+    fleet_of = dict(exp.fleet.vehicle_family)
+    assert len(chosen) == settings.sample and {fleet_of[v] for v in chosen} == set(families)

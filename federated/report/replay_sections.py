@@ -160,6 +160,10 @@ def section_stability(results: ExperimentResults) -> str | None:
     for name, c in st["classes"].items():
         p, a, e = c["parameters"], c["analytic"], c["empirical"]
         ratio = e.get("amplitude_ratio")
+        if a is None:  # a SUMO-native class: no transfer function, the empirical platoon only
+            out.append(f"| {name} | SUMO {p['car_follow_model']} | {_num(p.get('tau'))} | – | – | – | – | "
+                       f"{_num(ratio)} | {_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+            continue
         peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
         out.append(f"| {name} | {p['K']} | {p['tau']:g} | {p['actuator_lag']:g} | {peak} | "
                    f"{_num(a['peak_frequency'], 3)} | {_yes(a['string_stable'])} | {_num(ratio)} | "
