@@ -54,6 +54,20 @@ def section_learning_curves(results: ExperimentResults) -> str | None:
         out.append(f"| {t.family} | `{t.personalized}` vs `{t.local}`, `{t.pooled}` | {_fmt(t.worst_local_ratio)} "
                    f"({bucket_label(t.worst_bucket)}) | {'met' if t.local_met else '**missed**'} | {pooled} "
                    f"({bucket_label(t.largest_bucket)}) | {verdict} |")
+    out += ["", "Reading the misses (medians of each family, m/s):", ""]
+    for family, per_method in per_family.items():
+        local = {m: per_method[m] for m in ("local", "local_mean") if per_method.get(m)}
+        if not local:
+            continue
+        best_local = min(local, key=lambda m: local[m][0].median)
+        first = local[best_local][0]
+        at_small = {m: pts[0].median for m, pts in per_method.items() if pts and pts[0].bucket == first.bucket}
+        best = min(at_small, key=at_small.get)
+        last = {m: pts[-1].median for m, pts in per_method.items() if pts}
+        best_last = min(last, key=last.get)
+        out.append(f"- {family}: with the least data ({bucket_label(first.bucket)}) `{best_local}` already reaches "
+                   f"{first.median:.3g} (best there: `{best}` {at_small[best]:.3g}); with the most, the best is "
+                   f"`{best_last}` {last[best_last]:.3g}.")
     return "\n".join(out)
 
 
