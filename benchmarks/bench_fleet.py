@@ -13,7 +13,8 @@
   completes ``FLOWER_ROUNDS`` rounds; recorded: per-round time (the ServerApp's clock),
   start-up, and the in-process round on the same fleet and work, overhead = difference.
   ``DRIVEFED_BENCH_FLEET_FLOWER=0`` skips it; ``DRIVEFED_BENCH_FLEET_FLOWER_BUDGET`` (s,
-  default 1200) bounds each round's wait (a round past it is recorded as not completed).
+  default 1200) bounds the wait for the nodes to identify and each round's wait (a run past
+  it is recorded as not completed, with Flower's message).
 
 Data are synthesised as in :mod:`benchmarks.bench_training` (the cost, not realism).
 """
@@ -110,7 +111,8 @@ def _flower(out: dict) -> None:
                      "local_work": "U = 1 minibatch step, b = 8, 20 points per vehicle",
                      "generate_s": generate_s, "inprocess_round_s": inproc}
             try:
-                sim = _flower_run(setup, clients, template, strategy, FLOWER_ROUNDS, Simulation(), round_timeout=budget)
+                sim = _flower_run(setup, clients, template, strategy, FLOWER_ROUNDS, Simulation(), round_timeout=budget,
+                                  connect_timeout=budget)  # 1000 nodes identify one after another
             except Exception as exc:  # recorded, not raised: the rest of the benchmark stands
                 entry.update({"completed": False, "error": f"{type(exc).__name__}: {str(exc)[:500]}"})
             else:

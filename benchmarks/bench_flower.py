@@ -77,12 +77,14 @@ def _inprocess_round(clients, template, strategy) -> float:
     return statistics.median(times)
 
 
-def _flower_run(setup, clients, template, strategy, rounds: int, federation, round_timeout: float = 300) -> dict:
+def _flower_run(setup, clients, template, strategy, rounds: int, federation, round_timeout: float = 300,
+                connect_timeout: float = 120) -> dict:
     from federated.federation.flower.runner import run_flower
 
     started = time.perf_counter()
     result = run_flower(clients, template.get_shared(), strategy, rounds, setup=setup, mean="zero",
-                        federation=federation, personalize=False, progress=False, round_timeout=round_timeout)
+                        federation=federation, personalize=False, progress=False, round_timeout=round_timeout,
+                        connect_timeout=connect_timeout)
     wall = time.perf_counter() - started
     round_s = result.seconds["rounds"] / rounds
     return {"round_s": round_s, "wall_s": wall, "startup_s": wall - result.seconds["rounds"],
