@@ -49,6 +49,7 @@ from federated.pipelines import recorded
 from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import record_text, rounded
 from federated.report import figures, uncertainty_figures
+from federated.report.fleet_figures import FIGURE as CURVES_FIGURE, learning_curve_figure
 from federated.report.document import write_report
 
 log = logging.getLogger("federated.pipelines.train")
@@ -136,7 +137,14 @@ def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcom
         "rounds": outcome.histories,
         "data": {k: data.manifest.get(k) for k in ("config_hash", "seed", "sumo_version", "sim_hash")},
         "model_hash": setup.model_hash,
+        **({"fleet": fleet_record(setup)} if setup.experiment.fleet is not None else {}),
     })
+
+
+def fleet_record(setup: TrainSetup) -> dict:
+    """metrics.json ``fleet`` (a [fleet] config only): its families and every vehicle's family."""
+    info = setup.experiment.fleet.as_dict()
+    return {"families": info["families"], "vehicle_family": info["vehicle_family"]}
 
 
 def model_about(setup: TrainSetup, method: str, vehicle: str) -> dict:
@@ -185,6 +193,8 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
         metrics_text = record_text(record)
         pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
         pngs.update(uncertainty_figures.render_all(data, record["uncertainty"], bands, setup.features.dynamic))
+        if (curves_png := learning_curve_figure(record)) is not None:  # a fleet: rmse vs minutes of data
+            pngs[CURVES_FIGURE] = curves_png
     with staged_outputs(out) as stage:
         write_outputs(setup, stage, outcome.models, pngs, metrics_text)
     return out

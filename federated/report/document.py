@@ -12,8 +12,8 @@ from pathlib import Path
 
 from sim.atomic import write_atomic
 
-from federated.report import (privacy_sections, recorded_sections, replay_recorded_sections, replay_sections,
-                             train_sections, uncertainty_sections)
+from federated.report import (fleet_sections, privacy_sections, recorded_sections, replay_recorded_sections,
+                             replay_sections, train_sections, uncertainty_sections)
 from federated.report.results import ExperimentResults
 
 Section = Callable[[ExperimentResults], "str | None"]
@@ -29,11 +29,13 @@ SECTIONS: tuple[Section, ...] = (
     train_sections.section_paper,
     train_sections.section_targets,
     train_sections.section_findings,
+    fleet_sections.section_learning_curves,
     train_sections.section_rounds,
     uncertainty_sections.section_uncertainty,
     uncertainty_sections.section_uncertainty_targets,
     uncertainty_sections.section_uncertainty_sharing,
     privacy_sections.section_privacy,
+    fleet_sections.section_replay_sample,
     replay_sections.section_replay,
     replay_sections.section_stability,
     replay_recorded_sections.section_recorded_replay,
