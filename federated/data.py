@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.text import read_utf8
+
 REQUIRED_COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap")
 OPTIONAL_COLUMNS = ("leader_pos", "pos")
 
@@ -126,19 +128,7 @@ def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float,
 
 def _read_text(path: Path, what: str) -> str:
     """A file's UTF-8 text (a leading BOM dropped); a DataError names the file and, for bad bytes, the line."""
-    if path.is_dir():
-        raise DataError(f"{path}: is a folder, not a {what}")
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DataError(f"{path}: {what} missing (run `make scenarios` for this experiment)") from None
-    except OSError as exc:
-        raise DataError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        line = data.count(b"\n", 0, exc.start) + 1
-        raise DataError(f"{path}: line {line}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+    return read_utf8(path, DataError, what=what, missing=f"{what} missing (run `make scenarios` for this experiment)")
 
 
 def _check_manifest(manifest: object, mpath: Path) -> dict:

@@ -44,8 +44,8 @@ import sumo
 
 from sim.config import VehicleClass
 from sim.controllers import FollowerState, LinearACC
-from sim.engine import (POSITION_TOLERANCE, _start, ROAD_MARGIN, SPEED_TOLERANCE, WIDE_LIMIT, SimulationError,
-                        Trajectory, _api)
+from sim.engine import (POSITION_TOLERANCE, ROAD_MARGIN, SPEED_TOLERANCE, SimulationError, Trajectory, _api, _start,
+                        commanded_vtypes)
 from sim.native import NativeClass
 from sim.network import LANE_SPEED, LENGTH_QUANTUM, NetworkError, cache_dir, sumo_binary
 
@@ -214,21 +214,7 @@ def run_batch(runs: Sequence[Run], *, step_length: float, backend: str = "libsum
 
 
 def _insert(api, runs, ids, lengths, pos, v0s, lead_col, fol_col, members, native, vtypes, dt):
-    types: dict[float, str] = {}
-    for length in sorted(set(lengths.tolist())):  # the engine's vTypes for commanded vehicles
-        vt = f"t{len(types)}"
-        api.vehicletype.copy("DEFAULT_VEHTYPE", vt)
-        api.vehicletype.setLength(vt, length)
-        api.vehicletype.setMinGap(vt, 0.0)
-        api.vehicletype.setMaxSpeed(vt, LANE_SPEED)
-        api.vehicletype.setAccel(vt, WIDE_LIMIT)
-        api.vehicletype.setDecel(vt, WIDE_LIMIT)
-        api.vehicletype.setEmergencyDecel(vt, WIDE_LIMIT)
-        api.vehicletype.setSpeedFactor(vt, 1.0)
-        api.vehicletype.setSpeedDeviation(vt, 0.0)
-        api.vehicletype.setTau(vt, dt)
-        api.vehicletype.setImperfection(vt, 0.0)
-        types[length] = vt
+    types = commanded_vtypes(api, lengths, dt)  # the engine's vTypes for commanded vehicles
     type_of = [types[x] for x in lengths.tolist()]
     for j, f in enumerate(fol_col):
         if native[j]:

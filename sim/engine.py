@@ -264,9 +264,9 @@ def _one_line(text: bytes) -> str:
     return " ".join(line.strip() for line in lines if line.strip())[:1000]
 
 
-def _insert(api, speeds0: np.ndarray, ids: list[str], labels: list[str], lengths: np.ndarray, pos: np.ndarray,
-            dt: float) -> None:
-    api.route.add("r", [EDGE_ID])
+def commanded_vtypes(api, lengths: np.ndarray, dt: float) -> dict[float, str]:
+    """One vType ``t<i>`` per distinct vehicle length for vehicles whose speed we command:
+    no min gap, limits wide open, no speed deviation; {length (m): vType id}."""
     vtypes: dict[float, str] = {}
     for length in sorted(set(lengths.tolist())):
         vt = f"t{len(vtypes)}"
@@ -282,6 +282,13 @@ def _insert(api, speeds0: np.ndarray, ids: list[str], labels: list[str], lengths
         api.vehicletype.setTau(vt, dt)  # insertion's safe-speed check only; the controller drives
         api.vehicletype.setImperfection(vt, 0.0)  # no Krauss dawdling draws: SUMO's model is overridden anyway
         vtypes[length] = vt
+    return vtypes
+
+
+def _insert(api, speeds0: np.ndarray, ids: list[str], labels: list[str], lengths: np.ndarray, pos: np.ndarray,
+            dt: float) -> None:
+    api.route.add("r", [EDGE_ID])
+    vtypes = commanded_vtypes(api, lengths, dt)
     for vid, length, p, v0 in zip(ids, lengths.tolist(), pos.tolist(), speeds0.tolist()):
         api.vehicle.add(vid, "r", typeID=vtypes[length], depart="now", departLane="0",
                         departPos=repr(p), departSpeed=repr(v0))

@@ -17,6 +17,7 @@ import numpy as np
 
 from sim.specs import MAX_SAMPLES_PER_RUN, ProfileSpec
 from sim.network import LANE_SPEED
+from sim.text import read_utf8
 
 
 class ProfileError(ValueError):
@@ -68,17 +69,7 @@ def leader_speeds(spec: ProfileSpec, step_length: float) -> np.ndarray:
 
 def _read_text(path: Path) -> str:
     """A CSV file's text: UTF-8, a leading BOM (Excel writes one) dropped; errors name file and row."""
-    if path.is_dir():
-        raise ProfileError(f"{path}: is a folder, not a CSV file")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ProfileError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        row = data.count(b"\n", 0, exc.start) + 1
-        raise ProfileError(f"{path}: row {row}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+    return read_utf8(path, ProfileError, what="CSV file", unit="row")
 
 
 def _csv_speeds(path: Path, time_column: str, speed_column: str, duration: float | None,
