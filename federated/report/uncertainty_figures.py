@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from federated.config import ordered_methods
-from federated.report.figures import STYLE, _png
+from federated.report.figures import MAX_VEHICLES, STYLE, _png
 
 FOLDER = "uncertainty"
 BAND_METHODS = ("local", "local_mean", "pooled", "personalized", "personalized_mean", "calibrated")
@@ -55,7 +55,7 @@ def reliability_figure(experiment: str, uncertainty: dict) -> bytes:
 def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None:
     methods = [m for m in BAND_METHODS if m in bands]
     vehicles = [v for v in data.vehicles if scenario in data.vehicles[v].test
-                and all(bands[m].get(v, {}).get(scenario) is not None for m in methods)]
+                and all(bands[m].get(v, {}).get(scenario) is not None for m in methods)][:MAX_VEHICLES]
     if not methods or not vehicles:
         return None
     fig, axes = plt.subplots(len(vehicles), len(methods), figsize=(3.2 * len(methods), 2.4 * len(vehicles)),
