@@ -224,3 +224,15 @@ def test_score_models_rolls_out_on_held_out_scenarios_and_is_deterministic():
     everywhere, _ = score_models(models, data, seed=5, rollouts="all")
     assert "rollout" in everywhere["calibrated"]["v"]["seen"]
     assert everywhere["calibrated"]["v"]["new"] == first["calibrated"]["v"]["new"]  # seeds independent of order
+
+
+def test_a_fleet_gets_rollout_bands_for_at_most_the_cap_evenly_spread():
+    from federated.model.uncertainty import ROLLOUT_VEHICLES, rollout_vehicles
+
+    few = [f"v{i}" for i in range(5)]
+    assert rollout_vehicles(few) == set(few)
+    fleet = [f"car-{i:03d}" for i in range(240)]
+    chosen = rollout_vehicles(reversed(fleet))  # order given does not matter
+    assert len(chosen) == ROLLOUT_VEHICLES and {"car-000", "car-239"} <= chosen
+    picked = sorted(int(v[4:]) for v in chosen)
+    assert max(b - a for a, b in zip(picked, picked[1:])) <= 11  # spread over the fleet, not its head

@@ -37,6 +37,7 @@ from federated.model.sampled_rollout import RolloutBand, sampled_rollouts
 from federated.model.training import single_threaded, stream_seed
 
 LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)  # nominal coverages of the reliability diagram
+ROLLOUT_VEHICLES = 24  # a fleet's vehicles with rollout bands (the band costs S rollouts each)
 ROLLOUT_SAMPLES = 20  # sampled rollouts per (method, vehicle, scenario), dynamic preset (O(S·M²) a step)
 
 
@@ -110,6 +111,14 @@ def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLO
 
 
 @single_threaded()  # the variance's triangular solves: one thread is fastest on a shared machine
+def rollout_vehicles(names, cap: int = ROLLOUT_VEHICLES) -> set[str]:
+    """At most ``cap`` of ``names``, evenly spaced in sorted order (all when there are ≤ cap)."""
+    names = sorted(names)
+    if len(names) <= cap:
+        return set(names)
+    return {names[i] for i in np.unique(np.round(np.linspace(0, len(names) - 1, cap)).astype(int))}
+
+
 def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
                  rollouts: str = "held_out") -> tuple[dict, dict]:
     """``{method: {vehicle: {scenario: record}}}`` over every test scenario, and the bands alike.
@@ -119,17 +128,20 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
     (:func:`federated.model.training.stream_seed`), independent of run order. Sampled
     rollouts (dynamic preset) run on the vehicle's held-out test scenarios (``rollouts=
     "held_out"``, not among its training scenarios: a rollout band costs O(S·M²) a step,
-    and on its own training data a model's band says little) or on all (``"all"``).
+    and on its own training data a model's band says little) or on all (``"all"``), for at
+    most :data:`ROLLOUT_VEHICLES` vehicles of a fleet (:func:`rollout_vehicles`; the
+    one-step scores cover every vehicle).
     """
     if rollouts not in ("held_out", "all"):
         raise ValueError(f"rollouts must be 'held_out' or 'all', got {rollouts!r}")
     scores: dict = {}
     bands: dict = {}
+    banded = rollout_vehicles(data.vehicles)
     for method, per_vehicle in models.items():
         for vehicle, predictor in per_vehicle.items():
             for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
                 s = stream_seed(seed, f"{method}/{vehicle}", 0, f"rollout/{scenario}")
-                sampled = rollouts == "all" or scenario not in data.vehicles[vehicle].train
+                sampled = vehicle in banded and (rollouts == "all" or scenario not in data.vehicles[vehicle].train)
                 record, band = score_predictor(predictor, traj, s, samples, rollout=sampled)
                 scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = record
                 bands.setdefault(method, {}).setdefault(vehicle, {})[scenario] = band
