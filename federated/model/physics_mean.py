@@ -142,6 +142,37 @@ class PhysicsMeanGP:
     def predict_standardized(self, z: np.ndarray) -> np.ndarray:
         return self.law_mean(z) + self.residual_scale * self.residual_standardized(z)
 
+    def unexplained_var(self) -> float:
+        """σ_u² = max(σ_ε², s_c²) (standardised units²): the noise term of :meth:`predict_dist`.
+
+        s_c² = (1/M) Σ_j (r_j − c_r·r̄(z_j))² over the conditioning set (z_j, r_j): the mean
+        squared residual the scaled model leaves on training data. With c_r < 1 the part
+        (1 − c_r)·r̄ the model does not add stays in it; c_r = 0 gives the law's own training
+        residual (the ``calibrated`` baseline's variance), c_r = 1 the GP's noise σ_ε²
+        (s_c² ≤ σ_ε² in-sample as a rule).
+        """
+        self.residual_standardized(self.cond_z[:1])  # builds the predictor
+        cached = getattr(self, "_unexplained", None)  # (c_r, predictor, σ_u²): stale once either changes
+        if cached is None or cached[0] != self.residual_scale or cached[1] is not self._predictor:
+            left = self.cond_r - self.residual_scale * self._predictor(self.cond_z)
+            cached = (self.residual_scale, self._predictor, max(self._predictor.noise_var, float(np.mean(left ** 2))))
+            self._unexplained = cached
+        return cached[2]
+
+    def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Predictive (mean m/s², variance (m/s²)²) for raw inputs ``(n, dim)``.
+
+        mean = m_v(z) + c_r·r̄(z);  variance = c_r²·var r(z) + σ_u² (:meth:`unexplained_var`)
+        with ``noise``, c_r²·var r(z) (the scaled residual GP's latent variance) without.
+        """
+        z = self.features.standardize_x(np.atleast_2d(x_raw))
+        self.residual_standardized(z[:1])  # builds the predictor
+        r_mean, r_var = self._predictor.mean_and_variance(z, noise=False)
+        c = self.residual_scale
+        var = c * c * r_var + (self.unexplained_var() if noise else 0.0)
+        return (self.features.unstandardize_y(self.law_mean(z) + c * r_mean),
+                var * self.features.target_scale ** 2)
+
     def predict(self, x_raw: np.ndarray) -> np.ndarray:
         """Acceleration (m/s²) for raw inputs ``(n, dim)``: law + c_r·residual."""
         z = self.features.standardize_x(np.atleast_2d(x_raw))

@@ -94,6 +94,17 @@ class PhysicsDriverModel:
         x = inputs_from_state(make_feature_spec("dynamic", LAW_INPUTS), **state)
         return law_accel(self.coefficients, x, LAW_INPUTS)
 
+    def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Gaussian residual model of the law (issue 10's calibrated baseline), raw units.
+
+        y | x ~ N(â(x), s²): mean the law's next-step acceleration (m/s², rows of ``x_raw`` in
+        ``features.inputs`` order), s = ``residual_std`` (m/s², fitted on the training files).
+        The law itself is deterministic: with ``noise`` False the (latent) variance is 0.
+        """
+        x = np.atleast_2d(np.asarray(x_raw, dtype=np.float64))
+        mean = law_accel(self.coefficients, x, self.features.inputs)
+        return mean, np.full(mean.shape, self.residual_std ** 2 if noise else 0.0)
+
     def rollout(self, tracks: Sequence, window: float = np.inf):
         """Exact open-loop rollouts (``sim.calibration.rollout_windows``) of whole tracks or ``window``-s windows."""
         return rollout_windows(self.vehicle_class, tracks, self.step_length, window)
