@@ -51,6 +51,16 @@ def test_recorded_experiment_end_to_end(tmp_path):
     for title in ("## Recorded cars", "## Targets (issue 9", "## Calibrated Eq. 1-2 per car", "## Residual scale"):
         assert title in report
     assert list((out / "figures" / "recorded").glob("*.png"))
+    unc = metrics["uncertainty"]  # issue 10 on recorded data: per test file, calibrated included
+    assert set(unc) == methods and set(unc["calibrated"]) == test_cars
+    for method, per_car in unc.items():
+        for car, files in per_car.items():
+            assert set(files) == set(metrics["recorded"][method][car])
+            for entry in files.values():
+                assert 0 <= entry["one_step"]["coverage_95"] <= 1 and entry["rollout"]["window"] == 60
+                assert 0 <= entry["rollout"]["inside_5_95"] <= 1 and entry["rollout"]["samples"] == 20
+    assert "## Predictive uncertainty" in report and "## Uncertainty targets" in report
+    assert (out / "figures" / "uncertainty" / "reliability.png").exists()
 
 
 def test_prior_keys_are_checked(tmp_path):

@@ -77,3 +77,48 @@ def sampled_rollouts(
         gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (speed[k] + v_next)) / 2.0
     low, median, high = np.quantile(speed, (BAND[0], 0.5, BAND[1]), axis=1)
     return RolloutBand(low=low, median=median, high=high, speeds=speed.T.copy())
+
+
+def sampled_track_rollouts(predictor, tracks, dt: float, samples: int = 20, seed: int = 0) -> list[RolloutBand]:
+    """:func:`sampled_rollouts` of many recorded stretches at once (B tracks × S samples a step).
+
+    Each track (``leader_speed, leader_accel, speed, accel, gap`` arrays, e.g. a
+    ``sim.calibration.windows`` window) is started from its recorded state (speed, gap, ā
+    of row 0); shorter tracks are padded with their last leader row and cut back. One seeded
+    stream for the whole batch: ε has shape (T−1, B·S).
+    """
+    if not predictor.features.dynamic:
+        raise ValueError(f"preset {predictor.features.preset!r} does not predict acceleration")
+    tracks = list(tracks)
+    if not tracks:
+        return []
+    T, B, S = max(t.speed.size for t in tracks), len(tracks), samples
+
+    def padded(name: str) -> np.ndarray:  # (T, B·S), each track's column repeated S times
+        out = np.empty((T, B))
+        for j, t in enumerate(tracks):
+            x = np.asarray(getattr(t, name), dtype=np.float64)
+            out[: x.size, j], out[x.size:, j] = x, x[-1]
+        return np.repeat(out, S, axis=1)
+
+    vl, al = padded("leader_speed"), padded("leader_accel")
+    eps = np.random.default_rng(seed).standard_normal((max(T - 1, 0), B * S))
+    speed, gap = np.empty((T, B * S)), np.empty((T, B * S))
+    speed[0] = np.repeat([float(t.speed[0]) for t in tracks], S)
+    gap[0] = np.repeat([float(t.gap[0]) for t in tracks], S)
+    a_prev = np.repeat([float(t.accel[0]) for t in tracks], S)
+    for k in range(T - 1):
+        x = inputs_from_state(predictor.features, gap=gap[k], speed=speed[k], leader_speed=vl[k],
+                              accel=a_prev, leader_accel=al[k])
+        mean, var = predictor.predict_dist(x)
+        a = np.asarray(mean, dtype=np.float64) + np.sqrt(np.asarray(var, dtype=np.float64)) * eps[k]
+        v_next = np.maximum(0.0, speed[k] + a * dt)
+        a_prev = (v_next - speed[k]) / dt
+        gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (speed[k] + v_next)) / 2.0
+        speed[k + 1] = v_next
+    out = []
+    for j, t in enumerate(tracks):
+        sp = speed[: t.speed.size, j * S:(j + 1) * S]
+        low, median, high = np.quantile(sp, (BAND[0], 0.5, BAND[1]), axis=1)
+        out.append(RolloutBand(low=low, median=median, high=high, speeds=sp.T.copy()))
+    return out

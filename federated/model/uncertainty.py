@@ -24,6 +24,11 @@ Coverage above p: intervals too wide (under-confident); below p: too narrow
 (over-confident). Dynamic preset also, on held-out test scenarios: the 5-95 % band of
 S = 20 sampled rollouts (:mod:`federated.model.sampled_rollout`) and the fraction of the
 recorded speed inside it.
+
+Recorded experiments (:func:`score_recorded`): per (car, test file) the file's segments
+pooled, one-step scores over all their rows, and the band of S sampled rollouts on every
+:data:`WINDOW`-s window (``sim.calibration.windows``, each from the recorded state);
+*inside* = the fraction of the recorded speed within the band over all windows' rows 1..T-1.
 """
 from __future__ import annotations
 
@@ -31,12 +36,15 @@ from statistics import NormalDist
 
 import numpy as np
 
+from sim.calibration import windows
+
 from federated.data import Trajectory
 from federated.model.features import training_pairs
-from federated.model.sampled_rollout import RolloutBand, sampled_rollouts
+from federated.model.sampled_rollout import RolloutBand, sampled_rollouts, sampled_track_rollouts
 from federated.model.training import single_threaded, stream_seed
 
 LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)  # nominal coverages of the reliability diagram
+WINDOW = 60.0  # s, the sampled-rollout windows of recorded experiments (as ``recorded_scoring.WINDOW``)
 ROLLOUT_SAMPLES = 20  # sampled rollouts per (method, vehicle, scenario), dynamic preset (O(S·M²) a step)
 
 
@@ -133,4 +141,45 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
                 record, band = score_predictor(predictor, traj, s, samples, rollout=sampled)
                 scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = record
                 bands.setdefault(method, {}).setdefault(vehicle, {})[scenario] = band
+    return scores, bands
+
+
+def score_recorded_file(predictor, segments, dt: float, seed: int, samples: int = ROLLOUT_SAMPLES,
+                        window: float = WINDOW) -> tuple[dict, tuple]:
+    """One (predictor, test file): its score record and a band (time, speed, low, mid, high) of segment 0.
+
+    ``{"one_step": gaussian_scores over every row of every segment, "rollout": {"samples",
+    "window" s, "windows", "inside_5_95", "width_5_95" m/s}}``, the band's rows pooled over windows.
+    """
+    parts = [one_step(predictor, t) for t in segments]
+    mean, var, y = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    wins = windows(segments, window, dt)
+    bands = sampled_track_rollouts(predictor, wins, dt, samples, seed)
+    inside = np.concatenate([(w.speed[1:] >= b.low[1:]) & (w.speed[1:] <= b.high[1:]) for w, b in zip(wins, bands)])
+    width = np.concatenate([b.high[1:] - b.low[1:] for b in bands])
+    record = {"one_step": gaussian_scores(mean, var, y),
+              "rollout": {"samples": samples, "window": window, "windows": len(wins),
+                          "inside_5_95": float(np.mean(inside)), "width_5_95": float(np.mean(width))}}
+    n0 = len(windows(segments[:1], window, dt))  # segment 0's windows come first, consecutive
+    low, mid, high = (np.concatenate([getattr(b, q) for b in bands[:n0]]) for q in ("low", "median", "high"))
+    return record, (segments[0].time, segments[0].speed, low, mid, high)
+
+
+@single_threaded()
+def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
+                   window: float = WINDOW) -> tuple[dict, dict]:
+    """:func:`score_models` for a ``[recorded]`` experiment: ``{method: {car: {test file: record}}}`` and the bands.
+
+    The segments of a test file are pooled (:func:`score_recorded_file`); every test file is
+    held out (never a training file), so every entry has its sampled-rollout band.
+    """
+    scores: dict = {}
+    bands: dict = {}
+    for method, per_car in models.items():
+        for car, predictor in per_car.items():
+            for stem, segs in data.vehicles[car].segments("test").items():
+                s = stream_seed(seed, f"{method}/{car}", 0, f"rollout/{stem}")
+                record, band = score_recorded_file(predictor, segs, data.step_length, s, samples, window)
+                scores.setdefault(method, {}).setdefault(car, {})[stem] = record
+                bands.setdefault(method, {}).setdefault(car, {})[stem] = band
     return scores, bands

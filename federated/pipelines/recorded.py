@@ -15,7 +15,8 @@
 3. The residual scale c_r of every (method, car) chosen on training files only
    (:mod:`federated.model.residual_scale`; ``[model] residual_scale``).
 4. Scores (:mod:`federated.model.recorded_scoring`): metrics.json ``rmse`` = the 60 s window
-   speed RMSE (the headline), ``recorded`` = every score, ``calibrated`` = each car's law.
+   speed RMSE (the headline), ``recorded`` = every score, ``calibrated`` = each car's law,
+   ``uncertainty`` = the predictive scores per test file (:func:`federated.model.uncertainty.score_recorded`).
 """
 from __future__ import annotations
 
@@ -36,8 +37,9 @@ from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel, calibrate_model
 from federated.model.recorded_scoring import WINDOW, score_files
 from federated.model import residual_scale
+from federated.model.uncertainty import score_recorded
 from federated.records import rounded
-from federated.report import recorded_figures
+from federated.report import recorded_figures, uncertainty_figures
 
 
 @dataclass
@@ -160,7 +162,9 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     outcome.rmse, recorded, traces = evaluate_recorded(outcome.models, data)
     outcome.prior_settings = rounded({**asdict(setup.prior), "window": WINDOW,
                                       "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
+    uncertainty, bands = score_recorded(outcome.models, data, setup.fed.seed)  # NLPD, coverage, 60 s rollout bands
     outcome.record = rounded({"recorded": recorded, "calibrated": calibrated_record(laws),
-                              "residual_scale": scales, "residual_scale_folds": tables})
+                              "residual_scale": scales, "residual_scale_folds": tables, "uncertainty": uncertainty})
     outcome.figures = recorded_figures.render_all(data, traces)
+    outcome.figures.update(uncertainty_figures.render_all(data, outcome.record["uncertainty"], bands, True))
     return outcome

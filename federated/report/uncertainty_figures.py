@@ -5,7 +5,9 @@
   scenario. Above the diagonal: intervals too wide (under-confident); below: too narrow.
 - ``bands_<scenario>.png``: per vehicle (rows) and method (columns) the recorded speed and
   the model's band: the 5-95 % envelope of the sampled rollouts (dynamic preset, vehicles
-  for which the scenario is held out) or the static prediction ± 2σ (paper preset).
+  for which the scenario is held out) or the static prediction ± 2σ (paper preset); for a
+  recorded experiment one panel per (car, test file), its first segment, the bands of its
+  consecutive 60 s windows (each restarted from the recorded state) side by side.
 """
 from __future__ import annotations
 
@@ -52,10 +54,18 @@ def reliability_figure(experiment: str, uncertainty: dict) -> bytes:
     return _png(fig)
 
 
+def _trace(data, band: tuple, vehicle: str, scenario: str) -> tuple:
+    """(time, recorded speed, low, mid, high): a recorded band carries its own (time, speed), a
+    simulated one (low, mid, high) is drawn over ``data.vehicles[vehicle].test[scenario]``."""
+    if len(band) == 5:
+        return band
+    traj = data.vehicles[vehicle].test[scenario]
+    return (traj.time, traj.speed, *band)
+
+
 def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None:
     methods = [m for m in BAND_METHODS if m in bands]
-    vehicles = [v for v in data.vehicles if scenario in data.vehicles[v].test
-                and all(bands[m].get(v, {}).get(scenario) is not None for m in methods)]
+    vehicles = [v for v in data.vehicles if all(bands[m].get(v, {}).get(scenario) is not None for m in methods)]
     if not methods or not vehicles:
         return None
     fig, axes = plt.subplots(len(vehicles), len(methods), figsize=(3.2 * len(methods), 2.4 * len(vehicles)),
@@ -63,14 +73,13 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
     kind = "5-95 % envelope of sampled rollouts" if dynamic else "prediction ± 2σ"
     fig.suptitle(f"{data.experiment}: {kind} on '{scenario}'")
     for i, v in enumerate(vehicles):
-        traj = data.vehicles[v].test[scenario]
         for j, m in enumerate(methods):
             ax = axes[i][j]
-            low, mid, high = bands[m][v][scenario]
+            time, speed, low, mid, high = _trace(data, bands[m][v][scenario], v, scenario)
             color = STYLE.get(m, ("tab:gray", "-"))[0]
-            ax.fill_between(traj.time, low, high, color=color, alpha=0.3, lw=0)
-            ax.plot(traj.time, mid, color=color, lw=0.9)
-            ax.plot(traj.time, traj.speed, color="black", lw=0.7)
+            ax.fill_between(time, low, high, color=color, alpha=0.3, lw=0)
+            ax.plot(time, mid, color=color, lw=0.9)
+            ax.plot(time, speed, color="black", lw=0.7)
             ax.set_title(f"{v}, {m}", fontsize=8)
             ax.tick_params(labelsize=7)
             if j == 0:
@@ -84,7 +93,7 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
 def render_all(data, uncertainty: dict, bands: dict, dynamic: bool) -> dict[str, bytes]:
     """{``uncertainty/<name>.png``: PNG bytes}: the reliability diagram and a band figure per test scenario."""
     out = {f"{FOLDER}/reliability.png": reliability_figure(data.experiment, uncertainty)}
-    for s in sorted({s for vd in data.vehicles.values() for s in vd.test}):
+    for s in sorted({s for per_v in bands.values() for per_s in per_v.values() for s in per_s}):
         png = band_figure(data, bands, s, dynamic)
         if png is not None:
             out[f"{FOLDER}/bands_{s}.png"] = png

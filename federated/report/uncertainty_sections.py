@@ -56,7 +56,16 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
            f"central 90 % / 95 % interval μ ± z·σ; width = mean 95 % interval width ({unit}). "
            f"Verdict on the 95 % coverage: calibrated in [{CALIBRATED[0]:.2f}, {CALIBRATED[1]:.2f}], "
            "under-confident (intervals too wide) above, over-confident (too narrow) below."]
-    if dynamic:
+    if "recorded" in metrics:
+        window = next((r["rollout"]["window"] for per_v in unc.values() for per_s in per_v.values()
+                       for r in per_s.values() if "rollout" in r), 60)
+        out.append("Recorded data: one table per test file, its segments pooled. `calibrated`: the law's mean with "
+                   "the variance of its one-step training residual (residual_std²); the GP methods: law + c_r·r̄ "
+                   "with variance c_r²·var r + max(σ_ε², residual left by the scaled model on its conditioning "
+                   f"set). Rollout band: the 5-95 % envelope of seeded sampled rollouts on every {window:g} s window "
+                   "of the file, each started from the recorded state; *inside* = fraction of the recorded speed "
+                   "within it over all windows, *band* = its mean width (m/s).")
+    elif dynamic:
         out.append("Rollout band (held-out test scenarios; — where the vehicle trained on the scenario): the "
                    "5-95 % envelope of seeded sampled open-loop rollouts (each step's acceleration drawn from the "
                    "predictive); *inside* = fraction of the recorded speed trace within it, *band* = its mean "
