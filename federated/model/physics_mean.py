@@ -151,7 +151,8 @@ class PhysicsMeanGP:
         residual (the ``calibrated`` baseline's variance), c_r = 1 the GP's noise σ_ε²
         (s_c² ≤ σ_ε² in-sample as a rule).
         """
-        self.residual_standardized(self.cond_z[:1])  # builds the predictor
+        if self._predictor is None:
+            self.residual_standardized(self.cond_z[:1])  # builds the predictor
         cached = getattr(self, "_unexplained", None)  # (c_r, predictor, σ_u²): stale once either changes
         if cached is None or cached[0] != self.residual_scale or cached[1] is not self._predictor:
             left = self.cond_r - self.residual_scale * self._predictor(self.cond_z)
@@ -166,12 +167,16 @@ class PhysicsMeanGP:
         with ``noise``, c_r²·var r(z) (the scaled residual GP's latent variance) without.
         """
         z = self.features.standardize_x(np.atleast_2d(x_raw))
-        self.residual_standardized(z[:1])  # builds the predictor
-        r_mean, r_var = self._predictor.mean_and_variance(z, noise=False)
         c = self.residual_scale
-        var = c * c * r_var + (self.unexplained_var() if noise else 0.0)
-        return (self.features.unstandardize_y(self.law_mean(z) + c * r_mean),
-                var * self.features.target_scale ** 2)
+        if c == 0.0:  # the law alone: no GP term in the mean or the variance (exact, and O(d) a point)
+            mean, var = self.law_mean(z), np.zeros(z.shape[0])
+        else:
+            if self._predictor is None:
+                self.residual_standardized(z[:1])  # builds the predictor
+            r_mean, r_var = self._predictor.mean_and_variance(z, noise=False)
+            mean, var = self.law_mean(z) + c * r_mean, c * c * r_var
+        var = var + (self.unexplained_var() if noise else 0.0)
+        return self.features.unstandardize_y(mean), var * self.features.target_scale ** 2
 
     def predict(self, x_raw: np.ndarray) -> np.ndarray:
         """Acceleration (m/s²) for raw inputs ``(n, dim)``: law + c_r·residual."""

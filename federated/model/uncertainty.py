@@ -144,23 +144,22 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
     return scores, bands
 
 
-def score_recorded_file(predictor, segments, dt: float, seed: int, samples: int = ROLLOUT_SAMPLES,
-                        window: float = WINDOW) -> tuple[dict, tuple]:
+def recorded_file_record(predictor, segments, wins, bands, samples: int, window: float) -> tuple[dict, tuple]:
     """One (predictor, test file): its score record and a band (time, speed, low, mid, high) of segment 0.
 
-    ``{"one_step": gaussian_scores over every row of every segment, "rollout": {"samples",
-    "window" s, "windows", "inside_5_95", "width_5_95" m/s}}``, the band's rows pooled over windows.
+    ``wins`` the file's ``window``-s windows (``sim.calibration.windows`` of ``segments``),
+    ``bands`` their sampled-rollout bands. ``{"one_step": gaussian_scores over every row of
+    every segment, "rollout": {"samples", "window" s, "windows", "inside_5_95", "width_5_95"
+    m/s}}``, the band's rows 1..T-1 of every window pooled.
     """
     parts = [one_step(predictor, t) for t in segments]
     mean, var, y = (np.concatenate([p[i] for p in parts]) for i in range(3))
-    wins = windows(segments, window, dt)
-    bands = sampled_track_rollouts(predictor, wins, dt, samples, seed)
     inside = np.concatenate([(w.speed[1:] >= b.low[1:]) & (w.speed[1:] <= b.high[1:]) for w, b in zip(wins, bands)])
     width = np.concatenate([b.high[1:] - b.low[1:] for b in bands])
     record = {"one_step": gaussian_scores(mean, var, y),
               "rollout": {"samples": samples, "window": window, "windows": len(wins),
                           "inside_5_95": float(np.mean(inside)), "width_5_95": float(np.mean(width))}}
-    n0 = len(windows(segments[:1], window, dt))  # segment 0's windows come first, consecutive
+    n0 = len(windows(segments[:1], window, segments[0].step_length))  # segment 0's windows come first
     low, mid, high = (np.concatenate([getattr(b, q) for b in bands[:n0]]) for q in ("low", "median", "high"))
     return record, (segments[0].time, segments[0].speed, low, mid, high)
 
@@ -170,16 +169,23 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
                    window: float = WINDOW) -> tuple[dict, dict]:
     """:func:`score_models` for a ``[recorded]`` experiment: ``{method: {car: {test file: record}}}`` and the bands.
 
-    The segments of a test file are pooled (:func:`score_recorded_file`); every test file is
-    held out (never a training file), so every entry has its sampled-rollout band.
+    The segments of a test file are pooled (:func:`recorded_file_record`); every test file
+    is held out (never a training file), so every entry has its sampled-rollout band. The
+    windows of all a car's test files roll out in one batch, seeded by
+    ``stream_seed(seed, "<method>/<car>", 0, "rollout/recorded")``.
     """
     scores: dict = {}
     bands: dict = {}
     for method, per_car in models.items():
         for car, predictor in per_car.items():
-            for stem, segs in data.vehicles[car].segments("test").items():
-                s = stream_seed(seed, f"{method}/{car}", 0, f"rollout/{stem}")
-                record, band = score_recorded_file(predictor, segs, data.step_length, s, samples, window)
+            files = data.vehicles[car].segments("test")
+            wins = {stem: windows(segs, window, data.step_length) for stem, segs in files.items()}
+            flat = [w for stem in files for w in wins[stem]]
+            s = stream_seed(seed, f"{method}/{car}", 0, "rollout/recorded")
+            runs = iter(sampled_track_rollouts(predictor, flat, data.step_length, samples, s))
+            for stem, segs in files.items():
+                own = [next(runs) for _ in wins[stem]]
+                record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window)
                 scores.setdefault(method, {}).setdefault(car, {})[stem] = record
                 bands.setdefault(method, {}).setdefault(car, {})[stem] = band
     return scores, bands
