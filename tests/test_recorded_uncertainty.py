@@ -151,3 +151,17 @@ def test_score_recorded_pools_segments_per_file():
     assert time.size == speed.size == low.size == 900 and np.all(low <= high)
     again, _ = score_recorded({"calibrated": {"car": model}}, data, seed=1, samples=5)
     assert again == scores
+
+
+def test_band_figures_draw_simulated_and_recorded_bands():
+    from federated.report import uncertainty_figures
+
+    t = trajectory(13, rows=200, scenario="sc")
+    data = ExperimentData("x", DT, {}, {"car": VehicleData("car", "", {}, {"sc": t})})
+    rel = {"one_step": {"points": 199, "reliability": {"0.5": 0.5, "0.95": 0.9}}}
+    sim_band = (t.speed - 0.1, t.speed, t.speed + 0.1)  # simulated: drawn over data.vehicles[car].test
+    rec_band = (t.time, t.speed, *sim_band)  # recorded: carries its own time and speed
+    for band, name in ((sim_band, "sc"), (rec_band, "file")):
+        pngs = uncertainty_figures.render_all(data, {"local": {"car": {name: rel}}}, {"local": {"car": {name: band}}}, True)
+        assert set(pngs) == {"uncertainty/reliability.png", f"uncertainty/bands_{name}.png"}
+        assert all(p.startswith(b"\x89PNG") for p in pngs.values())
