@@ -24,6 +24,11 @@ Coverage above p: intervals too wide (under-confident); below p: too narrow
 (over-confident). Dynamic preset also, on held-out test scenarios: the 5-95 % band of
 S = 20 sampled rollouts (:mod:`federated.model.sampled_rollout`) and the fraction of the
 recorded speed inside it.
+
+Recorded experiments (:func:`score_recorded`): per (car, test file) the file's segments
+pooled, one-step scores over all their rows, and the band of S sampled rollouts on every
+:data:`WINDOW`-s window (``sim.calibration.windows``, each from the recorded state);
+*inside* = the fraction of the recorded speed within the band over all windows' rows 1..T-1.
 """
 from __future__ import annotations
 
@@ -31,13 +36,16 @@ from statistics import NormalDist
 
 import numpy as np
 
+from sim.calibration import windows
+
 from federated.data import Trajectory
 from federated.model.features import training_pairs
-from federated.model.sampled_rollout import RolloutBand, sampled_rollouts
+from federated.model.sampled_rollout import RolloutBand, sampled_rollouts, sampled_track_rollouts
 from federated.model.training import single_threaded, stream_seed
 
 LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)  # nominal coverages of the reliability diagram
 ROLLOUT_VEHICLES = 24  # a fleet's vehicles with rollout bands (the band costs S rollouts each)
+WINDOW = 60.0  # s, the sampled-rollout windows of recorded experiments (as ``recorded_scoring.WINDOW``)
 ROLLOUT_SAMPLES = 20  # sampled rollouts per (method, vehicle, scenario), dynamic preset (O(S·M²) a step)
 
 
@@ -145,4 +153,51 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
                 record, band = score_predictor(predictor, traj, s, samples, rollout=sampled)
                 scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = record
                 bands.setdefault(method, {}).setdefault(vehicle, {})[scenario] = band
+    return scores, bands
+
+
+def recorded_file_record(predictor, segments, wins, bands, samples: int, window: float) -> tuple[dict, tuple]:
+    """One (predictor, test file): its score record and a band (time, speed, low, mid, high) of segment 0.
+
+    ``wins`` the file's ``window``-s windows (``sim.calibration.windows`` of ``segments``),
+    ``bands`` their sampled-rollout bands. ``{"one_step": gaussian_scores over every row of
+    every segment, "rollout": {"samples", "window" s, "windows", "inside_5_95", "width_5_95"
+    m/s}}``, the band's rows 1..T-1 of every window pooled.
+    """
+    parts = [one_step(predictor, t) for t in segments]
+    mean, var, y = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    inside = np.concatenate([(w.speed[1:] >= b.low[1:]) & (w.speed[1:] <= b.high[1:]) for w, b in zip(wins, bands)])
+    width = np.concatenate([b.high[1:] - b.low[1:] for b in bands])
+    record = {"one_step": gaussian_scores(mean, var, y),
+              "rollout": {"samples": samples, "window": window, "windows": len(wins),
+                          "inside_5_95": float(np.mean(inside)), "width_5_95": float(np.mean(width))}}
+    n0 = len(windows(segments[:1], window, segments[0].step_length))  # segment 0's windows come first
+    low, mid, high = (np.concatenate([getattr(b, q) for b in bands[:n0]]) for q in ("low", "median", "high"))
+    return record, (segments[0].time, segments[0].speed, low, mid, high)
+
+
+@single_threaded()
+def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
+                   window: float = WINDOW) -> tuple[dict, dict]:
+    """:func:`score_models` for a ``[recorded]`` experiment: ``{method: {car: {test file: record}}}`` and the bands.
+
+    The segments of a test file are pooled (:func:`recorded_file_record`); every test file
+    is held out (never a training file), so every entry has its sampled-rollout band. The
+    windows of all a car's test files roll out in one batch, seeded by
+    ``stream_seed(seed, "<method>/<car>", 0, "rollout/recorded")``.
+    """
+    scores: dict = {}
+    bands: dict = {}
+    for method, per_car in models.items():
+        for car, predictor in per_car.items():
+            files = data.vehicles[car].segments("test")
+            wins = {stem: windows(segs, window, data.step_length) for stem, segs in files.items()}
+            flat = [w for stem in files for w in wins[stem]]
+            s = stream_seed(seed, f"{method}/{car}", 0, "rollout/recorded")
+            runs = iter(sampled_track_rollouts(predictor, flat, data.step_length, samples, s))
+            for stem, segs in files.items():
+                own = [next(runs) for _ in wins[stem]]
+                record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window)
+                scores.setdefault(method, {}).setdefault(car, {})[stem] = record
+                bands.setdefault(method, {}).setdefault(car, {})[stem] = band
     return scores, bands
