@@ -32,7 +32,7 @@ METHOD_FAMILIES = {
     "personalized_mean": ("personalized", "linear"),
 }
 #: The order methods appear in tables, figures and replay.json (``calibrated``: recorded experiments).
-METHOD_ORDER = ("calibrated", "local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
+METHOD_ORDER = ("calibrated", "federated_calibrated", "personalized_calibrated", "local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
                 "personalized_mean")
 RUNNERS = ("inprocess", "flower")
 
@@ -257,7 +257,8 @@ class PriorConfig:
     :mod:`federated.model.physics_mean`) or "none"; residual_scale: "per_car" | "fleet" |
     a number c_r ≥ 0 (:mod:`federated.model.residual_scale`); residual_scales: the candidate
     grid; calibration_lag (actuator lag in the fitted law), calibration_starts (refined
-    starts of ``sim.calibration.calibrate``).
+    starts of ``sim.calibration.calibrate``); fleet_law: also train ``federated_calibrated``
+    and ``personalized_calibrated`` (:mod:`federated.model.fleet_law`).
     """
 
     prior: str = "calibrated"
@@ -265,6 +266,7 @@ class PriorConfig:
     residual_scales: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
     calibration_lag: bool = True
     calibration_starts: int = 2
+    fleet_law: bool = False
 
 
 PRIOR_KEYS = {f.name for f in fields(PriorConfig)}
@@ -287,7 +289,10 @@ def parse_prior(raw: dict, path: Path) -> PriorConfig:
     if not isinstance(lag, bool):
         raise _fail(path, "model.calibration_lag", f"must be true or false, got {lag!r}")
     starts = _int(path, "model.calibration_starts", raw.get("calibration_starts", d.calibration_starts), 1)
-    return PriorConfig(prior, scale, grid, lag, starts)
+    fleet = raw.get("fleet_law", d.fleet_law)
+    if not isinstance(fleet, bool):
+        raise _fail(path, "model.fleet_law", f"must be true or false, got {fleet!r}")
+    return PriorConfig(prior, scale, grid, lag, starts, fleet)
 
 
 @dataclass(frozen=True)

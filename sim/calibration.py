@@ -50,6 +50,19 @@ UPPER = np.array([2.0, 3.0, 0.9, 4.0, 30.0, 2.0])
 # box the random starts are drawn from (inside the bounds)
 START_LOW = np.array([0.02, 0.1, 0.0, 0.5, 2.0, 0.1])
 START_HIGH = np.array([0.4, 1.2, 0.0, 2.5, 12.0, 0.8])
+# the space parameters are averaged and pulled in (sim.fleet_calibration): φ = log(θ + SHIFT)
+# (k_v and δ* may reach their lower bound 0, k_a ≥ −1)
+SHIFT = np.array([0.0, 0.01, 1.0, 0.0, 1.0, 0.0])
+
+
+def to_space(theta) -> np.ndarray:
+    """φ = log(θ + SHIFT) of θ (..., 6); the space of the fleet prior and the personalization penalty."""
+    return np.log(np.asarray(theta, dtype=np.float64) + SHIFT)
+
+
+def from_space(phi) -> np.ndarray:
+    """θ = exp(φ) − SHIFT, the inverse of :func:`to_space`."""
+    return np.exp(np.asarray(phi, dtype=np.float64)) - SHIFT
 
 
 @dataclass(frozen=True)
@@ -353,12 +366,16 @@ class Calibration:
 
 def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated", lag: bool = False,
               fit_on: float = np.inf, gap_weight: float = 0.1, starts: int = 8, candidates: int = 64,
-              seed: int = 0, k_a: float = 0.0) -> Calibration:
+              seed: int = 0, k_a: float = 0.0, prior: Sequence[float] | None = None,
+              prior_weight: float = 0.0, init: Sequence[Sequence[float]] = ()) -> Calibration:
     """Fit k_s, k_v, τ*, δ* (+ τ_a if ``lag``; k_a held, see FREE) to ``tracks`` by open-loop rollouts.
 
     ``fit_on``: window length (s) of the fitted rollouts (inf: whole tracks).
     ``candidates`` seeded random parameter sets are scored in one batched rollout; the best
     ``starts`` are refined by least_squares; the lowest cost wins.
+    ``prior`` θ̄ (6,) with ``prior_weight`` ω ((m/s)²) adds the personalization penalty
+    ω·‖φ − φ̄‖² over the fitted parameters, φ = :func:`to_space` (θ̄ joins the candidates).
+    ``init``: further full θ (6,) to join the candidates (warm starts).
     """
     dt = float(step_length)
     free = np.array(FREE + ((5,) if lag else ()))
@@ -376,6 +393,8 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
     scale = 1.0 / np.sqrt(N)
     w = float(gap_weight)
     evals = 0
+    pull = np.sqrt(2.0 * float(prior_weight)) if prior is not None else 0.0
+    phi_bar = to_space(np.asarray(prior, dtype=np.float64))[free] if prior is not None else None
 
     def residuals(theta: np.ndarray) -> np.ndarray:
         """(P, 2N) residual vectors of P parameter sets."""
@@ -385,6 +404,8 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
         ev = (speeds - batch["speed"][:, None, :]).transpose(1, 0, 2)[:, m]
         eg = (gaps - batch["gap"][:, None, :]).transpose(1, 0, 2)[:, m]
         r = np.concatenate([ev, w * eg], axis=1) * scale
+        if pull > 0.0:  # ½·Σ(pull·Δφ)² = ω·‖φ − φ̄‖²
+            r = np.concatenate([r, pull * (to_space(full(theta))[:, free] - phi_bar)], axis=1)
         return np.where(np.isfinite(r), r, 1e3)
 
     def jac(theta: np.ndarray) -> np.ndarray:
@@ -396,6 +417,9 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
 
     rng = np.random.default_rng(seed)
     cand = START_LOW[free] + rng.random((candidates, free.size)) * (START_HIGH[free] - START_LOW[free])
+    extra = ([prior] if prior is not None else []) + list(init)
+    if extra:
+        cand = np.vstack([np.clip(np.asarray(extra, dtype=np.float64)[:, free], lo, hi), cand])
     cand_cost = 0.5 * (residuals(cand) ** 2).sum(axis=1)
     order = np.argsort(cand_cost, kind="stable")[:starts]
     best, finals = None, []

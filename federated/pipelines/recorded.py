@@ -14,7 +14,10 @@
    law. With ``prior = "none"`` they are the plain GPs of :mod:`federated.pipelines.train`.
 3. The residual scale c_r of every (method, car) chosen on training files only
    (:mod:`federated.model.residual_scale`; ``[model] residual_scale``).
-4. Scores (:mod:`federated.model.recorded_scoring`): metrics.json ``rmse`` = the 60 s window
+4. With ``[model] fleet_law``: ``federated_calibrated`` (FedAvg of the cars' law parameters)
+   and ``personalized_calibrated`` (each car refitted toward it, ω chosen on training files;
+   :mod:`federated.model.fleet_law`), kind ``linear_acc``.
+5. Scores (:mod:`federated.model.recorded_scoring`): metrics.json ``rmse`` = the 60 s window
    speed RMSE (the headline), ``recorded`` = every score, ``calibrated`` = each car's law.
 """
 from __future__ import annotations
@@ -35,7 +38,7 @@ from federated.model.gp import GPSpec
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel, calibrate_model
 from federated.model.recorded_scoring import WINDOW, score_files
-from federated.model import residual_scale
+from federated.model import fleet_law, residual_scale
 from federated.records import rounded
 from federated.report import recorded_figures
 
@@ -150,17 +153,32 @@ def calibrated_record(laws: dict[str, PhysicsDriverModel]) -> dict:
     return out
 
 
+def train_fleet_law(setup: TrainSetup, data: ExperimentData, laws: dict, outcome: RecordedOutcome) -> dict:
+    """{federated_calibrated, personalized_calibrated: {car: law}} (``fleet_law`` on; else {}); records ω's choice."""
+    if not setup.prior.fleet_law:
+        return {}
+    lag, seed = setup.prior.calibration_lag, setup.experiment.seed
+    table = fleet_law.omega_table(data.vehicles, laws, data.step_length, lag=lag, seed=seed)
+    omega = fleet_law.choose_omega(table)
+    prior, fed, pers = fleet_law.fleet_laws(data.vehicles, laws, data.step_length, omega, lag=lag, seed=seed)
+    outcome.record["fleet_law"] = {"prior": dict(zip(fleet_law.PARAMS, prior.tolist())), "omega": omega,
+                                   "omegas": list(fleet_law.OMEGAS),
+                                   "omega_folds": {c: {f"{w:g}": s for w, s in t.items()} for c, t in table.items()}}
+    return {"federated_calibrated": fed, "personalized_calibrated": pers}
+
+
 def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     """Calibrate, train, choose c_r, score and draw one recorded experiment (nothing written)."""
     laws = calibrate_cars(setup, data)
     use = setup.prior.prior == "calibrated"
     outcome = train_physics(setup, data, {car: laws[car] if use else None for car in laws})
-    outcome.models = {"calibrated": laws, **outcome.models}
+    outcome.models = {"calibrated": laws, **train_fleet_law(setup, data, laws, outcome), **outcome.models}
     scales, tables = choose_scales(setup, data, outcome.models) if use else ({}, {})
     outcome.rmse, recorded, traces = evaluate_recorded(outcome.models, data)
     outcome.prior_settings = rounded({**asdict(setup.prior), "window": WINDOW,
                                       "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
     outcome.record = rounded({"recorded": recorded, "calibrated": calibrated_record(laws),
-                              "residual_scale": scales, "residual_scale_folds": tables})
+                              "residual_scale": scales, "residual_scale_folds": tables,
+                              **outcome.record})
     outcome.figures = recorded_figures.render_all(data, traces)
     return outcome

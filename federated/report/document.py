@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sim.atomic import write_atomic
 
-from federated.report import (privacy_sections, recorded_sections, replay_recorded_sections, replay_sections,
+from federated.report import (fleet_law_sections, privacy_sections, recorded_sections, replay_recorded_sections, replay_sections,
                              train_sections, uncertainty_sections)
 from federated.report.results import ExperimentResults
 
@@ -26,6 +26,7 @@ SECTIONS: tuple[Section, ...] = (
     recorded_sections.section_recorded_targets,
     recorded_sections.section_calibrated,
     recorded_sections.section_residual_scale,
+    fleet_law_sections.section_fleet_law,
     train_sections.section_paper,
     train_sections.section_targets,
     train_sections.section_findings,

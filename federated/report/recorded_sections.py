@@ -19,7 +19,7 @@ import statistics
 from federated.config import ordered_methods
 from federated.report.results import ExperimentResults
 
-PERSONALIZED = ("personalized", "personalized_mean")
+PERSONALIZED = ("personalized", "personalized_mean", "personalized_calibrated")
 LOCAL = ("local", "local_mean")
 POOLED = ("pooled", "pooled_mean")
 
@@ -154,7 +154,9 @@ def targets(metrics: dict) -> list[tuple[str, bool, str]]:
         crashes = sum(car_score(metrics, m, c, k)[2] for c in cars for k in ("windows", "whole"))
         out.append((f"no rollout of `{m}` crashes", crashes == 0, f"{crashes} crashed rollouts (windows + whole)"))
     if "onefile" in metrics["experiment"]:
-        for m, loc, poo in (("personalized", "local", "pooled"), ("personalized_mean", "local_mean", "pooled_mean")):
+        for m, loc, poo in (("personalized", "local", "pooled"), ("personalized_mean", "local_mean", "pooled_mean"),
+                            ("personalized_calibrated", "calibrated", "federated_calibrated"),
+                            ("personalized_calibrated", "local", "pooled")):
             rec = metrics["recorded"]
             if m not in rec:
                 continue

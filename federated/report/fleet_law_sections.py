@@ -1,0 +1,51 @@
+"""report.md section of the fleet prior of the Eq. 1-2 law (metrics.json ``fleet_law``); None otherwise.
+
+:func:`section_fleet_law`: the FedAvg prior θ̄, the personalization weight ω and its choice
+(the medians over cars of the leave-one-training-file-out fold scores per ω, read from
+metrics.json), and the test scores of ``calibrated`` / ``federated_calibrated`` /
+``personalized_calibrated`` (median car, cars ≤ calibrated).
+"""
+from __future__ import annotations
+
+import statistics
+
+from federated.report.recorded_sections import _cars, car_score
+from federated.report.results import ExperimentResults
+
+LAWS = ("calibrated", "federated_calibrated", "personalized_calibrated")
+
+
+def section_fleet_law(results: ExperimentResults) -> str | None:
+    metrics = results.metrics
+    fl = metrics.get("fleet_law")
+    if not fl:
+        return None
+    cars = _cars(metrics)
+    prior = ", ".join(f"{k} = {v:.3g}" for k, v in fl["prior"].items() if k != "k_a")
+    omega = fl["omega"]
+    out = ["## Fleet prior of the law (federated calibration + personalization)", "",
+           "Each car sends φ_v = log(θ_v + shift) of its calibrated law; the server averages once with the FedAvg "
+           f"weights α_v = n_v/Σn (training steps): θ̄ = exp(Σ α_v φ_v) − shift = ({prior}). "
+           "`federated_calibrated` drives every car with θ̄; `personalized_calibrated` refits each car on its own "
+           "files with the penalty ω·‖φ − φ̄‖². ω is one fleet value chosen on training files only: per car and fold "
+           "(one training file held out; one-file cars: halves) the law is refitted on the other files, the fold prior "
+           "averages the other cars' laws with it, and the held-out file is rolled out in 60 s windows. The ω with "
+           "the lowest median speed RMSE among those with no more fold crashes than ω = 0 and a median gap RMSE "
+           f"within 10 % of ω = 0's wins: **ω = {'inf' if omega is None else f'{omega:g}'}** (m/s)².", "",
+           "| ω (m/s)² | fold speed RMSE, median car (m/s) | fold gap RMSE, median car (m) | fold crashes |",
+           "| --- | --- | --- | --- |"]
+    folds = fl["omega_folds"]
+    for key in next(iter(folds.values())):
+        sp = statistics.median(folds[c][key]["speed_rmse"] for c in folds)
+        gp = statistics.median(folds[c][key]["gap_rmse"] for c in folds)
+        cr = sum(folds[c][key]["crashes"] for c in folds)
+        out.append(f"| {key} | {sp:.3f} | {gp:.2f} | {cr} |")
+    out += ["", "Test files (60 s windows):", "", "| method | speed RMSE, median car (m/s) | gap RMSE, median car (m) | "
+            "cars ≤ calibrated (speed) | crashed windows |", "| --- | --- | --- | --- | --- |"]
+    for m in [m for m in LAWS if m in metrics["recorded"]]:
+        sc = {c: car_score(metrics, m, c, "windows") for c in cars}
+        cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
+        out.append(f"| {m} | {statistics.median(s[0] for s in sc.values()):.3f} | "
+                   f"{statistics.median(s[1] for s in sc.values()):.2f} | "
+                   f"{sum(sc[c][0] <= cal[c][0] for c in cars)} of {len(cars)} | {sum(s[2] for s in sc.values())} |")
+    return "\n".join(out)
