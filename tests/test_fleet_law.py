@@ -72,6 +72,17 @@ def _fleet():
     return cars
 
 
+def test_folds_alternate_the_training_files():
+    trajs = {f"f{i}": drive(A, wave(high=15 - i, low=5 + i), scenario=f"f{i}") for i in range(5)}
+    got = fleet_law.folds(VehicleData("CAR_A", "recorded", trajs, {}))
+    assert [n for n, _, _ in got] == ["f0+f2+f4", "f1+f3"]
+    for _, train, held in got:
+        assert {t.scenario for t in train} | {t.scenario for t in held} == set(trajs)
+        assert not {t.scenario for t in train} & {t.scenario for t in held}
+    one = fleet_law.folds(VehicleData("CAR_A", "recorded", {"f0": trajs["f0"]}, {}))
+    assert [n for n, _, _ in one] == ["first half", "second half"]
+
+
 def test_omega_choice_never_reads_the_test_files():
     cars = _fleet()
     laws = {c: PhysicsDriverModel(calibrate(list(vd.train.values()), DT, lag=True, starts=1).vehicle_class, DT)
@@ -88,3 +99,20 @@ def test_omega_choice_never_reads_the_test_files():
     again = fleet_law.omega_table(altered, laws, DT, grid)
     assert again == table
     assert fleet_law.choose_omega(again) == fleet_law.choose_omega(table)
+
+
+def test_fleet_law_key_is_checked(tmp_path):
+    from sim.config import ConfigError
+    from federated.config import load_setup
+    from tests.test_recorded_pipeline import CONFIG
+
+    text = CONFIG.read_text().replace('"mixed_dynamic', f'"{CONFIG.parent}/mixed_dynamic').replace(
+        '"short_setting', f'"{CONFIG.parent}/short_setting')
+    path = tmp_path / "rec.toml"
+    path.write_text(text)
+    assert load_setup(path).prior.fleet_law is False
+    path.write_text(text.replace('residual_scale = "per_car"', 'residual_scale = "per_car"\nfleet_law = true'))
+    assert load_setup(path).prior.fleet_law is True
+    path.write_text(text.replace('residual_scale = "per_car"', 'residual_scale = "per_car"\nfleet_law = 1'))
+    with pytest.raises(ConfigError, match=r"rec\.toml: model\.fleet_law: must be true or false"):
+        load_setup(path)

@@ -28,7 +28,8 @@ def section_fleet_law(results: ExperimentResults) -> str | None:
            f"weights α_v = n_v/Σn (training steps): θ̄ = exp(Σ α_v φ_v) − shift = ({prior}). "
            "`federated_calibrated` drives every car with θ̄; `personalized_calibrated` refits each car on its own "
            "files with the penalty ω·‖φ − φ̄‖². ω is one fleet value chosen on training files only: per car and fold "
-           "(one training file held out; one-file cars: halves) the law is refitted on the other files, the fold prior "
+           "(two folds: the training files alternately held out; one-file cars: the file's halves) the law is "
+           "refitted on the other files, the fold prior "
            "averages the other cars' laws with it, and the held-out file is rolled out in 60 s windows. The ω with "
            "the lowest median speed RMSE among those with no more fold crashes than ω = 0 and a median gap RMSE "
            f"within 10 % of ω = 0's wins: **ω = {'inf' if omega is None else f'{omega:g}'}** (m/s)².", "",
