@@ -39,7 +39,7 @@ from sim.atomic import write_atomic
 
 from federated.model.features import FeatureSpec, inputs_from_state
 from federated.model.gp import DTYPE, GPPredictor, GPSpec, conditioning_indices, initial_params, param_bounds, scaled_nll, train_box
-from federated.model.params import params_problem
+from federated.model.params import as_record, params_problem
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel
 
@@ -72,13 +72,7 @@ class GPDriverModel:
         return {k: v.copy() for k, v in self._params.items()}
 
     def set_shared(self, params: dict[str, np.ndarray]) -> None:
-        template = initial_params(self.spec)
-        if set(params) != set(template):
-            raise ValueError(f"parameter names {sorted(params)} != expected {sorted(template)}")
-        for k, v in params.items():
-            if np.shape(v) != template[k].shape:
-                raise ValueError(f"parameter {k!r} has shape {np.shape(v)}, expected {template[k].shape}")
-        self._params = {k: np.array(v, dtype=np.float64) for k, v in params.items()}
+        self._params = as_record(params, initial_params(self.spec))
         self._predictor = None
 
     def param_bounds(self) -> dict[str, tuple[float, float]]:

@@ -31,7 +31,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from sim.calibration import PARAMS, calibrate, from_space, params_of, score, to_space, vehicle_class
+from sim.calibration import PARAMS, calibrate, from_space, params_of, score, to_space, vehicle_class  # noqa: F401 (PARAMS: fleet_law.PARAMS)
 
 from federated.data import VehicleData
 from federated.model.physics_model import PhysicsDriverModel, one_step_residual

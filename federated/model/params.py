@@ -34,3 +34,14 @@ def params_problem(params: Mapping, template: Mapping[str, np.ndarray],
         if np.any(value < lo) or np.any(value > hi):
             return f"parameter {name!r} out of range [{lo:g}, {hi:g}]: min {value.min():.4g}, max {value.max():.4g}"
     return None
+
+
+def as_record(params: Mapping, template: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``params`` as float64 arrays with exactly ``template``'s names and shapes (else ValueError):
+    what a model's ``set_shared`` stores."""
+    if set(params) != set(template):
+        raise ValueError(f"parameter names {sorted(params)} != expected {sorted(template)}")
+    for k, v in params.items():
+        if np.shape(v) != np.shape(template[k]):
+            raise ValueError(f"parameter {k!r} has shape {np.shape(v)}, expected {np.shape(template[k])}")
+    return {k: np.array(v, dtype=np.float64) for k, v in params.items()}
