@@ -4,13 +4,18 @@ The rollout of :mod:`federated.model.rollout` with the acceleration *drawn* each
 instead of taken at its mean. S samples run side by side (one batched ``predict_dist``
 call of S rows per step), each feeding back its own speed and gap (dt s per step):
 
-    a_k^s   = μ(x_k^s) + σ(x_k^s)·ε_k^s,   ε_k^s ~ N(0, 1) iid (seeded),  σ² the predictive
-              variance *with* noise (the recorded trace carries process noise too)
+    a_k^s   = μ(x_k^s) + σ(x_k^s)·e_k^s,   σ² the predictive variance *with* noise (the
+              recorded trace carries process noise too)
+    e_0^s   = ξ_0^s,   e_k^s = ρ·e_{k−1}^s + √(1−ρ²)·ξ_k^s,   ξ_k^s ~ N(0, 1) iid (seeded)
     v_{k+1} = max(0, v_k + a_k·dt),   gap_{k+1} = gap_k + dt·((vL_k + vL_{k+1}) − (v_k + v_{k+1}))/2
 
-Draws are independent across steps (the marginal predictive at each visited state, not a
-joint GP sample path): the band is the spread of the closed feedback loop under the
-model's own one-step uncertainty. ``predictor`` is anything with ``features`` (a dynamic
+e is a stationary AR(1) process (:func:`ar1_noise`): each step's draw has the marginal
+predictive N(μ, σ²) at its visited state, and ρ only correlates consecutive draws (the
+real one-step residual of a law is strongly autocorrelated: a driver is slow or brisk for
+seconds, not for one 0.1 s step). ρ = 0 is independent draws, bit-identical to plain
+``standard_normal``; a model's ρ is the lag-1 autocorrelation of its one-step residuals on
+its own training data (:func:`federated.model.uncertainty.residual_autocorrelation`). The
+band is the spread of the closed feedback loop under the model's own one-step uncertainty. ``predictor`` is anything with ``features`` (a dynamic
 :class:`~federated.model.features.FeatureSpec`) and ``predict_dist(x_raw) -> (mean m/s²,
 variance (m/s²)²)``; a GP costs O(S·M²) a step.
 """
@@ -23,6 +28,25 @@ import numpy as np
 from federated.model.features import inputs_from_state
 
 BAND = (0.05, 0.95)  # quantiles of the sampled speeds that bound the band
+
+
+def ar1_noise(rng: np.random.Generator, steps: int, n: int, rho: float = 0.0) -> np.ndarray:
+    """(steps, n) draws of n independent stationary AR(1) processes with unit marginal variance.
+
+    e_0 = ξ_0, e_k = ρ·e_{k−1} + √(1−ρ²)·ξ_k, ξ = ``rng.standard_normal((steps, n))``; ρ in
+    [0, 1). ρ = 0 returns ξ itself (the independent draws, bit for bit).
+    """
+    rho = float(rho)
+    if not 0.0 <= rho < 1.0:
+        raise ValueError(f"rho must be in [0, 1), got {rho!r}")
+    xi = rng.standard_normal((max(int(steps), 0), n))
+    if rho == 0.0:
+        return xi
+    e = np.empty_like(xi)
+    c = np.sqrt(1.0 - rho * rho)
+    for k in range(xi.shape[0]):
+        e[k] = xi[k] if k == 0 else rho * e[k - 1] + c * xi[k]
+    return e
 
 
 @dataclass(frozen=True)
@@ -54,14 +78,18 @@ def sampled_rollouts(
     accel0: float = 0.0,
     samples: int = 20,
     seed: int = 0,
+    rho: float = 0.0,
 ) -> RolloutBand:
-    """S = ``samples`` seeded rollouts along the recorded leader; their 5 %/50 %/95 % speed quantiles."""
+    """S = ``samples`` seeded rollouts along the recorded leader; their 5 %/50 %/95 % speed quantiles.
+
+    ``rho``: the lag-1 correlation of each sample's standardized draws (:func:`ar1_noise`).
+    """
     if not predictor.features.dynamic:
         raise ValueError(f"preset {predictor.features.preset!r} does not predict acceleration")
     vl = np.asarray(leader_speed, dtype=np.float64)
     al = np.asarray(leader_accel, dtype=np.float64)
     steps = vl.size
-    eps = np.random.default_rng(seed).standard_normal((max(steps - 1, 0), samples))
+    eps = ar1_noise(np.random.default_rng(seed), steps - 1, samples, rho)
     speed = np.empty((steps, samples))
     gap = np.empty((steps, samples))
     speed[0], gap[0] = float(speed0), float(gap0)
@@ -79,13 +107,14 @@ def sampled_rollouts(
     return RolloutBand(low=low, median=median, high=high, speeds=speed.T.copy())
 
 
-def sampled_track_rollouts(predictor, tracks, dt: float, samples: int = 20, seed: int = 0) -> list[RolloutBand]:
+def sampled_track_rollouts(predictor, tracks, dt: float, samples: int = 20, seed: int = 0,
+                           rho: float = 0.0) -> list[RolloutBand]:
     """:func:`sampled_rollouts` of many recorded stretches at once (B tracks × S samples a step).
 
     Each track (``leader_speed, leader_accel, speed, accel, gap`` arrays, e.g. a
     ``sim.calibration.windows`` window) is started from its recorded state (speed, gap, ā
     of row 0); shorter tracks are padded with their last leader row and cut back. One seeded
-    stream for the whole batch: ε has shape (T−1, B·S).
+    stream for the whole batch: e has shape (T−1, B·S), AR(1) along time with ``rho``.
     """
     if not predictor.features.dynamic:
         raise ValueError(f"preset {predictor.features.preset!r} does not predict acceleration")
@@ -102,7 +131,7 @@ def sampled_track_rollouts(predictor, tracks, dt: float, samples: int = 20, seed
         return np.repeat(out, S, axis=1)
 
     vl, al = padded("leader_speed"), padded("leader_accel")
-    eps = np.random.default_rng(seed).standard_normal((max(T - 1, 0), B * S))
+    eps = ar1_noise(np.random.default_rng(seed), T - 1, B * S, rho)
     speed, gap = np.empty((T, B * S)), np.empty((T, B * S))
     speed[0] = np.repeat([float(t.speed[0]) for t in tracks], S)
     gap[0] = np.repeat([float(t.gap[0]) for t in tracks], S)
