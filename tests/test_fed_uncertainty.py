@@ -108,15 +108,26 @@ def test_a_calibrated_gaussian_gets_nominal_coverage_and_the_known_nlpd():
     assert z_value(0.95) == pytest.approx(NormalDist().inv_cdf(0.975))
 
 
-def _trajectory(steps=120, dt=0.1, noise=0.0, seed=0, k_v=1.0):
-    """A follower of gain k_v on Δv (a = k_v·Δv + noise) behind a braking leader, exact Euler steps."""
+def _trajectory(steps=120, dt=0.1, noise=0.0, seed=0, k_v=1.0, rho=None):
+    """A follower of gain k_v on Δv (a = k_v·Δv + noise) behind a braking leader, exact Euler steps.
+
+    ``rho``: the noise is a stationary AR(1) of that lag-1 correlation (std ``noise``) instead of white.
+    """
     rng = np.random.default_rng(seed)
+    if rho is not None:
+        from federated.model.sampled_rollout import ar1_noise
+
+        e = noise * ar1_noise(rng, steps, 1, rho)[:, 0]
+        rng = iter(e)
+        draw = lambda: next(rng)  # noqa: E731
+    else:
+        draw = None
     vl = np.interp(np.arange(steps) * dt, [0, 3, 6, 12], [15, 15, 10, 10])
     al = np.append(np.diff(vl) / dt, 0.0)
     v, gap = np.empty(steps), np.empty(steps)
     v[0], gap[0] = 15.0, 25.0
     for k in range(steps - 1):
-        a = k_v * (vl[k] - v[k]) + noise * rng.standard_normal()
+        a = k_v * (vl[k] - v[k]) + (draw() if draw else noise * rng.standard_normal())
         v[k + 1] = v[k] + a * dt
         gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (v[k] + v[k + 1])) / 2
     accel = np.append(np.diff(v) / dt, 0.0)
@@ -219,6 +230,10 @@ def test_score_models_rolls_out_on_held_out_scenarios_and_is_deterministic():
     again, _ = score_models(models, data, seed=5)
     other, _ = score_models(models, data, seed=6)
     assert first == again and first != other
+    from federated.model.uncertainty import residual_autocorrelation
+
+    rho = first["calibrated"]["v"]["new"]["rollout"]["rho"]  # ρ of the vehicle's own training trajectories
+    assert rho == residual_autocorrelation(baseline, [train]) and 0.0 <= rho <= 0.999
     assert "rollout" in first["calibrated"]["v"]["new"] and "rollout" not in first["calibrated"]["v"]["seen"]
     assert bands["calibrated"]["v"]["seen"] is None and first["calibrated"]["v"]["new"]["rollout"]["samples"] == 20
     everywhere, _ = score_models(models, data, seed=5, rollouts="all")
@@ -236,3 +251,72 @@ def test_a_fleet_gets_rollout_bands_for_at_most_the_cap_evenly_spread():
     assert len(chosen) == ROLLOUT_VEHICLES and {"car-000", "car-239"} <= chosen
     picked = sorted(int(v[4:]) for v in chosen)
     assert max(b - a for a, b in zip(picked, picked[1:])) <= 11  # spread over the fleet, not its head
+
+
+def test_ar1_draws_have_the_stated_lag1_correlation_and_unit_variance():
+    from federated.model.sampled_rollout import ar1_noise
+
+    for rho in (0.0, 0.5, 0.9, 0.98):
+        e = ar1_noise(np.random.default_rng(3), 2000, 400, rho)  # 400 independent chains of 2000 steps
+        assert e.shape == (2000, 400)
+        assert np.var(e) == pytest.approx(1.0, abs=0.03 if rho < 0.95 else 0.08)
+        assert np.var(e[0]) == pytest.approx(1.0, abs=0.2)  # stationary from the first step
+        assert np.var(e[-1]) == pytest.approx(1.0, abs=0.2)
+        lag1 = float(np.sum(e[:-1] * e[1:]) / np.sqrt(np.sum(e[:-1] ** 2) * np.sum(e[1:] ** 2)))
+        assert lag1 == pytest.approx(rho, abs=0.01)
+    np.testing.assert_array_equal(ar1_noise(np.random.default_rng(4), 50, 7, 0.8),
+                                  ar1_noise(np.random.default_rng(4), 50, 7, 0.8))  # deterministic for a seed
+    assert ar1_noise(np.random.default_rng(4), 0, 7, 0.8).shape == (0, 7)
+    with pytest.raises(ValueError):
+        ar1_noise(np.random.default_rng(4), 5, 2, 1.0)
+
+
+def test_rho_zero_rollouts_are_bit_identical_to_independent_draws():
+    from federated.model.features import inputs_from_state, training_pairs
+    from federated.model.sampled_rollout import ar1_noise, sampled_track_rollouts
+
+    features = make_feature_spec("dynamic")
+    np.testing.assert_array_equal(ar1_noise(np.random.default_rng(9), 30, 5, 0.0),
+                                  np.random.default_rng(9).standard_normal((30, 5)))
+    train = _trajectory(steps=600, noise=0.3, seed=5)
+    model = ResidualGaussian(features, _law(features), *training_pairs(features, train, 0.1))
+    t = _trajectory(noise=0.3, seed=6)
+    args = (model, t.leader_speed, t.leader_accel, 0.1, float(t.speed[0]), float(t.gap[0]))
+    band = sampled_rollouts(*args, samples=8, seed=2, rho=0.0)
+    # the pre-AR(1) loop, written out: iid standard normals of shape (T−1, S)
+    eps = np.random.default_rng(2).standard_normal((t.speed.size - 1, 8))
+    v, g, a_prev = np.empty((t.speed.size, 8)), np.empty((t.speed.size, 8)), np.zeros(8)
+    v[0], g[0] = t.speed[0], t.gap[0]
+    for k in range(t.speed.size - 1):
+        x = inputs_from_state(features, gap=g[k], speed=v[k], leader_speed=np.full(8, t.leader_speed[k]),
+                              accel=a_prev, leader_accel=np.full(8, t.leader_accel[k]))
+        mean, var = model.predict_dist(x)
+        v[k + 1] = np.maximum(0.0, v[k] + (mean + np.sqrt(var) * eps[k]) * 0.1)
+        a_prev = (v[k + 1] - v[k]) / 0.1
+        g[k + 1] = g[k] + 0.1 * ((t.leader_speed[k] + t.leader_speed[k + 1]) - (v[k] + v[k + 1])) / 2.0
+    np.testing.assert_array_equal(band.speeds, v.T)
+    np.testing.assert_array_equal(band.speeds, sampled_rollouts(*args, samples=8, seed=2).speeds)  # the default
+    batched = sampled_track_rollouts(model, [t], 0.1, samples=8, seed=2)[0]
+    np.testing.assert_array_equal(batched.speeds, sampled_track_rollouts(model, [t], 0.1, 8, 2, rho=0.0)[0].speeds)
+    # a correlated draw keeps the seed's determinism and widens the band of the same model
+    wide = sampled_rollouts(*args, samples=40, seed=2, rho=0.95)
+    np.testing.assert_array_equal(wide.speeds, sampled_rollouts(*args, samples=40, seed=2, rho=0.95).speeds)
+    assert wide.mean_width() > 1.5 * sampled_rollouts(*args, samples=40, seed=2).mean_width()
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.6, 0.9])
+def test_residual_autocorrelation_recovers_a_known_rho(rho):
+    from federated.model.features import training_pairs
+    from federated.model.uncertainty import residual_autocorrelation
+
+    features = make_feature_spec("dynamic")
+    train = [_trajectory(steps=1500, noise=0.3, seed=20 + i, rho=rho) for i in range(3)]
+    pairs = [training_pairs(features, t, 0.1) for t in train]
+    model = ResidualGaussian(features, _law(features), np.concatenate([p[0] for p in pairs]),
+                             np.concatenate([p[1] for p in pairs]))
+    est = residual_autocorrelation(model, train, max_rows=4500)
+    assert est == pytest.approx(rho, abs=0.05)
+    assert 0.0 <= est <= 0.999
+    assert residual_autocorrelation(model, [train[:2], [train[2]]], max_rows=4500) == est  # nested segment lists
+    assert residual_autocorrelation(model, train, max_rows=600) == pytest.approx(rho, abs=0.12)  # capped rows
+    assert residual_autocorrelation(model, []) == 0.0

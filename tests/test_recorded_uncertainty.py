@@ -147,6 +147,9 @@ def test_score_recorded_pools_segments_per_file():
     assert rec["one_step"]["points"] == 899 + 299
     assert rec["rollout"]["windows"] == 2 + 1  # 90 s → 60 + 30 (kept: ≥ window/2); 30 s → one
     assert 0.0 <= rec["rollout"]["inside_5_95"] <= 1.0 and rec["rollout"]["width_5_95"] > 0
+    from federated.model.uncertainty import residual_autocorrelation
+
+    assert rec["rollout"]["rho"] == residual_autocorrelation(model, [[data.vehicles["car"].train["t~s0"]]])
     time, speed, low, mid, high = bands["calibrated"]["car"]["f"]
     assert time.size == speed.size == low.size == 900 and np.all(low <= high)
     again, _ = score_recorded({"calibrated": {"car": model}}, data, seed=1, samples=5)

@@ -25,6 +25,10 @@ Coverage above p: intervals too wide (under-confident); below p: too narrow
 S = 20 sampled rollouts (:mod:`federated.model.sampled_rollout`) and the fraction of the
 recorded speed inside it.
 
+The rollout draws are AR(1) along time with ρ = :func:`residual_autocorrelation` of the
+model on its own training trajectories (the lag-1 autocorrelation of its standardized
+one-step residuals, clipped to [0, :data:`RHO_MAX`]; recorded as ``rollout.rho``).
+
 Recorded experiments (:func:`score_recorded`): per (car, test file) the file's segments
 pooled, one-step scores over all their rows, and the band of S sampled rollouts on every
 :data:`WINDOW`-s window (``sim.calibration.windows``, each from the recorded state);
@@ -47,6 +51,8 @@ LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)  # nominal co
 ROLLOUT_VEHICLES = 24  # a fleet's vehicles with rollout bands (the band costs S rollouts each)
 WINDOW = 60.0  # s, the sampled-rollout windows of recorded experiments (as ``recorded_scoring.WINDOW``)
 ROLLOUT_SAMPLES = 20  # sampled rollouts per (method, vehicle, scenario), dynamic preset (O(S·M²) a step)
+RHO_ROWS = 4000  # at most this many training rows for a model's residual autocorrelation (one-step predictions)
+RHO_MAX = 0.999  # ρ clipped to [0, RHO_MAX]
 
 
 def z_value(level: float) -> float:
@@ -91,27 +97,69 @@ def one_step(predictor, traj: Trajectory) -> tuple[np.ndarray, np.ndarray, np.nd
     return np.asarray(mean, dtype=np.float64), np.asarray(var, dtype=np.float64), y
 
 
-def rollout_band(predictor, traj: Trajectory, samples: int, seed: int) -> RolloutBand:
+def residual_autocorrelation(predictor, trajectories, max_rows: int = RHO_ROWS) -> float:
+    """ρ: lag-1 autocorrelation of the standardized one-step residuals on ``trajectories``, in [0, RHO_MAX].
+
+    ``trajectories`` are the model's own training trajectories (or segments; any iterable,
+    nested lists flattened). Residual r_k = (y_k − μ_k)/σ_k of :func:`one_step`, demeaned
+    per trajectory; pairs (r_k, r_{k+1}) never cross a trajectory boundary; ρ = Σ r_k r_{k+1}
+    / √(Σ r_k² · Σ r_{k+1}²) over all pairs. At most ``max_rows`` rows: each trajectory's
+    first ⌈max_rows / n⌉ rows (n trajectories). 0 for a paper-preset model or too few rows.
+    """
+    if not predictor.features.dynamic:
+        return 0.0
+    flat: list = []
+    stack = list(trajectories)[::-1]
+    while stack:
+        t = stack.pop()
+        if isinstance(t, (list, tuple)):
+            stack.extend(list(t)[::-1])
+        else:
+            flat.append(t)
+    if not flat:
+        return 0.0
+    per = max(3, -(-int(max_rows) // len(flat)))
+    num = den_a = den_b = 0.0
+    for t in flat:
+        n = min(t.speed.size, per + 1)  # n rows → n − 1 one-step pairs
+        if n < 3:
+            continue
+        cut = Trajectory(t.vehicle, t.scenario, t.step_length,
+                         *(np.asarray(getattr(t, f))[:n] for f in ("time", "leader_speed", "leader_accel",
+                                                                    "speed", "accel", "gap")), t.segment)
+        mean, var, y = one_step(predictor, cut)
+        r = (y - mean) / np.sqrt(var)
+        r = r - r.mean()
+        num += float(np.dot(r[:-1], r[1:]))
+        den_a += float(np.dot(r[:-1], r[:-1]))
+        den_b += float(np.dot(r[1:], r[1:]))
+    if den_a <= 0.0 or den_b <= 0.0:
+        return 0.0
+    return float(np.clip(num / np.sqrt(den_a * den_b), 0.0, RHO_MAX))
+
+
+def rollout_band(predictor, traj: Trajectory, samples: int, seed: int, rho: float = 0.0) -> RolloutBand:
     """The sampled-rollout band along a recorded trajectory, from its recorded initial state."""
     return sampled_rollouts(predictor, traj.leader_speed, traj.leader_accel, traj.step_length,
                             speed0=float(traj.speed[0]), gap0=float(traj.gap[0]), accel0=float(traj.accel[0]),
-                            samples=samples, seed=seed)
+                            samples=samples, seed=seed, rho=rho)
 
 
 def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLOUT_SAMPLES,
-                    rollout: bool = True) -> tuple[dict, tuple | None]:
+                    rollout: bool = True, rho: float = 0.0) -> tuple[dict, tuple | None]:
     """One (predictor, test trajectory): its score record and a speed band (low, mid, high) for figures.
 
     Band: dynamic preset, the 5/50/95 % quantiles of the sampled rollouts (None without
-    ``rollout``); paper preset, the one-step mean ± 2σ (the static map's speeds).
+    ``rollout``; AR(1) draws with ``rho``); paper preset, the one-step mean ± 2σ (the static
+    map's speeds).
     """
     mean, var, y = one_step(predictor, traj)
     record = {"one_step": gaussian_scores(mean, var, y)}
     if predictor.features.dynamic:
         if not rollout:
             return record, None
-        band = rollout_band(predictor, traj, samples, seed)
-        record["rollout"] = {"samples": samples, "inside_5_95": band.inside(traj.speed),
+        band = rollout_band(predictor, traj, samples, seed, rho)
+        record["rollout"] = {"samples": samples, "rho": float(rho), "inside_5_95": band.inside(traj.speed),
                              "width_5_95": band.mean_width()}
         return record, (band.low, band.median, band.high)
     sd = np.sqrt(var)
@@ -138,7 +186,8 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
     "held_out"``, not among its training scenarios: a rollout band costs O(S·M²) a step,
     and on its own training data a model's band says little) or on all (``"all"``), for at
     most :data:`ROLLOUT_VEHICLES` vehicles of a fleet (:func:`rollout_vehicles`; the
-    one-step scores cover every vehicle).
+    one-step scores cover every vehicle). Each (method, vehicle)'s rollout ρ is
+    :func:`residual_autocorrelation` on the vehicle's training trajectories (``rollout.rho``).
     """
     if rollouts not in ("held_out", "all"):
         raise ValueError(f"rollouts must be 'held_out' or 'all', got {rollouts!r}")
@@ -147,29 +196,34 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
     banded = rollout_vehicles(data.vehicles)
     for method, per_vehicle in models.items():
         for vehicle, predictor in per_vehicle.items():
+            train = data.vehicles[vehicle].train
+            rho = None
             for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
                 s = stream_seed(seed, f"{method}/{vehicle}", 0, f"rollout/{scenario}")
-                sampled = vehicle in banded and (rollouts == "all" or scenario not in data.vehicles[vehicle].train)
-                record, band = score_predictor(predictor, traj, s, samples, rollout=sampled)
+                sampled = vehicle in banded and (rollouts == "all" or scenario not in train)
+                if sampled and rho is None and predictor.features.dynamic:
+                    rho = residual_autocorrelation(predictor, [train[k] for k in sorted(train)])
+                record, band = score_predictor(predictor, traj, s, samples, rollout=sampled, rho=rho or 0.0)
                 scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = record
                 bands.setdefault(method, {}).setdefault(vehicle, {})[scenario] = band
     return scores, bands
 
 
-def recorded_file_record(predictor, segments, wins, bands, samples: int, window: float) -> tuple[dict, tuple]:
+def recorded_file_record(predictor, segments, wins, bands, samples: int, window: float,
+                         rho: float = 0.0) -> tuple[dict, tuple]:
     """One (predictor, test file): its score record and a band (time, speed, low, mid, high) of segment 0.
 
     ``wins`` the file's ``window``-s windows (``sim.calibration.windows`` of ``segments``),
     ``bands`` their sampled-rollout bands. ``{"one_step": gaussian_scores over every row of
     every segment, "rollout": {"samples", "window" s, "windows", "inside_5_95", "width_5_95"
-    m/s}}``, the band's rows 1..T-1 of every window pooled.
+    m/s, "rho"}}``, the band's rows 1..T-1 of every window pooled.
     """
     parts = [one_step(predictor, t) for t in segments]
     mean, var, y = (np.concatenate([p[i] for p in parts]) for i in range(3))
     inside = np.concatenate([(w.speed[1:] >= b.low[1:]) & (w.speed[1:] <= b.high[1:]) for w, b in zip(wins, bands)])
     width = np.concatenate([b.high[1:] - b.low[1:] for b in bands])
     record = {"one_step": gaussian_scores(mean, var, y),
-              "rollout": {"samples": samples, "window": window, "windows": len(wins),
+              "rollout": {"samples": samples, "rho": float(rho), "window": window, "windows": len(wins),
                           "inside_5_95": float(np.mean(inside)), "width_5_95": float(np.mean(width))}}
     n0 = len(windows(segments[:1], window, segments[0].step_length))  # segment 0's windows come first
     low, mid, high = (np.concatenate([getattr(b, q) for b in bands[:n0]]) for q in ("low", "median", "high"))
@@ -184,7 +238,8 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
     The segments of a test file are pooled (:func:`recorded_file_record`); every test file
     is held out (never a training file), so every entry has its sampled-rollout band. The
     windows of all a car's test files roll out in one batch, seeded by
-    ``stream_seed(seed, "<method>/<car>", 0, "rollout/recorded")``.
+    ``stream_seed(seed, "<method>/<car>", 0, "rollout/recorded")``, AR(1) draws with ρ =
+    :func:`residual_autocorrelation` on the car's training segments.
     """
     scores: dict = {}
     bands: dict = {}
@@ -194,10 +249,12 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
             wins = {stem: windows(segs, window, data.step_length) for stem, segs in files.items()}
             flat = [w for stem in files for w in wins[stem]]
             s = stream_seed(seed, f"{method}/{car}", 0, "rollout/recorded")
-            runs = iter(sampled_track_rollouts(predictor, flat, data.step_length, samples, s))
+            train = data.vehicles[car].segments("train")
+            rho = residual_autocorrelation(predictor, [train[k] for k in sorted(train)])
+            runs = iter(sampled_track_rollouts(predictor, flat, data.step_length, samples, s, rho))
             for stem, segs in files.items():
                 own = [next(runs) for _ in wins[stem]]
-                record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window)
+                record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window, rho)
                 scores.setdefault(method, {}).setdefault(car, {})[stem] = record
                 bands.setdefault(method, {}).setdefault(car, {})[stem] = band
     return scores, bands
