@@ -30,9 +30,7 @@ leader_accel repeats the one before, as in the engine).
 from __future__ import annotations
 
 import collections
-import math
 import os
-import subprocess
 import tempfile
 import time as _time
 from dataclasses import dataclass, field
@@ -47,7 +45,7 @@ from sim.controllers import FollowerState, LinearACC
 from sim.engine import (POSITION_TOLERANCE, ROAD_MARGIN, SPEED_TOLERANCE, SimulationError, Trajectory, _api, _start,
                         commanded_vtypes)
 from sim.native import NativeClass
-from sim.network import LANE_SPEED, LENGTH_QUANTUM, NetworkError, cache_dir, sumo_binary
+from sim.network import LANE_SPEED, cached_network, road_length_for, sumo_binary
 
 ROAD_SPACING = 20.0  # m between the parallel roads (they share no node, so never interact)
 LEADER_LENGTH = 5.0  # m
@@ -80,30 +78,12 @@ class Run:
 
 def roads_network(count: int, length: float) -> Path:
     """A cached network of ``count`` parallel single-lane roads ``e0..e<count-1>`` of ``length`` m (rounded up)."""
-    length = max(LENGTH_QUANTUM, math.ceil(length / LENGTH_QUANTUM) * LENGTH_QUANTUM)
-    folder = cache_dir()
-    target = folder / f"roads_{count}x{int(length)}m.net.xml"
-    if target.exists():
-        return target
-    folder.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
-        tmpdir = Path(tmp)
-        nodes = "".join(f'  <node id="a{i}" x="0" y="{i * ROAD_SPACING:.1f}"/>\n'
-                        f'  <node id="b{i}" x="{length:.1f}" y="{i * ROAD_SPACING:.1f}"/>\n' for i in range(count))
-        edges = "".join(f'  <edge id="e{i}" from="a{i}" to="b{i}" numLanes="1" speed="{LANE_SPEED}"/>\n'
-                        for i in range(count))
-        (tmpdir / "n.nod.xml").write_text(f"<nodes>\n{nodes}</nodes>\n")
-        (tmpdir / "n.edg.xml").write_text(f"<edges>\n{edges}</edges>\n")
-        out = tmpdir / "n.net.xml"
-        cmd = [sumo_binary("netconvert"), "--node-files", str(tmpdir / "n.nod.xml"),
-               "--edge-files", str(tmpdir / "n.edg.xml"), "--output-file", str(out),
-               "--no-turnarounds", "true", "--no-warnings", "true"]
-        proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "SUMO_HOME": sumo.SUMO_HOME})
-        if proc.returncode != 0 or not out.exists():
-            raise NetworkError(f"netconvert failed (exit {proc.returncode}) building {target}: "
-                               f"{(proc.stderr or proc.stdout).strip()[-500:]}")
-        os.replace(out, target)
-    return target
+    length = road_length_for(length)
+    nodes = "".join(f'  <node id="a{i}" x="0" y="{i * ROAD_SPACING:.1f}"/>\n'
+                    f'  <node id="b{i}" x="{length:.1f}" y="{i * ROAD_SPACING:.1f}"/>\n' for i in range(count))
+    edges = "".join(f'  <edge id="e{i}" from="a{i}" to="b{i}" numLanes="1" speed="{LANE_SPEED}"/>\n'
+                    for i in range(count))
+    return cached_network(f"roads_{count}x{int(length)}m.net.xml", nodes, edges)
 
 
 def _noise_bias(vc: VehicleClass, seed: int, draws: int, total: int) -> np.ndarray:

@@ -45,20 +45,29 @@ def road_length_for(distance: float) -> float:
 def road_network(length: float) -> Path:
     """Path of a cached single-lane road of ``length`` m (rounded up), building it if needed."""
     length = road_length_for(length)
+    nodes = f'  <node id="start" x="0" y="0"/>\n  <node id="end" x="{length:.1f}" y="0"/>\n'
+    edges = f'  <edge id="{EDGE_ID}" from="start" to="end" numLanes="1" speed="{LANE_SPEED}"/>\n'
+    return cached_network(f"road_{int(length)}m.net.xml", nodes, edges, stem="road")
+
+
+def cached_network(name: str, nodes: str, edges: str, stem: str = "n") -> Path:
+    """``cache_dir()/name``, built once by netconvert from the ``<node>``/``<edge>`` lines given.
+
+    The build goes to a temp folder beside the cache and is renamed into place, so a
+    concurrent or killed build never leaves a half-written network.
+    """
     folder = cache_dir()
-    target = folder / f"road_{int(length)}m.net.xml"
+    target = folder / name
     if target.exists():
         return target
     folder.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=folder, prefix=".build-") as tmp:
         tmpdir = Path(tmp)
-        (tmpdir / "road.nod.xml").write_text(
-            f'<nodes>\n  <node id="start" x="0" y="0"/>\n  <node id="end" x="{length:.1f}" y="0"/>\n</nodes>\n')
-        (tmpdir / "road.edg.xml").write_text(
-            f'<edges>\n  <edge id="{EDGE_ID}" from="start" to="end" numLanes="1" speed="{LANE_SPEED}"/>\n</edges>\n')
-        out = tmpdir / "road.net.xml"
-        cmd = [sumo_binary("netconvert"), "--node-files", str(tmpdir / "road.nod.xml"),
-               "--edge-files", str(tmpdir / "road.edg.xml"), "--output-file", str(out),
+        (tmpdir / f"{stem}.nod.xml").write_text(f"<nodes>\n{nodes}</nodes>\n")
+        (tmpdir / f"{stem}.edg.xml").write_text(f"<edges>\n{edges}</edges>\n")
+        out = tmpdir / f"{stem}.net.xml"
+        cmd = [sumo_binary("netconvert"), "--node-files", str(tmpdir / f"{stem}.nod.xml"),
+               "--edge-files", str(tmpdir / f"{stem}.edg.xml"), "--output-file", str(out),
                "--no-turnarounds", "true", "--no-warnings", "true"]
         env = {**os.environ, "SUMO_HOME": sumo.SUMO_HOME}
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
