@@ -8,7 +8,8 @@ PY := $(VENV)/bin/python
 # A lighter install without Flower: make setup EXTRAS=test
 EXTRAS ?= test,flower
 CONFIG ?= $(sort $(wildcard scenarios/*.toml))
-# Scenario sweep: worker processes (default all cores); RUNNER=ray runs the batches on Ray.
+# Scenario sweep: worker processes (default all cores). RUNNER names where the work runs:
+# ray = the scenario batches on Ray (train stays in-process); inprocess|flower = the federation.
 JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
@@ -27,7 +28,7 @@ scenarios: $(STAMP)
 	$(PY) -m sim generate --jobs $(JOBS) $(if $(filter ray,$(RUNNER)),--runner ray) $(CONFIG)
 
 train: $(STAMP)
-	$(PY) -m federated train $(CONFIG) $(if $(RUNNER),--runner $(RUNNER))
+	$(PY) -m federated train $(CONFIG) $(if $(filter-out ray,$(RUNNER)),--runner $(RUNNER))
 
 replay: $(STAMP)
 	$(PY) -m federated replay $(CONFIG)
