@@ -20,6 +20,9 @@ import torch
 
 from badinput import READ_ONLY_REASON, REPO, check_failure, run_cli, run_inprocess, snapshot
 from federated.__main__ import main as federated_main
+from federated.config import load_setup
+from federated.pipelines.train import write_outputs
+from federated.records import record_text
 
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
 TEXT = SMOKE.read_text()
@@ -381,7 +384,30 @@ def test_sigkill_while_staged_then_rerun_recovers(earlier):
     metrics = json.loads((exp / "metrics.json").read_text())
     assert metrics["settings"]["model"]["methods"] == ["local"]
     assert sorted(p.name for p in (exp / "models").iterdir()) == ["local"]
-    assert (exp / "replay.json").read_bytes() == (original / "smoke" / "replay.json").read_bytes()  # carried over
+    # the earlier replay drove the earlier models: removed with them, and the report says nothing of it
+    assert not (exp / "replay.json").exists() and not (exp / "figures" / "replay").exists()
+    assert "## Closed-loop replay in SUMO" not in (exp / "report.md").read_text()
+
+
+def test_train_keeps_the_replay_only_while_metrics_are_identical(earlier):
+    """A seeded rerun (metrics.json byte-identical: the same models) keeps replay.json and
+    figures/replay/; any change to metrics.json removes them."""
+    root, _, results, _ = earlier
+    stage = (copy_results(root, results, "replay_kept") / "smoke" / ".outputs" / "current").resolve()
+    replay = (results / "smoke" / "replay.json").read_bytes()
+    replay_figures = sorted(p.name for p in (stage / "figures" / "replay").iterdir())
+    assert replay_figures and b"replay" in replay
+    setup = load_setup(SMOKE)
+    text = (stage / "metrics.json").read_text()
+    write_outputs(setup, stage, {}, {}, text)
+    assert (stage / "replay.json").read_bytes() == replay
+    assert sorted(p.name for p in (stage / "figures" / "replay").iterdir()) == replay_figures
+    assert "## Closed-loop replay in SUMO" in (stage / "report.md").read_text()
+    changed = json.loads(text)
+    changed["rmse"]["local"]["a1"] = {k: v + 0.01 for k, v in changed["rmse"]["local"]["a1"].items()}
+    write_outputs(setup, stage, {}, {}, record_text(changed))
+    assert not (stage / "replay.json").exists() and not (stage / "figures" / "replay").exists()
+    assert "## Closed-loop replay in SUMO" not in (stage / "report.md").read_text()
 
 
 def test_leftovers_of_killed_runs_are_removed(earlier):

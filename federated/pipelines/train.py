@@ -50,6 +50,7 @@ from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import record_text, rounded
 from federated.report import figures, uncertainty_figures
 from federated.report.fleet_figures import FIGURE as CURVES_FIGURE, learning_curve_figure
+from federated.report.replay_figures import FIGURE_DIR as REPLAY_FIGURES
 from federated.report.document import write_report
 
 log = logging.getLogger("federated.pipelines.train")
@@ -155,7 +156,17 @@ def model_about(setup: TrainSetup, method: str, vehicle: str) -> dict:
 
 def write_outputs(setup: TrainSetup, stage: Path, models: dict[str, dict[str, GPDriverModel]],
                   pngs: dict[str, bytes], metrics_text: str) -> None:
-    """Into the staging folder: models/ (new), figures/*.png (figures/replay/ kept), metrics.json, report.md."""
+    """Into the staging folder: models/ (new), figures/*.png, metrics.json, report.md.
+
+    The replay (replay.json, figures/replay/) is kept only when the new metrics.json is
+    byte-identical to the one it was replayed from (a seeded rerun: the same models);
+    otherwise it describes models that no longer exist and is removed, so report.md never
+    shows a closed loop of other models (rerun ``make replay``).
+    """
+    old_metrics = stage / "metrics.json"
+    if not (old_metrics.is_file() and old_metrics.read_text(encoding="utf-8") == metrics_text):
+        (stage / "replay.json").unlink(missing_ok=True)
+        shutil.rmtree(stage / "figures" / REPLAY_FIGURES, ignore_errors=True)
     shutil.rmtree(stage / "models", ignore_errors=True)
     for method, per_vehicle in models.items():
         for vehicle, model in per_vehicle.items():
