@@ -53,11 +53,14 @@ class SimulationError(RuntimeError):
 
 @dataclass(frozen=True)
 class Follower:
-    """One controlled follower: its name, controller, length (m), initial gap (m) and initial speed (m/s).
+    """One controlled follower: its name, controller, length (m), initial gap (m), speed (m/s), acceleration (m/s²).
 
     ``initial_speed`` None: the leader's initial speed v_L(0) (a replay of a recording
     starts from the recorded speed instead). ``initial_gap`` None: the controller's
-    ``equilibrium_gap(v0)`` at the follower's initial speed v0.
+    ``equilibrium_gap(v0)`` at the follower's initial speed v0. ``initial_accel``: the
+    ``FollowerState.accel`` the controller's ``reset`` sees (a recording's a(0); 0 from
+    rest or equilibrium); a controller with its own ``accel`` (e.g. a law with actuator
+    lag) reports it from reset on.
     """
 
     name: str
@@ -65,6 +68,7 @@ class Follower:
     length: float = 5.0
     initial_gap: float | None = None
     initial_speed: float | None = None
+    initial_accel: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -142,6 +146,16 @@ def _initial_speeds(followers: Sequence[Follower], vl0: float) -> np.ndarray:
     return np.asarray(speeds, dtype=float)
 
 
+def _initial_accels(followers: Sequence[Follower]) -> np.ndarray:
+    """[a_1(0), …] (m/s²): each follower's ``initial_accel``."""
+    accels = np.array([float(f.initial_accel) for f in followers], dtype=float)
+    bad = np.flatnonzero(~np.isfinite(accels))
+    if bad.size:
+        raise ValueError(f"follower {followers[bad[0]].name!r}: initial accel must be finite, "
+                         f"got {followers[bad[0]].initial_accel}")
+    return accels
+
+
 def _initial_gaps(followers: Sequence[Follower], speeds0: np.ndarray) -> np.ndarray:
     gaps = []
     for f, v0 in zip(followers, speeds0[1:].tolist()):
@@ -180,6 +194,7 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     n, steps = len(followers), vl.size
     lengths = np.array([leader_length] + [f.length for f in followers], dtype=float)
     speeds0 = _initial_speeds(followers, float(vl[0]))
+    _initial_accels(followers)  # checked before SUMO starts
     gaps0 = _initial_gaps(followers, speeds0)
 
     # front-bumper positions: the last follower starts ROAD_MARGIN + its length from the road start
@@ -332,7 +347,7 @@ def _run(api, vl, speeds0, followers, names, lengths, pos, dt, steps, on_collisi
     rec_q = np.empty((steps, n + 1))
     rec_gap = np.empty((steps, n))
     rec_speed[0] = speeds0
-    rec_accel[0] = 0.0
+    rec_accel[0, 1:] = _initial_accels(followers)
     rec_speed[:, 0] = vl  # the leader's columns are known up front: no per-step writes
     rec_accel[:, 0] = al_row
     rec_q[0] = pos + offset

@@ -14,18 +14,19 @@ DT = 0.1
 
 
 def reference(vc, leader: np.ndarray, dt: float, gap0: float, h: float = 1e-3,
-              v0: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+              v0: float | None = None, a0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(speed, accel) at the samples: 1 ms explicit steps of Eq. 1-2, leader speed linear between samples.
 
-    The follower starts at ``v0`` (None: the leader's first speed), acceleration 0.
+    The follower starts at ``v0`` (None: the leader's first speed), acceleration ``a0`` (the
+    actuator's state with lag; without lag a is algebraic and a0 only labels row 0).
 
     Written out by hand (no sim code): a = clip((k_s·Δd + k_v·Δv)/(1 − k_a)) without lag,
     ȧ = (clip(k_s·Δd + k_v·Δv + k_a·a) − a)/τ_a with lag; v >= 0.
     """
     ks, kv, ka = vc.K
     sub = int(round(dt / h))
-    g, v, a = gap0, float(leader[0] if v0 is None else v0), 0.0
-    speeds, accels = [v], [0.0]
+    g, v, a = gap0, float(leader[0] if v0 is None else v0), float(a0)
+    speeds, accels = [v], [float(a0)]
     for k in range(len(leader) - 1):
         vl0, al = float(leader[k]), (float(leader[k + 1]) - float(leader[k])) / dt
         for j in range(sub):
@@ -128,6 +129,23 @@ def test_actuator_lag_matches_reference():
     ref_v, ref_a = reference(vc, leader, DT, vc.equilibrium_gap(leader[0]))
     assert np.sqrt(np.mean((traj.speed[:, 0] - ref_v) ** 2)) <= 0.02
     assert np.sqrt(np.mean((traj.accel[:, 0] - ref_a) ** 2)) <= 0.02
+
+
+def test_initial_accel_starts_the_actuator_state():
+    """Follower.initial_accel (a recording's a(0)) is the lagged law's actuator state at t = 0:
+    real SUMO against the 1 ms reference started from the same a0, and clearly not the a0 = 0 run."""
+    vc = dataclasses.replace(ACC, actuator_lag=0.6)
+    leader = np.full(120, 15.0)
+    gap0 = vc.equilibrium_gap(15.0)
+    traj = simulate(leader, [Follower("av", LinearACC(vc), initial_gap=gap0, initial_accel=1.5)], step_length=DT,
+                    verify_every=1)
+    ref_v, ref_a = reference(vc, leader, DT, gap0, a0=1.5)
+    assert traj.accel[0, 0] == 1.5
+    assert np.sqrt(np.mean((traj.speed[:, 0] - ref_v) ** 2)) <= 0.02
+    assert np.sqrt(np.mean((traj.accel[:, 0] - ref_a) ** 2)) <= 0.02
+    assert traj.speed[10, 0] - 15.0 > 0.3  # from equilibrium with a0 = 0 it would stay at 15 m/s
+    with pytest.raises(ValueError, match="'av': initial accel must be finite"):
+        simulate(leader, [Follower("av", LinearACC(vc), initial_accel=float("nan"))], step_length=DT)
 
 
 def test_follower_stops_behind_a_stopping_leader_without_reversing():

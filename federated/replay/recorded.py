@@ -115,9 +115,12 @@ def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, l
     return sorted(manifest["vehicles"]), dict(sorted(out.items()))
 
 
-def drive_from(leader: np.ndarray, speed0: float, gap0: float, controller, dt: float, seed: int) -> Trajectory:
-    """One follower behind ``leader`` from the recorded (speed0, gap0); collisions recorded, a wreck stops."""
-    follower = Follower("car", WreckStop(controller), initial_gap=float(gap0), initial_speed=float(speed0))
+def drive_from(leader: np.ndarray, speed0: float, gap0: float, accel0: float, controller, dt: float,
+               seed: int) -> Trajectory:
+    """One follower behind ``leader`` from the recorded (speed0 m/s, gap0 m, accel0 m/s²), as the
+    offline rollouts start (:mod:`federated.model.recorded_scoring`); collisions recorded, a wreck stops."""
+    follower = Follower("car", WreckStop(controller), initial_gap=float(gap0), initial_speed=float(speed0),
+                        initial_accel=float(accel0))
     return simulate(leader, [follower], step_length=dt, seed=seed, on_collision="record")
 
 
@@ -161,7 +164,7 @@ def replay_file(segments: list[Segment], model, dt: float, seed: int,
     whole_v, whole_g, safety, traces = [], [], [], []
     win_v, win_g, win_collisions, runs = [], [], 0, 0
     for seg in segments:
-        run = drive_from(seg.leader_speed, seg.speed[0], seg.gap[0], controller_for(model, seed), dt, seed)
+        run = drive_from(seg.leader_speed, seg.speed[0], seg.gap[0], seg.accel[0], controller_for(model, seed), dt, seed)
         whole_v.append(run.speed[:, 0] - seg.speed)
         whole_g.append(run.gap[:, 0] - seg.gap)
         safety.append(safety_metrics(run))
@@ -175,7 +178,8 @@ def replay_file(segments: list[Segment], model, dt: float, seed: int,
             runs += 1
             continue
         for w in parts:
-            part = drive_from(w.leader_speed, w.speed[0], w.gap[0], controller_for(model, seed), dt, seed)
+            part = drive_from(w.leader_speed, w.speed[0], w.gap[0], w.accel[0], controller_for(model, seed),
+                              dt, seed)
             win_v.append(part.speed[:, 0] - w.speed)
             win_g.append(part.gap[:, 0] - w.gap)
             win_collisions += len(part.collisions)
