@@ -91,7 +91,10 @@ class FederatedConfig:
 
     rounds S, local_steps U, lr η, batch_size b, optimizer (adam|sgd), omega ω and
     personalization_steps of Eq. 8, seed (default: the experiment's), min_replies per
-    round, round_timeout (s, 0 = none), runner (inprocess|flower).
+    round, round_timeout (s, 0 = none), runner (inprocess|flower), min_vehicles: the
+    Flower runner's quorum, the vehicles that must have connected by the connect deadline
+    for the run to go on without the others (None = every vehicle; in-process every
+    vehicle always takes part).
     """
 
     rounds: int = 20
@@ -105,6 +108,7 @@ class FederatedConfig:
     min_replies: int = 1
     round_timeout: float = 0.0
     runner: str = "inprocess"
+    min_vehicles: int | None = None
     dp: DPConfig | None = None
     privacy_sweep: PrivacySweepConfig | None = None
 
@@ -244,6 +248,7 @@ def parse_federated(raw: dict | None, path: Path, default_seed: int, model: Mode
         min_replies=_int(path, "federated.min_replies", raw.get("min_replies", d.min_replies), 1),
         round_timeout=_float(path, "federated.round_timeout", raw.get("round_timeout", d.round_timeout), 0.0, strict=False),
         runner=_choice(path, "federated.runner", raw.get("runner", d.runner), RUNNERS),
+        min_vehicles=None if raw.get("min_vehicles") is None else _int(path, "federated.min_vehicles", raw["min_vehicles"], 1),
         dp=parse_dp(raw.get("dp"), path),
         privacy_sweep=parse_privacy_sweep(raw.get("privacy_sweep"), path, model or ModelConfig()),
     )
@@ -316,8 +321,10 @@ class TrainSetup:
     @property
     def model_hash(self) -> str:
         """sha256 of what the models depend on: [model], [federated] (but the runner, which
-        gives the same parameters), the feature spec and the simulation part's ``sim_hash``."""
-        fed = {k: v for k, v in asdict(self.fed).items() if k != "runner"}
+        gives the same parameters, and min_vehicles, which lets a Flower run go on without
+        absent vehicles and changes nothing when all take part), the feature spec and the
+        simulation part's ``sim_hash``."""
+        fed = {k: v for k, v in asdict(self.fed).items() if k not in ("runner", "min_vehicles")}
         part = {"model": asdict(self.model), "federated": fed, "features": self.features.to_dict(),
                 "sim_hash": self.experiment.sim_hash}
         if self.prior is not None:  # a [recorded] experiment's calibrated prior settings
@@ -343,6 +350,13 @@ def load_setup(config_path: Path, runner: str | None = None) -> TrainSetup:
     if exp.recorded is None and fed.min_replies > len(exp.vehicles):
         raise _fail(exp.path, "federated.min_replies", f"{fed.min_replies} is more than the experiment's "
                     f"{len(exp.vehicles)} vehicle(s): no round could aggregate")
+    if fed.min_vehicles is not None:
+        if exp.recorded is None and fed.min_vehicles > len(exp.vehicles):
+            raise _fail(exp.path, "federated.min_vehicles", f"{fed.min_vehicles} is more than the experiment's "
+                        f"{len(exp.vehicles)} vehicle(s)")
+        if fed.min_vehicles < fed.min_replies:
+            raise _fail(exp.path, "federated.min_vehicles", f"{fed.min_vehicles} is below federated.min_replies = "
+                        f"{fed.min_replies}: a fleet of {fed.min_vehicles} could never aggregate a round")
     if prior is not None and prior.prior == "calibrated" and model.preset != "dynamic":
         raise _fail(exp.path, "model.prior", "the calibrated prior mean needs preset = \"dynamic\"")
     return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior)

@@ -3,8 +3,9 @@
 Each entry loads its runner on first use, so the Flower extra is imported only when a
 run asks for it. Every runner has the call and result of
 :func:`federated.federation.inprocess.run_inprocess` plus ``setup=`` and ``mean=`` (what a
-node needs to build its own client), and applies the same ``check_reply``/``min_replies``
-rules.
+node needs to build its own client) and ``min_vehicles=`` (``[federated] min_vehicles``, the
+quorum of a runner whose vehicles may fail to connect; in-process all always take part),
+and applies the same ``check_reply``/``min_replies`` rules.
 """
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ from federated.model.driver_model import GPDriverModel
 
 
 def _inprocess():
-    def run(clients, initial_params, strategy, rounds, *, round_timeout, progress, desc, setup, mean):
+    def run(clients, initial_params, strategy, rounds, *, round_timeout, progress, desc, setup, mean, min_vehicles):
+        # min_vehicles (the Flower quorum) has nothing to do here: every client takes part
         return run_inprocess(clients, initial_params, strategy, rounds, round_timeout=round_timeout,
                              progress=progress, desc=desc)
     return run
@@ -34,7 +36,8 @@ def _flower():
     return run_flower
 
 
-#: runner name -> loader returning ``run(clients, initial_params, strategy, rounds, *, round_timeout, progress, desc, setup, mean)``
+#: runner name -> loader returning ``run(clients, initial_params, strategy, rounds, *, round_timeout, progress, desc,
+#: setup, mean, min_vehicles)``
 RUNNERS: dict[str, Callable[[], Callable[..., FederationResult]]] = {"inprocess": _inprocess, "flower": _flower}
 
 
@@ -47,4 +50,5 @@ def run_federation(
         raise ConfigError(f"unknown runner {runner!r} (known: {', '.join(RUNNERS)})")
     run = RUNNERS[runner]()
     return run(clients, template.get_shared(), make_strategy(template, fed, len(clients)), fed.rounds,
-               round_timeout=fed.round_timeout or None, progress=True, desc=desc, setup=setup, mean=mean)
+               round_timeout=fed.round_timeout or None, progress=True, desc=desc, setup=setup, mean=mean,
+               min_vehicles=fed.min_vehicles)

@@ -13,7 +13,8 @@
 
 Writes ``--out`` (default ``$DRIVEFED_RESULTS/<experiment>/flower/<method>.json``): θ̂
 after every round, the round records (who replied, was missing, rejected and why), θ_personal
-per vehicle, the message audit, timings. Exit status 0 done, 2 bad input, 1 failed run.
+per vehicle, the vehicles absent from the run (``[federated] min_vehicles``), the message
+audit, timings. Exit status 0 done, 2 bad input, 1 failed run.
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ def _record(result) -> dict:
         "personalized": {v: as_lists(p) for v, p in result.personalized.items()},
         "personalize_failed": result.personalize_failed,
         "fleet": result.fleet,
+        "absent": result.absent,
         "seconds": result.seconds,
         "audit": result.audit,
     }
@@ -112,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     write_atomic(out, json.dumps(_record(result), indent=1, sort_keys=True) + "\n")
     print(f"{setup.experiment.name}: wrote {out} ({len(result.history)} rounds, "
-          f"{len(result.personalized)} personalized vehicles)")
+          f"{len(result.personalized)} personalized vehicles"
+          + (f"; absent: {', '.join(result.absent)})" if result.absent else ")"))
     return 0
 
 

@@ -28,7 +28,9 @@ class RunSpec:
     their own copy in their node config); ``mean`` the GP prior-mean family (``zero`` for
     ``federated``, ``linear`` for ``federated_mean``); ``vehicles`` the fleet in
     aggregation order; ``fingerprints`` {vehicle: digest of its client settings and model}
-    that each node must match; ``result``/``progress`` files the ServerApp writes.
+    that each node must match; ``result``/``progress`` files the ServerApp writes;
+    ``min_vehicles`` the quorum: how many vehicles must have identified by the connect
+    deadline for the run to go on without the others (0 = every vehicle, :attr:`quorum`).
     """
 
     experiment: str
@@ -46,6 +48,12 @@ class RunSpec:
     result: str
     progress: str
     dp: str = ""  # federated.federation.privacy.Mechanism as JSON; "" = no differential privacy
+    min_vehicles: int = 0  # 0 = the whole fleet
+
+    @property
+    def quorum(self) -> int:
+        """The vehicles a run needs at the connect deadline (``min_vehicles``, 0 = all)."""
+        return self.min_vehicles or len(self.vehicles)
 
     def to_toml(self) -> str:
         """The ``--run-config`` file (TOML; strings escaped as JSON, which TOML accepts)."""
@@ -65,6 +73,7 @@ class RunSpec:
             "result": self.result,
             "progress": self.progress,
             "dp": self.dp,
+            "min-vehicles": int(self.min_vehicles),
         }
         lines = []
         for key, value in values.items():
@@ -116,11 +125,15 @@ class RunSpec:
             result=get("result", str),
             progress=get("progress", str),
             dp=get("dp", str) if "dp" in config else "",
+            min_vehicles=get("min-vehicles", int) if "min-vehicles" in config else 0,
         )
         if not spec.experiment:
             raise RunConfigError("run config 'experiment' is empty: name the experiment TOML")
         if spec.rounds < 1 or spec.min_replies < 1 or spec.round_timeout <= 0 or spec.poll_interval <= 0:
             raise RunConfigError(f"run config out of range: {asdict(spec) | {'initial_params': '...'}}")
+        if not 0 <= spec.min_vehicles <= len(spec.vehicles):
+            raise RunConfigError(f"run config 'min-vehicles' must be 0 (every vehicle) to {len(spec.vehicles)},"
+                                 f" the fleet's size, got {spec.min_vehicles}")
         if set(spec.bounds) != set(spec.initial_params):
             raise RunConfigError("run config 'bounds' and 'initial-params' name different parameters")
         return spec

@@ -2,12 +2,14 @@
 
 :func:`run_flower` takes the pipeline's clients and strategy and returns the same
 :class:`FederationResult` (θ̂_S and the round records), extended to a :class:`FlowerResult`
-with θ̂ after every round, each vehicle's θ_personal (computed on its node), the audit of
-every message and timings. The clients are not shipped anywhere: each Flower node builds
+with θ̂ after every round, each vehicle's θ_personal (computed on its node), the vehicles
+absent from the run, the audit of every message and timings. The clients are not shipped anywhere: each Flower node builds
 its own from the experiment config and its own data (:mod:`federated.federation.flower.client_app`);
 the coordinator passes their order (the aggregation order), θ₀, the strategy's bounds
 and ``min_replies``, and a fingerprint of every client's settings and data size, which the
-ServerApp checks each node against before round 1.
+ServerApp checks each node against before round 1, and the quorum ``min_vehicles``: with
+fewer than all but at least that many vehicles identified at the connect deadline the run
+goes on with the present ones and the others are ``absent`` (default: every vehicle).
 
 How a run goes (everything it starts is stopped when it returns or fails):
 
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -50,6 +53,8 @@ from federated.federation.strategy import FedAvg, FederationError
 DEFAULT_ROUND_TIMEOUT = 600.0  # s: a distributed round always has a deadline
 STARTUP_BUDGET = 180.0  # s: SuperLink, Ray and app start-up on a loaded 2-core machine
 
+log = logging.getLogger("federated.federation.flower")
+
 
 @dataclass
 class FlowerResult(FederationResult):
@@ -59,7 +64,8 @@ class FlowerResult(FederationResult):
     personalized: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     personalize_failed: dict[str, str] = field(default_factory=dict)
     audit: list[dict] = field(default_factory=list)
-    fleet: dict[str, int] = field(default_factory=dict)
+    fleet: dict[str, int] = field(default_factory=dict)  # the present vehicles: {vehicle: node id}
+    absent: list[str] = field(default_factory=list)  # configured vehicles that never took part
     seconds: dict[str, float] = field(default_factory=dict)
     work_dir: Path | None = None
 
@@ -95,6 +101,7 @@ def result_from_record(record: dict, work_dir: Path | None) -> FlowerResult:
         personalize_failed=dict(record.get("personalize_failed", {})),
         audit=list(record.get("audit", [])),
         fleet=dict(record.get("fleet", {})),
+        absent=list(record.get("absent", [])),
         seconds=seconds,
         work_dir=work_dir,
     )
@@ -125,6 +132,7 @@ def run_flower(
     federation=None,
     personalize: bool = True,
     connect_timeout: float = 120.0,
+    min_vehicles: int | None = None,
     poll_interval: float = 0.1,
     app_dir: Path = APP_DIR,
     work_dir: Path | None = None,
@@ -135,7 +143,8 @@ def run_flower(
     ``setup`` (:class:`federated.config.TrainSetup`) names the experiment the nodes
     load; ``mean`` its GP mean family. ``round_timeout`` (s) bounds each round's wait for
     replies (None: :data:`DEFAULT_ROUND_TIMEOUT`). ``federation``: where the run goes
-    (default :func:`federation_from_environment`). ``app_dir``: the Flower App to submit.
+    (default :func:`federation_from_environment`). ``min_vehicles``: the quorum at the
+    ``connect_timeout`` deadline (None: every vehicle). ``app_dir``: the Flower App to submit.
     The work folder is deleted afterwards unless ``work_dir`` is given or
     ``keep_work_dir`` is set (and kept, with its logs, when the run fails).
     """
@@ -143,6 +152,7 @@ def run_flower(
         raise FlowerError("run_flower needs setup= (the experiment whose config and data the nodes load)")
     if not clients:
         raise FlowerError("run_flower needs at least one vehicle")
+    check_quorum(min_vehicles, len(clients), strategy.min_replies)
     spec = RunSpec(
         experiment=str(Path(setup.experiment.path).resolve()),
         mean=mean,
@@ -159,6 +169,7 @@ def run_flower(
         result="",
         progress="",
         dp=strategy.mechanism.to_json() if isinstance(strategy, DPFedAvg) else "",
+        min_vehicles=int(min_vehicles or 0),
     )
     return run_spec(spec, federation or federation_from_environment(), app_dir=app_dir, work_dir=work_dir,
                     keep_work_dir=keep_work_dir, progress=progress, desc=desc)
@@ -168,15 +179,17 @@ def run_fleet(setup, mean: str = "zero", federation=None, **options) -> FlowerRe
     """Algorithm 1 + personalization for the experiment's whole fleet, from its config only.
 
     The coordinator needs no data: θ₀ and the bounds come from the model template, the
-    fleet (in config order) and ``min_replies``/``rounds``/``round_timeout`` from the
-    config; the nodes are not fingerprinted (the coordinator has no N_v to compare).
+    fleet (in config order) and ``min_replies``/``min_vehicles``/``rounds``/``round_timeout``
+    from the config; the nodes are not fingerprinted (the coordinator has no N_v to compare).
     ``options`` go to :func:`run_spec` (``work_dir``, ``progress``, ...) or override
-    ``connect_timeout``/``round_timeout``.
+    ``connect_timeout``/``round_timeout``/``min_vehicles``.
     """
     from federated.federation.builders import make_strategy, make_template
 
     template = make_template(setup, mean)
     strategy = make_strategy(template, setup.fed, len(setup.experiment.vehicles))
+    min_vehicles = options.pop("min_vehicles", setup.fed.min_vehicles)
+    check_quorum(min_vehicles, len(setup.experiment.vehicles), strategy.min_replies)
     spec = RunSpec(
         experiment=str(Path(setup.experiment.path).resolve()),
         mean=mean,
@@ -193,8 +206,19 @@ def run_fleet(setup, mean: str = "zero", federation=None, **options) -> FlowerRe
         result="",
         progress="",
         dp=strategy.mechanism.to_json() if isinstance(strategy, DPFedAvg) else "",
+        min_vehicles=int(min_vehicles or 0),
     )
     return run_spec(spec, federation or federation_from_environment(), **options)
+
+
+def check_quorum(min_vehicles: int | None, vehicles: int, min_replies: int) -> None:
+    """:class:`FlowerError` unless ``min_vehicles`` is None (every vehicle) or in
+    [``min_replies``, ``vehicles``]: a smaller fleet could never aggregate a round."""
+    if min_vehicles is None:
+        return
+    if isinstance(min_vehicles, bool) or not isinstance(min_vehicles, int) or not min_replies <= min_vehicles <= vehicles:
+        raise FlowerError(f"min_vehicles must be an integer from min_replies = {min_replies} to the fleet's"
+                          f" {vehicles} vehicles, got {min_vehicles!r}")
 
 
 def run_spec(
@@ -292,4 +316,8 @@ def _outcome(record: dict | None, status: tuple[str, str], kept: Path | None, pr
     if status[0] != "finished:completed" or record is None or "params" not in record:
         raise FlowerError(f"Flower run ended {status[0] or 'unknown'} ({status[1]}) without a result;"
                           f" last log lines:\n{_log_tail(procs)}")
-    return result_from_record(record, kept)
+    result = result_from_record(record, kept)
+    if result.absent:
+        log.warning("vehicles %s took no part in the Flower run (no node by the connect deadline); it went on"
+                    " with %s", result.absent, list(result.fleet))
+    return result

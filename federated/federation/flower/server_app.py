@@ -2,17 +2,21 @@
 
 Steps (run config: :class:`federated.federation.flower.run_config.RunSpec`):
 
-1. wait (≤ ``connect-timeout`` s) until the SuperLink has a node per vehicle, then ask
-   each node who it is (``query.identify``); every fleet vehicle must answer exactly once,
-   with N_v ≥ 1 and the fingerprint the coordinator expects (same settings and data),
-   else the run fails naming the vehicle;
+1. wait (≤ ``connect-timeout`` s) until the SuperLink has a node per vehicle (or the
+   deadline passes), then ask each node who it is (``query.identify``); every node must
+   answer, as a fleet vehicle no other node claims, with N_v ≥ 1 and the fingerprint the
+   coordinator expects (same settings and data), else the run fails naming the vehicle.
+   A vehicle with no node by the deadline is *absent*: the run fails naming the absent
+   vehicles if fewer than ``min-vehicles`` identified (default: the whole fleet), else it
+   goes on with the present ones (a warning names the absent);
 2. ``rounds`` rounds through Flower's ``Strategy.start`` with :class:`FleetFedAvg`
-   (our FedAvg and fault rules), each round's replies awaited ≤ ``round-timeout`` s;
-3. if ``personalize``: each node runs Eq. 8 from θ̂_S and returns θ_personal (a vehicle
-   that fails here is logged and left out);
-4. the result JSON (θ̂ after every round, the round records, θ_personal, the message
-   audit, timings) is written atomically to ``result``; on a failure it holds ``error``
-   and the rounds completed so far, and the run fails.
+   (our FedAvg and fault rules) over the present vehicles, each round's replies awaited
+   ≤ ``round-timeout`` s;
+3. if ``personalize``: each present node runs Eq. 8 from θ̂_S and returns θ_personal (a
+   vehicle that fails here is logged and left out);
+4. the result JSON (θ̂ after every round, the round records, θ_personal, the absent
+   vehicles, the message audit, timings) is written atomically to ``result``; on a
+   failure it holds ``error`` and the rounds completed so far, and the run fails.
 
 The ServerApp never sees a dataset: it holds the experiment config, θ₀, the bounds and
 the replies.
@@ -66,23 +70,23 @@ def _setup_logging() -> None:
 
 
 def wait_for_nodes(grid: Grid, count: int, timeout: float, poll: float) -> list[int]:
-    """Node ids once ≥ ``count`` nodes are connected; :class:`FleetError` after ``timeout`` s."""
+    """Node ids as soon as ≥ ``count`` nodes are connected, else those connected after ``timeout`` s."""
     deadline = time.monotonic() + timeout
     while True:
         nodes = sorted(grid.get_node_ids())
-        if len(nodes) >= count:
+        if len(nodes) >= count or time.monotonic() > deadline:
             return nodes
-        if time.monotonic() > deadline:
-            raise FleetError(f"{len(nodes)} of {count} vehicle nodes connected within {timeout:g} s")
         time.sleep(poll)
 
 
 def identify_fleet(grid: Grid, spec: RunSpec, audit: list[dict]) -> dict[str, int]:
-    """``{vehicle: node_id}`` in fleet order, from each node's ``query.identify`` reply."""
+    """``{vehicle: node_id}`` of the present vehicles in fleet order, from each node's
+    ``query.identify`` reply; :class:`FleetError` for a node that fails the checks (step 1)
+    or fewer than ``spec.quorum`` vehicles identified."""
     nodes = wait_for_nodes(grid, len(spec.vehicles), spec.connect_timeout, spec.poll_interval)
     messages = [Message(RecordDict({INFO: ConfigRecord({"phase": "identify"})}), dst_node_id=n,
                         message_type=f"{MessageType.QUERY}.identify", ttl=spec.connect_timeout) for n in nodes]
-    replies = list(grid.send_and_receive(messages, timeout=spec.connect_timeout))
+    replies = list(grid.send_and_receive(messages, timeout=spec.connect_timeout)) if messages else []
     found: dict[str, int] = {}
     problems: list[str] = []
     for msg in replies:
@@ -112,12 +116,20 @@ def identify_fleet(grid: Grid, spec: RunSpec, audit: list[dict]) -> dict[str, in
     silent = [n for n in nodes if n not in answered]
     if silent:
         problems.append(f"nodes {silent} did not identify within {spec.connect_timeout:g} s")
-    missing = [v for v in spec.vehicles if v not in found]
-    if missing:
-        problems.append(f"no node identified as {missing}")
+    absent = [v for v in spec.vehicles if v not in found]
     if problems:
+        if absent:
+            problems.append(f"no node identified as {absent}")
         raise FleetError("; ".join(problems))
-    return {v: found[v] for v in spec.vehicles}
+    if len(found) < spec.quorum:
+        need = "the whole fleet" if spec.quorum == len(spec.vehicles) else f"min-vehicles = {spec.quorum}"
+        raise FleetError(f"{len(found)} of {len(spec.vehicles)} vehicles identified within {spec.connect_timeout:g} s"
+                         f" ({need}): no node for {absent}")
+    if absent:
+        present = [v for v in spec.vehicles if v in found]
+        log.warning("no node for vehicles %s within %g s: the federation goes on with the %d present %s"
+                    " (min-vehicles = %d)", absent, spec.connect_timeout, len(present), present, spec.quorum)
+    return {v: found[v] for v in spec.vehicles if v in found}
 
 
 def personalize_fleet(grid: Grid, fleet: dict[str, int], fedavg: FedAvg, params, spec: RunSpec,
@@ -172,6 +184,7 @@ def run_federation(grid: Grid, spec: RunSpec) -> dict:
     try:
         fleet = identify_fleet(grid, spec, audit)
         result["fleet"] = {v: int(n) for v, n in fleet.items()}
+        result["absent"] = [v for v in spec.vehicles if v not in fleet]
         result["seconds_connect"] = time.monotonic() - started
 
         def on_round(record: RoundRecord, params) -> None:
