@@ -6,11 +6,15 @@ equal the in-process runner. Before the run, intruder SuperNodes, all claiming t
 a1, dial the same SuperLink and must be refused: one with an unregistered key, one with no
 key (self-registration, which only ``--enable-supernode-auth`` refuses: without the flag it
 joins), two without TLS, one trusting another CA. A second SuperLink with an expired certificate is
-refused by a SuperNode and by the ``flwr`` CLI. Certificates are made in the test.
+refused by a SuperNode and by the ``flwr`` CLI. A third deployment registers a1's key only:
+p1, a fleet member never enrolled, dials in with its own key and is refused, and with
+``min_vehicles = 1`` the run goes on with a1 alone (equal to the in-process runner on a1).
+Certificates are made in the test.
 """
 from __future__ import annotations
 
 import datetime as dt
+import json
 from pathlib import Path
 
 import pytest
@@ -23,6 +27,7 @@ from federated.federation.flower.deploy import SecureLocalDeployment, register_s
 from federated.federation.flower.launch import FlowerError, flower_environment, start_superlink, start_supernode, write_connection
 from federated.federation.flower.processes import ProcessSet, free_ports, pids_with_env
 from federated.federation.inprocess import run_inprocess
+from federated.pipelines.privacy_sweep import _family_models
 from test_flower_cli import _cli
 from test_flower_runs import (  # noqa: F401 (smoke_data is a fixture)
     SMOKE, assert_no_flower_processes_left, assert_params_close, fleet, own_data_only, results_at, smoke_data)
@@ -192,6 +197,72 @@ def test_an_expired_server_certificate_is_refused(certs, tmp_path):
     assert "CERTIFICATE_VERIFY_FAILED" in log and "certificate has expired" in log
     assert "SuperNode ID:" not in log
     assert not pids_with_env(f"FLWR_HOME={home}")
+
+
+class WithoutEnrolling:
+    """A :class:`SecureLocalDeployment` of the fleet but ``unenrolled``: their keys are never
+    registered, their SuperNodes (own key, own data) dial the SuperLink before the run is
+    submitted and must have exited (refused) by then."""
+
+    def __init__(self, certs: tls.CertFolder, per_vehicle: dict, unenrolled: list[str]):
+        self.certs, self.per_vehicle, self.unenrolled = certs, per_vehicle, unenrolled
+        self.exit_codes: dict[str, int] = {}
+
+    def start(self, procs, home, vehicles):
+        enrolled = [v for v in vehicles if v not in self.unenrolled]
+        connection = SecureLocalDeployment(self.certs, per_vehicle=self.per_vehicle).start(procs, home, enrolled)
+        for vehicle in self.unenrolled:
+            node = start_supernode(procs, name=f"supernode-{vehicle}", superlink=connection.address, port=free_ports(1)[0],
+                                   node_config={**self.per_vehicle[vehicle], "vehicle": vehicle},
+                                   root_certificates=self.certs.ca_cert,
+                                   auth_private_key=self.certs.node_private_key(vehicle), max_retries=0)
+            self.exit_codes[vehicle] = node.popen.wait(timeout=REFUSED_WITHIN)
+        return connection
+
+
+QUORUM_CONNECT_TIMEOUT = 25.0  # s: the run waits this long for p1, which never comes; a1 is up in a few
+
+
+@pytest.mark.slow
+def test_an_unenrolled_vehicle_is_refused_and_the_quorum_goes_on_without_it(smoke_data, certs, tmp_path):
+    work = tmp_path / "work"
+    with results_at(smoke_data):
+        setup, _, clients, template, strategy = fleet("linear")
+        a1 = next(c for c in clients if c.vehicle == "a1")
+        seen = []
+        reference = run_inprocess([a1], template.get_shared(), strategy, 1, progress=False,
+                                  on_round=lambda r, p: seen.append(p))
+        own = {c.vehicle: {"results-dir": str(own_data_only(smoke_data, c.vehicle, tmp_path / f"node_{c.vehicle}"))}
+               for c in clients}
+    federation = WithoutEnrolling(certs, own, ["p1"])
+    with results_at(tmp_path / "coordinator"):
+        result = flower_runner.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
+                                          setup=setup, mean="linear", federation=federation, work_dir=work,
+                                          connect_timeout=QUORUM_CONNECT_TIMEOUT, min_vehicles=1)
+    assert_no_flower_processes_left(work)
+    # p1 was refused by the SuperLink: its key was never registered
+    assert federation.exit_codes["p1"] != 0
+    p1_log = _log(work, "supernode-p1")
+    assert "[code: 2004] Failed to activate SuperNode" in p1_log and "SuperNode ID:" not in p1_log
+    assert "No SuperNode found with the given public key" in _log(work, "superlink")
+    registered = dict(line.split() for line in _log(work, "registered").splitlines())
+    assert list(registered) == ["a1"]
+    # the run went on with a1, recorded p1 as absent, and said so
+    assert {v: str(n) for v, n in result.fleet.items()} == registered
+    assert result.absent == ["p1"]
+    assert json.loads((work / "result.json").read_text())["absent"] == ["p1"]
+    assert (f"no node for vehicles ['p1'] within {QUORUM_CONNECT_TIMEOUT:g} s: the federation goes on with the 1 "
+            "present ['a1'] (min-vehicles = 1)") in _log(work, "run")
+    assert [(r.replied, r.missing, r.rejected) for r in result.history] == [(["a1"], {}, {})]
+    # θ̂ is a1's own round, as in-process with a1 alone; only a1 personalized on its node
+    assert_params_close(seen[0], result.round_params[0])
+    assert_params_close(reference.params, result.params)
+    assert set(result.personalized) == {"a1"} and result.personalize_failed == {}
+    assert_params_close(a1.personalize(result.params).get_shared(), result.personalized["a1"])
+    # the coordinator personalizes the absent p1 itself, from the run's θ̂ (train/privacy_sweep)
+    p1 = next(c for c in clients if c.vehicle == "p1")
+    models = _family_models({"federated": "federated_mean", "personalized": "personalized_mean"}, clients, result)
+    assert_params_close(p1.personalize(result.params).get_shared(), models["personalized_mean"]["p1"].get_shared())
 
 
 # -- certificates and the user command (no Flower process) ------------------------------------
