@@ -3,8 +3,9 @@
 :func:`run_flower` takes the pipeline's clients and strategy and returns the same
 :class:`FederationResult` (θ̂_S and the round records), extended to a :class:`FlowerResult`
 with θ̂ after every round, each vehicle's θ_personal (computed on its node), the vehicles
-absent from the run, the audit of every message and timings. The clients are not shipped anywhere: each Flower node builds
-its own from the experiment config and its own data (:mod:`federated.federation.flower.client_app`);
+absent from the run, the audit of every message and timings. The clients are not shipped
+anywhere: each Flower node builds its own from the experiment config and its own data
+(:mod:`federated.federation.flower.client_app`);
 the coordinator passes their order (the aggregation order), θ₀, the strategy's bounds
 and ``min_replies``, and a fingerprint of every client's settings and data size, which the
 ServerApp checks each node against before round 1, and the quorum ``min_vehicles``: with
