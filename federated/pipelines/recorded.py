@@ -19,7 +19,9 @@
    :mod:`federated.model.fleet_law`), kind ``linear_acc``.
 5. Scores (:mod:`federated.model.recorded_scoring`): metrics.json ``rmse`` = the 60 s window
    speed RMSE (the headline), ``recorded`` = every score, ``calibrated`` = each car's law,
-   ``uncertainty`` = the predictive scores per test file (:func:`federated.model.uncertainty.score_recorded`).
+   ``uncertainty`` = the predictive scores per test file (:func:`federated.model.uncertainty.score_recorded`),
+   beside them ``one_step_recalibrated`` and ``recalibration`` (:mod:`federated.model.recalibration`,
+   fitted on training files only).
 """
 from __future__ import annotations
 
@@ -39,7 +41,7 @@ from federated.model.gp import GPSpec
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel, calibrate_model
 from federated.model.recorded_scoring import WINDOW, score_files
-from federated.model import fleet_law, residual_scale
+from federated.model import fleet_law, recalibration, residual_scale
 from federated.model.uncertainty import score_recorded
 from federated.records import rounded
 from federated.report import recorded_figures, uncertainty_figures
@@ -169,6 +171,21 @@ def train_fleet_law(setup: TrainSetup, data: ExperimentData, laws: dict, outcome
     return {"federated_calibrated": fed, "personalized_calibrated": pers}
 
 
+def add_recalibrated(models: dict, data: ExperimentData, uncertainty: dict) -> dict:
+    """Recalibrated one-step scores beside the raw ones (``one_step_recalibrated`` in each ``uncertainty`` record).
+
+    The rule and its (s, ν) per (method, car) come from the car's training files only
+    (:mod:`federated.model.recalibration`); returns metrics.json ``recalibration``
+    {method: {car: {"rule", "scale", "nu", "points", "folds", "folds_scores"}}}.
+    """
+    fitted, record = recalibration.fit_models(models, data)
+    for method, per_car in recalibration.score_files(models, data, fitted).items():
+        for car, per_file in per_car.items():
+            for stem, entry in per_file.items():
+                uncertainty[method][car][stem]["one_step_recalibrated"] = entry
+    return record
+
+
 def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     """Calibrate, train, choose c_r, score and draw one recorded experiment (nothing written)."""
     laws = calibrate_cars(setup, data)
@@ -180,8 +197,10 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     outcome.prior_settings = rounded({**asdict(setup.prior), "window": WINDOW,
                                       "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
     uncertainty, bands = score_recorded(outcome.models, data, setup.fed.seed)  # NLPD, coverage, 60 s rollout bands
+    recal = add_recalibrated(outcome.models, data, uncertainty)
     outcome.record = rounded({"recorded": recorded, "calibrated": calibrated_record(laws),
                               "residual_scale": scales, "residual_scale_folds": tables, "uncertainty": uncertainty,
+                              "recalibration": recal,
                               **outcome.record})
     outcome.figures = recorded_figures.render_all(data, traces)
     outcome.figures.update(uncertainty_figures.render_all(data, outcome.record["uncertainty"], bands, True))
