@@ -61,6 +61,19 @@ def test_recorded_experiment_end_to_end(tmp_path):
                 assert 0 <= entry["rollout"]["inside_5_95"] <= 1 and entry["rollout"]["samples"] == 20
     assert "## Predictive uncertainty" in report and "## Uncertainty targets" in report
     assert (out / "figures" / "uncertainty" / "reliability.png").exists()
+    # recalibration on training-file folds (federated.model.recalibration): beside the raw scores
+    recal = metrics["recalibration"]
+    assert set(recal) == methods and all(set(per_car) == cars for per_car in recal.values())
+    for method, per_car in unc.items():
+        for car, files in per_car.items():
+            fit = recal[method][car]
+            assert fit["rule"] == "student_t_mle" and fit["scale"] > 0 and fit["folds"] == 2 and fit["points"] > 0
+            assert fit["nu"] is None or 1 <= fit["nu"] <= 100
+            for entry in files.values():
+                new = entry["one_step_recalibrated"]
+                assert set(new) == set(entry["one_step"]) and new["points"] == entry["one_step"]["points"]
+                assert 0 <= new["coverage_95"] <= 1 and new["width_95"] > 0
+    assert "recalibrated" in report
 
 
 def test_prior_keys_are_checked(tmp_path):

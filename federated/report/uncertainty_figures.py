@@ -3,6 +3,8 @@
 - ``reliability.png``: observed vs nominal coverage of the one-step predictive intervals,
   one line per method, pooled over the vehicles (point-weighted), one panel per test
   scenario. Above the diagonal: intervals too wide (under-confident); below: too narrow.
+- ``reliability_recalibrated.png`` (records with ``one_step_recalibrated``, recorded
+  experiments): the same for the predictive recalibrated on training-file folds.
 - ``bands_<scenario>.png``: per vehicle (rows) and method (columns) the recorded speed and
   the model's band: the 5-95 % envelope of the sampled rollouts (dynamic preset, vehicles
   for which the scenario is held out) or the static prediction ± 2σ (paper preset); for a
@@ -20,12 +22,13 @@ from federated.config import ordered_methods
 from federated.report.figures import MAX_VEHICLES, STYLE, _png
 
 FOLDER = "uncertainty"
+RECAL = "one_step_recalibrated"  # recorded experiments: federated.model.recalibration
 BAND_METHODS = ("local", "local_mean", "pooled", "personalized", "personalized_mean", "calibrated")
 
 
-def pooled_reliability(per_vehicle: dict, scenario: str) -> tuple[list[float], list[float]]:
+def pooled_reliability(per_vehicle: dict, scenario: str, key: str = "one_step") -> tuple[list[float], list[float]]:
     """(nominal levels, observed coverage) of one method on a scenario, point-weighted over vehicles."""
-    rows = [r[scenario]["one_step"] for r in per_vehicle.values() if scenario in r]
+    rows = [r[scenario][key] for r in per_vehicle.values() if scenario in r and key in r[scenario]]
     if not rows:
         return [], []
     levels = sorted(rows[0]["reliability"], key=float)
@@ -34,14 +37,15 @@ def pooled_reliability(per_vehicle: dict, scenario: str) -> tuple[list[float], l
             [sum(r["reliability"][p] * r["points"] for r in rows) / total for p in levels])
 
 
-def reliability_figure(experiment: str, uncertainty: dict) -> bytes:
+def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step") -> bytes:
     scenarios = sorted({s for per_v in uncertainty.values() for per_s in per_v.values() for s in per_s})
     fig, axes = plt.subplots(1, len(scenarios), figsize=(4.2 * len(scenarios), 4.2), squeeze=False)
-    fig.suptitle(f"{experiment}: reliability of the one-step intervals")
+    what = "recalibrated one-step intervals (training-file folds)" if key == RECAL else "one-step intervals"
+    fig.suptitle(f"{experiment}: reliability of the {what}")
     for ax, scenario in zip(axes[0], scenarios):
         ax.plot([0, 1], [0, 1], color="black", lw=0.8, ls=":", label="calibrated")
         for m in ordered_methods(uncertainty):
-            nominal, observed = pooled_reliability(uncertainty[m], scenario)
+            nominal, observed = pooled_reliability(uncertainty[m], scenario, key)
             color, ls = STYLE.get(m, ("tab:gray", "-"))
             ax.plot(nominal, observed, color=color, ls=ls, marker=".", lw=1.2, label=m)
         ax.set_title(scenario, fontsize=9)
@@ -93,6 +97,8 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
 def render_all(data, uncertainty: dict, bands: dict, dynamic: bool) -> dict[str, bytes]:
     """{``uncertainty/<name>.png``: PNG bytes}: the reliability diagram and a band figure per test scenario."""
     out = {f"{FOLDER}/reliability.png": reliability_figure(data.experiment, uncertainty)}
+    if any(RECAL in r for per_v in uncertainty.values() for per_s in per_v.values() for r in per_s.values()):
+        out[f"{FOLDER}/reliability_recalibrated.png"] = reliability_figure(data.experiment, uncertainty, RECAL)
     for s in sorted({s for per_v in bands.values() for per_s in per_v.values() for s in per_s}):
         png = band_figure(data, bands, s, dynamic)
         if png is not None:

@@ -4,6 +4,10 @@ A method's 95 % intervals on a (vehicle, scenario) are called *calibrated* when 
 coverage lies in [0.90, 0.98] (the issue's target band), *under-confident* (too wide)
 above it and *over-confident* (too narrow) below it. Every number is read from
 metrics.json; nothing here is fixed in advance.
+
+Recorded experiments also carry ``one_step_recalibrated`` (the predictive recalibrated on
+training-file folds, :mod:`federated.model.recalibration`, metrics.json ``recalibration``):
+the tables show it beside the raw scores, the targets are judged on each.
 """
 from __future__ import annotations
 
@@ -34,6 +38,24 @@ def _scenarios(unc: dict) -> list[str]:
 
 def _held_out(metrics: dict, vehicle: str, scenario: str) -> bool:
     return scenario not in metrics["settings"]["vehicles"].get(vehicle, {}).get("train", [])
+
+
+RECAL = "one_step_recalibrated"
+
+
+def _has_recal(unc: dict) -> bool:
+    return any(RECAL in r for per_v in unc.values() for per_s in per_v.values() for r in per_s.values())
+
+
+def _per_car(unc: dict, method: str, key: str) -> dict[str, dict]:
+    """vehicle → {"coverage_95", "nlpd", "points"} over all its test scenarios pooled (point-weighted, exact)."""
+    out = {}
+    for v, per_s in unc.get(method, {}).items():
+        rows = [r[key] for r in per_s.values() if key in r]
+        n = sum(r["points"] for r in rows)
+        if n:
+            out[v] = {"points": n, **{k: sum(r[k] * r["points"] for r in rows) / n for k in ("coverage_95", "nlpd")}}
+    return out
 
 
 def _dynamic(metrics: dict) -> bool:
@@ -70,10 +92,20 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
                    "5-95 % envelope of seeded sampled open-loop rollouts (each step's acceleration drawn from the "
                    "predictive); *inside* = fraction of the recorded speed trace within it, *band* = its mean "
                    "width (m/s).")
+    recal = _has_recal(unc)
+    if recal:
+        out.append("Recalibrated (*recal.*): each (method, car)'s predictive made y = μ + s·σ·T_ν, s and ν fitted by "
+                   "maximum likelihood on the standardized one-step residuals of its training-file folds (one "
+                   "training file held out a fold, halves for a car with one file; ν = ∞ the Gaussian N(μ, s²σ²)); "
+                   "test files never read. The raw scores are unchanged beside it; the verdict is the raw one's.")
     reliability = results.figure("uncertainty/reliability.png")
     if reliability:
         out += ["", "![reliability](figures/uncertainty/reliability.png)"]
+    if results.figure("uncertainty/reliability_recalibrated.png"):
+        out += ["", "![reliability, recalibrated](figures/uncertainty/reliability_recalibrated.png)"]
     head = "| method | vehicle | NLPD | cov. 90 % | cov. 95 % | width 95 % |" + (" inside | band |" if dynamic else "")
+    if recal:
+        head += " NLPD recal. | cov. 95 % recal. | width 95 % recal. |"
     for scenario in _scenarios(unc):
         out += ["", f"### {scenario}", "", head + " verdict |", "| --- " * (head.count("|") - 1 + 1) + "|"]
         for m in ordered_methods(unc):
@@ -87,6 +119,9 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
                 if dynamic:
                     ro = r.get("rollout")
                     cells += [f"{ro['inside_5_95']:.3f}", f"{ro['width_5_95']:.3g}"] if ro else ["—", "—"]
+                if recal:
+                    q = r.get(RECAL)
+                    cells += [f"{q['nlpd']:.3f}", f"{q['coverage_95']:.3f}", f"{q['width_95']:.3g}"] if q else ["—"] * 3
                 out.append("| " + " | ".join(cells + [verdict(o["coverage_95"])]) + " |")
         band = results.figure(f"uncertainty/bands_{scenario}.png")
         if band:
@@ -96,7 +131,28 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
         cov = [r["one_step"]["coverage_95"] for per_s in unc[m].values() for r in per_s.values()]
         kinds = [verdict(c) for c in cov]
         tally = ", ".join(f"{kinds.count(k)} {k}" for k in ("calibrated", "over-confident", "under-confident") if kinds.count(k))
-        out.append(f"- `{m}`: coverage {min(cov):.3f}-{max(cov):.3f}; {tally} (of {len(cov)}).")
+        line = f"- `{m}`: coverage {min(cov):.3f}-{max(cov):.3f}; {tally} (of {len(cov)})"
+        rc = [r[RECAL]["coverage_95"] for per_s in unc[m].values() for r in per_s.values() if RECAL in r]
+        if rc:
+            kinds = [verdict(c) for c in rc]
+            tally = ", ".join(f"{kinds.count(k)} {k}" for k in ("calibrated", "over-confident", "under-confident") if kinds.count(k))
+            line += f"; recalibrated {min(rc):.3f}-{max(rc):.3f}, {tally}"
+        out.append(line + ".")
+    fits = metrics.get("recalibration") or {}
+    if fits:
+        out += ["", "Recalibration fitted on the training-file folds (s = scale factor on σ, ν = degrees of freedom, "
+                "∞ = Gaussian; fold cov. 95 % = the pooled fold residuals' coverage, raw → recalibrated, the latter in "
+                "sample):", "", "| method | s (min-median-max) | ν (median; ∞ count) | fold cov. 95 % raw (median) | "
+                "fold cov. 95 % recal. (median) |", "| --- | --- | --- | --- | --- |"]
+        for m in ordered_methods(fits):
+            f = list(fits[m].values())
+            sc = [x["scale"] for x in f]
+            nus = [x["nu"] for x in f if x["nu"] is not None]
+            nu = f"{statistics.median(nus):g}" if nus else "∞"
+            raw = statistics.median(x["folds_scores"]["raw"]["coverage_95"] for x in f)
+            new = statistics.median(x["folds_scores"]["recalibrated"]["coverage_95"] for x in f)
+            out.append(f"| {m} | {min(sc):.3g}-{statistics.median(sc):.3g}-{max(sc):.3g} | {nu}; "
+                       f"{len(f) - len(nus)} of {len(f)} ∞ | {raw:.3f} | {new:.3f} |")
     return "\n".join(out)
 
 
@@ -147,6 +203,7 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
            + (f"; on held-out tests ≥ {ROLLOUT_TARGET:.0%} of the recorded speed inside the rollout band." if dynamic else "."),
            "", "| scenario | method | cov. 95 % (min-max) | in band | median ΔNLPD | NLPD ≤ local | rollout inside (min) | met |",
            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    recal = _has_recal(unc)
     for s in _scenarios(unc):
         for m in methods:
             vehicles = [v for v in unc[m] if s in unc[m][v] and s in unc[LOCAL_OF[m]].get(v, {})]
@@ -163,4 +220,37 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
             met = ok_cov and dn <= 0 and ok_roll
             out.append(f"| {s} | {m} | {min(cov):.3f}-{max(cov):.3f} | {'yes' if ok_cov else 'no'} | {dn:+.3f} | "
                        f"{'yes' if dn <= 0 else 'no'} | {roll} | {'**yes**' if met else 'no'} |")
+            if recal:
+                out.append(_recal_target_row(unc, s, m, vehicles))
+    if recal:
+        out += ["", "Per car, its test files pooled (point-weighted), the issue's \"every vehicle\": 95 % coverage in "
+                "band and the median ΔNLPD vs the local model of the same family, each side scored raw or both "
+                "recalibrated (the recalibrated rows' rollout bands are the raw ones).", "",
+                "| method | scores | cars in band | cov. 95 % (min-max) | out of band | median ΔNLPD | met |",
+                "| --- | --- | --- | --- | --- | --- | --- |"]
+        for m in methods:
+            for label, key in (("raw", "one_step"), ("recalibrated", RECAL)):
+                own, base = _per_car(unc, m, key), _per_car(unc, LOCAL_OF[m], key)
+                cars = sorted(v for v in own if v in base)
+                if not cars:
+                    continue
+                cov = {v: own[v]["coverage_95"] for v in cars}
+                bad = [f"{v} {c:.3f}" for v, c in cov.items() if not CALIBRATED[0] <= c <= CALIBRATED[1]]
+                dn = statistics.median(own[v]["nlpd"] - base[v]["nlpd"] for v in cars)
+                met = not bad and dn <= 0
+                out.append(f"| {m} | {label} | {len(cars) - len(bad)} / {len(cars)} | {min(cov.values()):.3f}-"
+                           f"{max(cov.values()):.3f} | {', '.join(bad) or '—'} | {dn:+.3f} | "
+                           f"{'**yes**' if met else 'no'} |")
     return "\n".join(out)
+
+
+def _recal_target_row(unc: dict, s: str, m: str, vehicles: list[str]) -> str:
+    """The targets row of ``m`` on ``s`` with both sides recalibrated (ΔNLPD vs the recalibrated local model)."""
+    got = [v for v in vehicles if RECAL in unc[m][v][s] and RECAL in unc[LOCAL_OF[m]][v][s]]
+    if not got:
+        return f"| {s} | {m} (recalibrated) | — | — | — | — | — | — |"
+    cov = [unc[m][v][s][RECAL]["coverage_95"] for v in got]
+    ok = all(CALIBRATED[0] <= c <= CALIBRATED[1] for c in cov)
+    dn = statistics.median(unc[m][v][s][RECAL]["nlpd"] - unc[LOCAL_OF[m]][v][s][RECAL]["nlpd"] for v in got)
+    return (f"| {s} | {m} (recalibrated) | {min(cov):.3f}-{max(cov):.3f} | {'yes' if ok else 'no'} | {dn:+.3f} | "
+            f"{'yes' if dn <= 0 else 'no'} | — | {'**yes**' if ok and dn <= 0 else 'no'} |")
