@@ -56,6 +56,7 @@ from federated.model.features import training_pairs
 from federated.model.physics_model import PhysicsDriverModel, one_step_residual
 from federated.model.residual_gaussian import ResidualGaussian
 from federated.model.residual_scale import folds
+from federated.model.training import single_threaded
 from federated.model.uncertainty import LEVELS, gaussian_scores, one_step
 
 NU_GRID = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0, math.inf)
@@ -179,6 +180,7 @@ def fold_summary(residuals, rec: Recalibration) -> dict:
     return {"raw": {k: raw[k] for k in ("nlpd", "coverage_95")}, "recalibrated": {k: new[k] for k in ("nlpd", "coverage_95")}}
 
 
+@single_threaded()  # M ≤ 256 conditioning sets: intra-op threads only add synchronisation (as score_recorded)
 def fit_models(models: dict, data) -> tuple[dict, dict]:
     """({method: {car: Recalibration}}, {method: {car: metrics record}}) for every model, training files only."""
     fitted, record = {}, {}
@@ -191,6 +193,7 @@ def fit_models(models: dict, data) -> tuple[dict, dict]:
     return fitted, record
 
 
+@single_threaded()
 def score_files(models: dict, data, fitted: dict) -> dict:
     """{method: {car: {test file: recalibrated one-step scores}}}, a file's segments pooled (as ``score_recorded``)."""
     out = {}
