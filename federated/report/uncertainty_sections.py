@@ -225,7 +225,7 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
     if recal:
         out += ["", "Per car, its test files pooled (point-weighted), the issue's \"every vehicle\": 95 % coverage in "
                 "band and the median ΔNLPD vs the local model of the same family, each side scored raw or both "
-                "recalibrated (the recalibrated rows' rollout bands are the raw ones).", "",
+                "recalibrated (coverage and NLPD only; the rollout bands are not recalibrated).", "",
                 "| method | scores | cars in band | cov. 95 % (min-max) | out of band | median ΔNLPD | met |",
                 "| --- | --- | --- | --- | --- | --- | --- |"]
         for m in methods:
