@@ -25,9 +25,44 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from federated.model.features import inputs_from_state
+from federated.model.features import state_columns
 
 BAND = (0.05, 0.95)  # quantiles of the sampled speeds that bound the band
+
+
+def step_inputs(inputs, gap, speed, leader_speed, accel, leader_accel) -> np.ndarray:
+    """``features.inputs_from_state`` for one rollout step's float64 rows: raw inputs (n, len(inputs)).
+
+    The same columns (:func:`~federated.model.features.state_columns`), written into one
+    array without the per-keyword conversions: a rollout step is a few dozen rows, where
+    those fixed costs were a sixth of the step. ``leader_speed``, ``leader_accel`` may be
+    scalars (one leader row for every sample).
+    """
+    cols = state_columns(gap=gap, speed=speed, leader_speed=leader_speed, accel=accel, leader_accel=leader_accel)
+    x = np.empty((np.shape(speed)[0], len(inputs)))
+    for j, name in enumerate(inputs):
+        x[:, j] = cols[name]
+    return x
+
+
+def feedback_loop(predictor, vl: np.ndarray, al: np.ndarray, dt: float, eps: np.ndarray,
+                  speed: np.ndarray, gap: np.ndarray, a_prev: np.ndarray) -> None:
+    """Fill rows 1..T-1 of ``speed`` and ``gap`` (T, n) from row 0, the draws ``eps`` (T−1, n) fed back.
+
+    ``vl``, ``al``: the leader's speed and acceleration, (T,) (one leader for all n) or (T, n);
+    ``a_prev`` (n,) the applied acceleration before row 0. The step of the module docstring,
+    the operations in the same order as ever (``speed[k+1]`` written in place; the leader's
+    vL_k + vL_{k+1} summed once for all k): every value is bit-identical.
+    """
+    inputs = predictor.features.inputs
+    vl_sum = vl[:-1] + vl[1:]
+    for k in range(speed.shape[0] - 1):
+        x = step_inputs(inputs, gap=gap[k], speed=speed[k], leader_speed=vl[k], accel=a_prev, leader_accel=al[k])
+        mean, var = predictor.predict_dist(x)
+        a = np.asarray(mean, dtype=np.float64) + np.sqrt(np.asarray(var, dtype=np.float64)) * eps[k]
+        v_next = np.maximum(0.0, speed[k] + a * dt, out=speed[k + 1])
+        a_prev = (v_next - speed[k]) / dt
+        gap[k + 1] = gap[k] + dt * (vl_sum[k] - (speed[k] + v_next)) / 2.0
 
 
 def ar1_noise(rng: np.random.Generator, steps: int, n: int, rho: float = 0.0) -> np.ndarray:
@@ -93,16 +128,7 @@ def sampled_rollouts(
     speed = np.empty((steps, samples))
     gap = np.empty((steps, samples))
     speed[0], gap[0] = float(speed0), float(gap0)
-    a_prev = np.full(samples, float(accel0))
-    for k in range(steps - 1):
-        x = inputs_from_state(predictor.features, gap=gap[k], speed=speed[k], leader_speed=np.full(samples, vl[k]),
-                              accel=a_prev, leader_accel=np.full(samples, al[k]))
-        mean, var = predictor.predict_dist(x)
-        a = np.asarray(mean, dtype=np.float64) + np.sqrt(np.asarray(var, dtype=np.float64)) * eps[k]
-        v_next = np.maximum(0.0, speed[k] + a * dt)
-        a_prev = (v_next - speed[k]) / dt
-        speed[k + 1] = v_next
-        gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (speed[k] + v_next)) / 2.0
+    feedback_loop(predictor, vl, al, dt, eps, speed, gap, np.full(samples, float(accel0)))
     low, median, high = np.quantile(speed, (BAND[0], 0.5, BAND[1]), axis=1)
     return RolloutBand(low=low, median=median, high=high, speeds=speed.T.copy())
 
@@ -135,16 +161,7 @@ def sampled_track_rollouts(predictor, tracks, dt: float, samples: int = 20, seed
     speed, gap = np.empty((T, B * S)), np.empty((T, B * S))
     speed[0] = np.repeat([float(t.speed[0]) for t in tracks], S)
     gap[0] = np.repeat([float(t.gap[0]) for t in tracks], S)
-    a_prev = np.repeat([float(t.accel[0]) for t in tracks], S)
-    for k in range(T - 1):
-        x = inputs_from_state(predictor.features, gap=gap[k], speed=speed[k], leader_speed=vl[k],
-                              accel=a_prev, leader_accel=al[k])
-        mean, var = predictor.predict_dist(x)
-        a = np.asarray(mean, dtype=np.float64) + np.sqrt(np.asarray(var, dtype=np.float64)) * eps[k]
-        v_next = np.maximum(0.0, speed[k] + a * dt)
-        a_prev = (v_next - speed[k]) / dt
-        gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (speed[k] + v_next)) / 2.0
-        speed[k + 1] = v_next
+    feedback_loop(predictor, vl, al, dt, eps, speed, gap, np.repeat([float(t.accel[0]) for t in tracks], S))
     out = []
     for j, t in enumerate(tracks):
         sp = speed[: t.speed.size, j * S:(j + 1) * S]
