@@ -21,6 +21,7 @@ Presets
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -63,8 +64,14 @@ class FeatureSpec:
         """True when the model predicts acceleration from the state (drives closed-loop)."""
         return self.target == "next_accel"
 
+    @cached_property
+    def _x_scaling(self) -> tuple[np.ndarray, np.ndarray]:
+        """(centers, scales) as arrays, made once: ``standardize_x`` runs every rollout step."""
+        return np.asarray(self.centers), np.asarray(self.scales)
+
     def standardize_x(self, x: np.ndarray) -> np.ndarray:
-        return (np.asarray(x, dtype=np.float64) - np.asarray(self.centers)) / np.asarray(self.scales)
+        centers, scales = self._x_scaling
+        return (np.asarray(x, dtype=np.float64) - centers) / scales
 
     def standardize_y(self, y: np.ndarray) -> np.ndarray:
         return (np.asarray(y, dtype=np.float64) - self.target_center) / self.target_scale
