@@ -166,7 +166,6 @@ def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLO
     return record, (mean - 2.0 * sd, mean, mean + 2.0 * sd)
 
 
-@single_threaded()  # the variance's triangular solves: one thread is fastest on a shared machine
 def rollout_vehicles(names, cap: int = ROLLOUT_VEHICLES) -> set[str]:
     """At most ``cap`` of ``names``, evenly spaced in sorted order (all when there are ≤ cap)."""
     names = sorted(names)
@@ -175,6 +174,7 @@ def rollout_vehicles(names, cap: int = ROLLOUT_VEHICLES) -> set[str]:
     return {names[i] for i in np.unique(np.round(np.linspace(0, len(names) - 1, cap)).astype(int))}
 
 
+@single_threaded()  # the variance's triangular solves: one thread is fastest on a shared machine
 def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
                  rollouts: str = "held_out") -> tuple[dict, dict]:
     """``{method: {vehicle: {scenario: record}}}`` over every test scenario, and the bands alike.
