@@ -13,10 +13,21 @@ For each GP mean family with a swept method:
 3. test RMSE of every swept method (mean, std and each repeat) and ε at δ
    (:mod:`federated.federation.accountant`) for the S rounds.
 
+The experiment decides two things, passed in (:func:`run_sweep`): ``build(mean)``, the
+template and the :class:`~federated.federation.client.VehicleClient` of every vehicle for a
+GP mean family (:func:`plain_clients` for a simulated experiment; a recorded one builds
+each car's physics-mean GP, :mod:`federated.pipelines.recorded`), and ``score(models)``,
+the test RMSE ``{method: {vehicle: {scenario: m/s}}}`` of per-vehicle models (:func:`test_rmse`:
+the offline speed RMSE). Whatever ``score`` fits on a model must use only that vehicle's own
+data and the model (post-processing of the private θ̂), or the sweep is not DP end to end.
+``score`` may return ``(rmse, extra)``: ``extra`` ``{method: {vehicle: value}}`` (e.g. a
+recorded car's re-chosen residual scale) is kept per level and repeat as ``"chosen"``.
+
 Returns the ``"sweep"`` part of metrics.json's ``"privacy"`` record.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -32,10 +43,36 @@ from federated.federation.runners import run_federation
 from federated.model.scoring import predicted_speed, rmse
 
 
+#: mean ("zero" | "linear") → (template, [VehicleClient]): the federation of one GP mean family
+Build = Callable[[str], tuple[object, list[VehicleClient]]]
+#: {method: {vehicle: model}} → {method: {vehicle: {scenario: RMSE m/s}}}, or that and an extra record
+Score = Callable[[dict], "dict | tuple[dict, dict]"]
+
+
 def _scores(models: dict, data: ExperimentData) -> dict:
     """{vehicle: {scenario: RMSE m/s}} of one method's per-vehicle models."""
     return {v: {s: rmse(predicted_speed(m, traj), traj.speed) for s, traj in sorted(data.vehicles[v].test.items())}
             for v, m in models.items()}
+
+
+def test_rmse(data: ExperimentData) -> Score:
+    """The score of a simulated experiment: offline speed RMSE on every test scenario."""
+    return lambda models: {method: _scores(per_vehicle, data) for method, per_vehicle in models.items()}
+
+
+def plain_clients(setup: TrainSetup, arrays: dict) -> Build:
+    """The federation of a simulated experiment: one GP template, a client per vehicle of ``arrays``."""
+    settings = client_settings(setup.fed)
+
+    def build(mean: str):
+        template = make_template(setup, mean)
+        return template, [VehicleClient(v, template, z, t, settings) for v, (z, t) in arrays.items()]
+    return build
+
+
+def _scored(score: Score, models: dict) -> tuple[dict, dict | None]:
+    got = score(models)
+    return got if isinstance(got, tuple) else (got, None)
 
 
 def _family_models(family: dict, clients, result) -> dict[str, dict]:
@@ -73,15 +110,14 @@ def calibration_norms(clients, template, setup: TrainSetup) -> tuple[list[float]
     return recorder.norms, result
 
 
-def run_sweep(setup: TrainSetup, data: ExperimentData, arrays: dict) -> dict | None:
-    """The sweep of the module docstring; ``arrays`` = {vehicle: (z, t)}. None if not configured."""
+def run_sweep(setup: TrainSetup, fleet_size: int, build: Build, score: Score) -> dict | None:
+    """The sweep of the module docstring over ``fleet_size`` vehicles. None if not configured."""
     sweep = setup.fed.privacy_sweep
     if sweep is None:
         return None
     fed = setup.fed
-    settings = client_settings(fed)
     record: dict = {"noise_multipliers": list(sweep.noise_multipliers), "repeats": sweep.repeats, "delta": sweep.delta,
-                    "methods": list(sweep.methods), "rounds": fed.rounds, "fleet_size": len(arrays),
+                    "methods": list(sweep.methods), "rounds": fed.rounds, "fleet_size": fleet_size,
                     "clip": {}, "clip_source": {}, "update_norms": {}, "non_private": {}, "levels": []}
     levels = [{"noise_multiplier": z, "epsilon": accountant.epsilon_rdp(z, fed.rounds, sweep.delta),
                "epsilon_exact": accountant.epsilon_exact(z, fed.rounds, sweep.delta),
@@ -91,11 +127,12 @@ def run_sweep(setup: TrainSetup, data: ExperimentData, arrays: dict) -> dict | N
         if not family:
             continue
         key = family.get("federated")
-        template = make_template(setup, mean)
-        clients = [VehicleClient(v, template, z, t, settings) for v, (z, t) in arrays.items()]
+        template, clients = build(mean)
         norms, plain = calibration_norms(clients, template, setup)
-        for method, models in _family_models(family, clients, plain).items():
-            record["non_private"][method] = _scores(models, data)
+        scores, extra = _scored(score, _family_models(family, clients, plain))
+        record["non_private"].update(scores)
+        if extra is not None:
+            record.setdefault("non_private_chosen", {}).update(extra)
         clip = float(np.median(norms)) if sweep.clip == "median" else float(sweep.clip)
         record["clip"][key] = clip
         record["clip_source"][key] = ("median update norm of a non-private run" if sweep.clip == "median"
@@ -110,11 +147,14 @@ def run_sweep(setup: TrainSetup, data: ExperimentData, arrays: dict) -> dict | N
                 private = replace(fed, dp=dp)
                 result = run_federation(fed.runner, clients, template, private, setup=setup, mean=mean,
                                         desc=f"{setup.experiment.name} {key} z={z:g} #{k}")
-                for method, models in _family_models(family, clients, result).items():
-                    runs.setdefault(method, []).append(_scores(models, data))
+                scores, extra = _scored(score, _family_models(family, clients, result))
+                for method, per_vehicle in scores.items():
+                    runs.setdefault(method, []).append(per_vehicle)
+                    if extra is not None:
+                        level.setdefault("chosen", {}).setdefault(method, []).append(extra[method])
             for method, method_runs in runs.items():
                 level["rmse"][method], level["rmse_std"][method], level["rmse_runs"][method] = _over_repeats(method_runs)
-            level["noise_std"][key] = z * clip / len(arrays)
+            level["noise_std"][key] = z * clip / fleet_size
     record["levels"] = levels
     return record
 
@@ -128,20 +168,26 @@ MECHANISM = ("DP-FedAvg with fixed clipping: each update theta_v - theta_hat (fl
              "(uniform weights fixed in advance, not N_v/sum N)")
 
 
-def privacy_record(setup: TrainSetup, data: ExperimentData, arrays: dict) -> dict | None:
-    """metrics.json's ``"privacy"``: the guarantee, the accountant, ε of ``[federated] dp`` and the sweep."""
+def privacy_record(setup: TrainSetup, fleet_size: int, build: Build, score: Score,
+                   post_processing: str | None = None) -> dict | None:
+    """metrics.json's ``"privacy"``: the guarantee, the accountant, ε of ``[federated] dp`` and the sweep.
+
+    ``post_processing``: what else the experiment fits on a vehicle from the private θ̂ (kept
+    as ``"post_processing"`` when given)."""
     fed = setup.fed
     if fed.dp is None and fed.privacy_sweep is None:
         return None
     record: dict = {"guarantee": GUARANTEE, "mechanism": MECHANISM, "accountant": accountant.ACCOUNTANT}
+    if post_processing is not None:
+        record["post_processing"] = post_processing
     if fed.dp is not None:
         dp = fed.dp
         record["dp"] = {"clip": dp.clip, "noise_multiplier": dp.noise_multiplier, "delta": dp.delta,
-                        "rounds": fed.rounds, "fleet_size": len(arrays),
-                        "noise_std": dp.noise_multiplier * dp.clip / len(arrays),
+                        "rounds": fed.rounds, "fleet_size": fleet_size,
+                        "noise_std": dp.noise_multiplier * dp.clip / fleet_size,
                         "epsilon": accountant.epsilon_rdp(dp.noise_multiplier, fed.rounds, dp.delta),
                         "epsilon_exact": accountant.epsilon_exact(dp.noise_multiplier, fed.rounds, dp.delta)}
-    sweep = run_sweep(setup, data, arrays)
+    sweep = run_sweep(setup, fleet_size, build, score)
     if sweep is not None:
         record["sweep"] = sweep
     return record

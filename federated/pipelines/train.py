@@ -46,7 +46,7 @@ from federated.model.scoring import predicted_speed, rmse
 from federated.model.uncertainty import score_models
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.pipelines import recorded
-from federated.pipelines.privacy_sweep import privacy_record
+from federated.pipelines.privacy_sweep import plain_clients, privacy_record, test_rmse
 from federated.records import record_text, rounded
 from federated.report import figures, uncertainty_figures
 from federated.report.fleet_figures import FIGURE as CURVES_FIGURE, learning_curve_figure
@@ -198,7 +198,8 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
         outcome = train_experiment(setup, data)
         scores, traces = evaluate(outcome, data)
         arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
-        record = metrics_record(setup, data, outcome, scores, privacy_record(setup, data, arrays))
+        privacy = privacy_record(setup, len(arrays), plain_clients(setup, arrays), test_rmse(data))
+        record = metrics_record(setup, data, outcome, scores, privacy)
         uncertainty, bands = score_models(outcome.models, data, setup.fed.seed)  # NLPD, coverage, rollout bands
         record = {**record, "uncertainty": rounded(uncertainty)}
         metrics_text = record_text(record)
