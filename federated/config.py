@@ -357,6 +357,11 @@ def load_setup(config_path: Path, runner: str | None = None) -> TrainSetup:
         if fed.min_vehicles < fed.min_replies:
             raise _fail(exp.path, "federated.min_vehicles", f"{fed.min_vehicles} is below federated.min_replies = "
                         f"{fed.min_replies}: a fleet of {fed.min_vehicles} could never aggregate a round")
+    private = "federated.dp" if fed.dp is not None else "federated.privacy_sweep" if fed.privacy_sweep is not None else None
+    if prior is not None and prior.prior == "calibrated" and prior.residual_scale == "fleet" and private:
+        # c_r is fitted on the private model after the federation: from other cars' data it would leak
+        raise _fail(exp.path, private, 'model.residual_scale = "fleet" picks c_r from every car\'s training files, '
+                    'so a private model would depend on other cars\' data: use "per_car" or a number')
     if prior is not None and prior.prior == "calibrated" and model.preset != "dynamic":
         raise _fail(exp.path, "model.prior", "the calibrated prior mean needs preset = \"dynamic\"")
     return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior)

@@ -121,3 +121,16 @@ def score_files(model, files: dict[str, Sequence], dt: float, window: float = WI
         wins = [r for p, r in zip(pieces, runs) if p[0] == stem and p[1]]
         out[stem] = (_entry(whole, wins), whole)
     return out
+
+
+def window_scores(model, files: dict[str, Sequence], dt: float, window: float = WINDOW) -> dict[str, dict]:
+    """stem → :func:`pooled_scores` of the model's ``window``-s windows alone (the headline of :func:`score_files`,
+    without the whole-segment rollouts), every file's windows in one batch."""
+    pieces = [(stem, t) for stem, segs in files.items() for t in windows(segs, window, dt)]
+    if not pieces:
+        return {}
+    if hasattr(model, "rollout") and hasattr(model, "vehicle_class"):  # the calibrated class: exact map
+        runs = [Rollout(r.track, r.speed, r.gap) for r in model.rollout([p[1] for p in pieces])]
+    else:
+        runs = batched_rollout(model.accel_command, [p[1] for p in pieces], dt)
+    return {stem: pooled_scores([r for p, r in zip(pieces, runs) if p[0] == stem]) for stem in files}

@@ -40,9 +40,10 @@ from federated.federation.runners import run_federation
 from federated.model.gp import GPSpec
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel, calibrate_model
-from federated.model.recorded_scoring import WINDOW, score_files
+from federated.model.recorded_scoring import WINDOW, score_files, window_scores
 from federated.model import fleet_law, recalibration, residual_scale
 from federated.model.uncertainty import score_recorded
+from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import rounded
 from federated.report import recorded_figures, uncertainty_figures
 
@@ -65,6 +66,7 @@ class RecordedOutcome:
     record: dict = field(default_factory=dict)
     prior_settings: dict = field(default_factory=dict)
     figures: dict = field(default_factory=dict)
+    privacy: dict | None = None
 
 
 def calibrate_cars(setup: TrainSetup, data: ExperimentData) -> dict[str, PhysicsDriverModel]:
@@ -86,14 +88,15 @@ def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, Physi
     arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
     out.num_examples = {v: int(len(t)) for v, (_, t) in arrays.items()}
     settings = client_settings(fed)
+    law = {v: None if laws[v] is None else laws[v].vehicle_class for v in arrays}
+    build = physics_clients(setup, arrays, laws, dt)
     for mean in ("zero", "linear"):
         family = {METHOD_FAMILIES[m][0]: m for m in setup.model.methods if METHOD_FAMILIES[m][1] == mean}
         if not family:
             continue
         spec = GPSpec(setup.features.dim, mean, setup.model.cond_cap)
-        law = {v: None if laws[v] is None else laws[v].vehicle_class for v in arrays}
-        templates = {v: PhysicsMeanGP(spec, setup.features, law[v], dt) for v in arrays}
-        clients = [VehicleClient(v, templates[v], z, t, settings) for v, (z, t) in arrays.items()]
+        _, clients = build(mean)
+        templates = {c.vehicle: c.model for c in clients}
         if "local" in family:
             out.models[family["local"]] = {c.vehicle: c.train_local(fed.rounds) for c in clients}
         if "pooled" in family:
@@ -112,6 +115,22 @@ def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, Physi
             if "personalized" in family:
                 out.models[family["personalized"]] = {c.vehicle: c.personalize(result.params) for c in clients}
     return out
+
+
+def physics_clients(setup: TrainSetup, arrays: dict, laws: dict[str, PhysicsDriverModel | None], dt: float):
+    """mean → (template, clients): every car's physics-mean GP on the residual of its own law (None: a plain GP).
+
+    The federation of one GP mean family, as :mod:`federated.pipelines.privacy_sweep` takes it
+    (``build``); the template is the first car's (the shared record is the same for every car)."""
+    settings = client_settings(setup.fed)
+    law = {v: None if laws[v] is None else laws[v].vehicle_class for v in arrays}
+
+    def build(mean: str):
+        spec = GPSpec(setup.features.dim, mean, setup.model.cond_cap)
+        clients = [VehicleClient(v, PhysicsMeanGP(spec, setup.features, law[v], dt), z, t, settings)
+                   for v, (z, t) in arrays.items()]
+        return clients[0].model, clients
+    return build
 
 
 def choose_scales(setup: TrainSetup, data: ExperimentData, models: dict) -> tuple[dict, dict]:
@@ -143,6 +162,32 @@ def evaluate_recorded(models: dict, data: ExperimentData) -> tuple[dict, dict, d
                 recorded.setdefault(method, {}).setdefault(car, {})[stem] = entry
                 traces.setdefault(method, {}).setdefault(car, {})[stem] = whole
     return rmse, recorded, traces
+
+
+PRIVATE_POST_PROCESSING = (
+    "recorded cars: each car's private model is its own calibrated law (fitted on its own training files) plus the "
+    "residual GP with the private theta_hat (federated) or personalized from it on its own data (personalized), "
+    "conditioned on its own data; its residual scale c_r is re-chosen for every private model from that model and "
+    "the car's own training files (model.residual_scale per_car or a fixed number), so nothing else depends on "
+    "another car's data")
+
+
+def private_scores(setup: TrainSetup, data: ExperimentData):
+    """The sweep's ``score`` (:mod:`federated.pipelines.privacy_sweep`): c_r chosen again for each private model
+    (:func:`choose_scales`, the car's own training files), then the 60 s window speed RMSE of every test file.
+
+    Returns ``(rmse {method: {car: {stem: m/s}}}, {method: {car: c_r}})`` (``prior = "none"``: rmse alone)."""
+    use = setup.prior.prior == "calibrated"
+
+    def score(models: dict):
+        models = {method: dict(per_car) for method, per_car in models.items()}
+        scales = choose_scales(setup, data, models)[0] if use else None
+        rmse = {method: {car: {stem: s["speed_rmse"] for stem, s in
+                               window_scores(model, data.vehicles[car].segments("test"), data.step_length).items()}
+                         for car, model in per_car.items() if data.vehicles[car].test}  # as evaluate_recorded
+                for method, per_car in models.items()}
+        return rmse if scales is None else (rmse, scales)
+    return score
 
 
 def calibrated_record(laws: dict[str, PhysicsDriverModel]) -> dict:
@@ -202,6 +247,10 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
                               "residual_scale": scales, "residual_scale_folds": tables, "uncertainty": uncertainty,
                               "recalibration": recal,
                               **outcome.record})
+    build = physics_clients(setup, {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()},
+                            {car: laws[car] if use else None for car in laws}, data.step_length)
+    outcome.privacy = privacy_record(setup, len(data.vehicles), build, private_scores(setup, data),
+                                     post_processing=PRIVATE_POST_PROCESSING)
     outcome.figures = recorded_figures.render_all(data, traces)
     outcome.figures.update(uncertainty_figures.render_all(data, outcome.record["uncertainty"], bands, True))
     return outcome

@@ -190,7 +190,7 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
     check_writable(out)  # before minutes of training
     if setup.prior is not None:  # a [recorded] experiment: calibrated baseline + rollout scores
         outcome = recorded.train_recorded(setup, data)
-        record = metrics_record(setup, data, outcome, outcome.rmse)
+        record = metrics_record(setup, data, outcome, outcome.rmse, outcome.privacy)
         record["settings"]["prior"] = outcome.prior_settings
         metrics_text = record_text({**record, **outcome.record})
         pngs = outcome.figures
