@@ -60,6 +60,10 @@ def test_recorded_experiment_end_to_end(tmp_path):
                 assert 0 <= entry["one_step"]["coverage_95"] <= 1 and entry["rollout"]["window"] == 60
                 assert 0 <= entry["rollout"]["inside_5_95"] <= 1 and entry["rollout"]["samples"] == 20
     assert "## Predictive uncertainty" in report and "## Uncertainty targets" in report
+    sweep = metrics["privacy"]["sweep"]  # the config's tiny privacy sweep (tests/test_privacy_recorded.py)
+    assert sweep["non_private"] == {m: metrics["rmse"][m] for m in ("federated", "personalized")}
+    assert "## Differential privacy" in report and "| z | ε (RDP) | ε (exact) | noise std on θ̂ | `federated` |" in report
+    assert "`personalized` beats `calibrated`" in report and "Non-private references" in report
     assert (out / "figures" / "uncertainty" / "reliability.png").exists()
     # recalibration on training-file folds (federated.model.recalibration): beside the raw scores
     recal = metrics["recalibration"]

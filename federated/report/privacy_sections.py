@@ -4,13 +4,21 @@ Reads metrics.json's ``"privacy"`` record (written by ``federated.pipelines.priv
 no section when the experiment configures no differential privacy. The gain of a method for
 a vehicle is its ``local`` RMSE over the method's RMSE (mean over test scenarios and, for
 the sweep, over noise seeds); the 3× target is the issue's knowledge-sharing target.
+
+A recorded experiment (metrics.json ``recorded``) gets one table instead of one per method:
+per level, the median over cars of each car's 60 s window speed RMSE (its test files pooled
+as in :func:`federated.report.recorded_sections.car_score`; mean ± std over noise seeds of
+that median), and the cars on which the private personalized model still beats ``local``
+and ``calibrated``, the non-private references beside.
 """
 from __future__ import annotations
 
 import math
+import statistics
 
 import numpy as np
 
+from federated.report.recorded_sections import car_score
 from federated.report.results import ExperimentResults
 
 TARGET_GAIN = 3.0  # × over local (issue 12, exp1's v1_cruise)
@@ -100,6 +108,85 @@ def _verdict(method: str, sweep: dict, local: dict | None, vehicles: list[str]) 
     return out
 
 
+def _pooled(per_file: dict, windows: dict) -> float:
+    """A car's speed RMSE over its files, RMSE² weighted by each file's windows (as ``car_score``)."""
+    w = sum(windows[s] for s in per_file)
+    return math.sqrt(sum(per_file[s] ** 2 * windows[s] for s in per_file) / w)
+
+
+def _recorded_level(metrics: dict, per_car_runs: dict, repeats: int) -> tuple[float, float, dict]:
+    """(mean, std over seeds of the median over cars, {car: mean over seeds of its pooled RMSE})."""
+    windows = {car: {s: e["windows"] for s, e in files.items()} for car, files in metrics["recorded"]["calibrated"].items()}
+    cars = sorted(per_car_runs)
+    per_seed = [{c: _pooled({s: runs[i] for s, runs in per_car_runs[c].items()}, windows[c]) for c in cars}
+                for i in range(repeats)]
+    medians = np.array([statistics.median(seed.values()) for seed in per_seed])
+    return float(medians.mean()), float(medians.std()), {c: float(np.mean([seed[c] for seed in per_seed])) for c in cars}
+
+
+def _beats(scores: dict, metrics: dict, reference: str) -> int:
+    return sum(car_score(metrics, reference, c, "windows") is not None and s < car_score(metrics, reference, c, "windows")[0]
+               for c, s in scores.items())
+
+
+def _recorded_sweep_lines(sweep: dict, metrics: dict) -> list[str]:
+    methods = sweep["methods"]
+    personalized = [m for m in methods if m.startswith("personalized")]
+    refs = [r for r in ("local", "calibrated") if r in metrics["recorded"]]
+    cars = sorted(next(iter(sweep["non_private"].values())))
+    n = len(cars)
+    head = ["z", "ε (RDP)", "ε (exact)", "noise std on θ̂"] + [f"`{m}`" for m in methods] + [
+        f"`{p}` beats `{r}`" for p in personalized for r in refs]
+    lines = [
+        f"RMSE against ε on the recorded cars (δ = {sweep['delta']:g}, S = {sweep['rounds']} rounds, "
+        f"n = {sweep['fleet_size']} cars, {sweep['repeats']} noise seed(s) per level). Cells: the median over the "
+        f"{n} test car(s) of each car's 60 s window speed RMSE (m/s, its test files pooled as in the scores table), "
+        "mean ± std over noise seeds; 'beats': the cars whose private model (mean over seeds) has a lower RMSE than "
+        "the non-private reference. Every private model's residual scale c_r is chosen again from that model and "
+        "the car's own training files. Clip norm C: "
+        + "; ".join(f"`{m}` {c:.3g} ({sweep['clip_source'][m]}; update norms p10/median/p90/max "
+                    + "/".join(f"{sweep['update_norms'][m][q]:.3g}" for q in ("p10", "median", "p90", "max")) + ")"
+                    for m, c in sweep["clip"].items()) + ".",
+        "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    plain = {m: _recorded_level(metrics, {c: {s: [r] for s, r in f.items()} for c, f in sweep["non_private"][m].items()}, 1)
+             for m in methods}
+    rows = [("none", "∞", "∞", "0", plain)]
+    for level in sweep["levels"]:
+        noise = " / ".join(f"{v:.3g}" for v in level["noise_std"].values())
+        rows.append((f"{level['noise_multiplier']:g}", f"{level['epsilon']:.3g}", f"{level['epsilon_exact']:.3g}", noise,
+                     {m: _recorded_level(metrics, level["rmse_runs"][m], sweep["repeats"]) for m in methods}))
+    for z, eps, exact, noise, got in rows:
+        cells = [f"{got[m][0]:.3f}" + ("" if z == "none" else f" ± {got[m][1]:.2g}") for m in methods]
+        cells += [f"{_beats(got[p][2], metrics, r)}/{n}" for p in personalized for r in refs]
+        lines.append(f"| {z} | {eps} | {exact} | {noise} | " + " | ".join(cells) + " |")
+    if refs:
+        lines += ["", "Non-private references (not federated, not swept), median over the same cars: "
+                  + ", ".join(f"`{r}` {statistics.median(car_score(metrics, r, c, 'windows')[0] for c in cars):.3f} m/s"
+                              for r in refs) + "."]
+    lines += [""] + _recorded_verdict(sweep, rows, personalized, refs, n, metrics)
+    return lines
+
+
+def _recorded_verdict(sweep: dict, rows: list, personalized: list[str], refs: list[str], n: int, metrics: dict) -> list[str]:
+    """One sentence per personalized method: its cost at the most private level and the largest ε swept."""
+    out = []
+    plain = rows[0][4]
+    levels = sorted(zip(sweep["levels"], rows[1:]), key=lambda t: t[0]["epsilon"])
+    for p in personalized:
+        parts = []
+        for level, row in (levels[0], levels[-1]) if len(levels) > 1 else levels[:1]:
+            got = row[4][p]
+            change = 100.0 * (got[0] / plain[p][0] - 1.0)
+            parts.append(f"at ε = {level['epsilon']:.3g} its median is {got[0]:.3f} m/s ({change:+.1f} % against "
+                         f"{plain[p][0]:.3f} non-private)"
+                         + "".join(f", beating `{r}` on {_beats(got[2], metrics, r)} of {n} cars "
+                                   f"({_beats(plain[p][2], metrics, r)} non-private)" for r in refs[:1])
+                         + "".join(f" and `{r}` on {_beats(got[2], metrics, r)} ({_beats(plain[p][2], metrics, r)})"
+                                   for r in refs[1:]))
+        out.append(f"- `{p}`: " + "; ".join(parts) + ".")
+    return out
+
+
 def section_privacy(results: ExperimentResults) -> str | None:
     """Differential privacy: guarantee, accountant, ε of the run, RMSE against ε."""
     privacy = results.metrics.get("privacy")
@@ -110,12 +197,21 @@ def section_privacy(results: ExperimentResults) -> str | None:
              f"- Mechanism: {privacy['mechanism']}.",
              f"- Accountant: {privacy['accountant']}; 'exact' is the tight value for S composed Gaussian releases "
              "(analytic Gaussian mechanism, mu = sqrt(S)/z), a lower bound the RDP number stays above.", ""]
+    if "post_processing" in privacy:
+        lines[-1:-1] = [f"- Post-processing: {privacy['post_processing'].rstrip('.')}."]
     if "dp" in privacy:
         dp = privacy["dp"]
         lines += [f"This run's federated methods are private: C = {dp['clip']:g}, z = {dp['noise_multiplier']:g}, "
                   f"S = {dp['rounds']}, n = {dp['fleet_size']}: (ε, δ) = ({dp['epsilon']:.3g}, {dp['delta']:g}) "
                   f"(exact {dp['epsilon_exact']:.3g}); noise std on θ̂ per round z·C/n = {dp['noise_std']:.3g}.", ""]
-    if "sweep" in privacy:
+    if "sweep" in privacy and "recorded" in results.metrics:
+        n = privacy["sweep"]["fleet_size"]
+        lines += _recorded_sweep_lines(privacy["sweep"], results.metrics)
+        lines += ["", "The clip norm is a training-side quantity of this fleet's own non-private run: in a deployment "
+                  "it must be fixed in advance (a pilot fleet, or private quantile estimation), or it leaks. Every car "
+                  f"takes part in every round (no amplification by sampling) and the noise on the average is z·C/n: a "
+                  f"fleet of 10·{n} cars with updates of this size pays ten times less noise than these {n}."]
+    elif "sweep" in privacy:
         lines += _sweep_lines(privacy["sweep"], results.metrics.get("rmse", {}).get("local"))
         lines.append("The clip norm is a training-side quantity of this fleet's own non-private run: in a deployment it "
                      "must be fixed in advance (a pilot fleet, or private quantile estimation), or it leaks. With few "
