@@ -22,6 +22,9 @@
    ``uncertainty`` = the predictive scores per test file (:func:`federated.model.uncertainty.score_recorded`),
    beside them ``one_step_recalibrated`` and ``recalibration`` (:mod:`federated.model.recalibration`,
    fitted on training files only).
+6. With ``[federated] privacy_sweep``: :mod:`federated.pipelines.privacy_sweep` on these cars'
+   federation (:func:`physics_clients`), every private model's c_r chosen again from it and the
+   car's own training files (:func:`private_scores`), metrics.json ``privacy``.
 """
 from __future__ import annotations
 

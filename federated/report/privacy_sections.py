@@ -129,6 +129,13 @@ def _beats(scores: dict, metrics: dict, reference: str) -> int:
                for c, s in scores.items())
 
 
+def _zero_scales(runs: list, cars: list[str]) -> str:
+    """'k/N': the test cars given c_r = 0, mean over seeds ('—' when no c_r was chosen, prior = "none")."""
+    if not runs or runs[0] is None:
+        return "—"
+    return f"{np.mean([sum(run[c] == 0 for c in cars) for run in runs]):.3g}/{len(cars)}"
+
+
 def _recorded_sweep_lines(sweep: dict, metrics: dict) -> list[str]:
     methods = sweep["methods"]
     personalized = [m for m in methods if m.startswith("personalized")]
@@ -136,28 +143,31 @@ def _recorded_sweep_lines(sweep: dict, metrics: dict) -> list[str]:
     cars = sorted(next(iter(sweep["non_private"].values())))
     n = len(cars)
     head = ["z", "ε (RDP)", "ε (exact)", "noise std on θ̂"] + [f"`{m}`" for m in methods] + [
-        f"`{p}` beats `{r}`" for p in personalized for r in refs]
+        f"`{p}` beats `{r}`" for p in personalized for r in refs] + [f"`{p}` c_r = 0" for p in personalized]
     lines = [
         f"RMSE against ε on the recorded cars (δ = {sweep['delta']:g}, S = {sweep['rounds']} rounds, "
         f"n = {sweep['fleet_size']} cars, {sweep['repeats']} noise seed(s) per level). Cells: the median over the "
         f"{n} test car(s) of each car's 60 s window speed RMSE (m/s, its test files pooled as in the scores table), "
         "mean ± std over noise seeds; 'beats': the cars whose private model (mean over seeds) has a lower RMSE than "
         "the non-private reference. Every private model's residual scale c_r is chosen again from that model and "
-        "the car's own training files. Clip norm C: "
+        "the car's own training files; 'c_r = 0': the cars whose chosen c_r is 0 (the model is the car's own law; "
+        "mean over seeds). Clip norm C: "
         + "; ".join(f"`{m}` {c:.3g} ({sweep['clip_source'][m]}; update norms p10/median/p90/max "
                     + "/".join(f"{sweep['update_norms'][m][q]:.3g}" for q in ("p10", "median", "p90", "max")) + ")"
                     for m, c in sweep["clip"].items()) + ".",
         "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     plain = {m: _recorded_level(metrics, {c: {s: [r] for s, r in f.items()} for c, f in sweep["non_private"][m].items()}, 1)
              for m in methods}
-    rows = [("none", "∞", "∞", "0", plain)]
+    rows = [("none", "∞", "∞", "0", plain, {m: [sweep.get("non_private_chosen", {}).get(m)] for m in methods})]
     for level in sweep["levels"]:
         noise = " / ".join(f"{v:.3g}" for v in level["noise_std"].values())
         rows.append((f"{level['noise_multiplier']:g}", f"{level['epsilon']:.3g}", f"{level['epsilon_exact']:.3g}", noise,
-                     {m: _recorded_level(metrics, level["rmse_runs"][m], sweep["repeats"]) for m in methods}))
-    for z, eps, exact, noise, got in rows:
+                     {m: _recorded_level(metrics, level["rmse_runs"][m], sweep["repeats"]) for m in methods},
+                     {m: level.get("chosen", {}).get(m, [None]) for m in methods}))
+    for z, eps, exact, noise, got, chosen in rows:
         cells = [f"{got[m][0]:.3f}" + ("" if z == "none" else f" ± {got[m][1]:.2g}") for m in methods]
         cells += [f"{_beats(got[p][2], metrics, r)}/{n}" for p in personalized for r in refs]
+        cells += [_zero_scales(chosen[p], cars) for p in personalized]
         lines.append(f"| {z} | {eps} | {exact} | {noise} | " + " | ".join(cells) + " |")
     if refs:
         lines += ["", "Non-private references (not federated, not swept), median over the same cars: "
@@ -177,8 +187,10 @@ def _recorded_verdict(sweep: dict, rows: list, personalized: list[str], refs: li
         for level, row in (levels[0], levels[-1]) if len(levels) > 1 else levels[:1]:
             got = row[4][p]
             change = 100.0 * (got[0] / plain[p][0] - 1.0)
+            worst = max(got[2], key=lambda c: got[2][c] / plain[p][2][c])
             parts.append(f"at ε = {level['epsilon']:.3g} its median is {got[0]:.3f} m/s ({change:+.1f} % against "
-                         f"{plain[p][0]:.3f} non-private)"
+                         f"{plain[p][0]:.3f} non-private; the car it costs most, `{worst}`, "
+                         f"{100.0 * (got[2][worst] / plain[p][2][worst] - 1.0):+.1f} %)"
                          + "".join(f", beating `{r}` on {_beats(got[2], metrics, r)} of {n} cars "
                                    f"({_beats(plain[p][2], metrics, r)} non-private)" for r in refs[:1])
                          + "".join(f" and `{r}` on {_beats(got[2], metrics, r)} ({_beats(plain[p][2], metrics, r)})"
