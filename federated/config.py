@@ -263,7 +263,11 @@ class PriorConfig:
     a number c_r ≥ 0 (:mod:`federated.model.residual_scale`); residual_scales: the candidate
     grid; calibration_lag (actuator lag in the fitted law), calibration_starts (refined
     starts of ``sim.calibration.calibrate``); fleet_law: also train ``federated_calibrated``
-    and ``personalized_calibrated`` (:mod:`federated.model.fleet_law`).
+    and ``personalized_calibrated`` (:mod:`federated.model.fleet_law`); residual_variance:
+    the physics-mean GP's predictive variance, "scaled" (c_r²·var r + σ_u²) or "epistemic"
+    (var r + σ_u², whatever c_r; :meth:`federated.model.physics_mean.PhysicsMeanGP.predict_dist`).
+    The default "scaled" is left out of :meth:`record` (so of model_hash and metrics.json
+    ``settings.prior``): a config without the key hashes and writes as before it existed.
     """
 
     prior: str = "calibrated"
@@ -272,9 +276,18 @@ class PriorConfig:
     calibration_lag: bool = True
     calibration_starts: int = 2
     fleet_law: bool = False
+    residual_variance: str = "scaled"
+
+    def record(self) -> dict:
+        """The settings as recorded (model_hash, ``settings.prior``): asdict without a default residual_variance."""
+        out = asdict(self)
+        if out["residual_variance"] == "scaled":
+            del out["residual_variance"]
+        return out
 
 
 PRIOR_KEYS = {f.name for f in fields(PriorConfig)}
+RESIDUAL_VARIANCES = ("scaled", "epistemic")  # as federated.model.physics_mean.RESIDUAL_VARIANCES
 
 
 def parse_prior(raw: dict, path: Path) -> PriorConfig:
@@ -297,7 +310,11 @@ def parse_prior(raw: dict, path: Path) -> PriorConfig:
     fleet = raw.get("fleet_law", d.fleet_law)
     if not isinstance(fleet, bool):
         raise _fail(path, "model.fleet_law", f"must be true or false, got {fleet!r}")
-    return PriorConfig(prior, scale, grid, lag, starts, fleet)
+    variance = raw.get("residual_variance", d.residual_variance)
+    if not isinstance(variance, str):
+        raise _fail(path, "model.residual_variance", f"must be one of scaled, epistemic, got {variance!r}")
+    variance = _choice(path, "model.residual_variance", variance, RESIDUAL_VARIANCES)
+    return PriorConfig(prior, scale, grid, lag, starts, fleet, variance)
 
 
 @dataclass(frozen=True)
@@ -328,7 +345,7 @@ class TrainSetup:
         part = {"model": asdict(self.model), "federated": fed, "features": self.features.to_dict(),
                 "sim_hash": self.experiment.sim_hash}
         if self.prior is not None:  # a [recorded] experiment's calibrated prior settings
-            part["prior"] = asdict(self.prior)
+            part["prior"] = self.prior.record()
         return hashlib.sha256(json.dumps(part, sort_keys=True, default=list).encode()).hexdigest()
 
 

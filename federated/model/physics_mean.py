@@ -15,13 +15,20 @@ t = (y − 0)/1, y the next-step acceleration (m/s²):
   posterior mean, c_r = 0 the law alone. Fed back in a rollout the full residual (c_r = 1)
   can destabilise the lag loop, so c_r is chosen on training data by rollouts
   (:mod:`federated.model.residual_scale`).
+- the predictive variance (``residual_variance``, :meth:`PhysicsMeanGP.predict_dist`):
+  ``"scaled"`` c_r²·var r(z) + σ_u² (the variance of the scaled model law + c_r·r), or
+  ``"epistemic"`` var r(z) + σ_u², the residual GP's full latent variance whatever c_r:
+  shrinking the residual's mean toward the law does not remove the uncertainty about the
+  residual (with r ~ N(r̄, var r) and the prediction law + c_r·r̄ the error variance is
+  (1 − c_r)²·r̄² + var r + noise; σ_u² already holds the (1 − c_r)·r̄ part on the
+  conditioning set). The two differ away from the conditioning set, where var r → σ_o².
 
 Because m_v is fixed, a GP with prior mean m_v on t is the same model as a GP with prior
 mean 0 (or linear) on t − m_v(z): :mod:`federated.model.gp` is used unchanged (its
 parameters, loss, capped conditioning set and predictor). With no law (``law`` None) the
 model is the plain GP. File:
 ``{"format", "kind": "gp_physics", "spec", "features", "state_dict", "law": {"class",
-"vehicle", "step_length"}, "residual_scale"}`` (plain values and float64 tensors, read
+"vehicle", "step_length"}, "residual_scale"}`` (+ ``"residual_variance"`` when not "scaled"; plain values and float64 tensors, read
 with ``weights_only=True``).
 """
 from __future__ import annotations
@@ -40,6 +47,7 @@ from federated.model.params import as_record
 from federated.model.physics_model import PhysicsDriverModel, law_coefficients
 
 FORMAT = "drivefed-model/2"
+RESIDUAL_VARIANCES = ("scaled", "epistemic")  # the predictive variance (module docstring)
 
 
 def standardized_law(features: FeatureSpec, vc: VehicleClass | None, dt: float) -> tuple[float, np.ndarray]:
@@ -67,7 +75,8 @@ class PhysicsMeanGP:
     kind = "gp_physics"
 
     def __init__(self, spec: GPSpec, features: FeatureSpec, law: VehicleClass | None, step_length: float,
-                 residual_scale: float = 1.0, params: dict[str, np.ndarray] | None = None):
+                 residual_scale: float = 1.0, params: dict[str, np.ndarray] | None = None,
+                 residual_variance: str = "scaled"):
         if not features.dynamic:
             raise ValueError("the calibrated prior mean needs the dynamic preset")
         if spec.input_dim != features.dim:
@@ -77,6 +86,9 @@ class PhysicsMeanGP:
         self.law = law
         self.step_length = float(step_length)
         self.residual_scale = float(residual_scale)
+        if residual_variance not in RESIDUAL_VARIANCES:
+            raise ValueError(f"residual_variance must be one of {RESIDUAL_VARIANCES}, got {residual_variance!r}")
+        self.residual_variance = residual_variance
         self.b0, self.b = standardized_law(features, law, self.step_length)
         self._params = {k: np.array(v, dtype=np.float64) for k, v in (params or initial_params(spec)).items()}
         self.cond_z: np.ndarray | None = None
@@ -125,6 +137,14 @@ class PhysicsMeanGP:
             out.residual_scale = float(residual_scale)
         return out
 
+    def with_residual_variance(self, mode: str) -> "PhysicsMeanGP":
+        """A copy whose :meth:`predict_dist` uses the variance ``mode`` (:data:`RESIDUAL_VARIANCES`)."""
+        if mode not in RESIDUAL_VARIANCES:
+            raise ValueError(f"residual_variance must be one of {RESIDUAL_VARIANCES}, got {mode!r}")
+        out = copy.deepcopy(self)
+        out.residual_variance = mode
+        return out
+
     # -- prediction ------------------------------------------------------------------------
     def residual_standardized(self, z: np.ndarray) -> np.ndarray:
         """r̄(z), the residual GP's posterior mean (standardised)."""
@@ -158,18 +178,22 @@ class PhysicsMeanGP:
     def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Predictive (mean m/s², variance (m/s²)²) for raw inputs ``(n, dim)``.
 
-        mean = m_v(z) + c_r·r̄(z);  variance = c_r²·var r(z) + σ_u² (:meth:`unexplained_var`)
-        with ``noise``, c_r²·var r(z) (the scaled residual GP's latent variance) without.
+        mean = m_v(z) + c_r·r̄(z);  variance = v(z) + σ_u² (:meth:`unexplained_var`) with
+        ``noise``, v(z) without: v = c_r²·var r(z) (``residual_variance = "scaled"``, the scaled
+        residual GP's latent variance) or var r(z) (``"epistemic"``, the residual GP's full
+        latent variance, whatever c_r). c_r = 0: the mean is the law alone (no GP term), and
+        "scaled" needs no GP at all (O(d) a point).
         """
         z = self.features.standardize_x(np.atleast_2d(x_raw))
         c = self.residual_scale
-        if c == 0.0:  # the law alone: no GP term in the mean or the variance (exact, and O(d) a point)
+        if c == 0.0 and self.residual_variance == "scaled":  # the law alone, exact and O(d) a point
             mean, var = self.law_mean(z), np.zeros(z.shape[0])
         else:
             if self._predictor is None:
                 self.residual_standardized(z[:1])  # builds the predictor
             r_mean, r_var = self._predictor.mean_and_variance(z, noise=False)
-            mean, var = self.law_mean(z) + c * r_mean, c * c * r_var
+            mean = self.law_mean(z) if c == 0.0 else self.law_mean(z) + c * r_mean
+            var = r_var if self.residual_variance == "epistemic" else c * c * r_var
         var = var + (self.unexplained_var() if noise else 0.0)
         return self.features.unstandardize_y(mean), var * self.features.target_scale ** 2
 
@@ -194,7 +218,8 @@ class PhysicsMeanGP:
         return {"format": FORMAT, "kind": self.kind,
                 "spec": {"input_dim": self.spec.input_dim, "mean": self.spec.mean, "cond_cap": self.spec.cond_cap},
                 "features": self.features.to_dict(), "state_dict": state, "law": law,
-                "step_length": self.step_length, "residual_scale": self.residual_scale}
+                "step_length": self.step_length, "residual_scale": self.residual_scale,
+                **({} if self.residual_variance == "scaled" else {"residual_variance": self.residual_variance})}
 
     @classmethod
     def from_payload(cls, payload: dict) -> "PhysicsMeanGP":
@@ -208,7 +233,7 @@ class PhysicsMeanGP:
         state = dict(payload["state_dict"])
         cond_z, cond_r = state.pop("cond_z", None), state.pop("cond_r", None)
         model = cls(spec, features, vc, float(payload["step_length"]), float(payload["residual_scale"]),
-                    {k: v.numpy() for k, v in state.items()})
+                    {k: v.numpy() for k, v in state.items()}, payload.get("residual_variance", "scaled"))
         if cond_z is not None:
             model.cond_z, model.cond_r = cond_z.numpy().copy(), cond_r.numpy().copy()
         return model

@@ -25,7 +25,7 @@
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -193,8 +193,12 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     outcome = train_physics(setup, data, {car: laws[car] if use else None for car in laws})
     outcome.models = {"calibrated": laws, **train_fleet_law(setup, data, laws, outcome), **outcome.models}
     scales, tables = choose_scales(setup, data, outcome.models) if use else ({}, {})
+    for per_car in outcome.models.values():  # [model] residual_variance: the GP methods' predictive variance
+        for m in per_car.values():
+            if isinstance(m, PhysicsMeanGP):
+                m.residual_variance = setup.prior.residual_variance
     outcome.rmse, recorded, traces = evaluate_recorded(outcome.models, data)
-    outcome.prior_settings = rounded({**asdict(setup.prior), "window": WINDOW,
+    outcome.prior_settings = rounded({**setup.prior.record(), "window": WINDOW,
                                       "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
     uncertainty, bands = score_recorded(outcome.models, data, setup.fed.seed)  # NLPD, coverage, 60 s rollout bands
     recal = add_recalibrated(outcome.models, data, uncertainty)
