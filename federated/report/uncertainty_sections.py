@@ -81,9 +81,12 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
     if "recorded" in metrics:
         window = next((r["rollout"]["window"] for per_v in unc.values() for per_s in per_v.values()
                        for r in per_s.values() if "rollout" in r), 60)
+        epistemic = (metrics.get("settings", {}).get("prior") or {}).get("residual_variance") == "epistemic"
+        latent = "var r (the residual GP's full latent variance, `residual_variance = \"epistemic\"`)" if epistemic \
+            else "c_r²·var r"
         out.append("Recorded data: one table per test file, its segments pooled. `calibrated`: the law's mean with "
                    "the variance of its one-step training residual (residual_std²); the GP methods: law + c_r·r̄ "
-                   "with variance c_r²·var r + max(σ_ε², residual left by the scaled model on its conditioning "
+                   f"with variance {latent} + max(σ_ε², residual left by the scaled model on its conditioning "
                    f"set). Rollout band: the 5-95 % envelope of seeded sampled rollouts on every {window:g} s window "
                    "of the file, each started from the recorded state; *inside* = fraction of the recorded speed "
                    "within it over all windows, *band* = its mean width (m/s).")
