@@ -158,3 +158,22 @@ def test_decision_rule():
     assert variance_folds.decide(tie) == "scaled"  # personalized must be strictly lower
     local_worse = {"personalized": {"a": _row(1.0, 0.5)}, "local": {"a": _row(1.0, 1.01)}}
     assert variance_folds.decide(local_worse) == "scaled"
+
+
+@pytest.mark.parametrize("variance", [None, "epistemic"])
+def test_report_names_the_variance_it_scored(tmp_path, variance):
+    import json
+
+    from federated.report import uncertainty_sections as sections
+    from federated.report.results import ExperimentResults
+    from tests.test_fed_uncertainty import _entry, _metrics_with
+
+    metrics = _metrics_with({"local": {"a": {"f": _entry(0.3, 0.95)}}, "personalized": {"a": {"f": _entry(0.2, 0.9)}}})
+    metrics["recorded"] = {}
+    for per_car in metrics["uncertainty"].values():
+        per_car["a"]["f"]["rollout"]["window"] = 60.0
+    metrics["settings"]["prior"] = {"residual_scale": "per_car", **({"residual_variance": variance} if variance else {})}
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    text = sections.section_uncertainty(ExperimentResults(tmp_path))
+    assert ("with variance var r (the residual GP's full latent variance" in text) == (variance == "epistemic")
+    assert ("with variance c_r²·var r + max" in text) == (variance is None)
