@@ -379,6 +379,10 @@ def load_setup(config_path: Path, runner: str | None = None) -> TrainSetup:
         # c_r is fitted on the private model after the federation: from other cars' data it would leak
         raise _fail(exp.path, private, 'model.residual_scale = "fleet" picks c_r from every car\'s training files, '
                     'so a private model would depend on other cars\' data: use "per_car" or a number')
+    if prior is not None and prior.fleet_law and fed.dp is not None:
+        # federated_calibrated averages the cars' law parameters outside DP-FedAvg: no noise, no clip
+        raise _fail(exp.path, "federated.dp", "model.fleet_law = true shares every car's calibrated law "
+                    "(federated_calibrated) without noise, outside the DP guarantee: set fleet_law = false")
     if prior is not None and prior.prior == "calibrated" and model.preset != "dynamic":
         raise _fail(exp.path, "model.prior", "the calibrated prior mean needs preset = \"dynamic\"")
     return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior)

@@ -138,3 +138,20 @@ def test_fleet_residual_scale_is_refused_under_dp(tmp_path):
         load_setup(path)
     path.write_text(text.replace('residual_scale = "per_car"', "residual_scale = 0.5"))
     assert load_setup(path).fed.privacy_sweep.noise_multipliers == (0.5, 20.0)  # a fixed c_r is fine
+
+
+def test_fleet_law_is_refused_under_dp(tmp_path):
+    """federated_calibrated publishes the averaged laws without noise: not with [federated] dp (a
+    privacy_sweep only tabulates the swept methods, so there it may stay)."""
+    text = CONFIG.read_text().replace('"mixed_dynamic', f'"{CONFIG.parent}/mixed_dynamic').replace(
+        '"short_setting', f'"{CONFIG.parent}/short_setting')
+    text = text.replace('residual_scale = "per_car"', 'residual_scale = "per_car"\nfleet_law = true')
+    path = tmp_path / "rec.toml"
+    path.write_text(text)
+    assert load_setup(path).prior.fleet_law  # with a sweep only: allowed
+    path.write_text(text.replace("privacy_sweep =", "dp = {clip = 0.5, noise_multiplier = 1.0}\nprivacy_sweep ="))
+    with pytest.raises(ConfigError, match=r"rec\.toml: federated\.dp: model\.fleet_law = true shares"):
+        load_setup(path)
+    path.write_text(text.replace("fleet_law = true", "fleet_law = false").replace(
+        "privacy_sweep =", "dp = {clip = 0.5, noise_multiplier = 1.0}\nprivacy_sweep ="))
+    assert load_setup(path).fed.dp.noise_multiplier == 1.0
