@@ -4,7 +4,8 @@ Issue 10's target: the variance adds ≤ 25 % to ``make train``. Measured on a s
 experiment (``exp3_openacc_onefile``'s one training file and three test files, four cars,
 three methods, no fleet law; the vendored OpenACC files, no SUMO): ``python -m federated
 train`` with the scoring on (as shipped) vs off (``score_recorded``, ``score_models`` and
-the uncertainty figures replaced by empty results in the child process), the arms
+the uncertainty figures and the recalibration replaced by empty results in the child process;
+the residual variance "epistemic", as the exp3 configs ship it), the arms
 interleaved (on, off, off, on, ...). The ratio is of CPU time (user + sys of the child,
 ``RUSAGE_CHILDREN``), which a shared machine's load disturbs far less than wall time;
 wall time is recorded beside it. Both are medians over the repeats.
@@ -48,6 +49,7 @@ cond_cap = 256
 prior = "calibrated"
 residual_scale = "per_car"
 calibration_starts = 2
+residual_variance = "epistemic"   # as exp3_openacc ships
 
 [federated]
 rounds = 10
@@ -65,6 +67,7 @@ import federated.pipelines.recorded as R
 import federated.pipelines.train as T
 import federated.report.uncertainty_figures as F
 R.score_recorded = T.score_models = lambda *a, **k: ({}, {})
+R.add_recalibrated = lambda *a, **k: {}
 F.render_all = lambda *a, **k: {}
 from federated.__main__ import main
 sys.exit(main(["train", sys.argv[1]]))

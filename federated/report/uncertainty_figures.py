@@ -90,7 +90,11 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
                 ax.set_ylabel("speed (m/s)", fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)", fontsize=8)
-    fig.tight_layout()
+    # Fixed margins in inches, not tight_layout: on a 10 × 6 grid tight_layout measured every
+    # label's extent and cost as much as drawing the figure (~1.7 s a figure, 3 a recorded run).
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=0.6 / w, right=1.0 - 0.15 / w, bottom=0.5 / h, top=1.0 - 0.65 / h,
+                        wspace=0.28, hspace=0.42)
     return _png(fig)
 
 
