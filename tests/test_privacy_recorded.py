@@ -125,9 +125,14 @@ def test_private_residual_scale_is_chosen_from_the_private_model(smoke):
     assert any(run != smoke["scales"]["personalized"] for run in level["chosen"]["personalized"])
 
 
-def test_fleet_residual_scale_is_refused_under_dp(tmp_path):
-    text = CONFIG.read_text().replace('"mixed_dynamic', f'"{CONFIG.parent}/mixed_dynamic').replace(
+def _config_text() -> str:
+    """The smoke recorded config with its data paths made absolute (to be written elsewhere)."""
+    return CONFIG.read_text().replace('"mixed_dynamic', f'"{CONFIG.parent}/mixed_dynamic').replace(
         '"short_setting', f'"{CONFIG.parent}/short_setting')
+
+
+def test_fleet_residual_scale_is_refused_under_dp(tmp_path):
+    text = _config_text()
     path = tmp_path / "rec.toml"
     path.write_text(text.replace('residual_scale = "per_car"', 'residual_scale = "fleet"'))
     with pytest.raises(ConfigError, match=r"rec\.toml: federated\.privacy_sweep: model\.residual_scale = \"fleet\""):
@@ -143,8 +148,7 @@ def test_fleet_residual_scale_is_refused_under_dp(tmp_path):
 def test_fleet_law_is_refused_under_dp(tmp_path):
     """federated_calibrated publishes the averaged laws without noise: not with [federated] dp (a
     privacy_sweep only tabulates the swept methods, so there it may stay)."""
-    text = CONFIG.read_text().replace('"mixed_dynamic', f'"{CONFIG.parent}/mixed_dynamic').replace(
-        '"short_setting', f'"{CONFIG.parent}/short_setting')
+    text = _config_text()
     text = text.replace('residual_scale = "per_car"', 'residual_scale = "per_car"\nfleet_law = true')
     path = tmp_path / "rec.toml"
     path.write_text(text)

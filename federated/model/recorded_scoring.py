@@ -103,6 +103,14 @@ def score_file(model, segments: Sequence, dt: float, window: float = WINDOW) -> 
     return score_files(model, {"": segments}, dt, window)[""]
 
 
+def model_rollouts(model, tracks: Sequence, dt: float) -> list[Rollout]:
+    """Every track rolled out by ``model`` from its recorded state, in one batch: a calibrated
+    class (``rollout`` + ``vehicle_class``) by its exact map, any other model by :func:`batched_rollout`."""
+    if hasattr(model, "rollout") and hasattr(model, "vehicle_class"):
+        return [Rollout(r.track, r.speed, r.gap) for r in model.rollout(tracks)]
+    return batched_rollout(model.accel_command, tracks, dt)
+
+
 def score_files(model, files: dict[str, Sequence], dt: float, window: float = WINDOW) -> dict[str, tuple[dict, list[Rollout]]]:
     """:func:`score_file` of every file (stem → segments), all rollouts of the model in one batch."""
     pieces = []  # (stem, is_window, track)
@@ -111,10 +119,7 @@ def score_files(model, files: dict[str, Sequence], dt: float, window: float = WI
         pieces += [(stem, True, t) for t in windows(segs, window, dt)]
     if not pieces:
         return {}
-    if hasattr(model, "rollout") and hasattr(model, "vehicle_class"):  # the calibrated class: exact map
-        runs = [Rollout(r.track, r.speed, r.gap) for r in model.rollout([p[2] for p in pieces])]
-    else:
-        runs = batched_rollout(model.accel_command, [p[2] for p in pieces], dt)
+    runs = model_rollouts(model, [p[2] for p in pieces], dt)
     out = {}
     for stem in files:
         whole = [r for p, r in zip(pieces, runs) if p[0] == stem and not p[1]]
@@ -129,8 +134,5 @@ def window_scores(model, files: dict[str, Sequence], dt: float, window: float = 
     pieces = [(stem, t) for stem, segs in files.items() for t in windows(segs, window, dt)]
     if not pieces:
         return {}
-    if hasattr(model, "rollout") and hasattr(model, "vehicle_class"):  # the calibrated class: exact map
-        runs = [Rollout(r.track, r.speed, r.gap) for r in model.rollout([p[1] for p in pieces])]
-    else:
-        runs = batched_rollout(model.accel_command, [p[1] for p in pieces], dt)
+    runs = model_rollouts(model, [p[1] for p in pieces], dt)
     return {stem: pooled_scores([r for p, r in zip(pieces, runs) if p[0] == stem]) for stem in files}

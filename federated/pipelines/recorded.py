@@ -28,6 +28,7 @@
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,7 +59,9 @@ class RecordedOutcome:
     ``models`` {method: {car: model}} (``calibrated`` first); ``global_params``, ``histories``,
     ``num_examples`` as :class:`federated.pipelines.train.TrainOutcome`; ``rmse`` the headline;
     ``record`` the metrics.json keys added for recorded data; ``prior_settings`` its
-    ``settings.prior``; ``figures`` {file name: PNG bytes}.
+    ``settings.prior``; ``figures`` {file name: PNG bytes}; ``privacy`` metrics.json's
+    ``"privacy"``; ``build`` the federation builder of :func:`physics_clients` the GP methods
+    trained with (the privacy sweep retrains from the same one).
     """
 
     models: dict = field(default_factory=dict)
@@ -70,6 +73,7 @@ class RecordedOutcome:
     prior_settings: dict = field(default_factory=dict)
     figures: dict = field(default_factory=dict)
     privacy: dict | None = None
+    build: Callable | None = None
 
 
 def calibrate_cars(setup: TrainSetup, data: ExperimentData) -> dict[str, PhysicsDriverModel]:
@@ -91,8 +95,7 @@ def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, Physi
     arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
     out.num_examples = {v: int(len(t)) for v, (_, t) in arrays.items()}
     settings = client_settings(fed)
-    law = {v: None if laws[v] is None else laws[v].vehicle_class for v in arrays}
-    build = physics_clients(setup, arrays, laws, dt)
+    build = out.build = physics_clients(setup, arrays, laws, dt)
     for mean in ("zero", "linear"):
         family = {METHOD_FAMILIES[m][0]: m for m in setup.model.methods if METHOD_FAMILIES[m][1] == mean}
         if not family:
@@ -100,6 +103,7 @@ def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, Physi
         spec = GPSpec(setup.features.dim, mean, setup.model.cond_cap)
         _, clients = build(mean)
         templates = {c.vehicle: c.model for c in clients}
+        law = {v: m.law for v, m in templates.items()}
         if "local" in family:
             out.models[family["local"]] = {c.vehicle: c.train_local(fed.rounds) for c in clients}
         if "pooled" in family:
@@ -254,9 +258,7 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
                               "residual_scale": scales, "residual_scale_folds": tables, "uncertainty": uncertainty,
                               "recalibration": recal,
                               **outcome.record})
-    build = physics_clients(setup, {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()},
-                            {car: laws[car] if use else None for car in laws}, data.step_length)
-    outcome.privacy = privacy_record(setup, len(data.vehicles), build, private_scores(setup, data),
+    outcome.privacy = privacy_record(setup, len(data.vehicles), outcome.build, private_scores(setup, data),
                                      post_processing=PRIVATE_POST_PROCESSING)
     outcome.figures = recorded_figures.render_all(data, traces)
     outcome.figures.update(uncertainty_figures.render_all(data, outcome.record["uncertainty"], bands, True))
