@@ -9,6 +9,11 @@ the residual variance "epistemic", as the exp3 configs ship it), the arms
 interleaved (on, off, off, on, ...). The ratio is of CPU time (user + sys of the child,
 ``RUSAGE_CHILDREN``), which a shared machine's load disturbs far less than wall time;
 wall time is recorded beside it. Both are medians over the repeats.
+
+``lockstep``: in the same run, a car's sampled rollouts (8 GP methods, M = 256, two 60 s
+windows, S = 20) one method after another vs all stepped together
+(:func:`federated.model.sampled_rollout.lockstep_track_rollouts`), CPU s, interleaved, and
+whether the bands are bit-identical.
 """
 from __future__ import annotations
 
@@ -84,6 +89,56 @@ def timed(argv: list[str], env: dict) -> tuple[float, float]:
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), wall
 
 
+def _lockstep_members(count: int = 8, cond: int = 256):
+    """``count`` linear-mean GP driver models of the exp3 inputs, conditioned on ``cond`` synthetic points each."""
+    import numpy as np
+
+    from federated.model.driver_model import GPDriverModel
+    from federated.model.features import make_feature_spec
+    from federated.model.gp import GPSpec
+
+    features = make_feature_spec("dynamic", ("gap", "dv", "speed", "leader_accel", "accel"))
+    members = []
+    for i in range(count):
+        rng = np.random.default_rng(i)
+        m = GPDriverModel(GPSpec(features.dim, "linear", cond_cap=cond), features)
+        z = rng.uniform(-1.5, 1.5, (cond, features.dim))
+        m.condition(z, 0.3 * z[:, 1] - 0.2 * z[:, 0] + 0.05 * rng.standard_normal(cond))
+        members.append(m)
+    return members
+
+
+def lockstep_timing(repeats: int = 3) -> dict:
+    """CPU s of a car's sampled rollouts (8 GP methods, M = 256, 2 windows of 60 s, S = 20) one method
+    after another vs all in lockstep (``lockstep_track_rollouts``), interleaved; the same bands bit for bit."""
+    import numpy as np
+    import torch
+
+    from federated.data import Trajectory
+    from federated.model.sampled_rollout import lockstep_track_rollouts, sampled_track_rollouts
+
+    torch.set_num_threads(1)
+    members = _lockstep_members()
+    t = np.arange(600) * 0.1
+    tracks = [Trajectory("car", f"w{j}", 0.1, t, 15 + 3 * np.sin(t / 6 + j), np.cos(t / 6 + j) / 2,
+                         np.full(600, 14.5), np.zeros(600), np.full(600, 25.0), 0) for j in range(2)]
+    seeds, rhos = list(range(len(members))), [0.9] * len(members)
+    times: dict[str, list[float]] = {"per_method": [], "lockstep": []}
+    for r in range(repeats):
+        for arm in (("per_method", "lockstep") if r % 2 == 0 else ("lockstep", "per_method")):
+            start = time.process_time()
+            if arm == "lockstep":
+                together = lockstep_track_rollouts(members, tracks, 0.1, 20, seeds, rhos)
+            else:
+                alone = [sampled_track_rollouts(m, tracks, 0.1, 20, s, rho) for m, s, rho in zip(members, seeds, rhos)]
+            times[arm].append(time.process_time() - start)
+    same = all(np.array_equal(a.speeds, b.speeds) for x, y in zip(alone, together) for a, b in zip(x, y))
+    cpu = {a: statistics.median(v) for a, v in times.items()}
+    return {"cpu_seconds_per_method": round(cpu["per_method"], 3), "cpu_seconds_lockstep": round(cpu["lockstep"], 3),
+            "speedup_lockstep": round(cpu["per_method"] / cpu["lockstep"], 3), "bit_identical": same,
+            "members": len(members), "cond_points": 256, "windows": len(tracks), "samples": 20}
+
+
 def main(out_dir: Path) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_uncertainty_") as tmp:
         config = Path(tmp) / "bench_uncertainty.toml"
@@ -116,6 +171,7 @@ def main(out_dir: Path) -> dict:
         "load_average_1min": [round(x, 2) for x in loads],
         "target_ratio": TARGET_RATIO,
         "target_met": cpu["on"] / cpu["off"] <= TARGET_RATIO,
+        "lockstep": lockstep_timing(),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(out_dir / "uncertainty.json", json.dumps(result, indent=1, sort_keys=True) + "\n")

@@ -109,8 +109,17 @@ class GPDriverModel:
 
     def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Predictive mean (target units) and variance (units², of y if ``noise`` else of f) for raw inputs."""
-        z = self.features.standardize_x(np.atleast_2d(x_raw))
-        mean, var = self.predictor().mean_and_variance(z, noise)
+        z, gp = self.dist_inputs(x_raw)
+        return self.dist_from_gp(z, gp.mean_and_variance(z, noise=False), noise)
+
+    def dist_inputs(self, x_raw: np.ndarray) -> tuple[np.ndarray, GPPredictor]:
+        """(z standardised (n, dim), the GP predictor) that :meth:`predict_dist` evaluates."""
+        return self.features.standardize_x(np.atleast_2d(x_raw)), self.predictor()
+
+    def dist_from_gp(self, z: np.ndarray, gp: tuple[np.ndarray, np.ndarray], noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict_dist` from ``gp`` = the predictor's (posterior mean, latent variance) at z."""
+        mean, latent = gp
+        var = latent + self.predictor().noise_var if noise else latent
         return self.features.unstandardize_y(mean), var * self.features.target_scale**2
 
     def accel_command(self, **state: np.ndarray) -> np.ndarray:

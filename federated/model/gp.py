@@ -211,3 +211,57 @@ class GPPredictor:
             latent = v.mul_(v).sum(0).neg_().add_(self.var_o).clamp_min_(0.0).numpy()
             mean = self.mean(z) + (k @ alpha).numpy()
         return mean, latent + self.noise_var if noise else latent
+
+
+STACK_MIN_ROWS = 4  # GPStack: fewer rows a block run per predictor (see the class docstring)
+
+
+class GPStack:
+    """Several :class:`GPPredictor` of one conditioning-set shape (M points, d inputs), evaluated as one batch.
+
+    :meth:`mean_and_variance` of P blocks of inputs (one per predictor) runs the kernel, the
+    triangular solve and the variance reduction as batched torch ops over the P stacked
+    conditioning sets (``(P, M, M)`` factors). A sampled rollout calls its predictors once a
+    step on a few dozen rows, where each torch op's fixed cost is a large part of the call;
+    stacking a car's methods pays that cost once per step instead of once per method
+    (``benchmarks/bench_uncertainty.py``). Every value is bit-identical to each predictor's
+    own :meth:`GPPredictor.mean_and_variance` (the same IEEE operations per element; the mean's
+    k·α product is taken per block, as a matrix-vector product like the single call's). Below
+    :data:`STACK_MIN_ROWS` rows a block torch's batched and single matrix products take
+    different kernels (last-bit differences, measured), so such calls run per predictor.
+    """
+
+    def __init__(self, predictors) -> None:
+        self.predictors = list(predictors)
+        if not self.predictors:
+            raise ValueError("GPStack needs at least one predictor")
+        shapes = {p.cond_scaled.shape for p in self.predictors}
+        if len(shapes) != 1:
+            raise ValueError(f"GPStack needs conditioning sets of one shape, got {sorted(shapes)}")
+        ps = self.predictors
+        self.inv_l = torch.from_numpy(np.stack([p.inv_l for p in ps]))[:, None, :]  # (P, 1, d)
+        self.cond_t = torch.from_numpy(np.stack([p.cond_scaled.T for p in ps]))  # (P, d, M)
+        self.cond_sq = torch.from_numpy(np.stack([p.cond_sq for p in ps]))[:, None, :]  # (P, 1, M)
+        self.chol = torch.stack([p.chol for p in ps])  # (P, M, M)
+        self.var_o = torch.tensor([p.var_o for p in ps], dtype=DTYPE)  # (P,)
+        self.alpha = [torch.from_numpy(np.ascontiguousarray(p.alpha)) for p in ps]
+
+    def mean_and_variance(self, z: np.ndarray, noise: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``[(mean, variance)]`` of each predictor on its block ``z[i]`` of ``z`` (P, n, d), standardised units."""
+        z = np.asarray(z, dtype=np.float64)
+        if z.ndim != 3 or z.shape[0] != len(self.predictors):
+            raise ValueError(f"GPStack of {len(self.predictors)} predictors needs inputs (P, n, d), got {z.shape}")
+        if z.shape[1] < STACK_MIN_ROWS:
+            return [p.mean_and_variance(zi, noise) for p, zi in zip(self.predictors, z)]
+        with torch.no_grad():  # the steps of GPPredictor.mean_and_variance, batched over P
+            a = torch.from_numpy(z) * self.inv_l
+            two_ac = torch.bmm(a, self.cond_t).mul_(2.0)
+            k = ((a * a).sum(-1)[:, :, None] + self.cond_sq).sub_(two_ac)
+            k.clamp_min_(0.0).mul_(-0.5).exp_().mul_(self.var_o[:, None, None])
+            v = torch.linalg.solve_triangular(self.chol, k.transpose(1, 2), upper=False)
+            latent = v.mul_(v).sum(1).neg_().add_(self.var_o[:, None]).clamp_min_(0.0).numpy()
+            out = []
+            for i, p in enumerate(self.predictors):
+                mean = p.mean(z[i]) + (k[i] @ self.alpha[i]).numpy()
+                out.append((mean, latent[i] + p.noise_var if noise else latent[i]))
+        return out

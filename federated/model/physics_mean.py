@@ -182,16 +182,32 @@ class PhysicsMeanGP:
         ``noise``, v(z) without: v = c_r²·var r(z) (``residual_variance = "scaled"``, the scaled
         residual GP's latent variance) or var r(z) (``"epistemic"``, the residual GP's full
         latent variance, whatever c_r). c_r = 0: the mean is the law alone (no GP term), and
-        "scaled" needs no GP at all (O(d) a point).
+        "scaled" needs no GP at all (O(d) a point). In two halves (:meth:`dist_inputs`,
+        :meth:`dist_from_gp`) so that several models can share one batched GP evaluation
+        (:class:`federated.model.lockstep.Lockstep`).
         """
+        z, gp = self.dist_inputs(x_raw)
+        return self.dist_from_gp(z, None if gp is None else gp.mean_and_variance(z, noise=False), noise)
+
+    def dist_inputs(self, x_raw: np.ndarray) -> tuple[np.ndarray, GPPredictor | None]:
+        """(z, the residual GP's predictor) that :meth:`predict_dist` evaluates: z standardised (n, dim);
+        the predictor None when the law alone is the predictive (c_r = 0, ``"scaled"``)."""
         z = self.features.standardize_x(np.atleast_2d(x_raw))
+        if self.residual_scale == 0.0 and self.residual_variance == "scaled":
+            return z, None
+        if self._predictor is None:
+            self.residual_standardized(z[:1])  # builds the predictor
+        return z, self._predictor
+
+    def dist_from_gp(self, z: np.ndarray, gp: tuple[np.ndarray, np.ndarray] | None,
+                     noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict_dist` from ``gp`` = the residual GP's (posterior mean, latent variance) at z
+        (``mean_and_variance(z, noise=False)``; None with no GP, see :meth:`dist_inputs`)."""
         c = self.residual_scale
-        if c == 0.0 and self.residual_variance == "scaled":  # the law alone, exact and O(d) a point
+        if gp is None:  # the law alone, exact and O(d) a point
             mean, var = self.law_mean(z), np.zeros(z.shape[0])
         else:
-            if self._predictor is None:
-                self.residual_standardized(z[:1])  # builds the predictor
-            r_mean, r_var = self._predictor.mean_and_variance(z, noise=False)
+            r_mean, r_var = gp
             mean = self.law_mean(z) if c == 0.0 else self.law_mean(z) + c * r_mean
             var = r_var if self.residual_variance == "epistemic" else c * c * r_var
         var = var + (self.unexplained_var() if noise else 0.0)

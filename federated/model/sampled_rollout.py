@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from federated.model.features import state_columns
+from federated.model.lockstep import Lockstep
 
 BAND = (0.05, 0.95)  # quantiles of the sampled speeds that bound the band
 
@@ -142,12 +143,26 @@ def sampled_track_rollouts(predictor, tracks, dt: float, samples: int = 20, seed
     of row 0); shorter tracks are padded with their last leader row and cut back. One seeded
     stream for the whole batch: e has shape (T−1, B·S), AR(1) along time with ``rho``.
     """
-    if not predictor.features.dynamic:
-        raise ValueError(f"preset {predictor.features.preset!r} does not predict acceleration")
+    return lockstep_track_rollouts([predictor], tracks, dt, samples, [seed], [rho])[0]
+
+
+def lockstep_track_rollouts(predictors, tracks, dt: float, samples: int, seeds, rhos) -> list[list[RolloutBand]]:
+    """:func:`sampled_track_rollouts` of every predictor (its own ``seeds[i]``, ``rhos[i]``) on the same tracks,
+    all P of them stepped together (:class:`~federated.model.lockstep.Lockstep`, P·B·S columns a step).
+
+    Each column's loop is its own: member i's bands are bit-identical to
+    ``sampled_track_rollouts(predictors[i], tracks, dt, samples, seeds[i], rhos[i])``.
+    """
+    predictors, seeds, rhos = list(predictors), list(seeds), list(rhos)
+    if not len(predictors) == len(seeds) == len(rhos):
+        raise ValueError(f"{len(predictors)} predictors need as many seeds and rhos, got {len(seeds)}, {len(rhos)}")
+    for p in predictors:
+        if not p.features.dynamic:
+            raise ValueError(f"preset {p.features.preset!r} does not predict acceleration")
     tracks = list(tracks)
-    if not tracks:
-        return []
-    T, B, S = max(t.speed.size for t in tracks), len(tracks), samples
+    if not tracks or not predictors:
+        return [[] for _ in predictors]
+    T, B, S, P = max(t.speed.size for t in tracks), len(tracks), samples, len(predictors)
 
     def padded(name: str) -> np.ndarray:  # (T, B·S), each track's column repeated S times
         out = np.empty((T, B))
@@ -156,15 +171,20 @@ def sampled_track_rollouts(predictor, tracks, dt: float, samples: int = 20, seed
             out[: x.size, j], out[x.size:, j] = x, x[-1]
         return np.repeat(out, S, axis=1)
 
-    vl, al = padded("leader_speed"), padded("leader_accel")
-    eps = ar1_noise(np.random.default_rng(seed), T - 1, B * S, rho)
-    speed, gap = np.empty((T, B * S)), np.empty((T, B * S))
-    speed[0] = np.repeat([float(t.speed[0]) for t in tracks], S)
-    gap[0] = np.repeat([float(t.gap[0]) for t in tracks], S)
-    feedback_loop(predictor, vl, al, dt, eps, speed, gap, np.repeat([float(t.accel[0]) for t in tracks], S))
+    vl, al = np.tile(padded("leader_speed"), (1, P)), np.tile(padded("leader_accel"), (1, P))
+    eps = np.hstack([ar1_noise(np.random.default_rng(s), T - 1, B * S, r) for s, r in zip(seeds, rhos)])
+    speed, gap = np.empty((T, P * B * S)), np.empty((T, P * B * S))
+    speed[0] = np.tile(np.repeat([float(t.speed[0]) for t in tracks], S), P)
+    gap[0] = np.tile(np.repeat([float(t.gap[0]) for t in tracks], S), P)
+    a0 = np.tile(np.repeat([float(t.accel[0]) for t in tracks], S), P)
+    feedback_loop(predictors[0] if P == 1 else Lockstep(predictors), vl, al, dt, eps, speed, gap, a0)
     out = []
-    for j, t in enumerate(tracks):
-        sp = speed[: t.speed.size, j * S:(j + 1) * S]
-        low, median, high = np.quantile(sp, (BAND[0], 0.5, BAND[1]), axis=1)
-        out.append(RolloutBand(low=low, median=median, high=high, speeds=sp.T.copy()))
+    for i in range(P):
+        own = []
+        for j, t in enumerate(tracks):
+            c = (i * B + j) * S
+            sp = speed[: t.speed.size, c:c + S]
+            low, median, high = np.quantile(sp, (BAND[0], 0.5, BAND[1]), axis=1)
+            own.append(RolloutBand(low=low, median=median, high=high, speeds=sp.T.copy()))
+        out.append(own)
     return out

@@ -44,7 +44,7 @@ from sim.calibration import windows
 
 from federated.data import Trajectory
 from federated.model.features import training_pairs
-from federated.model.sampled_rollout import RolloutBand, sampled_rollouts, sampled_track_rollouts
+from federated.model.sampled_rollout import RolloutBand, lockstep_track_rollouts, sampled_rollouts
 from federated.model.training import single_threaded, stream_seed
 
 LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)  # nominal coverages of the reliability diagram
@@ -146,19 +146,21 @@ def rollout_band(predictor, traj: Trajectory, samples: int, seed: int, rho: floa
 
 
 def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLOUT_SAMPLES,
-                    rollout: bool = True, rho: float = 0.0) -> tuple[dict, tuple | None]:
+                    rollout: bool = True, rho: float = 0.0, band: RolloutBand | None = None) -> tuple[dict, tuple | None]:
     """One (predictor, test trajectory): its score record and a speed band (low, mid, high) for figures.
 
     Band: dynamic preset, the 5/50/95 % quantiles of the sampled rollouts (None without
-    ``rollout``; AR(1) draws with ``rho``); paper preset, the one-step mean ± 2σ (the static
-    map's speeds).
+    ``rollout``; AR(1) draws with ``rho``; ``band`` the rollouts already run, e.g. in lockstep
+    with other methods, else :func:`rollout_band`); paper preset, the one-step mean ± 2σ (the
+    static map's speeds).
     """
     mean, var, y = one_step(predictor, traj)
     record = {"one_step": gaussian_scores(mean, var, y)}
     if predictor.features.dynamic:
         if not rollout:
             return record, None
-        band = rollout_band(predictor, traj, samples, seed, rho)
+        if band is None:
+            band = rollout_band(predictor, traj, samples, seed, rho)
         record["rollout"] = {"samples": samples, "rho": float(rho), "inside_5_95": band.inside(traj.speed),
                              "width_5_95": band.mean_width()}
         return record, (band.low, band.median, band.high)
@@ -188,22 +190,40 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
     most :data:`ROLLOUT_VEHICLES` vehicles of a fleet (:func:`rollout_vehicles`; the
     one-step scores cover every vehicle). Each (method, vehicle)'s rollout ρ is
     :func:`residual_autocorrelation` on the vehicle's training trajectories (``rollout.rho``).
+    A scenario's methods step together (:func:`~federated.model.sampled_rollout.lockstep_track_rollouts`;
+    each method's band bit-identical to its own :func:`rollout_band`).
     """
     if rollouts not in ("held_out", "all"):
         raise ValueError(f"rollouts must be 'held_out' or 'all', got {rollouts!r}")
+    banded = rollout_vehicles(data.vehicles)
+
+    def sampled(vehicle: str, scenario: str) -> bool:
+        return vehicle in banded and (rollouts == "all" or scenario not in data.vehicles[vehicle].train)
+
+    rhos: dict = {}  # (method, vehicle) → ρ, on the vehicle's training trajectories
+    runs: dict = {}  # (method, vehicle, scenario) → RolloutBand: a scenario's methods step together
+    for vehicle in dict.fromkeys(v for per_vehicle in models.values() for v in per_vehicle):
+        methods = [m for m in models if vehicle in models[m] and models[m][vehicle].features.dynamic]
+        train = data.vehicles[vehicle].train
+        for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
+            if not methods or not sampled(vehicle, scenario):
+                continue
+            for m in methods:
+                if (m, vehicle) not in rhos:
+                    rhos[m, vehicle] = residual_autocorrelation(models[m][vehicle], [train[k] for k in sorted(train)])
+            seeds = [stream_seed(seed, f"{m}/{vehicle}", 0, f"rollout/{scenario}") for m in methods]
+            together = lockstep_track_rollouts([models[m][vehicle] for m in methods], [traj], traj.step_length,
+                                               samples, seeds, [rhos[m, vehicle] for m in methods])
+            runs.update(((m, vehicle, scenario), b[0]) for m, b in zip(methods, together))
     scores: dict = {}
     bands: dict = {}
-    banded = rollout_vehicles(data.vehicles)
     for method, per_vehicle in models.items():
         for vehicle, predictor in per_vehicle.items():
-            train = data.vehicles[vehicle].train
-            rho = None
             for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
                 s = stream_seed(seed, f"{method}/{vehicle}", 0, f"rollout/{scenario}")
-                sampled = vehicle in banded and (rollouts == "all" or scenario not in train)
-                if sampled and rho is None and predictor.features.dynamic:
-                    rho = residual_autocorrelation(predictor, [train[k] for k in sorted(train)])
-                record, band = score_predictor(predictor, traj, s, samples, rollout=sampled, rho=rho or 0.0)
+                record, band = score_predictor(predictor, traj, s, samples, rollout=sampled(vehicle, scenario),
+                                               rho=rhos.get((method, vehicle), 0.0),
+                                               band=runs.get((method, vehicle, scenario)))
                 scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = record
                 bands.setdefault(method, {}).setdefault(vehicle, {})[scenario] = band
     return scores, bands
@@ -239,22 +259,32 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
     is held out (never a training file), so every entry has its sampled-rollout band. The
     windows of all a car's test files roll out in one batch, seeded by
     ``stream_seed(seed, "<method>/<car>", 0, "rollout/recorded")``, AR(1) draws with ρ =
-    :func:`residual_autocorrelation` on the car's training segments.
+    :func:`residual_autocorrelation` on the car's training segments; all of a car's methods
+    step together (:func:`~federated.model.sampled_rollout.lockstep_track_rollouts`, each
+    method's bands bit-identical to its own batch).
     """
+    runs = {}  # (method, car) → the bands of every window of the car's test files, in order
+    rhos = {}
+    for car in dict.fromkeys(car for per_car in models.values() for car in per_car):
+        methods = [m for m in models if car in models[m]]
+        files = data.vehicles[car].segments("test")
+        flat = [w for segs in files.values() for w in windows(segs, window, data.step_length)]
+        train = data.vehicles[car].segments("train")
+        for m in methods:
+            rhos[m, car] = residual_autocorrelation(models[m][car], [train[k] for k in sorted(train)])
+        seeds = [stream_seed(seed, f"{m}/{car}", 0, "rollout/recorded") for m in methods]
+        banded = lockstep_track_rollouts([models[m][car] for m in methods], flat, data.step_length, samples, seeds,
+                                         [rhos[m, car] for m in methods])
+        runs.update(((m, car), iter(b)) for m, b in zip(methods, banded))
     scores: dict = {}
     bands: dict = {}
     for method, per_car in models.items():
         for car, predictor in per_car.items():
             files = data.vehicles[car].segments("test")
             wins = {stem: windows(segs, window, data.step_length) for stem, segs in files.items()}
-            flat = [w for stem in files for w in wins[stem]]
-            s = stream_seed(seed, f"{method}/{car}", 0, "rollout/recorded")
-            train = data.vehicles[car].segments("train")
-            rho = residual_autocorrelation(predictor, [train[k] for k in sorted(train)])
-            runs = iter(sampled_track_rollouts(predictor, flat, data.step_length, samples, s, rho))
             for stem, segs in files.items():
-                own = [next(runs) for _ in wins[stem]]
-                record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window, rho)
+                own = [next(runs[method, car]) for _ in wins[stem]]
+                record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window, rhos[method, car])
                 scores.setdefault(method, {}).setdefault(car, {})[stem] = record
                 bands.setdefault(method, {}).setdefault(car, {})[stem] = band
     return scores, bands

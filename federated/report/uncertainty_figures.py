@@ -13,16 +13,21 @@
 """
 from __future__ import annotations
 
+from functools import partial
+
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from federated.config import ordered_methods
 from federated.report.figures import MAX_VEHICLES, STYLE, _png
 
 FOLDER = "uncertainty"
 RECAL = "one_step_recalibrated"  # recorded experiments: federated.model.recalibration
+TICKS = partial(MaxNLocator, nbins=4)  # a few ticks a panel: each tick is a handful of artists to lay out
+GRID_RC = {"axes.titley": 1.0, "xtick.labelsize": 7, "ytick.labelsize": 7}  # see band_figure
 BAND_METHODS = ("local", "local_mean", "pooled", "personalized", "personalized_mean", "calibrated")
 
 
@@ -72,8 +77,11 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
     vehicles = [v for v in data.vehicles if all(bands[m].get(v, {}).get(scenario) is not None for m in methods)][:MAX_VEHICLES]
     if not methods or not vehicles:
         return None
-    fig, axes = plt.subplots(len(vehicles), len(methods), figsize=(3.2 * len(methods), 2.4 * len(vehicles)),
-                             squeeze=False, sharex=True)
+    # Fixed title heights and tick sizes set once (rc), not per axes: matplotlib's automatic title
+    # position measured every axis's tick labels at draw, a third of a 6 x 6 grid's time.
+    with plt.rc_context(GRID_RC):
+        fig, axes = plt.subplots(len(vehicles), len(methods), figsize=(3.2 * len(methods), 2.4 * len(vehicles)),
+                                 squeeze=False, sharex=True)
     kind = "5-95 % envelope of sampled rollouts" if dynamic else "prediction ± 2σ"
     fig.suptitle(f"{data.experiment}: {kind} on '{scenario}'")
     for i, v in enumerate(vehicles):
@@ -85,11 +93,12 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
             ax.plot(time, mid, color=color, lw=0.9)
             ax.plot(time, speed, color="black", lw=0.7)
             ax.set_title(f"{v}, {m}", fontsize=8)
-            ax.tick_params(labelsize=7)
+            ax.yaxis.set_major_locator(TICKS())
             if j == 0:
                 ax.set_ylabel("speed (m/s)", fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)", fontsize=8)
+    axes[0][0].xaxis.set_major_locator(TICKS())  # shared by every panel (sharex)
     # Fixed margins in inches, not tight_layout: on a 10 × 6 grid tight_layout measured every
     # label's extent and cost as much as drawing the figure (~1.7 s a figure, 3 a recorded run).
     w, h = fig.get_size_inches()
