@@ -7,7 +7,7 @@ from statistics import NormalDist
 import numpy as np
 import pytest
 
-from federated.data import Trajectory
+from federated.data import Trajectory, VehicleData
 from federated.model.driver_model import GPDriverModel
 from federated.model.features import make_feature_spec
 from federated.model.gp import JITTER, GPPredictor, GPSpec
@@ -223,7 +223,7 @@ def test_score_models_rolls_out_on_held_out_scenarios_and_is_deterministic():
     features = make_feature_spec("dynamic")
     train = _trajectory(steps=600, noise=0.3, seed=7)
     baseline = ResidualGaussian(features, _law(features), *training_pairs(features, train, 0.1))
-    vehicle = SimpleNamespace(train={"seen": train}, test={"seen": train, "new": _trajectory(noise=0.3, seed=8)})
+    vehicle = VehicleData("v", "", train={"seen": train}, test={"seen": train, "new": _trajectory(noise=0.3, seed=8)})
     data = SimpleNamespace(vehicles={"v": vehicle})
     models = {"calibrated": {"v": baseline}}
     first, bands = score_models(models, data, seed=5)

@@ -44,6 +44,7 @@ from sim.calibration import windows
 
 from federated.data import Trajectory
 from federated.model.features import training_pairs
+from federated.model.novelty import Novelty, fit_novelty
 from federated.model.sampled_rollout import RolloutBand, lockstep_track_rollouts, sampled_rollouts
 from federated.model.training import single_threaded, stream_seed
 
@@ -88,6 +89,30 @@ def gaussian_scores(mean: np.ndarray, var: np.ndarray, y: np.ndarray) -> dict:
         "width_95": interval_width(var, 0.95),
         "reliability": {f"{p:g}": coverage(mean, var, y, p) for p in LEVELS},
     }
+
+
+NOVELTY_KEYS = ("nlpd", "coverage_90", "coverage_95", "width_95")  # the scores split by novelty
+
+
+def novelty_record(mean: np.ndarray, var: np.ndarray, y: np.ndarray, novel: np.ndarray, threshold: float) -> dict:
+    """The one-step scores of the familiar and of the novel rows apart (:mod:`federated.model.novelty`).
+
+    ``{"threshold": d*, "novel_fraction", "familiar": {"points", "nlpd", "coverage_90",
+    "coverage_95", "width_95"}, "novel": {...}}`` (a part with no rows: ``{"points": 0}``).
+    """
+    out = {"threshold": float(threshold), "novel_fraction": float(np.mean(novel)) if novel.size else 0.0}
+    for name, rows in (("familiar", ~novel), ("novel", novel)):
+        n = int(rows.sum())
+        part = gaussian_scores(mean[rows], var[rows], y[rows]) if n else {}
+        out[name] = {"points": n, **{k: part[k] for k in NOVELTY_KEYS if n}}
+    return out
+
+
+def novelty_masks(novelty: Novelty | None, features, trajs) -> np.ndarray | None:
+    """The novel rows of the one-step pairs of ``trajs`` pooled (None without a fitted line)."""
+    if novelty is None:
+        return None
+    return np.concatenate([novelty.novel(training_pairs(features, t, t.step_length)[0]) for t in trajs])
 
 
 def one_step(predictor, traj: Trajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -146,16 +171,20 @@ def rollout_band(predictor, traj: Trajectory, samples: int, seed: int, rho: floa
 
 
 def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLOUT_SAMPLES,
-                    rollout: bool = True, rho: float = 0.0, band: RolloutBand | None = None) -> tuple[dict, tuple | None]:
+                    rollout: bool = True, rho: float = 0.0, band: RolloutBand | None = None,
+                    novel: tuple[np.ndarray, float] | None = None) -> tuple[dict, tuple | None]:
     """One (predictor, test trajectory): its score record and a speed band (low, mid, high) for figures.
 
     Band: dynamic preset, the 5/50/95 % quantiles of the sampled rollouts (None without
     ``rollout``; AR(1) draws with ``rho``; ``band`` the rollouts already run, e.g. in lockstep
     with other methods, else :func:`rollout_band`); paper preset, the one-step mean ± 2σ (the
-    static map's speeds).
+    static map's speeds). ``novel``: (the novel rows of the one-step pairs, d*), the scores of
+    familiar and novel rows apart under ``"novelty"`` (:func:`novelty_record`).
     """
     mean, var, y = one_step(predictor, traj)
     record = {"one_step": gaussian_scores(mean, var, y)}
+    if novel is not None:
+        record["novelty"] = novelty_record(mean, var, y, *novel)
     if predictor.features.dynamic:
         if not rollout:
             return record, None
@@ -215,6 +244,13 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
             together = lockstep_track_rollouts([models[m][vehicle] for m in methods], [traj], traj.step_length,
                                                samples, seeds, [rhos[m, vehicle] for m in methods])
             runs.update(((m, vehicle, scenario), b[0]) for m, b in zip(methods, together))
+    novel: dict = {}  # (vehicle, scenario) → (novel rows, d*): one line a vehicle, for every method
+    for vehicle in dict.fromkeys(v for per_vehicle in models.values() for v in per_vehicle):
+        features = next(per_vehicle[vehicle] for per_vehicle in models.values() if vehicle in per_vehicle).features
+        line = fit_novelty(features, data.vehicles[vehicle])
+        for scenario, traj in data.vehicles[vehicle].test.items():
+            if line is not None:
+                novel[vehicle, scenario] = (novelty_masks(line, features, [traj]), line.threshold)
     scores: dict = {}
     bands: dict = {}
     for method, per_vehicle in models.items():
@@ -223,14 +259,15 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
                 s = stream_seed(seed, f"{method}/{vehicle}", 0, f"rollout/{scenario}")
                 record, band = score_predictor(predictor, traj, s, samples, rollout=sampled(vehicle, scenario),
                                                rho=rhos.get((method, vehicle), 0.0),
-                                               band=runs.get((method, vehicle, scenario)))
+                                               band=runs.get((method, vehicle, scenario)),
+                                               novel=novel.get((vehicle, scenario)))
                 scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = record
                 bands.setdefault(method, {}).setdefault(vehicle, {})[scenario] = band
     return scores, bands
 
 
 def recorded_file_record(predictor, segments, wins, bands, samples: int, window: float,
-                         rho: float = 0.0) -> tuple[dict, tuple]:
+                         rho: float = 0.0, novel: tuple[np.ndarray, float] | None = None) -> tuple[dict, tuple]:
     """One (predictor, test file): its score record and a band (time, speed, low, mid, high) of segment 0.
 
     ``wins`` the file's ``window``-s windows (``sim.calibration.windows`` of ``segments``),
@@ -245,6 +282,8 @@ def recorded_file_record(predictor, segments, wins, bands, samples: int, window:
     record = {"one_step": gaussian_scores(mean, var, y),
               "rollout": {"samples": samples, "rho": float(rho), "window": window, "windows": len(wins),
                           "inside_5_95": float(np.mean(inside)), "width_5_95": float(np.mean(width))}}
+    if novel is not None:
+        record["novelty"] = novelty_record(mean, var, y, *novel)
     n0 = len(windows(segments[:1], window, segments[0].step_length))  # segment 0's windows come first
     low, mid, high = (np.concatenate([getattr(b, q) for b in bands[:n0]]) for q in ("low", "median", "high"))
     return record, (segments[0].time, segments[0].speed, low, mid, high)
@@ -276,6 +315,13 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
         banded = lockstep_track_rollouts([models[m][car] for m in methods], flat, data.step_length, samples, seeds,
                                          [rhos[m, car] for m in methods])
         runs.update(((m, car), iter(b)) for m, b in zip(methods, banded))
+    novel: dict = {}  # (car, test file) → (novel rows of its segments pooled, d*), for every method
+    for car in dict.fromkeys(car for per_car in models.values() for car in per_car):
+        features = next(per_car[car] for per_car in models.values() if car in per_car).features
+        line = fit_novelty(features, data.vehicles[car])
+        for stem, segs in data.vehicles[car].segments("test").items():
+            if line is not None:
+                novel[car, stem] = (novelty_masks(line, features, segs), line.threshold)
     scores: dict = {}
     bands: dict = {}
     for method, per_car in models.items():
@@ -284,7 +330,8 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
             wins = {stem: windows(segs, window, data.step_length) for stem, segs in files.items()}
             for stem, segs in files.items():
                 own = [next(runs[method, car]) for _ in wins[stem]]
-                record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window, rhos[method, car])
+                record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window, rhos[method, car],
+                                                    novel.get((car, stem)))
                 scores.setdefault(method, {}).setdefault(car, {})[stem] = record
                 bands.setdefault(method, {}).setdefault(car, {})[stem] = band
     return scores, bands

@@ -12,8 +12,9 @@ from pathlib import Path
 
 from sim.atomic import write_atomic
 
-from federated.report import (fleet_law_sections, fleet_sections, privacy_sections, recorded_sections,
-                             replay_recorded_sections, replay_sections, train_sections, uncertainty_sections)
+from federated.report import (fleet_law_sections, fleet_sections, novelty_sections, privacy_sections,
+                             recorded_sections, replay_recorded_sections, replay_sections, train_sections,
+                             uncertainty_sections)
 from federated.report.results import ExperimentResults
 
 Section = Callable[[ExperimentResults], "str | None"]
@@ -35,6 +36,7 @@ SECTIONS: tuple[Section, ...] = (
     uncertainty_sections.section_uncertainty,
     uncertainty_sections.section_uncertainty_targets,
     uncertainty_sections.section_uncertainty_sharing,
+    novelty_sections.section_novelty,
     privacy_sections.section_privacy,
     fleet_sections.section_replay_sample,
     replay_sections.section_replay,

@@ -22,6 +22,8 @@ STYLE = {
     "federated": ("tab:blue", "-"), "federated_mean": ("tab:blue", "--"),
     "pooled": ("tab:cyan", "-"), "pooled_mean": ("tab:cyan", ":"),
     "personalized": ("tab:green", "-"), "personalized_mean": ("tab:green", "--"),
+    "calibrated": ("tab:orange", "-"), "federated_calibrated": ("tab:purple", "-."),
+    "personalized_calibrated": ("tab:brown", "-."),
 }
 
 

@@ -48,7 +48,7 @@ def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step"
     what = "recalibrated one-step intervals (training-file folds)" if key == RECAL else "one-step intervals"
     fig.suptitle(f"{experiment}: reliability of the {what}")
     for ax, scenario in zip(axes[0], scenarios):
-        ax.plot([0, 1], [0, 1], color="black", lw=0.8, ls=":", label="calibrated")
+        ax.plot([0, 1], [0, 1], color="black", lw=0.8, ls=":", label="ideal (observed = nominal)")
         for m in ordered_methods(uncertainty):
             nominal, observed = pooled_reliability(uncertainty[m], scenario, key)
             color, ls = STYLE.get(m, ("tab:gray", "-"))
@@ -59,7 +59,8 @@ def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step"
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1.02)
     axes[0][0].legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
+    w, h = fig.get_size_inches()  # fixed margins (inches), as band_figure: no tight_layout pass
+    fig.subplots_adjust(left=0.7 / w, right=1.0 - 0.2 / w, bottom=0.6 / h, top=1.0 - 0.75 / h, wspace=0.3)
     return _png(fig)
 
 
