@@ -102,3 +102,18 @@ def test_lockstep_rollouts_are_bit_identical_to_each_members_own():
     assert not np.array_equal(together[0][0].speeds, together[5][0].speeds)
     with pytest.raises(ValueError, match="as many seeds"):
         lockstep_track_rollouts(members, tracks, DT, 5, seeds[:2], rhos)
+
+
+def test_lockstep_rollouts_group_members_that_read_other_inputs():
+    from federated.model.features import make_feature_spec
+
+    members = _members()[:2]
+    other = make_feature_spec("dynamic", ("gap", "dv", "speed"))
+    gp = GPDriverModel(GPSpec(other.dim, "zero", cond_cap=32), other)
+    x, y = training_pairs(other, trajectory(3), DT)
+    gp.condition(other.standardize_x(x), other.standardize_y(y))
+    mixed = [members[0], gp, members[1]]
+    tracks = [trajectory(7, rows=60)]
+    together = lockstep_track_rollouts(mixed, tracks, DT, 5, [1, 2, 3], [0.5, 0.5, 0.5])
+    for m, s, bands in zip(mixed, [1, 2, 3], together):
+        np.testing.assert_array_equal(bands[0].speeds, sampled_track_rollouts(m, tracks, DT, 5, s, 0.5)[0].speeds)

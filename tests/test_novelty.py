@@ -83,3 +83,20 @@ def test_score_recorded_and_the_report_section_show_the_far_file(tmp_path):
     assert "| car | far | 299 (100.0%)" in text
     (tmp_path / "metrics.json").write_text(json.dumps({"uncertainty": {}}))
     assert section_novelty(ExperimentResults(tmp_path)) is None
+
+
+def test_a_method_reading_other_features_gets_no_split():
+    from federated.model.driver_model import GPDriverModel
+    from federated.model.features import make_feature_spec
+    from federated.model.gp import GPSpec
+
+    car = _car({"far~s0": _shifted(5, 80.0)})
+    data = ExperimentData("x", DT, {}, {"car": car})
+    law = PhysicsDriverModel(LAW, DT, residual_std=0.2)
+    other = make_feature_spec("dynamic", ("gap", "dv", "speed"))
+    gp = GPDriverModel(GPSpec(other.dim, "zero", cond_cap=32), other)
+    x, y = training_pairs(other, car.train["t1~s0"], DT)
+    gp.condition(other.standardize_x(x), other.standardize_y(y))
+    scores, _ = score_recorded({"calibrated": {"car": law}, "local": {"car": gp}}, data, seed=1, samples=4)
+    assert scores["calibrated"]["car"]["far"]["novelty"]["novel_fraction"] == 1.0
+    assert "novelty" not in scores["local"]["car"]["far"] and "one_step" in scores["local"]["car"]["far"]

@@ -151,7 +151,8 @@ def lockstep_track_rollouts(predictors, tracks, dt: float, samples: int, seeds, 
     all P of them stepped together (:class:`~federated.model.lockstep.Lockstep`, P·B·S columns a step).
 
     Each column's loop is its own: member i's bands are bit-identical to
-    ``sampled_track_rollouts(predictors[i], tracks, dt, samples, seeds[i], rhos[i])``.
+    ``sampled_track_rollouts(predictors[i], tracks, dt, samples, seeds[i], rhos[i])``. Members
+    reading different inputs step in separate groups (a lockstep shares each step's input rows).
     """
     predictors, seeds, rhos = list(predictors), list(seeds), list(rhos)
     if not len(predictors) == len(seeds) == len(rhos):
@@ -162,6 +163,17 @@ def lockstep_track_rollouts(predictors, tracks, dt: float, samples: int, seeds, 
     tracks = list(tracks)
     if not tracks or not predictors:
         return [[] for _ in predictors]
+    groups: dict[tuple, list[int]] = {}  # members step together only when they read the same inputs
+    for i, p in enumerate(predictors):
+        groups.setdefault(tuple(p.features.inputs), []).append(i)
+    if len(groups) > 1:
+        out: list = [None] * len(predictors)
+        for idx in groups.values():
+            got = lockstep_track_rollouts([predictors[i] for i in idx], tracks, dt, samples,
+                                          [seeds[i] for i in idx], [rhos[i] for i in idx])
+            for i, bands in zip(idx, got):
+                out[i] = bands
+        return out
     T, B, S, P = max(t.speed.size for t in tracks), len(tracks), samples, len(predictors)
 
     def padded(name: str) -> np.ndarray:  # (T, B·S), each track's column repeated S times

@@ -115,6 +115,29 @@ def novelty_masks(novelty: Novelty | None, features, trajs) -> np.ndarray | None
     return np.concatenate([novelty.novel(training_pairs(features, t, t.step_length)[0]) for t in trajs])
 
 
+def novelty_lines(models: dict, data, tests) -> dict:
+    """(vehicle, test key) → (novel rows of the pooled one-step pairs, d*, features) for every vehicle of ``models``.
+
+    One line a vehicle (:func:`federated.model.novelty.fit_novelty`, its training files only),
+    in the features of its first method; ``tests(vehicle_data)`` gives {key: [trajectories]},
+    a key's trajectories pooled in order (a recorded test file's segments).
+    """
+    out = {}
+    for vehicle in dict.fromkeys(v for per_vehicle in models.values() for v in per_vehicle):
+        features = next(per_vehicle[vehicle] for per_vehicle in models.values() if vehicle in per_vehicle).features
+        line = fit_novelty(features, data.vehicles[vehicle])
+        if line is not None:
+            for key, trajs in tests(data.vehicles[vehicle]).items():
+                out[vehicle, key] = (novelty_masks(line, features, trajs), line.threshold, features)
+    return out
+
+
+def _novel_for(lines: dict, vehicle: str, key: str, predictor) -> tuple[np.ndarray, float] | None:
+    """(novel rows, d*) of :func:`novelty_lines` for ``predictor`` (None if it reads other features)."""
+    got = lines.get((vehicle, key))
+    return got[:2] if got is not None and got[2] == predictor.features else None
+
+
 def one_step(predictor, traj: Trajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(mean, variance, y) of the one-step predictions on a recorded trajectory (module docstring)."""
     x, y = training_pairs(predictor.features, traj, traj.step_length)
@@ -244,13 +267,7 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
             together = lockstep_track_rollouts([models[m][vehicle] for m in methods], [traj], traj.step_length,
                                                samples, seeds, [rhos[m, vehicle] for m in methods])
             runs.update(((m, vehicle, scenario), b[0]) for m, b in zip(methods, together))
-    novel: dict = {}  # (vehicle, scenario) → (novel rows, d*): one line a vehicle, for every method
-    for vehicle in dict.fromkeys(v for per_vehicle in models.values() for v in per_vehicle):
-        features = next(per_vehicle[vehicle] for per_vehicle in models.values() if vehicle in per_vehicle).features
-        line = fit_novelty(features, data.vehicles[vehicle])
-        for scenario, traj in data.vehicles[vehicle].test.items():
-            if line is not None:
-                novel[vehicle, scenario] = (novelty_masks(line, features, [traj]), line.threshold)
+    novel = novelty_lines(models, data, lambda vd: {s: [t] for s, t in vd.test.items()})
     scores: dict = {}
     bands: dict = {}
     for method, per_vehicle in models.items():
@@ -260,7 +277,7 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
                 record, band = score_predictor(predictor, traj, s, samples, rollout=sampled(vehicle, scenario),
                                                rho=rhos.get((method, vehicle), 0.0),
                                                band=runs.get((method, vehicle, scenario)),
-                                               novel=novel.get((vehicle, scenario)))
+                                               novel=_novel_for(novel, vehicle, scenario, predictor))
                 scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = record
                 bands.setdefault(method, {}).setdefault(vehicle, {})[scenario] = band
     return scores, bands
@@ -315,13 +332,7 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
         banded = lockstep_track_rollouts([models[m][car] for m in methods], flat, data.step_length, samples, seeds,
                                          [rhos[m, car] for m in methods])
         runs.update(((m, car), iter(b)) for m, b in zip(methods, banded))
-    novel: dict = {}  # (car, test file) → (novel rows of its segments pooled, d*), for every method
-    for car in dict.fromkeys(car for per_car in models.values() for car in per_car):
-        features = next(per_car[car] for per_car in models.values() if car in per_car).features
-        line = fit_novelty(features, data.vehicles[car])
-        for stem, segs in data.vehicles[car].segments("test").items():
-            if line is not None:
-                novel[car, stem] = (novelty_masks(line, features, segs), line.threshold)
+    novel = novelty_lines(models, data, lambda vd: vd.segments("test"))
     scores: dict = {}
     bands: dict = {}
     for method, per_car in models.items():
@@ -331,7 +342,7 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
             for stem, segs in files.items():
                 own = [next(runs[method, car]) for _ in wins[stem]]
                 record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window, rhos[method, car],
-                                                    novel.get((car, stem)))
+                                                    _novel_for(novel, car, stem, predictor))
                 scores.setdefault(method, {}).setdefault(car, {})[stem] = record
                 bands.setdefault(method, {}).setdefault(car, {})[stem] = band
     return scores, bands
