@@ -108,10 +108,13 @@ def novelty_record(mean: np.ndarray, var: np.ndarray, y: np.ndarray, novel: np.n
     return out
 
 
-def novelty_masks(novelty: Novelty | None, features, trajs) -> np.ndarray | None:
-    """The novel rows of the one-step pairs of ``trajs`` pooled (None without a fitted line)."""
-    if novelty is None:
-        return None
+def model_vehicles(models: dict) -> list[str]:
+    """Every vehicle of ``{method: {vehicle: model}}``, in first-seen order."""
+    return list(dict.fromkeys(v for per_vehicle in models.values() for v in per_vehicle))
+
+
+def novelty_masks(novelty: Novelty, features, trajs) -> np.ndarray:
+    """The novel rows of the one-step pairs of ``trajs``, pooled in order."""
     return np.concatenate([novelty.novel(training_pairs(features, t, t.step_length)[0]) for t in trajs])
 
 
@@ -123,7 +126,7 @@ def novelty_lines(models: dict, data, tests) -> dict:
     a key's trajectories pooled in order (a recorded test file's segments).
     """
     out = {}
-    for vehicle in dict.fromkeys(v for per_vehicle in models.values() for v in per_vehicle):
+    for vehicle in model_vehicles(models):
         features = next(per_vehicle[vehicle] for per_vehicle in models.values() if vehicle in per_vehicle).features
         line = fit_novelty(features, data.vehicles[vehicle])
         if line is not None:
@@ -254,7 +257,7 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
 
     rhos: dict = {}  # (method, vehicle) → ρ, on the vehicle's training trajectories
     runs: dict = {}  # (method, vehicle, scenario) → RolloutBand: a scenario's methods step together
-    for vehicle in dict.fromkeys(v for per_vehicle in models.values() for v in per_vehicle):
+    for vehicle in model_vehicles(models):
         methods = [m for m in models if vehicle in models[m] and models[m][vehicle].features.dynamic]
         train = data.vehicles[vehicle].train
         for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
@@ -321,10 +324,12 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
     """
     runs = {}  # (method, car) → the bands of every window of the car's test files, in order
     rhos = {}
-    for car in dict.fromkeys(car for per_car in models.values() for car in per_car):
+    wins_of = {}  # car → {test file: its windows}, for the rollouts and the records alike
+    for car in model_vehicles(models):
         methods = [m for m in models if car in models[m]]
-        files = data.vehicles[car].segments("test")
-        flat = [w for segs in files.values() for w in windows(segs, window, data.step_length)]
+        wins_of[car] = {stem: windows(segs, window, data.step_length)
+                        for stem, segs in data.vehicles[car].segments("test").items()}
+        flat = [w for wins in wins_of[car].values() for w in wins]
         train = data.vehicles[car].segments("train")
         for m in methods:
             rhos[m, car] = residual_autocorrelation(models[m][car], [train[k] for k in sorted(train)])
@@ -337,9 +342,8 @@ def score_recorded(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES
     bands: dict = {}
     for method, per_car in models.items():
         for car, predictor in per_car.items():
-            files = data.vehicles[car].segments("test")
-            wins = {stem: windows(segs, window, data.step_length) for stem, segs in files.items()}
-            for stem, segs in files.items():
+            wins = wins_of[car]
+            for stem, segs in data.vehicles[car].segments("test").items():
                 own = [next(runs[method, car]) for _ in wins[stem]]
                 record, band = recorded_file_record(predictor, segs, wins[stem], own, samples, window, rhos[method, car],
                                                     _novel_for(novel, car, stem, predictor))

@@ -45,7 +45,8 @@ def section_novelty(results: ExperimentResults) -> str | None:
     pooled = [(m, _pooled(unc, m, "familiar"), _pooled(unc, m, "novel")) for m in methods]
     novel_points = sum(e[2]["novel"]["points"] for e in entries)
     total = sum(e[2]["familiar"]["points"] + e[2]["novel"]["points"] for e in entries)
-    out.append(f"Novel rows: {novel_points} of {total} test rows ({novel_points / total:.1%})." if total else "")
+    if total:
+        out.append(f"Novel rows: {novel_points} of {total} test rows ({novel_points / total:.1%}).")
     if novel_points:
         out += ["", "| method | cov. 95 % familiar | cov. 95 % novel | NLPD familiar | NLPD novel | off the data |",
                 "| --- | --- | --- | --- | --- | --- |"]
@@ -73,4 +74,4 @@ def section_novelty(results: ExperimentResults) -> str | None:
         more = sum(1 for e in entries if e[2]["novel"]["points"]) - len(rows)
         if more > 0:
             out.append(f"\n… and {more} more with novel rows (metrics.json `uncertainty.<method>.<vehicle>.<scenario>.novelty`).")
-    return "\n".join(line for line in out if line is not None)
+    return "\n".join(out)

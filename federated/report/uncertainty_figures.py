@@ -31,6 +31,12 @@ GRID_RC = {"axes.titley": 1.0, "xtick.labelsize": 7, "ytick.labelsize": 7}  # se
 BAND_METHODS = ("local", "local_mean", "pooled", "personalized", "personalized_mean", "calibrated")
 
 
+def _margins(fig, left: float, right: float, bottom: float, top: float, **space) -> None:
+    """Fixed figure margins in inches (no tight_layout pass, which measures every label's extent)."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1.0 - right / w, bottom=bottom / h, top=1.0 - top / h, **space)
+
+
 def pooled_reliability(per_vehicle: dict, scenario: str, key: str = "one_step") -> tuple[list[float], list[float]]:
     """(nominal levels, observed coverage) of one method on a scenario, point-weighted over vehicles."""
     rows = [r[scenario][key] for r in per_vehicle.values() if scenario in r and key in r[scenario]]
@@ -59,8 +65,7 @@ def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step"
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1.02)
     axes[0][0].legend(fontsize=7, loc="upper left")
-    w, h = fig.get_size_inches()  # fixed margins (inches), as band_figure: no tight_layout pass
-    fig.subplots_adjust(left=0.7 / w, right=1.0 - 0.2 / w, bottom=0.6 / h, top=1.0 - 0.75 / h, wspace=0.3)
+    _margins(fig, left=0.7, right=0.2, bottom=0.6, top=0.75, wspace=0.3)
     return _png(fig)
 
 
@@ -102,9 +107,7 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
     axes[0][0].xaxis.set_major_locator(TICKS())  # shared by every panel (sharex)
     # Fixed margins in inches, not tight_layout: on a 10 × 6 grid tight_layout measured every
     # label's extent and cost as much as drawing the figure (~1.7 s a figure, 3 a recorded run).
-    w, h = fig.get_size_inches()
-    fig.subplots_adjust(left=0.6 / w, right=1.0 - 0.15 / w, bottom=0.5 / h, top=1.0 - 0.65 / h,
-                        wspace=0.28, hspace=0.42)
+    _margins(fig, left=0.6, right=0.15, bottom=0.5, top=0.65, wspace=0.28, hspace=0.42)
     return _png(fig)
 
 
