@@ -14,6 +14,7 @@ from federated.model.gp import JITTER, GPPredictor, GPSpec
 from federated.model.residual_gaussian import ResidualGaussian
 from federated.model.sampled_rollout import sampled_rollouts
 from federated.model.uncertainty import coverage, gaussian_scores, interval_width, nlpd, score_predictor, z_value
+from tests.numerics import assert_close
 
 
 def _params(d: int, sigma_o: float, lengthscale, sigma_eps: float, weights=None) -> dict:
@@ -294,7 +295,7 @@ def test_rho_zero_rollouts_are_bit_identical_to_independent_draws():
         v[k + 1] = np.maximum(0.0, v[k] + (mean + np.sqrt(var) * eps[k]) * 0.1)
         a_prev = (v[k + 1] - v[k]) / 0.1
         g[k + 1] = g[k] + 0.1 * ((t.leader_speed[k] + t.leader_speed[k + 1]) - (v[k] + v[k + 1])) / 2.0
-    np.testing.assert_array_equal(band.speeds, v.T)
+    assert_close(band.speeds, v.T)  # another code path: to rounding
     np.testing.assert_array_equal(band.speeds, sampled_rollouts(*args, samples=8, seed=2).speeds)  # the default
     batched = sampled_track_rollouts(model, [t], 0.1, samples=8, seed=2)[0]
     np.testing.assert_array_equal(batched.speeds, sampled_track_rollouts(model, [t], 0.1, 8, 2, rho=0.0)[0].speeds)

@@ -1,7 +1,8 @@
 """A car's methods stepped side by side (federated.model.lockstep, gp.GPStack) give every member
-exactly, bit for bit, what it gives alone: the batched GP evaluation, the mixed Lockstep
-(GP, physics-mean GP with and without a GP term, calibrated law, another conditioning-set
-size) and the lockstep sampled rollouts."""
+what it gives alone, to rounding (a batched and a per-predictor matrix product may differ by an
+ulp on another CPU): the batched GP evaluation, the mixed Lockstep (GP, physics-mean GP with and
+without a GP term, calibrated law, another conditioning-set size) and the lockstep sampled
+rollouts."""
 from __future__ import annotations
 
 import math
@@ -15,6 +16,7 @@ from federated.model.gp import GPPredictor, GPSpec, GPStack
 from federated.model.lockstep import Lockstep
 from federated.model.physics_model import PhysicsDriverModel, one_step_residual
 from federated.model.sampled_rollout import lockstep_track_rollouts, sampled_track_rollouts
+from tests.numerics import assert_close
 from tests.test_recorded_uncertainty import DT, LAW, physics_gp, trajectory
 
 
@@ -29,15 +31,15 @@ def _gp(seed: int, n: int = 90, dim: int = 5, mean: bool = True) -> GPPredictor:
 
 
 @pytest.mark.parametrize("rows", [1, 2, 3, 4, 7, 40, 333])  # < 4: GPStack runs per predictor
-def test_gp_stack_is_bit_identical_to_each_predictor(rows):
+def test_gp_stack_equals_each_predictor(rows):
     gps = [_gp(0), _gp(1, mean=False), _gp(2)]
     z = np.random.default_rng(rows).uniform(-3, 3, (3, rows, 5))
     z[1, 0] = 60.0  # a row far from the data: k* = 0, the variance clipped to σ_o² exactly
     for noise in (False, True):
         for (mean, var), gp, zi in zip(GPStack(gps).mean_and_variance(z, noise), gps, z):
             ref_mean, ref_var = gp.mean_and_variance(zi, noise)
-            np.testing.assert_array_equal(mean, ref_mean)
-            np.testing.assert_array_equal(var, ref_var)
+            assert_close(mean, ref_mean)
+            assert_close(var, ref_var)
     assert GPStack(gps).mean_and_variance(z, False)[1][1][0] == gps[1].var_o
 
 
@@ -73,8 +75,8 @@ def test_lockstep_gives_each_member_its_own_predictive():
         mean, var = lock.predict_dist(x, noise)
         for i, (m, block) in enumerate(zip(members, np.split(x, len(members)))):
             ref_mean, ref_var = m.predict_dist(block, noise)
-            np.testing.assert_array_equal(mean[i * 40:(i + 1) * 40], ref_mean)
-            np.testing.assert_array_equal(var[i * 40:(i + 1) * 40], ref_var)
+            assert_close(mean[i * 40:(i + 1) * 40], ref_mean)
+            assert_close(var[i * 40:(i + 1) * 40], ref_var)
     assert len(lock._stacks) == 1 and len(next(iter(lock._stacks.values())).predictors) == 3  # a, epistemic, b
 
 
@@ -88,7 +90,7 @@ def test_lockstep_refuses_a_ragged_call_and_mixed_inputs():
         Lockstep([members[0], other])
 
 
-def test_lockstep_rollouts_are_bit_identical_to_each_members_own():
+def test_lockstep_rollouts_equal_each_members_own():
     members = [m for m in _members()]
     tracks = [trajectory(7, rows=80), trajectory(8, rows=55)]  # unequal lengths: the padded batch
     seeds, rhos = [11, 12, 13, 14, 15, 16], [0.0, 0.9, 0.5, 0.0, 0.3, 0.95]
@@ -96,9 +98,9 @@ def test_lockstep_rollouts_are_bit_identical_to_each_members_own():
     for m, s, r, bands in zip(members, seeds, rhos, together):
         alone = sampled_track_rollouts(m, tracks, DT, samples=5, seed=s, rho=r)
         for a, b in zip(alone, bands):
-            np.testing.assert_array_equal(a.speeds, b.speeds)
-            np.testing.assert_array_equal(a.low, b.low)
-            np.testing.assert_array_equal(a.high, b.high)
+            assert_close(a.speeds, b.speeds)
+            assert_close(a.low, b.low)
+            assert_close(a.high, b.high)
     assert not np.array_equal(together[0][0].speeds, together[5][0].speeds)
     with pytest.raises(ValueError, match="as many seeds"):
         lockstep_track_rollouts(members, tracks, DT, 5, seeds[:2], rhos)
@@ -116,4 +118,4 @@ def test_lockstep_rollouts_group_members_that_read_other_inputs():
     tracks = [trajectory(7, rows=60)]
     together = lockstep_track_rollouts(mixed, tracks, DT, 5, [1, 2, 3], [0.5, 0.5, 0.5])
     for m, s, bands in zip(mixed, [1, 2, 3], together):
-        np.testing.assert_array_equal(bands[0].speeds, sampled_track_rollouts(m, tracks, DT, 5, s, 0.5)[0].speeds)
+        assert_close(bands[0].speeds, sampled_track_rollouts(m, tracks, DT, 5, s, 0.5)[0].speeds)

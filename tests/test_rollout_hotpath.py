@@ -1,4 +1,5 @@
-"""The rollout hot path's fast forms are bit-identical to the plain expressions they replaced."""
+"""The rollout hot path's fast forms equal the plain expressions they replaced, to rounding (another
+kernel order may differ by an ulp on another CPU); the elementwise input assembly exactly."""
 from __future__ import annotations
 
 import math
@@ -11,6 +12,7 @@ from federated.model.driver_model import GPDriverModel
 from federated.model.features import inputs_from_state, make_feature_spec
 from federated.model.gp import GPPredictor, GPSpec
 from federated.model.sampled_rollout import ar1_noise, sampled_track_rollouts, step_inputs
+from tests.numerics import assert_close
 
 
 def _plain_mean_and_variance(gp: GPPredictor, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -32,17 +34,17 @@ def _gp(seed: int = 0, n: int = 80, dim: int = 5) -> GPPredictor:
     return GPPredictor(params, z, np.sin(z[:, 0]) + 0.1 * rng.standard_normal(n))
 
 
-def test_in_place_kernel_and_variance_are_bit_identical_to_the_plain_expression():
+def test_in_place_kernel_and_variance_equal_the_plain_expression():
     gp = _gp()
     for rows in (1, 7, 40, 333):
         z = np.random.default_rng(rows).uniform(-3, 3, (rows, 5))
         mean, latent = gp.mean_and_variance(z, noise=False)
         ref_mean, ref_latent = _plain_mean_and_variance(gp, z)
-        np.testing.assert_array_equal(mean, ref_mean)
-        np.testing.assert_array_equal(latent, ref_latent)
-        np.testing.assert_array_equal(gp.mean_and_variance(z)[1], ref_latent + gp.noise_var)
+        assert_close(mean, ref_mean)
+        assert_close(latent, ref_latent)
+        assert_close(gp.mean_and_variance(z)[1], ref_latent + gp.noise_var)
     far = np.full((3, 5), 50.0)  # k* = 0: the clip at 0 and σ_o² exactly
-    np.testing.assert_array_equal(gp.mean_and_variance(far, noise=False)[1], _plain_mean_and_variance(gp, far)[1])
+    assert_close(gp.mean_and_variance(far, noise=False)[1], _plain_mean_and_variance(gp, far)[1])
 
 
 def test_step_inputs_equal_inputs_from_state_for_any_column_order():
@@ -68,7 +70,7 @@ def _track(steps: int, seed: int) -> Trajectory:
                       25 + rng.normal(0, 1, steps), 0)
 
 
-def test_batched_gp_rollouts_are_bit_identical_to_the_plain_loop():
+def test_batched_gp_rollouts_equal_the_plain_loop():
     features = make_feature_spec("dynamic", ("gap", "dv", "speed", "leader_accel", "accel"))
     model = GPDriverModel(GPSpec(features.dim, "linear", cond_cap=64), features)
     rng = np.random.default_rng(1)
@@ -96,4 +98,4 @@ def test_batched_gp_rollouts_are_bit_identical_to_the_plain_loop():
         g[k + 1] = g[k] + 0.1 * ((vl[k] + vl[k + 1]) - (v[k] + v_next)) / 2.0
         v[k + 1] = v_next
     for j, (t, band) in enumerate(zip(tracks, bands)):
-        np.testing.assert_array_equal(band.speeds, v[: t.speed.size, j * S:(j + 1) * S].T)
+        assert_close(band.speeds, v[: t.speed.size, j * S:(j + 1) * S].T)
