@@ -349,9 +349,10 @@ class TrainSetup:
         return hashlib.sha256(json.dumps(part, sort_keys=True, default=list).encode()).hexdigest()
 
 
-def load_setup(config_path: Path, runner: str | None = None) -> TrainSetup:
-    """Parse a config; ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
-    exp = load_config(config_path)
+def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> TrainSetup:
+    """Parse a config (a path, or an already parsed :class:`~sim.config.ExperimentConfig`, e.g. of
+    :func:`sim.config.parse_config`); ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
+    exp = config if isinstance(config, ExperimentConfig) else load_config(config)
     raw_model = dict(exp.extra.get("model") or {})
     raw_prior = {k: raw_model.pop(k) for k in list(raw_model) if k in PRIOR_KEYS}
     if raw_prior and exp.recorded is None:

@@ -1,4 +1,4 @@
-"""Experiment configs: parse and validate a TOML file into frozen dataclasses.
+"""Experiment configs: parse and validate a TOML file (or TOML text, or a dict) into frozen dataclasses.
 
 The layout is the contract of docs/ARCHITECTURE.md. Every error is a
 :class:`ConfigError` whose message names the file and the dotted key, e.g.
@@ -8,11 +8,13 @@ The layout is the contract of docs/ARCHITECTURE.md. Every error is a
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 
@@ -43,12 +45,13 @@ RECORDED_STEP = {"openacc": 0.1}  # s, the recording's sampling period per forma
 
 __all__ = ["PROFILE_KINDS", "MAX_SAMPLES_PER_RUN", "MIN_STEP_LENGTH", "MAX_NAME_LENGTH", "SPEED_KEYS", "EXTRA_TABLES",
            "RECORDED_FORMATS", "ConfigError", "ProfileSpec", "VehicleClass", "VehicleSpec", "RecordedSpec",
-           "ExperimentConfig", "load_config", "name_problem", "recorded_stem"]
+           "ExperimentConfig", "load_config", "parse_config", "name_problem", "recorded_stem"]
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """A parsed experiment; ``name`` is the file stem, ``config_hash`` a sha256 of its content.
+    """A parsed experiment; ``name`` is the file stem (or :func:`parse_config`'s name), ``config_hash``
+    a sha256 of its content.
 
     ``sim_hash``: a sha256 of the simulation part only (every table but ``model``,
     ``federated``, ``replay`` and ``description``, plus csv profile bytes): what the datasets
@@ -86,9 +89,8 @@ class ExperimentConfig:
 
 
 def load_config(path: str | Path) -> ExperimentConfig:
-    """Parse and validate one experiment file (see docs/ARCHITECTURE.md)."""
+    """Parse and validate one experiment file (see docs/ARCHITECTURE.md); its name is the file stem."""
     path = Path(path)
-    r = _Reader(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -97,6 +99,40 @@ def load_config(path: str | Path) -> ExperimentConfig:
         raw = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return _parse(raw, _Reader(path), path.stem, path)
+
+
+def parse_config(source: str | Mapping[str, Any], name: str = "experiment",
+                 base_dir: str | Path | None = None) -> ExperimentConfig:
+    """Parse and validate a config given as TOML text or as a dict (what ``tomllib.loads`` gives).
+
+    The same parser as :func:`load_config`: a file's text parsed here with ``base_dir`` =
+    the file's folder gives the same config and ``config_hash`` as loading the file, but
+    for ``name`` (the experiment's name, default "experiment") and ``path``, which is
+    ``<config NAME>`` (what error messages name). Relative csv profile and recorded file
+    paths resolve against ``base_dir`` (default: the working directory). A dict is
+    deep-copied; its values hash as given (``1`` and ``1.0`` differ, as in TOML).
+    """
+    problem = name_problem(name)
+    if problem:
+        raise ConfigError(f"config name {name!r}: {problem}")
+    label = Path(f"<config {name}>")
+    if isinstance(source, str):
+        try:
+            raw = tomllib.loads(source)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{label}: not valid TOML: {exc}") from None
+    elif isinstance(source, Mapping):
+        raw = copy.deepcopy(dict(source))
+    else:
+        raise TypeError(f"parse_config takes TOML text or a dict, got {type(source).__name__} "
+                        "(a file: sim.config.load_config(path))")
+    base = Path.cwd() if base_dir is None else Path(base_dir)
+    return _parse(raw, _Reader(label, base_dir=base), name, label)
+
+
+def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig:
+    """The config of parsed TOML ``raw``: every check, the fleet expansion and the hashes."""
     top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", "recorded", "platoons",
            "fleet", *EXTRA_TABLES}
     r.check_keys(raw, top, "")
@@ -117,7 +153,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
     extra = {key: r.table(raw, key) for key in EXTRA_TABLES if key in raw}
     if "recorded" in raw:
         recorded = _parse_recorded(r, raw, step_length)
-        return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length, profiles={},
+        return ExperimentConfig(name=exp_name, path=path, seed=seed, step_length=step_length, profiles={},
                                 classes={}, vehicles={}, test=(), extra=extra,
                                 config_hash=_config_hash(raw, {}, recorded), description=description,
                                 recorded=recorded, sim_hash=_config_hash(_sim_part(raw), {}, recorded))
@@ -161,7 +197,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
         if "fleet" in raw:
             fleet = expand_fleet(r, r.table(raw, "fleet"), profiles, classes, vehicles, step_length)
         platoons = parse_platoons(r, raw.get("platoons", {}), vehicles, classes)
-    return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length,
+    return ExperimentConfig(name=exp_name, path=path, seed=seed, step_length=step_length,
                             profiles=profiles, classes=classes, vehicles=vehicles, test=test,
                             extra=extra, config_hash=_config_hash(raw, profiles), description=description,
                             platoons=platoons or {}, fleet=fleet, sim_hash=_config_hash(_sim_part(raw), profiles))
@@ -191,7 +227,7 @@ def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
         paths = []
         for i, v in enumerate(value):
             p = Path(v)
-            p = p if p.is_absolute() else r.path.parent / p
+            p = p if p.is_absolute() else r.base_dir / p
             if not p.is_file():
                 raise r.fail(f"{key}[{i}]", f"file not found: {p}")
             paths.append(p)

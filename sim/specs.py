@@ -58,7 +58,7 @@ class ProfileSpec:
     ``speed_low``, hold ``hold_low``, ramp up at ``accel_rate`` to ``speed_high``, cruise
     until ``duration``.
     ``csv``: a recorded ``time_column``/``speed_column`` file (``path`` relative to the
-    config), linearly resampled to the step; ``duration`` defaults to the recorded span.
+    config's folder, or to ``base_dir`` of :func:`sim.config.parse_config`), linearly resampled to the step; ``duration`` defaults to the recorded span.
     """
 
     name: str
@@ -143,10 +143,16 @@ class RecordedSpec:
 
 
 class _Reader:
-    """Typed access to one TOML table with messages naming file and dotted key."""
+    """Typed access to one TOML table with messages naming file and dotted key.
 
-    def __init__(self, path: Path):
+    ``path`` is what messages name (the file, or ``<config NAME>`` for a config given as
+    text or a dict); ``base_dir`` is where relative file paths resolve (default: the
+    file's folder).
+    """
+
+    def __init__(self, path: Path, base_dir: Path | None = None):
         self.path = path
+        self.base_dir = Path(base_dir) if base_dir is not None else path.parent
 
     def fail(self, key: str, message: str) -> ConfigError:
         return ConfigError(f"{self.path}: {key}: {message}")
@@ -235,7 +241,7 @@ def _parse_profile(r: _Reader, name: str, raw: Any) -> ProfileSpec:
     _check_profile_shape(r, prefix, kind, params)
     if kind == "csv":
         csv_path = Path(params["path"])
-        params["path"] = csv_path if csv_path.is_absolute() else (r.path.parent / csv_path)
+        params["path"] = csv_path if csv_path.is_absolute() else (r.base_dir / csv_path)
         if params["path"].is_dir():
             raise r.fail(f"{prefix}.path", f"{params['path']} is a folder, not a CSV file")
         if not params["path"].is_file():
