@@ -1,7 +1,57 @@
 """SUMO testbed: leader profiles, linear-ACC followers (Eq. 1-2), per-vehicle datasets.
 
-Public API (docs/ARCHITECTURE.md): ``sim.config.load_config``, ``sim.profiles.leader_speeds``,
-``sim.controllers`` (``FollowerState``, ``Controller``, ``LinearACC``), ``sim.engine``
-(``simulate``, ``Follower``, ``Trajectory``, ``SimulationError``), ``sim.recorder``, and
-``python -m sim generate CONFIG...``. ``sim`` never imports ``federated``.
+Library API (docs/library.md; loaded on first use, so ``import sim`` starts no SUMO and
+imports no SciPy):
+
+- configs: ``load_config(path)``, ``parse_config(text_or_dict, name=, base_dir=)``,
+  ``ExperimentConfig``, ``VehicleClass``, ``ConfigError`` (``sim.config``);
+- simulation: ``run_scenario(config, vehicle, scenario) -> Trajectory`` (one pair in memory,
+  the numbers ``python -m sim generate`` writes; ``sim.api``), ``simulate``, ``Follower``,
+  ``Trajectory``, ``SimulationError`` (``sim.engine``), ``LinearACC`` (``sim.controllers``),
+  ``leader_speeds`` (``sim.profiles``), ``pair_seed`` (``sim.pairs``);
+- calibration of Eq. 1-2 by open-loop rollouts: ``calibrate(tracks, step_length, ...)``,
+  ``Calibration``, ``Track``, ``as_track`` (``sim.calibration``).
+
+Internal contracts: docs/ARCHITECTURE.md (``sim.recorder``, ``python -m sim generate
+CONFIG...``). ``sim`` never imports ``federated``.
 """
+from __future__ import annotations
+
+_PUBLIC = {
+    "config": ("load_config", "parse_config", "ExperimentConfig", "VehicleClass", "ConfigError"),
+    "api": ("run_scenario",),
+    "engine": ("simulate", "Follower", "Trajectory", "SimulationError"),
+    "controllers": ("LinearACC",),
+    "profiles": ("leader_speeds",),
+    "pairs": ("pair_seed",),
+    "calibration": ("calibrate", "Calibration", "Track", "as_track"),
+}
+__all__ = [name for names in _PUBLIC.values() for name in names]
+
+
+def __getattr__(name: str):
+    """A public name of :data:`_PUBLIC`, imported from its module on first use."""
+    module = next((m for m, names in _PUBLIC.items() if name in names), None)
+    if module == "config":
+        from sim import config as source
+    elif module == "api":
+        from sim import api as source
+    elif module == "engine":
+        from sim import engine as source
+    elif module == "controllers":
+        from sim import controllers as source
+    elif module == "profiles":
+        from sim import profiles as source
+    elif module == "pairs":
+        from sim import pairs as source
+    elif module == "calibration":
+        from sim import calibration as source
+    else:
+        raise AttributeError(f"module 'sim' has no attribute {name!r}")
+    value = getattr(source, name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

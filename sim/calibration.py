@@ -85,9 +85,20 @@ class Track:
 
 
 def as_track(obj) -> Track:
-    """A Track from a column mapping (``sim.openacc.segment_columns``) or any object with those attributes."""
+    """A Track from a column mapping (``sim.openacc.segment_columns``) or any object with those
+    attributes: a dataset's ``federated.data.Trajectory``, or a ``sim.engine.Trajectory`` of one
+    follower (its (T, 1) columns; :meth:`~sim.engine.Trajectory.follower` picks one of a platoon)."""
     get = obj.__getitem__ if isinstance(obj, Mapping) else lambda k: getattr(obj, k)
-    return Track(*(np.asarray(get(k), dtype=np.float64) for k in ("leader_speed", "leader_accel", "speed", "accel", "gap")))
+    columns = []
+    for key in ("leader_speed", "leader_accel", "speed", "accel", "gap"):
+        x = np.asarray(get(key), dtype=np.float64)
+        if x.ndim == 2 and x.shape[1] == 1:
+            x = x[:, 0]
+        if x.ndim != 1:
+            raise ValueError(f"{key}: a track has one follower, got an array of shape {x.shape} "
+                             "(pick one of a platoon with Trajectory.follower(name))")
+        columns.append(x)
+    return Track(*columns)
 
 
 def windows(tracks: Sequence, window: float, dt: float) -> list[Track]:

@@ -111,6 +111,18 @@ class Trajectory:
     def predecessor_accel(self, i: int) -> np.ndarray:
         return self.leader_accel if i == 0 else self.accel[:, i - 1]
 
+    def follower(self, which: int | str) -> "Trajectory":
+        """Follower ``which`` (index or name) alone, its predecessor as the leader: what its
+        dataset CSV holds (:func:`sim.recorder.trajectory_csv`). Arrays (T, 1)."""
+        i = self.index(which) if isinstance(which, str) else int(which)
+        name = self.follower_names[i]
+        return Trajectory(
+            step_length=self.step_length, time=self.time, leader_speed=self.predecessor_speed(i),
+            leader_accel=self.predecessor_accel(i), leader_pos=self.leader_pos if i == 0 else self.pos[:, i - 1],
+            follower_names=(name,), speed=self.speed[:, i : i + 1], accel=self.accel[:, i : i + 1],
+            gap=self.gap[:, i : i + 1], pos=self.pos[:, i : i + 1],
+            collisions=tuple(c for c in self.collisions if c.vehicle == name))
+
 
 def _api(backend: str, gui: bool):
     if backend == "libsumo":

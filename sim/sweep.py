@@ -61,18 +61,15 @@ def plan(cfg: ExperimentConfig, profiles: dict, backend: str = "libsumo",
     from sim.pairs import jobs
 
     batch_followers = batch_followers or BATCH_FOLLOWERS
-    platoon_of = {v: p for p, order in cfg.platoons.items() for v in order}
     by_pair = {(j.vehicle, j.scenario): j for j in jobs(cfg)}
     runs: list[tuple[Run, tuple[str, ...]]] = []
     done: set[tuple[str, str]] = set()
     for job in by_pair.values():
         if (job.vehicle, job.scenario) in done:
             continue
-        names = cfg.platoons[platoon_of[job.vehicle]] if job.vehicle in platoon_of else (job.vehicle,)
-        group = [by_pair[(v, job.scenario)] for v in names]
+        run = pair_run(cfg, job.vehicle, job.scenario, profiles[job.scenario])
+        group = [by_pair[(m.name, job.scenario)] for m in run.members]
         done.update((j.vehicle, j.scenario) for j in group)
-        members = tuple(Member(j.vehicle, cfg.vehicle_class(j.vehicle), j.seed) for j in group)
-        run = Run(f"{cfg.name}:{job.scenario}:{'+'.join(names)}", profiles[job.scenario], members)
         runs.append((run, tuple(j.file_name for j in group)))
     solo = [x for x in runs if x[0].stochastic]
     shared = sorted((x for x in runs if not x[0].stochastic), key=lambda x: -len(x[0].leader_speeds))
@@ -87,6 +84,17 @@ def plan(cfg: ExperimentConfig, profiles: dict, backend: str = "libsumo",
     groups += [[x] for x in solo]
     return [Batch(cfg.name, i, cfg.step_length, backend, tuple(r for r, _ in g), tuple(f for _, f in g))
             for i, g in enumerate(groups)]
+
+
+def pair_run(cfg: ExperimentConfig, vehicle: str, scenario: str, leader_speeds) -> Run:
+    """The run that simulates (vehicle, scenario): the vehicle alone behind the leader
+    (``leader_speeds``, m/s per step), or its whole ``[platoons]`` entry, front first; each
+    follower with its pair seed (:func:`sim.pairs.pair_seed`)."""
+    from sim.pairs import pair_seed
+
+    platoon = next((order for order in cfg.platoons.values() if vehicle in order), (vehicle,))
+    members = tuple(Member(v, cfg.vehicle_class(v), pair_seed(cfg.seed, v, scenario)) for v in platoon)
+    return Run(f"{cfg.name}:{scenario}:{'+'.join(platoon)}", leader_speeds, members)
 
 
 def run_task(batch: Batch) -> dict[str, tuple[str, int]]:
@@ -196,8 +204,7 @@ def _ray_pool(batches: list[Batch], jobs: int, on_done: Callable) -> None:
         ray.init(address=address or None, num_cpus=None if address else jobs, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)
     try:
-        import sim
-        root = str(Path(sim.__file__).resolve().parents[1])
+        root = str(Path(__file__).resolve().parents[1])  # the checkout holding this sim package
         env = {"PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
                "DRIVEFED_CACHE": os.environ.get("DRIVEFED_CACHE", str(Path(".cache").resolve()))}
         task = ray.remote(run_task).options(max_retries=0, num_cpus=1, runtime_env={"env_vars": env})
