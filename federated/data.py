@@ -75,6 +75,21 @@ class ExperimentData:
     vehicles: dict[str, VehicleData]
 
 
+def from_simulation(traj, scenario: str = "") -> Trajectory:
+    """A dataset :class:`Trajectory` from a ``sim.engine.Trajectory`` of one follower held in memory
+    (``sim.run_scenario``; ``Trajectory.follower(name)`` picks one of a platoon): the columns its
+    CSV would hold, unrounded. A dataset Trajectory is returned as it is."""
+    if isinstance(traj, Trajectory):
+        return traj
+    if len(traj.follower_names) != 1:
+        raise ValueError(f"a dataset trajectory has one follower, got {len(traj.follower_names)} "
+                         f"({', '.join(traj.follower_names)}): pick one with .follower(name)")
+    return Trajectory(traj.follower_names[0], scenario, float(traj.step_length), np.asarray(traj.time, dtype=np.float64),
+                      np.asarray(traj.leader_speed, dtype=np.float64), np.asarray(traj.leader_accel, dtype=np.float64),
+                      np.asarray(traj.speed[:, 0], dtype=np.float64), np.asarray(traj.accel[:, 0], dtype=np.float64),
+                      np.asarray(traj.gap[:, 0], dtype=np.float64))
+
+
 def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float, expected_rows: int | None = None,
                     segment: int = 0) -> Trajectory:
     """Parse and validate one CSV file."""

@@ -101,7 +101,7 @@ def test_a_planted_circle_is_found(tmp_path):
 LAYERS = (
     ("benchmarks",),
     ("federated.__main__",),
-    ("federated.pipelines",),
+    ("federated.pipelines", "federated.api"),  # api: the library functions over the federation and the model
     ("federated.federation", "federated.replay", "federated.report"),
     ("federated.config",),
     ("federated.model",),

@@ -15,20 +15,15 @@ from federated.federation.client import ClientSettings, VehicleClient
 from federated.federation.privacy import DPFedAvg, Mechanism
 from federated.federation.strategy import FedAvg
 from federated.model.driver_model import GPDriverModel
-from federated.model.features import FeatureSpec, training_pairs
+from federated.model.features import FeatureSpec, stacked_pairs
 from federated.model.gp import GPSpec
 from federated.model.training import SGDSettings
 
 
 def vehicle_arrays(features: FeatureSpec, vehicle: VehicleData) -> tuple[np.ndarray, np.ndarray]:
     """Standardised (z, t) of a vehicle's training scenarios, concatenated in name order."""
-    xs, ys = [], []
-    for scenario in sorted(vehicle.train):
-        traj = vehicle.train[scenario]
-        x, y = training_pairs(features, traj, traj.step_length)
-        xs.append(x)
-        ys.append(y)
-    return features.standardize_x(np.concatenate(xs)), features.standardize_y(np.concatenate(ys))
+    x, y = stacked_pairs(features, [vehicle.train[scenario] for scenario in sorted(vehicle.train)])
+    return features.standardize_x(x), features.standardize_y(y)
 
 
 def client_settings(fed: FederatedConfig) -> ClientSettings:

@@ -161,3 +161,13 @@ def training_pairs(spec: FeatureSpec, traj, dt: float) -> tuple[np.ndarray, np.n
         return x, np.asarray(traj.speed, dtype=np.float64).copy()
     y = np.diff(np.asarray(traj.speed, dtype=np.float64)) / dt
     return x[:-1], y
+
+
+def stacked_pairs(spec: FeatureSpec, trajectories, step_length: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Raw (x, y) of several trajectories (:func:`training_pairs` each, ``step_length`` default
+    each one's own), concatenated in the given order: a pair never spans two trajectories."""
+    pairs = [training_pairs(spec, traj, traj.step_length if step_length is None else step_length)
+             for traj in trajectories]
+    if not pairs:
+        raise ValueError("no trajectories")
+    return np.concatenate([x for x, _ in pairs]), np.concatenate([y for _, y in pairs])

@@ -11,17 +11,23 @@ from __future__ import annotations
 import numpy as np
 
 from federated.data import Trajectory
-from federated.model.rollout import open_loop_rollout
+from federated.model.rollout import RolloutResult, open_loop_rollout
+
+
+def rollout(model, traj: Trajectory) -> RolloutResult:
+    """Open-loop rollout of a dynamic model along ``traj``'s leader from its recorded first state (speed, gap, accel)."""
+    if not model.features.dynamic:
+        raise ValueError(f"preset {model.features.preset!r} does not predict acceleration: nothing to roll out")
+    return open_loop_rollout(
+        model.accel_command, traj.leader_speed, traj.leader_accel, traj.step_length,
+        speed0=float(traj.speed[0]), gap0=float(traj.gap[0]), accel0=float(traj.accel[0]),
+    )
 
 
 def predicted_speed(model, traj: Trajectory) -> np.ndarray:
     """The model's speed trace (m/s) on a recorded trajectory, one value per row."""
     if model.features.dynamic:
-        result = open_loop_rollout(
-            model.accel_command, traj.leader_speed, traj.leader_accel, traj.step_length,
-            speed0=float(traj.speed[0]), gap0=float(traj.gap[0]), accel0=float(traj.accel[0]),
-        )
-        return result.speed
+        return rollout(model, traj).speed
     if model.features.inputs != ("leader_speed",) or model.features.target != "speed":
         raise ValueError(f"cannot score preset {model.features.preset!r} inputs {model.features.inputs}")
     return model.predict(traj.leader_speed[:, None])

@@ -1,0 +1,143 @@
+"""The library surface of ``federated``: driver models fitted, federated and rolled out on arrays.
+
+Thin functions over the pipeline's own parts (docs/library.md), for a notebook or a
+script: no config file, no datasets on disk.
+
+- :func:`training_arrays`: raw (x, y) of trajectories in memory (``sim.run_scenario``'s or
+  a dataset's), the pairs :func:`federated.model.features.training_pairs` makes;
+- :func:`fit`: one vehicle's local GP, Algorithm 2 on its own (x, y) (the pipeline's
+  ``local``/``local_mean`` method, :meth:`~federated.federation.client.VehicleClient.train_local`);
+- :func:`federate`: Algorithm 1 over vehicles' (x, y) in this process (FedAvg, or DP-FedAvg
+  with ``settings.dp``), then each vehicle's federated and personalized (Eq. 8) model;
+- :func:`rollout`: open-loop rollout of a dynamic model along a trajectory's leader.
+
+Arrays are in physical units (SI: m, m/s, m/s²); the fixed standardisation of the feature
+spec is applied inside. Settings are :class:`federated.config.FederatedConfig` (the
+``[federated]`` table: rounds S, local_steps U, lr η, batch_size b, optimizer, ω,
+personalization_steps, seed, min_replies, dp).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from federated.config import FederatedConfig
+from federated.data import from_simulation
+from federated.federation.builders import client_settings, make_strategy
+from federated.federation.client import VehicleClient
+from federated.federation.inprocess import RoundRecord, run_inprocess
+from federated.model.driver_model import GPDriverModel
+from federated.model.features import FeatureSpec, make_feature_spec, stacked_pairs
+from federated.model.gp import GPSpec
+from federated.model import scoring
+from federated.model.rollout import RolloutResult
+
+MEANS = ("zero", "linear")  # the GP's prior mean: zero, or linear in the standardised inputs (shared weights)
+
+
+def feature_spec(features: str | FeatureSpec) -> FeatureSpec:
+    """A :class:`FeatureSpec` from a preset name ("paper" | "dynamic") or a spec (returned as it is)."""
+    return features if isinstance(features, FeatureSpec) else make_feature_spec(features)
+
+
+def training_arrays(trajectories, features: str | FeatureSpec = "dynamic") -> tuple[np.ndarray, np.ndarray]:
+    """Raw (x (n, d), y (n,)) training pairs of one trajectory or a list, concatenated in order.
+
+    A trajectory is a ``sim.engine.Trajectory`` of one follower (``sim.run_scenario``) or a
+    dataset's :class:`federated.data.Trajectory`. ``dynamic``: x = (gap m, Δv m/s, v m/s,
+    leader accel m/s²) at rows 0..T-2, y = (v[k+1] − v[k])/dt m/s² (a pair never spans two
+    trajectories); ``paper``: x = leader speed, y = speed (m/s), every row.
+    """
+    if not isinstance(trajectories, Sequence):
+        trajectories = [trajectories]
+    return stacked_pairs(feature_spec(features), [from_simulation(t) for t in trajectories])
+
+
+def _client(vehicle: str, x, y, spec: FeatureSpec, mean: str, settings: FederatedConfig, cond_cap: int) -> VehicleClient:
+    if mean not in MEANS:
+        raise ValueError(f"mean must be one of {', '.join(MEANS)}, got {mean!r}")
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim == 1 and spec.dim == 1:
+        x = x[:, None]
+    if x.ndim != 2 or x.shape[1] != spec.dim:
+        raise ValueError(f"vehicle {vehicle}: x must be (n, {spec.dim}) for inputs {spec.inputs}, got shape {x.shape}")
+    template = GPDriverModel(GPSpec(spec.dim, mean, cond_cap), spec)
+    return VehicleClient(vehicle, template, spec.standardize_x(x), spec.standardize_y(y), client_settings(settings))
+
+
+def fit(x, y, features: str | FeatureSpec = "dynamic", *, mean: str = "zero", settings: FederatedConfig | None = None,
+        cond_cap: int = 512, vehicle: str = "vehicle") -> GPDriverModel:
+    """One vehicle's GP driver model fitted on its own raw (x, y) (Algorithm 2).
+
+    ``settings.rounds`` blocks of ``settings.local_steps`` minibatch steps (``batch_size``,
+    ``lr``, ``optimizer``; minibatch seeds from ``settings.seed`` and ``vehicle``), the
+    schedule of the pipeline's ``local`` method; the model conditions its predictions on at
+    most ``cond_cap`` of the points. ``mean``: "zero" or "linear".
+    """
+    settings = settings or FederatedConfig()
+    spec = feature_spec(features)
+    return _client(vehicle, x, y, spec, mean, settings, cond_cap).train_local(settings.rounds)
+
+
+@dataclass(frozen=True)
+class Federation:
+    """What :func:`federate` returns: θ̂_S, the round history and every vehicle's models.
+
+    ``federated[v]``: θ̂_S conditioned on v's own data; ``personalized[v]``: Eq. 8 from θ̂_S on
+    v's own data (empty when ``personalize=False``).
+    """
+
+    params: dict[str, np.ndarray]
+    history: list[RoundRecord]
+    federated: dict[str, GPDriverModel]
+    personalized: dict[str, GPDriverModel]
+
+
+def federate(data: Mapping[str, tuple[np.ndarray, np.ndarray]], features: str | FeatureSpec = "dynamic", *,
+             mean: str = "zero", settings: FederatedConfig | None = None, cond_cap: int = 512,
+             personalize: bool = True, progress: bool = False) -> Federation:
+    """Algorithm 1 in this process over ``{vehicle: (x, y)}`` (raw arrays; only parameters are shared).
+
+    ``settings.rounds`` rounds of ``settings.local_steps`` local steps on every vehicle, then
+    FedAvg (α_v = N_v/ΣN; DP-FedAvg over the fleet with ``settings.dp``), the fault rules of
+    :func:`federated.federation.inprocess.run_inprocess` (``min_replies``); then each
+    vehicle's federated and personalized model (as ``make train`` builds them in-process).
+    """
+    settings = settings or FederatedConfig()
+    if settings.runner != "inprocess":
+        raise ValueError(f"federate runs in this process; runner {settings.runner!r} is the CLI's "
+                         "(python -m federated train --runner flower)")
+    if not data:
+        raise ValueError("federate needs at least one vehicle")
+    if settings.min_replies > len(data):
+        raise ValueError(f"min_replies = {settings.min_replies} is more than the {len(data)} vehicle(s)")
+    spec = feature_spec(features)
+    clients = [_client(v, x, y, spec, mean, settings, cond_cap) for v, (x, y) in data.items()]
+    template = clients[0].model
+    result = run_inprocess(clients, template.get_shared(), make_strategy(template, settings, len(clients)),
+                           settings.rounds, round_timeout=settings.round_timeout or None, progress=progress,
+                           desc="federate")
+    return Federation(
+        params=result.params, history=result.history,
+        federated={c.vehicle: c.conditioned(result.params) for c in clients},
+        personalized={c.vehicle: c.personalize(result.params) for c in clients} if personalize else {})
+
+
+def rollout(model, trajectory) -> RolloutResult:
+    """Open-loop rollout of a dynamic model along ``trajectory``'s leader (speed and acceleration),
+    from its first recorded state (speed m/s, gap m, acceleration m/s²): the model's own speed and
+    gap fed back each step (:func:`federated.model.rollout.open_loop_rollout`), how ``make train``
+    scores a dynamic model. ``trajectory``: as :func:`training_arrays` takes."""
+    return scoring.rollout(model, from_simulation(trajectory))
+
+
+def speed_rmse(model, trajectory) -> float:
+    """Speed RMSE (m/s) of the model on ``trajectory``: a dynamic model's open-loop rollout, a
+    ``paper`` model's prediction at every leader speed (:func:`federated.model.scoring.speed_rmse`)."""
+    return scoring.speed_rmse(model, from_simulation(trajectory))
+
+
+__all__ = ["MEANS", "Federation", "feature_spec", "federate", "fit", "rollout", "speed_rmse",
+           "training_arrays"]
