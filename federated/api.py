@@ -18,7 +18,7 @@ personalization_steps, seed, min_replies, dp).
 """
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,9 +50,8 @@ def training_arrays(trajectories, features: str | FeatureSpec = "dynamic") -> tu
     leader accel m/s²) at rows 0..T-2, y = (v[k+1] − v[k])/dt m/s² (a pair never spans two
     trajectories); ``paper``: x = leader speed, y = speed (m/s), every row.
     """
-    if not isinstance(trajectories, Sequence):
-        trajectories = [trajectories]
-    return stacked_pairs(feature_spec(features), [from_simulation(t) for t in trajectories])
+    one = hasattr(trajectories, "speed")  # a trajectory, not a collection of them
+    return stacked_pairs(feature_spec(features), [from_simulation(t) for t in ([trajectories] if one else trajectories)])
 
 
 def _client(vehicle: str, x, y, spec: FeatureSpec, mean: str, settings: FederatedConfig, cond_cap: int) -> VehicleClient:
@@ -69,7 +68,8 @@ def _client(vehicle: str, x, y, spec: FeatureSpec, mean: str, settings: Federate
 
 def fit(x, y, features: str | FeatureSpec = "dynamic", *, mean: str = "zero", settings: FederatedConfig | None = None,
         cond_cap: int = 512, vehicle: str = "vehicle") -> GPDriverModel:
-    """One vehicle's GP driver model fitted on its own raw (x, y) (Algorithm 2).
+    """One vehicle's GP driver model fitted on its own raw x (n, d) and y (n,) (Algorithm 2; x may be
+    (n,) for a one-input spec such as ``paper``).
 
     ``settings.rounds`` blocks of ``settings.local_steps`` minibatch steps (``batch_size``,
     ``lr``, ``optimizer``; minibatch seeds from ``settings.seed`` and ``vehicle``), the
