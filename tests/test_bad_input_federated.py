@@ -137,11 +137,11 @@ CONFIG_CASES = [
     ("stale_vehicle_retrained_on", "train", sub('train = ["brake"]', 'train = ["cruise"]'),
      ["manifest.json", "vehicles.p1 changed", "make scenarios"]),
     ("replay_after_federated_changed", "replay", add("[federated]\nlr = 0.1"),
-     ["models/", "[model]/[federated]", "federated.lr changed", "make train CONFIG="]),
+     ["models/local/a1.pt", "[model]/[federated]", "federated.lr changed", "make train CONFIG="]),
     ("replay_after_model_changed", "replay", add("[model]\ncond_cap = 100"),
-     ["models/", "model.cond_cap changed", "make train CONFIG="]),
+     ["models/local/a1.pt", "model.cond_cap changed", "make train CONFIG="]),
     ("replay_after_sim_changed", "replay", sub("K = [10.0, 0.01, -0.01]", "K = [9.0, 0.01, -0.01]"),
-     ["models/", "simulation part", "make scenarios CONFIG=", "make train CONFIG="]),
+     ["models/local/a1.pt", "simulation part", "make scenarios CONFIG=", "make train CONFIG="]),
 ]
 
 
@@ -151,6 +151,71 @@ def test_bad_config(earlier, name, command, transform, names):
     config = write_case(root, name, transform)
     outcome = run_inprocess(federated_main, [command, str(config)])
     check_failure(outcome, 2, [config, *names], before=before, results=results)
+
+
+# A [recorded] experiment (two OpenACC excerpts, one cheap method): trains in ~10 s.
+OPENACC = REPO / "tests" / "data" / "openacc"
+RECORDED = f"""\
+seed = 3
+step_length = 0.1
+
+[recorded]
+format = "openacc"
+train = ["{OPENACC / 'mixed_dynamic_part7_excerpt.csv.gz'}"]
+test = ["{OPENACC / 'short_setting_dynamic_part26_excerpt.csv.gz'}"]
+vehicles = ["TESLA_MODELS", "TOYOTA_RAV4"]
+
+[model]
+preset = "dynamic"
+inputs = ["gap", "dv", "speed", "leader_accel", "accel"]
+methods = ["local"]
+cond_cap = 32
+calibration_starts = 1
+residual_scales = [0.0]
+
+[federated]
+rounds = 1
+local_steps = 2
+"""
+
+
+@pytest.fixture(scope="module")
+def recorded_workspace(tmp_path_factory):
+    """(root, env, results) after one generate + train of the small [recorded] experiment ``rec``."""
+    root = tmp_path_factory.mktemp("badinput_recorded")
+    config = root / "rec.toml"
+    config.write_text(RECORDED)
+    env = {"DRIVEFED_RESULTS": str(root / "results"), "DRIVEFED_CACHE": str(root / "cache")}
+    for args in (["-m", "sim", "generate", config], ["-m", "federated", "train", config]):
+        done = run_cli(args, env=env, timeout=600)
+        assert done.code == 0, done.stderr[-3000:]
+    return root, env, root / "results"
+
+
+# the config changed after `train`: every model file records the sim_hash and model_hash it was trained under
+STALE_RECORDED_CASES = [
+    ("recorded_model_changed", sub("cond_cap = 32", "cond_cap = 33"),
+     ["[model]/[federated]", "model.cond_cap changed", "make train CONFIG="]),
+    ("recorded_prior_changed", sub("residual_scales = [0.0]", "residual_scales = [0.0, 0.5]"),
+     ["[model]/[federated]", "model.residual_scales changed", "make train CONFIG="]),
+    ("recorded_federated_changed", add("lr = 0.1"), ["federated.lr changed", "make train CONFIG="]),
+    ("recorded_sim_changed", sub("seed = 3", "seed = 4"),
+     ["simulation part", "make scenarios CONFIG=", "make train CONFIG="]),
+]
+
+
+@pytest.mark.parametrize("name, transform, names", STALE_RECORDED_CASES, ids=[c[0] for c in STALE_RECORDED_CASES])
+def test_replay_of_recorded_refuses_stale_models(recorded_workspace, monkeypatch, name, transform, names):
+    """A [recorded] experiment's models (calibrated, kind linear_acc, first) are refused as stale."""
+    root, env, results = recorded_workspace
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    config = case_dir(root, name) / "rec.toml"
+    config.write_text(transform(RECORDED))
+    before = snapshot(results)
+    outcome = run_inprocess(federated_main, ["replay", str(config)])
+    model = results / "rec" / "models" / "calibrated" / "TESLA_MODELS.pt"
+    check_failure(outcome, 2, [model, config, *names], before=before, results=results)
 
 
 def _payload(path: Path) -> dict:

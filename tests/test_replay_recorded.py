@@ -21,6 +21,7 @@ import pytest
 import torch
 
 from federated.__main__ import main as federated_cli
+from federated.config import load_setup
 from federated.data import read_trajectory
 from federated.model import driver_model
 from federated.model.driver_model import GPDriverModel, save_model
@@ -116,13 +117,15 @@ def experiment(tmp_path_factory):
         assert sim_cli(["generate", str(config)]) == 0
         assert federated_cli(["train", str(config)]) == 0
         features = make_feature_spec("dynamic")
+        setup = load_setup(config)
         classes = {}
         for car in ("TESLA_MODELS", "TOYOTA_RAV4"):
             track = as_track(recorded(exp_dir, car, "mixed_dynamic_part7_excerpt"))
             vc = calibrate([track], DT, name=car, lag=False, starts=2, seed=0).vehicle_class
             classes[car] = vc
             buf = io.BytesIO()
-            about = {"experiment": "tiny_openacc", "vehicle": car}
+            about = {"experiment": "tiny_openacc", "vehicle": car, "sim_hash": setup.experiment.sim_hash,
+                     "model_hash": setup.model_hash}  # as the trained files: replay refuses a stale file
             torch.save({"format": driver_model.FORMAT, "kind": "linear_acc", "name": car,
                         "vehicle_class": vc.as_dict(), "about": {**about, "method": "calibrated"}}, buf)
             write_atomic(exp_dir / "models" / "calibrated" / f"{car}.pt", buf.getvalue())

@@ -47,8 +47,7 @@ def replay_one(config_path: Path, progress: bool = True) -> Path:
     check_folder(exp_dir / OUTPUTS_FOLDER)  # a file where the results folder should be: exit 1, not "no models"
     exp = load_config(Path(config_path))
     if exp.recorded is not None:  # a [recorded] experiment: behind the recorded leaders
-        check_writable(exp_dir)
-        outcome = replay_recorded(exp, progress=progress)
+        outcome = replay_recorded(Path(config_path), progress=progress, before_runs=lambda: check_writable(exp_dir))
     else:
         outcome = replay_experiment(Path(config_path), progress=progress, before_runs=lambda: check_writable(exp_dir))
     write_outputs(exp_dir, outcome)

@@ -62,7 +62,7 @@ from sim.profiles import leader_speeds
 from sim.recorder import results_dir
 from sim.stability import class_stability, empirical_string_stability, padded_leader
 
-from federated.config import METHOD_FAMILIES, TrainSetup, load_setup, ordered_methods
+from federated.config import METHOD_FAMILIES, PRIOR_KEYS, TrainSetup, load_setup, ordered_methods
 from federated.model.driver_model import load_model
 from federated.records import rounded
 from federated.replay.learned_controller import LearnedController
@@ -90,6 +90,10 @@ def _changed_keys(metrics_path: Path, setup: TrainSetup) -> str:
                                      "federated": dataclasses.asdict(setup.fed)}))
         keys = [f"{t}.{k}" for t in ("model", "federated") for k in sorted(set(now[t]) | set(settings[t]))
                 if k != "runner" and rounded(now[t].get(k)) != settings[t].get(k)]
+        if setup.prior is not None:  # a [recorded] experiment: its prior keys live in [model] too
+            prior = json.loads(json.dumps(setup.prior.record()))
+            was = {k: v for k, v in settings.get("prior", {}).items() if k in PRIOR_KEYS}
+            keys += [f"model.{k}" for k in sorted(set(prior) | set(was)) if rounded(prior.get(k)) != was.get(k)]
     except (OSError, ValueError, KeyError, TypeError):
         return ""
     return f" ({', '.join(keys)} changed)" if keys else ""

@@ -39,11 +39,11 @@ import numpy as np
 from tqdm import tqdm
 
 from sim.calibration import Track, windows
-from sim.config import ExperimentConfig
 from sim.engine import Follower, SimulationError, Trajectory, simulate
 from sim.generate import pair_seed
 from sim.recorder import results_dir
 
+from federated.config import load_setup
 from federated.data import DataError, read_trajectory
 from federated.records import rounded
 from federated.replay.closed_loop import ReplayOutcome, WreckStop, load_models, sumo_version
@@ -193,13 +193,22 @@ def replay_file(segments: list[Segment], model, dt: float, seed: int,
     return metrics, traces
 
 
-def replay_recorded(exp: ExperimentConfig, progress: bool = True) -> ReplayOutcome:
-    """Every replay and string-stability check of a ``[recorded]`` experiment (nothing written)."""
+def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) -> ReplayOutcome:
+    """Every replay and string-stability check of a ``[recorded]`` experiment (nothing written).
+
+    Every model file must belong to the config as it is now (its ``sim_hash`` and
+    ``model_hash``, as :func:`federated.replay.closed_loop.replay_experiment` checks).
+    ``before_runs()``: called once the inputs are checked, before the first run (a pre-flight).
+    """
+    setup = load_setup(config_path)
+    exp = setup.experiment
     settings = parse_replay(exp.extra.get("replay"), exp)
     exp_dir = results_dir() / exp.name
     dt = exp.step_length
     cars, tests = read_test_segments(exp_dir / "data")
-    models = load_models(exp_dir / "models", exp, settings.methods, vehicles=cars)
+    models = load_models(exp_dir / "models", exp, settings.methods, setup, vehicles=cars)
+    if before_runs is not None:
+        before_runs()
     learned = [model for per_car in models.values() for model in per_car.values() if not is_physics(model)]
     runs = sum(len(per_file) for per_file in tests.values()) * len(models)
     bar = tqdm(total=runs, desc=f"{exp.name} replay", unit="file", disable=not progress, file=sys.stderr)
