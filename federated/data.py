@@ -74,6 +74,11 @@ class ExperimentData:
     manifest: dict
     vehicles: dict[str, VehicleData]
 
+    @property
+    def has_test(self) -> bool:
+        """Whether any vehicle has a test trajectory (``test = []``: nothing to score)."""
+        return any(vd.test for vd in self.vehicles.values())
+
 
 def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float, expected_rows: int | None = None,
                     segment: int = 0) -> Trajectory:

@@ -344,6 +344,45 @@ def test_nothing_to_replay(earlier, capsys):
     assert snapshot(results) == before
 
 
+NO_TEST = {
+    # the smoke config without test scenarios, every stage that scores: sharing, personalization, a privacy sweep
+    "simulated": (lambda: sub('test = ["wave"]', "test = []")(TEXT) + '\n[model]\nmethods = ["local", "federated", '
+                  '"personalized"]\n[federated]\nrounds = 1\nlocal_steps = 2\npersonalization_steps = 2\n'
+                  "privacy_sweep = {noise_multipliers = [1.0], repeats = 1}\n", ["local", "federated", "personalized"],
+                  ["a1", "p1"]),
+    # the [recorded] experiment without test files
+    "recorded": (lambda: sub('test = ["', '# test = ["', 'methods = ["local"]', 'methods = ["local", "federated"]')(
+        RECORDED) + 'privacy_sweep = {noise_multipliers = [1.0], repeats = 1, methods = ["federated"]}\n',
+                 ["calibrated", "local", "federated"], ["TESLA_MODELS", "TOYOTA_RAV4"]),
+}
+
+
+@pytest.mark.parametrize("kind", list(NO_TEST))
+def test_nothing_to_score(tmp_path, kind):
+    """``test = []``: `train` trains every model, scores nothing, says so in one stdout line and in report.md; exit 0."""
+    text, methods, vehicles = NO_TEST[kind]
+    config = tmp_path / "notest.toml"
+    config.write_text(text())
+    env = {"DRIVEFED_RESULTS": str(tmp_path / "results"), "DRIVEFED_CACHE": str(tmp_path / "cache")}
+    assert run_cli(["-m", "sim", "generate", config], env=env).code == 0
+    done = run_cli(["-m", "federated", "train", config], env=env)
+    assert done.code == 0 and "Traceback" not in done.stderr and "error:" not in done.stderr, done.stderr[-3000:]
+    exp = tmp_path / "results" / "notest"
+    assert done.stdout.splitlines() == [f"notest: no test scenarios: models trained, nothing scored "
+                                        f"(wrote {exp}/metrics.json, report.md, figures/, models/)"]
+    assert sorted(p.name for p in (exp / "models").iterdir()) == sorted(methods)
+    for method in methods:
+        assert sorted(p.name for p in (exp / "models" / method).iterdir()) == [f"{v}.pt" for v in vehicles]
+    metrics = json.loads((exp / "metrics.json").read_text())
+    assert metrics["rmse"] == {} and metrics["uncertainty"] == {}
+    assert metrics["privacy"]["sweep"] == {"skipped": "no test scenarios: nothing to score, no private model trained"}
+    report = (exp / "report.md").read_text()
+    assert "No test scenarios (`test = []`): the models were trained, nothing was scored." in report
+    assert "Privacy sweep: skipped (no test scenarios" in report
+    assert "## Predictive uncertainty" not in report and "## Targets" not in report
+    assert not (exp / "figures" / "uncertainty").exists()
+
+
 # --- real processes: disks and signals --------------------------------------------------
 
 def fast_config(root: Path, name: str) -> Path:

@@ -168,10 +168,15 @@ MECHANISM = ("DP-FedAvg with fixed clipping: each update theta_v - theta_hat (fl
              "(uniform weights fixed in advance, not N_v/sum N)")
 
 
-def privacy_record(setup: TrainSetup, fleet_size: int, build: Build, score: Score,
+NOTHING_TO_SCORE = "no test scenarios: nothing to score, no private model trained"
+
+
+def privacy_record(setup: TrainSetup, fleet_size: int, build: Build, score: Score | None,
                    post_processing: str | None = None) -> dict | None:
     """metrics.json's ``"privacy"``: the guarantee, the accountant, ε of ``[federated] dp`` and the sweep.
 
+    ``score`` None: the experiment has no test scenarios, and a configured sweep is recorded as
+    ``{"skipped": NOTHING_TO_SCORE}`` (its private models would be scored on nothing).
     ``post_processing``: what else the experiment fits on a vehicle from the private θ̂ (kept
     as ``"post_processing"`` when given)."""
     fed = setup.fed
@@ -187,7 +192,10 @@ def privacy_record(setup: TrainSetup, fleet_size: int, build: Build, score: Scor
                         "noise_std": dp.noise_multiplier * dp.clip / fleet_size,
                         "epsilon": accountant.epsilon_rdp(dp.noise_multiplier, fed.rounds, dp.delta),
                         "epsilon_exact": accountant.epsilon_exact(dp.noise_multiplier, fed.rounds, dp.delta)}
-    sweep = run_sweep(setup, fleet_size, build, score)
+    if score is None:
+        sweep = None if fed.privacy_sweep is None else {"skipped": NOTHING_TO_SCORE}
+    else:
+        sweep = run_sweep(setup, fleet_size, build, score)
     if sweep is not None:
         record["sweep"] = sweep
     return record

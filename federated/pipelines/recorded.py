@@ -258,7 +258,8 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
                               "residual_scale": scales, "residual_scale_folds": tables, "uncertainty": uncertainty,
                               "recalibration": recal,
                               **outcome.record})
-    outcome.privacy = privacy_record(setup, len(data.vehicles), outcome.build, private_scores(setup, data),
+    score = private_scores(setup, data) if data.has_test else None  # test = []: no sweep to score
+    outcome.privacy = privacy_record(setup, len(data.vehicles), outcome.build, score,
                                      post_processing=PRIVATE_POST_PROCESSING)
     outcome.figures = recorded_figures.render_all(data, traces)
     outcome.figures.update(uncertainty_figures.render_all(data, outcome.record["uncertainty"], bands, True))

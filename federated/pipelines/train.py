@@ -180,8 +180,9 @@ def write_outputs(setup: TrainSetup, stage: Path, models: dict[str, dict[str, GP
     write_report(stage)
 
 
-def train_one(config_path: Path, runner: str | None = None) -> Path:
-    """Train, score and report one experiment; returns its results folder."""
+def train_one(config_path: Path, runner: str | None = None) -> tuple[Path, bool]:
+    """Train, score and report one experiment; returns its results folder and whether anything
+    was scored (``test = []``: models trained, nothing scored)."""
     setup = load_setup(config_path, runner)
     check_folder(setup.out_dir / OUTPUTS_FOLDER)  # a file where the results folder should be: exit 1, not "no data"
     data = load_experiment(setup.data_dir, setup.experiment.name)
@@ -198,7 +199,8 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
         outcome = train_experiment(setup, data)
         scores, traces = evaluate(outcome, data)
         arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
-        privacy = privacy_record(setup, len(arrays), plain_clients(setup, arrays), test_rmse(data))
+        privacy = privacy_record(setup, len(arrays), plain_clients(setup, arrays),
+                                 test_rmse(data) if data.has_test else None)
         record = metrics_record(setup, data, outcome, scores, privacy)
         uncertainty, bands = score_models(outcome.models, data, setup.fed.seed)  # NLPD, coverage, rollout bands
         record = {**record, "uncertainty": rounded(uncertainty)}
@@ -209,7 +211,7 @@ def train_one(config_path: Path, runner: str | None = None) -> Path:
             pngs[CURVES_FIGURE] = curves_png
     with staged_outputs(out) as stage:
         write_outputs(setup, stage, outcome.models, pngs, metrics_text)
-    return out
+    return out, data.has_test
 
 
 def train_main(configs: Sequence[Path], runner: str | None = None) -> int:
@@ -218,12 +220,16 @@ def train_main(configs: Sequence[Path], runner: str | None = None) -> int:
     torch.set_num_threads(1)  # b ≤ 256 Cholesky steps: one thread is fastest and deterministic
     for path in configs:
         try:
-            out = train_one(Path(path), runner)
+            out, scored = train_one(Path(path), runner)
         except (ConfigError, DataError) as exc:
             return fail(str(exc), 2)
         except (FederationError, FloatingPointError) as exc:
             return fail(f"{path}: training failed: {exc}", 1)
         except WriteError as exc:
             return fail(f"{exc} (previous results of {Path(path).stem!r} left as they were)", 1)
-        print(f"{Path(path).stem}: wrote {out}/metrics.json, report.md, figures/, models/")
+        wrote = f"wrote {out}/metrics.json, report.md, figures/, models/"
+        if scored:
+            print(f"{Path(path).stem}: {wrote}")
+        else:
+            print(f"{Path(path).stem}: no test scenarios: models trained, nothing scored ({wrote})")
     return 0

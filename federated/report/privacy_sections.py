@@ -216,7 +216,9 @@ def section_privacy(results: ExperimentResults) -> str | None:
         lines += [f"This run's federated methods are private: C = {dp['clip']:g}, z = {dp['noise_multiplier']:g}, "
                   f"S = {dp['rounds']}, n = {dp['fleet_size']}: (ε, δ) = ({dp['epsilon']:.3g}, {dp['delta']:g}) "
                   f"(exact {dp['epsilon_exact']:.3g}); noise std on θ̂ per round z·C/n = {dp['noise_std']:.3g}.", ""]
-    if "sweep" in privacy and "recorded" in results.metrics:
+    if "skipped" in privacy.get("sweep", {}):
+        lines += [f"Privacy sweep: skipped ({privacy['sweep']['skipped']})."]
+    elif "sweep" in privacy and "recorded" in results.metrics:
         n = privacy["sweep"]["fleet_size"]
         lines += _recorded_sweep_lines(privacy["sweep"], results.metrics)
         lines += ["", "The clip norm is a training-side quantity of this fleet's own non-private run: in a deployment "

@@ -45,7 +45,7 @@ def _median(metrics: dict, method: str, kind: str, index: int) -> float:
 
 def section_recorded_scores(results: ExperimentResults) -> str | None:
     metrics = results.metrics
-    if "recorded" not in metrics:
+    if "recorded" not in metrics or not _cars(metrics):  # no test files: section_rmse says nothing was scored
         return None
     methods = ordered_methods(metrics["recorded"])
     cars = _cars(metrics)
@@ -117,6 +117,7 @@ def section_residual_scale(results: ExperimentResults) -> str | None:
     if not scales:
         return None
     prior = metrics["settings"].get("prior", {})
+    cars = _cars(metrics) or sorted({c for per_car in scales.values() for c in per_car})  # no test files: every car
     out = ["## Residual scale c_r (chosen on training files only)", "",
            f"Prior mean: each car's calibrated law; prediction = law + c_r·(residual GP). Mode "
            f"`{prior.get('residual_scale')}`, grid {prior.get('residual_scales')}: per (method, car), the residual GP "
@@ -126,9 +127,9 @@ def section_residual_scale(results: ExperimentResults) -> str | None:
            "c_r = 0 is its car's law alone, in the memoryless form (actuator state estimated from the last applied "
            "acceleration): its difference from `calibrated` (exact rollout carrying the actuator state) is that "
            "estimate's, not learning.", "",
-           "| method | " + " | ".join(_cars(metrics)) + " |", "| --- |" + " --- |" * len(_cars(metrics))]
+           "| method | " + " | ".join(cars) + " |", "| --- |" + " --- |" * len(cars)]
     for m in ordered_methods(scales):
-        out.append(f"| {m} | " + " | ".join(f"{scales[m].get(c, float('nan')):g}" for c in _cars(metrics)) + " |")
+        out.append(f"| {m} | " + " | ".join(f"{scales[m].get(c, float('nan')):g}" for c in cars) + " |")
     return "\n".join(out)
 
 
@@ -172,7 +173,7 @@ def targets(metrics: dict) -> list[tuple[str, bool, str]]:
 
 def section_recorded_targets(results: ExperimentResults) -> str | None:
     metrics = results.metrics
-    if "recorded" not in metrics or "calibrated" not in metrics["recorded"]:
+    if "recorded" not in metrics or not _cars(metrics):
         return None
     rows = targets(metrics)
     out = ["## Targets (issue 9; 60 s windows on the held-out files)", "",

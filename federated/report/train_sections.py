@@ -8,6 +8,9 @@ from federated.report.results import ExperimentResults
 PAPER_EXP2 = {"pooled": {"aggressive": 0.53, "passive": 2.46}, "personalized": {"aggressive": 0.12, "passive": 0.22}}
 
 
+NOTHING_SCORED = "No test scenarios (`test = []`): the models were trained, nothing was scored."
+
+
 def _methods(metrics: dict) -> list[str]:
     return ordered_methods(metrics.get("rmse", {}))
 
@@ -56,6 +59,8 @@ def section_rmse(results: ExperimentResults) -> str:
     dynamic = metrics["settings"]["features"]["target"] == "next_accel"
     how = ("open-loop rollout along the recorded leader (own speed and gap fed back)" if dynamic
            else "static prediction at every recorded leader speed")
+    if not _scenarios(metrics):
+        return "\n".join(["## Speed RMSE (m/s) on the test scenarios", "", NOTHING_SCORED])
     out = ["## Speed RMSE (m/s) on the test scenarios", "", f"Scored by {how}.", ""]
     vehicles = _vehicles(metrics)
     for scenario in _scenarios(metrics):
@@ -74,9 +79,9 @@ def section_paper(results: ExperimentResults) -> str | None:
     """
     metrics = results.metrics
     classes = {v: spec["class"] for v, spec in metrics["settings"]["vehicles"].items()}
-    if not {"aggressive", "passive"} <= set(classes.values()):
-        return None
     scenarios = _scenarios(metrics)
+    if not {"aggressive", "passive"} <= set(classes.values()) or not scenarios:
+        return None
     scenario = "oscillation" if "oscillation" in scenarios else scenarios[0]
     out = ["## Beside the paper (Table 1, Exp. 2)", "",
            f"Speed RMSE (m/s) on `{scenario}` (the paper scores on its training oscillation).", "",
@@ -150,6 +155,8 @@ def section_targets(results: ExperimentResults) -> str | None:
     """The issue's targets, evaluated on this experiment's metrics (exp1*/exp2* configs)."""
     metrics = results.metrics
     name = metrics["experiment"]
+    if not _scenarios(metrics):
+        return None
     lines = _exp1_targets(metrics) if name.startswith("exp1") else _exp2_targets(metrics) if name.startswith("exp2") else []
     if not lines:
         return None

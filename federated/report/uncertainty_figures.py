@@ -48,8 +48,11 @@ def pooled_reliability(per_vehicle: dict, scenario: str, key: str = "one_step") 
             [sum(r["reliability"][p] * r["points"] for r in rows) / total for p in levels])
 
 
-def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step") -> bytes:
+def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step") -> bytes | None:
+    """One panel a scored scenario (None when nothing was scored: ``test = []``)."""
     scenarios = sorted({s for per_v in uncertainty.values() for per_s in per_v.values() for s in per_s})
+    if not scenarios:
+        return None
     fig, axes = plt.subplots(1, len(scenarios), figsize=(4.2 * len(scenarios), 4.2), squeeze=False)
     what = "recalibrated one-step intervals (training-file folds)" if key == RECAL else "one-step intervals"
     fig.suptitle(f"{experiment}: reliability of the {what}")
@@ -112,8 +115,12 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
 
 
 def render_all(data, uncertainty: dict, bands: dict, dynamic: bool) -> dict[str, bytes]:
-    """{``uncertainty/<name>.png``: PNG bytes}: the reliability diagram and a band figure per test scenario."""
-    out = {f"{FOLDER}/reliability.png": reliability_figure(data.experiment, uncertainty)}
+    """{``uncertainty/<name>.png``: PNG bytes}: the reliability diagram and a band figure per test
+    scenario; none without test scenarios."""
+    reliability = reliability_figure(data.experiment, uncertainty)
+    if reliability is None:
+        return {}
+    out = {f"{FOLDER}/reliability.png": reliability}
     if any(RECAL in r for per_v in uncertainty.values() for per_s in per_v.values() for r in per_s.values()):
         out[f"{FOLDER}/reliability_recalibrated.png"] = reliability_figure(data.experiment, uncertainty, RECAL)
     for s in sorted({s for per_v in bands.values() for per_s in per_v.values() for s in per_s}):
