@@ -159,7 +159,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
     if "fleet" in raw or "platoons" in raw:
         from sim.fleet import expand_fleet, parse_platoons
         if "fleet" in raw:
-            fleet = expand_fleet(r, r.table(raw, "fleet"), profiles, classes, vehicles, step_length)
+            fleet = expand_fleet(r, r.table(raw, "fleet"), profiles, classes, vehicles, step_length, test)
         platoons = parse_platoons(r, raw.get("platoons", {}), vehicles, classes)
     return ExperimentConfig(name=path.stem, path=path, seed=seed, step_length=step_length,
                             profiles=profiles, classes=classes, vehicles=vehicles, test=test,
@@ -221,8 +221,12 @@ def recorded_stem(path: Path) -> str:
 
 
 def _sim_part(raw: dict) -> dict:
-    """The tables that decide the datasets: everything but [model], [federated], [replay] and the description."""
-    return {k: v for k, v in raw.items() if k not in (*EXTRA_TABLES, "description")}
+    """The tables that decide the datasets: everything but [model], [federated], [replay], the description
+    and ``fleet.allow_large`` (a permission, not a parameter)."""
+    part = {k: v for k, v in raw.items() if k not in (*EXTRA_TABLES, "description")}
+    if isinstance(part.get("fleet"), dict) and "allow_large" in part["fleet"]:
+        part["fleet"] = {k: v for k, v in part["fleet"].items() if k != "allow_large"}
+    return part
 
 
 def _config_hash(raw: dict, profiles: dict[str, ProfileSpec], recorded: RecordedSpec | None = None) -> str:

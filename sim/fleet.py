@@ -19,6 +19,7 @@ needs a special case::
     [fleet.scenarios]
     train = { draw = 2, from = ["osc_small", "osc_large", "stopgo"] }   # or a list: all of them
     minutes = { uniform = [0.5, 10] }     # how much training data the vehicle has
+    # allow_large = true                  # under [fleet]: run a fleet above the work limits below
 
 Vehicle ``<family>-<i>`` (i from 0, zero-padded) gets a class of its own, named like it,
 drawn from a generator seeded by (fleet seed, crc32 of its name): a vehicle's draws do
@@ -35,6 +36,17 @@ whole seconds (≥ 1 s): the base profile cropped to S, or, if S is longer, repe
 back and forth (forward, reversed, forward, …, the turning sample not repeated) so
 the leader's speed stays continuous. Without ``minutes`` the scenarios are used as
 they are. Test scenarios (top-level ``test``) are the experiment's, for every vehicle.
+
+Work limits, checked before anything is drawn (drawing 10⁷ vehicles alone takes long and
+much memory): at most :data:`MAX_FLEET_VEHICLES` (10⁵) vehicles and an estimated
+:data:`MAX_FLEET_SAMPLES` (10⁹) simulated samples, the sum over (vehicle, scenario) pairs of
+the profile's samples: per fleet vehicle its training data (60·M/step_length for ``minutes``
+M, M at the distribution's centre: the mean of ``uniform``/``choice``, ``mu`` of ``normal``
+and exp(``mu``) of ``lognormal`` within min/max; without ``minutes`` ``draw`` times the mean
+of the pool's samples) plus every test scenario's samples, and the ``[vehicles]`` pairs as
+they are. Above either, ``fleet.size`` is a ConfigError stating the estimate;
+``fleet.allow_large = true`` runs it anyway (it is left out of ``sim_hash``: it changes no
+dataset). exp4's 240 vehicles are ~9·10⁵ samples.
 
 Platoons: ``[platoons.<name>] order = ["a", "b", "c"]`` puts vehicles a, b, c (any
 classes, Eq. 1-2 or native) behind one leader in that order for each scenario they
@@ -56,6 +68,8 @@ FAMILY_MODELS = ("linear_acc", "sumo")
 LINEAR_KEYS = ("k_s", "k_v", "k_a", "tau", "delta", "a_min", "a_max", "actuator_lag", "noise_gap", "noise_speed")
 DISTRIBUTIONS = ("uniform", "normal", "lognormal", "choice")
 REJECTION_TRIES = 10_000
+MAX_FLEET_VEHICLES = 100_000  # drawn vehicles without fleet.allow_large (exp4: 240)
+MAX_FLEET_SAMPLES = 10**9  # estimated simulated samples without fleet.allow_large (exp4: ~9e5)
 
 
 @dataclass(frozen=True)
@@ -139,6 +153,50 @@ def _counts(shares: list[float], size: int) -> list[int]:
     return counts
 
 
+def _centre(value: Any) -> float:
+    """A validated number or distribution (see :func:`_distribution`) at its centre, for the work estimate."""
+    if not isinstance(value, dict):
+        return float(value)
+    kind = next(k for k in value if k in DISTRIBUTIONS)
+    args = [float(a) for a in value[kind]]
+    if kind in ("uniform", "choice"):
+        return sum(args) / len(args)
+    centre = args[0] if kind == "normal" else math.exp(args[0])
+    return min(max(centre, float(value.get("min", -math.inf))), float(value.get("max", math.inf)))
+
+
+def _sci(x: float) -> str:
+    """2 significant digits, exponent without '+' or leading zeros: 3.8e10, 1e9, 5e2."""
+    mantissa, exponent = f"{x:.1e}".split("e")
+    return f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
+
+
+def _profile_samples(spec: ProfileSpec, step_length: float) -> int:
+    from sim.profiles import leader_speeds
+    if spec.duration is not None:
+        return max(2, round(spec.duration / step_length))
+    return len(leader_speeds(spec, step_length))  # a csv profile's whole span
+
+
+def estimated_samples(size: int, pool: list[str], draw_n: int, minutes: Any, profiles: dict, vehicles: dict,
+                      test: tuple[str, ...], step_length: float) -> float:
+    """Simulated samples of the config before its fleet is drawn: Σ over (vehicle, scenario) pairs of
+    the profile's samples, each fleet vehicle's training data taken at its expected size (module doc)."""
+    samples = {}
+
+    def of(name: str) -> int:
+        if name not in samples:
+            samples[name] = _profile_samples(profiles[name], step_length)
+        return samples[name]
+    test_samples = sum(of(s) for s in test)
+    if minutes is not None:
+        train = draw_n * max(1, round(60.0 * max(_centre(minutes), 0.0) / draw_n)) / step_length
+    else:
+        train = draw_n * sum(of(p) for p in pool) / len(pool)
+    listed = sum(of(s) for spec in vehicles.values() for s in dict.fromkeys((*spec.train, *test)))
+    return size * (train + test_samples) + listed
+
+
 def _vehicle_rng(seed: int, name: str) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(name.encode())]))
 
@@ -147,14 +205,19 @@ def _valid_name(name: str) -> bool:
     return "__" not in name and name.replace("_", "").replace("-", "").isalnum()
 
 
-def expand_fleet(r, raw: dict, profiles: dict, classes: dict, vehicles: dict, step_length: float) -> FleetInfo:
-    """Draw the fleet into ``classes``, ``vehicles`` and ``profiles`` (updated in place)."""
+def expand_fleet(r, raw: dict, profiles: dict, classes: dict, vehicles: dict, step_length: float,
+                 test: tuple[str, ...] = ()) -> FleetInfo:
+    """Draw the fleet into ``classes``, ``vehicles`` and ``profiles`` (updated in place), once its
+    estimated work is within the limits (``test``: the experiment's test scenarios)."""
     from sim.native import NATIVE_MODELS, parse_native_class
 
-    r.check_keys(raw, {"size", "seed", "families", "scenarios"}, "fleet")
+    r.check_keys(raw, {"size", "seed", "families", "scenarios", "allow_large"}, "fleet")
     size = raw.get("size")
     if isinstance(size, bool) or not isinstance(size, int) or size < 1:
         raise r.fail("fleet.size", f"must be an integer >= 1, got {size!r}")
+    allow_large = raw.get("allow_large", False)
+    if not isinstance(allow_large, bool):
+        raise r.fail("fleet.allow_large", f"must be true or false, got {allow_large!r}")
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise r.fail("fleet.seed", f"must be an integer >= 0, got {seed!r}")
@@ -213,6 +276,15 @@ def expand_fleet(r, raw: dict, profiles: dict, classes: dict, vehicles: dict, st
     if isinstance(draw_n, bool) or not isinstance(draw_n, int) or not 1 <= draw_n <= len(pool):
         raise r.fail("fleet.scenarios.train.draw", f"must be an integer in [1, {len(pool)}], got {draw_n!r}")
     minutes = _distribution(r, scen["minutes"], "fleet.scenarios.minutes") if "minutes" in scen else None
+    if not allow_large:
+        work = estimated_samples(size, pool, draw_n, scen.get("minutes"), profiles, vehicles, test, step_length)
+        anyway = "set fleet.allow_large = true to run it anyway"
+        if work > MAX_FLEET_SAMPLES:
+            raise r.fail("fleet.size", f"{size} vehicles would simulate ~{_sci(work)} samples, above the limit of "
+                         f"{_sci(MAX_FLEET_SAMPLES)} ({anyway})")
+        if size > MAX_FLEET_VEHICLES:
+            raise r.fail("fleet.size", f"{size} vehicles, above the limit of {MAX_FLEET_VEHICLES} vehicles "
+                         f"(~{_sci(work)} samples; {anyway})")
 
     counts = _counts([s[1] for s in specs], size)
     width = max(3, len(str(max(counts) - 1 if max(counts) else 0)))

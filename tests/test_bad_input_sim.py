@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import shutil
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,32 @@ TEXT = SMOKE.read_text()
 CRUISE = '[profiles.cruise]\nkind = "cruise"\nspeed = 10.0\nduration = 3.0'
 A1 = '[vehicles.a1]\nclass = "acc"\ntrain = ["cruise", "brake"]'
 GENERATE = ["-m", "sim", "generate"]
+
+
+# a sampled fleet on the smoke profiles, one minute of training data a vehicle (600 samples + the 75 of wave)
+FLEET = """
+[fleet]
+size = {size}
+[fleet.families.law]
+share = 1.0
+k_s = 0.3
+k_v = 0.6
+k_a = 0.0
+tau = { uniform = [1.2, 1.6] }
+delta = 5.0
+a_min = -4.0
+a_max = 2.5
+[fleet.scenarios]
+train = ["cruise"]
+minutes = 1.0
+"""
+HUGE_FLEET = ("fleet.size: 10000000 vehicles would simulate ~6.8e9 samples, above the limit of 1e9 "
+              "(set fleet.allow_large = true to run it anyway)")
+
+
+def fleet(size: int, extra: str = ""):
+    """The smoke config with a fleet of ``size`` vehicles appended (``extra``: more [fleet] keys)."""
+    return lambda text: text + FLEET.replace("{size}", str(size)).replace("[fleet]\n", "[fleet]\n" + extra, 1)
 
 
 def sub(*pairs: str):
@@ -136,6 +163,11 @@ CONFIG_CASES = [
     ("test_not_list", sub('test = ["wave"]', 'test = "wave"'), ["test", "list"]),
     ("description_not_string", lambda t: "description = 3\n" + t, ["description", "string"]),
     ("model_not_table", lambda t: "model = 3\n" + t, ["model", "table"]),
+    # the work of a fleet is estimated before it is drawn (10^7 vehicles alone would take an hour to draw)
+    ("fleet_too_much_work", fleet(10_000_000), [HUGE_FLEET]),
+    ("fleet_too_many_vehicles", fleet(200_000), ["fleet.size: 200000 vehicles, above the limit of 100000 vehicles",
+                                                 "samples", "fleet.allow_large = true"]),
+    ("fleet_allow_large_not_bool", fleet(10, "allow_large = 1\n"), ["fleet.allow_large", "true or false"]),
 ]
 
 LEADER_OK = "time,speed\n0,10\n1,10\n2,10\n3,10\n"
@@ -236,6 +268,17 @@ def test_bad_config_process(earlier, name, transform, names):
     root, env, results, before = earlier
     config = write_case(root, "process_" + name, transform)
     check_failure(run_cli([*GENERATE, config], env=env), 2, [config, *names], before=before, results=results)
+
+
+def test_huge_fleet_refused_before_it_is_drawn(earlier):
+    """`[fleet] size = 10000000`: exit 2 at once (the whole process in seconds), one line with the estimate."""
+    root, env, results, before = earlier
+    config = write_case(root, "process_huge_fleet", fleet(10_000_000))
+    start = time.monotonic()
+    outcome = run_cli([*GENERATE, config], env=env, timeout=60)
+    elapsed = time.monotonic() - start
+    check_failure(outcome, 2, [f"{config}: {HUGE_FLEET}"], before=before, results=results)
+    assert elapsed < 20, f"{elapsed:.1f} s: was the fleet drawn?"
 
 
 def test_read_only_experiment_folder(earlier):

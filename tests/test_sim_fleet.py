@@ -11,6 +11,7 @@ from sim.config import ConfigError, VehicleClass, load_config
 from sim.fleet import RepeatProfile
 from sim.native import NativeClass
 from sim.profiles import leader_speeds
+from conftest import REPO
 
 FLEET = """
 seed = 1
@@ -167,3 +168,38 @@ def test_bad_fleet_is_a_config_error_naming_the_key(write_config, old, new, key,
     assert text != FLEET.replace("{size}", "10") or old == "size = {size}"
     with pytest.raises(ConfigError, match=rf"exp.toml: {key}: .*{words}|exp.toml: {key}: {words}"):
         load_config(write_config(text))
+
+
+def _simulated_samples(exp) -> int:
+    """Σ over the config's (vehicle, scenario) pairs of the profile's samples, after the draw."""
+    return sum(leader_speeds(exp.profiles[s], exp.step_length).size
+               for spec in exp.vehicles.values() for s in dict.fromkeys((*spec.train, *exp.test)))
+
+
+def test_work_limit_refuses_before_the_draw_and_allow_large_opts_out(write_config, monkeypatch):
+    """Above the cap a ConfigError names fleet.size and the estimate; fleet.allow_large = true draws it
+    anyway and changes no dataset (left out of sim_hash)."""
+    import sim.fleet
+    text = FLEET.replace("{size}", "40")
+    small = load_config(write_config(text))
+    estimate = sim.fleet.estimated_samples(40, ["wave", "brake", "cruise"], 2, {"uniform": [0.1, 0.4]}, small.profiles,
+                                           {}, ("wave",), small.step_length)
+    exact = _simulated_samples(small)
+    assert 0.8 < estimate / exact < 1.25  # minutes at the centre of its distribution
+    monkeypatch.setattr(sim.fleet, "MAX_FLEET_SAMPLES", int(estimate) - 1)
+    drawn = []
+    monkeypatch.setattr(sim.fleet, "_vehicle_rng", lambda *a: drawn.append(a) or np.random.default_rng(0))
+    with pytest.raises(ConfigError, match=rf"exp.toml: fleet.size: 40 vehicles would simulate ~{sim.fleet._sci(estimate)} "
+                                          r"samples, above the limit of .*set fleet.allow_large = true"):
+        load_config(write_config(text))
+    assert drawn == []  # refused before any vehicle was drawn
+    monkeypatch.undo()
+    allowed = load_config(write_config(text.replace("[fleet]\n", "[fleet]\nallow_large = true\n")))
+    assert allowed.vehicles == small.vehicles and allowed.sim_hash == small.sim_hash
+
+
+def test_shipped_fleet_is_far_below_the_work_limits():
+    import sim.fleet
+    exp = load_config(REPO / "scenarios" / "exp4_fleet.toml")
+    assert len(exp.vehicles) * 100 < sim.fleet.MAX_FLEET_VEHICLES
+    assert _simulated_samples(exp) * 100 < sim.fleet.MAX_FLEET_SAMPLES
