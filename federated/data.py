@@ -74,6 +74,11 @@ class ExperimentData:
     manifest: dict
     vehicles: dict[str, VehicleData]
 
+    @property
+    def has_test(self) -> bool:
+        """Whether any vehicle has a test trajectory (``test = []``: nothing to score)."""
+        return any(vd.test for vd in self.vehicles.values())
+
 
 def from_simulation(traj, scenario: str = "") -> Trajectory:
     """A dataset :class:`Trajectory` from a ``sim.engine.Trajectory`` of one follower held in memory

@@ -137,11 +137,11 @@ CONFIG_CASES = [
     ("stale_vehicle_retrained_on", "train", sub('train = ["brake"]', 'train = ["cruise"]'),
      ["manifest.json", "vehicles.p1 changed", "make scenarios"]),
     ("replay_after_federated_changed", "replay", add("[federated]\nlr = 0.1"),
-     ["models/", "[model]/[federated]", "federated.lr changed", "make train CONFIG="]),
+     ["models/local/a1.pt", "[model]/[federated]", "federated.lr changed", "make train CONFIG="]),
     ("replay_after_model_changed", "replay", add("[model]\ncond_cap = 100"),
-     ["models/", "model.cond_cap changed", "make train CONFIG="]),
+     ["models/local/a1.pt", "model.cond_cap changed", "make train CONFIG="]),
     ("replay_after_sim_changed", "replay", sub("K = [10.0, 0.01, -0.01]", "K = [9.0, 0.01, -0.01]"),
-     ["models/", "simulation part", "make scenarios CONFIG=", "make train CONFIG="]),
+     ["models/local/a1.pt", "simulation part", "make scenarios CONFIG=", "make train CONFIG="]),
 ]
 
 
@@ -151,6 +151,71 @@ def test_bad_config(earlier, name, command, transform, names):
     config = write_case(root, name, transform)
     outcome = run_inprocess(federated_main, [command, str(config)])
     check_failure(outcome, 2, [config, *names], before=before, results=results)
+
+
+# A [recorded] experiment (two OpenACC excerpts, one cheap method): trains in ~10 s.
+OPENACC = REPO / "tests" / "data" / "openacc"
+RECORDED = f"""\
+seed = 3
+step_length = 0.1
+
+[recorded]
+format = "openacc"
+train = ["{OPENACC / 'mixed_dynamic_part7_excerpt.csv.gz'}"]
+test = ["{OPENACC / 'short_setting_dynamic_part26_excerpt.csv.gz'}"]
+vehicles = ["TESLA_MODELS", "TOYOTA_RAV4"]
+
+[model]
+preset = "dynamic"
+inputs = ["gap", "dv", "speed", "leader_accel", "accel"]
+methods = ["local"]
+cond_cap = 32
+calibration_starts = 1
+residual_scales = [0.0]
+
+[federated]
+rounds = 1
+local_steps = 2
+"""
+
+
+@pytest.fixture(scope="module")
+def recorded_workspace(tmp_path_factory):
+    """(root, env, results) after one generate + train of the small [recorded] experiment ``rec``."""
+    root = tmp_path_factory.mktemp("badinput_recorded")
+    config = root / "rec.toml"
+    config.write_text(RECORDED)
+    env = {"DRIVEFED_RESULTS": str(root / "results"), "DRIVEFED_CACHE": str(root / "cache")}
+    for args in (["-m", "sim", "generate", config], ["-m", "federated", "train", config]):
+        done = run_cli(args, env=env, timeout=600)
+        assert done.code == 0, done.stderr[-3000:]
+    return root, env, root / "results"
+
+
+# the config changed after `train`: every model file records the sim_hash and model_hash it was trained under
+STALE_RECORDED_CASES = [
+    ("recorded_model_changed", sub("cond_cap = 32", "cond_cap = 33"),
+     ["[model]/[federated]", "model.cond_cap changed", "make train CONFIG="]),
+    ("recorded_prior_changed", sub("residual_scales = [0.0]", "residual_scales = [0.0, 0.5]"),
+     ["[model]/[federated]", "model.residual_scales changed", "make train CONFIG="]),
+    ("recorded_federated_changed", add("lr = 0.1"), ["federated.lr changed", "make train CONFIG="]),
+    ("recorded_sim_changed", sub("seed = 3", "seed = 4"),
+     ["simulation part", "make scenarios CONFIG=", "make train CONFIG="]),
+]
+
+
+@pytest.mark.parametrize("name, transform, names", STALE_RECORDED_CASES, ids=[c[0] for c in STALE_RECORDED_CASES])
+def test_replay_of_recorded_refuses_stale_models(recorded_workspace, monkeypatch, name, transform, names):
+    """A [recorded] experiment's models (calibrated, kind linear_acc, first) are refused as stale."""
+    root, env, results = recorded_workspace
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    config = case_dir(root, name) / "rec.toml"
+    config.write_text(transform(RECORDED))
+    before = snapshot(results)
+    outcome = run_inprocess(federated_main, ["replay", str(config)])
+    model = results / "rec" / "models" / "calibrated" / "TESLA_MODELS.pt"
+    check_failure(outcome, 2, [model, config, *names], before=before, results=results)
 
 
 def _payload(path: Path) -> dict:
@@ -277,6 +342,45 @@ def test_nothing_to_replay(earlier, capsys):
     assert outcome.code == 0 and not outcome.stderr.strip(), outcome.stderr
     assert "nothing to replay" in outcome.stdout and str(config) in outcome.stdout
     assert snapshot(results) == before
+
+
+NO_TEST = {
+    # the smoke config without test scenarios, every stage that scores: sharing, personalization, a privacy sweep
+    "simulated": (lambda: sub('test = ["wave"]', "test = []")(TEXT) + '\n[model]\nmethods = ["local", "federated", '
+                  '"personalized"]\n[federated]\nrounds = 1\nlocal_steps = 2\npersonalization_steps = 2\n'
+                  "privacy_sweep = {noise_multipliers = [1.0], repeats = 1}\n", ["local", "federated", "personalized"],
+                  ["a1", "p1"]),
+    # the [recorded] experiment without test files
+    "recorded": (lambda: sub('test = ["', '# test = ["', 'methods = ["local"]', 'methods = ["local", "federated"]')(
+        RECORDED) + 'privacy_sweep = {noise_multipliers = [1.0], repeats = 1, methods = ["federated"]}\n',
+                 ["calibrated", "local", "federated"], ["TESLA_MODELS", "TOYOTA_RAV4"]),
+}
+
+
+@pytest.mark.parametrize("kind", list(NO_TEST))
+def test_nothing_to_score(tmp_path, kind):
+    """``test = []``: `train` trains every model, scores nothing, says so in one stdout line and in report.md; exit 0."""
+    text, methods, vehicles = NO_TEST[kind]
+    config = tmp_path / "notest.toml"
+    config.write_text(text())
+    env = {"DRIVEFED_RESULTS": str(tmp_path / "results"), "DRIVEFED_CACHE": str(tmp_path / "cache")}
+    assert run_cli(["-m", "sim", "generate", config], env=env).code == 0
+    done = run_cli(["-m", "federated", "train", config], env=env)
+    assert done.code == 0 and "Traceback" not in done.stderr and "error:" not in done.stderr, done.stderr[-3000:]
+    exp = tmp_path / "results" / "notest"
+    assert done.stdout.splitlines() == [f"notest: no test scenarios: models trained, nothing scored "
+                                        f"(wrote {exp}/metrics.json, report.md, figures/, models/)"]
+    assert sorted(p.name for p in (exp / "models").iterdir()) == sorted(methods)
+    for method in methods:
+        assert sorted(p.name for p in (exp / "models" / method).iterdir()) == [f"{v}.pt" for v in vehicles]
+    metrics = json.loads((exp / "metrics.json").read_text())
+    assert metrics["rmse"] == {} and metrics["uncertainty"] == {}
+    assert metrics["privacy"]["sweep"] == {"skipped": "no test scenarios: nothing to score, no private model trained"}
+    report = (exp / "report.md").read_text()
+    assert "No test scenarios (`test = []`): the models were trained, nothing was scored." in report
+    assert "Privacy sweep: skipped (no test scenarios" in report
+    assert "## Predictive uncertainty" not in report and "## Targets" not in report
+    assert not (exp / "figures" / "uncertainty").exists()
 
 
 # --- real processes: disks and signals --------------------------------------------------
