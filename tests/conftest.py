@@ -1,6 +1,10 @@
-"""Shared fixtures: results/cache folders in tmp, config writing, the paper's classes."""
+"""Shared fixtures: results/cache folders in tmp, config writing, the paper's classes, the smoke
+experiment's datasets generated once for the whole session."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import textwrap
 from pathlib import Path
 
@@ -11,6 +15,7 @@ from sim.config import VehicleClass
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIOS = REPO / "scenarios"
+SMOKE = SCENARIOS / "smoke" / "smoke.toml"
 
 AGGRESSIVE = VehicleClass(name="aggressive", K=(0.01, 10.0, -0.01), tau=0.5, delta=5.0, a_min=-5.0, a_max=3.0)
 PASSIVE = VehicleClass(name="passive", K=(10.0, 0.01, -0.01), tau=2.5, delta=7.0, a_min=-5.0, a_max=3.0)
@@ -42,3 +47,16 @@ def write_config(tmp_path):
         path.write_text(textwrap.dedent(text))
         return path
     return write
+
+
+@pytest.fixture(scope="session")
+def smoke_data(tmp_path_factory) -> Path:
+    """A results root holding ``smoke/data/``: the smoke config's datasets, generated once a session
+    by ``python -m sim generate`` (real SUMO). Read-only for its users: a test that changes data
+    copies ``smoke/data`` into its own folder first."""
+    root = tmp_path_factory.mktemp("smoke_results")
+    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(SMOKE)], cwd=REPO, capture_output=True,
+                          text=True, timeout=300, env={**os.environ, "DRIVEFED_RESULTS": str(root)})
+    assert proc.returncode == 0, proc.stderr
+    assert (root / "smoke" / "data" / "manifest.json").is_file()
+    return root

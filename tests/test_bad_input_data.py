@@ -11,19 +11,16 @@ from pathlib import Path
 
 import pytest
 
-from badinput import REPO, snapshot
+from badinput import snapshot
 from federated.data import DataError, load_experiment
-from sim.config import load_config
-from sim.generate import generate
 
 CSV = "a1__cruise.csv"
 
 
-@pytest.fixture(scope="module")
-def smoke_data(tmp_path_factory) -> Path:
-    """The smoke experiment's data folder, generated once."""
-    root = tmp_path_factory.mktemp("smoke_data")
-    return generate(load_config(REPO / "scenarios" / "smoke" / "smoke.toml"), out_root=root)
+@pytest.fixture
+def smoke_folder(smoke_data) -> Path:
+    """The smoke experiment's data folder (the session's, never written: tests copy it)."""
+    return smoke_data / "smoke" / "data"
 
 
 def manifest(edit):
@@ -116,9 +113,9 @@ CASES = [
 
 
 @pytest.mark.parametrize("name, mutate, names, file", CASES, ids=[c[0] for c in CASES])
-def test_bad_data(smoke_data, tmp_path, name, mutate, names, file):
+def test_bad_data(smoke_folder, tmp_path, name, mutate, names, file):
     folder = tmp_path / "data"
-    shutil.copytree(smoke_data, folder)
+    shutil.copytree(smoke_folder, folder)
     mutate(folder)
     before = snapshot(folder)
     with pytest.raises(DataError) as caught:
@@ -130,12 +127,12 @@ def test_bad_data(smoke_data, tmp_path, name, mutate, names, file):
     assert snapshot(folder) == before
 
 
-def test_utf8_bom_is_accepted(smoke_data, tmp_path):
+def test_utf8_bom_is_accepted(smoke_folder, tmp_path):
     """Excel writes a BOM before the header: a dataset and a manifest with one read as without."""
     folder = tmp_path / "data"
-    shutil.copytree(smoke_data, folder)
+    shutil.copytree(smoke_folder, folder)
     for name in (CSV, "manifest.json"):
         (folder / name).write_bytes(b"\xef\xbb\xbf" + (folder / name).read_bytes())
-    plain = load_experiment(smoke_data, "smoke")
+    plain = load_experiment(smoke_folder, "smoke")
     with_bom = load_experiment(folder, "smoke")
     assert (with_bom.vehicles["a1"].train["cruise"].speed == plain.vehicles["a1"].train["cruise"].speed).all()

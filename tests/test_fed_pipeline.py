@@ -21,18 +21,6 @@ REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
 
 
-@pytest.fixture(scope="session")
-def smoke_data(tmp_path_factory) -> Path:
-    """The smoke config's datasets, generated once by `python -m sim generate` (real SUMO)."""
-    root = tmp_path_factory.mktemp("fed_results")
-    env = {**os.environ, "DRIVEFED_RESULTS": str(root)}
-    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(SMOKE)], env=env, cwd=REPO,
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    assert (root / "smoke" / "data" / "manifest.json").is_file()
-    return root
-
-
 def _fresh_results(smoke_data: Path, tmp_path: Path) -> Path:
     root = tmp_path / "results"
     shutil.copytree(smoke_data / "smoke" / "data", root / "smoke" / "data")

@@ -11,15 +11,12 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 import federated.federation.flower.runner as flower_runner
@@ -66,15 +63,6 @@ class KillOneNode:
 
         threading.Thread(target=watch, daemon=True).start()
         return connection
-
-
-@pytest.fixture(scope="module")
-def smoke_data(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("kill_results")
-    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(SMOKE)], cwd=REPO, capture_output=True,
-                          text=True, timeout=300, env={**os.environ, "DRIVEFED_RESULTS": str(root)})
-    assert proc.returncode == 0, proc.stderr
-    return root
 
 
 def test_killed_supernode_leaves_the_round_to_the_others(smoke_data, tmp_path, monkeypatch):

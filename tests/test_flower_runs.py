@@ -52,16 +52,6 @@ def results_at(root: Path):
             os.environ["DRIVEFED_RESULTS"] = old
 
 
-@pytest.fixture(scope="module")
-def smoke_data(tmp_path_factory) -> Path:
-    """The smoke config's datasets, generated once by `python -m sim generate` (real SUMO)."""
-    root = tmp_path_factory.mktemp("flower_results")
-    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(SMOKE)], cwd=REPO, capture_output=True,
-                          text=True, timeout=300, env={**os.environ, "DRIVEFED_RESULTS": str(root)})
-    assert proc.returncode == 0, proc.stderr
-    return root
-
-
 def fleet(mean: str):
     """The pipeline's clients, template and strategy for the smoke config (in-process view)."""
     torch.set_num_threads(1)

@@ -29,8 +29,8 @@ from federated.federation.flower.processes import ProcessSet, free_ports, pids_w
 from federated.federation.inprocess import run_inprocess
 from federated.pipelines.privacy_sweep import _family_models
 from test_flower_cli import _cli
-from test_flower_runs import (  # noqa: F401 (smoke_data is a fixture)
-    SMOKE, assert_no_flower_processes_left, assert_params_close, fleet, own_data_only, results_at, smoke_data)
+from test_flower_runs import (
+    SMOKE, assert_no_flower_processes_left, assert_params_close, fleet, own_data_only, results_at)
 
 REFUSED_WITHIN = 60.0  # s for a refused SuperNode to give up and exit
 
