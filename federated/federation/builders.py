@@ -17,6 +17,8 @@ from federated.federation.strategy import FedAvg
 from federated.model.driver_model import GPDriverModel
 from federated.model.features import FeatureSpec, stacked_pairs
 from federated.model.gp import GPSpec
+from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.physics_model import PhysicsDriverModel, calibrate_model
 from federated.model.training import SGDSettings
 
 
@@ -41,6 +43,20 @@ def make_template(setup: TrainSetup, mean: str) -> GPDriverModel:
     return GPDriverModel(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features)
 
 
+def calibrate_vehicle(setup: TrainSetup, vehicle: str, data: VehicleData, step_length: float) -> PhysicsDriverModel:
+    """A car's Eq. 1-2 law fitted on its own training segments only (``[model]`` calibration settings)."""
+    prior = setup.prior
+    return calibrate_model(vehicle, [data.train[k] for k in sorted(data.train)], step_length,
+                           lag=prior.calibration_lag, starts=prior.calibration_starts, seed=setup.experiment.seed)
+
+
+def physics_template(setup: TrainSetup, mean: str, law: PhysicsDriverModel | None, step_length: float) -> PhysicsMeanGP:
+    """A car's GP on the residual of its own law (``law`` None: no law, a plain GP in that class); the
+    shared record is the residual GP's, the same layout for every car."""
+    return PhysicsMeanGP(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features,
+                         None if law is None else law.vehicle_class, step_length)
+
+
 def make_strategy(template: GPDriverModel, fed: FederatedConfig, fleet_size: int | None = None) -> FedAvg:
     """FedAvg, or with ``[federated] dp`` the private :class:`DPFedAvg` over a fleet of ``fleet_size`` (n of 1/n)."""
     if fed.dp is None:
@@ -56,9 +72,17 @@ def make_client(config_path: Path, vehicle: str, mean: str = "zero", results_roo
     """One vehicle's client from its config, reading only that vehicle's datasets (a node's view).
 
     ``results_root``: where the node keeps ``<experiment>/data`` (default :func:`sim.recorder.results_dir`).
+    A ``[recorded]`` experiment: the node first fits its car's law on its own training files
+    (:func:`calibrate_vehicle`, as the coordinator does in-process; ``prior = "none"``: no law), and
+    the client trains the GP on that law's residual; the law never leaves the car.
     """
     setup = load_setup(config_path)
     data_dir = setup.data_dir if results_root is None else Path(results_root) / setup.experiment.name / "data"
     data = load_experiment(data_dir, setup.experiment.name, vehicles={vehicle})
-    z, t = vehicle_arrays(setup.features, data.vehicles[vehicle])
+    own = data.vehicles[vehicle]
+    z, t = vehicle_arrays(setup.features, own)
+    if setup.prior is not None:  # a [recorded] experiment: the model class its pipeline trains
+        law = calibrate_vehicle(setup, vehicle, own, data.step_length) if setup.prior.prior == "calibrated" else None
+        return VehicleClient(vehicle, physics_template(setup, mean, law, data.step_length), z, t,
+                             client_settings(setup.fed))
     return VehicleClient(vehicle, make_template(setup, mean), z, t, client_settings(setup.fed))

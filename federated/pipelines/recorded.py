@@ -33,17 +33,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.config import ConfigError
 from sim.stability import class_stability
 
 from federated.config import METHOD_FAMILIES, TrainSetup
 from federated.data import ExperimentData
-from federated.federation.builders import client_settings, vehicle_arrays
+from federated.federation.builders import calibrate_vehicle, client_settings, physics_template, vehicle_arrays
 from federated.federation.client import VehicleClient
 from federated.federation.runners import run_federation
 from federated.model.gp import GPSpec
 from federated.model.physics_mean import PhysicsMeanGP
-from federated.model.physics_model import PhysicsDriverModel, calibrate_model
+from federated.model.physics_model import PhysicsDriverModel
 from federated.model.recorded_scoring import WINDOW, score_files, window_scores
 from federated.model import fleet_law, recalibration, residual_scale
 from federated.model.uncertainty import score_recorded
@@ -77,19 +76,13 @@ class RecordedOutcome:
 
 
 def calibrate_cars(setup: TrainSetup, data: ExperimentData) -> dict[str, PhysicsDriverModel]:
-    """car → its calibrated law, fitted on its training trajectories only."""
-    prior = setup.prior
-    return {car: calibrate_model(car, [vd.train[k] for k in sorted(vd.train)], data.step_length,
-                                 lag=prior.calibration_lag, starts=prior.calibration_starts, seed=setup.experiment.seed)
-            for car, vd in data.vehicles.items()}
+    """car → its calibrated law, fitted on its training trajectories only (what each Flower node fits)."""
+    return {car: calibrate_vehicle(setup, car, vd, data.step_length) for car, vd in data.vehicles.items()}
 
 
 def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, PhysicsDriverModel | None]) -> RecordedOutcome:
     """The GP methods on the residual of each car's law (a law None: the plain GP; see the module docstring)."""
     fed = setup.fed
-    if fed.runner != "inprocess":
-        raise ConfigError(f"{setup.experiment.path}: federated.runner: the calibrated prior runs in-process only "
-                          f"(each Flower node would need its own law), got {fed.runner!r}")
     out = RecordedOutcome()
     dt = data.step_length
     arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
@@ -120,7 +113,11 @@ def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, Physi
             out.histories[name] = [h.to_dict() for h in result.history]
             out.models[name] = {c.vehicle: c.conditioned(result.params) for c in clients}
             if "personalized" in family:
-                out.models[family["personalized"]] = {c.vehicle: c.personalize(result.params) for c in clients}
+                # On Flower each node personalizes on its own data and returns θ_personal (as train.py)
+                done = getattr(result, "personalized", None) or {}
+                out.models[family["personalized"]] = {
+                    c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else c.personalize(result.params)
+                    for c in clients}
     return out
 
 
@@ -130,11 +127,9 @@ def physics_clients(setup: TrainSetup, arrays: dict, laws: dict[str, PhysicsDriv
     The federation of one GP mean family, as :mod:`federated.pipelines.privacy_sweep` takes it
     (``build``); the template is the first car's (the shared record is the same for every car)."""
     settings = client_settings(setup.fed)
-    law = {v: None if laws[v] is None else laws[v].vehicle_class for v in arrays}
 
     def build(mean: str):
-        spec = GPSpec(setup.features.dim, mean, setup.model.cond_cap)
-        clients = [VehicleClient(v, PhysicsMeanGP(spec, setup.features, law[v], dt), z, t, settings)
+        clients = [VehicleClient(v, physics_template(setup, mean, laws[v], dt), z, t, settings)
                    for v, (z, t) in arrays.items()]
         return clients[0].model, clients
     return build

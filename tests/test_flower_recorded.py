@@ -1,0 +1,96 @@
+"""A ``[recorded]`` experiment on Flower equals it in-process: every node fits its own car's Eq. 1-2
+law on its own training files (``builders.make_client``), trains the GP on that law's residual and
+personalizes it there; only the residual GP's shared record travels.
+
+The OpenACC excerpts of tests/data/openacc (recorded_smoke.toml without its privacy sweep), trained
+by ``python -m federated train`` in-process (a subprocess) and with ``runner="flower"`` (Flower's
+simulation engine, real processes) side by side.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import federated.federation.flower.runner as flower_runner
+from federated.federation.inprocess import run_inprocess
+from federated.model.physics_mean import PhysicsMeanGP
+from federated.pipelines.train import train_main
+from test_flower_runs import assert_params_close, results_at
+
+REPO = Path(__file__).resolve().parents[1]
+SOURCE = REPO / "tests" / "data" / "openacc" / "recorded_smoke.toml"
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """(metrics.json text by runner, the recorded Flower calls)."""
+    root = tmp_path_factory.mktemp("flower_recorded")
+    text = SOURCE.read_text()
+    text = re.sub(r"^privacy_sweep = .*$", "", text, flags=re.M)  # its retraining is not what is compared here
+    for name in re.findall(r'"(\w+_excerpt\.csv\.gz)"', text):  # the excerpts, where the config now lives
+        text = text.replace(f'"{name}"', f'"{SOURCE.parent / name}"')
+    config = root / "recorded_flower.toml"
+    config.write_text(text)
+    roots = {runner: root / runner for runner in ("inprocess", "flower")}
+    env = {**os.environ, "DRIVEFED_RESULTS": str(roots["inprocess"])}
+    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(config)], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    (roots["flower"] / config.stem).mkdir(parents=True)
+    os.symlink(roots["inprocess"] / config.stem / "data", roots["flower"] / config.stem / "data")
+
+    calls = []
+    real_run_flower = flower_runner.run_flower
+
+    def recording_run_flower(clients, initial_params, strategy, rounds, **kwargs):
+        work = tmp_path_factory.mktemp(f"flower_work_{kwargs.get('mean')}")
+        result = real_run_flower(clients, initial_params, strategy, rounds, work_dir=work, **kwargs)
+        calls.append({"clients": clients, "initial": initial_params, "strategy": strategy, "rounds": rounds,
+                      "mean": kwargs.get("mean"), "result": result})
+        return result
+
+    inprocess = subprocess.Popen([sys.executable, "-m", "federated", "train", str(config)], cwd=REPO, env=env,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        flower_runner.run_flower = recording_run_flower
+        with results_at(roots["flower"]):
+            assert train_main([config], runner="flower") == 0
+    finally:
+        flower_runner.run_flower = real_run_flower
+        _, err = inprocess.communicate(timeout=600)
+    assert inprocess.returncode == 0, err[-2000:]
+    return {runner: (r / config.stem / "metrics.json").read_text() for runner, r in roots.items()}, calls
+
+
+def test_recorded_train_on_flower_reproduces_the_inprocess_metrics(trained):
+    metrics, calls = trained
+    assert {c["mean"] for c in calls} == {"zero", "linear"}  # federated and federated_mean ran on Flower
+    inprocess, on_flower = json.loads(metrics["inprocess"]), json.loads(metrics["flower"])
+    assert inprocess["settings"]["federated"].pop("runner") == "inprocess"
+    assert on_flower["settings"]["federated"].pop("runner") == "flower"
+    assert on_flower == inprocess  # every score, θ̂, c_r, round record (metrics.json keeps 6 digits)
+
+
+def test_recorded_rounds_and_personalization_match_inprocess_on_every_node(trained):
+    _, calls = trained
+    for call in calls:
+        assert all(isinstance(c.model, PhysicsMeanGP) and c.model.law is not None for c in call["clients"])
+        seen = []
+        reference = run_inprocess(call["clients"], call["initial"], call["strategy"], call["rounds"], progress=False,
+                                  on_round=lambda r, p: seen.append(p))
+        result = call["result"]
+        assert len(result.round_params) == len(seen) == call["rounds"]
+        for ours, theirs in zip(seen, result.round_params):
+            assert_params_close(ours, theirs)
+        assert_params_close(reference.params, result.params)
+        assert set(result.personalized) == {c.vehicle for c in call["clients"]}
+        for client in call["clients"]:  # the node personalized the residual GP of its own law
+            assert_params_close(client.personalize(result.params).get_shared(), result.personalized[client.vehicle])
+        assert not np.array_equal(result.params["log_lengthscale"], call["initial"]["log_lengthscale"])
