@@ -27,6 +27,16 @@ def test_a_bad_config_exits_2_naming_the_file_and_key(tmp_path):
     assert f"{bad}: federated.rounds: must be an integer >= 1" in done.stderr
 
 
+def test_a_recorded_experiment_is_sent_to_make_train(tmp_path):
+    """The coordinator of `flower run` reads no datasets, so it cannot know a [recorded] experiment's cars."""
+    config = REPO / "tests" / "data" / "openacc" / "recorded_smoke.toml"
+    done = _cli("run", str(config), results=tmp_path / "results", timeout=120)
+    assert done.returncode == 2
+    assert done.stderr.startswith("error: ") and len(done.stderr.strip().splitlines()) == 1
+    assert f"run `make train CONFIG={config} RUNNER=flower`" in done.stderr
+    assert not (tmp_path / "results").exists()
+
+
 def test_vehicles_without_data_fail_the_run_with_the_missing_file(tmp_path):
     """Nothing generated: every node fails to load its data; the run stops, names the
     file, writes no result and leaves no Flower process behind."""
