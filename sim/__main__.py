@@ -1,5 +1,4 @@
-"""Command line: ``python -m sim generate CONFIG...``, ``python -m sim watch CONFIG VEHICLE SCENARIO``
-and ``python -m sim calibrate CONFIG`` (the calibrated Eq. 1-2 baseline of a [recorded] experiment).
+"""Command line: ``python -m sim generate CONFIG...`` and ``python -m sim watch CONFIG VEHICLE SCENARIO``.
 
 ``generate`` validates every config (builds every leader profile, imports every
 ``[recorded]`` file) before it runs SUMO, then writes ``$DRIVEFED_RESULTS/<experiment>/data/``
@@ -114,36 +113,6 @@ def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
     return 0
 
 
-def cmd_calibrate(path: Path, lag: bool, fit_on: float, gap_weight: float, starts: int) -> int:
-    """Calibrate Eq. 1-2 per car of a [recorded] experiment, print the table, write calibration.json."""
-    from sim.calibrated import Variant, calibrate_experiment, write_calibration
-    from sim.recorded import load_recorded
-
-    try:
-        cfg = load_config(path)
-        if cfg.recorded is None:
-            raise ConfigError(f"{path}: recorded: missing (calibrate needs an experiment on recorded data)")
-        imp = load_recorded(cfg)
-    except ConfigError as exc:
-        return _fail(str(exc), 2)
-    report = calibrate_experiment(cfg, Variant(lag=lag, fit_on=fit_on, gap_weight=gap_weight), imp, starts=starts)
-    print(f"{'car':16} {'k_s':>7} {'k_v':>7} {'tau':>6} {'delta':>6} {'tau_a':>6} {'peak':>6} "
-          f"{'v whole':>8} {'g whole':>8} {'v 60s':>7} {'g 60s':>7} crashes")
-    for car, c in report["cars"].items():
-        f = c["fit"]
-        test = c["test"].values()
-        n = {k: sum(s[k]["samples"] for s in test) or 1 for k in ("whole", "windows")}
-        rm = {(k, m): (sum(s[k][m] ** 2 * s[k]["samples"] for s in test) / n[k]) ** 0.5
-              for k in ("whole", "windows") for m in ("speed_rmse", "gap_rmse")}
-        crashes = sum(s["windows"]["crashes"] + s["whole"]["crashes"] for s in test)
-        print(f"{car:16} {f['K'][0]:7.4f} {f['K'][1]:7.4f} {f['tau']:6.3f} {f['delta']:6.2f} {f['actuator_lag']:6.3f} "
-              f"{c['analytic']['peak_gain']:6.3f} {rm['whole', 'speed_rmse']:8.3f} {rm['whole', 'gap_rmse']:8.2f} "
-              f"{rm['windows', 'speed_rmse']:7.3f} {rm['windows', 'gap_rmse']:7.2f} {crashes}")
-    print("median over cars:", {k: round(v, 3) for k, v in report["median_over_cars"].items() if v is not None})
-    print(f"wrote {write_calibration(cfg, report)}")
-    return 0
-
-
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the command; interrupts end in one line and exit 130 / 143."""
     return run_main(lambda: _main(argv))
@@ -164,17 +133,9 @@ def _main(argv: list[str] | None) -> int:
     watch.add_argument("vehicle")
     watch.add_argument("scenario")
     watch.add_argument("--delay", type=int, default=100, help="ms between steps in the GUI")
-    cal = sub.add_parser("calibrate", help="fit Eq. 1-2 per car of a [recorded] experiment, write calibration.json")
-    cal.add_argument("config", type=Path)
-    cal.add_argument("--no-lag", dest="lag", action="store_false", help="fit without the first-order actuator lag")
-    cal.add_argument("--fit-on", type=float, default=float("inf"), help="window length (s) of the fitted rollouts")
-    cal.add_argument("--gap-weight", type=float, default=0.1, help="weight (m/s per m) of gap errors in the fit")
-    cal.add_argument("--starts", type=int, default=8)
     args = parser.parse_args(argv)
     if args.command == "generate":
         return cmd_generate(args.configs, args.backend, args.jobs, args.runner)
-    if args.command == "calibrate":
-        return cmd_calibrate(args.config, args.lag, args.fit_on, args.gap_weight, args.starts)
     return cmd_watch(args.config, args.vehicle, args.scenario, args.delay)
 
 

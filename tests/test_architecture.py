@@ -11,7 +11,7 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("sim", "federated", "benchmarks")
+PACKAGES = ("sim", "federated", "benchmarks", "studies")
 
 
 def module_files(root: Path, packages=PACKAGES) -> dict[str, Path]:
@@ -99,7 +99,7 @@ def test_a_planted_circle_is_found(tmp_path):
 
 # The layers, top to bottom; a module may import only from its own layer or below.
 LAYERS = (
-    ("benchmarks",),
+    ("benchmarks", "studies"),  # studies: one-off measurements over the product, which never imports them
     ("federated.__main__",),
     ("federated.pipelines", "federated.api"),  # api: the library functions over the federation and the model
     ("federated.federation", "federated.replay", "federated.report"),

@@ -122,7 +122,7 @@ def test_calibrate_cli_on_recorded_excerpts(write_config, results_dir, capsys):
     import json
     from pathlib import Path
 
-    from sim.__main__ import main
+    from studies.calibration_variants import main
 
     data = Path(__file__).resolve().parent / "data" / "openacc"
     cfg = write_config(f"""
@@ -133,7 +133,7 @@ def test_calibrate_cli_on_recorded_excerpts(write_config, results_dir, capsys):
         test = ["{data / 'short_setting_dynamic_part26_excerpt.csv.gz'}"]
         vehicles = ["TESLA_MODELS", "TOYOTA_RAV4"]
         """)
-    assert main(["calibrate", str(cfg), "--starts", "2"]) == 0
+    assert main([str(cfg), "--starts", "2"]) == 0
     report = json.loads((results_dir / "exp" / "calibration.json").read_text())
     assert sorted(report["cars"]) == ["TESLA_MODELS", "TOYOTA_RAV4"]
     models = report["cars"]["TESLA_MODELS"]
@@ -146,13 +146,13 @@ def test_calibrate_cli_on_recorded_excerpts(write_config, results_dir, capsys):
     not_recorded = write_config('seed = 1\n[profiles.c]\nkind = "cruise"\nspeed = 10.0\nduration = 5.0\n'
                                 '[classes.a]\nK = [0.1, 0.5, 0.0]\ntau = 1.0\ndelta = 2.0\na_min = -3.0\na_max = 2.0\n'
                                 '[vehicles.v]\nclass = "a"\ntrain = ["c"]\n', name="sumo")
-    assert main(["calibrate", str(not_recorded)]) == 2
+    assert main([str(not_recorded)]) == 2
 
 
 def test_leave_one_file_out_scores_each_held_out_training_file(write_config):
     from pathlib import Path
 
-    from sim.calibrated import Variant, leave_one_file_out
+    from studies.calibration_variants import Variant, leave_one_file_out
     from sim.config import load_config
     from sim.recorded import load_recorded
 

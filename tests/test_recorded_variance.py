@@ -13,7 +13,7 @@ from sim.config import ConfigError
 
 from federated.config import load_setup
 from federated.data import VehicleData
-from federated.model import variance_folds
+from studies import variance_folds
 from federated.model.features import training_pairs
 from federated.model.physics_mean import PhysicsMeanGP
 from tests.test_recorded_uncertainty import DT, dense, physics_gp, trajectory

@@ -137,7 +137,7 @@ def calibrate_model(vehicle: str, trajectories: Sequence, step_length: float, *,
                     fit_on: float = np.inf, gap_weight: float = 0.1, starts: int = 8, seed: int = 0) -> PhysicsDriverModel:
     """Fit Eq. 1-2 to a car's training trajectories (``sim.calibration.calibrate``) → its model.
 
-    Defaults: the variant ``sim.calibrated.Variant`` chose by leave-one-training-file-out
+    Defaults: the variant ``studies.calibration_variants.Variant`` chose by leave-one-training-file-out
     (actuator lag, whole segments, gap weight 0.1).
     """
     cal = calibrate(list(trajectories), step_length, name=vehicle, lag=lag, fit_on=fit_on, gap_weight=gap_weight,

@@ -1,7 +1,7 @@
 """``make train`` of an experiment on recorded data (``[recorded]``): calibrated baseline + learned models.
 
 1. ``calibrated``: per car, Eq. 1-2 fitted on its own training files only
-   (:func:`federated.model.physics_model.calibrate_model`; the variant ``sim.calibrated``
+   (:func:`federated.model.physics_model.calibrate_model`; the variant ``studies.calibration_variants``
    chose by leave-one-training-file-out: actuator lag, whole segments, gap weight 0.1),
    saved as ``models/calibrated/<car>.pt`` (kind ``linear_acc``).
 2. The GP methods of ``[model].methods`` with ``[model] prior = "calibrated"``: every car's

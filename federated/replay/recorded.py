@@ -52,7 +52,7 @@ from federated.replay.recorded_stability import recorded_string_stability
 from federated.replay.safety import max_abs_jerk, min_time_to_collision, safety_metrics
 from federated.replay.settings import parse_replay
 
-WINDOW = 60.0  # s, the headline scoring windows (as sim.calibrated.WINDOW)
+WINDOW = 60.0  # s, the headline scoring windows (as studies.calibration_variants.WINDOW)
 
 
 @dataclass(frozen=True)

@@ -13,15 +13,21 @@ median fold NLPD over cars is lower than "scaled"'s for ``personalized`` and not
 for ``local``; otherwise "scaled". Test files are never read (only
 ``VehicleData.segments("train")``, through ``folds``).
 
-``python -m federated.pipelines.variance_folds CONFIG`` prints the table and the decision for
-the trained models of ``CONFIG`` (``results/<exp>/models``, the config's model_hash).
+``python -m studies.variance_folds CONFIG`` prints the table and the decision for the trained
+models of ``CONFIG`` (``results/<exp>/models``, the config's model_hash). A one-off study that
+chose the shipped default, not part of ``make train``.
 """
 from __future__ import annotations
 
 import statistics
+import sys
+from pathlib import Path
 
 import numpy as np
 
+from federated.config import load_setup
+from federated.data import load_experiment
+from federated.model.driver_model import load_model
 from federated.model.physics_mean import RESIDUAL_VARIANCES, PhysicsMeanGP
 from federated.model.recalibration import fold_model
 from federated.model.residual_scale import folds
@@ -88,3 +94,33 @@ def format_table(table: dict) -> str:
                      f"{inband['scaled']} / {inband['epistemic']} of {len(per_car)}")
     lines.append(f"decision ({RULE_METHOD} lower median, {GUARD_METHOD} not higher): {decide(table)}")
     return "\n".join(lines)
+
+
+def trained_models(setup, methods=None) -> dict:
+    """{method: {car: PhysicsMeanGP}} from ``results/<exp>/models`` (files checked against the config's model_hash)."""
+    out = {}
+    root = setup.out_dir / "models"
+    for mdir in sorted(p for p in root.iterdir() if p.is_dir()):
+        if methods is not None and mdir.name not in methods:
+            continue
+        got = {p.stem: load_model(p, {"method": mdir.name, "model_hash": setup.model_hash})
+               for p in sorted(mdir.glob("*.pt"))}
+        if got and all(isinstance(m, PhysicsMeanGP) for m in got.values()):
+            out[mdir.name] = got
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        print("usage: python -m studies.variance_folds CONFIG", file=sys.stderr)
+        return 2
+    setup = load_setup(Path(args[0]))
+    data = load_experiment(setup.data_dir, setup.experiment.name)
+    table = variance_table(trained_models(setup), data.vehicles)
+    print(format_table(table))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -5,20 +5,25 @@ and scored on each of its test files by open-loop rollouts, over whole segments 
 60 s windows started from the recorded state (the headline), with crash counts.
 :func:`leave_one_file_out` chooses among fitting variants without touching test files:
 each training file of a car is held out in turn, the car calibrated on the others and
-scored on it. ``python -m sim calibrate CONFIG`` runs both and writes
-``results/<exp>/calibration.json``.
+scored on it. ``python -m studies.calibration_variants CONFIG`` runs both and writes
+``results/<exp>/calibration.json``: the study that chose the variant ``make train`` uses
+(:class:`Variant`'s defaults), not part of the pipeline.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
+import sys
+from pathlib import Path
 from dataclasses import dataclass
 
 import numpy as np
 
 from sim.atomic import write_atomic
 from sim.calibration import Track, as_track, calibrate, score
-from sim.config import ExperimentConfig
+from sim.cli import fail, run_main
+from sim.config import ConfigError, ExperimentConfig, load_config
 from sim.recorded import RecordedImport, load_recorded, trajectories
 from sim.recorder import results_dir
 from sim.stability import class_stability
@@ -132,3 +137,47 @@ def write_calibration(cfg: ExperimentConfig, report: dict) -> str:
     path = results_dir() / cfg.name / "calibration.json"
     write_atomic(path, json.dumps(_round(report), indent=2, sort_keys=True) + "\n")
     return str(path)
+
+
+def cmd_calibrate(path: Path, lag: bool, fit_on: float, gap_weight: float, starts: int) -> int:
+    """Calibrate Eq. 1-2 per car of a [recorded] experiment, print the table, write calibration.json."""
+    try:
+        cfg = load_config(path)
+        if cfg.recorded is None:
+            raise ConfigError(f"{path}: recorded: missing (calibrate needs an experiment on recorded data)")
+        imp = load_recorded(cfg)
+    except ConfigError as exc:
+        return fail(str(exc), 2)
+    report = calibrate_experiment(cfg, Variant(lag=lag, fit_on=fit_on, gap_weight=gap_weight), imp, starts=starts)
+    print(f"{'car':16} {'k_s':>7} {'k_v':>7} {'tau':>6} {'delta':>6} {'tau_a':>6} {'peak':>6} "
+          f"{'v whole':>8} {'g whole':>8} {'v 60s':>7} {'g 60s':>7} crashes")
+    for car, c in report["cars"].items():
+        f = c["fit"]
+        test = c["test"].values()
+        n = {k: sum(s[k]["samples"] for s in test) or 1 for k in ("whole", "windows")}
+        rm = {(k, m): (sum(s[k][m] ** 2 * s[k]["samples"] for s in test) / n[k]) ** 0.5
+              for k in ("whole", "windows") for m in ("speed_rmse", "gap_rmse")}
+        crashes = sum(s["windows"]["crashes"] + s["whole"]["crashes"] for s in test)
+        print(f"{car:16} {f['K'][0]:7.4f} {f['K'][1]:7.4f} {f['tau']:6.3f} {f['delta']:6.2f} {f['actuator_lag']:6.3f} "
+              f"{c['analytic']['peak_gain']:6.3f} {rm['whole', 'speed_rmse']:8.3f} {rm['whole', 'gap_rmse']:8.2f} "
+              f"{rm['windows', 'speed_rmse']:7.3f} {rm['windows', 'gap_rmse']:7.2f} {crashes}")
+    print("median over cars:", {k: round(v, 3) for k, v in report["median_over_cars"].items() if v is not None})
+    print(f"wrote {write_calibration(cfg, report)}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m studies.calibration_variants CONFIG [--no-lag] [--fit-on S] [--gap-weight W] [--starts N]``."""
+    parser = argparse.ArgumentParser(prog="python -m studies.calibration_variants",
+                                     description="fit Eq. 1-2 per car of a [recorded] experiment, write calibration.json")
+    parser.add_argument("config", type=Path)
+    parser.add_argument("--no-lag", dest="lag", action="store_false", help="fit without the first-order actuator lag")
+    parser.add_argument("--fit-on", type=float, default=float("inf"), help="window length (s) of the fitted rollouts")
+    parser.add_argument("--gap-weight", type=float, default=0.1, help="weight (m/s per m) of gap errors in the fit")
+    parser.add_argument("--starts", type=int, default=8)
+    args = parser.parse_args(argv)
+    return run_main(lambda: cmd_calibrate(args.config, args.lag, args.fit_on, args.gap_weight, args.starts))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,9 @@
+"""One-off studies: the measurements that chose a shipped default, kept runnable but outside the
+pipeline (``make train`` never imports them; nothing in ``sim`` or ``federated`` does).
+
+- :mod:`studies.calibration_variants`: ``python -m studies.calibration_variants CONFIG``, the
+  Eq. 1-2 fitting variants of a ``[recorded]`` experiment compared by leave-one-training-file-out
+  (chose lag, whole segments, gap weight 0.1).
+- :mod:`studies.variance_folds`: ``python -m studies.variance_folds CONFIG``, the physics-mean
+  GP's two predictive variances scored on training-file folds (``[model] residual_variance``).
+"""
