@@ -10,29 +10,31 @@ exist (``short_setting_dynamic_part26``: 1→2, 5→6, 6→7).
 :func:`read_openacc` parses and refuses (:class:`OpenACCError`, naming the file and the
 mismatch) a file whose vehicle names cannot be assigned with certainty, a missing
 metadata row, a non-monotonic time, a negative spacing. :func:`pair_segments` cleans one
-file into follower segments (:class:`Cleaning`):
-
-1. a spacing sample is *masked* (made missing) when the speeds contradict it: on either
-   step beside it |d(IVS)/dt − (v_i − v_{i+1})| > ``rate_tolerance`` (m/s; sawtooth
-   ramps and jumps), or it sits more than ``drift_tolerance`` m off the running median
-   (``drift_window`` s) of IVS − ∫(v_i − v_{i+1}) dt (slow drift passes, glitches do not);
-2. interior runs of missing cells ≤ ``max_fill`` s are linearly interpolated; longer runs
-   (and runs at the ends) split the pair into segments;
-3. segments shorter than ``min_length`` s are dropped.
-
-Every count goes into :class:`PairReport`. :func:`segment_columns` turns a segment into the
-dataset columns of ``sim.recorder.COLUMNS``.
+file into follower segments by the rules every recorded format shares
+(:func:`sim.cleaning.clean_recording`: glitches masked, short holes interpolated, long
+ones split, short fragments dropped, every count in a :class:`PairReport`).
+:func:`segment_columns` turns a segment into the dataset columns of ``sim.recorder.COLUMNS``. The GNSS E/N are not used (they freeze for
+seconds in some files). :func:`import_openacc` is the format's adapter for :mod:`sim.recorded`.
 """
 from __future__ import annotations
 
 import gzip
 import hashlib
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from sim.cleaning import (  # noqa: F401 (re-exported: the cleaning of this format)
+    Cleaning,
+    PairReport,
+    RecordedFile,
+    Segment,
+    clean_recording,
+    glitch_mask,
+    segment_columns,
+)
 from sim.config import ConfigError, recorded_stem
 
 METADATA_ROWS = ("Date", "Vehicle_order", "Number_of_vehicles", "ACC", "Distance_setting")
@@ -70,61 +72,6 @@ class OpenACCFile:
         """(leader index i, leader car, follower car) for every i with Speed<i>, Speed<i+1> and IVS<i>."""
         return [(i, self.vehicle_order[i - 1], self.vehicle_order[i]) for i in sorted(self.spacing)
                 if i in self.speed and i + 1 in self.speed]
-
-
-@dataclass(frozen=True)
-class Cleaning:
-    """Defect handling of :func:`pair_segments` (see the module docstring)."""
-
-    max_fill: float = 1.0         # s, longest interior run of missing cells interpolated
-    min_length: float = 30.0      # s, shortest segment kept
-    rate_tolerance: float = 3.0   # m/s, |d(IVS)/dt − Δv| above this masks both samples of the step
-    drift_tolerance: float = 2.0  # m, |e − median(e)| above this masks, e = IVS − ∫Δv dt
-    drift_window: float = 10.0    # s, window of that running median
-
-    def as_dict(self) -> dict[str, float]:
-        return {"max_fill": self.max_fill, "min_length": self.min_length, "rate_tolerance": self.rate_tolerance,
-                "drift_tolerance": self.drift_tolerance, "drift_window": self.drift_window}
-
-
-@dataclass(frozen=True)
-class Segment:
-    """A clean stretch of one pair: arrays of shape (rows,), row k at ``start + k·dt`` (file time, s)."""
-
-    follower: str
-    leader: str
-    position: int  # the follower's position in Vehicle_order (2 = first follower)
-    index: int     # segment number within the pair, 0-based in time order
-    start: float
-    leader_speed: np.ndarray
-    speed: np.ndarray
-    gap: np.ndarray
-
-    @property
-    def rows(self) -> int:
-        return int(self.speed.size)
-
-
-@dataclass(frozen=True)
-class PairReport:
-    """What cleaning did to one pair (counts of grid cells/samples, seconds)."""
-
-    follower: str
-    leader: str
-    position: int
-    rows: int
-    cells_interpolated: dict[str, int]  # column kind (leader_speed, speed, gap) -> cells filled
-    masked: dict[str, int] = field(default_factory=dict)  # rule (rate, drift) -> spacing samples masked
-    segments: int = 0
-    dropped_fragments: int = 0
-    dropped_seconds: float = 0.0
-    kept_seconds: float = 0.0
-
-    def as_dict(self) -> dict:
-        return {"follower": self.follower, "leader": self.leader, "position": self.position, "rows": self.rows,
-                "cells_interpolated": dict(self.cells_interpolated), "masked": dict(self.masked),
-                "segments": self.segments, "dropped_fragments": self.dropped_fragments,
-                "dropped_seconds": round(self.dropped_seconds, 3), "kept_seconds": round(self.kept_seconds, 3)}
 
 
 def _fail(path: Path, message: str) -> OpenACCError:
@@ -278,111 +225,26 @@ def read_openacc(path: str | Path, step_length: float = FILE_STEP) -> OpenACCFil
                        missing_rows=rows - len(body))
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """(start, stop) of every run of True in ``mask``."""
-    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
-
-
-def _fill_short(x: np.ndarray, max_cells: int) -> tuple[np.ndarray, int]:
-    """Linearly interpolate interior NaN runs of at most ``max_cells``; returns (filled copy, cells filled)."""
-    out = x.copy()
-    filled = 0
-    for a, b in _runs(np.isnan(x)):
-        if a == 0 or b == x.size or b - a > max_cells:
-            continue
-        out[a:b] = np.interp(np.arange(a, b), [a - 1, b], [x[a - 1], x[b]])
-        filled += b - a
-    return out, filled
-
-
-def _running_median(x: np.ndarray, half: int) -> np.ndarray:
-    """Centred running median over 2·half+1 samples, ignoring NaN (NaN where the window has none)."""
-    padded = np.concatenate([np.full(half, np.nan), x, np.full(half, np.nan)])
-    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
-    out = np.full(x.size, np.nan)
-    ok = np.isfinite(windows).any(axis=1)
-    out[ok] = np.nanmedian(windows[ok], axis=1)
-    return out
-
-
-def glitch_mask(gap: np.ndarray, leader_speed: np.ndarray, speed: np.ndarray, dt: float,
-                cleaning: Cleaning = Cleaning()) -> tuple[np.ndarray, dict[str, int]]:
-    """Spacing samples the speeds contradict (bool array) and how many each rule masked.
-
-    ``rate``: both samples of a step with |(g[k+1] − g[k])/dt − (Δv[k] + Δv[k+1])/2| >
-    ``rate_tolerance``; ``drift``: |e − running median(e)| > ``drift_tolerance`` with
-    e = g − ∫Δv dt (trapezoid), among the samples the rate rule left.
-    """
-    dv = leader_speed - speed
-    residual = np.diff(gap) / dt - (dv[:-1] + dv[1:]) / 2
-    bad_step = np.abs(np.nan_to_num(residual, nan=0.0)) > cleaning.rate_tolerance
-    rate = np.zeros(gap.size, bool)
-    rate[:-1] |= bad_step
-    rate[1:] |= bad_step
-    rate &= np.isfinite(gap)
-    known = np.isfinite(dv)
-    dv_filled = np.interp(np.arange(dv.size), np.flatnonzero(known), dv[known]) if known.any() else np.zeros_like(dv)
-    integral = np.concatenate([[0.0], np.cumsum((dv_filled[:-1] + dv_filled[1:]) / 2 * dt)])
-    e = np.where(rate, np.nan, gap - integral)
-    med = _running_median(e, max(1, int(round(cleaning.drift_window / dt / 2))))
-    drift = np.isfinite(e) & (np.abs(e - med) > cleaning.drift_tolerance)
-    return rate | drift, {"rate": int(rate.sum()), "drift": int(drift.sum())}
-
-
 def pair_segments(f: OpenACCFile, cleaning: Cleaning = Cleaning(),
                   step_length: float = FILE_STEP) -> tuple[list[Segment], list[PairReport]]:
-    """Clean every pair of ``f`` into segments (module docstring); one report per pair."""
-    max_cells = int(round(cleaning.max_fill / step_length))
-    min_rows = int(round(cleaning.min_length / step_length))
+    """Clean every pair of ``f`` into segments (:func:`sim.cleaning.clean_recording`); one report per pair."""
     segments: list[Segment] = []
     reports: list[PairReport] = []
     for i, leader, follower in f.pairs():
-        vl_raw, v_raw, g_raw = f.speed[i], f.speed[i + 1], f.spacing[i]
-        mask, masked = glitch_mask(g_raw, vl_raw, v_raw, step_length, cleaning)
-        g_raw = np.where(mask, np.nan, g_raw)
-        vl, n_vl = _fill_short(vl_raw, max_cells)
-        v, n_v = _fill_short(v_raw, max_cells)
-        g, n_g = _fill_short(g_raw, max_cells)
-        ok = np.isfinite(vl) & np.isfinite(v) & np.isfinite(g)
-        kept = dropped = 0
-        dropped_rows = kept_rows = 0
-        for a, b in _runs(ok):
-            if b - a < min_rows:
-                dropped += 1
-                dropped_rows += b - a
-                continue
-            segments.append(Segment(follower=follower, leader=leader, position=i + 1, index=kept,
-                                    start=float(f.time[a]), leader_speed=vl[a:b], speed=v[a:b], gap=g[a:b]))
-            kept += 1
-            kept_rows += b - a
-        # cells filled inside kept segments only would be the stricter count; these are all fills of the pair
-        reports.append(PairReport(follower=follower, leader=leader, position=i + 1, rows=int(f.time.size),
-                                  cells_interpolated={"leader_speed": n_vl, "speed": n_v, "gap": n_g},
-                                  masked=masked, segments=kept, dropped_fragments=dropped,
-                                  dropped_seconds=dropped_rows * step_length, kept_seconds=kept_rows * step_length))
+        cols = {"leader_speed": f.speed[i], "speed": f.speed[i + 1], "gap": f.spacing[i]}
+        segs, report = clean_recording([(float(f.time[0]), cols)], step_length, cleaning,
+                                       follower=follower, leader=leader, position=i + 1)
+        segments += segs
+        reports.append(report)
     return segments, reports
 
 
-def segment_columns(seg: Segment, dt: float) -> dict[str, np.ndarray]:
-    """The dataset columns (``sim.recorder.COLUMNS``) of one segment, time from 0.
-
-    leader_accel[k] = (vL[k+1] − vL[k])/dt, the leader's uniform acceleration over
-    [t_k, t_k+1] (last row repeats), as the engine logs it. accel[k] = (v[k] − v[k−1])/dt,
-    the follower's acceleration over the step that ended at t_k (what the engine logs for
-    a controller without its own ``accel``; known at t_k, so it never leaks the next-step
-    target); row 0 repeats row 1. Positions integrate the recorded speeds (trapezoid, the
-    engine's ballistic update): pos[0] = 0, leader_pos[0] = gap[0] (the leader's rear
-    bumper, length unknown), so leader_pos − pos is the integrated-speed gap and its
-    difference to ``gap`` the recording's drift. The GNSS E/N are not used (they freeze
-    for seconds in some files).
-    """
-    vl, v, g = seg.leader_speed, seg.speed, seg.gap
-    la = np.diff(vl) / dt
-    leader_accel = np.append(la, la[-1])
-    fa = np.diff(v) / dt
-    accel = np.concatenate([[fa[0]], fa])
-    pos = np.concatenate([[0.0], np.cumsum((v[:-1] + v[1:]) / 2 * dt)])
-    leader_pos = g[0] + np.concatenate([[0.0], np.cumsum((vl[:-1] + vl[1:]) / 2 * dt)])
-    return {"time": np.arange(v.size) * dt, "leader_speed": vl, "leader_accel": leader_accel, "speed": v,
-            "accel": accel, "gap": g, "leader_pos": leader_pos, "pos": pos}
+def import_openacc(path: Path, spec, step_length: float, cleaning: Cleaning = Cleaning()) -> RecordedFile:
+    """The adapter of ``format = "openacc"`` (:data:`sim.recorded.ADAPTERS`): one file read and cleaned."""
+    f = read_openacc(path, step_length)
+    segs, reports = pair_segments(f, cleaning, step_length)
+    details = {"date": f.date, "vehicle_order": list(f.vehicle_order), "acc": f.acc,
+               "distance_setting": f.distance_setting}
+    return RecordedFile(path=f.path, sha256=f.sha256, stem=f.stem, cars=f.vehicle_order, samples=int(f.time.size),
+                        duration=f.time.size * step_length, missing_rows=f.missing_rows, segments=tuple(segs),
+                        reports=tuple(reports), details=details)

@@ -1,10 +1,12 @@
 """Recorded data → datasets: an experiment's ``[recorded]`` files imported instead of SUMO runs.
 
-Every file of ``recorded.train`` and ``recorded.test`` is read and cleaned
-(:mod:`sim.openacc`) before anything is written; any refusal raises
-:class:`~sim.openacc.OpenACCError` (a ConfigError: the CLI exits 2, nothing written).
+Every file of ``recorded.train`` and ``recorded.test`` is read and cleaned before
+anything is written, by the adapter of its format (:data:`ADAPTERS`: :mod:`sim.openacc`), the only format-specific step: each gives a
+:class:`~sim.cleaning.RecordedFile` of segments cleaned by :mod:`sim.cleaning`; any
+refusal raises a ConfigError naming the file (the CLI exits 2, nothing written).
 
-Vehicles are car models (``Vehicle_order`` names). A car is a vehicle of the experiment
+Vehicles are the recorded followers (OpenACC: ``Vehicle_order`` names; pairs: the values
+of the vehicle column). A car is a vehicle of the experiment
 if it follows (position ≥ 2) in at least one kept training segment (and is in
 ``recorded.vehicles`` when given); it trains on every training file it follows in and is
 tested on every test file it follows in. A car found only in test files has nothing to
@@ -24,10 +26,13 @@ from pathlib import Path
 import numpy as np
 
 from sim.config import ConfigError, ExperimentConfig
-from sim.openacc import Cleaning, OpenACCFile, PairReport, Segment, pair_segments, read_openacc, segment_columns
+from sim.cleaning import KINDS, OPTIONAL_KINDS, Cleaning, PairReport, RecordedFile, Segment, segment_columns
+from sim.openacc import import_openacc
 from sim.recorder import COLUMNS, columns_csv, results_dir, write_dataset
 
 SOURCE = "recorded (no SUMO run)"
+# format -> adapter(path, RecordedSpec, step_length, Cleaning) -> RecordedFile: where the rows come from
+ADAPTERS = {"openacc": import_openacc}
 
 
 @dataclass(frozen=True)
@@ -35,9 +40,15 @@ class ImportedFile:
     """One recorded file, parsed and cleaned; ``role`` is "train" or "test"."""
 
     role: str
-    file: OpenACCFile
-    segments: tuple[Segment, ...]
-    reports: tuple[PairReport, ...]
+    file: RecordedFile
+
+    @property
+    def segments(self) -> tuple[Segment, ...]:
+        return self.file.segments
+
+    @property
+    def reports(self) -> tuple[PairReport, ...]:
+        return self.file.reports
 
 
 @dataclass(frozen=True)
@@ -66,16 +77,15 @@ def load_recorded(cfg: ExperimentConfig, cleaning: Cleaning = Cleaning()) -> Rec
     files: dict[str, ImportedFile] = {}
     for role, paths in (("train", rec.train), ("test", rec.test)):
         for p in paths:
-            f = read_openacc(p, cfg.step_length)
-            segs, reports = pair_segments(f, cleaning, cfg.step_length)
-            files[f.stem] = ImportedFile(role, f, tuple(segs), tuple(reports))
+            f = ADAPTERS[rec.format](p, rec, cfg.step_length, cleaning)
+            files[f.stem] = ImportedFile(role, f)
     followers: dict[str, dict[str, list[str]]] = {}
     for stem, imp in files.items():
         for seg in imp.segments:
             roles = followers.setdefault(seg.follower, {"train": [], "test": []})
             if stem not in roles[imp.role]:
                 roles[imp.role].append(stem)
-    seen = {name for imp in files.values() for name in imp.file.vehicle_order}
+    seen = {name for imp in files.values() for name in imp.file.cars}
     excluded: dict[str, str] = {}
     for car in sorted(seen - set(followers)):
         excluded[car] = "never a follower with a kept segment (leader only, or every fragment dropped)"
@@ -104,7 +114,8 @@ def load_recorded(cfg: ExperimentConfig, cleaning: Cleaning = Cleaning()) -> Rec
 
 
 def _totals(reports: list[PairReport]) -> dict:
-    cells = {k: sum(r.cells_interpolated[k] for r in reports) for k in ("leader_speed", "speed", "gap")}
+    kinds = KINDS + tuple(k for k in OPTIONAL_KINDS if any(k in r.cells_interpolated for r in reports))
+    cells = {k: sum(r.cells_interpolated.get(k, 0) for r in reports) for k in kinds}
     masked = {k: sum(r.masked.get(k, 0) for r in reports) for k in ("rate", "drift")}
     return {"pairs": len(reports), "cells_interpolated": cells, "masked": masked,
             "segments": sum(r.segments for r in reports),
@@ -135,11 +146,11 @@ def recorded_dataset(cfg: ExperimentConfig, imp: RecordedImport) -> tuple[dict[s
     import_files = {}
     for stem, f in imp.files.items():
         scenarios[stem] = {"kind": cfg.recorded.format, "path": str(f.file.path), "sha256": f.file.sha256,
-                           "role": f.role, "date": f.file.date, "vehicle_order": list(f.file.vehicle_order),
-                           "acc": f.file.acc, "distance_setting": f.file.distance_setting,
-                           "samples": int(f.file.time.size), "duration": round(f.file.time.size * dt, 3)}
+                           "role": f.role, **f.file.details, "samples": f.file.samples,
+                           "duration": round(f.file.duration, 3)}
         import_files[stem] = {"role": f.role, "sha256": f.file.sha256, "missing_rows": f.file.missing_rows,
-                              "totals": _totals(list(f.reports)), "pairs": [r.as_dict() for r in f.reports]}
+                              **f.file.import_details, "totals": _totals(list(f.reports)),
+                              "pairs": [r.as_dict() for r in f.reports]}
     all_reports = [r for f in imp.files.values() for r in f.reports]
     manifest = {
         "experiment": cfg.name,
