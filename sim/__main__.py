@@ -1,5 +1,7 @@
-"""Command line: ``python -m sim generate CONFIG...``, ``python -m sim watch CONFIG VEHICLE SCENARIO``
-and ``python -m sim calibrate CONFIG`` (the calibrated Eq. 1-2 baseline of a [recorded] experiment).
+"""Command line: ``python -m sim generate CONFIG...``, ``python -m sim watch CONFIG VEHICLE SCENARIO``,
+``python -m sim calibrate CONFIG`` (the calibrated Eq. 1-2 baseline of a [recorded] experiment)
+and ``python -m sim export-pairs CONFIG [--out DIR]`` (an experiment's datasets as pairs files,
+the ``[recorded] format = "pairs"`` layout, docs/own-data.md).
 
 ``generate`` validates every config (builds every leader profile, imports every
 ``[recorded]`` file) before it runs SUMO, then writes ``$DRIVEFED_RESULTS/<experiment>/data/``
@@ -144,6 +146,23 @@ def cmd_calibrate(path: Path, lag: bool, fit_on: float, gap_weight: float, start
     return 0
 
 
+def cmd_export_pairs(path: Path, out: Path | None) -> int:
+    """Write ``results/<exp>/data/`` of CONFIG as pairs files (default folder ``results/<exp>/pairs/``)."""
+    from sim.pairs_format import export_pairs
+    from sim.recorder import results_dir
+
+    try:
+        cfg = load_config(path)
+        folder = out if out is not None else results_dir() / cfg.name / "pairs"
+        written = export_pairs(cfg, results_dir() / cfg.name / "data", folder)
+    except ConfigError as exc:  # sim.pairs_format.PairsError is a ConfigError
+        return _fail(str(exc), 2)
+    except WriteError as exc:
+        return _fail(str(exc), 1)
+    print(f"{cfg.name}: wrote {len(written) - 1} pairs file(s) and {written[-1].name} to {folder}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the command; interrupts end in one line and exit 130 / 143."""
     return run_main(lambda: _main(argv))
@@ -170,9 +189,14 @@ def _main(argv: list[str] | None) -> int:
     cal.add_argument("--fit-on", type=float, default=float("inf"), help="window length (s) of the fitted rollouts")
     cal.add_argument("--gap-weight", type=float, default=0.1, help="weight (m/s per m) of gap errors in the fit")
     cal.add_argument("--starts", type=int, default=8)
+    exp = sub.add_parser("export-pairs", help="write an experiment's datasets as pairs files (docs/own-data.md)")
+    exp.add_argument("config", type=Path)
+    exp.add_argument("--out", type=Path, default=None, help="folder to write (default: results/<exp>/pairs)")
     args = parser.parse_args(argv)
     if args.command == "generate":
         return cmd_generate(args.configs, args.backend, args.jobs, args.runner)
+    if args.command == "export-pairs":
+        return cmd_export_pairs(args.config, args.out)
     if args.command == "calibrate":
         return cmd_calibrate(args.config, args.lag, args.fit_on, args.gap_weight, args.starts)
     return cmd_watch(args.config, args.vehicle, args.scenario, args.delay)

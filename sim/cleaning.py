@@ -12,7 +12,10 @@ it into clean :class:`Segment`\\ s, with the same rules for every format
    (``drift_window`` s) of gap − ∫(v_L − v) dt (slow drift passes, glitches do not);
 2. interior runs of missing cells ≤ ``max_fill`` s are linearly interpolated; longer runs
    (and runs at the ends) split the recording into segments;
-3. segments shorter than ``min_length`` s are dropped.
+3. segments shorter than ``min_length`` s (or 2 rows) are dropped.
+
+``[recorded.cleaning]`` of a config overrides the :class:`Cleaning` defaults (``inf`` turns
+a mask rule off: data cleaned before, or simulated).
 
 Every count goes into :class:`PairReport`. :func:`segment_columns` turns a segment into the
 dataset columns of ``sim.recorder.COLUMNS``.
@@ -37,6 +40,11 @@ class Cleaning:
     rate_tolerance: float = 3.0   # m/s, |d(gap)/dt − Δv| above this masks both samples of the step
     drift_tolerance: float = 2.0  # m, |e − median(e)| above this masks, e = gap − ∫Δv dt
     drift_window: float = 10.0    # s, window of that running median
+
+    @classmethod
+    def of(cls, overrides) -> "Cleaning":
+        """The defaults with ``overrides`` ((field, value) pairs, ``RecordedSpec.cleaning``) applied."""
+        return cls(**dict(overrides))
 
     def as_dict(self) -> dict[str, float]:
         return {"max_fill": self.max_fill, "min_length": self.min_length, "rate_tolerance": self.rate_tolerance,
@@ -163,7 +171,7 @@ def clean_recording(pieces: list[tuple[float, dict[str, np.ndarray]]], dt: float
     Segments are numbered in piece order, then time order.
     """
     max_cells = int(round(cleaning.max_fill / dt))
-    min_rows = int(round(cleaning.min_length / dt))
+    min_rows = max(2, int(round(cleaning.min_length / dt)))  # a dataset has at least 2 rows
     kinds = KINDS + tuple(k for k in OPTIONAL_KINDS if k in pieces[0][1])
     segments: list[Segment] = []
     cells = dict.fromkeys(kinds, 0)
@@ -234,6 +242,8 @@ class RecordedFile:
     recorded rows, ``duration`` (s) the recorded time; ``details``: the format's own
     manifest fields of the file (``scenarios.<stem>``), ``import_details`` those of
     ``import.files.<stem>``; ``missing_rows``: grid rows the file skips (filled as missing cells).
+    ``locations``: filled by formats that name each car on its rows (pairs); such a car
+    without training data is refused there instead of being left out (:func:`sim.recorded.load_recorded`).
     """
 
     path: Path
@@ -247,3 +257,4 @@ class RecordedFile:
     reports: tuple[PairReport, ...]
     details: dict = field(default_factory=dict)
     import_details: dict = field(default_factory=dict)
+    locations: dict[str, str] = field(default_factory=dict)  # car -> where the file first names it ("line 2, column 'id'")

@@ -18,6 +18,7 @@ from collections.abc import Mapping
 from typing import Any
 
 
+from sim.cleaning import Cleaning
 from sim.specs import (  # the parts, re-exported (__all__): sim.config is where users import them from
     PROFILE_KINDS,
     MAX_SAMPLES_PER_RUN,
@@ -40,11 +41,18 @@ from sim.specs import (  # the parts, re-exported (__all__): sim.config is where
 )
 
 EXTRA_TABLES = ("model", "federated", "replay")
-RECORDED_FORMATS = ("openacc",)
-RECORDED_STEP = {"openacc": 0.1}  # s, the recording's sampling period per format
+RECORDED_FORMATS = ("openacc", "pairs")
+RECORDED_STEP = {"openacc": 0.1}  # s, the recording's sampling period, for formats that fix it
+# format = "pairs": drivefed name -> required?, of [recorded.columns]
+PAIRS_COLUMNS = {"time": True, "vehicle": True, "speed": True, "leader_speed": True, "gap": True,
+                 "run": False, "accel": False, "leader_accel": False}
+# [recorded.units]: quantity -> {unit: factor to SI}
+PAIRS_UNITS = {"speed": {"m/s": 1.0, "km/h": 1 / 3.6, "mph": 0.44704, "ft/s": 0.3048},
+               "gap": {"m": 1.0, "ft": 0.3048},
+               "accel": {"m/s^2": 1.0, "ft/s^2": 0.3048}}
 
 __all__ = ["PROFILE_KINDS", "MAX_SAMPLES_PER_RUN", "MIN_STEP_LENGTH", "MAX_NAME_LENGTH", "SPEED_KEYS", "EXTRA_TABLES",
-           "RECORDED_FORMATS", "ConfigError", "ProfileSpec", "VehicleClass", "VehicleSpec", "RecordedSpec",
+           "RECORDED_FORMATS", "PAIRS_COLUMNS", "PAIRS_UNITS", "ConfigError", "ProfileSpec", "VehicleClass", "VehicleSpec", "RecordedSpec",
            "ExperimentConfig", "load_config", "parse_config", "name_problem", "recorded_stem"]
 
 
@@ -210,11 +218,17 @@ def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
         raise r.fail("recorded", f"an experiment on recorded data has no {', '.join(mixed)} "
                                  f"(its vehicles are the recorded cars, its scenarios the files; put test files in recorded.test)")
     rec = r.table(raw, "recorded")
-    r.check_keys(rec, {"format", "train", "test", "vehicles"}, "recorded")
     fmt = rec.get("format")
     if fmt not in RECORDED_FORMATS:
         raise r.fail("recorded.format", f"must be one of {', '.join(RECORDED_FORMATS)}, got {fmt!r}")
-    if abs(step_length - RECORDED_STEP[fmt]) > 1e-12:
+    pairs_keys = {"columns", "units", "resample"}
+    cleaning = _parse_cleaning(r, rec)
+    if fmt != "pairs":
+        given = sorted(pairs_keys & set(rec))
+        if given:
+            raise r.fail(f"recorded.{given[0]}", f'only with format = "pairs" (the {fmt} layout names its own columns)')
+    r.check_keys(rec, {"format", "train", "test", "vehicles", "cleaning"} | (pairs_keys if fmt == "pairs" else set()), "recorded")
+    if fmt in RECORDED_STEP and abs(step_length - RECORDED_STEP[fmt]) > 1e-12:
         raise r.fail("step_length", f"must be {RECORDED_STEP[fmt]} s (the {fmt} recording's step), got {step_length}")
     files: dict[str, tuple[Path, ...]] = {}
     for role in ("train", "test"):
@@ -244,7 +258,64 @@ def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
         if len(set(vehicles)) != len(vehicles):
             raise r.fail("recorded.vehicles", f"names a car twice: {vehicles}")
         vehicles = tuple(vehicles)
-    return RecordedSpec(format=fmt, train=files["train"], test=files["test"], vehicles=vehicles)
+    if fmt != "pairs":
+        return RecordedSpec(format=fmt, train=files["train"], test=files["test"], vehicles=vehicles, cleaning=cleaning)
+    columns, units, resample = _parse_pairs_layout(r, rec)
+    return RecordedSpec(format=fmt, train=files["train"], test=files["test"], vehicles=vehicles,
+                        columns=columns, units=units, resample=resample, cleaning=cleaning)
+
+
+def _parse_cleaning(r: _Reader, rec: dict) -> tuple[tuple[str, float], ...]:
+    """``[recorded.cleaning]``: overrides of :class:`sim.cleaning.Cleaning` (s and m, ``inf`` turns a mask rule off)."""
+    if "cleaning" not in rec:
+        return ()
+    table = r.table(rec, "recorded.cleaning")
+    fields = Cleaning().as_dict()
+    r.check_keys(table, fields, "recorded.cleaning")
+    out = []
+    for key, value in table.items():
+        where = f"recorded.cleaning.{key}"
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
+            raise r.fail(where, f"must be a number, got {_type_name(value)} {value!r}")
+        value = float(value)
+        if value < 0 or (key == "drift_window" and value <= 0) or (key in ("max_fill", "min_length", "drift_window")
+                                                                  and value == float("inf")):
+            raise r.fail(where, f"must be {'> 0' if key == 'drift_window' else '>= 0'}"
+                                f"{'' if key.endswith('tolerance') else ' and finite'}, got {value}")
+        out.append((key, value))
+    return tuple(sorted(out))
+
+
+def _parse_pairs_layout(r: _Reader, rec: dict) -> tuple[tuple[tuple[str, str], ...], tuple[tuple[str, str], ...], bool]:
+    """``[recorded.columns]``, ``[recorded.units]`` and ``resample`` of a ``format = "pairs"`` table."""
+    cols = r.table(rec, "recorded.columns")
+    r.check_keys(cols, PAIRS_COLUMNS, "recorded.columns")
+    lack = [k for k, required in PAIRS_COLUMNS.items() if required and k not in cols]
+    if lack:
+        raise r.fail(f"recorded.columns.{lack[0]}", f"missing: name the file's column for {', '.join(lack)} "
+                                                    f"(required: {', '.join(k for k, q in PAIRS_COLUMNS.items() if q)})")
+    for key, value in cols.items():
+        if not isinstance(value, str) or not value.strip() or value != value.strip() or "," in value:
+            raise r.fail(f"recorded.columns.{key}", f"must be a column name (a non-empty string without commas "
+                                                    f"or surrounding spaces), got {_type_name(value)} {value!r}")
+    by_column: dict[str, list[str]] = {}
+    for key, value in cols.items():
+        by_column.setdefault(value, []).append(key)
+    for value, keys in by_column.items():
+        if len(keys) > 1:
+            raise r.fail(f"recorded.columns.{keys[1]}", f"column {value!r} is also {keys[0]}'s (one column per quantity)")
+    units = rec.get("units", {})
+    if not isinstance(units, dict):
+        raise r.fail("recorded.units", f"must be a table, got {_type_name(units)}")
+    r.check_keys(units, PAIRS_UNITS, "recorded.units")
+    for key, value in units.items():
+        if value not in PAIRS_UNITS[key]:
+            raise r.fail(f"recorded.units.{key}", f"must be one of {' | '.join(PAIRS_UNITS[key])}, got {value!r}")
+    resample = rec.get("resample", False)
+    if not isinstance(resample, bool):
+        raise r.fail("recorded.resample", f"must be true or false, got {_type_name(resample)} {resample!r}")
+    order = list(PAIRS_COLUMNS)
+    return (tuple(sorted(cols.items(), key=lambda kv: order.index(kv[0]))), tuple(sorted(units.items())), resample)
 
 
 def recorded_stem(path: Path) -> str:

@@ -18,8 +18,6 @@ seconds in some files). :func:`import_openacc` is the format's adapter for :mod:
 """
 from __future__ import annotations
 
-import gzip
-import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +34,7 @@ from sim.cleaning import (  # noqa: F401 (re-exported: the cleaning of this form
     segment_columns,
 )
 from sim.config import ConfigError, recorded_stem
+from sim.text import read_recorded_text
 
 METADATA_ROWS = ("Date", "Vehicle_order", "Number_of_vehicles", "ACC", "Distance_setting")
 VEHICLE_FIELDS = ("Speed", "E", "N", "Lon", "Lat", "Alt")  # one group per vehicle index
@@ -79,20 +78,7 @@ def _fail(path: Path, message: str) -> OpenACCError:
 
 
 def _read_text(path: Path) -> tuple[str, str]:
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise _fail(path, f"cannot read: {exc.strerror or exc}") from None
-    sha = hashlib.sha256(data).hexdigest()
-    if data[:2] == b"\x1f\x8b":
-        try:
-            data = gzip.decompress(data)
-        except (OSError, EOFError) as exc:
-            raise _fail(path, f"corrupt gzip: {exc}") from None
-    try:
-        return data.decode("utf-8-sig"), sha
-    except UnicodeDecodeError as exc:
-        raise _fail(path, f"not UTF-8 text: {exc}") from None
+    return read_recorded_text(path, OpenACCError)
 
 
 def _metadata(path: Path, lines: list[str]) -> dict[str, list[str]]:

@@ -1,7 +1,8 @@
 """Recorded data → datasets: an experiment's ``[recorded]`` files imported instead of SUMO runs.
 
 Every file of ``recorded.train`` and ``recorded.test`` is read and cleaned before
-anything is written, by the adapter of its format (:data:`ADAPTERS`: :mod:`sim.openacc`), the only format-specific step: each gives a
+anything is written, by the adapter of its format (:data:`ADAPTERS`: :mod:`sim.openacc`,
+:mod:`sim.pairs_format`), the only format-specific step: each gives a
 :class:`~sim.cleaning.RecordedFile` of segments cleaned by :mod:`sim.cleaning`; any
 refusal raises a ConfigError naming the file (the CLI exits 2, nothing written).
 
@@ -28,11 +29,12 @@ import numpy as np
 from sim.config import ConfigError, ExperimentConfig
 from sim.cleaning import KINDS, OPTIONAL_KINDS, Cleaning, PairReport, RecordedFile, Segment, segment_columns
 from sim.openacc import import_openacc
+from sim.pairs_format import import_pairs
 from sim.recorder import COLUMNS, columns_csv, results_dir, write_dataset
 
 SOURCE = "recorded (no SUMO run)"
 # format -> adapter(path, RecordedSpec, step_length, Cleaning) -> RecordedFile: where the rows come from
-ADAPTERS = {"openacc": import_openacc}
+ADAPTERS = {"openacc": import_openacc, "pairs": import_pairs}
 
 
 @dataclass(frozen=True)
@@ -69,11 +71,15 @@ def segment_file_name(car: str, stem: str, index: int, count: int) -> str:
     return f"{car}__{stem}.csv" if count == 1 else f"{car}__{stem}~s{index}.csv"
 
 
-def load_recorded(cfg: ExperimentConfig, cleaning: Cleaning = Cleaning()) -> RecordedImport:
-    """Read and clean every recorded file of ``cfg``; decide the vehicles and their files."""
+def load_recorded(cfg: ExperimentConfig, cleaning: Cleaning | None = None) -> RecordedImport:
+    """Read and clean every recorded file of ``cfg``; decide the vehicles and their files.
+
+    ``cleaning``: default the config's (``[recorded.cleaning]`` over the :class:`Cleaning` defaults).
+    """
     rec = cfg.recorded
     if rec is None:
         raise ValueError(f"{cfg.path}: no [recorded] table")
+    cleaning = cleaning if cleaning is not None else Cleaning.of(rec.cleaning)
     files: dict[str, ImportedFile] = {}
     for role, paths in (("train", rec.train), ("test", rec.test)):
         for p in paths:
@@ -104,13 +110,34 @@ def load_recorded(cfg: ExperimentConfig, cleaning: Cleaning = Cleaning()) -> Rec
             excluded[car] = "follows only in test files (no training data)"
             continue
         vehicles[car] = followers[car]
+    _refuse_untrained(files, excluded, cleaning)
     if not vehicles:
         raise ConfigError(f"{cfg.path}: recorded.train: no car follows in a kept training segment")
+    located = {car for f in files.values() for car in f.file.locations}  # named on rows: checked there (name_problem)
     for car in vehicles:
+        if car in located:
+            continue
         if "__" in car or not car.replace("_", "").replace("-", "").isalnum():
             raise ConfigError(f"{cfg.path}: recorded: car name {car!r} cannot name a file "
                               f"(letters, digits, '-' and single '_' only)")
     return RecordedImport(files=files, vehicles=vehicles, excluded=dict(sorted(excluded.items())), cleaning=cleaning)
+
+
+def _refuse_untrained(files: dict[str, ImportedFile], excluded: dict[str, str], cleaning: Cleaning) -> None:
+    """A car its format names on its rows (``RecordedFile.locations``) and left without training data is an
+    error there (a client that cannot train), not a silent exclusion."""
+    for car, why in excluded.items():
+        if why == "not in recorded.vehicles":
+            continue
+        train = [f.file for f in files.values() if f.role == "train" and car in f.file.locations]
+        test = [f.file for f in files.values() if f.role == "test" and car in f.file.locations]
+        if train:
+            raise ConfigError(f"{train[0].path}: {train[0].locations[car]}: vehicle {car!r} has no training data: "
+                              f"its recordings in the training files leave no segment of at least "
+                              f"{cleaning.min_length:g} s after cleaning (see the cleaning rules in docs/own-data.md)")
+        if test:
+            raise ConfigError(f"{test[0].path}: {test[0].locations[car]}: vehicle {car!r} has no training data "
+                              f"(no rows in recorded.train): a test vehicle must also drive in a training file")
 
 
 def _totals(reports: list[PairReport]) -> dict:

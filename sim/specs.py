@@ -134,12 +134,29 @@ class RecordedSpec:
 
     ``train``/``test`` are resolved paths (relative ones are relative to the config);
     ``vehicles`` the car names to keep (None: every follower with training data).
+    ``format = "pairs"`` only: ``columns`` (drivefed name, file column) pairs, ``units``
+    (quantity, unit) pairs as given (missing quantities are SI), ``resample`` (linear
+    interpolation onto the step grid when the data's sampling period differs).
+    ``cleaning``: (field, value) pairs of :class:`sim.cleaning.Cleaning` given in
+    ``[recorded.cleaning]`` (any format; the rest keep their defaults).
     """
 
     format: str
     train: tuple[Path, ...]
     test: tuple[Path, ...]
     vehicles: tuple[str, ...] | None = None
+    columns: tuple[tuple[str, str], ...] = ()
+    units: tuple[tuple[str, str], ...] = ()
+    resample: bool = False
+    cleaning: tuple[tuple[str, float], ...] = ()  # [recorded.cleaning]: sim.cleaning.Cleaning fields overridden
+
+    def column(self, name: str) -> str | None:
+        """The file column mapped to drivefed's ``name`` (None: not mapped)."""
+        return dict(self.columns).get(name)
+
+    def unit(self, quantity: str) -> str:
+        """The unit of ``quantity`` (speed, gap, accel) in the files: the configured one, else SI."""
+        return dict(self.units).get(quantity, {"speed": "m/s", "gap": "m", "accel": "m/s^2"}[quantity])
 
 
 class _Reader:

@@ -28,3 +28,26 @@ def read_utf8(path: Path, error: type[Exception], *, what: str = "file", unit: s
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
         raise error(f"{path}: {unit} {line}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+
+
+def read_recorded_text(path: Path, error: type[Exception]) -> tuple[str, str]:
+    """(text, sha256 of the bytes) of a recorded ``.csv`` or gzip-compressed ``.csv.gz`` file (by its
+    magic bytes, whatever the name); a BOM is dropped; failures raise ``error`` naming the file."""
+    import gzip
+    import hashlib
+
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise error(f"{path}: cannot read: {exc.strerror or exc}") from None
+    sha = hashlib.sha256(data).hexdigest()
+    if data[:2] == b"\x1f\x8b":
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError) as exc:
+            raise error(f"{path}: corrupt gzip: {exc}") from None
+    try:
+        return data.decode("utf-8-sig"), sha
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not UTF-8 text: {exc}") from None
