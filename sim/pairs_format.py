@@ -125,7 +125,7 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
         vehicle = cells[index["vehicle"]].strip()
         problem = name_problem(vehicle)
         if problem:
-            raise _fail(path, f"line {line}, column {col_name['vehicle']!r}: vehicle name {vehicle!r} {problem}")
+            raise _fail(path, f"line {line}, column {col_name['vehicle']!r}: vehicle name {vehicle!r}: {problem}")
         vehicles.append(vehicle)
         if "run" in index:
             run = cells[index["run"]].strip()
