@@ -379,7 +379,7 @@ def test_nothing_to_score(tmp_path, kind):
     report = (exp / "report.md").read_text()
     assert "No test scenarios (`test = []`): the models were trained, nothing was scored." in report
     assert "Privacy sweep: skipped (no test scenarios" in report
-    assert "## Predictive uncertainty" not in report and "## Targets" not in report
+    assert "## Predictive uncertainty" not in report and "## Checks against the paper's claims" not in report
     assert not (exp / "figures" / "uncertainty").exists()
 
 

@@ -197,6 +197,6 @@ def test_uncertainty_scores_sit_beside_the_rmse_and_are_reproducible_from_the_mo
             assert again["nlpd"] == pytest.approx(score["nlpd"], rel=1e-5)
             assert again["coverage_95"] == pytest.approx(score["coverage_95"], abs=1e-6)
     report = (out / "report.md").read_text()
-    assert "## Predictive uncertainty" in report and "## Uncertainty targets" in report
+    assert "## Predictive uncertainty" in report and "## Expected behaviour of the predictive uncertainty" in report
     for fig in ("uncertainty/reliability.png", "uncertainty/bands_wave.png"):
         assert (out / "figures" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"figures/{fig}" in report

@@ -48,7 +48,7 @@ def test_recorded_experiment_end_to_end(tmp_path):
     pers = load_model(out / "models" / "personalized" / "TESLA_MODELS.pt")
     assert isinstance(pers, PhysicsMeanGP) and pers.residual_scale == metrics["residual_scale"]["personalized"]["TESLA_MODELS"]
     report = (out / "report.md").read_text()
-    for title in ("## Recorded cars", "## Targets (issue 9", "## Calibrated Eq. 1-2 per car", "## Residual scale"):
+    for title in ("## Recorded cars", "## Checks against the calibrated law", "## Calibrated Eq. 1-2 per car", "## Residual scale"):
         assert title in report
     assert list((out / "figures" / "recorded").glob("*.png"))
     unc = metrics["uncertainty"]  # issue 10 on recorded data: per test file, calibrated included
@@ -59,7 +59,7 @@ def test_recorded_experiment_end_to_end(tmp_path):
             for entry in files.values():
                 assert 0 <= entry["one_step"]["coverage_95"] <= 1 and entry["rollout"]["window"] == 60
                 assert 0 <= entry["rollout"]["inside_5_95"] <= 1 and entry["rollout"]["samples"] == 20
-    assert "## Predictive uncertainty" in report and "## Uncertainty targets" in report
+    assert "## Predictive uncertainty" in report and "## Expected behaviour of the predictive uncertainty" in report
     sweep = metrics["privacy"]["sweep"]  # the config's tiny privacy sweep (tests/test_privacy_recorded.py)
     assert sweep["non_private"] == {m: metrics["rmse"][m] for m in ("federated", "personalized")}
     assert "## Differential privacy" in report and "| z | ε (RDP) | ε (exact) | noise std on θ̂ | `federated` |" in report

@@ -1,4 +1,4 @@
-"""Report sections of a fleet experiment: learning curves and their targets, the replay sample.
+"""Report sections of a fleet experiment: learning curves and what they show, the replay sample.
 
 Each a function of the results folder (:class:`ExperimentResults`); None for an
 experiment without a fleet (metrics.json has no ``fleet``) or before ``make replay``.
@@ -43,18 +43,18 @@ def section_learning_curves(results: ExperimentResults) -> str | None:
         out.append("")
     if results.figure(FIGURE) is not None:
         out += [f"![learning curves](figures/{FIGURE})", ""]
-    out += ["### Targets (median vehicle of each family)", "",
+    out += ["### Does sharing pay? (median vehicle of each family)", "",
             "personalized* ≤ local* in every data-size bucket, and ≤ pooled* in the largest "
             "(* = the same prior mean on both sides).", "",
             "| family | methods | worst personalized/local (bucket) | | personalized/pooled, largest bucket | |",
             "| --- | --- | --- | --- | --- | --- |"]
     for t in targets(metrics):
         pooled = "–" if t.pooled_ratio is None else _fmt(t.pooled_ratio)
-        verdict = "–" if t.pooled_met is None else ("met" if t.pooled_met else "**missed**")
+        verdict = "–" if t.pooled_met is None else ("holds" if t.pooled_met else "**does not hold**")
         out.append(f"| {t.family} | `{t.personalized}` vs `{t.local}`, `{t.pooled}` | {_fmt(t.worst_local_ratio)} "
-                   f"({bucket_label(t.worst_bucket)}) | {'met' if t.local_met else '**missed**'} | {pooled} "
+                   f"({bucket_label(t.worst_bucket)}) | {'holds' if t.local_met else '**does not hold**'} | {pooled} "
                    f"({bucket_label(t.largest_bucket)}) | {verdict} |")
-    out += ["", "Reading the misses (medians of each family, m/s):", ""]
+    out += ["", "Reading the curves (medians of each family, m/s):", ""]
     for family, per_method in per_family.items():
         local = {m: per_method[m] for m in ("local", "local_mean") if per_method.get(m)}
         if not local:

@@ -8,7 +8,7 @@ family (metrics.json ``fleet.vehicle_family``) and by data-size bucket
 curve gives the median and the interquartile range (25th-75th percentile) over its
 vehicles. Only test scenarios are scored and nothing is chosen on them.
 
-Targets (issue 11), per family, for the median vehicle: personalized* ≤ local* in every
+Checks, per family, for the median vehicle: personalized* ≤ local* in every
 bucket and personalized* ≤ pooled* in the largest bucket, with * the same prior mean on
 both sides (``personalized`` vs ``local``/``pooled``, ``personalized_mean`` vs
 ``local_mean``/``pooled_mean``).
@@ -98,7 +98,7 @@ def curves(metrics: dict) -> dict[str, dict[str, list[CurvePoint]]]:
 
 @dataclass(frozen=True)
 class TargetCheck:
-    """One family's targets for one prior mean: worst personalized/local median ratio over the
+    """One family's checks for one prior mean: worst personalized/local median ratio over the
     buckets (and which bucket), personalized/pooled at the largest bucket; met when ≤ 1."""
 
     family: str

@@ -3,7 +3,8 @@
 Reads metrics.json's ``"privacy"`` record (written by ``federated.pipelines.privacy_sweep``);
 no section when the experiment configures no differential privacy. The gain of a method for
 a vehicle is its ``local`` RMSE over the method's RMSE (mean over test scenarios and, for
-the sweep, over noise seeds); the 3× target is the issue's knowledge-sharing target.
+the sweep, over noise seeds); 3× is the knowledge-sharing gain Exp. 1's check asks of
+sharing without privacy.
 
 A recorded experiment (metrics.json ``recorded``) gets one table instead of one per method:
 per level, the median over cars of each car's 60 s window speed RMSE (its test files pooled
@@ -21,7 +22,7 @@ import numpy as np
 from federated.report.recorded_sections import car_score
 from federated.report.results import ExperimentResults
 
-TARGET_GAIN = 3.0  # × over local (issue 12, exp1's v1_cruise)
+TARGET_GAIN = 3.0  # × over local (exp1's v1_cruise: the knowledge-sharing check)
 TARGET_EPSILON = 8.0  # at δ = 1e-5
 
 
@@ -69,7 +70,7 @@ def _sweep_lines(sweep: dict, local: dict | None) -> list[str]:
 
 
 def _verdict(method: str, sweep: dict, local: dict | None, vehicles: list[str]) -> list[str]:
-    """For every vehicle whose non-private gain reaches the target: where the target holds under DP."""
+    """For every vehicle whose non-private gain reaches 3×: where that gain survives under DP."""
     out = []
     plain = sweep["non_private"][method]
     for v in vehicles:
@@ -86,23 +87,23 @@ def _verdict(method: str, sweep: dict, local: dict | None, vehicles: list[str]) 
         if within:
             e, g, k = max(within, key=lambda t: t[0])
             text += (f"at ε = {e:.3g} ≤ {TARGET_EPSILON:g} the mean gain is {g:.2f}× "
-                     f"({'meets' if g >= TARGET_GAIN else 'misses'} the {TARGET_GAIN:g}× target"
+                     f"({'reaching' if g >= TARGET_GAIN else 'short of'} {TARGET_GAIN:g}×"
                      f"{'' if g >= TARGET_GAIN else f' by a factor {TARGET_GAIN / g:.3g} in RMSE'}; "
-                     f"{k} of {sweep['repeats']} noise seeds reach it); ")
+                     f"{k} of {sweep['repeats']} noise seeds reach {TARGET_GAIN:g}×); ")
         else:
             text += f"no level has ε ≤ {TARGET_EPSILON:g}; "
-        text += (f"the target holds on average from ε = {min(holds):.3g} up" if holds
-                 else f"the target holds at no swept ε (largest swept ε = {by_eps[-1]['epsilon']:.3g})") + "."
+        text += (f"a {TARGET_GAIN:g}× gain holds on average from ε = {min(holds):.3g} up" if holds
+                 else f"a {TARGET_GAIN:g}× gain holds at no swept ε (largest swept ε = {by_eps[-1]['epsilon']:.3g})") + "."
         private = [lv for lv in sweep["levels"] if lv["epsilon"] <= TARGET_EPSILON]
         good = [lv for lv in sweep["levels"] if _gain(local, v, _mean_rmse(lv["rmse"][method][v])) >= TARGET_GAIN]
         if private and good and not any(lv in good for lv in private):
             # noise on θ̂ is z·C/n: n vehicles with updates of this size bring the ε ≤ 8 level's
-            # noise down to the largest noise at which the target held
+            # noise down to the largest noise at which a 3× gain held
             z = min(lv["noise_multiplier"] for lv in private)  # the largest ε ≤ 8
             sigma = max(next(iter(lv["noise_std"].values())) for lv in good)
             clip = next(iter(sweep["clip"].values()))
-            text += (f" Noise on θ̂ is z·C/n: at z = {z:g} it falls to {sigma:.3g} (the largest noise at which the "
-                     f"target held here) with n ≈ {math.ceil(z * clip / sigma)} vehicles of similar updates, "
+            text += (f" Noise on θ̂ is z·C/n: at z = {z:g} it falls to {sigma:.3g} (the largest noise at which a "
+                     f"{TARGET_GAIN:g}× gain held here) with n ≈ {math.ceil(z * clip / sigma)} vehicles of similar updates, "
                      f"not {sweep['fleet_size']}.")
         out.append(text)
     return out

@@ -6,7 +6,7 @@
   empirical 8-follower platoon verdict (replay.json, after ``make replay``) beside the
   published finding that commercial ACC is string-unstable.
 - :func:`section_residual_scale`: the residual scale c_r each (method, car) was given, and how.
-- :func:`section_recorded_targets`: the issue's targets, evaluated from metrics.json.
+- :func:`section_recorded_targets`: the learned models checked against the calibrated law, from metrics.json.
 
 A car's score over its test files pools the files' samples: RMSE² weighted by the number
 of 60 s windows (windows, and whole segments alike; every window is ≤ 90 s).
@@ -134,7 +134,7 @@ def section_residual_scale(results: ExperimentResults) -> str | None:
 
 
 def targets(metrics: dict) -> list[tuple[str, bool, str]]:
-    """The issue's targets: (what, met, the numbers). Headline = 60 s windows; one-file targets when the
+    """The checks against the calibrated law: (what, holds, the numbers). Headline = 60 s windows; one-file checks when the
     experiment name says ``onefile``."""
     cars = _cars(metrics)
     out = []
@@ -176,8 +176,8 @@ def section_recorded_targets(results: ExperimentResults) -> str | None:
     if "recorded" not in metrics or not _cars(metrics):
         return None
     rows = targets(metrics)
-    out = ["## Targets (issue 9; 60 s windows on the held-out files)", "",
+    out = ["## Checks against the calibrated law (60 s windows on the held-out files)", "",
            "\"Beats\" is strict, \"≤\" is not. SUMO replay collisions: see the replay sections.", "",
-           "| target | met | measured |", "| --- | --- | --- |"]
+           "| check | holds | measured |", "| --- | --- | --- |"]
     out += [f"| {what} | {'**yes**' if ok else 'no'} | {numbers} |" for what, ok, numbers in rows]
     return "\n".join(out)

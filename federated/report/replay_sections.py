@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from federated.report.results import ExperimentResults
 
-#: Issue 4 targets for the best personalized dynamic models (stated for Exp 2's oscillation).
+#: Closed-loop accuracy expected of the best personalized dynamic models (stated for Exp 2's oscillation).
 TARGET_SPEED_RMSE = 0.2  # m/s
 PERSONALIZED = ("personalized", "personalized_mean")
 
@@ -102,7 +102,7 @@ def section_replay(results: ExperimentResults) -> str | None:
 
 
 def _targets(replay: dict) -> list[str]:
-    """Issue 4's targets for the best personalized method, on every test scenario."""
+    """The closed-loop checks of the best personalized method, on every test scenario."""
     scenario = replay["string_stability"]["scenario"]
     if scenario not in replay["scenarios"]:
         return []
@@ -110,7 +110,7 @@ def _targets(replay: dict) -> list[str]:
     if best is None:
         return []
     learned = replay["string_stability"]["learned"].get(best, {})
-    out = [f"### Targets (issue 4): best personalized method `{best}`", "",
+    out = [f"### Closed-loop checks: best personalized method `{best}`", "",
            f"Best = the personalized method with the lowest worst-vehicle replay speed RMSE on `{scenario}`. "
            "In sample: the vehicle trained on that scenario. The string-stability verdict is the platoon check "
            "below (one per model).", "",

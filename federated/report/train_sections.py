@@ -1,4 +1,4 @@
-"""report.md sections from metrics.json: settings, RMSE tables, the paper's numbers, targets, rounds, figures."""
+"""report.md sections from metrics.json: settings, RMSE tables, the paper's numbers, checks of its claims, rounds, figures."""
 from __future__ import annotations
 
 from federated.config import ordered_methods
@@ -109,7 +109,7 @@ def _exp1_targets(metrics: dict) -> list[str]:
     scenario = "oscillation"
     vehicles = [v for v in _vehicles(metrics) if scenario in rmse["local"].get(v, {})]
     cruise = next((v for v in vehicles if "cruise" in v), None)
-    out = ["| method | every vehicle ≤ its `local` | v1_cruise: local / method | met |", "| --- | --- | --- | --- |"]
+    out = ["| method | every vehicle ≤ its `local` | v1_cruise: local / method | holds |", "| --- | --- | --- | --- |"]
     for m in SHARING_METHODS:
         if m not in rmse:
             continue
@@ -118,7 +118,9 @@ def _exp1_targets(metrics: dict) -> list[str]:
         met = not worse and (ratio is None or ratio >= 3.0)
         out.append(f"| {m} | {'yes' if not worse else 'no: ' + ', '.join(worse)} | "
                    f"{'—' if ratio is None else f'{ratio:.3g}×'} | {'**yes**' if met else 'no'} |")
-    return [f"Test scenario `{scenario}`; target: every vehicle ≤ its `local` RMSE and `v1_cruise` ≥ 3× lower.", ""] + out
+    return [f"Test scenario `{scenario}`. The paper's claim for Exp. 1, checked: with sharing every vehicle is at most "
+            "its `local` RMSE, and the cruise-only `v1_cruise` is ≥ 3× lower (it learns the oscillation from the others).",
+            ""] + out
 
 
 def _exp2_targets(metrics: dict) -> list[str]:
@@ -131,9 +133,9 @@ def _exp2_targets(metrics: dict) -> list[str]:
         return []
     limits = PAPER_EXP2["personalized"]
     pooled = [m for m in ("pooled", "pooled_mean") if m in rmse]
-    out = ["Target: `personalized*` ≤ 0.12 (aggressive) and ≤ 0.22 m/s (passive), and the better of "
-           "`pooled`/`pooled_mean` ≥ 2× the personalized RMSE for both classes.", "",
-           "| scenario | method | aggressive | passive | ≤ paper | best pooled / method (agg, pas) | pooled ≥ 2× | met |",
+    out = ["The paper's claim for Exp. 2 (Table 1), checked: `personalized*` ≤ 0.12 (aggressive) and ≤ 0.22 m/s "
+           "(passive), and the better of `pooled`/`pooled_mean` ≥ 2× the personalized RMSE for both classes.", "",
+           "| scenario | method | aggressive | passive | ≤ paper | best pooled / method (agg, pas) | pooled ≥ 2× | holds |",
            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for scenario in _scenarios(metrics):
         for m in ("personalized", "personalized_mean"):
@@ -152,7 +154,7 @@ def _exp2_targets(metrics: dict) -> list[str]:
 
 
 def section_targets(results: ExperimentResults) -> str | None:
-    """The issue's targets, evaluated on this experiment's metrics (exp1*/exp2* configs)."""
+    """The paper's claims for Exp. 1 / Exp. 2, checked on this experiment's metrics (exp1*/exp2* configs)."""
     metrics = results.metrics
     name = metrics["experiment"]
     if not _scenarios(metrics):
@@ -160,7 +162,7 @@ def section_targets(results: ExperimentResults) -> str | None:
     lines = _exp1_targets(metrics) if name.startswith("exp1") else _exp2_targets(metrics) if name.startswith("exp2") else []
     if not lines:
         return None
-    return "\n".join(["## Targets", ""] + lines)
+    return "\n".join(["## Checks against the paper's claims", ""] + lines)
 
 
 def section_findings(results: ExperimentResults) -> str:

@@ -1,13 +1,13 @@
-"""report.md sections from metrics.json's ``uncertainty``: scores, calibration verdicts, sharing vs local, targets.
+"""report.md sections from metrics.json's ``uncertainty``: scores, calibration verdicts, sharing vs local, expected behaviour.
 
 A method's 95 % intervals on a (vehicle, scenario) are called *calibrated* when their
-coverage lies in [0.90, 0.98] (the issue's target band), *under-confident* (too wide)
+coverage lies in [0.90, 0.98] (the band this project calls calibrated), *under-confident* (too wide)
 above it and *over-confident* (too narrow) below it. Every number is read from
 metrics.json; nothing here is fixed in advance.
 
 Recorded experiments also carry ``one_step_recalibrated`` (the predictive recalibrated on
 training-file folds, :mod:`federated.model.recalibration`, metrics.json ``recalibration``):
-the tables show it beside the raw scores, the targets are judged on each.
+the tables show it beside the raw scores, the expectations are checked on each.
 """
 from __future__ import annotations
 
@@ -192,7 +192,7 @@ def section_uncertainty_sharing(results: ExperimentResults) -> str | None:
 
 
 def section_uncertainty_targets(results: ExperimentResults) -> str | None:
-    """Issue 10's targets for `personalized*`: 95 % coverage in [0.90, 0.98] for every vehicle,
+    """What a well-calibrated `personalized*` should show: 95 % coverage in [0.90, 0.98] for every vehicle,
     NLPD ≤ local's for the median vehicle, held-out rollout bands ≥ 80 % inside (dynamic)."""
     metrics = results.metrics
     unc = _unc(metrics)
@@ -200,11 +200,11 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
     if not methods:
         return None
     dynamic = _dynamic(metrics)
-    out = ["## Uncertainty targets", "",
-           f"`personalized*`: 95 % coverage in [{CALIBRATED[0]:.2f}, {CALIBRATED[1]:.2f}] for every vehicle; "
+    out = ["## Expected behaviour of the predictive uncertainty", "",
+           f"Expected of `personalized*`: 95 % coverage in [{CALIBRATED[0]:.2f}, {CALIBRATED[1]:.2f}] for every vehicle; "
            "median over vehicles of NLPD − NLPD(local of the same family) ≤ 0"
            + (f"; on held-out tests ≥ {ROLLOUT_TARGET:.0%} of the recorded speed inside the rollout band." if dynamic else "."),
-           "", "| scenario | method | cov. 95 % (min-max) | in band | median ΔNLPD | NLPD ≤ local | rollout inside (min) | met |",
+           "", "| scenario | method | cov. 95 % (min-max) | in band | median ΔNLPD | NLPD ≤ local | rollout inside (min) | holds |",
            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     recal = _has_recal(unc)
     for s in _scenarios(unc):
@@ -226,10 +226,10 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
             if recal:
                 out.append(_recal_target_row(unc, s, m, vehicles))
     if recal:
-        out += ["", "Per car, its test files pooled (point-weighted), the issue's \"every vehicle\": 95 % coverage in "
+        out += ["", "Per car, its test files pooled (point-weighted), \"every vehicle\" read per car: 95 % coverage in "
                 "band and the median ΔNLPD vs the local model of the same family, each side scored raw or both "
                 "recalibrated (coverage and NLPD only; the rollout bands are not recalibrated).", "",
-                "| method | scores | cars in band | cov. 95 % (min-max) | out of band | median ΔNLPD | met |",
+                "| method | scores | cars in band | cov. 95 % (min-max) | out of band | median ΔNLPD | holds |",
                 "| --- | --- | --- | --- | --- | --- | --- |"]
         for m in methods:
             for label, key in (("raw", "one_step"), ("recalibrated", RECAL)):
@@ -248,7 +248,7 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
 
 
 def _recal_target_row(unc: dict, s: str, m: str, vehicles: list[str]) -> str:
-    """The targets row of ``m`` on ``s`` with both sides recalibrated (ΔNLPD vs the recalibrated local model)."""
+    """The expectations row of ``m`` on ``s`` with both sides recalibrated (ΔNLPD vs the recalibrated local model)."""
     got = [v for v in vehicles if RECAL in unc[m][v][s] and RECAL in unc[LOCAL_OF[m]][v][s]]
     if not got:
         return f"| {s} | {m} (recalibrated) | — | — | — | — | — | — |"
