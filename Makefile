@@ -14,7 +14,7 @@ JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
 
-.PHONY: setup scenarios train replay reproduce bench test clean
+.PHONY: setup scenarios train replay reproduce docs bench test clean
 
 setup: $(STAMP)
 
@@ -34,7 +34,11 @@ replay: $(STAMP)
 	$(PY) -m federated replay $(CONFIG)
 
 reproduce: $(STAMP)
-	$(MAKE) scenarios train replay CONFIG="$(CONFIG)"
+	$(MAKE) scenarios train replay docs CONFIG="$(CONFIG)"
+
+# docs/results.md and the README's results table, from every results/<exp>/ (DRIVEFED_RESULTS respected)
+docs: $(STAMP)
+	$(PY) -m federated docs
 
 bench: $(STAMP)
 	$(PY) -m benchmarks

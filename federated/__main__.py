@@ -1,4 +1,5 @@
-"""Command line: ``python -m federated {train,replay} CONFIG...`` and ``python -m federated flower {run,local} CONFIG``.
+"""Command line: ``python -m federated {train,replay} CONFIG...``, ``python -m federated docs`` (the results
+page and the README's table from every experiment's results) and ``python -m federated flower {run,local} CONFIG``.
 
 Exit status (as ``python -m sim``, :mod:`sim.cli`): 0 done, 2 bad input, 1 a failure
 (training, SUMO, or results that cannot be written), 130 SIGINT, 143 SIGTERM; every
@@ -26,6 +27,10 @@ def _main(argv: list[str] | None) -> int:
     train.add_argument("--runner", default=None, help="inprocess (default) or flower; overrides the config")
     replay = sub.add_parser("replay", help="closed-loop replay of the learned models in SUMO")
     replay.add_argument("configs", nargs="+", type=Path)
+    docs = sub.add_parser("docs", help="write docs/results.md and the README's results table from $DRIVEFED_RESULTS")
+    docs.add_argument("--out", type=Path, default=Path("docs/results.md"), help="the results page (default docs/results.md)")
+    docs.add_argument("--readme", type=Path, default=Path("README.md"),
+                      help="the README whose table between the results markers is rewritten (skipped if absent)")
     flower = sub.add_parser("flower", add_help=False,
                             help="the federation alone on Flower: flower {run,local} CONFIG ... (flower --help)")
     flower.add_argument("args", nargs=argparse.REMAINDER)
@@ -34,6 +39,8 @@ def _main(argv: list[str] | None) -> int:
         from federated.federation.flower.__main__ import main as flower_main
 
         return flower_main(args.args)
+    if args.command == "docs":
+        return _docs(args.out, args.readme)
     if args.command == "train":
         from federated.pipelines.train import train_main
 
@@ -41,6 +48,24 @@ def _main(argv: list[str] | None) -> int:
     from federated.pipelines.replay import replay_main
 
     return replay_main(args.configs)
+
+
+def _docs(out: Path, readme: Path) -> int:
+    from sim.atomic import WriteError
+    from sim.cli import fail
+    from sim.recorder import results_dir
+
+    from federated.report.results_page import ResultsPageError, write_pages
+
+    root = results_dir()
+    try:
+        written = write_pages(root, out, readme)
+    except (ResultsPageError, ValueError, KeyError) as exc:
+        return fail(f"{exc}" if isinstance(exc, ResultsPageError) else f"{root}: unreadable results ({exc!r})", 2)
+    except WriteError as exc:
+        return fail(str(exc), 1)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
 
 
 if __name__ == "__main__":

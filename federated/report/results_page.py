@@ -1,0 +1,357 @@
+"""docs/results.md and the README's headline table, generated from every experiment's results.
+
+``python -m federated docs [--out docs/results.md] [--readme README.md]`` (``make docs``; the
+last step of ``make reproduce``) reads ``$DRIVEFED_RESULTS/<exp>/metrics.json`` and
+``replay.json`` (default ``results/``) of every experiment folder there and writes
+
+- the results page: per experiment, method × median speed RMSE on its test scenarios,
+  the per-vehicle table of a small fleet, the families of a sampled fleet, the predictive
+  uncertainty, the privacy sweep, and the closed-loop replay with its string-stability
+  verdicts, every number read from those files;
+- the README's compact table (one row per experiment), between :data:`BEGIN` and
+  :data:`END`; the rest of the README is left as it is.
+
+The headline number of a method is the median over its scored cells: a simulated
+experiment's (vehicle, test scenario) speed RMSEs; a recorded experiment's cars (60 s
+window speed RMSE, each car's test files pooled, :func:`recorded_sections.car_score`); a
+fleet's vehicles (mean over its test scenarios, :func:`learning_curves.vehicle_score`).
+Nothing is retyped, so the page changes only when the results do.
+"""
+from __future__ import annotations
+
+import statistics
+from collections.abc import Iterable
+from pathlib import Path
+
+from sim.atomic import write_atomic
+
+from federated.config import ordered_methods
+from federated.report.learning_curves import vehicle_score
+from federated.report.recorded_sections import car_score
+from federated.report.replay_recorded_sections import per_car_rmse
+from federated.report.results import ExperimentResults
+
+BEGIN = "<!-- results:begin -->"
+END = "<!-- results:end -->"
+#: The README table's method columns (a method an experiment did not train shows "—").
+README_METHODS = ("local", "pooled", "federated", "personalized", "personalized_mean")
+#: A simulated experiment with at most this many vehicles also gets its per-vehicle table.
+SMALL_FLEET = 4
+
+
+class ResultsPageError(ValueError):
+    """Nothing to read, or a README without the markers (exit 2)."""
+
+
+def fmt(x: float | None) -> str:
+    """Three significant digits; "—" for a missing value."""
+    if x is None:
+        return "—"
+    return f"{x:.3g}"
+
+
+def experiments(root: Path) -> list[ExperimentResults]:
+    """The experiment folders under ``root`` that hold a metrics.json, by name."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return [ExperimentResults(p) for p in sorted(root.iterdir()) if (p / "metrics.json").is_file()]
+
+
+def kind(metrics: dict) -> str:
+    """"recorded" (real cars), "fleet" (a sampled ``[fleet]``) or "simulated"."""
+    return "recorded" if "recorded" in metrics else "fleet" if "fleet" in metrics else "simulated"
+
+
+def _cars(metrics: dict) -> list[str]:
+    return sorted(metrics.get("recorded", {}).get("calibrated", {}))
+
+
+def headline_cells(metrics: dict) -> dict[str, list[float]]:
+    """{method: the scores its headline median is taken over} (see the module docstring)."""
+    out: dict[str, list[float]] = {}
+    k = kind(metrics)
+    if k == "recorded":
+        cars = _cars(metrics)
+        for m in ordered_methods(metrics["recorded"]):
+            scores = [car_score(metrics, m, c, "windows") for c in cars]
+            out[m] = [s[0] for s in scores if s is not None]
+    else:
+        for m in ordered_methods(metrics.get("rmse", {})):
+            per_vehicle = metrics["rmse"][m]
+            if k == "fleet":
+                out[m] = [vehicle_score(s) for s in per_vehicle.values() if s]
+            else:
+                out[m] = [x for s in per_vehicle.values() for x in s.values()]
+    return {m: xs for m, xs in out.items() if xs}
+
+
+def headline(metrics: dict) -> dict[str, float]:
+    """{method: median headline speed RMSE (m/s)}."""
+    return {m: statistics.median(xs) for m, xs in headline_cells(metrics).items()}
+
+
+def _vehicles(metrics: dict) -> list[str]:
+    return sorted(metrics.get("settings", {}).get("vehicles", {})) or sorted(metrics.get("num_examples", {}))
+
+
+def _scenarios(metrics: dict) -> list[str]:
+    return sorted({s for per_v in metrics.get("rmse", {}).values() for per_s in per_v.values() for s in per_s})
+
+
+def _table(head: list[str], rows: Iterable[list[str]]) -> list[str]:
+    return ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+# --- replay -----------------------------------------------------------------------------------------
+
+
+def replay_headline(replay: dict) -> dict[str, tuple[float | None, int, int]]:
+    """{method: (median closed-loop speed RMSE, runs with a collision, runs)} of replay.json."""
+    out = {}
+    recorded = replay.get("kind") == "recorded"
+    for m in ordered_methods(replay.get("replay", {})):
+        runs = [r for per_v in replay["replay"][m].values() for r in per_v.values()]
+        ok = [r for r in runs if "error" not in r]
+        if recorded:
+            speeds = [sp for sp, _ in per_car_rmse(replay, m, "windows").values()]
+        else:
+            speeds = [r["speed_rmse"] for r in ok if r.get("speed_rmse") is not None]
+        crashed = sum(1 for r in runs if "error" in r or r.get("collisions", 0) > 0)
+        out[m] = (statistics.median(speeds) if speeds else None, crashed, len(runs))
+    return out
+
+
+def _replay_lines(replay: dict) -> list[str]:
+    rows = []
+    for m, (speed, crashed, n) in replay_headline(replay).items():
+        rows.append([f"`{m}`", fmt(speed), f"{crashed} / {n}"])
+    what = ("60 s windows from the recorded state, each car's test files pooled" if replay.get("kind") == "recorded"
+            else "every (vehicle, test scenario)")
+    out = ["", "Closed loop in SUMO (replay.json; median over " + what + "):", ""]
+    out += _table(["method", "speed RMSE (m/s)", "runs with a collision"], rows)
+    true_runs = [r for per_v in replay.get("true", {}).values() for r in per_v.values()]
+    if true_runs and replay.get("kind") != "recorded":
+        crashed = sum(1 for r in true_runs if r.get("collisions", 0) > 0)
+        out += ["", f"The true controllers behind the same leaders: {crashed} of {len(true_runs)} runs with a collision."]
+    out += _stability_lines(replay)
+    return out
+
+
+def _verdict(flag) -> str:
+    return "—" if flag is None else ("stable" if flag else "unstable")
+
+
+def stability_summary(replay: dict) -> dict:
+    """{"reference": {name: (analytic, empirical)}, "learned": {method: (matching, total)}} of replay.json."""
+    st = replay.get("string_stability") or {}
+    recorded = replay.get("kind") == "recorded"
+    ref = st.get("cars" if recorded else "classes", {}) or {}
+    reference = {name: ((spec.get("analytic") or {}).get("string_stable"),
+                        (spec.get("empirical") or {}).get("string_stable")) for name, spec in sorted(ref.items())}
+    key = "matches_calibrated" if recorded else "matches_true"
+    learned = {}
+    for m in ordered_methods(st.get("learned", {})):
+        flags = [e.get(key) for e in st["learned"][m].values() if e.get(key) is not None]
+        learned[m] = (sum(bool(f) for f in flags), len(flags))
+    return {"reference": reference, "learned": learned}
+
+
+def _stability_lines(replay: dict) -> list[str]:
+    summary = stability_summary(replay)
+    if not summary["reference"] and not summary["learned"]:
+        return []
+    recorded = replay.get("kind") == "recorded"
+    out = ["", "String stability (an 8-follower platoon" + (", and the analytic peak gain" if summary["reference"] else "")
+           + "):", ""]
+    if summary["reference"]:
+        rows = [[f"`{name}`", _verdict(a), _verdict(e)] for name, (a, e) in summary["reference"].items()]
+        if recorded:
+            n = len(rows)
+            ua = sum(1 for a, _ in summary["reference"].values() if a is False)
+            ue = sum(1 for _, e in summary["reference"].values() if e is False)
+            out += [f"Calibrated laws of the {n} cars: analytically string-unstable {ua} of {n}, "
+                    f"empirically {ue} of {n}.", ""]
+        else:
+            out += _table(["true class", "analytic", "empirical platoon"], rows) + [""]
+    if summary["learned"]:
+        ref = "its car's calibrated law" if recorded else "its true class"
+        rows = [[f"`{m}`", f"{k} / {n}"] for m, (k, n) in summary["learned"].items()]
+        out += _table(["method", f"verdict = {ref}'s"], rows)
+    return out
+
+
+# --- other sections ---------------------------------------------------------------------------------
+
+
+def uncertainty_summary(metrics: dict) -> dict[str, tuple[float, float]]:
+    """{method: (median 95 % coverage, median NLPD)} over every one-step record of metrics.json ``uncertainty``."""
+    out = {}
+    unc = metrics.get("uncertainty") or {}
+    for m in ordered_methods(unc):
+        recs = [r["one_step"] for per_v in unc[m].values() for r in per_v.values() if "one_step" in r]
+        if recs:
+            out[m] = (statistics.median(r["coverage_95"] for r in recs), statistics.median(r["nlpd"] for r in recs))
+    return out
+
+
+def _leaves(tree) -> list[float]:
+    if isinstance(tree, dict):
+        return [x for v in tree.values() for x in _leaves(v)]
+    if isinstance(tree, list):
+        return [x for v in tree for x in _leaves(v)]
+    return [float(tree)] if isinstance(tree, (int, float)) and not isinstance(tree, bool) else []
+
+
+def _privacy_lines(metrics: dict) -> list[str]:
+    sweep = (metrics.get("privacy") or {}).get("sweep") or {}
+    levels = sweep.get("levels")
+    if not levels:
+        return []
+    methods = ordered_methods(levels[0].get("rmse", {}))
+    plain = sweep.get("non_private", {})
+    vehicles = _vehicles(metrics)
+    per_vehicle = kind(metrics) == "simulated" and len(vehicles) <= SMALL_FLEET
+    # columns: (method, vehicle) for a small fleet (the vehicle's mean over its tests), else the method's median
+    cols = [(m, v) for m in methods for v in vehicles] if per_vehicle else [(m, None) for m in methods]
+
+    def cell(tree: dict, m: str, v: str | None) -> str:
+        xs = _leaves((tree.get(m) or {}).get(v, {}) if v else tree.get(m, {}))
+        return fmt(statistics.mean(xs) if v else statistics.median(xs)) if xs else "—"
+
+    rows = [["none", "∞"] + [cell(plain, m, v) for m, v in cols]]
+    for lv in sorted(levels, key=lambda lv: -lv["epsilon"]):
+        rows.append([f"{lv['noise_multiplier']:g}", fmt(lv["epsilon"])] + [cell(lv["rmse"], m, v) for m, v in cols])
+    what = "each vehicle's speed RMSE, mean over its tests" if per_vehicle else "median speed RMSE over every vehicle and test"
+    head = ["z", "ε"] + [f"`{m}` {v}" if v else f"`{m}`" for m, v in cols]
+    return ["", f"Differential privacy (DP-FedAvg sweep, δ = 1e-5; {what}, mean over noise seeds):", ""] + _table(head, rows)
+
+
+def _fleet_lines(metrics: dict) -> list[str]:
+    family_of = metrics["fleet"]["vehicle_family"]
+    families = sorted(set(family_of.values()))
+    methods = ordered_methods(metrics.get("rmse", {}))
+    rows = []
+    for fam in families:
+        vs = [v for v, f in family_of.items() if f == fam]
+        cells = []
+        for m in methods:
+            xs = [vehicle_score(metrics["rmse"][m][v]) for v in vs if metrics["rmse"][m].get(v)]
+            cells.append(fmt(statistics.median(xs)) if xs else "—")
+        rows.append([f"`{fam}` ({len(vs)})"] + cells)
+    return ["", "Per family (vehicles), median over its vehicles:", ""] + _table(["family"] + [f"`{m}`" for m in methods], rows)
+
+
+def _per_vehicle_lines(metrics: dict) -> list[str]:
+    vehicles = _vehicles(metrics)
+    out = []
+    for s in _scenarios(metrics):
+        rows = []
+        for m in ordered_methods(metrics["rmse"]):
+            rows.append([f"`{m}`"] + [fmt(metrics["rmse"][m].get(v, {}).get(s)) for v in vehicles])
+        out += ["", f"Per vehicle, test scenario `{s}`:", ""] + _table(["method"] + [f"`{v}`" for v in vehicles], rows)
+    return out
+
+
+def _describe(metrics: dict) -> str:
+    k = kind(metrics)
+    if k == "recorded":
+        cars = _cars(metrics)
+        files = sorted({f for per_c in metrics["recorded"]["calibrated"].values() for f in per_c})
+        return (f"Recorded production-ACC cars: {len(cars)} cars, {len(files)} held-out test files; open-loop "
+                "rollouts along the recorded leader, 60 s windows from the recorded state.")
+    n = len(_vehicles(metrics))
+    scen = ", ".join(f"`{s}`" for s in _scenarios(metrics)) or "none"
+    preset = metrics.get("settings", {}).get("features", {}).get("preset", "?")
+    what = "A sampled fleet" if k == "fleet" else "Simulated in SUMO"
+    return f"{what}: {n} vehicles, `{preset}` preset; test scenarios {scen}."
+
+
+def experiment_section(results: ExperimentResults) -> str:
+    """The markdown of one experiment on the results page."""
+    metrics = results.metrics
+    name = metrics.get("experiment", results.path.name)
+    out = [f"## {name}", "", _describe(metrics), ""]
+    head = headline_cells(metrics)
+    if not head:
+        out.append("No test scenarios: the models were trained, nothing was scored.")
+        return "\n".join(out)
+    what = {"recorded": "cars", "fleet": "vehicles (each its mean over test scenarios)",
+            "simulated": "(vehicle, test scenario)"}[kind(metrics)]
+    unc = uncertainty_summary(metrics)
+    rows = []
+    for m, xs in head.items():
+        cov, nlpd = unc.get(m, (None, None))
+        rows.append([f"`{m}`", fmt(statistics.median(xs)), fmt(min(xs)), fmt(max(xs)), fmt(cov), fmt(nlpd)])
+    out += [f"Speed RMSE (m/s), median over {what}, with its range; one-step predictive uncertainty "
+            "(median 95 % coverage and NLPD, nats/point):", ""]
+    out += _table(["method", "median", "min", "max", "95 % coverage", "NLPD"], rows)
+    if kind(metrics) == "fleet":
+        out += _fleet_lines(metrics)
+    elif kind(metrics) == "simulated" and len(_vehicles(metrics)) <= SMALL_FLEET:
+        out += _per_vehicle_lines(metrics)
+    out += _privacy_lines(metrics)
+    if results.replay is not None:
+        out += _replay_lines(results.replay)
+    return "\n".join(out)
+
+
+def readme_table(runs: list[ExperimentResults]) -> str:
+    """The README's headline table: one row per experiment (between the markers)."""
+    rows = []
+    for r in runs:
+        metrics = r.metrics
+        med = headline(metrics)
+        best = min(med, key=med.get) if med else None
+        replay = "—"
+        if r.replay is not None:
+            rh = replay_headline(r.replay)
+            crashed, n = sum(v[1] for v in rh.values()), sum(v[2] for v in rh.values())
+            replay = f"{crashed} / {n}"
+        rows.append([f"`{metrics.get('experiment', r.path.name)}`", kind(metrics), str(len(_vehicles(metrics)) or len(_cars(metrics)))]
+                    + [fmt(med.get(m)) for m in README_METHODS]
+                    + [f"`{best}` {fmt(med[best])}" if best else "—", replay])
+    head = ["experiment", "kind", "vehicles"] + [f"`{m}`" for m in README_METHODS] + ["best", "replay: runs with a collision"]
+    return "\n".join(_table(head, rows))
+
+
+def results_page(runs: list[ExperimentResults]) -> str:
+    """The markdown of docs/results.md."""
+    intro = ["# Results", "",
+             "Generated by `python -m federated docs` (`make docs`, the last step of `make reproduce`) from every "
+             "`results/<experiment>/metrics.json` and `replay.json`; do not edit by hand. Speed RMSE in m/s; "
+             "how each experiment is set up and what its numbers mean: [experiments.md](experiments.md). "
+             "Each experiment's full report (every table, the federation rounds, figures) is "
+             "`results/<experiment>/report.md`.", ""]
+    out = intro + readme_table(runs).splitlines() + ["", "Median speed RMSE over each experiment's scored cells; `best` is the method with "
+                                    "the lowest median.", ""]
+    for r in runs:
+        out += [experiment_section(r), ""]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def replace_between_markers(text: str, body: str, where: str = "README.md") -> str:
+    """``text`` with what lies between :data:`BEGIN` and :data:`END` replaced by ``body``."""
+    start, end = text.find(BEGIN), text.find(END)
+    if start < 0 or end < start:
+        raise ResultsPageError(f"{where}: no {BEGIN} ... {END} markers to put the results table between")
+    return text[: start + len(BEGIN)] + "\n" + body.rstrip("\n") + "\n" + text[end:]
+
+
+def write_pages(root: Path, out: Path, readme: Path | None) -> list[Path]:
+    """Write the results page to ``out`` and, if ``readme`` exists, its table; the paths written."""
+    runs = experiments(root)
+    if not runs:
+        raise ResultsPageError(f"{root}: no experiment results (no <experiment>/metrics.json); run make reproduce")
+    page = results_page(runs)
+    text = new = None
+    if readme is not None and Path(readme).is_file():  # checked before anything is written
+        text = Path(readme).read_text()
+        new = replace_between_markers(text, readme_table(runs), str(readme))
+    write_atomic(Path(out), page)
+    written = [Path(out)]
+    if new is not None:
+        if new != text:
+            write_atomic(Path(readme), new)
+        written.append(Path(readme))
+    return written
