@@ -59,7 +59,9 @@ def test_the_page_and_the_readme_hold_the_numbers_of_the_results(tmp_path, monke
     root = tmp_path / "results"
     metrics, replay = simulated(root)
     recorded(root)
-    (root / "bench").mkdir()  # no metrics.json: not an experiment
+    (root / "bench").mkdir()  # no metrics.json: not an experiment; its ratios get their own table
+    (root / "bench" / "training.json").write_text(json.dumps({"ratio": 0.97, "target_ratio": 1.5,
+                                                              "runs": [{"cpu_ratio": 1.25}]}))
     readme = tmp_path / "README.md"
     readme.write_text(f"# x\n\nbefore\n{BEGIN}\nold table\n{END}\nafter\n")
     out = tmp_path / "docs" / "results.md"
@@ -87,6 +89,9 @@ def test_the_page_and_the_readme_hold_the_numbers_of_the_results(tmp_path, monke
     # recorded: the median over cars of the 60 s window speed RMSE
     assert "| `calibrated` | 0.5 | 0.3 | 0.7 | — | — |" in page
     assert "| `personalized` | 0.4 | 0.2 | 0.6 | — | — |" in page
+    # make bench's ratios, not its thresholds
+    assert "| `training.json` | `ratio` | 0.97 |" in page and "| `training.json` | `runs[0].cpu_ratio` | 1.25 |" in page
+    assert "target_ratio" not in page
 
     text = readme.read_text()
     assert text.startswith("# x\n\nbefore\n" + BEGIN + "\n") and text.endswith(END + "\nafter\n")
