@@ -82,8 +82,8 @@ def test_the_page_and_the_readme_hold_the_numbers_of_the_results(tmp_path, monke
     # the per-vehicle table of a small fleet
     assert "| `personalized` | 0.125 | 0.312 |" in page  # wave: a1, p1
     # replay: median closed-loop speed RMSE and runs with a collision (an error counts)
-    assert "| `local` | 0.03 | 1 / 2 |" in page
-    assert "| `personalized` | 0.01 | 1 / 2 |" in page
+    assert "| `local` | 0.03 | 0.1 | 1 / 2 |" in page
+    assert "| `personalized` | 0.01 | 0.1 | 1 / 2 |" in page
     assert "| `aggressive` | stable | stable |" in page and "| `passive` | unstable | unstable |" in page
     assert "| `personalized` | 1 / 2 |" in page
     # recorded: the median over cars of the 60 s window speed RMSE

@@ -106,30 +106,33 @@ def _table(head: list[str], rows: Iterable[list[str]]) -> list[str]:
 # --- replay -----------------------------------------------------------------------------------------
 
 
-def replay_headline(replay: dict) -> dict[str, tuple[float | None, int, int]]:
-    """{method: (median closed-loop speed RMSE, runs with a collision, runs)} of replay.json."""
+def replay_headline(replay: dict) -> dict[str, tuple[float | None, float | None, int, int]]:
+    """{method: (median closed-loop speed RMSE, median gap RMSE, runs with a collision, runs)} of replay.json."""
     out = {}
     recorded = replay.get("kind") == "recorded"
     for m in ordered_methods(replay.get("replay", {})):
         runs = [r for per_v in replay["replay"][m].values() for r in per_v.values()]
         ok = [r for r in runs if "error" not in r]
         if recorded:
-            speeds = [sp for sp, _ in per_car_rmse(replay, m, "windows").values()]
+            pairs = list(per_car_rmse(replay, m, "windows").values())
+            speeds, gaps = [sp for sp, _ in pairs], [gp for _, gp in pairs]
         else:
             speeds = [r["speed_rmse"] for r in ok if r.get("speed_rmse") is not None]
+            gaps = [r["gap_rmse"] for r in ok if r.get("gap_rmse") is not None]
         crashed = sum(1 for r in runs if "error" in r or r.get("collisions", 0) > 0)
-        out[m] = (statistics.median(speeds) if speeds else None, crashed, len(runs))
+        out[m] = (statistics.median(speeds) if speeds else None, statistics.median(gaps) if gaps else None,
+                  crashed, len(runs))
     return out
 
 
 def _replay_lines(replay: dict) -> list[str]:
     rows = []
-    for m, (speed, crashed, n) in replay_headline(replay).items():
-        rows.append([f"`{m}`", fmt(speed), f"{crashed} / {n}"])
+    for m, (speed, gap, crashed, n) in replay_headline(replay).items():
+        rows.append([f"`{m}`", fmt(speed), fmt(gap), f"{crashed} / {n}"])
     what = ("60 s windows from the recorded state, each car's test files pooled" if replay.get("kind") == "recorded"
             else "every (vehicle, test scenario)")
     out = ["", "Closed loop in SUMO (replay.json; median over " + what + "):", ""]
-    out += _table(["method", "speed RMSE (m/s)", "runs with a collision"], rows)
+    out += _table(["method", "speed RMSE (m/s)", "gap RMSE (m)", "runs with a collision"], rows)
     true_runs = [r for per_v in replay.get("true", {}).values() for r in per_v.values()]
     if true_runs and replay.get("kind") != "recorded":
         crashed = sum(1 for r in true_runs if r.get("collisions", 0) > 0)
@@ -341,7 +344,7 @@ def readme_table(runs: list[ExperimentResults]) -> str:
         replay = "—"
         if r.replay is not None:
             rh = replay_headline(r.replay)
-            crashed, n = sum(v[1] for v in rh.values()), sum(v[2] for v in rh.values())
+            crashed, n = sum(v[2] for v in rh.values()), sum(v[3] for v in rh.values())
             replay = f"{crashed} / {n}"
         rows.append([f"`{metrics.get('experiment', r.path.name)}`", kind(metrics), str(len(_vehicles(metrics)) or len(_cars(metrics)))]
                     + [fmt(med.get(m)) for m in README_METHODS]
