@@ -133,3 +133,18 @@ def test_markers_are_replaced_and_only_them():
     with pytest.raises(ResultsPageError):
         replace_between_markers(f"{END}\n{BEGIN}\n", "T")
     assert results_page.fmt(None) == "—" and results_page.fmt(0.000025) == "2.5e-05"
+
+
+def test_a_fleet_is_summarised_per_family(tmp_path):
+    root = tmp_path / "results"
+    rmse = {"local": {"f1": {"wave": 0.1, "hold": 0.3}, "f2": {"wave": 0.4}, "g1": {"wave": 1.0}},
+            "personalized": {"f1": {"wave": 0.1}, "f2": {"wave": 0.2}, "g1": {"wave": 3.0}}}
+    metrics = {"experiment": "fleet", "rmse": rmse, "fleet": {"vehicle_family": {"f1": "fam", "f2": "fam", "g1": "gam"}},
+               "settings": {"vehicles": {v: {} for v in ("f1", "f2", "g1")}, "features": {"preset": "dynamic"}}}
+    (root / "fleet").mkdir(parents=True)
+    (root / "fleet" / "metrics.json").write_text(json.dumps(metrics))
+    page = results_page.results_page(results_page.experiments(root), root)
+    # each vehicle is its mean over its test scenarios (f1 local: 0.2); medians per family and over the fleet
+    assert "| `local` | 0.4 | 0.2 | 1 | — | — |" in page
+    assert "| `fam` (2) | 0.3 | 0.15 |" in page and "| `gam` (1) | 1 | 3 |" in page
+    assert "| `fleet` | fleet | 3 | 0.4 | — | — | 0.2 | — | `personalized` 0.2 | — |" in page
