@@ -35,6 +35,7 @@ from scipy.optimize import least_squares
 from sim.config import VehicleClass
 from sim.controllers import _closed_loop  # the reference physics: the same (A, B) LinearACC discretises
 
+WINDOW = 60.0  # s, the scoring windows of recorded car-following (the headline of every recorded score)
 A_MIN = -6.0  # m/s², calibrated class limits: beyond every recorded acceleration (−4.6 … 1.9 m/s²)
 A_MAX = 4.0
 # θ = (k_s, k_v, k_a, τ*, δ*, τ_a) everywhere below; the fit frees FREE (+ τ_a with lag).
@@ -324,7 +325,7 @@ class WindowRollout:
     first_collision: float | None  # s from the window's start, first gap < 0
 
 
-def rollout_windows(vc: VehicleClass, tracks: Sequence, dt: float, window: float = 60.0) -> list[WindowRollout]:
+def rollout_windows(vc: VehicleClass, tracks: Sequence, dt: float, window: float = WINDOW) -> list[WindowRollout]:
     """Roll ``vc`` out on every ``window``-s window of ``tracks`` (inf: whole tracks), each from its recorded state."""
     ws = windows(tracks, window, dt)
     batch = _batch(ws)

@@ -21,14 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.atomic import write_atomic
-from sim.calibration import Track, as_track, calibrate, score
+from sim.calibration import WINDOW, Track, as_track, calibrate, score
 from sim.cli import fail, run_main
 from sim.config import ConfigError, ExperimentConfig, load_config
 from sim.recorded import RecordedImport, load_recorded, trajectories
 from sim.recorder import results_dir
 from sim.stability import class_stability
 
-WINDOW = 60.0  # s, the scoring windows
 
 
 @dataclass(frozen=True)

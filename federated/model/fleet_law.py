@@ -31,11 +31,10 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from sim.calibration import PARAMS, calibrate, from_space, params_of, score, to_space, vehicle_class  # noqa: F401 (PARAMS: fleet_law.PARAMS)
+from sim.calibration import PARAMS, WINDOW, calibrate, from_space, params_of, score, to_space, vehicle_class  # noqa: F401 (PARAMS: fleet_law.PARAMS)
 
 from federated.data import VehicleData
 from federated.model.physics_model import PhysicsDriverModel, one_step_residual
-from federated.model.recorded_scoring import WINDOW
 from federated.model import residual_scale
 
 #: candidate personalization weights ω, (m/s)²; inf = the fleet law itself

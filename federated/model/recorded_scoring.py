@@ -23,9 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.calibration import Track, as_track, windows
+from sim.calibration import WINDOW, Track, as_track, windows
 
-WINDOW = 60.0  # s, the headline scoring windows
 
 
 @dataclass(frozen=True)

@@ -25,11 +25,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sim.calibration import windows
+from sim.calibration import WINDOW, windows
 
 from federated.data import Trajectory, VehicleData
 from federated.model.features import inputs_from_state, training_pairs
-from federated.model.recorded_scoring import WINDOW, batched_rollout, pooled_scores
+from federated.model.recorded_scoring import batched_rollout, pooled_scores
 
 SCALES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 

@@ -40,7 +40,7 @@ from statistics import NormalDist
 
 import numpy as np
 
-from sim.calibration import windows
+from sim.calibration import WINDOW, windows
 
 from federated.data import Trajectory
 from federated.model.features import training_pairs
@@ -50,7 +50,6 @@ from federated.model.training import single_threaded, stream_seed
 
 LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)  # nominal coverages of the reliability diagram
 ROLLOUT_VEHICLES = 24  # a fleet's vehicles with rollout bands (the band costs S rollouts each)
-WINDOW = 60.0  # s, the sampled-rollout windows of recorded experiments (as ``recorded_scoring.WINDOW``)
 ROLLOUT_SAMPLES = 20  # sampled rollouts per (method, vehicle, scenario), dynamic preset (O(S·M²) a step)
 RHO_ROWS = 4000  # at most this many training rows for a model's residual autocorrelation (one-step predictions)
 RHO_MAX = 0.999  # ρ clipped to [0, RHO_MAX]

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sim.calibration import WINDOW
 from sim.stability import class_stability
 
 from federated.config import METHOD_FAMILIES, TrainSetup
@@ -43,7 +44,7 @@ from federated.federation.runners import run_federation
 from federated.model.gp import GPSpec
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel
-from federated.model.recorded_scoring import WINDOW, score_files, window_scores
+from federated.model.recorded_scoring import score_files, window_scores
 from federated.model import fleet_law, recalibration, residual_scale
 from federated.model.uncertainty import score_recorded
 from federated.pipelines.privacy_sweep import privacy_record

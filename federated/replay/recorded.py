@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from sim.calibration import Track, windows
+from sim.calibration import WINDOW, Track, windows
 from sim.engine import Follower, SimulationError, Trajectory, simulate
 from sim.generate import pair_seed
 from sim.recorder import results_dir
@@ -52,7 +52,6 @@ from federated.replay.recorded_stability import recorded_string_stability
 from federated.replay.safety import max_abs_jerk, min_time_to_collision, safety_metrics
 from federated.replay.settings import parse_replay
 
-WINDOW = 60.0  # s, the headline scoring windows (as studies.calibration_variants.WINDOW)
 
 
 @dataclass(frozen=True)
