@@ -2,7 +2,7 @@
 
 The two variances of :meth:`federated.model.physics_mean.PhysicsMeanGP.predict_dist`,
 "scaled" (c_r²·var r + σ_u²) and "epistemic" (var r + σ_u²), are scored one step ahead on
-the folds of :func:`federated.model.residual_scale.folds` (one held-out training file a
+the folds of :func:`federated.model.folds.training_folds` (one held-out training file a
 fold; a car with one file, its halves): per fold the model is conditioned on the other
 folds (:func:`federated.model.recalibration.fold_model`: θ, the law and c_r kept), so the
 held-out file's inputs are partly outside the conditioning set, the situation var r(z) is
@@ -30,7 +30,7 @@ from federated.data import load_experiment
 from federated.model.driver_model import load_model
 from federated.model.physics_mean import RESIDUAL_VARIANCES, PhysicsMeanGP
 from federated.model.recalibration import fold_model
-from federated.model.residual_scale import folds
+from federated.model.folds import training_folds
 from federated.model.training import single_threaded
 from federated.model.uncertainty import gaussian_scores, one_step
 
@@ -40,7 +40,7 @@ RULE_METHOD, GUARD_METHOD = "personalized", "local"
 def fold_scores(model: PhysicsMeanGP, vehicle, modes=RESIDUAL_VARIANCES) -> dict[str, dict]:
     """mode → pooled fold one-step scores {"points", "nlpd", "coverage_95", "width_95"} of ``model``."""
     parts: dict[str, list] = {m: [] for m in modes}
-    for _, train, held in folds(vehicle):
+    for _, train, held in training_folds(vehicle):
         fm = fold_model(model, train)
         for mode in modes:
             fm.residual_variance = mode  # the same conditioning set and predictor for every mode

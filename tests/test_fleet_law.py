@@ -11,6 +11,7 @@ from sim.config import VehicleClass
 
 from federated.data import VehicleData
 from federated.model import fleet_law
+from federated.model.folds import training_folds
 from federated.model.physics_model import PhysicsDriverModel
 
 from tests.conftest import wave
@@ -74,12 +75,12 @@ def _fleet():
 
 def test_folds_alternate_the_training_files():
     trajs = {f"f{i}": drive(A, wave(high=15 - i, low=5 + i), scenario=f"f{i}") for i in range(5)}
-    got = fleet_law.folds(VehicleData("CAR_A", "recorded", trajs, {}))
+    got = training_folds(VehicleData("CAR_A", "recorded", trajs, {}), parts=2)
     assert [n for n, _, _ in got] == ["f0+f2+f4", "f1+f3"]
     for _, train, held in got:
         assert {t.scenario for t in train} | {t.scenario for t in held} == set(trajs)
         assert not {t.scenario for t in train} & {t.scenario for t in held}
-    one = fleet_law.folds(VehicleData("CAR_A", "recorded", {"f0": trajs["f0"]}, {}))
+    one = training_folds(VehicleData("CAR_A", "recorded", {"f0": trajs["f0"]}, {}), parts=2)
     assert [n for n, _, _ in one] == ["first half", "second half"]
 
 

@@ -20,6 +20,7 @@ from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import LAW_INPUTS, PhysicsDriverModel
 from federated.model.recorded_scoring import batched_rollout, score_file
 from federated.model import residual_scale
+from federated.model.folds import training_folds
 
 from tests.conftest import wave
 
@@ -116,10 +117,10 @@ def test_physics_mean_needs_the_law_inputs():
 def test_residual_scale_choice_reads_training_files_only_and_refuses_crashes():
     trajs = {f"f{i}": drive(LAGGED, wave(high=15 - i, low=5 + i), scenario=f"f{i}") for i in range(3)}
     vd = VehicleData("CAR_A", "recorded", trajs, {})
-    names = [n for n, _, _ in residual_scale.folds(vd)]
+    names = [n for n, _, _ in training_folds(vd)]
     assert names == ["f0", "f1", "f2"]
     one = VehicleData("CAR_A", "recorded", {"f0": trajs["f0"]}, {})
-    assert [n for n, _, _ in residual_scale.folds(one)] == ["first half", "second half"]
+    assert [n for n, _, _ in training_folds(one)] == ["first half", "second half"]
     table = {0.0: {"speed_rmse": 0.5, "gap_rmse": 2.0, "crashes": 0},
              0.5: {"speed_rmse": 0.4, "gap_rmse": 2.1, "crashes": 0},
              1.0: {"speed_rmse": 0.3, "gap_rmse": 2.0, "crashes": 1}}

@@ -12,7 +12,7 @@ and every car refits on its own files with the personalization penalty
     θ_v(ω) = argmin ½·mean[(v − v_rec)² + w_gap²·(gap − gap_rec)²] + ω·‖φ − φ̄‖²   (``personalized_calibrated``)
 
 ω ((m/s)²) is one fleet value chosen on training files only (:func:`omega_table`,
-:func:`choose_omega`): two folds per car (:func:`folds`: its training files alternately
+:func:`choose_omega`): two folds per car (:func:`federated.model.folds.training_folds` with ``parts=2``: its training files alternately
 held out, even vs odd in sorted order; a single-file car: the file's halves); the car's own law is
 refitted on the fold's training files, the fold's prior φ̄ is the FedAvg of the other cars'
 training laws and that fold law, the car is personalized with each ω of the grid and rolled
@@ -35,7 +35,7 @@ from sim.calibration import PARAMS, WINDOW, calibrate, from_space, params_of, sc
 
 from federated.data import VehicleData
 from federated.model.physics_model import PhysicsDriverModel, one_step_residual
-from federated.model import residual_scale
+from federated.model.folds import training_folds
 
 #: candidate personalization weights ω, (m/s)²; inf = the fleet law itself
 OMEGAS = (0.0, 1e-3, 3e-3, 1e-2, 3e-2, 1e-1, float("inf"))
@@ -69,19 +69,6 @@ def personalize(name: str, trajs: Sequence, dt: float, prior: np.ndarray, omega:
     return _model(name, params_of(cal.vehicle_class), trajs, dt, lag)
 
 
-def folds(vehicle: VehicleData) -> list[tuple[str, list, list]]:
-    """(held-out name, fold training trajectories, held-out trajectories): two folds over the car's training
-    files, alternating in sorted order (even vs odd); a single-file car: its halves
-    (:func:`federated.model.residual_scale.folds`)."""
-    files = vehicle.segments("train")
-    if len(files) < 2:
-        return residual_scale.folds(vehicle)
-    names = sorted(files)
-    parts = [names[0::2], names[1::2]]
-    return [("+".join(held), [t for n in names if n not in held for t in files[n]], [t for n in held for t in files[n]])
-            for held in parts]
-
-
 def omega_table(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsDriverModel], dt: float,
                 omegas: Sequence[float] = OMEGAS, *, lag: bool = True, seed: int = 0) -> dict[str, dict[float, dict]]:
     """car → ω → pooled fold scores {"speed_rmse", "gap_rmse", "crashes", "rollouts"} on its training files."""
@@ -90,7 +77,7 @@ def omega_table(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsD
     out = {}
     for car in sorted(vehicles):
         runs: dict[float, list] = {w: [] for w in omegas}
-        for _, train, held in folds(vehicles[car]):
+        for _, train, held in training_folds(vehicles[car], parts=2):
             own = calibrate(train, dt, name=car, lag=lag, starts=1, seed=seed, candidates=0,
                             init=[thetas[car]])  # warm start: the car's law on all its training files
             n_fold = sum(t.speed.size - 1 for t in train)

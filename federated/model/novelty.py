@@ -11,7 +11,7 @@ by it (metrics.json ``uncertainty.<method>.<vehicle>.<scenario>.novelty``):
 - reference: all the vehicle's training rows;
 - threshold d* (standardised units): the :data:`QUANTILE` quantile of the nearest-neighbour
   distance from each row of a held-out training file to the other training files' rows, over
-  the folds of :func:`federated.model.residual_scale.folds` (one training file held out a
+  the folds of :func:`federated.model.folds.training_folds` (one training file held out a
   fold; a vehicle with one file, its first vs second halves; at most :data:`QUERY_ROWS`
   held-out rows a fold, evenly spaced): how far the rows of a *new* training file
   typically lie from the rest;
@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 
 from federated.data import VehicleData
 from federated.model.features import FeatureSpec, training_pairs
-from federated.model.residual_scale import folds
+from federated.model.folds import training_folds
 
 QUERY_ROWS = 5000  # held-out rows a fold whose nearest-neighbour distance enters d*, evenly spaced
 QUANTILE = 0.99  # of the held-out folds' nearest-neighbour distances: the novelty threshold d*
@@ -72,7 +72,7 @@ def fit_novelty(features: FeatureSpec, vehicle: VehicleData) -> Novelty | None:
     """d* and the reference set from ``vehicle``'s training trajectories only; None without enough training rows."""
     reference = _rows(features, [t for ts in vehicle.segments("train").values() for t in ts])
     distances = []
-    for _, rest, held in folds(vehicle):
+    for _, rest, held in training_folds(vehicle):
         ref, query = _rows(features, rest), _thin(_rows(features, held))
         if len(ref) and len(query):
             distances.append(cKDTree(ref).query(query, k=1)[0])

@@ -7,7 +7,7 @@ at 90-95 % and too narrow at 99 % — a leptokurtic u — and a car's test file 
 further from its law than its training files do. The remedy fitted here, per (method, car),
 from the car's **training files only**:
 
-1. Folds: :func:`federated.model.residual_scale.folds` (one held-out training file per
+1. Folds: :func:`federated.model.folds.training_folds` (one held-out training file per
    fold; a car with one file, its first vs second halves), the folds the residual scale
    already uses.
 2. Per fold the model is refitted *as far as it is fitted per car without θ*
@@ -55,7 +55,7 @@ from federated.data import VehicleData
 from federated.model.features import training_pairs
 from federated.model.physics_model import PhysicsDriverModel, one_step_residual
 from federated.model.residual_gaussian import ResidualGaussian
-from federated.model.residual_scale import folds
+from federated.model.folds import training_folds
 from federated.model.training import single_threaded
 from federated.model.uncertainty import LEVELS, gaussian_scores, one_step
 
@@ -102,7 +102,7 @@ def fold_model(model, train):
 def fold_residuals(model, vehicle: VehicleData) -> list[np.ndarray]:
     """Per fold, the standardized one-step residuals u = (y − μ)/σ of the fold model on its held-out training file."""
     out = []
-    for _, train, held in folds(vehicle):
+    for _, train, held in training_folds(vehicle):
         m = fold_model(model, train)
         parts = [one_step(m, t) for t in held]
         mean, var, y = (np.concatenate([p[i] for p in parts]) for i in range(3))

@@ -29,26 +29,10 @@ from sim.calibration import WINDOW, windows
 
 from federated.data import Trajectory, VehicleData
 from federated.model.features import inputs_from_state, training_pairs
+from federated.model.folds import training_folds
 from federated.model.recorded_scoring import batched_rollout, pooled_scores
 
 SCALES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
-
-
-def _half(traj: Trajectory, first: bool) -> Trajectory:
-    n = traj.speed.size // 2
-    sl = slice(0, n) if first else slice(n, None)
-    return Trajectory(traj.vehicle, traj.scenario, traj.step_length, traj.time[sl], traj.leader_speed[sl],
-                      traj.leader_accel[sl], traj.speed[sl], traj.accel[sl], traj.gap[sl], traj.segment)
-
-
-def folds(vehicle: VehicleData) -> list[tuple[str, list[Trajectory], list[Trajectory]]]:
-    """(held-out name, training trajectories of the fold, held-out trajectories): one per training file."""
-    files = vehicle.segments("train")
-    if len(files) >= 2:
-        return [(held, [t for s, ts in files.items() if s != held for t in ts], files[held]) for held in files]
-    trajs = [t for ts in files.values() for t in ts]
-    first, second = [_half(t, True) for t in trajs], [_half(t, False) for t in trajs]
-    return [("first half", second, first), ("second half", first, second)]
 
 
 def _arrays(model, trajs: Sequence[Trajectory]) -> tuple[np.ndarray, np.ndarray]:
@@ -60,7 +44,7 @@ def scale_table(model, vehicle: VehicleData, dt: float, scales: Sequence[float] 
                 window: float = WINDOW) -> dict[float, dict]:
     """c_r → pooled fold scores {"speed_rmse", "gap_rmse", "crashes", "rollouts"} on the car's training files."""
     runs: dict[float, list] = {c: [] for c in scales}
-    for _, train, held in folds(vehicle):
+    for _, train, held in training_folds(vehicle):
         m = model.with_law(model.law)
         m.condition(*_arrays(m, train))
         pieces = windows(held, window, dt)

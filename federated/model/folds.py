@@ -1,0 +1,46 @@
+"""Folds over a vehicle's training files: what every choice made on training data holds out.
+
+Everything drivefed chooses per vehicle (the residual scale c_r, the recalibration, the
+novelty threshold, the fleet law's ω, the residual variance study) is scored on folds of the
+vehicle's own *training* files, never on its test files:
+
+- ``parts=None``: one fold per training file, that file held out (leave-one-file-out);
+- ``parts=2``: two folds, the sorted training files alternating (even vs odd), each part held
+  out in turn (fewer, larger folds where a fit per fold is costly);
+- a vehicle with a single training file: its first and second halves (each segment cut at its
+  middle sample), each held out in turn.
+
+A fold is ``(held-out name, fold training trajectories, held-out trajectories)``.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from federated.data import Trajectory, VehicleData
+
+Fold = tuple[str, list[Trajectory], list[Trajectory]]
+
+
+def half(traj: Trajectory, first: bool) -> Trajectory:
+    """The first or second half of a trajectory (cut at sample T // 2)."""
+    n = traj.speed.size // 2
+    sl = slice(0, n) if first else slice(n, None)
+    return Trajectory(traj.vehicle, traj.scenario, traj.step_length, traj.time[sl], traj.leader_speed[sl],
+                      traj.leader_accel[sl], traj.speed[sl], traj.accel[sl], traj.gap[sl], traj.segment)
+
+
+def training_folds(vehicle: VehicleData, parts: int | None = None) -> list[Fold]:
+    """The folds of ``vehicle``'s training files (see the module docstring); ``parts``: None or 2."""
+    files = vehicle.segments("train")
+    if len(files) < 2:
+        trajs = [t for ts in files.values() for t in ts]
+        first, second = [half(t, True) for t in trajs], [half(t, False) for t in trajs]
+        return [("first half", second, first), ("second half", first, second)]
+    if parts is None:
+        return [(held, [t for s, ts in files.items() if s != held for t in ts], files[held]) for held in files]
+    if parts != 2:
+        raise ValueError(f"parts must be None (one fold per file) or 2, got {parts!r}")
+    names = sorted(files)
+    groups: Sequence[list[str]] = [names[0::2], names[1::2]]
+    return [("+".join(held), [t for n in names if n not in held for t in files[n]], [t for n in held for t in files[n]])
+            for held in groups]
