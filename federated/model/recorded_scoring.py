@@ -25,6 +25,8 @@ import numpy as np
 
 from sim.calibration import WINDOW, Track, as_track, windows
 
+from federated.model.rollout import feedback_rollout, mean_step
+
 
 
 @dataclass(frozen=True)
@@ -60,13 +62,7 @@ def batched_rollout(accel_fn, tracks: Sequence[Track], dt: float) -> list[Rollou
     speed[0] = [t.speed[0] for t in tracks]
     gap[0] = [t.gap[0] for t in tracks]
     a_prev = np.array([t.accel[0] for t in tracks], dtype=np.float64)
-    for k in range(T - 1):
-        a = np.asarray(accel_fn(gap=gap[k], speed=speed[k], leader_speed=vl[k], accel=a_prev, leader_accel=al[k]),
-                       dtype=np.float64).reshape(B)
-        v_next = np.maximum(0.0, speed[k] + a * dt)
-        a_prev = (v_next - speed[k]) / dt
-        speed[k + 1] = v_next
-        gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (speed[k] + v_next)) / 2.0
+    feedback_rollout(mean_step(accel_fn, B), vl, al, dt, speed, gap, a_prev)
     return [Rollout(t, speed[: t.rows, j].copy(), gap[: t.rows, j].copy()) for j, t in enumerate(tracks)]
 
 

@@ -28,6 +28,34 @@ class RolloutResult:
     first_collision: float | None  # s, first time the gap went below 0, if ever
 
 
+def feedback_rollout(accel_at: Callable[..., np.ndarray], vl: np.ndarray, al: np.ndarray, dt: float,
+                     speed: np.ndarray, gap: np.ndarray, a_prev: np.ndarray) -> None:
+    """The one rollout kernel: fill rows 1..T-1 of ``speed`` and ``gap`` (T, n) from row 0 in place.
+
+    Each step k, ``a = accel_at(k, gap_k, speed_k, leader_speed_k, accel_prev, leader_accel_k)``
+    ((n,) arrays in, (n,) m/s² out: a model's mean, or a mean plus a drawn deviation), then the
+    update of the module docstring. ``vl``, ``al``: the leader's speed and acceleration, (T,) (one
+    leader for every column) or (T, n); ``a_prev`` (n,): the applied acceleration before row 0.
+    The mean rollouts (:func:`open_loop_rollout`, ``recorded_scoring.batched_rollout``) and the
+    sampled ones (``sampled_rollout.feedback_loop``) all step here.
+    """
+    vl_sum = vl[:-1] + vl[1:]
+    for k in range(speed.shape[0] - 1):
+        a = accel_at(k, gap[k], speed[k], vl[k], a_prev, al[k])
+        v_next = np.maximum(0.0, speed[k] + a * dt, out=speed[k + 1])
+        a_prev = (v_next - speed[k]) / dt
+        gap[k + 1] = gap[k] + dt * (vl_sum[k] - (speed[k] + v_next)) / 2.0
+
+
+def mean_step(accel_fn: Callable[..., np.ndarray], n: int) -> Callable[..., np.ndarray]:
+    """``accel_at`` of :func:`feedback_rollout` for a deterministic ``accel_fn(gap=, speed=, leader_speed=,
+    accel=, leader_accel=)`` over n columns (a model's ``accel_command``)."""
+    def accel_at(k, gap, speed, leader_speed, accel, leader_accel):
+        return np.asarray(accel_fn(gap=gap, speed=speed, leader_speed=leader_speed, accel=accel,
+                                   leader_accel=leader_accel), dtype=np.float64).reshape(n)
+    return accel_at
+
+
 def open_loop_rollout(
     accel_fn: Callable[..., np.ndarray],
     leader_speed: np.ndarray,
@@ -38,32 +66,16 @@ def open_loop_rollout(
     accel0: float = 0.0,
 ) -> RolloutResult:
     """Roll ``accel_fn`` out along the leader's recorded speed (and its per-step acceleration)."""
-    vl = np.asarray(leader_speed, dtype=np.float64)
-    al = np.asarray(leader_accel, dtype=np.float64)
-    steps = vl.size
-    speed = np.empty(steps)
-    gap = np.empty(steps)
+    vl = np.asarray(leader_speed, dtype=np.float64).reshape(-1, 1)
+    al = np.asarray(leader_accel, dtype=np.float64).reshape(-1, 1)
+    steps = vl.shape[0]
+    speed, gap = np.empty((steps, 1)), np.empty((steps, 1))
+    speed[0], gap[0] = float(speed0), float(gap0)
+    feedback_rollout(mean_step(accel_fn, 1), vl, al, dt, speed, gap, np.array([float(accel0)]))
+    speed, gap = speed[:, 0], gap[:, 0]
     accel = np.empty(steps)
-    speed[0], gap[0], a_prev = float(speed0), float(gap0), float(accel0)
-    first_collision = None
-    for k in range(steps - 1):
-        a = float(
-            np.asarray(
-                accel_fn(
-                    gap=gap[k : k + 1],
-                    speed=speed[k : k + 1],
-                    leader_speed=vl[k : k + 1],
-                    accel=np.array([a_prev]),
-                    leader_accel=al[k : k + 1],
-                )
-            ).reshape(-1)[0]
-        )
-        v_next = max(0.0, speed[k] + a * dt)
-        accel[k] = (v_next - speed[k]) / dt
-        speed[k + 1] = v_next
-        gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (speed[k] + v_next)) / 2.0
-        if first_collision is None and gap[k + 1] < 0.0:
-            first_collision = (k + 1) * dt
-        a_prev = accel[k]
+    accel[:-1] = (speed[1:] - speed[:-1]) / dt
     accel[-1] = accel[-2] if steps > 1 else 0.0
+    crashed = np.flatnonzero(gap[1:] < 0.0)
+    first_collision = float((crashed[0] + 1) * dt) if crashed.size else None
     return RolloutResult(speed=speed, gap=gap, accel=accel, first_collision=first_collision)

@@ -27,6 +27,7 @@ import numpy as np
 
 from federated.model.features import state_columns
 from federated.model.lockstep import Lockstep
+from federated.model.rollout import feedback_rollout
 
 BAND = (0.05, 0.95)  # quantiles of the sampled speeds that bound the band
 
@@ -56,14 +57,12 @@ def feedback_loop(predictor, vl: np.ndarray, al: np.ndarray, dt: float, eps: np.
     vL_k + vL_{k+1} summed once for all k): every value is bit-identical.
     """
     inputs = predictor.features.inputs
-    vl_sum = vl[:-1] + vl[1:]
-    for k in range(speed.shape[0] - 1):
-        x = step_inputs(inputs, gap=gap[k], speed=speed[k], leader_speed=vl[k], accel=a_prev, leader_accel=al[k])
+
+    def drawn(k, gap, speed, leader_speed, accel, leader_accel):  # a_k = μ + σ·e_k at the visited state
+        x = step_inputs(inputs, gap=gap, speed=speed, leader_speed=leader_speed, accel=accel, leader_accel=leader_accel)
         mean, var = predictor.predict_dist(x)
-        a = np.asarray(mean, dtype=np.float64) + np.sqrt(np.asarray(var, dtype=np.float64)) * eps[k]
-        v_next = np.maximum(0.0, speed[k] + a * dt, out=speed[k + 1])
-        a_prev = (v_next - speed[k]) / dt
-        gap[k + 1] = gap[k] + dt * (vl_sum[k] - (speed[k] + v_next)) / 2.0
+        return np.asarray(mean, dtype=np.float64) + np.sqrt(np.asarray(var, dtype=np.float64)) * eps[k]
+    feedback_rollout(drawn, vl, al, dt, speed, gap, a_prev)
 
 
 def ar1_noise(rng: np.random.Generator, steps: int, n: int, rho: float = 0.0) -> np.ndarray:
