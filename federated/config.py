@@ -349,6 +349,17 @@ class TrainSetup:
         return hashlib.sha256(json.dumps(part, sort_keys=True, default=list).encode()).hexdigest()
 
 
+def check_fleet(path: Path, fed: FederatedConfig, vehicles: int, where: str = "") -> None:
+    """ConfigError unless ``[federated] min_replies`` and ``min_vehicles`` fit a fleet of ``vehicles``
+    (``where``: how the count is known, e.g. "in its datasets")."""
+    if fed.min_replies > vehicles:
+        raise _fail(path, "federated.min_replies", f"{fed.min_replies} is more than the experiment's "
+                    f"{vehicles} vehicle(s){where}: no round could aggregate")
+    if fed.min_vehicles is not None and fed.min_vehicles > vehicles:
+        raise _fail(path, "federated.min_vehicles", f"{fed.min_vehicles} is more than the experiment's "
+                    f"{vehicles} vehicle(s){where}")
+
+
 def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> TrainSetup:
     """Parse a config (a path, or an already parsed :class:`~sim.config.ExperimentConfig`, e.g. of
     :func:`sim.config.parse_config`); ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
@@ -364,14 +375,11 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
         if runner not in RUNNERS:
             raise ConfigError(f"--runner must be inprocess or flower, got {runner!r}")
         fed = replace(fed, runner=runner)
-    # the vehicles of a [recorded] experiment are known only after import (their data decide it)
-    if exp.recorded is None and fed.min_replies > len(exp.vehicles):
-        raise _fail(exp.path, "federated.min_replies", f"{fed.min_replies} is more than the experiment's "
-                    f"{len(exp.vehicles)} vehicle(s): no round could aggregate")
+    # the vehicles of a [recorded] experiment are known only after import (their data decide it):
+    # check_fleet runs again when the data are read, before any work
+    if exp.recorded is None:
+        check_fleet(exp.path, fed, len(exp.vehicles))
     if fed.min_vehicles is not None:
-        if exp.recorded is None and fed.min_vehicles > len(exp.vehicles):
-            raise _fail(exp.path, "federated.min_vehicles", f"{fed.min_vehicles} is more than the experiment's "
-                        f"{len(exp.vehicles)} vehicle(s)")
         if fed.min_vehicles < fed.min_replies:
             raise _fail(exp.path, "federated.min_vehicles", f"{fed.min_vehicles} is below federated.min_replies = "
                         f"{fed.min_replies}: a fleet of {fed.min_vehicles} could never aggregate a round")

@@ -549,3 +549,17 @@ def test_replay_method_not_trained(earlier, monkeypatch):
     check_failure(run_inprocess(federated_main, ["replay", str(config)]), 2,
                   [config, "replay.methods", "'local' was not trained", "[model].methods", "make train"],
                   before=before, results=copy)
+
+
+def test_recorded_quorum_above_its_cars_is_refused_before_any_work(recorded_workspace, monkeypatch):
+    """A [recorded] experiment's cars come from its datasets: min_replies above them is bad input
+    found when the data are read, before any car is calibrated (exit 2, results untouched)."""
+    root, env, results = recorded_workspace
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    config = case_dir(root, "recorded_min_replies") / "rec.toml"
+    config.write_text(add("min_replies = 3")(RECORDED))
+    before = snapshot(results)
+    outcome = run_inprocess(federated_main, ["train", str(config)])
+    check_failure(outcome, 2, [config, "federated.min_replies", "3 is more than the experiment's 2 vehicle(s) "
+                                         "in its datasets"], before=before, results=results)

@@ -35,7 +35,7 @@ from sim.atomic import WriteError, check_folder, write_atomic
 from sim.cli import fail
 from sim.config import ConfigError
 
-from federated.config import METHOD_FAMILIES, TrainSetup, load_setup
+from federated.config import METHOD_FAMILIES, TrainSetup, check_fleet, load_setup
 from federated.data import DataError, ExperimentData, check_fresh, load_experiment
 from federated.federation.builders import client_settings, make_template, vehicle_arrays
 from federated.federation.client import VehicleClient
@@ -187,6 +187,8 @@ def train_one(config_path: Path, runner: str | None = None) -> tuple[Path, bool]
     check_folder(setup.out_dir / OUTPUTS_FOLDER)  # a file where the results folder should be: exit 1, not "no data"
     data = load_experiment(setup.data_dir, setup.experiment.name)
     check_fresh(data, setup.experiment, setup.data_dir)
+    if setup.experiment.recorded is not None:  # its cars are known from its datasets: checked before any work
+        check_fleet(setup.experiment.path, setup.fed, len(data.vehicles), " in its datasets")
     out = setup.out_dir
     check_writable(out)  # before minutes of training
     if setup.prior is not None:  # a [recorded] experiment: calibrated baseline + rollout scores
