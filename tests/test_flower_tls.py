@@ -144,7 +144,8 @@ def test_a_supernode_without_tls_is_refused(secure_run):
     log = _log(work, "insecure")
     assert "Starting insecure channel" in log  # it really tried plain HTTP
     assert "Failed to initialize the connection to the SuperLink" in log
-    assert "Server disconnected without sending a response" in log  # the TLS port, not an API error
+    # the TLS port, not an API error: it hangs up on plain HTTP (closed, or reset when it is busy)
+    assert "Server disconnected without sending a response" in log or "Connection reset by peer" in log
     assert "[code:" not in log and "SuperNode ID:" not in log
 
 
