@@ -81,6 +81,7 @@ class ExperimentConfig:
     platoons: dict[str, tuple[str, ...]] = field(default_factory=dict)  # sim.fleet: name -> followers, front first
     fleet: Any = None  # sim.fleet.FleetInfo when the vehicles were drawn from a [fleet]
     sim_hash: str = ""
+    network: Any = None  # sim.traffic.spec.NetworkSpec of a [network] experiment: profiles/vehicles/test are empty
 
     def vehicle_class(self, vehicle: str) -> VehicleClass:
         return self.classes[self.vehicles[vehicle].class_name]
@@ -142,7 +143,7 @@ def parse_config(source: str | Mapping[str, Any], name: str = "experiment",
 def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig:
     """The config of parsed TOML ``raw``: every check, the fleet expansion and the hashes."""
     top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", "recorded", "platoons",
-           "fleet", *EXTRA_TABLES}
+           "fleet", "network", *EXTRA_TABLES}
     r.check_keys(raw, top, "")
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -165,6 +166,8 @@ def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig
                                 classes={}, vehicles={}, test=(), extra=extra,
                                 config_hash=_config_hash(raw, {}, recorded), description=description,
                                 recorded=recorded, sim_hash=_config_hash(_sim_part(raw), {}, recorded))
+    if "network" in raw:
+        return _parse_network_experiment(raw, r, exp_name, path, seed, step_length, description, extra)
     for key in ("profiles", "classes", "vehicles"):
         if key != "profiles" and "fleet" in raw and key not in raw:
             continue  # a [fleet] draws them (sim.fleet)
@@ -209,6 +212,27 @@ def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig
                             profiles=profiles, classes=classes, vehicles=vehicles, test=test,
                             extra=extra, config_hash=_config_hash(raw, profiles), description=description,
                             platoons=platoons or {}, fleet=fleet, sim_hash=_config_hash(_sim_part(raw), profiles))
+
+
+def _parse_network_experiment(raw: dict, r: _Reader, exp_name: str, path: Path, seed: int, step_length: float,
+                              description: str, extra: dict) -> ExperimentConfig:
+    """An experiment on a SUMO network (``[network]``, :mod:`sim.traffic`): its classes and the network, no profiles."""
+    from sim.traffic.spec import parse_network
+
+    mixed = [k for k in ("profiles", "vehicles", "test", "fleet", "platoons", "recorded") if k in raw]
+    if mixed:
+        raise r.fail("network", f"an experiment on a SUMO network has no {', '.join(mixed)} "
+                                "(its vehicles are the network's, its AVs the vTypes of network.avs)")
+    classes_raw = r.table(raw, "classes") if "classes" in raw else {}
+    for name in classes_raw:
+        _check_name(r, "classes", name)
+    classes = {n: _parse_class(r, n, v) for n, v in classes_raw.items()}
+    network = parse_network(r, r.table(raw, "network"), classes)
+    files = network.files()
+    return ExperimentConfig(name=exp_name, path=path, seed=seed, step_length=step_length, profiles={},
+                            classes=classes, vehicles={}, test=(), extra=extra,
+                            config_hash=_config_hash(raw, {}, files=files), description=description,
+                            network=network, sim_hash=_config_hash(_sim_part(raw), {}, files=files))
 
 
 def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
@@ -336,8 +360,9 @@ def _sim_part(raw: dict) -> dict:
     return part
 
 
-def _config_hash(raw: dict, profiles: dict[str, ProfileSpec], recorded: RecordedSpec | None = None) -> str:
-    """sha256 of the parsed config (canonical JSON) plus the bytes of every csv profile / recorded file it reads."""
+def _config_hash(raw: dict, profiles: dict[str, ProfileSpec], recorded: RecordedSpec | None = None,
+                 files: tuple[Path, ...] = ()) -> str:
+    """sha256 of the parsed config (canonical JSON) plus the bytes of every csv profile / recorded / network file it reads."""
     h = hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode())
     for name in sorted(profiles):
         if profiles[name].kind == "csv":
@@ -345,4 +370,6 @@ def _config_hash(raw: dict, profiles: dict[str, ProfileSpec], recorded: Recorded
     if recorded is not None:
         for p in (*recorded.train, *recorded.test):
             h.update(Path(p).read_bytes())
+    for p in files:
+        h.update(Path(p).read_bytes())
     return h.hexdigest()

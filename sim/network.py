@@ -50,8 +50,9 @@ def road_network(length: float) -> Path:
     return cached_network(f"road_{int(length)}m.net.xml", nodes, edges, stem="road")
 
 
-def cached_network(name: str, nodes: str, edges: str, stem: str = "n") -> Path:
-    """``cache_dir()/name``, built once by netconvert from the ``<node>``/``<edge>`` lines given.
+def cached_network(name: str, nodes: str, edges: str, stem: str = "n", options: tuple[str, ...] = ()) -> Path:
+    """``cache_dir()/name``, built once by netconvert from the ``<node>``/``<edge>`` lines given
+    (``options``: more netconvert arguments; ``name`` must tell such builds apart).
 
     The build goes to a temp folder beside the cache and is renamed into place, so a
     concurrent or killed build never leaves a half-written network.
@@ -68,7 +69,7 @@ def cached_network(name: str, nodes: str, edges: str, stem: str = "n") -> Path:
         out = tmpdir / f"{stem}.net.xml"
         cmd = [sumo_binary("netconvert"), "--node-files", str(tmpdir / f"{stem}.nod.xml"),
                "--edge-files", str(tmpdir / f"{stem}.edg.xml"), "--output-file", str(out),
-               "--no-turnarounds", "true", "--no-warnings", "true"]
+               "--no-turnarounds", "true", "--no-warnings", "true", *options]
         env = {**os.environ, "SUMO_HOME": sumo.SUMO_HOME}
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if proc.returncode != 0 or not out.exists():

@@ -1,0 +1,459 @@
+"""AVs in any SUMO simulation: drivefed controllers drive the vehicles of chosen vTypes, SUMO the rest.
+
+One run (:func:`run_network`): SUMO loads the network and its traffic (a ``.sumocfg``, a
+net with route files, or the built-in ring, :mod:`sim.traffic.ring`) and steps every
+vehicle with its own car-following and lane-changing models, except the AVs: vehicles
+whose vType is a key of ``[network] avs``. Each step, for every AV present:
+
+1. **Its leader, from SUMO.** ``vehicle.getLeader(av, look_ahead)`` gives the leader and
+   the distance from the AV's front bumper + minGap to the leader's back, so the gap
+   (bumper to bumper, m) is that distance + the AV's vType minGap; the leader's speed and
+   acceleration are SUMO's ``getSpeed``/``getAcceleration``. Cut-ins, merges and lane
+   changes (SUMO's, for AVs too) change the leader: every change is a
+   :class:`LeaderChange` and starts a new segment.
+2. **Free road.** No leader within ``look_ahead`` m: the controller sees a virtual leader
+   driving at the AV's allowed speed v_free (lane limit × speed factor, at most the vType's
+   maxSpeed) with zero acceleration, at the controller's equilibrium gap d*(v_free)
+   (``equilibrium_gap``, e.g. τ*·v + δ* of Eq. 1-2; ``look_ahead`` for a controller without
+   one). An Eq. 1-2 law then settles at v_free: cruise control. These steps are not logged
+   as car following (no segment), only counted.
+3. **The command.** The AV's controller (its own instance, reset on the AV's first step)
+   returns the speed for the end of the step, capped to [0, v_free]; ``setSpeed`` applies
+   it under speed mode ``speed_mode`` (default 32: SUMO checks nothing, so an unsafe
+   controller collides instead of being corrected by SUMO; collisions are counted).
+
+Logged per AV and step with a real leader (the dataset columns of :mod:`sim.recorder`):
+time (SUMO's, s), leader_speed, leader_accel, speed, accel (SUMO's measured acceleration
+over the step ending at ``time``, for the AV and its leader alike), gap, pos (the AV's
+odometer, m) and leader_pos = pos + gap + leader length. One segment per stretch behind
+one leader (:class:`Segment`, its trajectory a one-follower :class:`sim.engine.Trajectory`).
+
+Traffic metrics (:class:`TrafficMetrics`) over every vehicle and step after the warm-up.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import sumo
+
+from sim.config import ConfigError, ExperimentConfig
+from sim.controllers import Controller, FollowerState, LinearACC
+from sim.engine import SimulationError, Trajectory
+from sim.network import sumo_binary
+from sim.pairs import pair_seed
+from sim.traffic.ring import av_indices, ring_network, ring_routes, start_positions
+from sim.traffic.spec import NetworkSpec
+
+ControllerFactory = Callable[[str], Controller]  # vehicle id -> the controller that drives it
+TRACE_EVERY = 1.0  # s between the ring's time-space samples
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One AV behind one leader: ``trajectory`` (one follower, the leader as its leader), from ``start`` s."""
+
+    vehicle: str
+    leader: str
+    index: int  # k-th segment of this AV, in time order
+    trajectory: Trajectory
+
+    @property
+    def start(self) -> float:
+        return float(self.trajectory.time[0])
+
+
+@dataclass(frozen=True)
+class LeaderChange:
+    """An AV's leader changed between two steps (a cut-in, a merge, a lane change, the leader leaving)."""
+
+    vehicle: str
+    time: float  # s, the first step behind the new leader ("" = free road)
+    old_leader: str
+    new_leader: str
+    old_gap: float | None  # m; None: free road
+    new_gap: float | None
+
+
+@dataclass(frozen=True)
+class Collision:
+    """A collision onset SUMO reported: ``collider`` ran into ``victim`` at ``time`` s."""
+
+    time: float
+    collider: str
+    victim: str
+    collider_is_av: bool
+
+
+@dataclass(frozen=True)
+class TrafficMetrics:
+    """Over every vehicle and step after the warm-up (SI units; fuel and CO2 from SUMO's emission model).
+
+    ``speed_std``: standard deviation of all (vehicle, step) speeds, m/s. ``throughput``:
+    vehicles per hour past the ring's start point (ring), the ``detector`` (E1), else
+    vehicles arriving. ``fuel``/``co2``: g in all; ``*_per_km``: g per vehicle-km driven.
+    ``min_ttc``: s, over every follower closing in on its leader (gap / (v − v_leader));
+    None if none closed in. ``leader_changes``: over the whole run.
+    """
+
+    mean_speed: float
+    speed_std: float
+    throughput: float
+    fuel: float
+    co2: float
+    fuel_per_km: float | None
+    co2_per_km: float | None
+    collisions: int
+    av_collisions: int
+    min_ttc: float | None
+    min_ttc_av: float | None
+    leader_changes: int
+    free_road_steps: int
+    avs: int
+    vehicles: int
+    teleports: int
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class RingTrace:
+    """The ring's vehicles every :data:`TRACE_EVERY` s: ring position (m) and speed (m/s), (T, vehicles)."""
+
+    time: np.ndarray
+    position: np.ndarray
+    speed: np.ndarray
+    vehicles: tuple[str, ...]
+    is_av: np.ndarray
+    length: float
+
+
+@dataclass(frozen=True)
+class NetworkRun:
+    """One network run: the AVs' segments, their leader changes, collisions, the metrics (and the ring's trace)."""
+
+    name: str
+    step_length: float
+    duration: float
+    warmup: float
+    avs: dict[str, str]  # AV vehicle id -> its vType
+    segments: tuple[Segment, ...]
+    leader_changes: tuple[LeaderChange, ...]
+    collisions: tuple[Collision, ...]
+    metrics: TrafficMetrics
+    trace: RingTrace | None = None
+    penetration: int | None = None  # the ring's AV count
+    av_class: str | None = None
+
+    def segments_of(self, vehicle: str) -> list[Segment]:
+        return [s for s in self.segments if s.vehicle == vehicle]
+
+
+def default_controllers(config: ExperimentConfig, network: NetworkSpec | None = None) -> dict[str, ControllerFactory]:
+    """{vType: factory}: each AV gets :class:`LinearACC` of its vType's class, seeded by (seed, vehicle id, experiment)."""
+    network = network or config.network
+    out = {}
+    for vtype, cls in network.avs:
+        vc = config.classes[cls]
+        out[vtype] = (lambda vc: lambda vid: LinearACC(vc, seed=pair_seed(config.seed, vid, config.name)))(vc)
+    return out
+
+
+def ring_variant(config: ExperimentConfig, penetration: int, av_class: str | None) -> NetworkSpec:
+    """The config's ring with ``penetration`` AVs of ``av_class`` (its ``avs`` vType)."""
+    net = config.network
+    if net.ring is None:
+        raise ValueError(f"{config.name}: not a ring network")
+    avs = ((net.ring_av_vtype, av_class),) if av_class is not None else ()
+    return replace(net, ring=replace(net.ring, penetration=penetration), avs=avs)
+
+
+def run_network(config: ExperimentConfig, controllers: Mapping[str, ControllerFactory] | None = None, *,
+                network: NetworkSpec | None = None, on_step: Callable[[object, float], None] | None = None,
+                trace: bool = True) -> NetworkRun:
+    """Run ``config``'s ``[network]`` (or ``network``, e.g. :func:`ring_variant`) through libsumo, in memory.
+
+    ``controllers``: {vType: factory(vehicle id) -> Controller} for the AV vTypes (default
+    :func:`default_controllers`: Eq. 1-2 of each vType's class). A learned model is one more
+    factory. ``on_step(api, time)``: called after the AVs were logged and commanded each step
+    (tests read SUMO's state there). Raises :class:`ConfigError` for a vType or detector the
+    network does not have, :class:`SimulationError` when SUMO fails.
+    """
+    network = network or config.network
+    if network is None:
+        raise ValueError(f"{config.name} has no [network] table")
+    factories = dict(default_controllers(config, network) if controllers is None else controllers)
+    missing = sorted(set(network.av_classes) - set(factories))
+    if missing:
+        raise ValueError(f"no controller for the AV vType(s) {missing}")
+    import libsumo as api
+
+    with tempfile.TemporaryDirectory(prefix="drivefed-net-") as tmp:
+        cmd = _command(config, network, Path(tmp))
+        os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
+        try:
+            api.start(cmd)
+        except Exception as exc:
+            raise SimulationError(f"SUMO failed to start on {config.name}'s network: {exc}") from None
+        try:
+            return _Loop(api, config, network, factories, on_step, trace).run()
+        except api.TraCIException as exc:
+            raise SimulationError(f"SUMO failed during {config.name}'s network run: {exc}") from None
+        finally:
+            try:
+                api.close()
+            except Exception:  # already closed after a SUMO failure
+                pass
+
+
+def _command(config: ExperimentConfig, net: NetworkSpec, tmp: Path) -> list[str]:
+    cmd = [sumo_binary("sumo")]
+    if net.ring is not None:
+        human = config.classes[net.ring.human]
+        routes = tmp / "ring.rou.xml"
+        routes.write_text(ring_routes(net.ring, human, net.ring_av_vtype, net.ring.penetration, net.duration,
+                                      net.emission_class, config.seed))
+        cmd += ["--net-file", str(ring_network(net.ring.length, net.ring.lane_speed)), "--route-files", str(routes),
+                "--time-to-teleport", "-1"]
+    elif net.sumocfg is not None:
+        cmd += ["--configuration-file", str(net.sumocfg)]
+    else:
+        cmd += ["--net-file", str(net.net), "--route-files", ",".join(map(str, net.routes))]
+        if net.additional:
+            cmd += ["--additional-files", ",".join(map(str, net.additional))]
+    return cmd + ["--step-length", repr(config.step_length), "--begin", "0", "--seed", str(config.seed % 2**31),
+                  "--collision.action", "warn", "--collision.mingap-factor", "0", "--no-step-log", "true",
+                  "--no-warnings", "true", "--duration-log.disable", "true"]
+
+
+@dataclass
+class _Open:
+    """An AV's segment being logged."""
+
+    leader: str
+    rows: list = field(default_factory=list)
+
+
+class _Loop:
+    """The step loop of one run (state kept on the instance; :meth:`run` once)."""
+
+    def __init__(self, api, config, network: NetworkSpec, factories, on_step, trace: bool):
+        self.api, self.cfg, self.net, self.factories, self.on_step = api, config, network, factories, on_step
+        self.dt = config.step_length
+        self.av_types = network.av_classes
+        self.controllers: dict[str, Controller] = {}
+        self.av_vtype: dict[str, str] = {}
+        self.open: dict[str, _Open] = {}
+        self.last_leader: dict[str, tuple[str, float | None]] = {}
+        self.segment_count: dict[str, int] = {}
+        self.segments: list[Segment] = []
+        self.changes: list[LeaderChange] = []
+        self.collisions: list[Collision] = []
+        self.trace_on = trace and network.ring is not None
+        self.free_steps = 0
+
+    def run(self) -> NetworkRun:
+        api, net, dt = self.api, self.net, self.dt
+        steps = int(round(net.duration / dt))
+        warm_steps = int(round(net.warmup / dt))
+        v = api.vehicle
+        min_gap: dict[str, float] = {}
+        length: dict[str, float] = {}
+        speeds_sum = speeds_sq = 0.0
+        samples = 0
+        fuel = co2 = distance = 0.0
+        min_ttc = min_ttc_av = math.inf
+        colliding_before: set[tuple[str, str]] = set()
+        teleports = 0
+        counted = 0  # throughput crossings / detections / arrivals after the warm-up
+        ring = net.ring
+        ring_ids: list[str] = []
+        start_pos: dict[str, float] = {}
+        laps: dict[str, int] = {}
+        on_loop: set[str] = set()
+        trace_t, trace_p, trace_v = [], [], []
+        trace_stride = max(1, int(round(TRACE_EVERY / dt)))
+        seen_vehicles: set[str] = set()
+        for k in range(1, steps + 1):
+            api.simulationStep()
+            t = api.simulation.getTime()
+            after = k > warm_steps
+            for vid in api.simulation.getDepartedIDList():
+                seen_vehicles.add(vid)
+                vt = v.getTypeID(vid)
+                if vt not in min_gap:
+                    min_gap[vt] = api.vehicletype.getMinGap(vt)
+                    length[vt] = api.vehicletype.getLength(vt)
+                if vt in self.av_types:
+                    self.av_vtype[vid] = vt
+                    self.controllers[vid] = self.factories[vt](vid)
+                    v.setSpeedMode(vid, net.speed_mode)
+            if k == 1:
+                self._check_network(ring)
+                if ring is not None:
+                    ring_ids = sorted(v.getIDList())
+                    start_pos = dict(zip(ring_ids, start_positions(ring, self.cfg.seed)))
+                    laps = dict.fromkeys(ring_ids, 0)
+                if net.emission_class is not None and ring is None:
+                    for vt in api.vehicletype.getIDList():
+                        api.vehicletype.setEmissionClass(vt, net.emission_class)
+            arrived = api.simulation.getArrivedIDList()
+            for vid in arrived:
+                if vid in self.controllers:
+                    self._close(vid)
+                    del self.controllers[vid]
+            if after and ring is None and net.detector is None:
+                counted += len(arrived)
+            teleports += api.simulation.getStartingTeleportNumber()
+            now: set[tuple[str, str]] = set()
+            if api.simulation.getCollidingVehiclesNumber():
+                for c in api.simulation.getCollisions():
+                    pair = (c.collider, c.victim)
+                    now.add(pair)
+                    if pair not in colliding_before:
+                        self.collisions.append(Collision(round(t, 9), c.collider, c.victim, c.collider in self.av_vtype))
+            colliding_before = now
+
+            ids = v.getIDList()
+            speed = {vid: v.getSpeed(vid) for vid in ids}
+            leaders = {}
+            for vid in ids:  # every follower's leader: the AVs' inputs and everyone's TTC
+                found = v.getLeader(vid, net.look_ahead)
+                if found and found[0] and found[1] + min_gap[v.getTypeID(vid)] <= net.look_ahead:
+                    leaders[vid] = (found[0], found[1] + min_gap[v.getTypeID(vid)])
+            if after:
+                sp = np.fromiter(speed.values(), float, len(speed))
+                speeds_sum += float(sp.sum())
+                speeds_sq += float(sp @ sp)
+                samples += sp.size
+                for vid in ids:
+                    fuel += v.getFuelConsumption(vid) * dt  # mg
+                    co2 += v.getCO2Emission(vid) * dt  # mg
+                distance += float(sp.sum()) * dt
+                for vid, (lid, gap) in leaders.items():
+                    closing = speed[vid] - speed[lid]
+                    if closing > 1e-9 and gap > 0:
+                        ttc = gap / closing
+                        min_ttc = min(min_ttc, ttc)
+                        if vid in self.av_vtype:
+                            min_ttc_av = min(min_ttc_av, ttc)
+            if ring is not None:
+                if after or self.trace_on:
+                    dist = {vid: v.getDistance(vid) for vid in ring_ids}
+                if after:
+                    for vid in ring_ids:
+                        lap = int((start_pos[vid] + dist[vid]) // ring.length)
+                        counted += lap - laps[vid]
+                        laps[vid] = lap
+                elif k == warm_steps:  # crossings count from the warm-up's end
+                    for vid in ring_ids:
+                        laps[vid] = int((start_pos[vid] + v.getDistance(vid)) // ring.length)
+                if self.trace_on and k % trace_stride == 0:
+                    trace_t.append(t)
+                    trace_p.append([(start_pos[vid] + dist[vid]) % ring.length for vid in ring_ids])
+                    trace_v.append([speed[vid] for vid in ring_ids])
+            elif net.detector is not None:
+                here = set(api.inductionloop.getLastStepVehicleIDs(net.detector))
+                if after:
+                    counted += len(here - on_loop)
+                on_loop = here
+
+            for vid in list(self.controllers):
+                if vid in speed:
+                    self._drive(vid, t, speed, leaders.get(vid), length, min_gap)
+            if self.on_step is not None:
+                self.on_step(api, t)
+        for vid in list(self.controllers):
+            self._close(vid)
+        span_h = (steps - warm_steps) * dt / 3600.0
+        mean = speeds_sum / samples if samples else 0.0
+        std = math.sqrt(max(speeds_sq / samples - mean * mean, 0.0)) if samples else 0.0
+        km = distance / 1000.0
+        metrics = TrafficMetrics(
+            mean_speed=mean, speed_std=std, throughput=counted / span_h if span_h else 0.0,
+            fuel=fuel / 1000.0, co2=co2 / 1000.0, fuel_per_km=fuel / 1000.0 / km if km > 0 else None,
+            co2_per_km=co2 / 1000.0 / km if km > 0 else None, collisions=len(self.collisions),
+            av_collisions=sum(c.collider_is_av for c in self.collisions),
+            min_ttc=None if math.isinf(min_ttc) else min_ttc, min_ttc_av=None if math.isinf(min_ttc_av) else min_ttc_av,
+            leader_changes=len(self.changes), free_road_steps=self.free_steps, avs=len(self.av_vtype),
+            vehicles=len(seen_vehicles), teleports=teleports)
+        ring_trace = None
+        if self.trace_on and trace_t:
+            is_av = np.array([vid in self.av_vtype for vid in ring_ids])
+            ring_trace = RingTrace(np.array(trace_t), np.array(trace_p), np.array(trace_v), tuple(ring_ids), is_av,
+                                   ring.length)
+        classes = {self.av_types[vt] for vt in self.av_vtype.values()}
+        return NetworkRun(name=self.cfg.name, step_length=dt, duration=net.duration, warmup=net.warmup,
+                          avs=dict(self.av_vtype), segments=tuple(sorted(self.segments, key=lambda s: (s.vehicle, s.index))),
+                          leader_changes=tuple(self.changes), collisions=tuple(self.collisions), metrics=metrics,
+                          trace=ring_trace, penetration=ring.penetration if ring is not None else None,
+                          av_class=classes.pop() if len(classes) == 1 else None)
+
+    def _check_network(self, ring) -> None:
+        """After the first step: every AV vType and the detector exist (else bad input: ConfigError)."""
+        path = self.cfg.path
+        known = set(self.api.vehicletype.getIDList())
+        for vt in self.av_types:
+            if vt not in known:
+                raise ConfigError(f"{path}: network.avs.{vt}: the network has no vType {vt!r} "
+                                  f"(its vTypes: {', '.join(sorted(known - {'DEFAULT_VEHTYPE'} ) ) or 'none'})")
+        if self.net.detector is not None and self.net.detector not in self.api.inductionloop.getIDList():
+            loops = self.api.inductionloop.getIDList()
+            raise ConfigError(f"{path}: network.detector: no induction loop {self.net.detector!r} in the network "
+                              f"(loops: {', '.join(loops) or 'none'})")
+
+    def _drive(self, vid: str, t: float, speed: dict, leader, length: dict, min_gap: dict) -> None:
+        v = self.api.vehicle
+        ctrl = self.controllers[vid]
+        own = speed[vid]
+        accel = v.getAcceleration(vid)
+        v_free = min(v.getAllowedSpeed(vid), v.getMaxSpeed(vid))
+        if leader is not None:
+            lid, gap = leader
+            lead_v, lead_a = speed[lid], v.getAcceleration(lid)
+        else:
+            lid, lead_v, lead_a = "", v_free, 0.0
+            gap = float(ctrl.equilibrium_gap(v_free)) if hasattr(ctrl, "equilibrium_gap") else self.net.look_ahead
+            self.free_steps += 1
+        previous = self.last_leader.get(vid)
+        if previous is not None and previous[0] != lid:
+            self.changes.append(LeaderChange(vid, round(t, 9), previous[0], lid, previous[1],
+                                             gap if lid else None))
+        if previous is None or previous[0] != lid:
+            self._close(vid)
+            if lid:
+                self.open[vid] = _Open(lid)
+        self.last_leader[vid] = (lid, gap if lid else None)
+        if lid:
+            pos = v.getDistance(vid)
+            lead_len = length.get(v.getTypeID(lid)) or self.api.vehicle.getLength(lid)
+            self.open[vid].rows.append((t, lead_v, lead_a, own, accel, gap, pos + gap + lead_len, pos))
+        ctrl_accel = getattr(ctrl, "accel", None)
+        state_accel = ctrl_accel if ctrl_accel is not None and np.shape(ctrl_accel) == (1,) else np.array([accel])
+        state = FollowerState(t, np.array([gap]), np.array([own]), np.asarray(state_accel, float),
+                              np.array([lead_v]), np.array([lead_a]))
+        if previous is None:
+            ctrl.reset(state)
+        cmd = np.asarray(ctrl.command(state, self.dt), dtype=float).reshape(-1)
+        if cmd.shape != (1,) or not np.isfinite(cmd[0]):
+            raise SimulationError(f"controller of AV {vid!r} returned {cmd!r} at t={t:.2f} s (want one finite speed)")
+        v.setSpeed(vid, float(min(max(cmd[0], 0.0), v_free)))
+
+    def _close(self, vid: str) -> None:
+        seg = self.open.pop(vid, None)
+        if seg is None or not seg.rows:
+            return
+        rows = np.array(seg.rows, dtype=float)
+        index = self.segment_count.get(vid, 0)
+        self.segment_count[vid] = index + 1
+        col = lambda j: rows[:, j:j + 1].copy()  # noqa: E731
+        traj = Trajectory(step_length=self.dt, time=rows[:, 0].copy(), leader_speed=rows[:, 1].copy(),
+                          leader_accel=rows[:, 2].copy(), leader_pos=rows[:, 6].copy(), follower_names=(vid,),
+                          speed=col(3), accel=col(4), gap=col(5), pos=col(7))
+        self.segments.append(Segment(vehicle=vid, leader=seg.leader, index=index, trajectory=traj))
