@@ -353,6 +353,9 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
     """Parse a config (a path, or an already parsed :class:`~sim.config.ExperimentConfig`, e.g. of
     :func:`sim.config.parse_config`); ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
     exp = config if isinstance(config, ExperimentConfig) else load_config(config)
+    if exp.network is not None:
+        raise _fail(exp.path, "network", "an experiment on a SUMO network runs with python -m sim traffic; "
+                    "it has no datasets to train on (sim.traffic.run_network gives its AV segments in memory)")
     raw_model = dict(exp.extra.get("model") or {})
     raw_prior = {k: raw_model.pop(k) for k in list(raw_model) if k in PRIOR_KEYS}
     if raw_prior and exp.recorded is None:

@@ -1,6 +1,7 @@
 """Command line: ``python -m sim generate CONFIG...``, ``python -m sim watch CONFIG VEHICLE SCENARIO``
-and ``python -m sim export-pairs CONFIG [--out DIR]`` (an experiment's datasets as pairs files,
-the ``[recorded] format = "pairs"`` layout, docs/own-data.md).
+``python -m sim export-pairs CONFIG [--out DIR]`` (an experiment's datasets as pairs files,
+the ``[recorded] format = "pairs"`` layout, docs/own-data.md) and ``python -m sim traffic CONFIG``
+(an experiment on a SUMO network with AVs attached: traffic.json and figures, docs/networks.md).
 
 ``generate`` validates every config (builds every leader profile, imports every
 ``[recorded]`` file) before it runs SUMO, then writes ``$DRIVEFED_RESULTS/<experiment>/data/``
@@ -49,6 +50,10 @@ def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, run
                 recorded[cfg.path] = load_recorded(cfg)
     except (ConfigError, ProfileError) as exc:  # sim.openacc.OpenACCError is a ConfigError
         return _fail(str(exc), 2)
+    for cfg in configs:
+        if cfg.network is not None:
+            return _fail(f"{cfg.path}: network: an experiment on a SUMO network is run by python -m sim traffic "
+                         "(generate writes the datasets of leader-profile and recorded experiments)", 2)
     names = [c.name for c in configs]
     if len(set(names)) != len(names):
         return _fail(f"two configs name the same experiment: {names}", 2)
@@ -132,6 +137,49 @@ def cmd_export_pairs(path: Path, out: Path | None) -> int:
     return 0
 
 
+def cmd_traffic(path: Path, n_jobs: int) -> int:
+    """Run a ``[network]`` experiment (sim.traffic.study): results/<exp>/traffic.json and traffic/*.png."""
+    from sim.recorder import results_dir
+    from sim.traffic.study import plan, run_study, write_study
+
+    try:
+        cfg = load_config(path)
+        if cfg.network is None:
+            raise ConfigError(f"{path}: network: missing (python -m sim traffic runs an experiment on a SUMO network; "
+                              "see docs/networks.md)")
+    except ConfigError as exc:
+        return _fail(str(exc), 2)
+    folder = results_dir() / cfg.name
+    try:
+        check_folder(folder)
+    except WriteError as exc:
+        return _fail(str(exc), 1)
+    total = len(plan(cfg))
+    with tqdm(total=total, desc="network runs", unit="run") as bar:
+        def done(run):
+            bar.set_postfix_str(f"{run.av_class or 'human'}x{run.penetration}" if run.penetration is not None else "")
+            bar.update(1)
+        try:
+            runs = run_study(cfg, jobs=n_jobs, on_done=done)
+        except ConfigError as exc:  # a vType or detector the network does not have
+            return _fail(str(exc), 2)
+        except (SimulationError, NetworkError) as exc:
+            return _fail(f"{cfg.path}: {exc}", 1)
+    try:
+        written = write_study(folder, cfg, runs)
+    except WriteError as exc:
+        return _fail(str(exc), 1)
+    for run in runs:
+        m = run.metrics
+        who = "all human" if not run.penetration else f"{run.penetration} x {run.av_class}"
+        if run.penetration is None:
+            who = f"{m.avs} AVs"
+        tqdm.write(f"{cfg.name}: {who}: mean speed {m.mean_speed:.2f} m/s, speed std {m.speed_std:.2f} m/s, "
+                   f"throughput {m.throughput:.0f} veh/h, collisions {m.collisions}, leader changes {m.leader_changes}")
+    tqdm.write(f"{cfg.name}: wrote {written} and {written.parent / 'traffic'}/")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and run the command; interrupts end in one line and exit 130 / 143."""
     return run_main(lambda: _main(argv))
@@ -155,7 +203,12 @@ def _main(argv: list[str] | None) -> int:
     exp = sub.add_parser("export-pairs", help="write an experiment's datasets as pairs files (docs/own-data.md)")
     exp.add_argument("config", type=Path)
     exp.add_argument("--out", type=Path, default=None, help="folder to write (default: results/<exp>/pairs)")
+    traffic = sub.add_parser("traffic", help="run an experiment on a SUMO network with AVs (docs/networks.md)")
+    traffic.add_argument("config", type=Path)
+    traffic.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     args = parser.parse_args(argv)
+    if args.command == "traffic":
+        return cmd_traffic(args.config, args.jobs)
     if args.command == "generate":
         return cmd_generate(args.configs, args.backend, args.jobs, args.runner)
     if args.command == "export-pairs":
