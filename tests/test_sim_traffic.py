@@ -123,3 +123,15 @@ def test_generate_and_train_refuse_a_network_experiment():
     from sim.config import ConfigError
     with pytest.raises(ConfigError, match="network: an experiment on a SUMO network"):
         load_setup(RING)
+
+
+def test_a_factory_per_av_drives_as_the_shared_batched_controller():
+    from sim.controllers import LinearACC
+    cfg = load_config(RING)
+    net = replace(ring_variant(cfg, 4, "aggressive"), duration=20.0, warmup=0.0)
+    shared = run_network(cfg, network=net)
+    own = run_network(cfg, {"av": lambda vid: LinearACC(cfg.classes["aggressive"])}, network=net)
+    assert [s.vehicle for s in own.segments] == [s.vehicle for s in shared.segments]
+    for a, b in zip(own.segments, shared.segments):
+        assert_close(a.trajectory.speed, b.trajectory.speed, rtol=1e-9, atol=1e-9)
+        assert_close(a.trajectory.gap, b.trajectory.gap, rtol=1e-9, atol=1e-9)

@@ -17,10 +17,15 @@ whose vType is a key of ``[network] avs``. Each step, for every AV present:
    (``equilibrium_gap``, e.g. τ*·v + δ* of Eq. 1-2; ``look_ahead`` for a controller without
    one). An Eq. 1-2 law then settles at v_free: cruise control. These steps are not logged
    as car following (no segment), only counted.
-3. **The command.** The AV's controller (its own instance, reset on the AV's first step)
-   returns the speed for the end of the step, capped to [0, v_free]; ``setSpeed`` applies
-   it under speed mode ``speed_mode`` (default 32: SUMO checks nothing, so an unsafe
-   controller collides instead of being corrected by SUMO; collisions are counted).
+3. **The command.** The AV's controller returns the speed for the end of the step, capped
+   to [0, v_free]; ``setSpeed`` applies it under speed mode ``speed_mode`` (default 32:
+   SUMO checks nothing, so an unsafe controller collides instead of being corrected by
+   SUMO; collisions are counted). A vType's controller is either one shared instance that
+   drives all its AVs in one batched ``command`` a step (arrays in the order the AVs
+   departed; reset once, on the first step with AVs; its ``accel`` is passed back while the
+   set of AVs stays the same, else SUMO's measured acceleration), or a factory
+   ``vehicle id -> Controller``: one instance per AV, reset on its first step (for a
+   controller that keeps per-vehicle state).
 
 Logged per AV and step with a real leader (the dataset columns of :mod:`sim.recorder`):
 time (SUMO's, s), leader_speed, leader_accel, speed, accel (SUMO's measured acceleration
@@ -50,7 +55,7 @@ from sim.pairs import pair_seed
 from sim.traffic.ring import av_indices, ring_network, ring_routes, start_positions
 from sim.traffic.spec import NetworkSpec
 
-ControllerFactory = Callable[[str], Controller]  # vehicle id -> the controller that drives it
+ControllerFactory = Callable[[str], Controller]  # vehicle id -> the controller that drives it alone
 TRACE_EVERY = 1.0  # s between the ring's time-space samples
 
 
@@ -155,14 +160,12 @@ class NetworkRun:
         return [s for s in self.segments if s.vehicle == vehicle]
 
 
-def default_controllers(config: ExperimentConfig, network: NetworkSpec | None = None) -> dict[str, ControllerFactory]:
-    """{vType: factory}: each AV gets :class:`LinearACC` of its vType's class, seeded by (seed, vehicle id, experiment)."""
+def default_controllers(config: ExperimentConfig, network: NetworkSpec | None = None) -> dict[str, Controller]:
+    """{vType: controller}: one :class:`LinearACC` of the vType's class drives all its AVs, batched; its
+    noise seed from (seed, vType, experiment)."""
     network = network or config.network
-    out = {}
-    for vtype, cls in network.avs:
-        vc = config.classes[cls]
-        out[vtype] = (lambda vc: lambda vid: LinearACC(vc, seed=pair_seed(config.seed, vid, config.name)))(vc)
-    return out
+    return {vtype: LinearACC(config.classes[cls], seed=pair_seed(config.seed, vtype, config.name))
+            for vtype, cls in network.avs}
 
 
 def ring_variant(config: ExperimentConfig, penetration: int, av_class: str | None) -> NetworkSpec:
@@ -174,14 +177,14 @@ def ring_variant(config: ExperimentConfig, penetration: int, av_class: str | Non
     return replace(net, ring=replace(net.ring, penetration=penetration), avs=avs)
 
 
-def run_network(config: ExperimentConfig, controllers: Mapping[str, ControllerFactory] | None = None, *,
+def run_network(config: ExperimentConfig, controllers: Mapping[str, Controller | ControllerFactory] | None = None, *,
                 network: NetworkSpec | None = None, on_step: Callable[[object, float], None] | None = None,
                 trace: bool = True) -> NetworkRun:
     """Run ``config``'s ``[network]`` (or ``network``, e.g. :func:`ring_variant`) through libsumo, in memory.
 
-    ``controllers``: {vType: factory(vehicle id) -> Controller} for the AV vTypes (default
-    :func:`default_controllers`: Eq. 1-2 of each vType's class). A learned model is one more
-    factory. ``on_step(api, time)``: called after the AVs were logged and commanded each step
+    ``controllers``: {vType: a Controller (shared, batched) or a factory(vehicle id) ->
+    Controller (one per AV)} for the AV vTypes (default :func:`default_controllers`: Eq. 1-2
+    of each vType's class). A learned model is one more controller. ``on_step(api, time)``: called after the AVs were logged and commanded each step
     (tests read SUMO's state there). Raises :class:`ConfigError` for a vType or detector the
     network does not have, :class:`SimulationError` when SUMO fails.
     """
@@ -232,6 +235,11 @@ def _command(config: ExperimentConfig, net: NetworkSpec, tmp: Path) -> list[str]
                   "--no-warnings", "true", "--duration-log.disable", "true"]
 
 
+def _is_controller(obj) -> bool:
+    """A Controller instance (shared, batched) rather than a factory of one per AV."""
+    return hasattr(obj, "command") and hasattr(obj, "reset")
+
+
 @dataclass
 class _Open:
     """An AV's segment being logged."""
@@ -247,7 +255,10 @@ class _Loop:
         self.api, self.cfg, self.net, self.factories, self.on_step = api, config, network, factories, on_step
         self.dt = config.step_length
         self.av_types = network.av_classes
-        self.controllers: dict[str, Controller] = {}
+        self.controllers: dict[str, Controller] = {}  # AV -> its own controller (factories)
+        self.shared: dict[str, list[str]] = {}  # vType with a shared controller -> its AVs present, in departure order
+        self.shared_order: dict[str, tuple[str, ...]] = {}  # the AVs of the shared controller's last command
+        self.active: set[str] = set()  # AVs present
         self.av_vtype: dict[str, str] = {}
         self.open: dict[str, _Open] = {}
         self.last_leader: dict[str, tuple[str, float | None]] = {}
@@ -292,7 +303,11 @@ class _Loop:
                     length[vt] = api.vehicletype.getLength(vt)
                 if vt in self.av_types:
                     self.av_vtype[vid] = vt
-                    self.controllers[vid] = self.factories[vt](vid)
+                    self.active.add(vid)
+                    if _is_controller(self.factories[vt]):
+                        self.shared.setdefault(vt, []).append(vid)
+                    else:
+                        self.controllers[vid] = self.factories[vt](vid)
                     v.setSpeedMode(vid, net.speed_mode)
             if k == 1:
                 self._check_network(ring)
@@ -305,9 +320,13 @@ class _Loop:
                         api.vehicletype.setEmissionClass(vt, net.emission_class)
             arrived = api.simulation.getArrivedIDList()
             for vid in arrived:
-                if vid in self.controllers:
+                if vid in self.active:
                     self._close(vid)
-                    del self.controllers[vid]
+                    self.active.discard(vid)
+                    self.controllers.pop(vid, None)
+                    vt = self.av_vtype[vid]
+                    if vt in self.shared:
+                        self.shared[vt].remove(vid)
             if after and ring is None and net.detector is None:
                 counted += len(arrived)
             teleports += api.simulation.getStartingTeleportNumber()
@@ -364,12 +383,21 @@ class _Loop:
                     counted += len(here - on_loop)
                 on_loop = here
 
-            for vid in list(self.controllers):
-                if vid in speed:
-                    self._drive(vid, t, speed, leaders.get(vid), length, min_gap)
+            inputs = {vid: self._observe(vid, t, speed, leaders.get(vid), length)
+                      for vid in self.active if vid in speed}
+            for vid, ctrl in self.controllers.items():
+                if vid in inputs:
+                    self._command(ctrl, [vid], inputs, t, reset=vid not in self.shared_order)
+                    self.shared_order[vid] = (vid,)
+            for vt, members in self.shared.items():
+                here = [vid for vid in members if vid in inputs]
+                if here:
+                    self._command(self.factories[vt], here, inputs, t, reset=vt not in self.shared_order,
+                                  same=self.shared_order.get(vt) == tuple(here))
+                    self.shared_order[vt] = tuple(here)
             if self.on_step is not None:
                 self.on_step(api, t)
-        for vid in list(self.controllers):
+        for vid in list(self.active):
             self._close(vid)
         span_h = (steps - warm_steps) * dt / 3600.0
         mean = speeds_sum / samples if samples else 0.0
@@ -408,9 +436,9 @@ class _Loop:
             raise ConfigError(f"{path}: network.detector: no induction loop {self.net.detector!r} in the network "
                               f"(loops: {', '.join(loops) or 'none'})")
 
-    def _drive(self, vid: str, t: float, speed: dict, leader, length: dict, min_gap: dict) -> None:
+    def _observe(self, vid: str, t: float, speed: dict, leader, length: dict) -> tuple:
+        """The AV's controller inputs (gap, v, a, v_leader, a_leader, v_free); logs the row, tracks leader changes."""
         v = self.api.vehicle
-        ctrl = self.controllers[vid]
         own = speed[vid]
         accel = v.getAcceleration(vid)
         v_free = min(v.getAllowedSpeed(vid), v.getMaxSpeed(vid))
@@ -419,12 +447,12 @@ class _Loop:
             lead_v, lead_a = speed[lid], v.getAcceleration(lid)
         else:
             lid, lead_v, lead_a = "", v_free, 0.0
+            ctrl = self.controllers.get(vid) or self.factories[self.av_vtype[vid]]
             gap = float(ctrl.equilibrium_gap(v_free)) if hasattr(ctrl, "equilibrium_gap") else self.net.look_ahead
             self.free_steps += 1
         previous = self.last_leader.get(vid)
         if previous is not None and previous[0] != lid:
-            self.changes.append(LeaderChange(vid, round(t, 9), previous[0], lid, previous[1],
-                                             gap if lid else None))
+            self.changes.append(LeaderChange(vid, round(t, 9), previous[0], lid, previous[1], gap if lid else None))
         if previous is None or previous[0] != lid:
             self._close(vid)
             if lid:
@@ -432,18 +460,29 @@ class _Loop:
         self.last_leader[vid] = (lid, gap if lid else None)
         if lid:
             pos = v.getDistance(vid)
-            lead_len = length.get(v.getTypeID(lid)) or self.api.vehicle.getLength(lid)
+            lead_len = length.get(v.getTypeID(lid)) or v.getLength(lid)
             self.open[vid].rows.append((t, lead_v, lead_a, own, accel, gap, pos + gap + lead_len, pos))
+        return gap, own, accel, lead_v, lead_a, v_free
+
+    def _command(self, ctrl: Controller, ids: list[str], inputs: dict, t: float, *, reset: bool,
+                 same: bool = True) -> None:
+        """One (batched) command of ``ctrl`` for the AVs ``ids``, sent by setSpeed."""
+        rows = np.array([inputs[vid] for vid in ids], dtype=float)
+        accel = rows[:, 2]
         ctrl_accel = getattr(ctrl, "accel", None)
-        state_accel = ctrl_accel if ctrl_accel is not None and np.shape(ctrl_accel) == (1,) else np.array([accel])
-        state = FollowerState(t, np.array([gap]), np.array([own]), np.asarray(state_accel, float),
-                              np.array([lead_v]), np.array([lead_a]))
-        if previous is None:
+        if same and not reset and ctrl_accel is not None and np.shape(ctrl_accel) == (len(ids),):
+            accel = np.asarray(ctrl_accel, dtype=float)
+        state = FollowerState(t, rows[:, 0].copy(), rows[:, 1].copy(), accel.copy(), rows[:, 3].copy(), rows[:, 4].copy())
+        if reset:
             ctrl.reset(state)
         cmd = np.asarray(ctrl.command(state, self.dt), dtype=float).reshape(-1)
-        if cmd.shape != (1,) or not np.isfinite(cmd[0]):
-            raise SimulationError(f"controller of AV {vid!r} returned {cmd!r} at t={t:.2f} s (want one finite speed)")
-        v.setSpeed(vid, float(min(max(cmd[0], 0.0), v_free)))
+        if cmd.shape != (len(ids),) or not np.isfinite(cmd).all():
+            raise SimulationError(f"controller of AV(s) {ids[:3]} returned {cmd!r} at t={t:.2f} s "
+                                  f"(want {len(ids)} finite speed(s))")
+        cmd = np.minimum(np.maximum(cmd, 0.0), rows[:, 5])
+        set_speed = self.api.vehicle.setSpeed
+        for vid, value in zip(ids, cmd.tolist()):
+            set_speed(vid, value)
 
     def _close(self, vid: str) -> None:
         seg = self.open.pop(vid, None)
