@@ -135,3 +135,15 @@ def test_a_factory_per_av_drives_as_the_shared_batched_controller():
     for a, b in zip(own.segments, shared.segments):
         assert_close(a.trajectory.speed, b.trajectory.speed, rtol=1e-9, atol=1e-9)
         assert_close(a.trajectory.gap, b.trajectory.gap, rtol=1e-9, atol=1e-9)
+
+
+def test_networks_page_python_runs(monkeypatch, capsys):
+    import re
+    text = (REPO / "docs" / "networks.md").read_text()
+    blocks = re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
+    assert blocks
+    monkeypatch.chdir(REPO)
+    namespace: dict = {}
+    for block in blocks:
+        exec(compile(block, "docs/networks.md", "exec"), namespace)
+    assert "speed std" in capsys.readouterr().out
