@@ -57,6 +57,8 @@ from sim.traffic.spec import NetworkSpec
 
 ControllerFactory = Callable[[str], Controller]  # vehicle id -> the controller that drives it alone
 TRACE_EVERY = 1.0  # s between the ring's time-space samples
+MIN_CLOSING = 0.01  # m/s: a follower closing in slower than this has no finite TTC
+MIN_DISTANCE_KM = 0.001  # vehicle-km driven below which per-km fuel and CO2 are None (a standstill)
 
 
 @dataclass(frozen=True)
@@ -102,8 +104,9 @@ class TrafficMetrics:
     ``speed_std``: standard deviation of all (vehicle, step) speeds, m/s. ``throughput``:
     vehicles per hour past the ring's start point (ring), the ``detector`` (E1), else
     vehicles arriving. ``fuel``/``co2``: g in all; ``*_per_km``: g per vehicle-km driven.
-    ``min_ttc``: s, over every follower closing in on its leader (gap / (v − v_leader));
-    None if none closed in. ``leader_changes``: over the whole run.
+    ``min_ttc``: s, over every follower closing in on its leader faster than
+    :data:`MIN_CLOSING` (gap / (v − v_leader)); None if none did. Per-km values are None
+    below :data:`MIN_DISTANCE_KM` driven. ``leader_changes``: over the whole run.
     """
 
     mean_speed: float
@@ -357,7 +360,7 @@ class _Loop:
                 distance += float(sp.sum()) * dt
                 for vid, (lid, gap) in leaders.items():
                     closing = speed[vid] - speed[lid]
-                    if closing > 1e-9 and gap > 0:
+                    if closing > MIN_CLOSING and gap > 0:
                         ttc = gap / closing
                         min_ttc = min(min_ttc, ttc)
                         if vid in self.av_vtype:
@@ -405,8 +408,8 @@ class _Loop:
         km = distance / 1000.0
         metrics = TrafficMetrics(
             mean_speed=mean, speed_std=std, throughput=counted / span_h if span_h else 0.0,
-            fuel=fuel / 1000.0, co2=co2 / 1000.0, fuel_per_km=fuel / 1000.0 / km if km > 0 else None,
-            co2_per_km=co2 / 1000.0 / km if km > 0 else None, collisions=len(self.collisions),
+            fuel=fuel / 1000.0, co2=co2 / 1000.0, fuel_per_km=fuel / 1000.0 / km if km > MIN_DISTANCE_KM else None,
+            co2_per_km=co2 / 1000.0 / km if km > MIN_DISTANCE_KM else None, collisions=len(self.collisions),
             av_collisions=sum(c.collider_is_av for c in self.collisions),
             min_ttc=None if math.isinf(min_ttc) else min_ttc, min_ttc_av=None if math.isinf(min_ttc_av) else min_ttc_av,
             leader_changes=len(self.changes), free_road_steps=self.free_steps, avs=len(self.av_vtype),
