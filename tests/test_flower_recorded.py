@@ -18,11 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import federated.federation.flower.runner as flower_runner
 from federated.federation.inprocess import run_inprocess
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.pipelines.train import train_main
-from test_flower_runs import assert_params_close, results_at
+from test_flower_runs import assert_params_close, flower_calls_recorded, results_at
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCE = REPO / "tests" / "data" / "openacc" / "recorded_smoke.toml"
@@ -46,24 +45,12 @@ def trained(tmp_path_factory):
     (roots["flower"] / config.stem).mkdir(parents=True)
     os.symlink(roots["inprocess"] / config.stem / "data", roots["flower"] / config.stem / "data")
 
-    calls = []
-    real_run_flower = flower_runner.run_flower
-
-    def recording_run_flower(clients, initial_params, strategy, rounds, **kwargs):
-        work = tmp_path_factory.mktemp(f"flower_work_{kwargs.get('mean')}")
-        result = real_run_flower(clients, initial_params, strategy, rounds, work_dir=work, **kwargs)
-        calls.append({"clients": clients, "initial": initial_params, "strategy": strategy, "rounds": rounds,
-                      "mean": kwargs.get("mean"), "result": result})
-        return result
-
     inprocess = subprocess.Popen([sys.executable, "-m", "federated", "train", str(config)], cwd=REPO, env=env,
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        flower_runner.run_flower = recording_run_flower
-        with results_at(roots["flower"]):
+        with flower_calls_recorded(tmp_path_factory) as calls, results_at(roots["flower"]):
             assert train_main([config], runner="flower") == 0
     finally:
-        flower_runner.run_flower = real_run_flower
         _, err = inprocess.communicate(timeout=600)
     assert inprocess.returncode == 0, err[-2000:]
     return {runner: (r / config.stem / "metrics.json").read_text() for runner, r in roots.items()}, calls

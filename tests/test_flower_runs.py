@@ -82,11 +82,11 @@ def assert_no_flower_processes_left(work: Path) -> None:
 
 # -- equivalence: make train RUNNER=flower ---------------------------------------------------
 
-@pytest.fixture(scope="module")
-def trained(smoke_data, tmp_path_factory):
-    """The smoke config trained in-process and on Flower; the Flower calls are recorded."""
-    metrics = {}
-    calls = []
+@contextlib.contextmanager
+def flower_calls_recorded(tmp_path_factory):
+    """Inside the block every ``run_flower`` call of the pipeline runs for real (its own work folder)
+    and is appended to the yielded list: clients, initial, strategy, rounds, mean, result, work."""
+    calls: list[dict] = []
     real_run_flower = flower_runner.run_flower
 
     def recording_run_flower(clients, initial_params, strategy, rounds, **kwargs):
@@ -96,6 +96,17 @@ def trained(smoke_data, tmp_path_factory):
                       "mean": kwargs.get("mean"), "result": result, "work": work})
         return result
 
+    flower_runner.run_flower = recording_run_flower
+    try:
+        yield calls
+    finally:
+        flower_runner.run_flower = real_run_flower
+
+
+@pytest.fixture(scope="module")
+def trained(smoke_data, tmp_path_factory):
+    """The smoke config trained in-process and on Flower; the Flower calls are recorded."""
+    metrics = {}
     roots = {}
     for runner in ("inprocess", "flower"):
         roots[runner] = tmp_path_factory.mktemp(f"train_{runner}")
@@ -107,11 +118,9 @@ def trained(smoke_data, tmp_path_factory):
                                  env={**os.environ, "DRIVEFED_RESULTS": str(roots["inprocess"])},
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        flower_runner.run_flower = recording_run_flower
-        with results_at(roots["flower"]):
+        with flower_calls_recorded(tmp_path_factory) as calls, results_at(roots["flower"]):
             assert train_main([SMOKE], runner="flower") == 0
     finally:
-        flower_runner.run_flower = real_run_flower
         out, err = inprocess.communicate(timeout=600)
     assert inprocess.returncode == 0, err
     for runner, root in roots.items():
