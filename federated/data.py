@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,6 +45,7 @@ class Trajectory:
     accel: np.ndarray
     gap: np.ndarray
     segment: int = 0  # index of this segment within (vehicle, scenario); 0 for simulated runs
+    setting: str | None = None  # known condition: the ACC headway setting (sim.settings), None unknown
 
 
 @dataclass(frozen=True)
@@ -244,6 +246,8 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
         if vehicles is not None and vehicle not in vehicles:
             continue
         traj = read_trajectory(data_dir / fname, vehicle, scenario, dt, entry.get("rows"), segment)
+        if entry.get("setting") is not None:
+            traj = dataclasses.replace(traj, setting=str(entry["setting"]))
         for role in sorted(_roles(entry, where)):
             per_vehicle.setdefault(vehicle, {"train": {}, "test": {}})[role][scenario + key] = traj
     if vehicles is not None and not vehicles <= set(manifest["vehicles"]):

@@ -244,6 +244,8 @@ class RecordedFile:
     ``import.files.<stem>``; ``missing_rows``: grid rows the file skips (filled as missing cells).
     ``locations``: filled by formats that name each car on its rows (pairs); such a car
     without training data is refused there instead of being left out (:func:`sim.recorded.load_recorded`).
+    ``settings``: the known conditions of each car in this file (:mod:`sim.settings`: the ACC
+    headway setting, ``None`` when the file does not say it for that car); absent = unknown.
     """
 
     path: Path
@@ -258,3 +260,4 @@ class RecordedFile:
     details: dict = field(default_factory=dict)
     import_details: dict = field(default_factory=dict)
     locations: dict[str, str] = field(default_factory=dict)  # car -> where the file first names it ("line 2, column 'id'")
+    settings: dict[str, str | None] = field(default_factory=dict)  # car -> its ACC headway setting (sim.settings), None unknown

@@ -14,7 +14,9 @@ file into follower segments by the rules every recorded format shares
 (:func:`sim.cleaning.clean_recording`: glitches masked, short holes interpolated, long
 ones split, short fragments dropped, every count in a :class:`PairReport`).
 :func:`segment_columns` turns a segment into the dataset columns of ``sim.recorder.COLUMNS``. The GNSS E/N are not used (they freeze for
-seconds in some files). :func:`import_openacc` is the format's adapter for :mod:`sim.recorded`.
+seconds in some files). :func:`import_openacc` is the format's adapter for :mod:`sim.recorded`;
+it gives every car its headway setting (:func:`sim.settings.openacc_settings`: a "mixed" file's
+cars unknown).
 """
 from __future__ import annotations
 
@@ -34,6 +36,7 @@ from sim.cleaning import (  # noqa: F401 (re-exported: the cleaning of this form
     segment_columns,
 )
 from sim.config import ConfigError, recorded_stem
+from sim.settings import openacc_settings
 from sim.text import read_recorded_text
 
 METADATA_ROWS = ("Date", "Vehicle_order", "Number_of_vehicles", "ACC", "Distance_setting")
@@ -231,6 +234,7 @@ def import_openacc(path: Path, spec, step_length: float, cleaning: Cleaning = Cl
     segs, reports = pair_segments(f, cleaning, step_length)
     details = {"date": f.date, "vehicle_order": list(f.vehicle_order), "acc": f.acc,
                "distance_setting": f.distance_setting}
+    settings = openacc_settings(f.stem, f.distance_setting.split(","), f.vehicle_order)
     return RecordedFile(path=f.path, sha256=f.sha256, stem=f.stem, cars=f.vehicle_order, samples=int(f.time.size),
                         duration=f.time.size * step_length, missing_rows=f.missing_rows, segments=tuple(segs),
-                        reports=tuple(reports), details=details)
+                        reports=tuple(reports), details=details, settings=settings)
