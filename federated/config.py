@@ -32,7 +32,7 @@ METHOD_FAMILIES = {
     "personalized_mean": ("personalized", "linear"),
 }
 #: The order methods appear in tables, figures and replay.json (``calibrated``: recorded experiments).
-METHOD_ORDER = ("calibrated", "federated_calibrated", "personalized_calibrated", "local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
+METHOD_ORDER = ("calibrated", "federated_calibrated", "personalized_calibrated", "calibrated_setting", "local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
                 "personalized_mean")
 RUNNERS = ("inprocess", "flower")
 
@@ -265,8 +265,9 @@ class PriorConfig:
     starts of ``sim.calibration.calibrate``); fleet_law: also train ``federated_calibrated``
     and ``personalized_calibrated`` (:mod:`federated.model.fleet_law`); residual_variance:
     the physics-mean GP's predictive variance, "scaled" (c_r²·var r + σ_u²) or "epistemic"
-    (var r + σ_u², whatever c_r; :meth:`federated.model.physics_mean.PhysicsMeanGP.predict_dist`).
-    The default "scaled" is left out of :meth:`record` (so of model_hash and metrics.json
+    (var r + σ_u², whatever c_r; :meth:`federated.model.physics_mean.PhysicsMeanGP.predict_dist`);
+    setting_law: also train ``calibrated_setting``, the law conditioned on the ACC headway setting
+    (:mod:`federated.model.setting_law`). The default "scaled" (and setting_law false) is left out of :meth:`record` (so of model_hash and metrics.json
     ``settings.prior``): a config without the key hashes and writes as before it existed.
     """
 
@@ -277,12 +278,16 @@ class PriorConfig:
     calibration_starts: int = 2
     fleet_law: bool = False
     residual_variance: str = "scaled"
+    setting_law: bool = False
 
     def record(self) -> dict:
-        """The settings as recorded (model_hash, ``settings.prior``): asdict without a default residual_variance."""
+        """The settings as recorded (model_hash, ``settings.prior``): asdict without a default residual_variance
+        or a false setting_law."""
         out = asdict(self)
         if out["residual_variance"] == "scaled":
             del out["residual_variance"]
+        if not out["setting_law"]:
+            del out["setting_law"]
         return out
 
 
@@ -314,7 +319,10 @@ def parse_prior(raw: dict, path: Path) -> PriorConfig:
     if not isinstance(variance, str):
         raise _fail(path, "model.residual_variance", f"must be one of scaled, epistemic, got {variance!r}")
     variance = _choice(path, "model.residual_variance", variance, RESIDUAL_VARIANCES)
-    return PriorConfig(prior, scale, grid, lag, starts, fleet, variance)
+    setting = raw.get("setting_law", d.setting_law)
+    if not isinstance(setting, bool):
+        raise _fail(path, "model.setting_law", f"must be true or false, got {setting!r}")
+    return PriorConfig(prior, scale, grid, lag, starts, fleet, variance, setting)
 
 
 @dataclass(frozen=True)

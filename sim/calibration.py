@@ -75,13 +75,15 @@ class Track:
     speed: np.ndarray
     accel: np.ndarray
     gap: np.ndarray
+    setting: str | None = None  # the known ACC headway setting of the stretch (sim.settings), None unknown
 
     @property
     def rows(self) -> int:
         return int(self.speed.size)
 
     def window(self, a: int, b: int) -> "Track":
-        return Track(*(x[a:b] for x in (self.leader_speed, self.leader_accel, self.speed, self.accel, self.gap)))
+        return Track(*(x[a:b] for x in (self.leader_speed, self.leader_accel, self.speed, self.accel, self.gap)),
+                     setting=self.setting)
 
 
 def as_track(obj) -> Track:
@@ -98,7 +100,8 @@ def as_track(obj) -> Track:
             raise ValueError(f"{key}: a track has one follower, got an array of shape {x.shape} "
                              "(pick one of a platoon with Trajectory.follower(name))")
         columns.append(x)
-    return Track(*columns)
+    setting = obj.get("setting") if isinstance(obj, Mapping) else getattr(obj, "setting", None)
+    return Track(*columns, setting=setting)
 
 
 def windows(tracks: Sequence, window: float, dt: float) -> list[Track]:
@@ -447,3 +450,77 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
     return Calibration(vehicle_class=vc, speed_rmse=fitted.speed_rmse, gap_rmse=fitted.gap_rmse,
                        cost=float(best.cost), fit_on="segments" if not np.isfinite(fit_on) else f"windows:{fit_on:g}",
                        starts=len(finals), nfev=evals, start_costs=tuple(finals), at_bounds=at_bounds)
+
+
+def scaled_theta(theta: Sequence[float], log_scale: float) -> np.ndarray:
+    """θ with the desired distance d* = v·τ* + δ* scaled by λ = exp(``log_scale``): (τ*, δ*) → λ·(τ*, δ*)."""
+    th = np.array(theta, dtype=np.float64)
+    th[[3, 4]] *= float(np.exp(log_scale))
+    return th
+
+
+#: bounds of a group's log λ in :func:`calibrate_scaled` (λ from 0.22 to 4.5)
+LOG_SCALE_BOUND = 1.5
+
+
+def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: Sequence[float], *,
+                     free: Sequence[str], fixed: Mapping[str, float] | None = None, lag: bool = True,
+                     gap_weight: float = 0.1, max_nfev: int = 200) -> tuple[np.ndarray, dict[str, float], float]:
+    """One law for several groups of tracks that differ only in their desired distance.
+
+    Group g drives θ with d*_g = λ_g·(v·τ* + δ*) (:func:`scaled_theta`): k_s, k_v, τ*, δ* (+ τ_a)
+    are fitted on every group's whole tracks together, log λ_g for the groups in ``free``
+    (one each, within ±:data:`LOG_SCALE_BOUND`); a group not in ``free`` takes ``fixed[g]`` (0:
+    the reference, λ = 1). Cost as :func:`calibrate` (speed and w_gap·gap residuals of every
+    rollout, pooled over the groups). One trust-region refinement from ``init`` θ (6,) and λ = 1.
+    Returns (θ at λ = 1, {group: log λ} of every group, final cost).
+    """
+    dt = float(step_length)
+    fixed = dict(fixed or {})
+    names = [g for g in groups if len(groups[g])]
+    free = [g for g in free if g in names]
+    for g in names:
+        if g not in free and g not in fixed:
+            raise ValueError(f"group {g!r}: neither free nor fixed")
+    free_th = np.array(FREE + ((5,) if lag else ()))
+    lo = np.concatenate([LOWER[free_th], np.full(len(free), -LOG_SCALE_BOUND)])
+    hi = np.concatenate([UPPER[free_th], np.full(len(free), LOG_SCALE_BOUND)])
+    base = np.asarray(init, dtype=np.float64)
+    batches = {g: _batch([as_track(t) for t in groups[g]]) for g in names}
+    N = sum(int(b["mask"].sum()) for b in batches.values())
+    scale = 1.0 / np.sqrt(N)
+    w = float(gap_weight)
+
+    def split(x: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        x = np.atleast_2d(x)
+        th = np.repeat(base[None], x.shape[0], axis=0)
+        th[:, free_th] = x[:, : free_th.size]
+        logs = {g: x[:, free_th.size + i] for i, g in enumerate(free)}
+        logs.update({g: np.full(x.shape[0], float(fixed[g])) for g in names if g not in free})
+        return th, logs
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        th, logs = split(x)
+        parts = []
+        for g in names:
+            b = batches[g]
+            m = b["mask"]
+            tg = th.copy()
+            tg[:, [3, 4]] *= np.exp(logs[g])[:, None]
+            speeds, gaps, _ = rollout(tg, b, dt, lag)
+            parts.append((speeds - b["speed"][:, None, :]).transpose(1, 0, 2)[:, m])
+            parts.append(w * (gaps - b["gap"][:, None, :]).transpose(1, 0, 2)[:, m])
+        r = np.concatenate(parts, axis=1) * scale
+        return np.where(np.isfinite(r), r, 1e3)
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        h = 1e-6 * np.maximum(1.0, np.abs(x))
+        step = np.where(x + h > hi, -h, h)
+        r = residuals(np.vstack([x, x + np.diag(step)]))
+        return ((r[1:] - r[0]) / step[:, None]).T
+
+    x0 = np.concatenate([np.clip(base[free_th], LOWER[free_th], UPPER[free_th]), np.zeros(len(free))])
+    res = least_squares(lambda x: residuals(x[None])[0], x0, jac=jac, bounds=(lo, hi), method="trf",
+                        x_scale="jac", ftol=1e-8, xtol=1e-8, gtol=1e-8, max_nfev=max_nfev)
+    th, logs = split(res.x)
+    return th[0], {g: float(v[0]) for g, v in logs.items()}, float(res.cost)

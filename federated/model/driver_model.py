@@ -42,6 +42,7 @@ from federated.model.gp import DTYPE, GPPredictor, GPSpec, conditioning_indices,
 from federated.model.params import as_record, params_problem
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel
+from federated.model.setting_law import SettingLawModel
 
 FORMAT = "drivefed-model/2"  # /2 adds "about"; /1 files (before it) are refused: rerun `make train`
 ABOUT_KEYS = ("experiment", "vehicle", "method", "preset", "sim_hash", "model_hash")
@@ -158,8 +159,9 @@ class GPDriverModel:
 
 
 #: Every model kind a file may hold: the GP, the calibrated Eq. 1-2 law (``linear_acc``), the
-#: GP on the residual of that law (``gp_physics``).
-MODEL_KINDS = {"gp": GPDriverModel, PhysicsDriverModel.kind: PhysicsDriverModel, PhysicsMeanGP.kind: PhysicsMeanGP}
+#: GP on the residual of that law (``gp_physics``), the law per headway setting (``linear_acc_setting``).
+MODEL_KINDS = {"gp": GPDriverModel, PhysicsDriverModel.kind: PhysicsDriverModel, PhysicsMeanGP.kind: PhysicsMeanGP,
+               SettingLawModel.kind: SettingLawModel}
 
 
 def save_model(model, path: Path, about: dict | None = None) -> None:

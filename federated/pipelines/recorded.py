@@ -17,6 +17,9 @@
 4. With ``[model] fleet_law``: ``federated_calibrated`` (FedAvg of the cars' law parameters)
    and ``personalized_calibrated`` (each car refitted toward it, ω chosen on training files;
    :mod:`federated.model.fleet_law`), kind ``linear_acc``.
+4b. With ``[model] setting_law``: ``calibrated_setting``, each car's law with its desired distance
+   scaled per ACC headway setting, the fleet's FedAvg scale for a setting the car never drove
+   (:mod:`federated.model.setting_law`), kind ``linear_acc_setting``; scored by rollouts only.
 5. Scores (:mod:`federated.model.recorded_scoring`): metrics.json ``rmse`` = the 60 s window
    speed RMSE (the headline), ``recorded`` = every score, ``calibrated`` = each car's law,
    ``uncertainty`` = the predictive scores per test file (:func:`federated.model.uncertainty.score_recorded`),
@@ -44,7 +47,7 @@ from federated.model.gp import GPSpec
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel
 from federated.model.recorded_scoring import WINDOW, score_files, window_scores
-from federated.model import fleet_law, recalibration, residual_scale
+from federated.model import fleet_law, recalibration, residual_scale, setting_law
 from federated.model.uncertainty import score_recorded
 from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import rounded
@@ -218,6 +221,24 @@ def train_fleet_law(setup: TrainSetup, data: ExperimentData, laws: dict, outcome
     return {"federated_calibrated": fed, "personalized_calibrated": pers}
 
 
+def train_setting_law(setup: TrainSetup, data: ExperimentData, laws: dict, outcome: RecordedOutcome) -> dict:
+    """{calibrated_setting: {car: law per headway setting}} (``setting_law`` on and some training setting known;
+    else {}); records the fits, the fleet's scales and the held-out-setting folds (:mod:`federated.model.setting_law`)."""
+    if not setup.prior.setting_law:
+        return {}
+    got = setting_law.setting_laws(data.vehicles, laws, data.step_length, lag=setup.prior.calibration_lag)
+    if got is None:
+        return {}
+    outcome.record["setting_law"] = got.record
+    return {setting_law.METHOD: got.models}
+
+
+def scored_one_step(models: dict) -> dict:
+    """The models whose one-step predictive is their own (``calibrated_setting`` predicts one step by its
+    fallback law only, so it is scored by rollouts alone: no ``uncertainty`` or ``recalibration`` entry)."""
+    return {m: per_car for m, per_car in models.items() if m != setting_law.METHOD}
+
+
 def add_recalibrated(models: dict, data: ExperimentData, uncertainty: dict) -> dict:
     """Recalibrated one-step scores beside the raw ones (``one_step_recalibrated`` in each ``uncertainty`` record).
 
@@ -238,7 +259,8 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     laws = calibrate_cars(setup, data)
     use = setup.prior.prior == "calibrated"
     outcome = train_physics(setup, data, {car: laws[car] if use else None for car in laws})
-    outcome.models = {"calibrated": laws, **train_fleet_law(setup, data, laws, outcome), **outcome.models}
+    outcome.models = {"calibrated": laws, **train_fleet_law(setup, data, laws, outcome),
+                      **train_setting_law(setup, data, laws, outcome), **outcome.models}
     scales, tables = choose_scales(setup, data, outcome.models) if use else ({}, {})
     for per_car in outcome.models.values():  # [model] residual_variance: the GP methods' predictive variance
         for m in per_car.values():
@@ -247,8 +269,9 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     outcome.rmse, recorded, traces = evaluate_recorded(outcome.models, data)
     outcome.prior_settings = rounded({**setup.prior.record(), "window": WINDOW,
                                       "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
-    uncertainty, bands = score_recorded(outcome.models, data, setup.fed.seed)  # NLPD, coverage, 60 s rollout bands
-    recal = add_recalibrated(outcome.models, data, uncertainty)
+    one_step = scored_one_step(outcome.models)
+    uncertainty, bands = score_recorded(one_step, data, setup.fed.seed)  # NLPD, coverage, 60 s rollout bands
+    recal = add_recalibrated(one_step, data, uncertainty)
     outcome.record = rounded({"recorded": recorded, "calibrated": calibrated_record(laws),
                               "residual_scale": scales, "residual_scale_folds": tables, "uncertainty": uncertainty,
                               "recalibration": recal,

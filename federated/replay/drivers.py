@@ -14,11 +14,12 @@ from sim.controllers import LinearACC
 from federated.replay.learned_controller import LearnedController
 
 PHYSICS_KIND = "linear_acc"
+PHYSICS_KINDS = (PHYSICS_KIND, "linear_acc_setting")  # + the law per headway setting (its fallback class here)
 
 
 def is_physics(model) -> bool:
     """Whether ``model`` is a calibrated Eq. 1-2 class (driven by LinearACC), not a learned model."""
-    return getattr(model, "kind", "gp") == PHYSICS_KIND
+    return getattr(model, "kind", "gp") in PHYSICS_KINDS
 
 
 def is_dynamic(model) -> bool:

@@ -66,10 +66,11 @@ class Segment:
     speed: np.ndarray
     accel: np.ndarray
     gap: np.ndarray
+    setting: str | None = None  # the car's ACC headway setting in this file (manifest ``setting``), None unknown
 
     @property
     def track(self) -> Track:
-        return Track(self.leader_speed, self.leader_accel, self.speed, self.accel, self.gap)
+        return Track(self.leader_speed, self.leader_accel, self.speed, self.accel, self.gap, setting=self.setting)
 
 
 def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, list[Segment]]]]:
@@ -107,7 +108,7 @@ def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, l
             raise DataError(f"{where}.segment: must be an integer >= 0, got {index!r}")
         traj = read_trajectory(Path(data_dir) / fname, car, stem, float(dt), entry.get("rows"))
         seg = Segment(index, float(entry.get("start", 0.0)), traj.leader_speed,
-                      traj.leader_accel, traj.speed, traj.accel, traj.gap)
+                      traj.leader_accel, traj.speed, traj.accel, traj.gap, entry.get("setting"))
         out.setdefault(car, {}).setdefault(stem, []).append(seg)
     for per_file in out.values():
         for segs in per_file.values():
@@ -193,6 +194,13 @@ def replay_file(segments: list[Segment], model, dt: float, seed: int,
     return metrics, traces
 
 
+def file_model(model, segments: list[Segment]):
+    """The model that drives a test file: a law per headway setting (``for_setting``) gives the file's own law."""
+    if hasattr(model, "for_setting") and segments:
+        return model.for_setting(segments[0].setting)
+    return model
+
+
 def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) -> ReplayOutcome:
     """Every replay and string-stability check of a ``[recorded]`` experiment (nothing written).
 
@@ -225,7 +233,7 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
             seed = pair_seed(exp.seed, car, stem)
             for method, per_car in models.items():
                 try:
-                    metrics, seg_traces = replay_file(segments, per_car[car], dt, seed)
+                    metrics, seg_traces = replay_file(segments, file_model(per_car[car], segments), dt, seed)
                 except (SimulationError, FloatingPointError) as exc:  # a runaway model: a result too
                     replay[method].setdefault(car, {})[stem] = {"error": str(exc)}
                 else:

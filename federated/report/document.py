@@ -13,7 +13,7 @@ from pathlib import Path
 from sim.atomic import write_atomic
 
 from federated.report import (fleet_law_sections, fleet_sections, novelty_sections, privacy_sections,
-                             recorded_sections, replay_recorded_sections, replay_sections, train_sections,
+                             recorded_sections, replay_recorded_sections, replay_sections, setting_sections, train_sections,
                              uncertainty_sections)
 from federated.report.results import ExperimentResults
 
@@ -28,6 +28,7 @@ SECTIONS: tuple[Section, ...] = (
     recorded_sections.section_calibrated,
     recorded_sections.section_residual_scale,
     fleet_law_sections.section_fleet_law,
+    setting_sections.section_settings,
     train_sections.section_paper,
     train_sections.section_targets,
     train_sections.section_findings,

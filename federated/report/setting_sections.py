@@ -1,0 +1,93 @@
+"""report.md section of the law conditioned on the ACC headway setting (metrics.json ``setting_law``); None otherwise.
+
+:func:`section_settings`: the fleet's scale of the desired distance per setting, the choice made
+on the held-out-setting training folds, per car the settings it trained and was tested on and
+where its law for each test file comes from, and the transfer cases (a car scored on a setting
+it never drove) in their own table.
+"""
+from __future__ import annotations
+
+import math
+import statistics
+
+from federated.report.recorded_sections import _cars, car_score
+from federated.report.results import ExperimentResults
+
+METHOD = "calibrated_setting"
+COMPARED = ("calibrated", "personalized_calibrated", "personalized", "calibrated_setting")
+
+
+def _file_score(metrics: dict, method: str, car: str, stem: str) -> str:
+    e = metrics["recorded"].get(method, {}).get(car, {}).get(stem)
+    if e is None:
+        return "—"
+    return f"{e['speed_rmse_windows']:.3f} / {e['gap_rmse_windows']:.2f}"
+
+
+def section_settings(results: ExperimentResults) -> str | None:
+    metrics = results.metrics
+    rec = metrics.get("setting_law")
+    if not rec or METHOD not in metrics["recorded"]:
+        return None
+    cars = _cars(metrics)
+    fleet = ", ".join(f"{s} λ̄ = {math.exp(v):.3f}" for s, v in rec["fleet_log_scales"].items())
+    out = ["## The law per headway setting (`calibrated_setting`)", "",
+           "A segment's known condition is its car's ACC headway setting (OpenACC `Distance_setting`; the "
+           "\"mixed\" files do not say each car's, so their segments are unknown). Each car fits one Eq. 1-2 law "
+           "on all its training files with the desired distance scaled per setting, d*_s = λ_s·(v·τ* + δ*), "
+           f"λ = 1 at the reference setting ({rec['reference']}); the unknown segments get a scale of their own "
+           "(never shared, never used to predict). Each car sends only its log λ_s and its steps in s; one FedAvg "
+           f"gives the fleet's scale: {fleet}. A test file of a setting the car drove uses its own λ, one it never "
+           "drove the fleet's λ̄ (a setting no car drove: interpolated between its neighbours in log λ), an "
+           "unknown one the car's calibrated law.", ""]
+    folds = rec["transfer_folds"]
+    if folds:
+        out += ["Chosen on training files only: each setting a car drove beside the reference is held out (all its "
+                "files of it), the car refitted on the rest and the held-out files rolled out in 60 s windows with "
+                "the fleet's λ̄ (the other cars' FedAvg) and with λ = 1 (the car's reference law). "
+                f"Fleet scale for unseen settings: **{'yes' if rec['use_fleet_for_unseen'] else 'no'}** (median "
+                "speed RMSE lower, gap within 10 %, no more crashes).", "",
+                "| held-out fold | λ̄ fleet / own λ | speed RMSE fleet / λ=1 (m/s) | gap RMSE fleet / λ=1 (m) |",
+                "| --- | --- | --- | --- |"]
+        for key, row in folds.items():
+            out.append(f"| {key} | {math.exp(row['fleet_log_scale']):.3f} / {math.exp(row['own_log_scale']):.3f} | "
+                       f"{row['fleet']['speed_rmse']:.3f} / {row['reference']['speed_rmse']:.3f} | "
+                       f"{row['fleet']['gap_rmse']:.2f} / {row['reference']['gap_rmse']:.2f} |")
+        med = {k: (statistics.median(r[k]["speed_rmse"] for r in folds.values()),
+                   statistics.median(r[k]["gap_rmse"] for r in folds.values())) for k in ("fleet", "reference")}
+        out.append(f"| median | | {med['fleet'][0]:.3f} / {med['reference'][0]:.3f} | "
+                   f"{med['fleet'][1]:.2f} / {med['reference'][1]:.2f} |")
+        out.append("")
+    out += ["Per car (test files scored as speed / gap RMSE in 60 s windows, m/s / m):", "",
+            "| car | trained on | own λ | test file: setting (law) |", "| --- | --- | --- | --- |"]
+    transfer = []
+    for c in cars:
+        cr = rec["cars"].get(c)
+        if cr is None:
+            continue
+        own = ", ".join(f"{s} {math.exp(v):.2f}" for s, v in cr["log_scales"].items())
+        tests = []
+        for stem, s in cr["test_files"].items():
+            src = cr["law"].get(s, {}).get("source", "fallback") if s != "unknown" else "fallback"
+            tests.append(f"{stem}: {s} ({src})")
+            if s != "unknown" and s not in cr["train_settings"]:
+                transfer.append((c, stem, s, src))
+        out.append(f"| {c} | {', '.join(cr['train_settings'])} | {own} | {'; '.join(tests)} |")
+    out += ["", "Transfer cases (a car scored on a setting it never drove; speed / gap RMSE, 60 s windows):", ""]
+    present = [m for m in COMPARED if m in metrics["recorded"]]
+    if transfer:
+        out += ["| car | test file | setting (law) | " + " | ".join(f"`{m}`" for m in present) + " |",
+                "| --- | --- | --- | " + " | ".join("---" for _ in present) + " |"]
+        for c, stem, s, src in transfer:
+            out.append(f"| {c} | {stem} | {s} ({src}) | "
+                       + " | ".join(_file_score(metrics, m, c, stem) for m in present) + " |")
+    else:
+        out.append("None: every car is tested only on settings it drove in training.")
+    sc = {c: car_score(metrics, METHOD, c, "windows") for c in cars}
+    cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
+    out += ["", f"`{METHOD}` over all test files: median car {statistics.median(s[0] for s in sc.values()):.3f} m/s / "
+            f"{statistics.median(s[1] for s in sc.values()):.2f} m (`calibrated` "
+            f"{statistics.median(s[0] for s in cal.values()):.3f} / {statistics.median(s[1] for s in cal.values()):.2f}); "
+            f"≤ `calibrated` (speed) for {sum(sc[c][0] <= cal[c][0] for c in cars)} of {len(cars)} cars; "
+            f"crashed windows {sum(s[2] for s in sc.values())}."]
+    return "\n".join(out)

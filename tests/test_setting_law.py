@@ -1,0 +1,125 @@
+"""federated.model.setting_law: the Eq. 1-2 law per ACC headway setting, the fleet's scale for unseen settings.
+
+Synthetic cars driven by known laws (sim.calibration's exact rollouts) so the fitted scales can be
+checked against the truth; small and fast.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from sim.calibration import Track, params_of, rollout_windows, scaled_theta, vehicle_class
+from tests.numerics import assert_close
+
+from federated.data import Trajectory, VehicleData
+from federated.model import setting_law
+from federated.model.physics_model import PhysicsDriverModel
+from federated.model.recorded_scoring import score_files
+
+DT = 0.1
+TRUE = {"A": (0.08, 0.5, 0.0, 1.0, 3.0, 0.4), "B": (0.1, 0.6, 0.0, 0.9, 4.0, 0.5), "C": (0.06, 0.45, 0.0, 1.2, 2.0, 0.3)}
+LONG = {"A": math.log(1.6), "B": math.log(1.8), "C": math.log(1.7)}
+
+
+def drive(theta, seed: int, setting: str | None, car: str, stem: str, rows: int = 600) -> Trajectory:
+    rng = np.random.default_rng(seed)
+    t = np.arange(rows) * DT
+    vl = 12 + 3 * np.sin(2 * np.pi * t / (30 + 10 * rng.random())) + 1.5 * np.sin(2 * np.pi * t / 11)
+    al = np.append(np.diff(vl) / DT, 0.0)
+    gap0 = theta[3] * vl[0] + theta[4]
+    track = Track(vl, al, vl.copy(), np.zeros(rows), np.full(rows, gap0))
+    run = rollout_windows(vehicle_class(car, theta, True), [track], DT)[0]
+    accel = np.append(np.diff(run.speed) / DT, 0.0)
+    return Trajectory(car, stem, DT, t, vl, al, run.speed, accel, run.gap, 0, setting)
+
+
+def fleet(test_long_for_c: bool = True) -> dict[str, VehicleData]:
+    out = {}
+    for i, car in enumerate(sorted(TRUE)):
+        th = np.array(TRUE[car])
+        train = {f"short{k}": drive(th, 10 * i + k, "short", car, f"short{k}") for k in range(2)}
+        if car != "C":  # C never drives the long setting in training
+            train["long0"] = drive(scaled_theta(th, LONG[car]), 10 * i + 5, "long", car, "long0")
+        test = {"long9": drive(scaled_theta(th, LONG[car]), 10 * i + 9, "long", car, "long9")}
+        out[car] = VehicleData(car, "recorded", train, test)
+    return out
+
+
+def laws_of(vehicles) -> dict[str, PhysicsDriverModel]:
+    # a deliberately rough start (every car the same): the fit has to find each car's law
+    return {c: PhysicsDriverModel(vehicle_class(c, (0.08, 0.5, 0.0, 1.0, 3.0, 0.4), True), DT) for c in vehicles}
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    vehicles = fleet()
+    return vehicles, setting_law.setting_laws(vehicles, laws_of(vehicles), DT)
+
+
+def test_resolve_sources():
+    own, fl = {"short": 0.0, "long": 0.5}, {"short": 0.0, "long": 0.6}
+    assert setting_law.resolve("long", own, fl) == (0.5, "own")
+    assert setting_law.resolve("long", {"short": 0.0}, fl) == (0.6, "fleet")
+    assert setting_law.resolve("long", {"short": 0.0}, fl, use_fleet=False) == (0.0, "reference")
+    log, src = setting_law.resolve("medium", {"short": 0.0}, fl)
+    assert src == "interpolated" and log == pytest.approx(0.3)
+    assert setting_law.resolve(None, own, fl) == (None, "fallback")
+    assert setting_law.resolve("medium", {"long": 0.5}, {"long": 0.5}) == (None, "fallback")  # one neighbour only
+
+
+def test_own_fit_where_driven_fleet_offset_where_not(fitted):
+    vehicles, got = fitted
+    rec = got.record
+    assert rec["reference"] == "short"
+    for car in ("A", "B"):  # drove long: its own scale, close to the truth
+        assert got.models[car].sources["long"] == "own"
+        assert got.models[car].log_scales["long"] == pytest.approx(LONG[car], abs=0.03)
+        assert_close(got.models[car].log_scales["long"], rec["cars"][car]["log_scales"]["long"])
+    c = got.models["C"]
+    assert c.sources["long"] == "fleet"
+    w = {k: rec["cars"][k]["steps"]["long"] for k in ("A", "B")}
+    fedavg = sum(w[k] * rec["cars"][k]["log_scales"]["long"] for k in w) / sum(w.values())
+    assert_close(c.log_scales["long"], fedavg)
+    assert_close(rec["fleet_log_scales"]["long"], fedavg)
+    assert c.sources["medium"] == "interpolated"
+    assert_close(c.log_scales["medium"], fedavg / 2)
+    assert rec["cars"]["C"]["train_settings"] == ["short"]
+    assert rec["cars"]["C"]["test_files"] == {"long9": "long"}
+
+
+def test_transfer_beats_the_reference_law_on_the_unseen_setting(fitted):
+    vehicles, got = fitted
+    c = got.models["C"]
+    held = vehicles["C"].segments("test")
+    scored = score_files(c, held, DT)["long9"][0]
+    plain = score_files(c.for_setting("short"), held, DT)["long9"][0]
+    assert scored["gap_rmse_windows"] < 0.5 * plain["gap_rmse_windows"]
+    # an unknown setting drives the fallback (the car's calibrated law) exactly
+    unknown = {"x": [dataclasses.replace(t, setting=None) for t in held["long9"]]}
+    base = PhysicsDriverModel(c.vehicle_class, DT)
+    assert_close(score_files(c, unknown, DT)["x"][0]["speed_rmse_windows"],
+                 score_files(base, unknown, DT)["x"][0]["speed_rmse_windows"])
+
+
+def test_test_files_change_nothing_chosen(fitted):
+    vehicles, got = fitted
+    other = {c: dataclasses.replace(vd, test={k: drive(np.array(TRUE["A"]) * 1.3, 99, t.setting, c, k)
+                                              for k, t in vd.test.items()})
+             for c, vd in vehicles.items()}
+    again = setting_law.setting_laws(other, laws_of(other), DT)
+    assert again.record["use_fleet_for_unseen"] == got.record["use_fleet_for_unseen"]
+    for car in vehicles:
+        assert_close(again.models[car].theta, got.models[car].theta)
+        assert again.models[car].log_scales == got.models[car].log_scales
+    assert again.record["transfer_folds"] == got.record["transfer_folds"]
+
+
+def test_payload_round_trip(fitted):
+    _, got = fitted
+    m = got.models["C"]
+    back = setting_law.SettingLawModel.from_payload(m.to_payload())
+    assert back.log_scales == m.log_scales and back.sources == m.sources
+    assert_close(params_of(back.class_for("long")), params_of(m.class_for("long")))
