@@ -1,0 +1,66 @@
+"""`calibrated_setting` through `python -m federated train` on a copy of the small recorded config
+(trained on the short-setting excerpt, tested on the mixed one, whose cars' settings are unknown)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from federated.model.driver_model import load_model
+from federated.model.setting_law import SettingLawModel
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO / "tests" / "data" / "openacc"
+CONFIG = """seed = 3
+step_length = 0.1
+
+[recorded]
+format = "openacc"
+train = ["{data}/short_setting_dynamic_part26_excerpt.csv.gz"]
+test = ["{data}/mixed_dynamic_part7_excerpt.csv.gz"]
+
+[model]
+preset = "dynamic"
+inputs = ["gap", "dv", "speed", "leader_accel", "accel"]
+methods = ["local"]
+cond_cap = 32
+prior = "calibrated"
+residual_scale = "per_car"
+residual_scales = [0.0, 0.5]
+calibration_starts = 1
+setting_law = true
+
+[federated]
+rounds = 1
+local_steps = 2
+batch_size = 32
+personalization_steps = 2
+"""
+
+
+def test_setting_law_in_metrics_and_report(tmp_path):
+    cfg = tmp_path / "setting_smoke.toml"
+    cfg.write_text(CONFIG.format(data=DATA))
+    env = {**os.environ, "DRIVEFED_RESULTS": str(tmp_path / "results")}
+    for cmd in (["sim", "generate"], ["federated", "train"]):
+        proc = subprocess.run([sys.executable, "-m", *cmd, str(cfg)], env=env, cwd=REPO, capture_output=True,
+                              text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    out = tmp_path / "results" / "setting_smoke"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert "calibrated_setting" in metrics["rmse"] and "calibrated_setting" in metrics["recorded"]
+    assert "calibrated_setting" not in metrics["uncertainty"]  # scored by rollouts only
+    rec = metrics["setting_law"]
+    assert rec["reference"] == "short" and rec["transfer_folds"] == {}
+    car = "TESLA_MODELS"
+    assert rec["cars"][car]["train_settings"] == ["short"]
+    assert rec["cars"][car]["test_files"] == {"mixed_dynamic_part7_excerpt": "unknown"}
+    # an unknown setting drives the car's calibrated law: the same scores
+    assert metrics["recorded"]["calibrated_setting"][car] == metrics["recorded"]["calibrated"][car]
+    model = load_model(out / "models" / "calibrated_setting" / f"{car}.pt")
+    assert isinstance(model, SettingLawModel) and model.sources["long"] == "fallback"
+    report = (out / "report.md").read_text()
+    assert "## The law per headway setting (`calibrated_setting`)" in report
+    assert "Transfer cases" in report
