@@ -123,3 +123,11 @@ def test_payload_round_trip(fitted):
     back = setting_law.SettingLawModel.from_payload(m.to_payload())
     assert back.log_scales == m.log_scales and back.sources == m.sources
     assert_close(params_of(back.class_for("long")), params_of(m.class_for("long")))
+
+
+def test_whole_tracks_roll_out_whole(fitted):
+    vehicles, got = fitted
+    tracks = [vehicles["A"].train["short0"], vehicles["A"].train["long0"]]
+    runs = got.models["A"].rollout(tracks)
+    assert [r.speed.size for r in runs] == [t.speed.size for t in tracks]
+    assert_close(runs[1].speed, rollout_windows(got.models["A"].class_for("long"), [tracks[1]], DT, np.inf)[0].speed)

@@ -174,7 +174,8 @@ class SettingLawModel(PhysicsDriverModel):
             order.setdefault(t.setting, []).append(i)
         out = [None] * len(pieces)
         for setting, idx in order.items():
-            for i, r in zip(idx, rollout_windows(self.class_for(setting), [pieces[i] for i in idx], self.step_length)):
+            for i, r in zip(idx, rollout_windows(self.class_for(setting), [pieces[i] for i in idx], self.step_length,
+                                                      np.inf)):
                 out[i] = r
         return out
 
