@@ -52,7 +52,7 @@ from sim.controllers import Controller, FollowerState, LinearACC
 from sim.engine import SimulationError, Trajectory
 from sim.network import sumo_binary
 from sim.pairs import pair_seed
-from sim.traffic.ring import av_indices, ring_network, ring_routes, start_positions
+from sim.traffic.ring import ring_network, ring_routes, start_positions
 from sim.traffic.spec import NetworkSpec
 
 ControllerFactory = Callable[[str], Controller]  # vehicle id -> the controller that drives it alone
