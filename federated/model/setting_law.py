@@ -41,12 +41,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.config import VehicleClass
-from sim.calibration import calibrate_scaled, params_of, rollout_windows, score, scaled_theta, vehicle_class, windows
+from sim.calibration import (WINDOW, calibrate_scaled, params_of, rollout_windows, score, scaled_theta, vehicle_class,
+                             windows)
 from sim.settings import SETTINGS, rank
 
 from federated.data import VehicleData
 from federated.model.physics_model import PhysicsDriverModel, one_step_residual
-from federated.model.recorded_scoring import WINDOW
 
 METHOD = "calibrated_setting"
 UNKNOWN = "unknown"  # the group of segments whose setting the recording does not say
