@@ -7,6 +7,9 @@ replay rely on; another model kind joins by providing the same methods):
 
 - ``get_shared() -> dict[str, np.ndarray]`` (copies), ``set_shared(params)``
 - ``loss(params: dict[str, torch.Tensor], z, t) -> torch scalar``: the training loss
+- ``spec`` and ``nll_targets(z, t) -> torch tensor`` (optional): a GP of ``spec`` whose loss
+  is ``scaled_nll(params, z, nll_targets(z, t))``; such a model is trained with a fleet at
+  once (:mod:`federated.model.batched_training`)
 - ``param_bounds() -> dict[str, (lo, hi)]``: plausible box, used to reject wild replies
 - ``train_box() -> dict[str, (lo, hi)]``: the (narrower) box training projects onto
 - ``condition(z, t)``: fix the data predictions condition on (capped, copied)
@@ -81,8 +84,12 @@ class GPDriverModel:
     def train_box(self) -> dict[str, tuple[float, float]]:
         return train_box(self.spec)
 
+    def nll_targets(self, z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The targets the GP's scaled NLL reads: t itself (the batched trainer's protocol)."""
+        return t
+
     def loss(self, params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return scaled_nll(params, z, t)
+        return scaled_nll(params, z, self.nll_targets(z, t))
 
     # -- prediction ----------------------------------------------------------------------
     def condition(self, z: np.ndarray, t: np.ndarray) -> None:

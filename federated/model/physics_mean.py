@@ -113,9 +113,13 @@ class PhysicsMeanGP:
         """m_v(z) (standardised target units)."""
         return self.b0 + np.atleast_2d(z) @ self.b
 
+    def nll_targets(self, z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The residual t − m_v(z) the GP's scaled NLL reads (the batched trainer's protocol)."""
+        return t - (self.b0 + z @ torch.as_tensor(self.b, dtype=z.dtype))
+
     def loss(self, params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Scaled NLL of the residual t − m_v(z)."""
-        return scaled_nll(params, z, t - (self.b0 + z @ torch.as_tensor(self.b, dtype=z.dtype)))
+        return scaled_nll(params, z, self.nll_targets(z, t))
 
     def condition(self, z: np.ndarray, t: np.ndarray) -> None:
         """Condition the residual GP on (a capped, evenly spaced subset of) (z, t − m_v(z))."""

@@ -1,0 +1,283 @@
+"""Algorithm 2 for a fleet at once: the local steps of V GP models as one batched computation.
+
+:func:`sgd_steps_batched` runs what :func:`federated.model.training.sgd_steps` runs for one
+model, for V models side by side, and gives each the same result but for rounding:
+
+- each vehicle's minibatches come from its own generator, seeded as alone, the whole
+  schedule drawn first (:func:`~federated.model.training.minibatch_schedule`, equal to the
+  step-by-step draws);
+- the parameters are stacked, one (V, ·) tensor per name; a step builds the (V, b, b)
+  kernels, factors them with one batched Cholesky and takes the scaled NLL of every vehicle
+  (:func:`federated.model.gp.scaled_nll`) with its gradient in closed form (below);
+- the optimiser (Adam or SGD, created fresh at every call) steps the stacked tensors: both
+  are elementwise, so one step of the stack is each vehicle's own step;
+- after every step the parameters are projected onto the model's ``train_box()``; a
+  non-finite loss raises ``FloatingPointError`` and a kernel that is not positive-definite
+  ``torch.linalg.LinAlgError``, both naming the vehicle.
+
+Vehicles are grouped by structure (input dimension, mean kind) and batch size
+b = min(batch_size, n), so every group is exact (no padding). A model joins if it is
+:func:`batchable`: a GP of ``model.spec`` whose loss is the scaled NLL of
+``model.nll_targets(z, t)`` (the plain GP: t; the calibrated-prior GP: t − m_v(z)); any other
+model is trained alone by :func:`~federated.model.training.sgd_steps`.
+
+Gradient, with K = C + (σ_ε² + jitter) I = L Lᵀ, r = t − m(Z), α = K⁻¹r, W = K⁻¹ − ααᵀ,
+M = W ∘ C, a = z / l (scaled inputs) and L(θ) the scaled NLL of b points:
+
+    ∂L/∂log σ_o = Σ_ij M_ij / b
+    ∂L/∂log l_d = ½ Σ_ij M_ij (a_id − a_jd)² / b = (Σ_i a_id² Σ_j M_ij − Σ_ij a_id M_ij a_jd) / b
+    ∂L/∂log σ_ε = σ_ε² tr W / b
+    ∂L/∂w       = −[Σ_i α_i, Zᵀα] / b          (linear mean w₀ + wᵀz)
+
+Closed form against autograd through the same batched ops, b = 128, d = 4, per vehicle
+and step on this machine (2 shared cores, one thread; one 128 × 128 Cholesky 0.17 ms):
+V = 1: autograd 2.46 ms, closed form 0.99 ms; V = 10: 1.92 / 0.70 ms; V = 100: 3.19 /
+1.86 ms, both written naively (a fresh (V, b, b) tensor per op). The closed form is kept:
+its work is one Cholesky, one ``cholesky_inverse`` and a few passes over b × b, where
+autograd's Cholesky backward alone costs two b × b triangular solves. Written in place
+into buffers reused at every step (below, :class:`Workspace`) it reaches ~2.5-3 × the
+Cholesky at V = 100 (``benchmarks/bench_training.py``).
+"""
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from federated.model.gp import DTYPE, JITTER, GPSpec, conditioning_indices
+from federated.model.training import SGDSettings, evaluation_loss, minibatch_schedule, sgd_steps, single_threaded
+
+LOG_2PI = math.log(2.0 * math.pi)
+CHUNK = 64  # vehicles whose b × b buffers a step works through at a time (cache-sized; see Workspace)
+
+
+def batchable(model) -> bool:
+    """Whether :func:`sgd_steps_batched` can train ``model``: a GP of ``model.spec`` whose loss is
+    ``scaled_nll(params, z, model.nll_targets(z, t))``."""
+    return isinstance(getattr(model, "spec", None), GPSpec) and callable(getattr(model, "nll_targets", None))
+
+
+class Workspace:
+    """Buffers for the scaled NLL of V vehicles' b-point batches, d inputs, reused at every step.
+
+    A fresh (V, b, b) tensor per operation costs more than the arithmetic (page faults on
+    every new allocation: 1.86 ms a vehicle-step at V = 100 against 0.70 ms at V = 10,
+    measured), so the kernel, its factor and its inverse are written in place. Vehicles are
+    taken ``CHUNK`` at a time, so the three b × b buffers of a chunk stay in cache.
+    """
+
+    def __init__(self, vehicles: int, b: int, d: int, chunk: int = CHUNK):
+        self.b, self.d, self.chunk = b, d, min(chunk, vehicles)
+        self.C = torch.empty(self.chunk, b, b, dtype=DTYPE)
+
+    def loss_and_grad(self, params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor, grad: bool = True):
+        """Scaled NLL (V,) of every vehicle's batch ``z`` (V, b, d), ``t`` (V, b) and, if ``grad``,
+        its gradient {name: (V, ·)}. Raises ``torch.linalg.LinAlgError`` naming the (0-based)
+        vehicle whose kernel is not positive-definite (``bad_vehicle`` attribute)."""
+        V = z.shape[0]
+        loss = torch.empty(V, dtype=DTYPE)
+        grads = {k: torch.empty_like(v) for k, v in params.items()} if grad else {}
+        for lo in range(0, V, self.chunk):
+            hi = min(V, lo + self.chunk)
+            part = {k: v[lo:hi] for k, v in params.items()}
+            out = self._chunk(part, z[lo:hi], t[lo:hi], grad, lo)
+            loss[lo:hi] = out[0]
+            for k in grads:
+                grads[k][lo:hi] = out[1][k]
+        return loss, grads
+
+    def _chunk(self, p: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor, grad: bool, first: int):
+        V, b, d = z.shape
+        C = self.C[:V]
+        log_so, log_se = p["log_sigma_o"], p["log_sigma_eps"]  # (V, 1)
+        a = z / torch.exp(p["log_lengthscale"])[:, None, :]  # (V, b, d) scaled inputs
+        # C_ij = σ_o² exp(−½‖a_i − a_j‖²) = exp(a_i·a_j + u_i + u_j), u = log σ_o − ½‖a‖²: one bmm
+        u = log_so - 0.5 * (a * a).sum(-1)
+        ones = torch.ones(V, b, 1, dtype=DTYPE)
+        left = torch.cat([a, u[:, :, None], ones], 2)
+        right = torch.cat([a, ones, u[:, :, None]], 2)
+        torch.bmm(left, right.transpose(1, 2), out=C)
+        C.exp_()
+        diag = C.diagonal(dim1=1, dim2=2)
+        c_diag = diag.clone()
+        noise = torch.exp(2.0 * log_se)  # (V, 1) σ_ε²
+        diag.add_(noise + JITTER)  # C holds K for the factorisation, then C again
+        L, info = torch.linalg.cholesky_ex(C)  # (an out= buffer costs one more copy than a fresh tensor)
+        diag.copy_(c_diag)
+        if bool(info.any()):
+            v = int(torch.nonzero(info)[0, 0])
+            error = torch.linalg.LinAlgError(
+                f"the kernel matrix is not positive-definite (leading minor of order {int(info[v])})")
+            error.bad_vehicle = first + v
+            raise error
+        w = p.get("mean_weights")
+        r = t if w is None else t - w[:, :1] - torch.bmm(z, w[:, 1:, None])[:, :, 0]
+        alpha = torch.cholesky_solve(r[:, :, None], L)  # (V, b, 1)
+        quad = (r[:, :, None] * alpha).sum((1, 2))
+        logdet_half = torch.log(L.diagonal(dim1=1, dim2=2)).sum(1)
+        loss = (0.5 * quad + logdet_half + 0.5 * b * LOG_2PI) / b
+        if not grad:
+            return loss, {}
+        W = torch.cholesky_inverse(L.mT, upper=True).baddbmm_(alpha, alpha.transpose(1, 2), alpha=-1.0)  # K⁻¹ − ααᵀ
+        trace_w = W.diagonal(dim1=1, dim2=2).sum(1)
+        M = W.mul_(C)
+        MA = torch.bmm(M, torch.cat([a, ones], 2))  # [M a, M 1]
+        rows = MA[:, :, d]
+        g = {
+            "log_sigma_o": rows.sum(1)[:, None] / b,
+            "log_lengthscale": ((a * a) * rows[:, :, None] - a * MA[:, :, :d]).sum(1) / b,
+            "log_sigma_eps": noise * trace_w[:, None] / b,
+        }
+        if w is not None:
+            al = alpha[:, :, 0]
+            g["mean_weights"] = -torch.cat([al.sum(1, keepdim=True), torch.bmm(al[:, None, :], z)[:, 0, :]], 1) / b
+        return loss, g
+
+
+def _groups(models: Sequence, sizes: Sequence[int], batch_size: int) -> dict[tuple, list[int]]:
+    """{(input_dim, mean, b): [model positions]}: the models one computation can hold; a model
+    that is not :func:`batchable` is a group of its own, ``("alone", position)``."""
+    groups: dict[tuple, list[int]] = {}
+    for i, (model, n) in enumerate(zip(models, sizes)):
+        key = (model.spec.input_dim, model.spec.mean, min(batch_size, n)) if batchable(model) else ("alone", i)
+        groups.setdefault(key, []).append(i)
+    return groups
+
+
+def _name(names: Sequence[str] | None, i: int) -> str:
+    return f"vehicle {names[i]}" if names is not None else f"model {i}"
+
+
+def _targets(model, z: np.ndarray, t: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    zt = torch.as_tensor(np.asarray(z, dtype=np.float64), dtype=DTYPE)
+    tt = torch.as_tensor(np.asarray(t, dtype=np.float64), dtype=DTYPE)
+    return zt, model.nll_targets(zt, tt)
+
+
+@single_threaded()
+def sgd_steps_batched(
+    models: Sequence,
+    zs: Sequence[np.ndarray],
+    ts: Sequence[np.ndarray],
+    steps: int,
+    settings: SGDSettings,
+    seeds: Sequence[int],
+    anchors: Sequence[dict[str, np.ndarray]] | None = None,
+    omega: float = 0.0,
+    names: Sequence[str] | None = None,
+) -> list[list[float]]:
+    """:func:`~federated.model.training.sgd_steps` of every model on its own data, as one computation.
+
+    ``models[i]`` trains on ``zs[i]`` (n_i, d), ``ts[i]`` (n_i,) with minibatch seed
+    ``seeds[i]`` (and anchor ``anchors[i]``, if given, with weight ``omega``); every model is
+    updated. Returns each model's minibatch losses (the data term). Errors name
+    ``names[i]`` (else the position); on an error no model is updated.
+    """
+    V = len(models)
+    if not (len(zs) == len(ts) == len(seeds) == V) or (anchors is not None and len(anchors) != V):
+        raise ValueError("sgd_steps_batched needs one z, t, seed (and anchor) per model")
+    if settings.optimizer not in ("adam", "sgd"):
+        raise ValueError(f"unknown optimizer {settings.optimizer!r}")
+    sizes = [len(t) for t in ts]
+    for i, n in enumerate(sizes):
+        if n == 0:
+            raise ValueError(f"{_name(names, i)}: no training data")
+    results: list = [None] * V
+    for key, members in _groups(models, sizes, settings.batch_size).items():
+        if key[0] == "alone":  # another kind of model: its own loss, through autograd
+            i = members[0]
+            alone = copy.deepcopy(models[i])
+            try:
+                losses = sgd_steps(alone, zs[i], ts[i], steps, settings, seeds[i],
+                                   anchor=None if anchors is None else anchors[i], omega=omega)
+            except FloatingPointError as exc:
+                raise FloatingPointError(f"{_name(names, i)}: {exc}") from None
+            results[i] = (alone.get_shared(), losses)
+            continue
+        d, _, b = key
+        trained, losses = _train_group([models[i] for i in members], [zs[i] for i in members], [ts[i] for i in members],
+                                       steps, settings, [seeds[i] for i in members],
+                                       None if anchors is None else [anchors[i] for i in members], omega,
+                                       [_name(names, i) for i in members], b, d)
+        for j, i in enumerate(members):
+            results[i] = (trained[j], losses[j])
+    for model, (params, _) in zip(models, results):
+        model.set_shared(params)
+    return [losses for _, losses in results]
+
+
+def _train_group(models, zs, ts, steps, settings, seeds, anchors, omega, labels, b, d):
+    """One group's steps: ([{name: array}], [[loss]]) per member."""
+    V = len(models)
+    data = [_targets(m, z, t) for m, z, t in zip(models, zs, ts)]
+    flat_z = torch.cat([zt for zt, _ in data])
+    flat_t = torch.cat([tt for _, tt in data])
+    offsets = np.cumsum([0] + [len(tt) for _, tt in data])[:-1]
+    schedule = torch.stack([minibatch_schedule(len(tt), b, steps, torch.Generator().manual_seed(seed)) + int(off)
+                            for (_, tt), seed, off in zip(data, seeds, offsets)], 1)  # (steps, V, b) rows of flat
+    start = [m.get_shared() for m in models]
+    params = {k: torch.tensor(np.stack([s[k] for s in start]), dtype=DTYPE) for k in start[0]}
+    anchor_t = None
+    if anchors is not None and omega > 0.0:
+        anchor_t = {k: torch.tensor(np.stack([np.asarray(a[k], dtype=np.float64) for a in anchors]), dtype=DTYPE)
+                    for k in params}
+    leaves = [params[k] for k in sorted(params)]
+    opt = (torch.optim.Adam if settings.optimizer == "adam" else torch.optim.SGD)(leaves, lr=settings.lr)
+    box = models[0].train_box()
+    work = Workspace(V, b, d)
+    losses = torch.empty(steps, V, dtype=DTYPE)
+    with torch.no_grad():
+        for s in range(steps):
+            rows = schedule[s].reshape(-1)
+            zb = flat_z[rows].reshape(V, b, d)
+            tb = flat_t[rows].reshape(V, b)
+            try:
+                data_loss, grads = work.loss_and_grad(params, zb, tb)
+            except torch.linalg.LinAlgError as exc:
+                raise torch.linalg.LinAlgError(f"{labels[exc.bad_vehicle]}: step {s}: {exc}") from None
+            total = data_loss
+            if anchor_t is not None:
+                total = data_loss + omega * sum(((params[k] - anchor_t[k]) ** 2).sum(1) for k in params)
+                for k in params:
+                    grads[k] += 2.0 * omega * (params[k] - anchor_t[k])
+            finite = torch.isfinite(total)
+            if not bool(finite.all()):
+                v = int(torch.nonzero(~finite)[0, 0])
+                raise FloatingPointError(f"{labels[v]}: non-finite training loss {float(total[v])} at step {s}")
+            for k in params:
+                params[k].grad = grads[k]
+            opt.step()
+            for k, (lo, hi) in box.items():  # projected step: stay inside the model's training box
+                params[k].clamp_(lo, hi)
+            losses[s] = data_loss
+    trained = [{k: params[k][i].numpy().copy() for k in params} for i in range(V)]
+    return trained, losses.T.tolist()
+
+
+@single_threaded()
+def evaluation_losses(models: Sequence, zs: Sequence[np.ndarray], ts: Sequence[np.ndarray], cap: int,
+                      names: Sequence[str] | None = None) -> list[float]:
+    """:func:`~federated.model.training.evaluation_loss` of every model, batched: the loss at the
+    model's parameters on its fixed, evenly spaced subset of ≤ ``cap`` points (errors name ``names[i]``)."""
+    subsets = [conditioning_indices(len(t), cap) for t in ts]
+    out: list[float] = [math.nan] * len(models)
+    for key, members in _groups(models, [len(i) for i in subsets], cap).items():
+        if key[0] == "alone":
+            out[members[0]] = evaluation_loss(models[members[0]], np.asarray(zs[members[0]]), np.asarray(ts[members[0]]), cap)
+            continue
+        d, _, m = key
+        data = [_targets(models[i], np.asarray(zs[i])[subsets[i]], np.asarray(ts[i])[subsets[i]]) for i in members]
+        shared = [models[i].get_shared() for i in members]
+        params = {k: torch.tensor(np.stack([s[k] for s in shared]), dtype=DTYPE) for k in shared[0]}
+        try:
+            with torch.no_grad():
+                loss, _ = Workspace(len(members), m, d).loss_and_grad(
+                    params, torch.stack([zt for zt, _ in data]), torch.stack([tt for _, tt in data]), grad=False)
+        except torch.linalg.LinAlgError as exc:
+            raise torch.linalg.LinAlgError(f"{_name(names, members[exc.bad_vehicle])}: evaluation loss: {exc}") from None
+        for j, i in enumerate(members):
+            out[i] = float(loss[j])
+    return out
