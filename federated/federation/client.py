@@ -7,11 +7,13 @@ few scalar metrics. No data array ever leaves a vehicle; the data stays in the c
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from federated.model.training import SGDSettings, evaluation_loss, sgd_steps, stream_seed
+from federated.model.batched_training import evaluation_losses, sgd_steps_batched
+from federated.model.training import SGDSettings, stream_seed
 
 
 @dataclass(frozen=True)
@@ -64,18 +66,7 @@ class VehicleClient:
 
     def fit(self, global_params: dict[str, np.ndarray], round_index: int) -> Reply:
         """Start from θ̂, run U local minibatch steps, return the parameters and N_v."""
-        model = copy.deepcopy(self.model)
-        model.set_shared(global_params)
-        loss_at_global = evaluation_loss(model, self.z, self.t, self.settings.eval_cap)
-        losses = sgd_steps(
-            model, self.z, self.t, self.settings.local_steps, self.settings.sgd, self._seed(round_index, "fit")
-        )
-        return Reply(
-            vehicle=self.vehicle,
-            params={k: np.array(v, dtype=np.float64, copy=True) for k, v in model.get_shared().items()},
-            num_examples=self.num_examples,
-            metrics={"loss_at_global": loss_at_global, "train_loss": float(np.mean(losses))},
-        )
+        return _fit_together([self], global_params, round_index)[0]
 
     def train_local(self, rounds: int, initial: dict[str, np.ndarray] | None = None):
         """The ``local`` baseline: Alg. 2 on own data only, same schedule as the federation.
@@ -84,13 +75,7 @@ class VehicleClient:
         seeds as :meth:`fit`), so a one-vehicle federation reproduces it exactly and any
         difference between methods comes from sharing alone. Returns a conditioned model.
         """
-        model = copy.deepcopy(self.model)
-        if initial is not None:
-            model.set_shared(initial)
-        for r in range(rounds):
-            sgd_steps(model, self.z, self.t, self.settings.local_steps, self.settings.sgd, self._seed(r, "fit"))
-        model.condition(self.z, self.t)
-        return model
+        return train_local_many([self], rounds, initial)[0]
 
     def personalize(self, global_params: dict[str, np.ndarray]):
         """Eq. 8 (sign corrected): from θ̂ minimise L(θ) + ω‖θ − θ̂‖² on own data.
@@ -98,20 +83,7 @@ class VehicleClient:
         Runs ``personalization_steps`` minibatch steps; returns a model conditioned on the
         vehicle's own data.
         """
-        model = copy.deepcopy(self.model)
-        model.set_shared(global_params)
-        sgd_steps(
-            model,
-            self.z,
-            self.t,
-            self.settings.personalization_steps,
-            self.settings.sgd,
-            self._seed(0, "personalize"),
-            anchor=global_params,
-            omega=self.settings.omega,
-        )
-        model.condition(self.z, self.t)
-        return model
+        return personalize_many([self], global_params)[0]
 
     def conditioned(self, params: dict[str, np.ndarray]):
         """A model with the given parameters that predicts from this vehicle's own data."""
@@ -119,3 +91,116 @@ class VehicleClient:
         model.set_shared(params)
         model.condition(self.z, self.t)
         return model
+
+
+# -- a fleet at once --------------------------------------------------------------------------
+# The methods above are these functions of one client. Of many clients, the local steps of
+# all vehicles with the same settings run as one batched computation
+# (federated.model.batched_training), each vehicle's result its own but for rounding.
+
+
+def _by_settings(clients: Sequence[VehicleClient]) -> list[list[int]]:
+    """Positions of the clients, grouped by equal settings (one batched computation each)."""
+    groups: dict[ClientSettings, list[int]] = {}
+    for i, client in enumerate(clients):
+        groups.setdefault(client.settings, []).append(i)
+    return list(groups.values())
+
+
+def _started(clients: Sequence[VehicleClient], params: dict[str, np.ndarray] | None) -> list:
+    """A fresh copy of every client's template, at ``params`` if given."""
+    models = [copy.deepcopy(c.model) for c in clients]
+    if params is not None:
+        for model in models:
+            model.set_shared(params)
+    return models
+
+
+def _fit_together(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarray], round_index: int) -> list[Reply]:
+    """:meth:`VehicleClient.fit` of clients of one settings, as one computation (raises on any failure)."""
+    settings = clients[0].settings
+    names = [c.vehicle for c in clients]
+    models = _started(clients, global_params)
+    zs, ts = [c.z for c in clients], [c.t for c in clients]
+    at_global = evaluation_losses(models, zs, ts, settings.eval_cap, names=names)
+    losses = sgd_steps_batched(models, zs, ts, settings.local_steps, settings.sgd,
+                               [c._seed(round_index, "fit") for c in clients], names=names)
+    return [
+        Reply(
+            vehicle=c.vehicle,
+            params={k: np.array(v, dtype=np.float64, copy=True) for k, v in model.get_shared().items()},
+            num_examples=c.num_examples,
+            metrics={"loss_at_global": loss_at_global, "train_loss": float(np.mean(loss))},
+        )
+        for c, model, loss_at_global, loss in zip(clients, models, at_global, losses)
+    ]
+
+
+def fit_many(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarray],
+             round_index: int) -> list[Reply | Exception]:
+    """:meth:`VehicleClient.fit` of every client, their local steps as one computation.
+
+    Returns, per client, its reply or the exception its own ``fit`` raises. A failing vehicle
+    does not take the others down: when a batched computation fails, each of its vehicles
+    is run alone (the same kernel, V = 1), so every vehicle's outcome is what its ``fit``
+    gives (the others' replies but for rounding).
+    """
+    out: list[Reply | Exception | None] = [None] * len(clients)
+    for members in _by_settings(clients):
+        group = [clients[i] for i in members]
+        try:
+            replies = _fit_together(group, global_params, round_index)
+        except Exception:
+            replies = []
+            for client in group:
+                try:
+                    replies.append(_fit_together([client], global_params, round_index)[0])
+                except Exception as exc:  # this vehicle's own failure, reported as its fit raises it
+                    replies.append(exc)
+        for i, reply in zip(members, replies):
+            out[i] = reply
+    return out
+
+
+def train_local_many(clients: Sequence[VehicleClient], rounds: int,
+                     initial: dict[str, np.ndarray] | None = None) -> list:
+    """:meth:`VehicleClient.train_local` of every client (its rounds of U steps batched over the clients)."""
+    out: list = [None] * len(clients)
+    for members in _by_settings(clients):
+        group = [clients[i] for i in members]
+        settings, names = group[0].settings, [c.vehicle for c in group]
+        models = _started(group, initial)
+        for r in range(rounds):
+            sgd_steps_batched(models, [c.z for c in group], [c.t for c in group], settings.local_steps, settings.sgd,
+                              [c._seed(r, "fit") for c in group], names=names)
+        for i, client, model in zip(members, group, models):
+            model.condition(client.z, client.t)
+            out[i] = model
+    return out
+
+
+def personalize_many(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarray]) -> list:
+    """:meth:`VehicleClient.personalize` of every client from the same θ̂ (its steps batched over the clients)."""
+    out: list = [None] * len(clients)
+    for members in _by_settings(clients):
+        group = [clients[i] for i in members]
+        settings = group[0].settings
+        models = _started(group, global_params)
+        sgd_steps_batched(models, [c.z for c in group], [c.t for c in group], settings.personalization_steps,
+                          settings.sgd, [c._seed(0, "personalize") for c in group],
+                          anchors=[global_params] * len(group), omega=settings.omega, names=[c.vehicle for c in group])
+        for i, client, model in zip(members, group, models):
+            model.condition(client.z, client.t)
+            out[i] = model
+    return out
+
+
+def personalized_models(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarray],
+                        done: dict[str, dict[str, np.ndarray]] | None = None) -> dict[str, object]:
+    """{vehicle: personalized model}: a vehicle in ``done`` (θ_personal a node already trained
+    on its own data, as Flower returns) conditioned on it; every other one personalized here,
+    all of them in one :func:`personalize_many`."""
+    done = done or {}
+    rest = [c for c in clients if c.vehicle not in done]
+    ran = dict(zip([c.vehicle for c in rest], personalize_many(rest, global_params)))
+    return {c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else ran[c.vehicle] for c in clients}

@@ -1,10 +1,13 @@
 """Algorithm 1 in one process: S rounds of broadcast → local SGD → FedAvg.
 
-Fault rules (the same as the Flower runner's, issue 5):
+The plain vehicle clients of a round fit together, their local steps one batched
+computation (:func:`federated.federation.client.fit_many`); any other client is called alone.
+
+Fault rules (the same as the Flower runner's):
 - a vehicle whose ``fit`` raises (an error, or :class:`DroppedOut`), returns nothing, or
   takes longer than ``round_timeout`` seconds is *missing* this round; an in-process call
   cannot be preempted, so a late reply is discarded when it arrives, as a server drops a
-  reply after its deadline;
+  reply after its deadline (a vehicle fitted in a batch takes its share of the batch's time);
 - a reply that fails :func:`federated.federation.strategy.check_reply` (NaN/inf, wrong names or
   shapes, outside the model's plausible box) is *rejected*;
 - the round aggregates the replies it got if there are at least ``strategy.min_replies``,
@@ -22,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
-from federated.federation.client import Reply
+from federated.federation.client import Reply, VehicleClient, fit_many
 from federated.federation.strategy import FedAvg, FederationError
 
 log = logging.getLogger("federated.federation.inprocess")
@@ -59,24 +62,43 @@ class FederationResult:
 
 
 def collect_replies(
-    clients: Sequence, global_params: dict[str, np.ndarray], round_index: int, round_timeout: float | None
+    clients: Sequence, global_params: dict[str, np.ndarray], round_index: int, round_timeout: float | None,
+    batched: bool = True,
 ) -> tuple[list[Reply], dict[str, str]]:
-    """Ask every client for a reply; returns the replies and {vehicle: why missing}."""
-    replies: list[Reply] = []
-    missing: dict[str, str] = {}
-    for client in clients:
-        name = client.vehicle
+    """Ask every client for a reply; returns the replies (in client order) and {vehicle: why missing}.
+
+    With ``batched``, the clients that are plain :class:`VehicleClient` s fit together
+    (:func:`~federated.federation.client.fit_many`: one batched computation, each vehicle's
+    outcome its own); their time is the batch's shared equally, each vehicle's part of the
+    work. Any other client (a subclass, a stand-in) is called alone, as every client is
+    without ``batched``.
+    """
+    outcomes: dict[int, tuple[Reply | Exception | None, float]] = {}
+    together = [i for i, c in enumerate(clients) if batched and type(c) is VehicleClient]
+    if together:
+        start = time.perf_counter()
+        results = fit_many([clients[i] for i in together], {k: v.copy() for k, v in global_params.items()}, round_index)
+        share = (time.perf_counter() - start) / len(together)
+        outcomes.update({i: (result, share) for i, result in zip(together, results)})
+    for i, client in enumerate(clients):
+        if i in outcomes:
+            continue
         start = time.perf_counter()
         try:
-            reply = client.fit({k: v.copy() for k, v in global_params.items()}, round_index)
-        except DroppedOut as exc:
-            missing[name] = f"dropped out ({exc})" if str(exc) else "dropped out"
-            continue
+            result = client.fit({k: v.copy() for k, v in global_params.items()}, round_index)
         except Exception as exc:  # a failing vehicle must not stop the federation
-            missing[name] = f"error: {type(exc).__name__}: {exc}"
-            continue
-        elapsed = time.perf_counter() - start
-        if reply is None:
+            result = exc
+        outcomes[i] = (result, time.perf_counter() - start)
+    replies: list[Reply] = []
+    missing: dict[str, str] = {}
+    for i, client in enumerate(clients):
+        name = client.vehicle
+        reply, elapsed = outcomes[i]
+        if isinstance(reply, DroppedOut):
+            missing[name] = f"dropped out ({reply})" if str(reply) else "dropped out"
+        elif isinstance(reply, Exception):
+            missing[name] = f"error: {type(reply).__name__}: {reply}"
+        elif reply is None:
             missing[name] = "no reply"
         elif round_timeout is not None and elapsed > round_timeout:
             missing[name] = f"timed out ({elapsed:.2f} s > {round_timeout:g} s)"
@@ -87,10 +109,11 @@ def collect_replies(
 
 def run_round(
     clients: Sequence, global_params: dict[str, np.ndarray], strategy: FedAvg, round_index: int,
-    round_timeout: float | None = None,
+    round_timeout: float | None = None, batched: bool = True,
 ) -> tuple[dict[str, np.ndarray], RoundRecord]:
-    """One round of Algorithm 1 with the fault rules; returns θ̂ and the round record."""
-    replies, missing = collect_replies(clients, global_params, round_index, round_timeout)
+    """One round of Algorithm 1 with the fault rules; returns θ̂ and the round record
+    (``batched``: see :func:`collect_replies`)."""
+    replies, missing = collect_replies(clients, global_params, round_index, round_timeout, batched)
     accepted: list[Reply] = []
     rejected: dict[str, str] = {}
     for reply in replies:
@@ -129,16 +152,19 @@ def run_inprocess(
     progress: bool = True,
     desc: str = "federation",
     on_round: Callable[[int, dict[str, np.ndarray]], None] | None = None,
+    batched: bool = True,
 ) -> FederationResult:
     """Algorithm 1: ``rounds`` rounds; returns θ̂_S and the per-round history.
 
     ``on_round(round, params)`` (optional) sees θ̂ after every round (equivalence tests).
+    ``batched`` (default): the plain vehicle clients of a round fit as one computation
+    (:func:`collect_replies`); off, every client's ``fit`` is called alone.
     """
     params = {k: np.array(v, dtype=np.float64) for k, v in initial_params.items()}
     history: list[RoundRecord] = []
     bar = tqdm(range(rounds), desc=desc, disable=not progress, leave=False)
     for r in bar:
-        params, record = run_round(clients, params, strategy, r, round_timeout)
+        params, record = run_round(clients, params, strategy, r, round_timeout, batched)
         history.append(record)
         bar.set_postfix(loss=f"{record.global_loss:.4f}", replies=len(record.replied))
         if on_round is not None:
