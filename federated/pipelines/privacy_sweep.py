@@ -36,7 +36,7 @@ from federated.config import METHOD_FAMILIES, DPConfig, TrainSetup
 from federated.data import ExperimentData
 from federated.federation import accountant
 from federated.federation.builders import client_settings, make_template
-from federated.federation.client import VehicleClient
+from federated.federation.client import VehicleClient, personalized_models
 from federated.federation.inprocess import run_inprocess
 from federated.federation.privacy import NormRecorder
 from federated.federation.runners import run_federation
@@ -81,10 +81,7 @@ def _family_models(family: dict, clients, result) -> dict[str, dict]:
     if "federated" in family:
         out[family["federated"]] = {c.vehicle: c.conditioned(result.params) for c in clients}
     if "personalized" in family:
-        done = getattr(result, "personalized", None) or {}
-        out[family["personalized"]] = {
-            c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else c.personalize(result.params)
-            for c in clients}
+        out[family["personalized"]] = personalized_models(clients, result.params, getattr(result, "personalized", None))
     return out
 
 

@@ -39,7 +39,7 @@ from sim.stability import class_stability
 from federated.config import METHOD_FAMILIES, TrainSetup
 from federated.data import ExperimentData
 from federated.federation.builders import client_settings, vehicle_arrays
-from federated.federation.client import VehicleClient
+from federated.federation.client import VehicleClient, personalized_models, train_local_many
 from federated.federation.runners import run_federation
 from federated.model.gp import GPSpec
 from federated.model.physics_mean import PhysicsMeanGP
@@ -105,7 +105,7 @@ def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, Physi
         templates = {c.vehicle: c.model for c in clients}
         law = {v: m.law for v, m in templates.items()}
         if "local" in family:
-            out.models[family["local"]] = {c.vehicle: c.train_local(fed.rounds) for c in clients}
+            out.models[family["local"]] = dict(zip([c.vehicle for c in clients], train_local_many(clients, fed.rounds)))
         if "pooled" in family:
             z = np.concatenate([arrays[v][0] for v in arrays])
             r = np.concatenate([t - templates[v].law_mean(z_v) for v, (z_v, t) in arrays.items()])
@@ -120,7 +120,7 @@ def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, Physi
             out.histories[name] = [h.to_dict() for h in result.history]
             out.models[name] = {c.vehicle: c.conditioned(result.params) for c in clients}
             if "personalized" in family:
-                out.models[family["personalized"]] = {c.vehicle: c.personalize(result.params) for c in clients}
+                out.models[family["personalized"]] = personalized_models(clients, result.params)
     return out
 
 

@@ -38,7 +38,7 @@ from sim.config import ConfigError
 from federated.config import METHOD_FAMILIES, TrainSetup, load_setup
 from federated.data import DataError, ExperimentData, check_fresh, load_experiment
 from federated.federation.builders import client_settings, make_template, vehicle_arrays
-from federated.federation.client import VehicleClient
+from federated.federation.client import VehicleClient, personalized_models, train_local_many
 from federated.federation.runners import run_federation
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import GPDriverModel, save_model
@@ -81,7 +81,7 @@ def train_experiment(setup: TrainSetup, data: ExperimentData) -> TrainOutcome:
         template = make_template(setup, mean)
         clients = [VehicleClient(v, template, z, t, settings) for v, (z, t) in arrays.items()]
         if "local" in family:
-            out.models[family["local"]] = {c.vehicle: c.train_local(fed.rounds) for c in clients}
+            out.models[family["local"]] = dict(zip([c.vehicle for c in clients], train_local_many(clients, fed.rounds)))
         if "pooled" in family:
             z = np.concatenate([arrays[v][0] for v in arrays])
             t = np.concatenate([arrays[v][1] for v in arrays])
@@ -97,10 +97,8 @@ def train_experiment(setup: TrainSetup, data: ExperimentData) -> TrainOutcome:
             if "personalized" in family:
                 # On Flower each node personalizes on its own data and returns θ_personal;
                 # in-process the vehicle client runs Eq. 8 here. Both give the same θ (tested).
-                done = getattr(result, "personalized", None) or {}
-                out.models[family["personalized"]] = {
-                    c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else c.personalize(result.params)
-                    for c in clients}
+                out.models[family["personalized"]] = personalized_models(
+                    clients, result.params, getattr(result, "personalized", None))
     return out
 
 
