@@ -121,14 +121,14 @@ class Workspace:
         loss = (0.5 * quad + logdet_half + 0.5 * b * LOG_2PI) / b
         if not grad:
             return loss, {}
-        W = torch.cholesky_inverse(L.mT, upper=True).baddbmm_(alpha, alpha.transpose(1, 2), alpha=-1.0)  # K⁻¹ − ααᵀ
+        W = torch.cholesky_inverse(L.mT, upper=True)  # K⁻¹ (the upper form skips one transposing copy)
+        W.addcmul_(alpha, alpha.transpose(1, 2), value=-1.0)  # W = K⁻¹ − ααᵀ, one broadcast pass in place
         trace_w = W.diagonal(dim1=1, dim2=2).sum(1)
-        M = W.mul_(C)
-        MA = torch.bmm(M, torch.cat([a, ones], 2))  # [M a, M 1]
-        rows = MA[:, :, d]
+        ma = torch.bmm(W.mul_(C), torch.cat([a, ones], 2))  # [M a, M 1], M = W ∘ C
+        rows = ma[:, :, d]  # Σ_j M_ij
         g = {
             "log_sigma_o": rows.sum(1)[:, None] / b,
-            "log_lengthscale": ((a * a) * rows[:, :, None] - a * MA[:, :, :d]).sum(1) / b,
+            "log_lengthscale": ((a * a) * rows[:, :, None] - a * ma[:, :, :d]).sum(1) / b,
             "log_sigma_eps": noise * trace_w[:, None] / b,
         }
         if w is not None:
