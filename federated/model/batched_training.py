@@ -51,6 +51,7 @@ from federated.model.gp import DTYPE, JITTER, GPSpec, conditioning_indices
 from federated.model.training import SGDSettings, evaluation_loss, minibatch_schedule, sgd_steps, single_threaded
 
 LOG_2PI = math.log(2.0 * math.pi)
+GATHER = 32  # steps whose minibatches are gathered at once (memory: GATHER · V · b · d floats)
 CHUNK = 64  # vehicles whose b × b buffers a step works through at a time (cache-sized; see Workspace)
 
 
@@ -151,10 +152,25 @@ def _name(names: Sequence[str] | None, i: int) -> str:
     return f"vehicle {names[i]}" if names is not None else f"model {i}"
 
 
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=DTYPE)
+
+
 def _targets(model, z: np.ndarray, t: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    zt = torch.as_tensor(np.asarray(z, dtype=np.float64), dtype=DTYPE)
-    tt = torch.as_tensor(np.asarray(t, dtype=np.float64), dtype=DTYPE)
+    zt, tt = _tensor(z), _tensor(t)
     return zt, model.nll_targets(zt, tt)
+
+
+def _gather(models, data, rows: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every vehicle's minibatch rows (k, b) of its own (z, t) as (k, V, b, d) inputs and (k, V, b)
+    targets (``nll_targets`` of the rows, as the one-model loss takes them)."""
+    zs, ts = [], []
+    for model, (zt, tt), idx in zip(models, data, rows):
+        k, b = idx.shape
+        z = zt[idx.reshape(-1)]
+        zs.append(z.reshape(k, b, -1))
+        ts.append(model.nll_targets(z, tt[idx.reshape(-1)]).reshape(k, b))
+    return torch.stack(zs, 1), torch.stack(ts, 1)
 
 
 @single_threaded()
@@ -212,12 +228,9 @@ def sgd_steps_batched(
 def _train_group(models, zs, ts, steps, settings, seeds, anchors, omega, labels, b, d):
     """One group's steps: ([{name: array}], [[loss]]) per member."""
     V = len(models)
-    data = [_targets(m, z, t) for m, z, t in zip(models, zs, ts)]
-    flat_z = torch.cat([zt for zt, _ in data])
-    flat_t = torch.cat([tt for _, tt in data])
-    offsets = np.cumsum([0] + [len(tt) for _, tt in data])[:-1]
-    schedule = torch.stack([minibatch_schedule(len(tt), b, steps, torch.Generator().manual_seed(seed)) + int(off)
-                            for (_, tt), seed, off in zip(data, seeds, offsets)], 1)  # (steps, V, b) rows of flat
+    data = [(_tensor(z), _tensor(t)) for z, t in zip(zs, ts)]  # the vehicles' own arrays, not copied
+    schedules = [minibatch_schedule(len(tt), b, steps, torch.Generator().manual_seed(seed))
+                 for (_, tt), seed in zip(data, seeds)]
     start = [m.get_shared() for m in models]
     params = {k: torch.tensor(np.stack([s[k] for s in start]), dtype=DTYPE) for k in start[0]}
     anchor_t = None
@@ -231,9 +244,9 @@ def _train_group(models, zs, ts, steps, settings, seeds, anchors, omega, labels,
     losses = torch.empty(steps, V, dtype=DTYPE)
     with torch.no_grad():
         for s in range(steps):
-            rows = schedule[s].reshape(-1)
-            zb = flat_z[rows].reshape(V, b, d)
-            tb = flat_t[rows].reshape(V, b)
+            if s % GATHER == 0:  # the next block's minibatches of every vehicle, (steps, V, b, ·)
+                block = _gather(models, data, [sch[s:s + GATHER] for sch in schedules])
+            zb, tb = block[0][s % GATHER], block[1][s % GATHER]
             try:
                 data_loss, grads = work.loss_and_grad(params, zb, tb)
             except torch.linalg.LinAlgError as exc:
