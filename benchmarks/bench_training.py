@@ -8,11 +8,22 @@ per-round loss evaluation included); pooled = one model, U·V steps on all 10⁶
 round. The two arms alternate round by round (federated round, then the pooled model's
 round), so both see the same machine load on a shared machine. Target: federated ≤ 1.5 ×
 pooled. A federated run with a quarter of the vehicles checks that cost grows linearly in V.
+
+The federated round fits its vehicles together (:mod:`federated.model.batched_training`).
+``vehicle_step`` reports what one vehicle's minibatch step costs on that path for fleets of
+V = 1, 10, 100, 1000 (:func:`sgd_steps_batched` alone, and a whole in-process round per
+vehicle-step, its loss evaluation and FedAvg included) beside the floor: one b × b Cholesky
+(``torch.linalg.cholesky`` of a kernel matrix of the data), measured before and after every
+timing in the same run; ``one_vehicle_at_a_time`` is the same step through
+:func:`~federated.model.training.sgd_steps` (autograd, one model). Target: a federated
+vehicle-step ≤ 3 × the floor at V = 100.
 """
 from __future__ import annotations
 
 import json
+import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +33,11 @@ from tqdm import tqdm
 from sim.atomic import write_atomic
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec
-from federated.model.gp import GPSpec
+from federated.model.gp import DTYPE, GPSpec, noise_var, rbf
 from federated.model.driver_model import GPDriverModel
 from federated.federation.inprocess import run_round
 from federated.federation.strategy import FedAvg
+from federated.model.batched_training import sgd_steps_batched
 from federated.model.training import SGDSettings, sgd_steps
 
 VEHICLES = 100
@@ -34,6 +46,8 @@ ROUNDS = 5
 LOCAL_STEPS = 20
 BATCH = 128
 TARGET_RATIO = 1.5
+FLEETS = {1: 20, 10: 20, 100: 20, 1000: 4}  # V: local steps U of the vehicle-step timing (few at V = 1000)
+STEP_TARGET = 3.0  # a federated vehicle-step ≤ 3 × one b × b Cholesky at V = 100
 
 
 def synthetic_fleet(vehicles: int, points: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -78,17 +92,81 @@ def interleaved_seconds(fleet, settings, rounds: int) -> tuple[float, float]:
     return fed_s, pooled_s
 
 
-def main(out_dir: Path) -> dict:
+def cholesky_seconds(fleet, b: int, reps: int = 400) -> float:
+    """Seconds of one ``torch.linalg.cholesky`` of a b × b kernel matrix of the first vehicle's data (the floor)."""
+    model = _template()
+    params = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in model.get_shared().items()}
+    z = torch.as_tensor(fleet[0][0][:b], dtype=DTYPE)
+    K = rbf(z, z, params["log_sigma_o"], params["log_lengthscale"]) + noise_var(params) * torch.eye(b, dtype=DTYPE)
+    torch.linalg.cholesky(K)
+    start = time.perf_counter()
+    for _ in range(reps):
+        torch.linalg.cholesky(K)
+    return (time.perf_counter() - start) / reps
+
+
+def vehicle_step(fleet, settings, fleets: dict[int, int]) -> dict:
+    """{V: ms a vehicle-step of the batched path, the floor beside it, ratios} for fleets {V: steps}.
+
+    A fleet larger than ``fleet`` reuses its vehicles' data (each copy its own seed)."""
+    out = {}
+    sgd = settings.sgd
+    for V, steps in fleets.items():
+        data = [fleet[i % len(fleet)] for i in range(V)]
+        models = [_template() for _ in range(V)]
+        before = cholesky_seconds(fleet, sgd.batch_size)
+        start = time.perf_counter()
+        sgd_steps_batched(models, [z for z, _ in data], [t for _, t in data], steps, sgd, list(range(V)))
+        batched = (time.perf_counter() - start) / (V * steps)
+        template = _template()
+        clients = [VehicleClient(f"v{i:04d}", template, z, t, replace(settings, local_steps=steps))
+                   for i, (z, t) in enumerate(data)]
+        strategy = FedAvg(template.get_shared(), template.param_bounds())
+        start = time.perf_counter()
+        run_round(clients, template.get_shared(), strategy, 0)
+        round_step = (time.perf_counter() - start) / (V * steps)
+        floor = 0.5 * (before + cholesky_seconds(fleet, sgd.batch_size))
+        out[str(V)] = {
+            "steps": steps,
+            "batched_ms": round(1e3 * batched, 4),
+            "federated_round_ms": round(1e3 * round_step, 4),
+            "cholesky_floor_ms": round(1e3 * floor, 4),
+            "batched_over_floor": round(batched / floor, 3),
+            "federated_round_over_floor": round(round_step / floor, 3),
+        }
+    return out
+
+
+def one_at_a_time(fleet, settings, vehicles: int, steps: int) -> dict:
+    """ms a vehicle-step through sgd_steps (one model, autograd) beside the floor."""
+    before = cholesky_seconds(fleet, settings.sgd.batch_size)
+    start = time.perf_counter()
+    for i, (z, t) in enumerate(fleet[:vehicles]):
+        sgd_steps(_template(), z, t, steps, settings.sgd, seed=i)
+    seconds = (time.perf_counter() - start) / (vehicles * steps)
+    floor = 0.5 * (before + cholesky_seconds(fleet, settings.sgd.batch_size))
+    return {"vehicles": vehicles, "steps": steps, "ms": round(1e3 * seconds, 4), "cholesky_floor_ms": round(1e3 * floor, 4),
+            "over_floor": round(seconds / floor, 3)}
+
+
+def main(out_dir: Path, vehicles: int = VEHICLES, rounds: int = ROUNDS, fleets: dict[int, int] | None = None) -> dict:
+    """The full benchmark by default; smaller ``vehicles``/``rounds``/``fleets`` for a shared machine
+    (the JSON records the sizes run)."""
     torch.set_num_threads(1)
-    fleet = synthetic_fleet(VEHICLES, POINTS)
+    fleet = synthetic_fleet(vehicles, POINTS)
     settings = ClientSettings(local_steps=LOCAL_STEPS, sgd=SGDSettings(lr=0.05, batch_size=BATCH), seed=0)
-    total_steps = ROUNDS * LOCAL_STEPS * VEHICLES
-    federated, pooled = interleaved_seconds(fleet, settings, ROUNDS)
-    quarter, _ = interleaved_seconds(fleet[: VEHICLES // 4], settings, ROUNDS)
+    total_steps = rounds * LOCAL_STEPS * vehicles
+    # warm-up, untimed: torch's first optimiser step imports torch._dynamo (seconds)
+    sgd_steps_batched([_template()], [fleet[0][0]], [fleet[0][1]], 2, settings.sgd, [0])
+    sgd_steps(_template(), fleet[0][0], fleet[0][1], 2, settings.sgd, seed=0)
+    federated, pooled = interleaved_seconds(fleet, settings, rounds)
+    quarter, _ = interleaved_seconds(fleet[: vehicles // 4], settings, rounds)
+    steps = one_at_a_time(fleet, settings, vehicles=min(vehicles, 10), steps=LOCAL_STEPS)
+    per_vehicle = vehicle_step(fleet, settings, FLEETS if fleets is None else fleets)
     result = {
-        "vehicles": VEHICLES,
+        "vehicles": vehicles,
         "points_per_vehicle": POINTS,
-        "rounds": ROUNDS,
+        "rounds": rounds,
         "local_steps": LOCAL_STEPS,
         "batch_size": BATCH,
         "total_gradient_steps_each_arm": total_steps,
@@ -100,6 +178,11 @@ def main(out_dir: Path) -> dict:
         "federated_seconds_quarter_fleet": round(quarter, 3),
         "linearity_full_over_4x_quarter": round(federated / (4 * quarter), 3),
         "torch_threads": torch.get_num_threads(),
+        "federated_ms_per_vehicle_step": round(1e3 * federated / total_steps, 4),
+        "one_vehicle_at_a_time": steps,
+        "vehicle_step": per_vehicle,
+        "vehicle_step_target_over_floor": STEP_TARGET,
+        "vehicle_step_target_met": per_vehicle.get("100", {}).get("federated_round_over_floor", math.inf) <= STEP_TARGET,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(out_dir / "training.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
