@@ -66,8 +66,10 @@ class Workspace:
 
     A fresh (V, b, b) tensor per operation costs more than the arithmetic (page faults on
     every new allocation: 1.86 ms a vehicle-step at V = 100 against 0.70 ms at V = 10,
-    measured), so the kernel, its factor and its inverse are written in place. Vehicles are
-    taken ``CHUNK`` at a time, so the three b × b buffers of a chunk stay in cache.
+    measured), so the kernel is built in one reused buffer and every pass over b × b works in
+    place. The factor and the inverse come fresh from torch's LAPACK wrappers (given an
+    ``out=`` buffer they copy once more); vehicles are taken ``CHUNK`` at a time, so those
+    are at most CHUNK · b² floats, which the allocator hands back step after step.
     """
 
     def __init__(self, vehicles: int, b: int, d: int, chunk: int = CHUNK):
