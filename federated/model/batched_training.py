@@ -127,7 +127,7 @@ class Workspace:
         loss = (0.5 * quad + logdet_half + 0.5 * b * LOG_2PI) / b
         if not grad:
             return loss, {}
-        W = torch.cholesky_inverse(L.mT, upper=True)  # K⁻¹ (the upper form skips one transposing copy)
+        W = torch.cholesky_inverse(L)  # K⁻¹: ~1.1 × the Cholesky here (two triangular solves of I: 2.6 ×)
         W.addcmul_(alpha, alpha.transpose(1, 2), value=-1.0)  # W = K⁻¹ − ααᵀ, one broadcast pass in place
         trace_w = W.diagonal(dim1=1, dim2=2).sum(1)
         ma = torch.bmm(W.mul_(C), torch.cat([a, ones], 2))  # [M a, M 1], M = W ∘ C
