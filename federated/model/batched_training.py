@@ -34,9 +34,12 @@ and step on this machine (2 shared cores, one thread; one 128 × 128 Cholesky 0.
 V = 1: autograd 2.46 ms, closed form 0.99 ms; V = 10: 1.92 / 0.70 ms; V = 100: 3.19 /
 1.86 ms, both written naively (a fresh (V, b, b) tensor per op). The closed form is kept:
 its work is one Cholesky, one ``cholesky_inverse`` and a few passes over b × b, where
-autograd's Cholesky backward alone costs two b × b triangular solves. Written in place
-into buffers reused at every step (below, :class:`Workspace`) it reaches ~2.5-3 × the
-Cholesky at V = 100 (``benchmarks/bench_training.py``).
+autograd's Cholesky backward alone costs two b × b triangular solves. Of those, the
+batched Cholesky measured 0.92 × and ``cholesky_inverse`` 1.08 × one single Cholesky (min
+of 7, V = 64), so ~2 × is the floor of this gradient; written in place (:class:`Workspace`)
+a vehicle-step measured 3.7 × one Cholesky at V = 100 and 4.0 × at V = 10 and 1000 with
+the machine's load at 8-11 on its 2 cores (``benchmarks/bench_training.py``; one vehicle
+at a time through autograd: 27 ×).
 """
 from __future__ import annotations
 
