@@ -37,9 +37,9 @@ its work is one Cholesky, one ``cholesky_inverse`` and a few passes over b × b,
 autograd's Cholesky backward alone costs two b × b triangular solves. Of those, the
 batched Cholesky measured 0.92 × and ``cholesky_inverse`` 1.08 × one single Cholesky (min
 of 7, V = 64), so ~2 × is the floor of this gradient; written in place (:class:`Workspace`)
-a vehicle-step measured 3.7 × one Cholesky at V = 100 and 4.0 × at V = 10 and 1000 with
-the machine's load at 8-11 on its 2 cores (``benchmarks/bench_training.py``; one vehicle
-at a time through autograd: 27 ×).
+a vehicle-step measured 0.71 ms = 3.5 × one Cholesky at V = 100, 4.6 × at V = 10 (load ~4
+on the 2 cores; 3.7 × and 4.0 × under load 8-11), against 3.36 ms = 19 × one vehicle at a
+time through autograd (``benchmarks/bench_training.py``).
 """
 from __future__ import annotations
 
