@@ -33,7 +33,7 @@ from scipy.linalg import expm
 from scipy.optimize import least_squares
 
 from sim.config import VehicleClass
-from sim.controllers import _closed_loop  # the reference physics: the same (A, B) LinearACC discretises
+from sim.controllers import closed_loop_matrices  # the reference physics: the same (A, B) LinearACC discretises
 
 WINDOW = 60.0  # s, the scoring windows of recorded car-following (the headline of every recorded score)
 A_MIN = -6.0  # m/s², calibrated class limits: beyond every recorded acceleration (−4.6 … 1.9 m/s²)
@@ -156,7 +156,7 @@ def step_maps(theta: np.ndarray, dt: float, lag: bool) -> np.ndarray:
     k = 4 if lag else 3
     out = np.empty((theta.shape[0], 2, k + 2))
     aug = np.zeros((theta.shape[0], k + 3, k + 3))
-    loops = [_closed_loop(vehicle_class("fit", th, lag)) for th in theta]
+    loops = [closed_loop_matrices(vehicle_class("fit", th, lag)) for th in theta]
     for p, (A, B, _, _) in enumerate(loops):
         aug[p, :k, :k], aug[p, :k, k:] = A, B
     E_all = expm(aug * dt)[:, :k]  # [x(dt)] = E @ [x; w], w = [a_L, 1, bias]; one stacked call

@@ -71,7 +71,7 @@ class _Discretisation:
     substeps: int
 
 
-def _closed_loop(vc: VehicleClass) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def closed_loop_matrices(vc: VehicleClass) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, C_u, D_u) of the unsaturated law; u = C_u x + D_u w."""
     ks, kv, ka = vc.K
     lin = np.array([ks, kv, -(ks * vc.tau + kv)])  # coefficients of gap, v_leader, v in k_s·Δd + k_v·Δv
@@ -107,7 +107,7 @@ def _discretise(vc: VehicleClass, dt: float) -> _Discretisation:
     # directly: the same matrices bit for bit, ~30x faster (a fleet has a class per vehicle)
     from scipy.signal import cont2discrete
 
-    A, B, c_u, d_u = _closed_loop(vc)
+    A, B, c_u, d_u = closed_loop_matrices(vc)
     k = A.shape[0]
     one = k + 1  # column of the constant input 1 in z
     sys = (A, B, np.eye(k), np.zeros((k, 3)))
@@ -169,7 +169,7 @@ class LinearACC:
         vc = self.vehicle_class
         if vc.actuator_lag > 0:
             return np.asarray(state.accel, dtype=float).copy()
-        _, _, c_u, d_u = _closed_loop(vc)
+        _, _, c_u, d_u = closed_loop_matrices(vc)
         u = c_u[0] * state.gap + c_u[1] * state.leader_speed + c_u[2] * state.speed + d_u[1]
         return self._limit(u, state.speed)
 

@@ -8,7 +8,6 @@ signals run ``python -m sim generate`` in a subprocess.
 """
 from __future__ import annotations
 
-import os
 import shutil
 import signal
 import time

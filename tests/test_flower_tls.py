@@ -27,7 +27,7 @@ from federated.federation.flower.deploy import SecureLocalDeployment, register_s
 from federated.federation.flower.launch import FlowerError, flower_environment, start_superlink, start_supernode, write_connection
 from federated.federation.flower.processes import ProcessSet, free_ports, pids_with_env
 from federated.federation.inprocess import run_inprocess
-from federated.pipelines.privacy_sweep import _family_models
+from federated.pipelines.methods import federation_models
 from test_flower_cli import _cli
 from test_flower_runs import (
     SMOKE, assert_no_flower_processes_left, assert_params_close, fleet, own_data_only, results_at)
@@ -262,7 +262,7 @@ def test_an_unenrolled_vehicle_is_refused_and_the_quorum_goes_on_without_it(smok
     assert_params_close(a1.personalize(result.params).get_shared(), result.personalized["a1"])
     # the coordinator personalizes the absent p1 itself, from the run's θ̂ (train/privacy_sweep)
     p1 = next(c for c in clients if c.vehicle == "p1")
-    models = _family_models({"federated": "federated_mean", "personalized": "personalized_mean"}, clients, result)
+    models = federation_models({"federated": "federated_mean", "personalized": "personalized_mean"}, clients, result)
     assert_params_close(p1.personalize(result.params).get_shared(), models["personalized_mean"]["p1"].get_shared())
 
 

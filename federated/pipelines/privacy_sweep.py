@@ -15,7 +15,7 @@ For each GP mean family with a swept method:
 
 The experiment decides two things, passed in (:func:`run_sweep`): ``build(mean)``, the
 template and the :class:`~federated.federation.client.VehicleClient` of every vehicle for a
-GP mean family (:func:`plain_clients` for a simulated experiment; a recorded one builds
+GP mean family (:func:`federated.pipelines.methods.plain_clients` for a simulated experiment; a recorded one builds
 each car's physics-mean GP, :mod:`federated.pipelines.recorded`), and ``score(models)``,
 the test RMSE ``{method: {vehicle: {scenario: m/s}}}`` of per-vehicle models (:func:`test_rmse`:
 the offline speed RMSE). Whatever ``score`` fits on a model must use only that vehicle's own
@@ -32,19 +32,16 @@ from dataclasses import replace
 
 import numpy as np
 
-from federated.config import METHOD_FAMILIES, DPConfig, TrainSetup
+from federated.config import DPConfig, TrainSetup
 from federated.data import ExperimentData
 from federated.federation import accountant
-from federated.federation.builders import client_settings, make_template
-from federated.federation.client import VehicleClient
 from federated.federation.inprocess import run_inprocess
 from federated.federation.privacy import NormRecorder
 from federated.federation.runners import run_federation
 from federated.model.scoring import predicted_speed, rmse
+from federated.pipelines.methods import Build, family, federation_models
 
 
-#: mean ("zero" | "linear") → (template, [VehicleClient]): the federation of one GP mean family
-Build = Callable[[str], tuple[object, list[VehicleClient]]]
 #: {method: {vehicle: model}} → {method: {vehicle: {scenario: RMSE m/s}}}, or that and an extra record
 Score = Callable[[dict], "dict | tuple[dict, dict]"]
 
@@ -60,32 +57,9 @@ def test_rmse(data: ExperimentData) -> Score:
     return lambda models: {method: _scores(per_vehicle, data) for method, per_vehicle in models.items()}
 
 
-def plain_clients(setup: TrainSetup, arrays: dict) -> Build:
-    """The federation of a simulated experiment: one GP template, a client per vehicle of ``arrays``."""
-    settings = client_settings(setup.fed)
-
-    def build(mean: str):
-        template = make_template(setup, mean)
-        return template, [VehicleClient(v, template, z, t, settings) for v, (z, t) in arrays.items()]
-    return build
-
-
 def _scored(score: Score, models: dict) -> tuple[dict, dict | None]:
     got = score(models)
     return got if isinstance(got, tuple) else (got, None)
-
-
-def _family_models(family: dict, clients, result) -> dict[str, dict]:
-    """{method: {vehicle: model}} for the swept methods of one family from a federation result."""
-    out = {}
-    if "federated" in family:
-        out[family["federated"]] = {c.vehicle: c.conditioned(result.params) for c in clients}
-    if "personalized" in family:
-        done = getattr(result, "personalized", None) or {}
-        out[family["personalized"]] = {
-            c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else c.personalize(result.params)
-            for c in clients}
-    return out
 
 
 def _over_repeats(runs: list[dict]) -> tuple[dict, dict, dict]:
@@ -123,13 +97,13 @@ def run_sweep(setup: TrainSetup, fleet_size: int, build: Build, score: Score) ->
                "epsilon_exact": accountant.epsilon_exact(z, fed.rounds, sweep.delta),
                "noise_std": {}, "rmse": {}, "rmse_std": {}, "rmse_runs": {}} for z in sweep.noise_multipliers]
     for mean in ("zero", "linear"):
-        family = {METHOD_FAMILIES[m][0]: m for m in sweep.methods if METHOD_FAMILIES[m][1] == mean}
-        if not family:
+        roles = family(sweep.methods, mean)
+        if not roles:
             continue
-        key = family.get("federated")
+        key = roles.get("federated")
         template, clients = build(mean)
         norms, plain = calibration_norms(clients, template, setup)
-        scores, extra = _scored(score, _family_models(family, clients, plain))
+        scores, extra = _scored(score, federation_models(roles, clients, plain))
         record["non_private"].update(scores)
         if extra is not None:
             record.setdefault("non_private_chosen", {}).update(extra)
@@ -147,7 +121,7 @@ def run_sweep(setup: TrainSetup, fleet_size: int, build: Build, score: Score) ->
                 private = replace(fed, dp=dp)
                 result = run_federation(fed.runner, clients, template, private, setup=setup, mean=mean,
                                         desc=f"{setup.experiment.name} {key} z={z:g} #{k}")
-                scores, extra = _scored(score, _family_models(family, clients, result))
+                scores, extra = _scored(score, federation_models(roles, clients, result))
                 for method, per_vehicle in scores.items():
                     runs.setdefault(method, []).append(per_vehicle)
                     if extra is not None:

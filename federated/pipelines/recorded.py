@@ -39,38 +39,34 @@ import numpy as np
 from sim.calibration import WINDOW
 from sim.stability import class_stability
 
-from federated.config import METHOD_FAMILIES, TrainSetup
+from federated.config import TrainSetup
 from federated.data import ExperimentData
 from federated.federation.builders import calibrate_vehicle, client_settings, physics_template, vehicle_arrays
 from federated.federation.client import VehicleClient
-from federated.federation.runners import run_federation
 from federated.model.gp import GPSpec
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel
 from federated.model.recorded_scoring import score_files, window_scores
 from federated.model import fleet_law, recalibration, residual_scale, setting_law
 from federated.model.uncertainty import score_recorded
+from federated.pipelines.methods import Pool, TrainOutcome, train_methods
 from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import rounded
 from federated.report import recorded_figures, uncertainty_figures
 
 
 @dataclass
-class RecordedOutcome:
+class RecordedOutcome(TrainOutcome):
     """Everything ``make train`` of a recorded experiment computed, before anything is written.
 
     ``models`` {method: {car: model}} (``calibrated`` first); ``global_params``, ``histories``,
-    ``num_examples`` as :class:`federated.pipelines.train.TrainOutcome`; ``rmse`` the headline;
+    ``num_examples`` as :class:`~federated.pipelines.methods.TrainOutcome`; ``rmse`` the headline;
     ``record`` the metrics.json keys added for recorded data; ``prior_settings`` its
     ``settings.prior``; ``figures`` {file name: PNG bytes}; ``privacy`` metrics.json's
     ``"privacy"``; ``build`` the federation builder of :func:`physics_clients` the GP methods
     trained with (the privacy sweep retrains from the same one).
     """
 
-    models: dict = field(default_factory=dict)
-    global_params: dict = field(default_factory=dict)
-    histories: dict = field(default_factory=dict)
-    num_examples: dict = field(default_factory=dict)
     rmse: dict = field(default_factory=dict)
     record: dict = field(default_factory=dict)
     prior_settings: dict = field(default_factory=dict)
@@ -85,44 +81,26 @@ def calibrate_cars(setup: TrainSetup, data: ExperimentData) -> dict[str, Physics
 
 
 def train_physics(setup: TrainSetup, data: ExperimentData, laws: dict[str, PhysicsDriverModel | None]) -> RecordedOutcome:
-    """The GP methods on the residual of each car's law (a law None: the plain GP; see the module docstring)."""
-    fed = setup.fed
-    out = RecordedOutcome()
-    dt = data.step_length
+    """The GP methods on the residual of each car's law (a law None: the plain GP; see the module docstring):
+    the one train loop of :mod:`federated.pipelines.methods` over the cars' physics-mean GPs."""
     arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
-    out.num_examples = {v: int(len(t)) for v, (_, t) in arrays.items()}
-    settings = client_settings(fed)
-    build = out.build = physics_clients(setup, arrays, laws, dt)
-    for mean in ("zero", "linear"):
-        family = {METHOD_FAMILIES[m][0]: m for m in setup.model.methods if METHOD_FAMILIES[m][1] == mean}
-        if not family:
-            continue
-        spec = GPSpec(setup.features.dim, mean, setup.model.cond_cap)
-        _, clients = build(mean)
-        templates = {c.vehicle: c.model for c in clients}
-        law = {v: m.law for v, m in templates.items()}
-        if "local" in family:
-            out.models[family["local"]] = {c.vehicle: c.train_local(fed.rounds) for c in clients}
-        if "pooled" in family:
-            z = np.concatenate([arrays[v][0] for v in arrays])
-            r = np.concatenate([t - templates[v].law_mean(z_v) for v, (z_v, t) in arrays.items()])
-            blank = PhysicsMeanGP(spec, setup.features, None, dt)
-            pooled = VehicleClient("pooled", blank, z, r, settings).train_local(fed.rounds)
-            out.models[family["pooled"]] = {v: pooled.with_law(law[v]) for v in arrays}
-        if "federated" in family:
-            name = family["federated"]
-            result = run_federation(fed.runner, clients, clients[0].model, fed, desc=f"{setup.experiment.name} {name}",
-                                    setup=setup, mean=mean)
-            out.global_params[name] = result.params
-            out.histories[name] = [h.to_dict() for h in result.history]
-            out.models[name] = {c.vehicle: c.conditioned(result.params) for c in clients}
-            if "personalized" in family:
-                # On Flower each node personalizes on its own data and returns θ_personal (as train.py)
-                done = getattr(result, "personalized", None) or {}
-                out.models[family["personalized"]] = {
-                    c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else c.personalize(result.params)
-                    for c in clients}
-    return out
+    out = RecordedOutcome(num_examples={v: int(len(t)) for v, (_, t) in arrays.items()})
+    out.build = physics_clients(setup, arrays, laws, data.step_length)
+    return train_methods(setup, out.build, residual_pool(setup, data.step_length), out)
+
+
+def residual_pool(setup: TrainSetup, dt: float) -> Pool:
+    """The pooled baseline of recorded cars: one residual GP on every car's data minus its own law,
+    added to each car's law."""
+    settings = client_settings(setup.fed)
+
+    def pool(mean: str, clients: list[VehicleClient]) -> dict:
+        z = np.concatenate([c.z for c in clients])
+        r = np.concatenate([c.t - c.model.law_mean(c.z) for c in clients])
+        blank = PhysicsMeanGP(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features, None, dt)
+        pooled = VehicleClient("pooled", blank, z, r, settings).train_local(setup.fed.rounds)
+        return {c.vehicle: pooled.with_law(c.model.law) for c in clients}
+    return pool
 
 
 def physics_clients(setup: TrainSetup, arrays: dict, laws: dict[str, PhysicsDriverModel | None], dt: float):

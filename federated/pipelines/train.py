@@ -25,28 +25,26 @@ from __future__ import annotations
 import logging
 import shutil
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from sim.atomic import WriteError, check_folder, write_atomic
 from sim.cli import fail
 from sim.config import ConfigError
 
-from federated.config import METHOD_FAMILIES, TrainSetup, check_fleet, load_setup
+from federated.config import TrainSetup, check_fleet, load_setup
 from federated.data import DataError, ExperimentData, check_fresh, load_experiment
-from federated.federation.builders import client_settings, make_template, vehicle_arrays
-from federated.federation.client import VehicleClient
-from federated.federation.runners import run_federation
+from federated.federation.builders import vehicle_arrays
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import GPDriverModel, save_model
 from federated.model.scoring import predicted_speed, rmse
 from federated.model.uncertainty import score_models
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.pipelines import recorded
-from federated.pipelines.privacy_sweep import plain_clients, privacy_record, test_rmse
+from federated.pipelines.methods import TrainOutcome, plain_clients, plain_pool, train_methods
+from federated.pipelines.privacy_sweep import privacy_record, test_rmse
 from federated.records import record_text, rounded
 from federated.report import figures, uncertainty_figures
 from federated.report.fleet_figures import FIGURE as CURVES_FIGURE, learning_curve_figure
@@ -56,52 +54,12 @@ from federated.report.document import write_report
 log = logging.getLogger("federated.pipelines.train")
 
 
-@dataclass
-class TrainOutcome:
-    """Trained models ``{method: {vehicle: model}}``, θ̂ and round histories of federated methods."""
-
-    models: dict[str, dict[str, GPDriverModel]] = field(default_factory=dict)
-    global_params: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
-    histories: dict[str, list[dict]] = field(default_factory=dict)
-    num_examples: dict[str, int] = field(default_factory=dict)
-
-
 def train_experiment(setup: TrainSetup, data: ExperimentData) -> TrainOutcome:
-    """Train every configured method (see the module table)."""
-    out = TrainOutcome()
-    fed = setup.fed
+    """Train every configured method (see the module table): the one train loop of
+    :mod:`federated.pipelines.methods` over one GP template, pooled = one GP on all the data."""
     arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
-    out.num_examples = {v: int(len(t)) for v, (_, t) in arrays.items()}
-    settings = client_settings(fed)
-    methods = setup.model.methods
-    for mean in ("zero", "linear"):
-        family = {METHOD_FAMILIES[m][0]: m for m in methods if METHOD_FAMILIES[m][1] == mean}
-        if not family:
-            continue
-        template = make_template(setup, mean)
-        clients = [VehicleClient(v, template, z, t, settings) for v, (z, t) in arrays.items()]
-        if "local" in family:
-            out.models[family["local"]] = {c.vehicle: c.train_local(fed.rounds) for c in clients}
-        if "pooled" in family:
-            z = np.concatenate([arrays[v][0] for v in arrays])
-            t = np.concatenate([arrays[v][1] for v in arrays])
-            pooled = VehicleClient("pooled", template, z, t, settings).train_local(fed.rounds)
-            out.models[family["pooled"]] = {v: pooled for v in arrays}
-        if "federated" in family:
-            name = family["federated"]
-            result = run_federation(fed.runner, clients, template, fed, desc=f"{setup.experiment.name} {name}",
-                                    setup=setup, mean=mean)
-            out.global_params[name] = result.params
-            out.histories[name] = [r.to_dict() for r in result.history]
-            out.models[name] = {c.vehicle: c.conditioned(result.params) for c in clients}
-            if "personalized" in family:
-                # On Flower each node personalizes on its own data and returns θ_personal;
-                # in-process the vehicle client runs Eq. 8 here. Both give the same θ (tested).
-                done = getattr(result, "personalized", None) or {}
-                out.models[family["personalized"]] = {
-                    c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else c.personalize(result.params)
-                    for c in clients}
-    return out
+    out = TrainOutcome(num_examples={v: int(len(t)) for v, (_, t) in arrays.items()})
+    return train_methods(setup, plain_clients(setup, arrays), plain_pool(setup), out)
 
 
 def evaluate(outcome: TrainOutcome, data: ExperimentData) -> tuple[dict, dict]:

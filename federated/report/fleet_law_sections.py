@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import statistics
 
-from federated.report.recorded_sections import _cars, car_score
+from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
 
 LAWS = ("calibrated", "federated_calibrated", "personalized_calibrated")
@@ -20,7 +20,7 @@ def section_fleet_law(results: ExperimentResults) -> str | None:
     fl = metrics.get("fleet_law")
     if not fl:
         return None
-    cars = _cars(metrics)
+    cars = scored_cars(metrics)
     prior = ", ".join(f"{k} = {v:.3g}" for k, v in fl["prior"].items() if k != "k_a")
     omega = fl["omega"]
     out = ["## Fleet prior of the law (federated calibration + personalization)", "",

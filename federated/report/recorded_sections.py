@@ -35,20 +35,21 @@ def car_score(metrics: dict, method: str, car: str, kind: str) -> tuple[float, f
     return sp, gp, sum(e[f"crashes_{kind}"] for e in files.values())
 
 
-def _cars(metrics: dict) -> list[str]:
-    return sorted(metrics["recorded"].get("calibrated", {}))
+def scored_cars(metrics: dict) -> list[str]:
+    """The cars of a recorded experiment's scores (those of its calibrated baseline), sorted."""
+    return sorted(metrics.get("recorded", {}).get("calibrated", {}))
 
 
 def _median(metrics: dict, method: str, kind: str, index: int) -> float:
-    return statistics.median(car_score(metrics, method, c, kind)[index] for c in _cars(metrics))
+    return statistics.median(car_score(metrics, method, c, kind)[index] for c in scored_cars(metrics))
 
 
 def section_recorded_scores(results: ExperimentResults) -> str | None:
     metrics = results.metrics
-    if "recorded" not in metrics or not _cars(metrics):  # no test files: section_rmse says nothing was scored
+    if "recorded" not in metrics or not scored_cars(metrics):  # no test files: section_rmse says nothing was scored
         return None
     methods = ordered_methods(metrics["recorded"])
-    cars = _cars(metrics)
+    cars = scored_cars(metrics)
     out = ["## Recorded cars: open-loop rollouts on the held-out files", "",
            "Each model is rolled out along the recorded leader from the recorded state, its own speed and gap fed "
            "back, against the recorded follower. Headline: 60 s windows, each started from the recorded state "
@@ -117,7 +118,7 @@ def section_residual_scale(results: ExperimentResults) -> str | None:
     if not scales:
         return None
     prior = metrics["settings"].get("prior", {})
-    cars = _cars(metrics) or sorted({c for per_car in scales.values() for c in per_car})  # no test files: every car
+    cars = scored_cars(metrics) or sorted({c for per_car in scales.values() for c in per_car})  # no test files: every car
     out = ["## Residual scale c_r (chosen on training files only)", "",
            f"Prior mean: each car's calibrated law; prediction = law + c_r·(residual GP). Mode "
            f"`{prior.get('residual_scale')}`, grid {prior.get('residual_scales')}: per (method, car), the residual GP "
@@ -136,7 +137,7 @@ def section_residual_scale(results: ExperimentResults) -> str | None:
 def targets(metrics: dict) -> list[tuple[str, bool, str]]:
     """The checks against the calibrated law: (what, holds, the numbers). Headline = 60 s windows; one-file checks when the
     experiment name says ``onefile``."""
-    cars = _cars(metrics)
+    cars = scored_cars(metrics)
     out = []
     for m in [p for p in PERSONALIZED if p in metrics["recorded"]]:
         cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
@@ -173,7 +174,7 @@ def targets(metrics: dict) -> list[tuple[str, bool, str]]:
 
 def section_recorded_targets(results: ExperimentResults) -> str | None:
     metrics = results.metrics
-    if "recorded" not in metrics or not _cars(metrics):
+    if "recorded" not in metrics or not scored_cars(metrics):
         return None
     rows = targets(metrics)
     out = ["## Checks against the calibrated law (60 s windows on the held-out files)", "",

@@ -27,7 +27,7 @@ from sim.atomic import write_atomic
 
 from federated.config import ordered_methods
 from federated.report.learning_curves import vehicle_score
-from federated.report.recorded_sections import car_score
+from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.replay_recorded_sections import per_car_rmse
 from federated.report.results import ExperimentResults
 
@@ -63,16 +63,12 @@ def kind(metrics: dict) -> str:
     return "recorded" if "recorded" in metrics else "fleet" if "fleet" in metrics else "simulated"
 
 
-def _cars(metrics: dict) -> list[str]:
-    return sorted(metrics.get("recorded", {}).get("calibrated", {}))
-
-
 def headline_cells(metrics: dict) -> dict[str, list[float]]:
     """{method: the scores its headline median is taken over} (see the module docstring)."""
     out: dict[str, list[float]] = {}
     k = kind(metrics)
     if k == "recorded":
-        cars = _cars(metrics)
+        cars = scored_cars(metrics)
         for m in ordered_methods(metrics["recorded"]):
             scores = [car_score(metrics, m, c, "windows") for c in cars]
             out[m] = [s[0] for s in scores if s is not None]
@@ -259,7 +255,7 @@ def _per_vehicle_lines(metrics: dict) -> list[str]:
 def _describe(metrics: dict) -> str:
     k = kind(metrics)
     if k == "recorded":
-        cars = _cars(metrics)
+        cars = scored_cars(metrics)
         files = sorted({f for per_c in metrics["recorded"]["calibrated"].values() for f in per_c})
         return (f"Recorded production-ACC cars: {len(cars)} cars, {len(files)} held-out test files; open-loop "
                 "rollouts along the recorded leader, 60 s windows from the recorded state.")
@@ -346,7 +342,7 @@ def readme_table(runs: list[ExperimentResults]) -> str:
             rh = replay_headline(r.replay)
             crashed, n = sum(v[2] for v in rh.values()), sum(v[3] for v in rh.values())
             replay = f"{crashed} / {n}"
-        rows.append([f"`{metrics.get('experiment', r.path.name)}`", kind(metrics), str(len(_vehicles(metrics)) or len(_cars(metrics)))]
+        rows.append([f"`{metrics.get('experiment', r.path.name)}`", kind(metrics), str(len(_vehicles(metrics)) or len(scored_cars(metrics)))]
                     + [fmt(med.get(m)) for m in README_METHODS]
                     + [f"`{best}` {fmt(med[best])}" if best else "—", replay])
     head = ["experiment", "kind", "vehicles"] + [f"`{m}`" for m in README_METHODS] + ["best", "replay: runs with a collision"]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import statistics
 
-from federated.report.recorded_sections import _cars, car_score
+from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
 
 METHOD = "calibrated_setting"
@@ -29,7 +29,7 @@ def section_settings(results: ExperimentResults) -> str | None:
     rec = metrics.get("setting_law")
     if not rec or METHOD not in metrics["recorded"]:
         return None
-    cars = _cars(metrics)
+    cars = scored_cars(metrics)
     fleet = ", ".join(f"{s} λ̄ = {math.exp(v):.3f}" for s, v in rec["fleet_log_scales"].items())
     out = ["## The law per headway setting (`calibrated_setting`)", "",
            "A segment's known condition is its car's ACC headway setting (OpenACC `Distance_setting`; the "
