@@ -18,10 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from federated.federation.inprocess import run_inprocess
 from federated.model.physics_mean import PhysicsMeanGP
 from federated.pipelines.train import train_main
-from test_flower_runs import assert_params_close, flower_calls_recorded, results_at
+from test_flower_runs import assert_params_close, flower_calls_recorded, results_at, rounds_match_inprocess
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCE = REPO / "tests" / "data" / "openacc" / "recorded_smoke.toml"
@@ -69,14 +68,8 @@ def test_recorded_rounds_and_personalization_match_inprocess_on_every_node(train
     _, calls = trained
     for call in calls:
         assert all(isinstance(c.model, PhysicsMeanGP) and c.model.law is not None for c in call["clients"])
-        seen = []
-        reference = run_inprocess(call["clients"], call["initial"], call["strategy"], call["rounds"], progress=False,
-                                  on_round=lambda r, p: seen.append(p))
+        rounds_match_inprocess(call)
         result = call["result"]
-        assert len(result.round_params) == len(seen) == call["rounds"]
-        for ours, theirs in zip(seen, result.round_params):
-            assert_params_close(ours, theirs)
-        assert_params_close(reference.params, result.params)
         assert set(result.personalized) == {c.vehicle for c in call["clients"]}
         for client in call["clients"]:  # the node personalized the residual GP of its own law
             assert_params_close(client.personalize(result.params).get_shared(), result.personalized[client.vehicle])

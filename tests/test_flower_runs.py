@@ -137,17 +137,23 @@ def test_train_on_flower_reproduces_the_inprocess_metrics(trained):
     assert on_flower == inprocess  # every RMSE, θ̂, round record; metrics.json rounds to 6 digits
 
 
+def rounds_match_inprocess(call: dict):
+    """Rerun a recorded Flower call in-process: θ̂ after every round and the result equal; the reference."""
+    seen = []
+    reference = run_inprocess(call["clients"], call["initial"], call["strategy"], call["rounds"], progress=False,
+                              on_round=lambda r, p: seen.append(p))
+    result = call["result"]
+    assert len(result.round_params) == len(seen) == call["rounds"]
+    for ours, theirs in zip(seen, result.round_params):
+        assert_params_close(ours, theirs)
+    assert_params_close(reference.params, result.params)
+    return reference
+
+
 def test_global_params_after_every_round_match_inprocess(trained):
     _, calls = trained
     for call in calls:
-        seen = []
-        reference = run_inprocess(call["clients"], call["initial"], call["strategy"], call["rounds"], progress=False,
-                                  on_round=lambda r, p: seen.append(p))
-        result = call["result"]
-        assert len(result.round_params) == len(seen) == call["rounds"]
-        for ours, theirs in zip(seen, result.round_params):
-            assert_params_close(ours, theirs)
-        assert_params_close(reference.params, result.params)
+        reference, result = rounds_match_inprocess(call), call["result"]
         for a, b in zip(reference.history, result.history):
             assert (a.round, a.replied, a.missing, a.rejected) == (b.round, b.replied, b.missing, b.rejected)
             assert b.global_loss == pytest.approx(a.global_loss, abs=TOL)
