@@ -88,7 +88,7 @@ class Track:
 
 
 def as_track(obj) -> Track:
-    """A Track from a column mapping (``sim.openacc.segment_columns``) or any object with those
+    """A Track from a column mapping (``sim.cleaning.segment_columns``) or any object with those
     attributes: a dataset's ``federated.data.Trajectory``, or a ``sim.engine.Trajectory`` of one
     follower (its (T, 1) columns; :meth:`~sim.engine.Trajectory.follower` picks one of a platoon)."""
     get = obj.__getitem__ if isinstance(obj, Mapping) else lambda k: getattr(obj, k)

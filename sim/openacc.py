@@ -12,8 +12,8 @@ mismatch) a file whose vehicle names cannot be assigned with certainty, a missin
 metadata row, a non-monotonic time, a negative spacing. :func:`pair_segments` cleans one
 file into follower segments by the rules every recorded format shares
 (:func:`sim.cleaning.clean_recording`: glitches masked, short holes interpolated, long
-ones split, short fragments dropped, every count in a :class:`PairReport`).
-:func:`segment_columns` turns a segment into the dataset columns of ``sim.recorder.COLUMNS``. The GNSS E/N are not used (they freeze for
+ones split, short fragments dropped, every count in a :class:`~sim.cleaning.PairReport`).
+:func:`sim.cleaning.segment_columns` turns a segment into the dataset columns of ``sim.recorder.COLUMNS``. The GNSS E/N are not used (they freeze for
 seconds in some files). :func:`import_openacc` is the format's adapter for :mod:`sim.recorded`;
 it gives every car its headway setting (:func:`sim.settings.openacc_settings`: a "mixed" file's
 cars unknown).
@@ -26,15 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.cleaning import (  # noqa: F401 (re-exported: the cleaning of this format)
-    Cleaning,
-    PairReport,
-    RecordedFile,
-    Segment,
-    clean_recording,
-    glitch_mask,
-    segment_columns,
-)
+from sim.cleaning import Cleaning, PairReport, RecordedFile, Segment, clean_recording
 from sim.config import ConfigError, recorded_stem
 from sim.settings import openacc_settings
 from sim.text import read_recorded_text

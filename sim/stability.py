@@ -156,7 +156,7 @@ def class_stability(vehicle_class) -> AnalyticStability:
 # Empirical check: a platoon through the engine
 # ---------------------------------------------------------------------------------------
 
-#: Followers in the empirical platoon (issue 4).
+#: Followers in the empirical platoon.
 PLATOON_SIZE = 8
 #: A last/leader amplitude ratio up to 1 + EMPIRICAL_TOLERANCE counts as not amplifying.
 #: A finite platoon driven at 0.1 s with the leader's acceleration held over each step

@@ -19,8 +19,7 @@ import numpy as np
 import pytest
 
 from federated.model.physics_mean import PhysicsMeanGP
-from federated.pipelines.train import train_main
-from test_flower_runs import assert_params_close, flower_calls_recorded, results_at, rounds_match_inprocess
+from test_flower_runs import assert_params_close, rounds_match_inprocess, train_both_runners
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCE = REPO / "tests" / "data" / "openacc" / "recorded_smoke.toml"
@@ -37,22 +36,13 @@ def trained(tmp_path_factory):
     config = root / "recorded_flower.toml"
     config.write_text(text)
     roots = {runner: root / runner for runner in ("inprocess", "flower")}
-    env = {**os.environ, "DRIVEFED_RESULTS": str(roots["inprocess"])}
-    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(config)], cwd=REPO, env=env,
+    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(config)], cwd=REPO,
+                          env={**os.environ, "DRIVEFED_RESULTS": str(roots["inprocess"])},
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     (roots["flower"] / config.stem).mkdir(parents=True)
     os.symlink(roots["inprocess"] / config.stem / "data", roots["flower"] / config.stem / "data")
-
-    inprocess = subprocess.Popen([sys.executable, "-m", "federated", "train", str(config)], cwd=REPO, env=env,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        with flower_calls_recorded(tmp_path_factory) as calls, results_at(roots["flower"]):
-            assert train_main([config], runner="flower") == 0
-    finally:
-        _, err = inprocess.communicate(timeout=600)
-    assert inprocess.returncode == 0, err[-2000:]
-    return {runner: (r / config.stem / "metrics.json").read_text() for runner, r in roots.items()}, calls
+    return train_both_runners(config, roots, tmp_path_factory)
 
 
 def test_recorded_train_on_flower_reproduces_the_inprocess_metrics(trained):

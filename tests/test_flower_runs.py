@@ -103,29 +103,31 @@ def flower_calls_recorded(tmp_path_factory):
         flower_runner.run_flower = real_run_flower
 
 
+def train_both_runners(config: Path, roots: dict[str, Path], tmp_path_factory) -> tuple[dict, list[dict]]:
+    """``make train`` of ``config`` in-process (a separate process: the Flower run mostly waits on
+    Flower's processes, so the two share the cores) and on Flower in this one, into ``roots[runner]``
+    (each holding ``<exp>/data``): ({runner: metrics.json text}, the recorded Flower calls)."""
+    inprocess = subprocess.Popen([sys.executable, "-m", "federated", "train", str(config)], cwd=REPO,
+                                 env={**os.environ, "DRIVEFED_RESULTS": str(roots["inprocess"])},
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with flower_calls_recorded(tmp_path_factory) as calls, results_at(roots["flower"]):
+            assert train_main([config], runner="flower") == 0
+    finally:
+        _, err = inprocess.communicate(timeout=600)
+    assert inprocess.returncode == 0, err[-2000:]
+    return {runner: (root / config.stem / "metrics.json").read_text() for runner, root in roots.items()}, calls
+
+
 @pytest.fixture(scope="module")
 def trained(smoke_data, tmp_path_factory):
     """The smoke config trained in-process and on Flower; the Flower calls are recorded."""
-    metrics = {}
     roots = {}
     for runner in ("inprocess", "flower"):
         roots[runner] = tmp_path_factory.mktemp(f"train_{runner}")
         (roots[runner] / "smoke").mkdir()
         os.symlink(smoke_data / "smoke" / "data", roots[runner] / "smoke" / "data")
-    # `make train` in-process, as a separate process while this one trains on Flower
-    # (whose run mostly waits on Flower's processes): the two share the 2 cores.
-    inprocess = subprocess.Popen([sys.executable, "-m", "federated", "train", str(SMOKE)], cwd=REPO,
-                                 env={**os.environ, "DRIVEFED_RESULTS": str(roots["inprocess"])},
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        with flower_calls_recorded(tmp_path_factory) as calls, results_at(roots["flower"]):
-            assert train_main([SMOKE], runner="flower") == 0
-    finally:
-        out, err = inprocess.communicate(timeout=600)
-    assert inprocess.returncode == 0, err
-    for runner, root in roots.items():
-        metrics[runner] = (root / "smoke" / "metrics.json").read_text()
-    return metrics, calls
+    return train_both_runners(SMOKE, roots, tmp_path_factory)
 
 
 def test_train_on_flower_reproduces_the_inprocess_metrics(trained):

@@ -16,7 +16,8 @@ import pytest
 
 from sim.__main__ import main
 from sim.config import ConfigError, load_config
-from sim.openacc import Cleaning, OpenACCError, glitch_mask, pair_segments, read_openacc, segment_columns
+from sim.cleaning import Cleaning, glitch_mask, segment_columns
+from sim.openacc import OpenACCError, pair_segments, read_openacc
 
 DATA = Path(__file__).resolve().parent / "data" / "openacc"
 MIXED = DATA / "mixed_dynamic_part7_excerpt.csv.gz"  # missing cells, long gaps

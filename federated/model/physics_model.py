@@ -95,7 +95,7 @@ class PhysicsDriverModel:
         return law_accel(self.coefficients, x, LAW_INPUTS)
 
     def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """Gaussian residual model of the law (issue 10's calibrated baseline), raw units.
+        """Gaussian residual model of the law (the calibrated baseline's predictive), raw units.
 
         y | x ~ N(â(x), s²): mean the law's next-step acceleration (m/s², rows of ``x_raw`` in
         ``features.inputs`` order), s = ``residual_std`` (m/s², fitted on the training files).
