@@ -34,7 +34,7 @@ from sim.atomic import write_atomic
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec
 from federated.model.gp import DTYPE, GPSpec, noise_var, rbf
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 from federated.federation.inprocess import run_round
 from federated.federation.strategy import FedAvg
 from federated.model.batched_training import sgd_steps_batched

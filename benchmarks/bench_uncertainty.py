@@ -93,7 +93,7 @@ def _lockstep_members(count: int = 8, cond: int = 256):
     """``count`` linear-mean GP driver models of the exp3 inputs, conditioned on ``cond`` synthetic points each."""
     import numpy as np
 
-    from federated.model.driver_model import GPDriverModel
+    from federated.model.gp_driver import GPDriverModel
     from federated.model.features import make_feature_spec
     from federated.model.gp import GPSpec
 

@@ -19,12 +19,15 @@ docs/ARCHITECTURE.md.
 """
 from __future__ import annotations
 
-_PUBLIC = {
-    "api": ("training_arrays", "feature_spec", "fit", "federate", "Federation", "rollout", "speed_rmse"),
-    "config": ("FederatedConfig", "load_setup"),
-    "features": ("FeatureSpec", "make_feature_spec"),
-    "driver_model": ("GPDriverModel", "save_model", "load_model", "ModelFileError"),
-    "rollout": ("RolloutResult",),
+import importlib
+
+_PUBLIC = {  # module → its public names
+    "federated.api": ("training_arrays", "feature_spec", "fit", "federate", "Federation", "rollout", "speed_rmse"),
+    "federated.config": ("FederatedConfig", "load_setup"),
+    "federated.model.features": ("FeatureSpec", "make_feature_spec"),
+    "federated.model.gp_driver": ("GPDriverModel",),
+    "federated.model.driver_model": ("DriverModel", "save_model", "load_model", "ModelFileError"),
+    "federated.model.rollout": ("RolloutResult",),
 }
 __all__ = [name for names in _PUBLIC.values() for name in names]
 
@@ -32,19 +35,9 @@ __all__ = [name for names in _PUBLIC.values() for name in names]
 def __getattr__(name: str):
     """A public name of :data:`_PUBLIC`, imported from its module on first use."""
     module = next((m for m, names in _PUBLIC.items() if name in names), None)
-    if module == "api":
-        from federated import api as source
-    elif module == "config":
-        from federated import config as source
-    elif module == "features":
-        from federated.model import features as source
-    elif module == "driver_model":
-        from federated.model import driver_model as source
-    elif module == "rollout":
-        from federated.model import rollout as source
-    else:
+    if module is None:
         raise AttributeError(f"module 'federated' has no attribute {name!r}")
-    value = getattr(source, name)
+    value = getattr(importlib.import_module(module), name)
     globals()[name] = value
     return value
 

@@ -28,7 +28,7 @@ from federated.data import from_simulation
 from federated.federation.builders import client_settings, make_strategy
 from federated.federation.client import VehicleClient
 from federated.federation.inprocess import RoundRecord, run_inprocess
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 from federated.model.features import FeatureSpec, make_feature_spec, stacked_pairs
 from federated.model.gp import GPSpec
 from federated.model import scoring

@@ -265,7 +265,7 @@ class PriorConfig:
     starts of ``sim.calibration.calibrate``); fleet_law: also train ``federated_calibrated``
     and ``personalized_calibrated`` (:mod:`federated.model.fleet_law`); residual_variance:
     the physics-mean GP's predictive variance, "scaled" (c_r²·var r + σ_u²) or "epistemic"
-    (var r + σ_u², whatever c_r; :meth:`federated.model.physics_mean.PhysicsMeanGP.predict_dist`);
+    (var r + σ_u², whatever c_r; :meth:`federated.model.gp_driver.GPDriverModel.predict_dist`);
     setting_law: also train ``calibrated_setting``, the law conditioned on the ACC headway setting
     (:mod:`federated.model.setting_law`). The default "scaled" (and setting_law false) is left out of :meth:`record` (so of model_hash and metrics.json
     ``settings.prior``): a config without the key hashes and writes as before it existed.

@@ -1,6 +1,6 @@
 """Choosing a physics-mean GP's predictive variance (``[model] residual_variance``) on training folds.
 
-The two variances of :meth:`federated.model.physics_mean.PhysicsMeanGP.predict_dist`,
+The two variances of :meth:`federated.model.gp_driver.GPDriverModel.predict_dist`,
 "scaled" (c_r²·var r + σ_u²) and "epistemic" (var r + σ_u²), are scored one step ahead on
 the folds of :func:`federated.model.folds.training_folds` (one held-out training file a
 fold; a car with one file, its halves): per fold the model is conditioned on the other
@@ -28,7 +28,8 @@ import numpy as np
 from federated.config import load_setup
 from federated.data import load_experiment
 from federated.model.driver_model import load_model
-from federated.model.physics_mean import RESIDUAL_VARIANCES, PhysicsMeanGP
+from federated.model.gp_driver import GPDriverModel
+from federated.model.physics_mean import RESIDUAL_VARIANCES
 from federated.model.recalibration import fold_model
 from federated.model.folds import training_folds
 from federated.model.training import single_threaded
@@ -37,7 +38,7 @@ from federated.model.uncertainty import gaussian_scores, one_step
 RULE_METHOD, GUARD_METHOD = "personalized", "local"
 
 
-def fold_scores(model: PhysicsMeanGP, vehicle, modes=RESIDUAL_VARIANCES) -> dict[str, dict]:
+def fold_scores(model: GPDriverModel, vehicle, modes=RESIDUAL_VARIANCES) -> dict[str, dict]:
     """mode → pooled fold one-step scores {"points", "nlpd", "coverage_95", "width_95"} of ``model``."""
     parts: dict[str, list] = {m: [] for m in modes}
     for _, train, held in training_folds(vehicle):
@@ -58,7 +59,7 @@ def variance_table(models: dict, vehicles: dict, modes=RESIDUAL_VARIANCES) -> di
     """{method: {car: {mode: fold scores}}} for every method whose models are all physics-mean GPs."""
     out = {}
     for method, per_car in models.items():
-        if not per_car or not all(isinstance(m, PhysicsMeanGP) for m in per_car.values()):
+        if not per_car or not all(m.kind == "gp_physics" for m in per_car.values()):
             continue
         out[method] = {car: fold_scores(m, vehicles[car], modes) for car, m in sorted(per_car.items())}
     return out
@@ -97,7 +98,7 @@ def format_table(table: dict) -> str:
 
 
 def trained_models(setup, methods=None) -> dict:
-    """{method: {car: PhysicsMeanGP}} from ``results/<exp>/models`` (files checked against the config's model_hash)."""
+    """{method: {car: GPDriverModel with a law prior}} from ``results/<exp>/models`` (files checked against the config's model_hash)."""
     out = {}
     root = setup.out_dir / "models"
     for mdir in sorted(p for p in root.iterdir() if p.is_dir()):
@@ -105,7 +106,7 @@ def trained_models(setup, methods=None) -> dict:
             continue
         got = {p.stem: load_model(p, {"method": mdir.name, "model_hash": setup.model_hash})
                for p in sorted(mdir.glob("*.pt"))}
-        if got and all(isinstance(m, PhysicsMeanGP) for m in got.values()):
+        if got and all(m.kind == "gp_physics" for m in got.values()):
             out[mdir.name] = got
     return out
 

@@ -15,10 +15,10 @@ from federated.federation.inprocess import run_inprocess
 from federated.federation.strategy import FedAvg
 from federated.model import batched_training
 from federated.model.batched_training import evaluation_losses, sgd_steps_batched
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 from federated.model.features import make_feature_spec
 from federated.model.gp import GPSpec, scaled_nll
-from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.physics_mean import LawMean
 from federated.model.physics_model import LAW_INPUTS
 from federated.model.training import SGDSettings, evaluation_loss, minibatch_indices, minibatch_schedule, sgd_steps
 from tests.numerics import assert_close
@@ -80,7 +80,7 @@ def test_mixed_models_are_grouped_and_each_trained_as_alone():
     paper = make_feature_spec("paper")
     law_fs = make_feature_spec("dynamic", LAW_INPUTS)
     models = [GPDriverModel(GPSpec(FS.dim, "zero"), FS), GPDriverModel(GPSpec(1, "linear"), paper),
-              GPDriverModel(GPSpec(FS.dim, "linear"), FS), PhysicsMeanGP(GPSpec(law_fs.dim, "linear"), law_fs, LAW, 0.1),
+              GPDriverModel(GPSpec(FS.dim, "linear"), FS), GPDriverModel(GPSpec(law_fs.dim, "linear"), law_fs, law_prior=LawMean(law_fs, LAW, 0.1)),
               _Autograd(GPSpec(FS.dim, "zero"), FS)]
     data = [_data(80, 0), _data(50, 1, dim=1), _data(300, 2), _data(120, 3, dim=law_fs.dim), _data(90, 4)]
     alone = copy.deepcopy(models)

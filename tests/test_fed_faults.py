@@ -10,7 +10,7 @@ import pytest
 from federated.federation.client import ClientSettings, Reply, VehicleClient
 from federated.model.features import make_feature_spec
 from federated.model.gp import GPSpec
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 from federated.federation.inprocess import DroppedOut, run_inprocess
 from federated.federation.strategy import FedAvg, FederationError, check_reply
 from federated.model.training import SGDSettings

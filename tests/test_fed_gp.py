@@ -10,7 +10,8 @@ from scipy.stats import multivariate_normal
 
 from federated.model.features import make_feature_spec
 from federated.model.gp import GPSpec, conditioning_indices, scaled_nll
-from federated.model.driver_model import GPDriverModel, load_model, save_model
+from federated.model.driver_model import load_model, save_model
+from federated.model.gp_driver import GPDriverModel
 from federated.model.training import SGDSettings, sgd_steps
 
 

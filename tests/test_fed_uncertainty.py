@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from federated.data import Trajectory, VehicleData
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 from federated.model.features import make_feature_spec
 from federated.model.gp import JITTER, GPPredictor, GPSpec
 from federated.model.residual_gaussian import ResidualGaussian

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from federated.model.physics_mean import PhysicsMeanGP
 from test_flower_runs import assert_params_close, rounds_match_inprocess, train_both_runners
 
 REPO = Path(__file__).resolve().parents[1]
@@ -57,7 +56,7 @@ def test_recorded_train_on_flower_reproduces_the_inprocess_metrics(trained):
 def test_recorded_rounds_and_personalization_match_inprocess_on_every_node(trained):
     _, calls = trained
     for call in calls:
-        assert all(isinstance(c.model, PhysicsMeanGP) and c.model.law is not None for c in call["clients"])
+        assert all(c.model.kind == "gp_physics" and c.model.law is not None for c in call["clients"])
         rounds_match_inprocess(call)
         result = call["result"]
         assert set(result.personalized) == {c.vehicle for c in call["clients"]}

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 from federated.model.features import training_pairs
 from federated.model.gp import GPPredictor, GPSpec, GPStack
 from federated.model.lockstep import Lockstep

@@ -86,7 +86,7 @@ def test_score_recorded_and_the_report_section_show_the_far_file(tmp_path):
 
 
 def test_a_method_reading_other_features_gets_no_split():
-    from federated.model.driver_model import GPDriverModel
+    from federated.model.gp_driver import GPDriverModel
     from federated.model.features import make_feature_spec
     from federated.model.gp import GPSpec
 

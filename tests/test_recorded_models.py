@@ -13,10 +13,11 @@ from sim.controllers import LinearACC
 from sim.engine import Follower, simulate
 
 from federated.data import DataError, Trajectory, VehicleData, load_experiment
-from federated.model.driver_model import FORMAT, load_model, save_model
+from federated.model.driver_model import FORMAT, ModelFileError, load_model, save_model
 from federated.model.features import make_feature_spec, training_pairs
 from federated.model.gp import GPSpec
-from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.gp_driver import GPDriverModel
+from federated.model.physics_mean import LawMean
 from federated.model.physics_model import LAW_INPUTS, PhysicsDriverModel
 from federated.model.recorded_scoring import batched_rollout, score_file
 from federated.model import residual_scale
@@ -73,7 +74,7 @@ def test_load_model_refuses_an_unknown_kind(tmp_path):
 
 # ------------------------------------------------------------------ physics-mean GP
 def _physics(vc, mean="zero", scale=1.0):
-    return PhysicsMeanGP(GPSpec(FEATURES.dim, mean, 128), FEATURES, vc, DT, scale)
+    return GPDriverModel(GPSpec(FEATURES.dim, mean, 128), FEATURES, law_prior=LawMean(FEATURES, vc, DT), residual_scale=scale)
 
 
 @pytest.mark.parametrize("vc", [LAGGED, NOLAG])
@@ -109,9 +110,39 @@ def test_physics_mean_scales_the_residual_and_round_trips(tmp_path):
     assert set(_physics(LAGGED, "linear").get_shared()) == {"log_sigma_o", "log_lengthscale", "log_sigma_eps", "mean_weights"}
 
 
+def _tampered(tmp_path, model, edit) -> pytest.ExceptionInfo:
+    """Save ``model``, apply ``edit`` to its payload, and return load_model's ModelFileError."""
+    import torch
+    save_model(model, tmp_path / "m.pt", about={"vehicle": "CAR_A"})
+    payload = torch.load(tmp_path / "m.pt", weights_only=True)
+    edit(payload)
+    torch.save(payload, tmp_path / "m.pt")
+    with pytest.raises(ModelFileError) as err:
+        load_model(tmp_path / "m.pt")
+    assert str(tmp_path / "m.pt") in str(err.value)
+    return err
+
+
+def test_load_model_checks_every_kind(tmp_path):
+    """A law-prior GP's parameters and conditioning set, and a law's coefficients, are checked like the GP's."""
+    import torch
+    traj = drive(LAGGED, wave())
+    x, y = training_pairs(FEATURES, traj, DT)
+    gp = _physics(LAGGED)
+    gp.condition(FEATURES.standardize_x(x), FEATURES.standardize_y(y))
+    err = _tampered(tmp_path, gp, lambda p: p["state_dict"]["log_sigma_eps"].fill_(1e6))
+    assert "log_sigma_eps" in str(err.value) and "out of range" in str(err.value)
+    err = _tampered(tmp_path, gp, lambda p: p["state_dict"]["cond_r"].fill_(float("nan")))
+    assert "non-finite" in str(err.value)
+    err = _tampered(tmp_path, gp, lambda p: p["state_dict"].__setitem__("cond_r", torch.zeros(3, dtype=torch.float64)))
+    assert "shapes" in str(err.value)
+    err = _tampered(tmp_path, PhysicsDriverModel(LAGGED, DT, 0.05), lambda p: p["class"].__setitem__("tau", float("nan")))
+    assert "non-finite" in str(err.value)
+
+
 def test_physics_mean_needs_the_law_inputs():
     with pytest.raises(ValueError, match="needs input 'accel'"):
-        PhysicsMeanGP(GPSpec(4, "zero", 16), make_feature_spec("dynamic"), LAGGED, DT)
+        LawMean(make_feature_spec("dynamic"), LAGGED, DT)
 
 
 def test_residual_scale_choice_reads_training_files_only_and_refuses_crashes():

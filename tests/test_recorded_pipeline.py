@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 from federated.model.driver_model import load_model
-from federated.model.physics_mean import PhysicsMeanGP
 from federated.model.physics_model import PhysicsDriverModel
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,7 +45,7 @@ def test_recorded_experiment_end_to_end(tmp_path):
     assert isinstance(cal, PhysicsDriverModel)
     assert abs(cal.vehicle_class.K[0] / metrics["calibrated"]["TESLA_MODELS"]["K"][0] - 1) < 1e-5
     pers = load_model(out / "models" / "personalized" / "TESLA_MODELS.pt")
-    assert isinstance(pers, PhysicsMeanGP) and pers.residual_scale == metrics["residual_scale"]["personalized"]["TESLA_MODELS"]
+    assert pers.kind == "gp_physics" and pers.residual_scale == metrics["residual_scale"]["personalized"]["TESLA_MODELS"]
     report = (out / "report.md").read_text()
     for title in ("## Recorded cars", "## Checks against the calibrated law", "## Calibrated Eq. 1-2 per car", "## Residual scale"):
         assert title in report

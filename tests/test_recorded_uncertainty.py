@@ -11,7 +11,8 @@ from sim.config import VehicleClass
 from federated.data import ExperimentData, Trajectory, VehicleData
 from federated.model.features import make_feature_spec, training_pairs
 from federated.model.gp import JITTER, GPSpec, initial_params
-from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.gp_driver import GPDriverModel
+from federated.model.physics_mean import LawMean
 from federated.model.physics_model import LAW_INPUTS, PhysicsDriverModel, one_step_residual
 from federated.model.sampled_rollout import sampled_rollouts, sampled_track_rollouts
 from federated.model.uncertainty import coverage, nlpd, score_recorded
@@ -38,19 +39,19 @@ def trajectory(seed: int, rows: int = 400, scenario: str = "file", segment: int 
     return Trajectory("car", scenario, DT, np.arange(rows) * DT, vl, al, v, a, gap, segment)
 
 
-def physics_gp(scale: float, train: list[Trajectory]) -> PhysicsMeanGP:
+def physics_gp(scale: float, train: list[Trajectory]) -> GPDriverModel:
     features = make_feature_spec("dynamic", LAW_INPUTS)
     spec = GPSpec(features.dim, "zero", 128)
     params = initial_params(spec)
     params["log_sigma_eps"] = np.array([np.log(0.02)])
-    model = PhysicsMeanGP(spec, features, LAW, DT, scale, params)
+    model = GPDriverModel(spec, features, params, law_prior=LawMean(features, LAW, DT), residual_scale=scale)
     pairs = [training_pairs(features, t, DT) for t in train]
     x, y = np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
     model.condition(features.standardize_x(x), features.standardize_y(y))
     return model
 
 
-def dense(model: PhysicsMeanGP, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def dense(model: GPDriverModel, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Residual GP posterior (mean, latent variance) by a dense solve, and σ_ε² + jitter (standardised)."""
     p = model.get_shared()
     so2, ell, se2 = np.exp(2 * p["log_sigma_o"][0]), np.exp(p["log_lengthscale"]), np.exp(2 * p["log_sigma_eps"][0]) + JITTER
@@ -59,7 +60,7 @@ def dense(model: PhysicsMeanGP, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
         d = (a[:, None, :] - b[None, :, :]) / ell
         return so2 * np.exp(-0.5 * (d ** 2).sum(-1))
 
-    Z, r = model.cond_z, model.cond_r
+    Z, r = model.cond_z, model.cond_t
     K = k(Z, Z) + se2 * np.eye(len(Z))
     ks = k(z, Z)
     mean = ks @ np.linalg.solve(K, r)
@@ -94,7 +95,7 @@ def test_physics_mean_predict_dist_against_dense_solve(scale):
     z = f.standardize_x(x)
     r_mean, r_var, se2 = dense(model, z)
     rc_mean, _, _ = dense(model, model.cond_z)
-    left = float(np.mean((model.cond_r - scale * rc_mean) ** 2))
+    left = float(np.mean((model.cond_t - scale * rc_mean) ** 2))
     noise = max(se2, left)
     mean, var = model.predict_dist(x)
     np.testing.assert_allclose(mean, f.unstandardize_y(model.law_mean(z) + scale * r_mean), atol=1e-8)
@@ -103,7 +104,7 @@ def test_physics_mean_predict_dist_against_dense_solve(scale):
                                rtol=1e-6, atol=1e-10)
     np.testing.assert_allclose(mean, model.predict(x), atol=1e-10)  # the replay's mean is the same
     if scale == 0.0:  # the law alone: its training residual left in full (the calibrated baseline's variance)
-        assert noise == pytest.approx(float(np.mean(model.cond_r ** 2)))
+        assert noise == pytest.approx(float(np.mean(model.cond_t ** 2)))
     if scale < 1.0:  # the unexplained residual is larger than the GP's noise here
         assert noise > 2.0 * se2
 

@@ -15,21 +15,21 @@ from federated.config import load_setup
 from federated.data import VehicleData
 from studies import variance_folds
 from federated.model.features import training_pairs
-from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.gp_driver import GPDriverModel
 from tests.test_recorded_uncertainty import DT, dense, physics_gp, trajectory
 
 SMOKE = Path(__file__).parent / "data" / "openacc" / "recorded_smoke.toml"
 
 
-def _far(model: PhysicsMeanGP, x: np.ndarray) -> np.ndarray:
+def _far(model: GPDriverModel, x: np.ndarray) -> np.ndarray:
     """Raw inputs shifted far outside the conditioning set (every input + 50 of its scales)."""
     return x + 50.0 * np.asarray(model.features.scales)
 
 
-def _sigma_u2(model: PhysicsMeanGP, se2: float) -> float:
+def _sigma_u2(model: GPDriverModel, se2: float) -> float:
     """σ_u² recomputed from the dense posterior: max(σ_ε² + jitter, mean (r_j − c_r·r̄(z_j))²)."""
     r_bar = dense(model, model.cond_z)[0]
-    return max(se2, float(np.mean((model.cond_r - model.residual_scale * r_bar) ** 2)))
+    return max(se2, float(np.mean((model.cond_t - model.residual_scale * r_bar) ** 2)))
 
 
 @pytest.mark.parametrize("scale", [0.0, 0.4, 1.0])
@@ -89,7 +89,7 @@ def test_epistemic_latent_part_does_not_depend_on_the_scale():
 def test_mode_survives_copies_and_files_and_is_validated():
     gp = physics_gp(0.0, [trajectory(1)]).with_residual_variance("epistemic")
     assert gp.with_law(gp.law, 0.5).residual_variance == "epistemic"
-    back = PhysicsMeanGP.from_payload(gp.to_payload())
+    back = GPDriverModel.from_payload(gp.to_payload())
     assert back.residual_variance == "epistemic"
     x, _ = training_pairs(gp.features, trajectory(3), DT)
     np.testing.assert_array_equal(back.predict_dist(x)[1], gp.predict_dist(x)[1])

@@ -11,7 +11,7 @@ from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec, training_pairs
 from federated.model.gp import GPSpec
 from federated.replay.learned_controller import LearnedController
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 from federated.model.training import SGDSettings
 from sim.config import VehicleClass
 from sim.controllers import FollowerState, LinearACC

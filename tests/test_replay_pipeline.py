@@ -14,7 +14,8 @@ from federated.config import load_setup
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec, training_pairs
 from federated.model.gp import GPSpec
-from federated.model.driver_model import GPDriverModel, save_model
+from federated.model.driver_model import save_model
+from federated.model.gp_driver import GPDriverModel
 from federated.replay.safety import max_abs_jerk, min_time_to_collision
 from federated.report.replay_sections import section_replay, section_stability
 from federated.report.results import ExperimentResults

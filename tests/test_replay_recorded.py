@@ -24,7 +24,8 @@ from federated.__main__ import main as federated_cli
 from federated.config import load_setup
 from federated.data import read_trajectory
 from federated.model import driver_model
-from federated.model.driver_model import GPDriverModel, save_model
+from federated.model.driver_model import save_model
+from federated.model.gp_driver import GPDriverModel
 from federated.model.features import make_feature_spec
 from federated.model.gp import GPSpec
 from federated.replay.recorded import Segment, replay_file

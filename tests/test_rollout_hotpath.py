@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from federated.data import Trajectory
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 from federated.model.features import inputs_from_state, make_feature_spec
 from federated.model.gp import GPPredictor, GPSpec
 from federated.model.sampled_rollout import ar1_noise, sampled_track_rollouts, step_inputs

@@ -14,10 +14,10 @@ from federated.data import VehicleData, load_experiment
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.federation.privacy import DPFedAvg, Mechanism
 from federated.federation.strategy import FedAvg
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 from federated.model.features import FeatureSpec, stacked_pairs
 from federated.model.gp import GPSpec
-from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.physics_mean import LawMean
 from federated.model.physics_model import PhysicsDriverModel, calibrate_model
 from federated.model.training import SGDSettings
 
@@ -50,11 +50,11 @@ def calibrate_vehicle(setup: TrainSetup, vehicle: str, data: VehicleData, step_l
                            lag=prior.calibration_lag, starts=prior.calibration_starts, seed=setup.experiment.seed)
 
 
-def physics_template(setup: TrainSetup, mean: str, law: PhysicsDriverModel | None, step_length: float) -> PhysicsMeanGP:
+def physics_template(setup: TrainSetup, mean: str, law: PhysicsDriverModel | None, step_length: float) -> GPDriverModel:
     """A car's GP on the residual of its own law (``law`` None: no law, a plain GP in that class); the
     shared record is the residual GP's, the same layout for every car."""
-    return PhysicsMeanGP(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features,
-                         None if law is None else law.vehicle_class, step_length)
+    return GPDriverModel(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features,
+                         law_prior=LawMean(setup.features, None if law is None else law.vehicle_class, step_length))
 
 
 def make_strategy(template: GPDriverModel, fed: FederatedConfig, fleet_size: int | None = None) -> FedAvg:

@@ -17,7 +17,7 @@ from federated.config import FederatedConfig, TrainSetup
 from federated.federation.builders import make_strategy
 from federated.federation.client import VehicleClient
 from federated.federation.inprocess import FederationResult, run_inprocess
-from federated.model.driver_model import GPDriverModel
+from federated.model.gp_driver import GPDriverModel
 
 
 def _inprocess():

@@ -1,9 +1,14 @@
-"""Driver models behind one interface, and their files.
+"""The driver-model protocol, and the files of every kind.
 
-A driver model holds its shared parameters (a ``dict[str, np.ndarray]``, float64, the
-record that federation trains, sends and averages), the feature spec it reads, and a
-conditioning set for prediction. Interface (what the client, the strategy, evaluation and
-replay rely on; another model kind joins by providing the same methods):
+A driver model is a Gaussian predictor of the next step over the feature spec it reads
+(:class:`DriverModel`, the way :mod:`sim.controllers` defines a controller). The kinds: the
+GP (:class:`~federated.model.gp_driver.GPDriverModel`, its prior mean zero, linear or a
+car's calibrated law), the calibrated Eq. 1-2 law
+(:class:`~federated.model.physics_model.PhysicsDriverModel`) and the law per headway setting
+(:class:`~federated.model.setting_law.SettingLawModel`). A trainable model (the GP) also
+holds its shared parameters (a ``dict[str, np.ndarray]``, float64, the record that
+federation trains, sends and averages) and a conditioning set for prediction; what the
+client, the strategy, evaluation and replay rely on of it:
 
 - ``get_shared() -> dict[str, np.ndarray]`` (copies), ``set_shared(params)``
 - ``loss(params: dict[str, torch.Tensor], z, t) -> torch scalar``: the training loss
@@ -27,23 +32,24 @@ everything else is plain str/int/float/list, so :func:`load_model` reads it with
 ``torch.load(path, weights_only=True)``. :func:`load_model` refuses (:class:`ModelFileError`,
 naming the file) a damaged file, another format, an ``about`` that differs from what the
 caller expects, and parameters or conditioning data that are non-finite or outside the
-model's :meth:`GPDriverModel.param_bounds`.
+model's ``param_bounds``; a law whose coefficients are non-finite.
 """
 from __future__ import annotations
 
 import io
 import zipfile
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from sim.atomic import write_atomic
 
-from federated.model.features import FeatureSpec, inputs_from_state
-from federated.model.gp import DTYPE, GPPredictor, GPSpec, conditioning_indices, initial_params, param_bounds, scaled_nll, train_box
-from federated.model.params import as_record, params_problem
-from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.features import FeatureSpec
+from federated.model.gp import initial_params
+from federated.model.gp_driver import GPDriverModel
+from federated.model.params import params_problem
 from federated.model.physics_model import PhysicsDriverModel
 from federated.model.setting_law import SettingLawModel
 
@@ -55,119 +61,26 @@ class ModelFileError(ValueError):
     """A model file is damaged, of another format or experiment, or holds bad parameters; names the file."""
 
 
-class GPDriverModel:
-    """The paper's GP driver model (:mod:`federated.model.gp`) with a zero or linear prior mean."""
+@runtime_checkable
+class DriverModel(Protocol):
+    """What every driver model provides: a Gaussian predictor of the next step, a controller, a file."""
 
-    kind = "gp"
-
-    def __init__(self, spec: GPSpec, features: FeatureSpec, params: dict[str, np.ndarray] | None = None):
-        if spec.input_dim != features.dim:
-            raise ValueError(f"GP input_dim {spec.input_dim} != number of features {features.dim}")
-        self.spec = spec
-        self.features = features
-        self._params = {k: np.array(v, dtype=np.float64) for k, v in (params or initial_params(spec)).items()}
-        self.cond_z: np.ndarray | None = None
-        self.cond_t: np.ndarray | None = None
-        self._predictor: GPPredictor | None = None
-        self.about: dict = {}  # what the file it was loaded from belongs to (ABOUT_KEYS)
-
-    # -- shared parameters -------------------------------------------------------------
-    def get_shared(self) -> dict[str, np.ndarray]:
-        return {k: v.copy() for k, v in self._params.items()}
-
-    def set_shared(self, params: dict[str, np.ndarray]) -> None:
-        self._params = as_record(params, initial_params(self.spec))
-        self._predictor = None
-
-    def param_bounds(self) -> dict[str, tuple[float, float]]:
-        return param_bounds(self.spec)
-
-    def train_box(self) -> dict[str, tuple[float, float]]:
-        return train_box(self.spec)
-
-    def nll_targets(self, z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """The targets the GP's scaled NLL reads: t itself (the batched trainer's protocol)."""
-        return t
-
-    def loss(self, params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return scaled_nll(params, z, self.nll_targets(z, t))
-
-    # -- prediction ----------------------------------------------------------------------
-    def condition(self, z: np.ndarray, t: np.ndarray) -> None:
-        """Condition predictions on (a capped, deterministic subset of) standardised data."""
-        idx = conditioning_indices(len(t), self.spec.cond_cap)
-        self.cond_z = np.array(np.asarray(z, dtype=np.float64)[idx], copy=True)
-        self.cond_t = np.array(np.asarray(t, dtype=np.float64)[idx], copy=True)
-        self._predictor = None
-
-    def predictor(self) -> GPPredictor:
-        if self.cond_z is None or self.cond_t is None:
-            raise RuntimeError("model has no conditioning data: call condition(z, t) first")
-        if self._predictor is None:
-            self._predictor = GPPredictor(self._params, self.cond_z, self.cond_t)
-        return self._predictor
-
-    def predict_standardized(self, z: np.ndarray) -> np.ndarray:
-        return self.predictor()(z)
-
-    def predict(self, x_raw: np.ndarray) -> np.ndarray:
-        """Posterior mean in physical units for raw inputs ``(n, dim)``."""
-        z = self.features.standardize_x(np.atleast_2d(x_raw))
-        return self.features.unstandardize_y(self.predictor()(z))
+    kind: str
+    features: FeatureSpec
 
     def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """Predictive mean (target units) and variance (units², of y if ``noise`` else of f) for raw inputs."""
-        z, gp = self.dist_inputs(x_raw)
-        return self.dist_from_gp(z, gp.mean_and_variance(z, noise=False), noise)
-
-    def dist_inputs(self, x_raw: np.ndarray) -> tuple[np.ndarray, GPPredictor]:
-        """(z standardised (n, dim), the GP predictor) that :meth:`predict_dist` evaluates."""
-        return self.features.standardize_x(np.atleast_2d(x_raw)), self.predictor()
-
-    def dist_from_gp(self, z: np.ndarray, gp: tuple[np.ndarray, np.ndarray], noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`predict_dist` from ``gp`` = the predictor's (posterior mean, latent variance) at z."""
-        mean, latent = gp
-        var = latent + self.predictor().noise_var if noise else latent
-        return self.features.unstandardize_y(mean), var * self.features.target_scale**2
+        """(mean, variance) of the target in physical units for raw inputs (n, dim)."""
 
     def accel_command(self, **state: np.ndarray) -> np.ndarray:
-        """Acceleration (m/s²) over the next step from follower-state arrays (dynamic presets)."""
-        if not self.features.dynamic:
-            raise ValueError(f"preset {self.features.preset!r} does not predict acceleration")
-        return self.predict(inputs_from_state(self.features, **state))
+        """Acceleration (m/s²) over the next step from follower-state arrays."""
 
-    # -- files ---------------------------------------------------------------------------
-    def to_payload(self, about: dict | None = None) -> dict:
-        """The file's content; ``about`` (str values of :data:`ABOUT_KEYS`) says what it belongs to."""
-        state = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in self._params.items()}
-        if self.cond_z is not None and self.cond_t is not None:
-            state["cond_z"] = torch.as_tensor(self.cond_z, dtype=DTYPE)
-            state["cond_t"] = torch.as_tensor(self.cond_t, dtype=DTYPE)
-        return {
-            "format": FORMAT,
-            "kind": self.kind,
-            "spec": {"input_dim": self.spec.input_dim, "mean": self.spec.mean, "cond_cap": self.spec.cond_cap},
-            "features": self.features.to_dict(),
-            "about": dict(about or {}),
-            "state_dict": state,
-        }
-
-    @classmethod
-    def from_payload(cls, payload: dict) -> "GPDriverModel":
-        spec = GPSpec(**payload["spec"])
-        features = FeatureSpec.from_dict(payload["features"])
-        state = dict(payload["state_dict"])
-        cond_z, cond_t = state.pop("cond_z", None), state.pop("cond_t", None)
-        model = cls(spec, features)
-        model.set_shared({k: v.numpy() for k, v in state.items()})
-        if cond_z is not None and cond_t is not None:
-            model.cond_z, model.cond_t = cond_z.numpy().copy(), cond_t.numpy().copy()
-        return model
+    def to_payload(self) -> dict:
+        """The file's content (plain values and float64 tensors) but ``format`` and ``about``."""
 
 
 #: Every model kind a file may hold: the GP, the calibrated Eq. 1-2 law (``linear_acc``), the
 #: GP on the residual of that law (``gp_physics``), the law per headway setting (``linear_acc_setting``).
-MODEL_KINDS = {"gp": GPDriverModel, PhysicsDriverModel.kind: PhysicsDriverModel, PhysicsMeanGP.kind: PhysicsMeanGP,
+MODEL_KINDS = {"gp": GPDriverModel, "gp_physics": GPDriverModel, PhysicsDriverModel.kind: PhysicsDriverModel,
                SettingLawModel.kind: SettingLawModel}
 
 
@@ -201,7 +114,7 @@ def _read_payload(path: Path) -> dict:
     return payload
 
 
-def load_model(path: Path, expect: dict | None = None) -> GPDriverModel:
+def load_model(path: Path, expect: dict | None = None) -> DriverModel:
     """Rebuild a driver model from a file written by :func:`save_model` (``weights_only=True``).
 
     ``expect``: values the file's ``about`` must have (e.g. experiment, vehicle, method,
@@ -224,16 +137,28 @@ def load_model(path: Path, expect: dict | None = None) -> GPDriverModel:
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ModelFileError(f"{path}: malformed model file ({type(exc).__name__}: {exc})") from None
     model.about = dict(about)
-    if kind != "gp":  # the physics kinds carry a fixed law (and, gp_physics, a residual GP checked by its loss)
-        return model
-    problem = params_problem(model.get_shared(), initial_params(model.spec), model.param_bounds())
+    problem = model_problem(model)
     if problem is not None:
         raise ModelFileError(f"{path}: {problem}")
+    return model
+
+
+def model_problem(model: DriverModel) -> str | None:
+    """Why a loaded model is not usable, or None: a GP's parameters (finite, inside its
+    ``param_bounds``) and conditioning set (shapes, finite); a law's coefficients (finite)."""
+    if not hasattr(model, "get_shared"):  # a law: its coefficients
+        coefficients = getattr(model, "coefficients", {})
+        bad = sorted(k for k, v in coefficients.items() if not np.isfinite(v))
+        if bad or not np.isfinite(getattr(model, "residual_std", 0.0)):
+            return f"the calibrated law has non-finite values ({', '.join(bad) or 'residual_std'})"
+        return None
+    problem = params_problem(model.get_shared(), initial_params(model.spec), model.param_bounds())
+    if problem is not None:
+        return problem
     if model.cond_z is not None:
         n, dim = len(model.cond_t), model.spec.input_dim
         if model.cond_z.shape != (n, dim) or model.cond_t.shape != (n,):
-            raise ModelFileError(f"{path}: cond_z/cond_t have shapes {model.cond_z.shape}/{model.cond_t.shape}, "
-                                 f"expected (n, {dim})/(n,)")
+            return f"cond_z/cond_t have shapes {model.cond_z.shape}/{model.cond_t.shape}, expected (n, {dim})/(n,)"
         if not (np.all(np.isfinite(model.cond_z)) and np.all(np.isfinite(model.cond_t))):
-            raise ModelFileError(f"{path}: cond_z/cond_t (conditioning data) have non-finite values (NaN/inf)")
-    return model
+            return "cond_z/cond_t (conditioning data) have non-finite values (NaN/inf)"
+    return None

@@ -8,8 +8,7 @@ shape run as one :class:`~federated.model.gp.GPStack` (one batched kernel, trian
 and variance reduction instead of one per member). A member is any Gaussian predictor
 (``features``, ``predict_dist``); one that also splits its predictive into
 ``dist_inputs(x) -> (z, GPPredictor | None)`` and ``dist_from_gp(z, (mean, latent var) |
-None, noise)`` (:class:`~federated.model.driver_model.GPDriverModel`,
-:class:`~federated.model.physics_mean.PhysicsMeanGP`) joins a stack; any other (a
+None, noise)`` (:class:`~federated.model.gp_driver.GPDriverModel`, whatever its prior mean) joins a stack; any other (a
 calibrated law, a :class:`~federated.model.residual_gaussian.ResidualGaussian`) is called
 on its block alone. Each member's (mean, variance) is bit-identical to its own
 ``predict_dist`` of its block (tests/test_lockstep.py).

@@ -11,7 +11,7 @@ from the car's **training files only**:
    fold; a car with one file, its first vs second halves), the folds the residual scale
    already uses.
 2. Per fold the model is refitted *as far as it is fitted per car without θ*
-   (:func:`fold_model`): a physics-mean GP (:class:`~federated.model.physics_mean.PhysicsMeanGP`)
+   (:func:`fold_model`): a physics-mean GP (:class:`~federated.model.gp_driver.GPDriverModel` with a law prior mean)
    or plain GP is conditioned on the other folds' pairs (its σ_u² follows from that
    conditioning set), a ``linear_acc`` law (:class:`~federated.model.physics_model.PhysicsDriverModel`)
    takes residual_std = the std of its one-step residual on the other folds, a
@@ -91,8 +91,8 @@ def fold_model(model, train):
         return out
     if isinstance(model, ResidualGaussian):
         return ResidualGaussian(model.features, model.mean_fn, *_arrays(model, train))
-    if hasattr(model, "condition"):  # PhysicsMeanGP (copy keeps its law and c_r) or GPDriverModel
-        out = model.with_law(model.law) if hasattr(model, "with_law") else copy.deepcopy(model)
+    if hasattr(model, "condition"):  # a GP (a copy keeps its law prior and c_r)
+        out = copy.deepcopy(model)
         x, y = _arrays(model, train)
         out.condition(model.features.standardize_x(x), model.features.standardize_y(y))
         return out

@@ -6,7 +6,7 @@
    saved as ``models/calibrated/<car>.pt`` (kind ``linear_acc``).
 2. The GP methods of ``[model].methods`` with ``[model] prior = "calibrated"``: every car's
    model is a GP on the residual of its own calibrated law
-   (:class:`federated.model.physics_mean.PhysicsMeanGP`; zero residual mean for ``local``,
+   (:class:`federated.model.gp_driver.GPDriverModel` with a law prior mean; zero residual mean for ``local``,
    ``pooled``, ``federated``, ``personalized``, the shared linear residual mean for the
    ``_mean`` family). The federation shares only the residual GP's record (log σ_o, log l,
    log σ_ε, + mean_weights); the laws never leave the car. ``pooled`` trains one residual GP
@@ -44,7 +44,8 @@ from federated.data import ExperimentData
 from federated.federation.builders import calibrate_vehicle, client_settings, physics_template, vehicle_arrays
 from federated.federation.client import VehicleClient
 from federated.model.gp import GPSpec
-from federated.model.physics_mean import PhysicsMeanGP
+from federated.model.gp_driver import GPDriverModel
+from federated.model.physics_mean import LawMean
 from federated.model.physics_model import PhysicsDriverModel
 from federated.model.recorded_scoring import score_files, window_scores
 from federated.model import fleet_law, recalibration, residual_scale, setting_law
@@ -97,7 +98,8 @@ def residual_pool(setup: TrainSetup, dt: float) -> Pool:
     def pool(mean: str, clients: list[VehicleClient]) -> dict:
         z = np.concatenate([c.z for c in clients])
         r = np.concatenate([c.t - c.model.law_mean(c.z) for c in clients])
-        blank = PhysicsMeanGP(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features, None, dt)
+        blank = GPDriverModel(GPSpec(setup.features.dim, mean, setup.model.cond_cap), setup.features,
+                              law_prior=LawMean(setup.features, None, dt))
         pooled = VehicleClient("pooled", blank, z, r, settings).train_local(setup.fed.rounds)
         return {c.vehicle: pooled.with_law(c.model.law) for c in clients}
     return pool
@@ -122,7 +124,7 @@ def choose_scales(setup: TrainSetup, data: ExperimentData, models: dict) -> tupl
     prior = setup.prior
     chosen, tables = {}, {}
     for method, per_car in models.items():
-        if not all(isinstance(m, PhysicsMeanGP) for m in per_car.values()):
+        if not all(m.kind == "gp_physics" for m in per_car.values()):
             continue
         if isinstance(prior.residual_scale, str):
             tab = {car: residual_scale.scale_table(m, data.vehicles[car], data.step_length, prior.residual_scales)
@@ -243,7 +245,7 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     scales, tables = choose_scales(setup, data, outcome.models) if use else ({}, {})
     for per_car in outcome.models.values():  # [model] residual_variance: the GP methods' predictive variance
         for m in per_car.values():
-            if isinstance(m, PhysicsMeanGP):
+            if m.kind == "gp_physics":
                 m.residual_variance = setup.prior.residual_variance
     outcome.rmse, recorded, traces = evaluate_recorded(outcome.models, data)
     outcome.prior_settings = rounded({**setup.prior.record(), "window": WINDOW,

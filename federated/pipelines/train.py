@@ -38,7 +38,8 @@ from federated.config import TrainSetup, check_fleet, load_setup
 from federated.data import DataError, ExperimentData, check_fresh, load_experiment
 from federated.federation.builders import vehicle_arrays
 from federated.federation.strategy import FederationError
-from federated.model.driver_model import GPDriverModel, save_model
+from federated.model.driver_model import save_model
+from federated.model.gp_driver import GPDriverModel
 from federated.model.scoring import predicted_speed, rmse
 from federated.model.uncertainty import score_models
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs

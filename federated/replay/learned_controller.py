@@ -127,7 +127,8 @@ class LearnedController:
         self._inputs = tuple(self.features.inputs)
         self._dim = len(self._inputs)
         self._speed_column = self._inputs.index("speed") if "speed" in self._inputs else None
-        self._gp = _GPDesign(model) if fast and hasattr(model, "predictor") else None
+        plain_gp = hasattr(model, "predictor") and getattr(model, "law_prior", None) is None  # t̂ = the GP's mean
+        self._gp = _GPDesign(model) if fast and plain_gp else None
         self._design: dict[int, np.ndarray] = {}  # n -> reused (n, 2d+1) buffer, last column 1
         self.accel: np.ndarray = np.zeros(0)
 
