@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sim.atomic import write_atomic
+from sim.base.atomic import write_atomic
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.federation.inprocess import run_round
 from federated.federation.strategy import FedAvg
-from federated.model.training import SGDSettings, sgd_steps
+from federated.model.gp.training import SGDSettings, sgd_steps
 
 from benchmarks.bench_training import _template, synthetic_fleet
 
@@ -97,8 +97,8 @@ def _flower(out: dict) -> None:
         config.write_text(bench_config(FLOWER_NODES).replace("rounds = 5", f"rounds = {FLOWER_ROUNDS}"))
         os.environ["DRIVEFED_RESULTS"] = str(root / "results")
         try:
-            from sim.config import load_config
-            from sim.generate import generate
+            from sim.config.experiment import load_config
+            from sim.datasets.generate import generate
 
             started = time.perf_counter()
             generate(load_config(config))

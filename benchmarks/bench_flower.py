@@ -104,8 +104,8 @@ def main(out_dir: Path) -> dict:
         config.write_text(bench_config(max(FLEETS)))
         os.environ["DRIVEFED_RESULTS"] = str(root / "results")
         try:
-            from sim.config import load_config
-            from sim.generate import generate
+            from sim.config.experiment import load_config
+            from sim.datasets.generate import generate
 
             generate(load_config(config))
             setup, clients, template, strategy = _fleet(config)

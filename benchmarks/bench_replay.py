@@ -5,7 +5,7 @@ prediction the pipeline builds) is trained on a passive-class run. For N = 1 (a 
 run), 8 (the string-stability platoon) and 64 followers behind a repeated oscillation,
 time the engine's step loop (``Trajectory.timings["loop"]``) of
 
-- ``linear_acc``: one batched :class:`~sim.controllers.LinearACC` of the passive class;
+- ``linear_acc``: one batched :class:`~sim.sumo.controllers.LinearACC` of the passive class;
 - ``learned_gp``: one batched :class:`~federated.replay.learned_controller.LearnedController`
   of the GP (every follower's prediction in one call per step).
 
@@ -36,17 +36,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sim.atomic import write_atomic
+from sim.base.atomic import write_atomic
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec, training_pairs
-from federated.model.gp import GPSpec
+from federated.model.gp.gaussian_process import GPSpec
 from federated.replay.learned_controller import LearnedController
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.replay.closed_loop import WreckStop
-from federated.model.training import SGDSettings
-from sim.config import VehicleClass
-from sim.controllers import FollowerState, LinearACC
-from sim.engine import Follower, simulate
+from federated.model.gp.training import SGDSettings
+from sim.config.experiment import VehicleClass
+from sim.sumo.controllers import FollowerState, LinearACC
+from sim.sumo.engine import Follower, simulate
 
 STEP = 0.1
 SIZES = (1, 8, 64)

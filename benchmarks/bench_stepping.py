@@ -5,7 +5,7 @@ For N = 10, 100, 1000 followers behind one leader driving an oscillation (15 ↔
 
 - ``native``: SUMO's ``carFollowModel="ACC"`` drives the followers; Python only sets the
   leader's speed and calls ``simulationStep()``;
-- ``engine``: ``sim.engine.simulate`` with one batched :class:`~sim.controllers.LinearACC`
+- ``engine``: ``sim.sumo.engine.simulate`` with one batched :class:`~sim.sumo.controllers.LinearACC`
   (the exp1 class) for all followers, SUMO executing the commanded speeds.
 
 Both use the same SUMO options (0.1 s, ballistic, collisions on) and the same initial
@@ -35,11 +35,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sim.atomic import write_atomic
-from sim.config import VehicleClass
-from sim.controllers import LinearACC
-from sim.engine import Follower, simulate
-from sim.network import EDGE_ID, road_network, sumo_binary
+from sim.base.atomic import write_atomic
+from sim.config.experiment import VehicleClass
+from sim.sumo.controllers import LinearACC
+from sim.sumo.engine import Follower, simulate
+from sim.sumo.network import EDGE_ID, road_network, sumo_binary
 
 STEP = 0.1
 SIZES = (10, 100, 1000)

@@ -1,17 +1,17 @@
-"""Sweep benchmark: 1000 single-follower 60 s pairs through sim.sweep, against SUMO's native ACC.
+"""Sweep benchmark: 1000 single-follower 60 s pairs through sim.datasets.sweep, against SUMO's native ACC.
 
 Every pair is the exp1-like LinearACC class of ``bench_stepping`` behind a leader driving
 repeated 15 ↔ 5 m/s oscillations (600 steps of 0.1 s). Batches as the sweep plans them
-(``sim.sweep.BATCH_FOLLOWERS`` followers per SUMO instance, 4 batches here). Measured,
+(``sim.datasets.sweep.BATCH_FOLLOWERS`` followers per SUMO instance, 4 batches here). Measured,
 interleaved ``REPEATS`` times (the machine is shared; medians reported):
 
-- ``native``: the same batched harness (:func:`sim.batch.run_batch`, leaders commanded)
+- ``native``: the same batched harness (:func:`sim.sumo.batch.run_batch`, leaders commanded)
   with SUMO's ``carFollowModel="ACC"`` followers, in one process, not read back
   (``record=False``: the cheapest native baseline) — and, for information, read back
   every step as a dataset needs (``native_recorded``);
-- ``jobs1``: the sweep in one process (:func:`sim.sweep.run_task` per batch: stepping
+- ``jobs1``: the sweep in one process (:func:`sim.datasets.sweep.run_task` per batch: stepping
   and the CSV text of every dataset, not written to disk);
-- ``jobs2``: the same batches on 2 worker processes (``sim.sweep._local_pool``).
+- ``jobs2``: the same batches on 2 worker processes (``sim.datasets.sweep._local_pool``).
 
 Ratios in vehicle-steps per second (follower-steps): ``stepping`` compares the step
 loops alone (what SUMO and the controllers do per step; target ≥ 0.5), in wall and in
@@ -38,10 +38,10 @@ from pathlib import Path  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from benchmarks.bench_stepping import ACC_CLASS, leader_profile  # noqa: E402
-from sim.atomic import write_atomic  # noqa: E402
-from sim.batch import Member, Run, run_batch  # noqa: E402
-from sim.native import NativeClass  # noqa: E402
-from sim.sweep import BATCH_FOLLOWERS, Batch, _local_pool  # noqa: E402
+from sim.base.atomic import write_atomic  # noqa: E402
+from sim.sumo.batch import Member, Run, run_batch  # noqa: E402
+from sim.sumo.native import NativeClass  # noqa: E402
+from sim.datasets.sweep import BATCH_FOLLOWERS, Batch, _local_pool  # noqa: E402
 
 PAIRS = 1000
 STEPS = 600  # 60 s at 0.1 s
@@ -65,7 +65,7 @@ def batches(kind: str) -> list[Batch]:
 
 def timed_task(batch: Batch) -> dict:
     """run_task with the step loop's time and the process's peak RSS (KiB)."""
-    from sim.recorder import trajectory_csv
+    from sim.datasets.recorder import trajectory_csv
 
     t0 = time.perf_counter()
     trajs = run_batch(batch.runs, step_length=batch.step_length, timings=True)

@@ -9,13 +9,13 @@ round. The two arms alternate round by round (federated round, then the pooled m
 round), so both see the same machine load on a shared machine. Target: federated ≤ 1.5 ×
 pooled. A federated run with a quarter of the vehicles checks that cost grows linearly in V.
 
-The federated round fits its vehicles together (:mod:`federated.model.batched_training`).
+The federated round fits its vehicles together (:mod:`federated.model.gp.batched_training`).
 ``vehicle_step`` reports what one vehicle's minibatch step costs on that path for fleets of
 V = 1, 10, 100, 1000 (:func:`sgd_steps_batched` alone, and a whole in-process round per
 vehicle-step, its loss evaluation and FedAvg included) beside the floor: one b × b Cholesky
 (``torch.linalg.cholesky`` of a kernel matrix of the data), measured before and after every
 timing in the same run; ``one_vehicle_at_a_time`` is the same step through
-:func:`~federated.model.training.sgd_steps` (autograd, one model). Target: a federated
+:func:`~federated.model.gp.training.sgd_steps` (autograd, one model). Target: a federated
 vehicle-step ≤ 3 × the floor at V = 100.
 """
 from __future__ import annotations
@@ -30,15 +30,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from sim.atomic import write_atomic
+from sim.base.atomic import write_atomic
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec
-from federated.model.gp import DTYPE, GPSpec, noise_var, rbf
-from federated.model.gp_driver import GPDriverModel
+from federated.model.gp.gaussian_process import DTYPE, GPSpec, noise_var, rbf
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.federation.inprocess import run_round
 from federated.federation.strategy import FedAvg
-from federated.model.batched_training import sgd_steps_batched
-from federated.model.training import SGDSettings, sgd_steps
+from federated.model.gp.batched_training import sgd_steps_batched
+from federated.model.gp.training import SGDSettings, sgd_steps
 
 VEHICLES = 100
 POINTS = 10_000

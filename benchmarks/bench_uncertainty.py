@@ -12,7 +12,7 @@ wall time is recorded beside it. Both are medians over the repeats.
 
 ``lockstep``: in the same run, a car's sampled rollouts (8 GP methods, M = 256, two 60 s
 windows, S = 20) one method after another vs all stepped together
-(:func:`federated.model.sampled_rollout.lockstep_track_rollouts`), CPU s, interleaved, and
+(:func:`federated.model.evaluation.sampled_rollout.lockstep_track_rollouts`), CPU s, interleaved, and
 whether the bands are bit-identical.
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from sim.atomic import write_atomic
+from sim.base.atomic import write_atomic
 
 REPEATS = 2  # per arm
 TARGET_RATIO = 1.25  # train with scoring / without
@@ -93,9 +93,9 @@ def _lockstep_members(count: int = 8, cond: int = 256):
     """``count`` linear-mean GP driver models of the exp3 inputs, conditioned on ``cond`` synthetic points each."""
     import numpy as np
 
-    from federated.model.gp_driver import GPDriverModel
+    from federated.model.kinds.gp_driver import GPDriverModel
     from federated.model.features import make_feature_spec
-    from federated.model.gp import GPSpec
+    from federated.model.gp.gaussian_process import GPSpec
 
     features = make_feature_spec("dynamic", ("gap", "dv", "speed", "leader_accel", "accel"))
     members = []
@@ -115,7 +115,7 @@ def lockstep_timing(repeats: int = 3) -> dict:
     import torch
 
     from federated.data import Trajectory
-    from federated.model.sampled_rollout import lockstep_track_rollouts, sampled_track_rollouts
+    from federated.model.evaluation.sampled_rollout import lockstep_track_rollouts, sampled_track_rollouts
 
     torch.set_num_threads(1)
     members = _lockstep_members()

@@ -25,9 +25,9 @@ _PUBLIC = {  # module → its public names
     "federated.api": ("training_arrays", "feature_spec", "fit", "federate", "Federation", "rollout", "speed_rmse"),
     "federated.config": ("FederatedConfig", "load_setup"),
     "federated.model.features": ("FeatureSpec", "make_feature_spec"),
-    "federated.model.gp_driver": ("GPDriverModel",),
+    "federated.model.kinds.gp_driver": ("GPDriverModel",),
     "federated.model.driver_model": ("DriverModel", "save_model", "load_model", "ModelFileError"),
-    "federated.model.rollout": ("RolloutResult",),
+    "federated.model.evaluation.rollout": ("RolloutResult",),
 }
 __all__ = [name for names in _PUBLIC.values() for name in names]
 

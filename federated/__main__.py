@@ -1,7 +1,7 @@
 """Command line: ``python -m federated {train,replay} CONFIG...``, ``python -m federated docs`` (the results
 page and the README's table from every experiment's results) and ``python -m federated flower {run,local} CONFIG``.
 
-Exit status (as ``python -m sim``, :mod:`sim.cli`): 0 done, 2 bad input, 1 a failure
+Exit status (as ``python -m sim``, :mod:`sim.base.cli`): 0 done, 2 bad input, 1 a failure
 (training, SUMO, or results that cannot be written), 130 SIGINT, 143 SIGTERM; every
 failure is one ``error:`` line on stderr and leaves the previous results as they were.
 """
@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sim.cli import run_main
+from sim.base.cli import run_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,9 +51,9 @@ def _main(argv: list[str] | None) -> int:
 
 
 def _docs(out: Path, readme: Path) -> int:
-    from sim.atomic import WriteError
-    from sim.cli import fail
-    from sim.recorder import results_dir
+    from sim.base.atomic import WriteError
+    from sim.base.cli import fail
+    from sim.datasets.recorder import results_dir
 
     from federated.report.results_page import ResultsPageError, write_pages
 

@@ -28,11 +28,11 @@ from federated.data import from_simulation
 from federated.federation.builders import client_settings, make_strategy
 from federated.federation.client import VehicleClient
 from federated.federation.inprocess import RoundRecord, run_inprocess
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import FeatureSpec, make_feature_spec, stacked_pairs
-from federated.model.gp import GPSpec
-from federated.model import scoring
-from federated.model.rollout import RolloutResult
+from federated.model.gp.gaussian_process import GPSpec
+from federated.model.evaluation import scoring
+from federated.model.evaluation.rollout import RolloutResult
 
 MEANS = ("zero", "linear")  # the GP's prior mean: zero, or linear in the standardised inputs (shared weights)
 
@@ -45,7 +45,7 @@ def feature_spec(features: str | FeatureSpec) -> FeatureSpec:
 def training_arrays(trajectories, features: str | FeatureSpec = "dynamic") -> tuple[np.ndarray, np.ndarray]:
     """Raw (x (n, d), y (n,)) training pairs of one trajectory or a list, concatenated in order.
 
-    A trajectory is a ``sim.engine.Trajectory`` of one follower (``sim.run_scenario``) or a
+    A trajectory is a ``sim.sumo.engine.Trajectory`` of one follower (``sim.run_scenario``) or a
     dataset's :class:`federated.data.Trajectory`. ``dynamic``: x = (gap m, Δv m/s, v m/s,
     leader accel m/s²) at rows 0..T-2, y = (v[k+1] − v[k])/dt m/s² (a pair never spans two
     trajectories); ``paper``: x = leader speed, y = speed (m/s), every row.
@@ -128,14 +128,14 @@ def federate(data: Mapping[str, tuple[np.ndarray, np.ndarray]], features: str | 
 def rollout(model, trajectory) -> RolloutResult:
     """Open-loop rollout of a dynamic model along ``trajectory``'s leader (speed and acceleration),
     from its first recorded state (speed m/s, gap m, acceleration m/s²): the model's own speed and
-    gap fed back each step (:func:`federated.model.rollout.open_loop_rollout`), how ``make train``
+    gap fed back each step (:func:`federated.model.evaluation.rollout.open_loop_rollout`), how ``make train``
     scores a dynamic model. ``trajectory``: as :func:`training_arrays` takes."""
     return scoring.rollout(model, from_simulation(trajectory))
 
 
 def speed_rmse(model, trajectory) -> float:
     """Speed RMSE (m/s) of the model on ``trajectory``: a dynamic model's open-loop rollout, a
-    ``paper`` model's prediction at every leader speed (:func:`federated.model.scoring.speed_rmse`)."""
+    ``paper`` model's prediction at every leader speed (:func:`federated.model.evaluation.scoring.speed_rmse`)."""
     return scoring.speed_rmse(model, from_simulation(trajectory))
 
 

@@ -1,9 +1,9 @@
 """The ``[model]`` and ``[federated]`` tables of an experiment config, and the parsed setup.
 
-``sim.config.load_config`` keeps these tables raw in ``ExperimentConfig.extra``; this
+``sim.config.experiment.load_config`` keeps these tables raw in ``ExperimentConfig.extra``; this
 module turns them into frozen dataclasses and :func:`load_setup` bundles them with the
 experiment and its feature spec (:class:`TrainSetup`), what every stage below the CLI
-builds from. Errors are ``sim.config.ConfigError`` naming the file and the dotted key,
+builds from. Errors are ``sim.config.experiment.ConfigError`` naming the file and the dotted key,
 like the sim part's. Defaults are listed in the dataclasses.
 """
 from __future__ import annotations
@@ -15,8 +15,8 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from sim.config import ConfigError, ExperimentConfig, load_config
-from sim.recorder import results_dir
+from sim.config.experiment import ConfigError, ExperimentConfig, load_config
+from sim.datasets.recorder import results_dir
 
 from federated.model.features import INPUT_FEATURES, PRESETS, FeatureSpec, make_feature_spec
 
@@ -259,15 +259,15 @@ class PriorConfig:
     """``[model]`` keys of a recorded experiment: the ``calibrated`` baseline and the GP prior built on it.
 
     prior: "calibrated" (every GP method models the residual of its car's calibrated law,
-    :mod:`federated.model.physics_mean`) or "none"; residual_scale: "per_car" | "fleet" |
-    a number c_r ≥ 0 (:mod:`federated.model.residual_scale`); residual_scales: the candidate
+    :mod:`federated.model.kinds.physics_mean`) or "none"; residual_scale: "per_car" | "fleet" |
+    a number c_r ≥ 0 (:mod:`federated.model.selection.residual_scale`); residual_scales: the candidate
     grid; calibration_lag (actuator lag in the fitted law), calibration_starts (refined
-    starts of ``sim.calibration.calibrate``); fleet_law: also train ``federated_calibrated``
-    and ``personalized_calibrated`` (:mod:`federated.model.fleet_law`); residual_variance:
+    starts of ``sim.recorded.calibration.calibrate``); fleet_law: also train ``federated_calibrated``
+    and ``personalized_calibrated`` (:mod:`federated.model.kinds.fleet_law`); residual_variance:
     the physics-mean GP's predictive variance, "scaled" (c_r²·var r + σ_u²) or "epistemic"
-    (var r + σ_u², whatever c_r; :meth:`federated.model.gp_driver.GPDriverModel.predict_dist`);
+    (var r + σ_u², whatever c_r; :meth:`federated.model.kinds.gp_driver.GPDriverModel.predict_dist`);
     setting_law: also train ``calibrated_setting``, the law conditioned on the ACC headway setting
-    (:mod:`federated.model.setting_law`). The default "scaled" (and setting_law false) is left out of :meth:`record` (so of model_hash and metrics.json
+    (:mod:`federated.model.kinds.setting_law`). The default "scaled" (and setting_law false) is left out of :meth:`record` (so of model_hash and metrics.json
     ``settings.prior``): a config without the key hashes and writes as before it existed.
     """
 
@@ -292,7 +292,7 @@ class PriorConfig:
 
 
 PRIOR_KEYS = {f.name for f in fields(PriorConfig)}
-RESIDUAL_VARIANCES = ("scaled", "epistemic")  # as federated.model.physics_mean.RESIDUAL_VARIANCES
+RESIDUAL_VARIANCES = ("scaled", "epistemic")  # as federated.model.kinds.physics_mean.RESIDUAL_VARIANCES
 
 
 def parse_prior(raw: dict, path: Path) -> PriorConfig:
@@ -369,8 +369,8 @@ def check_fleet(path: Path, fed: FederatedConfig, vehicles: int, where: str = ""
 
 
 def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> TrainSetup:
-    """Parse a config (a path, or an already parsed :class:`~sim.config.ExperimentConfig`, e.g. of
-    :func:`sim.config.parse_config`); ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
+    """Parse a config (a path, or an already parsed :class:`~sim.config.experiment.ExperimentConfig`, e.g. of
+    :func:`sim.config.experiment.parse_config`); ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
     exp = config if isinstance(config, ExperimentConfig) else load_config(config)
     if exp.network is not None:
         raise _fail(exp.path, "network", "an experiment on a SUMO network runs with python -m sim traffic; "

@@ -3,7 +3,7 @@
 Schema (docs/ARCHITECTURE.md): ``<vehicle>__<scenario>.csv`` with a header whose first
 columns are ``time, leader_speed, leader_accel, speed, accel, gap`` (optionally followed
 by ``leader_pos, pos``), SI units, one row per step; ``manifest.json`` lists every file
-with its vehicle, scenario, role(s) and row count. A recorded experiment (``sim.recorded``)
+with its vehicle, scenario, role(s) and row count. A recorded experiment (``sim.recorded.importer``)
 may hold several segments of one (vehicle, scenario): files ``<vehicle>__<scenario>~s<k>.csv``
 whose manifest entries say ``"segment": k, "segments": n``; they are read as separate
 trajectories keyed ``<scenario>~s<k>`` and grouped back by :meth:`VehicleData.segments`.
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.text import read_utf8
+from sim.base.text import read_utf8
 
 REQUIRED_COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap")
 OPTIONAL_COLUMNS = ("leader_pos", "pos")
@@ -45,7 +45,7 @@ class Trajectory:
     accel: np.ndarray
     gap: np.ndarray
     segment: int = 0  # index of this segment within (vehicle, scenario); 0 for simulated runs
-    setting: str | None = None  # known condition: the ACC headway setting (sim.settings), None unknown
+    setting: str | None = None  # known condition: the ACC headway setting (sim.recorded.settings), None unknown
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ class ExperimentData:
 
 
 def from_simulation(traj, scenario: str = "") -> Trajectory:
-    """A dataset :class:`Trajectory` from a ``sim.engine.Trajectory`` of one follower held in memory
+    """A dataset :class:`Trajectory` from a ``sim.sumo.engine.Trajectory`` of one follower held in memory
     (``sim.run_scenario``; ``Trajectory.follower(name)`` picks one of a platoon): the columns its
     CSV would hold, unrounded. A dataset Trajectory is returned as it is."""
     if isinstance(traj, Trajectory):
@@ -278,7 +278,7 @@ def _changes(kind: str, old: dict, new: dict) -> list[str]:
 def check_fresh(data: ExperimentData, cfg, data_dir: Path) -> None:
     """Refuse datasets made from another version of the config's simulation part.
 
-    ``cfg`` is the :class:`sim.config.ExperimentConfig`; the manifest's ``sim_hash`` must be
+    ``cfg`` is the :class:`sim.config.experiment.ExperimentConfig`; the manifest's ``sim_hash`` must be
     ``cfg.sim_hash``. The DataError names the manifest, what changed and the command to rerun.
     """
     m = data.manifest

@@ -10,7 +10,7 @@ symlink to one version folder ``.outputs/v-<token>/`` that holds them all::
 
 :func:`staged_outputs` gives a run a fresh staging folder ``.outputs/.staging-<token>/``
 holding hard links to the current version's files (so what the run does not rewrite is
-carried over; every writer replaces files via ``sim.atomic.write_atomic``, never in place,
+carried over; every writer replaces files via ``sim.base.atomic.write_atomic``, never in place,
 so the current version is never touched). When the run's block ends, the staging folder
 is renamed ``v-<token>`` and ``current`` is swapped to it with one ``os.replace`` of a
 symlink: the single atomic step. A reader sees the old set or the new one.
@@ -34,7 +34,7 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from sim.atomic import WriteError, check_folder
+from sim.base.atomic import WriteError, check_folder
 
 #: What a user reads in ``results/<exp>/``, each a symlink into the current version.
 OUTPUTS = ("metrics.json", "models", "figures", "report.md", "replay.json")
@@ -44,7 +44,7 @@ FOLDER = ".outputs"
 def check_writable(exp_dir: Path) -> None:
     """Pre-flight before the work: ``exp_dir/.outputs`` can be made and its lock file written.
 
-    Raises :class:`sim.atomic.WriteError` naming the path and the OS reason.
+    Raises :class:`sim.base.atomic.WriteError` naming the path and the OS reason.
     """
     exp_dir = Path(exp_dir)
     check_folder(exp_dir / FOLDER)
@@ -190,7 +190,7 @@ def staged_outputs(exp_dir: Path) -> Iterator[Path]:
 
     The caller replaces what it produces (removing what it no longer writes). If the block
     raises, the staging folder is removed and the outputs are as they were. An OS failure
-    raises :class:`sim.atomic.WriteError` naming the path.
+    raises :class:`sim.base.atomic.WriteError` naming the path.
     """
     exp_dir = Path(exp_dir)
     outputs = exp_dir / FOLDER

@@ -4,15 +4,15 @@ Library API (docs/library.md; loaded on first use, so ``import sim`` starts no S
 imports no SciPy):
 
 - configs: ``load_config(path)``, ``parse_config(text_or_dict, name=, base_dir=)``,
-  ``ExperimentConfig``, ``VehicleClass``, ``ConfigError`` (``sim.config``);
+  ``ExperimentConfig``, ``VehicleClass``, ``ConfigError`` (``sim.config.experiment``);
 - simulation: ``run_scenario(config, vehicle, scenario) -> Trajectory`` (one pair in memory,
   the numbers ``python -m sim generate`` writes; ``sim.api``), ``simulate``, ``Follower``,
-  ``Trajectory``, ``SimulationError`` (``sim.engine``), ``LinearACC`` (``sim.controllers``),
-  ``leader_speeds`` (``sim.profiles``), ``pair_seed`` (``sim.pairs``);
+  ``Trajectory``, ``SimulationError`` (``sim.sumo.engine``), ``LinearACC`` (``sim.sumo.controllers``),
+  ``leader_speeds`` (``sim.sumo.profiles``), ``pair_seed`` (``sim.datasets.pairs``);
 - calibration of Eq. 1-2 by open-loop rollouts: ``calibrate(tracks, step_length, ...)``,
-  ``Calibration``, ``Track``, ``as_track`` (``sim.calibration``).
+  ``Calibration``, ``Track``, ``as_track`` (``sim.recorded.calibration``).
 
-Internal contracts: docs/ARCHITECTURE.md (``sim.recorder``, ``python -m sim generate
+Internal contracts: docs/ARCHITECTURE.md (``sim.datasets.recorder``, ``python -m sim generate
 CONFIG...``). ``sim`` never imports ``federated``.
 """
 from __future__ import annotations
@@ -33,19 +33,19 @@ def __getattr__(name: str):
     """A public name of :data:`_PUBLIC`, imported from its module on first use."""
     module = next((m for m, names in _PUBLIC.items() if name in names), None)
     if module == "config":
-        from sim import config as source
+        from sim.config import experiment as source
     elif module == "api":
         from sim import api as source
     elif module == "engine":
-        from sim import engine as source
+        from sim.sumo import engine as source
     elif module == "controllers":
-        from sim import controllers as source
+        from sim.sumo import controllers as source
     elif module == "profiles":
-        from sim import profiles as source
+        from sim.sumo import profiles as source
     elif module == "pairs":
-        from sim import pairs as source
+        from sim.datasets import pairs as source
     elif module == "calibration":
-        from sim import calibration as source
+        from sim.recorded import calibration as source
     else:
         raise AttributeError(f"module 'sim' has no attribute {name!r}")
     value = getattr(source, name)

@@ -8,7 +8,7 @@ the ``[recorded] format = "pairs"`` layout, docs/own-data.md) and ``python -m si
 per experiment, atomically; an experiment on recorded data runs no SUMO.
 ``watch`` replays one (vehicle, scenario) pair in sumo-gui through TraCI.
 Exit status: 0 done, 2 bad input (config or profile file), 1 simulation failure or a
-results folder that cannot be written (:class:`sim.atomic.WriteError`: one line naming the
+results folder that cannot be written (:class:`sim.base.atomic.WriteError`: one line naming the
 path and the OS reason), 130 interrupted (SIGINT), 143 terminated (SIGTERM). Every failure
 is one ``error:`` line on stderr, and the previous results stay as they were.
 """
@@ -27,19 +27,19 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from sim.atomic import WriteError, check_folder
-from sim.cli import fail as _fail, run_main
-from sim.config import ConfigError, load_config
-from sim.engine import SimulationError
-from sim.network import NetworkError
-from sim.profiles import ProfileError
+from sim.base.atomic import WriteError, check_folder
+from sim.base.cli import fail as _fail, run_main
+from sim.config.experiment import ConfigError, load_config
+from sim.sumo.engine import SimulationError
+from sim.sumo.network import NetworkError
+from sim.sumo.profiles import ProfileError
 
 
 def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, runner: str = "local") -> int:
-    from sim.generate import generate, jobs, leader_profiles
-    from sim.recorded import load_recorded
-    from sim.recorder import results_dir
-    from sim.sweep import sweep
+    from sim.datasets.generate import generate, jobs, leader_profiles
+    from sim.recorded.importer import load_recorded
+    from sim.datasets.recorder import results_dir
+    from sim.datasets.sweep import sweep
 
     recorded = {}
     try:
@@ -48,7 +48,7 @@ def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, run
             leader_profiles(cfg)
             if cfg.recorded is not None:  # import (and refuse) every recorded file before writing anything
                 recorded[cfg.path] = load_recorded(cfg)
-    except (ConfigError, ProfileError) as exc:  # sim.openacc.OpenACCError is a ConfigError
+    except (ConfigError, ProfileError) as exc:  # sim.recorded.openacc.OpenACCError is a ConfigError
         return _fail(str(exc), 2)
     for cfg in configs:
         if cfg.network is not None:
@@ -95,10 +95,10 @@ def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, run
 
 
 def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
-    from sim.controllers import LinearACC
-    from sim.engine import Follower, simulate
-    from sim.generate import pair_seed
-    from sim.profiles import leader_speeds
+    from sim.sumo.controllers import LinearACC
+    from sim.sumo.engine import Follower, simulate
+    from sim.datasets.generate import pair_seed
+    from sim.sumo.profiles import leader_speeds
 
     try:
         cfg = load_config(path)
@@ -122,14 +122,14 @@ def cmd_watch(path: Path, vehicle: str, scenario: str, delay_ms: int) -> int:
 
 def cmd_export_pairs(path: Path, out: Path | None) -> int:
     """Write ``results/<exp>/data/`` of CONFIG as pairs files (default folder ``results/<exp>/pairs/``)."""
-    from sim.pairs_format import export_pairs
-    from sim.recorder import results_dir
+    from sim.recorded.pairs_format import export_pairs
+    from sim.datasets.recorder import results_dir
 
     try:
         cfg = load_config(path)
         folder = out if out is not None else results_dir() / cfg.name / "pairs"
         written = export_pairs(cfg, results_dir() / cfg.name / "data", folder)
-    except ConfigError as exc:  # sim.pairs_format.PairsError is a ConfigError
+    except ConfigError as exc:  # sim.recorded.pairs_format.PairsError is a ConfigError
         return _fail(str(exc), 2)
     except WriteError as exc:
         return _fail(str(exc), 1)
@@ -139,7 +139,7 @@ def cmd_export_pairs(path: Path, out: Path | None) -> int:
 
 def cmd_traffic(path: Path, n_jobs: int) -> int:
     """Run a ``[network]`` experiment (sim.traffic.study): results/<exp>/traffic.json and traffic/*.png."""
-    from sim.recorder import results_dir
+    from sim.datasets.recorder import results_dir
     from sim.traffic.study import plan, run_study, write_study
 
     try:

@@ -1,16 +1,16 @@
 """The library surface of ``sim`` beyond its modules: one (vehicle, scenario) pair simulated in memory.
 
 ``python -m sim generate`` writes every pair of a config to CSV; :func:`run_scenario`
-gives one pair's numbers as a :class:`~sim.engine.Trajectory` and writes nothing: the same
-run (:func:`sim.sweep.pair_run`: the vehicle alone behind the leader, or its whole
-``[platoons]`` entry; the pair's noise seed :func:`sim.pairs.pair_seed`) through the same
-harness (:func:`sim.batch.run_batch`), so the numbers equal the CSV's to its rounding
+gives one pair's numbers as a :class:`~sim.sumo.engine.Trajectory` and writes nothing: the same
+run (:func:`sim.datasets.sweep.pair_run`: the vehicle alone behind the leader, or its whole
+``[platoons]`` entry; the pair's noise seed :func:`sim.datasets.pairs.pair_seed`) through the same
+harness (:func:`sim.sumo.batch.run_batch`), so the numbers equal the CSV's to its rounding
 (docs/library.md).
 """
 from __future__ import annotations
 
-from sim.config import ExperimentConfig
-from sim.engine import Trajectory
+from sim.config.experiment import ExperimentConfig
+from sim.sumo.engine import Trajectory
 
 
 def run_scenario(config: ExperimentConfig, vehicle: str, scenario: str, *, backend: str = "libsumo") -> Trajectory:
@@ -20,11 +20,11 @@ def run_scenario(config: ExperimentConfig, vehicle: str, scenario: str, *, backe
     m), its predecessor as the leader: what ``<vehicle>__<scenario>.csv`` of ``python -m
     sim generate`` holds, to the CSV's rounding. ``scenario`` is any profile of the config
     (a pair the config does not list runs with the seed it would have). Raises
-    :class:`~sim.engine.SimulationError` when SUMO fails or a vehicle collides.
+    :class:`~sim.sumo.engine.SimulationError` when SUMO fails or a vehicle collides.
     """
-    from sim.batch import run_batch
-    from sim.profiles import leader_speeds
-    from sim.sweep import pair_run
+    from sim.sumo.batch import run_batch
+    from sim.sumo.profiles import leader_speeds
+    from sim.datasets.sweep import pair_run
 
     if config.recorded is not None:
         raise ValueError(f"{config.name} is an experiment on recorded data: its trajectories are the recordings, "
@@ -34,6 +34,6 @@ def run_scenario(config: ExperimentConfig, vehicle: str, scenario: str, *, backe
     if scenario not in config.profiles:
         raise KeyError(f"no profile {scenario!r} in {config.name} (profiles: {', '.join(config.profiles)})")
     run = pair_run(config, vehicle, scenario, leader_speeds(config.profiles[scenario], config.step_length))
-    # a batch of one run, seeded as sim.sweep.run_task seeds it (the first member's pair seed)
+    # a batch of one run, seeded as sim.datasets.sweep.run_task seeds it (the first member's pair seed)
     traj = run_batch([run], step_length=config.step_length, backend=backend, seed=run.members[0].seed)[0]
     return traj.follower(vehicle)

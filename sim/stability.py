@@ -28,7 +28,7 @@ positive root of P'Q − PQ' or as x → ∞. This avoids slycot (``control.linf
 it and it is not a dependency) and a grid that could miss a narrow resonance.
 
 Empirical part: ``empirical_string_stability`` runs a platoon of 8 followers of one
-controller behind a leader manoeuvre through the engine (``sim.engine.simulate``, real
+controller behind a leader manoeuvre through the engine (``sim.sumo.engine.simulate``, real
 SUMO, with the clipping, sampling and any nonlinearity of the controller) and compares the
 speed-deviation amplitude of the last follower with the leader's. A ratio above 1 means
 the platoon amplifies the disturbance. It is the check that applies to a learned model,
@@ -223,7 +223,7 @@ def empirical_string_stability(
     ``equilibrium_gap`` at the leader's first speed. ``measure_from``: index of t₀ (see
     :class:`EmpiricalStability`). Collisions are recorded, not raised.
     """
-    from sim.engine import Follower, simulate  # the engine starts SUMO; analytic users need none of it
+    from sim.sumo.engine import Follower, simulate  # the engine starts SUMO; analytic users need none of it
 
     if followers < 1:
         raise ValueError(f"a platoon needs at least 1 follower, got {followers}")

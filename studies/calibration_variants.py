@@ -1,6 +1,6 @@
 """The calibrated Eq. 1-2 baseline of a ``[recorded]`` experiment: one class per car.
 
-Each car is calibrated (:func:`sim.calibration.calibrate`) on its own training files only
+Each car is calibrated (:func:`sim.recorded.calibration.calibrate`) on its own training files only
 and scored on each of its test files by open-loop rollouts, over whole segments and over
 60 s windows started from the recorded state (the headline), with crash counts.
 :func:`leave_one_file_out` chooses among fitting variants without touching test files:
@@ -20,12 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.atomic import write_atomic
-from sim.calibration import WINDOW, Track, as_track, calibrate, score
-from sim.cli import fail, run_main
-from sim.config import ConfigError, ExperimentConfig, load_config
-from sim.recorded import RecordedImport, load_recorded, trajectories
-from sim.recorder import results_dir
+from sim.base.atomic import write_atomic
+from sim.recorded.calibration import WINDOW, Track, as_track, calibrate, score
+from sim.base.cli import fail, run_main
+from sim.config.experiment import ConfigError, ExperimentConfig, load_config
+from sim.recorded.importer import RecordedImport, load_recorded, trajectories
+from sim.datasets.recorder import results_dir
 from sim.stability import class_stability
 
 

@@ -1,10 +1,10 @@
 """Choosing a physics-mean GP's predictive variance (``[model] residual_variance``) on training folds.
 
-The two variances of :meth:`federated.model.gp_driver.GPDriverModel.predict_dist`,
+The two variances of :meth:`federated.model.kinds.gp_driver.GPDriverModel.predict_dist`,
 "scaled" (c_r²·var r + σ_u²) and "epistemic" (var r + σ_u²), are scored one step ahead on
 the folds of :func:`federated.model.folds.training_folds` (one held-out training file a
 fold; a car with one file, its halves): per fold the model is conditioned on the other
-folds (:func:`federated.model.recalibration.fold_model`: θ, the law and c_r kept), so the
+folds (:func:`federated.model.selection.recalibration.fold_model`: θ, the law and c_r kept), so the
 held-out file's inputs are partly outside the conditioning set, the situation var r(z) is
 for. A car's folds are pooled: NLPD (nats/point, m/s²), 95 % coverage and width.
 
@@ -28,12 +28,12 @@ import numpy as np
 from federated.config import load_setup
 from federated.data import load_experiment
 from federated.model.driver_model import load_model
-from federated.model.gp_driver import GPDriverModel
-from federated.model.physics_mean import RESIDUAL_VARIANCES
-from federated.model.recalibration import fold_model
+from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.kinds.physics_mean import RESIDUAL_VARIANCES
+from federated.model.selection.recalibration import fold_model
 from federated.model.folds import training_folds
-from federated.model.training import single_threaded
-from federated.model.uncertainty import gaussian_scores, one_step
+from federated.model.gp.training import single_threaded
+from federated.model.evaluation.uncertainty import gaussian_scores, one_step
 
 RULE_METHOD, GUARD_METHOD = "personalized", "local"
 

@@ -141,3 +141,44 @@ def test_dependencies_point_down():
 def test_sim_never_imports_federated():
     graph = import_graph(REPO)
     assert not [(m, t) for m, ts in graph.items() if m.startswith("sim") for t in ts if t.startswith("federated")]
+
+
+# The rooms of the driver model, top to bottom: a module imports from its own room or below.
+MODEL_ROOMS = (
+    ("federated.model.selection",),  # choices on training data: the residual scale, recalibration
+    ("federated.model.evaluation",),  # rollouts and scores of any model
+    ("federated.model.driver_model",),  # the protocol and the files of every kind
+    ("federated.model.kinds",),  # the GP driver model, its law prior mean, the calibrated laws
+    ("federated.model.gp",),  # the Gaussian process and Algorithm 2
+    ("federated.model.features", "federated.model.params", "federated.model.folds"),
+)
+SIM_ROOMS = ("base", "config", "sumo", "datasets", "recorded", "traffic")
+
+
+def rank_in(rooms, module: str) -> int:
+    for rank, prefixes in enumerate(rooms):
+        if any(module == p or module.startswith(p + ".") for p in prefixes):
+            return rank
+    raise AssertionError(f"{module} belongs to no room: add it")
+
+
+def test_model_rooms_point_down():
+    graph = import_graph(REPO)
+    model = {m: ts for m, ts in graph.items() if m.startswith("federated.model.")}
+    assert len(model) > 20
+    wrong = [f"{m} -> {t}" for m, ts in model.items() for t in ts
+             if t.startswith("federated.model.") and rank_in(MODEL_ROOMS, t) < rank_in(MODEL_ROOMS, m)]
+    assert not wrong, "imports against the driver model's rooms:\n" + "\n".join(sorted(wrong))
+
+
+def test_sim_lives_in_rooms_with_its_base_at_the_bottom():
+    """Every sim module but the package's doors (``sim``, ``sim.__main__``, ``sim.api``) and the
+    string-stability analysis sits in a room; ``sim.base`` (atomic writes, the CLI contract, text
+    files: what the whole project uses) imports nothing else of the project."""
+    graph = import_graph(REPO)
+    loose = sorted(m for m in graph if m.startswith("sim.") and m.split(".")[1] not in SIM_ROOMS
+                   and m not in ("sim.__main__", "sim.api", "sim.stability"))
+    assert not loose, f"sim modules outside the rooms {SIM_ROOMS}: {loose}"
+    up = sorted(f"{m} -> {t}" for m, ts in graph.items() if m.startswith("sim.base") for t in ts
+                if not t.startswith("sim.base"))
+    assert not up, "sim.base imports the project:\n" + "\n".join(up)

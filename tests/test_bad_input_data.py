@@ -1,7 +1,7 @@
 """Bad datasets and manifests (``federated.data.load_experiment``): a DataError naming the file and
 the key or line, never another exception, and the data folder left as it was.
 
-The data are one real smoke run (``sim.generate``), copied and tampered with per case.
+The data are one real smoke run (``sim.datasets.generate``), copied and tampered with per case.
 """
 from __future__ import annotations
 

@@ -246,8 +246,8 @@ def test_two_configs_of_one_experiment(earlier):
 
 def test_leader_csv_with_a_bom_is_accepted(tmp_path):
     """Excel writes a UTF-8 BOM before the header: the profile reads as without it."""
-    from sim.config import load_config
-    from sim.profiles import leader_speeds
+    from sim.config.experiment import load_config
+    from sim.sumo.profiles import leader_speeds
 
     config = write_case(tmp_path, "bom", csv_profile())
     (config.parent / "leader.csv").write_bytes(b"\xef\xbb\xbf" + LEADER_OK.encode())
@@ -356,8 +356,8 @@ def test_signal_during_generate(earlier, sig, code, word):
 
 
 def test_write_error_is_an_oserror_naming_the_target(tmp_path):
-    """sim.atomic.WriteError: an OSError whose one-line str names the path asked for and the reason."""
-    from sim.atomic import WriteError, replace_folder, write_atomic
+    """sim.base.atomic.WriteError: an OSError whose one-line str names the path asked for and the reason."""
+    from sim.base.atomic import WriteError, replace_folder, write_atomic
 
     blocker = tmp_path / "file"
     blocker.write_text("x")

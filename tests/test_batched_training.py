@@ -8,19 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from sim.config import VehicleClass
+from sim.config.experiment import VehicleClass
 
 from federated.federation.client import ClientSettings, VehicleClient, fit_many, personalize_many, train_local_many
 from federated.federation.inprocess import run_inprocess
 from federated.federation.strategy import FedAvg
-from federated.model import batched_training
-from federated.model.batched_training import evaluation_losses, sgd_steps_batched
-from federated.model.gp_driver import GPDriverModel
+from federated.model.gp import batched_training
+from federated.model.gp.batched_training import evaluation_losses, sgd_steps_batched
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import make_feature_spec
-from federated.model.gp import GPSpec, scaled_nll
-from federated.model.physics_mean import LawMean
-from federated.model.physics_model import LAW_INPUTS
-from federated.model.training import SGDSettings, evaluation_loss, minibatch_indices, minibatch_schedule, sgd_steps
+from federated.model.gp.gaussian_process import GPSpec, scaled_nll
+from federated.model.kinds.physics_mean import LawMean
+from federated.model.kinds.physics_model import LAW_INPUTS
+from federated.model.gp.training import SGDSettings, evaluation_loss, minibatch_indices, minibatch_schedule, sgd_steps
 from tests.numerics import assert_close
 
 RTOL = 1e-10  # another order of the same float operations (batched BLAS, closed-form gradient)

@@ -1,4 +1,4 @@
-"""sim.calibration: the rollout equals the engine with LinearACC, calibration recovers the
+"""sim.recorded.calibration: the rollout equals the engine with LinearACC, calibration recovers the
 parameters of SUMO-generated data, window scoring and crash counting on constructed cases."""
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from conftest import wave
-from sim import calibration as cal
-from sim.config import VehicleClass
-from sim.controllers import LinearACC
-from sim.engine import Follower, simulate
+from sim.recorded import calibration as cal
+from sim.config.experiment import VehicleClass
+from sim.sumo.controllers import LinearACC
+from sim.sumo.engine import Follower, simulate
 
 DT = 0.1
 
@@ -153,8 +153,8 @@ def test_leave_one_file_out_scores_each_held_out_training_file(write_config):
     from pathlib import Path
 
     from studies.calibration_variants import Variant, leave_one_file_out
-    from sim.config import load_config
-    from sim.recorded import load_recorded
+    from sim.config.experiment import load_config
+    from sim.recorded.importer import load_recorded
 
     data = Path(__file__).resolve().parent / "data" / "openacc"
     cfg = load_config(write_config(f"""

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from federated.config import load_setup
-from sim.config import load_config
+from sim.config.experiment import load_config
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 VARIANTS = {

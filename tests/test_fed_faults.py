@@ -9,11 +9,11 @@ import pytest
 
 from federated.federation.client import ClientSettings, Reply, VehicleClient
 from federated.model.features import make_feature_spec
-from federated.model.gp import GPSpec
-from federated.model.gp_driver import GPDriverModel
+from federated.model.gp.gaussian_process import GPSpec
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.federation.inprocess import DroppedOut, run_inprocess
 from federated.federation.strategy import FedAvg, FederationError, check_reply
-from federated.model.training import SGDSettings
+from federated.model.gp.training import SGDSettings
 
 FS = make_feature_spec("paper")
 SETTINGS = ClientSettings(local_steps=5, sgd=SGDSettings(batch_size=32), seed=2)

@@ -6,11 +6,11 @@ import pytest
 
 from federated.federation.client import ClientSettings, Reply, VehicleClient
 from federated.model.features import make_feature_spec
-from federated.model.gp import GPSpec
-from federated.model.gp_driver import GPDriverModel
+from federated.model.gp.gaussian_process import GPSpec
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.federation.inprocess import run_inprocess
 from federated.federation.strategy import FedAvg, fedavg_weights
-from federated.model.training import SGDSettings
+from federated.model.gp.training import SGDSettings
 
 FS = make_feature_spec("paper")
 SETTINGS = ClientSettings(local_steps=10, sgd=SGDSettings(lr=0.05, batch_size=32), personalization_steps=60, seed=5)

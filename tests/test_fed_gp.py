@@ -9,10 +9,10 @@ import torch
 from scipy.stats import multivariate_normal
 
 from federated.model.features import make_feature_spec
-from federated.model.gp import GPSpec, conditioning_indices, scaled_nll
+from federated.model.gp.gaussian_process import GPSpec, conditioning_indices, scaled_nll
 from federated.model.driver_model import load_model, save_model
-from federated.model.gp_driver import GPDriverModel
-from federated.model.training import SGDSettings, sgd_steps
+from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.gp.training import SGDSettings, sgd_steps
 
 
 def _reference_nll(z, t, sigma_o, lengthscales, sigma_eps, weights=None):
@@ -121,7 +121,7 @@ def test_minibatch_sgd_is_seeded_and_lowers_the_loss():
 
 
 def test_minibatch_indices_are_distinct_uniform_and_seeded():
-    from federated.model.training import minibatch_indices
+    from federated.model.gp.training import minibatch_indices
 
     for n in (50, 5_000, 1_000_000):
         gen = torch.Generator().manual_seed(3)

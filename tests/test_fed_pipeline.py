@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from federated.data import load_experiment
-from federated.model.scoring import speed_rmse
+from federated.model.evaluation.scoring import speed_rmse
 from federated.model.driver_model import load_model
 from federated.pipelines.train import train_main
 
@@ -167,7 +167,7 @@ def test_report_is_a_function_of_the_results_folder_and_its_section_list(trained
 
 
 def test_uncertainty_scores_sit_beside_the_rmse_and_are_reproducible_from_the_models(trained_twice, smoke_data):
-    from federated.model.uncertainty import LEVELS, gaussian_scores, one_step
+    from federated.model.evaluation.uncertainty import LEVELS, gaussian_scores, one_step
 
     out = trained_twice[0]
     metrics = json.loads((out / "metrics.json").read_text())

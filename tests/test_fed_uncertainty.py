@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from federated.data import Trajectory, VehicleData
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import make_feature_spec
-from federated.model.gp import JITTER, GPPredictor, GPSpec
-from federated.model.residual_gaussian import ResidualGaussian
-from federated.model.sampled_rollout import sampled_rollouts
-from federated.model.uncertainty import coverage, gaussian_scores, interval_width, nlpd, score_predictor, z_value
+from federated.model.gp.gaussian_process import JITTER, GPPredictor, GPSpec
+from federated.model.kinds.residual_gaussian import ResidualGaussian
+from federated.model.evaluation.sampled_rollout import sampled_rollouts
+from federated.model.evaluation.uncertainty import coverage, gaussian_scores, interval_width, nlpd, score_predictor, z_value
 from tests.numerics import assert_close
 
 
@@ -116,7 +116,7 @@ def _trajectory(steps=120, dt=0.1, noise=0.0, seed=0, k_v=1.0, rho=None):
     """
     rng = np.random.default_rng(seed)
     if rho is not None:
-        from federated.model.sampled_rollout import ar1_noise
+        from federated.model.evaluation.sampled_rollout import ar1_noise
 
         e = noise * ar1_noise(rng, steps, 1, rho)[:, 0]
         rng = iter(e)
@@ -219,7 +219,7 @@ def test_score_models_rolls_out_on_held_out_scenarios_and_is_deterministic():
     from types import SimpleNamespace
 
     from federated.model.features import training_pairs
-    from federated.model.uncertainty import score_models
+    from federated.model.evaluation.uncertainty import score_models
 
     features = make_feature_spec("dynamic")
     train = _trajectory(steps=600, noise=0.3, seed=7)
@@ -231,7 +231,7 @@ def test_score_models_rolls_out_on_held_out_scenarios_and_is_deterministic():
     again, _ = score_models(models, data, seed=5)
     other, _ = score_models(models, data, seed=6)
     assert first == again and first != other
-    from federated.model.uncertainty import residual_autocorrelation
+    from federated.model.evaluation.uncertainty import residual_autocorrelation
 
     rho = first["calibrated"]["v"]["new"]["rollout"]["rho"]  # ρ of the vehicle's own training trajectories
     assert rho == residual_autocorrelation(baseline, [train]) and 0.0 <= rho <= 0.999
@@ -243,7 +243,7 @@ def test_score_models_rolls_out_on_held_out_scenarios_and_is_deterministic():
 
 
 def test_a_fleet_gets_rollout_bands_for_at_most_the_cap_evenly_spread():
-    from federated.model.uncertainty import ROLLOUT_VEHICLES, rollout_vehicles
+    from federated.model.evaluation.uncertainty import ROLLOUT_VEHICLES, rollout_vehicles
 
     few = [f"v{i}" for i in range(5)]
     assert rollout_vehicles(few) == set(few)
@@ -255,7 +255,7 @@ def test_a_fleet_gets_rollout_bands_for_at_most_the_cap_evenly_spread():
 
 
 def test_ar1_draws_have_the_stated_lag1_correlation_and_unit_variance():
-    from federated.model.sampled_rollout import ar1_noise
+    from federated.model.evaluation.sampled_rollout import ar1_noise
 
     for rho in (0.0, 0.5, 0.9, 0.98):
         e = ar1_noise(np.random.default_rng(3), 2000, 400, rho)  # 400 independent chains of 2000 steps
@@ -274,7 +274,7 @@ def test_ar1_draws_have_the_stated_lag1_correlation_and_unit_variance():
 
 def test_rho_zero_rollouts_are_bit_identical_to_independent_draws():
     from federated.model.features import inputs_from_state, training_pairs
-    from federated.model.sampled_rollout import ar1_noise, sampled_track_rollouts
+    from federated.model.evaluation.sampled_rollout import ar1_noise, sampled_track_rollouts
 
     features = make_feature_spec("dynamic")
     np.testing.assert_array_equal(ar1_noise(np.random.default_rng(9), 30, 5, 0.0),
@@ -308,7 +308,7 @@ def test_rho_zero_rollouts_are_bit_identical_to_independent_draws():
 @pytest.mark.parametrize("rho", [0.0, 0.6, 0.9])
 def test_residual_autocorrelation_recovers_a_known_rho(rho):
     from federated.model.features import training_pairs
-    from federated.model.uncertainty import residual_autocorrelation
+    from federated.model.evaluation.uncertainty import residual_autocorrelation
 
     features = make_feature_spec("dynamic")
     train = [_trajectory(steps=1500, noise=0.3, seed=20 + i, rho=rho) for i in range(3)]

@@ -6,13 +6,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim.calibration import calibrate, params_of, to_space
-from sim.config import VehicleClass
+from sim.recorded.calibration import calibrate, params_of, to_space
+from sim.config.experiment import VehicleClass
 
 from federated.data import VehicleData
-from federated.model import fleet_law
+from federated.model.kinds import fleet_law
 from federated.model.folds import training_folds
-from federated.model.physics_model import PhysicsDriverModel
+from federated.model.kinds.physics_model import PhysicsDriverModel
 
 from tests.conftest import wave
 from tests.test_recorded_models import DT, drive
@@ -103,7 +103,7 @@ def test_omega_choice_never_reads_the_test_files():
 
 
 def test_fleet_law_key_is_checked(tmp_path):
-    from sim.config import ConfigError
+    from sim.config.experiment import ConfigError
     from federated.config import load_setup
     from tests.test_recorded_pipeline import CONFIG
 

@@ -1,4 +1,4 @@
-"""A car's methods stepped side by side (federated.model.lockstep, gp.GPStack) give every member
+"""A car's methods stepped side by side (federated.model.gp.lockstep, gp.GPStack) give every member
 what it gives alone, to rounding (a batched and a per-predictor matrix product may differ by an
 ulp on another CPU): the batched GP evaluation, the mixed Lockstep (GP, physics-mean GP with and
 without a GP term, calibrated law, another conditioning-set size) and the lockstep sampled
@@ -10,12 +10,12 @@ import math
 import numpy as np
 import pytest
 
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import training_pairs
-from federated.model.gp import GPPredictor, GPSpec, GPStack
-from federated.model.lockstep import Lockstep
-from federated.model.physics_model import PhysicsDriverModel, one_step_residual
-from federated.model.sampled_rollout import lockstep_track_rollouts, sampled_track_rollouts
+from federated.model.gp.gaussian_process import GPPredictor, GPSpec, GPStack
+from federated.model.gp.lockstep import Lockstep
+from federated.model.kinds.physics_model import PhysicsDriverModel, one_step_residual
+from federated.model.evaluation.sampled_rollout import lockstep_track_rollouts, sampled_track_rollouts
 from tests.numerics import assert_close
 from tests.test_recorded_uncertainty import DT, LAW, physics_gp, trajectory
 

@@ -1,4 +1,4 @@
-"""Familiar vs novel test rows (federated.model.novelty): the line d* comes from the training files
+"""Familiar vs novel test rows (federated.model.evaluation.novelty): the line d* comes from the training files
 alone, classifies far and near rows as it should, and splits the one-step scores exactly; the
 report section reads them."""
 from __future__ import annotations
@@ -11,9 +11,9 @@ import pytest
 
 from federated.data import ExperimentData, VehicleData
 from federated.model.features import training_pairs
-from federated.model.novelty import QUANTILE, fit_novelty
-from federated.model.physics_model import PhysicsDriverModel
-from federated.model.uncertainty import gaussian_scores, novelty_record, one_step, score_recorded
+from federated.model.evaluation.novelty import QUANTILE, fit_novelty
+from federated.model.kinds.physics_model import PhysicsDriverModel
+from federated.model.evaluation.uncertainty import gaussian_scores, novelty_record, one_step, score_recorded
 from federated.records import rounded
 from federated.report.novelty_sections import section_novelty
 from federated.report.results import ExperimentResults
@@ -86,9 +86,9 @@ def test_score_recorded_and_the_report_section_show_the_far_file(tmp_path):
 
 
 def test_a_method_reading_other_features_gets_no_split():
-    from federated.model.gp_driver import GPDriverModel
+    from federated.model.kinds.gp_driver import GPDriverModel
     from federated.model.features import make_feature_spec
-    from federated.model.gp import GPSpec
+    from federated.model.gp.gaussian_process import GPSpec
 
     car = _car({"far~s0": _shifted(5, 80.0)})
     data = ExperimentData("x", DT, {}, {"car": car})

@@ -1,4 +1,4 @@
-"""sim.openacc / sim.recorded: the JRC OpenACC importer on excerpts of the real files,
+"""sim.recorded.openacc / sim.recorded.importer: the JRC OpenACC importer on excerpts of the real files,
 its refusals (exit 2 through ``python -m sim generate``, nothing written) and the
 [recorded] experiment end to end."""
 from __future__ import annotations
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from sim.__main__ import main
-from sim.config import ConfigError, load_config
-from sim.cleaning import Cleaning, glitch_mask, segment_columns
-from sim.openacc import OpenACCError, pair_segments, read_openacc
+from sim.config.experiment import ConfigError, load_config
+from sim.recorded.cleaning import Cleaning, glitch_mask, segment_columns
+from sim.recorded.openacc import OpenACCError, pair_segments, read_openacc
 
 DATA = Path(__file__).resolve().parent / "data" / "openacc"
 MIXED = DATA / "mixed_dynamic_part7_excerpt.csv.gz"  # missing cells, long gaps
@@ -30,7 +30,7 @@ def lines_of(path: Path) -> list[str]:
 
 
 def raw_column(path: Path, name: str) -> np.ndarray:
-    """One column of a file, parsed independently of sim.openacc (empty cell -> NaN)."""
+    """One column of a file, parsed independently of sim.recorded.openacc (empty cell -> NaN)."""
     lines = lines_of(path)
     j = lines[5].split(",").index(name)
     return np.array([float(c) if (c := ln.split(",")[j]) else np.nan for ln in lines[6:]])

@@ -1,4 +1,4 @@
-"""``[recorded] format = "pairs"`` (sim.pairs_format): columns and units, runs and time gaps,
+"""``[recorded] format = "pairs"`` (sim.recorded.pairs_format): columns and units, runs and time gaps,
 the sampling period and resampling, recorded accelerations, and the round trip with
 ``python -m sim export-pairs`` on the OpenACC excerpts."""
 from __future__ import annotations
@@ -12,8 +12,8 @@ import pytest
 
 from numerics import assert_close
 from sim.__main__ import main
-from sim.config import ConfigError, load_config
-from sim.recorded import load_recorded, recorded_dataset
+from sim.config.experiment import ConfigError, load_config
+from sim.recorded.importer import load_recorded, recorded_dataset
 
 OPENACC = Path(__file__).resolve().parent / "data" / "openacc"
 MIXED = OPENACC / "mixed_dynamic_part7_excerpt.csv.gz"

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim import calibration as cal
-from sim.config import load_config
+from sim.recorded import calibration as cal
+from sim.config.experiment import load_config
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "scenarios" / "own_data"

@@ -13,7 +13,7 @@ from federated.federation.builders import make_strategy, make_template
 from federated.federation.client import Reply
 from federated.federation.privacy import DPFedAvg, Mechanism, NormRecorder, clip, flatten, gaussian_noise, unflatten
 from federated.federation.strategy import FedAvg
-from sim.config import ConfigError
+from sim.config.experiment import ConfigError
 
 SMOKE = Path(__file__).resolve().parents[1] / "scenarios" / "smoke" / "smoke.toml"
 TEMPLATE = {"a": np.zeros(1), "b": np.zeros(2), "w": np.zeros(2)}

@@ -19,11 +19,11 @@ from federated.config import load_setup
 from federated.data import load_experiment
 from federated.federation import accountant
 from federated.federation.builders import vehicle_arrays
-from federated.model import residual_scale
+from federated.model.selection import residual_scale
 from federated.pipelines import recorded
 from federated.pipelines.privacy_sweep import run_sweep
 from federated.records import rounded
-from sim.config import ConfigError
+from sim.config.experiment import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "tests" / "data" / "openacc" / "recorded_smoke.toml"

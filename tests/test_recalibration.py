@@ -1,4 +1,4 @@
-"""Recalibration of the one-step predictive on training-file folds (federated.model.recalibration):
+"""Recalibration of the one-step predictive on training-file folds (federated.model.selection.recalibration):
 the rule recovers a known scale and tail, its scores match the Gaussian ones in the Gaussian
 limit, and the fitted (s, ν) never depend on the test files."""
 from __future__ import annotations
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from federated.data import ExperimentData, VehicleData
-from federated.model import recalibration
+from federated.model.selection import recalibration
 from federated.model.features import training_pairs
-from federated.model.physics_model import PhysicsDriverModel
-from federated.model.uncertainty import gaussian_scores
+from federated.model.kinds.physics_model import PhysicsDriverModel
+from federated.model.evaluation.uncertainty import gaussian_scores
 from tests.test_recorded_uncertainty import DT, LAW, physics_gp, trajectory
 
 

@@ -7,20 +7,20 @@ import json
 import numpy as np
 import pytest
 
-from sim.calibration import as_track, rollout_windows
-from sim.config import VehicleClass
-from sim.controllers import LinearACC
-from sim.engine import Follower, simulate
+from sim.recorded.calibration import as_track, rollout_windows
+from sim.config.experiment import VehicleClass
+from sim.sumo.controllers import LinearACC
+from sim.sumo.engine import Follower, simulate
 
 from federated.data import DataError, Trajectory, VehicleData, load_experiment
 from federated.model.driver_model import FORMAT, ModelFileError, load_model, save_model
 from federated.model.features import make_feature_spec, training_pairs
-from federated.model.gp import GPSpec
-from federated.model.gp_driver import GPDriverModel
-from federated.model.physics_mean import LawMean
-from federated.model.physics_model import LAW_INPUTS, PhysicsDriverModel
-from federated.model.recorded_scoring import batched_rollout, score_file
-from federated.model import residual_scale
+from federated.model.gp.gaussian_process import GPSpec
+from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.kinds.physics_mean import LawMean
+from federated.model.kinds.physics_model import LAW_INPUTS, PhysicsDriverModel
+from federated.model.evaluation.recorded_scoring import batched_rollout, score_file
+from federated.model.selection import residual_scale
 from federated.model.folds import training_folds
 
 from tests.conftest import wave
@@ -32,7 +32,7 @@ FEATURES = make_feature_spec("dynamic", LAW_INPUTS)
 
 
 def drive(vc: VehicleClass, leader: np.ndarray, vehicle: str = "CAR_A", scenario: str = "f", segment: int = 0) -> Trajectory:
-    """A follower of ``vc`` behind ``leader`` (sim.engine, LinearACC) as a dataset trajectory."""
+    """A follower of ``vc`` behind ``leader`` (sim.sumo.engine, LinearACC) as a dataset trajectory."""
     gap0 = vc.delta + vc.tau * leader[0]
     traj = simulate(leader, [Follower("f", LinearACC(vc), initial_gap=gap0)], step_length=DT)
     v = traj.speed[:, 0]

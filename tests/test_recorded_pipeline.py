@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from federated.model.driver_model import load_model
-from federated.model.physics_model import PhysicsDriverModel
+from federated.model.kinds.physics_model import PhysicsDriverModel
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "tests" / "data" / "openacc" / "recorded_smoke.toml"
@@ -64,7 +64,7 @@ def test_recorded_experiment_end_to_end(tmp_path):
     assert "## Differential privacy" in report and "| z | ε (RDP) | ε (exact) | noise std on θ̂ | `federated` |" in report
     assert "`personalized` beats `calibrated`" in report and "Non-private references" in report
     assert (out / "figures" / "uncertainty" / "reliability.png").exists()
-    # recalibration on training-file folds (federated.model.recalibration): beside the raw scores
+    # recalibration on training-file folds (federated.model.selection.recalibration): beside the raw scores
     recal = metrics["recalibration"]
     assert set(recal) == methods and all(set(per_car) == cars for per_car in recal.values())
     for method, per_car in unc.items():
@@ -81,7 +81,7 @@ def test_recorded_experiment_end_to_end(tmp_path):
 
 def test_prior_keys_are_checked(tmp_path):
     import pytest
-    from sim.config import ConfigError
+    from sim.config.experiment import ConfigError
     from federated.config import load_setup
 
     text = CONFIG.read_text().replace('"mixed_dynamic', f'"{CONFIG.parent}/mixed_dynamic').replace(

@@ -6,16 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.config import VehicleClass
+from sim.config.experiment import VehicleClass
 
 from federated.data import ExperimentData, Trajectory, VehicleData
 from federated.model.features import make_feature_spec, training_pairs
-from federated.model.gp import JITTER, GPSpec, initial_params
-from federated.model.gp_driver import GPDriverModel
-from federated.model.physics_mean import LawMean
-from federated.model.physics_model import LAW_INPUTS, PhysicsDriverModel, one_step_residual
-from federated.model.sampled_rollout import sampled_rollouts, sampled_track_rollouts
-from federated.model.uncertainty import coverage, nlpd, score_recorded
+from federated.model.gp.gaussian_process import JITTER, GPSpec, initial_params
+from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.kinds.physics_mean import LawMean
+from federated.model.kinds.physics_model import LAW_INPUTS, PhysicsDriverModel, one_step_residual
+from federated.model.evaluation.sampled_rollout import sampled_rollouts, sampled_track_rollouts
+from federated.model.evaluation.uncertainty import coverage, nlpd, score_recorded
 
 DT = 0.1
 LAW = VehicleClass(name="car", K=(0.08, 0.3, 0.0), tau=1.4, delta=6.0, a_min=-4.0, a_max=2.5, actuator_lag=0.4)
@@ -148,7 +148,7 @@ def test_score_recorded_pools_segments_per_file():
     assert rec["one_step"]["points"] == 899 + 299
     assert rec["rollout"]["windows"] == 2 + 1  # 90 s → 60 + 30 (kept: ≥ window/2); 30 s → one
     assert 0.0 <= rec["rollout"]["inside_5_95"] <= 1.0 and rec["rollout"]["width_5_95"] > 0
-    from federated.model.uncertainty import residual_autocorrelation
+    from federated.model.evaluation.uncertainty import residual_autocorrelation
 
     assert rec["rollout"]["rho"] == residual_autocorrelation(model, [[data.vehicles["car"].train["t~s0"]]])
     time, speed, low, mid, high = bands["calibrated"]["car"]["f"]

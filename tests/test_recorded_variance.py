@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.config import ConfigError
+from sim.config.experiment import ConfigError
 
 from federated.config import load_setup
 from federated.data import VehicleData
 from studies import variance_folds
 from federated.model.features import training_pairs
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 from tests.test_recorded_uncertainty import DT, dense, physics_gp, trajectory
 
 SMOKE = Path(__file__).parent / "data" / "openacc" / "recorded_smoke.toml"

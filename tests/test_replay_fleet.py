@@ -24,10 +24,10 @@ from federated.report.fleet_sections import section_replay_sample
 from federated.report.replay_sections import section_stability
 from federated.report.results import ExperimentResults
 from sim.__main__ import main as sim_cli
-from sim.config import load_config
-from sim.native import NativeClass
-from sim.pairs import pair_seed
-from sim.profiles import leader_speeds
+from sim.config.experiment import load_config
+from sim.sumo.native import NativeClass
+from sim.datasets.pairs import pair_seed
+from sim.sumo.profiles import leader_speeds
 
 torch.set_num_threads(1)
 

@@ -9,13 +9,13 @@ import torch
 
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec, training_pairs
-from federated.model.gp import GPSpec
+from federated.model.gp.gaussian_process import GPSpec
 from federated.replay.learned_controller import LearnedController
-from federated.model.gp_driver import GPDriverModel
-from federated.model.training import SGDSettings
-from sim.config import VehicleClass
-from sim.controllers import FollowerState, LinearACC
-from sim.engine import Follower, simulate
+from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.gp.training import SGDSettings
+from sim.config.experiment import VehicleClass
+from sim.sumo.controllers import FollowerState, LinearACC
+from sim.sumo.engine import Follower, simulate
 
 DT = 0.1
 torch.set_num_threads(1)  # small Cholesky steps: one thread is fastest (as the training pipeline runs)

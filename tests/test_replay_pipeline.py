@@ -13,17 +13,17 @@ from federated.__main__ import main as federated_cli
 from federated.config import load_setup
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec, training_pairs
-from federated.model.gp import GPSpec
+from federated.model.gp.gaussian_process import GPSpec
 from federated.model.driver_model import save_model
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.replay.safety import max_abs_jerk, min_time_to_collision
 from federated.report.replay_sections import section_replay, section_stability
 from federated.report.results import ExperimentResults
-from federated.model.training import SGDSettings
-from sim.config import load_config
-from sim.controllers import LinearACC
-from sim.engine import Follower, simulate
-from sim.profiles import leader_speeds
+from federated.model.gp.training import SGDSettings
+from sim.config.experiment import load_config
+from sim.sumo.controllers import LinearACC
+from sim.sumo.engine import Follower, simulate
+from sim.sumo.profiles import leader_speeds
 
 torch.set_num_threads(1)
 

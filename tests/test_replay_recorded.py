@@ -3,7 +3,7 @@
 The experiment: TESLA_MODELS and TOYOTA_RAV4 train on the mixed_dynamic_part7 excerpt;
 TESLA_MODELS is tested on the short_setting_dynamic_part26 excerpt (RAV4 does not follow
 there: string stability only). Models: ``local_mean`` trained by the pipeline
-(``python -m federated train``), ``calibrated`` fitted here by ``sim.calibration.calibrate``
+(``python -m federated train``), ``calibrated`` fitted here by ``sim.recorded.calibration.calibrate``
 (no actuator lag, so the engine's LinearACC run is exactly the calibration's rollout),
 and ``pusher``, a GP that predicts +0.3 m/s² everywhere, which must run into the leader.
 The calibrated file uses a stand-in ``linear_acc`` model kind (the physics model file of
@@ -25,18 +25,18 @@ from federated.config import load_setup
 from federated.data import read_trajectory
 from federated.model import driver_model
 from federated.model.driver_model import save_model
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import make_feature_spec
-from federated.model.gp import GPSpec
+from federated.model.gp.gaussian_process import GPSpec
 from federated.replay.recorded import Segment, replay_file
 from federated.replay.recorded_stability import MANOEUVRE
 from federated.report.replay_recorded_sections import section_recorded_replay, section_recorded_stability
 from federated.report.replay_sections import section_replay, section_stability
 from federated.report.results import ExperimentResults
 from sim.__main__ import main as sim_cli
-from sim.atomic import write_atomic
-from sim.calibration import as_track, calibrate, rollout_windows
-from sim.config import VehicleClass
+from sim.base.atomic import write_atomic
+from sim.recorded.calibration import as_track, calibrate, rollout_windows
+from sim.config.experiment import VehicleClass
 from sim.stability import class_stability
 
 torch.set_num_threads(1)
@@ -145,7 +145,7 @@ def rmse(a, b) -> float:
 
 
 def test_calibrated_replay_equals_the_calibration_rollout_from_the_recorded_state(experiment):
-    """SUMO closed loop behind the recorded leader = sim.calibration's own modal rollout (no lag)."""
+    """SUMO closed loop behind the recorded leader = sim.recorded.calibration's own modal rollout (no lag)."""
     rec = recorded(experiment.exp_dir, "TESLA_MODELS", TEST_STEM)
     (roll,) = rollout_windows(experiment.classes["TESLA_MODELS"], [as_track(rec)], DT, np.inf)
     m = experiment.record["replay"]["calibrated"]["TESLA_MODELS"][TEST_STEM]

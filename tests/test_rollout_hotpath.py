@@ -8,10 +8,10 @@ import numpy as np
 import torch
 
 from federated.data import Trajectory
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import inputs_from_state, make_feature_spec
-from federated.model.gp import GPPredictor, GPSpec
-from federated.model.sampled_rollout import ar1_noise, sampled_track_rollouts, step_inputs
+from federated.model.gp.gaussian_process import GPPredictor, GPSpec
+from federated.model.evaluation.sampled_rollout import ar1_noise, sampled_track_rollouts, step_inputs
 from tests.numerics import assert_close
 
 

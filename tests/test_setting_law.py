@@ -1,6 +1,6 @@
-"""federated.model.setting_law: the Eq. 1-2 law per ACC headway setting, the fleet's scale for unseen settings.
+"""federated.model.kinds.setting_law: the Eq. 1-2 law per ACC headway setting, the fleet's scale for unseen settings.
 
-Synthetic cars driven by known laws (sim.calibration's exact rollouts) so the fitted scales can be
+Synthetic cars driven by known laws (sim.recorded.calibration's exact rollouts) so the fitted scales can be
 checked against the truth; small and fast.
 """
 from __future__ import annotations
@@ -11,13 +11,13 @@ import math
 import numpy as np
 import pytest
 
-from sim.calibration import Track, params_of, rollout_windows, scaled_theta, vehicle_class
+from sim.recorded.calibration import Track, params_of, rollout_windows, scaled_theta, vehicle_class
 from tests.numerics import assert_close
 
 from federated.data import Trajectory, VehicleData
-from federated.model import setting_law
-from federated.model.physics_model import PhysicsDriverModel
-from federated.model.recorded_scoring import score_files
+from federated.model.kinds import setting_law
+from federated.model.kinds.physics_model import PhysicsDriverModel
+from federated.model.evaluation.recorded_scoring import score_files
 
 DT = 0.1
 TRUE = {"A": (0.08, 0.5, 0.0, 1.0, 3.0, 0.4), "B": (0.1, 0.6, 0.0, 0.9, 4.0, 0.5), "C": (0.06, 0.45, 0.0, 1.2, 2.0, 0.3)}

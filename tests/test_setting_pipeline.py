@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from federated.model.driver_model import load_model
-from federated.model.setting_law import SettingLawModel
+from federated.model.kinds.setting_law import SettingLawModel
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "tests" / "data" / "openacc"

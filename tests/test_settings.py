@@ -1,11 +1,11 @@
-"""sim.settings: the ACC headway setting of every car, read from the OpenACC metadata of the real excerpts."""
+"""sim.recorded.settings: the ACC headway setting of every car, read from the OpenACC metadata of the real excerpts."""
 from __future__ import annotations
 
 import gzip
 from pathlib import Path
 
-from sim.openacc import import_openacc
-from sim.settings import SETTINGS, openacc_settings, rank, setting_of
+from sim.recorded.openacc import import_openacc
+from sim.recorded.settings import SETTINGS, openacc_settings, rank, setting_of
 
 DATA = Path(__file__).resolve().parent / "data" / "openacc"
 MIXED = DATA / "mixed_dynamic_part7_excerpt.csv.gz"
@@ -40,8 +40,8 @@ def test_one_code_per_vehicle_is_per_car():
 
 
 def test_setting_reaches_the_manifest_and_the_trajectories(tmp_path, monkeypatch):
-    from sim.config import load_config
-    from sim.recorded import write_recorded
+    from sim.config.experiment import load_config
+    from sim.recorded.importer import write_recorded
     from federated.data import load_experiment
     cfg = load_config(DATA / "recorded_smoke.toml")
     folder = write_recorded(cfg, out_root=tmp_path)

@@ -6,7 +6,7 @@ import stat
 
 import pytest
 
-from sim.atomic import replace_folder, write_atomic
+from sim.base.atomic import replace_folder, write_atomic
 
 
 def test_write_atomic_text_and_bytes_readable_by_others(tmp_path):

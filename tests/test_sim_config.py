@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from sim.config import ConfigError, load_config
+from sim.config.experiment import ConfigError, load_config
 
 BASE = """\
 seed = 5

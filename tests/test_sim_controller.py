@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from conftest import ACC, AGGRESSIVE, PASSIVE, wave
 
-from sim.controllers import FollowerState, LinearACC
-from sim.engine import Follower, simulate
+from sim.sumo.controllers import FollowerState, LinearACC
+from sim.sumo.engine import Follower, simulate
 
 DT = 0.1
 

@@ -11,7 +11,7 @@ import pytest
 from conftest import REPO, SCENARIOS
 
 from sim.__main__ import main
-from sim.recorder import COLUMNS
+from sim.datasets.recorder import COLUMNS
 
 SMOKE = SCENARIOS / "smoke" / "smoke.toml"
 
@@ -119,7 +119,7 @@ def test_shipped_experiments_generate(results_dir, name):
 
 
 def test_write_dataset_failing_midway_keeps_the_old_folder(tmp_path):
-    from sim.recorder import write_dataset
+    from sim.datasets.recorder import write_dataset
 
     folder = tmp_path / "exp" / "data"
     write_dataset(folder, {"a.csv": "x\n1\n"}, {"files": {"a.csv": {}}})

@@ -9,8 +9,8 @@ import pytest
 from conftest import ACC, AGGRESSIVE, PASSIVE, wave
 from test_sim_controller import reference
 
-from sim.controllers import FollowerState, LinearACC
-from sim.engine import Follower, SimulationError, simulate
+from sim.sumo.controllers import FollowerState, LinearACC
+from sim.sumo.engine import Follower, SimulationError, simulate
 from tests.numerics import assert_close
 
 DT = 0.1

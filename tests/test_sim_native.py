@@ -1,4 +1,4 @@
-"""SUMO's own car-following models as data sources (sim.native) and platoons (sim.batch, [platoons])."""
+"""SUMO's own car-following models as data sources (sim.sumo.native) and platoons (sim.sumo.batch, [platoons])."""
 from __future__ import annotations
 
 import csv
@@ -10,12 +10,12 @@ import pytest
 from conftest import wave
 
 from sim.__main__ import main
-from sim.batch import Member, Run, run_batch
-from sim.config import ConfigError, load_config
-from sim.controllers import LinearACC
-from sim.engine import Follower, simulate
-from sim.native import NATIVE_PARAMS, NativeClass
-from sim.recorder import trajectory_csv
+from sim.sumo.batch import Member, Run, run_batch
+from sim.config.experiment import ConfigError, load_config
+from sim.sumo.controllers import LinearACC
+from sim.sumo.engine import Follower, simulate
+from sim.sumo.native import NATIVE_PARAMS, NativeClass
+from sim.datasets.recorder import trajectory_csv
 
 NATIVE = [NativeClass("acc", "ACC", (("speedControlGain", -0.4), ("tau", 1.2))),
           NativeClass("cacc", "CACC", (("speedControlGainCACC", -0.4),)),
@@ -196,7 +196,7 @@ def test_linear_platoon_equals_engine_platoon(results_dir, write_config):
     cfg_path = write_config(text, "lin")
     assert main(["generate", "--jobs", "1", str(cfg_path)]) == 0
     cfg = load_config(cfg_path)
-    from sim.generate import leader_profiles, pair_seed
+    from sim.datasets.generate import leader_profiles, pair_seed
     vl = leader_profiles(cfg)["wave"]
     followers = [Follower(v, LinearACC(cfg.vehicle_class(v), seed=pair_seed(cfg.seed, v, "wave"))) for v in ("a", "p")]
     traj = simulate(vl, followers, step_length=0.1, seed=1)

@@ -5,7 +5,7 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
-from sim.network import LANE_ID, LANE_SPEED, LENGTH_QUANTUM, road_length_for, road_network
+from sim.sumo.network import LANE_ID, LANE_SPEED, LENGTH_QUANTUM, road_length_for, road_network
 
 
 def test_road_is_built_once_rounded_up_and_long_enough(tmp_path, monkeypatch):

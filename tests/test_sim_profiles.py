@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.config import ProfileSpec
-from sim.profiles import ProfileError, distance, leader_accels, leader_speeds
+from sim.config.experiment import ProfileSpec
+from sim.sumo.profiles import ProfileError, distance, leader_accels, leader_speeds
 
 
 def spec(kind: str, source=None, **params) -> ProfileSpec:

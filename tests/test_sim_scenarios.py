@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from conftest import SCENARIOS
 
-from sim.config import load_config
-from sim.profiles import leader_accels, leader_speeds
+from sim.config.experiment import load_config
+from sim.sumo.profiles import leader_accels, leader_speeds
 
 EXP1 = SCENARIOS / "exp1_knowledge_sharing.toml"
 EXP2 = SCENARIOS / "exp2_heterogeneity.toml"

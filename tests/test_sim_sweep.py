@@ -1,4 +1,4 @@
-"""Sweeps (sim.sweep): byte-identical datasets for any jobs or runner, killed workers, killed folder swaps."""
+"""Sweeps (sim.datasets.sweep): byte-identical datasets for any jobs or runner, killed workers, killed folder swaps."""
 from __future__ import annotations
 
 import hashlib
@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 from conftest import REPO
 
-import sim.sweep
-from sim.atomic import recover_folder, replace_folder
-from sim.config import load_config
-from sim.sweep import sweep
+import sim.datasets.sweep
+from sim.base.atomic import recover_folder, replace_folder
+from sim.config.experiment import load_config
+from sim.datasets.sweep import sweep
 
 SWEEP = """
 seed = 4
@@ -86,9 +86,9 @@ def digests(root: Path) -> dict[str, str]:
 def test_datasets_identical_for_jobs_and_ray(tmp_path, write_config, monkeypatch):
     import ray
 
-    monkeypatch.setattr(sim.sweep, "BATCH_FOLLOWERS", 3)  # several batches per experiment
+    monkeypatch.setattr(sim.datasets.sweep, "BATCH_FOLLOWERS", 3)  # several batches per experiment
     cfgs = [load_config(write_config(SWEEP, "sw")), load_config(REPO / "scenarios" / "smoke" / "smoke.toml")]
-    assert len(sim.sweep.plan(cfgs[0], __import__("sim.generate").generate.leader_profiles(cfgs[0]))) >= 4
+    assert len(sim.datasets.sweep.plan(cfgs[0], __import__("sim.datasets.generate").generate.leader_profiles(cfgs[0]))) >= 4
     out = {}
     for label, jobs, runner in (("j1", 1, "local"), ("j2", 2, "local"), ("ray", 1, "ray")):
         if runner == "ray":
@@ -161,7 +161,7 @@ def test_killed_worker_fails_its_batch_others_written_rerun_recovers(tmp_path, w
 KILL_BETWEEN_RENAMES = textwrap.dedent("""
     import os, signal, sys
     from pathlib import Path
-    import sim.atomic as atomic
+    import sim.base.atomic as atomic
     real = os.replace
     def replace(src, dst):
         real(src, dst)
@@ -211,16 +211,16 @@ def test_unknown_runner(runner):
 
 
 def test_one_batch_equals_the_engine_run_by_run():
-    """Runs sharing one SUMO instance give sim.engine.simulate's datasets byte for byte
+    """Runs sharing one SUMO instance give sim.sumo.engine.simulate's datasets byte for byte
     (noise, actuator lag, the stiff passive class, saturation and stops, mixed lengths)."""
     import numpy as np
     from conftest import ACC, AGGRESSIVE, PASSIVE, wave
 
-    from sim.batch import Member, Run, run_batch
-    from sim.config import VehicleClass
-    from sim.controllers import LinearACC
-    from sim.engine import Follower, simulate
-    from sim.recorder import trajectory_csv
+    from sim.sumo.batch import Member, Run, run_batch
+    from sim.config.experiment import VehicleClass
+    from sim.sumo.controllers import LinearACC
+    from sim.sumo.engine import Follower, simulate
+    from sim.datasets.recorder import trajectory_csv
 
     noisy = VehicleClass(name="noisy", K=(0.3, 0.6, -0.01), tau=1.5, delta=5.0, a_min=-2.0, a_max=1.0,
                          actuator_lag=0.2, noise_gap=0.1, noise_speed=0.05)

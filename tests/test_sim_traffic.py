@@ -8,7 +8,7 @@ import pytest
 from badinput import REPO, check_failure, run_inprocess
 from numerics import assert_close
 from sim.__main__ import main as sim_main
-from sim.config import load_config, parse_config
+from sim.config.experiment import load_config, parse_config
 from sim.traffic.run import ring_variant, run_network
 
 RING = REPO / "scenarios" / "networks" / "exp5_ring.toml"
@@ -119,13 +119,13 @@ def test_missing_network_file_and_unknown_vtype(tmp_path):
 def test_generate_and_train_refuse_a_network_experiment():
     check_failure(run_inprocess(sim_main, ["generate", str(RING)]), 2, ["network", "python -m sim traffic"])
     from federated.config import load_setup
-    from sim.config import ConfigError
+    from sim.config.experiment import ConfigError
     with pytest.raises(ConfigError, match="network: an experiment on a SUMO network"):
         load_setup(RING)
 
 
 def test_a_factory_per_av_drives_as_the_shared_batched_controller():
-    from sim.controllers import LinearACC
+    from sim.sumo.controllers import LinearACC
     cfg = load_config(RING)
     net = replace(ring_variant(cfg, 4, "aggressive"), duration=20.0, warmup=0.0)
     shared = run_network(cfg, network=net)

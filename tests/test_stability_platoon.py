@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.config import VehicleClass
-from sim.controllers import LinearACC
-from sim.engine import Follower, simulate
+from sim.config.experiment import VehicleClass
+from sim.sumo.controllers import LinearACC
+from sim.sumo.engine import Follower, simulate
 from sim.stability import class_stability, empirical_string_stability, leader_to_follower_tf, padded_leader
 
 DT = 0.1

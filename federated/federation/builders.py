@@ -14,12 +14,12 @@ from federated.data import VehicleData, load_experiment
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.federation.privacy import DPFedAvg, Mechanism
 from federated.federation.strategy import FedAvg
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import FeatureSpec, stacked_pairs
-from federated.model.gp import GPSpec
-from federated.model.physics_mean import LawMean
-from federated.model.physics_model import PhysicsDriverModel, calibrate_model
-from federated.model.training import SGDSettings
+from federated.model.gp.gaussian_process import GPSpec
+from federated.model.kinds.physics_mean import LawMean
+from federated.model.kinds.physics_model import PhysicsDriverModel, calibrate_model
+from federated.model.gp.training import SGDSettings
 
 
 def vehicle_arrays(features: FeatureSpec, vehicle: VehicleData) -> tuple[np.ndarray, np.ndarray]:
@@ -71,7 +71,7 @@ def make_strategy(template: GPDriverModel, fed: FederatedConfig, fleet_size: int
 def make_client(config_path: Path, vehicle: str, mean: str = "zero", results_root: Path | None = None) -> VehicleClient:
     """One vehicle's client from its config, reading only that vehicle's datasets (a node's view).
 
-    ``results_root``: where the node keeps ``<experiment>/data`` (default :func:`sim.recorder.results_dir`).
+    ``results_root``: where the node keeps ``<experiment>/data`` (default :func:`sim.datasets.recorder.results_dir`).
     A ``[recorded]`` experiment: the node first fits its car's law on its own training files
     (:func:`calibrate_vehicle`, as the coordinator does in-process; ``prior = "none"``: no law), and
     the client trains the GP on that law's residual; the law never leaves the car.

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from federated.model.batched_training import evaluation_losses, sgd_steps_batched
-from federated.model.training import SGDSettings, stream_seed
+from federated.model.gp.batched_training import evaluation_losses, sgd_steps_batched
+from federated.model.gp.training import SGDSettings, stream_seed
 
 
 @dataclass(frozen=True)
@@ -96,7 +96,7 @@ class VehicleClient:
 # -- a fleet at once --------------------------------------------------------------------------
 # The methods above are these functions of one client. Of many clients, the local steps of
 # all vehicles with the same settings run as one batched computation
-# (federated.model.batched_training), each vehicle's result its own but for rounding.
+# (federated.model.gp.batched_training), each vehicle's result its own but for rounding.
 
 
 def _by_settings(clients: Sequence[VehicleClient]) -> list[list[int]]:

@@ -34,7 +34,7 @@ import numpy as np
 
 from federated.federation.client import Reply
 from federated.federation.strategy import FedAvg, FederationError
-from federated.model.training import stream_seed
+from federated.model.gp.training import stream_seed
 
 NOISE_STREAM = "dp-noise"
 

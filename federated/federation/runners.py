@@ -11,13 +11,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-from sim.config import ConfigError
+from sim.config.experiment import ConfigError
 
 from federated.config import FederatedConfig, TrainSetup
 from federated.federation.builders import make_strategy
 from federated.federation.client import VehicleClient
 from federated.federation.inprocess import FederationResult, run_inprocess
-from federated.model.gp_driver import GPDriverModel
+from federated.model.kinds.gp_driver import GPDriverModel
 
 
 def _inprocess():

@@ -2,7 +2,7 @@
 
 FedAvg: θ̂ = Σ_v α_v θ_v with α_v = N_v / Σ_u N_u over the replies accepted this round,
 applied to every entry of the shared-parameter record, in the space the model stores
-them (for the GP: log σ_o, log l, log σ_ε and the mean weights; see :mod:`federated.model.gp`).
+them (for the GP: log σ_o, log l, log σ_ε and the mean weights; see :mod:`federated.model.gp.gaussian_process`).
 
 :func:`check_reply` is the one rule for what a coordinator accepts, whatever carries the
 replies (in-process runner or Flower): the declared names and shapes, finite values

@@ -1,11 +1,11 @@
 """The driver-model protocol, and the files of every kind.
 
 A driver model is a Gaussian predictor of the next step over the feature spec it reads
-(:class:`DriverModel`, the way :mod:`sim.controllers` defines a controller). The kinds: the
-GP (:class:`~federated.model.gp_driver.GPDriverModel`, its prior mean zero, linear or a
+(:class:`DriverModel`, the way :mod:`sim.sumo.controllers` defines a controller). The kinds: the
+GP (:class:`~federated.model.kinds.gp_driver.GPDriverModel`, its prior mean zero, linear or a
 car's calibrated law), the calibrated Eq. 1-2 law
-(:class:`~federated.model.physics_model.PhysicsDriverModel`) and the law per headway setting
-(:class:`~federated.model.setting_law.SettingLawModel`). A trainable model (the GP) also
+(:class:`~federated.model.kinds.physics_model.PhysicsDriverModel`) and the law per headway setting
+(:class:`~federated.model.kinds.setting_law.SettingLawModel`). A trainable model (the GP) also
 holds its shared parameters (a ``dict[str, np.ndarray]``, float64, the record that
 federation trains, sends and averages) and a conditioning set for prediction; what the
 client, the strategy, evaluation and replay rely on of it:
@@ -14,7 +14,7 @@ client, the strategy, evaluation and replay rely on of it:
 - ``loss(params: dict[str, torch.Tensor], z, t) -> torch scalar``: the training loss
 - ``spec`` and ``nll_targets(z, t) -> torch tensor`` (optional): a GP of ``spec`` whose loss
   is ``scaled_nll(params, z, nll_targets(z, t))``; such a model is trained with a fleet at
-  once (:mod:`federated.model.batched_training`)
+  once (:mod:`federated.model.gp.batched_training`)
 - ``param_bounds() -> dict[str, (lo, hi)]``: plausible box, used to reject wild replies
 - ``train_box() -> dict[str, (lo, hi)]``: the (narrower) box training projects onto
 - ``condition(z, t)``: fix the data predictions condition on (capped, copied)
@@ -44,14 +44,14 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from sim.atomic import write_atomic
+from sim.base.atomic import write_atomic
 
 from federated.model.features import FeatureSpec
-from federated.model.gp import initial_params
-from federated.model.gp_driver import GPDriverModel
+from federated.model.gp.gaussian_process import initial_params
+from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.params import params_problem
-from federated.model.physics_model import PhysicsDriverModel
-from federated.model.setting_law import SettingLawModel
+from federated.model.kinds.physics_model import PhysicsDriverModel
+from federated.model.kinds.setting_law import SettingLawModel
 
 FORMAT = "drivefed-model/2"  # /2 adds "about"; /1 files (before it) are refused: rerun `make train`
 ABOUT_KEYS = ("experiment", "vehicle", "method", "preset", "sim_hash", "model_hash")

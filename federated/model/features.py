@@ -16,7 +16,7 @@ Presets
   held constant over the step); with a stiff class (pole near −25 s⁻¹, shorter than a
   0.1 s step) the follower reacts to it within the step, so the one-step map needs it.
   A dynamic model drives closed-loop; it is evaluated by open-loop rollout
-  (:mod:`federated.model.rollout`).
+  (:mod:`federated.model.evaluation.rollout`).
 """
 from __future__ import annotations
 

@@ -38,7 +38,7 @@ from federated.federation import accountant
 from federated.federation.inprocess import run_inprocess
 from federated.federation.privacy import NormRecorder
 from federated.federation.runners import run_federation
-from federated.model.scoring import predicted_speed, rmse
+from federated.model.evaluation.scoring import predicted_speed, rmse
 from federated.pipelines.methods import Build, family, federation_models
 
 

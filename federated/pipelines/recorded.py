@@ -1,29 +1,29 @@
 """``make train`` of an experiment on recorded data (``[recorded]``): calibrated baseline + learned models.
 
 1. ``calibrated``: per car, Eq. 1-2 fitted on its own training files only
-   (:func:`federated.model.physics_model.calibrate_model`; the variant ``studies.calibration_variants``
+   (:func:`federated.model.kinds.physics_model.calibrate_model`; the variant ``studies.calibration_variants``
    chose by leave-one-training-file-out: actuator lag, whole segments, gap weight 0.1),
    saved as ``models/calibrated/<car>.pt`` (kind ``linear_acc``).
 2. The GP methods of ``[model].methods`` with ``[model] prior = "calibrated"``: every car's
    model is a GP on the residual of its own calibrated law
-   (:class:`federated.model.gp_driver.GPDriverModel` with a law prior mean; zero residual mean for ``local``,
+   (:class:`federated.model.kinds.gp_driver.GPDriverModel` with a law prior mean; zero residual mean for ``local``,
    ``pooled``, ``federated``, ``personalized``, the shared linear residual mean for the
    ``_mean`` family). The federation shares only the residual GP's record (log σ_o, log l,
    log σ_ε, + mean_weights); the laws never leave the car. ``pooled`` trains one residual GP
    on every car's residuals (each car's data minus its own law) and adds it to each car's
    law. With ``prior = "none"`` they are the plain GPs of :mod:`federated.pipelines.train`.
 3. The residual scale c_r of every (method, car) chosen on training files only
-   (:mod:`federated.model.residual_scale`; ``[model] residual_scale``).
+   (:mod:`federated.model.selection.residual_scale`; ``[model] residual_scale``).
 4. With ``[model] fleet_law``: ``federated_calibrated`` (FedAvg of the cars' law parameters)
    and ``personalized_calibrated`` (each car refitted toward it, ω chosen on training files;
-   :mod:`federated.model.fleet_law`), kind ``linear_acc``.
+   :mod:`federated.model.kinds.fleet_law`), kind ``linear_acc``.
 4b. With ``[model] setting_law``: ``calibrated_setting``, each car's law with its desired distance
    scaled per ACC headway setting, the fleet's FedAvg scale for a setting the car never drove
-   (:mod:`federated.model.setting_law`), kind ``linear_acc_setting``; scored by rollouts only.
-5. Scores (:mod:`federated.model.recorded_scoring`): metrics.json ``rmse`` = the 60 s window
+   (:mod:`federated.model.kinds.setting_law`), kind ``linear_acc_setting``; scored by rollouts only.
+5. Scores (:mod:`federated.model.evaluation.recorded_scoring`): metrics.json ``rmse`` = the 60 s window
    speed RMSE (the headline), ``recorded`` = every score, ``calibrated`` = each car's law,
-   ``uncertainty`` = the predictive scores per test file (:func:`federated.model.uncertainty.score_recorded`),
-   beside them ``one_step_recalibrated`` and ``recalibration`` (:mod:`federated.model.recalibration`,
+   ``uncertainty`` = the predictive scores per test file (:func:`federated.model.evaluation.uncertainty.score_recorded`),
+   beside them ``one_step_recalibrated`` and ``recalibration`` (:mod:`federated.model.selection.recalibration`,
    fitted on training files only).
 6. With ``[federated] privacy_sweep``: :mod:`federated.pipelines.privacy_sweep` on these cars'
    federation (:func:`physics_clients`), every private model's c_r chosen again from it and the
@@ -36,20 +36,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.calibration import WINDOW
+from sim.recorded.calibration import WINDOW
 from sim.stability import class_stability
 
 from federated.config import TrainSetup
 from federated.data import ExperimentData
 from federated.federation.builders import calibrate_vehicle, client_settings, physics_template, vehicle_arrays
 from federated.federation.client import VehicleClient
-from federated.model.gp import GPSpec
-from federated.model.gp_driver import GPDriverModel
-from federated.model.physics_mean import LawMean
-from federated.model.physics_model import PhysicsDriverModel
-from federated.model.recorded_scoring import score_files, window_scores
-from federated.model import fleet_law, recalibration, residual_scale, setting_law
-from federated.model.uncertainty import score_recorded
+from federated.model.gp.gaussian_process import GPSpec
+from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.kinds.physics_mean import LawMean
+from federated.model.kinds.physics_model import PhysicsDriverModel
+from federated.model.evaluation.recorded_scoring import score_files, window_scores
+from federated.model.kinds import fleet_law, setting_law
+from federated.model.selection import recalibration, residual_scale
+from federated.model.evaluation.uncertainty import score_recorded
 from federated.pipelines.methods import Pool, TrainOutcome, train_methods
 from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import rounded
@@ -204,7 +205,7 @@ def train_fleet_law(setup: TrainSetup, data: ExperimentData, laws: dict, outcome
 
 def train_setting_law(setup: TrainSetup, data: ExperimentData, laws: dict, outcome: RecordedOutcome) -> dict:
     """{calibrated_setting: {car: law per headway setting}} (``setting_law`` on and some training setting known;
-    else {}); records the fits, the fleet's scales and the held-out-setting folds (:mod:`federated.model.setting_law`)."""
+    else {}); records the fits, the fleet's scales and the held-out-setting folds (:mod:`federated.model.kinds.setting_law`)."""
     if not setup.prior.setting_law:
         return {}
     got = setting_law.setting_laws(data.vehicles, laws, data.step_length, lag=setup.prior.calibration_lag)
@@ -224,7 +225,7 @@ def add_recalibrated(models: dict, data: ExperimentData, uncertainty: dict) -> d
     """Recalibrated one-step scores beside the raw ones (``one_step_recalibrated`` in each ``uncertainty`` record).
 
     The rule and its (s, ν) per (method, car) come from the car's training files only
-    (:mod:`federated.model.recalibration`); returns metrics.json ``recalibration``
+    (:mod:`federated.model.selection.recalibration`); returns metrics.json ``recalibration``
     {method: {car: {"rule", "scale", "nu", "points", "folds", "folds_scores"}}}.
     """
     fitted, record = recalibration.fit_models(models, data)

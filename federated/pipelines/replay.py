@@ -9,12 +9,12 @@ import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
-from sim.atomic import WriteError, check_folder, write_atomic
-from sim.cli import fail
-from sim.config import ConfigError, load_config
-from sim.engine import SimulationError
-from sim.profiles import ProfileError
-from sim.recorder import results_dir
+from sim.base.atomic import WriteError, check_folder, write_atomic
+from sim.base.cli import fail
+from sim.config.experiment import ConfigError, load_config
+from sim.sumo.engine import SimulationError
+from sim.sumo.profiles import ProfileError
+from sim.datasets.recorder import results_dir
 
 from federated.data import DataError
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs

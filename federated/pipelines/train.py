@@ -30,18 +30,18 @@ from pathlib import Path
 
 import torch
 
-from sim.atomic import WriteError, check_folder, write_atomic
-from sim.cli import fail
-from sim.config import ConfigError
+from sim.base.atomic import WriteError, check_folder, write_atomic
+from sim.base.cli import fail
+from sim.config.experiment import ConfigError
 
 from federated.config import TrainSetup, check_fleet, load_setup
 from federated.data import DataError, ExperimentData, check_fresh, load_experiment
 from federated.federation.builders import vehicle_arrays
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import save_model
-from federated.model.gp_driver import GPDriverModel
-from federated.model.scoring import predicted_speed, rmse
-from federated.model.uncertainty import score_models
+from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.evaluation.scoring import predicted_speed, rmse
+from federated.model.evaluation.uncertainty import score_models
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.pipelines import recorded
 from federated.pipelines.methods import TrainOutcome, plain_clients, plain_pool, train_methods

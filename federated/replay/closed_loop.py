@@ -5,8 +5,8 @@ each vehicle and each test scenario, two runs share one SUMO setup (the same lea
 profile, road, step, initial speed and initial gap = the true class's equilibrium gap
 v₀·τ* + δ*):
 
-- truth: the vehicle's class through ``sim.controllers.LinearACC``, with the dataset's
-  noise seed (``sim.generate.pair_seed``), i.e. the recorded run itself, re-driven; a
+- truth: the vehicle's class through ``sim.sumo.controllers.LinearACC``, with the dataset's
+  noise seed (``sim.datasets.generate.pair_seed``), i.e. the recorded run itself, re-driven; a
   native class (``model = "sumo"``) is stepped by SUMO itself (:mod:`federated.replay.truth`);
 - replay: the learned model through :class:`federated.replay.learned_controller.LearnedController`.
 
@@ -54,12 +54,12 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from sim.config import ConfigError, ExperimentConfig, VehicleClass
-from sim.controllers import LinearACC
-from sim.engine import Follower, SimulationError, Trajectory, simulate
-from sim.generate import pair_seed
-from sim.profiles import leader_speeds
-from sim.recorder import results_dir
+from sim.config.experiment import ConfigError, ExperimentConfig, VehicleClass
+from sim.sumo.controllers import LinearACC
+from sim.sumo.engine import Follower, SimulationError, Trajectory, simulate
+from sim.datasets.generate import pair_seed
+from sim.sumo.profiles import leader_speeds
+from sim.datasets.recorder import results_dir
 from sim.stability import class_stability, empirical_string_stability, padded_leader
 
 from federated.config import METHOD_FAMILIES, PRIOR_KEYS, TrainSetup, load_setup, ordered_methods

@@ -1,7 +1,7 @@
 """A saved model as the controller that drives it in SUMO.
 
 - ``calibrated`` (a physics model, ``kind == "linear_acc"``, attribute ``vehicle_class``:
-  a :class:`sim.config.VehicleClass`): Eq. 1-2 through ``sim.controllers.LinearACC``,
+  a :class:`sim.config.experiment.VehicleClass`): Eq. 1-2 through ``sim.sumo.controllers.LinearACC``,
   the exact ZOH integration the calibration fitted (noise-free).
 - every other model (a GP driver model): :class:`~federated.replay.learned_controller.LearnedController`.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.controllers import LinearACC
+from sim.sumo.controllers import LinearACC
 
 from federated.replay.learned_controller import LearnedController
 

@@ -1,4 +1,4 @@
-"""A learned driver model as a ``sim.controllers.Controller``: the model drives in SUMO.
+"""A learned driver model as a ``sim.sumo.controllers.Controller``: the model drives in SUMO.
 
 The engine calls :meth:`LearnedController.command` once per step with the state of all
 followers the controller drives; their features are stacked into one ``(n, d)`` matrix
@@ -36,7 +36,7 @@ matters: the exponent is a difference of terms of size ‖a‖², exact to ~1e-1
 Models that are not GPs use their own batched ``predict``.
 
 ``bind`` is the same computation on the engine's record arrays (the protocol of
-``sim.controllers.LinearACC.bind``): no FollowerState and no output copies per step.
+``sim.sumo.controllers.LinearACC.bind``): no FollowerState and no output copies per step.
 The engine currently binds only LinearACC; dispatching on ``bind`` for any controller
 that drives a whole platoon would let it bind this one too (measured: ~0.35× → ~0.5× the
 bound LinearACC's rate, ``benchmarks/bench_replay.py``).
@@ -47,7 +47,7 @@ from math import isfinite
 
 import numpy as np
 
-from sim.controllers import FollowerState
+from sim.sumo.controllers import FollowerState
 
 
 STATE_COLUMNS = ("gap", "dv", "speed", "leader_speed", "leader_accel", "accel")
@@ -111,7 +111,7 @@ class LearnedController:
 
     Two entry points give the same numbers: ``command(FollowerState, dt)`` (the
     controller protocol) and ``bind(gap, speed, accel, dt) -> advance(k)``, the engine's
-    record-array hot path with the signature of ``sim.controllers.LinearACC.bind``: no
+    record-array hot path with the signature of ``sim.sumo.controllers.LinearACC.bind``: no
     FollowerState per step, results written straight into row k+1 of the records.
     """
 

@@ -2,7 +2,7 @@
 
 For each method with saved models (``calibrated`` included), car and test file, every
 segment of the file (``<car>__<stem>.csv`` or ``<car>__<stem>~s<k>.csv``, read with
-:func:`federated.data.read_trajectory`) is driven in SUMO (``sim.engine.simulate``,
+:func:`federated.data.read_trajectory`) is driven in SUMO (``sim.sumo.engine.simulate``,
 ``on_collision="record"``, a collided car stops: :class:`~federated.replay.closed_loop.WreckStop`):
 
 - the leader follows the recorded leader speed v_L[k] exactly (the engine's leader);
@@ -13,7 +13,7 @@ segment of the file (``<car>__<stem>.csv`` or ``<car>__<stem>~s<k>.csv``, read w
 Scores against the recorded follower, segments of one file pooled under the file's stem:
 
 - whole segments: speed/gap RMSE √(Σ_k (x_sim[k] − x_rec[k])² / N) over every sample of every segment;
-- 60 s windows (:func:`sim.calibration.windows`: consecutive, a remainder < 30 s joins the
+- 60 s windows (:func:`sim.recorded.calibration.windows`: consecutive, a remainder < 30 s joins the
   last), each a fresh SUMO run started from the recorded state at the window's start.
   The recorded spacing (a sensor) drifts against the integral of the recorded speeds by
   tens of metres over a long file, so a whole-segment gap RMSE partly measures that
@@ -38,10 +38,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from sim.calibration import WINDOW, Track, windows
-from sim.engine import Follower, SimulationError, Trajectory, simulate
-from sim.generate import pair_seed
-from sim.recorder import results_dir
+from sim.recorded.calibration import WINDOW, Track, windows
+from sim.sumo.engine import Follower, SimulationError, Trajectory, simulate
+from sim.datasets.generate import pair_seed
+from sim.datasets.recorder import results_dir
 
 from federated.config import load_setup
 from federated.data import DataError, read_trajectory
@@ -118,7 +118,7 @@ def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, l
 def drive_from(leader: np.ndarray, speed0: float, gap0: float, accel0: float, controller, dt: float,
                seed: int) -> Trajectory:
     """One follower behind ``leader`` from the recorded (speed0 m/s, gap0 m, accel0 m/s²), as the
-    offline rollouts start (:mod:`federated.model.recorded_scoring`); collisions recorded, a wreck stops."""
+    offline rollouts start (:mod:`federated.model.evaluation.recorded_scoring`); collisions recorded, a wreck stops."""
     follower = Follower("car", WreckStop(controller), initial_gap=float(gap0), initial_speed=float(speed0),
                         initial_accel=float(accel0))
     return simulate(leader, [follower], step_length=dt, seed=seed, on_collision="record")

@@ -32,8 +32,8 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
-from sim.controllers import LinearACC
-from sim.engine import SimulationError
+from sim.sumo.controllers import LinearACC
+from sim.sumo.engine import SimulationError
 from sim.stability import class_stability, empirical_string_stability, padded_leader
 
 from federated.replay.closed_loop import WreckStop

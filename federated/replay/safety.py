@@ -5,9 +5,9 @@ from typing import Any
 
 import numpy as np
 
-from sim.engine import Trajectory
+from sim.sumo.engine import Trajectory
 
-from federated.model.scoring import rmse
+from federated.model.evaluation.scoring import rmse
 
 
 def min_time_to_collision(gap: np.ndarray, speed: np.ndarray, leader_speed: np.ndarray) -> float | None:

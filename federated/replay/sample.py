@@ -13,7 +13,7 @@ import zlib
 
 import numpy as np
 
-from sim.config import ExperimentConfig
+from sim.config.experiment import ExperimentConfig
 
 
 def vehicle_families(exp: ExperimentConfig) -> dict[str, str]:

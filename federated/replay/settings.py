@@ -3,8 +3,8 @@
 ``methods`` (list; default every method with models), ``platoon_size`` (8), ``settle``
 (s, 10), ``tail`` (s, 60), ``stability_scenario`` (profile name), ``tolerance`` (0.01: a
 ratio ≤ 1.01 is not amplifying), ``sample`` (replay this many vehicles, a seeded sample
-stratified by family; default all). Errors are ``sim.config.ConfigError`` naming the file
-and the key. Sizes are bounded by ``sim.config.MAX_SAMPLES_PER_RUN``: ``settle`` and
+stratified by family; default all). Errors are ``sim.config.experiment.ConfigError`` naming the file
+and the key. Sizes are bounded by ``sim.config.experiment.MAX_SAMPLES_PER_RUN``: ``settle`` and
 ``tail`` each, and the platoon run's vehicle-samples, platoon_size × (settle + scenario +
 tail) / step_length.
 """
@@ -14,7 +14,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from sim.config import MAX_SAMPLES_PER_RUN, ConfigError, ExperimentConfig
+from sim.config.experiment import MAX_SAMPLES_PER_RUN, ConfigError, ExperimentConfig
 from sim.stability import EMPIRICAL_TOLERANCE, PLATOON_SIZE
 
 

@@ -1,10 +1,10 @@
 """The true controller of a replayed vehicle, whatever steps it: Eq. 1-2 or SUMO's own model.
 
-- An Eq. 1-2 class (:class:`sim.config.VehicleClass`) is re-driven through
-  :class:`sim.controllers.LinearACC` by :func:`sim.engine.simulate` with the dataset's
+- An Eq. 1-2 class (:class:`sim.config.experiment.VehicleClass`) is re-driven through
+  :class:`sim.sumo.controllers.LinearACC` by :func:`sim.sumo.engine.simulate` with the dataset's
   noise seed, starting at its equilibrium gap d* = v₀·τ* + δ*.
-- A native class (:class:`sim.native.NativeClass`, ``model = "sumo"``) is stepped by SUMO
-  itself through :func:`sim.batch.run_batch` (a run of one), inserted where the dataset
+- A native class (:class:`sim.sumo.native.NativeClass`, ``model = "sumo"``) is stepped by SUMO
+  itself through :func:`sim.sumo.batch.run_batch` (a run of one), inserted where the dataset
   inserted it, minGap + τ·v₀ + 2 m behind the leader: the truth run is the recorded run.
 
 The learned model's replay starts from the same gap (:func:`start_gap`). A native class
@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.batch import Member, Run, run_batch
-from sim.engine import Trajectory
-from sim.native import NativeClass
+from sim.sumo.batch import Member, Run, run_batch
+from sim.sumo.engine import Trajectory
+from sim.sumo.native import NativeClass
 from sim.stability import EMPIRICAL_TOLERANCE, PLATOON_SIZE
 
 

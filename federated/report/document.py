@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from sim.atomic import write_atomic
+from sim.base.atomic import write_atomic
 
 from federated.report import (fleet_law_sections, fleet_sections, novelty_sections, privacy_sections,
                              recorded_sections, replay_recorded_sections, replay_sections, setting_sections, train_sections,

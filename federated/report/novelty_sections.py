@@ -1,7 +1,7 @@
 """report.md section from metrics.json ``uncertainty.*.novelty``: do the intervals hold off the training data?
 
 Each test row is *familiar* or *novel* by its nearest training row of the same vehicle
-(:mod:`federated.model.novelty`: novel = further than d*, the 99 % quantile of how far a
+(:mod:`federated.model.evaluation.novelty`: novel = further than d*, the 99 % quantile of how far a
 held-out training file's rows lie from the vehicle's other training files; test data never
 used to draw the line). Every number is read from metrics.json.
 """

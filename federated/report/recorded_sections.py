@@ -91,7 +91,7 @@ def section_calibrated(results: ExperimentResults) -> str | None:
         return None
     out = ["## Calibrated Eq. 1-2 per car, and string stability", "",
            "Fitted on the car's training files only (open-loop rollouts of whole segments, actuator lag, "
-           "`sim.calibration`); k_a is held at 0 (not identifiable beside k_s, k_v, τ_a). Analytic peak gain of "
+           "`sim.recorded.calibration`); k_a is held at 0 (not identifiable beside k_s, k_v, τ_a). Analytic peak gain of "
            "G(s) = (k_v·s + k_s)/(τ_a·s³ + (1 − k_a)·s² + (k_v + k_s·τ*)·s + k_s) (`sim.stability`); > 1 means a "
            "disturbance grows along a platoon. Empirical: 8 followers of this law behind the oscillation "
            "(`make replay`, replay.json).", "",

@@ -6,7 +6,7 @@ import io
 
 import numpy as np
 
-from sim.config import ExperimentConfig
+from sim.config.experiment import ExperimentConfig
 
 from federated.config import METHOD_ORDER
 

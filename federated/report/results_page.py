@@ -23,7 +23,7 @@ import statistics
 from collections.abc import Iterable
 from pathlib import Path
 
-from sim.atomic import write_atomic
+from sim.base.atomic import write_atomic
 
 from federated.config import ordered_methods
 from federated.report.learning_curves import vehicle_score

@@ -25,7 +25,7 @@ from federated.config import ordered_methods
 from federated.report.figures import MAX_VEHICLES, STYLE, _png
 
 FOLDER = "uncertainty"
-RECAL = "one_step_recalibrated"  # recorded experiments: federated.model.recalibration
+RECAL = "one_step_recalibrated"  # recorded experiments: federated.model.selection.recalibration
 TICKS = partial(MaxNLocator, nbins=4)  # a few ticks a panel: each tick is a handful of artists to lay out
 GRID_RC = {"axes.titley": 1.0, "xtick.labelsize": 7, "ytick.labelsize": 7}  # see band_figure
 BAND_METHODS = ("local", "local_mean", "pooled", "personalized", "personalized_mean", "calibrated")

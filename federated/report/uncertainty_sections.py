@@ -6,7 +6,7 @@ above it and *over-confident* (too narrow) below it. Every number is read from
 metrics.json; nothing here is fixed in advance.
 
 Recorded experiments also carry ``one_step_recalibrated`` (the predictive recalibrated on
-training-file folds, :mod:`federated.model.recalibration`, metrics.json ``recalibration``):
+training-file folds, :mod:`federated.model.selection.recalibration`, metrics.json ``recalibration``):
 the tables show it beside the raw scores, the expectations are checked on each.
 """
 from __future__ import annotations

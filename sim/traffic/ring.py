@@ -4,7 +4,7 @@ netconvert builds it from four arc edges ``e0``..``e3`` of ``length/4`` m each, 
 internal junction lanes (``--no-internal-links``), so a vehicle's ring position is its
 start position plus its odometer (``vehicle.getDistance``) modulo the length. Every
 vehicle's route runs round the ring more laps than the run can drive. The network is cached
-(:func:`sim.network.cached_network`); the routes file (vTypes and vehicles) is written per run.
+(:func:`sim.sumo.network.cached_network`); the routes file (vTypes and vehicles) is written per run.
 """
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.native import SUMO_DEFAULT_MIN_GAP, NativeClass
-from sim.network import cached_network
+from sim.sumo.native import SUMO_DEFAULT_MIN_GAP, NativeClass
+from sim.sumo.network import cached_network
 from sim.traffic.spec import HUMAN_VTYPE, RingSpec
 
 EDGES = 4

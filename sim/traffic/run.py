@@ -27,11 +27,11 @@ whose vType is a key of ``[network] avs``. Each step, for every AV present:
    ``vehicle id -> Controller``: one instance per AV, reset on its first step (for a
    controller that keeps per-vehicle state).
 
-Logged per AV and step with a real leader (the dataset columns of :mod:`sim.recorder`):
+Logged per AV and step with a real leader (the dataset columns of :mod:`sim.datasets.recorder`):
 time (SUMO's, s), leader_speed, leader_accel, speed, accel (SUMO's measured acceleration
 over the step ending at ``time``, for the AV and its leader alike), gap, pos (the AV's
 odometer, m) and leader_pos = pos + gap + leader length. One segment per stretch behind
-one leader (:class:`Segment`, its trajectory a one-follower :class:`sim.engine.Trajectory`).
+one leader (:class:`Segment`, its trajectory a one-follower :class:`sim.sumo.engine.Trajectory`).
 
 Traffic metrics (:class:`TrafficMetrics`) over every vehicle and step after the warm-up.
 """
@@ -47,11 +47,11 @@ from pathlib import Path
 import numpy as np
 import sumo
 
-from sim.config import ConfigError, ExperimentConfig
-from sim.controllers import Controller, FollowerState, LinearACC
-from sim.engine import SimulationError, Trajectory
-from sim.network import sumo_binary
-from sim.pairs import pair_seed
+from sim.config.experiment import ConfigError, ExperimentConfig
+from sim.sumo.controllers import Controller, FollowerState, LinearACC
+from sim.sumo.engine import SimulationError, Trajectory
+from sim.sumo.network import sumo_binary
+from sim.datasets.pairs import pair_seed
 from sim.traffic.ring import ring_network, ring_routes, start_positions
 from sim.traffic.spec import NetworkSpec
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sim.specs import VehicleClass, _Reader, _type_name, name_problem
+from sim.config.specs import VehicleClass, _Reader, _type_name, name_problem
 
 DEFAULT_LOOK_AHEAD = 100.0  # m
 DEFAULT_SPEED_MODE = 32  # SUMO: all checks off (the engine's mode; collisions are detected, not prevented)
@@ -45,7 +45,7 @@ class RingSpec:
     length: float = 230.0
     vehicles: int = 22
     lane_speed: float = 30.0  # m/s
-    human: str = ""  # a native class (sim.native.NativeClass) name: the humans' vType
+    human: str = ""  # a native class (sim.sumo.native.NativeClass) name: the humans' vType
     penetration: int = 0
     jitter: float = 1.0  # m: start positions k·length/vehicles + U(-jitter, jitter), seeded (the seed perturbation)
 

@@ -23,9 +23,9 @@ import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from sim.atomic import replace_folder, write_atomic
-from sim.config import ExperimentConfig
-from sim.pairs import sumo_version
+from sim.base.atomic import replace_folder, write_atomic
+from sim.config.experiment import ExperimentConfig
+from sim.datasets.pairs import sumo_version
 from sim.traffic.run import NetworkRun, ring_variant, run_network
 from sim.traffic.spec import NetworkSpec
 

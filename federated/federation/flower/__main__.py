@@ -23,7 +23,7 @@ import json
 import sys
 from pathlib import Path
 
-from sim.config import ConfigError
+from sim.config.experiment import ConfigError
 
 from federated.federation.flower import tls
 from federated.federation.flower.deploy import SecureLocalDeployment, deployment_commands
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from federated.federation.flower.runner import run_fleet
     from federated.config import load_setup
-    from sim.recorder import results_dir
+    from sim.datasets.recorder import results_dir
 
     try:
         setup = load_setup(args.config)

@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.atomic import write_atomic as _write_atomic
+from sim.base.atomic import write_atomic as _write_atomic
 
 from federated.federation.flower.processes import Managed, ProcessError, ProcessSet
 from federated.federation.strategy import FederationError

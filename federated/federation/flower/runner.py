@@ -243,7 +243,7 @@ def run_spec(
     run_config = spec.write(work / "run-config.toml")
     home = work / "flwr-home"
     env = flower_environment(home)
-    from sim.recorder import results_dir
+    from sim.datasets.recorder import results_dir
 
     env["DRIVEFED_RESULTS"] = str(results_dir().resolve())  # nodes may run in another cwd
     # Ray's session files (sockets, logs) in a folder of this run, removed with it; short,

@@ -1,0 +1,1 @@
+"""Scores of driver models: rollouts, sampled rollouts, RMSE, uncertainty, novelty."""

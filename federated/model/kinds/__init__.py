@@ -1,0 +1,1 @@
+"""The driver-model kinds: the GP driver model, its law prior mean, the calibrated laws."""

@@ -1,0 +1,282 @@
+"""A car's Eq. 1-2 law conditioned on the ACC headway setting, the fleet teaching the settings a car never drove.
+
+A production ACC's headway setting changes where it wants to be, not how it gets there. So
+one setting scales the desired distance of the car's law (:func:`sim.recorded.calibration.scaled_theta`):
+
+    d*_s(v) = λ_{v,s}·(v·τ*_v + δ*_v),   λ_{v,ref} = 1,
+
+with k_s, k_v, τ*, δ*, τ_a the car's own (one fit over all its training files,
+:func:`sim.recorded.calibration.calibrate_scaled`) and one log λ_{v,s} per setting s it drove beside
+the reference (the lowest setting the fleet drove; exp3: short). One scalar a setting, not
+free (τ*, δ*) per setting: τ* and δ* trade off against each other within one file, their
+ratio is not what a setting changes. Segments whose setting is unknown (OpenACC's "mixed"
+tests) join the fit with a log λ of their own (a nuisance: never shared, never used to predict).
+
+The fleet (only parameters travel, as :mod:`federated.model.kinds.fleet_law`): each car sends its
+log λ_{v,s} and the training steps n_{v,s} it drove in s; one FedAvg gives
+
+    log λ̄_s = Σ_v α_{v,s}·log λ_{v,s},   α_{v,s} = n_{v,s} / Σ_u n_{u,s}.
+
+``calibrated_setting`` drives, for a segment of setting s (:func:`resolve`): the car's own
+λ_{v,s} if it drove s in training ("own"); the fleet's λ̄_s if it did not ("fleet"); a
+setting no car drove (medium in exp3) the log-linear interpolation between the nearest lower and
+higher settings known to the car ("interpolated"); an unknown setting, or one with no known
+neighbour on both sides, the car's calibrated law (``calibrated``, "fallback").
+
+Whether a car's unseen setting takes the fleet's λ̄_s or the car's reference law (λ = 1) is
+chosen on training files only (:func:`transfer_table`, :func:`choose_transfer`): for every
+car that drove a setting s beside the reference, all its files of s are held out, its law
+refitted on the rest, and the held-out files scored in 60 s windows with the fleet's λ̄_s (the
+other cars' FedAvg, this car left out) and with λ = 1. What a fold does not hold out: the
+refit starts from the car's fit on all its training files (warm start, for time), and the
+other cars' λ come from their own training files, which may hold the same platoon run.
+Test files are never read here.
+"""
+from __future__ import annotations
+
+import statistics
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.config.experiment import VehicleClass
+from sim.recorded.calibration import (WINDOW, calibrate_scaled, params_of, rollout_windows, score, scaled_theta, vehicle_class,
+                             windows)
+from sim.recorded.settings import SETTINGS, rank
+
+from federated.data import VehicleData
+from federated.model.kinds.physics_model import PhysicsDriverModel, one_step_residual
+
+METHOD = "calibrated_setting"
+UNKNOWN = "unknown"  # the group of segments whose setting the recording does not say
+SOURCES = ("own", "fleet", "interpolated", "reference", "fallback")
+
+
+def group_of(traj) -> str:
+    """The fit group of a trajectory: its setting, or :data:`UNKNOWN`."""
+    s = getattr(traj, "setting", None)
+    return UNKNOWN if s is None else s
+
+
+def grouped(trajs: Sequence) -> dict[str, list]:
+    """group → trajectories, in the given order."""
+    out: dict[str, list] = {}
+    for t in trajs:
+        out.setdefault(group_of(t), []).append(t)
+    return out
+
+
+def reference_setting(vehicles: Mapping[str, VehicleData]) -> str | None:
+    """The lowest setting (:data:`sim.recorded.settings.SETTINGS` order) any car drove in training; None: no setting known."""
+    seen = {t.setting for vd in vehicles.values() for t in vd.train.values() if t.setting is not None}
+    return min(seen, key=rank) if seen else None
+
+
+@dataclass(frozen=True)
+class CarFit:
+    """A car's setting-aware fit: θ (6,) at the reference setting, log λ per group it drove, steps per group."""
+
+    theta: np.ndarray
+    log_scales: dict[str, float]
+    steps: dict[str, int]
+
+    def own(self) -> dict[str, float]:
+        """log λ of the known settings the car drove (the unknown group left out)."""
+        return {g: v for g, v in self.log_scales.items() if g != UNKNOWN}
+
+
+def fit_car(trajs: Sequence, dt: float, init: Sequence[float], reference: str, *, lag: bool = True,
+            fleet: Mapping[str, float] | None = None) -> CarFit:
+    """The car's law and its log λ per group (:func:`sim.recorded.calibration.calibrate_scaled`).
+
+    The reference group is fixed at λ = 1. A car that never drove the reference fixes its
+    lowest known setting at the fleet's log λ̄ (``fleet``; 0 when the fleet has none), so θ stays
+    the law at the reference."""
+    groups = grouped(trajs)
+    known = sorted((g for g in groups if g != UNKNOWN), key=rank)
+    fixed = {}
+    if reference in groups:
+        fixed[reference] = 0.0
+    elif known:
+        fixed[known[0]] = float((fleet or {}).get(known[0], 0.0))
+    elif UNKNOWN in groups:
+        fixed[UNKNOWN] = 0.0  # nothing known: the unknown group is the reference
+    free = [g for g in groups if g not in fixed]
+    theta, logs, _ = calibrate_scaled(groups, dt, init, free=free, fixed=fixed, lag=lag)
+    steps = {g: int(sum(t.speed.size - 1 for t in ts)) for g, ts in groups.items()}
+    return CarFit(theta, logs, steps)
+
+
+def fleet_scales(fits: Mapping[str, CarFit], reference: str) -> dict[str, float]:
+    """setting → log λ̄_s, the FedAvg of the cars' own log λ_{v,s} weighted by their steps in s (reference: 0)."""
+    out = {reference: 0.0}
+    settings = sorted({s for f in fits.values() for s in f.own()} - {reference}, key=rank)
+    for s in settings:
+        cars = [c for c in sorted(fits) if s in fits[c].own()]
+        w = np.array([fits[c].steps[s] for c in cars], dtype=np.float64)
+        out[s] = float(np.sum(w * np.array([fits[c].log_scales[s] for c in cars])) / w.sum())
+    return out
+
+
+def resolve(setting: str | None, own: Mapping[str, float], fleet: Mapping[str, float],
+            use_fleet: bool = True) -> tuple[float | None, str]:
+    """(log λ, source) of a segment of ``setting`` for a car (module docstring); log λ None = the car's
+    calibrated law. ``own`` the car's log λ (its reference 0 included), ``fleet`` the fleet's;
+    ``use_fleet`` False: an unseen setting the fleet drove takes the car's reference law (0, "reference")."""
+    if setting is None:
+        return None, "fallback"
+    if setting in own:
+        return float(own[setting]), "own"
+    if setting in fleet:
+        return (float(fleet[setting]), "fleet") if use_fleet else (0.0, "reference")
+    known = {**({s: v for s, v in fleet.items()} if use_fleet else {}), **own}
+    lower = [s for s in known if rank(s) < rank(setting)]
+    upper = [s for s in known if rank(s) > rank(setting)]
+    if not lower or not upper:
+        return None, "fallback"
+    a, b = max(lower, key=rank), min(upper, key=rank)
+    t = (rank(setting) - rank(a)) / (rank(b) - rank(a))
+    return float((1 - t) * known[a] + t * known[b]), "interpolated"
+
+
+class SettingLawModel(PhysicsDriverModel):
+    """A car's law per headway setting (``calibrated_setting``): each track is rolled out by the class of its
+    ``setting`` (:meth:`for_setting`); the one-step predictor and ``vehicle_class`` are the fallback's
+    (the car's calibrated law), so the model scores as a law only through :meth:`rollout`."""
+
+    kind = "linear_acc_setting"
+
+    def __init__(self, fallback: VehicleClass, step_length: float, theta: Sequence[float] = (),
+                 log_scales: Mapping[str, float | None] | None = None, sources: Mapping[str, str] | None = None,
+                 residual_std: float = 0.0, features=None):
+        super().__init__(fallback, step_length, residual_std, features)
+        self.theta = np.asarray(theta, dtype=np.float64)
+        self.log_scales = dict(log_scales or {})
+        self.sources = dict(sources or {})
+
+    def class_for(self, setting: str | None):
+        """The class that drives a segment of ``setting`` (the fallback for one it has no law for)."""
+        log = self.log_scales.get(setting) if setting is not None else None
+        if log is None:
+            return self.vehicle_class
+        return vehicle_class(self.vehicle_class.name, scaled_theta(self.theta, log), self.vehicle_class.actuator_lag > 0)
+
+    def for_setting(self, setting: str | None) -> PhysicsDriverModel:
+        """The plain law of one setting (what the replay drives)."""
+        return PhysicsDriverModel(self.class_for(setting), self.step_length, self.residual_std, self.features)
+
+    def rollout(self, tracks: Sequence, window: float = np.inf):
+        """:meth:`PhysicsDriverModel.rollout`, each track by the class of its setting, results in track order."""
+        pieces = windows(tracks, window, self.step_length)
+        order: dict[str | None, list[int]] = {}
+        for i, t in enumerate(pieces):
+            order.setdefault(t.setting, []).append(i)
+        out = [None] * len(pieces)
+        for setting, idx in order.items():
+            for i, r in zip(idx, rollout_windows(self.class_for(setting), [pieces[i] for i in idx], self.step_length,
+                                                      np.inf)):
+                out[i] = r
+        return out
+
+    def to_payload(self) -> dict:
+        return {**super().to_payload(), "theta": self.theta.tolist(),
+                "log_scales": dict(self.log_scales), "sources": dict(self.sources)}
+
+    @classmethod
+    def from_payload(cls, payload: dict) -> "SettingLawModel":
+        base = PhysicsDriverModel.from_payload(payload)
+        return cls(base.vehicle_class, base.step_length, payload["theta"], payload["log_scales"], payload["sources"],
+                   base.residual_std, base.features)
+
+
+@dataclass
+class SettingLaws:
+    """Everything :func:`setting_laws` computed: the models and what metrics.json records."""
+
+    models: dict[str, SettingLawModel]
+    record: dict = field(default_factory=dict)
+
+
+def _test_files(vd: VehicleData) -> dict[str, str]:
+    """stem → the setting of the car's test file (its label only, for the record; never its rows)."""
+    return {t.scenario: group_of(t) for t in sorted(vd.test.values(), key=lambda t: t.scenario)}
+
+
+def transfer_table(vehicles: Mapping[str, VehicleData], fits: Mapping[str, CarFit], dt: float, reference: str,
+                   *, lag: bool = True) -> dict[str, dict]:
+    """car+setting → {"fleet": pooled window scores, "reference": ...}: each setting a car drove beside the
+    reference held out in turn (all its files of it), the car refitted on the rest (training files only)."""
+    out = {}
+    for car in sorted(vehicles):
+        trajs = [vehicles[car].train[k] for k in sorted(vehicles[car].train)]
+        for s in sorted(set(fits[car].own()) - {reference}, key=rank):
+            rest = [t for t in trajs if group_of(t) != s]
+            held = [t for t in trajs if group_of(t) == s]
+            if not any(group_of(t) == reference for t in rest):
+                continue
+            others = {c: f for c, f in fits.items() if c != car}
+            fleet = fleet_scales(others, reference)
+            if s not in fleet:
+                continue
+            fit = fit_car(rest, dt, fits[car].theta, reference, lag=lag, fleet=fleet)
+            row = {}
+            for name, log in (("fleet", fleet[s]), ("reference", 0.0)):
+                vc = vehicle_class(car, scaled_theta(fit.theta, log), lag)
+                row[name] = score(vc, held, dt, WINDOW).as_dict()
+            row["fleet_log_scale"], row["own_log_scale"] = fleet[s], fits[car].log_scales[s]
+            out[f"{car}/{s}"] = row
+    return out
+
+
+def choose_transfer(table: Mapping[str, dict], gap_tolerance: float = 0.10) -> bool:
+    """Use the fleet's λ̄ for unseen settings iff, over the held-out-setting folds, its median window speed
+    RMSE is lower than the reference law's, its median gap RMSE within ``gap_tolerance`` of it, and it
+    crashes no more rollouts (no folds: True, the module's default)."""
+    if not table:
+        return True
+    med = {k: {q: statistics.median(r[k][q] for r in table.values()) for q in ("speed_rmse", "gap_rmse")}
+           for k in ("fleet", "reference")}
+    crashes = {k: sum(r[k]["crashes"] for r in table.values()) for k in ("fleet", "reference")}
+    return (med["fleet"]["speed_rmse"] < med["reference"]["speed_rmse"]
+            and med["fleet"]["gap_rmse"] <= (1 + gap_tolerance) * med["reference"]["gap_rmse"]
+            and crashes["fleet"] <= crashes["reference"])
+
+
+def setting_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsDriverModel], dt: float,
+                 *, lag: bool = True) -> SettingLaws | None:
+    """``calibrated_setting`` for every car (module docstring); None when no training segment has a known setting."""
+    reference = reference_setting(vehicles)
+    if reference is None:
+        return None
+    trajs = {c: [vd.train[k] for k in sorted(vd.train)] for c, vd in vehicles.items()}
+    first = {c: fit_car(trajs[c], dt, params_of(laws[c].vehicle_class), reference, lag=lag)
+             for c in sorted(vehicles) if any(group_of(t) == reference for t in trajs[c])}
+    fleet0 = fleet_scales(first, reference)
+    fits = dict(first)
+    for c in sorted(set(vehicles) - set(first)):  # cars without the reference: their lowest setting at the fleet's
+        fits[c] = fit_car(trajs[c], dt, params_of(laws[c].vehicle_class), reference, lag=lag, fleet=fleet0)
+    fleet = fleet_scales(fits, reference)
+    table = transfer_table(vehicles, fits, dt, reference, lag=lag)
+    use_fleet = choose_transfer(table)
+    models, cars = {}, {}
+    for c in sorted(vehicles):
+        own = {reference: 0.0, **fits[c].own()} if c in first else fits[c].own()
+        settings = sorted({s for s in SETTINGS} | set(own), key=rank)
+        logs, sources = {}, {}
+        for s in settings:
+            logs[s], sources[s] = resolve(s, own, fleet, use_fleet)
+        sources["unknown"] = "fallback"
+        m = SettingLawModel(laws[c].vehicle_class, dt, fits[c].theta, logs, sources, features=laws[c].features)
+        m.residual_std = float(np.std(one_step_residual(m.for_setting(reference), trajs[c])))
+        models[c] = m
+        train_settings = sorted({group_of(t) for t in trajs[c]})
+        cars[c] = {"theta": fits[c].theta.tolist(), "log_scales": fits[c].log_scales, "steps": fits[c].steps,
+                   "law": {s: {"log_scale": logs[s], "source": sources[s]} for s in settings},
+                   "train_settings": train_settings,
+                   "test_files": _test_files(vehicles[c])}
+    record = {"reference": reference, "fleet_log_scales": fleet, "use_fleet_for_unseen": use_fleet,
+              "transfer_folds": table, "cars": cars,
+              "model": "d*_s = lambda_s (v tau* + delta*); lambda own where driven, fleet FedAvg where not, "
+                       "log-linear between neighbours for a setting no car drove, the calibrated law for unknown"}
+    return SettingLaws(models, record)

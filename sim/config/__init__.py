@@ -1,0 +1,1 @@
+"""Experiment configs: the TOML tables, parsed and validated into frozen dataclasses."""

@@ -1,0 +1,1 @@
+"""Recorded car following: importers, cleaning, headway settings and Eq. 1-2 calibration."""

@@ -1,0 +1,394 @@
+"""``[recorded] format = "pairs"``: your own car-following data, one CSV row per follower sample.
+
+A file (``.csv`` or ``.csv.gz``) has a header row and one row per sample of a follower
+behind its leader. ``[recorded.columns]`` maps drivefed's names to the file's columns:
+``time`` (s), ``vehicle`` (the follower; a vehicle name of :func:`sim.config.experiment.name_problem`),
+``speed``, ``leader_speed``, ``gap`` (bumper to bumper), and optionally ``run`` (rows of one
+run are one recording; default: the whole file is one run), ``accel``, ``leader_accel``
+(derived from the speeds when absent, :func:`sim.recorded.cleaning.segment_columns`).
+``[recorded.units]`` states non-SI units (``sim.config.experiment.PAIRS_UNITS``); values are
+converted to SI on reading. An empty cell is a missing sample (the cleaning fills or
+splits it); a time cell may not be empty.
+
+The rows of one (run, vehicle) are a recording, in file order, time increasing. A time
+step larger than 1.5 sampling periods splits it into pieces. The sampling period (the
+median time step of the file) must be the config's ``step_length``, unless ``resample =
+true``: each piece is then linearly interpolated onto the grid t₀ + k·step_length (a value
+next to a missing one stays missing). Each recording is then cleaned as every recorded
+format is (:func:`sim.recorded.cleaning.clean_recording`). :func:`import_pairs` is the adapter of
+:mod:`sim.recorded.importer`; everything after the reading is shared.
+
+Refusals raise :class:`PairsError` (a ConfigError: exit 2) naming the file, the line and
+the column.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+from pathlib import Path
+
+import numpy as np
+
+from sim.recorded.cleaning import Cleaning, RecordedFile, Segment, clean_recording
+from sim.config.experiment import PAIRS_UNITS, ConfigError, name_problem, recorded_stem
+from sim.config.specs import RecordedSpec
+from sim.base.text import read_recorded_text
+
+NUMERIC = ("time", "speed", "leader_speed", "gap", "accel", "leader_accel")
+UNIT_OF = {"speed": "speed", "leader_speed": "speed", "gap": "gap", "accel": "accel", "leader_accel": "accel"}
+LEADER = "recorded leader"  # the format does not name the vehicle ahead
+SPLIT = 1.5  # a time step above SPLIT sampling periods splits a recording
+
+
+class PairsError(ConfigError):
+    """A pairs file cannot be imported; the message names the file, the line and the column."""
+
+
+def _fail(path: Path, message: str) -> PairsError:
+    return PairsError(f"{path}: {message}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Recording:
+    """The rows of one (run, vehicle), SI units, in file order: ``lines`` are their 1-based file lines."""
+
+    run: str
+    vehicle: str
+    lines: np.ndarray
+    columns: dict[str, np.ndarray]  # time + the mapped quantities, NaN where a cell is empty
+
+
+@dataclasses.dataclass(frozen=True)
+class PairsFile:
+    path: Path
+    sha256: str
+    rows: int
+    period: float  # s, the median time step within recordings
+    recordings: tuple[Recording, ...]
+
+
+def _header(path: Path, rows: list[list[str]], spec: RecordedSpec) -> dict[str, int]:
+    """drivefed name -> column index; refuses a missing or repeated column."""
+    header = [c.strip() for c in rows[0]]
+    index: dict[str, int] = {}
+    for name, column in spec.columns:
+        hits = [j for j, h in enumerate(header) if h == column]
+        if not hits:
+            raise _fail(path, f"line 1: no column {column!r} (recorded.columns.{name}); the header has: "
+                              f"{', '.join(repr(h) for h in header)}")
+        if len(hits) > 1:
+            raise _fail(path, f"line 1: column {column!r} (recorded.columns.{name}) appears {len(hits)} times")
+        index[name] = hits[0]
+    return index
+
+
+def _number(path: Path, line: int, column: str, cell: str) -> float:
+    try:
+        x = float(cell)
+    except ValueError:
+        raise _fail(path, f"line {line}, column {column!r}: not a number: {cell!r}") from None
+    if np.isinf(x):
+        raise _fail(path, f"line {line}, column {column!r}: not a finite number: {cell!r}")
+    return x
+
+
+def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
+    """Parse one file into its recordings (SI units); raise :class:`PairsError` on any refusal."""
+    path = Path(path)
+    text, sha = read_recorded_text(path, PairsError)
+    rows = list(csv.reader(io.StringIO(text)))
+    while rows and not any(c.strip() for c in rows[-1]):
+        rows.pop()
+    if not rows:
+        raise _fail(path, "empty file (no header row)")
+    index = _header(path, rows, spec)
+    col_name = dict(spec.columns)
+    body = rows[1:]
+    if not body:
+        raise _fail(path, "line 1: a header and no data rows")
+    width = len(rows[0])
+    numeric = [n for n in NUMERIC if n in index]
+    values = np.full((len(body), len(numeric)), np.nan)
+    vehicles: list[str] = []
+    runs: list[str] = []
+    for r, cells in enumerate(body):
+        line = r + 2
+        if len(cells) != width:
+            raise _fail(path, f"line {line}: {len(cells)} cells, the header has {width}")
+        for c, name in enumerate(numeric):
+            cell = cells[index[name]].strip()
+            if cell:
+                values[r, c] = _number(path, line, col_name[name], cell)
+            elif name == "time":
+                raise _fail(path, f"line {line}, column {col_name['time']!r}: missing time")
+        vehicle = cells[index["vehicle"]].strip()
+        problem = name_problem(vehicle)
+        if problem:
+            raise _fail(path, f"line {line}, column {col_name['vehicle']!r}: vehicle name {vehicle!r}: {problem}")
+        vehicles.append(vehicle)
+        if "run" in index:
+            run = cells[index["run"]].strip()
+            if not run:
+                raise _fail(path, f"line {line}, column {col_name['run']!r}: empty run")
+            runs.append(run)
+    cols = {name: values[:, c] for c, name in enumerate(numeric)}
+    for name in ("time", "speed", "leader_speed", "gap"):
+        if name != "time":
+            neg = np.flatnonzero(cols[name] < 0)
+            if neg.size:
+                what = "negative gap" if name == "gap" else "negative speed"
+                raise _fail(path, f"line {int(neg[0]) + 2}, column {col_name[name]!r}: {what} {cols[name][neg[0]]:g} "
+                                  f"{spec.unit(UNIT_OF[name])}")
+    for name, quantity in UNIT_OF.items():
+        if name in cols:
+            cols[name] = cols[name] * PAIRS_UNITS[quantity][spec.unit(quantity)]
+    keys = list(zip(runs or [""] * len(body), vehicles))
+    groups: dict[tuple[str, str], list[int]] = {}
+    for r, key in enumerate(keys):
+        groups.setdefault(key, []).append(r)
+    recordings = []
+    steps = []
+    for (run, vehicle), idx in groups.items():
+        idx = np.array(idx)
+        t = cols["time"][idx]
+        dt = np.diff(t)
+        back = np.flatnonzero(dt <= 0)
+        if back.size:
+            k = int(back[0]) + 1
+            where = f"run {run!r}, " if runs else ""
+            how = "repeats" if dt[k - 1] == 0 else "goes backwards"
+            raise _fail(path, f"line {int(idx[k]) + 2}, column {col_name['time']!r}: time {how} within {where}vehicle "
+                              f"{vehicle!r} ({t[k - 1]:g} s then {t[k]:g} s)")
+        steps.append(dt)
+        recordings.append(Recording(run=run, vehicle=vehicle, lines=idx + 2, columns={n: c[idx] for n, c in cols.items()}))
+    all_steps = np.concatenate(steps)
+    if not all_steps.size:
+        raise _fail(path, "every recording has a single row: no time step to measure the sampling period from")
+    return PairsFile(path=path, sha256=sha, rows=len(body), period=float(np.median(all_steps)),
+                     recordings=tuple(recordings))
+
+
+def _split(t: np.ndarray, limit: float) -> list[tuple[int, int]]:
+    """(start, stop) row ranges between time steps above ``limit``."""
+    cuts = np.flatnonzero(np.diff(t) > limit) + 1
+    edges = [0, *cuts.tolist(), t.size]
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def _on_grid(path: Path, rec: Recording, a: int, b: int, dt: float, column: str) -> tuple[dict[str, np.ndarray], int]:
+    """A piece's rows placed on the grid t₀ + k·dt (steps within the split limit, so a row or two may be
+    missing); (columns without time, grid rows not in the file)."""
+    t = rec.columns["time"][a:b]
+    grid = np.rint((t - t[0]) / dt).astype(np.int64)
+    off = np.abs(t - t[0] - grid * dt) > 0.25 * dt
+    twice = np.concatenate([[False], np.diff(grid) < 1])
+    bad = np.flatnonzero(off | twice)
+    if bad.size:
+        k = int(bad[0])
+        raise _fail(path, f"line {int(rec.lines[a + k])}, column {column!r}: {t[k]:g} s is off the {dt:g} s grid "
+                          f"of its recording (started at {t[0]:g} s)")
+    n = int(grid[-1]) + 1
+    out = {}
+    for name, x in rec.columns.items():
+        if name != "time":
+            full = np.full(n, np.nan)
+            full[grid] = x[a:b]
+            out[name] = full
+    return out, n - (b - a)
+
+
+def _resampled(rec: Recording, a: int, b: int, dt: float) -> dict[str, np.ndarray]:
+    """A piece linearly interpolated onto t₀ + k·dt, k = 0 … ⌊(t_end − t₀)/dt⌋ (NaN next to a missing value)."""
+    t = rec.columns["time"][a:b]
+    n = int(np.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
+    tg = t[0] + np.arange(n) * dt
+    j = np.clip(np.searchsorted(t, tg, side="right") - 1, 0, max(t.size - 2, 0))
+    out = {}
+    for name, x in rec.columns.items():
+        if name == "time":
+            continue
+        x = x[a:b]
+        if t.size == 1:
+            out[name] = x.copy()
+            continue
+        w = (tg - t[j]) / (t[j + 1] - t[j])
+        exact = w == 0  # on a sample: its value, whatever its neighbour
+        out[name] = np.where(exact, x[j], x[j] * (1 - w) + x[j + 1] * w)
+        out[name] = np.where(w == 1, x[j + 1], out[name])
+    return out
+
+
+def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: Cleaning = Cleaning()) -> RecordedFile:
+    """The adapter of ``format = "pairs"`` (:data:`sim.recorded.importer.ADAPTERS`): one file read and cleaned."""
+    f = read_pairs(path, spec)
+    time_column = spec.column("time")
+    if abs(f.period - step_length) > 1e-6 + 1e-4 * step_length and not spec.resample:
+        raise _fail(f.path, f"column {time_column!r}: sampling period {f.period:g} s (the median time step) differs "
+                            f"from step_length {step_length:g} s; set step_length = {f.period:g}, or recorded.resample "
+                            f"= true to interpolate linearly onto the {step_length:g} s grid")
+    resample = spec.resample and abs(f.period - step_length) > 1e-6 + 1e-4 * step_length
+    limit = SPLIT * (f.period if resample else step_length)
+    segments: list[Segment] = []
+    reports = []
+    missing = 0
+    per_vehicle: dict[str, int] = {}
+    duration = 0.0
+    for rec in f.recordings:
+        pieces = []
+        for a, b in _split(rec.columns["time"], limit):
+            if resample:
+                cols = _resampled(rec, a, b, step_length)
+            else:
+                cols, skipped = _on_grid(f.path, rec, a, b, step_length, time_column)
+                missing += skipped
+            pieces.append((float(rec.columns["time"][a]), cols))
+            duration += next(iter(cols.values())).size * step_length
+        segs, report = clean_recording(pieces, step_length, cleaning, follower=rec.vehicle, leader=LEADER,
+                                       position=None, run=rec.run if spec.column("run") else None,
+                                       time_gaps=len(pieces) - 1)
+        for s in segs:  # one vehicle's segments are numbered across the runs of the file
+            k = per_vehicle.get(rec.vehicle, 0)
+            segments.append(dataclasses.replace(s, index=k))
+            per_vehicle[rec.vehicle] = k + 1
+        reports.append(report)
+    first = {}
+    for rec in f.recordings:
+        first.setdefault(rec.vehicle, f"line {int(rec.lines[0])}, column {spec.column('vehicle')!r}")
+    details = {"columns": dict(spec.columns), "units": {q: spec.unit(q) for q in ("speed", "gap", "accel")},
+               "runs": sorted({r.run for r in f.recordings}) if spec.column("run") else None,
+               "vehicles": sorted(first), "sampling_period": round(f.period, 9)}
+    import_details = {"rows": f.rows, "recordings": len(f.recordings),
+                      "resampled": ({"from_period": round(f.period, 9), "to_step": step_length,
+                                     "method": "linear interpolation per piece onto t0 + k*step_length"}
+                                    if resample else None)}
+    return RecordedFile(path=f.path, sha256=f.sha256, stem=recorded_stem(f.path), cars=tuple(sorted(first)),
+                        samples=f.rows, duration=duration, missing_rows=missing, segments=tuple(segments),
+                        reports=tuple(reports), details=details, import_details=import_details, locations=first)
+
+
+# ---------------------------------------------------------------- export: any experiment's datasets as pairs files
+
+EXPORT_COLUMNS = ("time", "vehicle", "run", "speed", "leader_speed", "gap", "accel", "leader_accel")
+EXPORT_CONFIG = "pairs.toml"
+
+
+def _dataset_cells(path: Path, names: tuple[str, ...]) -> list[list[str]]:
+    """The cells of ``names`` (in that order) of every row of one dataset file, as written."""
+    from sim.base.text import read_utf8
+
+    lines = read_utf8(path, PairsError, what="dataset file",
+                      missing="dataset file missing (rerun python -m sim generate for this experiment)").splitlines()
+    if not lines:
+        raise _fail(path, "empty dataset file")
+    header = lines[0].split(",")
+    lack = [n for n in names if n not in header]
+    if lack:
+        raise _fail(path, f"line 1: dataset header has no column(s) {lack}: {header}")
+    idx = [header.index(n) for n in names]
+    out = []
+    for i, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        cells = line.split(",")
+        if len(cells) != len(header):
+            raise _fail(path, f"line {i}: {len(cells)} cells, the header has {len(header)}")
+        out.append([cells[j] for j in idx])
+    return out
+
+
+def export_pairs(cfg, data_dir: Path, out_dir: Path) -> list[Path]:
+    """Write the datasets of ``data_dir`` (an experiment's ``data/``) as pairs files in ``out_dir``, atomically.
+
+    One ``<scenario>.csv.gz`` per scenario (a recorded file's stem, a simulated profile), with
+    :data:`EXPORT_COLUMNS` in SI: the dataset cells as written (time from 0 in each run), ``run``
+    = the dataset's key (``<scenario>`` or ``<scenario>~s<k>`` for a file's k-th segment), one
+    run per (vehicle, dataset). Beside them ``pairs.toml``, a config importing them back
+    (``[recorded] format = "pairs"``, the columns by their own names, recorded accelerations
+    used, ``[recorded.cleaning]`` with the mask rules off and every run kept: the data were
+    cleaned, or simulated). Stale data (manifest ``sim_hash`` not the config's) are refused. Returns the files written.
+    """
+    import gzip
+    import json
+
+    from sim.base.atomic import replace_folder
+
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    mpath = data_dir / "manifest.json"
+    from sim.base.text import read_utf8
+
+    text = read_utf8(mpath, PairsError, what="manifest",
+                     missing=f"manifest missing: no datasets (run python -m sim generate {cfg.path} first)")
+    try:
+        manifest = json.loads(text)
+        files = manifest["files"]
+        if manifest.get("sim_hash") != cfg.sim_hash:
+            raise _fail(mpath, f"sim_hash: the datasets are not {cfg.path}'s current ones "
+                               f"(rerun python -m sim generate {cfg.path})")
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
+        raise _fail(mpath, f"not a dataset manifest ({type(exc).__name__}: {exc})") from None
+    by_scenario: dict[str, list[tuple[str, str, str]]] = {}  # scenario -> (file, vehicle, run)
+    roles: dict[str, set[str]] = {}
+    for name, entry in sorted(files.items()):
+        scenario, vehicle = entry["scenario"], entry["vehicle"]
+        n, k = entry.get("segments", 1), entry.get("segment", 0)
+        run = scenario if n == 1 else f"{scenario}~s{k}"
+        by_scenario.setdefault(scenario, []).append((name, vehicle, run))
+        role = entry.get("roles", entry.get("role"))
+        roles.setdefault(scenario, set()).update([role] if isinstance(role, str) else role)
+    wanted = ("time", "speed", "leader_speed", "gap", "accel", "leader_accel")
+    blobs: dict[str, bytes] = {}
+    for scenario, entries in by_scenario.items():
+        rows = [",".join(EXPORT_COLUMNS)]
+        for name, vehicle, run in sorted(entries, key=lambda e: (e[1], e[2])):
+            for t, v, vl, g, a, la in _dataset_cells(data_dir / name, wanted):
+                rows.append(",".join((t, vehicle, run, v, vl, g, a, la)))
+        blobs[f"{scenario}.csv.gz"] = gzip.compress(("\n".join(rows) + "\n").encode(), mtime=0)
+    train = [s for s in by_scenario if "train" in roles[s]]
+    test = [s for s in by_scenario if "train" not in roles[s]]
+    both = [s for s in train if "test" in roles[s]]
+    quote = lambda names: ", ".join(f'"{n}.csv.gz"' for n in names)  # noqa: E731
+    config = "\n".join([
+        f"# {cfg.name}'s datasets as pairs files (python -m sim export-pairs); import them with",
+        "# python -m sim generate on this file (add [model] and [federated] tables to train).",
+        *([f"# trained on and tested in the source experiment, listed as training files here: {', '.join(both)}"]
+          if both else []),
+        f"seed = {cfg.seed}",
+        f"step_length = {manifest['step_length']!r}",
+        "",
+        "[recorded]",
+        'format = "pairs"',
+        f"train = [{quote(train)}]",
+        f"test = [{quote(test)}]",
+        "",
+        "[recorded.columns]",
+        *[f'{c} = "{c}"' for c in EXPORT_COLUMNS],
+        "",
+        "# the datasets were cleaned when imported (or are simulated): no glitch masking, every run kept",
+        "[recorded.cleaning]",
+        "rate_tolerance = inf",
+        "drift_tolerance = inf",
+        "min_length = 0.0",
+        "",
+    ])
+
+    def fill(staging: Path) -> None:
+        for name, blob in blobs.items():
+            (staging / name).write_bytes(blob)
+        (staging / EXPORT_CONFIG).write_text(config)
+
+    _check_replaceable(out_dir)
+    replace_folder(out_dir, fill)
+    return [out_dir / n for n in (*blobs, EXPORT_CONFIG)]
+
+
+def _check_replaceable(out_dir: Path) -> None:
+    """``out_dir`` is replaced whole: refuse a folder holding anything but an earlier export."""
+    if not out_dir.exists():
+        return
+    if not out_dir.is_dir():
+        raise PairsError(f"{out_dir}: --out: not a folder")
+    others = sorted(p.name for p in out_dir.iterdir() if not (p.name.endswith(".csv.gz") or p.name == EXPORT_CONFIG))
+    if others or not (out_dir / EXPORT_CONFIG).exists() and any(out_dir.iterdir()):
+        raise PairsError(f"{out_dir}: --out: the folder holds other files ({', '.join(others[:5]) or 'no pairs.toml'}); "
+                         f"export-pairs replaces its folder whole: give a new or an earlier export's folder")
