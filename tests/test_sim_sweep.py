@@ -16,6 +16,7 @@ from conftest import REPO
 import sim.datasets.sweep
 from sim.base.atomic import recover_folder, replace_folder
 from sim.config.experiment import load_config
+from sim.datasets.generate import leader_profiles
 from sim.datasets.sweep import sweep
 
 SWEEP = """
@@ -88,7 +89,7 @@ def test_datasets_identical_for_jobs_and_ray(tmp_path, write_config, monkeypatch
 
     monkeypatch.setattr(sim.datasets.sweep, "BATCH_FOLLOWERS", 3)  # several batches per experiment
     cfgs = [load_config(write_config(SWEEP, "sw")), load_config(REPO / "scenarios" / "smoke" / "smoke.toml")]
-    assert len(sim.datasets.sweep.plan(cfgs[0], __import__("sim.datasets.generate").generate.leader_profiles(cfgs[0]))) >= 4
+    assert len(sim.datasets.sweep.plan(cfgs[0], leader_profiles(cfgs[0]))) >= 4
     out = {}
     for label, jobs, runner in (("j1", 1, "local"), ("j2", 2, "local"), ("ray", 1, "ray")):
         if runner == "ray":
