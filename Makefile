@@ -17,7 +17,7 @@ TEST_JOBS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
 
-.PHONY: setup scenarios train replay reproduce docs bench test clean
+.PHONY: setup scenarios train replay vtypes reproduce docs bench test clean
 
 setup: $(STAMP)
 
@@ -36,8 +36,13 @@ train: $(STAMP)
 replay: $(STAMP)
 	$(PY) -m federated replay $(CONFIG)
 
+# The calibrated cars of the real-data experiment as SUMO ACC vTypes (docs/networks.md), when it is in CONFIG
+VTYPES ?= $(filter %/exp3_openacc.toml,$(CONFIG))
+vtypes: $(STAMP)
+	$(foreach c,$(VTYPES),$(PY) -m sim export-vtypes $(c) &&) true
+
 reproduce: $(STAMP)
-	$(MAKE) scenarios train replay docs CONFIG="$(CONFIG)"
+	$(MAKE) scenarios train replay vtypes docs CONFIG="$(CONFIG)"
 
 # docs/results.md and the README's results table, from every results/<exp>/ (DRIVEFED_RESULTS respected)
 docs: $(STAMP)

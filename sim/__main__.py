@@ -1,6 +1,8 @@
 """Command line: ``python -m sim generate CONFIG...``, ``python -m sim watch CONFIG VEHICLE SCENARIO``
 ``python -m sim export-pairs CONFIG [--out DIR]`` (an experiment's datasets as pairs files,
-the ``[recorded] format = "pairs"`` layout, docs/own-data.md) and ``python -m sim traffic CONFIG``
+the ``[recorded] format = "pairs"`` layout, docs/own-data.md), ``python -m sim export-vtypes CONFIG``
+(a trained ``[recorded]`` experiment's calibrated cars as SUMO ACC vTypes, docs/networks.md) and
+``python -m sim traffic CONFIG``
 (an experiment on a SUMO network with AVs attached: traffic.json and figures, docs/networks.md).
 
 ``generate`` validates every config (builds every leader profile, imports every
@@ -137,6 +139,38 @@ def cmd_export_pairs(path: Path, out: Path | None) -> int:
     return 0
 
 
+def cmd_export_vtypes(path: Path, length: float) -> int:
+    """Write ``results/<exp>/vtypes.add.xml`` and ``vtypes.json`` (sim.recorded.vtypes) of a trained recorded experiment."""
+    from sim.base.atomic import write_atomic
+    from sim.datasets.recorder import results_dir
+    from sim.recorded.vtypes import export_vtypes
+    import json
+
+    try:
+        cfg = load_config(path)
+        if cfg.recorded is None:
+            raise ConfigError(f"{path}: recorded: missing (export-vtypes maps the calibrated cars of a [recorded] experiment)")
+        if not length > 0:
+            raise ConfigError(f"--length must be > 0 m, got {length}")
+        xml, record = export_vtypes(cfg.name, results_dir(), length)
+    except ConfigError as exc:
+        return _fail(str(exc), 2)
+    except SimulationError as exc:
+        return _fail(str(exc), 1)
+    folder = results_dir() / cfg.name
+    try:
+        write_atomic(folder / "vtypes.add.xml", xml)
+        write_atomic(folder / "vtypes.json", json.dumps(record, indent=1, sort_keys=True) + "\n")
+    except WriteError as exc:
+        return _fail(str(exc), 1)
+    print(f"{'car':<16} {'lag-free':>9} {'calibrated':>11} {'lag s':>6} {'min v':>6}   speed RMSE m/s, SUMO ACC vs the law")
+    for car, c in record["cars"].items():
+        print(f"{car:<16} {c['lag_free']['speed_rmse']:>9.4f} {c['as_calibrated']['speed_rmse']:>11.4f} "
+              f"{c['actuator_lag']:>6.2f} {c['min_speed']:>6.1f}")
+    print(f"{cfg.name}: wrote {folder / 'vtypes.add.xml'} and vtypes.json")
+    return 0
+
+
 def cmd_traffic(path: Path, n_jobs: int) -> int:
     """Run a ``[network]`` experiment (sim.traffic.study): results/<exp>/traffic.json and traffic/*.png."""
     from sim.datasets.recorder import results_dir
@@ -203,6 +237,9 @@ def _main(argv: list[str] | None) -> int:
     exp = sub.add_parser("export-pairs", help="write an experiment's datasets as pairs files (docs/own-data.md)")
     exp.add_argument("config", type=Path)
     exp.add_argument("--out", type=Path, default=None, help="folder to write (default: results/<exp>/pairs)")
+    vt = sub.add_parser("export-vtypes", help="a trained recorded experiment's calibrated cars as SUMO ACC vTypes")
+    vt.add_argument("config", type=Path)
+    vt.add_argument("--length", type=float, default=5.0, help="vehicle length in the vTypes (m, default 5)")
     traffic = sub.add_parser("traffic", help="run an experiment on a SUMO network with AVs (docs/networks.md)")
     traffic.add_argument("config", type=Path)
     traffic.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
@@ -211,6 +248,8 @@ def _main(argv: list[str] | None) -> int:
         return cmd_traffic(args.config, args.jobs)
     if args.command == "generate":
         return cmd_generate(args.configs, args.backend, args.jobs, args.runner)
+    if args.command == "export-vtypes":
+        return cmd_export_vtypes(args.config, args.length)
     if args.command == "export-pairs":
         return cmd_export_pairs(args.config, args.out)
     return cmd_watch(args.config, args.vehicle, args.scenario, args.delay)

@@ -148,3 +148,15 @@ def test_a_fleet_is_summarised_per_family(tmp_path):
     assert "| `local` | 0.4 | 0.2 | 1 | — | — |" in page
     assert "| `fam` (2) | 0.3 | 0.15 |" in page and "| `gam` (1) | 1 | 3 |" in page
     assert "| `fleet` | fleet | 3 | 0.4 | — | — | 0.2 | — | `personalized` 0.2 | — |" in page
+
+
+def test_exported_vtypes_are_tabled_when_vtypes_json_exists(tmp_path):
+    root = tmp_path / "results"
+    recorded(root)
+    page = results_page.results_page(results_page.experiments(root), root)
+    assert "SUMO ACC vType" not in page
+    cars = {"CAR_A": {"lag_free": {"speed_rmse": 0.0371}, "as_calibrated": {"speed_rmse": 0.0955}, "actuator_lag": 0.49},
+            "CAR_B": {"lag_free": {"speed_rmse": 0.0069}, "as_calibrated": {"speed_rmse": 0.333}, "actuator_lag": 2.0}}
+    (root / "real_cars" / "vtypes.json").write_text(json.dumps({"cars": cars}))
+    page = results_page.results_page(results_page.experiments(root), root)
+    assert "| `CAR_A` | 0.0371 | 0.0955 | 0.49 |" in page and "| `CAR_B` | 0.0069 | 0.333 | 2 |" in page

@@ -19,6 +19,7 @@ Nothing is retyped, so the page changes only when the results do.
 """
 from __future__ import annotations
 
+import json
 import statistics
 from collections.abc import Iterable
 from pathlib import Path
@@ -292,7 +293,21 @@ def experiment_section(results: ExperimentResults) -> str:
     out += _privacy_lines(metrics)
     if results.replay is not None:
         out += _replay_lines(results.replay)
+    out += _vtype_lines(results.path / "vtypes.json")
     return "\n".join(out)
+
+
+def _vtype_lines(path: Path) -> list[str]:
+    """The exported SUMO vTypes against the law (``python -m sim export-vtypes``), when vtypes.json exists."""
+    if not path.is_file():
+        return []
+    cars = json.loads(path.read_text(encoding="utf-8")).get("cars", {})
+    rows = [[f"`{car}`", fmt(c["lag_free"]["speed_rmse"]), fmt(c["as_calibrated"]["speed_rmse"]),
+             fmt(c["actuator_lag"])] for car, c in sorted(cars.items())]
+    return ["", "Each car as a SUMO ACC vType (`python -m sim export-vtypes`, vtypes.add.xml): speed RMSE (m/s) "
+            "of SUMO's ACC with it behind the car's recorded test leader, against the lag-free law (what the vType "
+            "holds) and the law as calibrated (the actuator lag τ_a, s, is what SUMO's ACC cannot hold):", ""] + _table(
+        ["car", "vs lag-free law", "vs calibrated law", "τ_a"], rows)
 
 
 def bench_ratios(tree, prefix: str = "") -> list[tuple[str, float]]:
