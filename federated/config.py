@@ -372,14 +372,11 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
     """Parse a config (a path, or an already parsed :class:`~sim.config.experiment.ExperimentConfig`, e.g. of
     :func:`sim.config.experiment.parse_config`); ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
     exp = config if isinstance(config, ExperimentConfig) else load_config(config)
-    if exp.network is not None:
-        raise _fail(exp.path, "network", "an experiment on a SUMO network runs with python -m sim traffic; "
-                    "it has no datasets to train on (sim.traffic.run_network gives its AV segments in memory)")
     raw_model = dict(exp.extra.get("model") or {})
     raw_prior = {k: raw_model.pop(k) for k in list(raw_model) if k in PRIOR_KEYS}
-    if raw_prior and exp.recorded is None:
+    if raw_prior and not exp.segment_data:
         raise _fail(exp.path, f"model.{sorted(raw_prior)[0]}", "only an experiment on [recorded] data has a calibrated baseline")
-    prior = parse_prior(raw_prior, exp.path) if exp.recorded is not None else None
+    prior = parse_prior(raw_prior, exp.path) if exp.segment_data else None
     model = parse_model(raw_model, exp.path)
     fed = parse_federated(exp.extra.get("federated"), exp.path, exp.seed, model)
     if runner is not None:
@@ -388,7 +385,7 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
         fed = replace(fed, runner=runner)
     # the vehicles of a [recorded] experiment are known only after import (their data decide it):
     # check_fleet runs again when the data are read, before any work
-    if exp.recorded is None:
+    if not exp.segment_data:
         check_fleet(exp.path, fed, len(exp.vehicles))
     if fed.min_vehicles is not None:
         if fed.min_vehicles < fed.min_replies:

@@ -7,7 +7,9 @@ the ``[recorded] format = "pairs"`` layout, docs/own-data.md), ``python -m sim e
 
 ``generate`` validates every config (builds every leader profile, imports every
 ``[recorded]`` file) before it runs SUMO, then writes ``$DRIVEFED_RESULTS/<experiment>/data/``
-per experiment, atomically; an experiment on recorded data runs no SUMO.
+per experiment, atomically; an experiment on recorded data runs no SUMO, and one on a SUMO
+network (``[network]``) runs its network once and writes its AVs' stretches
+(:mod:`sim.traffic.datasets`).
 ``watch`` replays one (vehicle, scenario) pair in sumo-gui through TraCI.
 Exit status: 0 done, 2 bad input (config or profile file), 1 simulation failure or a
 results folder that cannot be written (:class:`sim.base.atomic.WriteError`: one line naming the
@@ -52,10 +54,6 @@ def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, run
                 recorded[cfg.path] = load_recorded(cfg)
     except (ConfigError, ProfileError) as exc:  # sim.recorded.openacc.OpenACCError is a ConfigError
         return _fail(str(exc), 2)
-    for cfg in configs:
-        if cfg.network is not None:
-            return _fail(f"{cfg.path}: network: an experiment on a SUMO network is run by python -m sim traffic "
-                         "(generate writes the datasets of leader-profile and recorded experiments)", 2)
     names = [c.name for c in configs]
     if len(set(names)) != len(names):
         return _fail(f"two configs name the same experiment: {names}", 2)
@@ -71,16 +69,18 @@ def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, run
             bar.set_postfix_str(f"{batch.experiment}#{batch.index}")
             bar.update(sum(len(f) for f in batch.files))
         status = 0
-        for cfg in configs:  # recorded experiments import their files: no SUMO
-            if cfg.recorded is None:
+        for cfg in configs:  # recorded experiments import their files (no SUMO), network ones run their network once
+            if not cfg.segment_data:
                 continue
             try:
                 folder = generate(cfg, recorded=recorded.get(cfg.path))
-            except WriteError as exc:
+            except (WriteError, SimulationError, NetworkError) as exc:
                 status = _fail(f"{cfg.path}: {exc} (previous results of {cfg.name!r} left as they were)", 1)
+            except ConfigError as exc:  # a vType or detector the network does not have
+                status = _fail(str(exc), 2)
             else:
                 tqdm.write(f"{cfg.name}: wrote {folder}")
-        simulated = [cfg for cfg in configs if cfg.recorded is None]
+        simulated = [cfg for cfg in configs if not cfg.segment_data]
         if not simulated:
             return status
         try:

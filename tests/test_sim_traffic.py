@@ -1,11 +1,13 @@
 """AVs in SUMO networks (sim.traffic), through real SUMO: the ring's wave, the logged leader, cut-ins, bad [network] tables."""
 from __future__ import annotations
 
+import json
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
-from badinput import REPO, check_failure, run_inprocess
+from badinput import REPO, check_failure, run_cli, run_inprocess
 from numerics import assert_close
 from sim.__main__ import main as sim_main
 from sim.config.experiment import load_config, parse_config
@@ -116,12 +118,58 @@ def test_missing_network_file_and_unknown_vtype(tmp_path):
         run_network(cfg)
 
 
-def test_generate_and_train_refuse_a_network_experiment():
-    check_failure(run_inprocess(sim_main, ["generate", str(RING)]), 2, ["network", "python -m sim traffic"])
-    from federated.config import load_setup
-    from sim.config.experiment import ConfigError
-    with pytest.raises(ConfigError, match="network: an experiment on a SUMO network"):
-        load_setup(RING)
+def short_merge(tmp_path, duration: float = 120.0) -> Path:
+    """merge.toml with its network path absolute, a shorter run and a small training schedule."""
+    text = (MERGE.read_text().replace('sumocfg = "merge/merge.sumocfg"', f'sumocfg = "{MERGE.parent / "merge" / "merge.sumocfg"}"')
+            .replace("duration = 240.0", f"duration = {duration}").replace("rounds = 5", "rounds = 2")
+            .replace('methods = ["local", "federated", "personalized"]', 'methods = ["local", "federated"]'))
+    path = tmp_path / "merge.toml"
+    path.write_text(text)
+    return path
+
+
+def test_generate_writes_each_avs_stretches_split_in_time(tmp_path, monkeypatch):
+    from sim.traffic.datasets import MIN_PIECE, network_dataset
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(tmp_path / "results"))
+    config = short_merge(tmp_path)
+    assert run_inprocess(sim_main, ["generate", str(config)]).code == 0
+    data = tmp_path / "results" / "merge" / "data"
+    manifest = json.loads((data / "manifest.json").read_text())
+    assert len(manifest["vehicles"]) >= 5
+    cfg = load_config(config)
+    for vehicle, spec in manifest["vehicles"].items():
+        entries = [e for e in manifest["files"].values() if e["vehicle"] == vehicle]
+        train = [e for e in entries if e["role"] == "train"]
+        test = [e for e in entries if e["role"] == "test"]
+        assert train and test and spec["train"] == ["drive"] and spec["test"] == ["drive_test"]
+        assert all(e["rows"] * cfg.step_length >= MIN_PIECE for e in entries)
+        last_train = max(e["start"] + (e["rows"] - 1) * cfg.step_length for e in train)
+        assert last_train < min(e["start"] for e in test)  # held out in time: no test row before a training row
+    texts, again = network_dataset(cfg, run_network(cfg))  # in memory: the same files, byte for byte
+    assert again == manifest
+    assert {name: (data / name).read_text() for name in texts} == texts
+
+
+def test_network_datasets_train_and_replay(tmp_path):
+    """make scenarios/train/replay of a user network: each AV's law calibrated, the GPs trained, replayed."""
+    config = short_merge(tmp_path)
+    env = {"DRIVEFED_RESULTS": str(tmp_path / "results"), "DRIVEFED_CACHE": str(tmp_path / "cache")}
+    for args in (["-m", "sim", "generate", config], ["-m", "federated", "train", config],
+                 ["-m", "federated", "replay", config]):
+        done = run_cli(args, env=env, timeout=300)
+        assert done.code == 0, done.stderr[-3000:]
+    out = tmp_path / "results" / "merge"
+    metrics = json.loads((out / "metrics.json").read_text())
+    cars = set(json.loads((out / "data" / "manifest.json").read_text())["vehicles"])
+    assert set(metrics["calibrated"]) == cars and {"local", "federated", "calibrated"} <= set(metrics["rmse"])
+    for method in ("local", "federated", "calibrated"):
+        assert set(metrics["rmse"][method]) == cars
+    replay = json.loads((out / "replay.json").read_text())
+    assert replay["kind"] == "recorded" and set(replay["vehicles"]) == cars
+
+
+def test_generate_refuses_a_network_run_that_gives_no_av_data():
+    check_failure(run_inprocess(sim_main, ["generate", str(RING)]), 2, ["network.avs", "no AV drove"])
 
 
 def test_a_factory_per_av_drives_as_the_shared_batched_controller():

@@ -46,7 +46,7 @@ def replay_one(config_path: Path, progress: bool = True) -> Path:
     exp_dir = results_dir() / Path(config_path).stem
     check_folder(exp_dir / OUTPUTS_FOLDER)  # a file where the results folder should be: exit 1, not "no models"
     exp = load_config(Path(config_path))
-    if exp.recorded is not None:  # a [recorded] experiment: behind the recorded leaders
+    if exp.segment_data:  # a [recorded] or [network] experiment: behind the recorded leaders
         outcome = replay_recorded(Path(config_path), progress=progress, before_runs=lambda: check_writable(exp_dir))
     else:
         outcome = replay_experiment(Path(config_path), progress=progress, before_runs=lambda: check_writable(exp_dir))

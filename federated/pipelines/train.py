@@ -146,7 +146,7 @@ def train_one(config_path: Path, runner: str | None = None) -> tuple[Path, bool]
     check_folder(setup.out_dir / OUTPUTS_FOLDER)  # a file where the results folder should be: exit 1, not "no data"
     data = load_experiment(setup.data_dir, setup.experiment.name)
     check_fresh(data, setup.experiment, setup.data_dir)
-    if setup.experiment.recorded is not None:  # its cars are known from its datasets: checked before any work
+    if setup.experiment.segment_data:  # its cars are known from its datasets: checked before any work
         check_fleet(setup.experiment.path, setup.fed, len(data.vehicles), " in its datasets")
     out = setup.out_dir
     check_writable(out)  # before minutes of training

@@ -27,7 +27,7 @@ def render_replay_figures(exp: ExperimentConfig, methods, traces: dict, replay: 
     legend; the gap axis is cut at twice the true run's largest gap so that a wreck the
     leader drives away from does not flatten the rest.
     """
-    if exp.recorded is not None:
+    if exp.segment_data:
         return render_recorded_figures(exp, methods, traces, dt)
     plt = _pyplot()
     out: dict[str, bytes] = {}

@@ -83,6 +83,12 @@ class ExperimentConfig:
     sim_hash: str = ""
     network: Any = None  # sim.traffic.spec.NetworkSpec of a [network] experiment: profiles/vehicles/test are empty
 
+    @property
+    def segment_data(self) -> bool:
+        """Whether its datasets are stretches behind leaders it does not script: recorded files
+        (``[recorded]``) or the AVs of a SUMO network (``[network]``), not runs behind leader profiles."""
+        return self.recorded is not None or self.network is not None
+
     def vehicle_class(self, vehicle: str) -> VehicleClass:
         return self.classes[self.vehicles[vehicle].class_name]
 

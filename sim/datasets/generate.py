@@ -30,12 +30,17 @@ def generate(cfg: ExperimentConfig, *, backend: str = "libsumo", out_root: Path 
     instance, ``jobs`` processes or Ray); raises :class:`~sim.sumo.engine.SimulationError`
     naming the failed pairs. An experiment with ``[recorded]`` imports its files instead
     (:mod:`sim.recorded.importer`; no SUMO); ``recorded`` may pass an already loaded
-    :class:`~sim.recorded.importer.RecordedImport`.
+    :class:`~sim.recorded.importer.RecordedImport`. An experiment on a ``[network]`` runs it once
+    and writes its AVs' stretches (:mod:`sim.traffic.datasets`).
     """
     if cfg.recorded is not None:
         from sim.recorded.importer import write_recorded
 
         return write_recorded(cfg, recorded, out_root)
+    if cfg.network is not None:  # the AVs of a SUMO network (sim.traffic.datasets): one network run
+        from sim.traffic.datasets import write_network
+
+        return write_network(cfg, out_root)
     from sim.sumo.engine import SimulationError
     from sim.datasets.sweep import sweep
 

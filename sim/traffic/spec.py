@@ -12,6 +12,8 @@ Exactly one source of the network and its traffic::
 
 Optional: ``look_ahead`` (m, default 100: a leader farther away is free road),
 ``speed_mode`` (SUMO's speed-mode bits for the AVs, default 32: all checks off),
+``test_fraction`` (default 1/3: the last third of each AV's driving time is its test data
+when ``python -m sim generate`` writes the AVs' datasets, :mod:`sim.traffic.datasets`),
 ``emission_class`` (every vType's SUMO emission class; the ring's default
 ``HBEFA3/PC_G_EU4``), ``detector`` (an E1 induction loop of the user's additional files:
 throughput = vehicles it counts per hour). A ring takes ``[network.ring]`` (``length`` m,
@@ -31,7 +33,8 @@ DEFAULT_LOOK_AHEAD = 100.0  # m
 DEFAULT_SPEED_MODE = 32  # SUMO: all checks off (the engine's mode; collisions are detected, not prevented)
 DEFAULT_EMISSION_CLASS = "HBEFA3/PC_G_EU4"  # a Euro 4 petrol passenger car
 NETWORK_KEYS = {"sumocfg", "net", "routes", "additional", "ring", "avs", "duration", "warmup", "look_ahead",
-                "speed_mode", "emission_class", "detector", "sweep"}
+                "speed_mode", "emission_class", "detector", "sweep", "test_fraction"}
+DEFAULT_TEST_FRACTION = 1.0 / 3.0  # the last third of each AV's driving time: its test data (sim.traffic.datasets)
 RING_KEYS = {"length", "vehicles", "lane_speed", "human", "penetration", "jitter"}
 SWEEP_KEYS = {"penetration", "classes"}
 HUMAN_VTYPE = "human"  # the ring's human drivers' vType id
@@ -75,6 +78,7 @@ class NetworkSpec:
     emission_class: str | None = None
     detector: str | None = None
     sweep: SweepSpec | None = None
+    test_fraction: float = DEFAULT_TEST_FRACTION  # of each AV's driving time, at its end: test data
 
     @property
     def av_classes(self) -> dict[str, str]:
@@ -177,8 +181,12 @@ def parse_network(r: _Reader, raw: dict, classes: dict) -> NetworkSpec:
             raise r.fail("network.sweep", "only with [network.ring] (a user network's AVs are its vTypes)")
         sweep = _parse_sweep(r, r.table(raw, "network.sweep"), classes, ring)
     emission = raw.get("emission_class", DEFAULT_EMISSION_CLASS if ring is not None else None)
+    test_fraction = r.number(raw.get("test_fraction", DEFAULT_TEST_FRACTION), "network.test_fraction")
+    if not 0 < test_fraction < 1:
+        raise r.fail("network.test_fraction", f"must be in (0, 1), got {test_fraction}")
     return NetworkSpec(avs=tuple(sorted(avs)), duration=duration, warmup=warmup, ring=ring, look_ahead=look_ahead,
-                       speed_mode=speed_mode, emission_class=emission, detector=raw.get("detector"), sweep=sweep, **kw)
+                       speed_mode=speed_mode, emission_class=emission, detector=raw.get("detector"), sweep=sweep,
+                       test_fraction=test_fraction, **kw)
 
 
 def _parse_ring(r: _Reader, raw: Any, classes: dict, avs: list) -> RingSpec:

@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if setup.experiment.recorded is not None:  # its cars come from its datasets, which a coordinator does not hold
+    if setup.experiment.segment_data:  # its cars come from its datasets, which a coordinator does not hold
         print(f"error: {args.config}: recorded: the cars of a [recorded] experiment come from its datasets, which "
               f"this coordinator does not read; run `make train CONFIG={args.config} RUNNER=flower`", file=sys.stderr)
         return 2
