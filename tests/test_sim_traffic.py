@@ -166,6 +166,20 @@ def test_network_datasets_train_and_replay(tmp_path):
         assert set(metrics["rmse"][method]) == cars
     replay = json.loads((out / "replay.json").read_text())
     assert replay["kind"] == "recorded" and set(replay["vehicles"]) == cars
+    # each method's models back in the network, against the run the data came from
+    net = replay["network"]
+    true = run_network(load_config(config)).metrics.as_dict()
+    assert net["true"]["mean_speed"] == pytest.approx(true["mean_speed"], rel=1e-5)  # replay.json rounds
+    assert net["true"]["avs"] == true["avs"] and net["true"]["collisions"] == true["collisions"]
+    assert set(net["methods"]) == {"local", "federated", "calibrated"}
+    for method, m in net["methods"].items():
+        assert "error" not in m, (method, m)
+        assert m["relative"]["mean_speed"] == pytest.approx((m["mean_speed"] - true["mean_speed"]) / true["mean_speed"],
+                                                            abs=1e-4)
+        assert m["within"] == (all(abs(r) <= net["tolerance"] for r in m["relative"].values() if r is not None)
+                               and m["collisions"] <= true["collisions"])
+        assert m["own_class_avs"] == true["avs"] - len(cars)  # the AVs without data keep their class
+    assert "## Learned models back in the network" in (out / "report.md").read_text()
 
 
 def test_generate_refuses_a_network_run_that_gives_no_av_data():

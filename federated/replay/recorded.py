@@ -242,6 +242,10 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
             traces.setdefault(car, {})[stem] = trace
     bar.close()
     stability = recorded_string_stability(models, settings, dt, exp.seed, progress=progress)
+    extra = {}
+    if exp.network is not None:  # the AVs of a SUMO network: each method's models back in it (federated.replay.network)
+        from federated.replay.network import network_replay
+        extra["network"] = network_replay(exp, models, exp_dir / "data")
     any_learned = learned[0] if learned else None
     record = rounded({
         "experiment": exp.name,
@@ -260,5 +264,6 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
         "replay": replay,
         "true": truth,
         "string_stability": stability,
+        **extra,
     })
     return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces)

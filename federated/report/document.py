@@ -43,6 +43,7 @@ SECTIONS: tuple[Section, ...] = (
     replay_sections.section_replay,
     replay_sections.section_stability,
     replay_recorded_sections.section_recorded_replay,
+    replay_recorded_sections.section_network_replay,
     replay_recorded_sections.section_recorded_stability,
     train_sections.section_figures,
 )

@@ -177,3 +177,42 @@ def section_recorded_stability(results: ExperimentResults) -> str | None:
                            f"{_yes(e['calibrated_string_stable'])} | {_yes(e['matches_calibrated'])} | "
                            f"{e['collided']} of {st['platoon_size']} |")
     return "\n".join(out).rstrip()
+
+
+NETWORK_COLUMNS = (("mean_speed", "mean speed m/s"), ("speed_std", "speed std m/s"), ("throughput", "throughput veh/h"),
+                   ("fuel_per_km", "fuel g/km"), ("co2_per_km", "CO2 g/km"), ("min_ttc", "min TTC s"))
+
+
+def _pct(x) -> str:
+    return "—" if x is None else f"{100 * x:+.1f} %"
+
+
+def section_network_replay(results: ExperimentResults) -> str | None:
+    """The learned models back in their SUMO network (replay.json ``network``, :mod:`federated.replay.network`)."""
+    replay = _recorded(results)
+    net = None if replay is None else replay.get("network")
+    if net is None:
+        return None
+    tol = net["tolerance"]
+    head = ["method", *(label for _, label in NETWORK_COLUMNS), "collisions", f"within {100 * tol:g} %"]
+    true = net["true"]
+    rows = ["| true classes | " + " | ".join(_num(true[k], 2) for k, _ in NETWORK_COLUMNS) + f" | {true['collisions']} | |"]
+    for method, m in net["methods"].items():
+        if "error" in m:
+            rows.append(f"| `{method}` | " + " | ".join("—" for _ in NETWORK_COLUMNS) + f" | — | failed: {m['error']} |")
+            continue
+        cells = [f"{_num(m[k], 2)} ({_pct(m['relative'][k])})" for k, _ in NETWORK_COLUMNS]
+        own = f", {m['own_class_avs']} AV(s) on their class" if m["own_class_avs"] else ""
+        rows.append(f"| `{method}` | " + " | ".join(cells) + f" | {m['collisions']} | {_yes(m['within'])}{own} |")
+    return "\n".join([
+        "## Learned models back in the network",
+        "",
+        "Each method's models drive the network's AVs, every AV its own model, the humans as before and the seed "
+        "the same. The first row is the run with every AV on its true class, the run the data came from. In "
+        f"brackets: the difference from that run. A method is within when every metric is within {100 * tol:g} % "
+        "and it adds no collision.",
+        "",
+        "| " + " | ".join(head) + " |",
+        "| " + " | ".join("---" for _ in head) + " |",
+        *rows,
+    ])

@@ -1,0 +1,75 @@
+"""Learned models back in the network they learned from: does a model reproduce its class's traffic?
+
+For a ``[network]`` experiment (its datasets are its AVs' stretches, :mod:`sim.traffic.datasets`)
+``make replay`` also reruns the network once per method:
+
+- **The runs.** Every AV is driven by its own model of that method. The AV is found by the
+  SUMO id the manifest records; the run has the same seed, and SUMO's humans are driven as
+  before. An AV without a model (it had no training or test stretch) keeps its class; the
+  record counts them.
+- **The comparison.** Each run's traffic metrics (:class:`sim.traffic.run.TrafficMetrics`)
+  are set against the run with every AV driven by its true class. That true run is the one
+  the data came from.
+- **Within.** A method is within when every metric of :data:`METRICS` lies within
+  :data:`TOLERANCE` (relative) of the true run's, and it has no collision the true run did
+  not have.
+
+replay.json ``network``: ``{"true": {metric: value}, "tolerance", "methods": {method:
+{metric: value, "relative": {metric: (m − true)/|true|}, "within": bool, "own_class_avs":
+n} | {"error": "..."}}}``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from sim.config.experiment import ExperimentConfig
+from sim.datasets.pairs import pair_seed
+from sim.sumo.controllers import LinearACC
+from sim.sumo.engine import SimulationError
+from sim.traffic.run import run_network
+
+from federated.replay.drivers import controller_for
+
+METRICS = ("mean_speed", "speed_std", "throughput", "fuel_per_km", "co2_per_km", "min_ttc")
+TOLERANCE = 0.10  # relative: the question each network experiment asks ("within 10 % on each metric")
+
+
+def _picked(metrics: dict) -> dict:
+    return {k: metrics[k] for k in (*METRICS, "collisions", "av_collisions", "leader_changes", "avs")}
+
+
+def _relative(value, true):
+    if value is None or true is None:
+        return None
+    return (value - true) / abs(true) if true else (0.0 if value == true else None)
+
+
+def network_replay(exp: ExperimentConfig, models: dict[str, dict], data_dir: Path) -> dict:
+    """The record of the module docstring; ``models`` = {method: {car: model}} (:func:`load_models`)."""
+    vehicles = json.loads((Path(data_dir) / "manifest.json").read_text(encoding="utf-8"))["vehicles"]
+    car_of = {spec["sumo_id"]: car for car, spec in vehicles.items() if "sumo_id" in spec}
+    true = run_network(exp).metrics.as_dict()
+    out = {"true": _picked(true), "tolerance": TOLERANCE, "methods": {}}
+    for method, per_car in models.items():
+        own_class: list[str] = []
+
+        def factory(vid: str, cls: str, per_car=per_car, own_class=own_class):
+            car = car_of.get(vid)
+            if car in per_car:
+                return controller_for(per_car[car], seed=pair_seed(exp.seed, car, "network"))
+            own_class.append(vid)
+            return LinearACC(exp.classes[cls], seed=pair_seed(exp.seed, vid, "network"))
+
+        factories = {vtype: (lambda vid, cls=cls: factory(vid, cls)) for vtype, cls in exp.network.avs}
+        try:
+            got = run_network(exp, factories).metrics.as_dict()
+        except (SimulationError, FloatingPointError) as exc:  # a runaway model: a result too
+            out["methods"][method] = {"error": str(exc)}
+            continue
+        relative = {k: _relative(got[k], true[k]) for k in METRICS}
+        within = (all(r is not None and abs(r) <= TOLERANCE for r in relative.values())
+                  and got["collisions"] <= true["collisions"])
+        out["methods"][method] = {**_picked(got), "relative": relative, "within": within,
+                                  "own_class_avs": len(set(own_class))}
+    return out
