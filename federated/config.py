@@ -144,6 +144,31 @@ def _check_keys(path: Path, raw: dict, cls, table: str) -> None:
             raise _fail(path, f"{table}.{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
 
 
+#: The paper's claims a report can check: Exp. 1 (knowledge sharing from vehicles that saw other
+#: manoeuvres) and Exp. 2 (personalization under heterogeneous classes); federated.report.train_sections.
+PAPER_CLAIMS = ("knowledge_sharing", "heterogeneity")
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """``[report]``: what report.md checks the experiment against (nothing by default).
+
+    ``paper_claims``: one of :data:`PAPER_CLAIMS`, the paper's experiment whose claims the
+    report checks on this experiment's metrics.
+    """
+
+    paper_claims: str | None = None
+
+
+def parse_report(raw: dict | None, path: Path) -> ReportConfig:
+    raw = dict(raw or {})
+    _check_keys(path, raw, ReportConfig, "report")
+    claims = raw.get("paper_claims")
+    if claims is not None:
+        _choice(path, "report.paper_claims", claims, PAPER_CLAIMS)
+    return ReportConfig(paper_claims=claims)
+
+
 def parse_model(raw: dict | None, path: Path) -> ModelConfig:
     raw = dict(raw or {})
     _check_keys(path, raw, ModelConfig, "model")
@@ -334,6 +359,7 @@ class TrainSetup:
     fed: FederatedConfig
     features: FeatureSpec
     prior: PriorConfig | None = None
+    report: ReportConfig = ReportConfig()
 
     @property
     def data_dir(self) -> Path:
@@ -402,4 +428,5 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
                     "(federated_calibrated) without noise, outside the DP guarantee: set fleet_law = false")
     if prior is not None and prior.prior == "calibrated" and model.preset != "dynamic":
         raise _fail(exp.path, "model.prior", "the calibrated prior mean needs preset = \"dynamic\"")
-    return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior)
+    report = parse_report(exp.extra.get("report"), exp.path)
+    return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior, report)

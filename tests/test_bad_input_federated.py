@@ -91,6 +91,8 @@ def copy_results(root: Path, results: Path, name: str) -> Path:
 # (id, command, config transform, names the error line must contain besides the config path)
 CONFIG_CASES = [
     ("model_not_table", "train", lambda t: "model = 3\n" + t, ["model", "table"]),
+    ("report_unknown_key", "train", add("[report]\ncolour = 1"), ["report.colour", "unknown key"]),
+    ("report_claims_unknown", "train", add('[report]\npaper_claims = "exp9"'), ["report.paper_claims", "'exp9'"]),
     ("model_preset_unknown", "train", add('[model]\npreset = "warp"'), ["model.preset", "'warp'"]),
     ("model_unknown_key", "train", add("[model]\ncolour = 1"), ["model.colour", "unknown key"]),
     ("model_methods_empty", "train", add("[model]\nmethods = []"), ["model.methods", "non-empty"]),

@@ -31,3 +31,23 @@ def test_variant_sim_part_equals_its_base(variant, base):
     assert v.classes == b.classes
     assert v.vehicles == b.vehicles
     assert load_setup(SCENARIOS / f"{variant}.toml").model.preset == "dynamic"
+
+
+def test_report_table_decides_which_paper_claims_the_report_checks(tmp_path):
+    """[report] paper_claims (not the experiment's file name) selects the paper's checks in report.md."""
+    import json
+    from federated.config import ReportConfig, parse_report
+    from federated.report.results import ExperimentResults
+    from federated.report.train_sections import section_targets
+    assert parse_report(None, tmp_path / "x.toml") == ReportConfig()
+    assert parse_report({"paper_claims": "heterogeneity"}, tmp_path / "x.toml").paper_claims == "heterogeneity"
+    rmse = {m: {"v1_cruise": {"oscillation": r}, "v2": {"oscillation": 0.1}} for m, r in (("local", 0.9), ("federated", 0.1))}
+    metrics = {"experiment": "any_name", "rmse": rmse, "settings": {"vehicles": {"v1_cruise": {}, "v2": {}}}}
+    folder = tmp_path / "any_name"
+    folder.mkdir()
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    assert section_targets(ExperimentResults(folder)) is None  # no [report]: no paper checks, whatever the name
+    metrics["settings"]["report"] = {"paper_claims": "knowledge_sharing"}
+    (folder / "metrics.json").write_text(json.dumps(metrics))
+    text = section_targets(ExperimentResults(folder))
+    assert "## Checks against the paper's claims" in text and "| federated | yes | 9× | **yes** |" in text

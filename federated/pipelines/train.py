@@ -91,6 +91,7 @@ def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcom
             "step_length": data.step_length,
             "vehicles": {v: {"class": vd.class_name, "train": sorted(vd.train), "test": sorted(vd.test)}
                          for v, vd in data.vehicles.items()},
+            **({"report": asdict(setup.report)} if setup.report.paper_claims is not None else {}),
         },
         "num_examples": outcome.num_examples,
         "global_params": outcome.global_params,

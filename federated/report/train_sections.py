@@ -153,13 +153,19 @@ def _exp2_targets(metrics: dict) -> list[str]:
     return out
 
 
+def paper_claims(metrics: dict) -> str | None:
+    """The paper's experiment whose claims the config asks the report to check (``[report] paper_claims``)."""
+    return (metrics.get("settings", {}).get("report") or {}).get("paper_claims")
+
+
 def section_targets(results: ExperimentResults) -> str | None:
-    """The paper's claims for Exp. 1 / Exp. 2, checked on this experiment's metrics (exp1*/exp2* configs)."""
+    """The paper's claims for Exp. 1 / Exp. 2, checked on this experiment's metrics (``[report] paper_claims``)."""
     metrics = results.metrics
-    name = metrics["experiment"]
     if not _scenarios(metrics):
         return None
-    lines = _exp1_targets(metrics) if name.startswith("exp1") else _exp2_targets(metrics) if name.startswith("exp2") else []
+    claims = paper_claims(metrics)
+    lines = (_exp1_targets(metrics) if claims == "knowledge_sharing" else
+             _exp2_targets(metrics) if claims == "heterogeneity" else [])
     if not lines:
         return None
     return "\n".join(["## Checks against the paper's claims", ""] + lines)
@@ -186,7 +192,7 @@ def section_findings(results: ExperimentResults) -> str:
         "- `pooled` trains one model on everyone's raw data (the comparison the paper argues against); "
         "it conditions on a capped, evenly spaced subset of the pooled data.",
     ]
-    if metrics["experiment"].startswith("exp2"):
+    if paper_claims(metrics) == "heterogeneity":
         if not dynamic:
             lines.append("- Paper preset in Exp. 2: a static map from leader speed to own speed cannot represent "
                          "the passive AV's lag (its speed at a given leader speed differs between the "

@@ -40,7 +40,7 @@ from sim.config.specs import (  # the parts, re-exported (__all__): sim.config.e
     _type_name,
 )
 
-EXTRA_TABLES = ("model", "federated", "replay")
+EXTRA_TABLES = ("model", "federated", "replay", "report")
 RECORDED_FORMATS = ("openacc", "pairs")
 RECORDED_STEP = {"openacc": 0.1}  # s, the recording's sampling period, for formats that fix it
 # format = "pairs": drivefed name -> required?, of [recorded.columns]
@@ -358,7 +358,7 @@ def recorded_stem(path: Path) -> str:
 
 
 def _sim_part(raw: dict) -> dict:
-    """The tables that decide the datasets: everything but [model], [federated], [replay], the description
+    """The tables that decide the datasets: everything but [model], [federated], [replay], [report], the description
     and ``fleet.allow_large`` (a permission, not a parameter)."""
     part = {k: v for k, v in raw.items() if k not in (*EXTRA_TABLES, "description")}
     if isinstance(part.get("fleet"), dict) and "allow_large" in part["fleet"]:
