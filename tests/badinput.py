@@ -152,6 +152,16 @@ def error_lines(stderr: str) -> list[str]:
     return [line.strip() for line in lines if line.strip().startswith("error:")]
 
 
+def run_pipeline(config: Path, commands: Iterable[str], env: Mapping[str, str], timeout: float = 300.0) -> Outcome:
+    """Run each command (``"sim generate"``, ``"federated train"``, ...) on ``config`` in turn, in a
+    subprocess with ``env``; asserts every one exits 0; returns the last one's outcome."""
+    done = None
+    for command in commands:
+        done = run_cli(["-m", *command.split(), config], env=env, timeout=timeout)
+        assert done.code == 0, f"{command}: exit {done.code}\n{done.stderr[-3000:]}"
+    return done
+
+
 def check_failure(outcome: Outcome, code: int, names: Iterable[str] = (), *,
                   before: Mapping[str, tuple[str, int]] | None = None, results: Path | None = None) -> None:
     """Assert exit ``code``, one ``error:`` line naming every string of ``names``, no traceback,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from badinput import REPO, check_failure, run_cli, run_inprocess
+from badinput import REPO, check_failure, run_inprocess, run_pipeline
 from numerics import assert_close
 from sim.__main__ import main as sim_main
 from sim.config.experiment import load_config, parse_config
@@ -154,10 +154,7 @@ def test_network_datasets_train_and_replay(tmp_path):
     """make scenarios/train/replay of a user network: each AV's law calibrated, the GPs trained, replayed."""
     config = short_merge(tmp_path)
     env = {"DRIVEFED_RESULTS": str(tmp_path / "results"), "DRIVEFED_CACHE": str(tmp_path / "cache")}
-    for args in (["-m", "sim", "generate", config], ["-m", "federated", "train", config],
-                 ["-m", "federated", "replay", config]):
-        done = run_cli(args, env=env, timeout=300)
-        assert done.code == 0, done.stderr[-3000:]
+    run_pipeline(config, ["sim generate", "federated train", "federated replay"], env)
     out = tmp_path / "results" / "merge"
     metrics = json.loads((out / "metrics.json").read_text())
     cars = set(json.loads((out / "data" / "manifest.json").read_text())["vehicles"])

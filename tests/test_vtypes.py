@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from badinput import REPO, check_failure, run_cli
+from badinput import REPO, check_failure, run_cli, run_pipeline
 from sim.config.specs import ConfigError, VehicleClass
 from sim.recorded import vtypes
 from sim.sumo.batch import Member, Run, run_batch
@@ -77,10 +77,7 @@ def test_export_vtypes_of_a_trained_recorded_experiment(tmp_path):
     config = tmp_path / "vt.toml"
     config.write_text(text)
     env = {"DRIVEFED_RESULTS": str(tmp_path / "results"), "DRIVEFED_CACHE": str(tmp_path / "cache")}
-    for args in (["-m", "sim", "generate", config], ["-m", "federated", "train", config],
-                 ["-m", "sim", "export-vtypes", config]):
-        done = run_cli(args, env=env, timeout=300)
-        assert done.code == 0, done.stderr[-3000:]
+    done = run_pipeline(config, ["sim generate", "federated train", "sim export-vtypes"], env)
     out = tmp_path / "results" / "vt"
     record = json.loads((out / "vtypes.json").read_text())
     calibrated = json.loads((out / "metrics.json").read_text())["calibrated"]
