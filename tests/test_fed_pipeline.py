@@ -188,3 +188,22 @@ def test_uncertainty_scores_sit_beside_the_rmse_and_are_reproducible_from_the_mo
     assert "## Predictive uncertainty" in report and "## Expected behaviour of the predictive uncertainty" in report
     for fig in ("uncertainty/reliability.png", "uncertainty/bands_wave.png"):
         assert (out / "figures" / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"figures/{fig}" in report
+
+
+def test_results_page_generator_on_the_smoke_results(trained_twice, tmp_path, monkeypatch):
+    """``python -m federated docs`` on a real trained experiment: the page holds its metrics' numbers."""
+    import statistics
+    from federated.__main__ import main as federated_main
+    from federated.report.results_page import BEGIN, END, fmt
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(trained_twice[0].parent))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{BEGIN}\nold\n{END}\noutro\n")
+    assert federated_main(["docs", "--out", str(tmp_path / "results.md"), "--readme", str(readme)]) == 0
+    page = (tmp_path / "results.md").read_text()
+    metrics = json.loads((trained_twice[0] / "metrics.json").read_text())
+    assert "## smoke" in page
+    for method, per_v in metrics["rmse"].items():
+        median = statistics.median(x for per_s in per_v.values() for x in per_s.values())
+        assert f"| `{method}` | {fmt(median)} |" in page, method
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith("outro\n") and "old" not in text and "smoke" in text
