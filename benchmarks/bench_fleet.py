@@ -38,7 +38,7 @@ from federated.federation.inprocess import run_round
 from federated.federation.strategy import FedAvg
 from federated.model.gp.training import SGDSettings, sgd_steps
 
-from benchmarks.bench_training import _template, synthetic_fleet
+from benchmarks.bench_training import fleet_template, synthetic_fleet
 
 VEHICLES = 1000
 POINTS = 1000
@@ -54,10 +54,10 @@ FLOWER_ROUNDS = 1
 def _arms(fleet, settings) -> dict[str, list[tuple[float, float]]]:
     """(CPU s, wall s) of a federated round of the fleet, of its quarter, and of the pooled
     model's U·V steps, ``REPEATS`` times interleaved."""
-    template = _template()
+    template = fleet_template()
     clients = [VehicleClient(f"v{i:04d}", template, z, t, settings) for i, (z, t) in enumerate(fleet)]
     strategy = FedAvg(template.get_shared(), template.param_bounds())
-    pooled = _template()
+    pooled = fleet_template()
     z = np.concatenate([f[0] for f in fleet])
     t = np.concatenate([f[1] for f in fleet])
     params = {"full": template.get_shared(), "quarter": template.get_shared()}
@@ -85,7 +85,7 @@ def _peak_rss_gib() -> float:
 
 def _flower(out: dict) -> None:
     """Flower's simulation engine with FLOWER_NODES virtual nodes, FLOWER_ROUNDS round(s)."""
-    from benchmarks.bench_flower import _fleet, _flower_run, bench_config
+    from benchmarks.bench_flower import fleet_clients, flower_run, bench_config
     from federated.federation.flower.federations import Simulation
     from federated.federation.inprocess import run_inprocess
 
@@ -103,7 +103,7 @@ def _flower(out: dict) -> None:
             started = time.perf_counter()
             generate(load_config(config))
             generate_s = time.perf_counter() - started
-            setup, clients, template, strategy = _fleet(config)
+            setup, clients, template, strategy = fleet_clients(config)
             started = time.perf_counter()
             run_inprocess(clients, template.get_shared(), strategy, FLOWER_ROUNDS, progress=False)
             inproc = (time.perf_counter() - started) / FLOWER_ROUNDS
@@ -111,7 +111,7 @@ def _flower(out: dict) -> None:
                      "local_work": "U = 1 minibatch step, b = 8, 20 points per vehicle",
                      "generate_s": generate_s, "inprocess_round_s": inproc}
             try:
-                sim = _flower_run(setup, clients, template, strategy, FLOWER_ROUNDS, Simulation(), round_timeout=budget,
+                sim = flower_run(setup, clients, template, strategy, FLOWER_ROUNDS, Simulation(), round_timeout=budget,
                                   connect_timeout=budget)  # 1000 nodes identify one after another
             except Exception as exc:  # recorded, not raised: the rest of the benchmark stands
                 entry.update({"completed": False, "error": f"{type(exc).__name__}: {str(exc)[:500]}"})

@@ -49,7 +49,7 @@ def bench_config(n: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _fleet(config: Path):
+def fleet_clients(config: Path):
     import torch
 
     from federated.federation.client import VehicleClient
@@ -77,7 +77,7 @@ def _inprocess_round(clients, template, strategy) -> float:
     return statistics.median(times)
 
 
-def _flower_run(setup, clients, template, strategy, rounds: int, federation, round_timeout: float = 300,
+def flower_run(setup, clients, template, strategy, rounds: int, federation, round_timeout: float = 300,
                 connect_timeout: float = 120) -> dict:
     from federated.federation.flower.runner import run_flower
 
@@ -108,7 +108,7 @@ def main(out_dir: Path) -> dict:
             from sim.datasets.generate import generate
 
             generate(load_config(config))
-            setup, clients, template, strategy = _fleet(config)
+            setup, clients, template, strategy = fleet_clients(config)
             record: dict = {
                 "benchmark": "flower",
                 "flwr": flwr.__version__,
@@ -121,7 +121,7 @@ def main(out_dir: Path) -> dict:
             bar = tqdm(total=len(FLEETS) + 1, desc="bench_flower", unit="run")
             for n in FLEETS:
                 inproc = _inprocess_round(clients[:n], template, strategy)
-                sim = _flower_run(setup, clients[:n], template, strategy, ROUNDS, Simulation())
+                sim = flower_run(setup, clients[:n], template, strategy, ROUNDS, Simulation())
                 record["fleets"][str(n)] = {
                     "inprocess_round_s": inproc,
                     "flower_round_s": sim["round_s"],
@@ -134,7 +134,7 @@ def main(out_dir: Path) -> dict:
                 bar.update()
             few = clients[:DEPLOYMENT_FLEET]
             inproc = _inprocess_round(few, template, strategy)
-            dep = _flower_run(setup, few, template, strategy, DEPLOYMENT_ROUNDS, LocalDeployment())
+            dep = flower_run(setup, few, template, strategy, DEPLOYMENT_ROUNDS, LocalDeployment())
             record["deployment"] = {
                 "vehicles": DEPLOYMENT_FLEET, "rounds": DEPLOYMENT_ROUNDS,
                 "inprocess_round_s": inproc, "flower_round_s": dep["round_s"],

@@ -67,17 +67,17 @@ def synthetic_fleet(vehicles: int, points: int, seed: int = 0) -> list[tuple[np.
     return fleet
 
 
-def _template() -> GPDriverModel:
+def fleet_template() -> GPDriverModel:
     fs = make_feature_spec("dynamic")
     return GPDriverModel(GPSpec(fs.dim, "linear"), fs)
 
 
 def interleaved_seconds(fleet, settings, rounds: int) -> tuple[float, float]:
     """Wall seconds of (federated, pooled), same total steps, alternating round by round."""
-    template = _template()
+    template = fleet_template()
     clients = [VehicleClient(f"v{i:03d}", template, z, t, settings) for i, (z, t) in enumerate(fleet)]
     strategy = FedAvg(template.get_shared(), template.param_bounds())
-    pooled = _template()
+    pooled = fleet_template()
     z = np.concatenate([f[0] for f in fleet])
     t = np.concatenate([f[1] for f in fleet])
     params = template.get_shared()
@@ -94,7 +94,7 @@ def interleaved_seconds(fleet, settings, rounds: int) -> tuple[float, float]:
 
 def cholesky_seconds(fleet, b: int, reps: int = 400) -> float:
     """Seconds of one ``torch.linalg.cholesky`` of a b × b kernel matrix of the first vehicle's data (the floor)."""
-    model = _template()
+    model = fleet_template()
     params = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in model.get_shared().items()}
     z = torch.as_tensor(fleet[0][0][:b], dtype=DTYPE)
     K = rbf(z, z, params["log_sigma_o"], params["log_lengthscale"]) + noise_var(params) * torch.eye(b, dtype=DTYPE)
@@ -113,12 +113,12 @@ def vehicle_step(fleet, settings, fleets: dict[int, int]) -> dict:
     sgd = settings.sgd
     for V, steps in fleets.items():
         data = [fleet[i % len(fleet)] for i in range(V)]
-        models = [_template() for _ in range(V)]
+        models = [fleet_template() for _ in range(V)]
         before = cholesky_seconds(fleet, sgd.batch_size)
         start = time.perf_counter()
         sgd_steps_batched(models, [z for z, _ in data], [t for _, t in data], steps, sgd, list(range(V)))
         batched = (time.perf_counter() - start) / (V * steps)
-        template = _template()
+        template = fleet_template()
         clients = [VehicleClient(f"v{i:04d}", template, z, t, replace(settings, local_steps=steps))
                    for i, (z, t) in enumerate(data)]
         strategy = FedAvg(template.get_shared(), template.param_bounds())
@@ -142,7 +142,7 @@ def one_at_a_time(fleet, settings, vehicles: int, steps: int) -> dict:
     before = cholesky_seconds(fleet, settings.sgd.batch_size)
     start = time.perf_counter()
     for i, (z, t) in enumerate(fleet[:vehicles]):
-        sgd_steps(_template(), z, t, steps, settings.sgd, seed=i)
+        sgd_steps(fleet_template(), z, t, steps, settings.sgd, seed=i)
     seconds = (time.perf_counter() - start) / (vehicles * steps)
     floor = 0.5 * (before + cholesky_seconds(fleet, settings.sgd.batch_size))
     return {"vehicles": vehicles, "steps": steps, "ms": round(1e3 * seconds, 4), "cholesky_floor_ms": round(1e3 * floor, 4),
@@ -157,8 +157,8 @@ def main(out_dir: Path, vehicles: int = VEHICLES, rounds: int = ROUNDS, fleets: 
     settings = ClientSettings(local_steps=LOCAL_STEPS, sgd=SGDSettings(lr=0.05, batch_size=BATCH), seed=0)
     total_steps = rounds * LOCAL_STEPS * vehicles
     # warm-up, untimed: torch's first optimiser step imports torch._dynamo (seconds)
-    sgd_steps_batched([_template()], [fleet[0][0]], [fleet[0][1]], 2, settings.sgd, [0])
-    sgd_steps(_template(), fleet[0][0], fleet[0][1], 2, settings.sgd, seed=0)
+    sgd_steps_batched([fleet_template()], [fleet[0][0]], [fleet[0][1]], 2, settings.sgd, [0])
+    sgd_steps(fleet_template(), fleet[0][0], fleet[0][1], 2, settings.sgd, seed=0)
     federated, pooled = interleaved_seconds(fleet, settings, rounds)
     quarter, _ = interleaved_seconds(fleet[: vehicles // 4], settings, rounds)
     steps = one_at_a_time(fleet, settings, vehicles=min(vehicles, 10), steps=LOCAL_STEPS)

@@ -182,3 +182,15 @@ def test_sim_lives_in_rooms_with_its_base_at_the_bottom():
     up = sorted(f"{m} -> {t}" for m, ts in graph.items() if m.startswith("sim.base") for t in ts
                 if not t.startswith("sim.base"))
     assert not up, "sim.base imports the project:\n" + "\n".join(up)
+
+
+def test_no_private_name_is_imported_across_modules():
+    """``from a.b import _x`` of a module of the tree: a private name another module depends on should be public."""
+    modules = module_files(REPO)
+    wrong = []
+    for name, path in modules.items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] in PACKAGES:
+                wrong += [f"{name}: from {node.module} import {a.name}" for a in node.names
+                          if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not wrong, "private names imported across modules:\n" + "\n".join(sorted(wrong))

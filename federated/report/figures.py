@@ -27,7 +27,7 @@ STYLE = {
 }
 
 
-def _png(fig) -> bytes:
+def png_bytes(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
     plt.close(fig)
@@ -60,7 +60,7 @@ def training_figure(data) -> bytes:
         ax.legend(fontsize=7, loc="lower left")
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def prediction_figure(data, traces: dict, scenario: str, methods: tuple[str, ...], title: str) -> bytes | None:
@@ -82,7 +82,7 @@ def prediction_figure(data, traces: dict, scenario: str, methods: tuple[str, ...
         ax.legend(fontsize=7, ncol=3, loc="lower left")
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def render_all(setup, data, traces: dict) -> dict[str, bytes]:

@@ -11,7 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from federated.report.figures import STYLE, _png
+from federated.report.figures import STYLE, png_bytes
 from federated.report.learning_curves import curves
 
 FIGURE = "learning_curves.png"
@@ -46,4 +46,4 @@ def learning_curve_figure(metrics: dict) -> bytes | None:
         ax.set_visible(False)
     axes.flat[0].legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    return _png(fig)
+    return png_bytes(fig)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from federated.config import ordered_methods
 from federated.report.results import ExperimentResults
-from federated.report.uncertainty_sections import CALIBRATED, _unc, verdict
+from federated.report.uncertainty_sections import CALIBRATED, uncertainty_of, verdict
 
 METHODS = ("local", "pooled", "federated", "personalized", "personalized_mean", "calibrated",
            "personalized_calibrated")  # the table's columns, those present
@@ -27,7 +27,7 @@ def _pooled(unc: dict, method: str, part: str) -> dict | None:
 
 
 def section_novelty(results: ExperimentResults) -> str | None:
-    unc = _unc(results.metrics)
+    unc = uncertainty_of(results.metrics)
     methods = [m for m in ordered_methods(unc) if any("novelty" in r for per_s in unc[m].values() for r in per_s.values())]
     if not methods:
         return None

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from federated.report.figures import STYLE, _png, plt
+from federated.report.figures import STYLE, png_bytes, plt
 
 EXTRA_STYLE = {"calibrated": ("black", "--")}
 
@@ -33,7 +33,7 @@ def rollout_figure(car: str, stem: str, dt: float, traces: dict[str, list]) -> b
     ax_v.legend(fontsize=7, ncol=3, loc="lower left")
     fig.suptitle(f"{car} on {stem}: open-loop rollouts along the recorded leader")
     fig.tight_layout()
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def render_all(data, traces: dict) -> dict[str, bytes]:

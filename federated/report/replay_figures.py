@@ -55,7 +55,7 @@ def render_replay_figures(exp: ExperimentConfig, methods, traces: dict, replay: 
             ax_g.set_ylim(min(-2.0, lowest), 2.0 * float(np.max(trace["true"]["gap"])))
             ax_g.set_xlabel("time (s)")
             ax_v.legend(fontsize=7, ncol=3, loc="best")
-            out[figure_name(vehicle, scenario)] = _png(plt, fig)
+            out[figure_name(vehicle, scenario)] = png_bytes(plt, fig)
     return out
 
 
@@ -72,7 +72,7 @@ def _pyplot():
     return plt
 
 
-def _png(plt, fig) -> bytes:
+def png_bytes(plt, fig) -> bytes:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
@@ -122,5 +122,5 @@ def render_recorded_figures(exp: ExperimentConfig, methods, traces: dict, dt: fl
             ax_g.set_ylabel("gap (m)")
             ax_g.set_xlabel("time in the recorded file (s)")
             ax_v.legend(fontsize=7, ncol=4, loc="best")
-            out[figure_name(car, stem)] = _png(plt, fig)
+            out[figure_name(car, stem)] = png_bytes(plt, fig)
     return out

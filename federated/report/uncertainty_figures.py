@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from federated.config import ordered_methods
-from federated.report.figures import MAX_VEHICLES, STYLE, _png
+from federated.report.figures import MAX_VEHICLES, STYLE, png_bytes
 
 FOLDER = "uncertainty"
 RECAL = "one_step_recalibrated"  # recorded experiments: federated.model.selection.recalibration
@@ -69,7 +69,7 @@ def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step"
         ax.set_ylim(0, 1.02)
     axes[0][0].legend(fontsize=7, loc="upper left")
     _margins(fig, left=0.7, right=0.2, bottom=0.6, top=0.75, wspace=0.3)
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def _trace(data, band: tuple, vehicle: str, scenario: str) -> tuple:
@@ -111,7 +111,7 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
     # Fixed margins in inches, not tight_layout: on a 10 × 6 grid tight_layout measured every
     # label's extent and cost as much as drawing the figure (~1.7 s a figure, 3 a recorded run).
     _margins(fig, left=0.6, right=0.15, bottom=0.5, top=0.65, wspace=0.28, hspace=0.42)
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def render_all(data, uncertainty: dict, bands: dict, dynamic: bool) -> dict[str, bytes]:

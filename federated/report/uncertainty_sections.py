@@ -28,7 +28,7 @@ def verdict(coverage_95: float) -> str:
     return "calibrated" if lo <= coverage_95 <= hi else "under-confident" if coverage_95 > hi else "over-confident"
 
 
-def _unc(metrics: dict) -> dict:
+def uncertainty_of(metrics: dict) -> dict:
     return metrics.get("uncertainty") or {}
 
 
@@ -64,7 +64,7 @@ def _dynamic(metrics: dict) -> bool:
 
 def section_uncertainty(results: ExperimentResults) -> str | None:
     metrics = results.metrics
-    unc = _unc(metrics)
+    unc = uncertainty_of(metrics)
     if not unc:
         return None
     dynamic = _dynamic(metrics)
@@ -162,7 +162,7 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
 def section_uncertainty_sharing(results: ExperimentResults) -> str | None:
     """Where the shared hyperparameters make a vehicle's intervals better or worse than its local model's."""
     metrics = results.metrics
-    unc = _unc(metrics)
+    unc = uncertainty_of(metrics)
     pairs = [(m, LOCAL_OF[m]) for m in ordered_methods(unc) if m in LOCAL_OF and LOCAL_OF[m] in unc]
     if not pairs:
         return None
@@ -195,7 +195,7 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
     """What a well-calibrated `personalized*` should show: 95 % coverage in [0.90, 0.98] for every vehicle,
     NLPD ≤ local's for the median vehicle, held-out rollout bands ≥ 80 % inside (dynamic)."""
     metrics = results.metrics
-    unc = _unc(metrics)
+    unc = uncertainty_of(metrics)
     methods = [m for m in ("personalized", "personalized_mean") if m in unc and LOCAL_OF[m] in unc]
     if not methods:
         return None

@@ -31,13 +31,13 @@ from sim.config.specs import (  # the parts, re-exported (__all__): sim.config.e
     VehicleSpec,
     RecordedSpec,
     name_problem,
-    _Reader,
-    _check_name,
-    _names,
-    _parse_class,
-    _parse_profile,
-    _positive,
-    _type_name,
+    ConfigReader,
+    check_name,
+    name_list,
+    parse_class,
+    parse_profile,
+    positive_number,
+    type_name,
 )
 
 EXTRA_TABLES = ("model", "federated", "replay", "report")
@@ -114,7 +114,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
         raw = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return _parse(raw, _Reader(path), path.stem, path)
+    return _parse(raw, ConfigReader(path), path.stem, path)
 
 
 def parse_config(source: str | Mapping[str, Any], name: str = "experiment",
@@ -143,10 +143,10 @@ def parse_config(source: str | Mapping[str, Any], name: str = "experiment",
         raise TypeError(f"parse_config takes TOML text or a dict, got {type(source).__name__} "
                         "(a file: sim.config.experiment.load_config(path))")
     base = Path.cwd() if base_dir is None else Path(base_dir)
-    return _parse(raw, _Reader(label, base_dir=base), name, label)
+    return _parse(raw, ConfigReader(label, base_dir=base), name, label)
 
 
-def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig:
+def _parse(raw: dict, r: ConfigReader, exp_name: str, path: Path) -> ExperimentConfig:
     """The config of parsed TOML ``raw``: every check, the fleet expansion and the hashes."""
     top = {"seed", "step_length", "test", "profiles", "classes", "vehicles", "description", "recorded", "platoons",
            "fleet", "network", *EXTRA_TABLES}
@@ -154,7 +154,7 @@ def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig
     seed = raw.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise r.fail("seed", f"must be an integer >= 0, got {seed!r}")
-    step_length = _positive(r, r.number(raw.get("step_length", 0.1), "step_length"), "step_length")
+    step_length = positive_number(r, r.number(raw.get("step_length", 0.1), "step_length"), "step_length")
     if step_length > 1.0:
         raise r.fail("step_length", f"must be <= 1 s, got {step_length}")
     if step_length < MIN_STEP_LENGTH:
@@ -163,7 +163,7 @@ def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig
         raise r.fail("step_length", f"must be a whole number of milliseconds (SUMO's time resolution), got {step_length}")
     description = raw.get("description", "")
     if not isinstance(description, str):
-        raise r.fail("description", f"must be a string, got {_type_name(description)}")
+        raise r.fail("description", f"must be a string, got {type_name(description)}")
 
     extra = {key: r.table(raw, key) for key in EXTRA_TABLES if key in raw}
     if "recorded" in raw:
@@ -183,8 +183,8 @@ def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig
             raise r.fail(key, "must define at least one entry")
     for key in ("profiles", "classes", "vehicles"):
         for name in raw.get(key, {}):
-            _check_name(r, key, name)
-    profiles = {n: _parse_profile(r, n, v) for n, v in raw["profiles"].items()}
+            check_name(r, key, name)
+    profiles = {n: parse_profile(r, n, v) for n, v in raw["profiles"].items()}
     for name, spec in profiles.items():
         if spec.duration is None:
             continue
@@ -195,19 +195,19 @@ def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig
         if samples > MAX_SAMPLES_PER_RUN:
             raise r.fail(f"profiles.{name}.duration", f"{spec.duration:g} s gives {samples:.3g} samples at step_length "
                          f"{step_length} s, above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
-    classes = {n: _parse_class(r, n, v) for n, v in raw.get("classes", {}).items()}
+    classes = {n: parse_class(r, n, v) for n, v in raw.get("classes", {}).items()}
     vehicles: dict[str, VehicleSpec] = {}
     for name, v in raw.get("vehicles", {}).items():
         prefix = f"vehicles.{name}"
         if not isinstance(v, dict):
-            raise r.fail(prefix, f"must be a table, got {_type_name(v)}")
+            raise r.fail(prefix, f"must be a table, got {type_name(v)}")
         r.check_keys(v, {"class", "train"}, prefix)
         cls = v.get("class")
         if cls not in classes:
             raise r.fail(f"{prefix}.class", f"class {cls!r} is not defined under [classes] (defined: {', '.join(classes)})")
-        train = _names(r, v.get("train"), f"{prefix}.train", profiles, allow_empty=False)
+        train = name_list(r, v.get("train"), f"{prefix}.train", profiles, allow_empty=False)
         vehicles[name] = VehicleSpec(name=name, class_name=cls, train=train)
-    test = _names(r, raw.get("test", []), "test", profiles, allow_empty=True)
+    test = name_list(r, raw.get("test", []), "test", profiles, allow_empty=True)
     fleet = platoons = None
     if "fleet" in raw or "platoons" in raw:
         from sim.config.fleet import expand_fleet, parse_platoons
@@ -220,7 +220,7 @@ def _parse(raw: dict, r: _Reader, exp_name: str, path: Path) -> ExperimentConfig
                             platoons=platoons or {}, fleet=fleet, sim_hash=_config_hash(_sim_part(raw), profiles))
 
 
-def _parse_network_experiment(raw: dict, r: _Reader, exp_name: str, path: Path, seed: int, step_length: float,
+def _parse_network_experiment(raw: dict, r: ConfigReader, exp_name: str, path: Path, seed: int, step_length: float,
                               description: str, extra: dict) -> ExperimentConfig:
     """An experiment on a SUMO network (``[network]``, :mod:`sim.traffic`): its classes and the network, no profiles."""
     from sim.traffic.spec import parse_network
@@ -231,8 +231,8 @@ def _parse_network_experiment(raw: dict, r: _Reader, exp_name: str, path: Path, 
                                 "(its vehicles are the network's, its AVs the vTypes of network.avs)")
     classes_raw = r.table(raw, "classes") if "classes" in raw else {}
     for name in classes_raw:
-        _check_name(r, "classes", name)
-    classes = {n: _parse_class(r, n, v) for n, v in classes_raw.items()}
+        check_name(r, "classes", name)
+    classes = {n: parse_class(r, n, v) for n, v in classes_raw.items()}
     network = parse_network(r, r.table(raw, "network"), classes)
     files = network.files()
     return ExperimentConfig(name=exp_name, path=path, seed=seed, step_length=step_length, profiles={},
@@ -241,7 +241,7 @@ def _parse_network_experiment(raw: dict, r: _Reader, exp_name: str, path: Path, 
                             network=network, sim_hash=_config_hash(_sim_part(raw), {}, files=files))
 
 
-def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
+def _parse_recorded(r: ConfigReader, raw: dict, step_length: float) -> RecordedSpec:
     """``[recorded]``: format, train/test file lists (relative to the config), optional vehicles."""
     mixed = [k for k in ("profiles", "classes", "vehicles", "test", "fleet", "platoons") if k in raw]
     if mixed:
@@ -265,7 +265,7 @@ def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
         key = f"recorded.{role}"
         value = rec.get(role, [] if role == "test" else None)
         if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-            raise r.fail(key, f"must be a list of file paths, got {_type_name(value)} {value!r}")
+            raise r.fail(key, f"must be a list of file paths, got {type_name(value)} {value!r}")
         if role == "train" and not value:
             raise r.fail(key, "must name at least one file")
         paths = []
@@ -295,7 +295,7 @@ def _parse_recorded(r: _Reader, raw: dict, step_length: float) -> RecordedSpec:
                         columns=columns, units=units, resample=resample, cleaning=cleaning)
 
 
-def _parse_cleaning(r: _Reader, rec: dict) -> tuple[tuple[str, float], ...]:
+def _parse_cleaning(r: ConfigReader, rec: dict) -> tuple[tuple[str, float], ...]:
     """``[recorded.cleaning]``: overrides of :class:`sim.recorded.cleaning.Cleaning` (s and m, ``inf`` turns a mask rule off)."""
     if "cleaning" not in rec:
         return ()
@@ -306,7 +306,7 @@ def _parse_cleaning(r: _Reader, rec: dict) -> tuple[tuple[str, float], ...]:
     for key, value in table.items():
         where = f"recorded.cleaning.{key}"
         if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
-            raise r.fail(where, f"must be a number, got {_type_name(value)} {value!r}")
+            raise r.fail(where, f"must be a number, got {type_name(value)} {value!r}")
         value = float(value)
         if value < 0 or (key == "drift_window" and value <= 0) or (key in ("max_fill", "min_length", "drift_window")
                                                                   and value == float("inf")):
@@ -316,7 +316,7 @@ def _parse_cleaning(r: _Reader, rec: dict) -> tuple[tuple[str, float], ...]:
     return tuple(sorted(out))
 
 
-def _parse_pairs_layout(r: _Reader, rec: dict) -> tuple[tuple[tuple[str, str], ...], tuple[tuple[str, str], ...], bool]:
+def _parse_pairs_layout(r: ConfigReader, rec: dict) -> tuple[tuple[tuple[str, str], ...], tuple[tuple[str, str], ...], bool]:
     """``[recorded.columns]``, ``[recorded.units]`` and ``resample`` of a ``format = "pairs"`` table."""
     cols = r.table(rec, "recorded.columns")
     r.check_keys(cols, PAIRS_COLUMNS, "recorded.columns")
@@ -327,7 +327,7 @@ def _parse_pairs_layout(r: _Reader, rec: dict) -> tuple[tuple[tuple[str, str], .
     for key, value in cols.items():
         if not isinstance(value, str) or not value.strip() or value != value.strip() or "," in value:
             raise r.fail(f"recorded.columns.{key}", f"must be a column name (a non-empty string without commas "
-                                                    f"or surrounding spaces), got {_type_name(value)} {value!r}")
+                                                    f"or surrounding spaces), got {type_name(value)} {value!r}")
     by_column: dict[str, list[str]] = {}
     for key, value in cols.items():
         by_column.setdefault(value, []).append(key)
@@ -336,14 +336,14 @@ def _parse_pairs_layout(r: _Reader, rec: dict) -> tuple[tuple[tuple[str, str], .
             raise r.fail(f"recorded.columns.{keys[1]}", f"column {value!r} is also {keys[0]}'s (one column per quantity)")
     units = rec.get("units", {})
     if not isinstance(units, dict):
-        raise r.fail("recorded.units", f"must be a table, got {_type_name(units)}")
+        raise r.fail("recorded.units", f"must be a table, got {type_name(units)}")
     r.check_keys(units, PAIRS_UNITS, "recorded.units")
     for key, value in units.items():
         if value not in PAIRS_UNITS[key]:
             raise r.fail(f"recorded.units.{key}", f"must be one of {' | '.join(PAIRS_UNITS[key])}, got {value!r}")
     resample = rec.get("resample", False)
     if not isinstance(resample, bool):
-        raise r.fail("recorded.resample", f"must be true or false, got {_type_name(resample)} {resample!r}")
+        raise r.fail("recorded.resample", f"must be true or false, got {type_name(resample)} {resample!r}")
     order = list(PAIRS_COLUMNS)
     return (tuple(sorted(cols.items(), key=lambda kv: order.index(kv[0]))), tuple(sorted(units.items())), resample)
 

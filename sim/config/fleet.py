@@ -62,7 +62,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from sim.config.specs import ProfileSpec, VehicleSpec, _parse_class
+from sim.config.specs import ProfileSpec, VehicleSpec, parse_class
 
 FAMILY_MODELS = ("linear_acc", "sumo")
 LINEAR_KEYS = ("k_s", "k_v", "k_a", "tau", "delta", "a_min", "a_max", "actuator_lag", "noise_gap", "noise_speed")
@@ -300,7 +300,7 @@ def expand_fleet(r, raw: dict, profiles: dict, classes: dict, vehicles: dict, st
             try:
                 if model == "linear_acc":
                     table = {"K": [values.pop("k_s"), values.pop("k_v"), values.pop("k_a")], **values}
-                    classes[name] = _parse_class(r, name, table)
+                    classes[name] = parse_class(r, name, table)
                 else:
                     classes[name] = parse_native_class(r, name, {"car_follow_model": cfm, **values})
             except Exception as exc:

@@ -159,7 +159,7 @@ class RecordedSpec:
         return dict(self.units).get(quantity, {"speed": "m/s", "gap": "m", "accel": "m/s^2"}[quantity])
 
 
-class _Reader:
+class ConfigReader:
     """Typed access to one TOML table with messages naming file and dotted key.
 
     ``path`` is what messages name (the file, or ``<config NAME>`` for a config given as
@@ -177,12 +177,12 @@ class _Reader:
     def table(self, raw: dict, key: str) -> dict:
         value = raw.get(key.rsplit(".", 1)[-1])
         if not isinstance(value, dict):
-            raise self.fail(key, f"must be a table, got {_type_name(value)}")
+            raise self.fail(key, f"must be a table, got {type_name(value)}")
         return value
 
     def number(self, value: Any, key: str) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.fail(key, f"must be a number, got {_type_name(value)} {value!r}")
+            raise self.fail(key, f"must be a number, got {type_name(value)} {value!r}")
         value = float(value)
         if not math.isfinite(value):
             raise self.fail(key, f"must be finite, got {value}")
@@ -212,26 +212,26 @@ def _shown(name: str) -> str:
     return name if len(name) <= 40 else f"{name[:40]}…"
 
 
-def _check_name(r: "_Reader", table: str, name: str) -> None:
+def check_name(r: "ConfigReader", table: str, name: str) -> None:
     problem = name_problem(name)
     if problem:
         raise r.fail(f"{table}.{_shown(name)}", f"bad name {_shown(name)!r}: {problem}")
 
 
-def _type_name(value: Any) -> str:
+def type_name(value: Any) -> str:
     return "missing" if value is None else type(value).__name__
 
 
-def _positive(r: _Reader, value: float, key: str, *, strict: bool = True) -> float:
+def positive_number(r: ConfigReader, value: float, key: str, *, strict: bool = True) -> float:
     if (value <= 0) if strict else (value < 0):
         raise r.fail(key, f"must be {'>' if strict else '>='} 0, got {value}")
     return value
 
 
-def _parse_profile(r: _Reader, name: str, raw: Any) -> ProfileSpec:
+def parse_profile(r: ConfigReader, name: str, raw: Any) -> ProfileSpec:
     prefix = f"profiles.{name}"
     if not isinstance(raw, dict):
-        raise r.fail(prefix, f"must be a table, got {_type_name(raw)}")
+        raise r.fail(prefix, f"must be a table, got {type_name(raw)}")
     kind = raw.get("kind")
     if kind not in PROFILE_KINDS:
         raise r.fail(f"{prefix}.kind", f"must be one of {', '.join(PROFILE_KINDS)}, got {kind!r}")
@@ -247,9 +247,9 @@ def _parse_profile(r: _Reader, name: str, raw: Any) -> ProfileSpec:
             continue
         value = raw[key]
         if typ is float:
-            params[key] = _positive(r, r.number(value, where), where, strict=key in ("duration", "rate", "decel_rate", "accel_rate"))
+            params[key] = positive_number(r, r.number(value, where), where, strict=key in ("duration", "rate", "decel_rate", "accel_rate"))
         elif not isinstance(value, str) or not value:
-            raise r.fail(where, f"must be a non-empty string, got {_type_name(value)} {value!r}")
+            raise r.fail(where, f"must be a non-empty string, got {type_name(value)} {value!r}")
         else:
             params[key] = value
     for key in SPEED_KEYS:
@@ -266,7 +266,7 @@ def _parse_profile(r: _Reader, name: str, raw: Any) -> ProfileSpec:
     return ProfileSpec(name=name, kind=kind, params=tuple(sorted(params.items())), source=r.path)
 
 
-def _check_profile_shape(r: _Reader, prefix: str, kind: str, p: dict[str, Any]) -> None:
+def _check_profile_shape(r: ConfigReader, prefix: str, kind: str, p: dict[str, Any]) -> None:
     """Speeds ordered as the kind says and every phase fits inside ``duration``."""
     if kind in ("decel", "accel"):
         lower, higher = ("speed_end", "speed_start") if kind == "decel" else ("speed_start", "speed_end")
@@ -284,10 +284,10 @@ def _check_profile_shape(r: _Reader, prefix: str, kind: str, p: dict[str, Any]) 
             raise r.fail(f"{prefix}.duration", f"the oscillation ends at {end:g} s, after duration {p['duration']:g} s")
 
 
-def _parse_class(r: _Reader, name: str, raw: Any) -> VehicleClass:
+def parse_class(r: ConfigReader, name: str, raw: Any) -> VehicleClass:
     prefix = f"classes.{name}"
     if not isinstance(raw, dict):
-        raise r.fail(prefix, f"must be a table, got {_type_name(raw)}")
+        raise r.fail(prefix, f"must be a table, got {type_name(raw)}")
     if raw.get("model", "linear_acc") != "linear_acc":  # sim.sumo.native: SUMO's own car-following models
         from sim.sumo.native import parse_native_class
         if raw["model"] != "sumo":
@@ -311,21 +311,21 @@ def _parse_class(r: _Reader, name: str, raw: Any) -> VehicleClass:
     if gains[2] >= 1:
         raise r.fail(f"{prefix}.K[2]", f"k_a must be < 1 (a = u/(1 − k_a) has no solution otherwise), got {gains[2]}")
     num = {k: r.number(raw[k], f"{prefix}.{k}") for k in (*required[1:], *[o for o in optional if o in raw])}
-    _positive(r, num["tau"], f"{prefix}.tau")
-    _positive(r, num["delta"], f"{prefix}.delta", strict=False)
+    positive_number(r, num["tau"], f"{prefix}.tau")
+    positive_number(r, num["delta"], f"{prefix}.delta", strict=False)
     if num["a_min"] >= 0:
         raise r.fail(f"{prefix}.a_min", f"must be < 0, got {num['a_min']}")
     if num["a_max"] <= 0:
         raise r.fail(f"{prefix}.a_max", f"must be > 0, got {num['a_max']}")
     for key in optional:
         if key in num:
-            _positive(r, num[key], f"{prefix}.{key}", strict=False)
+            positive_number(r, num[key], f"{prefix}.{key}", strict=False)
     return VehicleClass(name=name, K=gains, tau=num["tau"], delta=num["delta"], a_min=num["a_min"],
                         a_max=num["a_max"], actuator_lag=num.get("actuator_lag", 0.0),
                         noise_gap=num.get("noise_gap", 0.0), noise_speed=num.get("noise_speed", 0.0))
 
 
-def _names(r: _Reader, value: Any, key: str, known: dict, *, allow_empty: bool) -> tuple[str, ...]:
+def name_list(r: ConfigReader, value: Any, key: str, known: dict, *, allow_empty: bool) -> tuple[str, ...]:
     if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
         raise r.fail(key, f"must be a list of profile names, got {value!r}")
     if not value and not allow_empty:

@@ -128,7 +128,7 @@ def _worker(conn, task=run_task) -> None:
         conn.send((key, *result))
 
 
-def _local_pool(batches: list[Batch], jobs: int, on_done: Callable, task: Callable = run_task) -> None:
+def local_pool(batches: list[Batch], jobs: int, on_done: Callable, task: Callable = run_task) -> None:
     ctx = mp.get_context("fork")
     todo = list(range(len(batches)))
     workers: dict = {}  # conn -> [process, batch key or None]
@@ -281,5 +281,5 @@ def sweep(configs: Sequence[ExperimentConfig], *, jobs: int = 1, runner: str = "
             except Exception as exc:  # SimulationError, NetworkError, SUMO errors: name the pairs
                 on_done(b, "error", f"{type(exc).__name__}: {exc}")
     else:
-        _local_pool(batches, jobs, on_done)
+        local_pool(batches, jobs, on_done)
     return outcome

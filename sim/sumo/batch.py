@@ -42,7 +42,7 @@ import sumo
 
 from sim.config.experiment import VehicleClass
 from sim.sumo.controllers import FollowerState, LinearACC
-from sim.sumo.engine import (POSITION_TOLERANCE, ROAD_MARGIN, SPEED_TOLERANCE, SimulationError, Trajectory, _api, _start,
+from sim.sumo.engine import (POSITION_TOLERANCE, ROAD_MARGIN, SPEED_TOLERANCE, SimulationError, Trajectory, sumo_api, start_sumo,
                         commanded_vtypes)
 from sim.sumo.native import NativeClass
 from sim.sumo.network import LANE_SPEED, cached_network, road_length_for, sumo_binary
@@ -151,7 +151,7 @@ def run_batch(runs: Sequence[Run], *, step_length: float, backend: str = "libsum
     net = roads_network(len(runs), road + ROAD_MARGIN)
 
     native = np.array([isinstance(m.vehicle_class, NativeClass) for m in members], dtype=bool)
-    api = _api(backend, False)
+    api = sumo_api(backend, False)
     cmd = [sumo_binary("sumo"), "--net-file", str(net), "--step-length", repr(dt), "--begin", "0",
            "--step-method.ballistic", "true", "--collision.action", "warn",
            "--collision.mingap-factor", "0", "--time-to-teleport", "-1",
@@ -173,7 +173,7 @@ def run_batch(runs: Sequence[Run], *, step_length: float, backend: str = "libsum
         cmd += ["--fcd-output", str(fcd_output), "--fcd-output.acceleration", "true", "--precision", "6"]
     os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
     try:
-        _start(api, backend, cmd[0], cmd)  # the engine's start: SUMO's own message if it cannot start
+        start_sumo(api, backend, cmd[0], cmd)  # the engine's start: SUMO's own message if it cannot start
     except SimulationError as exc:
         tmp.cleanup()
         raise SimulationError(f"SUMO failed to start ({net.name}): {exc}") from None

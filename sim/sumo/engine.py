@@ -124,7 +124,7 @@ class Trajectory:
             collisions=tuple(c for c in self.collisions if c.vehicle == name))
 
 
-def _api(backend: str, gui: bool):
+def sumo_api(backend: str, gui: bool):
     if backend == "libsumo":
         if gui:
             raise ValueError("gui=True needs backend='traci' (libsumo runs SUMO in-process without a GUI)")
@@ -219,7 +219,7 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     leader_distance = float(np.sum(vl[:-1] + vl[1:]) * dt / 2)
     net = road_network(pos[0] + leader_distance + ROAD_MARGIN)
 
-    api = _api(backend, gui)
+    api = sumo_api(backend, gui)
     binary = sumo_binary("sumo-gui" if gui else "sumo")
     cmd = [binary, "--net-file", str(net), "--step-length", repr(dt), "--begin", "0",
            "--step-method.ballistic", "true", "--collision.action", "warn",
@@ -231,7 +231,7 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     if gui and os.name == "posix" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise SimulationError("sumo-gui needs a display, and neither DISPLAY nor WAYLAND_DISPLAY is set")
     try:
-        _start(api, backend, binary, cmd)
+        start_sumo(api, backend, binary, cmd)
     except Exception as exc:  # libsumo raises TraCIException / FatalTraCIError on a bad start
         raise SimulationError(f"SUMO failed to start ({binary}): {exc}") from None
     sumo_errors = tuple(e for e in (getattr(api, "TraCIException", None), getattr(api, "FatalTraCIError", None))
@@ -247,7 +247,7 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
             pass
 
 
-def _start(api, backend: str, binary: str, cmd: list[str]) -> None:
+def start_sumo(api, backend: str, binary: str, cmd: list[str]) -> None:
     """Start SUMO; on failure raise with SUMO's own message, not libsumo's bare "Process Error".
 
     libsumo runs SUMO in this process, which prints why it cannot start on fd 2: that fd is

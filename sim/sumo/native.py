@@ -88,7 +88,7 @@ class NativeClass:
 
 
 def parse_native_class(r, name: str, raw: dict, prefix: str | None = None) -> NativeClass:
-    """Validate a ``model = "sumo"`` table (``r`` a :class:`sim.config.experiment._Reader`)."""
+    """Validate a ``model = "sumo"`` table (``r`` a :class:`sim.config.experiment.ConfigReader`)."""
     prefix = prefix or f"classes.{name}"
     cfm = raw.get("car_follow_model")
     if cfm not in NATIVE_MODELS:

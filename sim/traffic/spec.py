@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sim.config.specs import VehicleClass, _Reader, _type_name, name_problem
+from sim.config.specs import VehicleClass, ConfigReader, type_name, name_problem
 
 DEFAULT_LOOK_AHEAD = 100.0  # m
 DEFAULT_SPEED_MODE = 32  # SUMO: all checks off (the engine's mode; collisions are detected, not prevented)
@@ -94,9 +94,9 @@ class NetworkSpec:
         return tuple(p for p in (self.sumocfg, self.net, *self.routes, *self.additional) if p is not None)
 
 
-def _path(r: _Reader, value: Any, key: str) -> Path:
+def _path(r: ConfigReader, value: Any, key: str) -> Path:
     if not isinstance(value, str) or not value:
-        raise r.fail(key, f"must be a file path, got {_type_name(value)} {value!r}")
+        raise r.fail(key, f"must be a file path, got {type_name(value)} {value!r}")
     p = Path(value)
     p = p if p.is_absolute() else r.base_dir / p
     if not p.is_file():
@@ -104,20 +104,20 @@ def _path(r: _Reader, value: Any, key: str) -> Path:
     return p
 
 
-def _paths(r: _Reader, value: Any, key: str) -> tuple[Path, ...]:
+def _paths(r: ConfigReader, value: Any, key: str) -> tuple[Path, ...]:
     items = [value] if isinstance(value, str) else value
     if not isinstance(items, list) or not items:
-        raise r.fail(key, f"must be a file path or a non-empty list of them, got {_type_name(value)} {value!r}")
+        raise r.fail(key, f"must be a file path or a non-empty list of them, got {type_name(value)} {value!r}")
     return tuple(_path(r, v, f"{key}[{i}]" if isinstance(value, list) else key) for i, v in enumerate(items))
 
 
-def _count(r: _Reader, value: Any, key: str, low: int, high: int) -> int:
+def _count(r: ConfigReader, value: Any, key: str, low: int, high: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise r.fail(key, f"must be an integer in [{low}, {high}], got {_type_name(value)} {value!r}")
+        raise r.fail(key, f"must be an integer in [{low}, {high}], got {type_name(value)} {value!r}")
     return value
 
 
-def _av_class(r: _Reader, name: Any, key: str, classes: dict) -> str:
+def _av_class(r: ConfigReader, name: Any, key: str, classes: dict) -> str:
     if not isinstance(name, str) or name not in classes:
         raise r.fail(key, f"class {name!r} is not defined under [classes] (defined: {', '.join(classes) or 'none'})")
     if not isinstance(classes[name], VehicleClass):
@@ -125,7 +125,7 @@ def _av_class(r: _Reader, name: Any, key: str, classes: dict) -> str:
     return name
 
 
-def parse_network(r: _Reader, raw: dict, classes: dict) -> NetworkSpec:
+def parse_network(r: ConfigReader, raw: dict, classes: dict) -> NetworkSpec:
     """Validate ``raw`` (the ``[network]`` table) against the config's ``classes``."""
     r.check_keys(raw, NETWORK_KEYS, "network")
     sources = [k for k in ("sumocfg", "net", "ring") if k in raw]
@@ -161,11 +161,11 @@ def parse_network(r: _Reader, raw: dict, classes: dict) -> NetworkSpec:
         raise r.fail("network.warmup", f"must be in [0, duration = {duration:g}) s, got {warmup}")
     avs_raw = raw.get("avs", {})
     if not isinstance(avs_raw, dict):
-        raise r.fail("network.avs", f"must be a table vType = \"class\", got {_type_name(avs_raw)}")
+        raise r.fail("network.avs", f"must be a table vType = \"class\", got {type_name(avs_raw)}")
     avs = []
     for vtype, cls in avs_raw.items():
         if not vtype or not isinstance(cls, str):
-            raise r.fail(f"network.avs.{vtype}", f"must name a class, got {_type_name(cls)} {cls!r}")
+            raise r.fail(f"network.avs.{vtype}", f"must name a class, got {type_name(cls)} {cls!r}")
         avs.append((vtype, _av_class(r, cls, f"network.avs.{vtype}", classes)))
     look_ahead = r.number(raw.get("look_ahead", DEFAULT_LOOK_AHEAD), "network.look_ahead")
     if look_ahead <= 0:
@@ -173,7 +173,7 @@ def parse_network(r: _Reader, raw: dict, classes: dict) -> NetworkSpec:
     speed_mode = _count(r, raw.get("speed_mode", DEFAULT_SPEED_MODE), "network.speed_mode", 0, 63)
     for key in ("emission_class", "detector"):
         if key in raw and (not isinstance(raw[key], str) or not raw[key]):
-            raise r.fail(f"network.{key}", f"must be a non-empty string, got {_type_name(raw[key])} {raw[key]!r}")
+            raise r.fail(f"network.{key}", f"must be a non-empty string, got {type_name(raw[key])} {raw[key]!r}")
     ring = _parse_ring(r, raw["ring"], classes, avs) if source == "ring" else None
     sweep = None
     if "sweep" in raw:
@@ -189,9 +189,9 @@ def parse_network(r: _Reader, raw: dict, classes: dict) -> NetworkSpec:
                        test_fraction=test_fraction, **kw)
 
 
-def _parse_ring(r: _Reader, raw: Any, classes: dict, avs: list) -> RingSpec:
+def _parse_ring(r: ConfigReader, raw: Any, classes: dict, avs: list) -> RingSpec:
     if not isinstance(raw, dict):
-        raise r.fail("network.ring", f"must be a table, got {_type_name(raw)}")
+        raise r.fail("network.ring", f"must be a table, got {type_name(raw)}")
     r.check_keys(raw, RING_KEYS, "network.ring")
     length = r.number(raw.get("length", RingSpec.length), "network.ring.length")
     vehicles = _count(r, raw.get("vehicles", RingSpec.vehicles), "network.ring.vehicles", 1, MAX_RING_VEHICLES)
@@ -223,7 +223,7 @@ def _parse_ring(r: _Reader, raw: Any, classes: dict, avs: list) -> RingSpec:
                     jitter=jitter)
 
 
-def _parse_sweep(r: _Reader, raw: dict, classes: dict, ring: RingSpec) -> SweepSpec:
+def _parse_sweep(r: ConfigReader, raw: dict, classes: dict, ring: RingSpec) -> SweepSpec:
     r.check_keys(raw, SWEEP_KEYS, "network.sweep")
     counts = raw.get("penetration")
     if not isinstance(counts, list) or not counts:

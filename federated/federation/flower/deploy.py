@@ -17,8 +17,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from federated.federation.flower.federations import CONNECTION, Connection, _with_free_ports
-from federated.federation.flower.launch import (FlowerError, _cli, _json_output, config_arg, start_superlink, start_supernode,
+from federated.federation.flower.federations import CONNECTION, Connection, with_free_ports
+from federated.federation.flower.launch import (FlowerError, flwr_cli, json_output, config_arg, start_superlink, start_supernode,
                                      write_connection)
 from federated.federation.flower.processes import ProcessSet
 from federated.federation.flower.tls import CertFolder, server_hosts
@@ -31,7 +31,7 @@ def register_supernode(env: Mapping[str, str], connection: str, public_key: Path
     if name:
         args += ["--name", name]
     what = f"registering SuperNode key {public_key}"
-    out = _json_output(_cli(env, args, what), what)
+    out = json_output(flwr_cli(env, args, what), what)
     if not out.get("success") or out.get("node-id") is None:
         raise FlowerError(f"{what} failed: {out}")
     return int(out["node-id"])
@@ -77,7 +77,7 @@ class SecureLocalDeployment:
                                 ready_timeout=self.ready_timeout)
             return superlink
 
-        address = _with_free_ports(procs, 1 + len(vehicles), launch)
+        address = with_free_ports(procs, 1 + len(vehicles), launch)
         return Connection(CONNECTION, address)
 
 

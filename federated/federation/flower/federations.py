@@ -36,7 +36,7 @@ class Connection:
     federation_config: dict | None = None
 
 
-def _with_free_ports(procs: ProcessSet, count: int, start):
+def with_free_ports(procs: ProcessSet, count: int, start):
     """Call ``start(ports)`` with fresh free ports; if a program fails (e.g. a port was
     taken between picking and binding it), stop what this attempt started and retry."""
     error: ProcessError | None = None
@@ -69,7 +69,7 @@ class Simulation:
             start_superlink(procs, port=ports[0], simulation=True, ready_timeout=self.ready_timeout)
             return ports[0]
 
-        port = _with_free_ports(procs, 1, launch)
+        port = with_free_ports(procs, 1, launch)
         address = f"127.0.0.1:{port}"
         write_connection(home, CONNECTION, address)
         config = {"num-supernodes": len(vehicles), "client-resources-num-cpus": self.client_cpus}
@@ -98,7 +98,7 @@ class LocalDeployment:
                                 ready_timeout=self.ready_timeout)
             return superlink
 
-        address = _with_free_ports(procs, 1 + len(vehicles), launch)
+        address = with_free_ports(procs, 1 + len(vehicles), launch)
         write_connection(home, CONNECTION, address)
         return Connection(CONNECTION, address)
 

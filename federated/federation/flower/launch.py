@@ -193,7 +193,7 @@ def start_supernode(
     return proc
 
 
-def _cli(env: Mapping[str, str], args: Sequence[str], what: str) -> str:
+def flwr_cli(env: Mapping[str, str], args: Sequence[str], what: str) -> str:
     try:
         done = subprocess.run(
             [flower_executable("flwr"), *args],
@@ -210,7 +210,7 @@ def _cli(env: Mapping[str, str], args: Sequence[str], what: str) -> str:
     return done.stdout
 
 
-def _json_output(text: str, what: str) -> dict:
+def json_output(text: str, what: str) -> dict:
     start = text.find("{")
     try:
         return json.loads(text[start:])
@@ -232,7 +232,7 @@ def submit_run(
     args = ["run", str(app_dir), connection, "--run-config", str(run_config), "--format", "json"]
     if federation_config:
         args += ["--federation-config", config_arg(federation_config)]
-    out = _json_output(_cli(env, args, "submitting the Flower run"), "submitting the Flower run")
+    out = json_output(flwr_cli(env, args, "submitting the Flower run"), "submitting the Flower run")
     if not out.get("success") or out.get("run-id") is None:
         raise FlowerError(f"submitting the Flower run failed: {out}")
     return int(out["run-id"])
@@ -245,7 +245,7 @@ def stream_logs(procs: ProcessSet, connection: str, run_id: int, name: str = "ru
 
 def run_status(env: Mapping[str, str], connection: str, run_id: int) -> tuple[str, str]:
     """(status, details) of a run, e.g. ``("finished:completed", "N/A")``."""
-    out = _json_output(_cli(env, ["ls", connection, "--run-id", str(run_id), "--format", "json"], "run status"), "run status")
+    out = json_output(flwr_cli(env, ["ls", connection, "--run-id", str(run_id), "--format", "json"], "run status"), "run status")
     runs = out.get("runs") or []
     if not runs:
         raise FlowerError(f"run {run_id} unknown to SuperLink connection {connection!r}: {out}")
@@ -255,7 +255,7 @@ def run_status(env: Mapping[str, str], connection: str, run_id: int) -> tuple[st
 def stop_run(env: Mapping[str, str], connection: str, run_id: int) -> None:
     """``flwr stop RUN_ID CONNECTION`` (best effort: the run may have ended already)."""
     try:
-        _cli(env, ["stop", str(run_id), connection], "stopping the run")
+        flwr_cli(env, ["stop", str(run_id), connection], "stopping the run")
     except FlowerError:
         pass
 
