@@ -213,3 +213,42 @@ def test_export_refuses_a_folder_it_did_not_write(write_config, results_dir, tmp
     assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
     assert main(["export-pairs", str(cfg), "--out", str(tmp_path / "new")]) == 0
     assert main(["export-pairs", str(cfg), "--out", str(tmp_path / "new")]) == 0  # an earlier export is replaced
+
+
+def with_settings(path: Path, settings: dict[str, list[str]]) -> Path:
+    """Add a column ``acc`` to a pairs file written by :func:`write_pairs`: per vehicle its rows' cells in turn."""
+    lines = path.read_text().splitlines()
+    seen: dict[str, int] = {}
+    out = [lines[0] + ",acc"]
+    for line in lines[1:]:
+        vehicle = line.split(",")[1]
+        cells = settings[vehicle]
+        out.append(line + "," + cells[seen.get(vehicle, 0) % len(cells)])
+        seen[vehicle] = seen.get(vehicle, 0) + 1
+    path.write_text("\n".join(out) + "\n")
+    return path
+
+
+SETTING_COLUMNS = 'time = "t"\nvehicle = "id"\nrun = "run"\nspeed = "v"\nleader_speed = "vl"\ngap = "d"\nsetting = "acc"'
+
+
+def test_a_setting_column_gives_each_car_its_headway_setting(tmp_path, write_config, results_dir):
+    from sim.datasets.generate import generate
+    f = with_settings(write_pairs(tmp_path / "s.csv", [("r", "car1", follower(400)), ("r", "car2", follower(400, 1.0)),
+                                                      ("r", "car3", follower(400, 2.0)), ("r", "car4", follower(400, 3.0))]),
+                      {"car1": ["L"], "car2": ["short", ""], "car3": ["S", "L"], "car4": [""]})
+    cfg = load_config(pairs_config(write_config, [f], columns=SETTING_COLUMNS))
+    imp = load_recorded(cfg)
+    assert imp.files["s"].file.settings == {"car1": "long", "car2": "short", "car3": None, "car4": None}
+    assert imp.files["s"].file.details["mixed_settings"] == ["car3"]  # its rows state two: unknown in this file
+    manifest = json.loads((generate(cfg) / "manifest.json").read_text())
+    got = {e["vehicle"]: e["setting"] for e in manifest["files"].values()}
+    assert got == {"car1": "long", "car2": "short", "car3": None, "car4": None}
+
+
+def test_a_bad_setting_cell_names_line_and_column(tmp_path, write_config):
+    from sim.recorded.pairs_format import PairsError
+    f = with_settings(write_pairs(tmp_path / "b.csv", [("r", "car1", follower(50))]), {"car1": ["L", "L", "huge"]})
+    cfg = load_config(pairs_config(write_config, [f], columns=SETTING_COLUMNS))
+    with pytest.raises(PairsError, match=r"b\.csv: line 4, column 'acc': setting 'huge' is not one of short, medium, long"):
+        load_recorded(cfg)

@@ -45,7 +45,7 @@ RECORDED_FORMATS = ("openacc", "pairs")
 RECORDED_STEP = {"openacc": 0.1}  # s, the recording's sampling period, for formats that fix it
 # format = "pairs": drivefed name -> required?, of [recorded.columns]
 PAIRS_COLUMNS = {"time": True, "vehicle": True, "speed": True, "leader_speed": True, "gap": True,
-                 "run": False, "accel": False, "leader_accel": False}
+                 "run": False, "accel": False, "leader_accel": False, "setting": False}
 # [recorded.units]: quantity -> {unit: factor to SI}
 PAIRS_UNITS = {"speed": {"m/s": 1.0, "km/h": 1 / 3.6, "mph": 0.44704, "ft/s": 0.3048},
                "gap": {"m": 1.0, "ft": 0.3048},

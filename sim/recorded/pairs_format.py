@@ -5,7 +5,11 @@ behind its leader. ``[recorded.columns]`` maps drivefed's names to the file's co
 ``time`` (s), ``vehicle`` (the follower; a vehicle name of :func:`sim.config.experiment.name_problem`),
 ``speed``, ``leader_speed``, ``gap`` (bumper to bumper), and optionally ``run`` (rows of one
 run are one recording; default: the whole file is one run), ``accel``, ``leader_accel``
-(derived from the speeds when absent, :func:`sim.recorded.cleaning.segment_columns`).
+(derived from the speeds when absent, :func:`sim.recorded.cleaning.segment_columns`), ``setting``
+(the car's ACC headway setting on that row: short / medium / long, or S / M / L; an empty cell
+is unknown). A car has one setting in a file when every row of it that states one states the
+same; when its rows state several the file is "mixed" for it, and its setting there is unknown
+(as in OpenACC's mixed tests, :mod:`sim.recorded.settings`).
 ``[recorded.units]`` states non-SI units (``sim.config.experiment.PAIRS_UNITS``); values are
 converted to SI on reading. An empty cell is a missing sample (the cleaning fills or
 splits it); a time cell may not be empty.
@@ -34,6 +38,7 @@ from sim.recorded.cleaning import Cleaning, RecordedFile, Segment, clean_recordi
 from sim.config.experiment import PAIRS_UNITS, ConfigError, name_problem, recorded_stem
 from sim.config.specs import RecordedSpec
 from sim.base.text import read_recorded_text
+from sim.recorded.settings import SETTINGS, setting_of
 
 NUMERIC = ("time", "speed", "leader_speed", "gap", "accel", "leader_accel")
 UNIT_OF = {"speed": "speed", "leader_speed": "speed", "gap": "gap", "accel": "accel", "leader_accel": "accel"}
@@ -66,6 +71,8 @@ class PairsFile:
     rows: int
     period: float  # s, the median time step within recordings
     recordings: tuple[Recording, ...]
+    settings: dict[str, str | None] = dataclasses.field(default_factory=dict)  # car -> its setting (column ``setting``)
+    mixed: tuple[str, ...] = ()  # cars whose rows state several settings (their setting: None)
 
 
 def _header(path: Path, rows: list[list[str]], spec: RecordedSpec) -> dict[str, int]:
@@ -112,6 +119,7 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
     values = np.full((len(body), len(numeric)), np.nan)
     vehicles: list[str] = []
     runs: list[str] = []
+    stated: dict[str, set[str]] = {}  # car -> the settings its rows state
     for r, cells in enumerate(body):
         line = r + 2
         if len(cells) != width:
@@ -127,6 +135,15 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
         if problem:
             raise _fail(path, f"line {line}, column {col_name['vehicle']!r}: vehicle name {vehicle!r}: {problem}")
         vehicles.append(vehicle)
+        if "setting" in index:
+            cell = cells[index["setting"]].strip()
+            setting = setting_of(cell) if cell else None
+            if cell and setting is None:
+                raise _fail(path, f"line {line}, column {col_name['setting']!r}: setting {cell!r} is not one of "
+                                  f"{', '.join(SETTINGS)} (or S, M, L); leave the cell empty when it is not known")
+            got = stated.setdefault(vehicle, set())
+            if setting:
+                got.add(setting)
         if "run" in index:
             run = cells[index["run"]].strip()
             if not run:
@@ -165,8 +182,10 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
     all_steps = np.concatenate(steps)
     if not all_steps.size:
         raise _fail(path, "every recording has a single row: no time step to measure the sampling period from")
+    settings = {car: (next(iter(got)) if len(got) == 1 else None) for car, got in stated.items()}
     return PairsFile(path=path, sha256=sha, rows=len(body), period=float(np.median(all_steps)),
-                     recordings=tuple(recordings))
+                     recordings=tuple(recordings), settings=settings,
+                     mixed=tuple(sorted(car for car, got in stated.items() if len(got) > 1)))
 
 
 def _split(t: np.ndarray, limit: float) -> list[tuple[int, int]]:
@@ -257,14 +276,17 @@ def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: C
         first.setdefault(rec.vehicle, f"line {int(rec.lines[0])}, column {spec.column('vehicle')!r}")
     details = {"columns": dict(spec.columns), "units": {q: spec.unit(q) for q in ("speed", "gap", "accel")},
                "runs": sorted({r.run for r in f.recordings}) if spec.column("run") else None,
-               "vehicles": sorted(first), "sampling_period": round(f.period, 9)}
+               "vehicles": sorted(first), "sampling_period": round(f.period, 9),
+               **({"settings": dict(sorted(f.settings.items())), "mixed_settings": list(f.mixed)}
+                  if spec.column("setting") else {})}
     import_details = {"rows": f.rows, "recordings": len(f.recordings),
                       "resampled": ({"from_period": round(f.period, 9), "to_step": step_length,
                                      "method": "linear interpolation per piece onto t0 + k*step_length"}
                                     if resample else None)}
     return RecordedFile(path=f.path, sha256=f.sha256, stem=recorded_stem(f.path), cars=tuple(sorted(first)),
                         samples=f.rows, duration=duration, missing_rows=missing, segments=tuple(segments),
-                        reports=tuple(reports), details=details, import_details=import_details, locations=first)
+                        reports=tuple(reports), details=details, import_details=import_details, locations=first,
+                        settings=dict(f.settings))
 
 
 # ---------------------------------------------------------------- export: any experiment's datasets as pairs files
