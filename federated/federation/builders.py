@@ -68,15 +68,17 @@ def make_strategy(template: GPDriverModel, fed: FederatedConfig, fleet_size: int
     return DPFedAvg(template.get_shared(), template.param_bounds(), mechanism, min_replies=fed.min_replies)
 
 
-def make_client(config_path: Path, vehicle: str, mean: str = "zero", results_root: Path | None = None) -> VehicleClient:
+def make_client(config_path: Path, vehicle: str, mean: str = "zero", results_root: Path | None = None,
+                setup: TrainSetup | None = None) -> VehicleClient:
     """One vehicle's client from its config, reading only that vehicle's datasets (a node's view).
 
     ``results_root``: where the node keeps ``<experiment>/data`` (default :func:`sim.datasets.recorder.results_dir`).
     A ``[recorded]`` experiment: the node first fits its car's law on its own training files
     (:func:`calibrate_vehicle`, as the coordinator does in-process; ``prior = "none"``: no law), and
-    the client trains the GP on that law's residual; the law never leaves the car.
+    the client trains the GP on that law's residual; the law never leaves the car. ``setup``: the
+    config already parsed (a process hosting many nodes parses it once, :mod:`federated.federation.flower.client_app`).
     """
-    setup = load_setup(config_path)
+    setup = setup if setup is not None else load_setup(config_path)
     data_dir = setup.data_dir if results_root is None else Path(results_root) / setup.experiment.name / "data"
     data = load_experiment(data_dir, setup.experiment.name, vehicles={vehicle})
     own = data.vehicles[vehicle]
