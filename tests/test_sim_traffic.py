@@ -12,6 +12,7 @@ from numerics import assert_close
 from sim.__main__ import main as sim_main
 from sim.config.experiment import load_config, parse_config
 from sim.traffic.run import ring_variant, run_network
+from federated.replay.network import within
 
 RING = REPO / "scenarios" / "networks" / "exp5_ring.toml"
 MERGE = REPO / "scenarios" / "networks" / "merge.toml"
@@ -173,10 +174,20 @@ def test_network_datasets_train_and_replay(tmp_path):
         assert "error" not in m, (method, m)
         assert m["relative"]["mean_speed"] == pytest.approx((m["mean_speed"] - true["mean_speed"]) / true["mean_speed"],
                                                             abs=1e-4)
-        assert m["within"] == (all(abs(r) <= net["tolerance"] for r in m["relative"].values() if r is not None)
-                               and m["collisions"] <= true["collisions"])
+        assert m["within"] == within(net["true"], m)
         assert m["own_class_avs"] == true["avs"] - len(cars)  # the AVs without data keep their class
     assert "## Learned models back in the network" in (out / "report.md").read_text()
+
+
+def test_within_reads_relative_absolute_and_missing_metrics():
+    base = {"mean_speed": 10.0, "speed_std": 2.0, "throughput": 1000.0, "fuel_per_km": 50.0, "co2_per_km": 150.0,
+            "min_ttc": 3.0, "collisions": 0}
+    assert within(base, dict(base, mean_speed=10.9, throughput=1090.0))  # 9 %
+    assert not within(base, dict(base, throughput=1200.0))  # 20 %
+    assert not within(base, dict(base, collisions=1))  # a collision the true run did not have
+    calm = dict(base, speed_std=0.01, min_ttc=None)  # a ring whose wave died out: no follower closes in
+    assert within(calm, dict(calm, speed_std=0.008))  # -20 %, but 2 mm/s
+    assert not within(calm, dict(calm, min_ttc=1.0))  # a closing-in the true run never had
 
 
 def test_generate_refuses_a_network_run_that_gives_no_av_data():

@@ -10,9 +10,11 @@ For a ``[network]`` experiment (its datasets are its AVs' stretches, :mod:`sim.t
 - **The comparison.** Each run's traffic metrics (:class:`sim.traffic.run.TrafficMetrics`)
   are set against the run with every AV driven by its true class. That true run is the one
   the data came from.
-- **Within.** A method is within when every metric of :data:`METRICS` lies within
-  :data:`TOLERANCE` (relative) of the true run's, and it has no collision the true run did
-  not have.
+- **Within.** A method is within (:func:`within`) when every metric of :data:`METRICS` lies
+  within :data:`TOLERANCE` (relative) of the true run's, or within :data:`ABSOLUTE` of it
+  (speeds: a ring whose wave has died out has a speed std of a few mm/s, where 10 % means
+  nothing), and it has no collision the true run did not have. A metric both runs lack
+  (min TTC when no follower ever closes in) is equal.
 
 replay.json ``network``: ``{"true": {metric: value}, "tolerance", "methods": {method:
 {metric: value, "relative": {metric: (m − true)/|true|}, "within": bool, "own_class_avs":
@@ -33,6 +35,7 @@ from federated.replay.drivers import controller_for
 
 METRICS = ("mean_speed", "speed_std", "throughput", "fuel_per_km", "co2_per_km", "min_ttc")
 TOLERANCE = 0.10  # relative: the question each network experiment asks ("within 10 % on each metric")
+ABSOLUTE = {"mean_speed": 0.05, "speed_std": 0.05}  # m/s: a difference this small is within whatever the relative
 
 
 def _picked(metrics: dict) -> dict:
@@ -40,9 +43,22 @@ def _picked(metrics: dict) -> dict:
 
 
 def _relative(value, true):
+    if value is None and true is None:
+        return 0.0  # both lack it (no follower closed in): equal
     if value is None or true is None:
         return None
     return (value - true) / abs(true) if true else (0.0 if value == true else None)
+
+
+def within(true: dict, got: dict) -> bool:
+    """Whether ``got``'s traffic metrics reproduce ``true``'s (see the module docstring)."""
+    for k in METRICS:
+        r = _relative(got[k], true[k])
+        close = r is not None and abs(r) <= TOLERANCE
+        if not close and not (k in ABSOLUTE and got[k] is not None and true[k] is not None
+                              and abs(got[k] - true[k]) <= ABSOLUTE[k]):
+            return False
+    return got["collisions"] <= true["collisions"]
 
 
 def network_replay(exp: ExperimentConfig, models: dict[str, dict], data_dir: Path) -> dict:
@@ -50,7 +66,7 @@ def network_replay(exp: ExperimentConfig, models: dict[str, dict], data_dir: Pat
     vehicles = json.loads((Path(data_dir) / "manifest.json").read_text(encoding="utf-8"))["vehicles"]
     car_of = {spec["sumo_id"]: car for car, spec in vehicles.items() if "sumo_id" in spec}
     true = run_network(exp).metrics.as_dict()
-    out = {"true": _picked(true), "tolerance": TOLERANCE, "methods": {}}
+    out = {"true": _picked(true), "tolerance": TOLERANCE, "absolute": ABSOLUTE, "methods": {}}
     for method, per_car in models.items():
         own_class: list[str] = []
 
@@ -68,8 +84,6 @@ def network_replay(exp: ExperimentConfig, models: dict[str, dict], data_dir: Pat
             out["methods"][method] = {"error": str(exc)}
             continue
         relative = {k: _relative(got[k], true[k]) for k in METRICS}
-        within = (all(r is not None and abs(r) <= TOLERANCE for r in relative.values())
-                  and got["collisions"] <= true["collisions"])
-        out["methods"][method] = {**_picked(got), "relative": relative, "within": within,
+        out["methods"][method] = {**_picked(got), "relative": relative, "within": within(true, got),
                                   "own_class_avs": len(set(own_class))}
     return out

@@ -210,7 +210,8 @@ def section_network_replay(results: ExperimentResults) -> str | None:
         "Each method's models drive the network's AVs, every AV its own model, the humans as before and the seed "
         "the same. The first row is the run with every AV on its true class, the run the data came from. In "
         f"brackets: the difference from that run. A method is within when every metric is within {100 * tol:g} % "
-        "and it adds no collision.",
+        "(speeds also within " + ", ".join(f"{v:g} m/s" for v in sorted(set((net.get("absolute") or {}).values())))
+        + ") and it adds no collision.",
         "",
         "| " + " | ".join(head) + " |",
         "| " + " | ".join("---" for _ in head) + " |",
