@@ -23,6 +23,12 @@ class ExperimentResults:
         path = self.path / "replay.json"
         return json.loads(path.read_text()) if path.is_file() else None
 
+    @cached_property
+    def vtypes(self) -> dict | None:
+        """vtypes.json (``python -m sim export-vtypes``), or None when the cars were not exported."""
+        path = self.path / "vtypes.json"
+        return json.loads(path.read_text()) if path.is_file() else None
+
     def figures(self, subfolder: str = "") -> list[Path]:
         """The PNGs directly in ``figures/<subfolder>``, sorted by name."""
         folder = self.path / "figures" / subfolder

@@ -293,15 +293,14 @@ def experiment_section(results: ExperimentResults) -> str:
     out += _privacy_lines(metrics)
     if results.replay is not None:
         out += _replay_lines(results.replay)
-    out += _vtype_lines(results.path / "vtypes.json")
+    if results.vtypes is not None:
+        out += _vtype_lines(results.vtypes)
     return "\n".join(out)
 
 
-def _vtype_lines(path: Path) -> list[str]:
-    """The exported SUMO vTypes against the law (``python -m sim export-vtypes``), when vtypes.json exists."""
-    if not path.is_file():
-        return []
-    cars = json.loads(path.read_text(encoding="utf-8")).get("cars", {})
+def _vtype_lines(vtypes: dict) -> list[str]:
+    """The exported SUMO vTypes against the law (vtypes.json of ``python -m sim export-vtypes``)."""
+    cars = vtypes.get("cars", {})
     rows = [[f"`{car}`", fmt(c["lag_free"]["speed_rmse"]), fmt(c["as_calibrated"]["speed_rmse"]),
              fmt(c["actuator_lag"])] for car, c in sorted(cars.items())]
     return ["", "Each car as a SUMO ACC vType (`python -m sim export-vtypes`, vtypes.add.xml): speed RMSE (m/s) "
@@ -329,8 +328,6 @@ def bench_ratios(tree, prefix: str = "") -> list[tuple[str, float]]:
 
 def bench_lines(root: Path) -> list[str]:
     """The ratios of ``<root>/bench/*.json`` (``make bench``), if any."""
-    import json
-
     files = sorted((Path(root) / "bench").glob("*.json")) if (Path(root) / "bench").is_dir() else []
     rows = []
     for f in files:

@@ -32,6 +32,7 @@ k_a = 0, what the vType can hold).
 """
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -134,8 +135,9 @@ def recorded_leader(data_dir: Path, vehicle: str, scenario: str) -> tuple[np.nda
     """(leader speeds m/s, step length s) of a dataset file's first stretch of contiguous rows."""
     path = Path(data_dir) / f"{vehicle}__{scenario}.csv"
     try:
-        header = path.read_text(encoding="utf-8").split("\n", 1)[0].split(",")
-        table = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+        text = path.read_text(encoding="utf-8")  # read once: the header, then the rows
+        header = text.split("\n", 1)[0].split(",")
+        table = np.loadtxt(io.StringIO(text), delimiter=",", skiprows=1, ndmin=2)
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{path}: cannot read the dataset ({exc}); rerun make scenarios") from None
     if "time" not in header or "leader_speed" not in header or len(table) < 2:

@@ -42,8 +42,8 @@ import sumo
 
 from sim.config.experiment import VehicleClass
 from sim.sumo.controllers import FollowerState, LinearACC
-from sim.sumo.engine import (POSITION_TOLERANCE, ROAD_MARGIN, SPEED_TOLERANCE, SimulationError, Trajectory, sumo_api, start_sumo,
-                        commanded_vtypes)
+from sim.sumo.engine import (POSITION_TOLERANCE, ROAD_MARGIN, SPEED_TOLERANCE, SimulationError, Trajectory, close_sumo,
+                             commanded_vtypes, start_sumo, sumo_api)
 from sim.sumo.native import NativeClass
 from sim.sumo.network import LANE_SPEED, cached_network, road_length_for, sumo_binary
 
@@ -186,10 +186,7 @@ def run_batch(runs: Sequence[Run], *, step_length: float, backend: str = "libsum
     except errors as exc:
         raise SimulationError(f"SUMO failed during the batch: {exc}") from None
     finally:
-        try:
-            api.close()
-        except Exception:  # already closed by a SUMO failure
-            pass
+        close_sumo(api)
         tmp.cleanup()
 
 

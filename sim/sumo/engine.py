@@ -241,10 +241,15 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     except sumo_errors as exc:
         raise SimulationError(f"SUMO failed during the run: {exc}") from None
     finally:
-        try:
-            api.close()
-        except Exception:  # already closed by a SUMO failure; nothing left to release
-            pass
+        close_sumo(api)
+
+
+def close_sumo(api) -> None:
+    """End the SUMO session of ``api``; one a SUMO failure already closed is left as it is."""
+    try:
+        api.close()
+    except Exception:  # already closed by a SUMO failure; nothing left to release
+        pass
 
 
 def start_sumo(api, backend: str, binary: str, cmd: list[str]) -> None:

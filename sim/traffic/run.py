@@ -49,7 +49,7 @@ import sumo
 
 from sim.config.experiment import ConfigError, ExperimentConfig
 from sim.sumo.controllers import Controller, FollowerState, LinearACC
-from sim.sumo.engine import SimulationError, Trajectory
+from sim.sumo.engine import SimulationError, Trajectory, close_sumo
 from sim.sumo.network import sumo_binary
 from sim.datasets.pairs import pair_seed
 from sim.traffic.ring import ring_network, ring_routes, start_positions
@@ -212,10 +212,7 @@ def run_network(config: ExperimentConfig, controllers: Mapping[str, Controller |
         except api.TraCIException as exc:
             raise SimulationError(f"SUMO failed during {config.name}'s network run: {exc}") from None
         finally:
-            try:
-                api.close()
-            except Exception:  # already closed after a SUMO failure
-                pass
+            close_sumo(api)
 
 
 def _command(config: ExperimentConfig, net: NetworkSpec, tmp: Path) -> list[str]:
