@@ -178,7 +178,7 @@ def test_openacc_import_exported_as_pairs_reimports_the_same_datasets(write_conf
     assert "acc: wrote 2 pairs file(s) and pairs.toml" in capsys.readouterr().out
     assert sorted(p.name for p in out.iterdir()) == sorted([MIXED.name, PARTIAL.name, "pairs.toml"])
     header = gzip.decompress((out / MIXED.name).read_bytes()).decode().splitlines()[0]
-    assert header == "time,vehicle,run,speed,leader_speed,gap,accel,leader_accel"
+    assert header == "time,vehicle,run,speed,leader_speed,gap,accel,leader_accel,setting"  # OpenACC states settings
     assert main(["generate", str(out / "pairs.toml")]) == 0
     before, after = dataset_columns(results_dir / "acc" / "data"), dataset_columns(results_dir / "pairs" / "data")
     assert sorted(before) == sorted(after)
@@ -195,8 +195,9 @@ def test_openacc_import_exported_as_pairs_reimports_the_same_datasets(write_conf
     assert m1["vehicles"] == m2["vehicles"]
     for name, e in m1["files"].items():
         f = m2["files"][name]
-        assert (f["scenario"], f["segment"], f["segments"], f["role"], f["rows"]) == (
-            e["scenario"], e["segment"], e["segments"], e["role"], e["rows"])
+        assert (f["scenario"], f["segment"], f["segments"], f["role"], f["rows"], f["setting"]) == (
+            e["scenario"], e["segment"], e["segments"], e["role"], e["rows"], e["setting"])
+    assert {e["setting"] for e in m1["files"].values()} == {None, "short"}  # the mixed file's cars: unknown
     assert m2["import"]["totals"]["masked"] == {"rate": 0, "drift": 0}
 
 

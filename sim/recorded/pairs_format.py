@@ -323,7 +323,8 @@ def export_pairs(cfg, data_dir: Path, out_dir: Path) -> list[Path]:
     """Write the datasets of ``data_dir`` (an experiment's ``data/``) as pairs files in ``out_dir``, atomically.
 
     One ``<scenario>.csv.gz`` per scenario (a recorded file's stem, a simulated profile), with
-    :data:`EXPORT_COLUMNS` in SI: the dataset cells as written (time from 0 in each run), ``run``
+    :data:`EXPORT_COLUMNS` in SI (and ``setting`` when the datasets know the cars' headway settings): the dataset
+    cells as written (time from 0 in each run), ``run``
     = the dataset's key (``<scenario>`` or ``<scenario>~s<k>`` for a file's k-th segment), one
     run per (vehicle, dataset). Beside them ``pairs.toml``, a config importing them back
     (``[recorded] format = "pairs"``, the columns by their own names, recorded accelerations
@@ -349,22 +350,24 @@ def export_pairs(cfg, data_dir: Path, out_dir: Path) -> list[Path]:
                                f"(rerun python -m sim generate {cfg.path})")
     except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
         raise _fail(mpath, f"not a dataset manifest ({type(exc).__name__}: {exc})") from None
-    by_scenario: dict[str, list[tuple[str, str, str]]] = {}  # scenario -> (file, vehicle, run)
+    by_scenario: dict[str, list[tuple[str, str, str, str]]] = {}  # scenario -> (file, vehicle, run, setting)
     roles: dict[str, set[str]] = {}
     for name, entry in sorted(files.items()):
         scenario, vehicle = entry["scenario"], entry["vehicle"]
         n, k = entry.get("segments", 1), entry.get("segment", 0)
         run = scenario if n == 1 else f"{scenario}~s{k}"
-        by_scenario.setdefault(scenario, []).append((name, vehicle, run))
+        by_scenario.setdefault(scenario, []).append((name, vehicle, run, entry.get("setting") or ""))
         role = entry.get("roles", entry.get("role"))
         roles.setdefault(scenario, set()).update([role] if isinstance(role, str) else role)
     wanted = ("time", "speed", "leader_speed", "gap", "accel", "leader_accel")
+    # the headway setting travels as a column when the datasets know one (a recorded import's)
+    columns = EXPORT_COLUMNS + (("setting",) if any(e[3] for es in by_scenario.values() for e in es) else ())
     blobs: dict[str, bytes] = {}
     for scenario, entries in by_scenario.items():
-        rows = [",".join(EXPORT_COLUMNS)]
-        for name, vehicle, run in sorted(entries, key=lambda e: (e[1], e[2])):
+        rows = [",".join(columns)]
+        for name, vehicle, run, setting in sorted(entries, key=lambda e: (e[1], e[2])):
             for t, v, vl, g, a, la in _dataset_cells(data_dir / name, wanted):
-                rows.append(",".join((t, vehicle, run, v, vl, g, a, la)))
+                rows.append(",".join((t, vehicle, run, v, vl, g, a, la, setting)[:len(columns)]))
         blobs[f"{scenario}.csv.gz"] = gzip.compress(("\n".join(rows) + "\n").encode(), mtime=0)
     train = [s for s in by_scenario if "train" in roles[s]]
     test = [s for s in by_scenario if "train" not in roles[s]]
@@ -384,7 +387,7 @@ def export_pairs(cfg, data_dir: Path, out_dir: Path) -> list[Path]:
         f"test = [{quote(test)}]",
         "",
         "[recorded.columns]",
-        *[f'{c} = "{c}"' for c in EXPORT_COLUMNS],
+        *[f'{c} = "{c}"' for c in columns],
         "",
         "# the datasets were cleaned when imported (or are simulated): no glitch masking, every run kept",
         "[recorded.cleaning]",
