@@ -23,7 +23,7 @@ from pathlib import Path
 
 from sim.base.atomic import write_atomic
 from sim.config.experiment import load_config
-from sim.traffic.run import ring_variant, run_network
+from sim.traffic.run import network_variant, run_network
 
 RING = Path(__file__).resolve().parents[1] / "scenarios" / "networks" / "exp5_ring.toml"
 DURATION = 300.0  # s simulated a run
@@ -41,8 +41,8 @@ def timed(cfg, net) -> tuple[float, int]:
 
 def main(out_dir: Path) -> dict:
     cfg = load_config(RING)
-    native = replace(ring_variant(cfg, 0, None), duration=DURATION, warmup=0.0)
-    avs = replace(ring_variant(cfg, AVS, "acc"), duration=DURATION, warmup=0.0)
+    native = replace(network_variant(cfg, 0, None), duration=DURATION, warmup=0.0)
+    avs = replace(network_variant(cfg, AVS, "acc"), duration=DURATION, warmup=0.0)
     timed(cfg, replace(avs, duration=10.0))  # warm-up: imports, the ring's netconvert cache
     walls: dict[str, list[float]] = {"native": [], "drivefed": []}
     steps = 0

@@ -11,16 +11,17 @@ from badinput import REPO, check_failure, run_inprocess, run_pipeline
 from numerics import assert_close
 from sim.__main__ import main as sim_main
 from sim.config.experiment import load_config, parse_config
-from sim.traffic.run import ring_variant, run_network
+from sim.traffic.run import network_variant, run_network
 from federated.replay.network import within
 
 RING = REPO / "scenarios" / "networks" / "exp5_ring.toml"
 MERGE = REPO / "scenarios" / "networks" / "merge.toml"
+ONRAMP = REPO / "scenarios" / "networks" / "exp6_merge.toml"
 
 
 def test_all_human_ring_forms_a_stop_and_go_wave_without_collision():
     cfg = load_config(RING)
-    run = run_network(cfg, network=replace(ring_variant(cfg, 0, None), duration=240.0, warmup=120.0))
+    run = run_network(cfg, network=replace(network_variant(cfg, 0, None), duration=240.0, warmup=120.0))
     m = run.metrics
     assert m.avs == 0 and m.vehicles == 22
     assert m.speed_std >= 1.0, m
@@ -31,7 +32,7 @@ def test_all_human_ring_forms_a_stop_and_go_wave_without_collision():
 
 def test_logged_gap_and_leader_state_equal_sumo_getleader():
     cfg = load_config(RING)
-    net = replace(ring_variant(cfg, 4, "acc"), duration=30.0, warmup=0.0)
+    net = replace(network_variant(cfg, 4, "acc"), duration=30.0, warmup=0.0)
     seen: dict[tuple[str, float], tuple] = {}
 
     def probe(api, t):
@@ -119,6 +120,57 @@ def test_missing_network_file_and_unknown_vtype(tmp_path):
         run_network(cfg)
 
 
+@pytest.mark.parametrize("percent", [0, 10, 30, 55, 100])
+def test_mix_switches_that_share_of_the_vehicles_spread_evenly(percent):
+    from sim.traffic.spec import MixSpec
+
+    picks = [MixSpec("human", percent).is_av(n) for n in range(200)]
+    assert sum(picks) == 2 * percent  # exactly the share of every 100
+    for start in range(0, 200, 10):  # and spread: every run of 10 holds the share, rounded either way
+        assert abs(sum(picks[start:start + 10]) - percent / 10) < 1
+
+
+def test_mix_makes_that_share_of_the_highway_avs_and_counts_every_detector_lane():
+    cfg = load_config(ONRAMP)
+    types: dict[str, set] = {}
+
+    def probe(api, t):
+        for vid in api.vehicle.getIDList():
+            types.setdefault(vid, set()).add(api.vehicle.getTypeID(vid))
+
+    run = run_network(cfg, network=replace(network_variant(cfg, 30, "passive"), duration=60.0, warmup=0.0), on_step=probe)
+    highway = sorted((v for v in types if v.startswith("main.")), key=lambda v: int(v.split(".")[1]))
+    assert all(types[v] == {"ramp_human"} for v in types if v.startswith("ramp."))  # the ramp's vType is not mixed
+    avs = [v for v in highway if types[v] == {"av"}]  # switched as they depart: never seen as human
+    assert set(avs) == set(run.avs) and all(types[v] in ({"av"}, {"human"}) for v in highway)
+    assert len(avs) == sum(1 for n in range(len(highway)) if (n + 1) * 30 // 100 > n * 30 // 100)
+    assert run.av_class == "passive" and run.penetration == 30 and run.segments
+    assert run.metrics.throughput > 0  # both lanes' loops count (one lane alone carries about half)
+
+
+def test_mix_all_human_and_bad_mix_tables(tmp_path):
+    cfg = load_config(ONRAMP)
+    run = run_network(cfg, network=replace(network_variant(cfg, 0, None), duration=20.0, warmup=0.0))
+    assert run.metrics.avs == 0 and run.penetration == 0 and run.av_class is None
+    text = ONRAMP.read_text().replace('sumocfg = "onramp/onramp.sumocfg"',
+                                      f'sumocfg = "{ONRAMP.parent / "onramp" / "onramp.sumocfg"}"')
+    for old, new, names in [
+        ("percent = 0\n", "percent = 101\n", ["network.mix.percent", "[0, 100]"]),
+        ('vtype = "human"', 'vtype = "av"', ["network.mix.vtype", "the AV vType itself"]),
+        ('vtype = "human"', 'vtype = "human"\nshare = 1', ["network.mix.share", "unknown key"]),
+        ("penetration = [0, 10, 30, 100]", "penetration = [0, 130]", ["network.sweep.penetration[1]"]),
+        ('detector = ["down_0", "down_1"]', "detector = []", ["network.detector"]),
+        ("[network.mix]\nvtype = \"human\"\npercent = 0\n", "", ["network.sweep", "[network.mix]"]),
+        ('detector = ["down_0", "down_1"]', 'detector = ["down_0", "down_9"]', ["network.detector", "'down_9'"]),
+        ('vtype = "human"', 'vtype = "truck"', ["network.mix.vtype", "no vType 'truck'"]),
+    ]:
+        assert old in text, old
+        path = tmp_path / "onramp.toml"
+        path.write_text(text.replace(old, new, 1).replace("duration = 480.0", "duration = 1.0")
+                        .replace("warmup = 180.0", "warmup = 0.0"))
+        check_failure(run_inprocess(sim_main, ["traffic", str(path)]), 2, [str(path), *names])
+
+
 def short_merge(tmp_path, duration: float = 120.0) -> Path:
     """merge.toml with its network path absolute, a shorter run and a small training schedule."""
     text = (MERGE.read_text().replace('sumocfg = "merge/merge.sumocfg"', f'sumocfg = "{MERGE.parent / "merge" / "merge.sumocfg"}"')
@@ -197,7 +249,7 @@ def test_generate_refuses_a_network_run_that_gives_no_av_data():
 def test_a_factory_per_av_drives_as_the_shared_batched_controller():
     from sim.sumo.controllers import LinearACC
     cfg = load_config(RING)
-    net = replace(ring_variant(cfg, 4, "aggressive"), duration=20.0, warmup=0.0)
+    net = replace(network_variant(cfg, 4, "aggressive"), duration=20.0, warmup=0.0)
     shared = run_network(cfg, network=net)
     own = run_network(cfg, {"av": lambda vid: LinearACC(cfg.classes["aggressive"])}, network=net)
     assert [s.vehicle for s in own.segments] == [s.vehicle for s in shared.segments]
@@ -216,3 +268,33 @@ def test_networks_page_python_runs(monkeypatch, capsys):
     for block in blocks:
         exec(compile(block, "docs/networks.md", "exec"), namespace)
     assert "speed std" in capsys.readouterr().out
+
+
+def test_traffic_sweep_writes_json_tables_and_figures_and_the_results_page_reads_them(tmp_path, monkeypatch):
+    from federated.__main__ import main as federated_main
+
+    text = (ONRAMP.read_text().replace('sumocfg = "onramp/onramp.sumocfg"',
+                                       f'sumocfg = "{ONRAMP.parent / "onramp" / "onramp.sumocfg"}"')
+            .replace("duration = 480.0", "duration = 40.0").replace("warmup = 180.0", "warmup = 10.0")
+            .replace("penetration = [0, 10, 30, 100]", "penetration = [30, 0]")
+            .replace('classes = ["acc", "aggressive", "passive"]', 'classes = ["passive", "acc"]'))
+    path = tmp_path / "onramp.toml"
+    path.write_text(text)
+    root = tmp_path / "results"
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(root))
+    assert sim_main(["traffic", "--jobs", "1", str(path)]) == 0
+    record = json.loads((root / "onramp" / "traffic.json").read_text())
+    runs = [(r["class"], r["penetration"]) for r in record["runs"]]
+    assert runs == [(None, 0), ("passive", 30), ("acc", 30)]  # all human first, then the sweep's order
+    assert record["network"]["penetration_unit"] == "percent" and record["network"]["detector"] == ["down_0", "down_1"]
+    human, passive, acc = (r["metrics"] for r in record["runs"])
+    assert human["avs"] == 0 and passive["avs"] > 0 and acc["avs"] > 0
+    assert record["speed_std"] == {"passive": {"0": human["speed_std"], "30": passive["speed_std"]},
+                                   "acc": {"0": human["speed_std"], "30": acc["speed_std"]}}
+    assert (root / "onramp" / "traffic" / "penetration.png").stat().st_size > 10_000
+    table = (root / "onramp" / "traffic.md").read_text()
+    assert f"| passive | 30 | {passive['mean_speed']:.2f} | {passive['speed_std']:.2f} | {passive['throughput']:.0f} |" in table
+    out = tmp_path / "results.md"
+    assert federated_main(["docs", "--out", str(out), "--readme", str(tmp_path / "no_readme.md")]) == 0
+    page = out.read_text()
+    assert "## onramp: traffic" in page and f"| acc | 30 | {acc['mean_speed']:.2f} |" in page

@@ -3,7 +3,9 @@
 One run (:func:`run_network`): SUMO loads the network and its traffic (a ``.sumocfg``, a
 net with route files, or the built-in ring, :mod:`sim.traffic.ring`) and steps every
 vehicle with its own car-following and lane-changing models, except the AVs: vehicles
-whose vType is a key of ``[network] avs``. Each step, for every AV present:
+whose vType is a key of ``[network] avs`` — and, with ``[network.mix]``, the share of the
+mix vType's vehicles switched to the AV vType (``vehicle.setType``) in the step they
+depart, before their first command. Each step, for every AV present:
 
 1. **Its leader, from SUMO.** ``vehicle.getLeader(av, look_ahead)`` gives the leader and
    the distance from the AV's front bumper + minGap to the leader's back, so the gap
@@ -156,7 +158,7 @@ class NetworkRun:
     collisions: tuple[Collision, ...]
     metrics: TrafficMetrics
     trace: RingTrace | None = None
-    penetration: int | None = None  # the ring's AV count
+    penetration: int | None = None  # the ring's AV count, the mix's percent
     av_class: str | None = None
 
     def segments_of(self, vehicle: str) -> list[Segment]:
@@ -171,19 +173,24 @@ def default_controllers(config: ExperimentConfig, network: NetworkSpec | None = 
             for vtype, cls in network.avs}
 
 
-def ring_variant(config: ExperimentConfig, penetration: int, av_class: str | None) -> NetworkSpec:
-    """The config's ring with ``penetration`` AVs of ``av_class`` (its ``avs`` vType)."""
+def network_variant(config: ExperimentConfig, penetration: int, av_class: str | None) -> NetworkSpec:
+    """The config's ring with ``penetration`` AVs, or its mix with ``penetration`` percent AVs, of ``av_class``
+    (driving its one ``avs`` vType; None: all human)."""
     net = config.network
-    if net.ring is None:
-        raise ValueError(f"{config.name}: not a ring network")
-    avs = ((net.ring_av_vtype, av_class),) if av_class is not None else ()
-    return replace(net, ring=replace(net.ring, penetration=penetration), avs=avs)
+    if net.ring is None and net.mix is None:
+        raise ValueError(f"{config.name}: neither a ring nor a mix network")
+    if net.ring is not None:
+        avs = ((net.ring_av_vtype, av_class),) if av_class is not None else ()
+        return replace(net, ring=replace(net.ring, penetration=penetration), avs=avs)
+    if av_class is None:  # all human: the mix switches nobody
+        return replace(net, mix=replace(net.mix, percent=0))
+    return replace(net, mix=replace(net.mix, percent=penetration), avs=((net.ring_av_vtype, av_class),))
 
 
 def run_network(config: ExperimentConfig, controllers: Mapping[str, Controller | ControllerFactory] | None = None, *,
                 network: NetworkSpec | None = None, on_step: Callable[[object, float], None] | None = None,
                 trace: bool = True) -> NetworkRun:
-    """Run ``config``'s ``[network]`` (or ``network``, e.g. :func:`ring_variant`) through libsumo, in memory.
+    """Run ``config``'s ``[network]`` (or ``network``, e.g. :func:`network_variant`) through libsumo, in memory.
 
     ``controllers``: {vType: a Controller (shared, batched) or a factory(vehicle id) ->
     Controller (one per AV)} for the AV vTypes (default :func:`default_controllers`: Eq. 1-2
@@ -291,6 +298,7 @@ class _Loop:
         trace_t, trace_p, trace_v = [], [], []
         trace_stride = max(1, int(round(TRACE_EVERY / dt)))
         seen_vehicles: set[str] = set()
+        mix, mixed = net.mix, 0  # mixed: departed vehicles of the mix vType so far
         for k in range(1, steps + 1):
             api.simulationStep()
             t = api.simulation.getTime()
@@ -298,6 +306,11 @@ class _Loop:
             for vid in api.simulation.getDepartedIDList():
                 seen_vehicles.add(vid)
                 vt = v.getTypeID(vid)
+                if mix is not None and vt == mix.vtype:
+                    mixed += 1
+                    if self.av_types and mix.is_av(mixed - 1):
+                        vt = net.ring_av_vtype
+                        v.setType(vid, vt)
                 if vt not in min_gap:
                     min_gap[vt] = api.vehicletype.getMinGap(vt)
                     length[vt] = api.vehicletype.getLength(vt)
@@ -327,7 +340,7 @@ class _Loop:
                     vt = self.av_vtype[vid]
                     if vt in self.shared:
                         self.shared[vt].remove(vid)
-            if after and ring is None and net.detector is None:
+            if after and ring is None and not net.detector:
                 counted += len(arrived)
             teleports += api.simulation.getStartingTeleportNumber()
             now: set[tuple[str, str]] = set()
@@ -377,8 +390,8 @@ class _Loop:
                     trace_t.append(t)
                     trace_p.append([(start_pos[vid] + dist[vid]) % ring.length for vid in ring_ids])
                     trace_v.append([speed[vid] for vid in ring_ids])
-            elif net.detector is not None:
-                here = set(api.inductionloop.getLastStepVehicleIDs(net.detector))
+            elif net.detector:
+                here = {vid for loop in net.detector for vid in api.inductionloop.getLastStepVehicleIDs(loop)}
                 if after:
                     counted += len(here - on_loop)
                 on_loop = here
@@ -420,7 +433,7 @@ class _Loop:
         return NetworkRun(name=self.cfg.name, step_length=dt, duration=net.duration, warmup=net.warmup,
                           avs=dict(self.av_vtype), segments=tuple(sorted(self.segments, key=lambda s: (s.vehicle, s.index))),
                           leader_changes=tuple(self.changes), collisions=tuple(self.collisions), metrics=metrics,
-                          trace=ring_trace, penetration=ring.penetration if ring is not None else None,
+                          trace=ring_trace, penetration=net.penetration,
                           av_class=classes.pop() if len(classes) == 1 else None)
 
     def _check_network(self, ring) -> None:
@@ -431,10 +444,26 @@ class _Loop:
             if vt not in known:
                 raise ConfigError(f"{path}: network.avs.{vt}: the network has no vType {vt!r} "
                                   f"(its vTypes: {', '.join(sorted(known - {'DEFAULT_VEHTYPE'} ) ) or 'none'})")
-        if self.net.detector is not None and self.net.detector not in self.api.inductionloop.getIDList():
-            loops = self.api.inductionloop.getIDList()
-            raise ConfigError(f"{path}: network.detector: no induction loop {self.net.detector!r} in the network "
-                              f"(loops: {', '.join(loops) or 'none'})")
+        loops = self.api.inductionloop.getIDList()
+        for loop in self.net.detector:
+            if loop not in loops:
+                raise ConfigError(f"{path}: network.detector: no induction loop {loop!r} in the network "
+                                  f"(loops: {', '.join(loops) or 'none'})")
+        if self.net.mix is not None:
+            self._check_mix(known)
+
+    def _check_mix(self, known: set[str]) -> None:
+        """The mix vType exists and has the AV vType's length and minGap (a switch must not move a bumper)."""
+        vt = self.api.vehicletype
+        mix, av, path = self.net.mix.vtype, self.net.ring_av_vtype, self.cfg.path
+        if mix not in known:
+            raise ConfigError(f"{path}: network.mix.vtype: the network has no vType {mix!r} "
+                              f"(its vTypes: {', '.join(sorted(known - {'DEFAULT_VEHTYPE'})) or 'none'})")
+        if av in known:
+            for what, get in (("length", vt.getLength), ("minGap", vt.getMinGap)):
+                if abs(get(mix) - get(av)) > 1e-9:
+                    raise ConfigError(f"{path}: network.mix.vtype: vType {mix!r} has {what} {get(mix):g} m, the AV "
+                                      f"vType {av!r} {get(av):g} m (a vehicle switched as it departs must keep its size)")
 
     def _observe(self, vid: str, t: float, speed: dict, leader, length: dict) -> tuple:
         """The AV's controller inputs (gap, v, a, v_leader, a_leader, v_free); logs the row, tracks leader changes."""

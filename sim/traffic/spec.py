@@ -16,9 +16,14 @@ Optional: ``look_ahead`` (m, default 100: a leader farther away is free road),
 when ``python -m sim generate`` writes the AVs' datasets, :mod:`sim.traffic.datasets`),
 ``emission_class`` (every vType's SUMO emission class; the ring's default
 ``HBEFA3/PC_G_EU4``), ``detector`` (an E1 induction loop of the user's additional files:
-throughput = vehicles it counts per hour). A ring takes ``[network.ring]`` (``length`` m,
+throughput = vehicles it counts per hour; a list of loops counts each vehicle once, e.g. one
+loop per lane). A user network takes ``[network.mix]`` (``vtype`` = the vType of its
+traffic whose vehicles may become AVs, ``percent`` of them do: the vehicles of that vType,
+in departure order, are switched to the one ``avs`` vType as they depart, spread evenly —
+the n-th (from 0) is an AV when ⌊(n+1)·p/100⌋ > ⌊n·p/100⌋), which its sweep varies. A ring takes ``[network.ring]`` (``length`` m,
 ``vehicles``, ``lane_speed`` m/s, ``human`` = a ``model = "sumo"`` class, ``penetration`` =
-how many of the vehicles are AVs, ``jitter`` m of seeded start-position noise) and ``[network.sweep]`` (``penetration`` = [counts],
+how many of the vehicles are AVs, ``jitter`` m of seeded start-position noise). Either takes
+``[network.sweep]`` (``penetration`` = [AV counts of the ring, or percents of a mix],
 ``classes`` = [AV classes]) for ``python -m sim traffic``. Every error names the dotted key.
 """
 from __future__ import annotations
@@ -33,7 +38,8 @@ DEFAULT_LOOK_AHEAD = 100.0  # m
 DEFAULT_SPEED_MODE = 32  # SUMO: all checks off (the engine's mode; collisions are detected, not prevented)
 DEFAULT_EMISSION_CLASS = "HBEFA3/PC_G_EU4"  # a Euro 4 petrol passenger car
 NETWORK_KEYS = {"sumocfg", "net", "routes", "additional", "ring", "avs", "duration", "warmup", "look_ahead",
-                "speed_mode", "emission_class", "detector", "sweep", "test_fraction"}
+                "speed_mode", "emission_class", "detector", "sweep", "test_fraction", "mix"}
+MIX_KEYS = {"vtype", "percent"}
 DEFAULT_TEST_FRACTION = 1.0 / 3.0  # the last third of each AV's driving time: its test data (sim.traffic.datasets)
 RING_KEYS = {"length", "vehicles", "lane_speed", "human", "penetration", "jitter"}
 SWEEP_KEYS = {"penetration", "classes"}
@@ -54,8 +60,21 @@ class RingSpec:
 
 
 @dataclass(frozen=True)
+class MixSpec:
+    """``percent`` of the user network's vehicles of vType ``vtype`` become AVs as they depart (spread evenly)."""
+
+    vtype: str
+    percent: int = 0
+
+    def is_av(self, n: int) -> bool:
+        """Whether the ``n``-th (from 0) departing vehicle of ``vtype`` becomes an AV."""
+        return (n + 1) * self.percent // 100 > n * self.percent // 100
+
+
+@dataclass(frozen=True)
 class SweepSpec:
-    """``python -m sim traffic`` runs the ring at every AV count of ``penetration`` for every class of ``classes``."""
+    """``python -m sim traffic`` runs the network at every ``penetration`` (ring: AV count; mix: percent) for every
+    class of ``classes``."""
 
     penetration: tuple[int, ...]
     classes: tuple[str, ...]
@@ -76,8 +95,9 @@ class NetworkSpec:
     look_ahead: float = DEFAULT_LOOK_AHEAD
     speed_mode: int = DEFAULT_SPEED_MODE
     emission_class: str | None = None
-    detector: str | None = None
+    detector: tuple[str, ...] = ()  # E1 loop ids; () = throughput from arrivals
     sweep: SweepSpec | None = None
+    mix: MixSpec | None = None
     test_fraction: float = DEFAULT_TEST_FRACTION  # of each AV's driving time, at its end: test data
 
     @property
@@ -86,8 +106,17 @@ class NetworkSpec:
 
     @property
     def ring_av_vtype(self) -> str:
-        """The ring's AV vType id: the one key of ``avs``, else ``av``."""
+        """The ring's (or the mix's) AV vType id: the one key of ``avs``, else ``av``."""
         return self.avs[0][0] if self.avs else "av"
+
+    @property
+    def penetration(self) -> int | None:
+        """The ring's AV count, the mix's percent, else None."""
+        return self.ring.penetration if self.ring else (self.mix.percent if self.mix else None)
+
+    @property
+    def penetration_unit(self) -> str | None:
+        return "vehicles" if self.ring else ("percent" if self.mix else None)
 
     def files(self) -> tuple[Path, ...]:
         """The user's files this network reads (their bytes go into the config hash)."""
@@ -171,22 +200,56 @@ def parse_network(r: ConfigReader, raw: dict, classes: dict) -> NetworkSpec:
     if look_ahead <= 0:
         raise r.fail("network.look_ahead", f"must be > 0 m, got {look_ahead}")
     speed_mode = _count(r, raw.get("speed_mode", DEFAULT_SPEED_MODE), "network.speed_mode", 0, 63)
-    for key in ("emission_class", "detector"):
-        if key in raw and (not isinstance(raw[key], str) or not raw[key]):
-            raise r.fail(f"network.{key}", f"must be a non-empty string, got {type_name(raw[key])} {raw[key]!r}")
+    if "emission_class" in raw and (not isinstance(raw["emission_class"], str) or not raw["emission_class"]):
+        raise r.fail("network.emission_class", f"must be a non-empty string, got {type_name(raw['emission_class'])} "
+                                               f"{raw['emission_class']!r}")
+    detector = _detector(r, raw["detector"]) if "detector" in raw else ()
     ring = _parse_ring(r, raw["ring"], classes, avs) if source == "ring" else None
+    mix = None
+    if "mix" in raw:
+        if ring is not None:
+            raise r.fail("network.mix", "not with [network.ring] (the ring's AVs are its penetration)")
+        mix = _parse_mix(r, raw["mix"], avs)
     sweep = None
     if "sweep" in raw:
-        if ring is None:
-            raise r.fail("network.sweep", "only with [network.ring] (a user network's AVs are its vTypes)")
-        sweep = _parse_sweep(r, r.table(raw, "network.sweep"), classes, ring)
+        if ring is None and mix is None:
+            raise r.fail("network.sweep", "needs [network.ring] or [network.mix] (without them a user network's AVs "
+                                          "are its vTypes, nothing to vary)")
+        sweep = _parse_sweep(r, r.table(raw, "network.sweep"), classes,
+                             ring.vehicles if ring else 100, "AV counts" if ring else "percents")
     emission = raw.get("emission_class", DEFAULT_EMISSION_CLASS if ring is not None else None)
     test_fraction = r.number(raw.get("test_fraction", DEFAULT_TEST_FRACTION), "network.test_fraction")
     if not 0 < test_fraction < 1:
         raise r.fail("network.test_fraction", f"must be in (0, 1), got {test_fraction}")
     return NetworkSpec(avs=tuple(sorted(avs)), duration=duration, warmup=warmup, ring=ring, look_ahead=look_ahead,
-                       speed_mode=speed_mode, emission_class=emission, detector=raw.get("detector"), sweep=sweep,
-                       test_fraction=test_fraction, **kw)
+                       speed_mode=speed_mode, emission_class=emission, detector=detector, sweep=sweep,
+                       test_fraction=test_fraction, mix=mix, **kw)
+
+
+def _detector(r: ConfigReader, value: Any) -> tuple[str, ...]:
+    items = [value] if isinstance(value, str) else value
+    if not isinstance(items, list) or not items or not all(isinstance(v, str) and v for v in items):
+        raise r.fail("network.detector", f"must be an induction loop id or a non-empty list of them, got "
+                                         f"{type_name(value)} {value!r}")
+    if len(set(items)) != len(items):
+        raise r.fail("network.detector", f"names a loop twice: {items}")
+    return tuple(items)
+
+
+def _parse_mix(r: ConfigReader, raw: Any, avs: list) -> MixSpec:
+    if not isinstance(raw, dict):
+        raise r.fail("network.mix", f"must be a table, got {type_name(raw)}")
+    r.check_keys(raw, MIX_KEYS, "network.mix")
+    vtype = raw.get("vtype")
+    if not isinstance(vtype, str) or not vtype:
+        raise r.fail("network.mix.vtype", f"must name the vType whose vehicles may become AVs, got {vtype!r}")
+    if len(avs) != 1:
+        raise r.fail("network.avs", f"a mix switches vehicles to one AV vType, got {len(avs)}"
+                                    + (f": {', '.join(v for v, _ in avs)}" if avs else ""))
+    if vtype == avs[0][0]:
+        raise r.fail("network.mix.vtype", f"{vtype!r} is the AV vType itself")
+    percent = _count(r, raw.get("percent", 0), "network.mix.percent", 0, 100)
+    return MixSpec(vtype=vtype, percent=percent)
 
 
 def _parse_ring(r: ConfigReader, raw: Any, classes: dict, avs: list) -> RingSpec:
@@ -223,14 +286,14 @@ def _parse_ring(r: ConfigReader, raw: Any, classes: dict, avs: list) -> RingSpec
                     jitter=jitter)
 
 
-def _parse_sweep(r: ConfigReader, raw: dict, classes: dict, ring: RingSpec) -> SweepSpec:
+def _parse_sweep(r: ConfigReader, raw: dict, classes: dict, most: int, what: str) -> SweepSpec:
     r.check_keys(raw, SWEEP_KEYS, "network.sweep")
     counts = raw.get("penetration")
     if not isinstance(counts, list) or not counts:
-        raise r.fail("network.sweep.penetration", f"must be a non-empty list of AV counts, got {counts!r}")
-    counts = tuple(_count(r, c, f"network.sweep.penetration[{i}]", 0, ring.vehicles) for i, c in enumerate(counts))
+        raise r.fail("network.sweep.penetration", f"must be a non-empty list of {what}, got {counts!r}")
+    counts = tuple(_count(r, c, f"network.sweep.penetration[{i}]", 0, most) for i, c in enumerate(counts))
     if len(set(counts)) != len(counts):
-        raise r.fail("network.sweep.penetration", f"names a count twice: {list(counts)}")
+        raise r.fail("network.sweep.penetration", f"names a value twice: {list(counts)}")
     names = raw.get("classes")
     if not isinstance(names, list) or not names:
         raise r.fail("network.sweep.classes", f"must be a non-empty list of class names, got {names!r}")
