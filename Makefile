@@ -17,7 +17,7 @@ TEST_JOBS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
 
-.PHONY: setup scenarios train replay vtypes reproduce docs bench test clean
+.PHONY: setup scenarios train replay vtypes traffic reproduce docs bench test clean
 
 setup: $(STAMP)
 
@@ -41,8 +41,16 @@ VTYPES ?= $(filter %/exp3_openacc.toml,$(CONFIG))
 vtypes: $(STAMP)
 	$(foreach c,$(VTYPES),$(PY) -m sim export-vtypes $(c) &&) true
 
+# The traffic experiments (docs/networks.md): every (AV class, penetration) of each, traffic.json and traffic.md;
+# the shipped two unless CONFIG was given (make reproduce CONFIG=mine.toml runs only that)
+ifeq ($(origin CONFIG),file)
+NETWORKS ?= scenarios/networks/exp5_ring.toml scenarios/networks/exp6_merge.toml
+endif
+traffic: $(STAMP)
+	$(foreach c,$(NETWORKS),$(PY) -m sim traffic --jobs $(JOBS) $(c) &&) true
+
 reproduce: $(STAMP)
-	$(MAKE) scenarios train replay vtypes docs CONFIG="$(CONFIG)"
+	$(MAKE) scenarios train replay vtypes traffic docs CONFIG="$(CONFIG)" NETWORKS="$(NETWORKS)"
 
 # docs/results.md and the README's results table, from every results/<exp>/ (DRIVEFED_RESULTS respected)
 docs: $(STAMP)

@@ -8,6 +8,8 @@ last step of ``make reproduce``) reads ``$DRIVEFED_RESULTS/<exp>/metrics.json`` 
   the per-vehicle table of a small fleet, the families of a sampled fleet, the predictive
   uncertainty, the privacy sweep, and the closed-loop replay with its string-stability
   verdicts, every number read from those files;
+- per traffic experiment (a ``traffic.json`` of ``python -m sim traffic``, with or without a
+  metrics.json beside it): every run's traffic metrics by AV class and penetration;
 - the README's compact table (one row per experiment), between :data:`BEGIN` and
   :data:`END`; the rest of the README is left as it is.
 
@@ -25,6 +27,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from sim.base.atomic import write_atomic
+from sim.traffic.study import describe_network, traffic_table
 
 from federated.config import ordered_methods
 from federated.report.learning_curves import vehicle_score
@@ -57,6 +60,22 @@ def experiments(root: Path) -> list[ExperimentResults]:
     if not root.is_dir():
         return []
     return [ExperimentResults(p) for p in sorted(root.iterdir()) if (p / "metrics.json").is_file()]
+
+
+def traffic_records(root: Path) -> list[dict]:
+    """The ``traffic.json`` of every experiment folder under ``root``, by folder name."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return [json.loads((p / "traffic.json").read_text()) for p in sorted(root.iterdir()) if (p / "traffic.json").is_file()]
+
+
+def traffic_section(record: dict) -> str:
+    """An experiment's traffic runs: what was simulated and the table of every run."""
+    name = record["experiment"]
+    lines = [f"## {name}: traffic", "", describe_network(record), "", *traffic_table(record), "",
+             f"Figures: `results/{name}/traffic/`; what each metric means: [networks.md](networks.md)."]
+    return "\n".join(lines)
 
 
 def kind(metrics: dict) -> str:
@@ -374,6 +393,8 @@ def results_page(runs: list[ExperimentResults], root: Path | None = None) -> str
     for r in runs:
         out += [experiment_section(r), ""]
     if root is not None:
+        for record in traffic_records(root):
+            out += [traffic_section(record), ""]
         out += bench_lines(root)
     return "\n".join(out).rstrip() + "\n"
 
@@ -389,7 +410,7 @@ def replace_between_markers(text: str, body: str, where: str = "README.md") -> s
 def write_pages(root: Path, out: Path, readme: Path | None) -> list[Path]:
     """Write the results page to ``out`` and, if ``readme`` exists, its table; the paths written."""
     runs = experiments(root)
-    if not runs:
+    if not runs and not traffic_records(root):
         raise ResultsPageError(f"{root}: no experiment results (no <experiment>/metrics.json); run make reproduce")
     page = results_page(runs, root)
     text = new = None
