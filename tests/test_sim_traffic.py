@@ -203,12 +203,42 @@ def test_generate_writes_each_avs_stretches_split_in_time(tmp_path, monkeypatch)
     assert {name: (data / name).read_text() for name in texts} == texts
 
 
+LEARN = """
+[model]
+preset = "dynamic"
+inputs = ["gap", "dv", "speed", "leader_accel", "accel"]
+methods = ["local", "federated"]
+cond_cap = 128
+prior = "calibrated"
+calibration_starts = 1
+
+[federated]
+rounds = 2
+local_steps = 5
+batch_size = 64
+personalization_steps = 5
+"""
+
+
+def short_onramp(tmp_path) -> Path:
+    """exp6_merge with 20 % AVs of class acc, 90 s, a sweep of 10 and 20 %, and a small training schedule."""
+    text = (ONRAMP.read_text().replace('sumocfg = "onramp/onramp.sumocfg"',
+                                       f'sumocfg = "{ONRAMP.parent / "onramp" / "onramp.sumocfg"}"')
+            .replace("duration = 480.0", "duration = 90.0").replace("warmup = 180.0", "warmup = 30.0")
+            .replace("percent = 0\n", "percent = 20\n").replace("penetration = [0, 10, 30, 100]", "penetration = [10, 20]")
+            .replace('classes = ["acc", "aggressive", "passive"]', 'classes = ["acc"]'))
+    path = tmp_path / "onramp.toml"
+    path.write_text(text + LEARN)
+    return path
+
+
 def test_network_datasets_train_and_replay(tmp_path):
-    """make scenarios/train/replay of a user network: each AV's law calibrated, the GPs trained, replayed."""
-    config = short_merge(tmp_path)
+    """make scenarios/train/replay of a user network with a mix: each AV's law calibrated, the GPs trained,
+    replayed at the trained AV share and at every share of the sweep."""
+    config = short_onramp(tmp_path)
     env = {"DRIVEFED_RESULTS": str(tmp_path / "results"), "DRIVEFED_CACHE": str(tmp_path / "cache")}
     run_pipeline(config, ["sim generate", "federated train", "federated replay"], env)
-    out = tmp_path / "results" / "merge"
+    out = tmp_path / "results" / "onramp"
     metrics = json.loads((out / "metrics.json").read_text())
     cars = set(json.loads((out / "data" / "manifest.json").read_text())["vehicles"])
     assert set(metrics["calibrated"]) == cars and {"local", "federated", "calibrated"} <= set(metrics["rmse"])
@@ -218,7 +248,8 @@ def test_network_datasets_train_and_replay(tmp_path):
     assert replay["kind"] == "recorded" and set(replay["vehicles"]) == cars
     # each method's models back in the network, against the run the data came from
     net = replay["network"]
-    true = run_network(load_config(config)).metrics.as_dict()
+    cfg = load_config(config)
+    true = run_network(cfg).metrics.as_dict()
     assert net["true"]["mean_speed"] == pytest.approx(true["mean_speed"], rel=1e-5)  # replay.json rounds
     assert net["true"]["avs"] == true["avs"] and net["true"]["collisions"] == true["collisions"]
     assert set(net["methods"]) == {"local", "federated", "calibrated"}
@@ -228,7 +259,16 @@ def test_network_datasets_train_and_replay(tmp_path):
                                                             abs=1e-4)
         assert m["within"] == within(net["true"], m)
         assert m["own_class_avs"] == true["avs"] - len(cars)  # the AVs without data keep their class
-    assert "## Learned models back in the network" in (out / "report.md").read_text()
+    # the sweep: the trained share is the comparison above; 10 % is the class's run at 10 % vs the dealt-out models
+    assert sorted(net["penetrations"]) == ["10", "20"]
+    assert net["penetrations"]["20"]["methods"] == net["methods"]
+    ten = run_network(cfg, network=network_variant(cfg, 10, "acc")).metrics.as_dict()
+    assert net["penetrations"]["10"]["true"]["mean_speed"] == pytest.approx(ten["mean_speed"], rel=1e-5)
+    for method, m in net["penetrations"]["10"]["methods"].items():
+        assert "error" not in m and m["own_class_avs"] == 0, (method, m)  # every AV got a car's model
+        assert m["avs"] > 0 and m["within"] == within(net["penetrations"]["10"]["true"], m)
+    report = (out / "report.md").read_text()
+    assert "## Learned models back in the network" in report and "At every penetration of the sweep" in report
 
 
 def test_within_reads_relative_absolute_and_missing_metrics():

@@ -16,9 +16,17 @@ For a ``[network]`` experiment (its datasets are its AVs' stretches, :mod:`sim.t
   nothing), and it has no collision the true run did not have. A metric both runs lack
   (min TTC when no follower ever closes in) is equal.
 
-replay.json ``network``: ``{"true": {metric: value}, "tolerance", "methods": {method:
-{metric: value, "relative": {metric: (m − true)/|true|}, "within": bool, "own_class_avs":
-n} | {"error": "..."}}}``.
+- **Other penetrations.** With a ``[network.sweep]``, the comparison is repeated at each
+  of its penetrations (the ring's AV counts, a mix's percents) for the config's one AV
+  class: the true class at that penetration against each method's models. The AVs there
+  are other vehicles than the ones the models learned from, so the models are dealt out
+  in turn: the k-th AV to depart gets the k-th car's model (cars by name, cycling); at the
+  trained penetration each AV keeps its own.
+
+replay.json ``network``: ``{"true": {metric: value}, "tolerance", "absolute", "methods":
+{method: {metric: value, "relative": {metric: (m − true)/|true|}, "within": bool,
+"own_class_avs": n} | {"error": "..."}}, "penetrations": {penetration: {"true": ...,
+"methods": ...}}}`` (the last with a sweep).
 """
 from __future__ import annotations
 
@@ -29,7 +37,8 @@ from sim.config.experiment import ExperimentConfig
 from sim.datasets.pairs import pair_seed
 from sim.sumo.controllers import LinearACC
 from sim.sumo.engine import SimulationError
-from sim.traffic.run import run_network
+from sim.traffic.run import network_variant, run_network
+from sim.traffic.spec import NetworkSpec
 
 from federated.replay.drivers import controller_for
 
@@ -61,29 +70,48 @@ def within(true: dict, got: dict) -> bool:
     return got["collisions"] <= true["collisions"]
 
 
-def network_replay(exp: ExperimentConfig, models: dict[str, dict], data_dir: Path) -> dict:
-    """The record of the module docstring; ``models`` = {method: {car: model}} (:func:`load_models`)."""
-    vehicles = json.loads((Path(data_dir) / "manifest.json").read_text(encoding="utf-8"))["vehicles"]
-    car_of = {spec["sumo_id"]: car for car, spec in vehicles.items() if "sumo_id" in spec}
-    true = run_network(exp).metrics.as_dict()
-    out = {"true": _picked(true), "tolerance": TOLERANCE, "absolute": ABSOLUTE, "methods": {}}
+def _compare(exp: ExperimentConfig, network: NetworkSpec, models: dict[str, dict], car_of: dict[str, str] | None) -> dict:
+    """True class vs each method on ``network``; ``car_of`` = {SUMO id: car} (None: deal the cars' models out in turn)."""
+    true = run_network(exp, network=network).metrics.as_dict()
+    out = {"true": _picked(true), "methods": {}}
     for method, per_car in models.items():
         own_class: list[str] = []
+        cars = sorted(per_car)
+        dealt: dict[str, str] = {}
 
-        def factory(vid: str, cls: str, per_car=per_car, own_class=own_class):
-            car = car_of.get(vid)
+        def factory(vid: str, cls: str, per_car=per_car, own_class=own_class, cars=cars, dealt=dealt):
+            car = car_of.get(vid) if car_of is not None else (cars[len(dealt) % len(cars)] if cars else None)
+            dealt[vid] = car
             if car in per_car:
                 return controller_for(per_car[car], seed=pair_seed(exp.seed, car, "network"))
             own_class.append(vid)
             return LinearACC(exp.classes[cls], seed=pair_seed(exp.seed, vid, "network"))
 
-        factories = {vtype: (lambda vid, cls=cls: factory(vid, cls)) for vtype, cls in exp.network.avs}
+        factories = {vtype: (lambda vid, cls=cls: factory(vid, cls)) for vtype, cls in network.avs}
         try:
-            got = run_network(exp, factories).metrics.as_dict()
+            got = run_network(exp, factories, network=network).metrics.as_dict()
         except (SimulationError, FloatingPointError) as exc:  # a runaway model: a result too
             out["methods"][method] = {"error": str(exc)}
             continue
         relative = {k: _relative(got[k], true[k]) for k in METRICS}
         out["methods"][method] = {**_picked(got), "relative": relative, "within": within(true, got),
                                   "own_class_avs": len(set(own_class))}
+    return out
+
+
+def network_replay(exp: ExperimentConfig, models: dict[str, dict], data_dir: Path) -> dict:
+    """The record of the module docstring; ``models`` = {method: {car: model}} (:func:`load_models`)."""
+    vehicles = json.loads((Path(data_dir) / "manifest.json").read_text(encoding="utf-8"))["vehicles"]
+    car_of = {spec["sumo_id"]: car for car, spec in vehicles.items() if "sumo_id" in spec}
+    net = exp.network
+    base = _compare(exp, net, models, car_of)
+    out = {"true": base["true"], "tolerance": TOLERANCE, "absolute": ABSOLUTE, "methods": base["methods"]}
+    if net.sweep is not None:
+        classes = sorted(set(net.av_classes.values()))
+        out["penetrations"] = {}
+        for p in net.sweep.penetration:
+            if p == 0 or len(classes) != 1:
+                continue
+            out["penetrations"][str(p)] = base if p == net.penetration else _compare(
+                exp, network_variant(exp, p, classes[0]), models, None)
     return out

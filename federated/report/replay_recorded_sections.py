@@ -204,7 +204,7 @@ def section_network_replay(results: ExperimentResults) -> str | None:
         cells = [f"{_num(m[k], 2)} ({_pct(m['relative'][k])})" for k, _ in NETWORK_COLUMNS]
         own = f", {m['own_class_avs']} AV(s) on their class" if m["own_class_avs"] else ""
         rows.append(f"| `{method}` | " + " | ".join(cells) + f" | {m['collisions']} | {_yes(m['within'])}{own} |")
-    return "\n".join([
+    lines = [
         "## Learned models back in the network",
         "",
         "Each method's models drive the network's AVs, every AV its own model, the humans as before and the seed "
@@ -216,4 +216,41 @@ def section_network_replay(results: ExperimentResults) -> str | None:
         "| " + " | ".join(head) + " |",
         "| " + " | ".join("---" for _ in head) + " |",
         *rows,
-    ])
+    ]
+    if net.get("penetrations"):
+        lines += ["", *_penetration_lines(net)]
+    return "\n".join(lines)
+
+
+def _worst(m: dict, true: dict) -> str:
+    """The metric furthest from the true run's, e.g. ``speed std +25.3 %``, and any collision the true run had not."""
+    label = {k: name.rsplit(" ", 1)[0] for k, name in NETWORK_COLUMNS}
+    missing = [k for k, r in m["relative"].items() if r is None]
+    known = [(abs(r), k, r) for k, r in m["relative"].items() if r is not None]
+    text = f"{label[missing[0]]}: one run has none" if missing else (
+        f"{label[max(known)[1]]} {_pct(max(known)[2])}" if known else "—")
+    extra = m["collisions"] - true["collisions"]
+    return text + (f", {extra} more collision(s)" if extra > 0 else "")
+
+
+def _penetration_lines(net: dict) -> list[str]:
+    pens = sorted(net["penetrations"], key=int)
+    methods = list(dict.fromkeys(m for p in pens for m in net["penetrations"][p]["methods"]))
+    head = ["", *pens]
+    rows = ["| true speed std m/s | " + " | ".join(_num(net["penetrations"][p]["true"]["speed_std"], 2) for p in pens) + " |"]
+    for method in methods:
+        cells = []
+        for p in pens:
+            m = net["penetrations"][p]["methods"].get(method)
+            if m is None:
+                cells.append("—")
+            elif "error" in m:
+                cells.append("failed")
+            else:
+                cells.append(("within" if m["within"] else "not within")
+                             + f" (worst: {_worst(m, net['penetrations'][p]['true'])})")
+        rows.append(f"| `{method}` | " + " | ".join(cells) + " |")
+    return ["At every penetration of the sweep (AVs of the one class; the models dealt out in turn, the k-th AV "
+            "to depart getting the k-th car's model, each AV its own at the trained penetration): within or not, "
+            "and the metric furthest from the true class's run.", "",
+            "| " + " | ".join(head) + " |", "| " + " | ".join("---" for _ in head) + " |", *rows]
