@@ -269,6 +269,9 @@ def test_network_datasets_train_and_replay(tmp_path):
         assert m["avs"] > 0 and m["within"] == within(net["penetrations"]["10"]["true"], m)
     report = (out / "report.md").read_text()
     assert "## Learned models back in the network" in report and "At every penetration of the sweep" in report
+    row = next(line for line in report.splitlines() if line.startswith("| `local` |") and "worst" in line)
+    ten_local = net["penetrations"]["10"]["methods"]["local"]
+    assert row.split(" | ")[1].startswith("within (" if ten_local["within"] else "not within (")
 
 
 def test_within_reads_relative_absolute_and_missing_metrics():
@@ -338,3 +341,37 @@ def test_traffic_sweep_writes_json_tables_and_figures_and_the_results_page_reads
     assert federated_main(["docs", "--out", str(out), "--readme", str(tmp_path / "no_readme.md")]) == 0
     page = out.read_text()
     assert "## onramp: traffic" in page and f"| acc | 30 | {acc['mean_speed']:.2f} |" in page
+
+
+CALIBRATED_CAR = {"K": [0.08, 0.35, 0.0], "tau": 1.1, "delta": 3.5, "a_min": -6.0, "a_max": 4.0, "actuator_lag": 0.4}
+
+
+def test_a_calibrated_car_of_a_recorded_experiment_drives_the_ring(tmp_path, monkeypatch):
+    """[classes.x] calibrated = "<experiment>", car = "<car>": the car's law from that experiment's metrics.json
+    (the file make train writes; here written with a law of that shape), read at load time, hashed with the config."""
+    results = tmp_path / "results"
+    (results / "real").mkdir(parents=True)
+    metrics = results / "real" / "metrics.json"
+    metrics.write_text(json.dumps({"calibrated": {"CAR_X": CALIBRATED_CAR, "CAR_Y": dict(CALIBRATED_CAR, tau=2.0)}}))
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(results))
+    ring = RING_TEXT.replace("duration = 600.0", "duration = 40.0").replace("warmup = 300.0 ", "warmup = 10.0 ")
+    by_name = tmp_path / "by_name.toml"
+    by_name.write_text(ring + '\n[classes.car]\ncalibrated = "real"\ncar = "CAR_X"\n')
+    by_numbers = tmp_path / "by_numbers.toml"
+    law = CALIBRATED_CAR
+    by_numbers.write_text(ring + f'\n[classes.car]\nK = {law["K"]}\ntau = {law["tau"]}\ndelta = {law["delta"]}\n'
+                          f'a_min = {law["a_min"]}\na_max = {law["a_max"]}\nactuator_lag = {law["actuator_lag"]}\n')
+    named, numbered = load_config(by_name), load_config(by_numbers)
+    assert named.classes["car"] == numbered.classes["car"]
+    net = lambda cfg: network_variant(cfg, 4, "car")  # noqa: E731
+    a = run_network(named, network=net(named), trace=False)
+    b = run_network(numbered, network=net(numbered), trace=False)
+    assert a.metrics == b.metrics and a.metrics.avs == 4  # the same law drives the same ring (same code path)
+    sim_hash = named.sim_hash
+    metrics.write_text(json.dumps({"calibrated": {"CAR_X": dict(CALIBRATED_CAR, tau=1.2)}}))
+    assert load_config(by_name).sim_hash != sim_hash  # a recalibrated car is another experiment
+    by_name.write_text(ring + '\n[classes.car]\ncalibrated = "real"\ncar = "CAR_Z"\n')
+    check_failure(run_inprocess(sim_main, ["traffic", str(by_name)]), 2, [str(by_name), "classes.car.car", "CAR_X"])
+    by_name.write_text(ring + '\n[classes.car]\ncalibrated = "untrained"\ncar = "CAR_X"\n')
+    check_failure(run_inprocess(sim_main, ["traffic", str(by_name)]), 2,
+                  [str(by_name), "classes.car.calibrated", "metrics.json", "train"])

@@ -222,13 +222,20 @@ def section_network_replay(results: ExperimentResults) -> str | None:
     return "\n".join(lines)
 
 
-def _worst(m: dict, true: dict) -> str:
-    """The metric furthest from the true run's, e.g. ``speed std +25.3 %``, and any collision the true run had not."""
+def _worst(m: dict, true: dict, absolute: dict) -> str:
+    """The metric furthest from the true run's, e.g. ``speed std +25.3 %`` (a speed within its absolute
+    tolerance is passed over unless every metric is), and any collision the true run had not."""
     label = {k: name.rsplit(" ", 1)[0] for k, name in NETWORK_COLUMNS}
     missing = [k for k, r in m["relative"].items() if r is None]
     known = [(abs(r), k, r) for k, r in m["relative"].items() if r is not None]
-    text = f"{label[missing[0]]}: one run has none" if missing else (
-        f"{label[max(known)[1]]} {_pct(max(known)[2])}" if known else "—")
+    far = [x for x in known if not (x[1] in absolute and abs(m[x[1]] - true[x[1]]) <= absolute[x[1]])]
+    if missing:
+        text = f"{label[missing[0]]}: one run has none"
+    elif known:
+        _, k, r = max(far or known)
+        text = f"{label[k]} {_pct(r)}" + ("" if far else f", within {absolute[k]:g} m/s")
+    else:
+        text = "—"
     extra = m["collisions"] - true["collisions"]
     return text + (f", {extra} more collision(s)" if extra > 0 else "")
 
@@ -248,7 +255,7 @@ def _penetration_lines(net: dict) -> list[str]:
                 cells.append("failed")
             else:
                 cells.append(("within" if m["within"] else "not within")
-                             + f" (worst: {_worst(m, net['penetrations'][p]['true'])})")
+                             + f" (worst: {_worst(m, net['penetrations'][p]['true'], net.get('absolute') or {})})")
         rows.append(f"| `{method}` | " + " | ".join(cells) + " |")
     return ["At every penetration of the sweep (AVs of the one class; the models dealt out in turn, the k-th AV "
             "to depart getting the k-th car's model, each AV its own at the trained penetration): within or not, "

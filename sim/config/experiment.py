@@ -12,7 +12,7 @@ import copy
 import hashlib
 import json
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import replace, dataclass, field
 from pathlib import Path
 from collections.abc import Mapping
 from typing import Any
@@ -232,13 +232,43 @@ def _parse_network_experiment(raw: dict, r: ConfigReader, exp_name: str, path: P
     classes_raw = r.table(raw, "classes") if "classes" in raw else {}
     for name in classes_raw:
         check_name(r, "classes", name)
-    classes = {n: parse_class(r, n, v) for n, v in classes_raw.items()}
+    classes, resolved = {}, {}
+    for n, v in classes_raw.items():
+        if isinstance(v, dict) and "calibrated" in v:
+            classes[n] = _calibrated_class(r, n, v)
+            resolved[n] = {**v, **classes[n].as_dict()}  # the law's numbers go into the hashes
+        else:
+            classes[n] = parse_class(r, n, v)
     network = parse_network(r, r.table(raw, "network"), classes)
     files = network.files()
+    hashed = {**raw, "classes": {**classes_raw, **resolved}} if resolved else raw
     return ExperimentConfig(name=exp_name, path=path, seed=seed, step_length=step_length, profiles={},
                             classes=classes, vehicles={}, test=(), extra=extra,
-                            config_hash=_config_hash(raw, {}, files=files), description=description,
-                            network=network, sim_hash=_config_hash(_sim_part(raw), {}, files=files))
+                            config_hash=_config_hash(hashed, {}, files=files), description=description,
+                            network=network, sim_hash=_config_hash(_sim_part(hashed), {}, files=files))
+
+
+def _calibrated_class(r: ConfigReader, name: str, raw: dict) -> VehicleClass:
+    """``[classes.<name>] calibrated = "<experiment>", car = "<car>"``: that car's Eq. 1-2 law as calibrated by a
+    trained ``[recorded]`` experiment (``$DRIVEFED_RESULTS/<experiment>/metrics.json``), read at load time."""
+    from sim.datasets.recorder import results_dir
+    from sim.recorded.vtypes import classes_from_metrics
+
+    prefix = f"classes.{name}"
+    r.check_keys(raw, {"calibrated", "car"}, prefix)
+    experiment, car = raw.get("calibrated"), raw.get("car")
+    for key, value in (("calibrated", experiment), ("car", car)):
+        if not isinstance(value, str) or not value:
+            raise r.fail(f"{prefix}.{key}", f"must name {'a trained [recorded] experiment' if key == 'calibrated' else 'one of its cars'}, "
+                                            f"got {type_name(value)} {value!r}")
+    metrics = results_dir() / experiment / "metrics.json"
+    try:
+        cars = classes_from_metrics(metrics)
+    except ConfigError as exc:
+        raise r.fail(f"{prefix}.calibrated", str(exc)) from None
+    if car not in cars:
+        raise r.fail(f"{prefix}.car", f"{experiment} calibrated no car {car!r} (its cars: {', '.join(sorted(cars))})")
+    return replace(cars[car], name=name)
 
 
 def _parse_recorded(r: ConfigReader, raw: dict, step_length: float) -> RecordedSpec:
