@@ -11,9 +11,10 @@ CONFIG ?= $(sort $(wildcard scenarios/*.toml))
 # Scenario sweep: worker processes (default all cores). RUNNER names where the work runs:
 # ray = the scenario batches on Ray (train stays in-process); inprocess|flower = the federation.
 JOBS ?= $(shell nproc 2>/dev/null || echo 1)
-# Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once).
-# The Flower tests mostly wait on their processes: one worker more than cores fills that time.
-TEST_JOBS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
+# Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once;
+# the slowest files first, tests/conftest.py). The Flower tests mostly wait on their processes
+# (the suite used ~57 % of 2 cores with one worker more than cores): two workers a core fill that time.
+TEST_JOBS ?= $(shell echo $$(( 2 * $$(nproc 2>/dev/null || echo 1) )))
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
 
@@ -43,14 +44,20 @@ vtypes: $(STAMP)
 
 # The traffic experiments (docs/networks.md): every (AV class, penetration) of each, traffic.json and traffic.md;
 # the shipped two unless CONFIG was given (make reproduce CONFIG=mine.toml runs only that)
+# and the ring with calibrated OpenACC cars, once exp3_openacc is trained (its metrics.json holds their laws)
 ifeq ($(origin CONFIG),file)
 NETWORKS ?= scenarios/networks/exp5_ring.toml scenarios/networks/exp6_merge.toml
+OPENACC_NETWORKS ?= scenarios/networks/exp5_ring_openacc.toml
 endif
 traffic: $(STAMP)
 	$(foreach c,$(NETWORKS),$(PY) -m sim traffic --jobs $(JOBS) $(c) &&) true
+	@for c in $(OPENACC_NETWORKS); do \
+	  if test -f "$${DRIVEFED_RESULTS:-results}/exp3_openacc/metrics.json"; then $(PY) -m sim traffic --jobs $(JOBS) $$c || exit 1; \
+	  else echo "$$c: skipped (its cars' laws come from exp3_openacc: make train CONFIG=scenarios/exp3_openacc.toml)"; fi; done
 
 reproduce: $(STAMP)
-	$(MAKE) scenarios train replay vtypes traffic docs CONFIG="$(CONFIG)" NETWORKS="$(NETWORKS)"
+	$(MAKE) scenarios train replay vtypes traffic docs CONFIG="$(CONFIG)" NETWORKS="$(NETWORKS)" \
+	  OPENACC_NETWORKS="$(OPENACC_NETWORKS)"
 
 # docs/results.md and the README's results table, from every results/<exp>/ (DRIVEFED_RESULTS respected)
 docs: $(STAMP)
@@ -60,7 +67,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder
 
 clean:
 	rm -rf $(VENV) .pytest_cache

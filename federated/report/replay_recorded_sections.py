@@ -229,13 +229,12 @@ def _worst(m: dict, true: dict, absolute: dict) -> str:
     missing = [k for k, r in m["relative"].items() if r is None]
     known = [(abs(r), k, r) for k, r in m["relative"].items() if r is not None]
     far = [x for x in known if not (x[1] in absolute and abs(m[x[1]] - true[x[1]]) <= absolute[x[1]])]
-    if missing:
-        text = f"{label[missing[0]]}: one run has none"
-    elif known:
+    text = "—"
+    if known:
         _, k, r = max(far or known)
         text = f"{label[k]} {_pct(r)}" + ("" if far else f", within {absolute[k]:g} m/s")
-    else:
-        text = "—"
+    if missing:  # e.g. fuel per km of a run that stood still
+        text += f"; {', '.join(label[k] for k in missing)}: in one run only"
     extra = m["collisions"] - true["collisions"]
     return text + (f", {extra} more collision(s)" if extra > 0 else "")
 
