@@ -5,6 +5,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from badinput import REPO, check_failure, run_inprocess, run_pipeline
@@ -375,3 +376,27 @@ def test_a_calibrated_car_of_a_recorded_experiment_drives_the_ring(tmp_path, mon
     by_name.write_text(ring + '\n[classes.car]\ncalibrated = "untrained"\ncar = "CAR_X"\n')
     check_failure(run_inprocess(sim_main, ["traffic", str(by_name)]), 2,
                   [str(by_name), "classes.car.calibrated", "metrics.json", "train"])
+
+
+def test_rows_with_the_bumpers_overlapping_are_cut_out_of_the_datasets():
+    """A collision (gap <= 0; SUMO lets the vehicles overlap) is not car following: its rows are dropped and
+    the stretch is cut around them, each side a piece of its own if long enough."""
+    from sim.sumo.engine import Trajectory
+    from sim.traffic.datasets import split_pieces
+    from sim.traffic.run import Segment
+
+    dt, n = 0.1, 400  # 40 s behind one leader
+    t = np.arange(1, n + 1) * dt
+    gap = np.full(n, 8.0)
+    gap[100:130] = -0.5  # 3 s overlapping at 10-13 s
+    gap[150] = 0.0  # touching at 15 s
+    col = lambda x: x.reshape(-1, 1).copy()  # noqa: E731
+    traj = Trajectory(step_length=dt, time=t, leader_speed=np.full(n, 3.0), leader_accel=np.zeros(n),
+                      leader_pos=np.arange(n) * 0.3 + 13.0, follower_names=("av",), speed=col(np.full(n, 3.0)),
+                      accel=col(np.zeros(n)), gap=col(gap), pos=col(np.arange(n) * 0.3))
+    pieces = split_pieces([Segment("av", "lead", 0, traj)], test_fraction=0.25, step_length=dt)
+    spans = {role: [(round(float(p.time[0]), 1), round(float(p.time[-1]), 1)) for _, p in got]
+             for role, got in pieces.items()}
+    # train: 0.1-10.0 s (100 rows), 13.1-15.0 s (20 rows < 5 s: dropped), 15.2-30.0 s; test from the split at 30.025 s
+    assert spans == {"train": [(0.1, 10.0), (15.2, 30.0)], "test": [(30.1, 40.0)]}
+    assert all((p.gap > 0).all() for got in pieces.values() for _, p in got)

@@ -8,8 +8,10 @@ recorded import is only where the stretches come from, so the rest of the pipeli
 
 Train and test, per AV: its driving time [t₀, t₁] is its first to last logged step. Rows
 at t ≥ t₀ + (1 − f)·(t₁ − t₀) (f = ``[network] test_fraction``, default 1/3) are its test
-data, the rows before its training data; a stretch crossing that time is cut there. Pieces
-shorter than :data:`MIN_PIECE` seconds are dropped. An AV left without a training or a test
+data, the rows before its training data; a stretch crossing that time is cut there. A row
+with the bumpers touching or overlapping (gap ≤ 0: a collision, SUMO lets the vehicles
+overlap under ``--collision.action warn``) is not car following: it is dropped and the
+stretch is cut around it. Pieces shorter than :data:`MIN_PIECE` seconds are dropped. An AV left without a training or a test
 piece is not a vehicle of the experiment; the manifest's ``excluded`` says why.
 
 Names: an AV is named by its SUMO id, with every run of other characters than ASCII
@@ -59,10 +61,18 @@ def split_pieces(segments: list[Segment], test_fraction: float, step_length: flo
     out: dict[str, list] = {"train": [], "test": []}
     for seg in segments:
         t = seg.trajectory.time
+        apart = seg.trajectory.gap[:, 0] > 0.0
         for role, keep in (("train", t < split - 1e-9), ("test", t >= split - 1e-9)):
-            if int(keep.sum()) >= min_rows:
-                out[role].append((seg, _crop(seg.trajectory, keep)))
+            for run in _runs(keep & apart):
+                if run.size >= min_rows:
+                    out[role].append((seg, _crop(seg.trajectory, np.isin(np.arange(t.size), run))))
     return out
+
+
+def _runs(mask: np.ndarray) -> list[np.ndarray]:
+    """The row indices of each run of consecutive True in ``mask``."""
+    rows = np.flatnonzero(mask)
+    return np.split(rows, np.flatnonzero(np.diff(rows) > 1) + 1) if rows.size else []
 
 
 def network_dataset(cfg: ExperimentConfig, run: NetworkRun) -> tuple[dict[str, str], dict]:
