@@ -12,9 +12,9 @@ CONFIG ?= $(sort $(wildcard scenarios/*.toml))
 # ray = the scenario batches on Ray (train stays in-process); inprocess|flower = the federation.
 JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 # Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once;
-# the slowest files first, tests/conftest.py). The Flower tests mostly wait on their processes
-# (the suite used ~57 % of 2 cores with one worker more than cores): two workers a core fill that time.
-TEST_JOBS ?= $(shell echo $$(( 2 * $$(nproc 2>/dev/null || echo 1) )))
+# the slowest files first, tests/conftest.py). The Flower tests mostly wait on their processes:
+# one worker more than cores fills that time (two a core measured no faster here: the rest contend).
+TEST_JOBS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
 

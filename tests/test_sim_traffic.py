@@ -300,6 +300,25 @@ def test_a_factory_per_av_drives_as_the_shared_batched_controller():
     for a, b in zip(own.segments, shared.segments):
         assert_close(a.trajectory.speed, b.trajectory.speed, rtol=1e-9, atol=1e-9)
         assert_close(a.trajectory.gap, b.trajectory.gap, rtol=1e-9, atol=1e-9)
+    # a factory handing two AVs each one of two instances: each pair commanded together, batched
+    pairs, made, calls = {}, [], []
+
+    class Counting(LinearACC):
+        def command(self, state, dt):
+            calls.append(state.speed.size)
+            return super().command(state, dt)
+
+    def paired(vid):
+        key = sorted(own.avs).index(vid) // 2
+        if key not in pairs:
+            pairs[key] = Counting(cfg.classes["aggressive"])
+            made.append(pairs[key])
+        return pairs[key]
+
+    two = run_network(cfg, {"av": paired}, network=net)
+    assert len(made) == 2 and set(calls) == {2} and len(calls) == 2 * round(20.0 / cfg.step_length)
+    for a, b in zip(two.segments, shared.segments):
+        assert_close(a.trajectory.speed, b.trajectory.speed, rtol=1e-9, atol=1e-9)
 
 
 def test_networks_page_python_runs(monkeypatch, capsys):

@@ -20,8 +20,9 @@ For a ``[network]`` experiment (its datasets are its AVs' stretches, :mod:`sim.t
   of its penetrations (the ring's AV counts, a mix's percents) for the config's one AV
   class: the true class at that penetration against each method's models. The AVs there
   are other vehicles than the ones the models learned from, so the models are dealt out
-  in turn: the k-th AV to depart gets the k-th car's model (cars by name, cycling); at the
-  trained penetration each AV keeps its own.
+  in turn: the k-th AV to depart gets the k-th car's model (cars by name, cycling; the AVs
+  given one car's model are driven by one controller, batched); at the trained penetration
+  each AV keeps its own.
 
 replay.json ``network``: ``{"true": {metric: value}, "tolerance", "absolute", "methods":
 {method: {metric: value, "relative": {metric: (m − true)/|true|}, "within": bool,
@@ -78,12 +79,15 @@ def _compare(exp: ExperimentConfig, network: NetworkSpec, models: dict[str, dict
         own_class: list[str] = []
         cars = sorted(per_car)
         dealt: dict[str, str] = {}
+        made: dict[str, object] = {}  # car -> its controller: the AVs dealt one car's model share it, batched
 
-        def factory(vid: str, cls: str, per_car=per_car, own_class=own_class, cars=cars, dealt=dealt):
+        def factory(vid: str, cls: str, per_car=per_car, own_class=own_class, cars=cars, dealt=dealt, made=made):
             car = car_of.get(vid) if car_of is not None else (cars[len(dealt) % len(cars)] if cars else None)
             dealt[vid] = car
             if car in per_car:
-                return controller_for(per_car[car], seed=pair_seed(exp.seed, car, "network"))
+                if car not in made:
+                    made[car] = controller_for(per_car[car], seed=pair_seed(exp.seed, car, "network"))
+                return made[car]
             own_class.append(vid)
             return LinearACC(exp.classes[cls], seed=pair_seed(exp.seed, vid, "network"))
 

@@ -251,8 +251,8 @@ def _parse_network_experiment(raw: dict, r: ConfigReader, exp_name: str, path: P
 def _calibrated_class(r: ConfigReader, name: str, raw: dict) -> VehicleClass:
     """``[classes.<name>] calibrated = "<experiment>", car = "<car>"``: that car's Eq. 1-2 law as calibrated by a
     trained ``[recorded]`` experiment (``$DRIVEFED_RESULTS/<experiment>/metrics.json``), read at load time."""
-    from sim.datasets.recorder import results_dir
-    from sim.recorded.vtypes import classes_from_metrics
+    from sim.base.paths import results_dir
+    from sim.config.calibrated import classes_from_metrics
 
     prefix = f"classes.{name}"
     r.check_keys(raw, {"calibrated", "car"}, prefix)

@@ -7,28 +7,19 @@ a half-written one.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
 from sim.base.atomic import replace_folder
+from sim.base.paths import results_dir  # noqa: F401  (re-exported: where every command reads and writes)
 from sim.sumo.engine import Trajectory
 
 COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap", "leader_pos", "pos")
 # time in s to the ms; speeds m/s, accelerations m/s², gap and positions m to 1e-6
 _FORMATS = ("%.3f",) + ("%.6f",) * (len(COLUMNS) - 1)
 _ROW_FORMAT = ",".join(_FORMATS) + "\n"
-
-
-def results_dir() -> Path:
-    """``$DRIVEFED_RESULTS`` or ``results/`` (relative to the working directory).
-
-    An empty ``DRIVEFED_RESULTS=`` counts as unset (as the XDG base-directory variables
-    do): ``results/``, never the working directory itself.
-    """
-    return Path(os.environ.get("DRIVEFED_RESULTS") or "results")
 
 
 def trajectory_csv(traj: Trajectory, follower: int | str = 0) -> str:

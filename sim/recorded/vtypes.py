@@ -40,6 +40,7 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
+from sim.config.calibrated import classes_from_metrics
 from sim.config.specs import ConfigError, VehicleClass
 from sim.sumo.native import NativeClass
 
@@ -49,7 +50,6 @@ NOT_MAPPED = ("k_a (SUMO's ACC reads no acceleration)",
               "the actuator lag tau_a (SUMO applies the commanded acceleration at once)",
               "below 15 m/s SUMO adds its dynamic gap margin m(v) to minGap (2 m below 10.8 m/s)",
               "beyond a 120 m gap SUMO's speed control drives (speedControlGain)")
-CALIBRATED_KEYS = ("K", "tau", "delta", "a_min", "a_max", "actuator_lag")
 
 
 def acc_vtype(vc: VehicleClass) -> NativeClass:
@@ -75,31 +75,6 @@ def vtypes_xml(classes: dict[str, VehicleClass], source: str, length: float = 5.
         lines.append("    " + acc_vtype(vc).vtype_xml(escape(name, {'"': "&quot;"}), length, max_speed))
     lines.append("</additional>")
     return "\n".join(lines) + "\n"
-
-
-def classes_from_metrics(path: Path) -> dict[str, VehicleClass]:
-    """Each car's calibrated class from a ``[recorded]`` experiment's metrics.json (``calibrated``)."""
-    try:
-        metrics = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: missing: train the experiment first (make train CONFIG=...)") from None
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{path}: cannot read ({exc})") from None
-    calibrated = metrics.get("calibrated") if isinstance(metrics, dict) else None
-    if not isinstance(calibrated, dict) or not calibrated:
-        raise ConfigError(f"{path}: calibrated: missing (only a [recorded] experiment calibrates its cars)")
-    out = {}
-    for car, c in calibrated.items():
-        missing = [k for k in CALIBRATED_KEYS if not isinstance(c, dict) or k not in c]
-        if missing:
-            raise ConfigError(f"{path}: calibrated.{car}: missing {', '.join(missing)}")
-        try:
-            out[car] = VehicleClass(name=car, K=tuple(float(k) for k in c["K"]), tau=float(c["tau"]),
-                                    delta=float(c["delta"]), a_min=float(c["a_min"]), a_max=float(c["a_max"]),
-                                    actuator_lag=float(c["actuator_lag"]))
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{path}: calibrated.{car}: {exc}") from None
-    return out
 
 
 def lag_free(vc: VehicleClass) -> VehicleClass:

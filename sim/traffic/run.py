@@ -26,8 +26,9 @@ depart, before their first command. Each step, for every AV present:
    drives all its AVs in one batched ``command`` a step (arrays in the order the AVs
    departed; reset once, on the first step with AVs; its ``accel`` is passed back while the
    set of AVs stays the same, else SUMO's measured acceleration), or a factory
-   ``vehicle id -> Controller``: one instance per AV, reset on its first step (for a
-   controller that keeps per-vehicle state).
+   ``vehicle id -> Controller``: an instance per AV, reset on its first step (for a
+   controller that keeps per-vehicle state). AVs a factory gives the same instance are
+   commanded together, as a shared controller's (one batched command a step).
 
 Logged per AV and step with a real leader (the dataset columns of :mod:`sim.datasets.recorder`):
 time (SUMO's, s), leader_speed, leader_accel, speed, accel (SUMO's measured acceleration
@@ -262,9 +263,12 @@ class _Loop:
         self.api, self.cfg, self.net, self.factories, self.on_step = api, config, network, factories, on_step
         self.dt = config.step_length
         self.av_types = network.av_classes
-        self.controllers: dict[str, Controller] = {}  # AV -> its own controller (factories)
+        self.controllers: dict[str, Controller] = {}  # AV -> the controller a factory gave it
+        # a factory's controllers by identity -> (controller, its AVs present, in departure order): AVs given the
+        # same instance are commanded together, in one batched command, as a shared controller's
+        self.groups: dict[int, tuple[Controller, list[str]]] = {}
         self.shared: dict[str, list[str]] = {}  # vType with a shared controller -> its AVs present, in departure order
-        self.shared_order: dict[str, tuple[str, ...]] = {}  # the AVs of the shared controller's last command
+        self.last_order: dict[tuple, tuple[str, ...]] = {}  # ("group", id) | ("vtype", vt) -> AVs of its last command
         self.active: set[str] = set()  # AVs present
         self.av_vtype: dict[str, str] = {}
         self.open: dict[str, _Open] = {}
@@ -320,7 +324,8 @@ class _Loop:
                     if _is_controller(self.factories[vt]):
                         self.shared.setdefault(vt, []).append(vid)
                     else:
-                        self.controllers[vid] = self.factories[vt](vid)
+                        ctrl = self.controllers[vid] = self.factories[vt](vid)
+                        self.groups.setdefault(id(ctrl), (ctrl, []))[1].append(vid)
                     v.setSpeedMode(vid, net.speed_mode)
             if k == 1:
                 self._check_network(ring)
@@ -336,7 +341,9 @@ class _Loop:
                 if vid in self.active:
                     self._close(vid)
                     self.active.discard(vid)
-                    self.controllers.pop(vid, None)
+                    ctrl = self.controllers.pop(vid, None)
+                    if ctrl is not None:
+                        self.groups[id(ctrl)][1].remove(vid)
                     vt = self.av_vtype[vid]
                     if vt in self.shared:
                         self.shared[vt].remove(vid)
@@ -398,16 +405,14 @@ class _Loop:
 
             inputs = {vid: self._observe(vid, t, speed, leaders.get(vid), length)
                       for vid in self.active if vid in speed}
-            for vid, ctrl in self.controllers.items():
-                if vid in inputs:
-                    self._command(ctrl, [vid], inputs, t, reset=vid not in self.shared_order)
-                    self.shared_order[vid] = (vid,)
-            for vt, members in self.shared.items():
+            batches = [(("group", key), ctrl, members) for key, (ctrl, members) in self.groups.items()]
+            batches += [(("vtype", vt), self.factories[vt], members) for vt, members in self.shared.items()]
+            for key, ctrl, members in batches:
                 here = [vid for vid in members if vid in inputs]
                 if here:
-                    self._command(self.factories[vt], here, inputs, t, reset=vt not in self.shared_order,
-                                  same=self.shared_order.get(vt) == tuple(here))
-                    self.shared_order[vt] = tuple(here)
+                    self._command(ctrl, here, inputs, t, reset=key not in self.last_order,
+                                  same=self.last_order.get(key) == tuple(here))
+                    self.last_order[key] = tuple(here)
             if self.on_step is not None:
                 self.on_step(api, t)
         for vid in list(self.active):
