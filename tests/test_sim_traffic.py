@@ -164,6 +164,7 @@ def test_mix_all_human_and_bad_mix_tables(tmp_path):
         ("[network.mix]\nvtype = \"human\"\npercent = 0\n", "", ["network.sweep", "[network.mix]"]),
         ('detector = ["down_0", "down_1"]', 'detector = ["down_0", "down_9"]', ["network.detector", "'down_9'"]),
         ('vtype = "human"', 'vtype = "truck"', ["network.mix.vtype", "no vType 'truck'"]),
+        ('avs = { av = "acc" }', 'avs = { robot = "acc" }', ["network.avs.robot", "no vType 'robot'"]),
     ]:
         assert old in text, old
         path = tmp_path / "onramp.toml"

@@ -307,6 +307,8 @@ class _Loop:
             api.simulationStep()
             t = api.simulation.getTime()
             after = k > warm_steps
+            if k == 1:  # before anyone is switched to an AV vType: it must exist
+                self._check_network(ring)
             for vid in api.simulation.getDepartedIDList():
                 seen_vehicles.add(vid)
                 vt = v.getTypeID(vid)
@@ -328,7 +330,6 @@ class _Loop:
                         self.groups.setdefault(id(ctrl), (ctrl, []))[1].append(vid)
                     v.setSpeedMode(vid, net.speed_mode)
             if k == 1:
-                self._check_network(ring)
                 if ring is not None:
                     ring_ids = sorted(v.getIDList())
                     start_pos = dict(zip(ring_ids, start_positions(ring, self.cfg.seed)))
