@@ -11,9 +11,9 @@ CONFIG ?= $(sort $(wildcard scenarios/*.toml))
 # Scenario sweep: worker processes (default all cores). RUNNER names where the work runs:
 # ray = the scenario batches on Ray (train stays in-process); inprocess|flower = the federation.
 JOBS ?= $(shell nproc 2>/dev/null || echo 1)
-# Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once;
-# the slowest files first, tests/conftest.py). The Flower tests mostly wait on their processes:
-# one worker more than cores fills that time (two a core measured no faster here: the rest contend).
+# Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once).
+# The Flower tests mostly wait on their processes: one worker more than cores fills that time
+# (two a core, or the slowest files first, measured no faster on 2 cores: the rest contend).
 TEST_JOBS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
@@ -67,7 +67,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -60,16 +60,3 @@ def smoke_data(tmp_path_factory) -> Path:
     assert proc.returncode == 0, proc.stderr
     assert (root / "smoke" / "data" / "manifest.json").is_file()
     return root
-
-
-# The files that take longest, most of it waiting on Flower's processes, in the order the workers
-# should start them (make test runs pytest-xdist with --dist loadfile --no-loadscope-reorder: files
-# are handed out in collection order). Started first, they run beside the many short files instead
-# of leaving the suite's end to one of them alone. The rest keep their order.
-SLOW_FIRST = ("test_flower_runs.py", "test_bad_input_federated.py", "test_flower_tls.py", "test_sim_traffic.py",
-              "test_flower_node_kill.py", "test_flower_recorded.py", "test_flower_cli.py", "test_sim_sweep.py")
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # a stable sort
