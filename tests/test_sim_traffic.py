@@ -149,28 +149,36 @@ def test_mix_makes_that_share_of_the_highway_avs_and_counts_every_detector_lane(
     assert run.metrics.throughput > 0  # both lanes' loops count (one lane alone carries about half)
 
 
-def test_mix_all_human_and_bad_mix_tables(tmp_path):
+def onramp_text() -> str:
+    """exp6_merge.toml with its sumocfg path absolute (for a copy written elsewhere)."""
+    return ONRAMP.read_text().replace('sumocfg = "onramp/onramp.sumocfg"',
+                                      f'sumocfg = "{ONRAMP.parent / "onramp" / "onramp.sumocfg"}"')
+
+
+def test_mix_all_human():
     cfg = load_config(ONRAMP)
     run = run_network(cfg, network=replace(network_variant(cfg, 0, None), duration=20.0, warmup=0.0))
     assert run.metrics.avs == 0 and run.penetration == 0 and run.av_class is None
-    text = ONRAMP.read_text().replace('sumocfg = "onramp/onramp.sumocfg"',
-                                      f'sumocfg = "{ONRAMP.parent / "onramp" / "onramp.sumocfg"}"')
-    for old, new, names in [
-        ("percent = 0\n", "percent = 101\n", ["network.mix.percent", "[0, 100]"]),
-        ('vtype = "human"', 'vtype = "av"', ["network.mix.vtype", "the AV vType itself"]),
-        ('vtype = "human"', 'vtype = "human"\nshare = 1', ["network.mix.share", "unknown key"]),
-        ("penetration = [0, 10, 30, 100]", "penetration = [0, 130]", ["network.sweep.penetration[1]"]),
-        ('detector = ["down_0", "down_1"]', "detector = []", ["network.detector"]),
-        ("[network.mix]\nvtype = \"human\"\npercent = 0\n", "", ["network.sweep", "[network.mix]"]),
-        ('detector = ["down_0", "down_1"]', 'detector = ["down_0", "down_9"]', ["network.detector", "'down_9'"]),
-        ('vtype = "human"', 'vtype = "truck"', ["network.mix.vtype", "no vType 'truck'"]),
-        ('avs = { av = "acc" }', 'avs = { robot = "acc" }', ["network.avs.robot", "no vType 'robot'"]),
-    ]:
-        assert old in text, old
-        path = tmp_path / "onramp.toml"
-        path.write_text(text.replace(old, new, 1).replace("duration = 480.0", "duration = 1.0")
-                        .replace("warmup = 180.0", "warmup = 0.0"))
-        check_failure(run_inprocess(sim_main, ["traffic", str(path)]), 2, [str(path), *names])
+
+
+@pytest.mark.parametrize("old, new, names", [
+    ("percent = 0\n", "percent = 101\n", ["network.mix.percent", "[0, 100]"]),
+    ('vtype = "human"', 'vtype = "av"', ["network.mix.vtype", "the AV vType itself"]),
+    ('vtype = "human"', 'vtype = "human"\nshare = 1', ["network.mix.share", "unknown key"]),
+    ("penetration = [0, 10, 30, 100]", "penetration = [0, 130]", ["network.sweep.penetration[1]"]),
+    ('detector = ["down_0", "down_1"]', "detector = []", ["network.detector"]),
+    ("[network.mix]\nvtype = \"human\"\npercent = 0\n", "", ["network.sweep", "[network.mix]"]),
+    ('detector = ["down_0", "down_1"]', 'detector = ["down_0", "down_9"]', ["network.detector", "'down_9'"]),
+    ('vtype = "human"', 'vtype = "truck"', ["network.mix.vtype", "no vType 'truck'"]),
+    ('avs = { av = "acc" }', 'avs = { robot = "acc" }', ["network.avs.robot", "no vType 'robot'"]),
+])
+def test_bad_mix_table_is_one_error_line_and_exit_2(tmp_path, old, new, names):
+    text = onramp_text()
+    assert old in text, old
+    path = tmp_path / "onramp.toml"
+    path.write_text(text.replace(old, new, 1).replace("duration = 480.0", "duration = 1.0")
+                    .replace("warmup = 180.0", "warmup = 0.0"))
+    check_failure(run_inprocess(sim_main, ["traffic", str(path)]), 2, [str(path), *names])
 
 
 def short_merge(tmp_path, duration: float = 120.0) -> Path:
@@ -224,8 +232,7 @@ personalization_steps = 5
 
 def short_onramp(tmp_path) -> Path:
     """exp6_merge with 20 % AVs of class acc, 90 s, a sweep of 10 and 20 %, and a small training schedule."""
-    text = (ONRAMP.read_text().replace('sumocfg = "onramp/onramp.sumocfg"',
-                                       f'sumocfg = "{ONRAMP.parent / "onramp" / "onramp.sumocfg"}"')
+    text = (onramp_text()
             .replace("duration = 480.0", "duration = 90.0").replace("warmup = 180.0", "warmup = 30.0")
             .replace("percent = 0\n", "percent = 20\n").replace("penetration = [0, 10, 30, 100]", "penetration = [10, 20]")
             .replace('classes = ["acc", "aggressive", "passive"]', 'classes = ["acc"]'))
@@ -337,8 +344,7 @@ def test_networks_page_python_runs(monkeypatch, capsys):
 def test_traffic_sweep_writes_json_tables_and_figures_and_the_results_page_reads_them(tmp_path, monkeypatch):
     from federated.__main__ import main as federated_main
 
-    text = (ONRAMP.read_text().replace('sumocfg = "onramp/onramp.sumocfg"',
-                                       f'sumocfg = "{ONRAMP.parent / "onramp" / "onramp.sumocfg"}"')
+    text = (onramp_text()
             .replace("duration = 480.0", "duration = 40.0").replace("warmup = 180.0", "warmup = 10.0")
             .replace("penetration = [0, 10, 30, 100]", "penetration = [30, 0]")
             .replace('classes = ["acc", "aggressive", "passive"]', 'classes = ["passive", "acc"]'))

@@ -38,12 +38,12 @@ from sim.config.experiment import ExperimentConfig
 from sim.datasets.pairs import pair_seed
 from sim.sumo.controllers import LinearACC
 from sim.sumo.engine import SimulationError
-from sim.traffic.run import network_variant, run_network
+from sim.traffic.run import COMPARED_METRICS, network_variant, run_network
 from sim.traffic.spec import NetworkSpec
 
 from federated.replay.drivers import controller_for
 
-METRICS = ("mean_speed", "speed_std", "throughput", "fuel_per_km", "co2_per_km", "min_ttc")
+METRICS = COMPARED_METRICS
 TOLERANCE = 0.10  # relative: the question each network experiment asks ("within 10 % on each metric")
 ABSOLUTE = {"mean_speed": 0.05, "speed_std": 0.05}  # m/s: a difference this small is within whatever the relative
 
@@ -110,12 +110,9 @@ def network_replay(exp: ExperimentConfig, models: dict[str, dict], data_dir: Pat
     net = exp.network
     base = _compare(exp, net, models, car_of)
     out = {"true": base["true"], "tolerance": TOLERANCE, "absolute": ABSOLUTE, "methods": base["methods"]}
-    if net.sweep is not None:
-        classes = sorted(set(net.av_classes.values()))
-        out["penetrations"] = {}
-        for p in net.sweep.penetration:
-            if p == 0 or len(classes) != 1:
-                continue
-            out["penetrations"][str(p)] = base if p == net.penetration else _compare(
-                exp, network_variant(exp, p, classes[0]), models, None)
+    if net.sweep is not None and net.avs:  # a ring or a mix: one AV vType, one class (sim.traffic.spec)
+        cls = net.avs[0][1]
+        out["penetrations"] = {str(p): base if p == net.penetration else
+                               _compare(exp, network_variant(exp, p, cls), models, None)
+                               for p in net.sweep.penetration if p}
     return out

@@ -10,6 +10,9 @@ from __future__ import annotations
 import math
 import statistics
 
+from sim.traffic.run import COMPARED_METRICS
+from sim.traffic.study import TABLE_COLUMNS
+
 from federated.report.results import ExperimentResults
 
 
@@ -179,8 +182,8 @@ def section_recorded_stability(results: ExperimentResults) -> str | None:
     return "\n".join(out).rstrip()
 
 
-NETWORK_COLUMNS = (("mean_speed", "mean speed m/s"), ("speed_std", "speed std m/s"), ("throughput", "throughput veh/h"),
-                   ("fuel_per_km", "fuel g/km"), ("co2_per_km", "CO2 g/km"), ("min_ttc", "min TTC s"))
+# the compared metrics as the traffic tables label them
+NETWORK_COLUMNS = tuple((k, label) for k, label, _ in TABLE_COLUMNS if k in COMPARED_METRICS)
 
 
 def _pct(x) -> str:

@@ -62,6 +62,8 @@ ControllerFactory = Callable[[str], Controller]  # vehicle id -> the controller 
 TRACE_EVERY = 1.0  # s between the ring's time-space samples
 MIN_CLOSING = 0.01  # m/s: a follower closing in slower than this has no finite TTC
 MIN_DISTANCE_KM = 0.001  # vehicle-km driven below which per-km fuel and CO2 are None (a standstill)
+#: The TrafficMetrics two runs are compared on (a learned model's traffic against its true class's)
+COMPARED_METRICS = ("mean_speed", "speed_std", "throughput", "fuel_per_km", "co2_per_km", "min_ttc")
 
 
 @dataclass(frozen=True)
