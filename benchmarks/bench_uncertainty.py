@@ -114,13 +114,13 @@ def lockstep_timing(repeats: int = 3) -> dict:
     import numpy as np
     import torch
 
-    from federated.data import Trajectory
+    from sim.datasets.trace import Trace
     from federated.model.evaluation.sampled_rollout import lockstep_track_rollouts, sampled_track_rollouts
 
     torch.set_num_threads(1)
     members = _lockstep_members()
     t = np.arange(600) * 0.1
-    tracks = [Trajectory("car", f"w{j}", 0.1, t, 15 + 3 * np.sin(t / 6 + j), np.cos(t / 6 + j) / 2,
+    tracks = [Trace("car", f"w{j}", 0.1, t, 15 + 3 * np.sin(t / 6 + j), np.cos(t / 6 + j) / 2,
                          np.full(600, 14.5), np.zeros(600), np.full(600, 25.0), 0) for j in range(2)]
     seeds, rhos = list(range(len(members))), [0.9] * len(members)
     times: dict[str, list[float]] = {"per_method": [], "lockstep": []}

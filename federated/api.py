@@ -23,8 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.datasets.trace import as_trace
+
 from federated.config import FederatedConfig
-from federated.data import from_simulation
 from federated.federation.builders import client_settings, make_strategy
 from federated.federation.client import VehicleClient
 from federated.federation.inprocess import RoundRecord, run_inprocess
@@ -46,12 +47,12 @@ def training_arrays(trajectories, features: str | FeatureSpec = "dynamic") -> tu
     """Raw (x (n, d), y (n,)) training pairs of one trajectory or a list, concatenated in order.
 
     A trajectory is a ``sim.sumo.engine.Trajectory`` of one follower (``sim.run_scenario``) or a
-    dataset's :class:`federated.data.Trajectory`. ``dynamic``: x = (gap m, Δv m/s, v m/s,
+    trace (:class:`sim.datasets.trace.Trace`, what a dataset file reads back as). ``dynamic``: x = (gap m, Δv m/s, v m/s,
     leader accel m/s²) at rows 0..T-2, y = (v[k+1] − v[k])/dt m/s² (a pair never spans two
     trajectories); ``paper``: x = leader speed, y = speed (m/s), every row.
     """
     one = hasattr(trajectories, "speed")  # a trajectory, not a collection of them
-    return stacked_pairs(feature_spec(features), [from_simulation(t) for t in ([trajectories] if one else trajectories)])
+    return stacked_pairs(feature_spec(features), [as_trace(t) for t in ([trajectories] if one else trajectories)])
 
 
 def _client(vehicle: str, x, y, spec: FeatureSpec, mean: str, settings: FederatedConfig, cond_cap: int) -> VehicleClient:
@@ -130,13 +131,13 @@ def rollout(model, trajectory) -> RolloutResult:
     from its first recorded state (speed m/s, gap m, acceleration m/s²): the model's own speed and
     gap fed back each step (:func:`federated.model.evaluation.rollout.open_loop_rollout`), how ``make train``
     scores a dynamic model. ``trajectory``: as :func:`training_arrays` takes."""
-    return scoring.rollout(model, from_simulation(trajectory))
+    return scoring.rollout(model, as_trace(trajectory))
 
 
 def speed_rmse(model, trajectory) -> float:
     """Speed RMSE (m/s) of the model on ``trajectory``: a dynamic model's open-loop rollout, a
     ``paper`` model's prediction at every leader speed (:func:`federated.model.evaluation.scoring.speed_rmse`)."""
-    return scoring.speed_rmse(model, from_simulation(trajectory))
+    return scoring.speed_rmse(model, as_trace(trajectory))
 
 
 __all__ = ["MEANS", "Federation", "feature_spec", "federate", "fit", "rollout", "speed_rmse",

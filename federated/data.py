@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.base.text import read_utf8
+from sim.datasets.trace import Trace
 
 REQUIRED_COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap")
 OPTIONAL_COLUMNS = ("leader_pos", "pos")
@@ -32,38 +33,21 @@ class DataError(ValueError):
 
 
 @dataclass(frozen=True)
-class Trajectory:
-    """One recorded (vehicle, scenario) run, arrays of shape (rows,), SI units."""
-
-    vehicle: str
-    scenario: str
-    step_length: float
-    time: np.ndarray
-    leader_speed: np.ndarray
-    leader_accel: np.ndarray
-    speed: np.ndarray
-    accel: np.ndarray
-    gap: np.ndarray
-    segment: int = 0  # index of this segment within (vehicle, scenario); 0 for simulated runs
-    setting: str | None = None  # known condition: the ACC headway setting (sim.recorded.settings), None unknown
-
-
-@dataclass(frozen=True)
 class VehicleData:
     """A vehicle's own datasets: training and test trajectories by key.
 
     The key is the scenario name, or ``<scenario>~s<k>`` for segment k of a multi-segment
-    recorded pair; ``Trajectory.scenario`` is always the scenario (the file stem).
+    recorded pair; ``Trace.scenario`` is always the scenario (the file stem).
     """
 
     vehicle: str
     class_name: str
-    train: dict[str, Trajectory]
-    test: dict[str, Trajectory]
+    train: dict[str, Trace]
+    test: dict[str, Trace]
 
-    def segments(self, role: str) -> dict[str, list[Trajectory]]:
+    def segments(self, role: str) -> dict[str, list[Trace]]:
         """scenario → its trajectories of ``role`` ("train" | "test"), in segment order."""
-        out: dict[str, list[Trajectory]] = {}
+        out: dict[str, list[Trace]] = {}
         for traj in sorted(getattr(self, role).values(), key=lambda t: (t.scenario, t.segment)):
             out.setdefault(traj.scenario, []).append(traj)
         return out
@@ -82,23 +66,8 @@ class ExperimentData:
         return any(vd.test for vd in self.vehicles.values())
 
 
-def from_simulation(traj, scenario: str = "") -> Trajectory:
-    """A dataset :class:`Trajectory` from a ``sim.sumo.engine.Trajectory`` of one follower held in memory
-    (``sim.run_scenario``; ``Trajectory.follower(name)`` picks one of a platoon): the columns its
-    CSV would hold, unrounded. A dataset Trajectory is returned as it is."""
-    if isinstance(traj, Trajectory):
-        return traj
-    if len(traj.follower_names) != 1:
-        raise ValueError(f"a dataset trajectory has one follower, got {len(traj.follower_names)} "
-                         f"({', '.join(traj.follower_names)}): pick one with .follower(name)")
-    return Trajectory(traj.follower_names[0], scenario, float(traj.step_length), np.asarray(traj.time, dtype=np.float64),
-                      np.asarray(traj.leader_speed, dtype=np.float64), np.asarray(traj.leader_accel, dtype=np.float64),
-                      np.asarray(traj.speed[:, 0], dtype=np.float64), np.asarray(traj.accel[:, 0], dtype=np.float64),
-                      np.asarray(traj.gap[:, 0], dtype=np.float64))
-
-
 def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float, expected_rows: int | None = None,
-                    segment: int = 0) -> Trajectory:
+                    segment: int = 0) -> Trace:
     """Parse and validate one CSV file."""
     path = Path(path)
     text = _read_text(path, "dataset file")
@@ -144,8 +113,8 @@ def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float,
         neg = np.flatnonzero(col[name] < 0)
         if neg.size:
             raise DataError(f"{path}: line {int(neg[0]) + 2}, column {name!r}: negative speed {col[name][neg[0]]}")
-    return Trajectory(vehicle, scenario, step_length, col["time"], col["leader_speed"], col["leader_accel"],
-                      col["speed"], col["accel"], col["gap"], segment)
+    return Trace(vehicle, scenario, step_length, col["time"], col["leader_speed"], col["leader_accel"],
+                 col["speed"], col["accel"], col["gap"], segment)
 
 
 def _read_text(path: Path, what: str) -> str:
@@ -231,7 +200,7 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
     if experiment is not None and manifest["experiment"] != experiment:
         raise DataError(f"{mpath}: experiment is {manifest['experiment']!r}, expected {experiment!r}")
     dt = float(manifest["step_length"])
-    per_vehicle: dict[str, dict[str, dict[str, Trajectory]]] = {}
+    per_vehicle: dict[str, dict[str, dict[str, Trace]]] = {}
     for fname, entry in sorted(manifest["files"].items()):
         where = f"{mpath}: files.{fname}"
         if not isinstance(entry, dict) or "vehicle" not in entry or "scenario" not in entry:

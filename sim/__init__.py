@@ -9,8 +9,10 @@ imports no SciPy):
   the numbers ``python -m sim generate`` writes; ``sim.api``), ``simulate``, ``Follower``,
   ``Trajectory``, ``SimulationError`` (``sim.sumo.engine``), ``LinearACC`` (``sim.sumo.controllers``),
   ``leader_speeds`` (``sim.sumo.profiles``), ``pair_seed`` (``sim.datasets.pairs``);
+- traces: ``Trace`` (one follower behind one leader, the dataset columns: what a dataset file,
+  a recorded stretch and a calibration track all are), ``as_trace`` (``sim.datasets.trace``);
 - calibration of Eq. 1-2 by open-loop rollouts: ``calibrate(tracks, step_length, ...)``,
-  ``Calibration``, ``Track``, ``as_track`` (``sim.recorded.calibration``).
+  ``Calibration`` (``sim.recorded.calibration``).
 
 Internal contracts: docs/ARCHITECTURE.md (``sim.datasets.recorder``, ``python -m sim generate
 CONFIG...``). ``sim`` never imports ``federated``.
@@ -24,7 +26,8 @@ _PUBLIC = {
     "controllers": ("LinearACC",),
     "profiles": ("leader_speeds",),
     "pairs": ("pair_seed",),
-    "calibration": ("calibrate", "Calibration", "Track", "as_track"),
+    "trace": ("Trace", "as_trace"),
+    "calibration": ("calibrate", "Calibration"),
 }
 __all__ = [name for names in _PUBLIC.values() for name in names]
 
@@ -44,6 +47,8 @@ def __getattr__(name: str):
         from sim.sumo import profiles as source
     elif module == "pairs":
         from sim.datasets import pairs as source
+    elif module == "trace":
+        from sim.datasets import trace as source
     elif module == "calibration":
         from sim.recorded import calibration as source
     else:

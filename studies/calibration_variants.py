@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.base.atomic import write_atomic
-from sim.recorded.calibration import WINDOW, Track, as_track, calibrate, score
+from sim.datasets.trace import Trace, as_trace
+from sim.recorded.calibration import WINDOW, calibrate, score
 from sim.base.cli import fail, run_main
 from sim.config.experiment import ConfigError, ExperimentConfig, load_config
 from sim.recorded.importer import RecordedImport, load_recorded, trajectories
@@ -50,12 +51,12 @@ class Variant:
         return f"{'lag' if self.lag else 'nolag'}-{fit}-w{self.gap_weight:g}"
 
 
-def car_tracks(imp: RecordedImport, car: str, role: str, dt: float) -> dict[str, list[Track]]:
+def car_tracks(imp: RecordedImport, car: str, role: str, dt: float) -> dict[str, list[Trace]]:
     """stem → the car's segments in that file, as calibration tracks."""
-    return {stem: [as_track(c) for c in segs] for stem, segs in trajectories(imp, car, role, dt).items()}
+    return {stem: [as_trace(c, step_length=dt) for c in segs] for stem, segs in trajectories(imp, car, role, dt).items()}
 
 
-def _fit(tracks: list[Track], dt: float, v: Variant, name: str, seed: int, starts: int):
+def _fit(tracks: list[Trace], dt: float, v: Variant, name: str, seed: int, starts: int):
     return calibrate(tracks, dt, name=name, lag=v.lag, fit_on=v.fit_on, gap_weight=v.gap_weight,
                      starts=starts, seed=seed)
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import wave
+from sim.datasets.trace import COLUMNS, Trace, as_trace
 from sim.recorded import calibration as cal
 from sim.config.experiment import VehicleClass
 from sim.sumo.controllers import LinearACC
@@ -14,15 +15,20 @@ from sim.sumo.engine import Follower, simulate
 DT = 0.1
 
 
+def make_track(leader_speed, leader_accel, speed, accel, gap) -> Trace:
+    """A trace of the five car-following columns on the DT grid."""
+    return as_trace(dict(zip(COLUMNS, (leader_speed, leader_accel, speed, accel, gap))), step_length=DT)
+
+
 def leader() -> np.ndarray:
     """Two different oscillations back to back (~116 s)."""
     return np.concatenate([wave(DT, high=20, low=8, rate=1.0, cruise=10, hold=10, tail=20),
                            wave(DT, high=20, low=12, rate=0.6, cruise=5, hold=5, tail=15)])
 
 
-def sumo_track(vc: VehicleClass, speeds: np.ndarray | None = None) -> cal.Track:
+def sumo_track(vc: VehicleClass, speeds: np.ndarray | None = None) -> Trace:
     traj = simulate(leader() if speeds is None else speeds, [Follower("f", LinearACC(vc))], step_length=DT)
-    return cal.Track(traj.leader_speed, traj.leader_accel, traj.speed[:, 0], traj.accel[:, 0], traj.gap[:, 0])
+    return make_track(traj.leader_speed, traj.leader_accel, traj.speed[:, 0], traj.accel[:, 0], traj.gap[:, 0])
 
 
 def klass(k_s, k_v, tau, delta, lag=0.0, k_a=0.0) -> VehicleClass:
@@ -68,8 +74,8 @@ def test_calibration_is_seeded():
     assert a.as_dict() == b.as_dict()
 
 
-def constant_track(n: int, speed: float = 10.0, gap: float = 20.0) -> cal.Track:
-    return cal.Track(np.full(n, speed), np.zeros(n), np.full(n, speed), np.zeros(n), np.full(n, gap))
+def constant_track(n: int, speed: float = 10.0, gap: float = 20.0) -> Trace:
+    return make_track(np.full(n, speed), np.zeros(n), np.full(n, speed), np.zeros(n), np.full(n, gap))
 
 
 @pytest.mark.parametrize("rows, cuts", [(1000, [600, 400]), (850, [850]), (1200, [600, 600]),
@@ -84,7 +90,7 @@ def test_window_rollouts_start_from_the_recorded_state_and_pool_their_errors():
     vc = klass(0.1, 0.5, 1.5, 5.0)
     truth = sumo_track(vc)
     drift = 0.05 * np.arange(truth.rows) * DT  # recorded spacing drifting against the speeds (m)
-    recorded = cal.Track(truth.leader_speed, truth.leader_accel, truth.speed, truth.accel, truth.gap + drift)
+    recorded = make_track(truth.leader_speed, truth.leader_accel, truth.speed, truth.accel, truth.gap + drift)
     rolls = cal.rollout_windows(vc, [recorded], DT, 60.0)
     starts = np.cumsum([0] + [r.track.rows for r in rolls[:-1]])
     for r, a in zip(rolls, starts):
@@ -106,7 +112,7 @@ def test_crash_counting_on_a_braking_leader():
     vl = np.where(t < 10, 20.0, np.maximum(2.0, 20.0 - 3.0 * (t - 10)))
     vl[600:] = 2.0
     al = np.append(np.diff(vl) / DT, 0.0)
-    track = cal.Track(vl, al, np.full(n, 20.0), np.zeros(n), np.full(n, 30.0))
+    track = make_track(vl, al, np.full(n, 20.0), np.zeros(n), np.full(n, 30.0))
     sleepy = klass(1e-3, 1e-3, 1.0, 2.0)  # barely reacts: keeps ~20 m/s
     track.speed[600:], track.gap[600:] = 2.0, sleepy.equilibrium_gap(2.0)  # window 1 starts at rest relative
     s = cal.score(sleepy, [track], DT, 60.0)

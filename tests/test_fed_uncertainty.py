@@ -7,7 +7,9 @@ from statistics import NormalDist
 import numpy as np
 import pytest
 
-from federated.data import Trajectory, VehicleData
+from sim.datasets.trace import Trace
+
+from federated.data import VehicleData
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import make_feature_spec
 from federated.model.gp.gaussian_process import JITTER, GPPredictor, GPSpec
@@ -132,7 +134,7 @@ def _trajectory(steps=120, dt=0.1, noise=0.0, seed=0, k_v=1.0, rho=None):
         v[k + 1] = v[k] + a * dt
         gap[k + 1] = gap[k] + dt * ((vl[k] + vl[k + 1]) - (v[k] + v[k + 1])) / 2
     accel = np.append(np.diff(v) / dt, 0.0)
-    return Trajectory("v", "s", dt, np.arange(steps) * dt, vl, al, v, accel, gap)
+    return Trace("v", "s", dt, np.arange(steps) * dt, vl, al, v, accel, gap)
 
 
 def _law(features, k_v=1.0):

@@ -7,12 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from sim.recorded.calibration import as_track, rollout_windows
+from sim.datasets.trace import Trace, as_trace
+from sim.recorded.calibration import rollout_windows
 from sim.config.experiment import VehicleClass
 from sim.sumo.controllers import LinearACC
 from sim.sumo.engine import Follower, simulate
 
-from federated.data import DataError, Trajectory, VehicleData, load_experiment
+from federated.data import DataError, VehicleData, load_experiment
 from federated.model.driver_model import FORMAT, ModelFileError, load_model, save_model
 from federated.model.features import make_feature_spec, training_pairs
 from federated.model.gp.gaussian_process import GPSpec
@@ -31,14 +32,14 @@ NOLAG = VehicleClass(name="CAR_B", K=(0.1, 0.5, 0.0), tau=1.0, delta=6.0, a_min=
 FEATURES = make_feature_spec("dynamic", LAW_INPUTS)
 
 
-def drive(vc: VehicleClass, leader: np.ndarray, vehicle: str = "CAR_A", scenario: str = "f", segment: int = 0) -> Trajectory:
+def drive(vc: VehicleClass, leader: np.ndarray, vehicle: str = "CAR_A", scenario: str = "f", segment: int = 0) -> Trace:
     """A follower of ``vc`` behind ``leader`` (sim.sumo.engine, LinearACC) as a dataset trajectory."""
     gap0 = vc.delta + vc.tau * leader[0]
     traj = simulate(leader, [Follower("f", LinearACC(vc), initial_gap=gap0)], step_length=DT)
     v = traj.speed[:, 0]
     la = np.append(np.diff(leader) / DT, 0.0)
     acc = np.concatenate([[0.0], np.diff(v) / DT])
-    return Trajectory(vehicle, scenario, DT, np.arange(v.size) * DT, leader.copy(), la, v, acc, traj.gap[:, 0].copy(), segment)
+    return Trace(vehicle, scenario, DT, np.arange(v.size) * DT, leader.copy(), la, v, acc, traj.gap[:, 0].copy(), segment)
 
 
 # ------------------------------------------------------------------ calibrated model file
@@ -57,7 +58,7 @@ def test_calibrated_model_file_round_trip_and_drives_like_the_class(vc, tmp_path
     exact = rollout_windows(vc, [traj], DT, np.inf)[0]
     np.testing.assert_allclose(exact.speed, traj.speed, atol=1e-6)
     # accel_command (stateless: ā fed back) follows the law closely; exactly without lag
-    run = batched_rollout(back.accel_command, [as_track(traj)], DT)[0]
+    run = batched_rollout(back.accel_command, [as_trace(traj)], DT)[0]
     err = np.sqrt(np.mean((run.speed - traj.speed) ** 2))
     assert err < (1e-6 if vc.actuator_lag == 0 else 0.02), err
 
@@ -176,7 +177,7 @@ class ConstantAccel:
 
 
 def _track(n, v=10.0, vl=10.0, gap=20.0):
-    return Trajectory("C", "s", DT, np.arange(n) * DT, np.full(n, vl), np.zeros(n), np.full(n, v), np.zeros(n), np.full(n, gap))
+    return Trace("C", "s", DT, np.arange(n) * DT, np.full(n, vl), np.zeros(n), np.full(n, v), np.zeros(n), np.full(n, gap))
 
 
 def test_window_scoring_and_crash_counting_on_constructed_cases():

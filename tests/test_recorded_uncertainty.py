@@ -8,7 +8,9 @@ import pytest
 
 from sim.config.experiment import VehicleClass
 
-from federated.data import ExperimentData, Trajectory, VehicleData
+from sim.datasets.trace import Trace
+
+from federated.data import ExperimentData, VehicleData
 from federated.model.features import make_feature_spec, training_pairs
 from federated.model.gp.gaussian_process import JITTER, GPSpec, initial_params
 from federated.model.kinds.gp_driver import GPDriverModel
@@ -21,7 +23,7 @@ DT = 0.1
 LAW = VehicleClass(name="car", K=(0.08, 0.3, 0.0), tau=1.4, delta=6.0, a_min=-4.0, a_max=2.5, actuator_lag=0.4)
 
 
-def trajectory(seed: int, rows: int = 400, scenario: str = "file", segment: int = 0) -> Trajectory:
+def trajectory(seed: int, rows: int = 400, scenario: str = "file", segment: int = 0) -> Trace:
     """A follower driven by LAW plus a smooth state-dependent residual and white noise."""
     rng = np.random.default_rng(seed)
     vl = 15.0 + 3.0 * np.sin(np.arange(rows) * DT / 6.0 + seed)
@@ -36,10 +38,10 @@ def trajectory(seed: int, rows: int = 400, scenario: str = "file", segment: int 
         v[k + 1] = max(0.0, v[k] + u * DT)
         a[k + 1] = (v[k + 1] - v[k]) / DT
         gap[k + 1] = gap[k] + DT * ((vl[k] + vl[k + 1]) - (v[k] + v[k + 1])) / 2.0
-    return Trajectory("car", scenario, DT, np.arange(rows) * DT, vl, al, v, a, gap, segment)
+    return Trace("car", scenario, DT, np.arange(rows) * DT, vl, al, v, a, gap, segment)
 
 
-def physics_gp(scale: float, train: list[Trajectory]) -> GPDriverModel:
+def physics_gp(scale: float, train: list[Trace]) -> GPDriverModel:
     features = make_feature_spec("dynamic", LAW_INPUTS)
     spec = GPSpec(features.dim, "zero", 128)
     params = initial_params(spec)

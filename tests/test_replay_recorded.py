@@ -11,6 +11,8 @@ the training side is not on this branch), registered for the test only.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import io
 import json
 from pathlib import Path
@@ -28,14 +30,15 @@ from federated.model.driver_model import save_model
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import make_feature_spec
 from federated.model.gp.gaussian_process import GPSpec
-from federated.replay.recorded import Segment, replay_file
+from federated.replay.recorded import replay_file
 from federated.replay.recorded_stability import MANOEUVRE
 from federated.report.replay_recorded_sections import section_recorded_replay, section_recorded_stability
 from federated.report.replay_sections import section_replay, section_stability
 from federated.report.results import ExperimentResults
 from sim.__main__ import main as sim_cli
 from sim.base.atomic import write_atomic
-from sim.recorded.calibration import as_track, calibrate, rollout_windows
+from sim.datasets.trace import as_trace
+from sim.recorded.calibration import calibrate, rollout_windows
 from sim.config.experiment import VehicleClass
 from sim.stability import class_stability
 
@@ -121,7 +124,7 @@ def experiment(tmp_path_factory):
         setup = load_setup(config)
         classes = {}
         for car in ("TESLA_MODELS", "TOYOTA_RAV4"):
-            track = as_track(recorded(exp_dir, car, "mixed_dynamic_part7_excerpt"))
+            track = as_trace(recorded(exp_dir, car, "mixed_dynamic_part7_excerpt"))
             vc = calibrate([track], DT, name=car, lag=False, starts=2, seed=0).vehicle_class
             classes[car] = vc
             buf = io.BytesIO()
@@ -147,7 +150,7 @@ def rmse(a, b) -> float:
 def test_calibrated_replay_equals_the_calibration_rollout_from_the_recorded_state(experiment):
     """SUMO closed loop behind the recorded leader = sim.recorded.calibration's own modal rollout (no lag)."""
     rec = recorded(experiment.exp_dir, "TESLA_MODELS", TEST_STEM)
-    (roll,) = rollout_windows(experiment.classes["TESLA_MODELS"], [as_track(rec)], DT, np.inf)
+    (roll,) = rollout_windows(experiment.classes["TESLA_MODELS"], [as_trace(rec)], DT, np.inf)
     m = experiment.record["replay"]["calibrated"]["TESLA_MODELS"][TEST_STEM]
     assert m["whole"]["speed_rmse"] == pytest.approx(rmse(roll.speed, rec.speed), rel=1e-4)
     assert m["whole"]["gap_rmse"] == pytest.approx(rmse(roll.gap, rec.gap), rel=1e-4)
@@ -161,17 +164,16 @@ def test_windows_restart_from_the_recorded_state_and_segments_pool(experiment):
     """20 s windows over a file split in two segments: pooled RMSE of the rollouts, one run per window."""
     rec = recorded(experiment.exp_dir, "TESLA_MODELS", TEST_STEM)
     cut = 330
-    segs = [Segment(i, a * DT, rec.leader_speed[a:b], rec.leader_accel[a:b], rec.speed[a:b], rec.accel[a:b],
-                    rec.gap[a:b]) for i, (a, b) in enumerate([(0, cut), (cut, rec.speed.size)])]
+    segs = [dataclasses.replace(rec.window(a, b), segment=i) for i, (a, b) in enumerate([(0, cut), (cut, rec.rows)])]
     vc = experiment.classes["TESLA_MODELS"]
     metrics, traces = replay_file(segs, CalibratedStandIn(vc), DT, seed=0, window=20.0)
-    rolls = rollout_windows(vc, [s.track for s in segs], DT, 20.0)
+    rolls = rollout_windows(vc, segs, DT, 20.0)
     assert metrics["windows"]["runs"] == len(rolls) == 2 + 1  # 33 s → 20 + 13; 27 s → one (27 − 20 < 10)
     ev = np.concatenate([r.speed - r.track.speed for r in rolls])
     eg = np.concatenate([r.gap - r.track.gap for r in rolls])
     assert metrics["speed_rmse"] == pytest.approx(float(np.sqrt(np.mean(ev ** 2))), rel=1e-6)
     assert metrics["gap_rmse"] == pytest.approx(float(np.sqrt(np.mean(eg ** 2))), rel=1e-6)
-    whole = rollout_windows(vc, [s.track for s in segs], DT, np.inf)
+    whole = rollout_windows(vc, segs, DT, np.inf)
     for run, roll in zip(traces, whole):
         np.testing.assert_allclose(run["speed"], roll.speed, atol=1e-6)
     assert metrics["segments"] == 2 and metrics["samples"] == rec.speed.size

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import torch
 
-from federated.data import Trajectory
+from sim.datasets.trace import Trace
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import inputs_from_state, make_feature_spec
 from federated.model.gp.gaussian_process import GPPredictor, GPSpec
@@ -61,12 +61,12 @@ def test_step_inputs_equal_inputs_from_state_for_any_column_order():
                                        "leader_accel": np.full(12, one_leader["leader_accel"])}))
 
 
-def _track(steps: int, seed: int) -> Trajectory:
+def _track(steps: int, seed: int) -> Trace:
     rng = np.random.default_rng(seed)
     vl = 15 + 3 * np.sin(np.arange(steps) * 0.02) + rng.normal(0, 0.05, steps)
     al = np.gradient(vl, 0.1)
     speed = vl - 0.5 + rng.normal(0, 0.1, steps)
-    return Trajectory("car", f"s{seed}", 0.1, np.arange(steps) * 0.1, vl, al, speed, np.gradient(speed, 0.1),
+    return Trace("car", f"s{seed}", 0.1, np.arange(steps) * 0.1, vl, al, speed, np.gradient(speed, 0.1),
                       25 + rng.normal(0, 1, steps), 0)
 
 

@@ -11,10 +11,11 @@ import math
 import numpy as np
 import pytest
 
-from sim.recorded.calibration import Track, params_of, rollout_windows, scaled_theta, vehicle_class
+from sim.datasets.trace import COLUMNS, Trace, as_trace
+from sim.recorded.calibration import params_of, rollout_windows, scaled_theta, vehicle_class
 from tests.numerics import assert_close
 
-from federated.data import Trajectory, VehicleData
+from federated.data import VehicleData
 from federated.model.kinds import setting_law
 from federated.model.kinds.physics_model import PhysicsDriverModel
 from federated.model.evaluation.recorded_scoring import score_files
@@ -24,16 +25,16 @@ TRUE = {"A": (0.08, 0.5, 0.0, 1.0, 3.0, 0.4), "B": (0.1, 0.6, 0.0, 0.9, 4.0, 0.5
 LONG = {"A": math.log(1.6), "B": math.log(1.8), "C": math.log(1.7)}
 
 
-def drive(theta, seed: int, setting: str | None, car: str, stem: str, rows: int = 600) -> Trajectory:
+def drive(theta, seed: int, setting: str | None, car: str, stem: str, rows: int = 600) -> Trace:
     rng = np.random.default_rng(seed)
     t = np.arange(rows) * DT
     vl = 12 + 3 * np.sin(2 * np.pi * t / (30 + 10 * rng.random())) + 1.5 * np.sin(2 * np.pi * t / 11)
     al = np.append(np.diff(vl) / DT, 0.0)
     gap0 = theta[3] * vl[0] + theta[4]
-    track = Track(vl, al, vl.copy(), np.zeros(rows), np.full(rows, gap0))
+    track = as_trace(dict(zip(COLUMNS, (vl, al, vl.copy(), np.zeros(rows), np.full(rows, gap0)))), step_length=DT)
     run = rollout_windows(vehicle_class(car, theta, True), [track], DT)[0]
     accel = np.append(np.diff(run.speed) / DT, 0.0)
-    return Trajectory(car, stem, DT, t, vl, al, run.speed, accel, run.gap, 0, setting)
+    return Trace(car, stem, DT, t, vl, al, run.speed, accel, run.gap, 0, setting)
 
 
 def fleet(test_long_for_c: bool = True) -> dict[str, VehicleData]:

@@ -16,17 +16,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from federated.data import Trajectory, VehicleData
+from sim.datasets.trace import Trace
 
-Fold = tuple[str, list[Trajectory], list[Trajectory]]
+from federated.data import VehicleData
+
+Fold = tuple[str, list[Trace], list[Trace]]
 
 
-def half(traj: Trajectory, first: bool) -> Trajectory:
+def half(traj: Trace, first: bool) -> Trace:
     """The first or second half of a trajectory (cut at sample T // 2)."""
-    n = traj.speed.size // 2
-    sl = slice(0, n) if first else slice(n, None)
-    return Trajectory(traj.vehicle, traj.scenario, traj.step_length, traj.time[sl], traj.leader_speed[sl],
-                      traj.leader_accel[sl], traj.speed[sl], traj.accel[sl], traj.gap[sl], traj.segment)
+    n = traj.rows // 2
+    return traj.window(0, n) if first else traj.window(n, traj.rows)
 
 
 def training_folds(vehicle: VehicleData, parts: int | None = None) -> list[Fold]:

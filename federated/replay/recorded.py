@@ -29,16 +29,17 @@ String stability per car: see :mod:`federated.replay.recorded_stability`.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-from sim.recorded.calibration import WINDOW, Track, windows
+from sim.datasets.trace import Trace
+from sim.recorded.calibration import WINDOW, windows
 from sim.sumo.engine import Follower, SimulationError, Trajectory, simulate
 from sim.datasets.generate import pair_seed
 from sim.datasets.recorder import results_dir
@@ -54,25 +55,7 @@ from federated.replay.settings import parse_replay
 
 
 
-@dataclass(frozen=True)
-class Segment:
-    """One recorded stretch a car follows in: arrays (T,) in SI units, ``start`` s into the file."""
-
-    index: int
-    start: float
-    leader_speed: np.ndarray
-    leader_accel: np.ndarray  # over [t_k, t_k+1]
-    speed: np.ndarray
-    accel: np.ndarray
-    gap: np.ndarray
-    setting: str | None = None  # the car's ACC headway setting in this file (manifest ``setting``), None unknown
-
-    @property
-    def track(self) -> Track:
-        return Track(self.leader_speed, self.leader_accel, self.speed, self.accel, self.gap, setting=self.setting)
-
-
-def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, list[Segment]]]]:
+def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, list[Trace]]]]:
     """(every car of the manifest, {car: {stem: [segments in order]}}) of the test files.
 
     Files come from ``manifest.json`` (``vehicle``, ``scenario`` = stem, ``segment``,
@@ -91,7 +74,7 @@ def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, l
     dt = manifest.get("step_length")
     if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not dt > 0:
         raise DataError(f"{mpath}: step_length: must be a number > 0 (s), got {dt!r}")
-    out: dict[str, dict[str, list[Segment]]] = {}
+    out: dict[str, dict[str, list[Trace]]] = {}
     for fname, entry in sorted(manifest["files"].items()):
         where = f"{mpath}: files.{fname}"
         if not isinstance(entry, dict):
@@ -106,12 +89,11 @@ def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, l
         if isinstance(index, bool) or not isinstance(index, int) or index < 0:
             raise DataError(f"{where}.segment: must be an integer >= 0, got {index!r}")
         traj = read_trajectory(Path(data_dir) / fname, car, stem, float(dt), entry.get("rows"))
-        seg = Segment(index, float(entry.get("start", 0.0)), traj.leader_speed,
-                      traj.leader_accel, traj.speed, traj.accel, traj.gap, entry.get("setting"))
+        seg = dataclasses.replace(traj, segment=index, setting=entry.get("setting"), start=float(entry.get("start", 0.0)))
         out.setdefault(car, {}).setdefault(stem, []).append(seg)
     for per_file in out.values():
         for segs in per_file.values():
-            segs.sort(key=lambda s: s.index)
+            segs.sort(key=lambda s: s.segment)
     return sorted(manifest["vehicles"]), dict(sorted(out.items()))
 
 
@@ -144,7 +126,7 @@ def combine_safety(parts: list[dict[str, Any]]) -> dict[str, Any]:
             "max_abs_jerk": max(p["max_abs_jerk"] for p in parts)}
 
 
-def recorded_safety(seg: Segment, dt: float) -> dict[str, Any]:
+def recorded_safety(seg: Trace, dt: float) -> dict[str, Any]:
     """The recorded car's own safety metrics on one segment (collisions = onsets of gap < 0)."""
     below = seg.gap < 0.0
     onsets = np.flatnonzero(below & ~np.concatenate([[False], below[:-1]]))
@@ -155,7 +137,7 @@ def recorded_safety(seg: Segment, dt: float) -> dict[str, Any]:
             "max_abs_jerk": max_abs_jerk(seg.speed[:end], dt)}
 
 
-def replay_file(segments: list[Segment], model, dt: float, seed: int,
+def replay_file(segments: list[Trace], model, dt: float, seed: int,
                 window: float = WINDOW) -> tuple[dict[str, Any], list[dict]]:
     """One model on one file (all its segments): (metrics, per-segment traces {"speed", "gap", "first_collision"}).
 
@@ -170,7 +152,7 @@ def replay_file(segments: list[Segment], model, dt: float, seed: int,
         safety.append(safety_metrics(run))
         traces.append({"speed": run.speed[:, 0], "gap": run.gap[:, 0],
                        "first_collision": safety[-1]["first_collision"]})
-        parts = windows([seg.track], window, dt)
+        parts = windows([seg], window, dt)
         if len(parts) == 1:  # the one window is the whole segment, from the same state: the same run
             win_v.append(whole_v[-1])
             win_g.append(whole_g[-1])
@@ -193,7 +175,7 @@ def replay_file(segments: list[Segment], model, dt: float, seed: int,
     return metrics, traces
 
 
-def file_model(model, segments: list[Segment]):
+def file_model(model, segments: list[Trace]):
     """The model that drives a test file: a law per headway setting (``for_setting``) gives the file's own law."""
     if hasattr(model, "for_setting") and segments:
         return model.for_setting(segments[0].setting)

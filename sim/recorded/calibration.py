@@ -33,6 +33,7 @@ from scipy.linalg import expm
 from scipy.optimize import least_squares
 
 from sim.config.experiment import VehicleClass
+from sim.datasets.trace import Trace, as_trace
 from sim.sumo.controllers import closed_loop_matrices  # the reference physics: the same (A, B) LinearACC discretises
 
 WINDOW = 60.0  # s, the scoring windows of recorded car-following (the headline of every recorded score)
@@ -66,53 +67,14 @@ def from_space(phi) -> np.ndarray:
     return np.exp(np.asarray(phi, dtype=np.float64)) - SHIFT
 
 
-@dataclass(frozen=True)
-class Track:
-    """One recorded follower stretch, arrays (T,): leader speed m/s, leader acceleration over
-    [t_k, t_k+1] m/s², speed m/s, acceleration m/s², gap m (the dataset columns)."""
-
-    leader_speed: np.ndarray
-    leader_accel: np.ndarray
-    speed: np.ndarray
-    accel: np.ndarray
-    gap: np.ndarray
-    setting: str | None = None  # the known ACC headway setting of the stretch (sim.recorded.settings), None unknown
-
-    @property
-    def rows(self) -> int:
-        return int(self.speed.size)
-
-    def window(self, a: int, b: int) -> "Track":
-        return Track(*(x[a:b] for x in (self.leader_speed, self.leader_accel, self.speed, self.accel, self.gap)),
-                     setting=self.setting)
-
-
-def as_track(obj) -> Track:
-    """A Track from a column mapping (``sim.recorded.cleaning.segment_columns``) or any object with those
-    attributes: a dataset's ``federated.data.Trajectory``, or a ``sim.sumo.engine.Trajectory`` of one
-    follower (its (T, 1) columns; :meth:`~sim.sumo.engine.Trajectory.follower` picks one of a platoon)."""
-    get = obj.__getitem__ if isinstance(obj, Mapping) else lambda k: getattr(obj, k)
-    columns = []
-    for key in ("leader_speed", "leader_accel", "speed", "accel", "gap"):
-        x = np.asarray(get(key), dtype=np.float64)
-        if x.ndim == 2 and x.shape[1] == 1:
-            x = x[:, 0]
-        if x.ndim != 1:
-            raise ValueError(f"{key}: a track has one follower, got an array of shape {x.shape} "
-                             "(pick one of a platoon with Trajectory.follower(name))")
-        columns.append(x)
-    setting = obj.get("setting") if isinstance(obj, Mapping) else getattr(obj, "setting", None)
-    return Track(*columns, setting=setting)
-
-
-def windows(tracks: Sequence, window: float, dt: float) -> list[Track]:
+def windows(tracks: Sequence, window: float, dt: float) -> list[Trace]:
     """Consecutive windows of ``window`` s of every track, each to be started from its recorded state.
 
     A remainder shorter than window/2 joins the last window; a track shorter than the
     window is one window. ``window`` = inf gives the tracks whole.
     """
     out = []
-    for t in map(as_track, tracks):
+    for t in (as_trace(x, step_length=dt) for x in tracks):
         if not np.isfinite(window):
             out.append(t)
             continue
@@ -172,8 +134,8 @@ def step_maps(theta: np.ndarray, dt: float, lag: bool) -> np.ndarray:
     return out
 
 
-def _batch(tracks: Sequence[Track]) -> dict[str, np.ndarray]:
-    """Tracks padded to a common length (T, B), with the mask of real samples."""
+def _batch(tracks: Sequence[Trace]) -> dict[str, np.ndarray]:
+    """Traces padded to a common length (T, B), with the mask of real samples."""
     T = max(t.rows for t in tracks)
     B = len(tracks)
     arr = {k: np.zeros((T, B)) for k in ("leader_speed", "leader_accel", "speed", "accel", "gap")}
@@ -322,7 +284,7 @@ class Scores:
 class WindowRollout:
     """One rollout of a class from a window's recorded state: the window and the model's speed/gap (T,)."""
 
-    track: Track
+    track: Trace
     speed: np.ndarray  # m/s
     gap: np.ndarray  # m
     first_collision: float | None  # s from the window's start, first gap < 0
@@ -487,7 +449,7 @@ def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: S
     lo = np.concatenate([LOWER[free_th], np.full(len(free), -LOG_SCALE_BOUND)])
     hi = np.concatenate([UPPER[free_th], np.full(len(free), LOG_SCALE_BOUND)])
     base = np.asarray(init, dtype=np.float64)
-    batches = {g: _batch([as_track(t) for t in groups[g]]) for g in names}
+    batches = {g: _batch([as_trace(t, step_length=dt) for t in groups[g]]) for g in names}
     N = sum(int(b["mask"].sum()) for b in batches.values())
     scale = 1.0 / np.sqrt(N)
     w = float(gap_weight)

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.recorded.calibration import WINDOW, Track, as_track, windows
+from sim.datasets.trace import Trace, as_trace
+from sim.recorded.calibration import WINDOW, windows
 
 from federated.model.evaluation.rollout import feedback_rollout, mean_step
 
@@ -33,7 +34,7 @@ from federated.model.evaluation.rollout import feedback_rollout, mean_step
 class Rollout:
     """One rollout: the recorded stretch and the model's speed (m/s) and gap (m), arrays (T,)."""
 
-    track: Track
+    track: Trace
     speed: np.ndarray
     gap: np.ndarray
 
@@ -42,9 +43,9 @@ class Rollout:
         return bool(self.gap.min() < 0.0)
 
 
-def batched_rollout(accel_fn, tracks: Sequence[Track], dt: float) -> list[Rollout]:
+def batched_rollout(accel_fn, tracks: Sequence[Trace], dt: float) -> list[Rollout]:
     """Roll ``accel_fn`` (keyword arrays (B,) → (B,) m/s²) out on every track at once, each from its recorded state."""
-    tracks = [as_track(t) for t in tracks]
+    tracks = [as_trace(t, step_length=dt) for t in tracks]
     if not tracks:
         return []
     T = max(t.rows for t in tracks)
@@ -110,7 +111,7 @@ def score_files(model, files: dict[str, Sequence], dt: float, window: float = WI
     """:func:`score_file` of every file (stem → segments), all rollouts of the model in one batch."""
     pieces = []  # (stem, is_window, track)
     for stem, segs in files.items():
-        pieces += [(stem, False, t) for t in map(as_track, segs)]
+        pieces += [(stem, False, t) for t in (as_trace(s, step_length=dt) for s in segs)]
         pieces += [(stem, True, t) for t in windows(segs, window, dt)]
     if not pieces:
         return {}

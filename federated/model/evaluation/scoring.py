@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from federated.data import Trajectory
+from sim.datasets.trace import Trace
 from federated.model.evaluation.rollout import RolloutResult, open_loop_rollout
 
 
-def rollout(model, traj: Trajectory) -> RolloutResult:
+def rollout(model, traj: Trace) -> RolloutResult:
     """Open-loop rollout of a dynamic model along ``traj``'s leader from its recorded first state (speed, gap, accel)."""
     if not model.features.dynamic:
         raise ValueError(f"preset {model.features.preset!r} does not predict acceleration: nothing to roll out")
@@ -24,7 +24,7 @@ def rollout(model, traj: Trajectory) -> RolloutResult:
     )
 
 
-def predicted_speed(model, traj: Trajectory) -> np.ndarray:
+def predicted_speed(model, traj: Trace) -> np.ndarray:
     """The model's speed trace (m/s) on a recorded trajectory, one value per row."""
     if model.features.dynamic:
         return rollout(model, traj).speed
@@ -38,5 +38,5 @@ def rmse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) ** 2)))
 
 
-def speed_rmse(model, traj: Trajectory) -> float:
+def speed_rmse(model, traj: Trace) -> float:
     return rmse(predicted_speed(model, traj), traj.speed)

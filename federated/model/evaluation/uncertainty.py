@@ -40,9 +40,9 @@ from statistics import NormalDist
 
 import numpy as np
 
+from sim.datasets.trace import Trace
 from sim.recorded.calibration import WINDOW, windows
 
-from federated.data import Trajectory
 from federated.model.features import training_pairs
 from federated.model.evaluation.novelty import Novelty, fit_novelty
 from federated.model.evaluation.sampled_rollout import RolloutBand, lockstep_track_rollouts, sampled_rollouts
@@ -140,7 +140,7 @@ def _novel_for(lines: dict, vehicle: str, key: str, predictor) -> tuple[np.ndarr
     return got[:2] if got is not None and got[2] == predictor.features else None
 
 
-def one_step(predictor, traj: Trajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def one_step(predictor, traj: Trace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(mean, variance, y) of the one-step predictions on a recorded trajectory (module docstring)."""
     x, y = training_pairs(predictor.features, traj, traj.step_length)
     mean, var = predictor.predict_dist(x)
@@ -174,10 +174,7 @@ def residual_autocorrelation(predictor, trajectories, max_rows: int = RHO_ROWS) 
         n = min(t.speed.size, per + 1)  # n rows → n − 1 one-step pairs
         if n < 3:
             continue
-        cut = Trajectory(t.vehicle, t.scenario, t.step_length,
-                         *(np.asarray(getattr(t, f))[:n] for f in ("time", "leader_speed", "leader_accel",
-                                                                    "speed", "accel", "gap")), t.segment)
-        mean, var, y = one_step(predictor, cut)
+        mean, var, y = one_step(predictor, t.window(0, n))
         r = (y - mean) / np.sqrt(var)
         r = r - r.mean()
         num += float(np.dot(r[:-1], r[1:]))
@@ -188,14 +185,14 @@ def residual_autocorrelation(predictor, trajectories, max_rows: int = RHO_ROWS) 
     return float(np.clip(num / np.sqrt(den_a * den_b), 0.0, RHO_MAX))
 
 
-def rollout_band(predictor, traj: Trajectory, samples: int, seed: int, rho: float = 0.0) -> RolloutBand:
+def rollout_band(predictor, traj: Trace, samples: int, seed: int, rho: float = 0.0) -> RolloutBand:
     """The sampled-rollout band along a recorded trajectory, from its recorded initial state."""
     return sampled_rollouts(predictor, traj.leader_speed, traj.leader_accel, traj.step_length,
                             speed0=float(traj.speed[0]), gap0=float(traj.gap[0]), accel0=float(traj.accel[0]),
                             samples=samples, seed=seed, rho=rho)
 
 
-def score_predictor(predictor, traj: Trajectory, seed: int, samples: int = ROLLOUT_SAMPLES,
+def score_predictor(predictor, traj: Trace, seed: int, samples: int = ROLLOUT_SAMPLES,
                     rollout: bool = True, rho: float = 0.0, band: RolloutBand | None = None,
                     novel: tuple[np.ndarray, float] | None = None) -> tuple[dict, tuple | None]:
     """One (predictor, test trajectory): its score record and a speed band (low, mid, high) for figures.

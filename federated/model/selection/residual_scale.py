@@ -27,7 +27,9 @@ import numpy as np
 
 from sim.recorded.calibration import WINDOW, windows
 
-from federated.data import Trajectory, VehicleData
+from sim.datasets.trace import Trace
+
+from federated.data import VehicleData
 from federated.model.features import inputs_from_state, training_pairs
 from federated.model.folds import training_folds
 from federated.model.evaluation.recorded_scoring import batched_rollout, pooled_scores
@@ -35,7 +37,7 @@ from federated.model.evaluation.recorded_scoring import batched_rollout, pooled_
 SCALES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
 
 
-def _arrays(model, trajs: Sequence[Trajectory]) -> tuple[np.ndarray, np.ndarray]:
+def _arrays(model, trajs: Sequence[Trace]) -> tuple[np.ndarray, np.ndarray]:
     xs, ys = zip(*(training_pairs(model.features, t, t.step_length) for t in trajs))
     return model.features.standardize_x(np.concatenate(xs)), model.features.standardize_y(np.concatenate(ys))
 
