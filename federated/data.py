@@ -13,6 +13,7 @@ Files are UTF-8; a leading BOM (Excel writes one) is accepted.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import dataclasses
@@ -188,19 +189,55 @@ def _segment(entry: dict, where: str) -> tuple[int, str]:
 def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set[str] | None = None) -> ExperimentData:
     """Read ``manifest.json`` and every file it lists; validate everything.
 
-    ``vehicles``: read only these vehicles' files (a federated node loads only its own).
+    ``vehicles``: read only these vehicles' files (a federated node loads only its own: with
+    the manifest's index kept per process, its load is O(its own files), not O(fleet)).
     """
     data_dir = Path(data_dir)
     mpath = data_dir / "manifest.json"
+    manifest, by_vehicle = _indexed_manifest(mpath)
+    if experiment is not None and manifest["experiment"] != experiment:
+        raise DataError(f"{mpath}: experiment is {manifest['experiment']!r}, expected {experiment!r}")
+    if vehicles is not None and not vehicles <= set(manifest["vehicles"]):
+        raise DataError(f"{mpath}: no vehicle(s) {sorted(vehicles - set(manifest['vehicles']))} in this experiment")
+    dt = float(manifest["step_length"])
+    out: dict[str, VehicleData] = {}
+    for name, spec in manifest["vehicles"].items():
+        if vehicles is not None and name not in vehicles:
+            continue
+        got: dict[str, dict[str, Trace]] = {"train": {}, "test": {}}
+        for fname, entry, segment, key, roles in by_vehicle.get(name, ()):
+            traj = read_trajectory(data_dir / fname, name, entry["scenario"], dt, entry.get("rows"), segment)
+            if entry.get("setting") is not None:
+                traj = dataclasses.replace(traj, setting=str(entry["setting"]))
+            for role in roles:
+                got[role][entry["scenario"] + key] = traj
+        for role in ("train", "test"):
+            for scenario in spec.get(role, []):
+                if not any(t.scenario == scenario for t in got[role].values()):
+                    raise DataError(f"{data_dir / f'{name}__{scenario}.csv'}: listed as {role} data of {name} but not in manifest files")
+        if not got["train"]:
+            raise DataError(f"{mpath}: vehicle {name!r} has no training data")
+        out[name] = VehicleData(name, str(spec.get("class", "")), got["train"], got["test"])
+    return ExperimentData(str(manifest["experiment"]), dt, manifest, out)
+
+
+#: (manifest path, sha1 of its text) -> (the checked manifest, its files by vehicle): a Flower
+#: process hosting many nodes parses and checks a fleet's manifest once instead of once a node
+_INDEX: dict[tuple[str, str], tuple[dict, dict[str, list[tuple]]]] = {}
+
+
+def _indexed_manifest(mpath: Path) -> tuple[dict, dict[str, list[tuple]]]:
+    """The checked manifest and, per vehicle, its files in name order as (file name, entry, segment,
+    key, roles); a DataError names the manifest and the entry."""
     text = _read_text(mpath, "manifest")
+    stamp = (str(mpath.resolve()), hashlib.sha1(text.encode()).hexdigest())
+    if stamp in _INDEX:
+        return _INDEX[stamp]
     try:
         manifest = _check_manifest(json.loads(text), mpath)
     except json.JSONDecodeError as exc:
         raise DataError(f"{mpath}: not valid JSON: {exc}") from None
-    if experiment is not None and manifest["experiment"] != experiment:
-        raise DataError(f"{mpath}: experiment is {manifest['experiment']!r}, expected {experiment!r}")
-    dt = float(manifest["step_length"])
-    per_vehicle: dict[str, dict[str, dict[str, Trace]]] = {}
+    by_vehicle: dict[str, list[tuple]] = {}
     for fname, entry in sorted(manifest["files"].items()):
         where = f"{mpath}: files.{fname}"
         if not isinstance(entry, dict) or "vehicle" not in entry or "scenario" not in entry:
@@ -212,28 +249,11 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
                             + (f" and segment {segment}" if key else ""))
         if vehicle not in manifest["vehicles"]:
             raise DataError(f"{where}: vehicle {vehicle!r} not in the manifest's vehicles")
-        if vehicles is not None and vehicle not in vehicles:
-            continue
-        traj = read_trajectory(data_dir / fname, vehicle, scenario, dt, entry.get("rows"), segment)
-        if entry.get("setting") is not None:
-            traj = dataclasses.replace(traj, setting=str(entry["setting"]))
-        for role in sorted(_roles(entry, where)):
-            per_vehicle.setdefault(vehicle, {"train": {}, "test": {}})[role][scenario + key] = traj
-    if vehicles is not None and not vehicles <= set(manifest["vehicles"]):
-        raise DataError(f"{mpath}: no vehicle(s) {sorted(vehicles - set(manifest['vehicles']))} in this experiment")
-    out: dict[str, VehicleData] = {}
-    for name, spec in manifest["vehicles"].items():
-        if vehicles is not None and name not in vehicles:
-            continue
-        got = per_vehicle.get(name, {"train": {}, "test": {}})
-        for role in ("train", "test"):
-            for scenario in spec.get(role, []):
-                if not any(t.scenario == scenario for t in got[role].values()):
-                    raise DataError(f"{data_dir / f'{name}__{scenario}.csv'}: listed as {role} data of {name} but not in manifest files")
-        if not got["train"]:
-            raise DataError(f"{mpath}: vehicle {name!r} has no training data")
-        out[name] = VehicleData(name, str(spec.get("class", "")), got["train"], got["test"])
-    return ExperimentData(str(manifest["experiment"]), dt, manifest, out)
+        by_vehicle.setdefault(vehicle, []).append((fname, entry, segment, key, sorted(_roles(entry, where))))
+    if len(_INDEX) >= 8:
+        _INDEX.clear()
+    _INDEX[stamp] = (manifest, by_vehicle)
+    return manifest, by_vehicle
 
 
 def _changes(kind: str, old: dict, new: dict) -> list[str]:

@@ -118,3 +118,16 @@ def test_a_node_reads_only_its_own_vehicle(tmp_path):
     assert list(load_experiment(d, vehicles={"v1"}).vehicles) == ["v1"]
     with pytest.raises(DataError, match="v2__cruise.csv"):
         load_experiment(d)
+
+
+def test_a_rewritten_manifest_is_read_afresh_even_of_the_same_size(tmp_path):
+    """The manifest's index is kept per process (a Flower worker hosts many nodes), keyed by its
+    text: a manifest rewritten at once, to the same size, is checked again."""
+    d = _write_exp(tmp_path)
+    assert load_experiment(d, vehicles={"v1"}).vehicles["v1"].train["cruise"].rows == 20
+    text = (d / "manifest.json").read_text()
+    bad = text.replace('"rows": 20', '"rows": 21')
+    assert len(bad) == len(text) and bad != text
+    (d / "manifest.json").write_text(bad)
+    with pytest.raises(DataError, match=r"v1__cruise\.csv: 20 data rows, manifest\.json says 21"):
+        load_experiment(d, vehicles={"v1"})

@@ -63,6 +63,9 @@ class Simulation:
 
     client_cpus: int = 2
     ready_timeout: float = 60.0
+    #: messages kept pushed and unanswered (federated.federation.flower.grid: the engine's
+    #: per-sweep cost grows with nodes × stored messages); ample for its few Ray workers
+    in_flight: int = 64
 
     def start(self, procs: ProcessSet, home: Path, vehicles: Sequence[str]) -> Connection:
         def launch(ports):

@@ -1,10 +1,17 @@
-"""A Flower ``Grid`` that waits for replies with a short poll interval.
+"""A Flower ``Grid`` that waits for replies with a short poll interval and a bounded window.
 
 Flower 1.42's deployment grid (``HttpGrid.send_and_receive``) sleeps 3 s between pulls,
 which adds up to 3 s to every round however fast the vehicles answer (measured here:
 ~6 s per round with three trivial clients on 127.0.0.1). :class:`PollingGrid` delegates
 everything to the grid Flower hands the ServerApp and only replaces that loop, pulling
 every ``poll_interval`` seconds until every reply is in or the deadline passes.
+
+``in_flight`` > 0 keeps at most that many messages pushed and unanswered, pushing the next
+as replies come in. Flower's simulation engine needs it at fleet scale: every 0.1 s it asks
+its in-memory link state for each node's next message, and each ask walks (and re-checks)
+every stored message, so V nodes with V messages outstanding cost O(V²) a sweep under one
+lock (``vce_api.add_messages_to_queue``, ``InMemoryLinkState.get_message_ins``). With a
+window the sweep is O(V·in_flight); its Ray workers run a few nodes at a time anyway.
 """
 from __future__ import annotations
 
@@ -18,9 +25,10 @@ from flwr.serverapp import Grid
 class PollingGrid(Grid):
     """``grid`` with :meth:`send_and_receive` polling every ``poll_interval`` seconds."""
 
-    def __init__(self, grid: Grid, poll_interval: float = 0.1):
+    def __init__(self, grid: Grid, poll_interval: float = 0.1, in_flight: int = 0):
         self.inner = grid
         self.poll_interval = float(poll_interval)
+        self.in_flight = int(in_flight)  # 0: push every message at once
 
     def set_run(self, run) -> None:
         self.inner.set_run(run)
@@ -46,15 +54,23 @@ class PollingGrid(Grid):
         return self.inner.pull_messages(message_ids)
 
     def send_and_receive(self, messages: Iterable[Message], *, timeout: float | None = None) -> Iterable[Message]:
-        """Push ``messages``; return the replies received before ``timeout`` s (None: all)."""
-        pending = set(self.push_messages(list(messages)))
+        """Push ``messages`` (at most ``in_flight`` unanswered at a time); return the replies received
+        before ``timeout`` s (None: all). A message never pushed by the deadline gets no reply."""
+        waiting = list(messages)
+        window = self.in_flight if self.in_flight > 0 else max(1, len(waiting))
+        pending: set[str] = set()
         deadline = None if timeout is None else time.monotonic() + timeout
         replies: list[Message] = []
-        while pending:
+        while waiting or pending:
+            if waiting and len(pending) < window:
+                batch, waiting = waiting[: window - len(pending)], waiting[window - len(pending):]
+                pending.update(self.push_messages(batch))
             got = list(self.pull_messages(pending))
             replies.extend(got)
             pending.difference_update(m.metadata.reply_to_message_id for m in got)
-            if not pending or (deadline is not None and time.monotonic() >= deadline):
+            if (not pending and not waiting) or (deadline is not None and time.monotonic() >= deadline):
                 break
+            if got and waiting:
+                continue  # room in the window: push the next at once
             time.sleep(self.poll_interval if deadline is None else max(0.0, min(self.poll_interval, deadline - time.monotonic())))
         return replies

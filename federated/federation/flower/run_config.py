@@ -49,6 +49,7 @@ class RunSpec:
     progress: str
     dp: str = ""  # federated.federation.privacy.Mechanism as JSON; "" = no differential privacy
     min_vehicles: int = 0  # 0 = the whole fleet
+    in_flight: int = 0  # messages the ServerApp keeps pushed and unanswered (federated.federation.flower.grid); 0 = all
 
     @property
     def quorum(self) -> int:
@@ -74,6 +75,7 @@ class RunSpec:
             "progress": self.progress,
             "dp": self.dp,
             "min-vehicles": int(self.min_vehicles),
+            "in-flight": int(self.in_flight),
         }
         lines = []
         for key, value in values.items():
@@ -126,11 +128,14 @@ class RunSpec:
             progress=get("progress", str),
             dp=get("dp", str) if "dp" in config else "",
             min_vehicles=get("min-vehicles", int) if "min-vehicles" in config else 0,
+            in_flight=get("in-flight", int) if "in-flight" in config else 0,
         )
         if not spec.experiment:
             raise RunConfigError("run config 'experiment' is empty: name the experiment TOML")
         if spec.rounds < 1 or spec.min_replies < 1 or spec.round_timeout <= 0 or spec.poll_interval <= 0:
             raise RunConfigError(f"run config out of range: {asdict(spec) | {'initial_params': '...'}}")
+        if spec.in_flight < 0:
+            raise RunConfigError(f"run config 'in-flight' must be >= 0 (0 = every message at once), got {spec.in_flight}")
         if not 0 <= spec.min_vehicles <= len(spec.vehicles):
             raise RunConfigError(f"run config 'min-vehicles' must be 0 (every vehicle) to {len(spec.vehicles)},"
                                  f" the fleet's size, got {spec.min_vehicles}")

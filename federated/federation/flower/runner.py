@@ -237,7 +237,8 @@ def run_spec(
     own_dir = work_dir is None
     work = Path(tempfile.mkdtemp(prefix="drivefed-flower-")) if own_dir else Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
-    spec = replace(spec, result=str(work / "result.json"), progress=str(work / "progress.json"))
+    spec = replace(spec, result=str(work / "result.json"), progress=str(work / "progress.json"),
+                   in_flight=spec.in_flight or int(getattr(federation, "in_flight", 0)))
     for stale in (spec.result, spec.progress):
         Path(stale).unlink(missing_ok=True)
     run_config = spec.write(work / "run-config.toml")

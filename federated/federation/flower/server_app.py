@@ -175,7 +175,7 @@ def _jsonable_params(params: dict[str, np.ndarray]) -> dict[str, list]:
 def run_federation(grid: Grid, spec: RunSpec) -> dict:
     """Steps 1-3 of the module docstring; returns the result record (step 4's content)."""
     started = time.monotonic()
-    grid = PollingGrid(grid, spec.poll_interval)
+    grid = PollingGrid(grid, spec.poll_interval, spec.in_flight)
     audit: list[dict] = []
     result: dict = {"rounds": [], "round_params": [], "vehicles": list(spec.vehicles), "audit": audit}
     mechanism = Mechanism.from_json(spec.dp)
