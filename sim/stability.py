@@ -36,10 +36,12 @@ which has no transfer function.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import control
 import numpy as np
+from scipy.signal import BadCoefficients
 
 #: A peak gain up to 1 + STABLE_TOLERANCE counts as string-stable (round-off at ω → 0).
 STABLE_TOLERANCE = 1e-9
@@ -139,7 +141,11 @@ def peak_gain(tf: control.TransferFunction) -> tuple[float, float]:
 def analytic_stability(k_s: float, k_v: float, k_a: float, tau: float, actuator_lag: float = 0.0) -> AnalyticStability:
     """Peak gain and string-stability verdict of one Eq. 1-2 class (gains in SI units)."""
     tf = leader_to_follower_tf(k_s, k_v, k_a, tau, actuator_lag)
-    poles = tuple(complex(p) for p in tf.poles())
+    with warnings.catch_warnings():
+        # tf.poles() goes through scipy's tf2zpk, which also normalizes the numerator and warns
+        # when its leading k_v is ~0 (a fit at its bound): nothing the poles depend on
+        warnings.simplefilter("ignore", BadCoefficients)
+        poles = tuple(complex(p) for p in tf.poles())
     if any(p.real >= 0 for p in poles):
         return AnalyticStability(np.inf, np.nan, False, poles)
     gain, omega = peak_gain(tf)

@@ -121,3 +121,16 @@ def test_boundary_with_k_a_is_two_times_one_minus_k_a(k_a, margin):
     k_s, tau = 0.8, 1.0
     k_v = (2 * (1 - k_a) * (1 + margin) - k_s * tau**2) / (2 * tau)  # lands `margin` off the boundary
     assert analytic_stability(k_s, k_v, k_a, tau, 0.0).string_stable == (margin > 0)
+
+
+def test_a_law_with_k_v_at_its_bound_is_analysed_without_a_scipy_warning():
+    """k_v ≈ 0 (a calibrated fit at its lower bound) leaves a near-zero leading numerator coefficient,
+    which scipy's tf2zpk warns about while it finds the poles; the poles do not depend on it."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = analytic_stability(0.3, 1e-16, 0.0, 1.5, 0.2)
+    ref = analytic_stability(0.3, 0.0, 0.0, 1.5, 0.2)
+    assert result.string_stable == ref.string_stable
+    assert result.peak_gain == pytest.approx(ref.peak_gain, rel=1e-12)
