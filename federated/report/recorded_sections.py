@@ -50,7 +50,8 @@ def section_recorded_scores(results: ExperimentResults) -> str | None:
         return None
     methods = ordered_methods(metrics["recorded"])
     cars = scored_cars(metrics)
-    out = ["## Recorded cars: open-loop rollouts on the held-out files", "",
+    who = "The network's AVs" if results.from_network else "Recorded cars"
+    out = [f"## {who}: open-loop rollouts on the held-out files", "",
            "Each model is rolled out along the recorded leader from the recorded state, its own speed and gap fed "
            "back, against the recorded follower. Headline: 60 s windows, each started from the recorded state "
            "(the recorded spacing drifts against the integrated speeds over a whole file). Cells: speed RMSE m/s / "

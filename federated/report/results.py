@@ -24,6 +24,15 @@ class ExperimentResults:
         return json.loads(path.read_text()) if path.is_file() else None
 
     @cached_property
+    def from_network(self) -> bool:
+        """Whether the datasets are AVs logged in a SUMO network (``data/manifest.json`` has ``network``),
+        not recorded cars."""
+        try:
+            return "network" in json.loads((self.path / "data" / "manifest.json").read_text())
+        except (OSError, ValueError):
+            return False
+
+    @cached_property
     def vtypes(self) -> dict | None:
         """vtypes.json (``python -m sim export-vtypes``), or None when the cars were not exported."""
         path = self.path / "vtypes.json"
