@@ -14,6 +14,7 @@ from sim.__main__ import main as sim_main
 from sim.config.experiment import load_config, parse_config
 from sim.traffic.run import network_variant, run_network
 from federated.replay.network import within
+from federated.report.results import ExperimentResults
 
 RING = REPO / "scenarios" / "networks" / "exp5_ring.toml"
 MERGE = REPO / "scenarios" / "networks" / "merge.toml"
@@ -278,7 +279,7 @@ def test_network_datasets_train_and_replay(tmp_path):
         assert m["avs"] > 0 and m["within"] == within(net["penetrations"]["10"]["true"], m)
     report = (out / "report.md").read_text()
     assert "## Learned models back in the network" in report and "At every penetration of the sweep" in report
-    assert "## The network's AVs: open-loop rollouts" in report and "Recorded cars" not in report
+    assert ExperimentResults(out).from_network and "Recorded cars" not in report  # the AVs' data are no recorded cars
     row = next(line for line in report.splitlines() if line.startswith("| `local` |") and "worst" in line)
     ten_local = net["penetrations"]["10"]["methods"]["local"]
     assert row.split(" | ")[1].startswith("within (" if ten_local["within"] else "not within (")

@@ -96,7 +96,8 @@ def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcom
         "num_examples": outcome.num_examples,
         "global_params": outcome.global_params,
         "rounds": outcome.histories,
-        "data": {k: data.manifest.get(k) for k in ("config_hash", "seed", "sumo_version", "sim_hash")},
+        "data": {**{k: data.manifest.get(k) for k in ("config_hash", "seed", "sumo_version", "sim_hash")},
+                 **({"source": "network"} if "network" in data.manifest else {})},  # AVs logged in a SUMO network
         "model_hash": setup.model_hash,
         **({"fleet": fleet_record(setup)} if setup.experiment.fleet is not None else {}),
     })

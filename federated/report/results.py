@@ -23,14 +23,11 @@ class ExperimentResults:
         path = self.path / "replay.json"
         return json.loads(path.read_text()) if path.is_file() else None
 
-    @cached_property
+    @property
     def from_network(self) -> bool:
-        """Whether the datasets are AVs logged in a SUMO network (``data/manifest.json`` has ``network``),
-        not recorded cars."""
-        try:
-            return "network" in json.loads((self.path / "data" / "manifest.json").read_text())
-        except (OSError, ValueError):
-            return False
+        """Whether the datasets are AVs logged in a SUMO network, not recorded cars (metrics.json
+        ``data.source``; a report is rendered from the folder's own files)."""
+        return (self.metrics.get("data") or {}).get("source") == "network"
 
     @cached_property
     def vtypes(self) -> dict | None:
