@@ -13,10 +13,10 @@ Files are UTF-8; a leading BOM (Excel writes one) is accepted.
 """
 from __future__ import annotations
 
-import hashlib
+import dataclasses
+import functools
 import json
 import math
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -194,7 +194,7 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
     """
     data_dir = Path(data_dir)
     mpath = data_dir / "manifest.json"
-    manifest, by_vehicle = _indexed_manifest(mpath)
+    manifest, by_vehicle = _indexed_manifest(str(mpath), _read_text(mpath, "manifest"))
     if experiment is not None and manifest["experiment"] != experiment:
         raise DataError(f"{mpath}: experiment is {manifest['experiment']!r}, expected {experiment!r}")
     if vehicles is not None and not vehicles <= set(manifest["vehicles"]):
@@ -206,9 +206,7 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
             continue
         got: dict[str, dict[str, Trace]] = {"train": {}, "test": {}}
         for fname, entry, segment, key, roles in by_vehicle.get(name, ()):
-            traj = read_trajectory(data_dir / fname, name, entry["scenario"], dt, entry.get("rows"), segment)
-            if entry.get("setting") is not None:
-                traj = dataclasses.replace(traj, setting=str(entry["setting"]))
+            traj = _trace(data_dir, fname, entry, segment, dt)
             for role in roles:
                 got[role][entry["scenario"] + key] = traj
         for role in ("train", "test"):
@@ -221,18 +219,38 @@ def load_experiment(data_dir: Path, experiment: str | None = None, vehicles: set
     return ExperimentData(str(manifest["experiment"]), dt, manifest, out)
 
 
-#: (manifest path, sha1 of its text) -> (the checked manifest, its files by vehicle): a Flower
-#: process hosting many nodes parses and checks a fleet's manifest once instead of once a node
-_INDEX: dict[tuple[str, str], tuple[dict, dict[str, list[tuple]]]] = {}
+def read_segments(data_dir: Path, role: str) -> tuple[list[str], dict[str, dict[str, list[Trace]]]]:
+    """(every vehicle of the manifest, {vehicle: {scenario: [its ``role`` segments in order]}}),
+    reading only the files of that role (a replay reads the test files alone)."""
+    data_dir = Path(data_dir)
+    mpath = data_dir / "manifest.json"
+    manifest, by_vehicle = _indexed_manifest(str(mpath), _read_text(mpath, "manifest"))
+    dt = float(manifest["step_length"])
+    out: dict[str, dict[str, list[Trace]]] = {}
+    for name in sorted(by_vehicle):
+        for fname, entry, segment, _, roles in by_vehicle[name]:
+            if role in roles:
+                out.setdefault(name, {}).setdefault(entry["scenario"], []).append(_trace(data_dir, fname, entry, segment, dt))
+    for per_scenario in out.values():
+        for segs in per_scenario.values():
+            segs.sort(key=lambda t: t.segment)
+    return sorted(manifest["vehicles"]), out
 
 
-def _indexed_manifest(mpath: Path) -> tuple[dict, dict[str, list[tuple]]]:
+def _trace(data_dir: Path, fname: str, entry: dict, segment: int, dt: float) -> Trace:
+    """One manifest file read as a Trace, with its entry's ``setting`` and file time ``start`` (s)."""
+    traj = read_trajectory(data_dir / fname, entry["vehicle"], entry["scenario"], dt, entry.get("rows"), segment)
+    setting = entry.get("setting")
+    return dataclasses.replace(traj, setting=None if setting is None else str(setting),
+                               start=float(entry.get("start", 0.0)))
+
+
+# A Flower process hosting many nodes parses and checks a fleet's manifest once instead of once a
+# node; keyed by the manifest's text, so a rewritten manifest is checked again.
+@functools.lru_cache(maxsize=8)
+def _indexed_manifest(mpath: str, text: str) -> tuple[dict, dict[str, list[tuple]]]:
     """The checked manifest and, per vehicle, its files in name order as (file name, entry, segment,
     key, roles); a DataError names the manifest and the entry."""
-    text = _read_text(mpath, "manifest")
-    stamp = (str(mpath.resolve()), hashlib.sha1(text.encode()).hexdigest())
-    if stamp in _INDEX:
-        return _INDEX[stamp]
     try:
         manifest = _check_manifest(json.loads(text), mpath)
     except json.JSONDecodeError as exc:
@@ -250,9 +268,6 @@ def _indexed_manifest(mpath: Path) -> tuple[dict, dict[str, list[tuple]]]:
         if vehicle not in manifest["vehicles"]:
             raise DataError(f"{where}: vehicle {vehicle!r} not in the manifest's vehicles")
         by_vehicle.setdefault(vehicle, []).append((fname, entry, segment, key, sorted(_roles(entry, where))))
-    if len(_INDEX) >= 8:
-        _INDEX.clear()
-    _INDEX[stamp] = (manifest, by_vehicle)
     return manifest, by_vehicle
 
 

@@ -105,9 +105,14 @@ RING_TEXT = RING.read_text()
     ("seed = 5", 'seed = 5\n[profiles.c]\nkind = "cruise"\nspeed = 1.0\nduration = 2.0', ["network", "profiles"]),
 ])
 def test_bad_network_table_is_one_error_line_and_exit_2(tmp_path, old, new, names):
-    assert old in RING_TEXT, old
-    path = tmp_path / "ring.toml"
-    path.write_text(RING_TEXT.replace(old, new, 1))
+    traffic_refuses(tmp_path / "ring.toml", RING_TEXT, old, new, names)
+
+
+def traffic_refuses(path: Path, text: str, old: str, new: str, names: list[str]) -> None:
+    """``sim traffic`` on ``text`` with ``old`` replaced by ``new`` (written to ``path``): exit 2, one
+    error line naming the file and ``names``."""
+    assert old in text, old
+    path.write_text(text.replace(old, new, 1))
     check_failure(run_inprocess(sim_main, ["traffic", str(path)]), 2, [str(path), *names])
 
 
@@ -174,12 +179,8 @@ def test_mix_all_human():
     ('avs = { av = "acc" }', 'avs = { robot = "acc" }', ["network.avs.robot", "no vType 'robot'"]),
 ])
 def test_bad_mix_table_is_one_error_line_and_exit_2(tmp_path, old, new, names):
-    text = onramp_text()
-    assert old in text, old
-    path = tmp_path / "onramp.toml"
-    path.write_text(text.replace(old, new, 1).replace("duration = 480.0", "duration = 1.0")
-                    .replace("warmup = 180.0", "warmup = 0.0"))
-    check_failure(run_inprocess(sim_main, ["traffic", str(path)]), 2, [str(path), *names])
+    short = onramp_text().replace("duration = 480.0", "duration = 1.0").replace("warmup = 180.0", "warmup = 0.0")
+    traffic_refuses(tmp_path / "onramp.toml", short, old, new, names)
 
 
 def short_merge(tmp_path, duration: float = 120.0) -> Path:

@@ -2,7 +2,7 @@
 
 For each method with saved models (``calibrated`` included), car and test file, every
 segment of the file (``<car>__<stem>.csv`` or ``<car>__<stem>~s<k>.csv``, read with
-:func:`federated.data.read_trajectory`) is driven in SUMO (``sim.sumo.engine.simulate``,
+:func:`federated.data.read_segments`, the test files alone) is driven in SUMO (``sim.sumo.engine.simulate``,
 ``on_collision="record"``, a collided car stops: :class:`~federated.replay.closed_loop.WreckStop`):
 
 - the leader follows the recorded leader speed v_L[k] exactly (the engine's leader);
@@ -29,8 +29,6 @@ String stability per car: see :mod:`federated.replay.recorded_stability`.
 """
 from __future__ import annotations
 
-import dataclasses
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -45,7 +43,7 @@ from sim.datasets.generate import pair_seed
 from sim.datasets.recorder import results_dir
 
 from federated.config import load_setup
-from federated.data import DataError, read_trajectory
+from federated.data import read_segments
 from federated.records import rounded
 from federated.replay.closed_loop import ReplayOutcome, WreckStop, load_models, sumo_version
 from federated.replay.drivers import controller_for, is_physics
@@ -53,48 +51,6 @@ from federated.replay.recorded_stability import recorded_string_stability
 from federated.replay.safety import max_abs_jerk, min_time_to_collision, safety_metrics
 from federated.replay.settings import parse_replay
 
-
-
-def read_test_segments(data_dir: Path) -> tuple[list[str], dict[str, dict[str, list[Trace]]]]:
-    """(every car of the manifest, {car: {stem: [segments in order]}}) of the test files.
-
-    Files come from ``manifest.json`` (``vehicle``, ``scenario`` = stem, ``segment``,
-    ``start``); any problem is a :class:`federated.data.DataError` naming the file.
-    """
-    mpath = Path(data_dir) / "manifest.json"
-    try:
-        manifest = json.loads(mpath.read_text())
-    except FileNotFoundError:
-        raise DataError(f"{mpath}: manifest missing (run `make scenarios` for this experiment)") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DataError(f"{mpath}: cannot read: {exc}") from None
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), dict) \
-            or not isinstance(manifest.get("vehicles"), dict):
-        raise DataError(f"{mpath}: needs objects 'vehicles' and 'files'")
-    dt = manifest.get("step_length")
-    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not dt > 0:
-        raise DataError(f"{mpath}: step_length: must be a number > 0 (s), got {dt!r}")
-    out: dict[str, dict[str, list[Trace]]] = {}
-    for fname, entry in sorted(manifest["files"].items()):
-        where = f"{mpath}: files.{fname}"
-        if not isinstance(entry, dict):
-            raise DataError(f"{where}: must be an object")
-        roles = entry.get("roles", [entry.get("role")])
-        if "test" not in roles:
-            continue
-        car, stem, index = entry.get("vehicle"), entry.get("scenario"), entry.get("segment", 0)
-        if car not in manifest["vehicles"] or not isinstance(stem, str) or not stem:
-            raise DataError(f"{where}: needs a 'vehicle' of the manifest's vehicles and a 'scenario', "
-                            f"got {car!r}, {stem!r}")
-        if isinstance(index, bool) or not isinstance(index, int) or index < 0:
-            raise DataError(f"{where}.segment: must be an integer >= 0, got {index!r}")
-        traj = read_trajectory(Path(data_dir) / fname, car, stem, float(dt), entry.get("rows"))
-        seg = dataclasses.replace(traj, segment=index, setting=entry.get("setting"), start=float(entry.get("start", 0.0)))
-        out.setdefault(car, {}).setdefault(stem, []).append(seg)
-    for per_file in out.values():
-        for segs in per_file.values():
-            segs.sort(key=lambda s: s.segment)
-    return sorted(manifest["vehicles"]), dict(sorted(out.items()))
 
 
 def drive_from(leader: np.ndarray, speed0: float, gap0: float, accel0: float, controller, dt: float,
@@ -194,7 +150,7 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
     settings = parse_replay(exp.extra.get("replay"), exp)
     exp_dir = results_dir() / exp.name
     dt = exp.step_length
-    cars, tests = read_test_segments(exp_dir / "data")
+    cars, tests = read_segments(exp_dir / "data", "test")  # the test files alone
     models = load_models(exp_dir / "models", exp, settings.methods, setup, vehicles=cars)
     if before_runs is not None:
         before_runs()

@@ -9,6 +9,7 @@ the numbers come from: :func:`as_trace` makes one from a one-follower run of the
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -62,9 +63,7 @@ def as_trace(obj, scenario: str | None = None, step_length: float | None = None)
     A mapping without ``time`` needs ``step_length`` (s); rows are then at k·step_length.
     """
     if isinstance(obj, Trace):
-        return obj if scenario is None else Trace(obj.vehicle, scenario, obj.step_length, obj.time,
-                                                  *(getattr(obj, c) for c in COLUMNS), obj.segment, obj.setting,
-                                                  obj.start)
+        return obj if scenario is None else dataclasses.replace(obj, scenario=scenario)
     mapping = isinstance(obj, Mapping)
 
     def get(key, default=None):
