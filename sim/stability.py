@@ -38,10 +38,16 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
-from scipy.signal import BadCoefficients
+
+if TYPE_CHECKING:
+    import control
+
+# python-control and scipy.signal are imported where a system is built: together they cost
+# ~1 s of CPU at import (matplotlib with them), which every process importing the pipeline
+# paid, most of them never building one.
 
 #: A peak gain up to 1 + STABLE_TOLERANCE counts as string-stable (round-off at ω → 0).
 STABLE_TOLERANCE = 1e-9
@@ -91,6 +97,8 @@ def leader_to_follower_ss(
         a_matrix = [[0.0, -1.0], [k_s * scale, -(k_s * tau + k_v) * scale]]
         b_matrix = [[1.0], [k_v * scale]]
         c_matrix = [[0.0, 1.0]]
+    import control
+
     return control.ss(a_matrix, b_matrix, c_matrix, [[0.0]])
 
 
@@ -108,6 +116,8 @@ def leader_to_follower_tf(
     den = [1.0 - k_a, k_v + k_s * tau, k_s]
     if actuator_lag > 0:
         den = [actuator_lag] + den
+    import control
+
     return control.tf([k_v, k_s], den)
 
 
@@ -140,6 +150,8 @@ def peak_gain(tf: control.TransferFunction) -> tuple[float, float]:
 
 def analytic_stability(k_s: float, k_v: float, k_a: float, tau: float, actuator_lag: float = 0.0) -> AnalyticStability:
     """Peak gain and string-stability verdict of one Eq. 1-2 class (gains in SI units)."""
+    from scipy.signal import BadCoefficients
+
     tf = leader_to_follower_tf(k_s, k_v, k_a, tau, actuator_lag)
     with warnings.catch_warnings():
         # tf.poles() goes through scipy's tf2zpk, which also normalizes the numerator and warns
