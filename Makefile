@@ -44,10 +44,10 @@ vtypes: $(STAMP)
 
 # The traffic experiments (docs/networks.md): every (AV class, penetration) of each, traffic.json and traffic.md;
 # the shipped two unless CONFIG was given (make reproduce CONFIG=mine.toml runs only that)
-# and the ring with calibrated OpenACC cars, once exp3_openacc is trained (its metrics.json holds their laws)
+# and the ring and the on-ramp with calibrated OpenACC cars, once exp3_openacc is trained (its metrics.json holds their laws)
 ifeq ($(origin CONFIG),file)
 NETWORKS ?= scenarios/networks/exp5_ring.toml scenarios/networks/exp6_merge.toml
-OPENACC_NETWORKS ?= scenarios/networks/exp5_ring_openacc.toml
+OPENACC_NETWORKS ?= scenarios/networks/exp5_ring_openacc.toml scenarios/networks/exp6_merge_openacc.toml
 endif
 traffic: $(STAMP)
 	$(foreach c,$(NETWORKS),$(PY) -m sim traffic --jobs $(JOBS) $(c) &&) true
