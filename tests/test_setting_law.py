@@ -132,3 +132,24 @@ def test_whole_tracks_roll_out_whole(fitted):
     runs = got.models["A"].rollout(tracks)
     assert [r.speed.size for r in runs] == [t.speed.size for t in tracks]
     assert_close(runs[1].speed, rollout_windows(got.models["A"].class_for("long"), [tracks[1]], DT, np.inf)[0].speed)
+
+
+def test_transfer_cases_are_the_known_settings_a_car_never_trained_on_and_are_drawn():
+    from federated.report.setting_figures import FIGURE, transfer_cases, transfer_figure
+
+    record = {"cars": {
+        "A": {"train_settings": ["short", "unknown"], "law": {"long": {"source": "fleet"}},
+              "test_files": {"long_f": "long", "mixed_f": "unknown", "short_f": "short"}},
+        "B": {"train_settings": ["long", "short"], "law": {"long": {"source": "own"}}, "test_files": {"long_f": "long"}},
+        "C": {"train_settings": ["short"], "law": {}, "test_files": {"medium_f": "medium"}},
+    }}
+    assert transfer_cases(record) == [("A", "long_f", "long", "fleet"), ("C", "medium_f", "medium", "fallback")]
+    track = drive(TRUE["A"], 0, "long", "A", "long_f")
+    runs = {m: rollout_windows(vehicle_class("A", scaled_theta(np.asarray(TRUE["A"]), log), True), [track], DT, np.inf)
+            for m, log in (("calibrated", 0.0), ("calibrated_setting", LONG["A"]))}
+    traces = {m: {"A": {"long_f": r}} for m, r in runs.items()}
+    png = transfer_figure("exp", record, traces, DT)
+    assert png is not None and png.startswith(b"\x89PNG")  # C's case has no rollouts: A's row alone
+    assert FIGURE == "settings/transfer.png"
+    assert transfer_figure("exp", {"cars": {"B": record["cars"]["B"]}}, traces, DT) is None  # no transfer case
+    assert transfer_figure("exp", record, {}, DT) is None  # nothing rolled out

@@ -54,7 +54,7 @@ from federated.model.evaluation.uncertainty import score_recorded
 from federated.pipelines.methods import Pool, TrainOutcome, train_methods
 from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import rounded
-from federated.report import recorded_figures, uncertainty_figures
+from federated.report import recorded_figures, setting_figures, uncertainty_figures
 
 
 @dataclass
@@ -262,5 +262,9 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     outcome.privacy = privacy_record(setup, len(data.vehicles), outcome.build, score,
                                      post_processing=PRIVATE_POST_PROCESSING)
     outcome.figures = recorded_figures.render_all(data, traces)
+    if "setting_law" in outcome.record:
+        transfer = setting_figures.transfer_figure(data.experiment, outcome.record["setting_law"], traces, data.step_length)
+        if transfer is not None:
+            outcome.figures[setting_figures.FIGURE] = transfer
     outcome.figures.update(uncertainty_figures.render_all(data, outcome.record["uncertainty"], bands, True))
     return outcome

@@ -3,7 +3,7 @@
 :func:`section_settings`: the fleet's scale of the desired distance per setting, the choice made
 on the held-out-setting training folds, per car the settings it trained and was tested on and
 where its law for each test file comes from, and the transfer cases (a car scored on a setting
-it never drove) in their own table.
+it never drove) in their own table and figure (:mod:`federated.report.setting_figures`).
 """
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import statistics
 
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
+from federated.report.setting_figures import FIGURE, transfer_cases
 
 METHOD = "calibrated_setting"
 COMPARED = ("calibrated", "personalized_calibrated", "personalized", "calibrated_setting")
@@ -60,7 +61,7 @@ def section_settings(results: ExperimentResults) -> str | None:
         out.append("")
     out += ["Per car (test files scored as speed / gap RMSE in 60 s windows, m/s / m):", "",
             "| car | trained on | own λ | test file: setting (law) |", "| --- | --- | --- | --- |"]
-    transfer = []
+    transfer = [case for case in transfer_cases(rec) if case[0] in cars]
     for c in cars:
         cr = rec["cars"].get(c)
         if cr is None:
@@ -70,8 +71,6 @@ def section_settings(results: ExperimentResults) -> str | None:
         for stem, s in cr["test_files"].items():
             src = cr["law"].get(s, {}).get("source", "fallback") if s != "unknown" else "fallback"
             tests.append(f"{stem}: {s} ({src})")
-            if s != "unknown" and s not in cr["train_settings"]:
-                transfer.append((c, stem, s, src))
         out.append(f"| {c} | {', '.join(cr['train_settings'])} | {own} | {'; '.join(tests)} |")
     out += ["", "Transfer cases (a car scored on a setting it never drove; speed / gap RMSE, 60 s windows):", ""]
     present = [m for m in COMPARED if m in metrics["recorded"]]
@@ -81,6 +80,8 @@ def section_settings(results: ExperimentResults) -> str | None:
         for c, stem, s, src in transfer:
             out.append(f"| {c} | {stem} | {s} ({src}) | "
                        + " | ".join(_file_score(metrics, m, c, stem) for m in present) + " |")
+        if results.figure(FIGURE) is not None:
+            out += ["", f"![transfer cases](figures/{FIGURE})"]
     else:
         out.append("None: every car is tested only on settings it drove in training.")
     sc = {c: car_score(metrics, METHOD, c, "windows") for c in cars}
