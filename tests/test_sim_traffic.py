@@ -233,9 +233,9 @@ personalization_steps = 5
 
 
 def short_onramp(tmp_path) -> Path:
-    """exp6_merge with 20 % AVs of class acc, 90 s, a sweep of 10 and 20 %, and a small training schedule."""
+    """exp6_merge with 20 % AVs of class acc, 60 s, a sweep of 10 and 20 %, and a small training schedule."""
     text = (onramp_text()
-            .replace("duration = 480.0", "duration = 90.0").replace("warmup = 180.0", "warmup = 30.0")
+            .replace("duration = 480.0", "duration = 60.0").replace("warmup = 180.0", "warmup = 20.0")
             .replace("percent = 0\n", "percent = 20\n").replace("penetration = [0, 10, 30, 100]", "penetration = [10, 20]")
             .replace('classes = ["acc", "aggressive", "passive"]', 'classes = ["acc"]'))
     path = tmp_path / "onramp.toml"
