@@ -17,6 +17,7 @@ import hashlib
 import io
 import os
 import resource
+import signal as signals
 import subprocess
 import sys
 import time
@@ -110,9 +111,25 @@ def run_cli(args: Iterable[str], *, env: Mapping[str, str] | None = None, cwd: P
         return _run(cmd, cwd, full_env, _preexec(file_size, read_only), signal, signal_after, signal_delay, timeout)
 
 
+@contextlib.contextmanager
+def _sigint_as_in_a_terminal():
+    """Children started inside the block get SIGINT's default action, as a terminal gives it. A shell's
+    background job (``make test &`` in a script) runs with SIGINT ignored, which every child would
+    inherit and Python then keep (no KeyboardInterrupt); a handler set here resets to the default on exec."""
+    if signals.getsignal(signals.SIGINT) is not signals.SIG_IGN:
+        yield
+        return
+    signals.signal(signals.SIGINT, signals.default_int_handler)
+    try:
+        yield
+    finally:
+        signals.signal(signals.SIGINT, signals.SIG_IGN)
+
+
 def _run(cmd, cwd, env, preexec, signal, signal_after, signal_delay, timeout) -> Outcome:
-    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            preexec_fn=preexec)
+    with _sigint_as_in_a_terminal():
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                preexec_fn=preexec)
     if signal is None:
         out, err = proc.communicate(timeout=timeout)
         return Outcome(proc.returncode, out.decode(errors="replace"), err.decode(errors="replace"))
