@@ -262,9 +262,6 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     outcome.privacy = privacy_record(setup, len(data.vehicles), outcome.build, score,
                                      post_processing=PRIVATE_POST_PROCESSING)
     outcome.figures = recorded_figures.render_all(data, traces)
-    if "setting_law" in outcome.record:
-        transfer = setting_figures.transfer_figure(data.experiment, outcome.record["setting_law"], traces, data.step_length)
-        if transfer is not None:
-            outcome.figures[setting_figures.FIGURE] = transfer
+    outcome.figures.update(setting_figures.render_all(data.experiment, outcome.record, traces, data.step_length))
     outcome.figures.update(uncertainty_figures.render_all(data, outcome.record["uncertainty"], bands, True))
     return outcome

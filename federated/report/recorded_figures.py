@@ -11,24 +11,36 @@ import numpy as np
 
 from federated.report.figures import STYLE, png_bytes, plt
 
-EXTRA_STYLE = {"calibrated": ("black", "--")}
+#: the rollout figures' lines beside STYLE's: the calibrated law dashed, the law per setting its own colour
+EXTRA_STYLE = {"calibrated": ("tab:orange", "--"), "calibrated_setting": ("tab:pink", "-")}
+
+
+def rollout_style(method: str) -> tuple[str, str]:
+    """(colour, line style) of a method's rollout (grey for a method without one)."""
+    return {**STYLE, **EXTRA_STYLE}.get(method, ("tab:gray", "-"))
+
+
+def draw_rollouts(ax_v, ax_g, car: str, dt: float, runs: dict, labels: dict[str, str] | None = None) -> None:
+    """Speed (``ax_v``, m/s) and gap (``ax_g``, m) of one recorded segment, the recorded follower in black,
+    and each method's rollout of it. ``runs``: method → rollout (``track``, ``speed``, ``gap``), all of one
+    track; ``labels``: legend text by method (default its name)."""
+    track = next(iter(runs.values())).track
+    t = np.arange(track.rows) * dt
+    ax_v.plot(t, track.leader_speed, color="grey", lw=0.8, label="leader (recorded)")
+    ax_v.plot(t, track.speed, color="black", lw=1.8, label=f"{car} (recorded)")
+    ax_g.plot(t, track.gap, color="black", lw=1.8, label="recorded")
+    for method, run in runs.items():
+        color, ls = rollout_style(method)
+        ax_v.plot(t, run.speed, color=color, ls=ls, lw=1.1, label=(labels or {}).get(method, method))
+        ax_g.plot(t, run.gap, color=color, ls=ls, lw=1.1)
+    ax_v.set_ylabel("speed (m/s)")
+    ax_g.set_ylabel("gap (m)")
 
 
 def rollout_figure(car: str, stem: str, dt: float, traces: dict[str, list]) -> bytes:
     """``traces``: method → the whole-segment rollouts (objects with ``track``, ``speed``, ``gap``)."""
     fig, (ax_v, ax_g) = plt.subplots(2, 1, figsize=(9, 5.6), sharex=True)
-    first = next(iter(traces.values()))[0].track
-    t = np.arange(first.rows) * dt
-    ax_v.plot(t, first.leader_speed, color="grey", lw=0.8, label="leader (recorded)")
-    ax_v.plot(t, first.speed, color="black", lw=1.8, label=f"{car} (recorded)")
-    ax_g.plot(t, first.gap, color="black", lw=1.8, label="recorded")
-    for method, runs in traces.items():
-        color, ls = {**STYLE, **EXTRA_STYLE}.get(method, ("tab:gray", "-"))
-        color = "tab:orange" if method == "calibrated" else color
-        ax_v.plot(t, runs[0].speed, color=color, ls=ls, lw=1.1, label=method)
-        ax_g.plot(t, runs[0].gap, color=color, ls=ls, lw=1.1)
-    ax_v.set_ylabel("speed (m/s)")
-    ax_g.set_ylabel("gap (m)")
+    draw_rollouts(ax_v, ax_g, car, dt, {m: runs[0] for m, runs in traces.items()})
     ax_g.set_xlabel("time (s) from the segment start")
     ax_v.legend(fontsize=7, ncol=3, loc="lower left")
     fig.suptitle(f"{car} on {stem}: open-loop rollouts along the recorded leader")
