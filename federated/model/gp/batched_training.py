@@ -7,7 +7,7 @@ model, for V models side by side, and gives each the same result but for roundin
   schedule drawn first (:func:`~federated.model.gp.training.minibatch_schedule`, equal to the
   step-by-step draws);
 - the parameters are stacked, one (V, ·) tensor per name; a step builds the (V, b, b)
-  kernels, factors them with one batched Cholesky and takes the scaled NLL of every vehicle
+  kernels in one batched product, factors each in place and takes the scaled NLL of every vehicle
   (:func:`federated.model.gp.gaussian_process.scaled_nll`) with its gradient in closed form (below);
 - the optimiser (Adam or SGD, created fresh at every call) steps the stacked tensors: both
   are elementwise, so one step of the stack is each vehicle's own step;
@@ -33,13 +33,13 @@ Closed form against autograd through the same batched ops, b = 128, d = 4, per v
 and step on this machine (2 shared cores, one thread; one 128 × 128 Cholesky 0.17 ms):
 V = 1: autograd 2.46 ms, closed form 0.99 ms; V = 10: 1.92 / 0.70 ms; V = 100: 3.19 /
 1.86 ms, both written naively (a fresh (V, b, b) tensor per op). The closed form is kept:
-its work is one Cholesky, one ``cholesky_inverse`` and a few passes over b × b, where
-autograd's Cholesky backward alone costs two b × b triangular solves. Of those, the
-batched Cholesky measured 0.92 × and ``cholesky_inverse`` 1.08 × one single Cholesky (min
-of 7, V = 64), so ~2 × is the floor of this gradient; written in place (:class:`Workspace`)
-a vehicle-step measured 0.71 ms = 3.5 × one Cholesky at V = 100, 4.6 × at V = 10 (load ~4
-on the 2 cores; 3.7 × and 4.0 × under load 8-11), against 3.36 ms = 19 × one vehicle at a
-time through autograd (``benchmarks/bench_training.py``).
+its work is one Cholesky, one inverse from it and a few passes over b × b, where
+autograd's Cholesky backward alone costs two b × b triangular solves, so ~2 × one
+Cholesky is the floor of this gradient. Written in place with torch's batched
+``cholesky_ex`` and ``cholesky_inverse`` a vehicle-step measured 3.5-3.8 × one Cholesky at
+V = 100; with LAPACK in place (:class:`Workspace`) 2.4 × at V = 100 and 2.5 × at V = 10
+in the same run (4.4 × against 5.4 × at V = 1), against 19 × one vehicle at a time
+through autograd (``benchmarks/bench_training.py``).
 """
 from __future__ import annotations
 
@@ -49,6 +49,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+from scipy.linalg import blas, lapack
 
 from federated.model.gp.gaussian_process import DTYPE, JITTER, GPSpec, conditioning_indices
 from federated.model.gp.training import SGDSettings, evaluation_loss, minibatch_schedule, sgd_steps, single_threaded
@@ -69,15 +70,26 @@ class Workspace:
 
     A fresh (V, b, b) tensor per operation costs more than the arithmetic (page faults on
     every new allocation: 1.86 ms a vehicle-step at V = 100 against 0.70 ms at V = 10,
-    measured), so the kernel is built in one reused buffer and every pass over b × b works in
-    place. The factor and the inverse come fresh from torch's LAPACK wrappers (given an
-    ``out=`` buffer they copy once more); vehicles are taken ``CHUNK`` at a time, so those
-    are at most CHUNK · b² floats, which the allocator hands back step after step.
+    measured), so the kernel C is built in one reused buffer and K = C + σ²I in a second,
+    where LAPACK factors and inverts it in place (``scipy.linalg.lapack``: dpotrf, dpotrs,
+    dpotri, then one dsymm for M·[a, 1]). Written by hand, not through torch's wrappers:
+    ``cholesky_ex`` and ``cholesky_inverse`` return fresh tensors and zero the other
+    triangle (a ``tril`` and a copy each: a quarter of the step), while the in-place calls
+    of one vehicle cost 0.20 ms against 0.27-0.41 ms (b = 128, one thread). The calls run
+    one vehicle at a time (~5 µs of Python each, against ~0.1 ms of work) with one BLAS
+    thread (:func:`~federated.model.gp.training.single_threaded`). Vehicles are taken
+    ``CHUNK`` at a time, so the buffers are at most 2 · CHUNK · b² floats.
+
+    Layout: K[v] is C-ordered and symmetric, so its transpose is the same matrix in the
+    Fortran order LAPACK reads; its "lower" triangle there is K[v]'s upper one. After the
+    factor and the inverse, K[v]'s upper triangle (diagonal included) holds K⁻¹ and its
+    strict lower one is untouched.
     """
 
     def __init__(self, vehicles: int, b: int, d: int, chunk: int = CHUNK):
         self.b, self.d, self.chunk = b, d, min(chunk, vehicles)
         self.C = torch.empty(self.chunk, b, b, dtype=DTYPE)
+        self.K = torch.empty(self.chunk, b, b, dtype=DTYPE)
 
     def loss_and_grad(self, params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor, grad: bool = True):
         """Scaled NLL (V,) of every vehicle's batch ``z`` (V, b, d), ``t`` (V, b) and, if ``grad``,
@@ -97,7 +109,7 @@ class Workspace:
 
     def _chunk(self, p: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor, grad: bool, first: int):
         V, b, d = z.shape
-        C = self.C[:V]
+        C, K = self.C[:V], self.K[:V]
         log_so, log_se = p["log_sigma_o"], p["log_sigma_eps"]  # (V, 1)
         a = z / torch.exp(p["log_lengthscale"])[:, None, :]  # (V, b, d) scaled inputs
         # C_ij = σ_o² exp(−½‖a_i − a_j‖²) = exp(a_i·a_j + u_i + u_j), u = log σ_o − ½‖a‖²: one bmm
@@ -107,33 +119,43 @@ class Workspace:
         right = torch.cat([a, ones, u[:, :, None]], 2).transpose(1, 2).contiguous()
         torch.bmm(left, right, out=C)
         C.exp_()
-        diag = C.diagonal(dim1=1, dim2=2)
-        c_diag = diag.clone()
         noise = torch.exp(2.0 * log_se)  # (V, 1) σ_ε²
-        diag.add_(noise + JITTER)  # C holds K for the factorisation, then C again
-        L, info = torch.linalg.cholesky_ex(C)  # (an out= buffer costs one more copy than a fresh tensor)
-        diag.copy_(c_diag)
-        if bool(info.any()):
-            v = int(torch.nonzero(info)[0, 0])
-            error = torch.linalg.LinAlgError(
-                f"the kernel matrix is not positive-definite (leading minor of order {int(info[v])})")
-            error.bad_vehicle = first + v
-            raise error
+        K.copy_(C)
+        K.diagonal(dim1=1, dim2=2).add_(noise + JITTER)
         w = p.get("mean_weights")
         r = t if w is None else t - w[:, :1] - torch.bmm(z, w[:, 1:, None])[:, :, 0]
-        # α = K⁻¹r by two triangular solves: what cholesky_solve does, at a fifth of its time here
-        # (52 µs a vehicle against 10 µs, b = 128: its batched wrapper copies)
-        alpha = torch.linalg.solve_triangular(L.mT, torch.linalg.solve_triangular(L, r[:, :, None], upper=False),
-                                              upper=True)  # (V, b, 1)
-        quad = (r[:, :, None] * alpha).sum((1, 2))
-        logdet_half = torch.log(L.diagonal(dim1=1, dim2=2)).sum(1)
+        k_np, r_np = K.numpy(), np.ascontiguousarray(r.numpy())
+        alpha_np, info = np.empty((V, b)), np.zeros(V, dtype=np.int64)
+        for v in range(V):  # K = L Lᵀ in place, α = K⁻¹r
+            factor, info[v] = lapack.dpotrf(k_np[v].T, lower=1, overwrite_a=1, clean=0)
+            alpha_np[v] = lapack.dpotrs(factor, r_np[v], lower=1)[0]
+        factor_diag = K.diagonal(dim1=1, dim2=2)
+        # OpenBLAS factors a NaN kernel without complaint: a NaN reaches the factor's diagonal
+        # at or after its row, so a non-finite diagonal fails as a failed minor does
+        broken = np.flatnonzero((info != 0) | ~torch.isfinite(factor_diag).all(1).numpy())
+        if broken.size:
+            v = int(broken[0])
+            order = int(info[v]) if info[v] != 0 else int(torch.nonzero(~torch.isfinite(factor_diag[v]))[0, 0]) + 1
+            error = torch.linalg.LinAlgError(
+                f"the kernel matrix is not positive-definite (leading minor of order {order})")
+            error.bad_vehicle = first + v
+            raise error
+        alpha = torch.from_numpy(alpha_np)  # (V, b)
+        quad = (r * alpha).sum(1)
+        logdet_half = torch.log(factor_diag).sum(1)
         loss = (0.5 * quad + logdet_half + 0.5 * b * LOG_2PI) / b
         if not grad:
             return loss, {}
-        W = torch.cholesky_inverse(L)  # K⁻¹: ~1.1 × the Cholesky here (two triangular solves of I: 2.6 ×)
-        W.addcmul_(alpha, alpha.transpose(1, 2), value=-1.0)  # W = K⁻¹ − ααᵀ, one broadcast pass in place
-        trace_w = W.diagonal(dim1=1, dim2=2).sum(1)
-        ma = torch.bmm(W.mul_(C), torch.cat([a, ones], 2))  # [M a, M 1], M = W ∘ C
+        for v in range(V):  # K⁻¹ in place of the factor
+            lapack.dpotri(k_np[v].T, lower=1, overwrite_c=1)
+        K.addcmul_(alpha[:, :, None], alpha[:, None, :], value=-1.0)  # W = K⁻¹ − ααᵀ (upper triangle)
+        trace_w = K.diagonal(dim1=1, dim2=2).sum(1)
+        K.mul_(C)  # M = W ∘ C (upper triangle)
+        rhs = torch.cat([a, ones], 2).transpose(1, 2).contiguous().numpy()  # (V, d + 1, b): [a, 1]ᵀ
+        ma_np = np.empty((V, d + 1, b))
+        for v in range(V):  # [M a, M 1] from M's one triangle
+            ma_np[v] = blas.dsymm(1.0, k_np[v].T, rhs[v].T, side=0, lower=1).T
+        ma = torch.from_numpy(ma_np).transpose(1, 2)  # (V, b, d + 1)
         rows = ma[:, :, d]  # Σ_j M_ij
         g = {
             "log_sigma_o": rows.sum(1)[:, None] / b,
@@ -141,8 +163,7 @@ class Workspace:
             "log_sigma_eps": noise * trace_w[:, None] / b,
         }
         if w is not None:
-            al = alpha[:, :, 0]
-            g["mean_weights"] = -torch.cat([al.sum(1, keepdim=True), torch.bmm(al[:, None, :], z)[:, 0, :]], 1) / b
+            g["mean_weights"] = -torch.cat([alpha.sum(1, keepdim=True), torch.bmm(alpha[:, None, :], z)[:, 0, :]], 1) / b
         return loss, g
 
 

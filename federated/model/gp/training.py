@@ -23,7 +23,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg  # noqa: F401  (its OpenBLAS loaded before the thread limit below looks for BLAS libraries)
 import torch
+from threadpoolctl import ThreadpoolController
 
 from federated.model.gp.gaussian_process import DTYPE, conditioning_indices
 
@@ -37,19 +39,28 @@ class SGDSettings:
     optimizer: str = "adam"  # "adam" | "sgd"
 
 
+_BLAS: ThreadpoolController | None = None  # numpy's and scipy's OpenBLAS, found once (a lookup costs ~1.6 ms)
+
+
 @contextmanager
 def single_threaded() -> Iterator[None]:
-    """Run torch single-threaded inside the block, then restore the previous setting.
+    """Run torch and the BLAS of numpy and scipy single-threaded inside the block, then restore them.
 
     Minibatch GP steps work on b ≤ 256 matrices, where intra-op threads only add
     synchronisation: measured here on the shared 2-core machine, 150 steps at b = 64 took
-    12-17 ms a step with 1 thread and 64-75 ms with 2.
+    12-17 ms a step with 1 thread and 64-75 ms with 2; the per-vehicle LAPACK calls of
+    :mod:`~federated.model.gp.batched_training` took 0.20 ms with one OpenBLAS thread and
+    0.75-2.5 ms with two on busy cores.
     """
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = ThreadpoolController()
     previous = torch.get_num_threads()
     if previous != 1:
         torch.set_num_threads(1)
     try:
-        yield
+        with _BLAS.limit(limits=1, user_api="blas"):
+            yield
     finally:
         if previous != 1:
             torch.set_num_threads(previous)
