@@ -30,7 +30,7 @@ from federated.federation.inprocess import run_round
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
-ROUNDS = 3
+ROUNDS = 2  # round 0 with both nodes, round 1 after the kill: the survivor alone, the dead node waited for
 ROUND_TIMEOUT = 25.0  # s a round waits for replies: the dead node's wait
 
 
