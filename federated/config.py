@@ -32,7 +32,7 @@ METHOD_FAMILIES = {
     "personalized_mean": ("personalized", "linear"),
 }
 #: The order methods appear in tables, figures and replay.json (``calibrated``: recorded experiments).
-METHOD_ORDER = ("calibrated", "federated_calibrated", "personalized_calibrated", "calibrated_setting", "local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
+METHOD_ORDER = ("calibrated", "federated_calibrated", "personalized_calibrated", "calibrated_setting", "personalized_setting", "local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
                 "personalized_mean")
 RUNNERS = ("inprocess", "flower")
 

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from federated.model.driver_model import load_model
+from federated.model.kinds.setting_gp import SettingGPModel
 from federated.model.kinds.setting_law import SettingLawModel
 
 REPO = Path(__file__).resolve().parents[1]
@@ -24,7 +25,7 @@ test = ["{data}/mixed_dynamic_part7_excerpt.csv.gz"]
 [model]
 preset = "dynamic"
 inputs = ["gap", "dv", "speed", "leader_accel", "accel"]
-methods = ["local"]
+methods = ["local", "federated", "personalized"]
 cond_cap = 32
 prior = "calibrated"
 residual_scale = "per_car"
@@ -61,6 +62,11 @@ def test_setting_law_in_metrics_and_report(tmp_path):
     assert metrics["recorded"]["calibrated_setting"][car] == metrics["recorded"]["calibrated"][car]
     model = load_model(out / "models" / "calibrated_setting" / f"{car}.pt")
     assert isinstance(model, SettingLawModel) and model.sources["long"] == "fallback"
+    # personalized_setting: scored by rollouts only, its file the GP and the laws per setting
+    assert set(metrics["rmse"]["personalized_setting"]) == set(metrics["rmse"]["personalized"])
+    assert "personalized_setting" not in metrics["uncertainty"] and "personalized_setting" in metrics["recorded"]
+    gp = load_model(out / "models" / "personalized_setting" / f"{car}.pt")
+    assert isinstance(gp, SettingGPModel) and gp.laws.sources == model.sources
     report = (out / "report.md").read_text()
     assert "## The law per headway setting (`calibrated_setting`)" in report
     assert "Transfer cases" in report

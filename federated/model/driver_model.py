@@ -51,6 +51,7 @@ from federated.model.gp.gaussian_process import initial_params
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.params import params_problem
 from federated.model.kinds.physics_model import PhysicsDriverModel
+from federated.model.kinds.setting_gp import SettingGPModel
 from federated.model.kinds.setting_law import SettingLawModel
 
 FORMAT = "drivefed-model/2"  # /2 adds "about"; /1 files (before it) are refused: rerun `make train`
@@ -79,9 +80,10 @@ class DriverModel(Protocol):
 
 
 #: Every model kind a file may hold: the GP, the calibrated Eq. 1-2 law (``linear_acc``), the
-#: GP on the residual of that law (``gp_physics``), the law per headway setting (``linear_acc_setting``).
+#: GP on the residual of that law (``gp_physics``), the law per headway setting (``linear_acc_setting``)
+#: and the GP on the residual of it (``gp_physics_setting``).
 MODEL_KINDS = {"gp": GPDriverModel, "gp_physics": GPDriverModel, PhysicsDriverModel.kind: PhysicsDriverModel,
-               SettingLawModel.kind: SettingLawModel}
+               SettingLawModel.kind: SettingLawModel, SettingGPModel.kind: SettingGPModel}
 
 
 def save_model(model, path: Path, about: dict | None = None) -> None:

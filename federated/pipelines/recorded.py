@@ -20,6 +20,9 @@
 4b. With ``[model] setting_law``: ``calibrated_setting``, each car's law with its desired distance
    scaled per ACC headway setting, the fleet's FedAvg scale for a setting the car never drove
    (:mod:`federated.model.kinds.setting_law`), kind ``linear_acc_setting``; scored by rollouts only.
+   Beside it ``personalized_setting``: each car's ``personalized`` GP (record and c_r as trained)
+   conditioned on the residuals of its law per setting and rolled out with the law of each
+   segment's setting (:mod:`federated.model.kinds.setting_gp`), kind ``gp_physics_setting``.
 5. Scores (:mod:`federated.model.evaluation.recorded_scoring`): metrics.json ``rmse`` = the 60 s window
    speed RMSE (the headline), ``recorded`` = every score, ``calibrated`` = each car's law,
    ``uncertainty`` = the predictive scores per test file (:func:`federated.model.evaluation.uncertainty.score_recorded`),
@@ -48,7 +51,7 @@ from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.kinds.physics_mean import LawMean
 from federated.model.kinds.physics_model import PhysicsDriverModel
 from federated.model.evaluation.recorded_scoring import score_files, window_scores
-from federated.model.kinds import fleet_law, setting_law
+from federated.model.kinds import fleet_law, setting_gp, setting_law
 from federated.model.selection import recalibration, residual_scale
 from federated.model.evaluation.uncertainty import score_recorded
 from federated.pipelines.methods import Pool, TrainOutcome, train_methods
@@ -216,9 +219,19 @@ def train_setting_law(setup: TrainSetup, data: ExperimentData, laws: dict, outco
 
 
 def scored_one_step(models: dict) -> dict:
-    """The models whose one-step predictive is their own (``calibrated_setting`` predicts one step by its
-    fallback law only, so it is scored by rollouts alone: no ``uncertainty`` or ``recalibration`` entry)."""
-    return {m: per_car for m, per_car in models.items() if m != setting_law.METHOD}
+    """The models whose one-step predictive is their own (``calibrated_setting`` and ``personalized_setting``
+    predict one step by their fallback law only, so they are scored by rollouts alone: no ``uncertainty``
+    or ``recalibration`` entry)."""
+    return {m: per_car for m, per_car in models.items() if m not in (setting_law.METHOD, setting_gp.METHOD)}
+
+
+def add_setting_gp(models: dict, data: ExperimentData) -> None:
+    """``personalized_setting`` (:mod:`federated.model.kinds.setting_gp`) beside ``calibrated_setting``, when
+    both it and ``personalized`` on the calibrated prior were trained (c_r already chosen)."""
+    gps, laws = models.get(setting_gp.BASE), models.get(setting_law.METHOD)
+    if not gps or not laws or not all(m.kind == "gp_physics" for m in gps.values()):
+        return
+    models[setting_gp.METHOD] = setting_gp.setting_gps(gps, laws, data.vehicles)
 
 
 def add_recalibrated(models: dict, data: ExperimentData, uncertainty: dict) -> dict:
@@ -248,6 +261,7 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
         for m in per_car.values():
             if m.kind == "gp_physics":
                 m.residual_variance = setup.prior.residual_variance
+    add_setting_gp(outcome.models, data)
     outcome.rmse, recorded, traces = evaluate_recorded(outcome.models, data)
     outcome.prior_settings = rounded({**setup.prior.record(), "window": WINDOW,
                                       "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})

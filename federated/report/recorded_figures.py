@@ -12,7 +12,8 @@ import numpy as np
 from federated.report.figures import STYLE, png_bytes, plt
 
 #: the rollout figures' lines beside STYLE's: the calibrated law dashed, the law per setting its own colour
-EXTRA_STYLE = {"calibrated": ("tab:orange", "--"), "calibrated_setting": ("tab:pink", "-")}
+EXTRA_STYLE = {"calibrated": ("tab:orange", "--"), "calibrated_setting": ("tab:pink", "-"),
+               "personalized_setting": ("tab:olive", "-")}
 
 
 def rollout_style(method: str) -> tuple[str, str]:

@@ -6,7 +6,8 @@ setting). One row a case, the first segment of the file, drawn as the rollout fi
 (:func:`federated.report.recorded_figures.draw_rollouts`): the recorded speed (m/s) and gap (m)
 in black beside the whole-segment open-loop rollouts, from the recorded initial state, of the
 car's calibrated law (it knows no setting), of the law per setting (the fleet's scale of the
-desired distance), and of the GP on the calibrated law. In a subfolder, so the report's generic
+desired distance), of the fleet law personalized to the car, and of the personalized GP on the
+law per setting (``personalized_setting``). In a subfolder, so the report's generic
 figure list does not repeat it (the setting section links it).
 """
 from __future__ import annotations
@@ -15,7 +16,7 @@ from federated.report.figures import png_bytes, plt
 from federated.report.recorded_figures import draw_rollouts
 
 FIGURE = "settings/transfer.png"
-METHODS = ("calibrated", "personalized_calibrated", "calibrated_setting")
+METHODS = ("calibrated", "personalized_calibrated", "calibrated_setting", "personalized_setting")
 
 
 def transfer_cases(record: dict) -> list[tuple[str, str, str, str]]:

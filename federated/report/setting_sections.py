@@ -15,7 +15,8 @@ from federated.report.results import ExperimentResults
 from federated.report.setting_figures import FIGURE, transfer_cases
 
 METHOD = "calibrated_setting"
-COMPARED = ("calibrated", "personalized_calibrated", "personalized", "calibrated_setting")
+COMPARED = ("calibrated", "personalized_calibrated", "personalized", "calibrated_setting", "personalized_setting")
+SUMMARISED = ("calibrated_setting", "personalized_setting")  # the methods that know the setting
 
 
 def _file_score(metrics: dict, method: str, car: str, stem: str) -> str:
@@ -84,11 +85,14 @@ def section_settings(results: ExperimentResults) -> str | None:
             out += ["", f"![transfer cases](figures/{FIGURE})"]
     else:
         out.append("None: every car is tested only on settings it drove in training.")
-    sc = {c: car_score(metrics, METHOD, c, "windows") for c in cars}
     cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
-    out += ["", f"`{METHOD}` over all test files: median car {statistics.median(s[0] for s in sc.values()):.3f} m/s / "
-            f"{statistics.median(s[1] for s in sc.values()):.2f} m (`calibrated` "
-            f"{statistics.median(s[0] for s in cal.values()):.3f} / {statistics.median(s[1] for s in cal.values()):.2f}); "
-            f"≤ `calibrated` (speed) for {sum(sc[c][0] <= cal[c][0] for c in cars)} of {len(cars)} cars; "
-            f"crashed windows {sum(s[2] for s in sc.values())}."]
+    out.append("")
+    for method in (m for m in SUMMARISED if m in metrics["recorded"]):
+        sc = {c: car_score(metrics, method, c, "windows") for c in cars}
+        out.append(f"- `{method}` over all test files: median car {statistics.median(s[0] for s in sc.values()):.3f} m/s / "
+                   f"{statistics.median(s[1] for s in sc.values()):.2f} m (`calibrated` "
+                   f"{statistics.median(s[0] for s in cal.values()):.3f} / "
+                   f"{statistics.median(s[1] for s in cal.values()):.2f}); "
+                   f"≤ `calibrated` (speed) for {sum(sc[c][0] <= cal[c][0] for c in cars)} of {len(cars)} cars; "
+                   f"crashed windows {sum(s[2] for s in sc.values())}.")
     return "\n".join(out)

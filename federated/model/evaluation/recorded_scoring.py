@@ -69,10 +69,7 @@ def batched_rollout(accel_fn, tracks: Sequence[Trace], dt: float) -> list[Rollou
 
 def rollouts(model, segments: Sequence, dt: float, window: float = np.inf) -> list[Rollout]:
     """The model's rollouts on ``segments`` (whole for inf, else ``window``-s windows from the recorded state)."""
-    pieces = windows(segments, window, dt)
-    if hasattr(model, "rollout") and hasattr(model, "vehicle_class"):  # the calibrated class: exact map
-        return [Rollout(r.track, r.speed, r.gap) for r in model.rollout(pieces)]
-    return batched_rollout(model.accel_command, pieces, dt)
+    return model_rollouts(model, windows(segments, window, dt), dt)
 
 
 def pooled_scores(runs: Sequence[Rollout]) -> dict:
@@ -101,9 +98,19 @@ def score_file(model, segments: Sequence, dt: float, window: float = WINDOW) -> 
 
 def model_rollouts(model, tracks: Sequence, dt: float) -> list[Rollout]:
     """Every track rolled out by ``model`` from its recorded state, in one batch: a calibrated
-    class (``rollout`` + ``vehicle_class``) by its exact map, any other model by :func:`batched_rollout`."""
+    class (``rollout`` + ``vehicle_class``) by its exact map; a model per headway setting without
+    its own rollout (``for_setting``: the setting-aware GP) each track by its setting's model, one
+    batch a setting; any other model by :func:`batched_rollout`."""
     if hasattr(model, "rollout") and hasattr(model, "vehicle_class"):
         return [Rollout(r.track, r.speed, r.gap) for r in model.rollout(tracks)]
+    if hasattr(model, "for_setting"):
+        tracks = [as_trace(t, step_length=dt) for t in tracks]
+        out: list = [None] * len(tracks)
+        for setting in dict.fromkeys(t.setting for t in tracks):
+            idx = [i for i, t in enumerate(tracks) if t.setting == setting]
+            for i, r in zip(idx, model_rollouts(model.for_setting(setting), [tracks[i] for i in idx], dt)):
+                out[i] = r
+        return out
     return batched_rollout(model.accel_command, tracks, dt)
 
 

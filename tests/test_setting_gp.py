@@ -1,0 +1,99 @@
+"""federated.model.kinds.setting_gp: a car's residual GP with its law per headway setting as the prior mean.
+
+The synthetic fleet of tests/test_setting_law.py (car C never drove the long setting in training):
+the conditioning residuals are those of each training segment's own setting law, a segment is
+rolled out with its setting's law, and the model file round-trips.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.recorded.calibration import windows
+from tests.numerics import assert_close
+from tests.test_setting_law import DT, fleet, laws_of
+
+from federated.federation.builders import vehicle_arrays
+from federated.model.driver_model import load_model, save_model
+from federated.model.evaluation.recorded_scoring import model_rollouts
+from federated.model.features import make_feature_spec, training_pairs
+from federated.model.gp.gaussian_process import GPSpec, conditioning_indices
+from federated.model.kinds import setting_law
+from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.kinds.physics_mean import LawMean
+from federated.model.kinds.physics_model import PhysicsDriverModel
+from federated.model.kinds.setting_gp import SettingGPModel, setting_gp
+
+FS = make_feature_spec("dynamic", ("gap", "dv", "speed", "leader_accel", "accel"))
+CAP = 64
+
+
+@pytest.fixture(scope="module")
+def built():
+    vehicles = fleet()
+    laws = laws_of(vehicles)
+    per_setting = setting_law.setting_laws(vehicles, laws, DT).models
+    out = {}
+    for car, vd in vehicles.items():
+        gp = GPDriverModel(GPSpec(FS.dim, "zero", CAP), FS, law_prior=LawMean(FS, laws[car].vehicle_class, DT),
+                           residual_scale=0.6)
+        gp.condition(*vehicle_arrays(FS, vd))
+        out[car] = (gp, setting_gp(gp, per_setting[car], [vd.train[k] for k in sorted(vd.train)]))
+    return vehicles, per_setting, out
+
+
+def test_conditioning_residuals_are_each_segments_own_setting_law(built):
+    """r = t − the law of the row's setting, with the gap seen as gap/λ_s (the reference frame)."""
+    vehicles, per_setting, out = built
+    gap = FS.inputs.index("gap")
+    for car in ("A", "C"):
+        gp, sg = out[car]
+        laws = per_setting[car]
+        zs, rs = [], []
+        for k in sorted(vehicles[car].train):
+            traj = vehicles[car].train[k]
+            x, y = training_pairs(FS, traj, DT)
+            law_accel = PhysicsDriverModel(laws.class_for(traj.setting), DT, features=FS).predict_dist(x)[0]
+            scaled = x.copy()
+            scaled[:, gap] /= math.exp(laws.log_scales[traj.setting])
+            zs.append(FS.standardize_x(scaled))
+            rs.append(FS.standardize_y(y) - FS.standardize_y(law_accel))
+        z, r = np.concatenate(zs), np.concatenate(rs)
+        idx = conditioning_indices(len(r), CAP)
+        assert_close(sg.cond_z, z[idx], rtol=1e-12, atol=1e-12)  # the rows personalized conditions on
+        assert_close(sg.cond_t, r[idx], rtol=1e-9, atol=1e-9)
+        assert not np.allclose(sg.cond_t, gp.cond_t)  # the calibrated law's residuals differ
+        assert sg.gp.residual_scale == gp.residual_scale and sg.get_shared().keys() == gp.get_shared().keys()
+
+
+def test_each_segment_rolls_out_with_its_settings_law(built):
+    vehicles, per_setting, out = built
+    _, sg = out["C"]  # never drove long: its long law is the fleet's scale
+    assert per_setting["C"].sources["long"] == "fleet"
+    tracks = windows([vehicles["C"].train["short0"], vehicles["C"].test["long9"], vehicles["C"].train["short1"]],
+                     30.0, DT)
+    got = model_rollouts(sg, tracks, DT)
+    for track, run in zip(tracks, got):
+        alone = model_rollouts(sg.for_setting(track.setting), [track], DT)[0]
+        assert run.speed.shape == track.speed.shape
+        assert_close(run.speed, alone.speed, rtol=1e-12, atol=1e-12)
+        assert_close(run.gap, alone.gap, rtol=1e-12, atol=1e-12)
+    long_law = sg.for_setting("long").law
+    assert long_law == per_setting["C"].class_for("long") and long_law.tau > per_setting["C"].class_for("short").tau
+    assert sg.for_setting(None).law == sg.gp.law  # an unknown setting: the calibrated law
+
+
+def test_model_file_round_trip(built, tmp_path):
+    _, _, out = built
+    _, sg = out["B"]
+    path = tmp_path / "B.pt"
+    save_model(sg, path, {"vehicle": "B"})
+    back = load_model(path)
+    assert isinstance(back, SettingGPModel) and back.kind == "gp_physics_setting"
+    state = dict(gap=np.array([20.0, 35.0]), speed=np.array([12.0, 14.0]), leader_speed=np.array([12.5, 13.0]),
+                 accel=np.array([0.1, -0.2]), leader_accel=np.array([0.0, 0.3]))
+    for setting in ("short", "long", None):
+        assert_close(back.for_setting(setting).accel_command(**state), sg.for_setting(setting).accel_command(**state),
+                     rtol=1e-12, atol=1e-12)
