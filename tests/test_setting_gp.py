@@ -6,6 +6,7 @@ rolled out with its setting's law, and the model file round-trips.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -25,6 +26,7 @@ from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.kinds.physics_mean import LawMean
 from federated.model.kinds.physics_model import PhysicsDriverModel
 from federated.model.kinds.setting_gp import SettingGPModel, setting_gp
+from federated.model.selection import setting_frame
 
 FS = make_feature_spec("dynamic", ("gap", "dv", "speed", "leader_accel", "accel"))
 CAP = 64
@@ -91,9 +93,41 @@ def test_model_file_round_trip(built, tmp_path):
     path = tmp_path / "B.pt"
     save_model(sg, path, {"vehicle": "B"})
     back = load_model(path)
-    assert isinstance(back, SettingGPModel) and back.kind == "gp_physics_setting"
+    assert isinstance(back, SettingGPModel) and back.kind == "gp_physics_setting" and back.frame is sg.frame is True
     state = dict(gap=np.array([20.0, 35.0]), speed=np.array([12.0, 14.0]), leader_speed=np.array([12.5, 13.0]),
                  accel=np.array([0.1, -0.2]), leader_accel=np.array([0.0, 0.3]))
     for setting in ("short", "long", None):
         assert_close(back.for_setting(setting).accel_command(**state), sg.for_setting(setting).accel_command(**state),
                      rtol=1e-12, atol=1e-12)
+
+
+def test_frame_is_chosen_on_held_out_setting_training_folds(built):
+    vehicles, per_setting, out = built
+    record = setting_law.setting_laws(vehicles, laws_of(vehicles), DT).record
+    folds = record["transfer_folds"]
+    assert sorted(folds) == ["A/long", "B/long"]  # the cars that drove long beside short
+    gps = {car: gp for car, (gp, _) in out.items()}
+    table = setting_frame.frame_table(gps, per_setting, vehicles, folds, DT)
+    assert sorted(table) == sorted(folds)
+    for key, row in table.items():
+        held = [t for t in vehicles[key.split("/")[0]].train.values() if t.setting == "long"]
+        assert row["frame"]["rollouts"] == row["raw"]["rollouts"] == len(windows(held, 60.0, DT))
+        assert row["frame"] != row["raw"]  # the two readings drive differently
+    # the test files are never read: other test data, the same table
+    other = {c: dataclasses.replace(vd, test={}) for c, vd in vehicles.items()}
+    assert setting_frame.frame_table(gps, per_setting, other, folds, DT) == table
+
+
+def _fold(speed, gap, crashes=0):
+    return {"speed_rmse": speed, "gap_rmse": gap, "crashes": crashes, "rollouts": 1}
+
+
+@pytest.mark.parametrize("frame, raw, chosen", [
+    (_fold(0.2, 2.0), _fold(0.3, 2.0), True),
+    (_fold(0.2, 2.3), _fold(0.3, 2.0), False),  # gap more than 10 % worse
+    (_fold(0.2, 2.0, 1), _fold(0.3, 2.0), False),  # a crash more
+    (_fold(0.3, 2.0), _fold(0.2, 2.0), False),
+])
+def test_choose_frame_rule(frame, raw, chosen):
+    assert setting_frame.choose_frame({"A/long": {"frame": frame, "raw": raw}}) is chosen
+    assert setting_frame.choose_frame({}) is True

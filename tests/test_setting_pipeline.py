@@ -67,6 +67,8 @@ def test_setting_law_in_metrics_and_report(tmp_path):
     assert "personalized_setting" not in metrics["uncertainty"] and "personalized_setting" in metrics["recorded"]
     gp = load_model(out / "models" / "personalized_setting" / f"{car}.pt")
     assert isinstance(gp, SettingGPModel) and gp.laws.sources == model.sources
+    assert metrics["setting_gp"] == {"base": "personalized", "frame": True, "frame_folds": {}}  # no fold: the frame
     report = (out / "report.md").read_text()
     assert "## The law per headway setting (`calibrated_setting`)" in report
     assert "Transfer cases" in report
+    assert "reads the gap in the setting's frame (gap/λ_s, where the law of s is the reference law): **yes**" in report

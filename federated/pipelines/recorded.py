@@ -52,7 +52,7 @@ from federated.model.kinds.physics_mean import LawMean
 from federated.model.kinds.physics_model import PhysicsDriverModel
 from federated.model.evaluation.recorded_scoring import score_files, window_scores
 from federated.model.kinds import fleet_law, setting_gp, setting_law
-from federated.model.selection import recalibration, residual_scale
+from federated.model.selection import recalibration, residual_scale, setting_frame
 from federated.model.evaluation.uncertainty import score_recorded
 from federated.pipelines.methods import Pool, TrainOutcome, train_methods
 from federated.pipelines.privacy_sweep import privacy_record
@@ -225,13 +225,20 @@ def scored_one_step(models: dict) -> dict:
     return {m: per_car for m, per_car in models.items() if m not in (setting_law.METHOD, setting_gp.METHOD)}
 
 
-def add_setting_gp(models: dict, data: ExperimentData) -> None:
+def add_setting_gp(data: ExperimentData, outcome: RecordedOutcome) -> None:
     """``personalized_setting`` (:mod:`federated.model.kinds.setting_gp`) beside ``calibrated_setting``, when
-    both it and ``personalized`` on the calibrated prior were trained (c_r already chosen)."""
+    both it and ``personalized`` on the calibrated prior were trained (c_r already chosen); whether its GP
+    reads the gap in the setting's frame is chosen on the held-out-setting folds
+    (:mod:`federated.model.selection.setting_frame`), recorded as metrics.json ``setting_gp``."""
+    models = outcome.models
     gps, laws = models.get(setting_gp.BASE), models.get(setting_law.METHOD)
     if not gps or not laws or not all(m.kind == "gp_physics" for m in gps.values()):
         return
-    models[setting_gp.METHOD] = setting_gp.setting_gps(gps, laws, data.vehicles)
+    table = setting_frame.frame_table(gps, laws, data.vehicles, outcome.record["setting_law"]["transfer_folds"],
+                                      data.step_length)
+    frame = setting_frame.choose_frame(table)
+    models[setting_gp.METHOD] = setting_gp.setting_gps(gps, laws, data.vehicles, frame)
+    outcome.record["setting_gp"] = {"base": setting_gp.BASE, "frame": frame, "frame_folds": table}
 
 
 def add_recalibrated(models: dict, data: ExperimentData, uncertainty: dict) -> dict:
@@ -261,7 +268,7 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
         for m in per_car.values():
             if m.kind == "gp_physics":
                 m.residual_variance = setup.prior.residual_variance
-    add_setting_gp(outcome.models, data)
+    add_setting_gp(data, outcome)
     outcome.rmse, recorded, traces = evaluate_recorded(outcome.models, data)
     outcome.prior_settings = rounded({**setup.prior.record(), "window": WINDOW,
                                       "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})

@@ -85,6 +85,20 @@ def section_settings(results: ExperimentResults) -> str | None:
             out += ["", f"![transfer cases](figures/{FIGURE})"]
     else:
         out.append("None: every car is tested only on settings it drove in training.")
+    gp = metrics.get("setting_gp")
+    if gp is not None:
+        out += ["", f"`personalized_setting`: each car's `{gp['base']}` GP (its record and c_r) on its law per setting, "
+                "conditioned on the residuals of each training segment's own setting law and rolled out with the law "
+                "of the segment's setting. Its GP reads the gap in the setting's frame (gap/λ_s, where the law of s is "
+                f"the reference law): **{'yes' if gp['frame'] else 'no'}**, chosen on the held-out-setting folds above"]
+        folds = gp["frame_folds"]
+        if folds:
+            med = {k: (statistics.median(r[k]["speed_rmse"] for r in folds.values()),
+                       statistics.median(r[k]["gap_rmse"] for r in folds.values())) for k in ("frame", "raw")}
+            out[-1] += (f" (median speed RMSE {med['frame'][0]:.3f} in the frame / {med['raw'][0]:.3f} raw, gap "
+                        f"{med['frame'][1]:.2f} / {med['raw'][1]:.2f} m, over {len(folds)} folds).")
+        else:
+            out[-1] += " (no fold: the frame)."
     cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
     out.append("")
     for method in (m for m in SUMMARISED if m in metrics["recorded"]):

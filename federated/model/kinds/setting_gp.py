@@ -10,7 +10,8 @@ model is
     a(z) = m_{v,s}(z) + c_r · r̂(z),   r̂ = the GP posterior mean of the residual,
 
 m_{v,s} the car's law for s: its own λ_{v,s} where it drove s, the fleet's λ̄_s where it did
-not, the calibrated law where s is unknown. The residual GP sees a segment in the reference
+not, the calibrated law where s is unknown. With ``frame`` (chosen on training files,
+:mod:`federated.model.selection.setting_frame`) the residual GP sees a segment in the reference
 setting's frame: its gap input is gap/λ_s (:func:`in_reference_frame`), because the law of s
 is the reference law there (k_s·(gap − λ_s·d*) = λ_s·k_s·(gap/λ_s − d*)), so what the GP
 learned about the car around its reference equilibrium applies around the equilibrium of a
@@ -21,9 +22,9 @@ conditions on, the same cap). So the fleet's knowledge of a setting reaches a ca
 drove it through λ̄_s (parameters only) and the shared GP record; the car's own data correct
 the law where it drove.
 
-Chosen before the test files were read, by the rule the class follows: the GP record and c_r
-are those ``personalized`` chose on training files, the laws those ``calibrated_setting``
-chose on training files. Scored by rollouts only, as ``calibrated_setting``: a one-step
+Nothing is chosen on test files: the GP record and c_r are those ``personalized`` chose on
+training files, the laws those ``calibrated_setting`` chose on training files, the frame the
+held-out-setting training folds' choice. Scored by rollouts only, as ``calibrated_setting``: a one-step
 prediction has no segment, so everything one-step (``predict_dist``, the string-stability
 platoon) is the GP on the calibrated law, the fallback of an unknown setting.
 """
@@ -65,46 +66,47 @@ class SettingGPModel:
 
     kind = "gp_physics_setting"
 
-    def __init__(self, gp: GPDriverModel, laws: SettingLawModel):
+    def __init__(self, gp: GPDriverModel, laws: SettingLawModel, frame: bool = True):
         if gp.law_prior is None:
             raise ValueError("a setting-aware GP needs a GP with a law prior mean")
-        self.gp, self.laws = gp, laws
+        self.gp, self.laws, self.frame = gp, laws, bool(frame)
         self.about: dict = {}
 
     def __getattr__(self, name: str):
         """Everything one-step (``predict_dist``, ``predict``, ``predictor``, ``features``, the record and the
         conditioning set for ``model_problem``, string stability) is the GP on the calibrated law's: a
         segment's setting is not known there (module docstring)."""
-        if name in ("gp", "laws") or name.startswith("__"):
+        if name in ("gp", "laws", "frame") or name.startswith("__"):
             raise AttributeError(name)
         return getattr(self.gp, name)
 
     def for_setting(self, setting: str | None) -> GPDriverModel:
         """The GP with the law of ``setting`` as its prior mean (the calibrated law for None or unknown),
-        reading its inputs in the reference frame of ``setting`` (:func:`in_reference_frame`)."""
+        reading its inputs in the reference frame of ``setting`` with ``frame`` (:func:`in_reference_frame`)."""
         law = self.laws.class_for(setting)
         out = self.gp.with_law(law)
-        features = in_reference_frame(self.gp.features, self.laws.log_scales.get(setting) if setting else None)
+        log = self.laws.log_scales.get(setting) if setting and self.frame else None
+        features = in_reference_frame(self.gp.features, log)
         if features is not self.gp.features:
             out.features, out.law_prior = features, LawMean(features, law, self.laws.step_length)
         return out
 
     def to_payload(self) -> dict:
-        return {"kind": self.kind, "gp": self.gp.to_payload(), "laws": self.laws.to_payload()}
+        return {"kind": self.kind, "gp": self.gp.to_payload(), "laws": self.laws.to_payload(), "frame": self.frame}
 
     @classmethod
     def from_payload(cls, payload: dict) -> "SettingGPModel":
         gp = GPDriverModel.from_payload(payload["gp"])
         if gp.kind != "gp_physics":
             raise ValueError(f"gp: kind {gp.kind!r}, expected 'gp_physics'")
-        return cls(gp, SettingLawModel.from_payload(payload["laws"]))
+        return cls(gp, SettingLawModel.from_payload(payload["laws"]), bool(payload["frame"]))
 
 
-def setting_gp(gp: GPDriverModel, laws: SettingLawModel, trajectories: Sequence) -> SettingGPModel:
+def setting_gp(gp: GPDriverModel, laws: SettingLawModel, trajectories: Sequence, frame: bool = True) -> SettingGPModel:
     """``gp`` (trained, c_r chosen) conditioned again on the residuals of the car's laws per setting
     over its training ``trajectories``, in the order its own conditioning set was drawn from
     (:func:`federated.federation.builders.vehicle_arrays`: name order)."""
-    model = SettingGPModel(gp, laws)
+    model = SettingGPModel(gp, laws, frame)
     zs, rs = [], []
     for traj in trajectories:
         bound = model.for_setting(traj.setting if traj.setting in SETTINGS else None)
@@ -114,10 +116,11 @@ def setting_gp(gp: GPDriverModel, laws: SettingLawModel, trajectories: Sequence)
         rs.append(gp.features.standardize_y(y) - bound.law_mean(z))
     out = gp.with_law(gp.law)
     out.condition_residual(np.concatenate(zs), np.concatenate(rs))
-    return SettingGPModel(out, laws)
+    return SettingGPModel(out, laws, frame)
 
 
-def setting_gps(gps: dict[str, GPDriverModel], laws: dict[str, SettingLawModel], vehicles) -> dict[str, SettingGPModel]:
+def setting_gps(gps: dict[str, GPDriverModel], laws: dict[str, SettingLawModel], vehicles,
+                frame: bool = True) -> dict[str, SettingGPModel]:
     """car → :func:`setting_gp` for every car with both models (``vehicles``: car → VehicleData)."""
-    return {car: setting_gp(gps[car], laws[car], [vehicles[car].train[k] for k in sorted(vehicles[car].train)])
+    return {car: setting_gp(gps[car], laws[car], [vehicles[car].train[k] for k in sorted(vehicles[car].train)], frame)
             for car in sorted(gps) if car in laws}

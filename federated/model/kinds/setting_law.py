@@ -225,6 +225,7 @@ def transfer_table(vehicles: Mapping[str, VehicleData], fits: Mapping[str, CarFi
                 vc = vehicle_class(car, scaled_theta(fit.theta, log), lag)
                 row[name] = score(vc, held, dt, WINDOW).as_dict()
             row["fleet_log_scale"], row["own_log_scale"] = fleet[s], fits[car].log_scales[s]
+            row["fold_theta"], row["fold_log_scales"] = fit.theta.tolist(), dict(fit.log_scales)  # the refit on the rest
             out[f"{car}/{s}"] = row
     return out
 
