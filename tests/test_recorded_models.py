@@ -25,6 +25,7 @@ from federated.model.selection import residual_scale
 from federated.model.folds import training_folds
 
 from tests.conftest import wave
+from tests.numerics import assert_close
 
 DT = 0.1
 LAGGED = VehicleClass(name="CAR_A", K=(0.08, 0.4, 0.0), tau=1.2, delta=8.0, a_min=-6.0, a_max=4.0, actuator_lag=0.6)
@@ -163,6 +164,24 @@ def test_residual_scale_choice_reads_training_files_only_and_refuses_crashes():
     tab = residual_scale.scale_table(model, vd, DT, (0.0, 1.0))
     assert set(tab) == {0.0, 1.0} and all(s["rollouts"] >= 3 for s in tab.values())
     assert tab[0.0]["speed_rmse"] < 0.05  # the law on its own data
+
+
+def test_a_cars_models_rolled_out_together_score_as_each_alone():
+    """scale_tables steps several models of a car as one batch: each table is the model's own scale_table."""
+    trajs = {f"f{i}": drive(LAGGED, wave(high=15 - i, low=5 + i), scenario=f"f{i}") for i in range(3)}
+    vd = VehicleData("CAR_A", "recorded", trajs, {})
+    zero, linear = _physics(LAGGED), _physics(LAGGED, mean="linear")
+    linear.set_shared({**linear.get_shared(), "log_lengthscale": np.full(FEATURES.dim, -0.5),
+                       "mean_weights": np.linspace(-0.2, 0.2, FEATURES.dim + 1)})
+    together = residual_scale.scale_tables({"zero": zero, "linear": linear}, vd, DT, (0.0, 0.5, 1.0))
+    for name, model in (("zero", zero), ("linear", linear)):
+        alone = residual_scale.scale_table(model, vd, DT, (0.0, 0.5, 1.0))
+        assert together[name].keys() == alone.keys()
+        for c in alone:
+            assert together[name][c]["rollouts"] == alone[c]["rollouts"] and together[name][c]["crashes"] == alone[c]["crashes"]
+            assert_close([together[name][c]["speed_rmse"], together[name][c]["gap_rmse"]],
+                         [alone[c]["speed_rmse"], alone[c]["gap_rmse"]], rtol=1e-12, atol=1e-12)
+    assert together["zero"][1.0] != together["linear"][1.0]  # two different models: two different tables
 
 
 # ------------------------------------------------------------------ scoring

@@ -127,12 +127,17 @@ def choose_scales(setup: TrainSetup, data: ExperimentData, models: dict) -> tupl
     """Set c_r on every physics-mean model; returns ({method: {car: c_r}}, {method: {car: {c_r: fold scores}}})."""
     prior = setup.prior
     chosen, tables = {}, {}
-    for method, per_car in models.items():
-        if not all(m.kind == "gp_physics" for m in per_car.values()):
-            continue
+    gp_methods = [method for method, per_car in models.items() if all(m.kind == "gp_physics" for m in per_car.values())]
+    by_car: dict[str, dict] = {}  # car → method → its fold table, every method of a car rolled out together
+    if isinstance(prior.residual_scale, str):
+        for car in dict.fromkeys(car for method in gp_methods for car in models[method]):
+            members = {method: models[method][car] for method in gp_methods if car in models[method]}
+            by_car[car] = residual_scale.scale_tables(members, data.vehicles[car], data.step_length,
+                                                      prior.residual_scales)
+    for method in gp_methods:
+        per_car = models[method]
         if isinstance(prior.residual_scale, str):
-            tab = {car: residual_scale.scale_table(m, data.vehicles[car], data.step_length, prior.residual_scales)
-                   for car, m in per_car.items()}
+            tab = {car: by_car[car][method] for car in per_car}
             tables[method] = {car: {f"{c:g}": s for c, s in t.items()} for car, t in tab.items()}
             scales = residual_scale.choose(tab, prior.residual_scale)
         else:

@@ -45,22 +45,46 @@ def _arrays(model, trajs: Sequence[Trace]) -> tuple[np.ndarray, np.ndarray]:
 def scale_table(model, vehicle: VehicleData, dt: float, scales: Sequence[float] = SCALES,
                 window: float = WINDOW) -> dict[float, dict]:
     """c_r → pooled fold scores {"speed_rmse", "gap_rmse", "crashes", "rollouts"} on the car's training files."""
-    runs: dict[float, list] = {c: [] for c in scales}
+    return scale_tables({"": model}, vehicle, dt, scales, window)[""]
+
+
+def scale_tables(models: dict, vehicle: VehicleData, dt: float, scales: Sequence[float] = SCALES,
+                 window: float = WINDOW) -> dict[str, dict[float, dict]]:
+    """:func:`scale_table` of several models of one car (name → model), each fold's rollouts of every
+    (model, c_r, window) stepped as one batch. Models of one car read the same inputs, so a step
+    builds the inputs once; each model's law and residual run on its own block of rows, the calls
+    of its own :func:`scale_table` (its numbers do not depend on the others). Stepping the 8 GP
+    methods of a car together takes the Python cost of a rollout step once, not 8 times."""
+    names = list(models)
+    features = {models[n].features for n in names}
+    if len(features) != 1:
+        raise ValueError(f"scale_tables needs models of one feature spec, got {len(features)}")
+    feats = features.pop()
+    runs: dict[str, dict[float, list]] = {n: {c: [] for c in scales} for n in names}
     for _, train, held in training_folds(vehicle):
-        m = model.with_law(model.law)
-        m.condition(*_arrays(m, train))
+        ms = []
+        for n in names:
+            m = models[n].with_law(models[n].law)
+            m.condition(*_arrays(m, train))
+            ms.append(m)
         pieces = windows(held, window, dt)
+        block = len(scales) * len(pieces)
         cs = np.repeat(np.asarray(scales, dtype=np.float64), len(pieces))
-        feats = m.features
 
         def accel(**state):
             z = feats.standardize_x(inputs_from_state(feats, **state))
-            return feats.unstandardize_y(m.law_mean(z) + cs * m.residual_standardized(z))
+            out = np.empty(z.shape[0])
+            for i, m in enumerate(ms):
+                zi = z[i * block:(i + 1) * block]
+                out[i * block:(i + 1) * block] = m.law_mean(zi) + cs * m.residual_standardized(zi)
+            return feats.unstandardize_y(out)
 
-        got = batched_rollout(accel, [p for _ in scales for p in pieces], dt)
-        for i, c in enumerate(scales):
-            runs[c].extend(got[i * len(pieces):(i + 1) * len(pieces)])
-    return {c: pooled_scores(r) for c, r in runs.items()}
+        got = batched_rollout(accel, [p for _ in ms for _ in scales for p in pieces], dt)
+        for i, n in enumerate(names):
+            for j, c in enumerate(scales):
+                start = i * block + j * len(pieces)
+                runs[n][c].extend(got[start:start + len(pieces)])
+    return {n: {c: pooled_scores(r) for c, r in runs[n].items()} for n in names}
 
 
 def pick(table: dict[float, dict], gap_tolerance: float = 0.10) -> float:
