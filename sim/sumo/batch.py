@@ -290,7 +290,10 @@ def _run(api, runs, dt, T, lengths_t, leader_speeds, lead_col, fol_col, pred_col
     v0s = leader_speeds[0]
     run_index = _insert(api, runs, ids, lengths, pos0, v0s, lead_col, fol_col, members, native, vtypes, dt)
     rows = [lengths_t[r] for r in run_of]
-    rec_speed = np.empty((T, V))
+    # zeros, not empty: a native follower's speed at k+1 is read from SUMO after the position update of
+    # step k, which sums every column (its position is then read too); uninitialised memory there gave
+    # "invalid value" warnings when it happened to hold NaN
+    rec_speed = np.zeros((T, V))
     rec_accel = np.zeros((T, V))
     rec_q = np.empty((T, V))
     rec_gap = np.empty((T, F))
