@@ -46,6 +46,10 @@ class VehicleData:
     train: dict[str, Trace]
     test: dict[str, Trace]
 
+    def train_trajectories(self) -> list[Trace]:
+        """The training trajectories in key order: the order every per-car fit and the training arrays read them."""
+        return [self.train[k] for k in sorted(self.train)]
+
     def segments(self, role: str) -> dict[str, list[Trace]]:
         """scenario → its trajectories of ``role`` ("train" | "test"), in segment order."""
         out: dict[str, list[Trace]] = {}

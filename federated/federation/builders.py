@@ -46,7 +46,7 @@ def make_template(setup: TrainSetup, mean: str) -> GPDriverModel:
 def calibrate_vehicle(setup: TrainSetup, vehicle: str, data: VehicleData, step_length: float) -> PhysicsDriverModel:
     """A car's Eq. 1-2 law fitted on its own training segments only (``[model]`` calibration settings)."""
     prior = setup.prior
-    return calibrate_model(vehicle, [data.train[k] for k in sorted(data.train)], step_length,
+    return calibrate_model(vehicle, data.train_trajectories(), step_length,
                            lag=prior.calibration_lag, starts=prior.calibration_starts, seed=setup.experiment.seed)
 
 

@@ -27,6 +27,7 @@ from sim.datasets.trace import Trace, as_trace
 from sim.recorded.calibration import WINDOW, windows
 
 from federated.model.evaluation.rollout import feedback_rollout, mean_step
+from federated.model.kinds.setting_law import by_setting
 
 
 
@@ -104,13 +105,8 @@ def model_rollouts(model, tracks: Sequence, dt: float) -> list[Rollout]:
     if hasattr(model, "rollout") and hasattr(model, "vehicle_class"):
         return [Rollout(r.track, r.speed, r.gap) for r in model.rollout(tracks)]
     if hasattr(model, "for_setting"):
-        tracks = [as_trace(t, step_length=dt) for t in tracks]
-        out: list = [None] * len(tracks)
-        for setting in dict.fromkeys(t.setting for t in tracks):
-            idx = [i for i, t in enumerate(tracks) if t.setting == setting]
-            for i, r in zip(idx, model_rollouts(model.for_setting(setting), [tracks[i] for i in idx], dt)):
-                out[i] = r
-        return out
+        return by_setting([as_trace(t, step_length=dt) for t in tracks],
+                          lambda s, group: model_rollouts(model.for_setting(s), group, dt))
     return batched_rollout(model.accel_command, tracks, dt)
 
 

@@ -255,13 +255,12 @@ def score_models(models: dict, data, seed: int, samples: int = ROLLOUT_SAMPLES,
     runs: dict = {}  # (method, vehicle, scenario) → RolloutBand: a scenario's methods step together
     for vehicle in model_vehicles(models):
         methods = [m for m in models if vehicle in models[m] and models[m][vehicle].features.dynamic]
-        train = data.vehicles[vehicle].train
         for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
             if not methods or not sampled(vehicle, scenario):
                 continue
             for m in methods:
                 if (m, vehicle) not in rhos:
-                    rhos[m, vehicle] = residual_autocorrelation(models[m][vehicle], [train[k] for k in sorted(train)])
+                    rhos[m, vehicle] = residual_autocorrelation(models[m][vehicle], data.vehicles[vehicle].train_trajectories())
             seeds = [stream_seed(seed, f"{m}/{vehicle}", 0, f"rollout/{scenario}") for m in methods]
             together = lockstep_track_rollouts([models[m][vehicle] for m in methods], [traj], traj.step_length,
                                                samples, seeds, [rhos[m, vehicle] for m in methods])

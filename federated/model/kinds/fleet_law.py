@@ -122,7 +122,7 @@ def fleet_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsDr
     prior = fleet_prior({c: params_of(m.vehicle_class) for c, m in laws.items()}, weights)
     fed, pers = {}, {}
     for car in sorted(vehicles):
-        trajs = [vehicles[car].train[k] for k in sorted(vehicles[car].train)]
+        trajs = vehicles[car].train_trajectories()
         fed[car] = personalize(car, trajs, dt, prior, float("inf"), lag=lag)
         pers[car] = laws[car] if omega == 0 else personalize(car, trajs, dt, prior, omega, lag=lag,
                                                              init=[params_of(laws[car].vehicle_class)], seed=seed)

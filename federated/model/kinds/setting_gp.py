@@ -36,8 +36,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from sim.recorded.settings import SETTINGS
-
 from federated.model.features import FeatureSpec, training_pairs
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.kinds.physics_mean import LawMean
@@ -109,7 +107,7 @@ def setting_gp(gp: GPDriverModel, laws: SettingLawModel, trajectories: Sequence,
     model = SettingGPModel(gp, laws, frame)
     zs, rs = [], []
     for traj in trajectories:
-        bound = model.for_setting(traj.setting if traj.setting in SETTINGS else None)
+        bound = model.for_setting(traj.setting)
         x, y = training_pairs(gp.features, traj, traj.step_length)
         z = bound.features.standardize_x(x)
         zs.append(z)
@@ -122,5 +120,5 @@ def setting_gp(gp: GPDriverModel, laws: SettingLawModel, trajectories: Sequence,
 def setting_gps(gps: dict[str, GPDriverModel], laws: dict[str, SettingLawModel], vehicles,
                 frame: bool = True) -> dict[str, SettingGPModel]:
     """car → :func:`setting_gp` for every car with both models (``vehicles``: car → VehicleData)."""
-    return {car: setting_gp(gps[car], laws[car], [vehicles[car].train[k] for k in sorted(vehicles[car].train)], frame)
+    return {car: setting_gp(gps[car], laws[car], vehicles[car].train_trajectories(), frame)
             for car in sorted(gps) if car in laws}

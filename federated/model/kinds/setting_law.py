@@ -140,6 +140,17 @@ def resolve(setting: str | None, own: Mapping[str, float], fleet: Mapping[str, f
     return float((1 - t) * known[a] + t * known[b]), "interpolated"
 
 
+def by_setting(tracks: Sequence, roll) -> list:
+    """``roll(setting, its tracks)`` once for each setting among ``tracks`` (in order of first appearance, one
+    batch a setting), the results put back in track order: how every model per setting is rolled out."""
+    out: list = [None] * len(tracks)
+    for setting in dict.fromkeys(t.setting for t in tracks):
+        idx = [i for i, t in enumerate(tracks) if t.setting == setting]
+        for i, r in zip(idx, roll(setting, [tracks[i] for i in idx])):
+            out[i] = r
+    return out
+
+
 class SettingLawModel(PhysicsDriverModel):
     """A car's law per headway setting (``calibrated_setting``): each track is rolled out by the class of its
     ``setting`` (:meth:`for_setting`); the one-step predictor and ``vehicle_class`` are the fallback's
@@ -168,16 +179,8 @@ class SettingLawModel(PhysicsDriverModel):
 
     def rollout(self, tracks: Sequence, window: float = np.inf):
         """:meth:`PhysicsDriverModel.rollout`, each track by the class of its setting, results in track order."""
-        pieces = windows(tracks, window, self.step_length)
-        order: dict[str | None, list[int]] = {}
-        for i, t in enumerate(pieces):
-            order.setdefault(t.setting, []).append(i)
-        out = [None] * len(pieces)
-        for setting, idx in order.items():
-            for i, r in zip(idx, rollout_windows(self.class_for(setting), [pieces[i] for i in idx], self.step_length,
-                                                      np.inf)):
-                out[i] = r
-        return out
+        return by_setting(windows(tracks, window, self.step_length),
+                          lambda s, group: rollout_windows(self.class_for(s), group, self.step_length, np.inf))
 
     def to_payload(self) -> dict:
         return {**super().to_payload(), "theta": self.theta.tolist(),
@@ -209,7 +212,7 @@ def transfer_table(vehicles: Mapping[str, VehicleData], fits: Mapping[str, CarFi
     reference held out in turn (all its files of it), the car refitted on the rest (training files only)."""
     out = {}
     for car in sorted(vehicles):
-        trajs = [vehicles[car].train[k] for k in sorted(vehicles[car].train)]
+        trajs = vehicles[car].train_trajectories()
         for s in sorted(set(fits[car].own()) - {reference}, key=rank):
             rest = [t for t in trajs if group_of(t) != s]
             held = [t for t in trajs if group_of(t) == s]
@@ -230,18 +233,24 @@ def transfer_table(vehicles: Mapping[str, VehicleData], fits: Mapping[str, CarFi
     return out
 
 
-def choose_transfer(table: Mapping[str, dict], gap_tolerance: float = 0.10) -> bool:
-    """Use the fleet's λ̄ for unseen settings iff, over the held-out-setting folds, its median window speed
-    RMSE is lower than the reference law's, its median gap RMSE within ``gap_tolerance`` of it, and it
-    crashes no more rollouts (no folds: True, the module's default)."""
+def prefer(table: Mapping[str, dict], candidate: str, baseline: str, gap_tolerance: float = 0.10) -> bool:
+    """Whether, over the held-out-setting folds ``table`` (fold → {name: window scores}), ``candidate`` has a
+    lower median window speed RMSE than ``baseline``, a median gap RMSE within ``gap_tolerance`` of it, and
+    no more crashed rollouts (no folds: True, the candidate is the default)."""
     if not table:
         return True
     med = {k: {q: statistics.median(r[k][q] for r in table.values()) for q in ("speed_rmse", "gap_rmse")}
-           for k in ("fleet", "reference")}
-    crashes = {k: sum(r[k]["crashes"] for r in table.values()) for k in ("fleet", "reference")}
-    return (med["fleet"]["speed_rmse"] < med["reference"]["speed_rmse"]
-            and med["fleet"]["gap_rmse"] <= (1 + gap_tolerance) * med["reference"]["gap_rmse"]
-            and crashes["fleet"] <= crashes["reference"])
+           for k in (candidate, baseline)}
+    crashes = {k: sum(r[k]["crashes"] for r in table.values()) for k in (candidate, baseline)}
+    return (med[candidate]["speed_rmse"] < med[baseline]["speed_rmse"]
+            and med[candidate]["gap_rmse"] <= (1 + gap_tolerance) * med[baseline]["gap_rmse"]
+            and crashes[candidate] <= crashes[baseline])
+
+
+def choose_transfer(table: Mapping[str, dict], gap_tolerance: float = 0.10) -> bool:
+    """Use the fleet's λ̄ for unseen settings iff it beats the reference law on the held-out-setting folds
+    (:func:`prefer`; no folds: True, the module's default)."""
+    return prefer(table, "fleet", "reference", gap_tolerance)
 
 
 def setting_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsDriverModel], dt: float,
@@ -250,7 +259,7 @@ def setting_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, Physics
     reference = reference_setting(vehicles)
     if reference is None:
         return None
-    trajs = {c: [vd.train[k] for k in sorted(vd.train)] for c, vd in vehicles.items()}
+    trajs = {c: vd.train_trajectories() for c, vd in vehicles.items()}
     first = {c: fit_car(trajs[c], dt, params_of(laws[c].vehicle_class), reference, lag=lag)
              for c in sorted(vehicles) if any(group_of(t) == reference for t in trajs[c])}
     fleet0 = fleet_scales(first, reference)

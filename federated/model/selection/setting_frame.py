@@ -16,7 +16,6 @@ gap's, its median gap RMSE within ``gap_tolerance`` of it, and it crashes no mor
 """
 from __future__ import annotations
 
-import statistics
 from collections.abc import Mapping
 
 from sim.recorded.calibration import WINDOW
@@ -25,7 +24,7 @@ from federated.data import VehicleData
 from federated.model.evaluation.recorded_scoring import window_scores
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.kinds.setting_gp import setting_gp
-from federated.model.kinds.setting_law import UNKNOWN, SettingLawModel, group_of
+from federated.model.kinds.setting_law import UNKNOWN, SettingLawModel, group_of, prefer
 
 READINGS = {"frame": True, "raw": False}  # fold-table key → SettingGPModel.frame
 
@@ -39,7 +38,7 @@ def frame_table(gps: Mapping[str, GPDriverModel], laws: Mapping[str, SettingLawM
         car, held_setting = key.split("/")
         if car not in gps or car not in laws:
             continue
-        trajs = [vehicles[car].train[k] for k in sorted(vehicles[car].train)]
+        trajs = vehicles[car].train_trajectories()
         rest = [t for t in trajs if group_of(t) != held_setting]
         held = [t for t in trajs if group_of(t) == held_setting]
         logs = {g: float(v) for g, v in row["fold_log_scales"].items() if g != UNKNOWN}
@@ -51,12 +50,5 @@ def frame_table(gps: Mapping[str, GPDriverModel], laws: Mapping[str, SettingLawM
 
 
 def choose_frame(table: Mapping[str, dict], gap_tolerance: float = 0.10) -> bool:
-    """The frame's rule (module docstring)."""
-    if not table:
-        return True
-    med = {k: {q: statistics.median(r[k][q] for r in table.values()) for q in ("speed_rmse", "gap_rmse")}
-           for k in READINGS}
-    crashes = {k: sum(r[k]["crashes"] for r in table.values()) for k in READINGS}
-    return (med["frame"]["speed_rmse"] < med["raw"]["speed_rmse"]
-            and med["frame"]["gap_rmse"] <= (1 + gap_tolerance) * med["raw"]["gap_rmse"]
-            and crashes["frame"] <= crashes["raw"])
+    """The frame's rule (module docstring): the transfer choice's rule, ``setting_law.prefer``."""
+    return prefer(table, "frame", "raw", gap_tolerance)
