@@ -8,7 +8,8 @@ PY := $(VENV)/bin/python
 # A lighter install without Flower: make setup EXTRAS=test
 EXTRAS ?= test,flower
 CONFIG ?= $(sort $(wildcard scenarios/*.toml))
-# Scenario sweep: worker processes (default all cores). RUNNER names where the work runs:
+# Worker processes of the scenario sweep, and experiments trained (one at a time on Flower) or replayed at once
+# (default all cores). RUNNER names where the work runs:
 # ray = the scenario batches on Ray (train stays in-process); inprocess|flower = the federation.
 JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 # Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once).
@@ -32,10 +33,10 @@ scenarios: $(STAMP)
 	$(PY) -m sim generate --jobs $(JOBS) $(if $(filter ray,$(RUNNER)),--runner ray) $(CONFIG)
 
 train: $(STAMP)
-	$(PY) -m federated train $(CONFIG) $(if $(filter-out ray,$(RUNNER)),--runner $(RUNNER))
+	$(PY) -m federated train --jobs $(if $(filter flower,$(RUNNER)),1,$(JOBS)) $(CONFIG) $(if $(filter-out ray,$(RUNNER)),--runner $(RUNNER))
 
 replay: $(STAMP)
-	$(PY) -m federated replay $(CONFIG)
+	$(PY) -m federated replay --jobs $(JOBS) $(CONFIG)
 
 # The calibrated cars of the real-data experiment as SUMO ACC vTypes (docs/networks.md), when it is in CONFIG
 VTYPES ?= $(filter %/exp3_openacc.toml,$(CONFIG))

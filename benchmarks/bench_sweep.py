@@ -11,7 +11,7 @@ interleaved ``REPEATS`` times (the machine is shared; medians reported):
   every step as a dataset needs (``native_recorded``);
 - ``jobs1``: the sweep in one process (:func:`sim.datasets.sweep.run_task` per batch: stepping
   and the CSV text of every dataset, not written to disk);
-- ``jobs2``: the same batches on 2 worker processes (``sim.datasets.sweep.local_pool``).
+- ``jobs2``: the same batches on 2 worker processes (``sim.base.pool.worker_pool``).
 
 Ratios in vehicle-steps per second (follower-steps): ``stepping`` compares the step
 loops alone (what SUMO and the controllers do per step; target ≥ 0.5), in wall and in
@@ -41,7 +41,8 @@ from benchmarks.bench_stepping import ACC_CLASS, leader_profile  # noqa: E402
 from sim.base.atomic import write_atomic  # noqa: E402
 from sim.sumo.batch import Member, Run, run_batch  # noqa: E402
 from sim.sumo.native import NativeClass  # noqa: E402
-from sim.datasets.sweep import BATCH_FOLLOWERS, Batch, local_pool  # noqa: E402
+from sim.base.pool import worker_pool  # noqa: E402
+from sim.datasets.sweep import BATCH_FOLLOWERS, Batch  # noqa: E402
 
 PAIRS = 1000
 STEPS = 600  # 60 s at 0.1 s
@@ -98,7 +99,7 @@ def run_jobs(bs: list[Batch], jobs: int) -> tuple[float, float, dict[int, int], 
             if status != "ok":
                 raise RuntimeError(value)
             results.append(value)
-        local_pool(bs, jobs, done, task=timed_task)
+        worker_pool(bs, jobs, done, timed_task)
     wall = time.perf_counter() - t0
     rss: dict[int, int] = {}
     cpu: dict[int, float] = {}

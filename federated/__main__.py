@@ -25,8 +25,10 @@ def _main(argv: list[str] | None) -> int:
     train = sub.add_parser("train", help="train local, pooled, federated and personalized models")
     train.add_argument("configs", nargs="+", type=Path)
     train.add_argument("--runner", default=None, help="inprocess (default) or flower; overrides the config")
+    train.add_argument("--jobs", type=int, default=1, help="experiments trained at once, each in its own process (default 1)")
     replay = sub.add_parser("replay", help="closed-loop replay of the learned models in SUMO")
     replay.add_argument("configs", nargs="+", type=Path)
+    replay.add_argument("--jobs", type=int, default=1, help="experiments replayed at once, each in its own process (default 1)")
     docs = sub.add_parser("docs", help="write docs/results.md and the README's results table from $DRIVEFED_RESULTS")
     docs.add_argument("--out", type=Path, default=Path("docs/results.md"), help="the results page (default docs/results.md)")
     docs.add_argument("--readme", type=Path, default=Path("README.md"),
@@ -44,10 +46,10 @@ def _main(argv: list[str] | None) -> int:
     if args.command == "train":
         from federated.pipelines.train import train_main
 
-        return train_main(args.configs, runner=args.runner)
+        return train_main(args.configs, runner=args.runner, jobs=args.jobs)
     from federated.pipelines.replay import replay_main
 
-    return replay_main(args.configs)
+    return replay_main(args.configs, jobs=args.jobs)
 
 
 def _docs(out: Path, readme: Path) -> int:

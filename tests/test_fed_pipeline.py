@@ -104,6 +104,21 @@ def test_seeded_metrics_are_byte_identical(trained_twice):
     assert first == second
 
 
+def test_training_on_worker_processes_matches_in_process(trained_twice, smoke_data, tmp_path):
+    """``train --jobs 2``: each config in a worker process, the same bytes as in-process; a config
+    that fails (bad input) does not stop the other, and its status is the command's."""
+    root = _fresh_results(smoke_data, tmp_path)
+    broken = tmp_path / "broken.toml"
+    broken.write_text(SMOKE.read_text() + "\n[federated]\nrounds = 0\n")
+    proc = subprocess.run([sys.executable, "-m", "federated", "train", "--jobs", "2", str(broken), str(SMOKE)],
+                          env={**os.environ, "DRIVEFED_RESULTS": str(root)}, cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert f"error: {broken}: federated.rounds: must be an integer >= 1" in proc.stderr
+    assert proc.stdout.startswith("smoke: wrote ")
+    assert (root / "smoke" / "metrics.json").read_bytes() == (trained_twice[0] / "metrics.json").read_bytes()
+
+
 def test_missing_dataset_fails_cleanly_and_writes_nothing(smoke_data, tmp_path, monkeypatch, capsys):
     root = _fresh_results(smoke_data, tmp_path)
     (root / "smoke" / "data" / "p1__brake.csv").unlink()

@@ -2,7 +2,11 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
+import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -27,6 +31,7 @@ from sim.sumo.profiles import leader_speeds
 
 torch.set_num_threads(1)
 
+REPO = Path(__file__).resolve().parents[1]
 CONFIG = """\
 seed = 5
 step_length = 0.1
@@ -113,16 +118,23 @@ def experiment(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def replayed(experiment):
+    """The replay run twice: in this process, then as ``replay --jobs 2`` beside a config without
+    models (a worker process each; the other's failure does not stop it)."""
     mp = pytest.MonkeyPatch()
     mp.setenv("DRIVEFED_RESULTS", str(experiment.results))
     try:
         code = federated_cli(["replay", str(experiment.config)])
         first = (experiment.exp_dir / "replay.json").read_bytes()
         assert code == 0
-        code_again = federated_cli(["replay", str(experiment.config)])
     finally:
         mp.undo()
-    assert code_again == 0
+    untrained = experiment.root / "untrained.toml"
+    untrained.write_text(CONFIG)
+    again = subprocess.run([sys.executable, "-m", "federated", "replay", "--jobs", "2", str(untrained),
+                            str(experiment.config)], cwd=REPO, capture_output=True, text=True, timeout=300,
+                           env={**os.environ, "DRIVEFED_RESULTS": str(experiment.results)})
+    assert again.returncode == 2, again.stderr
+    assert "untrained" in again.stderr and again.stdout.startswith("tiny: wrote "), (again.stdout, again.stderr)
     record = json.loads(first)
     return SimpleNamespace(record=record, first=first, second=(experiment.exp_dir / "replay.json").read_bytes())
 

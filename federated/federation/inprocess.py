@@ -23,8 +23,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from tqdm import tqdm
 
+from sim.base.progress import progress_bar
 from federated.federation.client import Reply, VehicleClient, fit_many
 from federated.federation.strategy import FedAvg, FederationError
 
@@ -162,7 +162,7 @@ def run_inprocess(
     """
     params = {k: np.array(v, dtype=np.float64) for k, v in initial_params.items()}
     history: list[RoundRecord] = []
-    bar = tqdm(range(rounds), desc=desc, disable=not progress, leave=False)
+    bar = progress_bar(range(rounds), desc=desc, disable=not progress, leave=False)
     for r in bar:
         params, record = run_round(clients, params, strategy, r, round_timeout, batched)
         history.append(record)

@@ -10,11 +10,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sim.base.atomic import WriteError, check_folder, write_atomic
-from sim.base.cli import fail
+from sim.base.cli import run_each
 from sim.config.experiment import ConfigError, load_config
 from sim.sumo.engine import SimulationError
 from sim.sumo.profiles import ProfileError
-from sim.datasets.recorder import results_dir
+from sim.datasets.recorder import largest_first, results_dir
 
 from federated.data import DataError
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
@@ -54,21 +54,25 @@ def replay_one(config_path: Path, progress: bool = True) -> Path:
     return exp_dir
 
 
-def replay_main(configs: Sequence[Path]) -> int:
+def replay_main(configs: Sequence[Path], jobs: int = 1) -> int:
     """CLI entry (``python -m federated replay``): 0 on success or nothing to replay, 2 on bad
-    input, 1 on a SUMO failure or results that cannot be written."""
+    input, 1 on a SUMO failure or results that cannot be written; ``jobs > 1``: the experiments on
+    that many processes, largest datasets first (:func:`sim.base.cli.run_each`)."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    for path in configs:
-        try:
-            out = replay_one(Path(path))
-        except NothingToReplay as exc:
-            print(f"{Path(path).stem}: {exc}")
-            continue
-        except (ConfigError, ProfileError, ReplayError, DataError) as exc:
-            return fail(str(exc), 2)
-        except SimulationError as exc:
-            return fail(f"{path}: SUMO failed during replay: {exc}", 1)
-        except WriteError as exc:
-            return fail(f"{exc} (previous results of {Path(path).stem!r} left as they were)", 1)
-        print(f"{Path(path).stem}: wrote {out}/replay.json, figures/{FIGURE_DIR}/, report.md")
-    return 0
+    paths = [Path(p) for p in configs]
+    return run_each(largest_first(paths) if jobs > 1 else paths, replay_status, jobs, "replay")
+
+
+def replay_status(path: Path) -> tuple[int, str]:
+    """:func:`replay_one` as (exit status, the line to print): what the CLI runs per config."""
+    try:
+        out = replay_one(path)
+    except NothingToReplay as exc:
+        return 0, f"{path.stem}: {exc}"
+    except (ConfigError, ProfileError, ReplayError, DataError) as exc:
+        return 2, str(exc)
+    except SimulationError as exc:
+        return 1, f"{path}: SUMO failed during replay: {exc}"
+    except WriteError as exc:
+        return 1, f"{exc} (previous results of {path.stem!r} left as they were)"
+    return 0, f"{path.stem}: wrote {out}/replay.json, figures/{FIGURE_DIR}/, report.md"

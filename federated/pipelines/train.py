@@ -31,8 +31,9 @@ from pathlib import Path
 import torch
 
 from sim.base.atomic import WriteError, check_folder, write_atomic
-from sim.base.cli import fail
+from sim.base.cli import run_each
 from sim.config.experiment import ConfigError
+from sim.datasets.recorder import largest_first
 
 from federated.config import TrainSetup, check_fleet, load_setup
 from federated.data import DataError, ExperimentData, check_fresh, load_experiment
@@ -177,22 +178,26 @@ def train_one(config_path: Path, runner: str | None = None) -> tuple[Path, bool]
     return out, data.has_test
 
 
-def train_main(configs: Sequence[Path], runner: str | None = None) -> int:
-    """CLI entry (``python -m federated train``): 0 on success, 2 on bad input, 1 on failure."""
+def train_main(configs: Sequence[Path], runner: str | None = None, jobs: int = 1) -> int:
+    """CLI entry (``python -m federated train``): 0 on success, 2 on bad input, 1 on failure;
+    ``jobs > 1``: the experiments on that many processes, largest datasets first (:func:`sim.base.cli.run_each`)."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(1)  # b ≤ 256 Cholesky steps: one thread is fastest and deterministic
-    for path in configs:
-        try:
-            out, scored = train_one(Path(path), runner)
-        except (ConfigError, DataError) as exc:
-            return fail(str(exc), 2)
-        except (FederationError, FloatingPointError) as exc:
-            return fail(f"{path}: training failed: {exc}", 1)
-        except WriteError as exc:
-            return fail(f"{exc} (previous results of {Path(path).stem!r} left as they were)", 1)
-        wrote = f"wrote {out}/metrics.json, report.md, figures/, models/"
-        if scored:
-            print(f"{Path(path).stem}: {wrote}")
-        else:
-            print(f"{Path(path).stem}: no test scenarios: models trained, nothing scored ({wrote})")
-    return 0
+    paths = [Path(p) for p in configs]
+    return run_each(largest_first(paths) if jobs > 1 else paths, lambda path: train_status(path, runner), jobs, "train")
+
+
+def train_status(path: Path, runner: str | None = None) -> tuple[int, str]:
+    """:func:`train_one` as (exit status, the line to print): what the CLI runs per config."""
+    try:
+        out, scored = train_one(path, runner)
+    except (ConfigError, DataError) as exc:
+        return 2, str(exc)
+    except (FederationError, FloatingPointError) as exc:
+        return 1, f"{path}: training failed: {exc}"
+    except WriteError as exc:
+        return 1, f"{exc} (previous results of {path.stem!r} left as they were)"
+    wrote = f"wrote {out}/metrics.json, report.md, figures/, models/"
+    if scored:
+        return 0, f"{path.stem}: {wrote}"
+    return 0, f"{path.stem}: no test scenarios: models trained, nothing scored ({wrote})"

@@ -52,8 +52,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
+from sim.base.progress import progress_bar
 from sim.config.experiment import ConfigError, ExperimentConfig, VehicleClass
 from sim.sumo.controllers import LinearACC
 from sim.sumo.engine import Follower, SimulationError, Trajectory, simulate
@@ -248,7 +248,7 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
                                                                                  for v in chosen))
     runs = len(chosen) * len(exp.test) * (1 + len(models))
     checks = len(class_names) + len(dynamic_methods) * len(chosen)
-    bar = tqdm(total=runs + checks, desc=f"{exp.name} replay", unit="run", disable=not progress, file=sys.stderr)
+    bar = progress_bar(total=runs + checks, desc=f"{exp.name} replay", unit="run", disable=not progress, file=sys.stderr)
 
     truth_metrics: dict = {}
     replay: dict = {m: {} for m in models}

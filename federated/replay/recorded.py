@@ -34,8 +34,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
+from sim.base.progress import progress_bar
 from sim.datasets.trace import Trace
 from sim.recorded.calibration import WINDOW, windows
 from sim.sumo.engine import Follower, SimulationError, Trajectory, simulate
@@ -156,7 +156,7 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
         before_runs()
     learned = [model for per_car in models.values() for model in per_car.values() if not is_physics(model)]
     runs = sum(len(per_file) for per_file in tests.values()) * len(models)
-    bar = tqdm(total=runs, desc=f"{exp.name} replay", unit="file", disable=not progress, file=sys.stderr)
+    bar = progress_bar(total=runs, desc=f"{exp.name} replay", unit="file", disable=not progress, file=sys.stderr)
     replay: dict = {m: {} for m in models}
     truth: dict = {}
     traces: dict = {}

@@ -30,8 +30,8 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from tqdm import tqdm
 
+from sim.base.progress import progress_bar
 from sim.sumo.controllers import LinearACC
 from sim.sumo.engine import SimulationError
 from sim.stability import class_stability, empirical_string_stability, padded_leader
@@ -69,8 +69,8 @@ def recorded_string_stability(models: dict, settings: ReplaySettings, dt: float,
     calibrated = {car: m for car, m in models.get("calibrated", {}).items() if is_physics(m)}
     dynamic = {method: per_car for method, per_car in models.items()
                if all(is_dynamic(m) for m in per_car.values())}
-    bar = tqdm(total=len(calibrated) + sum(len(p) for p in dynamic.values()), desc="string stability", unit="platoon",
-               disable=not progress, file=sys.stderr)
+    bar = progress_bar(total=len(calibrated) + sum(len(p) for p in dynamic.values()), desc="string stability", unit="platoon",
+                       disable=not progress, file=sys.stderr)
 
     def platoon(controller, initial_gap=None) -> dict:
         try:

@@ -10,7 +10,8 @@ from __future__ import annotations
 import signal
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from tqdm import tqdm
 
@@ -42,3 +43,43 @@ def run_main(body: Callable[[], int]) -> int:
     finally:
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous)
+
+
+def run_each(paths: Sequence[Path], one: Callable[[Path], tuple[int, str]], jobs: int = 1, desc: str = "") -> int:
+    """Run ``one(path) -> (exit status, line)`` for each path and return the first failure's status
+    (in the order given; 0 if none). A success's line goes to stdout, a failure's as ``error:``.
+
+    ``jobs = 1``: in order, in this process, stopping at the first failure. ``jobs > 1``: on that
+    many worker processes (:func:`sim.base.pool.worker_pool`, each path to the next free worker);
+    every path runs, the workers draw no progress bars and this process draws one over the paths
+    (named ``desc``).
+    A worker that raises or dies fails its path with status 1.
+    """
+    if jobs <= 1 or len(paths) <= 1:
+        for path in paths:
+            code, line = one(path)
+            if code:
+                return fail(line, code)
+            print(line)
+        return 0
+    from sim.base.pool import worker_pool
+    from sim.base.progress import quiet
+
+    def task(path: Path) -> tuple[int, str]:
+        quiet()
+        return one(path)
+
+    codes: dict[Path, int] = {}
+    workers = min(jobs, len(paths))
+    with tqdm(total=len(paths), unit="config", desc=f"{desc}{': ' if desc else ''}{workers} processes") as bar:
+        def on_done(path: Path, status: str, value) -> None:
+            code, line = value if status == "ok" else (1, f"{path}: {value}")
+            codes[path] = code
+            if code:
+                fail(line, code)
+            else:
+                bar.write(line, file=sys.stdout)
+            bar.update()
+
+        worker_pool(list(paths), jobs, on_done, task)
+    return next((codes[p] for p in paths if codes.get(p)), 0)

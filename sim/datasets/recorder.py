@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -54,3 +54,14 @@ def write_dataset(folder: Path, files: Mapping[str, str], manifest: Mapping[str,
         (staging / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=False) + "\n")
 
     replace_folder(Path(folder), fill)
+
+
+def largest_first(configs: Sequence[Path]) -> list[Path]:
+    """The configs ordered by the bytes of their experiment's datasets (``<results>/<stem>/data``),
+    largest first, ties as given: on shared workers the longest work starts first."""
+    def size(path: Path) -> int:
+        folder = results_dir() / Path(path).stem / "data"
+        return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file()) if folder.is_dir() else 0
+
+    sizes = {Path(c): size(Path(c)) for c in configs}
+    return sorted(sizes, key=lambda c: -sizes[c])

@@ -10,23 +10,21 @@ every run's numbers are independent of its batch (:mod:`sim.sumo.batch`), so the
 byte-identical whatever ``jobs`` or runner.
 
 Runners: ``local`` runs batches in-process (``jobs = 1``) or on ``jobs`` worker processes
-(fork; each its own libsumo, one simulation at a time), each with its own pipe, so a
-worker that dies (killed, SUMO crash) is seen at once: its batch fails with a message
-naming the pairs, a fresh worker takes the remaining batches, and every experiment whose
+(:func:`sim.base.pool.worker_pool`: fork; each its own libsumo, one simulation at a time),
+each with its own pipe, so a worker that dies (killed, SUMO crash) is seen at once: its batch
+fails with a message naming the pairs, a fresh worker takes the remaining batches, and every experiment whose
 batches all finished is written. ``ray`` submits each batch as a Ray task (``max_retries
 = 0``) to the instance at ``$RAY_ADDRESS``, or to a local one started with ``num_cpus =
 jobs`` (and shut down after); the workers import this checkout's ``sim`` (PYTHONPATH).
 """
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
-import signal
 from dataclasses import dataclass
-from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Callable, Sequence
 
+from sim.base.pool import worker_pool
 from sim.sumo.batch import Member, Run, run_batch
 from sim.config.experiment import ExperimentConfig
 from sim.datasets.recorder import results_dir, trajectory_csv
@@ -112,87 +110,6 @@ def _describe(batch: Batch, why: str) -> str:
     pairs = batch.pairs()
     shown = ", ".join(pairs[:8]) + (f", … ({len(pairs)} pairs)" if len(pairs) > 8 else "")
     return f"batch {batch.experiment}#{batch.index} failed ({why}); its pairs: {shown}"
-
-
-def _worker(conn, task=run_task) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; Ctrl-C reaches it
-    while True:
-        msg = conn.recv()
-        if msg is None:
-            return
-        key, batch = msg
-        try:
-            result = ("ok", task(batch))
-        except Exception as exc:  # reported to the parent, which names the pairs
-            result = ("error", f"{type(exc).__name__}: {exc}")
-        conn.send((key, *result))
-
-
-def local_pool(batches: list[Batch], jobs: int, on_done: Callable, task: Callable = run_task) -> None:
-    ctx = mp.get_context("fork")
-    todo = list(range(len(batches)))
-    workers: dict = {}  # conn -> [process, batch key or None]
-
-    def spawn() -> None:
-        parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_worker, args=(child, task), daemon=True)
-        proc.start()
-        child.close()
-        workers[parent] = [proc, None]
-
-    def feed(conn) -> None:
-        key = todo.pop(0) if todo else None
-        workers[conn][1] = key
-        try:
-            conn.send(None if key is None else (key, batches[key]))
-        except OSError:  # the worker died after its last reply: the batch goes to a fresh one
-            proc = workers.pop(conn)[0]
-            proc.join()
-            conn.close()
-            if key is not None:
-                todo.insert(0, key)
-                spawn()
-                feed(list(workers)[-1])
-
-    for _ in range(min(jobs, len(batches))):
-        spawn()
-    for conn in list(workers):
-        feed(conn)
-    try:
-        while any(w[1] is not None for w in workers.values()):
-            busy = {c: w for c, w in workers.items() if w[1] is not None}
-            ready = wait(list(busy) + [w[0].sentinel for w in busy.values()])
-            for conn, (proc, key) in busy.items():
-                if conn in ready:
-                    try:
-                        got, status, value = conn.recv()
-                    except (EOFError, OSError):
-                        pass  # died: handled below through its sentinel
-                    else:
-                        on_done(batches[got], status, value)
-                        feed(conn)
-                        continue
-                if proc.sentinel in ready or not proc.is_alive():
-                    proc.join()
-                    code = proc.exitcode
-                    why = (f"worker pid {proc.pid} killed by signal {-code}" if code is not None and code < 0
-                           else f"worker pid {proc.pid} exited with status {code}")
-                    on_done(batches[key], "error", why)
-                    del workers[conn]
-                    conn.close()
-                    if todo:
-                        spawn()
-                        feed(list(workers)[-1])
-    finally:
-        for conn, (proc, key) in workers.items():
-            try:
-                if key is not None:
-                    conn.send(None)
-            except OSError:
-                pass
-            proc.join(timeout=5)
-            if proc.is_alive():
-                proc.kill()
 
 
 def _ray_pool(batches: list[Batch], jobs: int, on_done: Callable) -> None:
@@ -281,5 +198,5 @@ def sweep(configs: Sequence[ExperimentConfig], *, jobs: int = 1, runner: str = "
             except Exception as exc:  # SimulationError, NetworkError, SUMO errors: name the pairs
                 on_done(b, "error", f"{type(exc).__name__}: {exc}")
     else:
-        local_pool(batches, jobs, on_done)
+        worker_pool(batches, jobs, on_done, run_task)
     return outcome

@@ -39,8 +39,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
+from sim.base.progress import progress_bar
 from federated.federation.client import VehicleClient
 from federated.federation.flower.client_app import client_fingerprint
 from federated.federation.flower.federations import ExistingSuperLink, Simulation
@@ -272,7 +272,7 @@ def run_spec(
 def _run(procs, federation, home, env, vehicles, spec, run_config, app_dir, budget, progress, desc):
     """Steps 2-3: start, submit, follow; returns (result record or None, (status, details))."""
     started = time.monotonic()
-    bar = tqdm(total=spec.rounds, desc=desc, disable=not progress, leave=False, unit="round")
+    bar = progress_bar(total=spec.rounds, desc=desc, disable=not progress, leave=False, unit="round")
     try:
         bar.set_postfix_str("starting Flower")
         connection = federation.start(procs, home, vehicles)
