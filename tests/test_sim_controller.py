@@ -185,3 +185,28 @@ def test_noise_is_seeded():
     assert np.array_equal(a.speed, b.speed)
     assert not np.array_equal(a.speed, c.speed)
     assert 1e-4 < np.sqrt(np.mean((a.speed - clean.speed) ** 2)) < 0.5
+
+
+@pytest.mark.parametrize("lag", [0.0, 0.3])
+def test_saturating_followers_one_at_a_time_match_the_vector_integration(lag, monkeypatch):
+    """_rk4 on floats (few saturating followers) against its numpy form (many): states that
+    saturate both ways, stand still, have a stopped or braking leader, and carry a noise bias."""
+    import sim.sumo.controllers as controllers
+
+    ctrl = LinearACC(dataclasses.replace(ACC, actuator_lag=lag))
+    d = ctrl._discretisation(0.1)
+    k, n = d.n_state, 40
+    rng = np.random.default_rng(5)
+    z = np.zeros((k + 3, n))
+    z[0], z[1], z[2] = rng.uniform(0.5, 40, n), rng.uniform(0, 25, n), rng.uniform(0, 25, n)
+    z[2, ::3], z[1, ::4] = 0.0, 0.0
+    if k == 4:
+        z[3] = rng.uniform(ACC.a_min, ACC.a_max, n)
+    z[k], z[k + 1], z[k + 2] = rng.uniform(-4, 2, n), 1.0, rng.normal(0, 0.2, n)
+    monkeypatch.setattr(controllers, "SCALAR_RK4_MAX", 0)
+    vector = ctrl._rk4(z, d.substeps, 0.1, k == 4)
+    monkeypatch.setattr(controllers, "SCALAR_RK4_MAX", n)
+    scalar = ctrl._rk4(z, d.substeps, 0.1, k == 4)
+    assert (vector[0] == 0.0).any() and (np.abs(vector[1]) > 1.0).any()  # stops and hard braking/accelerating
+    for got, want in zip(scalar, vector):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)

@@ -24,6 +24,7 @@ from sim.config.experiment import VehicleClass
 CHECK_POINTS = 8
 # RK4 sub-step (s) for saturating followers: at most this, and at most 0.5/|fastest pole|.
 RK4_MAX_SUBSTEP = 0.002
+SCALAR_RK4_MAX = 16  # saturating followers integrated one at a time on floats, up to this many (LinearACC._rk4)
 
 
 @dataclass(frozen=True)
@@ -225,7 +226,17 @@ class LinearACC:
         return speed
 
     def _rk4(self, z: np.ndarray, substeps: int, dt: float, lag: bool) -> tuple[np.ndarray, np.ndarray]:
-        """Integrate the clipped law for the saturating subset; returns (v, a) at the end."""
+        """Integrate the clipped law for the saturating subset; returns (v, a) at the end.
+
+        Up to :data:`SCALAR_RK4_MAX` followers, one at a time on Python floats (:meth:`_rk4_one`:
+        the same operations in the same order, so the same numbers): a substep on a handful of
+        followers is ~100 numpy calls, each costing more than its arithmetic."""
+        if z.shape[1] <= SCALAR_RK4_MAX:
+            k = 4 if lag else 3
+            ends = [self._rk4_one(*col, substeps, dt, lag) for col in
+                    zip(z[0].tolist(), z[1].tolist(), z[2].tolist(), z[3].tolist() if lag else [0.0] * z.shape[1],
+                        z[k].tolist(), z[k + 2].tolist())]
+            return np.array([e[0] for e in ends]), np.array([e[1] for e in ends])
         vc = self.vehicle_class
         ks, kv, ka = vc.K
         k = 4 if lag else 3
@@ -261,6 +272,47 @@ class LinearACC:
         if lag:
             return v, np.where((v <= 0.0) & (a < 0.0), 0.0, a)
         return v, self._limit(c * s(g, vl, v), v)
+
+    def _rk4_one(self, g: float, vl: float, v: float, a: float, al: float, bias: float, substeps: int, dt: float,
+                 lag: bool) -> tuple[float, float]:
+        """:meth:`_rk4` for one follower on floats, operation for operation: np.maximum(x, y) is
+        ``x if x > y else y`` (y on a tie, as numpy: the sign of a zero), np.clip and np.where are
+        conditionals."""
+        vc = self.vehicle_class
+        ks, kv, ka = vc.K
+        tau, delta, a_min, a_max, t_lag = vc.tau, vc.delta, vc.a_min, vc.a_max, vc.actuator_lag
+        lowest = -vl / dt
+        al = al if al > lowest else lowest
+        c = 1.0 / (1.0 - ka)
+        h = dt / substeps
+
+        def rhs(g, vl, v, a):
+            s = ks * (g - tau * v - delta) + kv * (vl - v) + bias
+            if lag:
+                u = s + ka * a
+                da = ((a_min if u < a_min else a_max if u > a_max else u) - a) / t_lag
+                return vl - v, 0.0 if (v <= 0.0 and a < 0.0) else a, da
+            u = c * s
+            acc = a_min if u < a_min else a_max if u > a_max else u
+            return vl - v, 0.0 if (v <= 0.0 and acc < 0.0) else acc, 0.0
+
+        for _ in range(substeps):
+            dg1, dv1, da1 = rhs(g, vl, v, a)
+            vl_m, vl_e = vl + al * h / 2, vl + al * h
+            dg2, dv2, da2 = rhs(g + h / 2 * dg1, vl_m, v + h / 2 * dv1, a + h / 2 * da1)
+            dg3, dv3, da3 = rhs(g + h / 2 * dg2, vl_m, v + h / 2 * dv2, a + h / 2 * da2)
+            dg4, dv4, da4 = rhs(g + h * dg3, vl_e, v + h * dv3, a + h * da3)
+            g = g + h / 6 * (dg1 + 2 * dg2 + 2 * dg3 + dg4)
+            v = v + h / 6 * (dv1 + 2 * dv2 + 2 * dv3 + dv4)
+            v = v if v > 0.0 else 0.0
+            if lag:
+                a = a + h / 6 * (da1 + 2 * da2 + 2 * da3 + da4)
+            vl = vl_e
+        if lag:
+            return v, 0.0 if (v <= 0.0 and a < 0.0) else a
+        u = c * (ks * (g - tau * v - delta) + kv * (vl - v) + bias)
+        acc = a_min if u < a_min else a_max if u > a_max else u
+        return v, 0.0 if (v <= 0.0 and acc < 0.0) else acc
 
     def bind(self, gap: np.ndarray, speed: np.ndarray, accel: np.ndarray, dt: float) -> Callable[[int], None]:
         """``command`` on the engine's record arrays in place: the engine's hot path.
