@@ -119,3 +119,33 @@ def test_lockstep_rollouts_group_members_that_read_other_inputs():
     together = lockstep_track_rollouts(mixed, tracks, DT, 5, [1, 2, 3], [0.5, 0.5, 0.5])
     for m, s, bands in zip(mixed, [1, 2, 3], together):
         assert_close(bands[0].speeds, sampled_track_rollouts(m, tracks, DT, 5, s, 0.5)[0].speeds)
+
+
+def test_lockstep_mean_gives_each_member_its_own_predict():
+    """Lockstep.predict (the mean rollouts' batched step): every kind of member, blocks of 1 and 40
+    rows, and a member twice (the pooled model of every vehicle)."""
+    members = _members()
+    members = members + [members[0]]
+    for rows in (1, 40):
+        x = np.concatenate([training_pairs(m.features, trajectory(6, rows=rows + 1), DT)[0] for m in members])
+        mean = Lockstep(members).predict(x)
+        for i, (m, block) in enumerate(zip(members, np.split(x, len(members)))):
+            assert_close(mean[i * rows:(i + 1) * rows], m.predict_dist(block, noise=False)[0])
+    gps = [_gp(0), _gp(1, mean=False), _gp(2)]
+    z = np.random.default_rng(3).uniform(-3, 3, (3, 2, 5))
+    for got, gp, zi in zip(GPStack(gps).means(z), gps, z):
+        assert_close(got, gp(zi))
+
+
+def test_mean_rollouts_together_equal_each_alone():
+    """predicted_speeds: every (model, trajectory) rolled out in one batch, unequal lengths padded,
+    against each pair's own open-loop rollout."""
+    from federated.model.evaluation.scoring import predicted_speed, predicted_speeds
+
+    members = _members()
+    pairs = [(m, trajectory(20 + i, rows=60 + 7 * i)) for i, m in enumerate(members)] + [(members[0], trajectory(30, rows=50))]
+    together = predicted_speeds(pairs)
+    for (model, traj), speed in zip(pairs, together):
+        assert speed.shape == (traj.rows,)
+        assert_close(speed, predicted_speed(model, traj))
+    assert not np.allclose(together[0][:50], together[-1])

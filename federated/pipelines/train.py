@@ -41,7 +41,7 @@ from federated.federation.builders import vehicle_arrays
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import save_model
 from federated.model.kinds.gp_driver import GPDriverModel
-from federated.model.evaluation.scoring import predicted_speed, rmse
+from federated.model.evaluation.scoring import predicted_speeds, rmse
 from federated.model.evaluation.uncertainty import score_models
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.pipelines import recorded
@@ -68,12 +68,12 @@ def evaluate(outcome: TrainOutcome, data: ExperimentData) -> tuple[dict, dict]:
     """RMSE ``{method: {vehicle: {scenario: m/s}}}`` and the predicted speed traces."""
     scores: dict = {}
     traces: dict = {}
-    for method, models in outcome.models.items():
-        for vehicle, model in models.items():
-            for scenario, traj in sorted(data.vehicles[vehicle].test.items()):
-                pred = predicted_speed(model, traj)
-                scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = rmse(pred, traj.speed)
-                traces.setdefault(method, {}).setdefault(vehicle, {})[scenario] = pred
+    pairs = [(method, vehicle, scenario, model, traj) for method, models in outcome.models.items()
+             for vehicle, model in models.items() for scenario, traj in sorted(data.vehicles[vehicle].test.items())]
+    preds = predicted_speeds([(model, traj) for *_, model, traj in pairs])  # every rollout stepped together
+    for (method, vehicle, scenario, _, traj), pred in zip(pairs, preds):
+        scores.setdefault(method, {}).setdefault(vehicle, {})[scenario] = rmse(pred, traj.speed)
+        traces.setdefault(method, {}).setdefault(vehicle, {})[scenario] = pred
     return scores, traces
 
 

@@ -8,10 +8,14 @@
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from sim.datasets.trace import Trace
+from federated.model.evaluation.recorded_scoring import batched_rollout
 from federated.model.evaluation.rollout import RolloutResult, open_loop_rollout
+from federated.model.gp.lockstep import Lockstep
 
 
 def rollout(model, traj: Trace) -> RolloutResult:
@@ -31,6 +35,28 @@ def predicted_speed(model, traj: Trace) -> np.ndarray:
     if model.features.inputs != ("leader_speed",) or model.features.target != "speed":
         raise ValueError(f"cannot score preset {model.features.preset!r} inputs {model.features.inputs}")
     return model.predict(traj.leader_speed[:, None])
+
+
+def predicted_speeds(pairs: Sequence[tuple]) -> list[np.ndarray]:
+    """:func:`predicted_speed` of every (model, trajectory) pair, each equal to its own call.
+
+    The dynamic pairs roll out together, one column each (``recorded_scoring.batched_rollout`` of a
+    :class:`~federated.model.gp.lockstep.Lockstep` of their models), grouped by the inputs the
+    models read and the trajectories' step length: one step of the loop for all of them, and the GP
+    means of models with one conditioning-set shape in one stacked evaluation.
+    """
+    out: list = [None] * len(pairs)
+    groups: dict[tuple, list[int]] = {}
+    for j, (model, traj) in enumerate(pairs):
+        if model.features.dynamic:
+            groups.setdefault((tuple(model.features.inputs), float(traj.step_length)), []).append(j)
+        else:
+            out[j] = predicted_speed(model, traj)
+    for (_, dt), idx in groups.items():
+        runs = batched_rollout(Lockstep([pairs[j][0] for j in idx]).accel_command, [pairs[j][1] for j in idx], dt)
+        for j, run in zip(idx, runs):
+            out[j] = run.speed
+    return out
 
 
 def rmse(a: np.ndarray, b: np.ndarray) -> float:

@@ -238,13 +238,10 @@ class GPStack:
         shapes = {p.cond_scaled.shape for p in self.predictors}
         if len(shapes) != 1:
             raise ValueError(f"GPStack needs conditioning sets of one shape, got {sorted(shapes)}")
-        ps = self.predictors
-        self.inv_l = torch.from_numpy(np.stack([p.inv_l for p in ps]))[:, None, :]  # (P, 1, d)
-        self.cond_t = torch.from_numpy(np.stack([p.cond_scaled.T for p in ps]))  # (P, d, M)
-        self.cond_sq = torch.from_numpy(np.stack([p.cond_sq for p in ps]))[:, None, :]  # (P, 1, M)
-        self.chol = torch.stack([p.chol for p in ps])  # (P, M, M)
-        self.var_o = torch.tensor([p.var_o for p in ps], dtype=DTYPE)  # (P,)
-        self.alpha = [torch.from_numpy(np.ascontiguousarray(p.alpha)) for p in ps]
+        # each method's stacked arrays, made on its first call (the variance's (P, M, M) factors are
+        # the large part, and a mean rollout of many models never needs them)
+        self._torch: tuple | None = None
+        self._numpy: tuple | None = None
 
     def mean_and_variance(self, z: np.ndarray, noise: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
         """``[(mean, variance)]`` of each predictor on its block ``z[i]`` of ``z`` (P, n, d), standardised units."""
@@ -253,15 +250,46 @@ class GPStack:
             raise ValueError(f"GPStack of {len(self.predictors)} predictors needs inputs (P, n, d), got {z.shape}")
         if z.shape[1] < STACK_MIN_ROWS:
             return [p.mean_and_variance(zi, noise) for p, zi in zip(self.predictors, z)]
+        if self._torch is None:
+            ps = self.predictors
+            self._torch = (torch.from_numpy(np.stack([p.inv_l for p in ps]))[:, None, :],  # (P, 1, d)
+                           torch.from_numpy(np.stack([p.cond_scaled.T for p in ps])),  # (P, d, M)
+                           torch.from_numpy(np.stack([p.cond_sq for p in ps]))[:, None, :],  # (P, 1, M)
+                           torch.stack([p.chol for p in ps]),  # (P, M, M)
+                           torch.tensor([p.var_o for p in ps], dtype=DTYPE),  # (P,)
+                           [torch.from_numpy(np.ascontiguousarray(p.alpha)) for p in ps])
+        inv_l, cond_t, cond_sq, chol, var_o, alpha = self._torch
         with torch.no_grad():  # the steps of GPPredictor.mean_and_variance, batched over P
-            a = torch.from_numpy(z) * self.inv_l
-            two_ac = torch.bmm(a, self.cond_t).mul_(2.0)
-            k = ((a * a).sum(-1)[:, :, None] + self.cond_sq).sub_(two_ac)
-            k.clamp_min_(0.0).mul_(-0.5).exp_().mul_(self.var_o[:, None, None])
-            v = torch.linalg.solve_triangular(self.chol, k.transpose(1, 2), upper=False)
-            latent = v.mul_(v).sum(1).neg_().add_(self.var_o[:, None]).clamp_min_(0.0).numpy()
+            a = torch.from_numpy(z) * inv_l
+            two_ac = torch.bmm(a, cond_t).mul_(2.0)
+            k = ((a * a).sum(-1)[:, :, None] + cond_sq).sub_(two_ac)
+            k.clamp_min_(0.0).mul_(-0.5).exp_().mul_(var_o[:, None, None])
+            v = torch.linalg.solve_triangular(chol, k.transpose(1, 2), upper=False)
+            latent = v.mul_(v).sum(1).neg_().add_(var_o[:, None]).clamp_min_(0.0).numpy()
             out = []
             for i, p in enumerate(self.predictors):
-                mean = p.mean(z[i]) + (k[i] @ self.alpha[i]).numpy()
+                mean = p.mean(z[i]) + (k[i] @ alpha[i]).numpy()
                 out.append((mean, latent[i] + p.noise_var if noise else latent[i]))
         return out
+
+    def means(self, z: np.ndarray) -> np.ndarray:
+        """Posterior means (P, n) of each predictor on its block ``z[i]`` of ``z`` (P, n, d), standardised
+        units: the numpy steps of :meth:`GPPredictor.__call__` over the stack, bit-identical to each
+        predictor's own call at any n (numpy's stacked matmul runs each block's product as a 2-D one)."""
+        z = np.asarray(z, dtype=np.float64)
+        if z.ndim != 3 or z.shape[0] != len(self.predictors):
+            raise ValueError(f"GPStack of {len(self.predictors)} predictors needs inputs (P, n, d), got {z.shape}")
+        if self._numpy is None:
+            ps = self.predictors
+            d = z.shape[2]
+            # the prior mean w0 + z·w, zero weights for a zero-mean predictor (0 + z·0 is +0 exactly, as its zeros)
+            w = np.stack([np.zeros(d + 1) if p.weights is None else p.weights for p in ps])
+            self._numpy = (np.stack([p.inv_l for p in ps])[:, None, :], np.stack([p.cond_scaled.T for p in ps]),
+                           np.stack([p.cond_sq for p in ps])[:, None, :],
+                           np.array([p.var_o for p in ps])[:, None, None], np.stack([p.alpha for p in ps])[:, :, None],
+                           w[:, :1], np.ascontiguousarray(w[:, 1:, None]))
+        inv_l, cond_t, cond_sq, var_o, alpha, w0, w = self._numpy
+        a = z * inv_l
+        sq = (a * a).sum(-1)[:, :, None] + cond_sq - np.matmul(2.0 * a, cond_t)
+        k = var_o * np.exp(-0.5 * np.maximum(sq, 0.0))
+        return (w0 + np.matmul(z, w)[:, :, 0]) + np.matmul(k, alpha)[:, :, 0]

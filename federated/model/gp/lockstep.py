@@ -19,6 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from federated.model.features import inputs_from_state
 from federated.model.gp.gaussian_process import GPStack
 
 
@@ -41,13 +42,74 @@ class Lockstep:
             stack = self._stacks[group] = GPStack(gps)
         return stack
 
-    def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """(mean, variance) of every row, block i (n = rows / P consecutive rows) from member i."""
+    def predict(self, x_raw: np.ndarray) -> np.ndarray:
+        """Mean of every row (physical units), block i (n = rows / P consecutive rows) from member i.
+
+        A member with ``mean_from_gp`` (:class:`~federated.model.kinds.gp_driver.GPDriverModel`)
+        has its GP's posterior mean taken in one :meth:`GPStack.means` with the members of its
+        conditioning-set shape; any other gives its ``predict_dist`` mean. Each GP member's block is
+        bit-identical to its own ``predict``."""
+        blocks = self._blocks(x_raw)
+        return self._means(blocks, lambda i: self.members[i].predict_dist(blocks[i], noise=False)[0])
+
+    def accel_command(self, **state: np.ndarray) -> np.ndarray:
+        """Every member's acceleration (m/s²) over the next step, block i of the state arrays from member i,
+        each equal to the member's own ``accel_command`` on its block (a mean rollout of all of them at
+        once: :func:`federated.model.evaluation.recorded_scoring.batched_rollout`)."""
+        blocks = self._blocks(inputs_from_state(self.features, **state))
+        n = blocks[0].shape[0]
+        return self._means(blocks, lambda i: self.members[i].accel_command(
+            **{k: np.asarray(v)[i * n:(i + 1) * n] for k, v in state.items()}))
+
+    def _means(self, blocks: list[np.ndarray], other) -> np.ndarray:
+        """Each block's mean: GP members by conditioning-set shape, standardised, evaluated and put back
+        in physical units as stacked arrays (each member's own elementwise steps); ``other(i)`` the rest."""
+        out: list = [None] * len(self.members)
+        for idx, stack, centers, scales, t_scale, t_center in self._mean_groups():
+            x = np.stack([blocks[i] for i in idx])
+            z = (x - centers) / scales  # FeatureSpec.standardize_x of each block
+            r = stack.means(z) if len(idx) > 1 else stack.predictors[0](z[0])[None]
+            for j, i in enumerate(idx):
+                m = self.members[i]
+                if m.law_prior is not None:
+                    r[j] = m.mean_from_gp(z[j], r[j])
+            y = r * t_scale + t_center  # FeatureSpec.unstandardize_y
+            for j, i in enumerate(idx):
+                out[i] = y[j]
+        for i, o in enumerate(out):
+            if o is None:
+                out[i] = other(i)
+        return np.concatenate([np.asarray(o, dtype=np.float64).reshape(-1) for o in out])
+
+    def _mean_groups(self) -> list[tuple]:
+        """(members, their GPStack, stacked x centres and scales (P, 1, d), target scales and centres (P, 1))
+        per conditioning-set shape of the GP members, made once per set of predictors."""
+        gps = [(i, m.predictor()) for i, m in enumerate(self.members) if hasattr(m, "mean_from_gp")]
+        key = tuple(id(gp) for _, gp in gps)
+        if getattr(self, "_groups_key", None) != key:
+            shapes: dict[tuple, list[int]] = {}
+            for i, gp in gps:
+                shapes.setdefault(gp.cond_scaled.shape, []).append(i)
+            groups = []
+            for idx in shapes.values():
+                feats = [self.members[i].features for i in idx]
+                centers = np.stack([np.broadcast_to(np.asarray(f.centers), (f.dim,)) for f in feats])[:, None, :]
+                scales = np.stack([np.broadcast_to(np.asarray(f.scales), (f.dim,)) for f in feats])[:, None, :]
+                groups.append((idx, self._stack(tuple(idx), [self.members[i].predictor() for i in idx]), centers, scales,
+                               np.array([[f.target_scale] for f in feats]), np.array([[f.target_center] for f in feats])))
+            self._groups, self._groups_key = groups, key
+        return self._groups
+
+    def _blocks(self, x_raw: np.ndarray) -> list[np.ndarray]:
         x = np.atleast_2d(x_raw)
         P = len(self.members)
         if x.shape[0] % P:
             raise ValueError(f"Lockstep of {P} members needs a multiple of {P} rows, got {x.shape[0]}")
-        blocks = np.split(x, P)
+        return np.split(x, P)
+
+    def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, variance) of every row, block i (n = rows / P consecutive rows) from member i."""
+        blocks = self._blocks(x_raw)
         parts = [m.dist_inputs(b) if hasattr(m, "dist_inputs") else None for m, b in zip(self.members, blocks)]
         gp_out: dict[int, tuple] = {}
         groups: dict[tuple, list[int]] = {}

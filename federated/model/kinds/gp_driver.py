@@ -151,9 +151,14 @@ class GPDriverModel:
 
     def predict_standardized(self, z: np.ndarray) -> np.ndarray:
         """t̂(z) = m(z) + c_r·r̄(z) (r̄(z) alone without a law prior)."""
+        return self.mean_from_gp(z, self.predictor()(z))
+
+    def mean_from_gp(self, z: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """:meth:`predict_standardized` from ``r`` = the predictor's posterior mean at z (the half
+        several models share in one batched evaluation, :meth:`federated.model.gp.lockstep.Lockstep.predict`)."""
         if self.law_prior is None:
-            return self.predictor()(z)
-        return self.law_prior(z) + self.residual_scale * self.residual_standardized(z)
+            return r
+        return self.law_prior(z) + self.residual_scale * r
 
     def predict(self, x_raw: np.ndarray) -> np.ndarray:
         """Posterior mean in physical units for raw inputs ``(n, dim)``."""
