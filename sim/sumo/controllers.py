@@ -24,7 +24,7 @@ from sim.config.experiment import VehicleClass
 CHECK_POINTS = 8
 # RK4 sub-step (s) for saturating followers: at most this, and at most 0.5/|fastest pole|.
 RK4_MAX_SUBSTEP = 0.002
-SCALAR_RK4_MAX = 16  # saturating followers integrated one at a time on floats, up to this many (LinearACC._rk4)
+SCALAR_RK4_MAX = 32  # saturating followers integrated one at a time on floats, up to this many (LinearACC._rk4)
 
 
 @dataclass(frozen=True)
