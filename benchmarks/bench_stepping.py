@@ -22,6 +22,10 @@ engine's four trapezoid/gap ufuncs; collision/teleport/arrival polls) is ~4.5 µ
 whatever N, down from ~10 µs with FollowerState + ``command``. So ``ratio_floor_python_free``
 = native/(setSpeed + SUMO step) is ~0.6 at N=100-1000 and ~0.65 at N=10; at N=10 the
 Python side (~0.45 per vehicle-step against a native 0.6) still holds the ratio at ~0.45.
+
+``saturating``: followers whose command leaves its limits within a step are integrated by
+RK4 sub-steps; µs per follower-step of LinearACC's float path (one follower at a time, used
+up to ``SCALAR_RK4_MAX``) against its numpy form, at 1-64 such followers.
 """
 from __future__ import annotations
 
@@ -105,6 +109,46 @@ def run_engine(n: int, vl: np.ndarray, timings: bool = False) -> tuple[float, di
     return traj.timings["loop"], traj.timings
 
 
+def saturating_timing(counts=(1, 8, 32, 64), repeats: int = 5) -> dict:
+    """µs per follower-step of LinearACC's integration of saturating followers (50 RK4 sub-steps a
+    step, the exp1 class with and without actuator lag): the float path against the numpy form,
+    interleaved, median of ``repeats``; and whether the two give the same bits."""
+    import dataclasses
+
+    import sim.sumo.controllers as controllers
+
+    out: dict[str, dict] = {}
+    for lag in (0.0, 0.3):
+        ctrl = LinearACC(dataclasses.replace(ACC_CLASS, actuator_lag=lag))
+        d = ctrl._discretisation(STEP)
+        k = d.n_state
+        for n in counts:
+            rng = np.random.default_rng(n)
+            z = np.zeros((k + 3, n))
+            z[0], z[1], z[2] = rng.uniform(0.5, 30, n), rng.uniform(0, 20, n), rng.uniform(0, 20, n)
+            if k == 4:
+                z[3] = rng.uniform(-3, 2, n)
+            z[k], z[k + 1] = rng.uniform(-3, 2, n), 1.0
+            times: dict[str, list[float]] = {"float": [], "numpy": []}
+            ends = {}
+            for r in range(repeats):
+                for arm in (("float", "numpy") if r % 2 == 0 else ("numpy", "float")):
+                    saved = controllers.SCALAR_RK4_MAX
+                    controllers.SCALAR_RK4_MAX = n if arm == "float" else 0
+                    try:
+                        start = time.perf_counter()
+                        ends[arm] = ctrl._rk4(z, d.substeps, STEP, k == 4)
+                        times[arm].append((time.perf_counter() - start) / n)
+                    finally:
+                        controllers.SCALAR_RK4_MAX = saved
+            fl, npy = statistics.median(times["float"]), statistics.median(times["numpy"])
+            out[f"lag{lag}_n{n}"] = {"float_us_per_follower_step": round(1e6 * fl, 2),
+                                     "numpy_us_per_follower_step": round(1e6 * npy, 2),
+                                     "ratio_float_over_numpy": round(fl / npy, 3),
+                                     "same_bits": all(np.array_equal(a, b) for a, b in zip(ends["float"], ends["numpy"]))}
+    return {"substeps": int(d.substeps), "float_path_up_to": controllers.SCALAR_RK4_MAX, "cases": out}
+
+
 def main(out_dir: Path) -> dict:
     results: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -145,7 +189,7 @@ def main(out_dir: Path) -> dict:
               "load_average_1min_at_end": os.getloadavg()[0], "cpus": os.cpu_count(),
               "controller": "LinearACC " + json.dumps(ACC_CLASS.as_dict()), "native": "SUMO carFollowModel=ACC",
               "sumo_options": "ballistic, collision.action warn, mingap-factor 0, teleport off",
-              "results": results}
+              "results": results, "saturating": saturating_timing()}
     out_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(out_dir / "stepping.json", json.dumps(report, indent=2) + "\n")
     for n, r in results.items():
@@ -154,4 +198,7 @@ def main(out_dir: Path) -> dict:
               f"{r['engine_us_per_vehicle_step']:.3f} -> ratio {r['ratio']:.2f} (target {TARGET}); "
               + ", ".join(f"{k} {v:.3f}" for k, v in b.items())
               + f"; ratio if Python were free {r['ratio_floor_python_free']:.2f}")
+    for case, r in report["saturating"]["cases"].items():
+        print(f"saturating {case}: float {r['float_us_per_follower_step']} us/follower-step, numpy "
+              f"{r['numpy_us_per_follower_step']} (ratio {r['ratio_float_over_numpy']}, same bits {r['same_bits']})")
     return report

@@ -13,7 +13,9 @@ wall time is recorded beside it. Both are medians over the repeats.
 ``lockstep``: in the same run, a car's sampled rollouts (8 GP methods, M = 256, two 60 s
 windows, S = 20) one method after another vs all stepped together
 (:func:`federated.model.evaluation.sampled_rollout.lockstep_track_rollouts`), CPU s, interleaved, and
-whether the bands are bit-identical.
+whether the bands are bit-identical. ``mean_lockstep``: the test rollouts of a fleet's 240
+models (linear-mean GPs, M = 256, one 60 s track each) one after another vs stepped together
+(:func:`federated.model.evaluation.scoring.predicted_speeds`), CPU s, interleaved.
 """
 from __future__ import annotations
 
@@ -139,6 +141,37 @@ def lockstep_timing(repeats: int = 3) -> dict:
             "members": len(members), "cond_points": 256, "windows": len(tracks), "samples": 20}
 
 
+def mean_lockstep_timing(vehicles: int = 240, repeats: int = 3) -> dict:
+    """CPU s of the test rollouts of a fleet's ``vehicles`` models (linear-mean GPs, M = 256, one
+    60 s track each) one after another (``predicted_speed``) vs stepped together
+    (``predicted_speeds``: one batched rollout, one stacked GP mean a step), interleaved."""
+    import numpy as np
+    import torch
+
+    from sim.datasets.trace import Trace
+    from federated.model.evaluation.scoring import predicted_speed, predicted_speeds
+
+    torch.set_num_threads(1)
+    members = _lockstep_members(count=vehicles)
+    t = np.arange(600) * 0.1
+    pairs = [(m, Trace("car", f"w{j}", 0.1, t, 15 + 3 * np.sin(t / 6 + j), np.cos(t / 6 + j) / 2,
+                       np.full(600, 14.5), np.zeros(600), np.full(600, 25.0), 0)) for j, m in enumerate(members)]
+    times: dict[str, list[float]] = {"one_at_a_time": [], "together": []}
+    for r in range(repeats):
+        for arm in (("one_at_a_time", "together") if r % 2 == 0 else ("together", "one_at_a_time")):
+            start = time.process_time()
+            if arm == "together":
+                together = predicted_speeds(pairs)
+            else:
+                alone = [predicted_speed(m, tr) for m, tr in pairs]
+            times[arm].append(time.process_time() - start)
+    cpu = {a: statistics.median(v) for a, v in times.items()}
+    return {"cpu_seconds_one_at_a_time": round(cpu["one_at_a_time"], 3), "cpu_seconds_together": round(cpu["together"], 3),
+            "speedup_together": round(cpu["one_at_a_time"] / cpu["together"], 3),
+            "bit_identical": all(np.array_equal(a, b) for a, b in zip(alone, together)),
+            "vehicles": vehicles, "cond_points": 256, "steps": 600}
+
+
 def main(out_dir: Path) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_uncertainty_") as tmp:
         config = Path(tmp) / "bench_uncertainty.toml"
@@ -172,6 +205,7 @@ def main(out_dir: Path) -> dict:
         "target_ratio": TARGET_RATIO,
         "target_met": cpu["on"] / cpu["off"] <= TARGET_RATIO,
         "lockstep": lockstep_timing(),
+        "mean_lockstep": mean_lockstep_timing(),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     write_atomic(out_dir / "uncertainty.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
