@@ -49,3 +49,13 @@ def test_workers_all_succeeding_return_zero(capsys):
     out, err = capsys.readouterr()
     assert sorted(line.split(":")[0] for line in out.splitlines()) == ["ok1", "ok2", "ok3"]
     assert _errors(err) == []
+
+
+def test_largest_datasets_go_first(results_dir):
+    from sim.datasets.recorder import largest_first
+
+    for name, size in (("small", 10), ("big", 1000), ("mid", 100)):
+        (results_dir / name / "data").mkdir(parents=True)
+        (results_dir / name / "data" / "a.csv").write_text("x" * size)
+    configs = [Path(f"scenarios/{n}.toml") for n in ("none", "small", "big", "mid", "also_none")]
+    assert [c.stem for c in largest_first(configs)] == ["big", "mid", "small", "none", "also_none"]
