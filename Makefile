@@ -8,8 +8,8 @@ PY := $(VENV)/bin/python
 # A lighter install without Flower: make setup EXTRAS=test
 EXTRAS ?= test,flower
 CONFIG ?= $(sort $(wildcard scenarios/*.toml))
-# Worker processes of the scenario sweep, and experiments trained (one at a time on Flower) or replayed at once
-# (default all cores). RUNNER names where the work runs:
+# Worker processes of the scenario sweep, and experiments trained or replayed at once (default all cores;
+# a training on Flower runs alone, after the others). RUNNER names where the work runs:
 # ray = the scenario batches on Ray (train stays in-process); inprocess|flower = the federation.
 JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 # Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once).
@@ -33,7 +33,7 @@ scenarios: $(STAMP)
 	$(PY) -m sim generate --jobs $(JOBS) $(if $(filter ray,$(RUNNER)),--runner ray) $(CONFIG)
 
 train: $(STAMP)
-	$(PY) -m federated train --jobs $(if $(filter flower,$(RUNNER)),1,$(JOBS)) $(CONFIG) $(if $(filter-out ray,$(RUNNER)),--runner $(RUNNER))
+	$(PY) -m federated train --jobs $(JOBS) $(CONFIG) $(if $(filter-out ray,$(RUNNER)),--runner $(RUNNER))
 
 replay: $(STAMP)
 	$(PY) -m federated replay --jobs $(JOBS) $(CONFIG)

@@ -59,3 +59,24 @@ def test_largest_datasets_go_first(results_dir):
         (results_dir / name / "data" / "a.csv").write_text("x" * size)
     configs = [Path(f"scenarios/{n}.toml") for n in ("none", "small", "big", "mid", "also_none")]
     assert [c.stem for c in largest_first(configs)] == ["big", "mid", "small", "none", "also_none"]
+
+
+def test_work_that_must_run_alone_runs_after_the_workers_in_this_process(capsys):
+    paths = [Path("ok_alone"), Path("ok1"), Path("bad_alone"), Path("ok2")]
+    assert run_each(paths, _toy, jobs=2, alone=lambda p: p.stem.endswith("_alone")) == 2
+    out, err = capsys.readouterr()
+    done = [(line.split(":")[0], int(line.rsplit(" ", 1)[1])) for line in out.splitlines()]
+    assert [name for name, _ in done][-1] == "ok_alone"  # after the pool's two
+    assert dict(done)["ok_alone"] == os.getpid() and os.getpid() not in (dict(done)["ok1"], dict(done)["ok2"])
+    assert _errors(err) == ["error: bad_alone: bad input"]
+
+
+def test_a_training_on_flower_is_run_alone(write_config):
+    from federated.pipelines.train import on_flower
+
+    smoke = (Path(__file__).resolve().parents[1] / "scenarios" / "smoke" / "smoke.toml").read_text()
+    inprocess = write_config(smoke, "here")
+    flower = write_config(smoke + "\n[federated]\nrunner = \"flower\"\n", "there")
+    broken = write_config(smoke + "\n[federated]\nrunner = \"pigeon\"\n", "broken")
+    assert not on_flower(inprocess) and on_flower(flower) and not on_flower(broken)
+    assert on_flower(inprocess, "flower") and not on_flower(flower, "inprocess")

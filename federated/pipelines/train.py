@@ -180,11 +180,25 @@ def train_one(config_path: Path, runner: str | None = None) -> tuple[Path, bool]
 
 def train_main(configs: Sequence[Path], runner: str | None = None, jobs: int = 1) -> int:
     """CLI entry (``python -m federated train``): 0 on success, 2 on bad input, 1 on failure;
-    ``jobs > 1``: the experiments on that many processes, largest datasets first (:func:`sim.base.cli.run_each`)."""
+    ``jobs > 1``: the experiments on that many processes, largest datasets first, and those on Flower
+    one at a time after them (:func:`sim.base.cli.run_each`)."""
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(1)  # b ≤ 256 Cholesky steps: one thread is fastest and deterministic
     paths = [Path(p) for p in configs]
-    return run_each(largest_first(paths) if jobs > 1 else paths, lambda path: train_status(path, runner), jobs, "train")
+    return run_each(largest_first(paths) if jobs > 1 else paths, lambda path: train_status(path, runner), jobs, "train",
+                    alone=lambda path: on_flower(path, runner))
+
+
+def on_flower(path: Path, runner: str | None = None) -> bool:
+    """Whether ``path`` trains on Flower (``runner``, else its ``[federated].runner``): such a run starts
+    a federation of processes and does not share the machine with other trainings. A config that
+    does not parse is not (its training reports why)."""
+    if runner is not None:
+        return runner == "flower"
+    try:
+        return load_setup(path).fed.runner == "flower"
+    except (ConfigError, DataError, OSError):
+        return False
 
 
 def train_status(path: Path, runner: str | None = None) -> tuple[int, str]:

@@ -45,15 +45,17 @@ def run_main(body: Callable[[], int]) -> int:
             signal.signal(signal.SIGTERM, previous)
 
 
-def run_each(paths: Sequence[Path], one: Callable[[Path], tuple[int, str]], jobs: int = 1, desc: str = "") -> int:
+def run_each(paths: Sequence[Path], one: Callable[[Path], tuple[int, str]], jobs: int = 1, desc: str = "",
+             alone: Callable[[Path], bool] | None = None) -> int:
     """Run ``one(path) -> (exit status, line)`` for each path and return the first failure's status
     (in the order given; 0 if none). A success's line goes to stdout, a failure's as ``error:``.
 
     ``jobs = 1``: in order, in this process, stopping at the first failure. ``jobs > 1``: on that
     many worker processes (:func:`sim.base.pool.worker_pool`, each path to the next free worker);
     every path runs, the workers draw no progress bars and this process draws one over the paths
-    (named ``desc``).
-    A worker that raises or dies fails its path with status 1.
+    (named ``desc``). A worker that raises or dies fails its path with status 1. The paths for
+    which ``alone(path)`` is true (work that must not share the machine, e.g. a Flower federation)
+    run after the others, one at a time in this process.
     """
     if jobs <= 1 or len(paths) <= 1:
         for path in paths:
@@ -69,8 +71,10 @@ def run_each(paths: Sequence[Path], one: Callable[[Path], tuple[int, str]], jobs
         quiet()
         return one(path)
 
+    later = [p for p in paths if alone is not None and alone(p)]
+    shared = [p for p in paths if p not in later]
     codes: dict[Path, int] = {}
-    workers = min(jobs, len(paths))
+    workers = min(jobs, len(shared))
     with tqdm(total=len(paths), unit="config", desc=f"{desc}{': ' if desc else ''}{workers} processes") as bar:
         def on_done(path: Path, status: str, value) -> None:
             code, line = value if status == "ok" else (1, f"{path}: {value}")
@@ -81,5 +85,8 @@ def run_each(paths: Sequence[Path], one: Callable[[Path], tuple[int, str]], jobs
                 bar.write(line, file=sys.stdout)
             bar.update()
 
-        worker_pool(list(paths), jobs, on_done, task)
+        if shared:
+            worker_pool(shared, jobs, on_done, task)
+        for path in later:
+            on_done(path, "ok", one(path))
     return next((codes[p] for p in paths if codes.get(p)), 0)
