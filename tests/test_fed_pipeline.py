@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -28,23 +29,35 @@ def _fresh_results(smoke_data: Path, tmp_path: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
-def trained_twice(smoke_data, tmp_path_factory):
-    """Two independent trainings of the smoke config (same seed) in two results folders."""
-    roots = []
-    for i in range(2):
-        root = tmp_path_factory.mktemp(f"train{i}")
-        shutil.copytree(smoke_data / "smoke" / "data", root / "smoke" / "data")
-        old = os.environ.get("DRIVEFED_RESULTS")
-        os.environ["DRIVEFED_RESULTS"] = str(root)
-        try:
-            assert train_main([SMOKE]) == 0
-        finally:
-            if old is None:
-                os.environ.pop("DRIVEFED_RESULTS")
-            else:
-                os.environ["DRIVEFED_RESULTS"] = old
-        roots.append(root / "smoke")
-    return roots
+def worker_training(smoke_data, tmp_path_factory):
+    """The smoke config trained by ``train --jobs 2`` beside a broken config (bad input): the results
+    root, the finished command and the broken config."""
+    root = tmp_path_factory.mktemp("train_worker")
+    shutil.copytree(smoke_data / "smoke" / "data", root / "smoke" / "data")
+    broken = root / "broken.toml"
+    broken.write_text(SMOKE.read_text() + "\n[federated]\nrounds = 0\n")
+    proc = subprocess.run([sys.executable, "-m", "federated", "train", "--jobs", "2", str(broken), str(SMOKE)],
+                          env={**os.environ, "DRIVEFED_RESULTS": str(root)}, cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+    return SimpleNamespace(root=root, proc=proc, broken=broken)
+
+
+@pytest.fixture(scope="session")
+def trained_twice(smoke_data, tmp_path_factory, worker_training):
+    """Two independent trainings of the smoke config (same seed): in this process, and in a worker
+    process of ``train --jobs 2`` (:func:`worker_training`)."""
+    root = tmp_path_factory.mktemp("train0")
+    shutil.copytree(smoke_data / "smoke" / "data", root / "smoke" / "data")
+    old = os.environ.get("DRIVEFED_RESULTS")
+    os.environ["DRIVEFED_RESULTS"] = str(root)
+    try:
+        assert train_main([SMOKE]) == 0
+    finally:
+        if old is None:
+            os.environ.pop("DRIVEFED_RESULTS")
+        else:
+            os.environ["DRIVEFED_RESULTS"] = old
+    return [root / "smoke", worker_training.root / "smoke"]
 
 
 METHODS = {"local", "pooled", "federated", "personalized", "local_mean", "pooled_mean", "federated_mean", "personalized_mean"}
@@ -104,19 +117,15 @@ def test_seeded_metrics_are_byte_identical(trained_twice):
     assert first == second
 
 
-def test_training_on_worker_processes_matches_in_process(trained_twice, smoke_data, tmp_path):
-    """``train --jobs 2``: each config in a worker process, the same bytes as in-process; a config
-    that fails (bad input) does not stop the other, and its status is the command's."""
-    root = _fresh_results(smoke_data, tmp_path)
-    broken = tmp_path / "broken.toml"
-    broken.write_text(SMOKE.read_text() + "\n[federated]\nrounds = 0\n")
-    proc = subprocess.run([sys.executable, "-m", "federated", "train", "--jobs", "2", str(broken), str(SMOKE)],
-                          env={**os.environ, "DRIVEFED_RESULTS": str(root)}, cwd=REPO, capture_output=True,
-                          text=True, timeout=300)
+def test_training_on_worker_processes_matches_in_process(worker_training, trained_twice):
+    """``train --jobs 2``: each config in a worker process, the same bytes as in-process
+    (:func:`test_seeded_metrics_are_byte_identical`); a config that fails (bad input) does not stop
+    the other, and its status is the command's."""
+    proc = worker_training.proc
     assert proc.returncode == 2, proc.stderr
-    assert f"error: {broken}: federated.rounds: must be an integer >= 1" in proc.stderr
+    assert f"error: {worker_training.broken}: federated.rounds: must be an integer >= 1" in proc.stderr
     assert proc.stdout.startswith("smoke: wrote ")
-    assert (root / "smoke" / "metrics.json").read_bytes() == (trained_twice[0] / "metrics.json").read_bytes()
+    assert (trained_twice[1] / "metrics.json").read_bytes() == (trained_twice[0] / "metrics.json").read_bytes()
 
 
 def test_missing_dataset_fails_cleanly_and_writes_nothing(smoke_data, tmp_path, monkeypatch, capsys):
