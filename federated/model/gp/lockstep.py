@@ -49,73 +49,68 @@ class Lockstep:
         has its GP's posterior mean taken in one :meth:`GPStack.means` with the members of its
         conditioning-set shape; any other gives its ``predict_dist`` mean. Each GP member's block is
         bit-identical to its own ``predict``."""
-        blocks = self._blocks(x_raw)
-        return self._means(blocks, lambda i: self.members[i].predict_dist(blocks[i], noise=False)[0])
+        x = self._rows(x_raw)
+        return self._means(x, lambda i: self.members[i].predict_dist(x[i], noise=False)[0])
 
     def accel_command(self, **state: np.ndarray) -> np.ndarray:
         """Every member's acceleration (m/s²) over the next step, block i of the state arrays from member i,
         each equal to the member's own ``accel_command`` on its block (a mean rollout of all of them at
         once: :func:`federated.model.evaluation.recorded_scoring.batched_rollout`)."""
-        blocks = self._blocks(inputs_from_state(self.features, **state))
-        n = blocks[0].shape[0]
-        return self._means(blocks, lambda i: self.members[i].accel_command(
+        x = self._rows(inputs_from_state(self.features, **state))
+        n = x.shape[1]
+        return self._means(x, lambda i: self.members[i].accel_command(
             **{k: np.asarray(v)[i * n:(i + 1) * n] for k, v in state.items()}))
 
-    def _means(self, blocks: list[np.ndarray], other) -> np.ndarray:
-        """Each block's mean: GP members by conditioning-set shape, standardised, evaluated and put back
-        in physical units as stacked arrays (each member's own elementwise steps); ``other(i)`` the rest."""
-        out: list = [None] * len(self.members)
-        for idx, stack, centers, scales, t_scale, t_center in self._mean_groups():
-            x = np.stack([blocks[i] for i in idx])
-            z = (x - centers) / scales  # FeatureSpec.standardize_x of each block
+    def _means(self, x: np.ndarray, other) -> np.ndarray:
+        """Each block's mean from the blocks ``x`` (P, n, d): GP members by conditioning-set shape,
+        standardised, evaluated and put back in physical units as stacked arrays (each member's own
+        elementwise steps); ``other(i)`` for the rest."""
+        out = np.empty(x.shape[:2])
+        done = np.zeros(len(self.members), dtype=bool)
+        for idx, stack, centers, scales, t_scale, t_center, with_law in self._mean_groups():
+            z = (x[idx] - centers) / scales  # FeatureSpec.standardize_x of each block
             r = stack.means(z) if len(idx) > 1 else stack.predictors[0](z[0])[None]
-            for j, i in enumerate(idx):
-                m = self.members[i]
-                if m.law_prior is not None:
-                    r[j] = m.mean_from_gp(z[j], r[j])
-            y = r * t_scale + t_center  # FeatureSpec.unstandardize_y
-            for j, i in enumerate(idx):
-                out[i] = y[j]
-        for i, o in enumerate(out):
-            if o is None:
-                out[i] = other(i)
-        return np.concatenate([np.asarray(o, dtype=np.float64).reshape(-1) for o in out])
+            for j in with_law:
+                r[j] = self.members[idx[j]].mean_from_gp(z[j], r[j])
+            out[idx] = r * t_scale + t_center  # FeatureSpec.unstandardize_y
+            done[idx] = True
+        for i in np.flatnonzero(~done):
+            out[i] = other(i)
+        return out.reshape(-1)
 
     def _mean_groups(self) -> list[tuple]:
-        """(members, their GPStack, stacked x centres and scales (P, 1, d), target scales and centres (P, 1))
-        per conditioning-set shape of the GP members, made once per set of predictors."""
-        gps = [(i, m.predictor()) for i, m in enumerate(self.members) if hasattr(m, "mean_from_gp")]
-        key = tuple(id(gp) for _, gp in gps)
+        """(members, their GPStack, stacked x centres and scales (P, 1, d), target scales and centres (P, 1),
+        the positions in the group of the members with a law prior) per conditioning-set shape of the GP
+        members, made once per set of predictors."""
+        gps = {i: m.predictor() for i, m in enumerate(self.members) if hasattr(m, "mean_from_gp")}
+        key = tuple(id(gp) for gp in gps.values())
         if getattr(self, "_groups_key", None) != key:
-            shapes: dict[tuple, list[int]] = {}
-            for i, gp in gps:
-                shapes.setdefault(gp.cond_scaled.shape, []).append(i)
             groups = []
-            for idx in shapes.values():
+            for idx in _by_shape(gps).values():
                 feats = [self.members[i].features for i in idx]
                 centers = np.stack([np.broadcast_to(np.asarray(f.centers), (f.dim,)) for f in feats])[:, None, :]
                 scales = np.stack([np.broadcast_to(np.asarray(f.scales), (f.dim,)) for f in feats])[:, None, :]
-                groups.append((idx, self._stack(tuple(idx), [self.members[i].predictor() for i in idx]), centers, scales,
-                               np.array([[f.target_scale] for f in feats]), np.array([[f.target_center] for f in feats])))
+                with_law = [j for j, i in enumerate(idx) if self.members[i].law_prior is not None]
+                groups.append((idx, self._stack(tuple(idx), [gps[i] for i in idx]), centers, scales,
+                               np.array([[f.target_scale] for f in feats]), np.array([[f.target_center] for f in feats]),
+                               with_law))
             self._groups, self._groups_key = groups, key
         return self._groups
 
-    def _blocks(self, x_raw: np.ndarray) -> list[np.ndarray]:
+    def _rows(self, x_raw: np.ndarray) -> np.ndarray:
+        """The rows as blocks (P, n, d), block i member i's."""
         x = np.atleast_2d(x_raw)
         P = len(self.members)
         if x.shape[0] % P:
             raise ValueError(f"Lockstep of {P} members needs a multiple of {P} rows, got {x.shape[0]}")
-        return np.split(x, P)
+        return x.reshape(P, x.shape[0] // P, x.shape[1])
 
     def predict_dist(self, x_raw: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(mean, variance) of every row, block i (n = rows / P consecutive rows) from member i."""
-        blocks = self._blocks(x_raw)
+        blocks = self._rows(x_raw)
         parts = [m.dist_inputs(b) if hasattr(m, "dist_inputs") else None for m, b in zip(self.members, blocks)]
         gp_out: dict[int, tuple] = {}
-        groups: dict[tuple, list[int]] = {}
-        for i, part in enumerate(parts):
-            if part is not None and part[1] is not None:
-                groups.setdefault(part[1].cond_scaled.shape, []).append(i)
+        groups = _by_shape({i: part[1] for i, part in enumerate(parts) if part is not None and part[1] is not None})
         for idx in groups.values():
             if len(idx) > 1:
                 gps = [parts[i][1] for i in idx]
@@ -132,3 +127,12 @@ class Lockstep:
             means.append(np.asarray(mean, dtype=np.float64))
             variances.append(np.asarray(var, dtype=np.float64))
         return np.concatenate(means), np.concatenate(variances)
+
+
+def _by_shape(gps: dict[int, object]) -> dict[tuple, list[int]]:
+    """Member index → GP predictor, grouped by the predictor's conditioning-set shape (first-seen order):
+    the predictors that can run as one GPStack."""
+    groups: dict[tuple, list[int]] = {}
+    for i, gp in gps.items():
+        groups.setdefault(gp.cond_scaled.shape, []).append(i)
+    return groups
