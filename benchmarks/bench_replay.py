@@ -20,12 +20,20 @@ medians is reported beside it. Ratio = learned/linear in vehicle-steps per secon
 - ``as_replayed``: both wrapped in :class:`federated.replay.closed_loop.WreckStop`, exactly as
   ``make replay`` drives the truth and the learned runs.
 
+Side by side (``side_by_side``): V = 1, 10 and 100 runs of one follower behind one 60 s leader,
+each its own model (copies of the GP), as ``make replay`` drives a test window of every
+(vehicle, method): :func:`federated.replay.runs.drive_all` (one SUMO session, the models
+one :class:`~federated.replay.learned_controller.LearnedFleet`) against the same runs one
+session each (``Drive.alone``, the replay before batching), interleaved, fastest of
+``SIDE_REPEATS``; ``speedup`` = alone / together (wall time of the whole call).
+
 A micro-benchmark times one prediction for 8 followers three ways: the adapter's folded
 numpy path, the model's own ``predict`` (numpy, standardises per call) and the same
 posterior mean in torch, to justify the choice of numpy. Writes ``<out>/replay.json``.
 """
 from __future__ import annotations
 
+import copy
 import json
 import statistics
 import time
@@ -42,7 +50,8 @@ from federated.model.features import make_feature_spec, training_pairs
 from federated.model.gp.gaussian_process import GPSpec
 from federated.replay.learned_controller import LearnedController
 from federated.model.kinds.gp_driver import GPDriverModel
-from federated.replay.closed_loop import WreckStop
+from federated.replay.runs import Drive, drive_all
+from federated.replay.wreck import WreckStop
 from federated.model.gp.training import SGDSettings
 from sim.config.experiment import VehicleClass
 from sim.sumo.controllers import FollowerState, LinearACC
@@ -53,6 +62,9 @@ SIZES = (1, 8, 64)
 STEPS = {1: 3000, 8: 2000, 64: 600}
 REPEATS = 7
 TARGET = 0.5
+SIDE_BY_SIDE = (1, 10, 100)
+SIDE_STEPS = 600  # one 60 s window
+SIDE_REPEATS = 3
 PASSIVE = VehicleClass(name="passive", K=(10.0, 0.01, -0.01), tau=2.5, delta=7.0, a_min=-5.0, a_max=3.0)
 
 
@@ -131,6 +143,33 @@ def prediction_micro(model: GPDriverModel, calls: int = 3000) -> dict[str, float
     return out
 
 
+def side_by_side(model: GPDriverModel, bar) -> dict:
+    """Seconds for V one-follower runs together (drive_all) and one session each (see the module docstring)."""
+    vl = leader_profile(SIDE_STEPS)
+    gap0 = PASSIVE.equilibrium_gap(float(vl[0]))
+    out = {}
+    for v in SIDE_BY_SIDE:
+        drives = [Drive(vl, "v", gap0, model=copy.deepcopy(model)) for _ in range(v)]
+        times: dict[str, list[float]] = {"together": [], "alone": []}
+        for _ in range(SIDE_REPEATS):
+            t0 = time.perf_counter()
+            together = drive_all(drives, STEP)
+            times["together"].append(time.perf_counter() - t0)
+            bar.update()
+            t0 = time.perf_counter()
+            alone = [d.alone(STEP, 0) for d in drives]
+            times["alone"].append(time.perf_counter() - t0)
+            bar.update()
+        same = all(np.array_equal(a.speed, b.speed) for a, b in zip(together, alone))
+        run_steps = v * (SIDE_STEPS - 1)
+        out[str(v)] = {"runs": v, "steps": SIDE_STEPS,
+                       "together_us_per_run_step": min(times["together"]) / run_steps * 1e6,
+                       "alone_us_per_run_step": min(times["alone"]) / run_steps * 1e6,
+                       "speedup": min(times["alone"]) / min(times["together"]),
+                       "same_bits": same, "seconds": {k: sorted(t) for k, t in times.items()}}
+    return out
+
+
 def _write_json(path: Path, record: dict) -> None:
     write_atomic(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
 
@@ -143,7 +182,8 @@ def main(out_dir: Path) -> dict:
         "as_replayed": (lambda: WreckStop(LinearACC(PASSIVE)), lambda: WreckStop(LearnedController(model))),
     }
     results: dict = {name: {} for name in pairings}
-    bar = tqdm(total=len(pairings) * len(SIZES) * REPEATS * 2, desc="replay bench", unit="run")
+    bar = tqdm(total=len(pairings) * len(SIZES) * REPEATS * 2 + len(SIDE_BY_SIDE) * SIDE_REPEATS * 2,
+               desc="replay bench", unit="run")
     for n in SIZES:
         vl = leader_profile(STEPS[n])
         times = {(p, k): [] for p in pairings for k in ("linear_acc", "learned_gp")}
@@ -167,6 +207,7 @@ def main(out_dir: Path) -> dict:
                 / statistics.median(times[pairing, "learned_gp"]),
                 "seconds": {k: sorted(times[pairing, k]) for k in ("linear_acc", "learned_gp")},
             }
+    sides = side_by_side(model, bar)
     bar.close()
     record = {
         "benchmark": "replay",
@@ -175,6 +216,7 @@ def main(out_dir: Path) -> dict:
         "repeats": REPEATS,
         "platoons": results,
         "met": {pairing: {n: r["ratio"] >= TARGET for n, r in per_n.items()} for pairing, per_n in results.items()},
+        "side_by_side": sides,
         "conditioning_points": int(model.cond_t.size),
         "prediction_us_per_call_8_followers": prediction_micro(model),
     }
@@ -186,6 +228,9 @@ def main(out_dir: Path) -> dict:
             print(f"  {pairing:>11} N={n:>3}: LinearACC {r['linear_acc_vehicle_steps_per_s']:,.0f} veh-steps/s, "
                   f"learned GP {r['learned_gp_vehicle_steps_per_s']:,.0f} veh-steps/s, ratio {r['ratio']:.2f} "
                   f"(medians {r['ratio_of_medians']:.2f}; target >= {TARGET})")
+    for v, r in sides.items():
+        print(f"  side by side V={v:>3}: {r['together_us_per_run_step']:.1f} µs a run-step together, "
+              f"{r['alone_us_per_run_step']:.1f} alone: {r['speedup']:.1f}x (same bits: {r['same_bits']})")
     print("  prediction µs/call (8 followers): " + ", ".join(
         f"{k} {v:.1f}" for k, v in record["prediction_us_per_call_8_followers"].items()))
     return record

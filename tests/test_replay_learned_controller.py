@@ -129,7 +129,7 @@ def test_learned_model_drives_close_to_its_true_class_in_sumo(dynamic_models):
 ], ids=lambda c: c.name)
 def test_learned_model_of_an_amplifying_class_amplifies_in_a_platoon(vc):
     """Trained on one follower's run, the GP drives 8 followers: the platoon check flags it as it flags the class."""
-    from federated.replay.closed_loop import WreckStop
+    from federated.replay.wreck import WreckStop
     from sim.stability import class_stability, empirical_string_stability, padded_leader
 
     assert not class_stability(vc).string_stable

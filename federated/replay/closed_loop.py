@@ -43,6 +43,7 @@ amplifying), ``sample`` (replay a seeded, family-stratified sample of that many 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import sys
@@ -51,25 +52,25 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from sim.base.progress import progress_bar
 from sim.config.experiment import ConfigError, ExperimentConfig, VehicleClass
 from sim.sumo.controllers import LinearACC
-from sim.sumo.engine import Follower, SimulationError, Trajectory, simulate
+from sim.sumo.engine import SimulationError
 from sim.datasets.generate import pair_seed
 from sim.sumo.profiles import leader_speeds
 from sim.datasets.recorder import results_dir
-from sim.stability import class_stability, empirical_string_stability, padded_leader
+from sim.stability import class_stability, empirical_string_stability, padded_leader, platoon_stability
 
 from federated.config import METHOD_FAMILIES, PRIOR_KEYS, TrainSetup, load_setup, ordered_methods
 from federated.model.driver_model import load_model
 from federated.records import rounded
-from federated.replay.learned_controller import LearnedController
 from federated.replay.safety import replay_metrics, safety_metrics
+from federated.replay.runs import Drive, drive_all
 from federated.replay.sample import replay_vehicles, vehicle_families
 from federated.replay.settings import ReplaySettings, parse_replay
 from federated.replay.truth import is_native, native_platoon, native_run, start_gap
+from federated.replay.wreck import WreckStop
 
 log = logging.getLogger("federated.replay.closed_loop")
 
@@ -146,56 +147,6 @@ def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...
     return out
 
 
-class WreckStop:
-    """Wraps a controller: a follower whose gap has gone negative (it collided) stops dead.
-
-    SUMO reports the collision and, with every safety check off, would let the follower
-    drive on through its leader and off the end of the road, which ends the run with an
-    error instead of a result. A collided vehicle is a wreck: from the step after the
-    collision it stands still (speed 0) for the rest of the run. Followers behind it
-    must brake for it or collide in turn.
-    """
-
-    def __init__(self, controller):
-        self.controller = controller
-        self.wrecked: np.ndarray | None = None
-        self._any_wreck = False
-        self._accel: np.ndarray | None = None  # set only once a follower is wrecked
-
-    @property
-    def accel(self):
-        """Acceleration over the last step: the inner controller's until a wreck."""
-        return self._accel if self._any_wreck else getattr(self.controller, "accel", None)
-
-    def reset(self, state) -> None:
-        self.controller.reset(state)
-        self.wrecked = np.zeros(state.speed.shape, dtype=bool)
-        self._any_wreck = False
-        self._accel = None
-
-    def command(self, state, dt: float) -> np.ndarray:
-        speed = self.controller.command(state, dt)
-        if not self._any_wreck and state.gap.min() >= 0.0:  # the hot path: one reduction a step
-            return speed
-        speed = np.asarray(speed, dtype=float)
-        accel = getattr(self.controller, "accel", None)
-        if accel is None or np.shape(accel) != speed.shape:
-            accel = (speed - state.speed) / dt
-        np.logical_or(self.wrecked, state.gap < 0.0, out=self.wrecked)
-        self._any_wreck = True
-        self._accel = np.where(self.wrecked, -np.asarray(state.speed) / dt, accel)
-        return np.where(self.wrecked, 0.0, speed)
-
-    def equilibrium_gap(self, speed):
-        return self.controller.equilibrium_gap(speed)
-
-
-def drive(leader: np.ndarray, vehicle: str, controller, initial_gap: float, dt: float, seed: int) -> Trajectory:
-    """One follower behind the leader in SUMO; collisions recorded (a wreck stops)."""
-    return simulate(leader, [Follower(vehicle, WreckStop(controller), initial_gap=initial_gap)], step_length=dt,
-                    seed=seed, on_collision="record")
-
-
 def stability_scenario(exp: ExperimentConfig, settings: ReplaySettings) -> str:
     """The profile the platoons drive behind: configured, else the first oscillation test scenario."""
     if settings.stability_scenario is not None:
@@ -250,28 +201,43 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
     checks = len(class_names) + len(dynamic_methods) * len(chosen)
     bar = progress_bar(total=runs + checks, desc=f"{exp.name} replay", unit="run", disable=not progress, file=sys.stderr)
 
+    # every (vehicle, scenario): its truth run and one run per method, side by side (federated.replay.runs)
+    drives, keys = [], []
+    for vehicle in chosen:
+        vc = exp.vehicle_class(vehicle)
+        for scenario, leader in leaders.items():
+            gap0 = start_gap(vc, leader[0])
+            if not is_native(vc):  # a native class is stepped by SUMO itself, below
+                seed = pair_seed(exp.seed, vehicle, scenario)  # the dataset's seed: truth run = recorded run
+                drives.append(Drive(leader, vehicle, gap0, law=functools.partial(LinearACC, vc, seed=seed)))
+                keys.append((vehicle, scenario, None))
+            for method, per_vehicle in models.items():
+                drives.append(Drive(leader, vehicle, gap0, model=per_vehicle[vehicle]))
+                keys.append((vehicle, scenario, method))
+    driven = dict(zip(keys, drive_all(drives, dt, exp.seed, done=bar.update)))
+
     truth_metrics: dict = {}
     replay: dict = {m: {} for m in models}
     traces: dict = {}
     for vehicle in chosen:
         vc = exp.vehicle_class(vehicle)
         for scenario, leader in leaders.items():
-            gap0 = start_gap(vc, leader[0])
-            seed = pair_seed(exp.seed, vehicle, scenario)  # the dataset's seed: truth run = recorded run
-            truth = (native_run(leader, vehicle, vc, dt, seed) if is_native(vc)
-                     else drive(leader, vehicle, LinearACC(vc, seed=seed), gap0, dt, seed))
-            bar.update()
+            if is_native(vc):
+                truth = native_run(leader, vehicle, vc, dt, pair_seed(exp.seed, vehicle, scenario))
+                bar.update()
+            else:
+                truth = driven[(vehicle, scenario, None)]
+                if isinstance(truth, Exception):  # the true class itself failed: not a result
+                    raise truth
             truth_metrics.setdefault(vehicle, {})[scenario] = safety_metrics(truth)
             trace = {"leader": {"speed": leader}, "true": {"speed": truth.speed[:, 0], "gap": truth.gap[:, 0]}}
-            for method, per_vehicle in models.items():
-                try:
-                    run = drive(leader, vehicle, LearnedController(per_vehicle[vehicle]), gap0, dt, seed)
-                except (SimulationError, FloatingPointError) as exc:  # a runaway model: a result too
-                    replay[method].setdefault(vehicle, {})[scenario] = {"error": str(exc)}
+            for method in models:
+                run = driven[(vehicle, scenario, method)]
+                if isinstance(run, Exception):  # a runaway model: a result too
+                    replay[method].setdefault(vehicle, {})[scenario] = {"error": str(run)}
                 else:
                     replay[method].setdefault(vehicle, {})[scenario] = replay_metrics(run, truth)
                     trace[method] = {"speed": run.speed[:, 0], "gap": run.gap[:, 0]}
-                bar.update()
             traces.setdefault(vehicle, {})[scenario] = trace
 
     def platoon(controller, initial_gap=None) -> dict:
@@ -299,16 +265,20 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
             classes[name] = {"parameters": vc.as_dict(), "analytic": class_stability(vc).as_dict(),
                              "empirical": platoon(LinearACC(noise_free(vc)))}
         bar.update()
+    # every learned platoon (copies of one vehicle's model) side by side
+    pairs = [(method, vehicle) for method in dynamic_methods for vehicle in models[method]]
+    platoons = drive_all([Drive(stab_leader, "p", start_gap(exp.vehicle_class(vehicle), stab_leader[0]),
+                                model=models[method][vehicle], followers=settings.platoon_size)
+                          for method, vehicle in pairs], dt, exp.seed, done=bar.update)
     learned: dict = {}
-    for method in dynamic_methods:
-        for vehicle, model in models[method].items():
-            vc = exp.vehicle_class(vehicle)
-            entry = platoon(LearnedController(model), start_gap(vc, stab_leader[0]))
-            true_verdict = classes[vc.name]["empirical"]["string_stable"]
-            entry.update({"class": vc.name, "true_string_stable": true_verdict,
-                          "matches_true": entry["string_stable"] == true_verdict})
-            learned.setdefault(method, {})[vehicle] = entry
-            bar.update()
+    for (method, vehicle), traj in zip(pairs, platoons):
+        vc = exp.vehicle_class(vehicle)
+        entry = ({"error": str(traj), "string_stable": False} if isinstance(traj, Exception)
+                 else platoon_stability(traj, stab_start, settings.tolerance).as_dict())
+        true_verdict = classes[vc.name]["empirical"]["string_stable"]
+        entry.update({"class": vc.name, "true_string_stable": true_verdict,
+                      "matches_true": entry["string_stable"] == true_verdict})
+        learned.setdefault(method, {})[vehicle] = entry
     bar.close()
 
     record = rounded({

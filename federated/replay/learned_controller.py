@@ -49,6 +49,8 @@ import numpy as np
 
 from sim.sumo.controllers import FollowerState
 
+from federated.model.gp.lockstep import Lockstep
+
 
 STATE_COLUMNS = ("gap", "dv", "speed", "leader_speed", "leader_accel", "accel")
 
@@ -81,12 +83,8 @@ class _GPDesign:
         self.alpha = predictor.alpha * predictor.var_o * features.target_scale
         self._scaled: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
-    def __call__(self, design: np.ndarray, scale: float = 1.0, plus_column: int | None = None) -> np.ndarray:
-        """scale·prediction (+ design column ``plus_column``) for the design rows.
-
-        ``scale`` and the added column are folded into cached copies of α and the mean
-        vector, so neither costs a numpy call per step.
-        """
+    def weights(self, scale: float = 1.0, plus_column: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(scale·α, scale·mean vector + 1 at ``plus_column``), cached per (scale, column)."""
         key = (scale, plus_column)
         cached = self._scaled.get(key)
         if cached is None:
@@ -94,7 +92,15 @@ class _GPDesign:
             if plus_column is not None:
                 mean[plus_column] += 1.0
             cached = self._scaled[key] = (self.alpha * scale, mean)
-        alpha, mean = cached
+        return cached
+
+    def __call__(self, design: np.ndarray, scale: float = 1.0, plus_column: int | None = None) -> np.ndarray:
+        """scale·prediction (+ design column ``plus_column``) for the design rows.
+
+        ``scale`` and the added column are folded into cached copies of α and the mean
+        vector, so neither costs a numpy call per step.
+        """
+        alpha, mean = self.weights(scale, plus_column)
         kernel = design @ self.exponents
         np.exp(kernel, out=kernel)
         y = kernel @ alpha
@@ -273,3 +279,140 @@ class LearnedController:
             self.accel = out_a
 
         return advance_gp
+
+
+def _fill_blocks(rows: np.ndarray, inputs: tuple[str, ...], dynamic: bool, state: FollowerState, ix: np.ndarray,
+                 dt: float) -> np.ndarray:
+    """Columns 0..d−1 of the (P, r, ·) rows: the model inputs of the followers ``ix`` (P, r),
+    as :meth:`LearnedController.design` fills them; returns their speeds (P, r)."""
+    speed = state.speed[ix]
+    leader_speed = state.leader_speed[ix]
+    if not dynamic:  # paper preset: the leader's speed at the end of the step, v_L + a_L·dt
+        leader_speed = leader_speed + state.leader_accel[ix] * dt
+    for j, name in enumerate(inputs):
+        if name == "dv":
+            np.subtract(leader_speed, speed, out=rows[:, :, j])
+        elif name == "gap":
+            rows[:, :, j] = state.gap[ix]
+        elif name == "speed":
+            rows[:, :, j] = speed
+        elif name == "leader_speed":
+            rows[:, :, j] = leader_speed
+        elif name == "leader_accel":
+            rows[:, :, j] = state.leader_accel[ix]
+        else:
+            rows[:, :, j] = state.accel[ix]
+    return speed
+
+
+class _LockstepBlocks:
+    """P learned models that are not plain GPs (a law as the prior mean, ...), of one preset and
+    inputs, each driving r followers: their means in one :class:`~federated.model.gp.lockstep.Lockstep`
+    call a step (each block bit-identical to the model's own ``predict``), then
+    :meth:`LearnedController._unclipped`'s arithmetic."""
+
+    def __init__(self, controllers: list[LearnedController], followers: np.ndarray):
+        first = controllers[0]
+        self.followers = followers
+        self.inputs, self.dynamic, self.dim = first._inputs, first.dynamic, first._dim
+        self.lockstep = Lockstep([c.model for c in controllers])
+        self.rows = np.empty((*followers.shape, self.dim))
+
+    def next_speeds(self, state: FollowerState, dt: float) -> np.ndarray:
+        speed = _fill_blocks(self.rows, self.inputs, self.dynamic, state, self.followers, dt)
+        y = self.lockstep.predict(self.rows.reshape(-1, self.dim)).reshape(self.followers.shape)
+        if not self.dynamic:
+            return y
+        y = y * dt
+        y += speed
+        return y
+
+
+class _DesignStack:
+    """P plain-GP controllers of one kind (inputs, preset, design and conditioning size), each
+    driving r followers, stepped as one: (P, r, 2d+1) design rows times the (P, 2d+1, M)
+    exponent matrices, one exp, two stacked mat-vecs. numpy runs each block's product as
+    the 2-D one :class:`_GPDesign` makes for the model alone (measured bit-identical, r = 1
+    and 8), so every command is the model's own."""
+
+    def __init__(self, controllers: list[LearnedController], followers: np.ndarray):
+        first = controllers[0]
+        self.followers = followers  # (P, r): the follower indices each model drives
+        self.inputs, self.dynamic, self.dim = first._inputs, first.dynamic, first._dim
+        self.speed_column = first._speed_column
+        self.exponents = np.ascontiguousarray(np.stack([c._gp.exponents for c in controllers]))
+        self.designs = [c._gp for c in controllers]
+        self.rows = np.ones((*followers.shape, 2 * self.dim + 1))
+        self._weights: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _stacked_weights(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        cached = self._weights.get(dt)
+        if cached is None:
+            scale, plus = (dt, self.speed_column) if self.dynamic else (1.0, None)
+            pairs = [gp.weights(scale, plus) for gp in self.designs]
+            cached = self._weights[dt] = (np.stack([a for a, _ in pairs])[:, :, None],
+                                          np.stack([m for _, m in pairs])[:, :, None])
+        return cached
+
+    def next_speeds(self, state: FollowerState, dt: float) -> np.ndarray:
+        """(P, r) speeds at the end of the step before the v ≥ 0 clip (LearnedController._unclipped)."""
+        rows, d = self.rows, self.dim
+        speed = _fill_blocks(rows, self.inputs, self.dynamic, state, self.followers, dt)
+        np.square(rows[:, :, :d], out=rows[:, :, d:2 * d])
+        alpha, mean = self._stacked_weights(dt)
+        kernel = np.matmul(rows, self.exponents)
+        np.exp(kernel, out=kernel)
+        y = np.matmul(kernel, alpha)
+        y += np.matmul(rows, mean)
+        y = y[:, :, 0]
+        if self.dynamic and self.speed_column is None:
+            y += speed
+        return y
+
+
+class LearnedFleet:
+    """Drives many followers, each with its own learned model: e.g. every (vehicle, method) of
+    a replay side by side (:func:`sim.sumo.engine.simulate_platoons`).
+
+    ``models[b]`` drives the next ``block_sizes[b]`` followers (default 1 each; a platoon of
+    copies of one model is one block). Plain GP models of one kind with blocks of one size
+    step as a stack (:class:`_DesignStack`), the other learned models of one kind as one
+    :class:`~federated.model.gp.lockstep.Lockstep` (:class:`_LockstepBlocks`). Each block's commands and ``accel`` are those of
+    ``LearnedController(models[b])`` driving that block alone.
+    """
+
+    def __init__(self, models, block_sizes=None, fast: bool = True):
+        models = list(models)
+        sizes = [1] * len(models) if block_sizes is None else [int(n) for n in block_sizes]
+        if len(sizes) != len(models):
+            raise ValueError(f"LearnedFleet: {len(models)} models but {len(sizes)} block sizes")
+        built: dict[int, LearnedController] = {}  # one adapter per model object, however many blocks
+        kinds: dict[tuple, list[tuple[LearnedController, range]]] = {}
+        start = 0
+        for model, size in zip(models, sizes):
+            ctrl = built.get(id(model))
+            if ctrl is None:
+                ctrl = built[id(model)] = LearnedController(model, fast)
+            block = range(start, start + size)
+            start += size
+            shape = None if ctrl._gp is None else ctrl._gp.exponents.shape
+            kinds.setdefault((ctrl._inputs, ctrl.dynamic, shape, size), []).append((ctrl, block))
+        self.size = start
+        self._stacks = [(_DesignStack if key[2] is not None else _LockstepBlocks)(
+            [c for c, _ in members], np.asarray([list(b) for _, b in members])) for key, members in kinds.items()]
+        self.accel: np.ndarray = np.zeros(0)
+
+    def reset(self, state: FollowerState) -> None:
+        if state.speed.shape != (self.size,):
+            raise ValueError(f"LearnedFleet drives {self.size} followers, not {state.speed.shape[0]}")
+        self.accel = np.asarray(state.accel, dtype=np.float64).copy()
+
+    def command(self, state: FollowerState, dt: float) -> np.ndarray:
+        new_speed = np.empty(state.speed.shape)
+        for stack in self._stacks:
+            new_speed[stack.followers] = stack.next_speeds(state, dt)
+        np.maximum(new_speed, 0.0, out=new_speed)
+        accel = new_speed - state.speed
+        accel /= dt
+        self.accel = accel
+        return new_speed

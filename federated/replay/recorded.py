@@ -3,7 +3,8 @@
 For each method with saved models (``calibrated`` included), car and test file, every
 segment of the file (``<car>__<stem>.csv`` or ``<car>__<stem>~s<k>.csv``, read with
 :func:`federated.data.read_segments`, the test files alone) is driven in SUMO (``sim.sumo.engine.simulate``,
-``on_collision="record"``, a collided car stops: :class:`~federated.replay.closed_loop.WreckStop`):
+``on_collision="record"``, a collided car stops: :class:`~federated.replay.wreck.WreckStop`; runs side by side:
+:mod:`federated.replay.runs`):
 
 - the leader follows the recorded leader speed v_L[k] exactly (the engine's leader);
 - the follower starts from the recorded state: speed v[0] (``Follower.initial_speed``)
@@ -29,6 +30,7 @@ String stability per car: see :mod:`federated.replay.recorded_stability`.
 """
 from __future__ import annotations
 
+import functools
 import sys
 from pathlib import Path
 from typing import Any
@@ -38,28 +40,29 @@ import numpy as np
 from sim.base.progress import progress_bar
 from sim.datasets.trace import Trace
 from sim.recorded.calibration import WINDOW, windows
-from sim.sumo.engine import Follower, SimulationError, Trajectory, simulate
+from sim.sumo.engine import SimulationError
 from sim.datasets.generate import pair_seed
 from sim.datasets.recorder import results_dir
 
 from federated.config import load_setup
 from federated.data import read_segments
 from federated.records import rounded
-from federated.replay.closed_loop import ReplayOutcome, WreckStop, load_models, sumo_version
+from federated.replay.closed_loop import ReplayOutcome, load_models, sumo_version
 from federated.replay.drivers import controller_for, is_physics
 from federated.replay.recorded_stability import recorded_string_stability
+from federated.replay.runs import Drive, drive_all
 from federated.replay.safety import max_abs_jerk, min_time_to_collision, safety_metrics
 from federated.replay.settings import parse_replay
 
 
 
-def drive_from(leader: np.ndarray, speed0: float, gap0: float, accel0: float, controller, dt: float,
-               seed: int) -> Trajectory:
-    """One follower behind ``leader`` from the recorded (speed0 m/s, gap0 m, accel0 m/s²), as the
-    offline rollouts start (:mod:`federated.model.evaluation.recorded_scoring`); collisions recorded, a wreck stops."""
-    follower = Follower("car", WreckStop(controller), initial_gap=float(gap0), initial_speed=float(speed0),
-                        initial_accel=float(accel0))
-    return simulate(leader, [follower], step_length=dt, seed=seed, on_collision="record")
+def drive_from(leader: np.ndarray, speed0: float, gap0: float, accel0: float, model, seed: int) -> Drive:
+    """One follower ``model`` drives behind ``leader`` from the recorded (speed0 m/s, gap0 m, accel0 m/s²), as
+    the offline rollouts start (:mod:`federated.model.evaluation.recorded_scoring`); a wreck stops."""
+    start = {"initial_gap": float(gap0), "initial_speed": float(speed0), "initial_accel": float(accel0)}
+    if is_physics(model):
+        return Drive(leader, "car", law=functools.partial(controller_for, model, seed), **start)
+    return Drive(leader, "car", model=model, **start)
 
 
 def _pooled_rmse(errors: list[np.ndarray]) -> float:
@@ -93,16 +96,28 @@ def recorded_safety(seg: Trace, dt: float) -> dict[str, Any]:
             "max_abs_jerk": max_abs_jerk(seg.speed[:end], dt)}
 
 
-def replay_file(segments: list[Trace], model, dt: float, seed: int,
-                window: float = WINDOW) -> tuple[dict[str, Any], list[dict]]:
-    """One model on one file (all its segments): (metrics, per-segment traces {"speed", "gap", "first_collision"}).
-
-    ``window`` (s): length of the restarted windows (the module docstring).
-    """
-    whole_v, whole_g, safety, traces = [], [], [], []
-    win_v, win_g, win_collisions, runs = [], [], 0, 0
+def file_drives(segments: list[Trace], model, dt: float, seed: int, window: float = WINDOW) -> list[Drive]:
+    """The runs of one model on one file: per segment the whole segment, then its windows (if more than one)."""
+    drives = []
     for seg in segments:
-        run = drive_from(seg.leader_speed, seg.speed[0], seg.gap[0], seg.accel[0], controller_for(model, seed), dt, seed)
+        drives.append(drive_from(seg.leader_speed, seg.speed[0], seg.gap[0], seg.accel[0], model, seed))
+        parts = windows([seg], window, dt)
+        if len(parts) > 1:
+            drives += [drive_from(w.leader_speed, w.speed[0], w.gap[0], w.accel[0], model, seed) for w in parts]
+    return drives
+
+
+def file_metrics(segments: list[Trace], runs: list, dt: float, window: float = WINDOW) -> tuple[dict[str, Any], list[dict]]:
+    """(metrics, per-segment traces {"speed", "gap", "first_collision"}) of one model on one file from
+    the trajectories of :func:`file_drives`, in its order; the first run that failed raises its error."""
+    for run in runs:
+        if isinstance(run, Exception):
+            raise run
+    runs = iter(runs)
+    whole_v, whole_g, safety, traces = [], [], [], []
+    win_v, win_g, win_collisions, count = [], [], 0, 0
+    for seg in segments:
+        run = next(runs)
         whole_v.append(run.speed[:, 0] - seg.speed)
         whole_g.append(run.gap[:, 0] - seg.gap)
         safety.append(safety_metrics(run))
@@ -113,22 +128,31 @@ def replay_file(segments: list[Trace], model, dt: float, seed: int,
             win_v.append(whole_v[-1])
             win_g.append(whole_g[-1])
             win_collisions += len(run.collisions)
-            runs += 1
+            count += 1
             continue
         for w in parts:
-            part = drive_from(w.leader_speed, w.speed[0], w.gap[0], w.accel[0], controller_for(model, seed),
-                              dt, seed)
+            part = next(runs)
             win_v.append(part.speed[:, 0] - w.speed)
             win_g.append(part.gap[:, 0] - w.gap)
             win_collisions += len(part.collisions)
-            runs += 1
-    windows_entry = {"speed_rmse": _pooled_rmse(win_v), "gap_rmse": _pooled_rmse(win_g), "runs": runs,
+            count += 1
+    windows_entry = {"speed_rmse": _pooled_rmse(win_v), "gap_rmse": _pooled_rmse(win_g), "runs": count,
                      "collisions": win_collisions, "window": window}
     metrics = {"speed_rmse": windows_entry["speed_rmse"], "gap_rmse": windows_entry["gap_rmse"],
                "whole": {"speed_rmse": _pooled_rmse(whole_v), "gap_rmse": _pooled_rmse(whole_g)},
                "windows": windows_entry, "segments": len(segments),
                "samples": int(sum(s.speed.size for s in segments)), **combine_safety(safety)}
     return metrics, traces
+
+
+def replay_file(segments: list[Trace], model, dt: float, seed: int,
+                window: float = WINDOW) -> tuple[dict[str, Any], list[dict]]:
+    """One model on one file (all its segments): (metrics, per-segment traces {"speed", "gap", "first_collision"}).
+
+    ``window`` (s): length of the restarted windows (the module docstring). A run that
+    fails raises its error (SimulationError, FloatingPointError).
+    """
+    return file_metrics(segments, drive_all(file_drives(segments, model, dt, seed, window), dt, seed), dt, window)
 
 
 def file_model(model, segments: list[Trace]):
@@ -155,8 +179,18 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
     if before_runs is not None:
         before_runs()
     learned = [model for per_car in models.values() for model in per_car.values() if not is_physics(model)]
-    runs = sum(len(per_file) for per_file in tests.values()) * len(models)
-    bar = progress_bar(total=runs, desc=f"{exp.name} replay", unit="file", disable=not progress, file=sys.stderr)
+    # every (car, file, method): its whole segments and windows, all side by side (federated.replay.runs)
+    drives, spans = [], {}
+    for car, per_file in tests.items():
+        for stem, segments in per_file.items():
+            seed = pair_seed(exp.seed, car, stem)
+            for method, per_car in models.items():
+                these = file_drives(segments, file_model(per_car[car], segments), dt, seed)
+                spans[(car, stem, method)] = (len(drives), len(these))
+                drives += these
+    bar = progress_bar(total=len(drives), desc=f"{exp.name} replay", unit="run", disable=not progress, file=sys.stderr)
+    driven = drive_all(drives, dt, exp.seed, done=bar.update)
+    bar.close()
     replay: dict = {m: {} for m in models}
     truth: dict = {}
     traces: dict = {}
@@ -167,18 +201,16 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
                                                "samples": int(sum(s.speed.size for s in segments))}
             trace = {"segments": [{"start": s.start, "leader": s.leader_speed, "speed": s.speed, "gap": s.gap}
                                   for s in segments], "methods": {}}
-            seed = pair_seed(exp.seed, car, stem)
-            for method, per_car in models.items():
+            for method in models:
+                first, count = spans[(car, stem, method)]
                 try:
-                    metrics, seg_traces = replay_file(segments, file_model(per_car[car], segments), dt, seed)
+                    metrics, seg_traces = file_metrics(segments, driven[first:first + count], dt)
                 except (SimulationError, FloatingPointError) as exc:  # a runaway model: a result too
                     replay[method].setdefault(car, {})[stem] = {"error": str(exc)}
                 else:
                     replay[method].setdefault(car, {})[stem] = metrics
                     trace["methods"][method] = seg_traces
-                bar.update()
             traces.setdefault(car, {})[stem] = trace
-    bar.close()
     stability = recorded_string_stability(models, settings, dt, exp.seed, progress=progress)
     extra = {}
     if exp.network is not None:  # the AVs of a SUMO network: each method's models back in it (federated.replay.network)

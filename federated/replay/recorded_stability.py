@@ -34,10 +34,11 @@ import numpy as np
 from sim.base.progress import progress_bar
 from sim.sumo.controllers import LinearACC
 from sim.sumo.engine import SimulationError
-from sim.stability import class_stability, empirical_string_stability, padded_leader
+from sim.stability import class_stability, empirical_string_stability, padded_leader, platoon_stability
 
-from federated.replay.closed_loop import WreckStop
-from federated.replay.drivers import controller_for, is_dynamic, is_physics, model_equilibrium_gap
+from federated.replay.wreck import WreckStop
+from federated.replay.drivers import is_dynamic, is_physics, model_equilibrium_gap
+from federated.replay.runs import Drive, drive_all
 from federated.replay.settings import ReplaySettings
 
 #: The leader manoeuvre of every recorded car's platoons (m/s, m/s², s).
@@ -89,19 +90,33 @@ def recorded_string_stability(models: dict, settings: ReplaySettings, dt: float,
         cars[car] = {"parameters": vc.as_dict(), "analytic": class_stability(vc).as_dict(),
                      "empirical": platoon(LinearACC(vc, seed=seed)),
                      "initial_gap": float(vc.equilibrium_gap(v0))}
+    # every learned platoon (copies of one car's model) side by side
     learned: dict = {}
+    starts: dict = {}
+    drives, pairs = [], []
     for method, per_car in dynamic.items():
         for car, model in per_car.items():
             if car in cars:
                 gap0, source = cars[car]["initial_gap"], "calibrated equilibrium"
             else:
                 gap0, source = model_equilibrium_gap(model, v0), "model equilibrium"
+            starts[(method, car)] = (gap0, source)
+            if gap0 is not None:
+                drives.append(Drive(leader, "p", gap0, model=model, followers=settings.platoon_size))
+                pairs.append((method, car))
+    driven = dict(zip(pairs, drive_all(drives, dt, seed, done=bar.update)))
+    for method, per_car in dynamic.items():
+        for car in per_car:
+            gap0, source = starts[(method, car)]
+            traj = driven.get((method, car))
             if gap0 is None:
                 entry = {"error": f"no calibrated class and the model has no equilibrium gap at {v0:g} m/s",
                          "string_stable": False}
                 bar.update()
+            elif isinstance(traj, Exception):
+                entry = {"error": str(traj), "string_stable": False}
             else:
-                entry = platoon(controller_for(model, seed), gap0)
+                entry = platoon_stability(traj, start, settings.tolerance).as_dict()
             ref = cars.get(car, {}).get("empirical", {}).get("string_stable")
             entry.update({"initial_gap": gap0, "initial_gap_from": source, "calibrated_string_stable": ref,
                           "matches_calibrated": None if ref is None else entry["string_stable"] == ref})

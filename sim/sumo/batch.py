@@ -45,9 +45,8 @@ from sim.sumo.controllers import FollowerState, LinearACC
 from sim.sumo.engine import (POSITION_TOLERANCE, ROAD_MARGIN, SPEED_TOLERANCE, SimulationError, Trajectory, close_sumo,
                              commanded_vtypes, start_sumo, sumo_api)
 from sim.sumo.native import NativeClass
-from sim.sumo.network import LANE_SPEED, cached_network, road_length_for, sumo_binary
+from sim.sumo.network import LANE_SPEED, roads_network, sumo_binary
 
-ROAD_SPACING = 20.0  # m between the parallel roads (they share no node, so never interact)
 LEADER_LENGTH = 5.0  # m
 SUMO_DEFAULT_DECEL = 4.5  # m/s², SUMO's passenger-car decel: what a native follower assumes its leader can brake
 SUMO_DEFAULT_EMERGENCY_DECEL = 9.0  # m/s²
@@ -74,16 +73,6 @@ class Run:
     @property
     def stochastic(self) -> bool:
         return any(isinstance(m.vehicle_class, NativeClass) and m.vehicle_class.stochastic for m in self.members)
-
-
-def roads_network(count: int, length: float) -> Path:
-    """A cached network of ``count`` parallel single-lane roads ``e0..e<count-1>`` of ``length`` m (rounded up)."""
-    length = road_length_for(length)
-    nodes = "".join(f'  <node id="a{i}" x="0" y="{i * ROAD_SPACING:.1f}"/>\n'
-                    f'  <node id="b{i}" x="{length:.1f}" y="{i * ROAD_SPACING:.1f}"/>\n' for i in range(count))
-    edges = "".join(f'  <edge id="e{i}" from="a{i}" to="b{i}" numLanes="1" speed="{LANE_SPEED}"/>\n'
-                    for i in range(count))
-    return cached_network(f"roads_{count}x{int(length)}m.net.xml", nodes, edges)
 
 
 def _noise_bias(vc: VehicleClass, seed: int, draws: int, total: int) -> np.ndarray:

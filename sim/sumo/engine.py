@@ -37,7 +37,7 @@ import numpy as np
 import sumo
 
 from sim.sumo.controllers import Controller, FollowerState, LinearACC
-from sim.sumo.network import EDGE_ID, LANE_SPEED, road_network, sumo_binary
+from sim.sumo.network import EDGE_ID, LANE_SPEED, road_network, roads_network, sumo_binary
 
 ROAD_MARGIN = 50.0  # m of road kept behind the last follower and ahead of the leader's end point
 POSITION_TOLERANCE = 1e-6  # m, SUMO vs engine
@@ -183,6 +183,54 @@ def _initial_gaps(followers: Sequence[Follower], speeds0: np.ndarray) -> np.ndar
     return np.asarray(gaps)
 
 
+@dataclass(frozen=True)
+class Platoon:
+    """One independent run of :func:`simulate_platoons`: a leader profile (m/s at t_k = k·dt)
+    and the followers behind it, first follower first."""
+
+    leader_speeds: Sequence[float] | np.ndarray
+    followers: Sequence[Follower]
+    leader_length: float = 5.0
+
+
+@dataclass
+class _Prepared:
+    """A platoon checked and placed: its leader speeds, followers, lengths, initial state, positions."""
+
+    speeds: np.ndarray  # (T,) leader
+    followers: Sequence[Follower]
+    names: list[str]
+    lengths: np.ndarray  # (n+1,) leader first
+    speeds0: np.ndarray  # (n+1,)
+    accels0: np.ndarray  # (n,)
+    pos: np.ndarray  # (n+1,) front bumpers at t = 0
+    road: float  # m of road it needs
+
+
+def _prepare(platoon: Platoon, dt: float) -> _Prepared:
+    vl = _check_leader(platoon.leader_speeds)
+    followers = platoon.followers
+    if not followers:
+        raise ValueError("simulate needs at least one follower")
+    names = [f.name for f in followers]
+    if len(set(names)) != len(names):
+        raise ValueError(f"follower names must be unique, got {names}")
+    n = len(followers)
+    lengths = np.array([platoon.leader_length] + [f.length for f in followers], dtype=float)
+    speeds0 = _initial_speeds(followers, float(vl[0]))
+    accels0 = _initial_accels(followers)  # checked before SUMO starts
+    gaps0 = _initial_gaps(followers, speeds0)
+    # front-bumper positions: the last follower starts ROAD_MARGIN + its length from the road start
+    pos = np.empty(n + 1)
+    pos[n] = ROAD_MARGIN + lengths[n]
+    for i in range(n - 1, -1, -1):
+        pos[i] = pos[i + 1] + gaps0[i] + lengths[i]
+    if vl.max() > LANE_SPEED:
+        raise ValueError(f"leader speed {vl.max()} m/s exceeds the road's {LANE_SPEED} m/s")
+    leader_distance = float(np.sum(vl[:-1] + vl[1:]) * dt / 2)
+    return _Prepared(vl, followers, names, lengths, speeds0, accels0, pos, pos[0] + leader_distance + ROAD_MARGIN)
+
+
 def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Follower], *,
              step_length: float, seed: int = 0, backend: str = "libsumo", gui: bool = False,
              on_collision: str = "raise", leader_length: float = 5.0, verify_every: int = 10,
@@ -194,30 +242,50 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     ``verify_every``: steps between checks of SUMO's state against the engine's (0: only
     at the end). ``timings``: measure where the step loop's time goes (``Trajectory.timings``, s).
     """
-    vl = _check_leader(leader_speeds)
+    return _simulate([Platoon(leader_speeds, followers, leader_length)], step_length=step_length, seed=seed,
+                     backend=backend, gui=gui, on_collision=on_collision, verify_every=verify_every,
+                     gui_delay_ms=gui_delay_ms, timings=timings)[0]
+
+
+def simulate_platoons(platoons: Sequence[Platoon], *, step_length: float, seed: int = 0, backend: str = "libsumo",
+                      on_collision: str = "raise", verify_every: int = 10) -> list[Trajectory]:
+    """Several independent platoons in one SUMO session, each on its own road; one Trajectory each.
+
+    Each platoon's numbers are those :func:`simulate` gives it alone, bit for bit: the same
+    placement, trapezoid bookkeeping and controller calls on the same values, and a
+    controller object shared by followers of several platoons is called once a step with
+    all of their states (so it can step many models as one computation). The session's
+    per-step cost (SUMO's step, the bookkeeping) is paid once for all of them. Platoons of
+    different lengths: a shorter one's leader holds its last speed to the end of the
+    longest and its trajectory is cropped to its own rows (later steps cannot change
+    earlier ones; collisions after its end are not its). Any failure (a teleport, a
+    vehicle at the road's end, a bad command) fails the whole call: rerun the platoons
+    alone to tell which one failed.
+    """
+    if not platoons:
+        return []
+    return _simulate(list(platoons), step_length=step_length, seed=seed, backend=backend, gui=False,
+                     on_collision=on_collision, verify_every=verify_every, gui_delay_ms=0, timings=False)
+
+
+def _simulate(platoons: list[Platoon], *, step_length, seed, backend, gui, on_collision, verify_every, gui_delay_ms,
+              timings) -> list[Trajectory]:
     if on_collision not in ("raise", "record"):
         raise ValueError(f"on_collision must be 'raise' or 'record', got {on_collision!r}")
-    if not followers:
-        raise ValueError("simulate needs at least one follower")
-    names = [f.name for f in followers]
-    if len(set(names)) != len(names):
-        raise ValueError(f"follower names must be unique, got {names}")
     dt = float(step_length)
-    n, steps = len(followers), vl.size
-    lengths = np.array([leader_length] + [f.length for f in followers], dtype=float)
-    speeds0 = _initial_speeds(followers, float(vl[0]))
-    _initial_accels(followers)  # checked before SUMO starts
-    gaps0 = _initial_gaps(followers, speeds0)
-
-    # front-bumper positions: the last follower starts ROAD_MARGIN + its length from the road start
-    pos = np.empty(n + 1)
-    pos[n] = ROAD_MARGIN + lengths[n]
-    for i in range(n - 1, -1, -1):
-        pos[i] = pos[i + 1] + gaps0[i] + lengths[i]
-    if vl.max() > LANE_SPEED:
-        raise ValueError(f"leader speed {vl.max()} m/s exceeds the road's {LANE_SPEED} m/s")
-    leader_distance = float(np.sum(vl[:-1] + vl[1:]) * dt / 2)
-    net = road_network(pos[0] + leader_distance + ROAD_MARGIN)
+    if len(platoons) == 1:
+        prepared = [_prepare(platoons[0], dt)]
+        net = road_network(prepared[0].road)
+    else:
+        prepared = []
+        for r, platoon in enumerate(platoons):
+            try:
+                prepared.append(_prepare(platoon, dt))
+            except ValueError as exc:
+                raise ValueError(f"platoon {r}: {exc}") from None
+        steps = max(p.speeds.size for p in prepared)  # a shorter leader holds its last speed to the end
+        net = roads_network(len(prepared), max(p.road + float(p.speeds[-1]) * dt * (steps - p.speeds.size)
+                                               for p in prepared))
 
     api = sumo_api(backend, gui)
     binary = sumo_binary("sumo-gui" if gui else "sumo")
@@ -237,7 +305,7 @@ def simulate(leader_speeds: Sequence[float] | np.ndarray, followers: Sequence[Fo
     sumo_errors = tuple(e for e in (getattr(api, "TraCIException", None), getattr(api, "FatalTraCIError", None))
                         if isinstance(e, type))
     try:
-        return _run(api, vl, speeds0, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings)
+        return _run(api, _Layout(prepared), dt, on_collision, verify_every, timings)
     except sumo_errors as exc:
         raise SimulationError(f"SUMO failed during the run: {exc}") from None
     finally:
@@ -317,20 +385,69 @@ def commanded_vtypes(api, lengths: np.ndarray, dt: float) -> dict[float, str]:
     return vtypes
 
 
-def _insert(api, speeds0: np.ndarray, ids: list[str], labels: list[str], lengths: np.ndarray, pos: np.ndarray,
-            dt: float) -> None:
-    api.route.add("r", [EDGE_ID])
-    vtypes = commanded_vtypes(api, lengths, dt)
-    for vid, length, p, v0 in zip(ids, lengths.tolist(), pos.tolist(), speeds0.tolist()):
-        api.vehicle.add(vid, "r", typeID=vtypes[length], depart="now", departLane="0",
+class _Layout:
+    """The flat vehicle layout of one session: per platoon its leader, then its followers.
+
+    One platoon keeps the single-run layout (ids ``L``, ``0``..``n-1``; the vehicle ahead of
+    follower i is column i, so its columns are slices, views without copies); several
+    put each on road ``e<r>`` (ids ``L<r>``, ``<r>.<i>``) and index their columns.
+    """
+
+    def __init__(self, prepared: list[_Prepared]):
+        self.prepared = prepared
+        self.single = len(prepared) == 1
+        self.steps = max(p.speeds.size for p in prepared)
+        lead, fol, pred, run_of = [], [], [], []
+        ids, labels, routes, follower_labels = [], [], [], []
+        for r, p in enumerate(prepared):
+            base = len(ids)
+            lead.append(base)
+            ids.append(LEADER_ID if self.single else f"{LEADER_ID}{r}")
+            labels.append("leader" if self.single else f"leader of platoon {r}")
+            for i, name in enumerate(p.names):
+                fol.append(base + 1 + i)
+                pred.append(base + i)
+                run_of.append(r)
+                ids.append(str(i) if self.single else f"{r}.{i}")
+                labels.append(name if self.single else f"{name} (platoon {r})")
+                follower_labels.append(labels[-1])
+            routes += ["r" if self.single else f"r{r}"] * (len(p.names) + 1)
+        self.lead_cols, self.fol_cols, self.pred_cols = map(np.asarray, (lead, fol, pred))
+        self.run_of = np.asarray(run_of)
+        self.ids, self.labels, self.routes, self.follower_labels = ids, labels, routes, follower_labels
+        self.edges = {"r": EDGE_ID} if self.single else {f"r{r}": f"e{r}" for r in range(len(prepared))}
+        self.followers = [f for p in prepared for f in p.followers]
+        self.lengths = np.concatenate([p.lengths for p in prepared])
+        self.speeds0 = np.concatenate([p.speeds0 for p in prepared])
+        self.accels0 = np.concatenate([p.accels0 for p in prepared])
+        self.pos = np.concatenate([p.pos for p in prepared])
+        # the q = pos + Σ lengths ahead offsets, per platoon
+        self.offset = np.concatenate([np.concatenate([[0.0], np.cumsum(p.lengths[:-1])]) for p in prepared])
+        # a follower's columns and its predecessor's: slices for one platoon
+        self.fol = slice(1, None) if self.single else self.fol_cols
+        self.pred = slice(None, -1) if self.single else self.pred_cols
+        self.follower_range = []  # platoon r's followers: a slice of the follower list
+        start = 0
+        for p in prepared:
+            self.follower_range.append(slice(start, start + len(p.names)))
+            start += len(p.names)
+
+
+def _insert(api, layout: _Layout, dt: float) -> None:
+    for route, edge in layout.edges.items():
+        api.route.add(route, [edge])
+    vtypes = commanded_vtypes(api, layout.lengths, dt)
+    for vid, route, length, p, v0 in zip(layout.ids, layout.routes, layout.lengths.tolist(), layout.pos.tolist(),
+                                         layout.speeds0.tolist()):
+        api.vehicle.add(vid, route, typeID=vtypes[length], depart="now", departLane="0",
                         departPos=repr(p), departSpeed=repr(v0))
     api.simulationStep()
     present = set(api.vehicle.getIDList())
-    missing = [label for vid, label in zip(ids, labels) if vid not in present]
+    missing = [label for vid, label in zip(layout.ids, layout.labels) if vid not in present]
     if missing:
         raise SimulationError(f"SUMO did not insert vehicle(s) {missing[:5]} at t=0 s: the initial gap must be "
                               f"at least speed × step length (SUMO's insertion safety check)")
-    for vid in ids:
+    for vid in layout.ids:
         api.vehicle.setSpeedMode(vid, 32)
         api.vehicle.setLaneChangeMode(vid, 0)
 
@@ -346,61 +463,75 @@ def _groups(followers: Sequence[Follower]) -> list[tuple[Controller, np.ndarray 
     return groups
 
 
-def _run(api, vl, speeds0, followers, names, lengths, pos, dt, steps, on_collision, verify_every, timings):
-    n = len(followers)
-    ids = [LEADER_ID] + [str(i) for i in range(n)]
-    _insert(api, speeds0, ids, ["leader", *names], lengths, pos, dt)
-    _verify(api, ids, names, pos, speeds0, 0.0)
+def _run(api, layout: _Layout, dt, on_collision, verify_every, timings):
+    steps, single = layout.steps, layout.single
+    n, ids = len(layout.followers), layout.ids
+    _insert(api, layout, dt)
+    _verify(api, ids, layout.labels, layout.pos, layout.speeds0, 0.0)
 
     # The loop tracks q = pos + Σ_{j<i} length_j: then gap_i = q_{i} − q_{i+1} in one
     # subtraction, and q moves by the same trapezoid as pos. Every row of the record
     # arrays is written once and then only read, so the FollowerState arrays handed to
     # controllers (views of those rows) stay valid for a controller that keeps them.
-    offset = np.concatenate([[0.0], np.cumsum(lengths[:-1])])
-    al = np.diff(vl) / dt
-    al_row = np.append(al, al[-1])  # leader acceleration logged in row k: over [t_k, t_k+1]
-    rec_speed = np.empty((steps, n + 1))  # column 0 the leader, 1.. the followers
-    rec_accel = np.empty((steps, n + 1))
-    rec_q = np.empty((steps, n + 1))
+    offset, fol, pred = layout.offset, layout.fol, layout.pred
+    width = offset.size
+    al_rows = []
+    for p in layout.prepared:  # leader acceleration logged in row k: over [t_k, t_k+1]
+        al = np.diff(p.speeds) / dt
+        al_rows.append(np.append(al, al[-1]))
+    rec_speed = np.empty((steps, width))  # per platoon its leader's column, then its followers'
+    rec_accel = np.empty((steps, width))
+    rec_q = np.empty((steps, width))
     rec_gap = np.empty((steps, n))
-    rec_speed[0] = speeds0
-    rec_accel[0, 1:] = _initial_accels(followers)
-    rec_speed[:, 0] = vl  # the leader's columns are known up front: no per-step writes
-    rec_accel[:, 0] = al_row
-    rec_q[0] = pos + offset
-    np.subtract(rec_q[0, :-1], rec_q[0, 1:], out=rec_gap[0])
-    groups = _groups(followers)
+    rec_speed[0] = layout.speeds0
+    rec_accel[0, fol] = layout.accels0
+    for col, p, al_row in zip(layout.lead_cols.tolist(), layout.prepared, al_rows):
+        # the leaders' columns are known up front: no per-step writes (a shorter one holds its last speed)
+        rec_speed[:, col] = p.speeds[-1]
+        rec_speed[:p.speeds.size, col] = p.speeds
+        rec_accel[:, col] = 0.0
+        rec_accel[:p.speeds.size, col] = al_row
+    rec_q[0] = layout.pos + offset
+    np.subtract(rec_q[0, pred], rec_q[0, fol], out=rec_gap[0])
+    groups = _groups(layout.followers)
+    labels = layout.follower_labels
     for ctrl, ix in groups:
-        st = _state(0.0, rec_gap[0], rec_speed[0], rec_accel[0], ix)
+        st = _state(0.0, rec_gap[0], rec_speed[0], rec_accel[0], ix, fol, pred)
         ctrl.reset(st)
         a0 = getattr(ctrl, "accel", None)
         if a0 is not None and np.shape(a0) == st.speed.shape:
-            rec_accel[0, 1:][slice(None) if ix is None else ix] = a0
+            rec_accel[0, fol if ix is None else layout.fol_cols[ix]] = a0
     # One advance(k) per controller: reads row k of the records, writes its followers' row k+1.
     # A controller driving the whole platoon that has a bind() fast path (LinearACC, the
     # learned controller) writes the records directly: the same numbers as command(), ~5 µs
     # a step cheaper at N=10 (see LinearACC.bind).
-    steppers = [ctrl.bind(rec_gap, rec_speed, rec_accel, dt) if ix is None and _binds(ctrl)
-                else _stepper(ctrl, ix, names, rec_gap, rec_speed, rec_accel, dt) for ctrl, ix in groups]
+    steppers = [ctrl.bind(rec_gap, rec_speed, rec_accel, dt) if single and ix is None and _binds(ctrl)
+                else _stepper(ctrl, ix, fol, pred, layout.fol_cols, labels, rec_gap, rec_speed, rec_accel, dt)
+                for ctrl, ix in groups]
     advance = steppers[0] if len(steppers) == 1 else lambda k: [adv(k) for adv in steppers]
 
     # The bookkeeping's ufuncs take out positionally and multiply by an array, not a Python
     # float (measured, n = 10: ~0.2 µs less per call each; the same products bit for bit)
-    half_dt = np.full(n + 1, dt / 2)
-    trapezoid = np.empty(n + 1)
-    q_front, q_back = rec_q[:, :-1], rec_q[:, 1:]  # gap row k = q_front[k] − q_back[k]
+    half_dt = np.full(width, dt / 2)
+    trapezoid = np.empty(width)
+    q_front, q_back = (rec_q[:, :-1], rec_q[:, 1:]) if single else (None, None)  # gap row k = q_front[k] − q_back[k]
     add, multiply, subtract = np.add, np.multiply, np.subtract
-    collisions: list[CollisionRecord] = []
+    collisions: list[tuple[int, CollisionRecord]] = []
     colliding_before: set[str] = set()
     fast = _fast_calls(api)
     set_speed, step = fast["set_speed"], fast["step"]
     n_colliding, n_teleports, n_arrived = fast["colliding"], fast["teleports"], fast["arrived"]
     sim = api.simulation
     sink = collections.deque(maxlen=0)
-    label = dict(zip(ids, ["leader", *names]))
+    label = dict(zip(ids, layout.labels))
+    follower_of = {vid: j for j, vid in enumerate(ids[c] for c in layout.fol_cols.tolist())}
+    ends = [p.speeds.size - 1 for p in layout.prepared]  # each platoon's last row
     clock = _time.perf_counter
     spent = dict.fromkeys(("controller", "set_speed", "sumo_step", "bookkeeping", "checks"), 0.0)
-    next_verify = verify_every if verify_every else steps
+    verify_at = set(range(verify_every, steps, verify_every)) if verify_every else set()
+    if not single:
+        verify_at |= set(ends)
+    verify_at.discard(steps - 1)  # checked after the loop
     speed, q = rec_speed[0], rec_q[0]
     t_loop = clock()
 
@@ -413,7 +544,7 @@ def _run(api, vl, speeds0, followers, names, lengths, pos, dt, steps, on_collisi
         if timings:
             t1 = clock()
             spent["controller"] += t1 - t0
-        sink.extend(map(set_speed, ids, new_speed.tolist()))  # the leader (its profile speed) and every follower
+        sink.extend(map(set_speed, ids, new_speed.tolist()))  # every leader (its profile speed) and follower
         if timings:
             t2 = clock()
             spent["set_speed"] += t2 - t1
@@ -426,38 +557,53 @@ def _run(api, vl, speeds0, followers, names, lengths, pos, dt, steps, on_collisi
         multiply(trapezoid, half_dt, trapezoid)
         q_old, q = q, rec_q[k1]
         add(q_old, trapezoid, q)
-        subtract(q_front[k1], q_back[k1], rec_gap[k1])
+        if single:
+            subtract(q_front[k1], q_back[k1], rec_gap[k1])
+        else:
+            subtract(q[pred], q[fol], rec_gap[k1])
         speed = new_speed
         if timings:
             t4 = clock()
             spent["bookkeeping"] += t4 - t3
         if n_colliding():
-            colliding_before = _collisions(sim, names, ids, rec_gap[k1], k1 * dt, colliding_before,
+            colliding_before = _collisions(sim, follower_of, layout, rec_gap[k1], k1, dt, ends, colliding_before,
                                            collisions, on_collision)
         elif colliding_before:
             colliding_before = set()
         if n_teleports():
-            gaps = {label[v]: round(float(rec_gap[k1, int(v)]), 3)
-                    for v in sim.getStartingTeleportIDList() if v != LEADER_ID}
+            gaps = {label[v]: round(float(rec_gap[k1, follower_of[v]]), 3)
+                    for v in sim.getStartingTeleportIDList() if v in follower_of}
             raise SimulationError(f"SUMO teleported vehicle(s) at t={k1 * dt:.2f} s (vehicle: gap m): {gaps}")
         if n_arrived():
             who = [label[v] for v in sim.getArrivedIDList()]
             raise SimulationError(f"vehicle(s) {who} reached the end of the road at t={k1 * dt:.2f} s "
                                   f"(a follower overtook its leader?)")
-        if k1 == next_verify:
-            _verify(api, ids, names, q - offset, new_speed, k1 * dt)
-            next_verify += verify_every
+        if k1 in verify_at:
+            _verify(api, ids, layout.labels, q - offset, new_speed, k1 * dt)
         if timings:
             spent["checks"] += clock() - t4
     loop_seconds = clock() - t_loop
     rec_pos = rec_q - offset
-    _verify(api, ids, names, rec_pos[-1], rec_speed[-1], (steps - 1) * dt)
+    _verify(api, ids, layout.labels, rec_pos[-1], rec_speed[-1], (steps - 1) * dt)
     out_timings = {"loop": loop_seconds, **(spent if timings else {})}
-    return Trajectory(step_length=dt, time=np.arange(steps) * dt, leader_speed=rec_speed[:, 0].copy(),
-                      leader_accel=al_row, leader_pos=rec_pos[:, 0].copy(),
-                      follower_names=tuple(names), speed=rec_speed[:, 1:].copy(),
-                      accel=rec_accel[:, 1:].copy(), gap=rec_gap, pos=rec_pos[:, 1:].copy(),
-                      collisions=tuple(collisions), timings=out_timings)
+    if single:
+        p = layout.prepared[0]
+        return [Trajectory(step_length=dt, time=np.arange(steps) * dt, leader_speed=rec_speed[:, 0].copy(),
+                           leader_accel=al_rows[0], leader_pos=rec_pos[:, 0].copy(),
+                           follower_names=tuple(p.names), speed=rec_speed[:, 1:].copy(),
+                           accel=rec_accel[:, 1:].copy(), gap=rec_gap, pos=rec_pos[:, 1:].copy(),
+                           collisions=tuple(c for _, c in collisions), timings=out_timings)]
+    out = []
+    for r, (p, col, al_row, fr) in enumerate(zip(layout.prepared, layout.lead_cols.tolist(), al_rows,
+                                                 layout.follower_range)):
+        rows, cols = p.speeds.size, slice(col + 1, col + 1 + len(p.names))
+        out.append(Trajectory(step_length=dt, time=np.arange(rows) * dt, leader_speed=rec_speed[:rows, col].copy(),
+                              leader_accel=al_row, leader_pos=rec_pos[:rows, col].copy(),
+                              follower_names=tuple(p.names), speed=rec_speed[:rows, cols].copy(),
+                              accel=rec_accel[:rows, cols].copy(), gap=rec_gap[:rows, fr].copy(),
+                              pos=rec_pos[:rows, cols].copy(),
+                              collisions=tuple(c for run, c in collisions if run == r), timings=out_timings))
+    return out
 
 
 def _fast_calls(api) -> dict[str, Any]:
@@ -490,75 +636,94 @@ def _binds(ctrl: Controller) -> bool:
     return getattr(cls, "command", None) is getattr(owner, "command", None)
 
 
-def _stepper(ctrl: Controller, ix: np.ndarray | None, names: list[str], rec_gap: np.ndarray,
-             rec_speed: np.ndarray, rec_accel: np.ndarray, dt: float):
-    """advance(k) for any controller: its FollowerState of row k, its command checked, row k+1 written."""
+def _stepper(ctrl: Controller, ix: np.ndarray | None, fol, pred, fol_cols: np.ndarray, labels: list[str],
+             rec_gap: np.ndarray, rec_speed: np.ndarray, rec_accel: np.ndarray, dt: float):
+    """advance(k) for any controller: its FollowerState of row k, its command checked, row k+1 written.
+
+    ``ix``: its followers (indices of the follower list; None: all); ``fol``/``pred``: every
+    follower's columns and its predecessor's (slices for one platoon).
+    """
     trusted = isinstance(ctrl, LinearACC)  # outputs finite speeds >= 0 by construction
-    cols = slice(None) if ix is None else ix
+    cols = fol if ix is None else fol_cols[ix]
+    own = labels if ix is None else [labels[i] for i in ix.tolist()]
 
     def advance(k: int) -> None:
         t = k * dt
-        st = _state(t, rec_gap[k], rec_speed[k], rec_accel[k], ix)
+        st = _state(t, rec_gap[k], rec_speed[k], rec_accel[k], ix, fol, pred)
         cmd = ctrl.command(st, dt)
         if trusted:
             a_ctrl = ctrl.accel
         else:
-            cmd = _checked_command(cmd, st, names, ix, t)
+            cmd = _checked_command(cmd, st, own, t)
             a_ctrl = getattr(ctrl, "accel", None)
             if a_ctrl is None or np.shape(a_ctrl) != cmd.shape:
                 a_ctrl = (cmd - st.speed) / dt
-        rec_speed[k + 1, 1:][cols] = cmd
-        rec_accel[k + 1, 1:][cols] = a_ctrl
+        rec_speed[k + 1, cols] = cmd
+        rec_accel[k + 1, cols] = a_ctrl
 
     return advance
 
 
-def _checked_command(cmd: Any, st: FollowerState, names: list[str], ix: np.ndarray | None, t: float) -> np.ndarray:
-    """A foreign controller's speeds as a float array of the right shape, finite, clipped at 0."""
+def _checked_command(cmd: Any, st: FollowerState, names: list[str], t: float) -> np.ndarray:
+    """A foreign controller's speeds as a float array of the right shape, finite, clipped at 0
+    (``names``: its followers', in order)."""
     out = np.asarray(cmd, dtype=float)
     if out.shape != st.speed.shape or not np.isfinite(out).all():
-        bad = names[0] if ix is None else names[int(ix[0])]
+        bad = names[0]
         if out.shape == st.speed.shape:
-            j = int(np.flatnonzero(~np.isfinite(out))[0])
-            bad = names[j] if ix is None else names[int(ix[j])]
+            bad = names[int(np.flatnonzero(~np.isfinite(out))[0])]
         raise SimulationError(f"controller of follower {bad!r} returned speeds of shape {out.shape} "
                               f"(want {st.speed.shape}) or non-finite values at t={t:.2f} s")
     if out.size and out.max() > LANE_SPEED:
         j = int(np.argmax(out))
-        bad = names[j] if ix is None else names[int(ix[j])]
-        raise SimulationError(f"controller of follower {bad!r} commanded {out[j]:.1f} m/s at t={t:.2f} s, "
+        raise SimulationError(f"controller of follower {names[j]!r} commanded {out[j]:.1f} m/s at t={t:.2f} s, "
                               f"above the road's {LANE_SPEED} m/s")
     return np.maximum(out, 0.0)  # a vehicle cannot reverse
 
 
-def _state(t: float, gap: np.ndarray, speed: np.ndarray, accel: np.ndarray, ix: np.ndarray | None) -> FollowerState:
-    """FollowerState of the followers ``ix`` (None: all); index 0 of speed/accel is the leader."""
+def _state(t: float, gap: np.ndarray, speed: np.ndarray, accel: np.ndarray, ix: np.ndarray | None,
+           fol, pred) -> FollowerState:
+    """FollowerState of the followers ``ix`` (None: all) from one row of the records."""
     if ix is None:  # positional: measurably cheaper than keywords on the hot path
-        return FollowerState(t, gap, speed[1:], accel[1:], speed[:-1], accel[:-1])
-    return FollowerState(t, gap[ix], speed[1:][ix], accel[1:][ix], speed[:-1][ix], accel[:-1][ix])
+        return FollowerState(t, gap, speed[fol], accel[fol], speed[pred], accel[pred])
+    if isinstance(fol, slice):  # one platoon: the vehicle ahead of follower i is column i
+        return FollowerState(t, gap[ix], speed[1:][ix], accel[1:][ix], speed[:-1][ix], accel[:-1][ix])
+    own, ahead = fol[ix], pred[ix]
+    return FollowerState(t, gap[ix], speed[own], accel[own], speed[ahead], accel[ahead])
 
 
-def _collisions(sim, names, ids, gap, t, before, records, on_collision) -> set[str]:
-    """Record collision onsets reported by SUMO this step; raise on the first if asked to."""
-    index = {vid: i for i, vid in enumerate(ids)}
+def _collisions(sim, follower_of: dict[str, int], layout: _Layout, gap, k: int, dt: float, ends: list[int],
+                before: set[str], records: list, on_collision: str) -> set[str]:
+    """Record collision onsets reported by SUMO at row ``k``; raise on the first if asked to.
+
+    A platoon's collisions after its last row (it is shorter than the session) are not its.
+    """
     now: set[str] = set()
+    t = k * dt
     for c in sim.getCollisions():
-        if c.collider not in index or index[c.collider] == 0:
+        j = follower_of.get(c.collider)
+        if j is None:  # a leader, or not ours
             continue
-        i = index[c.collider] - 1
+        r = int(layout.run_of[j])
+        if k > ends[r]:
+            continue
         now.add(c.collider)
         if c.collider in before:
             continue
-        leader = "leader" if index.get(c.victim, 0) == 0 else names[index[c.victim] - 1]
-        rec = CollisionRecord(vehicle=names[i], leader=leader, time=round(t, 9), gap=float(gap[i]))
+        first = layout.follower_range[r].start
+        names = layout.prepared[r].names
+        victim = follower_of.get(c.victim)
+        leader = "leader" if victim is None else names[victim - first]
+        rec = CollisionRecord(vehicle=names[j - first], leader=leader, time=round(t, 9), gap=float(gap[j]))
         if on_collision == "raise":
+            where = "" if layout.single else f" (platoon {r})"
             raise SimulationError(f"collision: follower {rec.vehicle!r} ran into {rec.leader!r} at "
-                                  f"t={rec.time:.2f} s, gap {rec.gap:.3f} m")
-        records.append(rec)
+                                  f"t={rec.time:.2f} s, gap {rec.gap:.3f} m{where}")
+        records.append((r, rec))
     return now
 
 
-def _verify(api, ids, names, pos, speed, t) -> None:
+def _verify(api, ids, labels, pos, speed, t) -> None:
     """SUMO's lane positions and speeds must equal the engine's."""
     get_pos, get_speed = api.vehicle.getLanePosition, api.vehicle.getSpeed
     sumo_pos = np.fromiter(map(get_pos, ids), float, len(ids))
@@ -567,7 +732,6 @@ def _verify(api, ids, names, pos, speed, t) -> None:
     dv = np.abs(sumo_speed - speed)
     if dp.max() > POSITION_TOLERANCE or dv.max() > SPEED_TOLERANCE:
         i = int(np.argmax(dp / POSITION_TOLERANCE + dv / SPEED_TOLERANCE))
-        who = "leader" if i == 0 else names[i - 1]
-        raise SimulationError(f"SUMO diverged from the commanded motion: vehicle {who!r} at t={t:.2f} s: "
+        raise SimulationError(f"SUMO diverged from the commanded motion: vehicle {labels[i]!r} at t={t:.2f} s: "
                               f"SUMO pos {sumo_pos[i]:.6f} m speed {sumo_speed[i]:.9f} m/s, "
                               f"engine pos {pos[i]:.6f} m speed {speed[i]:.9f} m/s")

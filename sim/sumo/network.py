@@ -19,6 +19,7 @@ EDGE_ID = "road"
 LANE_ID = "road_0"
 LANE_SPEED = 70.0  # m/s, speed limit of the lane: far above any scenario, never clamps a command
 LENGTH_QUANTUM = 500.0  # m
+ROAD_SPACING = 20.0  # m between the parallel roads of roads_network (they share no node, so never interact)
 
 
 class NetworkError(RuntimeError):
@@ -48,6 +49,16 @@ def road_network(length: float) -> Path:
     nodes = f'  <node id="start" x="0" y="0"/>\n  <node id="end" x="{length:.1f}" y="0"/>\n'
     edges = f'  <edge id="{EDGE_ID}" from="start" to="end" numLanes="1" speed="{LANE_SPEED}"/>\n'
     return cached_network(f"road_{int(length)}m.net.xml", nodes, edges, stem="road")
+
+
+def roads_network(count: int, length: float) -> Path:
+    """A cached network of ``count`` parallel single-lane roads ``e0..e<count-1>`` of ``length`` m (rounded up)."""
+    length = road_length_for(length)
+    nodes = "".join(f'  <node id="a{i}" x="0" y="{i * ROAD_SPACING:.1f}"/>\n'
+                    f'  <node id="b{i}" x="{length:.1f}" y="{i * ROAD_SPACING:.1f}"/>\n' for i in range(count))
+    edges = "".join(f'  <edge id="e{i}" from="a{i}" to="b{i}" numLanes="1" speed="{LANE_SPEED}"/>\n'
+                    for i in range(count))
+    return cached_network(f"roads_{count}x{int(length)}m.net.xml", nodes, edges)
 
 
 def cached_network(name: str, nodes: str, edges: str, stem: str = "n", options: tuple[str, ...] = ()) -> Path:
