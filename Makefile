@@ -12,9 +12,10 @@ CONFIG ?= $(sort $(wildcard scenarios/*.toml))
 # a training on Flower runs alone, after the others). RUNNER names where the work runs:
 # ray = the scenario batches on Ray (train stays in-process); inprocess|flower = the federation.
 JOBS ?= $(shell nproc 2>/dev/null || echo 1)
-# Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once).
+# Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once),
+# the longest files first (tests/conftest.py LONGEST_FIRST; xdist would order them by test count).
 # The Flower tests mostly wait on their processes: one worker more than cores fills that time
-# (two a core, or the slowest files first, measured no faster on 2 cores: the rest contend).
+# (two a core measured no faster on 2 cores: the rest contend).
 TEST_JOBS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
@@ -68,7 +69,7 @@ bench: $(STAMP)
 	$(PY) -m benchmarks
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder
 
 clean:
 	rm -rf $(VENV) .pytest_cache

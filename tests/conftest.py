@@ -17,6 +17,21 @@ REPO = Path(__file__).resolve().parents[1]
 SCENARIOS = REPO / "scenarios"
 SMOKE = SCENARIOS / "smoke" / "smoke.toml"
 
+# The files that take longest, longest first (seconds of one test worker on 2 cores, from
+# ``--durations``): `make test` hands them out first (``--dist loadfile --no-loadscope-reorder``),
+# so that their waiting on Flower processes overlaps the rest of the suite instead of ending it.
+# xdist's default order, by number of tests per file, put these few-test files last. A
+# scheduling hint only: a file not named here runs after them, in collection order.
+LONGEST_FIRST = ("test_flower_runs.py", "test_flower_tls.py", "test_bad_input_federated.py", "test_flower_recorded.py",
+                 "test_flower_node_kill.py", "test_flower_cli.py", "test_fed_pipeline.py", "test_sim_traffic.py",
+                 "test_sim_sweep.py", "test_bad_input_sim.py", "test_flower_privacy.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: collection order otherwise
+
+
 AGGRESSIVE = VehicleClass(name="aggressive", K=(0.01, 10.0, -0.01), tau=0.5, delta=5.0, a_min=-5.0, a_max=3.0)
 PASSIVE = VehicleClass(name="passive", K=(10.0, 0.01, -0.01), tau=2.5, delta=7.0, a_min=-5.0, a_max=3.0)
 ACC = VehicleClass(name="acc", K=(0.3, 0.6, -0.01), tau=1.5, delta=5.0, a_min=-5.0, a_max=3.0)
