@@ -1,4 +1,5 @@
-"""One SUMO session: a leader driven through a speed profile and a platoon of controlled followers.
+"""One SUMO session: a leader driven through a speed profile and a platoon of controlled followers
+(:func:`simulate`), or several such platoons side by side, each on its own road (:func:`simulate_platoons`).
 
 Timing (SUMO 1.28, ``--step-method.ballistic``): the engine inserts every vehicle in a
 first ``simulationStep`` (row 0, t = 0: the insertion state). In each later step it asks
