@@ -52,7 +52,6 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-
 from sim.base.progress import progress_bar
 from sim.config.experiment import ConfigError, ExperimentConfig, VehicleClass
 from sim.sumo.controllers import LinearACC

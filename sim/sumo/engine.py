@@ -252,8 +252,8 @@ def simulate_platoons(platoons: Sequence[Platoon], *, step_length: float, seed: 
                       on_collision: str = "raise", verify_every: int = 10) -> list[Trajectory]:
     """Several independent platoons in one SUMO session, each on its own road; one Trajectory each.
 
-    Each platoon's numbers are those :func:`simulate` gives it alone, bit for bit: the same
-    placement, trapezoid bookkeeping and controller calls on the same values, and a
+    Each platoon's numbers are those :func:`simulate` gives it alone (bit for bit on one
+    machine): the same placement, trapezoid bookkeeping and controller calls on the same values, and a
     controller object shared by followers of several platoons is called once a step with
     all of their states (so it can step many models as one computation). The session's
     per-step cost (SUMO's step, the bookkeeping) is paid once for all of them. Platoons of
