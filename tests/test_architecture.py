@@ -194,3 +194,12 @@ def test_no_private_name_is_imported_across_modules():
                 wrong += [f"{name}: from {node.module} import {a.name}" for a in node.names
                           if a.name.startswith("_") and not a.name.startswith("__")]
     assert not wrong, "private names imported across modules:\n" + "\n".join(sorted(wrong))
+
+
+def test_the_longest_first_hint_names_test_files_that_exist():
+    """conftest.LONGEST_FIRST orders `make test`; a renamed file would silently drop to the end."""
+    from conftest import LONGEST_FIRST
+
+    tests = Path(__file__).resolve().parent
+    assert len(set(LONGEST_FIRST)) == len(LONGEST_FIRST)
+    assert [name for name in LONGEST_FIRST if not (tests / name).is_file()] == []
