@@ -246,18 +246,21 @@ def empirical_string_stability(
     if followers < 1:
         raise ValueError(f"a platoon needs at least 1 follower, got {followers}")
     v_leader = np.asarray(leader_speeds, dtype=float)
-    if not 0 <= measure_from < v_leader.size - 1:
-        raise ValueError(f"measure_from={measure_from} outside the {v_leader.size} leader samples")
+    _check_measure_from(measure_from, v_leader.size)  # before SUMO starts
     platoon = [Follower(f"p{i + 1}", controller, initial_gap=initial_gap) for i in range(followers)]
     traj = simulate(v_leader, platoon, step_length=step_length, seed=seed, on_collision="record")
     return platoon_stability(traj, measure_from, tolerance)
 
 
+def _check_measure_from(measure_from: int, samples: int) -> None:
+    if not 0 <= measure_from < samples - 1:
+        raise ValueError(f"measure_from={measure_from} outside the {samples} leader samples")
+
+
 def platoon_stability(traj, measure_from: int = 0, tolerance: float = EMPIRICAL_TOLERANCE) -> EmpiricalStability:
     """The verdict of :func:`empirical_string_stability` on a platoon's trajectory (a
     ``sim.sumo.engine.Trajectory``, e.g. one of many run side by side)."""
-    if not 0 <= measure_from < traj.leader_speed.size - 1:
-        raise ValueError(f"measure_from={measure_from} outside the {traj.leader_speed.size} leader samples")
+    _check_measure_from(measure_from, traj.leader_speed.size)
     lead = traj.leader_speed[measure_from:]
     leader_amplitude = float(np.max(np.abs(lead - lead[0])))
     if leader_amplitude <= 0:

@@ -59,17 +59,16 @@ from sim.sumo.engine import SimulationError
 from sim.datasets.generate import pair_seed
 from sim.sumo.profiles import leader_speeds
 from sim.datasets.recorder import results_dir
-from sim.stability import class_stability, empirical_string_stability, padded_leader, platoon_stability
+from sim.stability import class_stability, padded_leader
 
 from federated.config import METHOD_FAMILIES, PRIOR_KEYS, TrainSetup, load_setup, ordered_methods
 from federated.model.driver_model import load_model
 from federated.records import rounded
 from federated.replay.safety import replay_metrics, safety_metrics
-from federated.replay.runs import Drive, drive_all
+from federated.replay.runs import Drive, drive_all, platoon_verdicts
 from federated.replay.sample import replay_vehicles, vehicle_families
 from federated.replay.settings import ReplaySettings, parse_replay
 from federated.replay.truth import is_native, native_platoon, native_run, start_gap
-from federated.replay.wreck import WreckStop
 
 log = logging.getLogger("federated.replay.closed_loop")
 
@@ -239,15 +238,6 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
                     trace[method] = {"speed": run.speed[:, 0], "gap": run.gap[:, 0]}
             traces.setdefault(vehicle, {})[scenario] = trace
 
-    def platoon(controller, initial_gap=None) -> dict:
-        try:
-            result = empirical_string_stability(stab_leader, WreckStop(controller), step_length=dt,
-                                                followers=settings.platoon_size, initial_gap=initial_gap,
-                                                measure_from=stab_start, seed=exp.seed, tolerance=settings.tolerance)
-        except (SimulationError, FloatingPointError) as exc:
-            return {"error": str(exc), "string_stable": False}
-        return result.as_dict()
-
     def native(vc) -> dict:
         try:
             return native_platoon(stab_leader, vc, step_length=dt, measure_from=stab_start,
@@ -255,25 +245,27 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
         except SimulationError as exc:
             return {"error": str(exc), "string_stable": False}
 
+    # every platoon of copies, of a class's law or of a vehicle's learned model, side by side
+    laws = [name for name in class_names if not is_native(exp.classes[name])]
+    pairs = [(method, vehicle) for method in dynamic_methods for vehicle in models[method]]
+    drives = ([Drive(stab_leader, "p", None, law=functools.partial(LinearACC, noise_free(exp.classes[name])),
+                     followers=settings.platoon_size) for name in laws]
+              + [Drive(stab_leader, "p", start_gap(exp.vehicle_class(vehicle), stab_leader[0]),
+                       model=models[method][vehicle], followers=settings.platoon_size) for method, vehicle in pairs])
+    verdicts = platoon_verdicts(drives, dt, exp.seed, stab_start, settings.tolerance, done=bar.update)
+    empirical = dict(zip(laws, verdicts))
     classes: dict = {}
     for name in class_names:
         vc = exp.classes[name]
         if is_native(vc):  # no transfer function: the platoon SUMO steps is the verdict
             classes[name] = {"parameters": vc.as_dict(), "analytic": None, "empirical": native(vc)}
+            bar.update()
         else:
             classes[name] = {"parameters": vc.as_dict(), "analytic": class_stability(vc).as_dict(),
-                             "empirical": platoon(LinearACC(noise_free(vc)))}
-        bar.update()
-    # every learned platoon (copies of one vehicle's model) side by side
-    pairs = [(method, vehicle) for method in dynamic_methods for vehicle in models[method]]
-    platoons = drive_all([Drive(stab_leader, "p", start_gap(exp.vehicle_class(vehicle), stab_leader[0]),
-                                model=models[method][vehicle], followers=settings.platoon_size)
-                          for method, vehicle in pairs], dt, exp.seed, done=bar.update)
+                             "empirical": empirical[name]}
     learned: dict = {}
-    for (method, vehicle), traj in zip(pairs, platoons):
+    for (method, vehicle), entry in zip(pairs, verdicts[len(laws):]):
         vc = exp.vehicle_class(vehicle)
-        entry = ({"error": str(traj), "string_stable": False} if isinstance(traj, Exception)
-                 else platoon_stability(traj, stab_start, settings.tolerance).as_dict())
         true_verdict = classes[vc.name]["empirical"]["string_stable"]
         entry.update({"class": vc.name, "true_string_stable": true_verdict,
                       "matches_true": entry["string_stable"] == true_verdict})

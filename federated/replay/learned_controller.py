@@ -150,21 +150,7 @@ class LearnedController:
     def _fill(self, rows: np.ndarray, dt: float, gap, speed, leader_speed, leader_accel, accel) -> np.ndarray:
         """Design rows [x, x∘x, 1] from the state arrays (any (n,) views), in place."""
         d = self._dim
-        if not self.dynamic:  # paper preset: the leader's speed at the end of the step, v_L + a_L·dt
-            leader_speed = leader_speed + leader_accel * dt
-        for j, name in enumerate(self._inputs):  # column assignments: cheaper than np.stack
-            if name == "dv":
-                np.subtract(leader_speed, speed, out=rows[:, j])
-            elif name == "gap":
-                rows[:, j] = gap
-            elif name == "speed":
-                rows[:, j] = speed
-            elif name == "leader_speed":
-                rows[:, j] = leader_speed
-            elif name == "leader_accel":
-                rows[:, j] = leader_accel
-            else:
-                rows[:, j] = accel
+        _fill_inputs(rows, self._inputs, self.dynamic, dt, gap, speed, leader_speed, leader_accel, accel)
         np.square(rows[:, :d], out=rows[:, d:2 * d])
         return rows
 
@@ -281,27 +267,33 @@ class LearnedController:
         return advance_gp
 
 
-def _fill_blocks(rows: np.ndarray, inputs: tuple[str, ...], dynamic: bool, state: FollowerState, ix: np.ndarray,
-                 dt: float) -> np.ndarray:
-    """Columns 0..d−1 of the (P, r, ·) rows: the model inputs of the followers ``ix`` (P, r),
-    as :meth:`LearnedController.design` fills them; returns their speeds (P, r)."""
-    speed = state.speed[ix]
-    leader_speed = state.leader_speed[ix]
+def _fill_inputs(rows: np.ndarray, inputs: tuple[str, ...], dynamic: bool, dt: float, gap, speed, leader_speed,
+                leader_accel, accel) -> None:
+    """Columns 0..d−1 of ``rows`` (…, ≥ d): the model inputs from the state arrays (shaped as
+    ``rows[..., 0]``), in place. Column assignments: cheaper than np.stack."""
     if not dynamic:  # paper preset: the leader's speed at the end of the step, v_L + a_L·dt
-        leader_speed = leader_speed + state.leader_accel[ix] * dt
+        leader_speed = leader_speed + leader_accel * dt
     for j, name in enumerate(inputs):
         if name == "dv":
-            np.subtract(leader_speed, speed, out=rows[:, :, j])
+            np.subtract(leader_speed, speed, out=rows[..., j])
         elif name == "gap":
-            rows[:, :, j] = state.gap[ix]
+            rows[..., j] = gap
         elif name == "speed":
-            rows[:, :, j] = speed
+            rows[..., j] = speed
         elif name == "leader_speed":
-            rows[:, :, j] = leader_speed
+            rows[..., j] = leader_speed
         elif name == "leader_accel":
-            rows[:, :, j] = state.leader_accel[ix]
+            rows[..., j] = leader_accel
         else:
-            rows[:, :, j] = state.accel[ix]
+            rows[..., j] = accel
+
+
+def _fill_blocks(rows: np.ndarray, inputs: tuple[str, ...], dynamic: bool, state: FollowerState, ix: np.ndarray,
+                 dt: float) -> np.ndarray:
+    """:func:`_fill_inputs` of the followers ``ix`` (P, r) into the (P, r, ·) rows; returns their speeds (P, r)."""
+    speed = state.speed[ix]
+    _fill_inputs(rows, inputs, dynamic, dt, state.gap[ix], speed, state.leader_speed[ix], state.leader_accel[ix],
+                state.accel[ix])
     return speed
 
 

@@ -27,18 +27,17 @@ and +1.7 m/s²), with ``[replay] settle`` s of cruise before and ``tail`` s afte
 """
 from __future__ import annotations
 
+import functools
 import sys
 
 import numpy as np
 
 from sim.base.progress import progress_bar
 from sim.sumo.controllers import LinearACC
-from sim.sumo.engine import SimulationError
-from sim.stability import class_stability, empirical_string_stability, padded_leader, platoon_stability
+from sim.stability import class_stability, padded_leader
 
-from federated.replay.wreck import WreckStop
 from federated.replay.drivers import is_dynamic, is_physics, model_equilibrium_gap
-from federated.replay.runs import Drive, drive_all
+from federated.replay.runs import Drive, platoon_verdicts
 from federated.replay.settings import ReplaySettings
 
 #: The leader manoeuvre of every recorded car's platoons (m/s, m/s², s).
@@ -73,50 +72,34 @@ def recorded_string_stability(models: dict, settings: ReplaySettings, dt: float,
     bar = progress_bar(total=len(calibrated) + sum(len(p) for p in dynamic.values()), desc="string stability", unit="platoon",
                        disable=not progress, file=sys.stderr)
 
-    def platoon(controller, initial_gap=None) -> dict:
-        try:
-            result = empirical_string_stability(leader, WreckStop(controller), step_length=dt,
-                                                followers=settings.platoon_size, initial_gap=initial_gap,
-                                                measure_from=start, seed=seed, tolerance=settings.tolerance)
-        except (SimulationError, FloatingPointError) as exc:
-            return {"error": str(exc), "string_stable": False}
-        finally:
-            bar.update()
-        return result.as_dict()
-
-    cars: dict = {}
-    for car, model in calibrated.items():
-        vc = model.vehicle_class
-        cars[car] = {"parameters": vc.as_dict(), "analytic": class_stability(vc).as_dict(),
-                     "empirical": platoon(LinearACC(vc, seed=seed)),
-                     "initial_gap": float(vc.equilibrium_gap(v0))}
-    # every learned platoon (copies of one car's model) side by side
-    learned: dict = {}
+    # every platoon of copies, of a car's calibrated law or of its learned model, side by side
+    gaps = {car: float(m.vehicle_class.equilibrium_gap(v0)) for car, m in calibrated.items()}
     starts: dict = {}
-    drives, pairs = [], []
     for method, per_car in dynamic.items():
         for car, model in per_car.items():
-            if car in cars:
-                gap0, source = cars[car]["initial_gap"], "calibrated equilibrium"
-            else:
-                gap0, source = model_equilibrium_gap(model, v0), "model equilibrium"
-            starts[(method, car)] = (gap0, source)
-            if gap0 is not None:
-                drives.append(Drive(leader, "p", gap0, model=model, followers=settings.platoon_size))
-                pairs.append((method, car))
-    driven = dict(zip(pairs, drive_all(drives, dt, seed, done=bar.update)))
+            starts[(method, car)] = ((gaps[car], "calibrated equilibrium") if car in gaps
+                                     else (model_equilibrium_gap(model, v0), "model equilibrium"))
+    pairs = [pair for pair, (gap0, _) in starts.items() if gap0 is not None]
+    drives = ([Drive(leader, "p", None, law=functools.partial(LinearACC, m.vehicle_class, seed=seed),
+                     followers=settings.platoon_size) for m in calibrated.values()]
+              + [Drive(leader, "p", starts[(method, car)][0], model=dynamic[method][car],
+                       followers=settings.platoon_size) for method, car in pairs])
+    verdicts = platoon_verdicts(drives, dt, seed, start, settings.tolerance, done=bar.update)
+    cars: dict = {}
+    for (car, model), empirical in zip(calibrated.items(), verdicts):
+        vc = model.vehicle_class
+        cars[car] = {"parameters": vc.as_dict(), "analytic": class_stability(vc).as_dict(),
+                     "empirical": empirical, "initial_gap": gaps[car]}
+    driven = dict(zip(pairs, verdicts[len(calibrated):]))
+    learned: dict = {}
     for method, per_car in dynamic.items():
         for car in per_car:
             gap0, source = starts[(method, car)]
-            traj = driven.get((method, car))
-            if gap0 is None:
+            entry = driven.get((method, car))
+            if entry is None:
                 entry = {"error": f"no calibrated class and the model has no equilibrium gap at {v0:g} m/s",
                          "string_stable": False}
                 bar.update()
-            elif isinstance(traj, Exception):
-                entry = {"error": str(traj), "string_stable": False}
-            else:
-                entry = platoon_stability(traj, start, settings.tolerance).as_dict()
             ref = cars.get(car, {}).get("empirical", {}).get("string_stable")
             entry.update({"initial_gap": gap0, "initial_gap_from": source, "calibrated_string_stable": ref,
                           "matches_calibrated": None if ref is None else entry["string_stable"] == ref})

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from sim.sumo.controllers import Controller
+from sim.stability import platoon_stability
 from sim.sumo.engine import Follower, Platoon, SimulationError, Trajectory, simulate, simulate_platoons
 
 from federated.replay.learned_controller import LearnedController, LearnedFleet
@@ -37,12 +38,13 @@ class Drive:
     by ``model`` (a learned driver model, batched with the others) or each by a controller
     that ``law()`` makes (e.g. Eq. 1-2 through LinearACC). The followers are named
     ``name`` (one) or ``p1``..``pN``; they start at ``initial_gap`` (m), ``initial_speed``
-    (m/s, None: the leader's) and ``initial_accel`` (m/s²). A collided follower stops
+    (m/s, None: the leader's) and ``initial_accel`` (m/s²); ``initial_gap`` None: the
+    controller's equilibrium gap there. A collided follower stops
     (:class:`~federated.replay.wreck.WreckStop`)."""
 
     leader: np.ndarray
     name: str
-    initial_gap: float
+    initial_gap: float | None
     model: Any = None
     law: Callable[[], Controller] | None = None
     initial_speed: float | None = None
@@ -86,6 +88,15 @@ def drive_all(drives: Sequence[Drive], dt: float, seed: int = 0, done: Callable[
         if done is not None:
             done(len(chunk))
     return out
+
+
+def platoon_verdicts(drives: Sequence[Drive], dt: float, seed: int, measure_from: int, tolerance: float,
+                     done: Callable[[int], None] | None = None) -> list[dict]:
+    """The string-stability entry of each platoon drive (:func:`sim.stability.platoon_stability` from
+    ``measure_from``, as a dict), or ``{"error", "string_stable": False}`` for a platoon that failed."""
+    return [{"error": str(traj), "string_stable": False} if isinstance(traj, Exception)
+            else platoon_stability(traj, measure_from, tolerance).as_dict()
+            for traj in drive_all(drives, dt, seed, done)]
 
 
 def _collided(traj: Trajectory) -> bool:

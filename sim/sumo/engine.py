@@ -259,7 +259,10 @@ def simulate_platoons(platoons: Sequence[Platoon], *, step_length: float, seed: 
     per-step cost (SUMO's step, the bookkeeping) is paid once for all of them. Platoons of
     different lengths: a shorter one's leader holds its last speed to the end of the
     longest and its trajectory is cropped to its own rows (later steps cannot change
-    earlier ones; collisions after its end are not its). Any failure (a teleport, a
+    earlier ones; collisions after its end are not its). The collisions are SUMO's reports,
+    which depend on the whole network (SUMO checks lane by lane as vehicles move): a platoon
+    that collides may list other onsets than alone, though its motion is the same; a caller
+    that needs the onsets it has alone drives it alone. Any failure (a teleport, a
     vehicle at the road's end, a bad command) fails the whole call: rerun the platoons
     alone to tell which one failed.
     """
@@ -494,21 +497,23 @@ def _run(api, layout: _Layout, dt, on_collision, verify_every, timings):
         rec_accel[:p.speeds.size, col] = al_row
     rec_q[0] = layout.pos + offset
     np.subtract(rec_q[0, pred], rec_q[0, fol], out=rec_gap[0])
-    groups = _groups(layout.followers)
+    # per controller: its followers (None: all), their columns and their predecessors' (slices for all)
+    groups = [(ctrl, ix, *((fol, pred) if ix is None else (layout.fol_cols[ix], layout.pred_cols[ix])))
+              for ctrl, ix in _groups(layout.followers)]
     labels = layout.follower_labels
-    for ctrl, ix in groups:
-        st = _state(0.0, rec_gap[0], rec_speed[0], rec_accel[0], ix, fol, pred)
+    for ctrl, ix, own, ahead in groups:
+        st = _state(0.0, rec_gap[0], rec_speed[0], rec_accel[0], ix, own, ahead)
         ctrl.reset(st)
         a0 = getattr(ctrl, "accel", None)
         if a0 is not None and np.shape(a0) == st.speed.shape:
-            rec_accel[0, fol if ix is None else layout.fol_cols[ix]] = a0
+            rec_accel[0, own] = a0
     # One advance(k) per controller: reads row k of the records, writes its followers' row k+1.
     # A controller driving the whole platoon that has a bind() fast path (LinearACC, the
     # learned controller) writes the records directly: the same numbers as command(), ~5 µs
     # a step cheaper at N=10 (see LinearACC.bind).
     steppers = [ctrl.bind(rec_gap, rec_speed, rec_accel, dt) if single and ix is None and _binds(ctrl)
-                else _stepper(ctrl, ix, fol, pred, layout.fol_cols, labels, rec_gap, rec_speed, rec_accel, dt)
-                for ctrl, ix in groups]
+                else _stepper(ctrl, ix, own, ahead, labels, rec_gap, rec_speed, rec_accel, dt)
+                for ctrl, ix, own, ahead in groups]
     advance = steppers[0] if len(steppers) == 1 else lambda k: [adv(k) for adv in steppers]
 
     # The bookkeeping's ufuncs take out positionally and multiply by an array, not a Python
@@ -637,30 +642,29 @@ def _binds(ctrl: Controller) -> bool:
     return getattr(cls, "command", None) is getattr(owner, "command", None)
 
 
-def _stepper(ctrl: Controller, ix: np.ndarray | None, fol, pred, fol_cols: np.ndarray, labels: list[str],
-             rec_gap: np.ndarray, rec_speed: np.ndarray, rec_accel: np.ndarray, dt: float):
+def _stepper(ctrl: Controller, ix: np.ndarray | None, own, ahead, labels: list[str], rec_gap: np.ndarray,
+             rec_speed: np.ndarray, rec_accel: np.ndarray, dt: float):
     """advance(k) for any controller: its FollowerState of row k, its command checked, row k+1 written.
 
-    ``ix``: its followers (indices of the follower list; None: all); ``fol``/``pred``: every
-    follower's columns and its predecessor's (slices for one platoon).
+    ``ix``: its followers (indices of the follower list; None: all); ``own``/``ahead``: their
+    columns and their predecessors' in the records.
     """
     trusted = isinstance(ctrl, LinearACC)  # outputs finite speeds >= 0 by construction
-    cols = fol if ix is None else fol_cols[ix]
-    own = labels if ix is None else [labels[i] for i in ix.tolist()]
+    names = labels if ix is None else [labels[i] for i in ix.tolist()]
 
     def advance(k: int) -> None:
         t = k * dt
-        st = _state(t, rec_gap[k], rec_speed[k], rec_accel[k], ix, fol, pred)
+        st = _state(t, rec_gap[k], rec_speed[k], rec_accel[k], ix, own, ahead)
         cmd = ctrl.command(st, dt)
         if trusted:
             a_ctrl = ctrl.accel
         else:
-            cmd = _checked_command(cmd, st, own, t)
+            cmd = _checked_command(cmd, st, names, t)
             a_ctrl = getattr(ctrl, "accel", None)
             if a_ctrl is None or np.shape(a_ctrl) != cmd.shape:
                 a_ctrl = (cmd - st.speed) / dt
-        rec_speed[k + 1, cols] = cmd
-        rec_accel[k + 1, cols] = a_ctrl
+        rec_speed[k + 1, own] = cmd
+        rec_accel[k + 1, own] = a_ctrl
 
     return advance
 
@@ -683,14 +687,10 @@ def _checked_command(cmd: Any, st: FollowerState, names: list[str], t: float) ->
 
 
 def _state(t: float, gap: np.ndarray, speed: np.ndarray, accel: np.ndarray, ix: np.ndarray | None,
-           fol, pred) -> FollowerState:
-    """FollowerState of the followers ``ix`` (None: all) from one row of the records."""
-    if ix is None:  # positional: measurably cheaper than keywords on the hot path
-        return FollowerState(t, gap, speed[fol], accel[fol], speed[pred], accel[pred])
-    if isinstance(fol, slice):  # one platoon: the vehicle ahead of follower i is column i
-        return FollowerState(t, gap[ix], speed[1:][ix], accel[1:][ix], speed[:-1][ix], accel[:-1][ix])
-    own, ahead = fol[ix], pred[ix]
-    return FollowerState(t, gap[ix], speed[own], accel[own], speed[ahead], accel[ahead])
+           own, ahead) -> FollowerState:
+    """FollowerState of the followers ``ix`` (None: all) from one row of the records; ``own``/``ahead``
+    their columns and their predecessors' (slices give views, positional: cheapest on the hot path)."""
+    return FollowerState(t, gap if ix is None else gap[ix], speed[own], accel[own], speed[ahead], accel[ahead])
 
 
 def _collisions(sim, follower_of: dict[str, int], layout: _Layout, gap, k: int, dt: float, ends: list[int],

@@ -35,6 +35,8 @@ class Lockstep:
             raise ValueError(f"Lockstep members must read the same inputs, got {sorted(inputs)}")
         self.features = self.members[0].features
         self._stacks: dict[tuple[int, ...], GPStack] = {}
+        self._groups: list[tuple] = []
+        self._groups_key: tuple | None = None  # the predictors _groups was made for
 
     def _stack(self, group: tuple[int, ...], gps: list) -> GPStack:
         stack = self._stacks.get(group)
@@ -84,7 +86,7 @@ class Lockstep:
         members, made once per set of predictors."""
         gps = {i: m.predictor() for i, m in enumerate(self.members) if hasattr(m, "mean_from_gp")}
         key = tuple(id(gp) for gp in gps.values())
-        if getattr(self, "_groups_key", None) != key:
+        if self._groups_key != key:
             groups = []
             for idx in _by_shape(gps).values():
                 feats = [self.members[i].features for i in idx]
