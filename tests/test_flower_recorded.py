@@ -2,7 +2,8 @@
 law on its own training files (``builders.make_client``), trains the GP on that law's residual and
 personalizes it there; only the residual GP's shared record travels.
 
-The OpenACC excerpts of tests/data/openacc (recorded_smoke.toml without its privacy sweep), trained
+The OpenACC excerpts of tests/data/openacc (recorded_smoke.toml without its privacy sweep, its
+linear-mean methods: one Flower run; test_flower_runs runs the zero mean's), trained
 by ``python -m federated train`` in-process (a subprocess) and with ``runner="flower"`` (Flower's
 simulation engine, real processes) side by side.
 """
@@ -30,6 +31,9 @@ def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("flower_recorded")
     text = SOURCE.read_text()
     text = re.sub(r"^privacy_sweep = .*$", "", text, flags=re.M)  # its retraining is not what is compared here
+    # the linear-mean family on Flower here (the zero mean's run is test_flower_runs'): one Flower run, not two
+    text = re.sub(r"^methods = .*$", 'methods = ["local", "pooled", "federated_mean", "personalized_mean"]', text,
+                  count=1, flags=re.M)
     for name in re.findall(r'"(\w+_excerpt\.csv\.gz)"', text):  # the excerpts, where the config now lives
         text = text.replace(f'"{name}"', f'"{SOURCE.parent / name}"')
     config = root / "recorded_flower.toml"
@@ -46,7 +50,7 @@ def trained(tmp_path_factory):
 
 def test_recorded_train_on_flower_reproduces_the_inprocess_metrics(trained):
     metrics, calls = trained
-    assert {c["mean"] for c in calls} == {"zero", "linear"}  # federated and federated_mean ran on Flower
+    assert [c["mean"] for c in calls] == ["linear"]  # federated_mean ran on Flower, once
     inprocess, on_flower = json.loads(metrics["inprocess"]), json.loads(metrics["flower"])
     assert inprocess["settings"]["federated"].pop("runner") == "inprocess"
     assert on_flower["settings"]["federated"].pop("runner") == "flower"

@@ -119,20 +119,29 @@ def train_both_runners(config: Path, roots: dict[str, Path], tmp_path_factory) -
     return {runner: (root / config.stem / "metrics.json").read_text() for runner, root in roots.items()}, calls
 
 
+#: the zero-mean family on Flower here; the linear mean's shared weights travel in test_flower_recorded
+#: (the same train_main path, a [recorded] experiment) and test_flower_tls. One Flower run, not two:
+#: each starts its own SuperLink and Ray cluster (~30 CPU-s on 2 cores)
+METHODS = '["local", "pooled", "federated", "personalized"]'
+
+
 @pytest.fixture(scope="module")
 def trained(smoke_data, tmp_path_factory):
-    """The smoke config trained in-process and on Flower; the Flower calls are recorded."""
+    """The smoke config (its zero-mean methods, :data:`METHODS`) trained in-process and on Flower; the
+    Flower calls are recorded."""
     roots = {}
     for runner in ("inprocess", "flower"):
         roots[runner] = tmp_path_factory.mktemp(f"train_{runner}")
         (roots[runner] / "smoke").mkdir()
         os.symlink(smoke_data / "smoke" / "data", roots[runner] / "smoke" / "data")
-    return train_both_runners(SMOKE, roots, tmp_path_factory)
+    config = tmp_path_factory.mktemp("flower_config") / SMOKE.name  # the same stem: the same data folder
+    config.write_text(SMOKE.read_text() + f"\n[model]\nmethods = {METHODS}\n")
+    return train_both_runners(config, roots, tmp_path_factory)
 
 
 def test_train_on_flower_reproduces_the_inprocess_metrics(trained):
     metrics, calls = trained
-    assert {c["mean"] for c in calls} == {"zero", "linear"}  # federated and federated_mean ran on Flower
+    assert [c["mean"] for c in calls] == ["zero"]  # federated ran on Flower, once
     inprocess, on_flower = json.loads(metrics["inprocess"]), json.loads(metrics["flower"])
     assert inprocess["settings"]["federated"].pop("runner") == "inprocess"
     assert on_flower["settings"]["federated"].pop("runner") == "flower"
