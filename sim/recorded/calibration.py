@@ -415,10 +415,23 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
                        starts=len(finals), nfev=evals, start_costs=tuple(finals), at_bounds=at_bounds)
 
 
-def scaled_theta(theta: Sequence[float], log_scale: float) -> np.ndarray:
-    """θ with the desired distance d* = v·τ* + δ* scaled by λ = exp(``log_scale``): (τ*, δ*) → λ·(τ*, δ*)."""
+#: what a headway setting's scale λ multiplies in d* = v·τ* + δ* (indices into θ): the whole desired
+#: distance, d*_λ = λ·(v·τ* + δ*), or the time gap only, d*_λ = λ·v·τ* + δ*
+SETTING_EFFECTS = {"distance": (3, 4), "time_gap": (3,)}
+
+
+def effect_index(effect: str) -> list[int]:
+    """The θ indices a setting's scale multiplies (:data:`SETTING_EFFECTS`); ValueError naming the known ones."""
+    if effect not in SETTING_EFFECTS:
+        raise ValueError(f"setting effect {effect!r}: known {', '.join(SETTING_EFFECTS)}")
+    return list(SETTING_EFFECTS[effect])  # a list: numpy reads a tuple as one index per axis
+
+
+def scaled_theta(theta: Sequence[float], log_scale: float, effect: str = "distance") -> np.ndarray:
+    """θ with the desired distance d* = v·τ* + δ* scaled by λ = exp(``log_scale``): (τ*, δ*) → λ·(τ*, δ*)
+    (``effect`` "distance"), or τ* → λ·τ* ("time_gap")."""
     th = np.array(theta, dtype=np.float64)
-    th[[3, 4]] *= float(np.exp(log_scale))
+    th[effect_index(effect)] *= float(np.exp(log_scale))
     return th
 
 
@@ -428,10 +441,12 @@ LOG_SCALE_BOUND = 1.5
 
 def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: Sequence[float], *,
                      free: Sequence[str], fixed: Mapping[str, float] | None = None, lag: bool = True,
-                     gap_weight: float = 0.1, max_nfev: int = 200) -> tuple[np.ndarray, dict[str, float], float]:
+                     gap_weight: float = 0.1, max_nfev: int = 200,
+                     effect: str = "distance") -> tuple[np.ndarray, dict[str, float], float]:
     """One law for several groups of tracks that differ only in their desired distance.
 
-    Group g drives θ with d*_g = λ_g·(v·τ* + δ*) (:func:`scaled_theta`): k_s, k_v, τ*, δ* (+ τ_a)
+    Group g drives θ with d*_g = λ_g·(v·τ* + δ*) (:func:`scaled_theta`; ``effect`` "time_gap":
+    d*_g = λ_g·v·τ* + δ*): k_s, k_v, τ*, δ* (+ τ_a)
     are fitted on every group's whole tracks together, log λ_g for the groups in ``free``
     (one each, within ±:data:`LOG_SCALE_BOUND`); a group not in ``free`` takes ``fixed[g]`` (0:
     the reference, λ = 1). Cost as :func:`calibrate` (speed and w_gap·gap residuals of every
@@ -439,6 +454,7 @@ def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: S
     Returns (θ at λ = 1, {group: log λ} of every group, final cost).
     """
     dt = float(step_length)
+    scaled = effect_index(effect)
     fixed = dict(fixed or {})
     names = [g for g in groups if len(groups[g])]
     free = [g for g in free if g in names]
@@ -469,7 +485,7 @@ def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: S
             b = batches[g]
             m = b["mask"]
             tg = th.copy()
-            tg[:, [3, 4]] *= np.exp(logs[g])[:, None]
+            tg[:, scaled] *= np.exp(logs[g])[:, None]
             speeds, gaps, _ = rollout(tg, b, dt, lag)
             parts.append((speeds - b["speed"][:, None, :]).transpose(1, 0, 2)[:, m])
             parts.append(w * (gaps - b["gap"][:, None, :]).transpose(1, 0, 2)[:, m])

@@ -67,6 +67,9 @@ class SettingGPModel:
     def __init__(self, gp: GPDriverModel, laws: SettingLawModel, frame: bool = True):
         if gp.law_prior is None:
             raise ValueError("a setting-aware GP needs a GP with a law prior mean")
+        if frame and laws.effect != "distance":  # gap/λ_s is the reference frame only when λ scales all of d*
+            raise ValueError(f"the setting's frame needs laws whose setting scales the whole desired distance, "
+                             f"not {laws.effect!r}")
         self.gp, self.laws, self.frame = gp, laws, bool(frame)
         self.about: dict = {}
 

@@ -41,8 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.config.experiment import VehicleClass
-from sim.recorded.calibration import (WINDOW, calibrate_scaled, params_of, rollout_windows, score, scaled_theta, vehicle_class,
-                             windows)
+from sim.recorded.calibration import (WINDOW, calibrate_scaled, effect_index, params_of, rollout_windows, score,
+                                     scaled_theta, vehicle_class, windows)
 from sim.recorded.settings import SETTINGS, rank
 
 from federated.data import VehicleData
@@ -50,6 +50,7 @@ from federated.model.kinds.physics_model import PhysicsDriverModel, one_step_res
 
 METHOD = "calibrated_setting"
 UNKNOWN = "unknown"  # the group of segments whose setting the recording does not say
+LAW_FORMS = {"distance": "d*_s = lambda_s (v tau* + delta*)", "time_gap": "d*_s = lambda_s v tau* + delta*"}  # per effect
 SOURCES = ("own", "fleet", "interpolated", "reference", "fallback")
 
 
@@ -87,8 +88,9 @@ class CarFit:
 
 
 def fit_car(trajs: Sequence, dt: float, init: Sequence[float], reference: str, *, lag: bool = True,
-            fleet: Mapping[str, float] | None = None) -> CarFit:
-    """The car's law and its log λ per group (:func:`sim.recorded.calibration.calibrate_scaled`).
+            fleet: Mapping[str, float] | None = None, effect: str = "distance") -> CarFit:
+    """The car's law and its log λ per group (:func:`sim.recorded.calibration.calibrate_scaled`; ``effect``
+    what λ scales, :data:`sim.recorded.calibration.SETTING_EFFECTS`).
 
     The reference group is fixed at λ = 1. A car that never drove the reference fixes its
     lowest known setting at the fleet's log λ̄ (``fleet``; 0 when the fleet has none), so θ stays
@@ -103,7 +105,7 @@ def fit_car(trajs: Sequence, dt: float, init: Sequence[float], reference: str, *
     elif UNKNOWN in groups:
         fixed[UNKNOWN] = 0.0  # nothing known: the unknown group is the reference
     free = [g for g in groups if g not in fixed]
-    theta, logs, _ = calibrate_scaled(groups, dt, init, free=free, fixed=fixed, lag=lag)
+    theta, logs, _ = calibrate_scaled(groups, dt, init, free=free, fixed=fixed, lag=lag, effect=effect)
     steps = {g: int(sum(t.speed.size - 1 for t in ts)) for g, ts in groups.items()}
     return CarFit(theta, logs, steps)
 
@@ -160,18 +162,21 @@ class SettingLawModel(PhysicsDriverModel):
 
     def __init__(self, fallback: VehicleClass, step_length: float, theta: Sequence[float] = (),
                  log_scales: Mapping[str, float | None] | None = None, sources: Mapping[str, str] | None = None,
-                 residual_std: float = 0.0, features=None):
+                 residual_std: float = 0.0, features=None, effect: str = "distance"):
         super().__init__(fallback, step_length, residual_std, features)
         self.theta = np.asarray(theta, dtype=np.float64)
         self.log_scales = dict(log_scales or {})
         self.sources = dict(sources or {})
+        effect_index(effect)  # a known effect, or ValueError
+        self.effect = effect  # what λ scales (sim.recorded.calibration.SETTING_EFFECTS)
 
     def class_for(self, setting: str | None):
         """The class that drives a segment of ``setting`` (the fallback for one it has no law for)."""
         log = self.log_scales.get(setting) if setting is not None else None
         if log is None:
             return self.vehicle_class
-        return vehicle_class(self.vehicle_class.name, scaled_theta(self.theta, log), self.vehicle_class.actuator_lag > 0)
+        return vehicle_class(self.vehicle_class.name, scaled_theta(self.theta, log, self.effect),
+                             self.vehicle_class.actuator_lag > 0)
 
     def for_setting(self, setting: str | None) -> PhysicsDriverModel:
         """The plain law of one setting (what the replay drives)."""
@@ -184,13 +189,13 @@ class SettingLawModel(PhysicsDriverModel):
 
     def to_payload(self) -> dict:
         return {**super().to_payload(), "theta": self.theta.tolist(),
-                "log_scales": dict(self.log_scales), "sources": dict(self.sources)}
+                "log_scales": dict(self.log_scales), "sources": dict(self.sources), "effect": self.effect}
 
     @classmethod
     def from_payload(cls, payload: dict) -> "SettingLawModel":
         base = PhysicsDriverModel.from_payload(payload)
         return cls(base.vehicle_class, base.step_length, payload["theta"], payload["log_scales"], payload["sources"],
-                   base.residual_std, base.features)
+                   base.residual_std, base.features, payload.get("effect", "distance"))  # older files: distance
 
 
 @dataclass
@@ -207,7 +212,7 @@ def _test_files(vd: VehicleData) -> dict[str, str]:
 
 
 def transfer_table(vehicles: Mapping[str, VehicleData], fits: Mapping[str, CarFit], dt: float, reference: str,
-                   *, lag: bool = True) -> dict[str, dict]:
+                   *, lag: bool = True, effect: str = "distance") -> dict[str, dict]:
     """car+setting → {"fleet": pooled window scores, "reference": ...}: each setting a car drove beside the
     reference held out in turn (all its files of it), the car refitted on the rest (training files only)."""
     out = {}
@@ -222,10 +227,10 @@ def transfer_table(vehicles: Mapping[str, VehicleData], fits: Mapping[str, CarFi
             fleet = fleet_scales(others, reference)
             if s not in fleet:
                 continue
-            fit = fit_car(rest, dt, fits[car].theta, reference, lag=lag, fleet=fleet)
+            fit = fit_car(rest, dt, fits[car].theta, reference, lag=lag, fleet=fleet, effect=effect)
             row = {}
             for name, log in (("fleet", fleet[s]), ("reference", 0.0)):
-                vc = vehicle_class(car, scaled_theta(fit.theta, log), lag)
+                vc = vehicle_class(car, scaled_theta(fit.theta, log, effect), lag)
                 row[name] = score(vc, held, dt, WINDOW).as_dict()
             row["fleet_log_scale"], row["own_log_scale"] = fleet[s], fits[car].log_scales[s]
             row["fold_theta"], row["fold_log_scales"] = fit.theta.tolist(), dict(fit.log_scales)  # the refit on the rest
@@ -254,20 +259,23 @@ def choose_transfer(table: Mapping[str, dict], gap_tolerance: float = 0.10) -> b
 
 
 def setting_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsDriverModel], dt: float,
-                 *, lag: bool = True) -> SettingLaws | None:
-    """``calibrated_setting`` for every car (module docstring); None when no training segment has a known setting."""
+                 *, lag: bool = True, effect: str = "distance") -> SettingLaws | None:
+    """``calibrated_setting`` for every car (module docstring); None when no training segment has a known setting.
+
+    ``effect``: what a setting's λ scales (:data:`sim.recorded.calibration.SETTING_EFFECTS`); the whole
+    desired distance is what the training folds of ``studies.setting_effect`` chose on exp3_openacc."""
     reference = reference_setting(vehicles)
     if reference is None:
         return None
     trajs = {c: vd.train_trajectories() for c, vd in vehicles.items()}
-    first = {c: fit_car(trajs[c], dt, params_of(laws[c].vehicle_class), reference, lag=lag)
+    first = {c: fit_car(trajs[c], dt, params_of(laws[c].vehicle_class), reference, lag=lag, effect=effect)
              for c in sorted(vehicles) if any(group_of(t) == reference for t in trajs[c])}
     fleet0 = fleet_scales(first, reference)
     fits = dict(first)
     for c in sorted(set(vehicles) - set(first)):  # cars without the reference: their lowest setting at the fleet's
-        fits[c] = fit_car(trajs[c], dt, params_of(laws[c].vehicle_class), reference, lag=lag, fleet=fleet0)
+        fits[c] = fit_car(trajs[c], dt, params_of(laws[c].vehicle_class), reference, lag=lag, fleet=fleet0, effect=effect)
     fleet = fleet_scales(fits, reference)
-    table = transfer_table(vehicles, fits, dt, reference, lag=lag)
+    table = transfer_table(vehicles, fits, dt, reference, lag=lag, effect=effect)
     use_fleet = choose_transfer(table)
     models, cars = {}, {}
     for c in sorted(vehicles):
@@ -277,7 +285,8 @@ def setting_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, Physics
         for s in settings:
             logs[s], sources[s] = resolve(s, own, fleet, use_fleet)
         sources["unknown"] = "fallback"
-        m = SettingLawModel(laws[c].vehicle_class, dt, fits[c].theta, logs, sources, features=laws[c].features)
+        m = SettingLawModel(laws[c].vehicle_class, dt, fits[c].theta, logs, sources, features=laws[c].features,
+                            effect=effect)
         m.residual_std = float(np.std(one_step_residual(m.for_setting(reference), trajs[c])))
         models[c] = m
         train_settings = sorted({group_of(t) for t in trajs[c]})
@@ -287,6 +296,6 @@ def setting_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, Physics
                    "test_files": _test_files(vehicles[c])}
     record = {"reference": reference, "fleet_log_scales": fleet, "use_fleet_for_unseen": use_fleet,
               "transfer_folds": table, "cars": cars,
-              "model": "d*_s = lambda_s (v tau* + delta*); lambda own where driven, fleet FedAvg where not, "
+              "model": f"{LAW_FORMS[effect]}; lambda own where driven, fleet FedAvg where not, "
                        "log-linear between neighbours for a setting no car drove, the calibrated law for unknown"}
     return SettingLaws(models, record)
