@@ -40,7 +40,7 @@ def klass(k_s, k_v, tau, delta, lag=0.0, k_a=0.0) -> VehicleClass:
 def test_rollout_equals_the_engine_with_linear_acc(lag):
     vc = klass(0.12, 0.45, 1.4, 5.0, lag=lag, k_a=-0.05)
     track = sumo_track(vc)
-    batch = cal._batch([track])
+    batch = cal.padded_batch([track])
     for fn in (cal.rollout, cal.rollout_steps):
         speeds, gaps, saturated = fn(cal.params_of(vc)[None], batch, DT, lag > 0)
         assert saturated == 0

@@ -134,8 +134,10 @@ def step_maps(theta: np.ndarray, dt: float, lag: bool) -> np.ndarray:
     return out
 
 
-def _batch(tracks: Sequence[Trace]) -> dict[str, np.ndarray]:
-    """Traces padded to a common length (T, B), with the mask of real samples."""
+def padded_batch(tracks: Sequence[Trace]) -> dict[str, np.ndarray]:
+    """Traces padded to a common length (T, B), with the mask of real samples: the arrays every rollout
+    here reads (leader_speed, leader_accel, speed, accel, gap; after a trace's end its last value, the
+    leader's acceleration 0)."""
     T = max(t.rows for t in tracks)
     B = len(tracks)
     arr = {k: np.zeros((T, B)) for k in ("leader_speed", "leader_accel", "speed", "accel", "gap")}
@@ -293,7 +295,7 @@ class WindowRollout:
 def rollout_windows(vc: VehicleClass, tracks: Sequence, dt: float, window: float = WINDOW) -> list[WindowRollout]:
     """Roll ``vc`` out on every ``window``-s window of ``tracks`` (inf: whole tracks), each from its recorded state."""
     ws = windows(tracks, window, dt)
-    batch = _batch(ws)
+    batch = padded_batch(ws)
     speeds, gaps, _ = rollout(params_of(vc)[None], batch, dt, vc.actuator_lag > 0)
     out = []
     for j, w in enumerate(ws):
@@ -307,7 +309,7 @@ def rollout_windows(vc: VehicleClass, tracks: Sequence, dt: float, window: float
 def score(vc: VehicleClass, tracks: Sequence, dt: float, window: float = np.inf) -> Scores:
     """Roll ``vc`` out on ``tracks`` (whole, or in ``window``-s windows from the recorded state) and score it."""
     ws = windows(tracks, window, dt)
-    batch = _batch(ws)
+    batch = padded_batch(ws)
     lag = vc.actuator_lag > 0
     speeds, gaps, sat = rollout(params_of(vc)[None], batch, dt, lag)
     m = batch["mask"]
@@ -364,7 +366,7 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
         th = np.repeat(base[None], x.shape[0], axis=0)
         th[:, free] = x
         return th
-    batch = _batch(windows(tracks, fit_on, dt))
+    batch = padded_batch(windows(tracks, fit_on, dt))
     m = batch["mask"]
     N = int(m.sum())
     scale = 1.0 / np.sqrt(N)
@@ -465,7 +467,7 @@ def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: S
     lo = np.concatenate([LOWER[free_th], np.full(len(free), -LOG_SCALE_BOUND)])
     hi = np.concatenate([UPPER[free_th], np.full(len(free), LOG_SCALE_BOUND)])
     base = np.asarray(init, dtype=np.float64)
-    batches = {g: _batch([as_trace(t, step_length=dt) for t in groups[g]]) for g in names}
+    batches = {g: padded_batch([as_trace(t, step_length=dt) for t in groups[g]]) for g in names}
     N = sum(int(b["mask"].sum()) for b in batches.values())
     scale = 1.0 / np.sqrt(N)
     w = float(gap_weight)
