@@ -11,4 +11,6 @@ pipeline (``make train`` never imports them; nothing in ``sim`` or ``federated``
   law of every setting, on held-out-setting and own-setting training folds.
 - :mod:`studies.variance_folds`: ``python -m studies.variance_folds CONFIG``, the physics-mean
   GP's two predictive variances scored on training-file folds (``[model] residual_variance``).
+- :mod:`studies.trained`: what the fold studies read (the trained experiment of their one CLI
+  argument, its calibrated laws) and their ``main``.
 """

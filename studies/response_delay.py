@@ -27,22 +27,18 @@ laws are read from its models) prints the table and writes ``results/<exp>/respo
 """
 from __future__ import annotations
 
-import json
 import statistics
-import sys
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
 
-from sim.base.atomic import write_atomic
 from sim.datasets.trace import as_trace
 from sim.recorded.calibration import A_MAX, A_MIN, LOWER, UPPER, WINDOW, calibrate, padded_batch, params_of, score, windows
 
-from federated.config import load_setup
-from federated.data import VehicleData, load_experiment
-from federated.model.driver_model import load_model
+from federated.data import VehicleData
+
+from studies.trained import calibrated_laws, report, study_main
 
 DELAYS = (0, 4, 8, 12)  # steps of dead time (0 to 1.2 s at 10 Hz)
 SHIPPED = "shipped"  # the law without dead time, as make train fits it
@@ -162,20 +158,15 @@ def format_table(result: Mapping) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    if len(args) != 1:
-        print("usage: python -m studies.response_delay CONFIG", file=sys.stderr)
-        return 2
-    setup = load_setup(Path(args[0]))
-    data = load_experiment(setup.data_dir, setup.experiment.name)
-    folder = setup.out_dir / "models" / "calibrated"
-    laws = {car: params_of(load_model(folder / f"{car}.pt", {"method": "calibrated", "model_hash": setup.model_hash}).vehicle_class)
-            for car in sorted(data.vehicles)}
+def run(setup, data) -> None:
+    """Print the table of the trained experiment and write ``results/<exp>/response_delay.json``."""
+    laws = {car: params_of(law.vehicle_class) for car, law in calibrated_laws(setup, data.vehicles).items()}
     result = compare(data.vehicles, laws, data.step_length)
-    print(format_table(result))
-    write_atomic(setup.out_dir / "response_delay.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
-    return 0
+    report(setup, "response_delay", result, format_table(result))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return study_main("response_delay", run, argv)
 
 
 if __name__ == "__main__":

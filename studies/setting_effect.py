@@ -22,20 +22,16 @@ On exp3_openacc it kept "distance" (docs/settings.md has the table).
 """
 from __future__ import annotations
 
-import json
 import statistics
-import sys
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 
-from sim.base.atomic import write_atomic
 from sim.recorded.calibration import SETTING_EFFECTS, WINDOW, calibrate, params_of, scaled_theta, score, vehicle_class
 
-from federated.config import load_setup
-from federated.data import VehicleData, load_experiment
-from federated.model.driver_model import load_model
+from federated.data import VehicleData
 from federated.model.kinds import setting_law
 from federated.model.kinds.physics_model import PhysicsDriverModel
+
+from studies.trained import calibrated_laws, report, study_main
 
 ONE_LAW = "calibrated"  # the car's one law for every setting, the baseline of the own-setting folds
 SHIPPED = "distance"
@@ -117,20 +113,14 @@ def format_table(result: Mapping) -> str:
     return "\n".join(lines)
 
 
+def run(setup, data) -> None:
+    """Print the table of the trained experiment and write ``results/<exp>/setting_effect.json``."""
+    result = compare(data.vehicles, calibrated_laws(setup, data.vehicles), data.step_length)
+    report(setup, "setting_effect", result, format_table(result))
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    if len(args) != 1:
-        print("usage: python -m studies.setting_effect CONFIG", file=sys.stderr)
-        return 2
-    setup = load_setup(Path(args[0]))
-    data = load_experiment(setup.data_dir, setup.experiment.name)
-    folder = setup.out_dir / "models" / "calibrated"
-    laws = {car: load_model(folder / f"{car}.pt", {"method": "calibrated", "model_hash": setup.model_hash})
-            for car in sorted(data.vehicles)}
-    result = compare(data.vehicles, laws, data.step_length)
-    print(format_table(result))
-    write_atomic(setup.out_dir / "setting_effect.json", json.dumps(result, indent=1, sort_keys=True) + "\n")
-    return 0
+    return study_main("setting_effect", run, argv)
 
 
 if __name__ == "__main__":

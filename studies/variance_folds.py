@@ -20,17 +20,15 @@ chose the shipped default, not part of ``make train``.
 from __future__ import annotations
 
 import statistics
-import sys
-from pathlib import Path
 
 import numpy as np
 
-from federated.config import load_setup
-from federated.data import load_experiment
 from federated.model.driver_model import load_model
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.kinds.physics_mean import RESIDUAL_VARIANCES
 from federated.model.selection.recalibration import fold_model
+
+from studies.trained import study_main
 from federated.model.folds import training_folds
 from federated.model.gp.training import single_threaded
 from federated.model.evaluation.uncertainty import gaussian_scores, one_step
@@ -111,16 +109,13 @@ def trained_models(setup, methods=None) -> dict:
     return out
 
 
+def run(setup, data) -> None:
+    """Print the fold table of the trained experiment."""
+    print(format_table(variance_table(trained_models(setup), data.vehicles)))
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    if len(args) != 1:
-        print("usage: python -m studies.variance_folds CONFIG", file=sys.stderr)
-        return 2
-    setup = load_setup(Path(args[0]))
-    data = load_experiment(setup.data_dir, setup.experiment.name)
-    table = variance_table(trained_models(setup), data.vehicles)
-    print(format_table(table))
-    return 0
+    return study_main("variance_folds", run, argv)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,8 @@
 (studies.setting_effect). Synthetic cars of tests/test_setting_law.py, driven by known laws."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -76,3 +78,15 @@ def test_the_table_names_every_candidate_and_the_decision(study):
     text = setting_effect.format_table(result)
     for name in ("distance", "time_gap", "calibrated", "preferred: time_gap"):
         assert name in text
+
+
+def test_a_study_of_an_untrained_experiment_is_one_error_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(tmp_path / "results"))
+    excerpt = Path(__file__).parent / "data" / "openacc" / "mixed_dynamic_part7_excerpt.csv.gz"
+    config = tmp_path / "rec.toml"  # valid, never imported nor trained
+    config.write_text(f'seed = 1\nstep_length = 0.1\n[recorded]\nformat = "openacc"\ntrain = ["{excerpt}"]\n'
+                      '[model]\npreset = "dynamic"\n')
+    assert setting_effect.main([str(config)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "manifest" in err[0] and "make scenarios" in err[0]
+    assert setting_effect.main([]) == 2 and "usage: python -m studies.setting_effect CONFIG" in capsys.readouterr().err
