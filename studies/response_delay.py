@@ -14,9 +14,10 @@ measurement is its first, recorded one). d = 0 is the sampled twin of the shippe
 
 Each candidate is fitted like the shipped law (speed and 0.1·gap residuals of open-loop rollouts
 of whole segments, ``scipy.optimize.least_squares`` from the car's calibrated law) and scored by
-leave-one-training-file-out: every training file of a car held out in turn, the car refitted on
-the rest and the file rolled out in 60 s windows; the shipped law is refitted the same way
-(:func:`sim.recorded.calibration.calibrate`, one refinement from the same start). A delay is
+leave-one-training-file-out (:func:`federated.model.folds.training_folds`): every training file of a
+car held out in turn, the car refitted on the rest and the file rolled out in 60 s windows; the
+shipped law is refitted the same way (:func:`sim.recorded.calibration.calibrate`, one refinement
+from the same start). A delay is
 preferred only when its median over the folds is lower than the shipped law's in speed RMSE, with
 the gap RMSE not above it. The step-by-step rollout is a plain loop over time (a few numpy
 operations a step over every parameter set and track at once): fast enough for a study of whole
@@ -37,6 +38,7 @@ from sim.datasets.trace import as_trace
 from sim.recorded.calibration import A_MAX, A_MIN, LOWER, UPPER, WINDOW, calibrate, padded_batch, params_of, score, windows
 
 from federated.data import VehicleData
+from federated.model.folds import training_folds
 
 from studies.trained import calibrated_laws, report, study_main
 
@@ -111,13 +113,7 @@ def folds(vehicles: Mapping[str, VehicleData], laws: Mapping[str, np.ndarray], d
     """fold "car/stem" → window scores of the held-out training file; ``delay`` None: the shipped law."""
     out = {}
     for car in sorted(vehicles):
-        trajs = vehicles[car].train_trajectories()
-        stems = sorted({t.scenario for t in trajs})
-        if len(stems) < 2:
-            continue
-        for stem in stems:
-            held = [t for t in trajs if t.scenario == stem]
-            rest = [t for t in trajs if t.scenario != stem]
+        for stem, rest, held in training_folds(vehicles[car]):  # a car with one file: its halves
             if delay is None:  # the shipped law, its own (modal) rollout
                 vc = calibrate(rest, dt, name=car, lag=True, starts=1, candidates=0, init=[laws[car]]).vehicle_class
                 s = score(vc, held, dt, WINDOW)

@@ -8,8 +8,8 @@ Candidates: the setting's scale λ_s multiplies the whole desired distance, d*_s
 - **held-out setting** (:func:`federated.model.kinds.setting_law.transfer_table`): each setting a car
   drove beside the reference held out (all its files of it), the car refitted on the rest and the
   held-out files rolled out with the fleet's λ̄_s of the other cars: the transfer case;
-- **own setting**, leave one training file out: a file whose setting the car drove in another
-  training file held out, the car refitted on the rest (warm start from its fit on all its
+- **own setting**, leave one training file out (:func:`federated.model.folds.training_folds`): a
+  file whose setting the car drove in another training file held out, the car refitted on the rest (warm start from its fit on all its
   training files) and the file rolled out with the refit's own λ of its setting; ``calibrated``
   refitted on the rest the same way (2 starts, warm start from the car's calibrated law).
 
@@ -28,6 +28,7 @@ from collections.abc import Mapping, Sequence
 from sim.recorded.calibration import SETTING_EFFECTS, WINDOW, calibrate, params_of, scaled_theta, score, vehicle_class
 
 from federated.data import VehicleData
+from federated.model.folds import training_folds
 from federated.model.kinds import setting_law
 from federated.model.kinds.physics_model import PhysicsDriverModel
 
@@ -45,13 +46,10 @@ def own_setting_folds(vehicles: Mapping[str, VehicleData], laws: Mapping[str, Ph
     reference, fleet = fitted.record["reference"], fitted.record["fleet_log_scales"]
     out = {}
     for car in sorted(vehicles):
-        trajs = vehicles[car].train_trajectories()
-        for stem in sorted({t.scenario for t in trajs if t.setting is not None}):
-            held = [t for t in trajs if t.scenario == stem]
-            rest = [t for t in trajs if t.scenario != stem]
+        for stem, rest, held in training_folds(vehicles[car]):
             s = held[0].setting
-            if not any(setting_law.group_of(t) == s for t in rest):
-                continue  # the car drove s in this file only: a held-out-setting fold, not an own one
+            if s is None or not any(setting_law.group_of(t) == s for t in rest):
+                continue  # an unknown setting, or one the car drove in this file only (a held-out-setting fold)
             if effect is None:
                 vc = calibrate(rest, dt, name=car, lag=lag, starts=2, init=[params_of(laws[car].vehicle_class)]).vehicle_class
             else:
