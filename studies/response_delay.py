@@ -32,10 +32,10 @@ import statistics
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from sim.datasets.trace import as_trace
-from sim.recorded.calibration import A_MAX, A_MIN, LOWER, UPPER, WINDOW, calibrate, padded_batch, params_of, score, windows
+from sim.recorded.calibration import (A_MAX, A_MIN, LOWER, UPPER, WINDOW, calibrate, least_squares_batched, padded_batch,
+                                     params_of, score, windows)
 
 from federated.data import VehicleData
 from federated.model.folds import training_folds
@@ -87,15 +87,7 @@ def fit_delayed(tracks: Sequence, dt: float, init: Sequence[float], delay: int, 
                             GAP_WEIGHT * (gaps - batch["gap"][:, None]).transpose(1, 0, 2)[:, m]], axis=1) * scale
         return np.where(np.isfinite(r), r, 1e3)
 
-    def jac(x):
-        h = 1e-6 * np.maximum(1.0, np.abs(x))
-        step = np.where(x + h > hi, -h, h)
-        r = residuals(np.vstack([x, x + np.diag(step)]))
-        return ((r[1:] - r[0]) / step[:, None]).T
-
-    x0 = np.clip(base[FREE], lo, hi)
-    res = least_squares(lambda x: residuals(x)[0], x0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
-                        ftol=1e-8, xtol=1e-8, gtol=1e-8, max_nfev=max_nfev)
+    res = least_squares_batched(residuals, np.clip(base[FREE], lo, hi), lo, hi, max_nfev)
     return full(res.x[None])[0]
 
 

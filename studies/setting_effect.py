@@ -27,7 +27,7 @@ from collections.abc import Mapping, Sequence
 
 from sim.recorded.calibration import SETTING_EFFECTS, WINDOW, calibrate, params_of, scaled_theta, score, vehicle_class
 
-from federated.data import VehicleData
+from federated.data import DataError, VehicleData
 from federated.model.folds import training_folds
 from federated.model.kinds import setting_law
 from federated.model.kinds.physics_model import PhysicsDriverModel
@@ -39,11 +39,12 @@ SHIPPED = "distance"
 
 
 def own_setting_folds(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsDriverModel],
-                      fitted: setting_law.SettingLaws, dt: float, effect: str | None, *, lag: bool = True) -> dict:
+                      fitted: setting_law.SettingLaws | None, dt: float, effect: str | None, *,
+                      lag: bool = True) -> dict:
     """fold "car/stem" → window scores of the held-out training file (module docstring); ``effect`` None:
-    :data:`ONE_LAW`. ``fitted``: the effect's :func:`~federated.model.kinds.setting_law.setting_laws` on all
-    training files (the warm starts, the reference and the fleet's λ̄; unused for the one law)."""
-    reference, fleet = fitted.record["reference"], fitted.record["fleet_log_scales"]
+    :data:`ONE_LAW` (``fitted`` None). ``fitted``: the effect's
+    :func:`~federated.model.kinds.setting_law.setting_laws` on all training files (the warm starts, the
+    reference and the fleet's λ̄)."""
     out = {}
     for car in sorted(vehicles):
         for stem, rest, held in training_folds(vehicles[car]):
@@ -53,7 +54,8 @@ def own_setting_folds(vehicles: Mapping[str, VehicleData], laws: Mapping[str, Ph
             if effect is None:
                 vc = calibrate(rest, dt, name=car, lag=lag, starts=2, init=[params_of(laws[car].vehicle_class)]).vehicle_class
             else:
-                fit = setting_law.fit_car(rest, dt, fitted.models[car].theta, reference, lag=lag, fleet=fleet, effect=effect)
+                fit = setting_law.fit_car(rest, dt, fitted.models[car].theta, fitted.record["reference"], lag=lag,
+                                          fleet=fitted.record["fleet_log_scales"], effect=effect)
                 vc = vehicle_class(car, scaled_theta(fit.theta, fit.log_scales.get(s, 0.0), effect), lag)
             out[f"{car}/{stem}"] = score(vc, held, dt, WINDOW).as_dict()
     return out
@@ -69,17 +71,16 @@ def compare(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsDrive
             effects: Sequence[str] = tuple(SETTING_EFFECTS), *, lag: bool = True) -> dict:
     """Per candidate: its folds of both kinds and their medians, and the effect the folds prefer."""
     candidates: dict = {}
-    fits = {}
     for effect in effects:
-        fits[effect] = setting_law.setting_laws(vehicles, laws, dt, lag=lag, effect=effect)
-        if fits[effect] is None:
-            raise ValueError("no training segment has a known headway setting: nothing to compare")
-        transfer = {k: r["fleet"] for k, r in fits[effect].record["transfer_folds"].items()}
-        own = own_setting_folds(vehicles, laws, fits[effect], dt, effect, lag=lag)
+        fitted = setting_law.setting_laws(vehicles, laws, dt, lag=lag, effect=effect)
+        if fitted is None:
+            raise DataError("no training segment has a known headway setting: nothing to compare")  # exit 2
+        transfer = {k: r["fleet"] for k, r in fitted.record["transfer_folds"].items()}
+        own = own_setting_folds(vehicles, laws, fitted, dt, effect, lag=lag)
         candidates[effect] = {"held_out_setting": {"folds": transfer, "median": _medians(transfer)},
                               "own_setting": {"folds": own, "median": _medians(own)},
-                              "fleet_log_scales": fits[effect].record["fleet_log_scales"]}
-    one = own_setting_folds(vehicles, laws, fits[effects[0]], dt, None, lag=lag)
+                              "fleet_log_scales": fitted.record["fleet_log_scales"]}
+    one = own_setting_folds(vehicles, laws, None, dt, None, lag=lag)
     candidates[ONE_LAW] = {"own_setting": {"folds": one, "median": _medians(one)}}
     return {"window": WINDOW, "candidates": candidates, "preferred": preferred(candidates)}
 

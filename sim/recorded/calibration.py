@@ -25,7 +25,7 @@ counts (rollouts whose gap goes below 0); :func:`rollout_windows` gives the roll
 """
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -343,6 +343,22 @@ class Calibration:
                 "start_costs": list(self.start_costs), "at_bounds": list(self.at_bounds)}
 
 
+def least_squares_batched(residuals: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, lo: np.ndarray,
+                          hi: np.ndarray, max_nfev: int = 200):
+    """``scipy.optimize.least_squares`` (bounded trust-region reflective, x_scale "jac", tolerances 1e-8)
+    from ``x0`` on ``residuals``, which maps P parameter sets (P, n) to their residual vectors (P, m) in
+    one batched rollout: the forward-difference Jacobian is one call on n + 1 sets (steps 1e-6·max(1, |x|),
+    taken backwards where a step would leave ``hi``). Returns scipy's result."""
+    def jac(x: np.ndarray) -> np.ndarray:
+        h = 1e-6 * np.maximum(1.0, np.abs(x))
+        step = np.where(x + h > hi, -h, h)
+        r = residuals(np.vstack([x, x + np.diag(step)]))
+        return ((r[1:] - r[0]) / step[:, None]).T
+
+    return least_squares(lambda x: residuals(x[None])[0], x0, jac=jac, bounds=(lo, hi), method="trf",
+                         x_scale="jac", ftol=1e-8, xtol=1e-8, gtol=1e-8, max_nfev=max_nfev)
+
+
 def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated", lag: bool = False,
               fit_on: float = np.inf, gap_weight: float = 0.1, starts: int = 8, candidates: int = 64,
               seed: int = 0, k_a: float = 0.0, prior: Sequence[float] | None = None,
@@ -387,13 +403,6 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
             r = np.concatenate([r, pull * (to_space(full(theta))[:, free] - phi_bar)], axis=1)
         return np.where(np.isfinite(r), r, 1e3)
 
-    def jac(theta: np.ndarray) -> np.ndarray:
-        h = 1e-6 * np.maximum(1.0, np.abs(theta))
-        step = np.where(theta + h > hi, -h, h)
-        sets = np.vstack([theta, theta + np.diag(step)])
-        r = residuals(sets)
-        return ((r[1:] - r[0]) / step[:, None]).T
-
     rng = np.random.default_rng(seed)
     cand = START_LOW[free] + rng.random((candidates, free.size)) * (START_HIGH[free] - START_LOW[free])
     extra = ([prior] if prior is not None else []) + list(init)
@@ -403,8 +412,7 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
     order = np.argsort(cand_cost, kind="stable")[:starts]
     best, finals = None, []
     for x0 in cand[order]:
-        res = least_squares(lambda th: residuals(th[None])[0], x0, jac=jac, bounds=(lo, hi), method="trf",
-                            x_scale="jac", ftol=1e-8, xtol=1e-8, gtol=1e-8, max_nfev=200)
+        res = least_squares_batched(residuals, x0, lo, hi)
         finals.append(float(res.cost))
         if best is None or res.cost < best.cost:
             best = res
@@ -494,14 +502,7 @@ def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: S
         r = np.concatenate(parts, axis=1) * scale
         return np.where(np.isfinite(r), r, 1e3)
 
-    def jac(x: np.ndarray) -> np.ndarray:
-        h = 1e-6 * np.maximum(1.0, np.abs(x))
-        step = np.where(x + h > hi, -h, h)
-        r = residuals(np.vstack([x, x + np.diag(step)]))
-        return ((r[1:] - r[0]) / step[:, None]).T
-
     x0 = np.concatenate([np.clip(base[free_th], LOWER[free_th], UPPER[free_th]), np.zeros(len(free))])
-    res = least_squares(lambda x: residuals(x[None])[0], x0, jac=jac, bounds=(lo, hi), method="trf",
-                        x_scale="jac", ftol=1e-8, xtol=1e-8, gtol=1e-8, max_nfev=max_nfev)
+    res = least_squares_batched(residuals, x0, lo, hi, max_nfev)
     th, logs = split(res.x)
     return th[0], {g: float(v[0]) for g, v in logs.items()}, float(res.cost)
