@@ -19,6 +19,8 @@ from tests.test_setting_law import DT, fleet, laws_of
 from federated.federation.builders import vehicle_arrays
 from federated.model.driver_model import load_model, save_model
 from federated.model.evaluation.recorded_scoring import model_rollouts
+from federated.model.evaluation.sampled_rollout import lockstep_track_rollouts
+from federated.model.evaluation.uncertainty import one_step
 from federated.model.features import make_feature_spec, training_pairs
 from federated.model.gp.gaussian_process import GPSpec, conditioning_indices
 from federated.model.kinds import setting_law
@@ -26,7 +28,7 @@ from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.kinds.physics_mean import LawMean
 from federated.model.kinds.physics_model import PhysicsDriverModel
 from federated.model.kinds.setting_gp import SettingGPModel, setting_gp
-from federated.model.selection import setting_frame
+from federated.model.selection import recalibration, setting_frame
 
 FS = make_feature_spec("dynamic", ("gap", "dv", "speed", "leader_accel", "accel"))
 CAP = 64
@@ -131,3 +133,56 @@ def _fold(speed, gap, crashes=0):
 def test_choose_frame_rule(frame, raw, chosen):
     assert setting_frame.choose_frame({"A/long": {"frame": frame, "raw": raw}}) is chosen
     assert setting_frame.choose_frame({}) is True
+
+
+def test_one_step_and_bands_take_each_segments_setting(built):
+    """Scoring a model per setting: one-step predictions, rollout bands and the residual σ all by the
+    law of the trajectory's own setting (a long file is not scored by the short law)."""
+    vehicles, per_setting, out = built
+    law, (_, sg) = per_setting["C"], out["C"]
+    long9, short0 = vehicles["C"].test["long9"], vehicles["C"].train["short0"]
+    for model in (law, sg):
+        for traj in (long9, short0):
+            mean, var, y = one_step(model, traj)
+            want = one_step(model.for_setting(traj.setting), traj)
+            assert_close(mean, want[0], rtol=1e-12, atol=1e-12)
+            assert_close(var, want[1], rtol=1e-12, atol=1e-12)
+        assert not np.allclose(one_step(model, long9)[0], one_step(model.for_setting("short"), long9)[0])
+    # the residual σ of the law: every training file under its own setting's law (here all of them exact)
+    own = np.concatenate([np.diff(t.speed) / DT - law.for_setting(t.setting).accel_command(
+        gap=t.gap[:-1], speed=t.speed[:-1], leader_speed=t.leader_speed[:-1], accel=t.accel[:-1],
+        leader_accel=t.leader_accel[:-1]) for t in vehicles["C"].train_trajectories()])
+    assert law.residual_std == pytest.approx(float(np.std(own)), rel=1e-12)
+    # bands: the aware members drive each track by its setting's model, on their columns of one stream;
+    # a plain member beside them keeps the band it has alone
+    tracks = windows([short0, long9], 30.0, DT)
+    plain = out["C"][0]
+    got = lockstep_track_rollouts([law, sg, plain], tracks, DT, 6, [1, 2, 3], [0.0, 0.5, 0.5])
+    assert_bands_close(got[2], lockstep_track_rollouts([plain], tracks, DT, 6, [3], [0.5])[0])
+    for i, (model, seed, rho) in enumerate(((law, 1, 0.0), (sg, 2, 0.5))):
+        for setting in ("short", "long"):
+            alone = lockstep_track_rollouts([model.for_setting(setting)], tracks, DT, 6, [seed], [rho])[0]
+            idx = [j for j, t in enumerate(tracks) if t.setting == setting]
+            assert idx
+            assert_bands_close([got[i][j] for j in idx], [alone[j] for j in idx])
+
+
+def assert_bands_close(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert_close(x.speeds, y.speeds, rtol=1e-12, atol=1e-12)
+
+
+def test_fold_models_of_a_model_per_setting_keep_its_laws(built):
+    """Recalibration's fold refit: the law's σ over the fold's files by their own settings, the GP conditioned on
+    the residuals of each fold file's setting law (what the full model does on all files)."""
+    vehicles, per_setting, out = built
+    train = vehicles["C"].train_trajectories()
+    law, sg = per_setting["C"], out["C"][1]
+    fl = recalibration.fold_model(law, train[:1])
+    assert isinstance(fl, setting_law.SettingLawModel) and fl.log_scales == law.log_scales
+    assert fl.residual_std == pytest.approx(float(np.std(setting_law.setting_residual(law, train[:1]))), rel=1e-12)
+    fg = recalibration.fold_model(sg, train)
+    assert isinstance(fg, SettingGPModel)
+    assert_close(fg.cond_t, sg.cond_t, rtol=1e-12, atol=1e-12)  # all the files: the full model's conditioning set
+    assert fg.laws is sg.laws

@@ -52,7 +52,12 @@ def test_setting_law_in_metrics_and_report(tmp_path):
     out = tmp_path / "results" / "setting_smoke"
     metrics = json.loads((out / "metrics.json").read_text())
     assert "calibrated_setting" in metrics["rmse"] and "calibrated_setting" in metrics["recorded"]
-    assert "calibrated_setting" not in metrics["uncertainty"]  # scored by rollouts only
+    # its predictive on the unknown-setting test file: the calibrated law's mean, its own residual σ
+    unc = metrics["uncertainty"]
+    for method in ("calibrated_setting", "personalized_setting"):
+        got = unc[method]["TESLA_MODELS"]["mixed_dynamic_part7_excerpt"]
+        assert got["one_step"]["points"] == unc["calibrated"]["TESLA_MODELS"]["mixed_dynamic_part7_excerpt"]["one_step"]["points"]
+        assert {"rollout", "one_step_recalibrated"} <= set(got) and method in metrics["recalibration"]
     rec = metrics["setting_law"]
     assert rec["reference"] == "short" and rec["transfer_folds"] == {}
     car = "TESLA_MODELS"
@@ -62,9 +67,9 @@ def test_setting_law_in_metrics_and_report(tmp_path):
     assert metrics["recorded"]["calibrated_setting"][car] == metrics["recorded"]["calibrated"][car]
     model = load_model(out / "models" / "calibrated_setting" / f"{car}.pt")
     assert isinstance(model, SettingLawModel) and model.sources["long"] == "fallback"
-    # personalized_setting: scored by rollouts only, its file the GP and the laws per setting
+    # personalized_setting: its file the GP and the laws per setting
     assert set(metrics["rmse"]["personalized_setting"]) == set(metrics["rmse"]["personalized"])
-    assert "personalized_setting" not in metrics["uncertainty"] and "personalized_setting" in metrics["recorded"]
+    assert "personalized_setting" in metrics["recorded"]
     gp = load_model(out / "models" / "personalized_setting" / f"{car}.pt")
     assert isinstance(gp, SettingGPModel) and gp.laws.sources == model.sources
     assert metrics["setting_gp"] == {"base": "personalized", "frame": True, "frame_folds": {}}  # no fold: the frame

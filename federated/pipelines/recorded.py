@@ -19,7 +19,8 @@
    :mod:`federated.model.kinds.fleet_law`), kind ``linear_acc``.
 4b. With ``[model] setting_law``: ``calibrated_setting``, each car's law with its desired distance
    scaled per ACC headway setting, the fleet's FedAvg scale for a setting the car never drove
-   (:mod:`federated.model.kinds.setting_law`), kind ``linear_acc_setting``; scored by rollouts only.
+   (:mod:`federated.model.kinds.setting_law`), kind ``linear_acc_setting``; each test file scored by
+   the law of its setting, its rollouts and its one-step predictive alike.
    Beside it ``personalized_setting``: each car's ``personalized`` GP (record and c_r as trained)
    conditioned on the residuals of its law per setting and rolled out with the law of each
    segment's setting (:mod:`federated.model.kinds.setting_gp`), kind ``gp_physics_setting``.
@@ -223,13 +224,6 @@ def train_setting_law(setup: TrainSetup, data: ExperimentData, laws: dict, outco
     return {setting_law.METHOD: got.models}
 
 
-def scored_one_step(models: dict) -> dict:
-    """The models whose one-step predictive is their own (``calibrated_setting`` and ``personalized_setting``
-    predict one step by their fallback law only, so they are scored by rollouts alone: no ``uncertainty``
-    or ``recalibration`` entry)."""
-    return {m: per_car for m, per_car in models.items() if m not in (setting_law.METHOD, setting_gp.METHOD)}
-
-
 def add_setting_gp(data: ExperimentData, outcome: RecordedOutcome) -> None:
     """``personalized_setting`` (:mod:`federated.model.kinds.setting_gp`) beside ``calibrated_setting``, when
     both it and ``personalized`` on the calibrated prior were trained (c_r already chosen); whether its GP
@@ -277,9 +271,8 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     outcome.rmse, recorded, traces = evaluate_recorded(outcome.models, data)
     outcome.prior_settings = rounded({**setup.prior.record(), "window": WINDOW,
                                       "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
-    one_step = scored_one_step(outcome.models)
-    uncertainty, bands = score_recorded(one_step, data, setup.fed.seed)  # NLPD, coverage, 60 s rollout bands
-    recal = add_recalibrated(one_step, data, uncertainty)
+    uncertainty, bands = score_recorded(outcome.models, data, setup.fed.seed)  # NLPD, coverage, 60 s rollout bands
+    recal = add_recalibrated(outcome.models, data, uncertainty)
     outcome.record = rounded({"recorded": recorded, "calibrated": calibrated_record(laws),
                               "residual_scale": scales, "residual_scale_folds": tables, "uncertainty": uncertainty,
                               "recalibration": recal,

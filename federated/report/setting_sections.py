@@ -13,6 +13,7 @@ import statistics
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
 from federated.report.setting_figures import FIGURE, transfer_cases
+from federated.report.uncertainty_sections import CALIBRATED, RECAL
 
 METHOD = "calibrated_setting"
 COMPARED = ("calibrated", "personalized_calibrated", "personalized", "calibrated_setting", "personalized_setting")
@@ -109,4 +110,54 @@ def section_settings(results: ExperimentResults) -> str | None:
                    f"{statistics.median(s[1] for s in cal.values()):.2f}); "
                    f"≤ `calibrated` (speed) for {sum(sc[c][0] <= cal[c][0] for c in cars)} of {len(cars)} cars; "
                    f"crashed windows {sum(s[2] for s in sc.values())}.")
+    out += coverage_lines(metrics, rec, cars)
     return "\n".join(out)
+
+
+def _pooled(records: list[dict], key: str = "coverage_95") -> float | None:
+    """The point-weighted mean of ``key`` over one-step records (None for none)."""
+    n = sum(r["points"] for r in records)
+    return sum(r[key] * r["points"] for r in records) / n if n else None
+
+
+def _cov(x: float | None) -> str:
+    return "—" if x is None else f"{x:.3f}"
+
+
+def coverage_lines(metrics: dict, rec: dict, cars: list[str]) -> list[str]:
+    """Per car, the 95 % one-step coverage of each setting-aware method on its test files of a setting it drove
+    (or an unknown one) and on its transfer files (a setting it never drove; beside it the coverage of their
+    novel rows, :mod:`federated.model.evaluation.novelty`); raw → recalibrated on the training folds."""
+    unc = metrics.get("uncertainty", {})
+    methods = [m for m in SUMMARISED if m in unc]
+    if not methods:
+        return []
+    transfer = {(c, stem) for c, stem, _, _ in transfer_cases(rec)}
+    lo, hi = CALIBRATED
+    out = ["", f"95 % one-step coverage of the methods that know the setting, each test file by the law of its "
+           f"setting (raw → recalibrated on the training folds; calibrated in [{lo:.2f}, {hi:.2f}]); a transfer "
+           "file's novel rows are those far from every training row of the car:", "",
+           "| car | " + " | ".join(f"`{m}` settings it drove | `{m}` transfer (novel rows)" for m in methods) + " |",
+           "| --- | " + " | ".join("--- | ---" for _ in methods) + " |"]
+    inside: dict[str, list[bool]] = {m: [] for m in methods}
+    for c in cars:
+        cells = []
+        for m in methods:
+            files = unc[m].get(c, {})
+            parts = []
+            for is_transfer in (False, True):
+                got = [r for stem, r in sorted(files.items()) if ((c, stem) in transfer) == is_transfer]
+                raw = _pooled([r["one_step"] for r in got])
+                recal = _pooled([r[RECAL] for r in got if RECAL in r]) if all(RECAL in r for r in got) else None
+                cell = _cov(raw) + (f" → {_cov(recal)}" if recal is not None else "")
+                if is_transfer and got:
+                    novel = [r["novelty"]["novel"] for r in got if r.get("novelty", {}).get("novel", {}).get("points")]
+                    cell += f" ({_cov(_pooled(novel))})" if novel else " (no novel rows)"
+                elif not is_transfer and raw is not None:
+                    inside[m].append(lo <= raw <= hi)
+                parts.append(cell)
+            cells += parts
+        out.append(f"| {c} | " + " | ".join(cells) + " |")
+    out.append("")
+    out += [f"- `{m}`: raw coverage calibrated on the settings driven for {sum(v)} of {len(v)} cars." for m, v in inside.items()]
+    return out

@@ -152,6 +152,10 @@ def lockstep_track_rollouts(predictors, tracks, dt: float, samples: int, seeds, 
     Each column's loop is its own: member i's bands are bit-identical to
     ``sampled_track_rollouts(predictors[i], tracks, dt, samples, seeds[i], rhos[i])``. Members
     reading different inputs step in separate groups (a lockstep shares each step's input rows).
+    A member that knows headway settings (``for_setting``, e.g.
+    :class:`~federated.model.kinds.setting_law.SettingLawModel`) drives each track by the model of the
+    track's ``setting``: the tracks of one setting step together, on their columns of the member's
+    one seeded stream.
     """
     predictors, seeds, rhos = list(predictors), list(seeds), list(rhos)
     if not len(predictors) == len(seeds) == len(rhos):
@@ -162,18 +166,42 @@ def lockstep_track_rollouts(predictors, tracks, dt: float, samples: int, seeds, 
     tracks = list(tracks)
     if not tracks or not predictors:
         return [[] for _ in predictors]
+    T, B = max(t.speed.size for t in tracks), len(tracks)
+    eps = [ar1_noise(np.random.default_rng(s), T - 1, B * samples, r) for s, r in zip(seeds, rhos)]
+    return _stepped(predictors, tracks, dt, samples, eps)
+
+
+def _stepped(predictors, tracks, dt: float, samples: int, eps) -> list[list[RolloutBand]]:
+    """The bands of :func:`lockstep_track_rollouts` from each member's draws ``eps[i]`` (≥ T−1 rows, B·S columns)."""
+    P, B, S = len(predictors), len(tracks), samples
+    out: list = [None] * P
+    aware = [i for i, p in enumerate(predictors) if hasattr(p, "for_setting")]
+    if aware:  # the plain members as one batch, each setting's tracks by the aware members' model of it
+        plain = [i for i in range(P) if i not in aware]
+        if plain:
+            for i, bands in zip(plain, _stepped([predictors[i] for i in plain], tracks, dt, S, [eps[i] for i in plain])):
+                out[i] = bands
+        for i in aware:
+            out[i] = [None] * B
+        for setting in dict.fromkeys(t.setting for t in tracks):
+            idx = [j for j, t in enumerate(tracks) if t.setting == setting]
+            cols = np.concatenate([np.arange(j * S, (j + 1) * S) for j in idx])
+            rows = max(tracks[j].speed.size for j in idx) - 1
+            got = _stepped([predictors[i].for_setting(setting) for i in aware], [tracks[j] for j in idx], dt, S,
+                           [eps[i][:rows, cols] for i in aware])
+            for i, bands in zip(aware, got):
+                for j, band in zip(idx, bands):
+                    out[i][j] = band
+        return out
     groups: dict[tuple, list[int]] = {}  # members step together only when they read the same inputs
     for i, p in enumerate(predictors):
         groups.setdefault(tuple(p.features.inputs), []).append(i)
     if len(groups) > 1:
-        out: list = [None] * len(predictors)
         for idx in groups.values():
-            got = lockstep_track_rollouts([predictors[i] for i in idx], tracks, dt, samples,
-                                          [seeds[i] for i in idx], [rhos[i] for i in idx])
-            for i, bands in zip(idx, got):
+            for i, bands in zip(idx, _stepped([predictors[i] for i in idx], tracks, dt, S, [eps[i] for i in idx])):
                 out[i] = bands
         return out
-    T, B, S, P = max(t.speed.size for t in tracks), len(tracks), samples, len(predictors)
+    T = max(t.speed.size for t in tracks)
 
     def padded(name: str) -> np.ndarray:  # (T, B·S), each track's column repeated S times
         out = np.empty((T, B))
@@ -183,13 +211,12 @@ def lockstep_track_rollouts(predictors, tracks, dt: float, samples: int, seeds, 
         return np.repeat(out, S, axis=1)
 
     vl, al = np.tile(padded("leader_speed"), (1, P)), np.tile(padded("leader_accel"), (1, P))
-    eps = np.hstack([ar1_noise(np.random.default_rng(s), T - 1, B * S, r) for s, r in zip(seeds, rhos)])
+    draws = np.hstack([e[: T - 1] for e in eps])
     speed, gap = np.empty((T, P * B * S)), np.empty((T, P * B * S))
     speed[0] = np.tile(np.repeat([float(t.speed[0]) for t in tracks], S), P)
     gap[0] = np.tile(np.repeat([float(t.gap[0]) for t in tracks], S), P)
     a0 = np.tile(np.repeat([float(t.accel[0]) for t in tracks], S), P)
-    feedback_loop(predictors[0] if P == 1 else Lockstep(predictors), vl, al, dt, eps, speed, gap, a0)
-    out = []
+    feedback_loop(predictors[0] if P == 1 else Lockstep(predictors), vl, al, dt, draws, speed, gap, a0)
     for i in range(P):
         own = []
         for j, t in enumerate(tracks):
@@ -197,5 +224,5 @@ def lockstep_track_rollouts(predictors, tracks, dt: float, samples: int, seeds, 
             sp = speed[: t.speed.size, c:c + S]
             low, median, high = np.quantile(sp, (BAND[0], 0.5, BAND[1]), axis=1)
             own.append(RolloutBand(low=low, median=median, high=high, speeds=sp.T.copy()))
-        out.append(own)
+        out[i] = own
     return out

@@ -141,7 +141,10 @@ def _novel_for(lines: dict, vehicle: str, key: str, predictor) -> tuple[np.ndarr
 
 
 def one_step(predictor, traj: Trace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(mean, variance, y) of the one-step predictions on a recorded trajectory (module docstring)."""
+    """(mean, variance, y) of the one-step predictions on a recorded trajectory (module docstring); a model
+    per headway setting (``for_setting``) predicts by its model of the trajectory's ``setting``."""
+    if hasattr(predictor, "for_setting"):
+        predictor = predictor.for_setting(traj.setting)
     x, y = training_pairs(predictor.features, traj, traj.step_length)
     mean, var = predictor.predict_dist(x)
     return np.asarray(mean, dtype=np.float64), np.asarray(var, dtype=np.float64), y

@@ -24,9 +24,10 @@ the law where it drove.
 
 Nothing is chosen on test files: the GP record and c_r are those ``personalized`` chose on
 training files, the laws those ``calibrated_setting`` chose on training files, the frame the
-held-out-setting training folds' choice. Scored by rollouts only, as ``calibrated_setting``: a one-step
-prediction has no segment, so everything one-step (``predict_dist``, the string-stability
-platoon) is the GP on the calibrated law, the fallback of an unknown setting.
+held-out-setting training folds' choice. Scoring binds each test trajectory to its setting
+(:func:`federated.model.evaluation.uncertainty.one_step`, the rollout bands), as ``calibrated_setting``;
+bare one-step rows carry no setting, so ``predict_dist`` and the string-stability platoon are the
+GP on the calibrated law, the fallback of an unknown setting.
 """
 from __future__ import annotations
 
