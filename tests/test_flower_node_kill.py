@@ -1,10 +1,13 @@
-"""A real Flower SuperNode killed mid-run (SIGKILL): the round completes with the others.
+"""A real Flower deployment, one SuperNode per vehicle, one of them killed mid-run (SIGKILL).
 
 Real processes on 127.0.0.1 (:class:`LocalDeployment`: a SuperLink and one SuperNode per
-vehicle of the smoke config). Once the ServerApp reports round 0 done, one SuperNode is
-killed with SIGKILL; ``min_replies = 1`` allows the rest to carry on, so every later
-round aggregates the survivor alone, names the killed vehicle as missing, and the run
-returns a result. No process is left running.
+vehicle of the smoke config), insecure (TLS and authentication: tests/test_flower_tls.py).
+Every SuperNode reads its own results folder, which holds only its vehicle's datasets, and
+the coordinator's is empty. Round 0 runs on both nodes and equals the in-process round.
+Once the ServerApp reports round 0 done, one SuperNode is killed with SIGKILL;
+``min_replies = 1`` lets the survivor carry on, so every later round aggregates it alone
+and names the killed vehicle as missing, the survivor personalizes on its node and the dead
+one is reported as failed. The run returns a result and no process is left running.
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ from federated.federation.client import VehicleClient
 from federated.federation.flower.federations import LocalDeployment
 from federated.federation.flower.processes import pids_with_env
 from federated.federation.inprocess import run_round
+from test_flower_runs import own_data_only
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
@@ -76,17 +80,27 @@ def test_killed_supernode_leaves_the_round_to_the_others(smoke_data, tmp_path, m
     strategy = make_strategy(template, setup.fed)
     assert strategy.min_replies == 1 and len(clients) == 2
     victim, survivor = clients[0], clients[1]
+    first, _ = run_round(clients, template.get_shared(), strategy, 0)  # round 0 in-process, both vehicles
+    own = {c.vehicle: {"results-dir": str(own_data_only(smoke_data, c.vehicle, tmp_path / f"node_{c.vehicle}"))}
+           for c in clients}
     work = tmp_path / "work"
     killed: list = []
-    federation = KillOneNode(victim.vehicle, work / "progress.json", after=1, killed=killed)
+    federation = KillOneNode(victim.vehicle, work / "progress.json", after=1, killed=killed,
+                             inner=LocalDeployment(per_vehicle=own))
+    monkeypatch.setenv("DRIVEFED_RESULTS", str(tmp_path / "coordinator"))  # empty: a node that looked there would fail
     result = flower_runner.run_flower(clients, template.get_shared(), strategy, ROUNDS, round_timeout=ROUND_TIMEOUT,
                                       progress=False, setup=setup, mean="zero", federation=federation,
-                                      personalize=False, work_dir=work, connect_timeout=90)
+                                      work_dir=work, connect_timeout=90)
     assert killed, "the SuperNode was never killed"
     assert not Path(f"/proc/{killed[0][1]}").exists()  # the killed node was reaped
+    assert len(set(result.fleet.values())) == len(clients)  # one node per vehicle
+    run_log = (work / "logs" / "run.log").read_text()
+    assert "Start `flwr-serverapp` process" in run_log and "Simulation" not in run_log  # deployment runtime
     history = result.history
     assert len(history) == ROUNDS  # every round completed
     assert sorted(history[0].replied) == sorted(c.vehicle for c in clients)
+    for name, value in first.items():  # round 0 on the nodes, each reading only its own data
+        np.testing.assert_allclose(result.round_params[0][name], value, rtol=0, atol=1e-12, err_msg=name)
     last = history[-1]
     assert last.replied == [survivor.vehicle] and victim.vehicle in last.missing
     # the rounds after the kill aggregated the survivor alone: θ̂ of the last round = its reply
@@ -94,5 +108,13 @@ def test_killed_supernode_leaves_the_round_to_the_others(smoke_data, tmp_path, m
     expected, _ = run_round([survivor], params, strategy, ROUNDS - 1)
     for name, value in expected.items():
         np.testing.assert_allclose(result.params[name], value, rtol=0, atol=1e-12, err_msg=name)
+    # personalization: the survivor on its node (Eq. 8 from the run's θ̂), the dead node failed
+    node_log = (work / "logs" / f"supernode-{survivor.vehicle}.log").read_text()
+    assert "Receiving: train message" in node_log and "Receiving: train.personalize message" in node_log
+    assert set(result.personalized) == {survivor.vehicle}
+    assert result.personalize_failed == {victim.vehicle: f"no reply within {ROUND_TIMEOUT:g} s"}
+    for name, value in survivor.personalize(result.params).get_shared().items():
+        np.testing.assert_allclose(result.personalized[survivor.vehicle][name], value, rtol=0, atol=1e-12,
+                                   err_msg=name)
     left = pids_with_env(f"FLWR_HOME={work / 'flwr-home'}")
     assert not left, f"processes left running: {left}"

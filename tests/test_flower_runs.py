@@ -4,8 +4,8 @@
   metrics, θ̂ after every round and the personalized parameters; no message carries data.
 - Faults on Flower (a ClientApp that errors, times out, drops out, sends NaN or wild
   values) follow the in-process runner's rules round by round.
-- Deployment: a real ``flower-superlink`` and one ``flower-supernode`` per vehicle on
-  127.0.0.1, then the run; every process it started is gone afterwards.
+- Deployment (a real ``flower-superlink`` and one ``flower-supernode`` per vehicle on
+  127.0.0.1): tests/test_flower_node_kill.py, with TLS tests/test_flower_tls.py.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ import pytest
 import torch
 
 import federated.federation.flower.runner as flower_runner
-from federated.federation.flower.federations import LocalDeployment, Simulation
+from federated.federation.flower.federations import Simulation
 from federated.federation.client import VehicleClient
 from federated.federation.flower.launch import APP_DIR
 from federated.federation.flower.processes import pids_with_env
@@ -324,8 +324,6 @@ def test_faults_on_flower_follow_the_inprocess_rules(smoke_data, faulty_app, tmp
     assert "round 0: vehicle a1 missing" in log and "round 3: reply of vehicle p1 rejected" in log
 
 
-# -- deployment: real SuperLink + one SuperNode per vehicle -----------------------------------
-
 def own_data_only(smoke_data: Path, vehicle: str, root: Path) -> Path:
     """A results folder holding only ``vehicle``'s datasets (and the manifest), as on its machine."""
     source, target = smoke_data / "smoke" / "data", root / "smoke" / "data"
@@ -334,31 +332,3 @@ def own_data_only(smoke_data: Path, vehicle: str, root: Path) -> Path:
     for csv in source.glob(f"{vehicle}__*.csv"):
         (target / csv.name).write_bytes(csv.read_bytes())
     return root
-
-
-def test_deployment_on_real_superlink_and_supernodes(smoke_data, tmp_path):
-    with results_at(smoke_data):
-        setup, _, clients, template, strategy = fleet("linear")
-        seen = []
-        reference = run_inprocess(clients, template.get_shared(), strategy, 1, progress=False,
-                                  on_round=lambda r, p: seen.append(p))
-        # every SuperNode reads its own results folder, which holds only its vehicle's data
-        own = {c.vehicle: {"results-dir": str(own_data_only(smoke_data, c.vehicle, tmp_path / f"node_{c.vehicle}"))}
-               for c in clients}
-    work = tmp_path / "work"
-    # the coordinator's own results folder is empty: a node that looked there would fail
-    with results_at(tmp_path / "coordinator"):
-        result = flower_runner.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
-                                       setup=setup, mean="linear", federation=LocalDeployment(per_vehicle=own),
-                                       work_dir=work, connect_timeout=90)
-    assert_no_flower_processes_left(work)
-    assert len(set(result.fleet.values())) == len(clients)  # one node per vehicle
-    for client in clients:
-        node_log = (work / "logs" / f"supernode-{client.vehicle}.log").read_text()
-        assert "Receiving: train message" in node_log and "Receiving: train.personalize message" in node_log
-    run_log = (work / "logs" / "run.log").read_text()
-    assert "Start `flwr-serverapp` process" in run_log and "Simulation" not in run_log  # deployment runtime
-    assert_params_close(seen[0], result.round_params[0])
-    assert_params_close(reference.params, result.params)
-    for client in clients:
-        assert_params_close(client.personalize(result.params).get_shared(), result.personalized[client.vehicle])
