@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import replace
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -29,16 +27,16 @@ TOL = 1e-12
 
 
 @pytest.fixture(scope="module")
-def private_smoke(tmp_path_factory) -> tuple[Path, Path]:
-    """The smoke config with ``[federated] dp`` on, and its datasets (real SUMO) under DRIVEFED_RESULTS."""
+def private_smoke(smoke_data, tmp_path_factory) -> tuple[Path, Path]:
+    """The smoke config with ``[federated] dp`` on, and a results root whose ``smoke/data`` are the session's
+    smoke datasets (``[federated]`` is no part of the simulation: the same data)."""
     root = tmp_path_factory.mktemp("dp_flower")
     cfg = root / "config" / "smoke.toml"
     cfg.parent.mkdir()
     cfg.write_text(SMOKE.read_text() + "\n[federated]\ndp = {clip = 0.2, noise_multiplier = 1.5, noise_seed = 4}\n")
     results = root / "results"
-    proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(cfg)], cwd=REPO, capture_output=True,
-                          text=True, timeout=300, env={**os.environ, "DRIVEFED_RESULTS": str(results)})
-    assert proc.returncode == 0, proc.stderr
+    (results / "smoke").mkdir(parents=True)
+    os.symlink(smoke_data / "smoke" / "data", results / "smoke" / "data")
     return cfg, results
 
 
