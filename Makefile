@@ -24,9 +24,13 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$
 
 setup: $(STAMP)
 
+# pip compiles what it installs to bytecode on one core (~50 s of the install on this 2-core machine);
+# compileall does the same on every core (~30 s here). Its status is not checked: a few packages ship
+# sources that do not compile on this Python on purpose (Python 3.12 syntax), which pip skips the same way.
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -e '.[$(EXTRAS)]'
+	$(PY) -m pip install -q --no-compile -e '.[$(EXTRAS)]'
+	@$(PY) -m compileall -q -j 0 "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" > /dev/null 2>&1 || true
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 
