@@ -52,6 +52,7 @@ import torch
 from scipy.linalg import blas, lapack
 
 from federated.model.gp.gaussian_process import DTYPE, JITTER, GPSpec, conditioning_indices
+from federated.model.gp.optimizer import optimizer
 from federated.model.gp.training import SGDSettings, evaluation_loss, minibatch_schedule, sgd_steps, single_threaded
 
 LOG_2PI = math.log(2.0 * math.pi)
@@ -267,7 +268,7 @@ def _train_group(models, zs, ts, steps, settings, seeds, anchors, omega, labels,
         anchor_t = {k: torch.tensor(np.stack([np.asarray(a[k], dtype=np.float64) for a in anchors]), dtype=DTYPE)
                     for k in params}
     leaves = [params[k] for k in sorted(params)]
-    opt = (torch.optim.Adam if settings.optimizer == "adam" else torch.optim.SGD)(leaves, lr=settings.lr)
+    opt = optimizer(settings.optimizer, leaves, settings.lr)
     box = models[0].train_box()
     work = Workspace(V, b, d)
     losses = torch.empty(steps, V, dtype=DTYPE)

@@ -28,6 +28,7 @@ import torch
 from threadpoolctl import ThreadpoolController
 
 from federated.model.gp.gaussian_process import DTYPE, conditioning_indices
+from federated.model.gp.optimizer import optimizer
 
 
 @dataclass(frozen=True)
@@ -161,18 +162,13 @@ def sgd_steps(
     params = {k: torch.tensor(v, dtype=DTYPE, requires_grad=True) for k, v in model.get_shared().items()}
     anchor_t = None if anchor is None else {k: torch.as_tensor(anchor[k], dtype=DTYPE) for k in params}
     leaves = [params[k] for k in sorted(params)]
-    if settings.optimizer == "adam":
-        opt = torch.optim.Adam(leaves, lr=settings.lr)
-    elif settings.optimizer == "sgd":
-        opt = torch.optim.SGD(leaves, lr=settings.lr)
-    else:
-        raise ValueError(f"unknown optimizer {settings.optimizer!r}")
+    opt = optimizer(settings.optimizer, leaves, settings.lr)
     box = model.train_box()
     b = min(settings.batch_size, n)
     schedule = minibatch_schedule(n, b, steps, torch.Generator().manual_seed(seed))
     losses: list[float] = []
     for idx in schedule:
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad()
         data_loss = model.loss(params, zt[idx], tt[idx])
         loss = data_loss
         if anchor_t is not None and omega > 0.0:
