@@ -44,12 +44,34 @@ def _main(argv: list[str] | None) -> int:
     if args.command == "docs":
         return _docs(args.out, args.readme)
     if args.command == "train":
+        if args.jobs <= 1 or len(args.configs) == 1:
+            bad = _config_error(args.configs[0], args.runner)  # what train_main would stop at first
+            if bad is not None:
+                return bad
         from federated.pipelines.train import train_main
 
         return train_main(args.configs, runner=args.runner, jobs=args.jobs)
     from federated.pipelines.replay import replay_main
 
     return replay_main(args.configs, jobs=args.jobs)
+
+
+def _config_error(path: Path, runner: str | None) -> int | None:
+    """The exit status of a config that does not load (its ``error:`` line printed), else None.
+
+    The first thing ``train`` does with a config is :func:`federated.config.load_setup`; run here
+    before the pipeline's imports (torch, the GP, the figures: ~4 s), a bad config is answered in
+    a fraction of a second, with the same line and status."""
+    from sim.base.cli import fail
+    from sim.config.experiment import ConfigError
+
+    from federated.config import load_setup
+
+    try:
+        load_setup(path, runner)
+    except ConfigError as exc:
+        return fail(str(exc), 2)
+    return None
 
 
 def _docs(out: Path, readme: Path) -> int:

@@ -13,6 +13,8 @@ import fcntl
 import json
 import shutil
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -153,6 +155,17 @@ def test_bad_config(earlier, name, command, transform, names):
     config = write_case(root, name, transform)
     outcome = run_inprocess(federated_main, [command, str(config)])
     check_failure(outcome, 2, [config, *names], before=before, results=results)
+
+
+def test_a_bad_config_is_answered_before_the_pipeline_is_imported(tmp_path):
+    """``train`` reads its first config before importing torch and the pipeline: the same line, at once."""
+    config = write_case(tmp_path, "unknown_method", add('[model]\nmethods = ["nope"]'))
+    code = ("import sys\nfrom federated.__main__ import main\n"
+            f"rc = main(['train', {str(config)!r}])\n"
+            "print(rc, 'torch' in sys.modules, 'federated.pipelines.train' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert done.stdout.split() == ["2", "False", "False"], done.stderr[-2000:]
+    assert done.stderr.count("error:") == 1 and str(config) in done.stderr and "nope" in done.stderr
 
 
 # A [recorded] experiment (two OpenACC excerpts, one cheap method): trains in ~10 s.
