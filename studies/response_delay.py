@@ -28,7 +28,6 @@ laws are read from its models) prints the table and writes ``results/<exp>/respo
 """
 from __future__ import annotations
 
-import statistics
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -40,7 +39,7 @@ from sim.recorded.calibration import (A_MAX, A_MIN, LOWER, UPPER, WINDOW, calibr
 from federated.data import VehicleData
 from federated.model.folds import training_folds
 
-from studies.trained import calibrated_laws, report, study_main
+from studies.trained import calibrated_laws, fold_medians, report, study_main
 
 DELAYS = (0, 4, 8, 12)  # steps of dead time (0 to 1.2 s at 10 Hz)
 SHIPPED = "shipped"  # the law without dead time, as make train fits it
@@ -115,17 +114,13 @@ def folds(vehicles: Mapping[str, VehicleData], laws: Mapping[str, np.ndarray], d
     return out
 
 
-def _median(table: Mapping[str, dict]) -> dict:
-    return {"folds": len(table), **{q: statistics.median(f[q] for f in table.values()) for q in ("speed_rmse", "gap_rmse")}}
-
-
 def compare(vehicles: Mapping[str, VehicleData], laws: Mapping[str, np.ndarray], dt: float,
             delays: Sequence[int] = DELAYS) -> dict:
     """Per candidate (the shipped law, each delay): its folds and their medians, and the one the folds prefer."""
     candidates = {SHIPPED: folds(vehicles, laws, dt, None)}
     for d in delays:
         candidates[f"delay_{d}"] = folds(vehicles, laws, dt, d)
-    medians = {name: _median(t) for name, t in candidates.items()}
+    medians = {name: fold_medians(t) for name, t in candidates.items()}
     return {"window": WINDOW, "step_length": dt, "folds": candidates, "medians": medians,
             "preferred": preferred(medians)}
 

@@ -18,11 +18,10 @@ is preferred over the shipped one when it is lower on both kinds of folds' media
 
 ``python -m studies.setting_effect CONFIG`` (a trained ``[recorded]`` experiment: the calibrated
 laws are read from its models) prints the table and writes ``results/<exp>/setting_effect.json``.
-On exp3_openacc it kept "distance" (docs/settings.md has the table).
+On exp3_openacc it kept "distance" (docs/methods.md has the table).
 """
 from __future__ import annotations
 
-import statistics
 from collections.abc import Mapping, Sequence
 
 from sim.recorded.calibration import SETTING_EFFECTS, WINDOW, calibrate, params_of, scaled_theta, score, vehicle_class
@@ -32,7 +31,7 @@ from federated.model.folds import training_folds
 from federated.model.kinds import setting_law
 from federated.model.kinds.physics_model import PhysicsDriverModel
 
-from studies.trained import calibrated_laws, report, study_main
+from studies.trained import calibrated_laws, fold_medians, report, study_main
 
 ONE_LAW = "calibrated"  # the car's one law for every setting, the baseline of the own-setting folds
 SHIPPED = "distance"
@@ -61,12 +60,6 @@ def own_setting_folds(vehicles: Mapping[str, VehicleData], laws: Mapping[str, Ph
     return out
 
 
-def _medians(folds: Mapping[str, dict]) -> dict:
-    if not folds:
-        return {"folds": 0, "speed_rmse": None, "gap_rmse": None}
-    return {"folds": len(folds), **{q: statistics.median(f[q] for f in folds.values()) for q in ("speed_rmse", "gap_rmse")}}
-
-
 def compare(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsDriverModel], dt: float,
             effects: Sequence[str] = tuple(SETTING_EFFECTS), *, lag: bool = True) -> dict:
     """Per candidate: its folds of both kinds and their medians, and the effect the folds prefer."""
@@ -77,11 +70,11 @@ def compare(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsDrive
             raise DataError("no training segment has a known headway setting: nothing to compare")  # exit 2
         transfer = {k: r["fleet"] for k, r in fitted.record["transfer_folds"].items()}
         own = own_setting_folds(vehicles, laws, fitted, dt, effect, lag=lag)
-        candidates[effect] = {"held_out_setting": {"folds": transfer, "median": _medians(transfer)},
-                              "own_setting": {"folds": own, "median": _medians(own)},
+        candidates[effect] = {"held_out_setting": {"folds": transfer, "median": fold_medians(transfer)},
+                              "own_setting": {"folds": own, "median": fold_medians(own)},
                               "fleet_log_scales": fitted.record["fleet_log_scales"]}
     one = own_setting_folds(vehicles, laws, None, dt, None, lag=lag)
-    candidates[ONE_LAW] = {"own_setting": {"folds": one, "median": _medians(one)}}
+    candidates[ONE_LAW] = {"own_setting": {"folds": one, "median": fold_medians(one)}}
     return {"window": WINDOW, "candidates": candidates, "preferred": preferred(candidates)}
 
 

@@ -2,14 +2,15 @@
 
 :func:`study_main` is the ``main`` of ``studies.variance_folds``, ``studies.setting_effect`` and
 ``studies.response_delay``: ``python -m studies.<name> CONFIG`` loads the config and its datasets and
-runs the study on them; bad input is one ``error:`` line (exit 2: a config, dataset or model file
+runs the study on them (:func:`fold_medians` its summary per candidate); bad input is one ``error:`` line (exit 2: a config, dataset or model file
 that is missing or stale), SIGINT/SIGTERM as every drivefed command (:func:`sim.base.cli.run_main`).
 """
 from __future__ import annotations
 
 import json
+import statistics
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 from sim.base.atomic import write_atomic
@@ -27,6 +28,14 @@ def calibrated_laws(setup: TrainSetup, cars: Sequence[str]) -> dict[str, Physics
     folder = setup.out_dir / "models" / "calibrated"
     return {car: load_model(folder / f"{car}.pt", {"method": "calibrated", "model_hash": setup.model_hash})
             for car in sorted(cars)}
+
+
+def fold_medians(folds: Mapping[str, dict]) -> dict:
+    """{"folds": n, "speed_rmse", "gap_rmse"}: the medians over a study's folds (fold → window scores; None
+    for no fold)."""
+    if not folds:
+        return {"folds": 0, "speed_rmse": None, "gap_rmse": None}
+    return {"folds": len(folds), **{q: statistics.median(f[q] for f in folds.values()) for q in ("speed_rmse", "gap_rmse")}}
 
 
 def report(setup: TrainSetup, name: str, result: dict, table: str) -> None:

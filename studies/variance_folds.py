@@ -27,11 +27,11 @@ from federated.model.driver_model import load_model
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.kinds.physics_mean import RESIDUAL_VARIANCES
 from federated.model.selection.recalibration import fold_model
-
-from studies.trained import study_main
 from federated.model.folds import training_folds
 from federated.model.gp.training import single_threaded
 from federated.model.evaluation.uncertainty import gaussian_scores, one_step
+
+from studies.trained import study_main
 
 RULE_METHOD, GUARD_METHOD = "personalized", "local"
 

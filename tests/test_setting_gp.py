@@ -26,7 +26,7 @@ from federated.model.gp.gaussian_process import GPSpec, conditioning_indices
 from federated.model.kinds import setting_law
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.kinds.physics_mean import LawMean
-from federated.model.kinds.physics_model import PhysicsDriverModel
+from federated.model.kinds.physics_model import PhysicsDriverModel, one_step_residual
 from federated.model.kinds.setting_gp import SettingGPModel, setting_gp
 from federated.model.selection import recalibration, setting_frame
 
@@ -181,7 +181,7 @@ def test_fold_models_of_a_model_per_setting_keep_its_laws(built):
     law, sg = per_setting["C"], out["C"][1]
     fl = recalibration.fold_model(law, train[:1])
     assert isinstance(fl, setting_law.SettingLawModel) and fl.log_scales == law.log_scales
-    assert fl.residual_std == pytest.approx(float(np.std(setting_law.setting_residual(law, train[:1]))), rel=1e-12)
+    assert fl.residual_std == pytest.approx(float(np.std(one_step_residual(law, train[:1]))), rel=1e-12)
     fg = recalibration.fold_model(sg, train)
     assert isinstance(fg, SettingGPModel)
     assert_close(fg.cond_t, sg.cond_t, rtol=1e-12, atol=1e-12)  # all the files: the full model's conditioning set

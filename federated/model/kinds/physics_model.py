@@ -124,10 +124,12 @@ class PhysicsDriverModel:
 
 
 def one_step_residual(model, trajectories: Sequence) -> np.ndarray:
-    """y − â on every training step, y = (v[k+1] − v[k])/dt, â from the recorded state (m/s²)."""
+    """y − â on every training step, y = (v[k+1] − v[k])/dt, â from the recorded state (m/s²); a law per
+    headway setting (``for_setting``) gives each trajectory's â by the law of its ``setting``."""
     out = []
     for traj in trajectories:
-        a_hat = model.accel_command(gap=traj.gap[:-1], speed=traj.speed[:-1], leader_speed=traj.leader_speed[:-1],
+        law = model.for_setting(getattr(traj, "setting", None)) if hasattr(model, "for_setting") else model
+        a_hat = law.accel_command(gap=traj.gap[:-1], speed=traj.speed[:-1], leader_speed=traj.leader_speed[:-1],
                                     accel=traj.accel[:-1], leader_accel=traj.leader_accel[:-1])
         out.append(np.diff(traj.speed) / traj.step_length - a_hat)
     return np.concatenate(out)

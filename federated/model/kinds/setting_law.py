@@ -157,7 +157,8 @@ class SettingLawModel(PhysicsDriverModel):
     """A car's law per headway setting (``calibrated_setting``): each track is rolled out by the class of its
     ``setting`` (:meth:`for_setting`), and so is each trajectory's one-step predictive in scoring
     (:func:`federated.model.evaluation.uncertainty.one_step`); ``residual_std`` is that of every training
-    trajectory under its own setting's law (:func:`setting_residual`). Without a setting (``predict_dist``
+    trajectory under its own setting's law
+    (:func:`~federated.model.kinds.physics_model.one_step_residual`). Without a setting (``predict_dist``
     on bare rows, ``vehicle_class``) the model is its fallback, the car's calibrated law."""
 
     kind = "linear_acc_setting"
@@ -198,11 +199,6 @@ class SettingLawModel(PhysicsDriverModel):
         base = PhysicsDriverModel.from_payload(payload)
         return cls(base.vehicle_class, base.step_length, payload["theta"], payload["log_scales"], payload["sources"],
                    base.residual_std, base.features, payload.get("effect", "distance"))  # older files: distance
-
-
-def setting_residual(model: SettingLawModel, trajs: Sequence) -> np.ndarray:
-    """The one-step acceleration residuals y − â (m/s²) of ``trajs``, each under the law of its own setting."""
-    return np.concatenate([one_step_residual(model.for_setting(t.setting), [t]) for t in trajs])
 
 
 @dataclass
@@ -294,7 +290,7 @@ def setting_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, Physics
         sources["unknown"] = "fallback"
         m = SettingLawModel(laws[c].vehicle_class, dt, fits[c].theta, logs, sources, features=laws[c].features,
                             effect=effect)
-        m.residual_std = float(np.std(setting_residual(m, trajs[c])))
+        m.residual_std = float(np.std(one_step_residual(m, trajs[c])))  # each file under its own setting's law
         models[c] = m
         train_settings = sorted({group_of(t) for t in trajs[c]})
         cars[c] = {"theta": fits[c].theta.tolist(), "log_scales": fits[c].log_scales, "steps": fits[c].steps,

@@ -55,7 +55,6 @@ from federated.data import VehicleData
 from federated.model.features import training_pairs
 from federated.model.kinds.physics_model import PhysicsDriverModel, one_step_residual
 from federated.model.kinds.setting_gp import SettingGPModel, setting_gp
-from federated.model.kinds.setting_law import SettingLawModel, setting_residual
 from federated.model.kinds.residual_gaussian import ResidualGaussian
 from federated.model.folds import training_folds
 from federated.model.gp.training import single_threaded
@@ -87,10 +86,6 @@ def _arrays(model, trajs):
 
 def fold_model(model, train):
     """A copy of ``model`` refitted per car on the trajectories ``train`` (θ, law and c_r kept; module docstring)."""
-    if isinstance(model, SettingLawModel):
-        out = copy.copy(model)
-        out.residual_std = float(np.std(setting_residual(model, train)))
-        return out
     if isinstance(model, SettingGPModel):  # its GP conditioned on the residuals of each fold file's own setting law
         return setting_gp(model.gp, model.laws, train, model.frame)
     if isinstance(model, PhysicsDriverModel):
