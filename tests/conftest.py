@@ -24,7 +24,7 @@ SMOKE = SCENARIOS / "smoke" / "smoke.toml"
 # scheduling hint only: a file not named here runs after them, in collection order.
 LONGEST_FIRST = ("test_flower_runs.py", "test_flower_tls.py", "test_bad_input_federated.py", "test_flower_recorded.py",
                  "test_flower_node_kill.py", "test_flower_cli.py", "test_fed_pipeline.py", "test_sim_traffic.py",
-                 "test_sim_sweep.py", "test_bad_input_sim.py", "test_flower_privacy.py")
+                 "test_sim_sweep.py", "test_bad_input_sim.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,11 +1,12 @@
 """A ``[recorded]`` experiment on Flower equals it in-process: every node fits its own car's Eq. 1-2
 law on its own training files (``builders.make_client``), trains the GP on that law's residual and
-personalizes it there; only the residual GP's shared record travels.
+personalizes it there; only the residual GP's shared record travels, through DP-FedAvg.
 
 The OpenACC excerpts of tests/data/openacc (recorded_smoke.toml without its privacy sweep, its
-linear-mean methods: one Flower run; test_flower_runs runs the zero mean's), trained
-by ``python -m federated train`` in-process (a subprocess) and with ``runner="flower"`` (Flower's
-simulation engine, real processes) side by side.
+linear-mean methods: one Flower run; test_flower_runs runs the zero mean's; with ``[federated] dp``,
+so the Gaussian noise and the clipping are compared too), trained by ``python -m federated train``
+in-process (a subprocess) and with ``runner="flower"`` (Flower's simulation engine, real processes)
+side by side.
 """
 from __future__ import annotations
 
@@ -19,6 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from federated.federation.inprocess import run_inprocess
+from federated.federation.privacy import DPFedAvg
+from federated.federation.strategy import FedAvg
 from test_flower_runs import assert_params_close, rounds_match_inprocess, train_both_runners
 
 REPO = Path(__file__).resolve().parents[1]
@@ -34,6 +38,8 @@ def trained(tmp_path_factory):
     # the linear-mean family on Flower here (the zero mean's run is test_flower_runs'): one Flower run, not two
     text = re.sub(r"^methods = .*$", 'methods = ["local", "pooled", "federated_mean", "personalized_mean"]', text,
                   count=1, flags=re.M)
+    # DP-FedAvg (clip 0.2 in the shared parameters' units, z = 1.5): every round's noise from (noise_seed, round)
+    text = text.replace("[federated]\n", "[federated]\ndp = {clip = 0.2, noise_multiplier = 1.5, noise_seed = 4}\n", 1)
     for name in re.findall(r'"(\w+_excerpt\.csv\.gz)"', text):  # the excerpts, where the config now lives
         text = text.replace(f'"{name}"', f'"{SOURCE.parent / name}"')
     config = root / "recorded_flower.toml"
@@ -67,3 +73,16 @@ def test_recorded_rounds_and_personalization_match_inprocess_on_every_node(train
         for client in call["clients"]:  # the node personalized the residual GP of its own law
             assert_params_close(client.personalize(result.params).get_shared(), result.personalized[client.vehicle])
         assert not np.array_equal(result.params["log_lengthscale"], call["initial"]["log_lengthscale"])
+
+
+def test_the_private_rounds_on_flower_carry_the_noise(trained):
+    """The comparison above is of private rounds: DP-FedAvg ran, and its θ̂ is not plain FedAvg's."""
+    metrics, calls = trained
+    (call,) = calls
+    strategy = call["strategy"]
+    assert isinstance(strategy, DPFedAvg) and strategy.mechanism.noise_std > 0
+    plain = run_inprocess(call["clients"], call["initial"], FedAvg(call["initial"], strategy.bounds), call["rounds"],
+                          progress=False)
+    private = call["result"].params
+    assert max(np.abs(private[k] - plain.params[k]).max() for k in private) > 1e-3
+    assert json.loads(metrics["flower"])["privacy"]["dp"]["epsilon"] > 0

@@ -1,15 +1,15 @@
 """TLS and SuperNode authentication with real Flower processes on 127.0.0.1 (smoke config).
 
 One authenticated TLS deployment (``SecureLocalDeployment``: ``--enable-supernode-auth``,
-keys registered with ``flwr supernode register``) runs a round and personalization and must
-equal the in-process runner. Before the run, intruder SuperNodes, all claiming to be vehicle
-a1, dial the same SuperLink and must be refused: one with an unregistered key, one with no
-key (self-registration, which only ``--enable-supernode-auth`` refuses: without the flag it
-joins), two without TLS, one trusting another CA. A second SuperLink with an expired certificate is
-refused by a SuperNode and by the ``flwr`` CLI. A third deployment registers a1's key only:
-p1, a fleet member never enrolled, dials in with its own key and is refused, and with
-``min_vehicles = 1`` the run goes on with a1 alone (equal to the in-process runner on a1).
-Certificates are made in the test.
+keys registered with ``flwr supernode register``) of the smoke fleet registers a1's key only.
+Before the run is submitted, p1, a fleet member never enrolled, dials in with its own key and
+own data and is refused; so are intruder SuperNodes, all claiming to be vehicle a1: one with an
+unregistered key, one with no key (self-registration, which only ``--enable-supernode-auth``
+refuses: without the flag it joins), two without TLS, one trusting another CA. With
+``min_vehicles = 1`` the run (a round and personalization) goes on with a1 alone and must equal
+the in-process runner on a1. A second SuperLink with an expired certificate is refused by a
+SuperNode and by the ``flwr`` CLI. Certificates are made in the test. (Two nodes aggregated on
+a deployment: tests/test_flower_node_kill.py.)
 """
 from __future__ import annotations
 
@@ -49,35 +49,49 @@ def wrong_ca(tmp_path_factory) -> Path:
 
 
 class WithIntruders:
-    """A :class:`SecureLocalDeployment` plus SuperNodes that dial it before the run is
-    submitted and must have exited (refused) by then."""
+    """A :class:`SecureLocalDeployment` of the fleet but ``unenrolled`` (their keys are never
+    registered; their SuperNodes, own key and own data, dial in), plus ``intruders``: SuperNodes
+    claiming to be a1. All dial the SuperLink before the run is submitted and must have exited
+    (refused) by then."""
 
-    def __init__(self, deployment: SecureLocalDeployment, intruders: dict[str, dict]):
-        self.deployment, self.intruders = deployment, intruders
+    def __init__(self, certs: tls.CertFolder, per_vehicle: dict, unenrolled: list[str], intruders: dict[str, dict]):
+        self.certs, self.per_vehicle, self.unenrolled, self.intruders = certs, per_vehicle, unenrolled, intruders
         self.exit_codes: dict[str, int] = {}
 
     def start(self, procs, home, vehicles):
-        connection = self.deployment.start(procs, home, vehicles)
-        started = {name: start_supernode(procs, name=name, superlink=connection.address, port=free_ports(1)[0],
-                                         node_config={"vehicle": "a1"}, max_retries=0, **options)
-                   for name, options in self.intruders.items()}
+        enrolled = [v for v in vehicles if v not in self.unenrolled]
+        connection = SecureLocalDeployment(self.certs, per_vehicle=self.per_vehicle).start(procs, home, enrolled)
+        started = {vehicle: start_supernode(procs, name=f"supernode-{vehicle}", superlink=connection.address,
+                                            port=free_ports(1)[0],
+                                            node_config={**self.per_vehicle[vehicle], "vehicle": vehicle},
+                                            root_certificates=self.certs.ca_cert,
+                                            auth_private_key=self.certs.node_private_key(vehicle), max_retries=0)
+                   for vehicle in self.unenrolled}
+        started |= {name: start_supernode(procs, name=name, superlink=connection.address, port=free_ports(1)[0],
+                                          node_config={"vehicle": "a1"}, max_retries=0, **options)
+                    for name, options in self.intruders.items()}
         for name, proc in started.items():
             self.exit_codes[name] = proc.popen.wait(timeout=REFUSED_WITHIN)
         return connection
 
 
+QUORUM_CONNECT_TIMEOUT = 25.0  # s: the run waits this long for p1, which never comes; a1 is up in a few
+
+
 @pytest.fixture(scope="module")
 def secure_run(smoke_data, certs, wrong_ca, tmp_path_factory):
-    """In-process reference and the authenticated TLS run (1 round + personalization)."""
+    """The authenticated TLS run of the smoke fleet with p1 never enrolled (1 round + personalization),
+    and the in-process reference on a1 alone."""
     work = tmp_path_factory.mktemp("tls_work")
     with results_at(smoke_data):
         setup, _, clients, template, strategy = fleet("linear")
+        a1 = next(c for c in clients if c.vehicle == "a1")
         seen = []
-        reference = run_inprocess(clients, template.get_shared(), strategy, 1, progress=False,
+        reference = run_inprocess([a1], template.get_shared(), strategy, 1, progress=False,
                                   on_round=lambda r, p: seen.append(p))
         own = {c.vehicle: {"results-dir": str(own_data_only(smoke_data, c.vehicle, work.parent / f"tls_node_{c.vehicle}"))}
                for c in clients}
-    federation = WithIntruders(SecureLocalDeployment(certs, per_vehicle=own), {
+    federation = WithIntruders(certs, own, ["p1"], {
         "unregistered": {"root_certificates": certs.ca_cert, "auth_private_key": certs.node_private_key("intruder")},
         "self-registering": {"root_certificates": certs.ca_cert},  # no key: asks the Fleet API to register it
         "insecure": {},  # plain HTTP and no key: Flower would self-register it if the link allowed
@@ -86,8 +100,8 @@ def secure_run(smoke_data, certs, wrong_ca, tmp_path_factory):
     })
     with results_at(work.parent / "tls_coordinator"):
         result = flower_runner.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
-                                       setup=setup, mean="linear", federation=federation, work_dir=work,
-                                       connect_timeout=90)
+                                          setup=setup, mean="linear", federation=federation, work_dir=work,
+                                          connect_timeout=QUORUM_CONNECT_TIMEOUT, min_vehicles=1)
     return {"clients": clients, "seen": seen, "reference": reference, "result": result, "work": work,
             "exit_codes": federation.exit_codes}
 
@@ -106,12 +120,14 @@ def test_authenticated_tls_federation_matches_inprocess(secure_run):
     registered = dict(line.split() for line in _log(work, "registered").splitlines())
     # the fleet is exactly the registered nodes, one per vehicle
     assert {v: str(n) for v, n in result.fleet.items()} == registered
-    for vehicle in ("a1", "p1"):
-        assert f"SuperNode ID: {registered[vehicle]}" in _log(work, f"supernode-{vehicle}")
+    assert list(registered) == ["a1"]
+    assert f"SuperNode ID: {registered['a1']}" in _log(work, "supernode-a1")
+    # θ̂ is a1's own round, as in-process with a1 alone; a1 personalized on its node
     assert_params_close(secure_run["seen"][0], result.round_params[0])
     assert_params_close(secure_run["reference"].params, result.params)
-    for client in secure_run["clients"]:
-        assert_params_close(client.personalize(result.params).get_shared(), result.personalized[client.vehicle])
+    a1 = next(c for c in secure_run["clients"] if c.vehicle == "a1")
+    assert set(result.personalized) == {"a1"} and result.personalize_failed == {}
+    assert_params_close(a1.personalize(result.params).get_shared(), result.personalized["a1"])
 
 
 @pytest.mark.slow
@@ -124,7 +140,7 @@ def test_a_supernode_with_an_unregistered_key_is_refused(secure_run):
     assert "[code: 2004] Failed to activate SuperNode" in log
     assert "No SuperNode found with the given public key" in _log(work, "superlink")
     assert "SuperNode ID:" not in log
-    assert [r.replied for r in secure_run["result"].history] == [["a1", "p1"]]  # the round went on without it
+    assert [r.replied for r in secure_run["result"].history] == [["a1"]]  # the round went on without it
 
 
 @pytest.mark.slow
@@ -200,69 +216,23 @@ def test_an_expired_server_certificate_is_refused(certs, tmp_path):
     assert not pids_with_env(f"FLWR_HOME={home}")
 
 
-class WithoutEnrolling:
-    """A :class:`SecureLocalDeployment` of the fleet but ``unenrolled``: their keys are never
-    registered, their SuperNodes (own key, own data) dial the SuperLink before the run is
-    submitted and must have exited (refused) by then."""
-
-    def __init__(self, certs: tls.CertFolder, per_vehicle: dict, unenrolled: list[str]):
-        self.certs, self.per_vehicle, self.unenrolled = certs, per_vehicle, unenrolled
-        self.exit_codes: dict[str, int] = {}
-
-    def start(self, procs, home, vehicles):
-        enrolled = [v for v in vehicles if v not in self.unenrolled]
-        connection = SecureLocalDeployment(self.certs, per_vehicle=self.per_vehicle).start(procs, home, enrolled)
-        for vehicle in self.unenrolled:
-            node = start_supernode(procs, name=f"supernode-{vehicle}", superlink=connection.address, port=free_ports(1)[0],
-                                   node_config={**self.per_vehicle[vehicle], "vehicle": vehicle},
-                                   root_certificates=self.certs.ca_cert,
-                                   auth_private_key=self.certs.node_private_key(vehicle), max_retries=0)
-            self.exit_codes[vehicle] = node.popen.wait(timeout=REFUSED_WITHIN)
-        return connection
-
-
-QUORUM_CONNECT_TIMEOUT = 25.0  # s: the run waits this long for p1, which never comes; a1 is up in a few
-
-
 @pytest.mark.slow
-def test_an_unenrolled_vehicle_is_refused_and_the_quorum_goes_on_without_it(smoke_data, certs, tmp_path):
-    work = tmp_path / "work"
-    with results_at(smoke_data):
-        setup, _, clients, template, strategy = fleet("linear")
-        a1 = next(c for c in clients if c.vehicle == "a1")
-        seen = []
-        reference = run_inprocess([a1], template.get_shared(), strategy, 1, progress=False,
-                                  on_round=lambda r, p: seen.append(p))
-        own = {c.vehicle: {"results-dir": str(own_data_only(smoke_data, c.vehicle, tmp_path / f"node_{c.vehicle}"))}
-               for c in clients}
-    federation = WithoutEnrolling(certs, own, ["p1"])
-    with results_at(tmp_path / "coordinator"):
-        result = flower_runner.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
-                                          setup=setup, mean="linear", federation=federation, work_dir=work,
-                                          connect_timeout=QUORUM_CONNECT_TIMEOUT, min_vehicles=1)
-    assert_no_flower_processes_left(work)
+def test_an_unenrolled_vehicle_is_refused_and_the_quorum_goes_on_without_it(secure_run):
+    work, result = secure_run["work"], secure_run["result"]
     # p1 was refused by the SuperLink: its key was never registered
-    assert federation.exit_codes["p1"] != 0
+    assert secure_run["exit_codes"]["p1"] != 0
     p1_log = _log(work, "supernode-p1")
     assert "[code: 2004] Failed to activate SuperNode" in p1_log and "SuperNode ID:" not in p1_log
-    assert "No SuperNode found with the given public key" in _log(work, "superlink")
-    registered = dict(line.split() for line in _log(work, "registered").splitlines())
-    assert list(registered) == ["a1"]
     # the run went on with a1, recorded p1 as absent, and said so
-    assert {v: str(n) for v, n in result.fleet.items()} == registered
     assert result.absent == ["p1"]
     assert json.loads((work / "result.json").read_text())["absent"] == ["p1"]
     assert (f"no node for vehicles ['p1'] within {QUORUM_CONNECT_TIMEOUT:g} s: the federation goes on with the 1 "
             "present ['a1'] (min-vehicles = 1)") in _log(work, "run")
     assert [(r.replied, r.missing, r.rejected) for r in result.history] == [(["a1"], {}, {})]
-    # θ̂ is a1's own round, as in-process with a1 alone; only a1 personalized on its node
-    assert_params_close(seen[0], result.round_params[0])
-    assert_params_close(reference.params, result.params)
-    assert set(result.personalized) == {"a1"} and result.personalize_failed == {}
-    assert_params_close(a1.personalize(result.params).get_shared(), result.personalized["a1"])
     # the coordinator personalizes the absent p1 itself, from the run's θ̂ (train/privacy_sweep)
-    p1 = next(c for c in clients if c.vehicle == "p1")
-    models = federation_models({"federated": "federated_mean", "personalized": "personalized_mean"}, clients, result)
+    p1 = next(c for c in secure_run["clients"] if c.vehicle == "p1")
+    models = federation_models({"federated": "federated_mean", "personalized": "personalized_mean"},
+                               secure_run["clients"], result)
     assert_params_close(p1.personalize(result.params).get_shared(), models["personalized_mean"]["p1"].get_shared())
 
 
