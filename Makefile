@@ -24,13 +24,14 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$
 
 setup: $(STAMP)
 
-# pip compiles what it installs to bytecode on one core (~50 s of the install on this 2-core machine);
-# compileall does the same on every core (~30 s here). Its status is not checked: a few packages ship
-# sources that do not compile on this Python on purpose (Python 3.12 syntax), which pip skips the same way.
+# The venv's pip first (Python 3.11 ships pip 23.2, whose scan of the index pages took ~10 s more of the
+# install here than this pip's). --no-compile: Python writes each module's bytecode the first time it is
+# imported, about a third of what is installed (measured over the test suite: 4.6k of 14k files, ~10 s of
+# CPU); compiling all of it up front cost 26 s on 2 cores (pip alone does it on one: ~50 s).
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q pip==26.3.1
 	$(PY) -m pip install -q --no-compile -e '.[$(EXTRAS)]'
-	@$(PY) -m compileall -q -j 0 "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" > /dev/null 2>&1 || true
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 
