@@ -26,8 +26,8 @@ setup: $(STAMP)
 
 # The venv's pip first (Python 3.11 ships pip 23.2, whose scan of the index pages took ~10 s more of the
 # install here than this pip's). --no-compile: Python writes each module's bytecode the first time it is
-# imported, about a third of what is installed (measured over the test suite: 4.6k of 14k files, ~10 s of
-# CPU); compiling all of it up front cost 26 s on 2 cores (pip alone does it on one: ~50 s).
+# imported: the test suite imports a third of what is installed (4.6k of 14k files, ~15 s of CPU to
+# compile); compiling all of it up front took 26 s on 2 cores (pip does it on one core: ~50 s).
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q pip==26.3.1
