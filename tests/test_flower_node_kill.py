@@ -30,7 +30,7 @@ from federated.federation.client import VehicleClient
 from federated.federation.flower.federations import LocalDeployment
 from federated.federation.flower.processes import pids_with_env
 from federated.federation.inprocess import run_round
-from test_flower_runs import own_data_only
+from test_flower_runs import node_folders
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
@@ -81,8 +81,7 @@ def test_killed_supernode_leaves_the_round_to_the_others(smoke_data, tmp_path, m
     assert strategy.min_replies == 1 and len(clients) == 2
     victim, survivor = clients[0], clients[1]
     first, _ = run_round(clients, template.get_shared(), strategy, 0)  # round 0 in-process, both vehicles
-    own = {c.vehicle: {"results-dir": str(own_data_only(smoke_data, c.vehicle, tmp_path / f"node_{c.vehicle}"))}
-           for c in clients}
+    own = node_folders(smoke_data, [c.vehicle for c in clients], tmp_path)
     work = tmp_path / "work"
     killed: list = []
     federation = KillOneNode(victim.vehicle, work / "progress.json", after=1, killed=killed,

@@ -324,11 +324,16 @@ def test_faults_on_flower_follow_the_inprocess_rules(smoke_data, faulty_app, tmp
     assert "round 0: vehicle a1 missing" in log and "round 3: reply of vehicle p1 rejected" in log
 
 
-def own_data_only(smoke_data: Path, vehicle: str, root: Path) -> Path:
-    """A results folder holding only ``vehicle``'s datasets (and the manifest), as on its machine."""
-    source, target = smoke_data / "smoke" / "data", root / "smoke" / "data"
-    target.mkdir(parents=True)
-    (target / "manifest.json").write_bytes((source / "manifest.json").read_bytes())
-    for csv in source.glob(f"{vehicle}__*.csv"):
-        (target / csv.name).write_bytes(csv.read_bytes())
-    return root
+def node_folders(smoke_data: Path, vehicles, root: Path) -> dict[str, dict[str, str]]:
+    """vehicle → its node's ``results-dir``: a folder under ``root`` holding only that vehicle's datasets
+    (and the manifest), as on its own machine."""
+    source, out = smoke_data / "smoke" / "data", {}
+    for vehicle in vehicles:
+        folder = root / f"node_{vehicle}"
+        target = folder / "smoke" / "data"
+        target.mkdir(parents=True)
+        (target / "manifest.json").write_bytes((source / "manifest.json").read_bytes())
+        for csv in source.glob(f"{vehicle}__*.csv"):
+            (target / csv.name).write_bytes(csv.read_bytes())
+        out[vehicle] = {"results-dir": str(folder)}
+    return out

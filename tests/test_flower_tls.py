@@ -30,7 +30,7 @@ from federated.federation.inprocess import run_inprocess
 from federated.pipelines.methods import federation_models
 from test_flower_cli import _cli
 from test_flower_runs import (
-    SMOKE, assert_no_flower_processes_left, assert_params_close, fleet, own_data_only, results_at)
+    SMOKE, assert_no_flower_processes_left, assert_params_close, fleet, node_folders, results_at)
 
 REFUSED_WITHIN = 60.0  # s for a refused SuperNode to give up and exit
 
@@ -89,8 +89,7 @@ def secure_run(smoke_data, certs, wrong_ca, tmp_path_factory):
         seen = []
         reference = run_inprocess([a1], template.get_shared(), strategy, 1, progress=False,
                                   on_round=lambda r, p: seen.append(p))
-        own = {c.vehicle: {"results-dir": str(own_data_only(smoke_data, c.vehicle, work.parent / f"tls_node_{c.vehicle}"))}
-               for c in clients}
+        own = node_folders(smoke_data, [c.vehicle for c in clients], work.parent / "tls_nodes")
     federation = WithIntruders(certs, own, ["p1"], {
         "unregistered": {"root_certificates": certs.ca_cert, "auth_private_key": certs.node_private_key("intruder")},
         "self-registering": {"root_certificates": certs.ca_cert},  # no key: asks the Fleet API to register it

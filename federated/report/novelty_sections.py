@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from federated.config import ordered_methods
 from federated.report.results import ExperimentResults
-from federated.report.uncertainty_sections import CALIBRATED, uncertainty_of, verdict
+from federated.report.uncertainty_sections import CALIBRATED, pooled, uncertainty_of, verdict
 
 METHODS = ("local", "pooled", "federated", "personalized", "personalized_mean", "calibrated",
            "personalized_calibrated")  # the table's columns, those present
@@ -18,12 +18,8 @@ MAX_ROWS = 20  # (vehicle, scenario) rows in the table, the most novel first
 
 def _pooled(unc: dict, method: str, part: str) -> dict | None:
     """Point-weighted {"points", "coverage_95", "nlpd"} of ``part`` ("familiar" | "novel") over every entry."""
-    rows = [r["novelty"][part] for per_s in unc.get(method, {}).values() for r in per_s.values()
-            if "novelty" in r and r["novelty"][part]["points"]]
-    n = sum(r["points"] for r in rows)
-    if not n:
-        return None
-    return {"points": n, **{k: sum(r[k] * r["points"] for r in rows) / n for k in ("coverage_95", "nlpd")}}
+    return pooled([r["novelty"][part] for per_s in unc.get(method, {}).values() for r in per_s.values()
+                   if "novelty" in r and r["novelty"][part]["points"]])
 
 
 def section_novelty(results: ExperimentResults) -> str | None:

@@ -13,7 +13,7 @@ import statistics
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
 from federated.report.setting_figures import FIGURE, transfer_cases
-from federated.report.uncertainty_sections import CALIBRATED, RECAL
+from federated.report.uncertainty_sections import CALIBRATED, RECAL, pooled
 
 METHOD = "calibrated_setting"
 COMPARED = ("calibrated", "personalized_calibrated", "personalized", "calibrated_setting", "personalized_setting")
@@ -114,10 +114,10 @@ def section_settings(results: ExperimentResults) -> str | None:
     return "\n".join(out)
 
 
-def _pooled(records: list[dict], key: str = "coverage_95") -> float | None:
-    """The point-weighted mean of ``key`` over one-step records (None for none)."""
-    n = sum(r["points"] for r in records)
-    return sum(r[key] * r["points"] for r in records) / n if n else None
+def _coverage(records: list[dict]) -> float | None:
+    """The pooled 95 % coverage of scoring records (:func:`~federated.report.uncertainty_sections.pooled`)."""
+    got = pooled(records)
+    return None if got is None else got["coverage_95"]
 
 
 def _cov(x: float | None) -> str:
@@ -147,12 +147,12 @@ def coverage_lines(metrics: dict, rec: dict, cars: list[str]) -> list[str]:
             parts = []
             for is_transfer in (False, True):
                 got = [r for stem, r in sorted(files.items()) if ((c, stem) in transfer) == is_transfer]
-                raw = _pooled([r["one_step"] for r in got])
-                recal = _pooled([r[RECAL] for r in got if RECAL in r]) if all(RECAL in r for r in got) else None
+                raw = _coverage([r["one_step"] for r in got])
+                recal = _coverage([r[RECAL] for r in got if RECAL in r]) if all(RECAL in r for r in got) else None
                 cell = _cov(raw) + (f" → {_cov(recal)}" if recal is not None else "")
                 if is_transfer and got:
                     novel = [r["novelty"]["novel"] for r in got if r.get("novelty", {}).get("novel", {}).get("points")]
-                    cell += f" ({_cov(_pooled(novel))})" if novel else " (no novel rows)"
+                    cell += f" ({_cov(_coverage(novel))})" if novel else " (no novel rows)"
                 elif not is_transfer and raw is not None:
                     inside[m].append(lo <= raw <= hi)
                 parts.append(cell)

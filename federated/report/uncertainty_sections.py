@@ -47,14 +47,21 @@ def _has_recal(unc: dict) -> bool:
     return any(RECAL in r for per_v in unc.values() for per_s in per_v.values() for r in per_s.values())
 
 
+def pooled(rows: list[dict]) -> dict | None:
+    """{"points", "coverage_95", "nlpd"} of scoring records pooled, point-weighted (exact); None for no point."""
+    n = sum(r["points"] for r in rows)
+    if not n:
+        return None
+    return {"points": n, **{k: sum(r[k] * r["points"] for r in rows) / n for k in ("coverage_95", "nlpd")}}
+
+
 def _per_car(unc: dict, method: str, key: str) -> dict[str, dict]:
-    """vehicle → {"coverage_95", "nlpd", "points"} over all its test scenarios pooled (point-weighted, exact)."""
+    """vehicle → :func:`pooled` records ``key`` over all its test scenarios."""
     out = {}
     for v, per_s in unc.get(method, {}).items():
-        rows = [r[key] for r in per_s.values() if key in r]
-        n = sum(r["points"] for r in rows)
-        if n:
-            out[v] = {"points": n, **{k: sum(r[k] * r["points"] for r in rows) / n for k in ("coverage_95", "nlpd")}}
+        got = pooled([r[key] for r in per_s.values() if key in r])
+        if got is not None:
+            out[v] = got
     return out
 
 
