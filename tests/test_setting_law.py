@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from sim.datasets.trace import COLUMNS, Trace, as_trace
-from sim.recorded.calibration import params_of, rollout_windows, scaled_theta, vehicle_class
+from sim.recorded.calibration import params_of, rollout_windows, scaled_theta, to_space, vehicle_class
 from tests.numerics import assert_close
 
 from federated.data import VehicleData
@@ -82,7 +82,7 @@ def test_own_fit_where_driven_fleet_offset_where_not(fitted):
     c = got.models["C"]
     assert c.sources["long"] == "fleet"
     w = {k: rec["cars"][k]["steps"]["long"] for k in ("A", "B")}
-    fedavg = sum(w[k] * rec["cars"][k]["log_scales"]["long"] for k in w) / sum(w.values())
+    fedavg = sum(w[k] * rec["cars"][k]["sent"]["log_scales"]["long"] for k in w) / sum(w.values())  # what they sent
     assert_close(c.log_scales["long"], fedavg)
     assert_close(rec["fleet_log_scales"]["long"], fedavg)
     assert c.sources["medium"] == "interpolated"
@@ -116,6 +116,42 @@ def test_test_files_change_nothing_chosen(fitted):
         assert_close(again.models[car].theta, got.models[car].theta)
         assert again.models[car].log_scales == got.models[car].log_scales
     assert again.record["transfer_folds"] == got.record["transfer_folds"]
+    assert again.record["omega_folds"] == got.record["omega_folds"] and again.record["omega"] == got.record["omega"]
+
+
+def _distance_to_fleet(theta, logs, rec) -> float:
+    """‖φ − φ̄‖² + Σ_s (log λ_s − log λ̄_s)² over the fitted θ and the known settings (the pull's penalty / ω)."""
+    free = [0, 1, 3, 4, 5]
+    d = to_space(np.asarray(theta))[free] - to_space(np.asarray(rec["prior"]))[free]
+    return float(d @ d + sum((v - rec["fleet_log_scales"][g]) ** 2 for g, v in logs.items()
+                             if g in rec["fleet_log_scales"]))
+
+
+def test_the_pull_toward_the_fleet_is_chosen_on_training_folds_and_shrinks(fitted):
+    vehicles, got = fitted
+    rec = got.record
+    assert rec["omega"] == setting_law.choose_omega({c: {float(w): v for w, v in t.items()}
+                                                     for c, t in rec["omega_folds"].items()})
+    assert set(rec["omega_folds"]) == set(vehicles)
+    assert 0 < rec["omega"] < math.inf  # the synthetic folds choose a finite pull (their table, not a default)
+    for car, cr in rec["cars"].items():  # the pulled law is nearer the fleet than the car's own fit
+        assert _distance_to_fleet(cr["theta"], cr["log_scales"], rec) < _distance_to_fleet(
+            cr["sent"]["theta"], cr["sent"]["log_scales"], rec)
+        assert_close(got.models[car].theta, cr["theta"])
+
+
+def test_a_heavy_pull_gives_the_fleet_law():
+    vehicles = fleet()
+    trajs = vehicles["A"].train_trajectories()
+    start = np.array(TRUE["A"])
+    own = setting_law.fit_car(trajs, DT, start, "short")
+    prior, fleet_logs = np.array(TRUE["B"]), {"short": 0.0, "long": LONG["B"]}
+    same = setting_law.fit_car(trajs, DT, start, "short", prior=prior, omega=0.0, fleet=fleet_logs)
+    assert_close(same.theta, own.theta)
+    heavy = setting_law.fit_car(trajs, DT, start, "short", prior=prior, omega=1e6, fleet=fleet_logs)
+    assert_close(heavy.theta[[0, 1, 3, 4, 5]], prior[[0, 1, 3, 4, 5]], rtol=1e-3, atol=1e-4)
+    assert heavy.log_scales["long"] == pytest.approx(LONG["B"], abs=1e-3)
+    assert own.log_scales["long"] == pytest.approx(LONG["A"], abs=0.03)  # and without the pull, its own
 
 
 def test_payload_round_trip(fitted):

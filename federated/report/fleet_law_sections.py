@@ -15,6 +15,19 @@ from federated.report.results import ExperimentResults
 LAWS = ("calibrated", "federated_calibrated", "personalized_calibrated")
 
 
+def omega_lines(folds: dict) -> list[str]:
+    """The table of a personalization weight's choice: per ω, the medians over cars of the fold speed and gap
+    RMSE and the fold crashes (``folds`` car → ω → pooled fold scores, as metrics.json records them)."""
+    out = ["| ω (m/s)² | fold speed RMSE, median car (m/s) | fold gap RMSE, median car (m) | fold crashes |",
+           "| --- | --- | --- | --- |"]
+    for key in next(iter(folds.values())):
+        sp = statistics.median(folds[c][key]["speed_rmse"] for c in folds)
+        gp = statistics.median(folds[c][key]["gap_rmse"] for c in folds)
+        cr = sum(folds[c][key]["crashes"] for c in folds)
+        out.append(f"| {key} | {sp:.3f} | {gp:.2f} | {cr} |")
+    return out
+
+
 def section_fleet_law(results: ExperimentResults) -> str | None:
     metrics = results.metrics
     fl = metrics.get("fleet_law")
@@ -32,15 +45,8 @@ def section_fleet_law(results: ExperimentResults) -> str | None:
            "refitted on the other files, the fold prior "
            "averages the other cars' laws with it, and the held-out file is rolled out in 60 s windows. The ω with "
            "the lowest median speed RMSE among those with no more fold crashes than ω = 0 and a median gap RMSE "
-           f"within 10 % of ω = 0's wins: **ω = {'inf' if omega is None else f'{omega:g}'}** (m/s)².", "",
-           "| ω (m/s)² | fold speed RMSE, median car (m/s) | fold gap RMSE, median car (m) | fold crashes |",
-           "| --- | --- | --- | --- |"]
-    folds = fl["omega_folds"]
-    for key in next(iter(folds.values())):
-        sp = statistics.median(folds[c][key]["speed_rmse"] for c in folds)
-        gp = statistics.median(folds[c][key]["gap_rmse"] for c in folds)
-        cr = sum(folds[c][key]["crashes"] for c in folds)
-        out.append(f"| {key} | {sp:.3f} | {gp:.2f} | {cr} |")
+           f"within 10 % of ω = 0's wins: **ω = {'inf' if omega is None else f'{omega:g}'}** (m/s)².", ""]
+    out += omega_lines(fl["omega_folds"])
     out += ["", "Test files (60 s windows):", "", "| method | speed RMSE, median car (m/s) | gap RMSE, median car (m) | "
             "cars ≤ calibrated (speed) | crashed windows |", "| --- | --- | --- | --- | --- |"]
     for m in [m for m in LAWS if m in metrics["recorded"]]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import statistics
 
+from federated.report.fleet_law_sections import omega_lines
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
 from federated.report.setting_figures import FIGURE, transfer_cases
@@ -61,6 +62,19 @@ def section_settings(results: ExperimentResults) -> str | None:
         out.append(f"| median | | {med['fleet'][0]:.3f} / {med['reference'][0]:.3f} | "
                    f"{med['fleet'][1]:.2f} / {med['reference'][1]:.2f} |")
         out.append("")
+    if rec.get("omega_folds"):
+        prior = ", ".join(f"{k} = {v:.3g}" for k, v in zip(("k_s", "k_v", "k_a", "τ*", "δ*", "τ_a"), rec["prior"])
+                          if k != "k_a")
+        out += ["τ* and δ* trade off within a file, so each car's fit is then pulled toward the fleet's: θ̄ the FedAvg "
+                f"of the cars' θ in φ = log(θ + shift) (weights: training steps; {prior}), λ̄ the fleet's scales, "
+                "and the car refits with the penalty ω·(‖φ − φ̄‖² + Σ_s (log λ_s − log λ̄_s)²) over the settings it "
+                "drove (its unknown segments' scale free); the λ̄ an unseen setting takes are those the cars sent "
+                "before the pull. ω is one fleet value chosen on training files only: per car two folds (its training "
+                "files alternately held out), the fold's fit pulled toward the fold's fleet (the other cars' fits and "
+                "it) at each ω, every held-out file of a known setting rolled out in 60 s windows by the fold law of "
+                "its setting; the ω with the lowest median speed RMSE, no more fold crashes than ω = 0 and a median "
+                f"gap RMSE within 10 % of ω = 0's wins: **ω = {rec['omega']:g}** (m/s)².", ""]
+        out += omega_lines(rec["omega_folds"]) + [""]
     out += ["Per car (test files scored as speed / gap RMSE in 60 s windows, m/s / m):", "",
             "| car | trained on | own λ | test file: setting (law) |", "| --- | --- | --- | --- |"]
     transfer = [case for case in transfer_cases(rec) if case[0] in cars]

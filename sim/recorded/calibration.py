@@ -451,8 +451,9 @@ LOG_SCALE_BOUND = 1.5
 
 def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: Sequence[float], *,
                      free: Sequence[str], fixed: Mapping[str, float] | None = None, lag: bool = True,
-                     gap_weight: float = 0.1, max_nfev: int = 200,
-                     effect: str = "distance") -> tuple[np.ndarray, dict[str, float], float]:
+                     gap_weight: float = 0.1, max_nfev: int = 200, effect: str = "distance",
+                     prior: Sequence[float] | None = None, prior_scales: Mapping[str, float] | None = None,
+                     prior_weight: float = 0.0) -> tuple[np.ndarray, dict[str, float], float]:
     """One law for several groups of tracks that differ only in their desired distance.
 
     Group g drives θ with d*_g = λ_g·(v·τ* + δ*) (:func:`scaled_theta`; ``effect`` "time_gap":
@@ -461,6 +462,9 @@ def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: S
     (one each, within ±:data:`LOG_SCALE_BOUND`); a group not in ``free`` takes ``fixed[g]`` (0:
     the reference, λ = 1). Cost as :func:`calibrate` (speed and w_gap·gap residuals of every
     rollout, pooled over the groups). One trust-region refinement from ``init`` θ (6,) and λ = 1.
+    ``prior`` θ̄ (6,) and ``prior_scales`` {group: log λ̄} with ``prior_weight`` ω ((m/s)²) add the
+    personalization penalty ω·(‖φ − φ̄‖² + Σ_g (log λ_g − log λ̄_g)²) over the fitted parameters
+    (φ = :func:`to_space`; the sum over the free groups ``prior_scales`` names), as :func:`calibrate`.
     Returns (θ at λ = 1, {group: log λ} of every group, final cost).
     """
     dt = float(step_length)
@@ -479,6 +483,10 @@ def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: S
     N = sum(int(b["mask"].sum()) for b in batches.values())
     scale = 1.0 / np.sqrt(N)
     w = float(gap_weight)
+    pull = np.sqrt(2.0 * float(prior_weight)) if prior is not None else 0.0
+    phi_bar = to_space(np.asarray(prior, dtype=np.float64))[free_th] if prior is not None else None
+    pulled = [i for i, g in enumerate(free) if g in (prior_scales or {})]
+    log_bar = np.array([float(prior_scales[free[i]]) for i in pulled]) if pulled else np.zeros(0)
 
     def split(x: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         x = np.atleast_2d(x)
@@ -500,6 +508,9 @@ def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: S
             parts.append((speeds - b["speed"][:, None, :]).transpose(1, 0, 2)[:, m])
             parts.append(w * (gaps - b["gap"][:, None, :]).transpose(1, 0, 2)[:, m])
         r = np.concatenate(parts, axis=1) * scale
+        if pull > 0.0:  # ½·Σ(pull·Δ)² = ω·(‖φ − φ̄‖² + Σ (log λ − log λ̄)²)
+            r = np.concatenate([r, pull * (to_space(th)[:, free_th] - phi_bar),
+                                pull * (x[:, free_th.size + np.array(pulled, dtype=int)] - log_bar)], axis=1)
         return np.where(np.isfinite(r), r, 1e3)
 
     x0 = np.concatenate([np.clip(base[free_th], LOWER[free_th], UPPER[free_th]), np.zeros(len(free))])

@@ -23,6 +23,22 @@ setting no car drove (medium in exp3) the log-linear interpolation between the n
 higher settings known to the car ("interpolated"); an unknown setting, or one with no known
 neighbour on both sides, the car's calibrated law (``calibrated``, "fallback").
 
+The law's parameters are poorly identified one by one (τ* and δ* trade off within a file),
+so each car's fit is then pulled toward the fleet's, as ``personalized_calibrated`` pulls the
+calibrated law (:mod:`federated.model.kinds.fleet_law`): with θ̄ the FedAvg of the cars' θ
+(:func:`fleet_theta`, weights their training steps) and λ̄_s the fleet's scales, the car refits
+
+    min cost(θ, λ) + ω·(‖φ − φ̄‖² + Σ_s (log λ_{v,s} − log λ̄_s)²),   φ = log(θ + SHIFT)
+
+over the known settings s it drove (its unknown group stays free); ω = 0 the car's own fit,
+ω = inf the fleet's law. ω is one fleet value chosen on training files only
+(:func:`omega_table` with :func:`federated.model.kinds.fleet_law.choose_omega`): two folds per
+car, its training files alternately held out; the fold's fit and the fold's fleet (the other
+cars' fits and the fold fit) give the fold law at each ω, and every held-out file of a known
+setting is rolled out in 60 s windows by the fold law of its setting (:func:`resolve`: own, or
+the fleet's when the fold holds out the car's only files of it). The fleet's λ̄ that an unseen
+setting takes are those of the unpulled fits (what the cars sent).
+
 Whether a car's unseen setting takes the fleet's λ̄_s or the car's reference law (λ = 1) is
 chosen on training files only (:func:`transfer_table`, :func:`choose_transfer`): for every
 car that drove a setting s beside the reference, all its files of s are held out, its law
@@ -46,6 +62,8 @@ from sim.recorded.calibration import (WINDOW, calibrate_scaled, effect_index, pa
 from sim.recorded.settings import SETTINGS, rank
 
 from federated.data import VehicleData
+from federated.model.folds import training_folds
+from federated.model.kinds.fleet_law import OMEGAS, _pool, choose_omega, fleet_prior
 from federated.model.kinds.physics_model import PhysicsDriverModel, one_step_residual
 
 METHOD = "calibrated_setting"
@@ -88,13 +106,15 @@ class CarFit:
 
 
 def fit_car(trajs: Sequence, dt: float, init: Sequence[float], reference: str, *, lag: bool = True,
-            fleet: Mapping[str, float] | None = None, effect: str = "distance") -> CarFit:
+            fleet: Mapping[str, float] | None = None, effect: str = "distance",
+            prior: Sequence[float] | None = None, omega: float = 0.0) -> CarFit:
     """The car's law and its log λ per group (:func:`sim.recorded.calibration.calibrate_scaled`; ``effect``
     what λ scales, :data:`sim.recorded.calibration.SETTING_EFFECTS`).
 
     The reference group is fixed at λ = 1. A car that never drove the reference fixes its
     lowest known setting at the fleet's log λ̄ (``fleet``; 0 when the fleet has none), so θ stays
-    the law at the reference."""
+    the law at the reference. ``prior`` θ̄ with ``omega`` ω > 0: the fit is pulled toward the fleet,
+    ω·(‖φ − φ̄‖² + Σ_s (log λ_s − log λ̄_s)²) over θ and the known settings' log λ (``fleet`` the λ̄)."""
     groups = grouped(trajs)
     known = sorted((g for g in groups if g != UNKNOWN), key=rank)
     fixed = {}
@@ -105,7 +125,10 @@ def fit_car(trajs: Sequence, dt: float, init: Sequence[float], reference: str, *
     elif UNKNOWN in groups:
         fixed[UNKNOWN] = 0.0  # nothing known: the unknown group is the reference
     free = [g for g in groups if g not in fixed]
-    theta, logs, _ = calibrate_scaled(groups, dt, init, free=free, fixed=fixed, lag=lag, effect=effect)
+    pull = {} if prior is None or omega <= 0 else dict(prior=prior, prior_weight=omega,
+                                                        prior_scales={g: v for g, v in (fleet or {}).items()
+                                                                      if g != UNKNOWN})
+    theta, logs, _ = calibrate_scaled(groups, dt, init, free=free, fixed=fixed, lag=lag, effect=effect, **pull)
     steps = {g: int(sum(t.speed.size - 1 for t in ts)) for g, ts in groups.items()}
     return CarFit(theta, logs, steps)
 
@@ -118,6 +141,65 @@ def fleet_scales(fits: Mapping[str, CarFit], reference: str) -> dict[str, float]
         cars = [c for c in sorted(fits) if s in fits[c].own()]
         w = np.array([fits[c].steps[s] for c in cars], dtype=np.float64)
         out[s] = float(np.sum(w * np.array([fits[c].log_scales[s] for c in cars])) / w.sum())
+    return out
+
+
+def fleet_theta(fits: Mapping[str, CarFit]) -> np.ndarray:
+    """θ̄ (6,) at the reference: :func:`federated.model.kinds.fleet_law.fleet_prior` of the cars' θ, each
+    weighted by all its training steps."""
+    return fleet_prior({c: f.theta for c, f in fits.items()}, {c: sum(f.steps.values()) for c, f in fits.items()})
+
+
+def personalized(fit: CarFit, prior: np.ndarray, fleet: Mapping[str, float], omega: float, trajs: Sequence,
+                 dt: float, reference: str, *, lag: bool = True, effect: str = "distance") -> CarFit:
+    """The car's fit pulled toward the fleet with weight ω (0: ``fit`` itself; inf: the fleet's θ̄ and log λ̄
+    at every known setting, the unknown group's own log λ kept), warm-started from ``fit``."""
+    if omega == 0:
+        return fit
+    if np.isinf(omega):
+        logs = {g: (float(fleet[g]) if g in fleet else v) for g, v in fit.log_scales.items()}
+        return CarFit(np.asarray(prior, dtype=np.float64), logs, fit.steps)
+    return fit_car(trajs, dt, fit.theta, reference, lag=lag, fleet=fleet, effect=effect, prior=prior, omega=omega)
+
+
+def _own(fit: CarFit, reference: str, drove_reference: bool) -> dict[str, float]:
+    """The known settings' log λ a fit drives with (its reference at 0 if the car drove the reference)."""
+    return {reference: 0.0, **fit.own()} if drove_reference else fit.own()
+
+
+def omega_table(vehicles: Mapping[str, VehicleData], fits: Mapping[str, CarFit], dt: float, reference: str,
+                use_fleet: bool, omegas: Sequence[float] = OMEGAS, *, lag: bool = True,
+                effect: str = "distance") -> dict[str, dict[float, dict]]:
+    """car → ω → pooled window scores of its held-out training files (:func:`federated.model.folds.training_folds`,
+    two folds); each held-out file of a known setting rolled out by the fold law of its setting
+    (:func:`resolve`); files of an unknown setting are not scored (they drive the calibrated law, whatever ω)."""
+    out = {}
+    for car in sorted(vehicles):
+        others = {c: f for c, f in fits.items() if c != car}
+        runs: dict[float, list] = {w: [] for w in omegas}
+        for _, train, held in training_folds(vehicles[car], parts=2):
+            held = [t for t in held if t.setting is not None]
+            if not held:
+                continue
+            drove_ref = any(group_of(t) == reference for t in train)
+            own0 = fit_car(train, dt, fits[car].theta, reference, lag=lag, fleet=fleet_scales(others, reference),
+                           effect=effect)  # warm start: the car's fit on all its training files
+            fold = {**others, car: own0}
+            fleet, prior = fleet_scales(fold, reference), fleet_theta(fold)
+            prev = own0
+            for w in omegas:
+                fit = personalized(prev if np.isfinite(w) else own0, prior, fleet, w, train, dt, reference,
+                                   lag=lag, effect=effect)
+                if np.isfinite(w):
+                    prev = fit  # the ω path: warm start from the previous ω
+                own = _own(fit, reference, drove_ref)
+                for s in dict.fromkeys(t.setting for t in held):
+                    log, _ = resolve(s, own, fleet, use_fleet)
+                    if log is not None:
+                        vc = vehicle_class(car, scaled_theta(fit.theta, log, effect), lag)
+                        runs[w].append(score(vc, [t for t in held if t.setting == s], dt, WINDOW))
+        if all(runs.values()):
+            out[car] = {w: _pool(rs) for w, rs in runs.items()}
     return out
 
 
@@ -280,25 +362,33 @@ def setting_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, Physics
     fleet = fleet_scales(fits, reference)
     table = transfer_table(vehicles, fits, dt, reference, lag=lag, effect=effect)
     use_fleet = choose_transfer(table)
+    omegas = omega_table(vehicles, fits, dt, reference, use_fleet, lag=lag, effect=effect)
+    omega = choose_omega(omegas) if omegas else 0.0
+    prior = fleet_theta(fits)
+    personal = {c: personalized(fits[c], prior, fleet, omega, trajs[c], dt, reference, lag=lag, effect=effect)
+               for c in sorted(vehicles)}
     models, cars = {}, {}
     for c in sorted(vehicles):
-        own = {reference: 0.0, **fits[c].own()} if c in first else fits[c].own()
+        own = _own(personal[c], reference, c in first)
         settings = sorted({s for s in SETTINGS} | set(own), key=rank)
         logs, sources = {}, {}
         for s in settings:
             logs[s], sources[s] = resolve(s, own, fleet, use_fleet)
         sources["unknown"] = "fallback"
-        m = SettingLawModel(laws[c].vehicle_class, dt, fits[c].theta, logs, sources, features=laws[c].features,
+        m = SettingLawModel(laws[c].vehicle_class, dt, personal[c].theta, logs, sources, features=laws[c].features,
                             effect=effect)
         m.residual_std = float(np.std(one_step_residual(m, trajs[c])))  # each file under its own setting's law
         models[c] = m
         train_settings = sorted({group_of(t) for t in trajs[c]})
-        cars[c] = {"theta": fits[c].theta.tolist(), "log_scales": fits[c].log_scales, "steps": fits[c].steps,
+        cars[c] = {"theta": personal[c].theta.tolist(), "log_scales": personal[c].log_scales, "steps": fits[c].steps,
+                   "sent": {"theta": fits[c].theta.tolist(), "log_scales": fits[c].log_scales},
                    "law": {s: {"log_scale": logs[s], "source": sources[s]} for s in settings},
                    "train_settings": train_settings,
                    "test_files": _test_files(vehicles[c])}
     record = {"reference": reference, "fleet_log_scales": fleet, "use_fleet_for_unseen": use_fleet,
-              "transfer_folds": table, "cars": cars,
-              "model": f"{LAW_FORMS[effect]}; lambda own where driven, fleet FedAvg where not, "
+              "transfer_folds": table, "cars": cars, "prior": prior.tolist(), "omega": omega,
+              "omegas": list(OMEGAS), "omega_folds": {c: {f"{w:g}": v for w, v in t.items()} for c, t in omegas.items()},
+              "model": f"{LAW_FORMS[effect]}; theta and own lambda pulled toward the fleet's (omega), "
+                       "lambda own where driven, fleet FedAvg where not, "
                        "log-linear between neighbours for a setting no car drove, the calibrated law for unknown"}
     return SettingLaws(models, record)
