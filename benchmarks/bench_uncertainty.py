@@ -1,6 +1,6 @@
 """Cost of the predictive-uncertainty scoring in ``make train`` (results/bench/uncertainty.json).
 
-Issue 10's target: the variance adds ≤ 25 % to ``make train``. Measured on a small recorded
+The target: the variance adds ≤ 25 % to ``make train``. Measured on a small recorded
 experiment (``exp3_openacc_onefile``'s one training file and three test files, four cars,
 three methods, no fleet law; the vendored OpenACC files, no SUMO): ``python -m federated
 train`` with the scoring on (as shipped) vs off (``score_recorded``, ``score_models`` and
