@@ -22,7 +22,7 @@ from the car's **training files only**:
    ν by maximum likelihood, ν on the grid :data:`NU_GRID` (∞ = Gaussian, s² = mean u²), s
    by a bounded 1-D search per ν. The recalibrated predictive is y = μ + s·σ·T_ν.
 
-Why this rule. The issue's scores are NLPD (a proper score: the log likelihood of held-out
+Why this rule. The scores asked for are NLPD (a proper score: the log likelihood of held-out
 data) and interval coverage. Maximum likelihood on held-out fold residuals minimises
 exactly the fold NLPD; with ν free it can thin the centre and widen the tails at once,
 which no single variance factor can (a factor fitted for 95 % coverage, s = q₀.₉₅(|u|)/1.96,
