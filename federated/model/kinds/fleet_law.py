@@ -88,11 +88,11 @@ def omega_table(vehicles: Mapping[str, VehicleData], laws: Mapping[str, PhysicsD
                                                                   seed=seed).vehicle_class
                 prev = params_of(vc)  # the ω path: warm start from the previous ω
                 runs[w].append(score(vc, held, dt, WINDOW))
-        out[car] = {w: _pool(r) for w, r in runs.items()}
+        out[car] = {w: pooled_scores(r) for w, r in runs.items()}
     return out
 
 
-def _pool(scores: Sequence) -> dict:
+def pooled_scores(scores: Sequence) -> dict:
     """Pool sim.recorded.calibration.Scores of several folds (RMSEs weighted by samples)."""
     n = np.array([s.samples for s in scores], dtype=np.float64)
     sp = float(np.sqrt(np.sum(n * np.array([s.speed_rmse for s in scores]) ** 2) / n.sum()))

@@ -63,7 +63,7 @@ from sim.recorded.settings import SETTINGS, rank
 
 from federated.data import VehicleData
 from federated.model.folds import training_folds
-from federated.model.kinds.fleet_law import OMEGAS, _pool, choose_omega, fleet_prior
+from federated.model.kinds.fleet_law import OMEGAS, choose_omega, fleet_prior, pooled_scores
 from federated.model.kinds.physics_model import PhysicsDriverModel, one_step_residual
 
 METHOD = "calibrated_setting"
@@ -199,7 +199,7 @@ def omega_table(vehicles: Mapping[str, VehicleData], fits: Mapping[str, CarFit],
                         vc = vehicle_class(car, scaled_theta(fit.theta, log, effect), lag)
                         runs[w].append(score(vc, [t for t in held if t.setting == s], dt, WINDOW))
         if all(runs.values()):
-            out[car] = {w: _pool(rs) for w, rs in runs.items()}
+            out[car] = {w: pooled_scores(rs) for w, rs in runs.items()}
     return out
 
 
