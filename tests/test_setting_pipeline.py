@@ -63,6 +63,9 @@ def test_setting_law_in_metrics_and_report(tmp_path):
     car = "TESLA_MODELS"
     assert rec["cars"][car]["train_settings"] == ["short"]
     assert rec["cars"][car]["test_files"] == {"mixed_dynamic_part7_excerpt": "unknown"}
+    # the pull toward the fleet: ω one of the grid, chosen from folds of every car's training files
+    assert rec["omega"] in rec["omegas"] and set(rec["omega_folds"]) == set(rec["cars"])
+    assert set(rec["cars"][car]["sent"]) == {"theta", "log_scales"}
     # an unknown setting drives the car's calibrated law: the same scores
     assert metrics["recorded"]["calibrated_setting"][car] == metrics["recorded"]["calibrated"][car]
     model = load_model(out / "models" / "calibrated_setting" / f"{car}.pt")
@@ -76,4 +79,5 @@ def test_setting_law_in_metrics_and_report(tmp_path):
     report = (out / "report.md").read_text()
     assert "## The law per headway setting (`calibrated_setting`)" in report
     assert "Transfer cases" in report
+    assert f"**ω = {rec['omega']:g}** (m/s)²" in report.split("## The law per headway setting")[1]
     assert "reads the gap in the setting's frame (gap/λ_s, where the law of s is the reference law): **yes**" in report
