@@ -37,7 +37,10 @@ car, its training files alternately held out; the fold's fit and the fold's flee
 cars' fits and the fold fit) give the fold law at each ω, and every held-out file of a known
 setting is rolled out in 60 s windows by the fold law of its setting (:func:`resolve`: own, or
 the fleet's when the fold holds out the car's only files of it). The fleet's λ̄ that an unseen
-setting takes are those of the unpulled fits (what the cars sent).
+setting takes are those of the unpulled fits (what the cars sent). What these folds do not hold
+out, as :mod:`federated.model.kinds.fleet_law`'s: the other cars' fits come from all their training
+files, which may hold the same platoon run as the held-out file (exp3's one long training file is
+one run), and the fold fits start from the car's fit on all its training files (warm starts).
 
 Whether a car's unseen setting takes the fleet's λ̄_s or the car's reference law (λ = 1) is
 chosen on training files only (:func:`transfer_table`, :func:`choose_transfer`): for every
