@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from sim.datasets.trace import COLUMNS, Trace, as_trace
-from sim.recorded.calibration import params_of, rollout_windows, scaled_theta, to_space, vehicle_class
+from sim.recorded.calibration import PARAMS, params_of, rollout_windows, scaled_theta, to_space, vehicle_class
 from tests.numerics import assert_close
 
 from federated.data import VehicleData
@@ -122,7 +122,7 @@ def test_test_files_change_nothing_chosen(fitted):
 def _distance_to_fleet(theta, logs, rec) -> float:
     """‖φ − φ̄‖² + Σ_s (log λ_s − log λ̄_s)² over the fitted θ and the known settings (the pull's penalty / ω)."""
     free = [0, 1, 3, 4, 5]
-    d = to_space(np.asarray(theta))[free] - to_space(np.asarray(rec["prior"]))[free]
+    d = to_space(np.asarray(theta))[free] - to_space(np.array([rec["prior"][k] for k in PARAMS]))[free]
     return float(d @ d + sum((v - rec["fleet_log_scales"][g]) ** 2 for g, v in logs.items()
                              if g in rec["fleet_log_scales"]))
 

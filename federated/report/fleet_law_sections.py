@@ -15,6 +15,11 @@ from federated.report.results import ExperimentResults
 LAWS = ("calibrated", "federated_calibrated", "personalized_calibrated")
 
 
+def prior_text(prior: dict) -> str:
+    """A fleet prior θ̄ ({parameter: value}, as metrics.json records it) in words, k_a (held at 0) left out."""
+    return ", ".join(f"{k} = {v:.3g}" for k, v in prior.items() if k != "k_a")
+
+
 def omega_lines(folds: dict) -> list[str]:
     """The table of a personalization weight's choice: per ω, the medians over cars of the fold speed and gap
     RMSE and the fold crashes (``folds`` car → ω → pooled fold scores, as metrics.json records them)."""
@@ -34,7 +39,7 @@ def section_fleet_law(results: ExperimentResults) -> str | None:
     if not fl:
         return None
     cars = scored_cars(metrics)
-    prior = ", ".join(f"{k} = {v:.3g}" for k, v in fl["prior"].items() if k != "k_a")
+    prior = prior_text(fl["prior"])
     omega = fl["omega"]
     out = ["## Fleet prior of the law (federated calibration + personalization)", "",
            "Each car sends φ_v = log(θ_v + shift) of its calibrated law; the server averages once with the FedAvg "

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import statistics
 
-from federated.report.fleet_law_sections import omega_lines
+from federated.report.fleet_law_sections import omega_lines, prior_text
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
 from federated.report.setting_figures import FIGURE, transfer_cases
@@ -63,8 +63,7 @@ def section_settings(results: ExperimentResults) -> str | None:
                    f"{med['fleet'][1]:.2f} / {med['reference'][1]:.2f} |")
         out.append("")
     if rec.get("omega_folds"):
-        prior = ", ".join(f"{k} = {v:.3g}" for k, v in zip(("k_s", "k_v", "k_a", "τ*", "δ*", "τ_a"), rec["prior"])
-                          if k != "k_a")
+        prior = prior_text(rec["prior"])
         out += ["τ* and δ* trade off within a file, so each car's fit is then pulled toward the fleet's: θ̄ the FedAvg "
                 f"of the cars' θ in φ = log(θ + shift) (weights: training steps; {prior}), λ̄ the fleet's scales, "
                 "and the car refits with the penalty ω·(‖φ − φ̄‖² + Σ_s (log λ_s − log λ̄_s)²) over the settings it "

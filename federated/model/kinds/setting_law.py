@@ -60,7 +60,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.config.experiment import VehicleClass
-from sim.recorded.calibration import (WINDOW, calibrate_scaled, effect_index, params_of, rollout_windows, score,
+from sim.recorded.calibration import (PARAMS, WINDOW, calibrate_scaled, effect_index, params_of, rollout_windows, score,
                                      scaled_theta, vehicle_class, windows)
 from sim.recorded.settings import SETTINGS, rank
 
@@ -128,9 +128,7 @@ def fit_car(trajs: Sequence, dt: float, init: Sequence[float], reference: str, *
     elif UNKNOWN in groups:
         fixed[UNKNOWN] = 0.0  # nothing known: the unknown group is the reference
     free = [g for g in groups if g not in fixed]
-    pull = {} if prior is None or omega <= 0 else dict(prior=prior, prior_weight=omega,
-                                                        prior_scales={g: v for g, v in (fleet or {}).items()
-                                                                      if g != UNKNOWN})
+    pull = {} if prior is None or omega <= 0 else dict(prior=prior, prior_weight=omega, prior_scales=dict(fleet or {}))
     theta, logs, _ = calibrate_scaled(groups, dt, init, free=free, fixed=fixed, lag=lag, effect=effect, **pull)
     steps = {g: int(sum(t.speed.size - 1 for t in ts)) for g, ts in groups.items()}
     return CarFit(theta, logs, steps)
@@ -189,12 +187,9 @@ def omega_table(vehicles: Mapping[str, VehicleData], fits: Mapping[str, CarFit],
                            effect=effect)  # warm start: the car's fit on all its training files
             fold = {**others, car: own0}
             fleet, prior = fleet_scales(fold, reference), fleet_theta(fold)
-            prev = own0
-            for w in omegas:
-                fit = personalized(prev if np.isfinite(w) else own0, prior, fleet, w, train, dt, reference,
-                                   lag=lag, effect=effect)
-                if np.isfinite(w):
-                    prev = fit  # the ω path: warm start from the previous ω
+            fit = own0
+            for w in omegas:  # the ω path: each ω warm-started from the previous one's fit
+                fit = personalized(fit, prior, fleet, w, train, dt, reference, lag=lag, effect=effect)
                 own = _own(fit, reference, drove_ref)
                 for s in dict.fromkeys(t.setting for t in held):
                     log, _ = resolve(s, own, fleet, use_fleet)
@@ -389,7 +384,7 @@ def setting_laws(vehicles: Mapping[str, VehicleData], laws: Mapping[str, Physics
                    "train_settings": train_settings,
                    "test_files": _test_files(vehicles[c])}
     record = {"reference": reference, "fleet_log_scales": fleet, "use_fleet_for_unseen": use_fleet,
-              "transfer_folds": table, "cars": cars, "prior": prior.tolist(), "omega": omega,
+              "transfer_folds": table, "cars": cars, "prior": dict(zip(PARAMS, prior.tolist())), "omega": omega,
               "omegas": list(OMEGAS), "omega_folds": {c: {f"{w:g}": v for w, v in t.items()} for c, t in omegas.items()},
               "model": f"{LAW_FORMS[effect]}; theta and own lambda pulled toward the fleet's (omega), "
                        "lambda own where driven, fleet FedAvg where not, "
