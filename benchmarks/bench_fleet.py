@@ -35,7 +35,7 @@ import torch
 from sim.base.atomic import write_atomic
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.federation.inprocess import run_round
-from federated.federation.strategy import FedAvg
+from federated.federation.strategies.fedavg import FedAvg
 from federated.model.gp.training import SGDSettings, sgd_steps
 
 from benchmarks.bench_training import fleet_template, synthetic_fleet

@@ -36,7 +36,7 @@ from federated.model.features import make_feature_spec
 from federated.model.gp.gaussian_process import DTYPE, GPSpec, noise_var, rbf
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.federation.inprocess import run_round
-from federated.federation.strategy import FedAvg
+from federated.federation.strategies.fedavg import FedAvg
 from federated.model.gp.batched_training import sgd_steps_batched
 from federated.model.gp.training import SGDSettings, sgd_steps
 

@@ -11,36 +11,22 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 from sim.config.experiment import ConfigError, ExperimentConfig, load_config
 from sim.datasets.recorder import results_dir
 
+from federated import registry
 from federated.model.features import INPUT_FEATURES, PRESETS, FeatureSpec, make_feature_spec
 
-METHOD_FAMILIES = {
-    # method name -> (kind, GP prior mean)
-    "local": ("local", "zero"),
-    "pooled": ("pooled", "zero"),
-    "federated": ("federated", "zero"),
-    "personalized": ("personalized", "zero"),
-    "local_mean": ("local", "linear"),
-    "pooled_mean": ("pooled", "linear"),
-    "federated_mean": ("federated", "linear"),
-    "personalized_mean": ("personalized", "linear"),
-}
-#: The order methods appear in tables, figures and replay.json (``calibrated``: recorded experiments).
-METHOD_ORDER = ("calibrated", "federated_calibrated", "personalized_calibrated", "calibrated_setting", "personalized_setting", "local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
-                "personalized_mean")
 RUNNERS = ("inprocess", "flower")
 
 
 def ordered_methods(names) -> list[str]:
-    """``names`` in :data:`METHOD_ORDER`, unknown ones after it, sorted."""
-    names = list(names)
-    return [m for m in METHOD_ORDER if m in names] + sorted(m for m in names if m not in METHOD_ORDER)
+    """``names`` in the method table's order (:func:`federated.registry.ordered`), unknown ones after it, sorted."""
+    return registry.ordered(names)
 
 
 @dataclass(frozen=True)
@@ -50,7 +36,7 @@ class ModelConfig:
     preset: str = "paper"
     inputs: tuple[str, ...] | None = None  # None: the preset's default inputs
     cond_cap: int = 512  # max points a prediction conditions on
-    methods: tuple[str, ...] = tuple(METHOD_FAMILIES)
+    methods: tuple[str, ...] = registry.DEFAULT_METHODS
 
 
 @dataclass(frozen=True)
@@ -169,7 +155,23 @@ def parse_report(raw: dict | None, path: Path) -> ReportConfig:
     return ReportConfig(paper_claims=claims)
 
 
-def parse_model(raw: dict | None, path: Path) -> ModelConfig:
+def _needs_base(spec: registry.MethodSpec, methods, table: dict) -> str | None:
+    """The method a personalizing method's federation comes from (same family, sharing and options, no
+    personalization) when none of ``methods`` is it, else None."""
+    if spec.personalization == registry.NONE or not spec.federated:
+        return None
+    for m in methods:
+        other = table[m]
+        if other.personalization == registry.NONE and other.federation == spec.federation:
+            return None
+    base = next((m.name for m in table.values() if m.personalization == registry.NONE
+                 and m.federation == spec.federation), "its federated method")
+    return base
+
+
+def parse_model(raw: dict | None, path: Path, table: dict | None = None) -> ModelConfig:
+    """``[model]``; ``table``: the method specs by name (registered and the config's ``[methods]``)."""
+    table = table if table is not None else registry.methods()
     raw = dict(raw or {})
     _check_keys(path, raw, ModelConfig, "model")
     preset = _choice(path, "model.preset", raw.get("preset", "paper"), tuple(PRESETS))
@@ -182,15 +184,16 @@ def parse_model(raw: dict | None, path: Path) -> ModelConfig:
         for name in inputs:
             _choice(path, "model.inputs", name, INPUT_FEATURES)
         inputs = tuple(inputs)
-    methods = raw.get("methods", list(METHOD_FAMILIES))
+    methods = raw.get("methods", list(registry.DEFAULT_METHODS))
     if not isinstance(methods, list) or not methods:
         raise _fail(path, "model.methods", f"must be a non-empty list, got {methods!r}")
     for m in methods:
-        _choice(path, "model.methods", m, tuple(METHOD_FAMILIES))
+        _choice(path, "model.methods", m, tuple(table))
     for m in methods:
-        kind, mean = METHOD_FAMILIES[m]
-        if kind == "personalized" and (("federated" if mean == "zero" else "federated_mean") not in methods):
-            raise _fail(path, "model.methods", f"{m!r} personalizes the global model of its federated method: list that too")
+        base = _needs_base(table[m], methods, table)
+        if base is not None:
+            raise _fail(path, "model.methods", f"{m!r} personalizes the global model of its federated method {base!r}: "
+                        "list that too")
     return ModelConfig(preset=preset, inputs=inputs, cond_cap=_int(path, "model.cond_cap", raw.get("cond_cap", 512), 1),
                        methods=tuple(methods))
 
@@ -223,11 +226,12 @@ def _delta(path: Path, key: str, value: Any) -> float:
     return value
 
 
-def parse_privacy_sweep(value: Any, path: Path, model: ModelConfig) -> PrivacySweepConfig | None:
+def parse_privacy_sweep(value: Any, path: Path, model: ModelConfig, table: dict | None = None) -> PrivacySweepConfig | None:
     """``[federated] privacy_sweep = {noise_multipliers = [...], clip = "median", repeats = 1, methods = [...]}``."""
     if value is None:
         return None
     key = "federated.privacy_sweep"
+    table = table if table is not None else registry.methods()
     raw = _table(path, key, value, PrivacySweepConfig, ("noise_multipliers",))
     levels = raw["noise_multipliers"]
     if not isinstance(levels, list) or not levels:
@@ -240,7 +244,7 @@ def parse_privacy_sweep(value: Any, path: Path, model: ModelConfig) -> PrivacySw
         if isinstance(clip, str):
             raise _fail(path, f"{key}.clip", f'must be a number > 0 or "median", got {clip!r}')
         clip = _float(path, f"{key}.clip", clip, 0.0, strict=True)
-    private = [m for m in model.methods if METHOD_FAMILIES[m][0] in ("federated", "personalized")]
+    private = [m for m in model.methods if table[m].federated]
     if not private:
         raise _fail(path, key, "model.methods has no federated method to make private")
     methods = raw.get("methods", private)
@@ -250,14 +254,14 @@ def parse_privacy_sweep(value: Any, path: Path, model: ModelConfig) -> PrivacySw
         if m not in private:
             raise _fail(path, f"{key}.methods", f"{m!r} is not a federated or personalized method of model.methods {private}")
     for m in methods:
-        kind, mean = METHOD_FAMILIES[m]
-        if kind == "personalized" and (("federated" if mean == "zero" else "federated_mean") not in methods):
+        if _needs_base(table[m], methods, table) is not None:
             raise _fail(path, f"{key}.methods", f"{m!r} personalizes its federated method's private model: list that too")
     return PrivacySweepConfig(noise_multipliers=levels, clip=clip, delta=_delta(path, f"{key}.delta", raw.get("delta", 1e-5)),
                               repeats=_int(path, f"{key}.repeats", raw.get("repeats", 1), 1), methods=tuple(methods))
 
 
-def parse_federated(raw: dict | None, path: Path, default_seed: int, model: ModelConfig | None = None) -> FederatedConfig:
+def parse_federated(raw: dict | None, path: Path, default_seed: int, model: ModelConfig | None = None,
+                    table: dict | None = None) -> FederatedConfig:
     raw = dict(raw or {})
     _check_keys(path, raw, FederatedConfig, "federated")
     d = FederatedConfig()
@@ -275,7 +279,7 @@ def parse_federated(raw: dict | None, path: Path, default_seed: int, model: Mode
         runner=_choice(path, "federated.runner", raw.get("runner", d.runner), RUNNERS),
         min_vehicles=None if raw.get("min_vehicles") is None else _int(path, "federated.min_vehicles", raw["min_vehicles"], 1),
         dp=parse_dp(raw.get("dp"), path),
-        privacy_sweep=parse_privacy_sweep(raw.get("privacy_sweep"), path, model or ModelConfig()),
+        privacy_sweep=parse_privacy_sweep(raw.get("privacy_sweep"), path, model or ModelConfig(), table),
     )
 
 
@@ -351,8 +355,102 @@ def parse_prior(raw: dict, path: Path) -> PriorConfig:
 
 
 @dataclass(frozen=True)
+class PluginsConfig:
+    """``[plugins]``: ``modules``, a user's Python modules (dotted names, or ``.py`` files relative to the
+    config's folder) imported before the rest of the config is validated; they register families,
+    strategies, personalizations and methods (:mod:`federated.registry`, docs/extending.md)."""
+
+    modules: tuple[str, ...] = ()
+
+
+def parse_plugins(raw: dict | None, path: Path) -> PluginsConfig:
+    """Validate ``[plugins]`` and import its modules (on every process that reads the config: Flower nodes too)."""
+    raw = dict(raw or {})
+    _check_keys(path, raw, PluginsConfig, "plugins")
+    modules = raw.get("modules", [])
+    if not isinstance(modules, list) or not all(isinstance(m, str) and m.strip() for m in modules):
+        raise _fail(path, "plugins.modules", f"must be a list of module names or .py files, got {modules!r}")
+    try:
+        registry.load_plugins(modules, Path(path).resolve().parent)
+    except registry.PluginError as exc:
+        raise _fail(path, "plugins.modules", str(exc)) from None
+    return PluginsConfig(tuple(modules))
+
+
+STRUCTURE = ("family", "sharing", "personalization")  # a [methods.<name>] table's keys that say what the method is
+
+
+def _method_owners(spec: registry.MethodSpec) -> list[type]:
+    """The plug-in classes whose Options a method's options set: its family, strategy and personalization."""
+    owners = [registry.family(spec.family)]
+    if spec.federated:
+        owners.append(registry.strategy(spec.sharing))
+    if spec.personalization != registry.NONE:
+        owners.append(registry.personalization(spec.personalization))
+    return owners
+
+
+def check_method(spec: registry.MethodSpec, path: Path, key: str) -> None:
+    """ConfigError unless every option of ``spec`` belongs to its family, strategy or personalization and is valid."""
+    try:
+        owners = _method_owners(spec)
+    except registry.PluginError as exc:
+        raise _fail(path, key, str(exc)) from None
+    allowed = {f.name for cls in owners for f in fields(cls.Options)}
+    for name in spec.options:
+        if name not in allowed:
+            raise _fail(path, f"{key}.{name}", f"unknown key (allowed: {', '.join(sorted(set(STRUCTURE) | allowed))})")
+    for cls in owners:
+        try:
+            registry.options_of(cls, spec)
+        except (ValueError, TypeError) as exc:
+            raise _fail(path, f"{key}.{exc}" if ": " in str(exc) else key, "" if ": " in str(exc) else str(exc)) from None
+
+
+def parse_methods(raw: dict | None, path: Path) -> dict[str, registry.MethodSpec]:
+    """The method table of the experiment: the registry's, with ``[methods.<name>]`` tables setting a registered
+    method's options or defining a new method (``family``, ``sharing``, optional ``personalization``, its options)."""
+    table = registry.methods()
+    for name, entry in (raw or {}).items():
+        key = f"methods.{name}"
+        if not isinstance(entry, dict):
+            raise _fail(path, key, f"must be a table of the method's keys, got {entry!r}")
+        entry = dict(entry)
+        given = {k: entry.pop(k) for k in STRUCTURE if k in entry}
+        if name in table:
+            base = table[name]
+            for k, v in given.items():
+                if v != getattr(base, k):
+                    raise _fail(path, f"{key}.{k}", f"{name!r} is a registered method ({base.family} × {base.sharing} × "
+                                f"{base.personalization}): its {k} cannot change; give the variant a new name")
+            spec = registry.with_options(base, **entry)
+        else:
+            if not isinstance(name, str) or not name.isidentifier():
+                raise _fail(path, key, "a method name must be an identifier (letters, digits, _)")
+            for k in ("family", "sharing"):
+                if k not in given:
+                    raise _fail(path, f"{key}.{k}", "missing (a new method names its family and its sharing)")
+            for k, v in given.items():
+                if not isinstance(v, str):
+                    raise _fail(path, f"{key}.{k}", f"must be a registered name, got {v!r}")
+            _choice(path, f"{key}.family", given["family"], registry.names("family"))
+            _choice(path, f"{key}.sharing", given["sharing"], registry.SHARINGS_WITHOUT_STRATEGY + registry.names("strategy"))
+            _choice(path, f"{key}.personalization", given.get("personalization", registry.NONE),
+                    (registry.NONE,) + registry.names("personalization"))
+            spec = registry.MethodSpec(name, given["family"], given["sharing"], given.get("personalization", registry.NONE),
+                                       entry)
+        check_method(spec, path, key)
+        table[name] = spec
+    return table
+
+
+@dataclass(frozen=True)
 class TrainSetup:
-    """A parsed experiment with its model and federated settings (``prior``: recorded experiments only)."""
+    """A parsed experiment with its model and federated settings (``prior``: recorded experiments only).
+
+    ``table``: every method spec by name (the registry's, with the config's ``[methods]``); ``plugins``: the
+    user modules the config loaded.
+    """
 
     experiment: ExperimentConfig
     model: ModelConfig
@@ -360,6 +458,37 @@ class TrainSetup:
     features: FeatureSpec
     prior: PriorConfig | None = None
     report: ReportConfig = ReportConfig()
+    table: dict = field(default_factory=registry.methods, compare=False)
+    plugins: PluginsConfig = PluginsConfig()
+    methods_configured: bool = False  # whether the config has [methods] or [plugins] (then model_hash records the specs)
+
+    def method(self, name: str) -> registry.MethodSpec:
+        """The spec of method ``name`` as this experiment configures it."""
+        if name not in self.table:
+            raise registry.PluginError(f"unknown method {name!r} (known: {', '.join(self.table)})")
+        return self.table[name]
+
+    @property
+    def trained_methods(self) -> tuple[str, ...]:
+        """Every method ``make train`` trains, in table order: ``[model] methods``, and on recorded data the
+        car's calibrated law and the methods of the ``fleet_law`` / ``setting_law`` flags."""
+        names = list(self.model.methods)
+        if self.prior is not None:
+            names.append(registry.RECORDED_BASELINE)
+            for flag, added in registry.FLAG_METHODS.items():
+                if getattr(self.prior, flag):
+                    names += added
+        return tuple(registry.ordered(dict.fromkeys(names)))
+
+    @property
+    def calibrated_prior(self) -> bool:
+        """Whether every GP models the residual of its car's law (``[model] prior`` names a method)."""
+        return self.prior is not None and self.prior.prior != "none"
+
+    @property
+    def prior_method(self) -> str:
+        """The method whose per-car model is the GP's prior mean (and every car's baseline law)."""
+        return self.prior.prior if self.calibrated_prior else registry.RECORDED_BASELINE
 
     @property
     def data_dir(self) -> Path:
@@ -380,6 +509,9 @@ class TrainSetup:
                 "sim_hash": self.experiment.sim_hash}
         if self.prior is not None:  # a [recorded] experiment's calibrated prior settings
             part["prior"] = self.prior.record()
+        if self.methods_configured:  # [methods] / [plugins]: what each trained method is
+            part["methods"] = {m: self.method(m).record() for m in self.trained_methods}
+            part["plugins"] = list(self.plugins.modules)
         return hashlib.sha256(json.dumps(part, sort_keys=True, default=list).encode()).hexdigest()
 
 
@@ -398,13 +530,15 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
     """Parse a config (a path, or an already parsed :class:`~sim.config.experiment.ExperimentConfig`, e.g. of
     :func:`sim.config.experiment.parse_config`); ``runner`` (inprocess|flower) overrides ``[federated].runner``."""
     exp = config if isinstance(config, ExperimentConfig) else load_config(config)
+    plugins = parse_plugins(exp.extra.get("plugins"), exp.path)  # first: its modules may register what the rest names
+    table = parse_methods(exp.extra.get("methods"), exp.path)
     raw_model = dict(exp.extra.get("model") or {})
     raw_prior = {k: raw_model.pop(k) for k in list(raw_model) if k in PRIOR_KEYS}
     if raw_prior and not exp.segment_data:
         raise _fail(exp.path, f"model.{sorted(raw_prior)[0]}", "only an experiment on [recorded] data has a calibrated baseline")
     prior = parse_prior(raw_prior, exp.path) if exp.segment_data else None
-    model = parse_model(raw_model, exp.path)
-    fed = parse_federated(exp.extra.get("federated"), exp.path, exp.seed, model)
+    model = parse_model(raw_model, exp.path, table)
+    fed = parse_federated(exp.extra.get("federated"), exp.path, exp.seed, model, table)
     if runner is not None:
         if runner not in RUNNERS:
             raise ConfigError(f"--runner must be inprocess or flower, got {runner!r}")
@@ -429,4 +563,18 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
     if prior is not None and prior.prior == "calibrated" and model.preset != "dynamic":
         raise _fail(exp.path, "model.prior", "the calibrated prior mean needs preset = \"dynamic\"")
     report = parse_report(exp.extra.get("report"), exp.path)
-    return TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior, report)
+    setup = TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior, report, table, plugins,
+                       "methods" in exp.extra or "plugins" in exp.extra)
+    check_families(setup)
+    return setup
+
+
+def check_families(setup: TrainSetup) -> None:
+    """ConfigError naming the method when a trained method's family cannot run on the experiment (its ``problem``)."""
+    for name in setup.trained_methods:
+        spec = setup.method(name)
+        cls = registry.family(spec.family)
+        problem = cls(registry.options_of(cls, spec), setup).problem()
+        if problem is not None:
+            key = f"methods.{name}" if name in (setup.experiment.extra.get("methods") or {}) else "model.methods"
+            raise _fail(setup.experiment.path, key, f"{name!r} ({spec.family}) cannot run here: {problem}")

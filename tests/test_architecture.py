@@ -105,7 +105,7 @@ LAYERS = (
     ("federated.federation", "federated.replay", "federated.report"),
     ("federated.config",),
     ("federated.model",),
-    ("federated.data", "federated.records", "federated.outputs"),
+    ("federated.data", "federated.records", "federated.outputs", "federated.registry"),
     ("sim",),
 )
 
@@ -145,6 +145,7 @@ def test_sim_never_imports_federated():
 
 # The rooms of the driver model, top to bottom: a module imports from its own room or below.
 MODEL_ROOMS = (
+    ("federated.model.families",),  # the model families: what a vehicle's model is and how it trains (plug-in door)
     ("federated.model.selection",),  # choices on training data: the residual scale, recalibration
     ("federated.model.evaluation",),  # rollouts and scores of any model
     ("federated.model.driver_model",),  # the protocol and the files of every kind

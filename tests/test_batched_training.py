@@ -12,7 +12,7 @@ from sim.config.experiment import VehicleClass
 
 from federated.federation.client import ClientSettings, VehicleClient, fit_many, personalize_many, train_local_many
 from federated.federation.inprocess import run_inprocess
-from federated.federation.strategy import FedAvg
+from federated.federation.strategies.fedavg import FedAvg
 from federated.model.gp import batched_training
 from federated.model.gp.batched_training import evaluation_losses, sgd_steps_batched
 from federated.model.kinds.gp_driver import GPDriverModel

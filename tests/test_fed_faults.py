@@ -12,7 +12,8 @@ from federated.model.features import make_feature_spec
 from federated.model.gp.gaussian_process import GPSpec
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.federation.inprocess import DroppedOut, run_inprocess
-from federated.federation.strategy import FedAvg, FederationError, check_reply
+from federated.federation.strategies.fedavg import FedAvg
+from federated.federation.strategy import FederationError, check_reply
 from federated.model.gp.training import SGDSettings
 
 FS = make_feature_spec("paper")

@@ -22,7 +22,7 @@ import pytest
 
 from federated.federation.inprocess import run_inprocess
 from federated.federation.privacy import DPFedAvg
-from federated.federation.strategy import FedAvg
+from federated.federation.strategies.fedavg import FedAvg
 from test_flower_runs import assert_params_close, rounds_match_inprocess, train_both_runners
 
 REPO = Path(__file__).resolve().parents[1]

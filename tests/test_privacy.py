@@ -12,7 +12,7 @@ from federated.federation import accountant
 from federated.federation.builders import make_strategy, make_template
 from federated.federation.client import Reply
 from federated.federation.privacy import DPFedAvg, Mechanism, NormRecorder, clip, flatten, gaussian_noise, unflatten
-from federated.federation.strategy import FedAvg
+from federated.federation.strategies.fedavg import FedAvg
 from sim.config.experiment import ConfigError
 
 SMOKE = Path(__file__).resolve().parents[1] / "scenarios" / "smoke" / "smoke.toml"

@@ -116,7 +116,8 @@ def experiment(tmp_path_factory):
     exp_dir = results / "tiny_openacc"
     mp = pytest.MonkeyPatch()
     mp.setenv("DRIVEFED_RESULTS", str(results))
-    mp.setitem(driver_model.MODEL_KINDS, "linear_acc", CalibratedStandIn)
+    read = driver_model.loader
+    mp.setattr(driver_model, "loader", lambda kind: CalibratedStandIn if kind == "linear_acc" else read(kind))
     try:
         assert sim_cli(["generate", str(config)]) == 0
         assert federated_cli(["train", str(config)]) == 0

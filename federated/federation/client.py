@@ -1,8 +1,12 @@
-"""A vehicle: its own data, local training (Alg. 2), personalization (Eq. 8).
+"""A vehicle: its own data, local training (Alg. 2), personalization (Eq. 8), for any model family.
 
 Everything a vehicle sends is a :class:`Reply`: its name, the shared-parameter record
 (copies, float64, the names and shapes the model declares), its example count N_v and a
 few scalar metrics. No data array ever leaves a vehicle; the data stays in the client.
+
+How a client's model trains is its family's (``federated.model.families``: ``train`` and
+``losses``); a strategy (``federated.federation.strategy``) says from where and with what
+penalty, a personalization what the vehicle keeps.
 """
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from federated.model.gp.batched_training import evaluation_losses, sgd_steps_batched
+from federated import registry
 from federated.model.gp.training import SGDSettings, stream_seed
 
 
@@ -42,11 +46,15 @@ class VehicleClient:
     """One vehicle holding standardised training data ``z`` (n, d), ``t`` (n,).
 
     ``model`` is a template (its structure and initial parameters θ₀); every call trains a
-    fresh deep copy of it, so the client keeps no state between rounds (as a stateless
-    Flower client) and one template can serve several clients.
+    fresh deep copy of it, so one template can serve several clients, and what a strategy
+    keeps on the vehicle between rounds lives in the state it is handed, not in the client.
+    ``family``: the model's family (``federated.model.families``; default: the registered family
+    of the model's kind); ``data``: the vehicle's own datasets (``federated.data.VehicleData``), for
+    a family that fits on trajectories rather than on (z, t).
     """
 
-    def __init__(self, vehicle: str, model, z: np.ndarray, t: np.ndarray, settings: ClientSettings):
+    def __init__(self, vehicle: str, model, z: np.ndarray, t: np.ndarray, settings: ClientSettings,
+                 family=None, data=None):
         z = np.asarray(z, dtype=np.float64)
         t = np.asarray(t, dtype=np.float64)
         if z.ndim != 2 or t.ndim != 1 or len(z) != len(t) or len(t) == 0:
@@ -56,6 +64,8 @@ class VehicleClient:
         self.z = z
         self.t = t
         self.settings = settings
+        self.family = family if family is not None else registry.family_of_kind(model.kind)()
+        self.data = data
 
     @property
     def num_examples(self) -> int:
@@ -64,9 +74,10 @@ class VehicleClient:
     def _seed(self, round_index: int, phase: str) -> int:
         return stream_seed(self.settings.seed, self.vehicle, round_index, phase)
 
-    def fit(self, global_params: dict[str, np.ndarray], round_index: int) -> Reply:
-        """Start from θ̂, run U local minibatch steps, return the parameters and N_v."""
-        return _fit_together([self], global_params, round_index)[0]
+    def fit(self, global_params: dict[str, np.ndarray], round_index: int, proximal: float = 0.0) -> Reply:
+        """Start from θ̂, run U local minibatch steps (``proximal`` > 0: with the penalty
+        ``proximal``·‖θ − θ̂‖²), return the parameters and N_v."""
+        return _fit_together([self], global_params, round_index, proximal)[0]
 
     def train_local(self, rounds: int, initial: dict[str, np.ndarray] | None = None):
         """The ``local`` baseline: Alg. 2 on own data only, same schedule as the federation.
@@ -92,6 +103,10 @@ class VehicleClient:
         model.condition(self.z, self.t)
         return model
 
+    def steps(self, models: Sequence, steps: int, seeds: Sequence[int], anchors=None, weight: float = 0.0) -> list:
+        """``steps`` of the family's training on this client's data for each of ``models`` (see :func:`train_together`)."""
+        return train_together([self] * len(models), models, steps, seeds, anchors, weight)
+
 
 # -- a fleet at once --------------------------------------------------------------------------
 # The methods above are these functions of one client. Of many clients, the local steps of
@@ -100,11 +115,20 @@ class VehicleClient:
 
 
 def _by_settings(clients: Sequence[VehicleClient]) -> list[list[int]]:
-    """Positions of the clients, grouped by equal settings (one batched computation each)."""
-    groups: dict[ClientSettings, list[int]] = {}
+    """Positions of the clients, grouped by equal family and settings (one batched computation each)."""
+    groups: dict[tuple, list[int]] = {}
     for i, client in enumerate(clients):
-        groups.setdefault(client.settings, []).append(i)
+        groups.setdefault((client.family, client.settings), []).append(i)
     return list(groups.values())
+
+
+def train_together(clients: Sequence[VehicleClient], models: Sequence, steps: int, seeds: Sequence[int],
+                   anchors=None, weight: float = 0.0) -> list:
+    """The family's ``train`` of ``models[i]`` on ``clients[i]``'s data (clients of one family and settings),
+    in place: ``steps`` steps, minibatch seeds ``seeds``, the penalty ``weight``·‖θ − anchors[i]‖² with anchors."""
+    first = clients[0]
+    return first.family.train(models, [c.z for c in clients], [c.t for c in clients], steps, first.settings.sgd, seeds,
+                              [c.vehicle for c in clients], anchors=anchors, weight=weight)
 
 
 def _started(clients: Sequence[VehicleClient], params: dict[str, np.ndarray] | None) -> list:
@@ -116,15 +140,17 @@ def _started(clients: Sequence[VehicleClient], params: dict[str, np.ndarray] | N
     return models
 
 
-def _fit_together(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarray], round_index: int) -> list[Reply]:
-    """:meth:`VehicleClient.fit` of clients of one settings, as one computation (raises on any failure)."""
-    settings = clients[0].settings
+def _fit_together(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarray], round_index: int,
+                  proximal: float = 0.0) -> list[Reply]:
+    """:meth:`VehicleClient.fit` of clients of one family and settings, as one computation (raises on any failure)."""
+    first = clients[0]
     names = [c.vehicle for c in clients]
     models = _started(clients, global_params)
-    zs, ts = [c.z for c in clients], [c.t for c in clients]
-    at_global = evaluation_losses(models, zs, ts, settings.eval_cap, names=names)
-    losses = sgd_steps_batched(models, zs, ts, settings.local_steps, settings.sgd,
-                               [c._seed(round_index, "fit") for c in clients], names=names)
+    at_global = first.family.losses(models, [c.z for c in clients], [c.t for c in clients], first.settings.eval_cap,
+                                    names)
+    anchors = [global_params] * len(clients) if proximal else None
+    losses = train_together(clients, models, first.settings.local_steps, [c._seed(round_index, "fit") for c in clients],
+                            anchors, proximal)
     return [
         Reply(
             vehicle=c.vehicle,
@@ -137,9 +163,10 @@ def _fit_together(clients: Sequence[VehicleClient], global_params: dict[str, np.
 
 
 def fit_many(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarray],
-             round_index: int) -> list[Reply | Exception]:
+             round_index: int, proximal: float = 0.0) -> list[Reply | Exception]:
     """:meth:`VehicleClient.fit` of every client, their local steps as one computation.
 
+    ``proximal``: the weight of ‖θ − θ̂‖² in every local objective (0: plain local steps).
     Returns, per client, its reply or the exception its own ``fit`` raises. A failing vehicle
     does not take the others down: when a batched computation fails, each of its vehicles
     is run alone (the same kernel, V = 1), so every vehicle's outcome is what its ``fit``
@@ -149,12 +176,12 @@ def fit_many(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarr
     for members in _by_settings(clients):
         group = [clients[i] for i in members]
         try:
-            replies = _fit_together(group, global_params, round_index)
+            replies = _fit_together(group, global_params, round_index, proximal)
         except Exception:
             replies = []
             for client in group:
                 try:
-                    replies.append(_fit_together([client], global_params, round_index)[0])
+                    replies.append(_fit_together([client], global_params, round_index, proximal)[0])
                 except Exception as exc:  # this vehicle's own failure, reported as its fit raises it
                     replies.append(exc)
         for i, reply in zip(members, replies):
@@ -168,27 +195,26 @@ def train_local_many(clients: Sequence[VehicleClient], rounds: int,
     out: list = [None] * len(clients)
     for members in _by_settings(clients):
         group = [clients[i] for i in members]
-        settings, names = group[0].settings, [c.vehicle for c in group]
         models = _started(group, initial)
-        for r in range(rounds):
-            sgd_steps_batched(models, [c.z for c in group], [c.t for c in group], settings.local_steps, settings.sgd,
-                              [c._seed(r, "fit") for c in group], names=names)
+        for r in range(group[0].family.rounds(rounds)):
+            train_together(group, models, group[0].settings.local_steps, [c._seed(r, "fit") for c in group])
         for i, client, model in zip(members, group, models):
             model.condition(client.z, client.t)
             out[i] = model
     return out
 
 
-def personalize_many(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarray]) -> list:
-    """:meth:`VehicleClient.personalize` of every client from the same θ̂ (its steps batched over the clients)."""
+def personalize_many(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarray],
+                     weight: float | None = None) -> list:
+    """:meth:`VehicleClient.personalize` of every client from the same θ̂ (its steps batched over the clients);
+    ``weight``: Eq. 8's ω (default each client's ``settings.omega``)."""
     out: list = [None] * len(clients)
     for members in _by_settings(clients):
         group = [clients[i] for i in members]
         settings = group[0].settings
         models = _started(group, global_params)
-        sgd_steps_batched(models, [c.z for c in group], [c.t for c in group], settings.personalization_steps,
-                          settings.sgd, [c._seed(0, "personalize") for c in group],
-                          anchors=[global_params] * len(group), omega=settings.omega, names=[c.vehicle for c in group])
+        train_together(group, models, settings.personalization_steps, [c._seed(0, "personalize") for c in group],
+                       [global_params] * len(group), settings.omega if weight is None else weight)
         for i, client, model in zip(members, group, models):
             model.condition(client.z, client.t)
             out[i] = model

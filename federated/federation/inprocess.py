@@ -1,7 +1,10 @@
-"""Algorithm 1 in one process: S rounds of broadcast → local SGD → FedAvg.
+"""Algorithm 1 in one process: S rounds of broadcast → the strategy's vehicle update → its aggregation.
 
-The plain vehicle clients of a round fit together, their local steps one batched
-computation (:func:`federated.federation.client.fit_many`); any other client is called alone.
+Each round the strategy configures the round (``configure``: instructions sent with θ̂), the
+plain vehicle clients update together (``strategy.update``: for FedAvg their local steps, one
+batched computation, :func:`federated.federation.client.fit_many`), any other client is called
+alone (``client.fit``: a stand-in for a remote vehicle), and the strategy aggregates the accepted
+replies. What the strategy keeps on the vehicles between rounds (``states``) lives here, in memory.
 
 Fault rules (the same as the Flower runner's):
 - a vehicle whose ``fit`` raises (an error, or :class:`DroppedOut`), returns nothing, or
@@ -25,8 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.base.progress import progress_bar
-from federated.federation.client import Reply, VehicleClient, fit_many
-from federated.federation.strategy import FedAvg, FederationError
+from federated.federation.client import Reply, VehicleClient
+from federated.federation.strategy import FederationError, Strategy
 
 log = logging.getLogger("federated.federation.inprocess")
 
@@ -57,29 +60,49 @@ class RoundRecord:
 
 @dataclass
 class FederationResult:
+    """θ̂ after the last round, the round records, and what the strategy left on each vehicle (``states``)."""
+
     params: dict[str, np.ndarray]
     history: list[RoundRecord]
+    states: dict[str, dict] = field(default_factory=dict)
+
+
+def _update(strategy: Strategy, clients: Sequence, global_params, round_index: int, instructions, states: dict):
+    """``strategy.update`` of plain clients; an exception of the whole call is every client's outcome."""
+    try:
+        results, new_states = strategy.update(clients, {k: v.copy() for k, v in global_params.items()}, round_index,
+                                              instructions, states)
+    except Exception as exc:  # a failing vehicle must not stop the federation
+        return [exc] * len(clients)
+    states.update(new_states)
+    return results
 
 
 def collect_replies(
     clients: Sequence, global_params: dict[str, np.ndarray], round_index: int, round_timeout: float | None,
-    batched: bool = True,
+    batched: bool = True, strategy: Strategy | None = None, instructions=None, states: dict | None = None,
 ) -> tuple[list[Reply], dict[str, str]]:
     """Ask every client for a reply; returns the replies (in client order) and {vehicle: why missing}.
 
-    With ``batched``, the clients that are plain :class:`VehicleClient` s fit together
-    (:func:`~federated.federation.client.fit_many`: one batched computation, each vehicle's
-    outcome its own); their time is the batch's shared equally, each vehicle's part of the
-    work. Any other client (a subclass, a stand-in) is called alone, as every client is
-    without ``batched``.
+    The clients that are plain :class:`VehicleClient` s reply through ``strategy.update`` (default
+    FedAvg's local steps) with ``instructions`` and their ``states`` (updated in place); with
+    ``batched`` together (one batched computation, each vehicle's outcome its own), their time the
+    batch's shared equally, each vehicle's part of the work; without, one at a time. Any other
+    client (a subclass, a stand-in for a remote vehicle) is called alone, ``client.fit(θ̂, round)``.
     """
+    if strategy is None:
+        from federated.federation.strategies.fedavg import FedAvg
+
+        strategy = FedAvg(global_params, {k: (-np.inf, np.inf) for k in global_params})
+    instructions = {} if instructions is None else instructions
+    states = {} if states is None else states
     outcomes: dict[int, tuple[Reply | Exception | None, float]] = {}
-    together = [i for i, c in enumerate(clients) if batched and type(c) is VehicleClient]
-    if together:
+    plain = [i for i, c in enumerate(clients) if type(c) is VehicleClient]
+    for group in ([plain] if batched and plain else [[i] for i in plain]):
         start = time.perf_counter()
-        results = fit_many([clients[i] for i in together], {k: v.copy() for k, v in global_params.items()}, round_index)
-        share = (time.perf_counter() - start) / len(together)
-        outcomes.update({i: (result, share) for i, result in zip(together, results)})
+        results = _update(strategy, [clients[i] for i in group], global_params, round_index, instructions, states)
+        share = (time.perf_counter() - start) / len(group)
+        outcomes.update({i: (result, share) for i, result in zip(group, results)})
     for i, client in enumerate(clients):
         if i in outcomes:
             continue
@@ -108,12 +131,14 @@ def collect_replies(
 
 
 def run_round(
-    clients: Sequence, global_params: dict[str, np.ndarray], strategy: FedAvg, round_index: int,
-    round_timeout: float | None = None, batched: bool = True,
+    clients: Sequence, global_params: dict[str, np.ndarray], strategy: Strategy, round_index: int,
+    round_timeout: float | None = None, batched: bool = True, states: dict | None = None,
 ) -> tuple[dict[str, np.ndarray], RoundRecord]:
     """One round of Algorithm 1 with the fault rules; returns θ̂ and the round record
-    (``batched``: see :func:`collect_replies`)."""
-    replies, missing = collect_replies(clients, global_params, round_index, round_timeout, batched)
+    (``batched``, ``states``: see :func:`collect_replies`)."""
+    instructions = strategy.configure(round_index, global_params)
+    replies, missing = collect_replies(clients, global_params, round_index, round_timeout, batched, strategy,
+                                       instructions, states)
     accepted: list[Reply] = []
     rejected: dict[str, str] = {}
     for reply in replies:
@@ -146,7 +171,7 @@ def run_round(
 def run_inprocess(
     clients: Sequence,
     initial_params: dict[str, np.ndarray],
-    strategy: FedAvg,
+    strategy: Strategy,
     rounds: int,
     round_timeout: float | None = None,
     progress: bool = True,
@@ -162,11 +187,12 @@ def run_inprocess(
     """
     params = {k: np.array(v, dtype=np.float64) for k, v in initial_params.items()}
     history: list[RoundRecord] = []
+    states: dict[str, dict] = {}
     bar = progress_bar(range(rounds), desc=desc, disable=not progress, leave=False)
     for r in bar:
-        params, record = run_round(clients, params, strategy, r, round_timeout, batched)
+        params, record = run_round(clients, params, strategy, r, round_timeout, batched, states)
         history.append(record)
         bar.set_postfix(loss=f"{record.global_loss:.4f}", replies=len(record.replied))
         if on_round is not None:
             on_round(r, {k: v.copy() for k, v in params.items()})
-    return FederationResult(params=params, history=history)
+    return FederationResult(params=params, history=history, states=states)

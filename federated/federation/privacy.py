@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from federated.federation.client import Reply
-from federated.federation.strategy import FedAvg, FederationError
+from federated.federation.strategies.fedavg import FedAvg
 from federated.model.gp.training import stream_seed
 
 NOISE_STREAM = "dp-noise"
@@ -98,20 +98,31 @@ class Mechanism:
 
 
 class DPFedAvg(FedAvg):
-    """:class:`FedAvg` with the module's mechanism: clipped updates, uniform 1/n, Gaussian noise.
+    """A strategy's rounds with the module's mechanism: clipped updates, uniform 1/n, Gaussian noise.
 
+    ``inner``: the strategy whose vehicles' work it keeps (``configure`` and ``update``; default
+    FedAvg's U local steps, e.g. FedProx's proximal steps); the aggregation is always the
+    mechanism's (:meth:`aggregate`), so a private strategy is any strategy whose server averages.
     ``norms`` collects every accepted update's ‖Δ_v‖₂ before clipping (the aggregator's
     own diagnostic; it is not published).
     """
 
-    def __init__(self, template, bounds, mechanism: Mechanism, min_replies: int = 1):
+    def __init__(self, template, bounds, mechanism: Mechanism, min_replies: int = 1, inner: FedAvg | None = None):
         super().__init__(template, bounds, min_replies)
         self.mechanism = mechanism
+        self.inner = inner
         self.norms: list[float] = []
 
+    def configure(self, round_index, params):
+        return {} if self.inner is None else self.inner.configure(round_index, params)
+
+    def update(self, clients, params, round_index, instructions, states):
+        if self.inner is None:
+            return super().update(clients, params, round_index, instructions, states)
+        return self.inner.update(clients, params, round_index, instructions, states)
+
     def aggregate(self, replies: Sequence[Reply], start=None, round_index: int = 0) -> dict[str, np.ndarray]:
-        if len(replies) < self.min_replies:
-            raise FederationError(f"{len(replies)} valid replies, fewer than min_replies = {self.min_replies}")
+        self.enough(replies)
         if start is None:
             raise ValueError("DPFedAvg.aggregate needs start= (θ̂ the round began from)")
         m = self.mechanism
@@ -132,16 +143,28 @@ class DPFedAvg(FedAvg):
 
 
 class NormRecorder(FedAvg):
-    """Plain :class:`FedAvg` (same θ̂) that records every update's ‖θ_v − θ̂‖₂ per round.
+    """A strategy's rounds unchanged (``inner``, default FedAvg: the same θ̂) that record every update's
+    ‖θ_v − θ̂‖₂ per round.
 
     Used to choose the clip norm from a non-private run's training-side quantities.
     """
 
-    def __init__(self, template, bounds, min_replies: int = 1):
+    def __init__(self, template, bounds, min_replies: int = 1, inner: FedAvg | None = None):
         super().__init__(template, bounds, min_replies)
+        self.inner = inner
         self.norms: list[float] = []
+
+    def configure(self, round_index, params):
+        return {} if self.inner is None else self.inner.configure(round_index, params)
+
+    def update(self, clients, params, round_index, instructions, states):
+        if self.inner is None:
+            return super().update(clients, params, round_index, instructions, states)
+        return self.inner.update(clients, params, round_index, instructions, states)
 
     def aggregate(self, replies: Sequence[Reply], start=None, round_index: int = 0) -> dict[str, np.ndarray]:
         base = flatten(start)
         self.norms.extend(float(np.linalg.norm(flatten(r.params) - base)) for r in replies)
-        return super().aggregate(replies, start, round_index)
+        if self.inner is None:
+            return super().aggregate(replies, start, round_index)
+        return self.inner.aggregate(replies, start, round_index)

@@ -1,20 +1,40 @@
-"""Aggregation of vehicle replies (Algorithm 1, Eq. 6) and reply validation.
+"""Federated strategies and personalizations: the protocol (Flower's verbs), and the rules every one shares.
 
-FedAvg: θ̂ = Σ_v α_v θ_v with α_v = N_v / Σ_u N_u over the replies accepted this round,
-applied to every entry of the shared-parameter record, in the space the model stores
-them (for the GP: log σ_o, log l, log σ_ε and the mean weights; see :mod:`federated.model.gp.gaussian_process`).
+A **strategy** (one module of :mod:`federated.federation.strategies`, registered by name in
+:mod:`federated.registry`) runs a round of Algorithm 1 in four verbs:
 
-:func:`check_reply` is the one rule for what a coordinator accepts, whatever carries the
-replies (in-process runner or Flower): the declared names and shapes, finite values
-inside the model's plausible box, a positive integer count.
+- ``configure(round_index, params) -> instructions``: server side, what every vehicle receives
+  with θ̂ beside it (a flat ``{key: number | str}``, e.g. FedProx's μ; Flower carries it as a
+  ``ConfigRecord``);
+- ``update(clients, params, round_index, instructions, states) -> (outcomes, states)``: vehicle
+  side, each client's :class:`~federated.federation.client.Reply` (or the exception its work
+  raised) from θ̂; ``states`` ``{vehicle: {name: array}}`` is what the strategy keeps on the vehicle
+  between rounds (a personal model, a control variate), in memory in-process and in the node's
+  own storage on Flower; a strategy without client state returns it as it came;
+- ``check(reply) -> str | None``: why a reply is rejected (:func:`check_reply`: names, shapes,
+  finite, inside the model's plausible box, a positive count);
+- ``aggregate(replies, start, round_index) -> params``: θ̂ of the next round from the accepted
+  replies; ``global_loss(replies)``: the round's loss at the θ̂ it started from.
+
+A **personalization** (``eq8``, ...) turns the last θ̂ into each vehicle's own parameters:
+``configure(clients, params) -> (instructions, record)`` on the coordinator (e.g. a weight
+chosen on training folds; ``record``: what metrics.json keeps of the choice, or None) and
+``personalize(clients, params, instructions, states) -> [model]`` on the vehicle (each conditioned on the
+vehicle's own data; what a Flower node sends back is its ``get_shared()``).
+
+:class:`Strategy` holds the shared parts (the reply rule, ``min_replies``, FedAvg's weights for
+the global loss); a strategy subclasses it and writes ``aggregate`` (and ``configure``/``update``
+where its vehicles do something else than FedAvg's U local steps from θ̂).
 """
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar
 
 import numpy as np
 
-from federated.federation.client import Reply
+from federated.federation.client import Reply, fit_many
+from federated.model.families.protocol import NoOptions
 from federated.model.params import params_problem
 
 
@@ -44,40 +64,67 @@ def fedavg_weights(replies: Sequence[Reply]) -> np.ndarray:
     return counts / counts.sum()
 
 
-class FedAvg:
-    """Weighted parameter averaging with reply validation and a minimum reply count."""
+def weighted_mean(replies: Sequence[Reply], names) -> dict[str, np.ndarray]:
+    """Σ_v α_v θ_v of every parameter in ``names`` (α: :func:`fedavg_weights`)."""
+    alpha = fedavg_weights(replies)
+    return {name: np.einsum("v,v...->...", alpha, np.stack([np.asarray(r.params[name], dtype=np.float64) for r in replies]))
+            for name in sorted(names)}
 
-    def __init__(
-        self,
-        template: Mapping[str, np.ndarray],
-        bounds: Mapping[str, tuple[float, float]],
-        min_replies: int = 1,
-    ):
+
+class Strategy:
+    """The parts every strategy shares; a strategy subclasses it (see the module docstring).
+
+    ``template``: θ₀ (the names and shapes of the shared record), ``bounds``: the plausible box of
+    every entry, ``min_replies``: the accepted replies a round needs, ``options``: the strategy's
+    ``Options`` (its keys of a ``[methods.<name>]`` table).
+    """
+
+    name: ClassVar[str] = ""
+    Options: ClassVar[type] = NoOptions
+
+    def __init__(self, template: Mapping[str, np.ndarray], bounds: Mapping[str, tuple[float, float]],
+                 min_replies: int = 1, options: Any = None):
         if min_replies < 1:
             raise ValueError("min_replies must be >= 1")
         self.template = {k: np.asarray(v, dtype=np.float64) for k, v in template.items()}
         self.bounds = dict(bounds)
         self.min_replies = int(min_replies)
+        self.options = options if options is not None else self.Options()
+
+    def configure(self, round_index: int, params: Mapping[str, np.ndarray]) -> dict[str, Any]:
+        """Instructions every vehicle receives with θ̂ (none by default)."""
+        return {}
+
+    def update(self, clients: Sequence, params: dict[str, np.ndarray], round_index: int, instructions: Mapping,
+               states: dict) -> tuple[list, dict]:
+        """Every client's U local steps from θ̂, batched (:func:`~federated.federation.client.fit_many`)."""
+        return fit_many(clients, params, round_index), states
 
     def check(self, reply: Reply) -> str | None:
         return check_reply(reply, self.template, self.bounds)
 
-    def aggregate(self, replies: Sequence[Reply], start=None, round_index: int = 0) -> dict[str, np.ndarray]:
-        """θ̂ = Σ α_v θ_v over ``replies`` (assumed checked); FederationError if too few.
-
-        ``start`` (θ̂ the round began from) and ``round_index`` are unused here; a private
-        strategy (:class:`federated.federation.privacy.DPFedAvg`) needs them.
-        """
+    def enough(self, replies: Sequence[Reply]) -> None:
+        """FederationError if fewer than ``min_replies`` replies."""
         if len(replies) < self.min_replies:
             raise FederationError(f"{len(replies)} valid replies, fewer than min_replies = {self.min_replies}")
-        alpha = fedavg_weights(replies)
-        return {
-            name: np.einsum("v,v...->...", alpha, np.stack([np.asarray(r.params[name], dtype=np.float64) for r in replies]))
-            for name in sorted(self.template)
-        }
 
     @staticmethod
     def global_loss(replies: Sequence[Reply], key: str = "loss_at_global") -> float:
         """Σ α_v L_v(θ̂): the global loss of Eq. 4 at the parameters the round started from."""
         alpha = fedavg_weights(replies)
         return float(sum(a * r.metrics[key] for a, r in zip(alpha, replies)))
+
+
+class Personalization:
+    """The parts every personalization shares (see the module docstring); ``fed``: the ``[federated]`` settings."""
+
+    name: ClassVar[str] = ""
+    Options: ClassVar[type] = NoOptions
+
+    def __init__(self, options: Any = None, fed: Any = None):
+        self.options = options if options is not None else self.Options()
+        self.fed = fed
+
+    def configure(self, clients: Sequence, params: Mapping[str, np.ndarray]) -> tuple[dict[str, Any], dict | None]:
+        """Instructions every vehicle personalizes with, and the record of how they were chosen (none by default)."""
+        return {}, None

@@ -46,13 +46,10 @@ import torch
 
 from sim.base.atomic import write_atomic
 
+from federated import registry
 from federated.model.features import FeatureSpec
-from federated.model.gp.gaussian_process import initial_params
-from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.gp.gaussian_process import GPSpec, initial_params
 from federated.model.params import params_problem
-from federated.model.kinds.physics_model import PhysicsDriverModel
-from federated.model.kinds.setting_gp import SettingGPModel
-from federated.model.kinds.setting_law import SettingLawModel
 
 FORMAT = "drivefed-model/2"  # /2 adds "about"; /1 files (before it) are refused: rerun `make train`
 ABOUT_KEYS = ("experiment", "vehicle", "method", "preset", "sim_hash", "model_hash")
@@ -79,15 +76,15 @@ class DriverModel(Protocol):
         """The file's content (plain values and float64 tensors) but ``format`` and ``about``."""
 
 
-#: Every model kind a file may hold: the GP, the calibrated Eq. 1-2 law (``linear_acc``), the
-#: GP on the residual of that law (``gp_physics``), the law per headway setting (``linear_acc_setting``)
-#: and the GP on the residual of it (``gp_physics_setting``).
-MODEL_KINDS = {"gp": GPDriverModel, "gp_physics": GPDriverModel, PhysicsDriverModel.kind: PhysicsDriverModel,
-               SettingLawModel.kind: SettingLawModel, SettingGPModel.kind: SettingGPModel}
+def loader(kind: str):
+    """What reads a model file of ``kind`` (``from_payload``): its family's, as registered
+    (:func:`federated.registry.family_of_kind`; the built-ins: ``gp``, ``gp_physics``, ``linear_acc``,
+    ``linear_acc_setting``, ``gp_physics_setting``, ``idm``)."""
+    return registry.family_of_kind(kind)
 
 
 def save_model(model, path: Path, about: dict | None = None) -> None:
-    """Write a model file (any kind of :data:`MODEL_KINDS`) atomically (temp file + os.replace);
+    """Write a model file (any registered kind, :func:`loader`) atomically (temp file + os.replace);
     ``about``: see :data:`ABOUT_KEYS`."""
     buffer = io.BytesIO()
     payload = model.to_payload()
@@ -125,8 +122,10 @@ def load_model(path: Path, expect: dict | None = None) -> DriverModel:
     path = Path(path)
     payload = _read_payload(path)
     kind = payload.get("kind")
-    if kind not in MODEL_KINDS:
-        raise ModelFileError(f"{path}: unknown model kind {kind!r}; known: {sorted(MODEL_KINDS)}")
+    try:
+        read = loader(kind)
+    except registry.PluginError:
+        raise ModelFileError(f"{path}: unknown model kind {kind!r}; known: {sorted(registry.names('kind'))}") from None
     about = payload.get("about")
     if not isinstance(about, dict):
         raise ModelFileError(f"{path}: about: missing (a model file records what it belongs to)")
@@ -135,7 +134,7 @@ def load_model(path: Path, expect: dict | None = None) -> DriverModel:
             raise ModelFileError(f"{path}: about.{key} is {about.get(key)!r}, expected {want!r}"
                                  " (the file belongs to another experiment, vehicle, method or training)")
     try:
-        model = MODEL_KINDS[kind].from_payload(payload)
+        model = read.from_payload(payload)
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ModelFileError(f"{path}: malformed model file ({type(exc).__name__}: {exc})") from None
     model.about = dict(about)
@@ -154,10 +153,12 @@ def model_problem(model: DriverModel) -> str | None:
         if bad or not np.isfinite(getattr(model, "residual_std", 0.0)):
             return f"the calibrated law has non-finite values ({', '.join(bad) or 'residual_std'})"
         return None
-    problem = params_problem(model.get_shared(), initial_params(model.spec), model.param_bounds())
+    shared = model.get_shared()
+    template = initial_params(model.spec) if isinstance(getattr(model, "spec", None), GPSpec) else shared
+    problem = params_problem(shared, template, model.param_bounds())
     if problem is not None:
         return problem
-    if model.cond_z is not None:
+    if getattr(model, "cond_z", None) is not None:
         n, dim = len(model.cond_t), model.spec.input_dim
         if model.cond_z.shape != (n, dim) or model.cond_t.shape != (n,):
             return f"cond_z/cond_t have shapes {model.cond_z.shape}/{model.cond_t.shape}, expected (n, {dim})/(n,)"

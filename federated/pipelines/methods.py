@@ -1,105 +1,155 @@
-"""The one train loop over methods, for every kind of experiment.
+"""The one train loop over methods, for every kind of experiment and every registered family and strategy.
 
-Per GP mean family (``zero``: local, pooled, federated, personalized; ``linear``: the same
-with ``_mean``), :func:`train_methods` trains the configured methods from the federation's
-clients: ``local`` (Algorithm 2 on each vehicle's own data, the vehicles batched),
-``pooled`` (one model on every vehicle's data), ``federated`` (Algorithm 1 on the configured
-runner; θ̂_S conditioned on each vehicle's own data) and ``personalized`` (Eq. 8 from θ̂_S,
-on the Flower nodes when the run was there). A simulated and a recorded experiment differ
-only in the two functions the caller passes:
+Every method ``make train`` trains (``TrainSetup.trained_methods``) is a family × sharing ×
+personalization (:mod:`federated.registry`); :class:`Trainer` trains each from its spec alone:
 
-- ``build(mean) -> (template, clients)``: the federation (:func:`plain_clients` for a simulated
-  experiment, one GP template; ``recorded.physics_clients`` for recorded cars, each car's GP on
-  the residual of its own law);
-- ``pool(mean, clients) -> {vehicle: model}``: how the pooled baseline is formed from the
-  clients' data (:func:`plain_pool`; ``recorded.residual_pool``).
+- ``local``: every vehicle's learner on its own data, the federation's schedule (S blocks of U
+  steps: a one-vehicle federation reproduces it), the vehicles batched;
+- ``pooled``: the family's pooled baseline (one model on every vehicle's raw data);
+- a strategy: Algorithm 1 on the configured runner (in-process or Flower); the method's model
+  of a vehicle is θ̂_S conditioned on its own data, or, with a personalization, the vehicle's
+  personalized parameters (on the Flower nodes when the run was there).
 
-The privacy sweep retrains the federated and personalized methods through the same ``build``
-and :func:`federation_models`.
+What methods share is built once: the clients of a family with the same options (the GP's
+``local``, ``pooled``, ``federated`` and ``personalized`` read one set), the federation run of
+one family, strategy and options (``federated`` and ``personalized`` read one run). A family
+with a training of its own (``fit_method``: the law per headway setting) is handed the
+trainer and the models trained before it. A simulated and a recorded experiment differ only
+in the calibrated laws the caller passes (each car's, which the families of a recorded
+experiment build on).
 """
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from federated.config import METHOD_FAMILIES, TrainSetup
-from federated.federation.builders import client_settings, make_template
-from federated.federation.client import VehicleClient, personalized_models, train_local_many
+from federated import registry
+from federated.config import TrainSetup
+from federated.data import ExperimentData
+from federated.federation.builders import make_clients, make_personalization, vehicle_arrays
+from federated.federation.client import VehicleClient, train_local_many
 from federated.federation.runners import run_federation
-
-#: mean -> (template, clients): a federation of one GP mean family
-Build = Callable[[str], tuple[object, list[VehicleClient]]]
-#: (mean, clients) -> {vehicle: pooled model}
-Pool = Callable[[str, list[VehicleClient]], dict]
 
 
 @dataclass
 class TrainOutcome:
-    """Trained models ``{method: {vehicle: model}}``, θ̂ and round histories of federated methods."""
+    """Trained models ``{method: {vehicle: model}}``, θ̂ and round histories of federated methods, and the
+    records families and personalizations keep of their choices (``records``: metrics.json key → record)."""
 
     models: dict[str, dict] = field(default_factory=dict)
     global_params: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     histories: dict[str, list[dict]] = field(default_factory=dict)
     num_examples: dict[str, int] = field(default_factory=dict)
+    records: dict[str, dict] = field(default_factory=dict)
 
 
-def family(methods: Sequence[str], mean: str) -> dict[str, str]:
-    """{role (local|pooled|federated|personalized): method name} of ``methods`` in one mean family."""
-    return {METHOD_FAMILIES[m][0]: m for m in methods if METHOD_FAMILIES[m][1] == mean}
+def method_models(setup: TrainSetup, spec: registry.MethodSpec, clients: Sequence[VehicleClient], result,
+                  records: dict | None = None) -> dict[str, object]:
+    """{vehicle: model} of a federated method from its federation's ``result``: θ̂ conditioned on each vehicle's
+    data, or the method's personalization of it (a vehicle the Flower run personalized on its node, in
+    ``result.personalized``, is conditioned on those parameters). ``records``: where a personalization's
+    record of its choice goes (under the family's ``record_key``)."""
+    if spec.personalization == registry.NONE:
+        return {c.vehicle: c.conditioned(result.params) for c in clients}
+    personalization = make_personalization(setup, spec)
+    instructions, record = personalization.configure(clients, result.params)
+    if record is not None and records is not None:
+        records[clients[0].family.record_key or spec.family] = record
+    done = (getattr(result, "personalized", None) or {}) if getattr(result, "personal_method", "") == spec.name else {}
+    rest = [c for c in clients if c.vehicle not in done]
+    ran = dict(zip([c.vehicle for c in rest],
+                   personalization.personalize(rest, result.params, instructions, getattr(result, "states", {}))
+                   if rest else []))
+    return {c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else ran[c.vehicle] for c in clients}
 
 
-def federation_models(roles: dict[str, str], clients, result) -> dict[str, dict]:
-    """{method: {vehicle: model}} of the federated and personalized roles from a federation result
-    (a Flower result carries the nodes' own personalizations)."""
-    out = {}
-    if "federated" in roles:
-        out[roles["federated"]] = {c.vehicle: c.conditioned(result.params) for c in clients}
-    if "personalized" in roles:
-        out[roles["personalized"]] = personalized_models(clients, result.params, getattr(result, "personalized", None))
-    return out
+class Trainer:
+    """Trains the methods of one experiment (see the module docstring).
 
+    ``laws``: each car's calibrated law (a recorded experiment; the families building on it take it);
+    ``arrays``: every vehicle's standardised (z, t), computed once.
+    """
 
-def train_methods(setup: TrainSetup, build: Build, pool: Pool, out: TrainOutcome) -> TrainOutcome:
-    """Every configured GP method of ``setup`` into ``out`` (see the module docstring)."""
-    fed = setup.fed
-    for mean in ("zero", "linear"):
-        roles = family(setup.model.methods, mean)
-        if not roles:
-            continue
-        template, clients = build(mean)
-        if "local" in roles:
-            out.models[roles["local"]] = dict(zip([c.vehicle for c in clients], train_local_many(clients, fed.rounds)))
-        if "pooled" in roles:
-            out.models[roles["pooled"]] = pool(mean, clients)
-        if "federated" in roles:
-            name = roles["federated"]
-            result = run_federation(fed.runner, clients, template, fed, desc=f"{setup.experiment.name} {name}",
-                                    setup=setup, mean=mean)
-            out.global_params[name] = result.params
-            out.histories[name] = [r.to_dict() for r in result.history]
-            out.models.update(federation_models(roles, clients, result))
-    return out
+    def __init__(self, setup: TrainSetup, data: ExperimentData, laws: dict | None = None):
+        self.setup = setup
+        self.data = data
+        self.laws = laws or {}
+        self.arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
+        self._clients: dict[tuple, list[VehicleClient]] = {}
+        self._runs: dict[tuple, object] = {}
 
+    def clients(self, spec: registry.MethodSpec) -> list[VehicleClient]:
+        """The method's clients, one per vehicle (shared by the methods of one family and family options)."""
+        cls = registry.family(spec.family)
+        key = (spec.family, registry.options_of(cls, spec))
+        if key not in self._clients:
+            self._clients[key] = make_clients(self.setup, spec, self.data.vehicles, self.data.step_length, self.laws,
+                                              self.arrays)
+        return self._clients[key]
 
-def plain_clients(setup: TrainSetup, arrays: dict) -> Build:
-    """The federation of a simulated experiment: one GP template, a client per vehicle of ``arrays``."""
-    settings = client_settings(setup.fed)
+    def personalizing(self, spec: registry.MethodSpec) -> str | None:
+        """The one trained method that personalizes ``spec``'s federation (what Flower nodes run after the rounds)."""
+        names = [m for m in self.setup.trained_methods
+                 if self.setup.method(m).federation == spec.federation
+                 and self.setup.method(m).personalization != registry.NONE]
+        return names[0] if len(names) == 1 else None
 
-    def build(mean: str):
-        template = make_template(setup, mean)
-        return template, [VehicleClient(v, template, z, t, settings) for v, (z, t) in arrays.items()]
-    return build
+    def federation(self, spec: registry.MethodSpec, outcome: TrainOutcome | None = None):
+        """The federation run ``spec`` reads (run once for every method sharing it); its θ̂ and rounds are recorded
+        under the name of the federation's unpersonalized method."""
+        key = spec.federation
+        if key not in self._runs:
+            clients = self.clients(spec)
+            base = next((m for m in self.setup.trained_methods if self.setup.method(m).federation == key
+                         and self.setup.method(m).personalization == registry.NONE), spec.name)
+            result = run_federation(self.setup.fed.runner, clients, clients[0].model, self.setup.fed,
+                                    desc=f"{self.setup.experiment.name} {base}", setup=self.setup,
+                                    method=base, personalize=self.personalizing(spec))
+            self._runs[key] = result
+            if outcome is not None:
+                outcome.global_params[base] = result.params
+                outcome.histories[base] = [r.to_dict() for r in result.history]
+        return self._runs[key]
 
+    def train(self, spec: registry.MethodSpec, outcome: TrainOutcome) -> dict | None:
+        """{vehicle: model} of one method (None: a family's own training found nothing to train)."""
+        family_cls = registry.family(spec.family)
+        if hasattr(family_cls, "fit_method"):
+            family = family_cls(registry.options_of(family_cls, spec), self.setup)
+            return family.fit_method(spec, self, outcome)
+        clients = self.clients(spec)
+        if spec.sharing == registry.LOCAL:
+            return dict(zip([c.vehicle for c in clients], train_local_many(clients, self.setup.fed.rounds)))
+        if spec.sharing == registry.POOLED:
+            return clients[0].family.pooled(clients)
+        return method_models(self.setup, spec, clients, self.federation(spec, outcome), outcome.records)
 
-def plain_pool(setup: TrainSetup) -> Pool:
-    """The pooled baseline of a simulated experiment: one GP on every vehicle's data, shared by all."""
-    settings = client_settings(setup.fed)
+    def run(self, outcome: TrainOutcome, methods: Sequence[str] | None = None) -> TrainOutcome:
+        """Every method of ``methods`` (default the setup's trained methods) into ``outcome``: the generic ones
+        first, then each family's ``finalize`` over its methods, then the families with a training of their own."""
+        names = list(self.setup.trained_methods if methods is None else methods)
+        own = [m for m in names if hasattr(registry.family(self.setup.method(m).family), "fit_method")]
+        for name in [m for m in names if m not in own]:
+            outcome.models[name] = self.train(self.setup.method(name), outcome)
+        self.finalize(outcome)
+        for name in own:
+            models = self.train(self.setup.method(name), outcome)
+            if models is not None:
+                outcome.models[name] = models
+        return outcome
 
-    def pool(mean: str, clients: list[VehicleClient]) -> dict:
-        z = np.concatenate([c.z for c in clients])
-        t = np.concatenate([c.t for c in clients])
-        pooled = VehicleClient("pooled", clients[0].model, z, t, settings).train_local(setup.fed.rounds)
-        return {c.vehicle: pooled for c in clients}
-    return pool
+    def finalize(self, outcome: TrainOutcome) -> None:
+        """Each family's choices made after its methods trained (``finalize(models, trainer)``), in place."""
+        by_family: dict[str, list[str]] = {}
+        for name in outcome.models:
+            by_family.setdefault(self.setup.method(name).family, []).append(name)
+        for family, names in by_family.items():
+            cls = registry.family(family)
+            if hasattr(cls, "finalize"):
+                models = {m: outcome.models[m] for m in names}
+                record = cls.finalize(models, self)
+                outcome.models.update(models)
+                if record:
+                    outcome.records.update(record)

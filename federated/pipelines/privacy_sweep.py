@@ -1,6 +1,6 @@
 """What privacy costs: ``[federated] privacy_sweep`` retrains the federated methods under DP.
 
-For each GP mean family with a swept method:
+For each federation a swept method reads (its family, strategy and options):
 
 1. the clip norm C: the configured number, or ``"median"``, the median of ‖θ_v − θ̂‖₂ over
    every (vehicle, round) of a non-private in-process run (the same θ̂ as the method's
@@ -13,10 +13,10 @@ For each GP mean family with a swept method:
 3. test RMSE of every swept method (mean, std and each repeat) and ε at δ
    (:mod:`federated.federation.accountant`) for the S rounds.
 
-The experiment decides two things, passed in (:func:`run_sweep`): ``build(mean)``, the
-template and the :class:`~federated.federation.client.VehicleClient` of every vehicle for a
-GP mean family (:func:`federated.pipelines.methods.plain_clients` for a simulated experiment; a recorded one builds
-each car's physics-mean GP, :mod:`federated.pipelines.recorded`), and ``score(models)``,
+The experiment decides two things, passed in (:func:`run_sweep`): the
+:class:`~federated.pipelines.methods.Trainer` its methods trained with (the clients of every
+method's family: a simulated experiment's GPs, a recorded one's physics-mean GPs on each car's
+law), and ``score(models)``,
 the test RMSE ``{method: {vehicle: {scenario: m/s}}}`` of per-vehicle models (:func:`test_rmse`:
 the offline speed RMSE). Whatever ``score`` fits on a model must use only that vehicle's own
 data and the model (post-processing of the private θ̂), or the sweep is not DP end to end.
@@ -36,10 +36,12 @@ from federated.config import DPConfig, TrainSetup
 from federated.data import ExperimentData
 from federated.federation import accountant
 from federated.federation.inprocess import run_inprocess
+from federated.federation.builders import make_strategy
 from federated.federation.privacy import NormRecorder
 from federated.federation.runners import run_federation
 from federated.model.evaluation.scoring import predicted_speed, rmse
-from federated.pipelines.methods import Build, family, federation_models
+from federated import registry
+from federated.pipelines.methods import Trainer, method_models
 
 
 #: {method: {vehicle: model}} → {method: {vehicle: {scenario: RMSE m/s}}}, or that and an extra record
@@ -76,15 +78,29 @@ def _over_repeats(runs: list[dict]) -> tuple[dict, dict, dict]:
     return mean, std, each
 
 
-def calibration_norms(clients, template, setup: TrainSetup) -> tuple[list[float], object]:
-    """‖θ_v − θ̂‖₂ of every (vehicle, round) of a non-private in-process run, and its result."""
+def calibration_norms(clients, template, setup: TrainSetup, spec=None) -> tuple[list[float], object]:
+    """‖θ_v − θ̂‖₂ of every (vehicle, round) of a non-private in-process run of ``spec``'s strategy, and its result."""
     fed = setup.fed
-    recorder = NormRecorder(template.get_shared(), template.param_bounds(), min_replies=fed.min_replies)
-    result = run_inprocess(clients, template.get_shared(), recorder, fed.rounds, progress=False)
+    inner = make_strategy(template, replace(fed, dp=None), spec=spec)
+    recorder = NormRecorder(template.get_shared(), template.param_bounds(), min_replies=fed.min_replies, inner=inner)
+    result = run_inprocess(clients, template.get_shared(), recorder, clients[0].family.rounds(fed.rounds),
+                           progress=False)
     return recorder.norms, result
 
 
-def run_sweep(setup: TrainSetup, fleet_size: int, build: Build, score: Score) -> dict | None:
+def federations(setup: TrainSetup, methods) -> list[tuple[registry.MethodSpec, list[str]]]:
+    """The swept methods grouped by the federation they read: (its unpersonalized method's spec, the methods)."""
+    groups: dict[tuple, list[str]] = {}
+    for m in methods:
+        groups.setdefault(setup.method(m).federation, []).append(m)
+    out = []
+    for key, names in groups.items():
+        base = next((m for m in names if setup.method(m).personalization == registry.NONE), names[0])
+        out.append((setup.method(base), names))
+    return out
+
+
+def run_sweep(setup: TrainSetup, fleet_size: int, trainer: Trainer, score: Score) -> dict | None:
     """The sweep of the module docstring over ``fleet_size`` vehicles. None if not configured."""
     sweep = setup.fed.privacy_sweep
     if sweep is None:
@@ -96,14 +112,16 @@ def run_sweep(setup: TrainSetup, fleet_size: int, build: Build, score: Score) ->
     levels = [{"noise_multiplier": z, "epsilon": accountant.epsilon_rdp(z, fed.rounds, sweep.delta),
                "epsilon_exact": accountant.epsilon_exact(z, fed.rounds, sweep.delta),
                "noise_std": {}, "rmse": {}, "rmse_std": {}, "rmse_runs": {}} for z in sweep.noise_multipliers]
-    for mean in ("zero", "linear"):
-        roles = family(sweep.methods, mean)
-        if not roles:
-            continue
-        key = roles.get("federated")
-        template, clients = build(mean)
-        norms, plain = calibration_norms(clients, template, setup)
-        scores, extra = _scored(score, federation_models(roles, clients, plain))
+    for base, names in federations(setup, sweep.methods):
+        key = base.name
+        clients = trainer.clients(base)
+        template = clients[0].model
+
+        def models_of(result) -> dict:
+            return {m: method_models(setup, setup.method(m), clients, result) for m in names}
+
+        norms, plain = calibration_norms(clients, template, setup, base)
+        scores, extra = _scored(score, models_of(plain))
         record["non_private"].update(scores)
         if extra is not None:
             record.setdefault("non_private_chosen", {}).update(extra)
@@ -119,9 +137,11 @@ def run_sweep(setup: TrainSetup, fleet_size: int, build: Build, score: Score) ->
             for k in range(sweep.repeats):
                 dp = DPConfig(clip=clip, noise_multiplier=z, delta=sweep.delta, noise_seed=fed.seed + k)
                 private = replace(fed, dp=dp)
-                result = run_federation(fed.runner, clients, template, private, setup=setup, mean=mean,
+                personal = [m for m in names if setup.method(m).personalization != registry.NONE]
+                result = run_federation(fed.runner, clients, template, private, setup=setup, method=key,
+                                        personalize=personal[0] if len(personal) == 1 else None,
                                         desc=f"{setup.experiment.name} {key} z={z:g} #{k}")
-                scores, extra = _scored(score, federation_models(roles, clients, result))
+                scores, extra = _scored(score, models_of(result))
                 for method, per_vehicle in scores.items():
                     runs.setdefault(method, []).append(per_vehicle)
                     if extra is not None:
@@ -145,7 +165,7 @@ MECHANISM = ("DP-FedAvg with fixed clipping: each update theta_v - theta_hat (fl
 NOTHING_TO_SCORE = "no test scenarios: nothing to score, no private model trained"
 
 
-def privacy_record(setup: TrainSetup, fleet_size: int, build: Build, score: Score | None,
+def privacy_record(setup: TrainSetup, fleet_size: int, trainer: Trainer, score: Score | None,
                    post_processing: str | None = None) -> dict | None:
     """metrics.json's ``"privacy"``: the guarantee, the accountant, ε of ``[federated] dp`` and the sweep.
 
@@ -169,7 +189,7 @@ def privacy_record(setup: TrainSetup, fleet_size: int, build: Build, score: Scor
     if score is None:
         sweep = None if fed.privacy_sweep is None else {"skipped": NOTHING_TO_SCORE}
     else:
-        sweep = run_sweep(setup, fleet_size, build, score)
+        sweep = run_sweep(setup, fleet_size, trainer, score)
     if sweep is not None:
         record["sweep"] = sweep
     return record

@@ -37,7 +37,6 @@ from sim.datasets.recorder import largest_first
 
 from federated.config import TrainSetup, check_fleet, load_setup
 from federated.data import DataError, ExperimentData, check_fresh, load_experiment
-from federated.federation.builders import vehicle_arrays
 from federated.federation.strategy import FederationError
 from federated.model.driver_model import save_model
 from federated.model.kinds.gp_driver import GPDriverModel
@@ -45,7 +44,7 @@ from federated.model.evaluation.scoring import predicted_speeds, rmse
 from federated.model.evaluation.uncertainty import score_models
 from federated.outputs import FOLDER as OUTPUTS_FOLDER, check_writable, staged_outputs
 from federated.pipelines import recorded
-from federated.pipelines.methods import TrainOutcome, plain_clients, plain_pool, train_methods
+from federated.pipelines.methods import TrainOutcome, Trainer
 from federated.pipelines.privacy_sweep import privacy_record, test_rmse
 from federated.records import record_text, rounded
 from federated.report import figures, uncertainty_figures
@@ -56,12 +55,12 @@ from federated.report.document import write_report
 log = logging.getLogger("federated.pipelines.train")
 
 
-def train_experiment(setup: TrainSetup, data: ExperimentData) -> TrainOutcome:
+def train_experiment(setup: TrainSetup, data: ExperimentData) -> tuple[TrainOutcome, Trainer]:
     """Train every configured method (see the module table): the one train loop of
-    :mod:`federated.pipelines.methods` over one GP template, pooled = one GP on all the data."""
-    arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
-    out = TrainOutcome(num_examples={v: int(len(t)) for v, (_, t) in arrays.items()})
-    return train_methods(setup, plain_clients(setup, arrays), plain_pool(setup), out)
+    :mod:`federated.pipelines.methods`; returns the outcome and the trainer (its clients serve the privacy sweep)."""
+    trainer = Trainer(setup, data)
+    out = TrainOutcome(num_examples={v: int(len(t)) for v, (_, t) in trainer.arrays.items()})
+    return trainer.run(out), trainer
 
 
 def evaluate(outcome: TrainOutcome, data: ExperimentData) -> tuple[dict, dict]:
@@ -160,14 +159,12 @@ def train_one(config_path: Path, runner: str | None = None) -> tuple[Path, bool]
         metrics_text = record_text({**record, **outcome.record})
         pngs = outcome.figures
     else:
-        outcome = train_experiment(setup, data)
+        outcome, trainer = train_experiment(setup, data)
         scores, traces = evaluate(outcome, data)
-        arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
-        privacy = privacy_record(setup, len(arrays), plain_clients(setup, arrays),
-                                 test_rmse(data) if data.has_test else None)
+        privacy = privacy_record(setup, len(data.vehicles), trainer, test_rmse(data) if data.has_test else None)
         record = metrics_record(setup, data, outcome, scores, privacy)
         uncertainty, bands = score_models(outcome.models, data, setup.fed.seed)  # NLPD, coverage, rollout bands
-        record = {**record, "uncertainty": rounded(uncertainty)}
+        record = {**record, **rounded(outcome.records), "uncertainty": rounded(uncertainty)}
         metrics_text = record_text(record)
         pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
         pngs.update(uncertainty_figures.render_all(data, record["uncertainty"], bands, setup.features.dynamic))

@@ -61,7 +61,8 @@ from sim.sumo.profiles import leader_speeds
 from sim.datasets.recorder import results_dir
 from sim.stability import class_stability, padded_leader
 
-from federated.config import METHOD_FAMILIES, PRIOR_KEYS, TrainSetup, load_setup, ordered_methods
+from federated import registry
+from federated.config import PRIOR_KEYS, TrainSetup, load_setup, ordered_methods
 from federated.model.driver_model import load_model
 from federated.records import rounded
 from federated.replay.safety import replay_metrics, safety_metrics
@@ -115,7 +116,7 @@ def load_models(models_dir: Path, exp: ExperimentConfig, methods: tuple[str, ...
     for method in methods or ():
         if method not in found:
             trained = ", ".join(ordered_methods(found)) or "none"
-            if method not in METHOD_FAMILIES:
+            if method not in (setup.table if setup is not None else registry.methods()):
                 raise ConfigError(f"{exp.path}: replay.methods: unknown method {method!r} (trained: {trained})")
             raise ConfigError(f"{exp.path}: replay.methods: {method!r} was not trained (trained: {trained}); "
                               f"add it to [model].methods and rerun `make train CONFIG={exp.path}`")

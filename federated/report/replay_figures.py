@@ -8,7 +8,7 @@ import numpy as np
 
 from sim.config.experiment import ExperimentConfig
 
-from federated.config import METHOD_ORDER
+from federated import registry
 
 FIGURE_DIR = "replay"  # results/<exp>/figures/replay/<vehicle>__<scenario>.png
 
@@ -59,7 +59,7 @@ def render_replay_figures(exp: ExperimentConfig, methods, traces: dict, replay: 
     return out
 
 
-COLOURS = dict(zip(METHOD_ORDER, ("tab:red", "tab:orange", "tab:cyan", "tab:purple", "tab:blue", "tab:olive",
+COLOURS = dict(zip(registry.methods(), ("tab:red", "tab:orange", "tab:cyan", "tab:purple", "tab:blue", "tab:olive",
                                   "tab:green", "tab:pink")))
 COLOURS["calibrated"] = "tab:brown"
 

@@ -40,7 +40,7 @@ from sim.config.specs import (  # the parts, re-exported (__all__): sim.config.e
     type_name,
 )
 
-EXTRA_TABLES = ("model", "federated", "replay", "report")
+EXTRA_TABLES = ("model", "federated", "replay", "report", "plugins", "methods")
 RECORDED_FORMATS = ("openacc", "pairs")
 RECORDED_STEP = {"openacc": 0.1}  # s, the recording's sampling period, for formats that fix it
 # format = "pairs": drivefed name -> required?, of [recorded.columns]

@@ -31,7 +31,6 @@ from federated.federation.flower.federations import ExistingSuperLink, LocalDepl
 from federated.federation.flower.launch import write_atomic
 from federated.federation.strategy import FederationError
 
-MEANS = {"zero": "federated", "linear": "federated_mean"}
 
 
 def _record(result) -> dict:
@@ -58,8 +57,9 @@ def main(argv: list[str] | None = None) -> int:
                        ("secure-local", "as local, with TLS and SuperNode authentication")):
         cmd = sub.add_parser(name, help=f"federate the config's fleet {text}")
         cmd.add_argument("config", type=Path)
-        cmd.add_argument("--mean", choices=sorted(MEANS), default="zero",
-                         help="GP prior mean: zero (method federated) or linear (federated_mean)")
+        cmd.add_argument("--method", default="federated",
+                         help="the federated method to run (a registry name: federated, federated_mean, fedprox, "
+                              "a [methods] or [plugins] one of the config; default federated)")
         cmd.add_argument("--out", type=Path, default=None, help="result JSON")
         cmd.add_argument("--round-timeout", type=float, default=None, help="s per round (default: config, else 600)")
         cmd.add_argument("--connect-timeout", type=float, default=120.0, help="s for every vehicle to connect")
@@ -107,10 +107,15 @@ def main(argv: list[str] | None = None) -> int:
         federation = ExistingSuperLink(args.superlink, args.root_certificates)
     else:
         federation = Simulation()
-    out = args.out or results_dir() / setup.experiment.name / "flower" / f"{MEANS[args.mean]}.json"
+    if args.method not in setup.table or not setup.method(args.method).federated:
+        federated = [m for m, spec in setup.table.items() if spec.federated and spec.personalization == "none"]
+        print(f"error: {args.config}: --method: {args.method!r} is not a federated method (one of: "
+              f"{', '.join(federated)})", file=sys.stderr)
+        return 2
+    out = args.out or results_dir() / setup.experiment.name / "flower" / f"{args.method}.json"
     try:
-        result = run_fleet(setup, args.mean, federation, round_timeout=args.round_timeout,
-                           connect_timeout=args.connect_timeout, desc=f"{setup.experiment.name} {MEANS[args.mean]}")
+        result = run_fleet(setup, args.method, federation, round_timeout=args.round_timeout,
+                           connect_timeout=args.connect_timeout, desc=f"{setup.experiment.name} {args.method}")
     except FederationError as exc:
         print(f"error: {args.config}: federation failed: {exc}", file=sys.stderr)
         for note in getattr(exc, "__notes__", []):

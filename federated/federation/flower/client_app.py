@@ -11,13 +11,18 @@ Messages it answers (contents: :mod:`federated.federation.flower.records`):
 
 - ``query.identify`` → its vehicle name, N_v and :func:`client_fingerprint` (so the
   ServerApp can refuse a node whose settings or data differ from the coordinator's);
-- ``train`` (θ̂, round index) → :meth:`VehicleClient.fit`: U local SGD steps, θ_v, N_v;
-- ``train.personalize`` (θ̂) → :meth:`VehicleClient.personalize` (Eq. 8), θ_personal.
+- ``train`` (θ̂, round index, the strategy's instructions) → the run method's strategy's
+  ``update`` on this vehicle (FedAvg: U local steps), θ_v, N_v;
+- ``train.personalize`` (θ̂) → the personal method's personalization (Eq. 8), θ_personal.
 
-A client is stateless between rounds (its minibatch seeds derive from seed, vehicle,
-round), so building it afresh for every message, as a deployed SuperNode does (one
-``flwr-clientapp`` process per message), gives the same replies as keeping it; on the
-simulation engine a process keeps the clients it built (:data:`_CLIENTS`).
+Which model family and strategy: the run's ``method`` (a registry name), looked up in the
+experiment config the node reads, its ``[plugins]`` modules imported (a user's family or
+strategy runs on the node as the built-ins do). What a strategy keeps on the vehicle between
+rounds (its client state) is stored in the node's own ``context.state``, one record per method;
+a node that restarts loses its own state only. The client itself holds nothing between messages
+(its minibatch seeds derive from seed, vehicle, round), so building it afresh for every message,
+as a deployed SuperNode does (one ``flwr-clientapp`` process per message), gives the same replies
+as keeping it; on the simulation engine a process keeps the clients it built (:data:`_CLIENTS`).
 """
 from __future__ import annotations
 
@@ -33,7 +38,7 @@ from flwr.app import ConfigRecord, Context, Error, Message, MetricRecord, Record
 from flwr.clientapp import ClientApp
 
 from federated.federation.client import Reply, VehicleClient
-from federated.federation.flower.records import INFO, METRICS, NUM_EXAMPLES, PARAMS, ROUND, VEHICLE, params_from_record, reply_content
+from federated.federation.flower.records import INFO, METRICS, NUM_EXAMPLES, PARAMS, ROUND, VEHICLE, params_from_record, params_record, reply_content
 from federated.federation.flower.run_config import RunSpec
 
 FINGERPRINT = "fingerprint"
@@ -50,8 +55,8 @@ def client_fingerprint(client: VehicleClient) -> str:
     payload = client.model.to_payload()
     described = {
         "settings": asdict(client.settings),
-        "spec": payload["spec"],
-        "features": payload["features"],
+        "spec": payload.get("spec"),
+        "features": payload.get("features"),
         "kind": payload["kind"],
         "num_examples": client.num_examples,
     }
@@ -96,7 +101,7 @@ def node_client(context: Context) -> VehicleClient:
         stamp = path.stat().st_mtime_ns
     except OSError as exc:
         raise NodeConfigError(f"vehicle {vehicle}: experiment config {experiment} unreadable on this node: {exc}") from None
-    key = (str(path.resolve()), stamp, vehicle, spec.mean, results_dir or os.environ.get("DRIVEFED_RESULTS", ""))
+    key = (str(path.resolve()), stamp, vehicle, spec.method, results_dir or os.environ.get("DRIVEFED_RESULTS", ""))
     if key not in _CLIENTS:
         from federated.config import load_setup
 
@@ -104,9 +109,30 @@ def node_client(context: Context) -> VehicleClient:
         setup_key = key[:2]
         if setup_key not in _SETUPS:
             _SETUPS[setup_key] = load_setup(path)
-        _CLIENTS[key] = make_client(path, vehicle, spec.mean, results_root=Path(results_dir) if results_dir else None,
+        _CLIENTS[key] = make_client(path, vehicle, spec.method, results_root=Path(results_dir) if results_dir else None,
                                     setup=_SETUPS[setup_key])
     return _CLIENTS[key]
+
+
+def node_setup(context: Context):
+    """The experiment setup this node's client was built from (:func:`node_client` first)."""
+    path = Path(str(context.node_config.get("experiment", RunSpec.from_run_config(context.run_config).experiment)))
+    return _SETUPS[(str(path.resolve()), path.stat().st_mtime_ns)]
+
+
+STATE = "state."  # context.state record of a method's client state: "state.<method>"
+
+
+def load_state(context: Context, method: str, vehicle: str) -> dict:
+    """{vehicle: {name: array}}: what the method's strategy left on this node (empty at the first round)."""
+    record = context.state.get(STATE + method) if hasattr(context.state, "get") else None
+    return {vehicle: params_from_record(record)} if record is not None else {}
+
+
+def store_state(context: Context, method: str, vehicle: str, states: dict) -> None:
+    """Keep the strategy's state of this vehicle in the node's ``context.state`` for its next round."""
+    if states.get(vehicle):
+        context.state[STATE + method] = params_record(states[vehicle])
 
 
 def error_replies(handler):
@@ -148,16 +174,36 @@ def identify(msg: Message, context: Context) -> Message:
 @app.train()
 @error_replies
 def train(msg: Message, context: Context) -> Message:
+    from dataclasses import replace
+
+    from federated.federation.builders import make_strategy
+
     client = node_client(context)
-    global_params = params_from_record(msg.content[PARAMS])
-    reply = client.fit(global_params, int(msg.content[INFO][ROUND]))
-    return Message(reply_content(reply), reply_to=msg)
+    setup = node_setup(context)
+    method = RunSpec.from_run_config(context.run_config).method
+    info = dict(msg.content[INFO].items())
+    round_index = int(info.pop(ROUND))
+    strategy = make_strategy(client.model, replace(setup.fed, dp=None), spec=setup.method(method))  # the vehicle's side
+    states = load_state(context, method, client.vehicle)
+    outcomes, states = strategy.update([client], params_from_record(msg.content[PARAMS]), round_index, info, states)
+    if isinstance(outcomes[0], Exception):
+        raise outcomes[0]
+    store_state(context, method, client.vehicle, states)
+    return Message(reply_content(outcomes[0]), reply_to=msg)
 
 
 @app.train("personalize")
 @error_replies
 def personalize(msg: Message, context: Context) -> Message:
+    from federated.federation.builders import make_personalization
+
     client = node_client(context)
-    model = client.personalize(params_from_record(msg.content[PARAMS]))
+    setup = node_setup(context)
+    spec = RunSpec.from_run_config(context.run_config)
+    personalization = make_personalization(setup, setup.method(spec.personal_method))
+    params = params_from_record(msg.content[PARAMS])
+    instructions, _ = personalization.configure([client], params)
+    states = load_state(context, spec.method, client.vehicle)
+    model = personalization.personalize([client], params, instructions, states)[0]
     reply = Reply(vehicle=client.vehicle, params=model.get_shared(), num_examples=client.num_examples)
     return Message(reply_content(reply), reply_to=msg)

@@ -25,8 +25,11 @@ class RunSpec:
     """Everything one Flower run of Algorithm 1 needs (units: seconds).
 
     ``experiment`` is the experiment TOML on the SuperLink's machine (nodes may name
-    their own copy in their node config); ``mean`` the GP prior-mean family (``zero`` for
-    ``federated``, ``linear`` for ``federated_mean``); ``vehicles`` the fleet in
+    their own copy in their node config; its ``[plugins]`` modules load on every node);
+    ``method`` the registry name of the method whose federation this is (its family makes
+    each node's client, its strategy the rounds: ``federated``, ``federated_mean``, a user's);
+    ``personal_method`` the method whose personalization each node runs after the rounds
+    when ``personalize`` (e.g. ``personalized``); ``vehicles`` the fleet in
     aggregation order; ``fingerprints`` {vehicle: digest of its client settings and model}
     that each node must match; ``result``/``progress`` files the ServerApp writes;
     ``min_vehicles`` the quorum: how many vehicles must have identified by the connect
@@ -34,7 +37,7 @@ class RunSpec:
     """
 
     experiment: str
-    mean: str
+    method: str
     vehicles: tuple[str, ...]
     initial_params: dict[str, np.ndarray]
     bounds: dict[str, tuple[float, float]]
@@ -50,6 +53,7 @@ class RunSpec:
     dp: str = ""  # federated.federation.privacy.Mechanism as JSON; "" = no differential privacy
     min_vehicles: int = 0  # 0 = the whole fleet
     in_flight: int = 0  # messages the ServerApp keeps pushed and unanswered (federated.federation.flower.grid); 0 = all
+    personal_method: str = ""  # the method whose personalization the nodes run (with personalize)
 
     @property
     def quorum(self) -> int:
@@ -60,7 +64,7 @@ class RunSpec:
         """The ``--run-config`` file (TOML; strings escaped as JSON, which TOML accepts)."""
         values = {
             "experiment": self.experiment,
-            "mean": self.mean,
+            "method": self.method,
             "vehicles": json.dumps(list(self.vehicles)),
             "initial-params": json.dumps({k: np.asarray(v, dtype=np.float64).tolist() for k, v in self.initial_params.items()}),
             "bounds": json.dumps({k: [float(lo), float(hi)] for k, (lo, hi) in self.bounds.items()}),
@@ -76,6 +80,7 @@ class RunSpec:
             "dp": self.dp,
             "min-vehicles": int(self.min_vehicles),
             "in-flight": int(self.in_flight),
+            "personal-method": self.personal_method,
         }
         lines = []
         for key, value in values.items():
@@ -113,7 +118,7 @@ class RunSpec:
             raise RunConfigError(f"run config 'vehicles' must be a non-empty list of distinct names, got {vehicles!r}")
         spec = cls(
             experiment=get("experiment", str),
-            mean=get("mean", str),
+            method=get("method", str),
             vehicles=tuple(str(v) for v in vehicles),
             initial_params={k: np.asarray(v, dtype=np.float64) for k, v in get_json("initial-params").items()},
             bounds={k: (float(v[0]), float(v[1])) for k, v in get_json("bounds").items()},
@@ -129,9 +134,12 @@ class RunSpec:
             dp=get("dp", str) if "dp" in config else "",
             min_vehicles=get("min-vehicles", int) if "min-vehicles" in config else 0,
             in_flight=get("in-flight", int) if "in-flight" in config else 0,
+            personal_method=get("personal-method", str) if "personal-method" in config else "",
         )
         if not spec.experiment:
             raise RunConfigError("run config 'experiment' is empty: name the experiment TOML")
+        if spec.personalize and not spec.personal_method:
+            raise RunConfigError("run config 'personalize' is true but 'personal-method' names no method")
         if spec.rounds < 1 or spec.min_replies < 1 or spec.round_timeout <= 0 or spec.poll_interval <= 0:
             raise RunConfigError(f"run config out of range: {asdict(spec) | {'initial_params': '...'}}")
         if spec.in_flight < 0:

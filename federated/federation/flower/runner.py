@@ -49,7 +49,8 @@ from federated.federation.flower.processes import ProcessSet
 from federated.federation.flower.run_config import RunSpec
 from federated.federation.inprocess import FederationResult, RoundRecord
 from federated.federation.privacy import DPFedAvg
-from federated.federation.strategy import FedAvg, FederationError
+from federated.federation.strategies.fedavg import FedAvg
+from federated.federation.strategy import FederationError
 
 DEFAULT_ROUND_TIMEOUT = 600.0  # s: a distributed round always has a deadline
 STARTUP_BUDGET = 180.0  # s: SuperLink, Ray and app start-up on a loaded 2-core machine
@@ -69,6 +70,7 @@ class FlowerResult(FederationResult):
     absent: list[str] = field(default_factory=list)  # configured vehicles that never took part
     seconds: dict[str, float] = field(default_factory=dict)
     work_dir: Path | None = None
+    personal_method: str = ""  # whose personalization ``personalized`` holds
 
 
 def _arrays(params: dict) -> dict[str, np.ndarray]:
@@ -128,10 +130,10 @@ def run_flower(
     progress: bool = True,
     desc: str = "federation",
     setup=None,
-    mean: str = "zero",
+    method: str = "federated",
+    personalize: bool | str | None = True,
     *,
     federation=None,
-    personalize: bool = True,
     connect_timeout: float = 120.0,
     min_vehicles: int | None = None,
     poll_interval: float = 0.1,
@@ -142,7 +144,10 @@ def run_flower(
     """Algorithm 1 with ``clients``' vehicles on Flower; see the module docstring.
 
     ``setup`` (:class:`federated.config.TrainSetup`) names the experiment the nodes
-    load; ``mean`` its GP mean family. ``round_timeout`` (s) bounds each round's wait for
+    load; ``method`` the registry name of the method whose federation runs (its family makes the
+    nodes' clients, its strategy the rounds). ``personalize``: the method whose personalization
+    every node runs after the rounds (True: the setup's method that personalizes this federation, if
+    any; False or None: none). ``round_timeout`` (s) bounds each round's wait for
     replies (None: :data:`DEFAULT_ROUND_TIMEOUT`). ``federation``: where the run goes
     (default :func:`federation_from_environment`). ``min_vehicles``: the quorum at the
     ``connect_timeout`` deadline (None: every vehicle). ``app_dir``: the Flower App to submit.
@@ -154,9 +159,10 @@ def run_flower(
     if not clients:
         raise FlowerError("run_flower needs at least one vehicle")
     check_quorum(min_vehicles, len(clients), strategy.min_replies)
+    personal = personal_method(setup, method, personalize)
     spec = RunSpec(
         experiment=str(Path(setup.experiment.path).resolve()),
-        mean=mean,
+        method=method,
         vehicles=tuple(c.vehicle for c in clients),
         initial_params=_arrays(initial_params),
         bounds=dict(strategy.bounds),
@@ -166,17 +172,40 @@ def run_flower(
         connect_timeout=float(connect_timeout),
         poll_interval=float(poll_interval),
         fingerprints={c.vehicle: client_fingerprint(c) for c in clients},
-        personalize=bool(personalize),
+        personalize=bool(personal),
+        personal_method=personal,
         result="",
         progress="",
         dp=strategy.mechanism.to_json() if isinstance(strategy, DPFedAvg) else "",
         min_vehicles=int(min_vehicles or 0),
     )
-    return run_spec(spec, federation or federation_from_environment(), app_dir=app_dir, work_dir=work_dir,
-                    keep_work_dir=keep_work_dir, progress=progress, desc=desc)
+    result = run_spec(spec, federation or federation_from_environment(), app_dir=app_dir, work_dir=work_dir,
+                      keep_work_dir=keep_work_dir, progress=progress, desc=desc)
+    result.personal_method = personal
+    return result
 
 
-def run_fleet(setup, mean: str = "zero", federation=None, **options) -> FlowerResult:
+def personal_method(setup, method: str, personalize: bool | str | None) -> str:
+    """The method whose personalization the nodes run ("" none): ``personalize`` itself when a name, with True the
+    one trained method of ``setup`` that personalizes ``method``'s federation (or the registry's, for a setup
+    that does not train it)."""
+    if isinstance(personalize, str):
+        return personalize
+    if not personalize:
+        return ""
+    from federated import registry
+
+    spec = setup.method(method)
+    table = setup.table
+    candidates = [m for m in setup.trained_methods if m in table and table[m].federation == spec.federation
+                  and table[m].personalization != registry.NONE]
+    if not candidates:
+        candidates = [m for m, other in table.items() if other.federation == spec.federation
+                      and other.personalization != registry.NONE]
+    return candidates[0] if candidates else ""
+
+
+def run_fleet(setup, method: str = "federated", federation=None, **options) -> FlowerResult:
     """Algorithm 1 + personalization for the experiment's whole fleet, from its config only.
 
     The coordinator needs no data: θ₀ and the bounds come from the model template, the
@@ -185,15 +214,17 @@ def run_fleet(setup, mean: str = "zero", federation=None, **options) -> FlowerRe
     ``options`` go to :func:`run_spec` (``work_dir``, ``progress``, ...) or override
     ``connect_timeout``/``round_timeout``/``min_vehicles``.
     """
-    from federated.federation.builders import make_strategy, make_template
+    from federated.federation.builders import make_family, make_strategy
 
-    template = make_template(setup, mean)
-    strategy = make_strategy(template, setup.fed, len(setup.experiment.vehicles))
+    spec_of = setup.method(method)
+    template = make_family(setup, spec_of).template("", None, setup.experiment.step_length)
+    strategy = make_strategy(template, setup.fed, len(setup.experiment.vehicles), spec_of)
     min_vehicles = options.pop("min_vehicles", setup.fed.min_vehicles)
     check_quorum(min_vehicles, len(setup.experiment.vehicles), strategy.min_replies)
+    personal = personal_method(setup, method, True)
     spec = RunSpec(
         experiment=str(Path(setup.experiment.path).resolve()),
-        mean=mean,
+        method=method,
         vehicles=tuple(setup.experiment.vehicles),
         initial_params=template.get_shared(),
         bounds=dict(strategy.bounds),
@@ -203,13 +234,16 @@ def run_fleet(setup, mean: str = "zero", federation=None, **options) -> FlowerRe
         connect_timeout=float(options.pop("connect_timeout", 120.0)),
         poll_interval=0.1,
         fingerprints={},
-        personalize=True,
+        personalize=bool(personal),
+        personal_method=personal,
         result="",
         progress="",
         dp=strategy.mechanism.to_json() if isinstance(strategy, DPFedAvg) else "",
         min_vehicles=int(min_vehicles or 0),
     )
-    return run_spec(spec, federation or federation_from_environment(), **options)
+    result = run_spec(spec, federation or federation_from_environment(), **options)
+    result.personal_method = personal
+    return result
 
 
 def check_quorum(min_vehicles: int | None, vehicles: int, min_replies: int) -> None:

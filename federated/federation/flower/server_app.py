@@ -50,8 +50,8 @@ from federated.federation.flower.records import (
 from federated.federation.flower.run_config import RunSpec
 from federated.federation.flower.strategy import FleetFedAvg, short_reason
 from federated.federation.inprocess import RoundRecord
-from federated.federation.privacy import DPFedAvg, Mechanism
-from federated.federation.strategy import FedAvg
+from federated.federation.privacy import Mechanism
+from federated.federation.strategy import Strategy
 
 log = logging.getLogger("federated.federation.flower")
 
@@ -132,7 +132,7 @@ def identify_fleet(grid: Grid, spec: RunSpec, audit: list[dict]) -> dict[str, in
     return {v: found[v] for v in spec.vehicles if v in found}
 
 
-def personalize_fleet(grid: Grid, fleet: dict[str, int], fedavg: FedAvg, params, spec: RunSpec,
+def personalize_fleet(grid: Grid, fleet: dict[str, int], fedavg: Strategy, params, spec: RunSpec,
                       audit: list[dict]) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, str]]:
     """θ_personal of every vehicle (Eq. 8 from θ̂ on its node) and {vehicle: why not}."""
     record = params_record(params)
@@ -178,10 +178,8 @@ def run_federation(grid: Grid, spec: RunSpec) -> dict:
     grid = PollingGrid(grid, spec.poll_interval, spec.in_flight)
     audit: list[dict] = []
     result: dict = {"rounds": [], "round_params": [], "vehicles": list(spec.vehicles), "audit": audit}
-    mechanism = Mechanism.from_json(spec.dp)
-    fedavg = (FedAvg(spec.initial_params, spec.bounds, min_replies=spec.min_replies) if mechanism is None
-              else DPFedAvg(spec.initial_params, spec.bounds, mechanism, min_replies=spec.min_replies))
     try:
+        fedavg = run_strategy(spec)
         fleet = identify_fleet(grid, spec, audit)
         result["fleet"] = {v: int(n) for v, n in fleet.items()}
         result["absent"] = [v for v in spec.vehicles if v not in fleet]
@@ -214,6 +212,17 @@ def run_federation(grid: Grid, spec: RunSpec) -> dict:
     finally:
         if spec.result:
             write_atomic(spec.result, json.dumps(result))
+
+
+def run_strategy(spec: RunSpec) -> Strategy:
+    """The strategy of the run's method, from the experiment config (its ``[plugins]`` loaded, so a user's strategy
+    aggregates here as in-process) over the run's θ₀ and bounds, private with the run's DP mechanism."""
+    from federated.config import load_setup
+    from federated.federation.builders import strategy_of
+
+    setup = load_setup(spec.experiment)
+    return strategy_of(setup.method(spec.method), spec.initial_params, spec.bounds, spec.min_replies,
+                       Mechanism.from_json(spec.dp))
 
 
 app = ServerApp()

@@ -27,12 +27,12 @@ from collections.abc import Callable, Iterable, Mapping
 import numpy as np
 from flwr.app import ArrayRecord, ConfigRecord, Message, MessageType, MetricRecord, RecordDict
 from flwr.serverapp import Grid
-from flwr.serverapp.strategy import Strategy
+from flwr.serverapp.strategy import Strategy as FlowerStrategy
 
 from federated.federation.client import Reply
 from federated.federation.flower.records import INFO, PARAMS, ROUND, MalformedReply, content_summary, params_from_record, params_record, reply_from_content
 from federated.federation.inprocess import DroppedOut, RoundRecord, run_round
-from federated.federation.strategy import FedAvg
+from federated.federation.strategy import Strategy
 
 log = logging.getLogger("federated.federation.flower")
 
@@ -91,8 +91,10 @@ def decode_replies(
     return received
 
 
-class FleetFedAvg(Strategy):
-    """Flower strategy running our :class:`FedAvg` over a known fleet ``{vehicle: node_id}``.
+class FleetFedAvg(FlowerStrategy):
+    """Flower strategy running our strategy (``fedavg``: any :class:`~federated.federation.strategy.Strategy`, the
+    method's) over a known fleet ``{vehicle: node_id}``; each round's ``configure`` instructions travel in
+    the train messages' info record beside the round index.
 
     ``round_timeout`` (s) is the deadline for a round's replies and the messages' TTL;
     ``on_round(record, params)`` sees every round's record and θ̂; ``audit`` (a list,
@@ -101,7 +103,7 @@ class FleetFedAvg(Strategy):
 
     def __init__(
         self,
-        fedavg: FedAvg,
+        fedavg: Strategy,
         fleet: Mapping[str, int],
         round_timeout: float,
         on_round: Callable[[RoundRecord, dict[str, np.ndarray]], None] | None = None,
@@ -122,9 +124,10 @@ class FleetFedAvg(Strategy):
 
     def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid) -> Iterable[Message]:
         self._current = params_from_record(arrays)
+        instructions = self.fedavg.configure(server_round - 1, self._current)
         messages = []
         for vehicle, node_id in self.fleet.items():
-            content = RecordDict({PARAMS: arrays, INFO: ConfigRecord({ROUND: server_round - 1})})
+            content = RecordDict({PARAMS: arrays, INFO: ConfigRecord({ROUND: server_round - 1, **instructions})})
             self.audit.append({"phase": "train", "round": server_round - 1, "to": vehicle, **content_summary(content)})
             messages.append(Message(content=content, dst_node_id=node_id, message_type=MessageType.TRAIN,
                                     group_id=str(server_round), ttl=self.round_timeout))
