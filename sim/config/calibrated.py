@@ -3,14 +3,16 @@
 What ``python -m sim export-vtypes`` maps onto SUMO vTypes (:mod:`sim.recorded.vtypes`) and
 what a network class ``calibrated = "<experiment>", car = "<car>"`` drives
 (:mod:`sim.config.experiment`). metrics.json ``calibrated``: {car: {K, tau, delta, a_min,
-a_max, actuator_lag, ...}} (SI units), as ``make train`` writes it.
+a_max, actuator_lag, ...}} (SI units), as ``make train`` writes it. Each law is checked as a
+config's ``[classes]`` entry is (:func:`sim.config.specs.parse_class`), an error naming the file and
+``calibrated.<car>.<key>``.
 """
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from sim.config.specs import ConfigError, VehicleClass
+from sim.config.specs import ConfigError, ConfigReader, VehicleClass, parse_class
 
 CALIBRATED_KEYS = ("K", "tau", "delta", "a_min", "a_max", "actuator_lag")
 
@@ -26,15 +28,11 @@ def classes_from_metrics(path: Path) -> dict[str, VehicleClass]:
     calibrated = metrics.get("calibrated") if isinstance(metrics, dict) else None
     if not isinstance(calibrated, dict) or not calibrated:
         raise ConfigError(f"{path}: calibrated: missing (only a [recorded] experiment calibrates its cars)")
+    reader = ConfigReader(Path(path))
     out = {}
     for car, c in calibrated.items():
         missing = [k for k in CALIBRATED_KEYS if not isinstance(c, dict) or k not in c]
         if missing:
             raise ConfigError(f"{path}: calibrated.{car}: missing {', '.join(missing)}")
-        try:
-            out[car] = VehicleClass(name=car, K=tuple(float(k) for k in c["K"]), tau=float(c["tau"]),
-                                    delta=float(c["delta"]), a_min=float(c["a_min"]), a_max=float(c["a_max"]),
-                                    actuator_lag=float(c["actuator_lag"]))
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{path}: calibrated.{car}: {exc}") from None
+        out[car] = parse_class(reader, car, {k: c[k] for k in CALIBRATED_KEYS}, prefix=f"calibrated.{car}")
     return out

@@ -284,15 +284,16 @@ def _check_profile_shape(r: ConfigReader, prefix: str, kind: str, p: dict[str, A
             raise r.fail(f"{prefix}.duration", f"the oscillation ends at {end:g} s, after duration {p['duration']:g} s")
 
 
-def parse_class(r: ConfigReader, name: str, raw: Any) -> VehicleClass:
-    prefix = f"classes.{name}"
+def parse_class(r: ConfigReader, name: str, raw: Any, prefix: str | None = None) -> VehicleClass:
+    """Validate one class table (``prefix``: its dotted key in messages, default ``classes.<name>``)."""
+    prefix = prefix or f"classes.{name}"
     if not isinstance(raw, dict):
         raise r.fail(prefix, f"must be a table, got {type_name(raw)}")
     if raw.get("model", "linear_acc") != "linear_acc":  # sim.sumo.native: SUMO's own car-following models
         from sim.sumo.native import parse_native_class
         if raw["model"] != "sumo":
             raise r.fail(f"{prefix}.model", f"must be 'linear_acc' or 'sumo', got {raw['model']!r}")
-        return parse_native_class(r, name, raw)
+        return parse_native_class(r, name, raw, prefix)
     raw = {k: v for k, v in raw.items() if k != "model"}
     required = ("K", "tau", "delta", "a_min", "a_max")
     optional = ("actuator_lag", "noise_gap", "noise_speed")
