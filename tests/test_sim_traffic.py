@@ -121,10 +121,8 @@ def test_missing_network_file_and_unknown_vtype(tmp_path):
     path = tmp_path / "m.toml"
     path.write_text(text)  # sumocfg relative to the config: not beside the copy
     check_failure(run_inprocess(sim_main, ["traffic", str(path)]), 2, ["network.sumocfg", "file not found"])
-    cfg = parse_config(text.replace('avs = { av = "acc" }', 'avs = { robot = "acc" }')
-                       .replace("duration = 240.0", "duration = 1.0").replace("warmup = 30.0", "warmup = 0.0"), name="m", base_dir=MERGE.parent)
-    with pytest.raises(Exception, match=r"network\.avs\.robot: the network has no vType 'robot'"):
-        run_network(cfg)
+    with pytest.raises(Exception, match=r"network\.avs\.robot: the network has no vType 'robot'"):  # read from its files
+        parse_config(text.replace('avs = { av = "acc" }', 'avs = { robot = "acc" }'), name="m", base_dir=MERGE.parent)
 
 
 @pytest.mark.parametrize("percent", [0, 10, 30, 55, 100])

@@ -239,7 +239,7 @@ def _parse_network_experiment(raw: dict, r: ConfigReader, exp_name: str, path: P
             resolved[n] = {**v, **classes[n].as_dict()}  # the law's numbers go into the hashes
         else:
             classes[n] = parse_class(r, n, v)
-    network = parse_network(r, r.table(raw, "network"), classes)
+    network = parse_network(r, r.table(raw, "network"), classes, step_length)
     files = network.files()
     hashed = {**raw, "classes": {**classes_raw, **resolved}} if resolved else raw
     return ExperimentConfig(name=exp_name, path=path, seed=seed, step_length=step_length, profiles={},

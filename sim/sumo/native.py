@@ -43,9 +43,11 @@ NATIVE_PARAMS: dict[str, tuple[str, ...]] = {
     "IDM": _COMMON + ("delta", "stepping"),
     "Krauss": _COMMON + ("sigma",),
 }
-# parameters that must be > 0 (the others may be any finite number, gains are signed)
-_POSITIVE = {"accel", "decel", "emergencyDecel", "tau", "maxSpeed", "delta", "stepping", "tauCACCToACC"}
+# parameters that must be > 0 (the others may be any finite number, gains are signed); ``length`` is no class
+# parameter, but a vType attribute checked alike in a network's files (sim.traffic.files)
+_POSITIVE = {"accel", "decel", "emergencyDecel", "tau", "maxSpeed", "delta", "stepping", "tauCACCToACC", "length"}
 _NON_NEGATIVE = {"minGap", "sigma", "speedControlMinGap"}
+SIGNED_ATTRIBUTES = frozenset(_POSITIVE | _NON_NEGATIVE)  # the vType attributes vtype_value_problem constrains
 SUMO_DEFAULT_TAU = 1.0  # s
 SUMO_DEFAULT_MIN_GAP = 2.5  # m
 SUMO_DEFAULT_SIGMA = 0.5  # Krauss driver imperfection
@@ -87,6 +89,16 @@ class NativeClass:
         return {"model": "sumo", "car_follow_model": self.car_follow_model, **dict(self.params)}
 
 
+def vtype_value_problem(key: str, number: float) -> str | None:
+    """Why ``number`` cannot be the value of vType attribute ``key`` (None if it can; attributes not in
+    :data:`_POSITIVE` or :data:`_NON_NEGATIVE` may be any finite number). ``number`` is finite."""
+    if key in _POSITIVE and number <= 0:
+        return f"must be > 0, got {number}"
+    if key in _NON_NEGATIVE and number < 0:
+        return f"must be >= 0, got {number}"
+    return None
+
+
 def parse_native_class(r, name: str, raw: dict, prefix: str | None = None) -> NativeClass:
     """Validate a ``model = "sumo"`` table (``r`` a :class:`sim.config.experiment.ConfigReader`)."""
     prefix = prefix or f"classes.{name}"
@@ -102,9 +114,8 @@ def parse_native_class(r, name: str, raw: dict, prefix: str | None = None) -> Na
             raise r.fail(f"{prefix}.{key}", f"not a vType parameter of SUMO's {cfm} model "
                          f"(allowed: {', '.join(sorted(allowed))})")
         number = r.number(value, f"{prefix}.{key}")
-        if key in _POSITIVE and number <= 0:
-            raise r.fail(f"{prefix}.{key}", f"must be > 0, got {number}")
-        if key in _NON_NEGATIVE and number < 0:
-            raise r.fail(f"{prefix}.{key}", f"must be >= 0, got {number}")
+        problem = vtype_value_problem(key, number)
+        if problem:
+            raise r.fail(f"{prefix}.{key}", problem)
         params[key] = number
     return NativeClass(name=name, car_follow_model=cfm, params=tuple(sorted(params.items())))

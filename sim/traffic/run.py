@@ -50,13 +50,14 @@ from pathlib import Path
 import numpy as np
 import sumo
 
-from sim.config.experiment import ConfigError, ExperimentConfig
+from sim.config.experiment import ConfigError, ConfigReader, ExperimentConfig
 from sim.sumo.controllers import Controller, FollowerState, LinearACC
-from sim.sumo.engine import SimulationError, Trajectory, close_sumo
+from sim.sumo.engine import SimulationError, Trajectory, close_sumo, start_sumo
 from sim.sumo.network import sumo_binary
 from sim.datasets.pairs import pair_seed
 from sim.traffic.ring import ring_network, ring_routes, start_positions
-from sim.traffic.spec import NetworkSpec
+from sim.traffic.files import sumo_files
+from sim.traffic.spec import DEFAULT_EMISSION_CLASS, NetworkSpec
 
 ControllerFactory = Callable[[str], Controller]  # vehicle id -> the controller that drives it alone
 TRACE_EVERY = 1.0  # s between the ring's time-space samples
@@ -198,8 +199,9 @@ def run_network(config: ExperimentConfig, controllers: Mapping[str, Controller |
     ``controllers``: {vType: a Controller (shared, batched) or a factory(vehicle id) ->
     Controller (one per AV)} for the AV vTypes (default :func:`default_controllers`: Eq. 1-2
     of each vType's class). A learned model is one more controller. ``on_step(api, time)``: called after the AVs were logged and commanded each step
-    (tests read SUMO's state there). Raises :class:`ConfigError` for a vType or detector the
-    network does not have, :class:`SimulationError` when SUMO fails.
+    (tests read SUMO's state there). Raises :class:`ConfigError` for a vType, detector or emission
+    class the network does not have and for a network SUMO refuses to start on (SUMO's message,
+    naming the key of the file it names), :class:`SimulationError` when SUMO fails during the run.
     """
     network = network or config.network
     if network is None:
@@ -214,15 +216,28 @@ def run_network(config: ExperimentConfig, controllers: Mapping[str, Controller |
         cmd = _command(config, network, Path(tmp))
         os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
         try:
-            api.start(cmd)
-        except Exception as exc:
-            raise SimulationError(f"SUMO failed to start on {config.name}'s network: {exc}") from None
+            start_sumo(api, "libsumo", cmd[0], cmd)
+        except SimulationError as exc:
+            raise _refused(config, network, str(exc)) from None
         try:
             return _Loop(api, config, network, factories, on_step, trace).run()
         except api.TraCIException as exc:
             raise SimulationError(f"SUMO failed during {config.name}'s network run: {exc}") from None
         finally:
             close_sumo(api)
+
+
+def _refused(config: ExperimentConfig, net: NetworkSpec, message: str) -> ConfigError:
+    """SUMO refused to start on the network (``message``: SUMO's own lines): bad input, naming the key of the file
+    SUMO names (the network's source key if it names none; the ring's files are drivefed's but for its
+    emission class)."""
+    if net.ring is not None:
+        key = "network.emission_class" if "emissionClass" in message else "network.ring"
+    else:
+        files = sumo_files(ConfigReader(config.path), net.sumocfg, net.net, net.routes, net.additional)
+        source = "network.sumocfg" if net.sumocfg is not None else "network.net"
+        key = next((f.key for f in files if str(f.path) in message), source)
+    return ConfigError(f"{config.path}: {key}: SUMO refused the network: {message}")
 
 
 def _command(config: ExperimentConfig, net: NetworkSpec, tmp: Path) -> list[str]:
@@ -337,8 +352,7 @@ class _Loop:
                     start_pos = dict(zip(ring_ids, start_positions(ring, self.cfg.seed)))
                     laps = dict.fromkeys(ring_ids, 0)
                 if net.emission_class is not None and ring is None:
-                    for vt in api.vehicletype.getIDList():
-                        api.vehicletype.setEmissionClass(vt, net.emission_class)
+                    self._set_emission_class(net.emission_class)
             arrived = api.simulation.getArrivedIDList()
             for vid in arrived:
                 if vid in self.active:
@@ -459,6 +473,16 @@ class _Loop:
                                   f"(loops: {', '.join(loops) or 'none'})")
         if self.net.mix is not None:
             self._check_mix(known)
+
+    def _set_emission_class(self, name: str) -> None:
+        """``[network] emission_class`` on every vType; one SUMO does not know is bad input (ConfigError)."""
+        vt = self.api.vehicletype
+        for vtype in vt.getIDList():
+            try:
+                vt.setEmissionClass(vtype, name)
+            except (self.api.TraCIException, self.api.FatalTraCIError) as exc:
+                raise ConfigError(f"{self.cfg.path}: network.emission_class: SUMO knows no emission class {name!r} "
+                                  f"(e.g. {DEFAULT_EMISSION_CLASS}; SUMO says: {exc})") from None
 
     def _check_mix(self, known: set[str]) -> None:
         """The mix vType exists and has the AV vType's length and minGap (a switch must not move a bumper)."""

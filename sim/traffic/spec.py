@@ -24,7 +24,9 @@ the n-th (from 0) is an AV when ⌊(n+1)·p/100⌋ > ⌊n·p/100⌋), which its 
 ``vehicles``, ``lane_speed`` m/s, ``human`` = a ``model = "sumo"`` class, ``penetration`` =
 how many of the vehicles are AVs, ``jitter`` m of seeded start-position noise). Either takes
 ``[network.sweep]`` (``penetration`` = [AV counts of the ring, or percents of a mix],
-``classes`` = [AV classes]) for ``python -m sim traffic``. Every error names the dotted key.
+``classes`` = [AV classes]) for ``python -m sim traffic``. ``duration`` is at least one step
+and at most :data:`~sim.config.specs.MAX_SAMPLES_PER_RUN` steps; a user network's files are read
+as SUMO will read them (:mod:`sim.traffic.files`). Every error names the dotted key.
 """
 from __future__ import annotations
 
@@ -32,7 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sim.config.specs import VehicleClass, ConfigReader, type_name, name_problem
+from sim.config.specs import MAX_SAMPLES_PER_RUN, VehicleClass, ConfigReader, type_name, name_problem
+from sim.traffic.files import check_network_files, sumo_files
 
 DEFAULT_LOOK_AHEAD = 100.0  # m
 DEFAULT_SPEED_MODE = 32  # SUMO: all checks off (the engine's mode; collisions are detected, not prevented)
@@ -154,8 +157,9 @@ def _av_class(r: ConfigReader, name: Any, key: str, classes: dict) -> str:
     return name
 
 
-def parse_network(r: ConfigReader, raw: dict, classes: dict) -> NetworkSpec:
-    """Validate ``raw`` (the ``[network]`` table) against the config's ``classes``."""
+def parse_network(r: ConfigReader, raw: dict, classes: dict, step_length: float) -> NetworkSpec:
+    """Validate ``raw`` (the ``[network]`` table) against the config's ``classes`` and ``step_length`` (s); a user
+    network's files are read as SUMO will read them (:func:`sim.traffic.files.check_network_files`)."""
     r.check_keys(raw, NETWORK_KEYS, "network")
     sources = [k for k in ("sumocfg", "net", "ring") if k in raw]
     if len(sources) != 1:
@@ -183,11 +187,13 @@ def parse_network(r: ConfigReader, raw: dict, classes: dict) -> NetworkSpec:
     duration = r.number(raw.get("duration"), "network.duration") if "duration" in raw else None
     if duration is None:
         raise r.fail("network.duration", "missing (s simulated)")
-    if duration <= 0:
-        raise r.fail("network.duration", f"must be > 0, got {duration}")
+    _check_steps(r, duration, step_length)
     warmup = r.number(raw.get("warmup", 0.0), "network.warmup")
     if not 0 <= warmup < duration:
         raise r.fail("network.warmup", f"must be in [0, duration = {duration:g}) s, got {warmup}")
+    if round(duration / step_length) - round(warmup / step_length) < 1:
+        raise r.fail("network.warmup", f"leaves no step of {step_length:g} s after it for the metrics "
+                                       f"(duration {duration:g} s, warmup {warmup:g} s)")
     avs_raw = raw.get("avs", {})
     if not isinstance(avs_raw, dict):
         raise r.fail("network.avs", f"must be a table vType = \"class\", got {type_name(avs_raw)}")
@@ -221,9 +227,25 @@ def parse_network(r: ConfigReader, raw: dict, classes: dict) -> NetworkSpec:
     test_fraction = r.number(raw.get("test_fraction", DEFAULT_TEST_FRACTION), "network.test_fraction")
     if not 0 < test_fraction < 1:
         raise r.fail("network.test_fraction", f"must be in (0, 1), got {test_fraction}")
+    if ring is None:
+        files = sumo_files(r, kw.get("sumocfg"), kw.get("net"), kw.get("routes", ()), kw.get("additional", ()))
+        check_network_files(r, files, tuple(avs), mix.vtype if mix else None)
     return NetworkSpec(avs=tuple(sorted(avs)), duration=duration, warmup=warmup, ring=ring, look_ahead=look_ahead,
                        speed_mode=speed_mode, emission_class=emission, detector=detector, sweep=sweep,
                        test_fraction=test_fraction, mix=mix, **kw)
+
+
+def _check_steps(r: ConfigReader, duration: float, step_length: float) -> None:
+    """At least one step of ``step_length`` s, at most :data:`MAX_SAMPLES_PER_RUN` (one run's rows, as a profile's)."""
+    if duration <= 0:
+        raise r.fail("network.duration", f"must be > 0, got {duration}")
+    steps = duration / step_length
+    if steps < 1 - 1e-9:
+        raise r.fail("network.duration", f"{duration:g} s is less than one step of {step_length:g} s")
+    if steps > MAX_SAMPLES_PER_RUN:
+        raise r.fail("network.duration", f"{duration:g} s is ~{steps:.3g} steps of {step_length:g} s, above the limit "
+                                         f"of {MAX_SAMPLES_PER_RUN} steps per run "
+                                         f"({MAX_SAMPLES_PER_RUN * step_length / 3600:.3g} h at {step_length:g} s)")
 
 
 def _detector(r: ConfigReader, value: Any) -> tuple[str, ...]:
