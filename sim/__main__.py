@@ -143,16 +143,15 @@ def cmd_export_vtypes(path: Path, length: float) -> int:
     """Write ``results/<exp>/vtypes.add.xml`` and ``vtypes.json`` (sim.recorded.vtypes) of a trained recorded experiment."""
     from sim.base.atomic import write_atomic
     from sim.datasets.recorder import results_dir
-    from sim.recorded.vtypes import export_vtypes
+    from sim.recorded.vtypes import check_length, export_vtypes
     import json
 
     try:
+        check_length(length, "--length")
         cfg = load_config(path)
         if cfg.recorded is None:
             raise ConfigError(f"{path}: recorded: missing (export-vtypes maps the calibrated cars of a [recorded] experiment)")
-        if not length > 0:
-            raise ConfigError(f"--length must be > 0 m, got {length}")
-        xml, record = export_vtypes(cfg.name, results_dir(), length)
+        xml, record = export_vtypes(cfg.name, results_dir(), length, config=cfg)
     except ConfigError as exc:
         return _fail(str(exc), 2)
     except SimulationError as exc:

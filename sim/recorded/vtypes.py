@@ -36,6 +36,7 @@ import io
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 from xml.sax.saxutils import escape
 
 import numpy as np
@@ -44,12 +45,23 @@ from sim.config.calibrated import classes_from_metrics
 from sim.config.specs import ConfigError, VehicleClass
 from sim.sumo.native import NativeClass
 
+if TYPE_CHECKING:
+    from sim.config.experiment import ExperimentConfig
+
 MODE_GAINS = ("gapControlGain", "gapClosingControlGain", "collisionAvoidanceGain")  # + "Speed" / "Space"
+MAX_LENGTH = 50.0  # m: the longest vehicle a vType may have (an articulated bus is ~25 m)
 EMERGENCY_DECEL = 9.0  # m/s², SUMO's passenger-car default; at least the class's own braking limit
 NOT_MAPPED = ("k_a (SUMO's ACC reads no acceleration)",
               "the actuator lag tau_a (SUMO applies the commanded acceleration at once)",
               "below 15 m/s SUMO adds its dynamic gap margin m(v) to minGap (2 m below 10.8 m/s)",
               "beyond a 120 m gap SUMO's speed control drives (speedControlGain)")
+
+
+def check_length(length: float, name: str = "length") -> float:
+    """``length`` (m) if it is a vehicle's, in (0, :data:`MAX_LENGTH`]; else a ConfigError naming ``name``."""
+    if isinstance(length, bool) or not isinstance(length, (int, float)) or not 0 < length <= MAX_LENGTH:
+        raise ConfigError(f"{name}: must be a vehicle length in (0, {MAX_LENGTH:g}] m, got {length!r}")
+    return float(length)
 
 
 def acc_vtype(vc: VehicleClass) -> NativeClass:
@@ -64,6 +76,7 @@ def acc_vtype(vc: VehicleClass) -> NativeClass:
 
 def vtypes_xml(classes: dict[str, VehicleClass], source: str, length: float = 5.0, max_speed: float = 70.0) -> str:
     """A SUMO additional file: one ``<vType>`` per class (id = the car's name), the mapping stated."""
+    check_length(length)
     note = [f"drivefed: calibrated Eq. 1-2 laws of {source} as SUMO ACC vehicle types.",
             "Mapped: every gap mode's gains = (k_v, k_s), tau, minGap = delta, accel = a_max, decel = -a_min.",
             "Not mapped: " + "; ".join(NOT_MAPPED) + "."]
@@ -94,6 +107,7 @@ def compare_with_law(vc: VehicleClass, leader_speeds: np.ndarray, step_length: f
     from sim.sumo.controllers import LinearACC
     from sim.sumo.engine import Follower, simulate
 
+    check_length(length)
     lead = np.asarray(leader_speeds, dtype=np.float64)
     acc = run_batch([Run(vc.name, lead, (Member(vc.name, acc_vtype(vc), length=length),))], step_length=step_length)[0]
     out = {"rows": int(lead.size), "min_speed": round(float(lead.min()), 3)}
@@ -106,9 +120,21 @@ def compare_with_law(vc: VehicleClass, leader_speeds: np.ndarray, step_length: f
     return out
 
 
-def recorded_leader(data_dir: Path, vehicle: str, scenario: str) -> tuple[np.ndarray, float]:
+def leader_file(manifest: dict, manifest_path: Path, vehicle: str, scenario: str) -> str:
+    """The name of ``vehicle``'s first dataset file of ``scenario`` (segment 0, ``<car>__<scenario>~s0.csv`` when
+    the data split into segments), as the manifest lists it."""
+    files = manifest.get("files")
+    found = sorted((entry.get("segment") or 0, name) for name, entry in (files.items() if isinstance(files, dict) else ())
+                   if isinstance(entry, dict) and entry.get("vehicle") == vehicle and entry.get("scenario") == scenario)
+    if not found:
+        raise ConfigError(f"{manifest_path}: files: no dataset file of vehicle {vehicle!r}, scenario {scenario!r}; "
+                          f"rerun make scenarios")
+    return found[0][1]
+
+
+def recorded_leader(path: Path) -> tuple[np.ndarray, float]:
     """(leader speeds m/s, step length s) of a dataset file's first stretch of contiguous rows."""
-    path = Path(data_dir) / f"{vehicle}__{scenario}.csv"
+    path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")  # read once: the header, then the rows
         header = text.split("\n", 1)[0].split(",")
@@ -124,26 +150,52 @@ def recorded_leader(data_dir: Path, vehicle: str, scenario: str) -> tuple[np.nda
     return lead[:end], dt
 
 
-def export_vtypes(experiment: str, results: Path, length: float = 5.0) -> tuple[str, dict]:
+def check_fresh_results(folder: Path, manifest: dict, config: "ExperimentConfig") -> None:
+    """Refuse datasets or calibrated laws of another version of ``config``'s simulation part (its ``sim_hash``):
+    the manifest's ``sim_hash`` (as ``make train`` checks it) and metrics.json's ``data.sim_hash`` (the datasets it
+    was trained on, as ``make replay`` checks its models)."""
+    where = f"{config.path}'s simulation part"
+    if manifest.get("sim_hash") != config.sim_hash:
+        raise ConfigError(f"{folder / 'data' / 'manifest.json'}: stale datasets, made from another version of {where}; "
+                          f"rerun `make scenarios CONFIG={config.path}` and `make train CONFIG={config.path}`")
+    try:
+        trained = json.loads((folder / "metrics.json").read_text(encoding="utf-8")).get("data", {}).get("sim_hash")
+    except (OSError, ValueError, AttributeError):
+        trained = None
+    if trained != config.sim_hash:
+        raise ConfigError(f"{folder / 'metrics.json'}: stale calibrated laws, trained on datasets of another version "
+                          f"of {where}; rerun `make train CONFIG={config.path}`")
+
+
+def export_vtypes(experiment: str, results: Path, length: float = 5.0,
+                  config: "ExperimentConfig | None" = None) -> tuple[str, dict]:
     """(the additional file's text, the record of vtypes.json) for a trained ``[recorded]`` experiment.
 
     Every car's calibrated class (``results/<exp>/metrics.json``) becomes a vType; each is
     compared with its law (:func:`compare_with_law`) behind the recorded leader of the car's
-    first test file (``results/<exp>/data/``).
+    first test file (``results/<exp>/data/``, its first segment). ``length``: m, in (0,
+    :data:`MAX_LENGTH`]. ``config``: the experiment's config; given, datasets or laws of
+    another version of it are refused (:func:`check_fresh_results`).
     """
+    check_length(length)
     folder = Path(results) / experiment
     classes = classes_from_metrics(folder / "metrics.json")
+    manifest_path = folder / "data" / "manifest.json"
     try:
-        manifest = json.loads((folder / "data" / "manifest.json").read_text(encoding="utf-8"))
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
-        raise ConfigError(f"{folder / 'data' / 'manifest.json'}: cannot read ({exc}); rerun make scenarios") from None
+        raise ConfigError(f"{manifest_path}: cannot read ({exc}); rerun make scenarios") from None
+    if not isinstance(manifest, dict):
+        raise ConfigError(f"{manifest_path}: not a manifest (a JSON object); rerun make scenarios")
+    if config is not None:
+        check_fresh_results(folder, manifest, config)
     cars = {}
     for car in sorted(classes):
         entry = manifest.get("vehicles", {}).get(car, {})
         tests = list(entry.get("test") or entry.get("train") or [])
         if not tests:
-            raise ConfigError(f"{folder / 'data' / 'manifest.json'}: vehicles.{car}: no dataset file to drive behind")
-        lead, dt = recorded_leader(folder / "data", car, tests[0])
+            raise ConfigError(f"{manifest_path}: vehicles.{car}: no dataset file to drive behind")
+        lead, dt = recorded_leader(folder / "data" / leader_file(manifest, manifest_path, car, tests[0]))
         cars[car] = {"vtype": dict(acc_vtype(classes[car]).params), "k_a": classes[car].K[2],
                      "actuator_lag": classes[car].actuator_lag, "leader_file": tests[0],
                      **compare_with_law(classes[car], lead, dt, length)}
