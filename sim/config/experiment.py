@@ -23,6 +23,7 @@ from sim.config.specs import (  # the parts, re-exported (__all__): sim.config.e
     PROFILE_KINDS,
     MAX_SAMPLES_PER_RUN,
     MIN_STEP_LENGTH,
+    MAX_STEP_LENGTH,
     MAX_NAME_LENGTH,
     SPEED_KEYS,
     ConfigError,
@@ -46,8 +47,9 @@ RECORDED_STEP = {"openacc": 0.1}  # s, the recording's sampling period, for form
 # format = "pairs": drivefed name -> required?, of [recorded.columns]
 PAIRS_COLUMNS = {"time": True, "vehicle": True, "speed": True, "leader_speed": True, "gap": True,
                  "run": False, "accel": False, "leader_accel": False, "setting": False}
-# [recorded.units]: quantity -> {unit: factor to SI}
-PAIRS_UNITS = {"speed": {"m/s": 1.0, "km/h": 1 / 3.6, "mph": 0.44704, "ft/s": 0.3048},
+# [recorded.units]: quantity -> {unit: factor to SI}, the SI unit first
+PAIRS_UNITS = {"time": {"s": 1.0, "ms": 0.001},
+               "speed": {"m/s": 1.0, "km/h": 1 / 3.6, "mph": 0.44704, "ft/s": 0.3048},
                "gap": {"m": 1.0, "ft": 0.3048},
                "accel": {"m/s^2": 1.0, "ft/s^2": 0.3048}}
 
@@ -111,7 +113,7 @@ def load_config(path: str | Path) -> ExperimentConfig:
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
     try:
-        raw = tomllib.loads(data.decode("utf-8"))
+        raw = tomllib.loads(data.decode("utf-8-sig"))  # a BOM (Windows editors write one) is dropped
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return _parse(raw, ConfigReader(path), path.stem, path)
@@ -134,7 +136,7 @@ def parse_config(source: str | Mapping[str, Any], name: str = "experiment",
     label = Path(f"<config {name}>")
     if isinstance(source, str):
         try:
-            raw = tomllib.loads(source)
+            raw = tomllib.loads(source.removeprefix("\ufeff"))
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{label}: not valid TOML: {exc}") from None
     elif isinstance(source, Mapping):
@@ -155,8 +157,8 @@ def _parse(raw: dict, r: ConfigReader, exp_name: str, path: Path) -> ExperimentC
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise r.fail("seed", f"must be an integer >= 0, got {seed!r}")
     step_length = positive_number(r, r.number(raw.get("step_length", 0.1), "step_length"), "step_length")
-    if step_length > 1.0:
-        raise r.fail("step_length", f"must be <= 1 s, got {step_length}")
+    if step_length > MAX_STEP_LENGTH:
+        raise r.fail("step_length", f"must be <= {MAX_STEP_LENGTH:g} s, got {step_length}")
     if step_length < MIN_STEP_LENGTH:
         raise r.fail("step_length", f"must be >= {MIN_STEP_LENGTH} s (SUMO's time resolution), got {step_length}")
     if abs(step_length / MIN_STEP_LENGTH - round(step_length / MIN_STEP_LENGTH)) > 1e-6:

@@ -19,6 +19,7 @@ from sim.sumo.network import LANE_SPEED
 PROFILE_KINDS = ("cruise", "decel", "accel", "oscillation", "csv")
 MAX_SAMPLES_PER_RUN = 1_000_000  # rows of one simulation (27.8 h at 0.1 s; ~80 MB of CSV)
 MIN_STEP_LENGTH = 0.001  # s: SUMO's time resolution (steps are whole milliseconds)
+MAX_STEP_LENGTH = 1.0  # s: the longest step_length
 MAX_NAME_LENGTH = 64
 # Vehicle, class and profile names name files (<vehicle>__<scenario>.csv): ASCII letters,
 # digits, '.', '-', '_', starting with a letter or digit, no '__' and no trailing '_' (so
@@ -155,8 +156,8 @@ class RecordedSpec:
         return dict(self.columns).get(name)
 
     def unit(self, quantity: str) -> str:
-        """The unit of ``quantity`` (speed, gap, accel) in the files: the configured one, else SI."""
-        return dict(self.units).get(quantity, {"speed": "m/s", "gap": "m", "accel": "m/s^2"}[quantity])
+        """The unit of ``quantity`` (time, speed, gap, accel) in the files: the configured one, else SI."""
+        return dict(self.units).get(quantity, {"time": "s", "speed": "m/s", "gap": "m", "accel": "m/s^2"}[quantity])
 
 
 class ConfigReader:

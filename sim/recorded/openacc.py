@@ -21,15 +21,16 @@ cars unknown).
 from __future__ import annotations
 
 import re
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from sim.recorded.cleaning import Cleaning, PairReport, RecordedFile, Segment, clean_recording
-from sim.config.experiment import ConfigError, recorded_stem
+from sim.config.experiment import MAX_SAMPLES_PER_RUN, ConfigError, recorded_stem
 from sim.recorded.settings import openacc_settings
-from sim.base.text import read_recorded_text
+from sim.base.text import recorded_lines
 
 METADATA_ROWS = ("Date", "Vehicle_order", "Number_of_vehicles", "ACC", "Distance_setting")
 VEHICLE_FIELDS = ("Speed", "E", "N", "Lon", "Lat", "Alt")  # one group per vehicle index
@@ -70,10 +71,6 @@ class OpenACCFile:
 
 def _fail(path: Path, message: str) -> OpenACCError:
     return OpenACCError(f"{path}: {message}")
-
-
-def _read_text(path: Path) -> tuple[str, str]:
-    return read_recorded_text(path, OpenACCError)
 
 
 def _metadata(path: Path, lines: list[str]) -> dict[str, list[str]]:
@@ -145,33 +142,45 @@ def read_openacc(path: str | Path, step_length: float = FILE_STEP) -> OpenACCFil
     grid by their ``Time`` (a skipped time step becomes a row of missing cells).
     """
     path = Path(path)
-    text, sha = _read_text(path)
-    lines = text.splitlines()
+    sha, stream = recorded_lines(path, OpenACCError)
+    lines = [line.rstrip("\r\n") for _, line in zip(range(len(METADATA_ROWS) + 1), stream)]
     meta = _metadata(path, lines)
     names = _vehicle_order(path, meta)
     header = [c.strip() for c in lines[len(METADATA_ROWS)].split(",")]
     cols = _columns(path, header, len(names))
     wanted = [("Time", 0)] + [(k, j) for k, j in sorted(cols.items(), key=lambda kv: kv[1]) if k[0] in ("Speed", "IVS")]
     idx = [j for _, j in wanted]
-    body = [ln for ln in lines[len(METADATA_ROWS) + 1:]]
-    while body and not body[-1].strip():
-        body.pop()
-    if len(body) < 2:
-        raise _fail(path, f"{len(body)} data row(s); needs at least 2")
-    values = np.full((len(body), len(idx)), np.nan)
+    cells_read = array("d")  # the wanted cells of every row, row after row (NaN: empty)
     width = len(header)
     first = len(METADATA_ROWS) + 2  # 1-based line of the first data row
-    for r, ln in enumerate(body):
-        cells = ln.split(",")
+    blank = 0  # blank lines not yet known to be trailing
+    n_rows = 0
+    for ln in stream:
+        if not ln.strip():
+            blank += 1
+            continue
+        if blank:  # a blank line between data rows is a row of no cells
+            raise _fail(path, f"line {first + n_rows}: 1 cells, the header has {width}")
+        line = first + n_rows
+        n_rows += 1
+        if n_rows > MAX_SAMPLES_PER_RUN:
+            raise _fail(path, f"line {line}: more than {MAX_SAMPLES_PER_RUN} data rows, above the limit of "
+                              f"{MAX_SAMPLES_PER_RUN} samples per run")
+        cells = ln.rstrip("\r\n").split(",")
         if len(cells) != width:
-            raise _fail(path, f"line {first + r}: {len(cells)} cells, the header has {width}")
-        for c, j in enumerate(idx):
+            raise _fail(path, f"line {line}: {len(cells)} cells, the header has {width}")
+        for j in idx:
             cell = cells[j].strip()
             if cell:
                 try:
-                    values[r, c] = float(cell)
+                    cells_read.append(float(cell))
                 except ValueError:
-                    raise _fail(path, f"line {first + r}, column {header[j]!r}: not a number: {cell!r}") from None
+                    raise _fail(path, f"line {line}, column {header[j]!r}: not a number: {cell!r}") from None
+            else:
+                cells_read.append(np.nan)
+    if n_rows < 2:
+        raise _fail(path, f"{n_rows} data row(s); needs at least 2")
+    values = np.frombuffer(cells_read, dtype=np.float64).reshape(n_rows, len(idx))
     time = values[:, 0]
     if not np.isfinite(time).all():
         r = int(np.flatnonzero(~np.isfinite(time))[0])
@@ -188,6 +197,10 @@ def read_openacc(path: str | Path, step_length: float = FILE_STEP) -> OpenACCFil
         r = int(np.flatnonzero(off)[0])
         raise _fail(path, f"line {first + r}, column 'Time': {time[r]:g} s is off the {step_length:g} s grid")
     rows = int(grid[-1]) + 1
+    if rows > MAX_SAMPLES_PER_RUN:
+        r = int(np.searchsorted(grid, MAX_SAMPLES_PER_RUN))
+        raise _fail(path, f"line {first + r}, column 'Time': {time[r]:g} s is {grid[r]} steps of {step_length:g} s after "
+                          f"the first row, above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
     full = np.full((rows, len(idx)), np.nan)
     full[grid] = values
     speed: dict[int, np.ndarray] = {}
@@ -203,7 +216,7 @@ def read_openacc(path: str | Path, step_length: float = FILE_STEP) -> OpenACCFil
     return OpenACCFile(path=path, sha256=sha, date="-".join(meta["Date"]), vehicle_order=names,
                        acc=",".join(meta["ACC"]), distance_setting=",".join(meta["Distance_setting"]),
                        time=time[0] + np.arange(rows) * step_length, speed=speed, spacing=spacing,
-                       missing_rows=rows - len(body))
+                       missing_rows=rows - n_rows)
 
 
 def pair_segments(f: OpenACCFile, cleaning: Cleaning = Cleaning(),

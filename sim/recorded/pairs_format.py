@@ -10,9 +10,12 @@ run are one recording; default: the whole file is one run), ``accel``, ``leader_
 is unknown). A car has one setting in a file when every row of it that states one states the
 same; when its rows state several the file is "mixed" for it, and its setting there is unknown
 (as in OpenACC's mixed tests, :mod:`sim.recorded.settings`).
-``[recorded.units]`` states non-SI units (``sim.config.experiment.PAIRS_UNITS``); values are
-converted to SI on reading. An empty cell is a missing sample (the cleaning fills or
-splits it); a time cell may not be empty.
+``[recorded.units]`` states non-SI units (``sim.config.experiment.PAIRS_UNITS``: time in s or ms,
+speeds, gaps, accelerations); values are converted to SI on reading. An empty cell is a
+missing sample (the cleaning fills or splits it); a time cell may not be empty; any other
+text in a number column that is not a finite number (``NA``, ``nan``) is refused. The file is
+read row by row (:func:`sim.base.text.recorded_lines`), a recording of more than
+``MAX_SAMPLES_PER_RUN`` rows refused at its first row over the limit.
 
 The rows of one (run, vehicle) are a recording, in file order, time increasing. A time
 step larger than 1.5 sampling periods splits it into pieces. The sampling period (the
@@ -29,19 +32,23 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import io
+import math
+from array import array
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from sim.recorded.cleaning import Cleaning, RecordedFile, Segment, clean_recording
-from sim.config.experiment import PAIRS_UNITS, ConfigError, name_problem, recorded_stem
+from sim.config.experiment import (MAX_SAMPLES_PER_RUN, MAX_STEP_LENGTH, MIN_STEP_LENGTH, PAIRS_UNITS, ConfigError,
+                                   name_problem, recorded_stem)
 from sim.config.specs import RecordedSpec
-from sim.base.text import read_recorded_text
+from sim.base.text import recorded_lines
 from sim.recorded.settings import SETTINGS, setting_of
 
 NUMERIC = ("time", "speed", "leader_speed", "gap", "accel", "leader_accel")
-UNIT_OF = {"speed": "speed", "leader_speed": "speed", "gap": "gap", "accel": "accel", "leader_accel": "accel"}
+UNIT_OF = {"time": "time", "speed": "speed", "leader_speed": "speed", "gap": "gap", "accel": "accel",
+           "leader_accel": "accel"}
 LEADER = "recorded leader"  # the format does not name the vehicle ahead
 SPLIT = 1.5  # a time step above SPLIT sampling periods splits a recording
 
@@ -75,81 +82,141 @@ class PairsFile:
     mixed: tuple[str, ...] = ()  # cars whose rows state several settings (their setting: None)
 
 
-def _header(path: Path, rows: list[list[str]], spec: RecordedSpec) -> dict[str, int]:
+def _header(path: Path, header: list[str], spec: RecordedSpec) -> dict[str, int]:
     """drivefed name -> column index; refuses a missing or repeated column."""
-    header = [c.strip() for c in rows[0]]
+    header = [c.strip() for c in header]
     index: dict[str, int] = {}
     for name, column in spec.columns:
         hits = [j for j, h in enumerate(header) if h == column]
         if not hits:
             raise _fail(path, f"line 1: no column {column!r} (recorded.columns.{name}); the header has: "
-                              f"{', '.join(repr(h) for h in header)}")
+                              f"{', '.join(repr(h) for h in header)}{_delimiter_hint(header)}")
         if len(hits) > 1:
             raise _fail(path, f"line 1: column {column!r} (recorded.columns.{name}) appears {len(hits)} times")
         index[name] = hits[0]
     return index
 
 
+def _delimiter_hint(header: list[str]) -> str:
+    """A note for a header that is one cell holding ';' or tabs: the file is not comma-separated."""
+    if len(header) == 1:
+        for mark, name in ((";", "';'"), ("\t", "tab")):
+            if mark in header[0]:
+                return f" (the file looks {name}-delimited; drivefed reads ',')"
+    return ""
+
+
 def _number(path: Path, line: int, column: str, cell: str) -> float:
+    """The cell's number; a text that is not one (``NA``, ``nan``, ``fast``) or is infinite is refused:
+    only an empty cell is a missing sample."""
     try:
         x = float(cell)
     except ValueError:
-        raise _fail(path, f"line {line}, column {column!r}: not a number: {cell!r}") from None
-    if np.isinf(x):
+        x = math.nan
+    if math.isnan(x):
+        raise _fail(path, f"line {line}, column {column!r}: not a number: {cell!r} "
+                          f"(leave the cell empty for a missing sample)")
+    if math.isinf(x):
         raise _fail(path, f"line {line}, column {column!r}: not a finite number: {cell!r}")
     return x
 
 
+def _csv_rows(path: Path, lines) -> Iterator[list[str]]:
+    """The CSV rows of ``lines``; a malformed one (a cell above the csv module's field limit)
+    raises :class:`PairsError` naming its line."""
+    reader = csv.reader(lines)
+    while True:
+        try:
+            yield next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            line = reader.line_num
+            if "field larger than field limit" in str(exc):
+                raise _fail(path, f"line {line}: a cell longer than {csv.field_size_limit()} characters "
+                                  f"(not a file of numbers?)") from None
+            raise _fail(path, f"line {line}: not a CSV row: {exc}") from None
+
+
+def _blank(cells: list[str]) -> bool:
+    return not any(c.strip() for c in cells)
+
+
 def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
-    """Parse one file into its recordings (SI units); raise :class:`PairsError` on any refusal."""
+    """Parse one file into its recordings (SI units); raise :class:`PairsError` on any refusal.
+
+    The file is read row by row (never held whole): a recording longer than
+    ``MAX_SAMPLES_PER_RUN`` rows is refused at its first row over the limit."""
     path = Path(path)
-    text, sha = read_recorded_text(path, PairsError)
-    rows = list(csv.reader(io.StringIO(text)))
-    while rows and not any(c.strip() for c in rows[-1]):
-        rows.pop()
-    if not rows:
-        raise _fail(path, "empty file (no header row)")
-    index = _header(path, rows, spec)
+    sha, lines = recorded_lines(path, PairsError)
+    rows = _csv_rows(path, lines)
+    header = next(rows, None)
+    if header is None or _blank(header):
+        if header is None or all(_blank(cells) for cells in rows):
+            raise _fail(path, "empty file (no header row)")
+    index = _header(path, header, spec)
     col_name = dict(spec.columns)
-    body = rows[1:]
-    if not body:
-        raise _fail(path, "line 1: a header and no data rows")
-    width = len(rows[0])
+    width = len(header)
     numeric = [n for n in NUMERIC if n in index]
-    values = np.full((len(body), len(numeric)), np.nan)
-    vehicles: list[str] = []
-    runs: list[str] = []
+    values = {name: array("d") for name in numeric}
+    recording_of_row = array("q")  # the recording (run, vehicle) of each row, numbered in order of appearance
+    recordings_seen: dict[tuple[str, str], int] = {}
+    counts: list[int] = []
     stated: dict[str, set[str]] = {}  # car -> the settings its rows state
-    for r, cells in enumerate(body):
-        line = r + 2
-        if len(cells) != width:
-            raise _fail(path, f"line {line}: {len(cells)} cells, the header has {width}")
-        for c, name in enumerate(numeric):
-            cell = cells[index[name]].strip()
-            if cell:
-                values[r, c] = _number(path, line, col_name[name], cell)
-            elif name == "time":
-                raise _fail(path, f"line {line}, column {col_name['time']!r}: missing time")
-        vehicle = cells[index["vehicle"]].strip()
-        problem = name_problem(vehicle)
-        if problem:
-            raise _fail(path, f"line {line}, column {col_name['vehicle']!r}: vehicle name {vehicle!r}: {problem}")
-        vehicles.append(vehicle)
-        if "setting" in index:
-            cell = cells[index["setting"]].strip()
-            setting = setting_of(cell) if cell else None
-            if cell and setting is None:
-                raise _fail(path, f"line {line}, column {col_name['setting']!r}: setting {cell!r} is not one of "
-                                  f"{', '.join(SETTINGS)} (or S, M, L); leave the cell empty when it is not known")
-            got = stated.setdefault(vehicle, set())
-            if setting:
-                got.add(setting)
-        if "run" in index:
-            run = cells[index["run"]].strip()
-            if not run:
-                raise _fail(path, f"line {line}, column {col_name['run']!r}: empty run")
-            runs.append(run)
-    cols = {name: values[:, c] for c, name in enumerate(numeric)}
+    named: set[str] = set()  # vehicle names checked
+    blank: list[list[str]] = []  # blank rows not yet known to be trailing
+    n_rows = 0  # data rows
+    for row in rows:
+        if _blank(row):
+            blank.append(row)
+            continue
+        for cells in [*blank, row]:  # blank rows followed by data are rows (and refused below)
+            line = n_rows + 2
+            n_rows += 1
+            if len(cells) != width:
+                raise _fail(path, f"line {line}: {len(cells)} cells, the header has {width}")
+            for name in numeric:
+                cell = cells[index[name]].strip()
+                if cell:
+                    values[name].append(_number(path, line, col_name[name], cell))
+                elif name == "time":
+                    raise _fail(path, f"line {line}, column {col_name['time']!r}: missing time")
+                else:
+                    values[name].append(math.nan)
+            vehicle = cells[index["vehicle"]].strip()
+            if vehicle not in named:
+                problem = name_problem(vehicle)
+                if problem:
+                    raise _fail(path, f"line {line}, column {col_name['vehicle']!r}: vehicle name {vehicle!r}: {problem}")
+                named.add(vehicle)
+            if "setting" in index:
+                cell = cells[index["setting"]].strip()
+                setting = setting_of(cell) if cell else None
+                if cell and setting is None:
+                    raise _fail(path, f"line {line}, column {col_name['setting']!r}: setting {cell!r} is not one of "
+                                      f"{', '.join(SETTINGS)} (or S, M, L); leave the cell empty when it is not known")
+                got = stated.setdefault(vehicle, set())
+                if setting:
+                    got.add(setting)
+            run = ""
+            if "run" in index:
+                run = cells[index["run"]].strip()
+                if not run:
+                    raise _fail(path, f"line {line}, column {col_name['run']!r}: empty run")
+            k = recordings_seen.setdefault((run, vehicle), len(recordings_seen))
+            if k == len(counts):
+                counts.append(0)
+            counts[k] += 1
+            if counts[k] > MAX_SAMPLES_PER_RUN:
+                where = f"run {run!r}, " if "run" in index else ""
+                raise _fail(path, f"line {line}, column {col_name['vehicle']!r}: {where}vehicle {vehicle!r} has more than "
+                                  f"{MAX_SAMPLES_PER_RUN} rows, above the limit of {MAX_SAMPLES_PER_RUN} samples per run"
+                                  + ("" if "run" in index else " (a run column, recorded.columns.run, splits a file into runs)"))
+            recording_of_row.append(k)
+        blank = []
+    if not n_rows:
+        raise _fail(path, "line 1: a header and no data rows")
+    cols = {name: np.frombuffer(values[name], dtype=np.float64).copy() for name in numeric}
     for name in ("time", "speed", "leader_speed", "gap"):
         if name != "time":
             neg = np.flatnonzero(cols[name] < 0)
@@ -160,20 +227,17 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
     for name, quantity in UNIT_OF.items():
         if name in cols:
             cols[name] = cols[name] * PAIRS_UNITS[quantity][spec.unit(quantity)]
-    keys = list(zip(runs or [""] * len(body), vehicles))
-    groups: dict[tuple[str, str], list[int]] = {}
-    for r, key in enumerate(keys):
-        groups.setdefault(key, []).append(r)
+    codes = np.frombuffer(recording_of_row, dtype=np.int64)
+    by_recording = np.split(np.argsort(codes, kind="stable"), np.cumsum(counts)[:-1])  # rows in file order
     recordings = []
     steps = []
-    for (run, vehicle), idx in groups.items():
-        idx = np.array(idx)
+    for (run, vehicle), idx in zip(recordings_seen, by_recording):
         t = cols["time"][idx]
         dt = np.diff(t)
         back = np.flatnonzero(dt <= 0)
         if back.size:
             k = int(back[0]) + 1
-            where = f"run {run!r}, " if runs else ""
+            where = f"run {run!r}, " if "run" in index else ""
             how = "repeats" if dt[k - 1] == 0 else "goes backwards"
             raise _fail(path, f"line {int(idx[k]) + 2}, column {col_name['time']!r}: time {how} within {where}vehicle "
                               f"{vehicle!r} ({t[k - 1]:g} s then {t[k]:g} s)")
@@ -183,7 +247,7 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
     if not all_steps.size:
         raise _fail(path, "every recording has a single row: no time step to measure the sampling period from")
     settings = {car: (next(iter(got)) if len(got) == 1 else None) for car, got in stated.items()}
-    return PairsFile(path=path, sha256=sha, rows=len(body), period=float(np.median(all_steps)),
+    return PairsFile(path=path, sha256=sha, rows=n_rows, period=float(np.median(all_steps)),
                      recordings=tuple(recordings), settings=settings,
                      mixed=tuple(sorted(car for car, got in stated.items() if len(got) > 1)))
 
@@ -238,16 +302,41 @@ def _resampled(rec: Recording, a: int, b: int, dt: float) -> dict[str, np.ndarra
     return out
 
 
+def _period_advice(period: float, step_length: float, spec: RecordedSpec) -> str:
+    """What makes a file of sampling period ``period`` (s) import at ``step_length``: only what the config accepts."""
+    if spec.unit("time") == "s" and period > MAX_STEP_LENGTH:  # no step_length can be that: milliseconds?
+        return (f'step_length is at most {MAX_STEP_LENGTH:g} s: if the times are in milliseconds, set '
+                f'recorded.units.time = "ms" (a step of {period / 1000:g} s)')
+    if MIN_STEP_LENGTH <= period <= MAX_STEP_LENGTH and abs(period / MIN_STEP_LENGTH - round(period / MIN_STEP_LENGTH)) <= 1e-6:
+        return (f"set step_length = {period:g}, or recorded.resample = true to interpolate linearly onto the "
+                f"{step_length:g} s grid")
+    return f"set recorded.resample = true to interpolate linearly onto the {step_length:g} s grid"
+
+
+def _refuse_long_grids(f: PairsFile, limit: float, dt: float, column: str) -> None:
+    """A recording resampled onto more than ``MAX_SAMPLES_PER_RUN`` grid points (a coarse file onto a fine
+    step) is refused before it is built."""
+    for rec in f.recordings:
+        t = rec.columns["time"]
+        samples = sum(int(np.floor((t[b - 1] - t[a]) / dt + 1e-9)) + 1 for a, b in _split(t, limit))
+        if samples > MAX_SAMPLES_PER_RUN:
+            where = f"run {rec.run!r}, " if rec.run else ""
+            raise _fail(f.path, f"line {int(rec.lines[0])}, column {column!r}: {where}vehicle {rec.vehicle!r} resampled "
+                                f"onto the {dt:g} s grid is {samples} samples, above the limit of {MAX_SAMPLES_PER_RUN} "
+                                f"samples per run")
+
+
 def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: Cleaning = Cleaning()) -> RecordedFile:
     """The adapter of ``format = "pairs"`` (:data:`sim.recorded.importer.ADAPTERS`): one file read and cleaned."""
     f = read_pairs(path, spec)
     time_column = spec.column("time")
     if abs(f.period - step_length) > 1e-6 + 1e-4 * step_length and not spec.resample:
         raise _fail(f.path, f"column {time_column!r}: sampling period {f.period:g} s (the median time step) differs "
-                            f"from step_length {step_length:g} s; set step_length = {f.period:g}, or recorded.resample "
-                            f"= true to interpolate linearly onto the {step_length:g} s grid")
+                            f"from step_length {step_length:g} s; {_period_advice(f.period, step_length, spec)}")
     resample = spec.resample and abs(f.period - step_length) > 1e-6 + 1e-4 * step_length
     limit = SPLIT * (f.period if resample else step_length)
+    if resample:
+        _refuse_long_grids(f, limit, step_length, time_column)
     segments: list[Segment] = []
     reports = []
     missing = 0
@@ -274,7 +363,10 @@ def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: C
     first = {}
     for rec in f.recordings:
         first.setdefault(rec.vehicle, f"line {int(rec.lines[0])}, column {spec.column('vehicle')!r}")
-    details = {"columns": dict(spec.columns), "units": {q: spec.unit(q) for q in ("speed", "gap", "accel")},
+    units = {q: spec.unit(q) for q in ("speed", "gap", "accel")}
+    if spec.unit("time") != "s":  # time in seconds is not recorded: the manifests written before the key stay as they were
+        units["time"] = spec.unit("time")
+    details = {"columns": dict(spec.columns), "units": units,
                "runs": sorted({r.run for r in f.recordings}) if spec.column("run") else None,
                "vehicles": sorted(first), "sampling_period": round(f.period, 9),
                **({"settings": dict(sorted(f.settings.items())), "mixed_settings": list(f.mixed)}
