@@ -176,7 +176,7 @@ def test_openacc_import_exported_as_pairs_reimports_the_same_datasets(write_conf
     assert main(["export-pairs", str(cfg)]) == 0
     out = results_dir / "acc" / "pairs"
     assert "acc: wrote 2 pairs file(s) and pairs.toml" in capsys.readouterr().out
-    assert sorted(p.name for p in out.iterdir()) == sorted([MIXED.name, PARTIAL.name, "pairs.toml"])
+    assert sorted(p.name for p in out.iterdir()) == sorted([MIXED.name, PARTIAL.name, "pairs.toml", ".drivefed-export.json"])
     header = gzip.decompress((out / MIXED.name).read_bytes()).decode().splitlines()[0]
     assert header == "time,vehicle,run,speed,leader_speed,gap,accel,leader_accel,setting"  # OpenACC states settings
     assert main(["generate", str(out / "pairs.toml")]) == 0

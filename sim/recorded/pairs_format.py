@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
+import json
 import math
 from array import array
 from collections.abc import Iterator
@@ -385,6 +387,10 @@ def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: C
 
 EXPORT_COLUMNS = ("time", "vehicle", "run", "speed", "leader_speed", "gap", "accel", "leader_accel")
 EXPORT_CONFIG = "pairs.toml"
+EXPORT_MARKER = ".drivefed-export.json"  # in an export's folder: the files export-pairs wrote there, by sha256
+# the [model] table of the exported config: a recorded experiment's calibrated prior (its default) needs the
+# dynamic preset, and its fitted actuator lag the follower's acceleration among the inputs
+EXPORT_MODEL = ('preset = "dynamic"', 'inputs = ["gap", "dv", "speed", "leader_accel", "accel"]')
 
 
 def _dataset_cells(path: Path, names: tuple[str, ...]) -> list[list[str]]:
@@ -421,10 +427,13 @@ def export_pairs(cfg, data_dir: Path, out_dir: Path) -> list[Path]:
     run per (vehicle, dataset). Beside them ``pairs.toml``, a config importing them back
     (``[recorded] format = "pairs"``, the columns by their own names, recorded accelerations
     used, ``[recorded.cleaning]`` with the mask rules off and every run kept: the data were
-    cleaned, or simulated). Stale data (manifest ``sim_hash`` not the config's) are refused. Returns the files written.
+    cleaned, or simulated; ``[model]`` :data:`EXPORT_MODEL`, so that it trains as written), and
+    :data:`EXPORT_MARKER`, the sha256 of each. ``out_dir`` must be new, empty or an earlier export
+    left as written (:func:`_check_replaceable`): export-pairs never removes a file it did not write.
+    Stale data (manifest ``sim_hash`` not the config's) are refused. Returns the files written
+    (``pairs.toml`` last).
     """
     import gzip
-    import json
 
     from sim.base.atomic import replace_folder
 
@@ -467,7 +476,7 @@ def export_pairs(cfg, data_dir: Path, out_dir: Path) -> list[Path]:
     quote = lambda names: ", ".join(f'"{n}.csv.gz"' for n in names)  # noqa: E731
     config = "\n".join([
         f"# {cfg.name}'s datasets as pairs files (python -m sim export-pairs); import them with",
-        "# python -m sim generate on this file (add [model] and [federated] tables to train).",
+        "# python -m sim generate on this file, then train with python -m federated train.",
         *([f"# trained on and tested in the source experiment, listed as training files here: {', '.join(both)}"]
           if both else []),
         f"seed = {cfg.seed}",
@@ -487,25 +496,61 @@ def export_pairs(cfg, data_dir: Path, out_dir: Path) -> list[Path]:
         "drift_tolerance = inf",
         "min_length = 0.0",
         "",
+        "# what the calibrated prior of a recorded experiment needs; [federated] and [replay] tables may follow",
+        "[model]",
+        *EXPORT_MODEL,
+        "",
     ])
+    blobs[EXPORT_CONFIG] = config.encode()
+    marker = json.dumps({"written_by": "python -m sim export-pairs",
+                         "files": {name: hashlib.sha256(blob).hexdigest() for name, blob in sorted(blobs.items())}},
+                        indent=1) + "\n"
 
     def fill(staging: Path) -> None:
         for name, blob in blobs.items():
             (staging / name).write_bytes(blob)
-        (staging / EXPORT_CONFIG).write_text(config)
+        (staging / EXPORT_MARKER).write_text(marker)
 
     _check_replaceable(out_dir)
     replace_folder(out_dir, fill)
-    return [out_dir / n for n in (*blobs, EXPORT_CONFIG)]
+    return [out_dir / n for n in blobs]
 
 
 def _check_replaceable(out_dir: Path) -> None:
-    """``out_dir`` is replaced whole: refuse a folder holding anything but an earlier export."""
+    """``out_dir`` is replaced whole: refuse a folder that is not empty unless it is an earlier export
+    (:data:`EXPORT_MARKER`) holding only the files that export wrote, as it wrote them."""
     if not out_dir.exists():
         return
     if not out_dir.is_dir():
         raise PairsError(f"{out_dir}: --out: not a folder")
-    others = sorted(p.name for p in out_dir.iterdir() if not (p.name.endswith(".csv.gz") or p.name == EXPORT_CONFIG))
-    if others or not (out_dir / EXPORT_CONFIG).exists() and any(out_dir.iterdir()):
-        raise PairsError(f"{out_dir}: --out: the folder holds other files ({', '.join(others[:5]) or 'no pairs.toml'}); "
-                         f"export-pairs replaces its folder whole: give a new or an earlier export's folder")
+    held = sorted(p.name for p in out_dir.iterdir() if p.name != EXPORT_MARKER)
+    refuse = (f"export-pairs replaces its folder whole, so it writes only a new or empty folder or one it wrote "
+              f"before: give another --out")
+    try:
+        written = json.loads((out_dir / EXPORT_MARKER).read_text())["files"]
+        if not isinstance(written, dict):
+            raise TypeError("files is not a table")
+    except FileNotFoundError:
+        if held:
+            raise PairsError(f"{out_dir}: --out: the folder holds other files ({_names(held)}) and no {EXPORT_MARKER}, "
+                             f"so export-pairs did not write it; {refuse}") from None
+        return
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise PairsError(f"{out_dir / EXPORT_MARKER}: not an export's record ({type(exc).__name__}: {exc}); "
+                         f"{refuse}") from None
+    others = [n for n in held if n not in written or not (out_dir / n).is_file()]
+    if others:
+        raise PairsError(f"{out_dir}: --out: the folder holds other files ({_names(others)}) than the export written "
+                         f"there; {refuse}")
+    for name in held:
+        try:
+            data = (out_dir / name).read_bytes()
+        except OSError as exc:
+            raise PairsError(f"{out_dir / name}: --out: cannot read: {exc.strerror or exc}") from None
+        if hashlib.sha256(data).hexdigest() != written[name]:
+            raise PairsError(f"{out_dir / name}: --out: changed since export-pairs wrote it (it would be lost); {refuse}")
+
+
+def _names(names: list[str]) -> str:
+    return ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+
