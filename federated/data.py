@@ -283,17 +283,42 @@ def _changes(kind: str, old: dict, new: dict) -> list[str]:
     return out
 
 
+def _recorded_vehicle_changes(manifest: dict, cfg) -> list[str]:
+    """``vehicles.<car> added/removed``: the cars of the datasets against those the config's recorded files give
+    now (imported again, nothing written), or why the files no longer import."""
+    from sim.config.experiment import ConfigError
+    from sim.recorded.importer import load_recorded
+
+    try:
+        now = load_recorded(cfg).vehicles
+    except ConfigError as exc:
+        return [f"and the files no longer import ({exc})"]
+    return _changes("vehicles", dict.fromkeys(manifest["vehicles"]), dict.fromkeys(now))
+
+
 def check_fresh(data: ExperimentData, cfg, data_dir: Path) -> None:
     """Refuse datasets made from another version of the config's simulation part.
 
     ``cfg`` is the :class:`sim.config.experiment.ExperimentConfig`; the manifest's ``sim_hash`` must be
-    ``cfg.sim_hash``. The DataError names the manifest, what changed and the command to rerun.
+    ``cfg.sim_hash``. The DataError names the manifest, what changed and the command to rerun: the keys
+    of the simulation part that changed (a simulated experiment's from the classes, vehicles and profiles
+    its manifest lists; a recorded or network one's from the manifest's ``inputs``,
+    :func:`sim.config.provenance.dataset_inputs`), the files whose content changed, and for a recorded
+    experiment the cars its files give now that they did not, or no longer give.
     """
     m = data.manifest
     if m.get("sim_hash") == cfg.sim_hash:
         return
     if "sim_hash" not in m:
         what = ["the manifest has no sim_hash (written by an older drivefed)"]
+    elif cfg.segment_data:
+        from sim.config.provenance import dataset_inputs, input_changes
+
+        what = input_changes(m["inputs"], dataset_inputs(cfg)) if isinstance(m.get("inputs"), dict) else []
+        if cfg.recorded is not None:
+            what += _recorded_vehicle_changes(m, cfg)
+        what = what or ["the simulation part (a key restated with the value it had, or datasets written by an "
+                        "older drivefed, which did not record what they were made from)"]
     else:
         what = [f"{key} changed" for key in ("seed", "step_length") if m.get(key) != getattr(cfg, key)]
         what += _changes("classes", m.get("classes", {}), {n: c.as_dict() for n, c in cfg.classes.items()})

@@ -214,3 +214,63 @@ def test_a_config_and_a_csv_saved_with_a_bom_are_read(tmp_path, earlier):
     assert list(manifest["vehicles"]) == ["car1"]
     from sim.config.experiment import load_config, parse_config
     assert parse_config(config.read_text(encoding="utf-8"), "exp", base_dir=tmp_path).sim_hash == load_config(config).sim_hash
+
+
+# ------------------------------------------------------------------ the stale-data refusal names what changed
+
+def stale_changes(outcome, config: Path) -> list[str]:
+    """The changes a stale refusal lists (between the config's name and "; rerun")."""
+    line = error_lines(outcome.stderr)[0]
+    m = re.search(rf"stale datasets, made from another version of {re.escape(str(config))}: (.*); rerun", line)
+    assert m, line
+    return m.group(1).split(", ")
+
+
+@pytest.fixture
+def recorded_experiment(tmp_path, earlier):
+    """A generated [recorded] experiment of two cars in two pairs files: (config, train file, test file)."""
+    train = write_csv(tmp_path / "day1.csv", [*rows("car_a"), *rows("car_b", phase=1.0)])
+    test = write_csv(tmp_path / "day2.csv", [*rows("car_a", phase=2.0), *rows("car_b", phase=3.0)])
+    config = pairs_config(tmp_path / "exp.toml", [train], [test],
+                          extra='[recorded.cleaning]\nmin_length = 30.0\n[model]\npreset = "dynamic"\n'
+                                'inputs = ["gap", "dv", "speed", "leader_accel", "accel"]\n')
+    assert run_inprocess(sim_main, ["generate", str(config)]).code == 0
+    return config, train, test
+
+
+def test_stale_recorded_data_name_only_the_cleaning_key_that_changed(earlier, recorded_experiment):
+    results = earlier[0]
+    config, _, _ = recorded_experiment
+    config.write_text(config.read_text().replace("min_length = 30.0", "min_length = 20.0"))
+    before = snapshot(results)
+    outcome = run_inprocess(federated_main, ["train", str(config)])
+    check_failure(outcome, 2, ["manifest.json", "make scenarios CONFIG="], before=before, results=results)
+    assert stale_changes(outcome, config) == ["recorded.cleaning.min_length changed"]
+
+
+def test_stale_recorded_data_name_the_changed_files_and_the_car_they_lost(earlier, recorded_experiment):
+    results = earlier[0]
+    config, train, test = recorded_experiment
+    for path in (train, test):
+        path.write_text("".join(line for line in path.read_text().splitlines(keepends=True) if ",car_b," not in line))
+    before = snapshot(results)
+    outcome = run_inprocess(federated_main, ["train", str(config)])
+    check_failure(outcome, 2, ["manifest.json"], before=before, results=results)
+    assert stale_changes(outcome, config) == [f"{train}: content changed", f"{test}: content changed",
+                                              "vehicles.car_b removed"]
+
+
+def test_stale_network_data_name_the_network_key_that_changed(tmp_path, earlier):
+    """A SUMO ring (real SUMO, 60 s) with 4 AVs: its datasets, then the ring made longer."""
+    results = earlier[0]
+    text = (RING.read_text().replace("duration = 600.0 ", "duration = 60.0 ").replace("warmup = 300.0 ", "warmup = 0.0 ")
+            .replace("penetration = 0 ", "penetration = 4 ")
+            + '\n[model]\npreset = "dynamic"\ninputs = ["gap", "dv", "speed", "leader_accel", "accel"]\n')
+    config = tmp_path / "ring.toml"
+    config.write_text(text)
+    assert run_inprocess(sim_main, ["generate", str(config)]).code == 0
+    config.write_text(text.replace("length = 230.0 ", "length = 240.0 "))
+    before = snapshot(results)
+    outcome = run_inprocess(federated_main, ["train", str(config)])
+    check_failure(outcome, 2, ["manifest.json"], before=before, results=results)
+    assert stale_changes(outcome, config) == ["network.ring.length changed"]

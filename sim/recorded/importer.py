@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.config.experiment import ConfigError, ExperimentConfig
+from sim.config.provenance import dataset_inputs
 from sim.recorded.cleaning import KINDS, OPTIONAL_KINDS, Cleaning, PairReport, RecordedFile, Segment, segment_columns
 from sim.recorded.openacc import import_openacc
 from sim.recorded.pairs_format import import_pairs
@@ -186,6 +187,7 @@ def recorded_dataset(cfg: ExperimentConfig, imp: RecordedImport) -> tuple[dict[s
         "config": str(cfg.path),
         "config_hash": cfg.config_hash,
         "sim_hash": cfg.sim_hash,
+        "inputs": dataset_inputs(cfg),
         "seed": cfg.seed,
         "step_length": dt,
         "sumo_version": SOURCE,

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.config.experiment import ConfigError, ExperimentConfig
+from sim.config.provenance import dataset_inputs
 from sim.datasets.pairs import sumo_version
 from sim.datasets.recorder import COLUMNS, results_dir, trajectory_csv, write_dataset
 from sim.recorded.importer import segment_file_name
@@ -110,6 +111,7 @@ def network_dataset(cfg: ExperimentConfig, run: NetworkRun) -> tuple[dict[str, s
                           f"more behind one leader ({len(run.avs)} AV(s) in the run): nothing to write as datasets")
     manifest = {
         "experiment": cfg.name, "config": str(cfg.path), "config_hash": cfg.config_hash, "sim_hash": cfg.sim_hash,
+        "inputs": dataset_inputs(cfg),
         "seed": cfg.seed, "step_length": dt, "sumo_version": sumo_version(), "columns": list(COLUMNS),
         "classes": {n: cfg.classes[n].as_dict() for n in sorted(set(net.av_classes.values()))},
         "vehicles": vehicles,
