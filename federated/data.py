@@ -24,6 +24,7 @@ import numpy as np
 
 from sim.base.text import read_utf8
 from sim.datasets.trace import Trace
+from sim.recorded.cleaning import MAX_SPEED
 
 REQUIRED_COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap")
 OPTIONAL_COLUMNS = ("leader_pos", "pos")
@@ -118,6 +119,10 @@ def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float,
         neg = np.flatnonzero(col[name] < 0)
         if neg.size:
             raise DataError(f"{path}: line {int(neg[0]) + 2}, column {name!r}: negative speed {col[name][neg[0]]}")
+        fast = np.flatnonzero(col[name] > MAX_SPEED)
+        if fast.size:
+            raise DataError(f"{path}: line {int(fast[0]) + 2}, column {name!r}: speed {col[name][fast[0]]:g} m/s is above "
+                            f"{MAX_SPEED:g} m/s, no car's")
     return Trace(vehicle, scenario, step_length, col["time"], col["leader_speed"], col["leader_accel"],
                  col["speed"], col["accel"], col["gap"], segment)
 

@@ -52,6 +52,8 @@ def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, run
             leader_profiles(cfg)
             if cfg.recorded is not None:  # import (and refuse) every recorded file before writing anything
                 recorded[cfg.path] = load_recorded(cfg)
+                for line in recorded[cfg.path].warnings:  # what the cleaning did beyond a small share of a file
+                    tqdm.write(f"warning: {line}", file=sys.stderr)
     except (ConfigError, ProfileError) as exc:  # sim.recorded.openacc.OpenACCError is a ConfigError
         return _fail(str(exc), 2)
     names = [c.name for c in configs]

@@ -42,6 +42,8 @@ def swap_times(lines):
     lines[50], lines[51] = ",".join(a), ",".join(b)
 
 
+REFUSE_IMPOSSIBLE = '[recorded.cleaning]\nimpossible = "refuse"\n'  # else an impossible sample is masked
+
 # (id, header, edit(data lines), extra config, substrings of the error besides the file)
 CASES = [
     ("missing_column", HEADER.replace("spacing_m", "gap_m"), None, "",
@@ -52,8 +54,10 @@ CASES = [
     ("time_backwards", HEADER, swap_times, "", ["line 53", "column 't_s'", "time goes backwards within run 'r1', vehicle 'car1'"]),
     ("time_repeats", HEADER, lambda ls: set_cell(ls, 20, 0, ls[19].split(",")[0]), "", ["line 22", "column 't_s'", "time repeats"]),
     ("time_missing", HEADER, lambda ls: set_cell(ls, 10, 0, ""), "", ["line 12", "column 't_s'", "missing time"]),
-    ("negative_gap", HEADER, lambda ls: set_cell(ls, 40, 5, "-0.5"), "", ["line 42", "column 'spacing_m'", "negative gap -0.5 m"]),
-    ("negative_speed", HEADER, lambda ls: set_cell(ls, 40, 4, "-1"), "", ["line 42", "column 'v_lead_mps'", "negative speed"]),
+    ("negative_gap", HEADER, lambda ls: set_cell(ls, 40, 5, "-0.5"), REFUSE_IMPOSSIBLE,
+     ["line 42", "column 'spacing_m'", "negative gap -0.5 m", 'impossible = "refuse"']),
+    ("negative_speed", HEADER, lambda ls: set_cell(ls, 40, 4, "-1"), REFUSE_IMPOSSIBLE,
+     ["line 42", "column 'v_lead_mps'", "negative speed"]),
     ("bad_vehicle_name", HEADER, lambda ls: set_cell(ls, 0, 1, "car 1"), "", ["line 2", "column 'follower_id'", "'car 1'"]),
     ("empty_run", HEADER, lambda ls: set_cell(ls, 5, 2, ""), "", ["line 7", "column 'run_id'", "empty run"]),
     ("short_row", HEADER, lambda ls: ls.__setitem__(30, ls[30].rsplit(",", 1)[0]), "", ["line 32", "5 cells, the header has 6"]),

@@ -13,12 +13,13 @@ import hashlib
 import json
 import tomllib
 from dataclasses import replace, dataclass, field
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from collections.abc import Mapping
 from typing import Any
 
 
-from sim.recorded.cleaning import Cleaning
+from sim.recorded.cleaning import IMPOSSIBLE, Cleaning
 from sim.config.specs import (  # the parts, re-exported (__all__): sim.config.experiment is where users import them from
     PROFILE_KINDS,
     MAX_SAMPLES_PER_RUN,
@@ -325,16 +326,27 @@ def _parse_recorded(r: ConfigReader, raw: dict, step_length: float) -> RecordedS
                         columns=columns, units=units, resample=resample, cleaning=cleaning)
 
 
-def _parse_cleaning(r: ConfigReader, rec: dict) -> tuple[tuple[str, float], ...]:
-    """``[recorded.cleaning]``: overrides of :class:`sim.recorded.cleaning.Cleaning` (s and m, ``inf`` turns a mask rule off)."""
+def _parse_cleaning(r: ConfigReader, rec: dict) -> tuple[tuple[str, float | str | bool], ...]:
+    """``[recorded.cleaning]``: overrides of :class:`sim.recorded.cleaning.Cleaning` (s and m, ``inf`` turns a mask
+    rule off; ``impossible`` one of :data:`sim.recorded.cleaning.IMPOSSIBLE`, ``units_check`` true or false)."""
     if "cleaning" not in rec:
         return ()
     table = r.table(rec, "recorded.cleaning")
-    fields = Cleaning().as_dict()
+    fields = {f.name for f in dataclass_fields(Cleaning)}
     r.check_keys(table, fields, "recorded.cleaning")
     out = []
     for key, value in table.items():
         where = f"recorded.cleaning.{key}"
+        if key == "units_check":
+            if not isinstance(value, bool):
+                raise r.fail(where, f"must be true or false, got {type_name(value)} {value!r}")
+            out.append((key, value))
+            continue
+        if key == "impossible":
+            if value not in IMPOSSIBLE:
+                raise r.fail(where, f"must be one of {' | '.join(map(repr, IMPOSSIBLE))}, got {type_name(value)} {value!r}")
+            out.append((key, value))
+            continue
         if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
             raise r.fail(where, f"must be a number, got {type_name(value)} {value!r}")
         value = float(value)

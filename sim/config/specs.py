@@ -148,7 +148,7 @@ class RecordedSpec:
     columns: tuple[tuple[str, str], ...] = ()
     units: tuple[tuple[str, str], ...] = ()
     resample: bool = False
-    cleaning: tuple[tuple[str, float], ...] = ()  # [recorded.cleaning]: sim.recorded.cleaning.Cleaning fields overridden
+    cleaning: tuple[tuple[str, float | str | bool], ...] = ()  # [recorded.cleaning]: sim.recorded.cleaning.Cleaning fields overridden
 
     def column(self, name: str) -> str | None:
         """The file column mapped to drivefed's ``name`` (None: not mapped)."""

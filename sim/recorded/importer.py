@@ -3,8 +3,11 @@
 Every file of ``recorded.train`` and ``recorded.test`` is read and cleaned before
 anything is written, by the adapter of its format (:data:`ADAPTERS`: :mod:`sim.recorded.openacc`,
 :mod:`sim.recorded.pairs_format`), the only format-specific step: each gives a
-:class:`~sim.recorded.cleaning.RecordedFile` of segments cleaned by :mod:`sim.recorded.cleaning`; any
-refusal raises a ConfigError naming the file (the CLI exits 2, nothing written).
+:class:`~sim.recorded.cleaning.RecordedFile` of segments cleaned by :mod:`sim.recorded.cleaning`. Each
+file then passes the consistency checks of :mod:`sim.recorded.consistency` (the units, a unit
+switching within a recording); any refusal raises a ConfigError naming the file (the CLI exits 2,
+nothing written). What the cleaning did beyond a small share of a file is collected in
+:attr:`RecordedImport.warnings` (``python -m sim generate`` prints each as a ``warning:`` line).
 
 Vehicles are the recorded followers (OpenACC: ``Vehicle_order`` names; pairs: the values
 of the vehicle column). A car is a vehicle of the experiment
@@ -29,6 +32,7 @@ import numpy as np
 
 from sim.config.experiment import ConfigError, ExperimentConfig
 from sim.recorded.cleaning import KINDS, OPTIONAL_KINDS, Cleaning, PairReport, RecordedFile, Segment, segment_columns
+from sim.recorded.consistency import check_file, file_warnings, no_segment_reasons
 from sim.recorded.openacc import import_openacc
 from sim.recorded.pairs_format import import_pairs
 from sim.datasets.recorder import COLUMNS, columns_csv, results_dir, write_dataset
@@ -36,6 +40,7 @@ from sim.datasets.recorder import COLUMNS, columns_csv, results_dir, write_datas
 SOURCE = "recorded (no SUMO run)"
 # format -> adapter(path, RecordedSpec, step_length, Cleaning) -> RecordedFile: where the rows come from
 ADAPTERS = {"openacc": import_openacc, "pairs": import_pairs}
+UNITS_FORMATS = ("pairs",)  # the formats whose config states units ([recorded.units])
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,7 @@ class RecordedImport:
     vehicles: dict[str, dict[str, list[str]]]  # car -> {"train": [stems], "test": [stems]}
     excluded: dict[str, str]  # car -> why it is not a vehicle of the experiment
     cleaning: Cleaning
+    warnings: tuple[str, ...] = ()  # what the terminal says of the files (sim.recorded.consistency.file_warnings)
 
     def segments(self, car: str, stem: str) -> list[Segment]:
         return [s for s in self.files[stem].segments if s.follower == car]
@@ -82,9 +88,13 @@ def load_recorded(cfg: ExperimentConfig, cleaning: Cleaning | None = None) -> Re
         raise ValueError(f"{cfg.path}: no [recorded] table")
     cleaning = cleaning if cleaning is not None else Cleaning.of(rec.cleaning)
     files: dict[str, ImportedFile] = {}
+    warnings: list[str] = []
+    declared = {q: rec.unit(q) for q in ("speed", "gap")}
     for role, paths in (("train", rec.train), ("test", rec.test)):
         for p in paths:
             f = ADAPTERS[rec.format](p, rec, cfg.step_length, cleaning)
+            check_file(f, cleaning, declared, dict(rec.columns), keys=rec.format in UNITS_FORMATS)
+            warnings += file_warnings(f, cleaning)
             files[f.stem] = ImportedFile(role, f)
     followers: dict[str, dict[str, list[str]]] = {}
     for stem, imp in files.items():
@@ -111,7 +121,7 @@ def load_recorded(cfg: ExperimentConfig, cleaning: Cleaning | None = None) -> Re
             excluded[car] = "follows only in test files (no training data)"
             continue
         vehicles[car] = followers[car]
-    _refuse_untrained(files, excluded, cleaning)
+    _refuse_untrained(files, excluded, cleaning, dict(rec.columns))
     if not vehicles:
         raise ConfigError(f"{cfg.path}: recorded.train: no car follows in a kept training segment")
     located = {car for f in files.values() for car in f.file.locations}  # named on rows: checked there (name_problem)
@@ -121,21 +131,26 @@ def load_recorded(cfg: ExperimentConfig, cleaning: Cleaning | None = None) -> Re
         if "__" in car or not car.replace("_", "").replace("-", "").isalnum():
             raise ConfigError(f"{cfg.path}: recorded: car name {car!r} cannot name a file "
                               f"(letters, digits, '-' and single '_' only)")
-    return RecordedImport(files=files, vehicles=vehicles, excluded=dict(sorted(excluded.items())), cleaning=cleaning)
+    return RecordedImport(files=files, vehicles=vehicles, excluded=dict(sorted(excluded.items())), cleaning=cleaning,
+                          warnings=tuple(warnings))
 
 
-def _refuse_untrained(files: dict[str, ImportedFile], excluded: dict[str, str], cleaning: Cleaning) -> None:
+def _refuse_untrained(files: dict[str, ImportedFile], excluded: dict[str, str], cleaning: Cleaning,
+                      columns: dict[str, str]) -> None:
     """A car its format names on its rows (``RecordedFile.locations``) and left without training data is an
-    error there (a client that cannot train), not a silent exclusion."""
+    error there (a client that cannot train), not a silent exclusion; the error says what emptied each of
+    its training recordings (:func:`sim.recorded.consistency.no_segment_reasons`)."""
     for car, why in excluded.items():
         if why == "not in recorded.vehicles":
             continue
         train = [f.file for f in files.values() if f.role == "train" and car in f.file.locations]
         test = [f.file for f in files.values() if f.role == "test" and car in f.file.locations]
         if train:
+            reasons = [line for f in train for line in no_segment_reasons(f, car, columns)]
             raise ConfigError(f"{train[0].path}: {train[0].locations[car]}: vehicle {car!r} has no training data: "
                               f"its recordings in the training files leave no segment of at least "
-                              f"{cleaning.min_length:g} s after cleaning (see the cleaning rules in docs/own-data.md)")
+                              f"{cleaning.min_length:g} s after cleaning ({' | '.join(reasons)}; see the cleaning rules "
+                              f"in docs/own-data.md)")
         if test:
             raise ConfigError(f"{test[0].path}: {test[0].locations[car]}: vehicle {car!r} has no training data "
                               f"(no rows in recorded.train): a test vehicle must also drive in a training file")
@@ -145,7 +160,9 @@ def _totals(reports: list[PairReport]) -> dict:
     kinds = KINDS + tuple(k for k in OPTIONAL_KINDS if any(k in r.cells_interpolated for r in reports))
     cells = {k: sum(r.cells_interpolated.get(k, 0) for r in reports) for k in kinds}
     masked = {k: sum(r.masked.get(k, 0) for r in reports) for k in ("rate", "drift")}
+    impossible = {k: n for k in (*KINDS, *OPTIONAL_KINDS) if (n := sum(r.impossible.get(k, 0) for r in reports))}
     return {"pairs": len(reports), "cells_interpolated": cells, "masked": masked,
+            **({"impossible": impossible} if impossible else {}),
             "segments": sum(r.segments for r in reports),
             "dropped_fragments": sum(r.dropped_fragments for r in reports),
             "dropped_seconds": round(sum(r.dropped_seconds for r in reports), 3),

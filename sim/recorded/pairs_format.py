@@ -12,13 +12,17 @@ same; when its rows state several the file is "mixed" for it, and its setting th
 (as in OpenACC's mixed tests, :mod:`sim.recorded.settings`).
 ``[recorded.units]`` states non-SI units (``sim.config.experiment.PAIRS_UNITS``); values are
 converted to SI on reading. An empty cell is a missing sample (the cleaning fills or
-splits it); a time cell may not be empty.
+splits it); a time cell may not be empty, nor a mapped column empty in every row. An
+impossible value (:func:`sim.recorded.cleaning.impossible_samples`) is left to the cleaning
+to mask, unless ``[recorded.cleaning] impossible = "refuse"`` or it fills more than half of
+its column (then the file is refused, naming the line).
 
 The rows of one (run, vehicle) are a recording, in file order, time increasing. A time
 step larger than 1.5 sampling periods splits it into pieces. The sampling period (the
 median time step of the file) must be the config's ``step_length``, unless ``resample =
 true``: each piece is then linearly interpolated onto the grid t₀ + k·step_length (a value
-next to a missing one stays missing). Each recording is then cleaned as every recorded
+next to a missing one stays missing), and a step longer than the cleaning's ``max_fill``
+splits too (an interpolation spans no more than the cleaning would fill). Each recording is then cleaned as every recorded
 format is (:func:`sim.recorded.cleaning.clean_recording`). :func:`import_pairs` is the adapter of
 :mod:`sim.recorded.importer`; everything after the reading is shared.
 
@@ -34,7 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.recorded.cleaning import Cleaning, RecordedFile, Segment, clean_recording
+from sim.recorded.cleaning import (MOSTLY_IMPOSSIBLE, Cleaning, RecordedFile, Segment, clean_recording,
+                                   impossible_reason, impossible_samples)
 from sim.config.experiment import PAIRS_UNITS, ConfigError, name_problem, recorded_stem
 from sim.config.specs import RecordedSpec
 from sim.base.text import read_recorded_text
@@ -100,8 +105,36 @@ def _number(path: Path, line: int, column: str, cell: str) -> float:
     return x
 
 
-def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
-    """Parse one file into its recordings (SI units); raise :class:`PairsError` on any refusal."""
+def _check_values(path: Path, raw: dict[str, np.ndarray], cols: dict[str, np.ndarray], spec: RecordedSpec,
+                  cleaning: Cleaning) -> None:
+    """Refuse a mapped column with no value in any row, and impossible values
+    (:func:`sim.recorded.cleaning.impossible_samples`, on ``cols`` in SI; ``raw``: as written) where
+    ``cleaning.impossible`` is "refuse" or a column holds more than :data:`~sim.recorded.cleaning.MOSTLY_IMPOSSIBLE`
+    of them (else the cleaning masks them)."""
+    col_name = dict(spec.columns)
+    for name, x in cols.items():
+        known = int(np.isfinite(x).sum())
+        if not known:
+            raise _fail(path, f"column {col_name[name]!r} (recorded.columns.{name}) has no value in any row")
+        if name == "time":
+            continue
+        bad = np.flatnonzero(impossible_samples(name, x))
+        if not bad.size:
+            continue
+        k = int(bad[0])
+        value = f"{raw[name][k]:g} {spec.unit(UNIT_OF[name])}"
+        if cleaning.impossible == "refuse":
+            raise _fail(path, f"line {k + 2}, column {col_name[name]!r}: {impossible_reason(name, x[k])} {value} "
+                              f'([recorded.cleaning] impossible = "refuse")')
+        if bad.size > MOSTLY_IMPOSSIBLE * known:
+            raise _fail(path, f"column {col_name[name]!r}: {bad.size} of its {known} values are impossible "
+                              f"({impossible_reason(name)}; the first {value} at line {k + 2}): not glitches to mask; "
+                              f"check recorded.units and recorded.columns")
+
+
+def read_pairs(path: str | Path, spec: RecordedSpec, cleaning: Cleaning = Cleaning()) -> PairsFile:
+    """Parse one file into its recordings (SI units); raise :class:`PairsError` on any refusal
+    (``cleaning.impossible``: whether an impossible value is refused, :func:`_check_values`)."""
     path = Path(path)
     text, sha = read_recorded_text(path, PairsError)
     rows = list(csv.reader(io.StringIO(text)))
@@ -149,17 +182,10 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
             if not run:
                 raise _fail(path, f"line {line}, column {col_name['run']!r}: empty run")
             runs.append(run)
-    cols = {name: values[:, c] for c, name in enumerate(numeric)}
-    for name in ("time", "speed", "leader_speed", "gap"):
-        if name != "time":
-            neg = np.flatnonzero(cols[name] < 0)
-            if neg.size:
-                what = "negative gap" if name == "gap" else "negative speed"
-                raise _fail(path, f"line {int(neg[0]) + 2}, column {col_name[name]!r}: {what} {cols[name][neg[0]]:g} "
-                                  f"{spec.unit(UNIT_OF[name])}")
-    for name, quantity in UNIT_OF.items():
-        if name in cols:
-            cols[name] = cols[name] * PAIRS_UNITS[quantity][spec.unit(quantity)]
+    raw = {name: values[:, c] for c, name in enumerate(numeric)}
+    cols = {name: x * PAIRS_UNITS[UNIT_OF[name]][spec.unit(UNIT_OF[name])] if name in UNIT_OF else x
+            for name, x in raw.items()}
+    _check_values(path, raw, cols, spec, cleaning)
     keys = list(zip(runs or [""] * len(body), vehicles))
     groups: dict[tuple[str, str], list[int]] = {}
     for r, key in enumerate(keys):
@@ -240,14 +266,21 @@ def _resampled(rec: Recording, a: int, b: int, dt: float) -> dict[str, np.ndarra
 
 def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: Cleaning = Cleaning()) -> RecordedFile:
     """The adapter of ``format = "pairs"`` (:data:`sim.recorded.importer.ADAPTERS`): one file read and cleaned."""
-    f = read_pairs(path, spec)
+    f = read_pairs(path, spec, cleaning)
     time_column = spec.column("time")
     if abs(f.period - step_length) > 1e-6 + 1e-4 * step_length and not spec.resample:
         raise _fail(f.path, f"column {time_column!r}: sampling period {f.period:g} s (the median time step) differs "
                             f"from step_length {step_length:g} s; set step_length = {f.period:g}, or recorded.resample "
                             f"= true to interpolate linearly onto the {step_length:g} s grid")
     resample = spec.resample and abs(f.period - step_length) > 1e-6 + 1e-4 * step_length
-    limit = SPLIT * (f.period if resample else step_length)
+    limit = SPLIT * (f.period if resample else step_length)  # s: a longer time step splits a recording
+    split_at = limit
+    if resample and limit > cleaning.max_fill:  # interpolation spans no more than the cleaning fills: split there
+        if f.period > cleaning.max_fill * (1 + 1e-6):
+            raise _fail(f.path, f"column {time_column!r}: sampling period {f.period:g} s is longer than "
+                                f"recorded.cleaning.max_fill {cleaning.max_fill:g} s, the longest stretch the import "
+                                f"interpolates: resampling would span every step; raise max_fill to at least {f.period:g}")
+        limit, split_at = cleaning.max_fill, cleaning.max_fill * (1 + 1e-6)  # a step of max_fill (+ rounding) passes
     segments: list[Segment] = []
     reports = []
     missing = 0
@@ -255,7 +288,7 @@ def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: C
     duration = 0.0
     for rec in f.recordings:
         pieces = []
-        for a, b in _split(rec.columns["time"], limit):
+        for a, b in _split(rec.columns["time"], split_at):
             if resample:
                 cols = _resampled(rec, a, b, step_length)
             else:
@@ -279,7 +312,7 @@ def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: C
                "vehicles": sorted(first), "sampling_period": round(f.period, 9),
                **({"settings": dict(sorted(f.settings.items())), "mixed_settings": list(f.mixed)}
                   if spec.column("setting") else {})}
-    import_details = {"rows": f.rows, "recordings": len(f.recordings),
+    import_details = {"rows": f.rows, "recordings": len(f.recordings), "time_gap_above": round(limit, 9),
                       "resampled": ({"from_period": round(f.period, 9), "to_step": step_length,
                                      "method": "linear interpolation per piece onto t0 + k*step_length"}
                                     if resample else None)}
