@@ -6,7 +6,9 @@ by ``leader_pos, pos``), SI units, one row per step; ``manifest.json`` lists eve
 with its vehicle, scenario, role(s) and row count. A recorded experiment (``sim.recorded.importer``)
 may hold several segments of one (vehicle, scenario): files ``<vehicle>__<scenario>~s<k>.csv``
 whose manifest entries say ``"segment": k, "segments": n``; they are read as separate
-trajectories keyed ``<scenario>~s<k>`` and grouped back by :meth:`VehicleData.segments`.
+trajectories keyed ``<scenario>~s<k>`` and grouped back by :meth:`VehicleData.segments`; an entry's
+``run`` (a recorded file holding several runs) is the trace's ``run``, and :meth:`VehicleData.recordings`
+groups by recording (file and run), what the training folds hold out (:mod:`federated.model.folds`).
 Every problem is a :class:`DataError`
 naming the file and, for values, the line (1-based, the header is line 1) and column.
 Files are UTF-8; a leading BOM (Excel writes one) is accepted.
@@ -56,6 +58,14 @@ class VehicleData:
         out: dict[str, list[Trace]] = {}
         for traj in sorted(getattr(self, role).values(), key=lambda t: (t.scenario, t.segment)):
             out.setdefault(traj.scenario, []).append(traj)
+        return out
+
+    def recordings(self, role: str) -> dict[str, list[Trace]]:
+        """recording → its trajectories of ``role``, in segment order: as :meth:`segments`, but a file
+        holding several runs gives one recording per run (``Trace.recording``: ``<scenario>/<run>``)."""
+        out: dict[str, list[Trace]] = {}
+        for traj in sorted(getattr(self, role).values(), key=lambda t: (t.recording, t.segment)):
+            out.setdefault(traj.recording, []).append(traj)
         return out
 
 
@@ -247,11 +257,11 @@ def read_segments(data_dir: Path, role: str) -> tuple[list[str], dict[str, dict[
 
 
 def _trace(data_dir: Path, fname: str, entry: dict, segment: int, dt: float) -> Trace:
-    """One manifest file read as a Trace, with its entry's ``setting`` and file time ``start`` (s)."""
+    """One manifest file read as a Trace, with its entry's ``setting``, file time ``start`` (s) and ``run``."""
     traj = read_trajectory(data_dir / fname, entry["vehicle"], entry["scenario"], dt, entry.get("rows"), segment)
-    setting = entry.get("setting")
+    setting, run = entry.get("setting"), entry.get("run")
     return dataclasses.replace(traj, setting=None if setting is None else str(setting),
-                               start=float(entry.get("start", 0.0)))
+                               start=float(entry.get("start", 0.0)), run=None if run is None else str(run))
 
 
 # A Flower process hosting many nodes parses and checks a fleet's manifest once instead of once a

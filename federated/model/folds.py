@@ -1,14 +1,16 @@
-"""Folds over a vehicle's training files: what every choice made on training data holds out.
+"""Folds over a vehicle's training recordings: what every choice made on training data holds out.
 
 Everything drivefed chooses per vehicle (the residual scale c_r, the recalibration, the
 novelty threshold, the fleet law's ω, the residual variance study) is scored on folds of the
-vehicle's own *training* files, never on its test files:
+vehicle's own *training* recordings, never on its test files. A recording is a training file,
+or one run of a file that names runs (:meth:`federated.data.VehicleData.recordings`), so the same
+recordings give the same folds whether they come in one file or in several:
 
-- ``parts=None``: one fold per training file, that file held out (leave-one-file-out);
-- ``parts=2``: two folds, the sorted training files alternating (even vs odd), each part held
-  out in turn (fewer, larger folds where a fit per fold is costly);
-- a vehicle with a single training file: its first and second halves (each segment cut at its
-  middle sample), each held out in turn.
+- ``parts=None``: one fold per training recording, that recording held out (leave-one-out);
+- ``parts=2``: two folds, the sorted training recordings alternating (even vs odd), each part
+  held out in turn (fewer, larger folds where a fit per fold is costly);
+- a vehicle with a single training recording: its first and second halves (each segment cut at
+  its middle sample), each held out in turn.
 
 A fold is ``(held-out name, fold training trajectories, held-out trajectories)``.
 """
@@ -30,8 +32,8 @@ def half(traj: Trace, first: bool) -> Trace:
 
 
 def training_folds(vehicle: VehicleData, parts: int | None = None) -> list[Fold]:
-    """The folds of ``vehicle``'s training files (see the module docstring); ``parts``: None or 2."""
-    files = vehicle.segments("train")
+    """The folds of ``vehicle``'s training recordings (see the module docstring); ``parts``: None or 2."""
+    files = vehicle.recordings("train")
     if len(files) < 2:
         trajs = [t for ts in files.values() for t in ts]
         first, second = [half(t, True) for t in trajs], [half(t, False) for t in trajs]
@@ -39,7 +41,7 @@ def training_folds(vehicle: VehicleData, parts: int | None = None) -> list[Fold]
     if parts is None:
         return [(held, [t for s, ts in files.items() if s != held for t in ts], files[held]) for held in files]
     if parts != 2:
-        raise ValueError(f"parts must be None (one fold per file) or 2, got {parts!r}")
+        raise ValueError(f"parts must be None (one fold per recording) or 2, got {parts!r}")
     names = sorted(files)
     groups: Sequence[list[str]] = [names[0::2], names[1::2]]
     return [("+".join(held), [t for n in names if n not in held for t in files[n]], [t for n in held for t in files[n]])

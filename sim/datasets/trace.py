@@ -27,8 +27,9 @@ class Trace:
     ``accel[k]`` the follower's as its dataset logs it; ``gap`` bumper to bumper (m).
     ``vehicle``/``scenario`` name it ("" when it comes from no dataset), ``segment`` is its
     number within (vehicle, scenario) in time order (0 for a simulated run), ``setting`` the
-    known ACC headway setting (``sim.recorded.settings``; None unknown) and ``start`` (s) the
-    file time of row 0 when it was cut from a longer recording.
+    known ACC headway setting (``sim.recorded.settings``; None unknown), ``start`` (s) the
+    file time of row 0 when it was cut from a longer recording and ``run`` the recording's run
+    within its file, for a recorded format whose files name runs (None: the file is one recording).
     """
 
     vehicle: str
@@ -43,16 +44,22 @@ class Trace:
     segment: int = 0
     setting: str | None = None
     start: float = 0.0
+    run: str | None = None
 
     @property
     def rows(self) -> int:
         return int(self.speed.size)
 
+    @property
+    def recording(self) -> str:
+        """The recording it belongs to: its scenario, or ``<scenario>/<run>`` when its file names runs."""
+        return self.scenario if self.run is None else f"{self.scenario}/{self.run}"
+
     def window(self, a: int, b: int) -> "Trace":
         """Rows [a, b) as a trace of their own (``start`` moved by a steps)."""
         return Trace(self.vehicle, self.scenario, self.step_length, self.time[a:b],
                      *(getattr(self, c)[a:b] for c in COLUMNS), segment=self.segment, setting=self.setting,
-                     start=self.start + a * self.step_length)
+                     start=self.start + a * self.step_length, run=self.run)
 
 
 def as_trace(obj, scenario: str | None = None, step_length: float | None = None) -> Trace:
@@ -93,4 +100,4 @@ def as_trace(obj, scenario: str | None = None, step_length: float | None = None)
         dt = float(time[1] - time[0]) if time.size > 1 else 0.0
     vehicle = names[0] if names is not None else get("vehicle", "")
     return Trace(vehicle, scenario if scenario is not None else get("scenario", ""), float(dt), time, *columns,
-                 segment=int(get("segment", 0)), setting=get("setting"), start=float(get("start", 0.0)))
+                 segment=int(get("segment", 0)), setting=get("setting"), start=float(get("start", 0.0)), run=get("run"))

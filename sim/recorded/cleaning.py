@@ -93,6 +93,7 @@ class Segment:
     gap: np.ndarray
     accel: np.ndarray | None = None
     leader_accel: np.ndarray | None = None
+    run: str | None = None  # the recording's run, when its format names runs
 
     @property
     def rows(self) -> int:
@@ -328,7 +329,7 @@ def clean_recording(pieces: list[tuple[float, dict[str, np.ndarray]]], dt: float
             extra = {k: filled[k][a:b] for k in OPTIONAL_KINDS if k in kinds}
             segments.append(Segment(follower=follower, leader=leader, position=position, index=len(segments),
                                     start=float(start + a * dt), leader_speed=filled["leader_speed"][a:b],
-                                    speed=filled["speed"][a:b], gap=filled["gap"][a:b], **extra))
+                                    speed=filled["speed"][a:b], gap=filled["gap"][a:b], run=run, **extra))
             kept_rows += b - a
     # cells filled inside kept segments only would be the stricter count; these are all fills of the recording
     report = PairReport(follower=follower, leader=leader, position=position, rows=rows, cells_interpolated=cells,
@@ -380,6 +381,8 @@ class RecordedFile:
     without training data is refused there instead of being left out (:func:`sim.recorded.importer.load_recorded`).
     ``settings``: the known conditions of each car in this file (:mod:`sim.recorded.settings`: the ACC
     headway setting, ``None`` when the file does not say it for that car); absent = unknown.
+    ``run_settings``: the same per (run, car), for a format whose files hold several runs
+    (pairs with a ``run`` column): a segment takes its run's (:meth:`setting_of`).
     """
 
     path: Path
@@ -395,3 +398,9 @@ class RecordedFile:
     import_details: dict = field(default_factory=dict)
     locations: dict[str, str] = field(default_factory=dict)  # car -> where the file first names it ("line 2, column 'id'")
     settings: dict[str, str | None] = field(default_factory=dict)  # car -> its ACC headway setting (sim.recorded.settings), None unknown
+    run_settings: dict[tuple[str, str], str | None] = field(default_factory=dict)  # (run, car) -> its setting in that run
+
+    def setting_of(self, seg: Segment) -> str | None:
+        """The headway setting ``seg``'s car drove in it: its run's when the file names runs, else the file's."""
+        key = (seg.run, seg.follower)
+        return self.run_settings[key] if key in self.run_settings else self.settings.get(seg.follower)

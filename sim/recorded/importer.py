@@ -20,8 +20,10 @@ position 1 (the leader).
 Dataset files (``sim.datasets.recorder.COLUMNS``): ``<car>__<stem>.csv`` when the (car, file) pair
 has one kept segment, ``<car>__<stem>~s<k>.csv`` (k = 0, 1, … in time order) when it has
 several. The manifest entry of each names ``scenario`` = the file stem and ``segment`` =
-k, so scores of one file's segments can be pooled under the stem, and ``setting`` = the car's
-ACC headway setting in that file (:mod:`sim.recorded.settings`; null when the file does not say it).
+k, so scores of one file's segments can be pooled under the stem, ``run`` = the segment's run
+for a file that names runs (pairs with a ``run`` column; absent otherwise), and ``setting`` =
+the car's ACC headway setting in that run, or in that file when it names no runs
+(:mod:`sim.recorded.settings`; null when the recording does not say it).
 """
 from __future__ import annotations
 
@@ -185,7 +187,8 @@ def recorded_dataset(cfg: ExperimentConfig, imp: RecordedImport) -> tuple[dict[s
                     entries[name] = {"vehicle": car, "scenario": stem, "segment": seg.index, "segments": len(segs),
                                      "role": role, "roles": [role], "rows": seg.rows, "leader": seg.leader,
                                      "position": seg.position, "start": round(seg.start, 3),
-                                     "setting": imp.files[stem].file.settings.get(car),
+                                     **({"run": seg.run} if seg.run is not None else {}),
+                                     "setting": imp.files[stem].file.setting_of(seg),
                                      "initial": {"leader_speed": float(seg.leader_speed[0]),
                                                  "speed": float(seg.speed[0]), "gap": float(seg.gap[0])}}
     scenarios = {}

@@ -7,9 +7,10 @@ behind its leader. ``[recorded.columns]`` maps drivefed's names to the file's co
 run are one recording; default: the whole file is one run), ``accel``, ``leader_accel``
 (derived from the speeds when absent, :func:`sim.recorded.cleaning.segment_columns`), ``setting``
 (the car's ACC headway setting on that row: short / medium / long, or S / M / L; an empty cell
-is unknown). A car has one setting in a file when every row of it that states one states the
-same; when its rows state several the file is "mixed" for it, and its setting there is unknown
-(as in OpenACC's mixed tests, :mod:`sim.recorded.settings`).
+is unknown). A car has one setting in a recording (a run) when every row of it that states one
+states the same; when its rows state several the recording is "mixed" for it, and its setting
+there is unknown (as in OpenACC's mixed tests, :mod:`sim.recorded.settings`). The file's
+``settings`` in the manifest say the same over all its runs.
 ``[recorded.units]`` states non-SI units (``sim.config.experiment.PAIRS_UNITS``); values are
 converted to SI on reading. An empty cell is a missing sample (the cleaning fills or
 splits it); a time cell may not be empty, nor a mapped column empty in every row. An
@@ -43,7 +44,7 @@ from sim.recorded.cleaning import (MOSTLY_IMPOSSIBLE, Cleaning, RecordedFile, Se
 from sim.config.experiment import PAIRS_UNITS, ConfigError, name_problem, recorded_stem
 from sim.config.specs import RecordedSpec
 from sim.base.text import read_recorded_text
-from sim.recorded.settings import SETTINGS, setting_of
+from sim.recorded.settings import SETTINGS, agreed, setting_of
 
 NUMERIC = ("time", "speed", "leader_speed", "gap", "accel", "leader_accel")
 UNIT_OF = {"speed": "speed", "leader_speed": "speed", "gap": "gap", "accel": "accel", "leader_accel": "accel"}
@@ -78,6 +79,7 @@ class PairsFile:
     recordings: tuple[Recording, ...]
     settings: dict[str, str | None] = dataclasses.field(default_factory=dict)  # car -> its setting (column ``setting``)
     mixed: tuple[str, ...] = ()  # cars whose rows state several settings (their setting: None)
+    run_settings: dict[tuple[str, str], str | None] = dataclasses.field(default_factory=dict)  # (run, car) -> its setting
 
 
 def _header(path: Path, rows: list[list[str]], spec: RecordedSpec) -> dict[str, int]:
@@ -153,6 +155,7 @@ def read_pairs(path: str | Path, spec: RecordedSpec, cleaning: Cleaning = Cleani
     vehicles: list[str] = []
     runs: list[str] = []
     stated: dict[str, set[str]] = {}  # car -> the settings its rows state
+    stated_runs: dict[tuple[str, str], set[str]] = {}  # (run, car) -> the settings its rows state
     for r, cells in enumerate(body):
         line = r + 2
         if len(cells) != width:
@@ -182,6 +185,10 @@ def read_pairs(path: str | Path, spec: RecordedSpec, cleaning: Cleaning = Cleani
             if not run:
                 raise _fail(path, f"line {line}, column {col_name['run']!r}: empty run")
             runs.append(run)
+            if "setting" in index:
+                got = stated_runs.setdefault((run, vehicle), set())
+                if setting:
+                    got.add(setting)
     raw = {name: values[:, c] for c, name in enumerate(numeric)}
     cols = {name: x * PAIRS_UNITS[UNIT_OF[name]][spec.unit(UNIT_OF[name])] if name in UNIT_OF else x
             for name, x in raw.items()}
@@ -208,10 +215,11 @@ def read_pairs(path: str | Path, spec: RecordedSpec, cleaning: Cleaning = Cleani
     all_steps = np.concatenate(steps)
     if not all_steps.size:
         raise _fail(path, "every recording has a single row: no time step to measure the sampling period from")
-    settings = {car: (next(iter(got)) if len(got) == 1 else None) for car, got in stated.items()}
+    settings = {car: agreed(got) for car, got in stated.items()}
     return PairsFile(path=path, sha256=sha, rows=len(body), period=float(np.median(all_steps)),
                      recordings=tuple(recordings), settings=settings,
-                     mixed=tuple(sorted(car for car, got in stated.items() if len(got) > 1)))
+                     mixed=tuple(sorted(car for car, got in stated.items() if len(got) > 1)),
+                     run_settings={key: agreed(got) for key, got in stated_runs.items()})
 
 
 def _split(t: np.ndarray, limit: float) -> list[tuple[int, int]]:
@@ -319,7 +327,7 @@ def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: C
     return RecordedFile(path=f.path, sha256=f.sha256, stem=recorded_stem(f.path), cars=tuple(sorted(first)),
                         samples=f.rows, duration=duration, missing_rows=missing, segments=tuple(segments),
                         reports=tuple(reports), details=details, import_details=import_details, locations=first,
-                        settings=dict(f.settings))
+                        settings=dict(f.settings), run_settings=dict(f.run_settings) if spec.column("run") else {})
 
 
 # ---------------------------------------------------------------- export: any experiment's datasets as pairs files

@@ -7,7 +7,7 @@ file does not say which, see :func:`openacc_settings`).
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 SETTINGS = ("short", "medium", "long")  # ordered: shorter headway first
 CODES = {"S": "short", "M": "medium", "L": "long", "SHORT": "short", "MEDIUM": "medium", "LONG": "long"}
@@ -18,6 +18,13 @@ def setting_of(code: str | None) -> str | None:
     if code is None:
         return None
     return CODES.get(code.strip().upper())
+
+
+def agreed(stated: Collection[str]) -> str | None:
+    """The setting of a recording whose rows state ``stated``: the one they all state, None when they state
+    none or several (a "mixed" recording, as OpenACC's mixed tests)."""
+    distinct = set(stated)
+    return next(iter(distinct)) if len(distinct) == 1 else None
 
 
 def rank(setting: str) -> int:
