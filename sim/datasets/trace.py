@@ -99,5 +99,7 @@ def as_trace(obj, scenario: str | None = None, step_length: float | None = None)
     if dt is None:
         dt = float(time[1] - time[0]) if time.size > 1 else 0.0
     vehicle = names[0] if names is not None else get("vehicle", "")
+    run = get("run")  # a recording's run (a string); an object's run() method is none
     return Trace(vehicle, scenario if scenario is not None else get("scenario", ""), float(dt), time, *columns,
-                 segment=int(get("segment", 0)), setting=get("setting"), start=float(get("start", 0.0)), run=get("run"))
+                 segment=int(get("segment", 0)), setting=get("setting"), start=float(get("start", 0.0)),
+                 run=run if isinstance(run, str) else None)
