@@ -7,21 +7,26 @@ behind its leader. ``[recorded.columns]`` maps drivefed's names to the file's co
 run are one recording; default: the whole file is one run), ``accel``, ``leader_accel``
 (derived from the speeds when absent, :func:`sim.recorded.cleaning.segment_columns`), ``setting``
 (the car's ACC headway setting on that row: short / medium / long, or S / M / L; an empty cell
-is unknown). A car has one setting in a file when every row of it that states one states the
-same; when its rows state several the file is "mixed" for it, and its setting there is unknown
-(as in OpenACC's mixed tests, :mod:`sim.recorded.settings`).
+is unknown). A car has one setting in a recording (a run) when every row of it that states one
+states the same; when its rows state several the recording is "mixed" for it, and its setting
+there is unknown (as in OpenACC's mixed tests, :mod:`sim.recorded.settings`). The file's
+``settings`` in the manifest say the same over all its runs.
 ``[recorded.units]`` states non-SI units (``sim.config.experiment.PAIRS_UNITS``: time in s or ms,
 speeds, gaps, accelerations); values are converted to SI on reading. An empty cell is a
-missing sample (the cleaning fills or splits it); a time cell may not be empty; any other
-text in a number column that is not a finite number (``NA``, ``nan``) is refused. The file is
-read row by row (:func:`sim.base.text.recorded_lines`), a recording of more than
-``MAX_SAMPLES_PER_RUN`` rows refused at its first row over the limit.
+missing sample (the cleaning fills or splits it); a time cell may not be empty, nor a mapped
+column empty in every row; any other text in a number column that is not a finite number
+(``NA``, ``nan``) is refused. An impossible value (:func:`sim.recorded.cleaning.impossible_samples`)
+is left to the cleaning to mask, unless ``[recorded.cleaning] impossible = "refuse"`` or it fills
+more than half of its column (then the file is refused, naming the line). The file is read row
+by row (:func:`sim.base.text.recorded_lines`), a recording of more than ``MAX_SAMPLES_PER_RUN``
+rows refused at its first row over the limit.
 
 The rows of one (run, vehicle) are a recording, in file order, time increasing. A time
 step larger than 1.5 sampling periods splits it into pieces. The sampling period (the
 median time step of the file) must be the config's ``step_length``, unless ``resample =
 true``: each piece is then linearly interpolated onto the grid t₀ + k·step_length (a value
-next to a missing one stays missing). Each recording is then cleaned as every recorded
+next to a missing one stays missing), and a step longer than the cleaning's ``max_fill``
+splits too (an interpolation spans no more than the cleaning would fill). Each recording is then cleaned as every recorded
 format is (:func:`sim.recorded.cleaning.clean_recording`). :func:`import_pairs` is the adapter of
 :mod:`sim.recorded.importer`; everything after the reading is shared.
 
@@ -41,12 +46,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.recorded.cleaning import Cleaning, RecordedFile, Segment, clean_recording
+from sim.recorded.cleaning import (MOSTLY_IMPOSSIBLE, Cleaning, RecordedFile, Segment, clean_recording,
+                                   impossible_reason, impossible_samples)
 from sim.config.experiment import (MAX_SAMPLES_PER_RUN, MAX_STEP_LENGTH, MIN_STEP_LENGTH, PAIRS_UNITS, ConfigError,
                                    name_problem, recorded_stem)
 from sim.config.specs import RecordedSpec
 from sim.base.text import recorded_lines
-from sim.recorded.settings import SETTINGS, setting_of
+from sim.recorded.settings import SETTINGS, agreed, setting_of
 
 NUMERIC = ("time", "speed", "leader_speed", "gap", "accel", "leader_accel")
 UNIT_OF = {"time": "time", "speed": "speed", "leader_speed": "speed", "gap": "gap", "accel": "accel",
@@ -82,6 +88,7 @@ class PairsFile:
     recordings: tuple[Recording, ...]
     settings: dict[str, str | None] = dataclasses.field(default_factory=dict)  # car -> its setting (column ``setting``)
     mixed: tuple[str, ...] = ()  # cars whose rows state several settings (their setting: None)
+    run_settings: dict[tuple[str, str], str | None] = dataclasses.field(default_factory=dict)  # (run, car) -> its setting
 
 
 def _header(path: Path, header: list[str], spec: RecordedSpec) -> dict[str, int]:
@@ -144,8 +151,36 @@ def _blank(cells: list[str]) -> bool:
     return not any(c.strip() for c in cells)
 
 
-def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
-    """Parse one file into its recordings (SI units); raise :class:`PairsError` on any refusal.
+def _check_values(path: Path, raw: dict[str, np.ndarray], cols: dict[str, np.ndarray], spec: RecordedSpec,
+                  cleaning: Cleaning) -> None:
+    """Refuse a mapped column with no value in any row, and impossible values
+    (:func:`sim.recorded.cleaning.impossible_samples`, on ``cols`` in SI; ``raw``: as written) where
+    ``cleaning.impossible`` is "refuse" or a column holds more than :data:`~sim.recorded.cleaning.MOSTLY_IMPOSSIBLE`
+    of them (else the cleaning masks them)."""
+    col_name = dict(spec.columns)
+    for name, x in cols.items():
+        known = int(np.isfinite(x).sum())
+        if not known:
+            raise _fail(path, f"column {col_name[name]!r} (recorded.columns.{name}) has no value in any row")
+        if name == "time":
+            continue
+        bad = np.flatnonzero(impossible_samples(name, x))
+        if not bad.size:
+            continue
+        k = int(bad[0])
+        value = f"{raw[name][k]:g} {spec.unit(UNIT_OF[name])}"
+        if cleaning.impossible == "refuse":
+            raise _fail(path, f"line {k + 2}, column {col_name[name]!r}: {impossible_reason(name, x[k])} {value} "
+                              f'([recorded.cleaning] impossible = "refuse")')
+        if bad.size > MOSTLY_IMPOSSIBLE * known:
+            raise _fail(path, f"column {col_name[name]!r}: {bad.size} of its {known} values are impossible "
+                              f"({impossible_reason(name)}; the first {value} at line {k + 2}): not glitches to mask; "
+                              f"check recorded.units and recorded.columns")
+
+
+def read_pairs(path: str | Path, spec: RecordedSpec, cleaning: Cleaning = Cleaning()) -> PairsFile:
+    """Parse one file into its recordings (SI units); raise :class:`PairsError` on any refusal
+    (``cleaning.impossible``: whether an impossible value is refused, :func:`_check_values`).
 
     The file is read row by row (never held whole): a recording longer than
     ``MAX_SAMPLES_PER_RUN`` rows is refused at its first row over the limit."""
@@ -165,6 +200,7 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
     recordings_seen: dict[tuple[str, str], int] = {}
     counts: list[int] = []
     stated: dict[str, set[str]] = {}  # car -> the settings its rows state
+    stated_runs: dict[tuple[str, str], set[str]] = {}  # (run, car) -> the settings its rows state
     named: set[str] = set()  # vehicle names checked
     blank: list[list[str]] = []  # blank rows not yet known to be trailing
     n_rows = 0  # data rows
@@ -205,6 +241,10 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
                 run = cells[index["run"]].strip()
                 if not run:
                     raise _fail(path, f"line {line}, column {col_name['run']!r}: empty run")
+                if "setting" in index:
+                    got = stated_runs.setdefault((run, vehicle), set())
+                    if setting:
+                        got.add(setting)
             k = recordings_seen.setdefault((run, vehicle), len(recordings_seen))
             if k == len(counts):
                 counts.append(0)
@@ -218,17 +258,9 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
         blank = []
     if not n_rows:
         raise _fail(path, "line 1: a header and no data rows")
-    cols = {name: np.frombuffer(values[name], dtype=np.float64).copy() for name in numeric}
-    for name in ("time", "speed", "leader_speed", "gap"):
-        if name != "time":
-            neg = np.flatnonzero(cols[name] < 0)
-            if neg.size:
-                what = "negative gap" if name == "gap" else "negative speed"
-                raise _fail(path, f"line {int(neg[0]) + 2}, column {col_name[name]!r}: {what} {cols[name][neg[0]]:g} "
-                                  f"{spec.unit(UNIT_OF[name])}")
-    for name, quantity in UNIT_OF.items():
-        if name in cols:
-            cols[name] = cols[name] * PAIRS_UNITS[quantity][spec.unit(quantity)]
+    raw = {name: np.frombuffer(values[name], dtype=np.float64) for name in numeric}  # as written
+    cols = {name: x * PAIRS_UNITS[UNIT_OF[name]][spec.unit(UNIT_OF[name])] for name, x in raw.items()}
+    _check_values(path, raw, cols, spec, cleaning)
     codes = np.frombuffer(recording_of_row, dtype=np.int64)
     by_recording = np.split(np.argsort(codes, kind="stable"), np.cumsum(counts)[:-1])  # rows in file order
     recordings = []
@@ -248,10 +280,11 @@ def read_pairs(path: str | Path, spec: RecordedSpec) -> PairsFile:
     all_steps = np.concatenate(steps)
     if not all_steps.size:
         raise _fail(path, "every recording has a single row: no time step to measure the sampling period from")
-    settings = {car: (next(iter(got)) if len(got) == 1 else None) for car, got in stated.items()}
+    settings = {car: agreed(got) for car, got in stated.items()}
     return PairsFile(path=path, sha256=sha, rows=n_rows, period=float(np.median(all_steps)),
                      recordings=tuple(recordings), settings=settings,
-                     mixed=tuple(sorted(car for car, got in stated.items() if len(got) > 1)))
+                     mixed=tuple(sorted(car for car, got in stated.items() if len(got) > 1)),
+                     run_settings={key: agreed(got) for key, got in stated_runs.items()})
 
 
 def _split(t: np.ndarray, limit: float) -> list[tuple[int, int]]:
@@ -330,15 +363,22 @@ def _refuse_long_grids(f: PairsFile, limit: float, dt: float, column: str) -> No
 
 def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: Cleaning = Cleaning()) -> RecordedFile:
     """The adapter of ``format = "pairs"`` (:data:`sim.recorded.importer.ADAPTERS`): one file read and cleaned."""
-    f = read_pairs(path, spec)
+    f = read_pairs(path, spec, cleaning)
     time_column = spec.column("time")
     if abs(f.period - step_length) > 1e-6 + 1e-4 * step_length and not spec.resample:
         raise _fail(f.path, f"column {time_column!r}: sampling period {f.period:g} s (the median time step) differs "
                             f"from step_length {step_length:g} s; {_period_advice(f.period, step_length, spec)}")
     resample = spec.resample and abs(f.period - step_length) > 1e-6 + 1e-4 * step_length
-    limit = SPLIT * (f.period if resample else step_length)
+    limit = SPLIT * (f.period if resample else step_length)  # s: a longer time step splits a recording
+    split_at = limit
+    if resample and limit > cleaning.max_fill:  # interpolation spans no more than the cleaning fills: split there
+        if f.period > cleaning.max_fill * (1 + 1e-6):
+            raise _fail(f.path, f"column {time_column!r}: sampling period {f.period:g} s is longer than "
+                                f"recorded.cleaning.max_fill {cleaning.max_fill:g} s, the longest stretch the import "
+                                f"interpolates: resampling would span every step; raise max_fill to at least {f.period:g}")
+        limit, split_at = cleaning.max_fill, cleaning.max_fill * (1 + 1e-6)  # a step of max_fill (+ rounding) passes
     if resample:
-        _refuse_long_grids(f, limit, step_length, time_column)
+        _refuse_long_grids(f, split_at, step_length, time_column)
     segments: list[Segment] = []
     reports = []
     missing = 0
@@ -346,7 +386,7 @@ def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: C
     duration = 0.0
     for rec in f.recordings:
         pieces = []
-        for a, b in _split(rec.columns["time"], limit):
+        for a, b in _split(rec.columns["time"], split_at):
             if resample:
                 cols = _resampled(rec, a, b, step_length)
             else:
@@ -373,14 +413,14 @@ def import_pairs(path: Path, spec: RecordedSpec, step_length: float, cleaning: C
                "vehicles": sorted(first), "sampling_period": round(f.period, 9),
                **({"settings": dict(sorted(f.settings.items())), "mixed_settings": list(f.mixed)}
                   if spec.column("setting") else {})}
-    import_details = {"rows": f.rows, "recordings": len(f.recordings),
+    import_details = {"rows": f.rows, "recordings": len(f.recordings), "time_gap_above": round(limit, 9),
                       "resampled": ({"from_period": round(f.period, 9), "to_step": step_length,
                                      "method": "linear interpolation per piece onto t0 + k*step_length"}
                                     if resample else None)}
     return RecordedFile(path=f.path, sha256=f.sha256, stem=recorded_stem(f.path), cars=tuple(sorted(first)),
                         samples=f.rows, duration=duration, missing_rows=missing, segments=tuple(segments),
                         reports=tuple(reports), details=details, import_details=import_details, locations=first,
-                        settings=dict(f.settings))
+                        settings=dict(f.settings), run_settings=dict(f.run_settings) if spec.column("run") else {})
 
 
 # ---------------------------------------------------------------- export: any experiment's datasets as pairs files
