@@ -192,7 +192,7 @@ def test_report_sections_render_replay_json(replayed, experiment):
     assert "best personalized method `personalized_mean`" in text
     assert re.search(r"\| wave \| pas \| passive \| in \| yes \(0\.0\d\d\) \| yes \| yes \(ratio 0\.\d+\) \|", text)
     stability = section_stability(ExperimentResults(experiment.exp_dir))
-    assert "| aggressive | [0.01, 10.0, -0.01] |" in stability
+    assert "| aggressive | [0.0100, 10.000, -0.01] | 0.50 | 0.00 |" in stability  # law_parameters.law_value
     assert "| personalized_mean | pas | passive |" in stability
 
 

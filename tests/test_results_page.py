@@ -159,4 +159,4 @@ def test_exported_vtypes_are_tabled_when_vtypes_json_exists(tmp_path):
             "CAR_B": {"lag_free": {"speed_rmse": 0.0069}, "as_calibrated": {"speed_rmse": 0.333}, "actuator_lag": 2.0}}
     (root / "real_cars" / "vtypes.json").write_text(json.dumps({"cars": cars}))
     page = results_page.results_page(results_page.experiments(root), root)
-    assert "| `CAR_A` | 0.0371 | 0.0955 | 0.49 |" in page and "| `CAR_B` | 0.0069 | 0.333 | 2 |" in page
+    assert "| `CAR_A` | 0.0371 | 0.0955 | 0.49 |" in page and "| `CAR_B` | 0.0069 | 0.333 | 2.00 |" in page

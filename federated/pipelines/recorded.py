@@ -28,7 +28,8 @@
    speed RMSE (the headline), ``recorded`` = every score, ``calibrated`` = each car's law,
    ``uncertainty`` = the predictive scores per test file (:func:`federated.model.evaluation.uncertainty.score_recorded`),
    beside them ``one_step_recalibrated`` and ``recalibration`` (:mod:`federated.model.selection.recalibration`,
-   fitted on training files only).
+   fitted on training files only), ``calibration_bounds`` = every law fit's parameters left on a bound of its
+   box and the speeds of each car's training data (:func:`bounds_record`).
 6. With ``[federated] privacy_sweep``: :mod:`federated.pipelines.privacy_sweep` on these cars'
    federation (:func:`physics_clients`), every private model's c_r chosen again from it and the
    car's own training files (:func:`private_scores`), metrics.json ``privacy``.
@@ -40,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.recorded.calibration import WINDOW
+from sim.recorded.calibration import LOG_SCALE_BOUND, LOWER, PARAMS, UPPER, WINDOW, at_bounds, bound_side, fitted, params_of
 from sim.stability import class_stability
 
 from federated.config import TrainSetup
@@ -198,6 +199,34 @@ def calibrated_record(laws: dict[str, PhysicsDriverModel]) -> dict:
     return out
 
 
+def bounds_record(laws: dict[str, dict], setting: dict | None, data: ExperimentData, lag: bool) -> dict:
+    """metrics.json ``calibration_bounds``: where a law fit stopped at the edge of its box, and what the data fix.
+
+    ``laws`` {method: {car: model}} of the methods whose law is fitted per car (``calibrated``, and
+    ``personalized_calibrated`` with ``fleet_law``); ``setting`` metrics.json's ``setting_law`` (its cars' θ and
+    log λ, ``calibrated_setting``), or None. Returns {"bounds": {parameter: [lower, upper]} of the fitted
+    parameters, "log_scale_bound": ±log λ of the setting scales, "at_bounds": {method: {car: {parameter:
+    "lower" | "upper"}}} (``log_scale.<setting>`` for a setting scale), "training_speeds": {car: {"mean",
+    "std", "p05", "p95" (m/s, every sample of its training files), "desired_gap" (m, τ*·v̄ + δ* of its
+    ``calibrated`` law at the mean speed v̄: what a fit at about one speed fixes, while τ* and δ* apart it
+    does not)}}}."""
+    out = {method: {car: at_bounds(params_of(m.vehicle_class), lag) for car, m in per_car.items()}
+           for method, per_car in laws.items()}
+    if setting:
+        out[setting_law.METHOD] = {car: {**at_bounds(c["theta"], lag),
+                                         **{f"log_scale.{g}": side for g, v in c["log_scales"].items()
+                                            if (side := bound_side(v, -LOG_SCALE_BOUND, LOG_SCALE_BOUND))}}
+                                   for car, c in setting["cars"].items()}
+    speeds = {}
+    for car, vd in data.vehicles.items():
+        v = np.concatenate([t.speed for t in vd.train_trajectories()])
+        vc = laws["calibrated"][car].vehicle_class
+        speeds[car] = {"mean": float(v.mean()), "std": float(v.std()), "p05": float(np.percentile(v, 5)),
+                       "p95": float(np.percentile(v, 95)), "desired_gap": vc.tau * float(v.mean()) + vc.delta}
+    return {"bounds": {PARAMS[i]: [float(LOWER[i]), float(UPPER[i])] for i in fitted(lag)},
+            "log_scale_bound": LOG_SCALE_BOUND, "at_bounds": out, "training_speeds": speeds}
+
+
 def train_fleet_law(setup: TrainSetup, data: ExperimentData, laws: dict, outcome: RecordedOutcome) -> dict:
     """{federated_calibrated, personalized_calibrated: {car: law}} (``fleet_law`` on; else {}); records ω's choice."""
     if not setup.prior.fleet_law:
@@ -273,9 +302,11 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
                                       "rmse": "60 s window speed RMSE (m/s), the headline of recorded experiments"})
     uncertainty, bands = score_recorded(outcome.models, data, setup.fed.seed)  # NLPD, coverage, 60 s rollout bands
     recal = add_recalibrated(outcome.models, data, uncertainty)
+    fits = {m: outcome.models[m] for m in ("calibrated", "personalized_calibrated") if m in outcome.models}
+    bounds = bounds_record(fits, outcome.record.get("setting_law"), data, setup.prior.calibration_lag)
     outcome.record = rounded({"recorded": recorded, "calibrated": calibrated_record(laws),
                               "residual_scale": scales, "residual_scale_folds": tables, "uncertainty": uncertainty,
-                              "recalibration": recal,
+                              "recalibration": recal, "calibration_bounds": bounds,
                               **outcome.record})
     score = private_scores(setup, data) if data.has_test else None  # test = []: no sweep to score
     outcome.privacy = privacy_record(setup, len(data.vehicles), outcome.build, score,

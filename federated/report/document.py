@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sim.base.atomic import write_atomic
 
-from federated.report import (fleet_law_sections, fleet_sections, novelty_sections, privacy_sections,
+from federated.report import (bounds_sections, fleet_law_sections, fleet_sections, novelty_sections, privacy_sections,
                              recorded_sections, replay_recorded_sections, replay_sections, setting_sections, train_sections,
                              uncertainty_sections)
 from federated.report.results import ExperimentResults
@@ -26,6 +26,7 @@ SECTIONS: tuple[Section, ...] = (
     recorded_sections.section_recorded_scores,
     recorded_sections.section_recorded_targets,
     recorded_sections.section_calibrated,
+    bounds_sections.section_calibration_bounds,
     recorded_sections.section_residual_scale,
     fleet_law_sections.section_fleet_law,
     setting_sections.section_settings,

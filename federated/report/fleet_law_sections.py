@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import statistics
 
+from federated.report.law_parameters import law_text
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
 
@@ -17,7 +18,7 @@ LAWS = ("calibrated", "federated_calibrated", "personalized_calibrated")
 
 def prior_text(prior: dict) -> str:
     """A fleet prior θ̄ ({parameter: value}, as metrics.json records it) in words, k_a (held at 0) left out."""
-    return ", ".join(f"{k} = {v:.3g}" for k, v in prior.items() if k != "k_a")
+    return law_text(prior)
 
 
 def omega_lines(folds: dict) -> list[str]:

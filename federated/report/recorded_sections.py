@@ -17,6 +17,7 @@ import math
 import statistics
 
 from federated.config import ordered_methods
+from federated.report.law_parameters import law_value, legend
 from federated.report.results import ExperimentResults
 
 PERSONALIZED = ("personalized", "personalized_mean", "personalized_calibrated")
@@ -99,11 +100,16 @@ def section_calibrated(results: ExperimentResults) -> str | None:
            "| car | k_s (1/s²) | k_v (1/s) | τ* (s) | δ* (m) | τ_a (s) | one-step residual σ (m/s²) | peak gain | analytic | empirical |",
            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     unstable = 0
+    record = metrics.get("calibration_bounds") or {}
     for car, c in sorted(cal.items()):
         unstable += not c["string_stable"]
-        out.append(f"| {car} | {c['K'][0]:.4f} | {c['K'][1]:.3f} | {c['tau']:.2f} | {c['delta']:.1f} | "
-                   f"{c['actuator_lag']:.2f} | {c['residual_std']:.3f} | {c['peak_gain']:.3f} | "
+        sides = (record.get("at_bounds") or {}).get("calibrated", {}).get(car)
+        cells = [law_value("k_s", c["K"][0], sides), law_value("k_v", c["K"][1], sides), law_value("tau", c["tau"], sides),
+                 law_value("delta", c["delta"], sides), law_value("actuator_lag", c["actuator_lag"], sides)]
+        out.append(f"| {car} | {' | '.join(cells)} | {c['residual_std']:.3f} | {c['peak_gain']:.3f} | "
                    f"{'stable' if c['string_stable'] else '**unstable**'} | {_empirical(results, car)} |")
+    if record:
+        out += ["", legend(record["bounds"]) + " Which fits, and what the data fix instead: *Law fits on a bound*."]
     out += ["", f"{unstable} of {len(cal)} calibrated laws are string-unstable analytically. The published "
             "finding for the same campaign and for other production systems is that commercial ACC is "
             "string-unstable (Makridis et al. 2021, OpenACC; Gunter et al. 2020, seven 2018 models): "

@@ -13,6 +13,7 @@ import statistics
 from sim.traffic.run import COMPARED_METRICS
 from sim.traffic.study import TABLE_COLUMNS
 
+from federated.report.law_parameters import gains_text, law_value, legend
 from federated.report.results import ExperimentResults
 
 
@@ -146,6 +147,7 @@ def section_recorded_stability(results: ExperimentResults) -> str | None:
         "",
     ]
     cars = st["cars"]
+    bounds = ((results.metrics.get("calibration_bounds") or {}).get("at_bounds") or {}).get("calibrated", {})
     if not cars:
         out += ["No `calibrated` models were replayed: no per-car class to check.", ""]
     else:
@@ -158,11 +160,14 @@ def section_recorded_stability(results: ExperimentResults) -> str | None:
                 "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for car, c in cars.items():
             p, a, e = c["parameters"], c["analytic"], c["empirical"]
-            k = "[" + ", ".join(f"{x:.4g}" for x in p["K"]) + "]"
+            sides = bounds.get(car)
             peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
-            out.append(f"| {car} | {k} | {p['tau']:.3g} | {p['delta']:.3g} | {p['actuator_lag']:.3g} | {peak} | "
-                       f"{_num(a['peak_frequency'])} | {_yes(a['string_stable'])} | {_num(e.get('amplitude_ratio'))} | "
-                       f"{_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+            out.append(f"| {car} | {gains_text(p['K'], sides)} | {law_value('tau', p['tau'], sides)} | "
+                       f"{law_value('delta', p['delta'], sides)} | {law_value('actuator_lag', p['actuator_lag'], sides)} | "
+                       f"{peak} | {_num(a['peak_frequency'])} | {_yes(a['string_stable'])} | "
+                       f"{_num(e.get('amplitude_ratio'))} | {_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+        if bounds:
+            out += ["", legend((results.metrics.get("calibration_bounds") or {})["bounds"])]
         out.append("")
     if st["learned"]:
         out += ["Learned `dynamic` models, each car's model driving every follower of the same platoon (starting at "

@@ -5,6 +5,7 @@ yet replayed experiment is unchanged.
 """
 from __future__ import annotations
 
+from federated.report.law_parameters import gains_text, law_value
 from federated.report.results import ExperimentResults
 
 #: Closed-loop accuracy expected of the best personalized dynamic models (stated for Exp 2's oscillation).
@@ -165,8 +166,9 @@ def section_stability(results: ExperimentResults) -> str | None:
                        f"{_num(ratio)} | {_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
             continue
         peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
-        out.append(f"| {name} | {p['K']} | {p['tau']:g} | {p['actuator_lag']:g} | {peak} | "
-                   f"{_num(a['peak_frequency'], 3)} | {_yes(a['string_stable'])} | {_num(ratio)} | "
+        out.append(f"| {name} | {gains_text(p['K'])} | {law_value('tau', p['tau'])} | "
+                   f"{law_value('actuator_lag', p['actuator_lag'])} | {peak} | {_num(a['peak_frequency'], 3)} | "
+                   f"{_yes(a['string_stable'])} | {_num(ratio)} | "
                    f"{_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
     out.append("")
     if replay["preset"] != "dynamic":

@@ -30,6 +30,8 @@ from sim.base.atomic import write_atomic
 from sim.traffic.study import describe_network, traffic_table
 
 from federated.config import ordered_methods
+from federated.report.bounds_sections import bound_counts, counts_text, tau_delta_traded
+from federated.report.law_parameters import law_value
 from federated.report.learning_curves import vehicle_score
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.replay_recorded_sections import per_car_rmse
@@ -276,7 +278,7 @@ def _describe(metrics: dict) -> str:
     k = kind(metrics)
     if k == "recorded":
         cars = scored_cars(metrics)
-        files = sorted({f for per_c in metrics["recorded"]["calibrated"].values() for f in per_c})
+        files = sorted({f for per_c in metrics["recorded"].get("calibrated", {}).values() for f in per_c})
         return (f"Recorded production-ACC cars: {len(cars)} cars, {len(files)} held-out test files; open-loop "
                 "rollouts along the recorded leader, 60 s windows from the recorded state.")
     n = len(_vehicles(metrics))
@@ -294,7 +296,7 @@ def experiment_section(results: ExperimentResults) -> str:
     head = headline_cells(metrics)
     if not head:
         out.append("No test scenarios: the models were trained, nothing was scored.")
-        return "\n".join(out)
+        return "\n".join(out + _bounds_lines(metrics))
     what = {"recorded": "cars", "fleet": "vehicles (each its mean over test scenarios)",
             "simulated": "(vehicle, test scenario)"}[kind(metrics)]
     unc = uncertainty_summary(metrics)
@@ -305,6 +307,7 @@ def experiment_section(results: ExperimentResults) -> str:
     out += [f"Speed RMSE (m/s), median over {what}, with its range; one-step predictive uncertainty "
             "(median 95 % coverage and NLPD, nats/point):", ""]
     out += _table(["method", "median", "min", "max", "95 % coverage", "NLPD"], rows)
+    out += _bounds_lines(metrics)
     if kind(metrics) == "fleet":
         out += _fleet_lines(metrics)
     elif kind(metrics) == "simulated" and len(_vehicles(metrics)) <= SMALL_FLEET:
@@ -317,11 +320,28 @@ def experiment_section(results: ExperimentResults) -> str:
     return "\n".join(out)
 
 
+def _bounds_lines(metrics: dict) -> list[str]:
+    """How many law fits stopped on a bound of their box, per method (metrics.json ``calibration_bounds``)."""
+    record = metrics.get("calibration_bounds")
+    if not record:
+        return []
+    parts = [f"`{m}` {hit} of {n}" + (f" ({counts_text(counts)})" if hit else "")
+             for m, (hit, n, counts) in bound_counts(record).items()]
+    traded = [car for car in sorted(record["training_speeds"]) if tau_delta_traded(record, car)]
+    out = ["", "Law fits with a parameter on a bound of their box (the number is the bound, not the car's): "
+           + "; ".join(parts) + "."]
+    if traded:
+        out[-1] += (f" On {len(traded)} of {len(record['training_speeds'])} cars the `calibrated` fit put τ* or δ* on a "
+                    "bound: their data fix the desired gap τ*·v̄ + δ* at their mean speed v̄, not τ* and δ* apart "
+                    "(each car's numbers: the *Law fits on a bound* section of report.md).")
+    return out
+
+
 def _vtype_lines(vtypes: dict) -> list[str]:
     """The exported SUMO vTypes against the law (vtypes.json of ``python -m sim export-vtypes``)."""
     cars = vtypes.get("cars", {})
     rows = [[f"`{car}`", fmt(c["lag_free"]["speed_rmse"]), fmt(c["as_calibrated"]["speed_rmse"]),
-             fmt(c["actuator_lag"])] for car, c in sorted(cars.items())]
+             law_value("actuator_lag", c["actuator_lag"])] for car, c in sorted(cars.items())]
     return ["", "Each car as a SUMO ACC vType (`python -m sim export-vtypes`, vtypes.add.xml): speed RMSE (m/s) "
             "of SUMO's ACC with it behind the car's recorded test leader, against the lag-free law (what the vType "
             "holds) and the law as calibrated (the actuator lag τ_a, s, is what SUMO's ACC cannot hold):", ""] + _table(

@@ -57,6 +57,30 @@ START_HIGH = np.array([0.4, 1.2, 0.0, 2.5, 12.0, 0.8])
 SHIFT = np.array([0.0, 0.01, 1.0, 0.0, 1.0, 0.0])
 
 
+#: a parameter within this fraction of its bound interval (UPPER − LOWER) of a bound is on that bound
+BOUND_TOLERANCE = 1e-6
+
+
+def fitted(lag: bool) -> tuple[int, ...]:
+    """Indices into θ of the parameters a fit frees: :data:`FREE`, + τ_a with actuator lag."""
+    return FREE + ((5,) if lag else ())
+
+
+def bound_side(x: float, lo: float, hi: float) -> str | None:
+    """"lower" or "upper" when ``x`` lies on that bound of [lo, hi] (within :data:`BOUND_TOLERANCE`), else None."""
+    tol = BOUND_TOLERANCE * (hi - lo)
+    return "lower" if x <= lo + tol else "upper" if x >= hi - tol else None
+
+
+def at_bounds(theta: Sequence[float], lag: bool) -> dict[str, str]:
+    """{parameter name: "lower" | "upper"} of the fitted parameters of θ (:func:`fitted`) that lie on a bound
+    of :data:`LOWER`/:data:`UPPER`, in θ order: where the fit stopped at the edge of the box, not at a minimum
+    inside it."""
+    th = np.asarray(theta, dtype=np.float64)
+    sides = {PARAMS[i]: bound_side(float(th[i]), float(LOWER[i]), float(UPPER[i])) for i in fitted(lag)}
+    return {name: side for name, side in sides.items() if side is not None}
+
+
 def to_space(theta) -> np.ndarray:
     """φ = log(θ + SHIFT) of θ (..., 6); the space of the fleet prior and the personalization penalty."""
     return np.log(np.asarray(theta, dtype=np.float64) + SHIFT)
@@ -373,7 +397,7 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
     ``init``: further full θ (6,) to join the candidates (warm starts).
     """
     dt = float(step_length)
-    free = np.array(FREE + ((5,) if lag else ()))
+    free = np.array(fitted(lag))
     lo, hi = LOWER[free], UPPER[free]
     base = np.array([0.0, 0.0, k_a, 0.0, 0.0, 0.0])
 
@@ -417,12 +441,11 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
         if best is None or res.cost < best.cost:
             best = res
     vc = vehicle_class(name, full(best.x)[0], lag)
-    tol = 1e-6 * (hi - lo)
-    at_bounds = tuple(PARAMS[i] for i, x, a, b, e in zip(free, best.x, lo, hi, tol) if x <= a + e or x >= b - e)
-    fitted = score(vc, windows(tracks, fit_on, dt), dt)
-    return Calibration(vehicle_class=vc, speed_rmse=fitted.speed_rmse, gap_rmse=fitted.gap_rmse,
+    scores = score(vc, windows(tracks, fit_on, dt), dt)
+    return Calibration(vehicle_class=vc, speed_rmse=scores.speed_rmse, gap_rmse=scores.gap_rmse,
                        cost=float(best.cost), fit_on="segments" if not np.isfinite(fit_on) else f"windows:{fit_on:g}",
-                       starts=len(finals), nfev=evals, start_costs=tuple(finals), at_bounds=at_bounds)
+                       starts=len(finals), nfev=evals, start_costs=tuple(finals),
+                       at_bounds=tuple(at_bounds(full(best.x)[0], lag)))
 
 
 #: what a headway setting's scale λ multiplies in d* = v·τ* + δ* (indices into θ): the whole desired
@@ -475,7 +498,7 @@ def calibrate_scaled(groups: Mapping[str, Sequence], step_length: float, init: S
     for g in names:
         if g not in free and g not in fixed:
             raise ValueError(f"group {g!r}: neither free nor fixed")
-    free_th = np.array(FREE + ((5,) if lag else ()))
+    free_th = np.array(fitted(lag))
     lo = np.concatenate([LOWER[free_th], np.full(len(free), -LOG_SCALE_BOUND)])
     hi = np.concatenate([UPPER[free_th], np.full(len(free), LOG_SCALE_BOUND)])
     base = np.asarray(init, dtype=np.float64)

@@ -1,0 +1,179 @@
+"""What the reports may claim: law fits on a bound are flagged.
+
+Real parts: the recorded pipeline through ``python -m sim generate`` / ``python -m federated train`` on
+the OpenACC excerpts, string-stability platoons in real SUMO (a law at τ* = 0.1 s, δ* = 0 is refused at
+insertion, as SUMO refuses a gap below speed × step), ``python -m federated replay`` and ``docs``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from federated.__main__ import main as federated_cli
+from federated.config import load_setup
+from federated.data import load_experiment
+from federated.model.driver_model import load_model, save_model
+from federated.model.features import make_feature_spec
+from federated.model.gp.gaussian_process import GPSpec
+from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.kinds import fleet_law
+from federated.model.kinds.physics_model import PhysicsDriverModel
+from federated.replay.recorded_stability import recorded_string_stability
+from federated.replay.settings import ReplaySettings
+from federated.report import recorded_sections, results_page
+from federated.report.fleet_law_sections import prior_text
+from federated.report.law_parameters import MARK, law_value
+from federated.report.replay_recorded_sections import section_recorded_stability
+from federated.report.replay_sections import section_stability
+from federated.report.results import ExperimentResults
+from sim.config.experiment import VehicleClass, load_config
+from sim.recorded.calibration import LOWER, PARAMS, params_of
+
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO / "tests" / "data" / "openacc"
+DT = 0.1
+
+
+def run(args: list[str], env: dict, cwd: Path = REPO) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", *args], cwd=cwd, env={**os.environ, **env}, capture_output=True,
+                          text=True, timeout=300)
+
+
+# --- law fits on a bound ----------------------------------------------------------------------------
+
+RECORDED = f"""\
+seed = 3
+step_length = 0.1
+
+[recorded]
+format = "openacc"
+train = ["{DATA / 'short_setting_dynamic_part26_excerpt.csv.gz'}", "{DATA / 'mixed_dynamic_part7_excerpt.csv.gz'}"]
+test = []
+vehicles = ["TESLA_MODELS", "TOYOTA_RAV4"]
+
+[model]
+preset = "dynamic"
+inputs = ["gap", "dv", "speed", "leader_accel", "accel"]
+methods = ["local"]
+cond_cap = 32
+prior = "calibrated"
+residual_scales = [0.0]
+calibration_starts = 1
+setting_law = true
+
+[federated]
+rounds = 1
+local_steps = 2
+batch_size = 32
+personalization_steps = 2
+"""
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """Two OpenACC cars calibrated and trained through the CLI (both 60 s excerpts for training: cars near one
+    speed), with the fleet prior and the law per headway setting."""
+    root = tmp_path_factory.mktemp("bounds")
+    config = root / "cars.toml"
+    config.write_text(RECORDED)
+    env = {"DRIVEFED_RESULTS": str(root / "results")}
+    for cmd in (["sim", "generate"], ["federated", "train"]):
+        proc = run([*cmd, str(config)], env)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    out = root / "results" / "cars"
+    return SimpleNamespace(root=root, out=out, config=config, env=env,
+                           metrics=json.loads((out / "metrics.json").read_text()))
+
+
+def test_every_law_fit_reports_its_parameters_on_a_bound(trained):
+    from federated.pipelines.recorded import bounds_record
+    from sim.recorded.calibration import at_bounds
+
+    record = trained.metrics["calibration_bounds"]
+    lag = load_setup(trained.config).prior.calibration_lag
+    assert set(record["at_bounds"]) == {"calibrated", "calibrated_setting"}  # no fleet_law: no personalized_calibrated
+    assert record["bounds"]["tau"] == [LOWER[PARAMS.index("tau")], 4.0] and "k_a" not in record["bounds"]
+    laws = {}
+    for car in ("TESLA_MODELS", "TOYOTA_RAV4"):
+        laws[car] = load_model(trained.out / "models" / "calibrated" / f"{car}.pt")
+        assert record["at_bounds"]["calibrated"][car] == at_bounds(params_of(laws[car].vehicle_class), lag), car
+    for car, fit in trained.metrics["setting_law"]["cars"].items():
+        assert {k: v for k, v in record["at_bounds"]["calibrated_setting"][car].items()
+                if not k.startswith("log_scale.")} == at_bounds(fit["theta"], lag)
+    # 60 s at about one speed each: the fits trade τ* against δ* to τ*'s lower bound
+    hit = [car for car, sides in record["at_bounds"]["calibrated"].items() if sides.get("tau") == "lower"]
+    assert hit, record["at_bounds"]["calibrated"]
+    for car in hit:
+        assert trained.metrics["calibrated"][car]["tau"] == pytest.approx(LOWER[PARAMS.index("tau")], abs=1e-5)
+    # a fit pulled toward the fleet's law (personalized_calibrated) is recorded the same way
+    data = load_experiment(trained.out / "data")
+    _, _, pulled = fleet_law.fleet_laws(data.vehicles, laws, DT, 1e-2, lag=lag)
+    got = bounds_record({"calibrated": laws, "personalized_calibrated": pulled}, None, data, lag)["at_bounds"]
+    assert got["calibrated"] == record["at_bounds"]["calibrated"]
+    assert got["personalized_calibrated"] == {c: at_bounds(params_of(m.vehicle_class), lag) for c, m in pulled.items()}
+
+
+def test_the_training_speeds_and_the_desired_gap_they_fix(trained):
+    data = load_experiment(trained.out / "data")
+    for car, sp in trained.metrics["calibration_bounds"]["training_speeds"].items():
+        v = np.concatenate([t.speed for t in data.vehicles[car].train_trajectories()])
+        law = trained.metrics["calibrated"][car]
+        assert sp["mean"] == pytest.approx(v.mean(), rel=1e-5) and sp["std"] == pytest.approx(v.std(), rel=1e-5)
+        assert sp["p05"] == pytest.approx(np.percentile(v, 5), rel=1e-5) and sp["p05"] < sp["mean"] < sp["p95"]
+        assert sp["desired_gap"] == pytest.approx(law["tau"] * v.mean() + law["delta"], rel=1e-4)
+
+
+def test_the_report_flags_the_bounds_and_rounds_every_law_table(trained):
+    report = (trained.out / "report.md").read_text()
+    record = trained.metrics["calibration_bounds"]
+    assert "## Law fits on a bound" in report
+    section = report.split("## Law fits on a bound")[1].split("\n## ")[0]
+    calibrated = report.split("## Calibrated Eq. 1-2 per car")[1].split("\n## ")[0]
+    for car, sides in record["at_bounds"]["calibrated"].items():
+        law = trained.metrics["calibrated"][car]
+        # two rows a car: the parameters each fit left on a bound, then what its training data fix
+        on_bound, fixed = [line for line in section.splitlines() if line.startswith(f"| {car} |")]
+        assert ("τ* = 0.1 (lower)" in on_bound.split("|")[2]) == ("tau" in sides), on_bound
+        sp = record["training_speeds"][car]
+        assert f"| {sp['p05']:.1f}-{sp['p95']:.1f} | {sp['mean']:.1f} | {sp['std']:.2f} |" in fixed
+        assert f"| {sp['desired_gap']:.1f} |" in fixed
+        assert ("**not identified**" in fixed) == ("tau" in sides or "delta" in sides), fixed
+        if "tau" in sides:  # the parameter tables print the bound, rounded, with its mark
+            assert f"| {law_value('tau', law['tau'])}{MARK} |" in calibrated
+    hit = sum(1 for sides in record["at_bounds"]["calibrated"].values() if sides)
+    assert f"- `calibrated`: {hit} of 2 fits with a parameter on a bound" in section
+    # no parameter table prints a bound's float noise (δ* = 1.7e-52 m) in exponent form
+    assert not re.search(r"\d\.?\d*e-\d", calibrated), calibrated
+    # the results page says it once per recorded experiment
+    page = trained.root / "page.md"
+    assert federated_cli_env(["docs", "--out", str(page), "--readme", str(trained.root / "none.md")], trained.env) == 0
+    assert "Law fits with a parameter on a bound of their box" in page.read_text()
+
+
+def federated_cli_env(args: list[str], env: dict) -> int:
+    mp = pytest.MonkeyPatch()
+    for k, v in env.items():
+        mp.setenv(k, v)
+    try:
+        return federated_cli(args)
+    finally:
+        mp.undo()
+
+
+def test_one_rounding_for_every_law_parameter():
+    assert law_value("delta", 1.74e-52) == "0.00" and law_value("delta", -1e-9) == "0.00"
+    assert law_value("k_s", 0.0825693) == "0.0826" and law_value("tau", 0.1, {"tau": "lower"}) == f"0.10{MARK}"
+    assert law_value("actuator_lag", 2.0) == "2.00" and law_value("k_v", 0.655431) == "0.655"
+    prior = {"actuator_lag": 0.48374, "delta": 1.74e-52, "k_a": 0.0, "k_s": 0.0791539, "k_v": 0.480985, "tau": 0.1}
+    assert prior_text(prior) == "k_s = 0.0792, k_v = 0.481, τ* = 0.10, δ* = 0.00, τ_a = 0.48"
