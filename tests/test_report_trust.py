@@ -1,4 +1,4 @@
-"""What the reports may claim: law fits on a bound are flagged.
+"""What the reports may claim: law fits on a bound are flagged, runs that never happened are "not run".
 
 Real parts: the recorded pipeline through ``python -m sim generate`` / ``python -m federated train`` on
 the OpenACC excerpts, string-stability platoons in real SUMO (a law at τ* = 0.1 s, δ* = 0 is refused at
@@ -177,3 +177,145 @@ def test_one_rounding_for_every_law_parameter():
     assert law_value("actuator_lag", 2.0) == "2.00" and law_value("k_v", 0.655431) == "0.655"
     prior = {"actuator_lag": 0.48374, "delta": 1.74e-52, "k_a": 0.0, "k_s": 0.0791539, "k_v": 0.480985, "tau": 0.1}
     assert prior_text(prior) == "k_s = 0.0792, k_v = 0.481, τ* = 0.10, δ* = 0.00, τ_a = 0.48"
+
+
+# --- runs that never happened -----------------------------------------------------------------------
+
+def law(name: str, tau: float, delta: float) -> VehicleClass:
+    return VehicleClass(name=name, K=(0.1, 0.5, 0.0), tau=tau, delta=delta, a_min=-6.0, a_max=4.0, actuator_lag=0.3)
+
+
+def cruise_model(features) -> GPDriverModel:
+    """A GP that learned only cruising: prior mean 0, conditioned on zero accelerations."""
+    model = GPDriverModel(GPSpec(features.dim, "linear", 64), features)
+    model.condition(np.zeros((4, features.dim)), np.zeros(4))
+    return model
+
+
+def test_a_recorded_platoon_sumo_refuses_is_not_run_and_in_no_count(tmp_path):
+    """A calibrated car at τ* = 0.1 s, δ* = 0 (both on their bounds) has an equilibrium gap of 1.2 m at 12 m/s,
+    speed × step: SUMO does not insert its platoon, nor that of a learned model starting there."""
+    features = make_feature_spec("dynamic")
+    laws = {"TIGHT": law("TIGHT", 0.1, 0.0), "ROOMY": law("ROOMY", 1.5, 5.0)}
+    models = {"calibrated": {c: PhysicsDriverModel(vc, DT) for c, vc in laws.items()},
+              "local": {c: cruise_model(features) for c in laws}}
+    st = recorded_string_stability(models, ReplaySettings(platoon_size=3, settle=2.0, tail=5.0), DT, seed=0,
+                                   progress=False)
+    tight, roomy = st["cars"]["TIGHT"]["empirical"], st["cars"]["ROOMY"]["empirical"]
+    assert "SUMO did not insert" in tight["not_run"] and "string_stable" not in tight
+    assert isinstance(roomy["string_stable"], bool)
+    learned = st["learned"]["local"]
+    assert "not_run" in learned["TIGHT"] and learned["TIGHT"]["matches_calibrated"] is None
+    assert learned["TIGHT"]["calibrated_string_stable"] is None
+    assert learned["ROOMY"]["matches_calibrated"] == (learned["ROOMY"]["string_stable"] == roomy["string_stable"])
+
+    exp = tmp_path / "cars"
+    exp.mkdir()
+    cal = {c: {**vc.as_dict(), "residual_std": 0.1, "peak_gain": 1.5, "string_stable": False} for c, vc in laws.items()}
+    (exp / "metrics.json").write_text(json.dumps({"experiment": "cars", "recorded": {}, "calibrated": cal}))
+    (exp / "replay.json").write_text(json.dumps({"kind": "recorded", "string_stability": st}))
+    results = ExperimentResults(exp)
+    text = section_recorded_stability(results)
+    ran = 1
+    unstable = int(not roomy["string_stable"])
+    assert f"**{unstable} of {ran}** in the platoon (1 platoon not run" in text
+    assert "| local | TIGHT | not run: SUMO did not insert" in text
+    tight_row = next(line for line in text.splitlines() if line.startswith("| local | TIGHT |"))
+    assert "yes" not in tight_row and "**no**" not in tight_row.split("|")[4]
+    assert "not run: SUMO did not insert" in recorded_sections.section_calibrated(results)
+    summary = results_page.stability_summary({"kind": "recorded", "string_stability": st})
+    assert summary["reference"]["TIGHT"][1] is None and "TIGHT" in summary["not_run"]
+    matching, compared, gone = summary["learned"]["local"]
+    assert (compared, gone) == (1, 1) and matching == int(learned["ROOMY"]["matches_calibrated"])
+
+
+SIMULATED = """\
+seed = 4
+step_length = 0.1
+test = ["slow"]
+
+[profiles.slow]
+kind = "cruise"
+speed = 2.0
+duration = 10.0
+
+[profiles.fast]
+kind = "oscillation"
+speed_high = 20.0
+speed_low = 15.0
+decel_rate = 1.0
+accel_rate = 1.0
+cruise_before = 2.0
+hold_low = 2.0
+duration = 16.0
+
+[classes.tight]
+K = [0.1, 0.5, 0.0]
+tau = 0.05
+delta = 0.5
+a_min = -5.0
+a_max = 3.0
+
+[classes.roomy]
+K = [0.1, 0.5, 0.0]
+tau = 1.5
+delta = 5.0
+a_min = -5.0
+a_max = 3.0
+
+[vehicles.t1]
+class = "tight"
+train = ["slow"]
+
+[vehicles.r1]
+class = "roomy"
+train = ["slow"]
+
+[model]
+preset = "dynamic"
+
+[replay]
+platoon_size = 3
+settle = 1.0
+tail = 5.0
+stability_scenario = "fast"
+"""
+
+
+def test_a_simulated_platoon_sumo_refuses_is_not_run_and_agrees_with_nothing(tmp_path, capsys):
+    """``python -m federated replay``: the tight class inserts behind the 2 m/s test leader (gap 0.6 m ≥ 0.2 m)
+    but not its platoon behind the 20 m/s stability leader (1.5 m < 2 m); nor its vehicle's learned platoon."""
+    config = tmp_path / "tight.toml"
+    config.write_text(SIMULATED)
+    exp, setup = load_config(config), load_setup(config)
+    features = make_feature_spec("dynamic")
+    exp_dir = tmp_path / "results" / "tight"
+    for v in exp.vehicles:
+        save_model(cruise_model(features), exp_dir / "models" / "cruiser" / f"{v}.pt",
+                   {"experiment": "tight", "vehicle": v, "method": "cruiser", "preset": "dynamic",
+                    "sim_hash": exp.sim_hash, "model_hash": setup.model_hash})
+    env = {"DRIVEFED_RESULTS": str(tmp_path / "results")}
+    assert federated_cli_env(["replay", str(config)], env) == 0
+    st = json.loads((exp_dir / "replay.json").read_text())["string_stability"]
+    assert "SUMO did not insert" in st["classes"]["tight"]["empirical"]["not_run"]
+    t1 = st["learned"]["cruiser"]["t1"]
+    assert "not_run" in t1 and t1["matches_true"] is None and t1["true_string_stable"] is None
+    assert isinstance(st["learned"]["cruiser"]["r1"]["matches_true"], bool)
+
+    text = section_stability(ExperimentResults(exp_dir))
+    row = next(line for line in text.splitlines() if line.startswith("| cruiser | t1 |"))
+    assert "not run: SUMO did not insert" in row and row.endswith("| — | — | — | — |"), row  # no verdict, no match
+    cls = next(line for line in text.splitlines() if line.startswith("| tight |"))
+    assert "not run: SUMO did not insert" in cls and cls.endswith("| — | — |"), cls
+    # the results page: no verdict for the tight class, and its learned platoon in no agreement
+    metrics = {"experiment": "tight", "rmse": {"cruiser": {"t1": {"slow": 0.1}, "r1": {"slow": 0.2}}},
+               "settings": {"vehicles": {"t1": {}, "r1": {}}, "features": {"preset": "dynamic"}}}
+    (exp_dir / "metrics.json").write_text(json.dumps(metrics))
+    page = tmp_path / "page.md"
+    capsys.readouterr()
+    assert federated_cli_env(["docs", "--out", str(page), "--readme", str(tmp_path / "none.md")], env) == 0
+    text = page.read_text()
+    analytic = "stable" if st["classes"]["tight"]["analytic"]["string_stable"] else "unstable"
+    assert f"| `tight` | {analytic} | not run: SUMO did not insert" in text
+    matches = int(st["learned"]["cruiser"]["r1"]["matches_true"])
+    assert f"| `cruiser` | {matches} / 1 (1 not run) |" in text

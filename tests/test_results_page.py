@@ -81,9 +81,9 @@ def test_the_page_and_the_readme_hold_the_numbers_of_the_results(tmp_path, monke
         assert row in page, row
     # the per-vehicle table of a small fleet
     assert "| `personalized` | 0.125 | 0.312 |" in page  # wave: a1, p1
-    # replay: median closed-loop speed RMSE and runs with a collision (an error counts)
+    # replay: median closed-loop speed RMSE and runs with a collision (a run that did not complete: not run)
     assert "| `local` | 0.03 | 0.1 | 1 / 2 |" in page
-    assert "| `personalized` | 0.01 | 0.1 | 1 / 2 |" in page
+    assert "| `personalized` | 0.01 | 0.1 | 0 / 1, 1 not run |" in page
     assert "| `aggressive` | stable | stable |" in page and "| `passive` | unstable | unstable |" in page
     assert "| `personalized` | 1 / 2 |" in page
     # recorded: the median over cars of the 60 s window speed RMSE
@@ -97,7 +97,7 @@ def test_the_page_and_the_readme_hold_the_numbers_of_the_results(tmp_path, monke
     assert text.startswith("# x\n\nbefore\n" + BEGIN + "\n") and text.endswith(END + "\nafter\n")
     assert "old table" not in text
     table = text.split(BEGIN)[1].split(END)[0]
-    assert "| `sim_small` | simulated | 2 | 0.625 | — | — | 0.219 | — | `personalized` 0.219 | 2 / 4 |" in table
+    assert "| `sim_small` | simulated | 2 | 0.625 | — | — | 0.219 | — | `personalized` 0.219 | 1 / 3, 1 not run |" in table
     assert "| `real_cars` | recorded | 3 | — | — | — | 0.4 | — | `personalized` 0.4 | — |" in table
     assert table.strip() in page  # the page opens with the same table
 

@@ -31,7 +31,10 @@ the empirical amplitude ratio of an 8-follower platoon behind the stability scen
 settling cruise before and a tail after. True classes run noise-free (the check is of
 the law, not of the noise); learned ``dynamic`` models run as 8 copies of the vehicle's
 model, starting at the true class's equilibrium gap. A ``paper``-preset model (a static
-leader-speed → speed map) has no dynamics to test and is skipped.
+leader-speed → speed map) has no dynamics to test and is skipped. A platoon that does not
+complete (SUMO refuses to insert it, or it stops on an error) has no verdict: its entry is
+``{"not_run": reason}``, and ``true_string_stable`` / ``matches_true`` of what depends on it
+are null (:func:`federated.records.agreement`).
 
 ``[replay]`` table of the config (all optional): ``methods`` (list; default every method
 with models), ``platoon_size`` (8), ``settle`` (s, 10), ``tail`` (s, 60),
@@ -63,7 +66,7 @@ from sim.stability import class_stability, padded_leader
 
 from federated.config import METHOD_FAMILIES, PRIOR_KEYS, TrainSetup, load_setup, ordered_methods
 from federated.model.driver_model import load_model
-from federated.records import rounded
+from federated.records import agreement, not_run, rounded, verdict
 from federated.replay.safety import replay_metrics, safety_metrics
 from federated.replay.runs import Drive, drive_all, platoon_verdicts
 from federated.replay.sample import replay_vehicles, vehicle_families
@@ -243,7 +246,7 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
             return native_platoon(stab_leader, vc, step_length=dt, measure_from=stab_start,
                                   followers=settings.platoon_size, seed=exp.seed, tolerance=settings.tolerance)
         except SimulationError as exc:
-            return {"error": str(exc), "string_stable": False}
+            return not_run(str(exc))
 
     # every platoon of copies, of a class's law or of a vehicle's learned model, side by side
     laws = [name for name in class_names if not is_native(exp.classes[name])]
@@ -266,9 +269,9 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
     learned: dict = {}
     for (method, vehicle), entry in zip(pairs, verdicts[len(laws):]):
         vc = exp.vehicle_class(vehicle)
-        true_verdict = classes[vc.name]["empirical"]["string_stable"]
-        entry.update({"class": vc.name, "true_string_stable": true_verdict,
-                      "matches_true": entry["string_stable"] == true_verdict})
+        true_entry = classes[vc.name]["empirical"]
+        entry.update({"class": vc.name, "true_string_stable": verdict(true_entry),
+                      "matches_true": agreement(entry, true_entry)})
         learned.setdefault(method, {})[vehicle] = entry
     bar.close()
 

@@ -13,7 +13,10 @@ car's own training files):
 Per learned ``dynamic`` method and car: the same platoon of copies of the car's model,
 starting at the calibrated class's equilibrium gap (the same start for every method of
 a car), or, without a calibrated model, at the model's own equilibrium gap
-(:func:`federated.replay.drivers.model_equilibrium_gap`).
+(:func:`federated.replay.drivers.model_equilibrium_gap`). A platoon that does not complete (e.g.
+SUMO refuses to insert followers whose equilibrium gap is below its insertion minimum, speed ×
+step) has no verdict: ``{"not_run": reason}``, and the learned entries compared with it carry
+``matches_calibrated`` null.
 
 The manoeuvre. A recorded leader trace drifts in speed over minutes (and differs per
 car and file, and some cars have no test file), so max|v − v(t₀)| would measure the
@@ -36,6 +39,7 @@ from sim.base.progress import progress_bar
 from sim.sumo.controllers import LinearACC
 from sim.stability import class_stability, padded_leader
 
+from federated.records import agreement, not_run, verdict
 from federated.replay.drivers import is_dynamic, is_physics, model_equilibrium_gap
 from federated.replay.runs import Drive, platoon_verdicts
 from federated.replay.settings import ReplaySettings
@@ -97,12 +101,11 @@ def recorded_string_stability(models: dict, settings: ReplaySettings, dt: float,
             gap0, source = starts[(method, car)]
             entry = driven.get((method, car))
             if entry is None:
-                entry = {"error": f"no calibrated class and the model has no equilibrium gap at {v0:g} m/s",
-                         "string_stable": False}
+                entry = not_run(f"no calibrated class and the model has no equilibrium gap at {v0:g} m/s")
                 bar.update()
-            ref = cars.get(car, {}).get("empirical", {}).get("string_stable")
-            entry.update({"initial_gap": gap0, "initial_gap_from": source, "calibrated_string_stable": ref,
-                          "matches_calibrated": None if ref is None else entry["string_stable"] == ref})
+            ref = cars.get(car, {}).get("empirical")
+            entry.update({"initial_gap": gap0, "initial_gap_from": source, "calibrated_string_stable": verdict(ref),
+                          "matches_calibrated": agreement(entry, ref)})
             learned.setdefault(method, {})[car] = entry
     bar.close()
     return {"manoeuvre": MANOEUVRE, "platoon_size": settings.platoon_size, "settle": settings.settle,

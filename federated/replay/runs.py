@@ -25,6 +25,7 @@ from sim.sumo.controllers import Controller
 from sim.stability import platoon_stability
 from sim.sumo.engine import Follower, Platoon, SimulationError, Trajectory, simulate, simulate_platoons
 
+from federated.records import not_run
 from federated.replay.learned_controller import LearnedController, LearnedFleet
 from federated.replay.wreck import WreckStop
 
@@ -93,8 +94,9 @@ def drive_all(drives: Sequence[Drive], dt: float, seed: int = 0, done: Callable[
 def platoon_verdicts(drives: Sequence[Drive], dt: float, seed: int, measure_from: int, tolerance: float,
                      done: Callable[[int], None] | None = None) -> list[dict]:
     """The string-stability entry of each platoon drive (:func:`sim.stability.platoon_stability` from
-    ``measure_from``, as a dict), or ``{"error", "string_stable": False}`` for a platoon that failed."""
-    return [{"error": str(traj), "string_stable": False} if isinstance(traj, Exception)
+    ``measure_from``, as a dict), or :func:`federated.records.not_run` of the error of a platoon that did not
+    complete."""
+    return [not_run(str(traj)) if isinstance(traj, Exception)
             else platoon_stability(traj, measure_from, tolerance).as_dict()
             for traj in drive_all(drives, dt, seed, done)]
 

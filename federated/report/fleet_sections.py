@@ -89,7 +89,7 @@ def section_replay_sample(results: ExperimentResults) -> str | None:
             n = sum(m.get("collisions", 0) for v in vs for m in per_vehicle.get(v, {}).values())
             k = sum(1 for v in vs if any(m.get("collisions", 0) for m in per_vehicle.get(v, {}).values()))
             err = sum(1 for v in vs for m in per_vehicle.get(v, {}).values() if "error" in m)
-            cells.append(f"{n} ({k})" + (f", {err} failed" if err else ""))
+            cells.append(f"{n} ({k})" + (f", {err} not run" if err else ""))
             total, hit = total + n, hit + k
         return f"| {label} | " + " | ".join(cells) + f" | {total} ({hit}) |"
 

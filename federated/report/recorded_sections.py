@@ -79,6 +79,8 @@ def _empirical(results: ExperimentResults, car: str) -> str:
     replay = results.replay or {}
     cars = (replay.get("string_stability") or {}).get("cars") or {}  # federated.replay.recorded_stability
     entry = (cars.get(car) or {}).get("empirical")
+    if isinstance(entry, dict) and "not_run" in entry:
+        return f"not run: {entry['not_run']}"
     if not isinstance(entry, dict) or "string_stable" not in entry:
         return "— (run `make replay`)"
     ratio = entry.get("amplitude_ratio")

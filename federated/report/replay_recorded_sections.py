@@ -13,6 +13,7 @@ import statistics
 from sim.traffic.run import COMPARED_METRICS
 from sim.traffic.study import TABLE_COLUMNS
 
+from federated.records import verdict
 from federated.report.law_parameters import gains_text, law_value, legend
 from federated.report.results import ExperimentResults
 
@@ -78,14 +79,17 @@ def section_recorded_replay(results: ExperimentResults) -> str | None:
     collided = sum(1 for m in runs if "error" not in m and (m["collisions"] or m["windows"]["collisions"]))
     failed = sum(1 for m in runs if "error" in m)
     out += [f"{len(runs)} (method, car, file) replays: **{collided} with a SUMO collision**"
-            + (f", {failed} could not finish" if failed else "") + ".", ""]
+            + (f", {failed} not run (they did not complete: no scores, in no count; the reason in their row)"
+               if failed else "") + ".", ""]
     out += ["| method | median car: speed RMSE (m/s), windows | gap RMSE (m), windows | speed RMSE, whole | "
             "gap RMSE, whole | cars | replays with a collision |",
             "| --- | --- | --- | --- | --- | --- | --- |"]
     for method in methods:
         win, whole = per_car_rmse(replay, method, "windows"), per_car_rmse(replay, method, "whole")
-        hits = sum(1 for per_f in replay["replay"][method].values() for m in per_f.values()
-                   if "error" in m or m["collisions"] or m["windows"]["collisions"])
+        done = [m for per_f in replay["replay"][method].values() for m in per_f.values() if "error" not in m]
+        missing = sum(len(per_f) for per_f in replay["replay"][method].values()) - len(done)
+        hits = str(sum(1 for m in done if m["collisions"] or m["windows"]["collisions"])) + (
+            f" ({missing} not run)" if missing else "")
         if not win:
             out.append(f"| {method} | — | — | — | — | 0 | {hits} |")
             continue
@@ -107,7 +111,7 @@ def section_recorded_replay(results: ExperimentResults) -> str | None:
             for car in cars:
                 m = replay["replay"][method][car][stem]
                 if "error" in m:
-                    out.append(f"| {method} | {car} | run failed: {m['error']} | | | | | | | |")
+                    out.append(f"| {method} | {car} | not run: {m['error']} | | | | | | | |")
                     continue
                 out.append(f"| {method} | {car} | {_num(m['speed_rmse'])} | {_num(m['gap_rmse'], 2)} | "
                            f"{_num(m['whole']['speed_rmse'])} | {_num(m['whole']['gap_rmse'], 2)} | "
@@ -151,10 +155,14 @@ def section_recorded_stability(results: ExperimentResults) -> str | None:
     if not cars:
         out += ["No `calibrated` models were replayed: no per-car class to check.", ""]
     else:
+        ran = [c for c in cars.values() if verdict(c["empirical"]) is not None]
         unstable_a = sum(1 for c in cars.values() if not c["analytic"]["string_stable"])
-        unstable_e = sum(1 for c in cars.values() if not c["empirical"]["string_stable"])
+        unstable_e = sum(1 for c in ran if not verdict(c["empirical"]))
+        missing = len(cars) - len(ran)
         out += [f"Calibrated classes string-unstable: **{unstable_a} of {len(cars)}** analytically, "
-                f"**{unstable_e} of {len(cars)}** in the platoon.", "",
+                f"**{unstable_e} of {len(ran)}** in the platoon"
+                + (f" ({missing} platoon{'s' if missing != 1 else ''} not run: no verdict, in no count; the reason "
+                   "in its row)" if missing else "") + ".", "",
                 "| car | K = [k_s, k_v, k_a] | τ* (s) | δ* (m) | τ_a (s) | peak gain | at ω (rad/s) | analytic: string-stable "
                 "| empirical ratio | empirical: string-stable | followers that collided |",
                 "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -162,24 +170,26 @@ def section_recorded_stability(results: ExperimentResults) -> str | None:
             p, a, e = c["parameters"], c["analytic"], c["empirical"]
             sides = bounds.get(car)
             peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
+            empirical = (f"not run: {e['not_run']} | — | —" if "not_run" in e else
+                         f"{_num(e.get('amplitude_ratio'))} | {_yes(e['string_stable'])} | {e.get('collided', '')}")
             out.append(f"| {car} | {gains_text(p['K'], sides)} | {law_value('tau', p['tau'], sides)} | "
                        f"{law_value('delta', p['delta'], sides)} | {law_value('actuator_lag', p['actuator_lag'], sides)} | "
-                       f"{peak} | {_num(a['peak_frequency'])} | {_yes(a['string_stable'])} | "
-                       f"{_num(e.get('amplitude_ratio'))} | {_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+                       f"{peak} | {_num(a['peak_frequency'])} | {_yes(a['string_stable'])} | {empirical} |")
         if bounds:
             out += ["", legend((results.metrics.get("calibration_bounds") or {})["bounds"])]
         out.append("")
     if st["learned"]:
         out += ["Learned `dynamic` models, each car's model driving every follower of the same platoon (starting at "
-                "the calibrated class's equilibrium gap, else the model's own):", "",
+                "the calibrated class's equilibrium gap, else the model's own); a verdict is compared only where both "
+                "platoons ran:", "",
                 "| method | car | empirical ratio | string-stable | calibrated class string-stable | same verdict | "
                 "followers that collided |",
                 "| --- | --- | --- | --- | --- | --- | --- |"]
         for method, per_car in st["learned"].items():
             for car, e in per_car.items():
-                if "error" in e:
-                    out.append(f"| {method} | {car} | run failed: {e['error']} | **no** | "
-                               f"{_yes(e['calibrated_string_stable'])} | {_yes(e['matches_calibrated'])} | |")
+                if "not_run" in e:
+                    out.append(f"| {method} | {car} | not run: {e['not_run']} | — | "
+                               f"{_yes(e['calibrated_string_stable'])} | {_yes(e['matches_calibrated'])} | — |")
                     continue
                 out.append(f"| {method} | {car} | {_num(e['amplitude_ratio'])} | {_yes(e['string_stable'])} | "
                            f"{_yes(e['calibrated_string_stable'])} | {_yes(e['matches_calibrated'])} | "
@@ -207,7 +217,7 @@ def section_network_replay(results: ExperimentResults) -> str | None:
     rows = ["| true classes | " + " | ".join(_num(true[k], 2) for k, _ in NETWORK_COLUMNS) + f" | {true['collisions']} | |"]
     for method, m in net["methods"].items():
         if "error" in m:
-            rows.append(f"| `{method}` | " + " | ".join("—" for _ in NETWORK_COLUMNS) + f" | — | failed: {m['error']} |")
+            rows.append(f"| `{method}` | " + " | ".join("—" for _ in NETWORK_COLUMNS) + f" | — | not run: {m['error']} |")
             continue
         cells = [f"{_num(m[k], 2)} ({_pct(m['relative'][k])})" for k, _ in NETWORK_COLUMNS]
         own = f", {m['own_class_avs']} AV(s) on their class" if m["own_class_avs"] else ""
@@ -259,7 +269,7 @@ def _penetration_lines(net: dict) -> list[str]:
             if m is None:
                 cells.append("—")
             elif "error" in m:
-                cells.append("failed")
+                cells.append("not run")
             else:
                 cells.append(("within" if m["within"] else "not within")
                              + f" (worst: {_worst(m, net['penetrations'][p]['true'], net.get('absolute') or {})})")

@@ -22,12 +22,12 @@ def _num(x, digits: int = 3) -> str:
 
 
 def _yes(flag) -> str:
-    return "yes" if flag else "**no**"
+    return "—" if flag is None else "yes" if flag else "**no**"
 
 
 def _metric_row(label: str, vehicle: str, m: dict, with_rmse: bool) -> str:
     if "error" in m:
-        return f"| {label} | {vehicle} | run failed: {m['error']} | | | | | |"
+        return f"| {label} | {vehicle} | not run: {m['error']} | | | | | |"
     ttc = "never closes in" if m["min_ttc"] is None else "> 1000" if m["min_ttc"] > 1000 else _num(m["min_ttc"], 2)
     collisions = str(m["collisions"]) if not m["collisions"] else f"**{m['collisions']}** (first at {m['first_collision']:.1f} s)"
     rmse = (_num(m["speed_rmse"]), _num(m["gap_rmse"])) if with_rmse else ("—", "—")
@@ -79,7 +79,8 @@ def section_replay(results: ExperimentResults) -> str | None:
     failed = sum(1 for m in runs if "error" in m)
     out += [f"{len(runs)} learned runs ({len(replay['methods'])} methods × {len(replay['vehicles'])} vehicles × "
             f"{len(replay['scenarios'])} scenario{'s' if len(replay['scenarios']) != 1 else ''}): **{collided} collided**"
-            + (f", {failed} could not finish" if failed else "") + "; the true controllers never collide"
+            + (f", {failed} not run (they did not complete: no scores, in no count; the reason in their row)"
+               if failed else "") + "; the true controllers never collide"
             + ("." if not any(m["collisions"] for per_s in replay["true"].values() for m in per_s.values())
                else " — except as listed."), ""]
     vehicles = list(replay["vehicles"])
@@ -122,10 +123,11 @@ def _targets(replay: dict) -> list[str]:
         for v, spec in replay["vehicles"].items():
             m = replay["replay"][best][v][scen]
             sample = "in" if scen in spec.get("train", []) else "out"
-            verdict = learned.get(v, {})
-            match = "—" if not verdict else f"{_yes(verdict['matches_true'])} (ratio {_num(verdict.get('amplitude_ratio'))})"
+            entry = learned.get(v, {})
+            match = ("—" if not entry else f"not run: {entry['not_run']}" if "not_run" in entry
+                     else f"{_yes(entry['matches_true'])} (ratio {_num(entry.get('amplitude_ratio'))})")
             if "error" in m:
-                out.append(f"| {scen} | {v} | {spec['class']} | {sample} | **no** (run failed) | **no** | {match} |")
+                out.append(f"| {scen} | {v} | {spec['class']} | {sample} | not run: {m['error']} | — | {match} |")
                 continue
             out.append(f"| {scen} | {v} | {spec['class']} | {sample} | {_yes(m['speed_rmse'] <= TARGET_SPEED_RMSE)} "
                        f"({_num(m['speed_rmse'])}) | {_yes(m['collisions'] == 0)} | {match} |")
@@ -161,29 +163,29 @@ def section_stability(results: ExperimentResults) -> str | None:
     for name, c in st["classes"].items():
         p, a, e = c["parameters"], c["analytic"], c["empirical"]
         ratio = e.get("amplitude_ratio")
+        empirical = (f"not run: {e['not_run']} | — | —" if "not_run" in e
+                     else f"{_num(ratio)} | {_yes(e['string_stable'])} | {e.get('collided', '')}")
         if a is None:  # a SUMO-native class: no transfer function, the empirical platoon only
-            out.append(f"| {name} | SUMO {p['car_follow_model']} | {_num(p.get('tau'))} | – | – | – | – | "
-                       f"{_num(ratio)} | {_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+            out.append(f"| {name} | SUMO {p['car_follow_model']} | {_num(p.get('tau'))} | – | – | – | – | {empirical} |")
             continue
         peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
         out.append(f"| {name} | {gains_text(p['K'])} | {law_value('tau', p['tau'])} | "
                    f"{law_value('actuator_lag', p['actuator_lag'])} | {peak} | {_num(a['peak_frequency'], 3)} | "
-                   f"{_yes(a['string_stable'])} | {_num(ratio)} | "
-                   f"{_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+                   f"{_yes(a['string_stable'])} | {empirical} |")
     out.append("")
     if replay["preset"] != "dynamic":
         out.append("The learned models here are static maps (preset `paper`): they have no dynamics of their own "
                    "to test in a platoon, so only the true classes are checked.")
         return "\n".join(out)
     out += ["Learned `dynamic` models, each vehicle's model driving all followers of the platoon (starting at the "
-            "true class's equilibrium gap):", "",
+            "true class's equilibrium gap); a verdict is compared only where both platoons ran:", "",
             "| method | vehicle | class | empirical ratio | string-stable | true class string-stable | verdict matches | followers that collided |",
             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for method, per_v in st["learned"].items():
         for v, e in per_v.items():
-            if "error" in e:
-                out.append(f"| {method} | {v} | {e['class']} | run failed: {e['error']} | **no** | "
-                           f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | |")
+            if "not_run" in e:
+                out.append(f"| {method} | {v} | {e['class']} | not run: {e['not_run']} | — | "
+                           f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | — |")
                 continue
             out.append(f"| {method} | {v} | {e['class']} | {_num(e['amplitude_ratio'])} | {_yes(e['string_stable'])} | "
                        f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | {e['collided']} of {st['platoon_size']} |")

@@ -30,6 +30,7 @@ from sim.base.atomic import write_atomic
 from sim.traffic.study import describe_network, traffic_table
 
 from federated.config import ordered_methods
+from federated.records import verdict
 from federated.report.bounds_sections import bound_counts, counts_text, tau_delta_traded
 from federated.report.law_parameters import law_value
 from federated.report.learning_curves import vehicle_score
@@ -124,8 +125,9 @@ def _table(head: list[str], rows: Iterable[list[str]]) -> list[str]:
 # --- replay -----------------------------------------------------------------------------------------
 
 
-def replay_headline(replay: dict) -> dict[str, tuple[float | None, float | None, int, int]]:
-    """{method: (median closed-loop speed RMSE, median gap RMSE, runs with a collision, runs)} of replay.json."""
+def replay_headline(replay: dict) -> dict[str, tuple[float | None, float | None, int, int, int]]:
+    """{method: (median closed-loop speed RMSE, median gap RMSE, runs with a collision, runs completed, runs not
+    completed)} of replay.json; a run that did not complete (its ``error``) is in no other count."""
     out = {}
     recorded = replay.get("kind") == "recorded"
     for m in ordered_methods(replay.get("replay", {})):
@@ -137,19 +139,25 @@ def replay_headline(replay: dict) -> dict[str, tuple[float | None, float | None,
         else:
             speeds = [r["speed_rmse"] for r in ok if r.get("speed_rmse") is not None]
             gaps = [r["gap_rmse"] for r in ok if r.get("gap_rmse") is not None]
-        crashed = sum(1 for r in runs if "error" in r or r.get("collisions", 0) > 0)
+        crashed = sum(1 for r in ok if r.get("collisions", 0) > 0)
         out[m] = (statistics.median(speeds) if speeds else None, statistics.median(gaps) if gaps else None,
-                  crashed, len(runs))
+                  crashed, len(ok), len(runs) - len(ok))
     return out
+
+
+def collision_cell(crashed: int, completed: int, not_run: int) -> str:
+    """``3 / 32`` runs with a collision of the runs completed, ``, 1 not run`` when some did not complete."""
+    return f"{crashed} / {completed}" + (f", {not_run} not run" if not_run else "")
 
 
 def _replay_lines(replay: dict) -> list[str]:
     rows = []
-    for m, (speed, gap, crashed, n) in replay_headline(replay).items():
-        rows.append([f"`{m}`", fmt(speed), fmt(gap), f"{crashed} / {n}"])
+    for m, (speed, gap, crashed, n, missing) in replay_headline(replay).items():
+        rows.append([f"`{m}`", fmt(speed), fmt(gap), collision_cell(crashed, n, missing)])
     what = ("60 s windows from the recorded state, each car's test files pooled" if replay.get("kind") == "recorded"
             else "every (vehicle, test scenario)")
-    out = ["", "Closed loop in SUMO (replay.json; median over " + what + "):", ""]
+    out = ["", "Closed loop in SUMO (replay.json; median over " + what + "; a run that did not complete is not run, "
+           "in no count; report.md gives its reason):", ""]
     out += _table(["method", "speed RMSE (m/s)", "gap RMSE (m)", "runs with a collision"], rows)
     true_runs = [r for per_v in replay.get("true", {}).values() for r in per_v.values()]
     if true_runs and replay.get("kind") != "recorded":
@@ -164,18 +172,24 @@ def _verdict(flag) -> str:
 
 
 def stability_summary(replay: dict) -> dict:
-    """{"reference": {name: (analytic, empirical)}, "learned": {method: (matching, total)}} of replay.json."""
+    """Of replay.json's ``string_stability``: {"reference": {name: (analytic, empirical)} (a verdict None: none, or
+    its platoon did not run), "not_run": {name: reason} of the reference platoons that did not complete,
+    "learned": {method: (matching, compared, not run)}}: a learned platoon is compared with its reference
+    only when both ran (:func:`federated.records.agreement`)."""
     st = replay.get("string_stability") or {}
     recorded = replay.get("kind") == "recorded"
     ref = st.get("cars" if recorded else "classes", {}) or {}
-    reference = {name: ((spec.get("analytic") or {}).get("string_stable"),
-                        (spec.get("empirical") or {}).get("string_stable")) for name, spec in sorted(ref.items())}
+    reference = {name: ((spec.get("analytic") or {}).get("string_stable"), verdict(spec.get("empirical")))
+                 for name, spec in sorted(ref.items())}
+    missing = {name: spec["empirical"]["not_run"] for name, spec in sorted(ref.items())
+               if "not_run" in (spec.get("empirical") or {})}
     key = "matches_calibrated" if recorded else "matches_true"
     learned = {}
     for m in ordered_methods(st.get("learned", {})):
-        flags = [e.get(key) for e in st["learned"][m].values() if e.get(key) is not None]
-        learned[m] = (sum(bool(f) for f in flags), len(flags))
-    return {"reference": reference, "learned": learned}
+        entries = list(st["learned"][m].values())
+        flags = [e.get(key) for e in entries if e.get(key) is not None]
+        learned[m] = (sum(bool(f) for f in flags), len(flags), sum(1 for e in entries if "not_run" in e))
+    return {"reference": reference, "not_run": missing, "learned": learned}
 
 
 def _stability_lines(replay: dict) -> list[str]:
@@ -183,22 +197,28 @@ def _stability_lines(replay: dict) -> list[str]:
     if not summary["reference"] and not summary["learned"]:
         return []
     recorded = replay.get("kind") == "recorded"
+    missing = summary["not_run"]
     out = ["", "String stability (an 8-follower platoon" + (", and the analytic peak gain" if summary["reference"] else "")
-           + "):", ""]
+           + "; a platoon that did not complete is not run and in no count):", ""]
     if summary["reference"]:
-        rows = [[f"`{name}`", _verdict(a), _verdict(e)] for name, (a, e) in summary["reference"].items()]
+        rows = [[f"`{name}`", _verdict(a), f"not run: {missing[name]}" if name in missing else _verdict(e)]
+                for name, (a, e) in summary["reference"].items()]
         if recorded:
             n = len(rows)
+            ran = n - len(missing)
             ua = sum(1 for a, _ in summary["reference"].values() if a is False)
             ue = sum(1 for _, e in summary["reference"].values() if e is False)
             out += [f"Calibrated laws of the {n} cars: analytically string-unstable {ua} of {n}, "
-                    f"empirically {ue} of {n}.", ""]
+                    f"empirically {ue} of {ran}" + (f" ({len(missing)} not run: "
+                                                    + "; ".join(f"`{c}`: {r}" for c, r in missing.items()) + ")"
+                                                    if missing else "") + ".", ""]
         else:
             out += _table(["true class", "analytic", "empirical platoon"], rows) + [""]
     if summary["learned"]:
         ref = "its car's calibrated law" if recorded else "its true class"
-        rows = [[f"`{m}`", f"{k} / {n}"] for m, (k, n) in summary["learned"].items()]
-        out += _table(["method", f"verdict = {ref}'s"], rows)
+        rows = [[f"`{m}`", f"{k} / {n}" + (f" ({gone} not run)" if gone else "")]
+                for m, (k, n, gone) in summary["learned"].items()]
+        out += _table(["method", f"verdict = {ref}'s (platoons that both ran)"], rows)
     return out
 
 
@@ -391,8 +411,7 @@ def readme_table(runs: list[ExperimentResults]) -> str:
         replay = "—"
         if r.replay is not None:
             rh = replay_headline(r.replay)
-            crashed, n = sum(v[2] for v in rh.values()), sum(v[3] for v in rh.values())
-            replay = f"{crashed} / {n}"
+            replay = collision_cell(*(sum(v[i] for v in rh.values()) for i in (2, 3, 4)))
         rows.append([f"`{metrics.get('experiment', r.path.name)}`", kind(metrics), str(len(_vehicles(metrics)) or len(scored_cars(metrics)))]
                     + [fmt(med.get(m)) for m in README_METHODS]
                     + [f"`{best}` {fmt(med[best])}" if best else "—", replay])
