@@ -1,4 +1,5 @@
-"""What the reports may claim: law fits on a bound are flagged, runs that never happened are "not run".
+"""What the reports may claim: law fits on a bound are flagged, runs that never happened are "not run",
+differences below the resolution are ties.
 
 Real parts: the recorded pipeline through ``python -m sim generate`` / ``python -m federated train`` on
 the OpenACC excerpts, string-stability platoons in real SUMO (a law at τ* = 0.1 s, δ* = 0 is refused at
@@ -35,6 +36,7 @@ from federated.report.law_parameters import MARK, law_value
 from federated.report.replay_recorded_sections import section_recorded_stability
 from federated.report.replay_sections import section_stability
 from federated.report.results import ExperimentResults
+from federated.report.ties import RULE, best, tied
 from sim.config.experiment import VehicleClass, load_config
 from sim.recorded.calibration import LOWER, PARAMS, params_of
 
@@ -319,3 +321,59 @@ def test_a_simulated_platoon_sumo_refuses_is_not_run_and_agrees_with_nothing(tmp
     assert f"| `tight` | {analytic} | not run: SUMO did not insert" in text
     matches = int(st["learned"]["cruiser"]["r1"]["matches_true"])
     assert f"| `cruiser` | {matches} / 1 (1 not run) |" in text
+
+
+# --- ties ---------------------------------------------------------------------------------------------
+
+def simulated_results(root: Path, name: str, rmse: dict[str, float]) -> None:
+    """An experiment folder whose every method has the one given (vehicle, scenario) score."""
+    metrics = {"experiment": name, "rmse": {m: {"v1": {"wave": x}} for m, x in rmse.items()},
+               "settings": {"vehicles": {"v1": {}}, "features": {"preset": "dynamic"}}}
+    (root / name).mkdir(parents=True, exist_ok=True)
+    (root / name / "metrics.json").write_text(json.dumps(metrics))
+
+
+def docs_pages(root: Path, tmp: Path) -> tuple[str, str]:
+    readme = tmp / "README.md"
+    readme.write_text(f"{results_page.BEGIN}\n{results_page.END}\n")
+    page = tmp / "results.md"
+    assert federated_cli_env(["docs", "--out", str(page), "--readme", str(readme)], {"DRIVEFED_RESULTS": str(root)}) == 0
+    return readme.read_text(), page.read_text()
+
+
+def test_differences_below_the_resolution_are_ties_on_the_readme_and_the_results_page(tmp_path):
+    root = tmp_path / "results"
+    simulated_results(root, "noise_free", {"local": 0.000103, "pooled": 0.0162, "personalized_mean": 0.000105})
+    simulated_results(root, "percent", {"local": 1.22, "pooled": 0.880, "pooled_mean": 0.884, "federated": 0.9})
+    simulated_results(root, "clear", {"local": 0.5, "personalized": 0.4})
+    readme, page = docs_pages(root, tmp_path)
+    assert "| `noise_free` | simulated | 1 | 0.000103 | 0.0162 | — | — | 0.000105 | tie: `local`, `personalized_mean` |" in readme
+    assert "| tie: `pooled`, `pooled_mean` |" in readme.split("`percent`")[1].splitlines()[0]
+    assert "| `personalized` 0.4 |" in readme.split("`clear`")[1].splitlines()[0]
+    assert readme.count(RULE) == 1 and page.count(RULE) == 1
+    # the other one within floating-point rounding now lowest: the same pages, byte for byte
+    simulated_results(root, "noise_free", {"local": 0.000105, "pooled": 0.0162, "personalized_mean": 0.000103 * (1 - 1e-12)})
+    again = docs_pages(root, tmp_path)
+    assert again[0].replace("0.000105 | 0.0162 | — | — | 0.000103", "0.000103 | 0.0162 | — | — | 0.000105") == readme
+
+
+def test_the_rule_resolution_is_one_percent_or_a_millimetre_per_second():
+    assert tied(0.000103, 0.000105) and tied(1e-6, 9e-4) and not tied(1e-6, 1.1e-3)
+    assert tied(0.880, 0.888) and not tied(0.880, 0.890)
+    assert best({"a": 0.4, "b": 0.5}) == ["a"] and best({"b": 0.3533, "a": 0.352, "c": 0.36}) == ["b", "a"]
+
+
+def test_recorded_checks_count_a_tie_as_at_most_and_not_as_a_win():
+    """The checks against the calibrated law: 0.5 % higher is still "≤" (a tie), 0.3 % lower is no win."""
+    def entry(speed):
+        return {"speed_rmse_windows": speed, "gap_rmse_windows": 2.0, "crashes_windows": 0, "windows": 2,
+                "speed_rmse_whole": speed, "gap_rmse_whole": 3.0, "crashes_whole": 0}
+    cars = [f"CAR_{i}" for i in range(10)]
+    metrics = {"experiment": "exp_onefile",
+               "recorded": {"calibrated": {c: {"f": entry(0.5)} for c in cars},
+                            "personalized": {c: {"f": entry(0.5025)} for c in cars},
+                            "local": {c: {"f": entry(0.504)} for c in cars}}}
+    checks = {what: (ok, numbers) for what, ok, numbers in recorded_sections.targets(metrics)}
+    assert checks["`personalized` ≤ `calibrated` speed RMSE, median car"][0]
+    assert checks["`personalized` ≤ `calibrated` speed RMSE for ≥ 6 of 10 cars"] == (True, "10 of 10")
+    assert checks["one file: `personalized` beats `local` for ≥ 7 of 10 cars"] == (False, "0 of 10")

@@ -12,6 +12,7 @@ import statistics
 from federated.report.law_parameters import law_text
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
+from federated.report.ties import at_most
 
 LAWS = ("calibrated", "federated_calibrated", "personalized_calibrated")
 
@@ -54,11 +55,11 @@ def section_fleet_law(results: ExperimentResults) -> str | None:
            f"within 10 % of ω = 0's wins: **ω = {'inf' if omega is None else f'{omega:g}'}** (m/s)².", ""]
     out += omega_lines(fl["omega_folds"])
     out += ["", "Test files (60 s windows):", "", "| method | speed RMSE, median car (m/s) | gap RMSE, median car (m) | "
-            "cars ≤ calibrated (speed) | crashed windows |", "| --- | --- | --- | --- | --- |"]
+            "cars ≤ calibrated (speed; ties count) | crashed windows |", "| --- | --- | --- | --- | --- |"]
     for m in [m for m in LAWS if m in metrics["recorded"]]:
         sc = {c: car_score(metrics, m, c, "windows") for c in cars}
         cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
         out.append(f"| {m} | {statistics.median(s[0] for s in sc.values()):.3f} | "
                    f"{statistics.median(s[1] for s in sc.values()):.2f} | "
-                   f"{sum(sc[c][0] <= cal[c][0] for c in cars)} of {len(cars)} | {sum(s[2] for s in sc.values())} |")
+                   f"{sum(at_most(sc[c][0], cal[c][0]) for c in cars)} of {len(cars)} | {sum(s[2] for s in sc.values())} |")
     return "\n".join(out)

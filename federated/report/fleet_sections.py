@@ -10,6 +10,7 @@ import math
 from federated.report.fleet_figures import FIGURE
 from federated.report.learning_curves import bucket_label, curves, targets
 from federated.report.results import ExperimentResults
+from federated.report.ties import best_text
 
 
 def _fmt(x: float) -> str:
@@ -59,15 +60,14 @@ def section_learning_curves(results: ExperimentResults) -> str | None:
         local = {m: per_method[m] for m in ("local", "local_mean") if per_method.get(m)}
         if not local:
             continue
-        best_local = min(local, key=lambda m: local[m][0].median)
-        first = local[best_local][0]
-        at_small = {m: pts[0].median for m, pts in per_method.items() if pts and pts[0].bucket == first.bucket}
-        best = min(at_small, key=at_small.get)
+        first = min(pts[0].bucket for pts in local.values())
+        own = {m: pts[0].median for m, pts in local.items() if pts[0].bucket == first}
+        at_small = {m: pts[0].median for m, pts in per_method.items() if pts and pts[0].bucket == first}
         last = {m: pts[-1].median for m, pts in per_method.items() if pts}
-        best_last = min(last, key=last.get)
-        out.append(f"- {family}: with the least data ({bucket_label(first.bucket)}) `{best_local}` already reaches "
-                   f"{first.median:.3g} (best there: `{best}` {at_small[best]:.3g}); with the most, the best is "
-                   f"`{best_last}` {last[best_last]:.3g}.")
+        out.append(f"- {family}: with the least data ({bucket_label(first)}) the local models already reach "
+                   f"{best_text(own)} (best there: {best_text(at_small)}); with the most, the best is "
+                   f"{best_text(last)}.")
+    out += ["", "Best: the lowest median, or every method tied with it (the resolution at the top of this report)."]
     return "\n".join(out)
 
 

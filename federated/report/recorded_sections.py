@@ -19,6 +19,7 @@ import statistics
 from federated.config import ordered_methods
 from federated.report.law_parameters import law_value, legend
 from federated.report.results import ExperimentResults
+from federated.report.ties import at_most, beats
 
 PERSONALIZED = ("personalized", "personalized_mean", "personalized_calibrated")
 LOCAL = ("local", "local_mean")
@@ -152,9 +153,9 @@ def targets(metrics: dict) -> list[tuple[str, bool, str]]:
         cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
         own = {c: car_score(metrics, m, c, "windows") for c in cars}
         med_m, med_c = _median(metrics, m, "windows", 0), _median(metrics, "calibrated", "windows", 0)
-        better = sum(own[c][0] <= cal[c][0] for c in cars)
+        better = sum(at_most(own[c][0], cal[c][0]) for c in cars)
         gap_m, gap_c = _median(metrics, m, "windows", 1), _median(metrics, "calibrated", "windows", 1)
-        out.append((f"`{m}` ≤ `calibrated` speed RMSE, median car", med_m <= med_c,
+        out.append((f"`{m}` ≤ `calibrated` speed RMSE, median car", at_most(med_m, med_c),
                     f"{med_m:.3f} vs {med_c:.3f} m/s ({(med_m - med_c) / med_c:+.1%})"))
         need = math.ceil(0.6 * len(cars))  # 6 of 10
         out.append((f"`{m}` ≤ `calibrated` speed RMSE for ≥ {need} of {len(cars)} cars", better >= need,
@@ -172,12 +173,13 @@ def targets(metrics: dict) -> list[tuple[str, bool, str]]:
             if m not in rec:
                 continue
             if loc in rec:
-                n = sum(car_score(metrics, m, c, "windows")[0] < car_score(metrics, loc, c, "windows")[0] for c in cars)
+                n = sum(beats(car_score(metrics, m, c, "windows")[0], car_score(metrics, loc, c, "windows")[0])
+                        for c in cars)
                 need = math.ceil(0.7 * len(cars))  # 7 of 10
                 out.append((f"one file: `{m}` beats `{loc}` for ≥ {need} of {len(cars)} cars", n >= need, f"{n} of {len(cars)}"))
             if poo in rec:
                 a, b = _median(metrics, m, "windows", 0), _median(metrics, poo, "windows", 0)
-                out.append((f"one file: `{m}` beats `{poo}` for the median car", a < b, f"{a:.3f} vs {b:.3f} m/s"))
+                out.append((f"one file: `{m}` beats `{poo}` for the median car", beats(a, b), f"{a:.3f} vs {b:.3f} m/s"))
     return out
 
 
@@ -187,7 +189,9 @@ def section_recorded_targets(results: ExperimentResults) -> str | None:
         return None
     rows = targets(metrics)
     out = ["## Checks against the calibrated law (60 s windows on the held-out files)", "",
-           "\"Beats\" is strict, \"≤\" is not. SUMO replay collisions: see the replay sections.", "",
+           "Speed RMSE: \"beats\" is lower by at least the resolution at the top of this report, \"≤\" is lower "
+           "or tied. "
+           "SUMO replay collisions: see the replay sections.", "",
            "| check | holds | measured |", "| --- | --- | --- |"]
     out += [f"| {what} | {'**yes**' if ok else 'no'} | {numbers} |" for what, ok, numbers in rows]
     return "\n".join(out)

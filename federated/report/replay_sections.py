@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from federated.report.law_parameters import gains_text, law_value
 from federated.report.results import ExperimentResults
+from federated.report.ties import best
 
 #: Closed-loop accuracy expected of the best personalized dynamic models (stated for Exp 2's oscillation).
 TARGET_SPEED_RMSE = 0.2  # m/s
@@ -35,8 +36,9 @@ def _metric_row(label: str, vehicle: str, m: dict, with_rmse: bool) -> str:
             f"{_num(m['max_abs_jerk'], 2)} |")
 
 
-def _best_personalized(replay: dict, scenario: str) -> str | None:
-    """The personalized-family method with the lowest worst-vehicle speed RMSE on ``scenario``."""
+def _best_personalized(replay: dict, scenario: str) -> list[str]:
+    """The personalized-family methods tied for the lowest worst-vehicle speed RMSE on ``scenario``
+    (:func:`federated.report.ties.best`: one when it wins)."""
     scores = {}
     for method in PERSONALIZED:
         per_v = replay["replay"].get(method)
@@ -45,7 +47,7 @@ def _best_personalized(replay: dict, scenario: str) -> str | None:
         vals = [per_v[v].get(scenario, {}).get("speed_rmse") for v in per_v]
         if vals and all(x is not None for x in vals):
             scores[method] = max(vals)
-    return min(scores, key=scores.get) if scores else None
+    return best(scores)
 
 
 def section_replay(results: ExperimentResults) -> str | None:
@@ -108,29 +110,33 @@ def _targets(replay: dict) -> list[str]:
     scenario = replay["string_stability"]["scenario"]
     if scenario not in replay["scenarios"]:
         return []
-    best = _best_personalized(replay, scenario)
-    if best is None:
+    tied = _best_personalized(replay, scenario)
+    if not tied:
         return []
-    learned = replay["string_stability"]["learned"].get(best, {})
-    out = [f"### Closed-loop checks: best personalized method `{best}`", "",
-           f"Best = the personalized method with the lowest worst-vehicle replay speed RMSE on `{scenario}`. "
+    title = f"method `{tied[0]}`" if len(tied) == 1 else "methods, a tie: " + ", ".join(f"`{m}`" for m in tied)
+    out = [f"### Closed-loop checks: best personalized {title}", "",
+           f"Best = the personalized method with the lowest worst-vehicle replay speed RMSE on `{scenario}`, or every "
+           "one tied with it (the resolution at the top of this report). "
            "In sample: the vehicle trained on that scenario. The string-stability verdict is the platoon check "
            "below (one per model).", "",
-           f"| scenario | vehicle | class | sample | speed RMSE ≤ {TARGET_SPEED_RMSE} m/s | zero collisions | "
+           f"| method | scenario | vehicle | class | sample | speed RMSE ≤ {TARGET_SPEED_RMSE} m/s | zero collisions | "
            "string-stability verdict = true class's |",
-           "| --- | --- | --- | --- | --- | --- | --- |"]
-    for scen in replay["scenarios"]:
-        for v, spec in replay["vehicles"].items():
-            m = replay["replay"][best][v][scen]
-            sample = "in" if scen in spec.get("train", []) else "out"
-            entry = learned.get(v, {})
-            match = ("—" if not entry else f"not run: {entry['not_run']}" if "not_run" in entry
-                     else f"{_yes(entry['matches_true'])} (ratio {_num(entry.get('amplitude_ratio'))})")
-            if "error" in m:
-                out.append(f"| {scen} | {v} | {spec['class']} | {sample} | not run: {m['error']} | — | {match} |")
-                continue
-            out.append(f"| {scen} | {v} | {spec['class']} | {sample} | {_yes(m['speed_rmse'] <= TARGET_SPEED_RMSE)} "
-                       f"({_num(m['speed_rmse'])}) | {_yes(m['collisions'] == 0)} | {match} |")
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for method in tied:
+        learned = replay["string_stability"]["learned"].get(method, {})
+        for scen in replay["scenarios"]:
+            for v, spec in replay["vehicles"].items():
+                m = replay["replay"][method][v][scen]
+                sample = "in" if scen in spec.get("train", []) else "out"
+                entry = learned.get(v, {})
+                match = ("—" if not entry else f"not run: {entry['not_run']}" if "not_run" in entry
+                         else f"{_yes(entry['matches_true'])} (ratio {_num(entry.get('amplitude_ratio'))})")
+                head = f"| {method} | {scen} | {v} | {spec['class']} | {sample} |"
+                if "error" in m:
+                    out.append(f"{head} not run: {m['error']} | — | {match} |")
+                    continue
+                out.append(f"{head} {_yes(m['speed_rmse'] <= TARGET_SPEED_RMSE)} ({_num(m['speed_rmse'])}) | "
+                           f"{_yes(m['collisions'] == 0)} | {match} |")
     return out + [""]
 
 

@@ -37,6 +37,7 @@ from federated.report.learning_curves import vehicle_score
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.replay_recorded_sections import per_car_rmse
 from federated.report.results import ExperimentResults
+from federated.report.ties import RULE, best_text
 
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
@@ -44,6 +45,9 @@ END = "<!-- results:end -->"
 README_METHODS = ("local", "pooled", "federated", "personalized", "personalized_mean")
 #: A simulated experiment with at most this many vehicles also gets its per-vehicle table.
 SMALL_FLEET = 4
+#: Under the headline table, on both pages that show it.
+BEST_NOTE = (f"Median speed RMSE (m/s) over each experiment's scored cells; `best`: the method with the lowest median, "
+             f"or every method tied with it ({RULE}).")
 
 
 class ResultsPageError(ValueError):
@@ -402,21 +406,20 @@ def bench_lines(root: Path) -> list[str]:
 
 
 def readme_table(runs: list[ExperimentResults]) -> str:
-    """The README's headline table: one row per experiment (between the markers)."""
+    """The README's headline table, one row per experiment, and what its `best` means (between the markers)."""
     rows = []
     for r in runs:
         metrics = r.metrics
         med = headline(metrics)
-        best = min(med, key=med.get) if med else None
         replay = "—"
         if r.replay is not None:
             rh = replay_headline(r.replay)
             replay = collision_cell(*(sum(v[i] for v in rh.values()) for i in (2, 3, 4)))
         rows.append([f"`{metrics.get('experiment', r.path.name)}`", kind(metrics), str(len(_vehicles(metrics)) or len(scored_cars(metrics)))]
                     + [fmt(med.get(m)) for m in README_METHODS]
-                    + [f"`{best}` {fmt(med[best])}" if best else "—", replay])
+                    + [best_text(med, fmt), replay])
     head = ["experiment", "kind", "vehicles"] + [f"`{m}`" for m in README_METHODS] + ["best", "replay: runs with a collision"]
-    return "\n".join(_table(head, rows))
+    return "\n".join(_table(head, rows) + ["", BEST_NOTE])
 
 
 def results_page(runs: list[ExperimentResults], root: Path | None = None) -> str:
@@ -427,8 +430,7 @@ def results_page(runs: list[ExperimentResults], root: Path | None = None) -> str
              "how each experiment is set up and what its numbers mean: [experiments.md](experiments.md). "
              "Each experiment's full report (every table, the federation rounds, figures) is "
              "`results/<experiment>/report.md`.", ""]
-    out = intro + readme_table(runs).splitlines() + ["", "Median speed RMSE over each experiment's scored cells; `best` is the method with "
-                                    "the lowest median.", ""]
+    out = intro + readme_table(runs).splitlines() + [""]
     for r in runs:
         out += [experiment_section(r), ""]
     if root is not None:

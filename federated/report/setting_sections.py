@@ -13,6 +13,7 @@ import statistics
 from federated.report.fleet_law_sections import omega_lines, prior_text
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
+from federated.report.ties import at_most
 from federated.report.setting_figures import FIGURE, transfer_cases
 from federated.report.uncertainty_sections import CALIBRATED, RECAL, pooled
 
@@ -121,7 +122,8 @@ def section_settings(results: ExperimentResults) -> str | None:
                    f"{statistics.median(s[1] for s in sc.values()):.2f} m (`calibrated` "
                    f"{statistics.median(s[0] for s in cal.values()):.3f} / "
                    f"{statistics.median(s[1] for s in cal.values()):.2f}); "
-                   f"≤ `calibrated` (speed) for {sum(sc[c][0] <= cal[c][0] for c in cars)} of {len(cars)} cars; "
+                   f"≤ `calibrated` (speed, ties counted) for {sum(at_most(sc[c][0], cal[c][0]) for c in cars)} of "
+                   f"{len(cars)} cars; "
                    f"crashed windows {sum(s[2] for s in sc.values())}.")
     out += coverage_lines(metrics, rec, cars)
     return "\n".join(out)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from federated.config import ordered_methods
 from federated.report.results import ExperimentResults
+from federated.report.ties import RULE, at_most
 
 # The paper's Table 1 (Exp. 2, speed RMSE m/s)
 PAPER_EXP2 = {"pooled": {"aggressive": 0.53, "passive": 2.46}, "personalized": {"aggressive": 0.12, "passive": 0.22}}
@@ -44,6 +45,7 @@ def section_header(results: ExperimentResults) -> str:
         f"{f['personalization_steps']} steps; seed {f['seed']}; runner `{f['runner']}`; "
         f"predictions condition on ≤ {m['cond_cap']} points.",
         f"Averaged parameters: {s['averaged']}.",
+        f"Comparing methods throughout this report: {RULE}.",
         "",
         "| vehicle | class | trains on | tested on | N_v |",
         "| --- | --- | --- | --- | --- |",
@@ -113,14 +115,14 @@ def _exp1_targets(metrics: dict) -> list[str]:
     for m in SHARING_METHODS:
         if m not in rmse:
             continue
-        worse = [v for v in vehicles if rmse[m][v][scenario] > rmse["local"][v][scenario]]
+        worse = [v for v in vehicles if not at_most(rmse[m][v][scenario], rmse["local"][v][scenario])]
         ratio = rmse["local"][cruise][scenario] / max(rmse[m][cruise][scenario], 1e-12) if cruise else None
         met = not worse and (ratio is None or ratio >= 3.0)
         out.append(f"| {m} | {'yes' if not worse else 'no: ' + ', '.join(worse)} | "
                    f"{'—' if ratio is None else f'{ratio:.3g}×'} | {'**yes**' if met else 'no'} |")
     return [f"Test scenario `{scenario}`. The paper's claim for Exp. 1, checked: with sharing every vehicle is at most "
-            "its `local` RMSE, and the cruise-only `v1_cruise` is ≥ 3× lower (it learns the oscillation from the others).",
-            ""] + out
+            "its `local` RMSE (or tied with it), and the cruise-only `v1_cruise` is ≥ 3× lower (it learns the "
+            "oscillation from the others).", ""] + out
 
 
 def _exp2_targets(metrics: dict) -> list[str]:
