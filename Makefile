@@ -66,7 +66,8 @@ reproduce: $(STAMP)
 	$(MAKE) scenarios train replay vtypes traffic docs CONFIG="$(CONFIG)" NETWORKS="$(NETWORKS)" \
 	  OPENACC_NETWORKS="$(OPENACC_NETWORKS)"
 
-# docs/results.md and the README's results table, from every results/<exp>/ (DRIVEFED_RESULTS respected)
+# docs/results.md and the README's results table from every results/<exp>/ (DRIVEFED_RESULTS respected) when it
+# holds every experiment of scenarios/; else the page of what there is in results/results.md
 docs: $(STAMP)
 	$(PY) -m federated docs
 

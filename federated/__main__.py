@@ -29,10 +29,14 @@ def _main(argv: list[str] | None) -> int:
     replay = sub.add_parser("replay", help="closed-loop replay of the learned models in SUMO")
     replay.add_argument("configs", nargs="+", type=Path)
     replay.add_argument("--jobs", type=int, default=1, help="experiments replayed at once, each in its own process (default 1)")
-    docs = sub.add_parser("docs", help="write docs/results.md and the README's results table from $DRIVEFED_RESULTS")
-    docs.add_argument("--out", type=Path, default=Path("docs/results.md"), help="the results page (default docs/results.md)")
-    docs.add_argument("--readme", type=Path, default=Path("README.md"),
-                      help="the README whose table between the results markers is rewritten (skipped if absent)")
+    docs = sub.add_parser("docs", help="write docs/results.md and the README's results table from $DRIVEFED_RESULTS "
+                                       "(when it holds every experiment of scenarios/; else $DRIVEFED_RESULTS/results.md)")
+    docs.add_argument("--out", type=Path, default=None,
+                      help="write the results page here, whatever the results hold (default: docs/results.md when "
+                           "every experiment of scenarios/ has results, else $DRIVEFED_RESULTS/results.md)")
+    docs.add_argument("--readme", type=Path, default=None,
+                      help="rewrite this README's table between the results markers, whatever the results hold "
+                           "(default: README.md, with docs/results.md)")
     flower = sub.add_parser("flower", add_help=False,
                             help="the federation alone on Flower: flower {run,local} CONFIG ... (flower --help)")
     flower.add_argument("args", nargs=argparse.REMAINDER)
@@ -74,20 +78,35 @@ def _config_error(path: Path, runner: str | None) -> int | None:
     return None
 
 
-def _docs(out: Path, readme: Path) -> int:
+#: the tracked pages of ``docs`` (relative to the checkout it runs in), and where the experiments they cover are
+PAGE, README, SCENARIOS = Path("docs/results.md"), Path("README.md"), Path("scenarios")
+
+
+def _docs(out: Path | None, readme: Path | None) -> int:
+    """The results page and the README's table; the tracked pages only from every shipped experiment's results
+    (:mod:`federated.report.results_page`)."""
     from sim.base.atomic import WriteError
     from sim.base.cli import fail
     from sim.datasets.recorder import results_dir
 
-    from federated.report.results_page import ResultsPageError, write_pages
+    from federated.report.results_page import ResultsPageError, missing_results, shipped_experiments, write_pages
 
     root = results_dir()
+    expected = shipped_experiments(SCENARIOS) if out is None and readme is None else []
+    missing = missing_results(root, expected)
+    if out is None and readme is None:
+        out, readme = (root / "results.md", None) if missing else (PAGE, README)
     try:
         written = write_pages(root, out, readme)
     except (ResultsPageError, ValueError, KeyError) as exc:
         return fail(f"{exc}" if isinstance(exc, ResultsPageError) else f"{root}: unreadable results ({exc!r})", 2)
     except WriteError as exc:
         return fail(str(exc), 1)
+    if missing:
+        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        print(f"note: {root} holds results of {len(expected) - len(missing)} of the {len(expected)} experiments of "
+              f"{SCENARIOS}/ (missing: {shown}): wrote {out}; {PAGE} and {README} are left as they are (they are "
+              "rewritten from a full set of results: make reproduce)", file=sys.stderr)
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 

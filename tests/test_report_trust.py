@@ -1,5 +1,5 @@
 """What the reports may claim: law fits on a bound are flagged, runs that never happened are "not run",
-differences below the resolution are ties.
+differences below the resolution are ties, and ``make docs`` never shrinks the tracked pages.
 
 Real parts: the recorded pipeline through ``python -m sim generate`` / ``python -m federated train`` on
 the OpenACC excerpts, string-stability platoons in real SUMO (a law at τ* = 0.1 s, δ* = 0 is refused at
@@ -377,3 +377,39 @@ def test_recorded_checks_count_a_tie_as_at_most_and_not_as_a_win():
     assert checks["`personalized` ≤ `calibrated` speed RMSE, median car"][0]
     assert checks["`personalized` ≤ `calibrated` speed RMSE for ≥ 6 of 10 cars"] == (True, "10 of 10")
     assert checks["one file: `personalized` beats `local` for ≥ 7 of 10 cars"] == (False, "0 of 10")
+
+
+# --- make docs and the tracked pages --------------------------------------------------------------------
+
+def test_docs_keeps_the_tracked_pages_until_every_shipped_experiment_has_results(tmp_path):
+    """``python -m federated docs`` in a checkout whose scenarios/ has two experiments and a traffic one."""
+    checkout = tmp_path / "checkout"
+    (checkout / "scenarios" / "networks").mkdir(parents=True)
+    (checkout / "docs").mkdir()
+    for name in ("exp_a", "exp_b"):
+        (checkout / "scenarios" / f"{name}.toml").write_text("# an experiment\n")
+    (checkout / "scenarios" / "networks" / "exp9_ring.toml").write_text("# a traffic experiment\n")
+    (checkout / "scenarios" / "networks" / "ring_learned.toml").write_text("# not run by make reproduce\n")
+    readme_text = f"# x\n{results_page.BEGIN}\n| `exp_a` | row |\n| `exp_b` | row |\n{results_page.END}\n"
+    (checkout / "README.md").write_text(readme_text)
+    (checkout / "docs" / "results.md").write_text("# Results\n\n## exp_a\n\n## exp_b\n")
+    root = tmp_path / "results"
+    simulated_results(root, "exp_a", {"local": 0.5, "personalized": 0.4})
+    env = {"DRIVEFED_RESULTS": str(root)}
+
+    proc = run(["federated", "docs"], env, cwd=checkout)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.startswith("note: ") and proc.stderr.count("\n") == 1, proc.stderr
+    assert "1 of the 3 experiments of scenarios/ (missing: exp9_ring, exp_b)" in proc.stderr
+    assert f"wrote {root / 'results.md'}" in proc.stderr and "docs/results.md and README.md are left" in proc.stderr
+    assert (checkout / "README.md").read_text() == readme_text
+    assert (checkout / "docs" / "results.md").read_text() == "# Results\n\n## exp_a\n\n## exp_b\n"
+    partial = (root / "results.md").read_text()
+    assert "## exp_a" in partial and "## exp_b" not in partial
+
+    (checkout / "scenarios" / "networks" / "exp9_ring.toml").unlink()
+    simulated_results(root, "exp_b", {"local": 0.3, "personalized": 0.2})
+    proc = run(["federated", "docs"], env, cwd=checkout)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    page = (checkout / "docs" / "results.md").read_text()
+    assert "## exp_a" in page and "## exp_b" in page and "| `exp_b` | simulated |" in (checkout / "README.md").read_text()

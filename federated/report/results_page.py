@@ -1,8 +1,13 @@
 """docs/results.md and the README's headline table, generated from every experiment's results.
 
-``python -m federated docs [--out docs/results.md] [--readme README.md]`` (``make docs``; the
-last step of ``make reproduce``) reads ``$DRIVEFED_RESULTS/<exp>/metrics.json`` and
-``replay.json`` (default ``results/``) of every experiment folder there and writes
+``python -m federated docs [--out PAGE] [--readme README]`` (``make docs``; the last step of
+``make reproduce``) reads ``$DRIVEFED_RESULTS/<exp>/metrics.json`` and ``replay.json`` (default
+``results/``) of every experiment folder there. Without ``--out``/``--readme`` it rewrites the
+tracked pages, docs/results.md and the README's table, only when every experiment ``make
+reproduce`` runs has results there (:func:`shipped_experiments`, :func:`missing_results`), so
+that they never lose the rows of experiments that were not rerun; otherwise it writes the page
+of what there is to ``$DRIVEFED_RESULTS/results.md`` and says so on stderr. With ``--out`` or
+``--readme`` it writes the files given, whatever the results hold. It writes
 
 - the results page: per experiment, method × median speed RMSE on its test scenarios,
   the per-vehicle table of a small fleet, the families of a sampled fleet, the predictive
@@ -446,6 +451,19 @@ def replace_between_markers(text: str, body: str, where: str = "README.md") -> s
     if start < 0 or end < start:
         raise ResultsPageError(f"{where}: no {BEGIN} ... {END} markers to put the results table between")
     return text[: start + len(BEGIN)] + "\n" + body.rstrip("\n") + "\n" + text[end:]
+
+
+def shipped_experiments(scenarios: Path) -> list[str]:
+    """The experiments ``make reproduce`` runs by default, by name: the stem of every ``scenarios/*.toml`` and of
+    every traffic experiment ``scenarios/networks/exp*.toml``."""
+    scenarios = Path(scenarios)
+    return sorted(p.stem for p in [*scenarios.glob("*.toml"), *(scenarios / "networks").glob("exp*.toml")])
+
+
+def missing_results(root: Path, names: Iterable[str]) -> list[str]:
+    """The experiments of ``names`` without results under ``root`` (neither a metrics.json nor a traffic.json)."""
+    root = Path(root)
+    return [n for n in names if not ((root / n / "metrics.json").is_file() or (root / n / "traffic.json").is_file())]
 
 
 def write_pages(root: Path, out: Path, readme: Path | None) -> list[Path]:
