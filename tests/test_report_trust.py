@@ -1,5 +1,6 @@
 """What the reports may claim: law fits on a bound are flagged, runs that never happened are "not run",
-differences below the resolution are ties, and ``make docs`` never shrinks the tracked pages.
+differences below the resolution are ties, ``make docs`` never shrinks the tracked pages, and the
+front door states one set of numbers.
 
 Real parts: the recorded pipeline through ``python -m sim generate`` / ``python -m federated train`` on
 the OpenACC excerpts, string-stability platoons in real SUMO (a law at τ* = 0.1 s, δ* = 0 is refused at
@@ -413,3 +414,17 @@ def test_docs_keeps_the_tracked_pages_until_every_shipped_experiment_has_results
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
     page = (checkout / "docs" / "results.md").read_text()
     assert "## exp_a" in page and "## exp_b" in page and "| `exp_b` | simulated |" in (checkout / "README.md").read_text()
+
+
+# --- the front door's numbers ---------------------------------------------------------------------------
+
+def test_the_readme_and_getting_started_state_the_same_times_and_counts():
+    readme = (REPO / "README.md").read_text()
+    start = (REPO / "docs" / "getting-started.md").read_text()
+    for pattern in (r"`make reproduce` takes about (\d+) minutes", r"`make test` runs ~(\d+) tests",
+                    r"~\d+ tests[^.]*?in about (\d+) minutes"):
+        got = [re.findall(pattern, " ".join(text.split())) for text in (readme, start)]
+        assert got[0] and got[0] == got[1], (pattern, got)
+    for text in (readme, start):
+        assert "state_dict" not in text
+    assert "a drivefed model file" in start and "federated.load_model" in start
