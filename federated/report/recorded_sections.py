@@ -17,7 +17,9 @@ import math
 import statistics
 
 from federated.config import ordered_methods
+from federated.report.law_parameters import law_value, legend
 from federated.report.results import ExperimentResults
+from federated.report.ties import at_most, beats
 
 PERSONALIZED = ("personalized", "personalized_mean", "personalized_calibrated")
 LOCAL = ("local", "local_mean")
@@ -78,6 +80,8 @@ def _empirical(results: ExperimentResults, car: str) -> str:
     replay = results.replay or {}
     cars = (replay.get("string_stability") or {}).get("cars") or {}  # federated.replay.recorded_stability
     entry = (cars.get(car) or {}).get("empirical")
+    if isinstance(entry, dict) and "not_run" in entry:
+        return f"not run: {entry['not_run']}"
     if not isinstance(entry, dict) or "string_stable" not in entry:
         return "— (run `make replay`)"
     ratio = entry.get("amplitude_ratio")
@@ -99,11 +103,16 @@ def section_calibrated(results: ExperimentResults) -> str | None:
            "| car | k_s (1/s²) | k_v (1/s) | τ* (s) | δ* (m) | τ_a (s) | one-step residual σ (m/s²) | peak gain | analytic | empirical |",
            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     unstable = 0
+    record = metrics.get("calibration_bounds") or {}
     for car, c in sorted(cal.items()):
         unstable += not c["string_stable"]
-        out.append(f"| {car} | {c['K'][0]:.4f} | {c['K'][1]:.3f} | {c['tau']:.2f} | {c['delta']:.1f} | "
-                   f"{c['actuator_lag']:.2f} | {c['residual_std']:.3f} | {c['peak_gain']:.3f} | "
+        sides = (record.get("at_bounds") or {}).get("calibrated", {}).get(car)
+        cells = [law_value("k_s", c["K"][0], sides), law_value("k_v", c["K"][1], sides), law_value("tau", c["tau"], sides),
+                 law_value("delta", c["delta"], sides), law_value("actuator_lag", c["actuator_lag"], sides)]
+        out.append(f"| {car} | {' | '.join(cells)} | {c['residual_std']:.3f} | {c['peak_gain']:.3f} | "
                    f"{'stable' if c['string_stable'] else '**unstable**'} | {_empirical(results, car)} |")
+    if record:
+        out += ["", legend(record["bounds"]) + " Which fits, and what the data fix instead: *Law fits on a bound*."]
     out += ["", f"{unstable} of {len(cal)} calibrated laws are string-unstable analytically. The published "
             "finding for the same campaign and for other production systems is that commercial ACC is "
             "string-unstable (Makridis et al. 2021, OpenACC; Gunter et al. 2020, seven 2018 models): "
@@ -144,9 +153,9 @@ def targets(metrics: dict) -> list[tuple[str, bool, str]]:
         cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
         own = {c: car_score(metrics, m, c, "windows") for c in cars}
         med_m, med_c = _median(metrics, m, "windows", 0), _median(metrics, "calibrated", "windows", 0)
-        better = sum(own[c][0] <= cal[c][0] for c in cars)
+        better = sum(at_most(own[c][0], cal[c][0]) for c in cars)
         gap_m, gap_c = _median(metrics, m, "windows", 1), _median(metrics, "calibrated", "windows", 1)
-        out.append((f"`{m}` ≤ `calibrated` speed RMSE, median car", med_m <= med_c,
+        out.append((f"`{m}` ≤ `calibrated` speed RMSE, median car", at_most(med_m, med_c),
                     f"{med_m:.3f} vs {med_c:.3f} m/s ({(med_m - med_c) / med_c:+.1%})"))
         need = math.ceil(0.6 * len(cars))  # 6 of 10
         out.append((f"`{m}` ≤ `calibrated` speed RMSE for ≥ {need} of {len(cars)} cars", better >= need,
@@ -164,12 +173,13 @@ def targets(metrics: dict) -> list[tuple[str, bool, str]]:
             if m not in rec:
                 continue
             if loc in rec:
-                n = sum(car_score(metrics, m, c, "windows")[0] < car_score(metrics, loc, c, "windows")[0] for c in cars)
+                n = sum(beats(car_score(metrics, m, c, "windows")[0], car_score(metrics, loc, c, "windows")[0])
+                        for c in cars)
                 need = math.ceil(0.7 * len(cars))  # 7 of 10
                 out.append((f"one file: `{m}` beats `{loc}` for ≥ {need} of {len(cars)} cars", n >= need, f"{n} of {len(cars)}"))
             if poo in rec:
                 a, b = _median(metrics, m, "windows", 0), _median(metrics, poo, "windows", 0)
-                out.append((f"one file: `{m}` beats `{poo}` for the median car", a < b, f"{a:.3f} vs {b:.3f} m/s"))
+                out.append((f"one file: `{m}` beats `{poo}` for the median car", beats(a, b), f"{a:.3f} vs {b:.3f} m/s"))
     return out
 
 
@@ -179,7 +189,9 @@ def section_recorded_targets(results: ExperimentResults) -> str | None:
         return None
     rows = targets(metrics)
     out = ["## Checks against the calibrated law (60 s windows on the held-out files)", "",
-           "\"Beats\" is strict, \"≤\" is not. SUMO replay collisions: see the replay sections.", "",
+           "Speed RMSE: \"beats\" is lower by at least the resolution at the top of this report, \"≤\" is lower "
+           "or tied. "
+           "SUMO replay collisions: see the replay sections.", "",
            "| check | holds | measured |", "| --- | --- | --- |"]
     out += [f"| {what} | {'**yes**' if ok else 'no'} | {numbers} |" for what, ok, numbers in rows]
     return "\n".join(out)
