@@ -12,7 +12,9 @@ Library API (docs/library.md; loaded on first use, so ``import federated`` impor
   ``predict_dist(x) -> (mean, variance)``;
 - evaluation: ``rollout(model, trajectory) -> RolloutResult`` (open loop along the leader),
   ``speed_rmse(model, trajectory)``;
-- files: ``save_model(model, path, about=None)``, ``load_model(path, expect=None)``.
+- files: ``save_model(model, path, about=None)``, ``load_model(path, expect=None)``;
+- errors: ``ArgumentError`` (a ValueError naming the bad argument, in the words of the config
+  key it matches), ``ModelFileError``.
 
 The CLI (``python -m federated train|replay|flower``) and the internal contracts are in
 docs/ARCHITECTURE.md.
@@ -23,11 +25,12 @@ import importlib
 
 _PUBLIC = {  # module → its public names
     "federated.api": ("training_arrays", "feature_spec", "fit", "federate", "Federation", "rollout", "speed_rmse"),
-    "federated.config": ("FederatedConfig", "load_setup"),
+    "federated.config": ("FederatedConfig", "DPConfig", "load_setup"),
     "federated.model.features": ("FeatureSpec", "make_feature_spec"),
     "federated.model.kinds.gp_driver": ("GPDriverModel",),
     "federated.model.driver_model": ("DriverModel", "save_model", "load_model", "ModelFileError"),
     "federated.model.evaluation.rollout": ("RolloutResult",),
+    "sim.config.arguments": ("ArgumentError",),
 }
 __all__ = [name for names in _PUBLIC.values() for name in names]
 

@@ -5,16 +5,24 @@ module turns them into frozen dataclasses and :func:`load_setup` bundles them wi
 experiment and its feature spec (:class:`TrainSetup`), what every stage below the CLI
 builds from. Errors are ``sim.config.experiment.ConfigError`` naming the file and the dotted key,
 like the sim part's. Defaults are listed in the dataclasses.
+
+Each dataclass checks its own fields (``__post_init__``, :mod:`sim.config.arguments`): built in
+Python with a bad value it raises :class:`~sim.config.arguments.ArgumentError` naming the field
+(``FederatedConfig(lr=-1)``: ``lr: must be > 0, got -1``), and the reader, which builds the same
+dataclass from the table, words it for the file (``x.toml: federated.lr: must be > 0, got -1``).
+What only a file can get wrong (unknown keys, a table where a value belongs) and what spans
+tables stays with the readers.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+from sim.config.arguments import ArgumentError, flag, integer, number, one_of
 from sim.config.experiment import ConfigError, ExperimentConfig, load_config
 from sim.datasets.recorder import results_dir
 
@@ -35,6 +43,7 @@ METHOD_FAMILIES = {
 METHOD_ORDER = ("calibrated", "federated_calibrated", "personalized_calibrated", "calibrated_setting", "personalized_setting", "local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
                 "personalized_mean")
 RUNNERS = ("inprocess", "flower")
+OPTIMIZERS = ("adam", "sgd")
 
 
 def ordered_methods(names) -> list[str]:
@@ -52,6 +61,26 @@ class ModelConfig:
     cond_cap: int = 512  # max points a prediction conditions on
     methods: tuple[str, ...] = tuple(METHOD_FAMILIES)
 
+    def __post_init__(self) -> None:
+        preset = one_of("preset", self.preset, tuple(PRESETS))
+        inputs = self.inputs
+        if inputs is not None:
+            if preset != "dynamic":
+                raise ArgumentError("inputs", "only the dynamic preset takes custom inputs")
+            if not isinstance(inputs, (list, tuple)) or not inputs or len(set(inputs)) != len(inputs):
+                raise ArgumentError("inputs", f"must be a non-empty list of distinct feature names, got {inputs!r}")
+            inputs = tuple(one_of("inputs", name, INPUT_FEATURES) for name in inputs)
+        cond_cap = integer("cond_cap", self.cond_cap, 1)
+        methods = self.methods
+        if not isinstance(methods, (list, tuple)) or not methods:
+            raise ArgumentError("methods", f"must be a non-empty list, got {methods!r}")
+        methods = tuple(one_of("methods", m, tuple(METHOD_FAMILIES)) for m in methods)
+        for m in methods:
+            kind, mean = METHOD_FAMILIES[m]
+            if kind == "personalized" and (("federated" if mean == "zero" else "federated_mean") not in methods):
+                raise ArgumentError("methods", f"{m!r} personalizes the global model of its federated method: list that too")
+        _settle(self, preset=preset, inputs=inputs, cond_cap=cond_cap, methods=methods)
+
 
 @dataclass(frozen=True)
 class DPConfig:
@@ -66,6 +95,12 @@ class DPConfig:
     noise_multiplier: float
     delta: float = 1e-5
     noise_seed: int | None = None
+
+    def __post_init__(self) -> None:
+        _settle(self, clip=number("dp.clip", self.clip, 0.0, strict=True),
+                noise_multiplier=number("dp.noise_multiplier", self.noise_multiplier, 0.0, strict=True),
+                delta=_delta("dp.delta", self.delta),
+                noise_seed=None if self.noise_seed is None else integer("dp.noise_seed", self.noise_seed, 0))
 
 
 @dataclass(frozen=True)
@@ -83,6 +118,32 @@ class PrivacySweepConfig:
     delta: float = 1e-5
     repeats: int = 1
     methods: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        key = "privacy_sweep"
+        levels = self.noise_multipliers
+        if not isinstance(levels, (list, tuple)) or not levels:
+            raise ArgumentError(f"{key}.noise_multipliers", f"must be a non-empty list of numbers > 0, got {levels!r}")
+        levels = tuple(number(f"{key}.noise_multipliers", z, 0.0, strict=True) for z in levels)
+        if len(set(levels)) != len(levels):
+            raise ArgumentError(f"{key}.noise_multipliers", f"has repeated values: {list(levels)}")
+        clip = self.clip
+        if clip != "median":
+            if isinstance(clip, str):
+                raise ArgumentError(f"{key}.clip", f'must be a number > 0 or "median", got {clip!r}')
+            clip = number(f"{key}.clip", clip, 0.0, strict=True)
+        methods = self.methods
+        if not isinstance(methods, (list, tuple)):
+            raise ArgumentError(f"{key}.methods", f"must be a list of federated/personalized methods, got {methods!r}")
+        for m in methods:
+            if METHOD_FAMILIES.get(m, ("",))[0] not in ("federated", "personalized"):
+                raise ArgumentError(f"{key}.methods", f"{m!r} is not a federated or personalized method")
+        for m in methods:
+            kind, mean = METHOD_FAMILIES[m]
+            if kind == "personalized" and (("federated" if mean == "zero" else "federated_mean") not in methods):
+                raise ArgumentError(f"{key}.methods", f"{m!r} personalizes its federated method's private model: list that too")
+        _settle(self, noise_multipliers=levels, clip=clip, delta=_delta(f"{key}.delta", self.delta),
+                repeats=integer(f"{key}.repeats", self.repeats, 1), methods=tuple(methods))
 
 
 @dataclass(frozen=True)
@@ -112,33 +173,61 @@ class FederatedConfig:
     dp: DPConfig | None = None
     privacy_sweep: PrivacySweepConfig | None = None
 
+    def __post_init__(self) -> None:
+        _settle(self, rounds=integer("rounds", self.rounds, 1),
+                local_steps=integer("local_steps", self.local_steps, 1),
+                lr=number("lr", self.lr, 0.0, strict=True),
+                batch_size=integer("batch_size", self.batch_size, 2),
+                optimizer=one_of("optimizer", self.optimizer, OPTIMIZERS),
+                omega=number("omega", self.omega, 0.0, strict=False),
+                personalization_steps=integer("personalization_steps", self.personalization_steps, 0),
+                seed=integer("seed", self.seed, 0),
+                min_replies=integer("min_replies", self.min_replies, 1),
+                round_timeout=number("round_timeout", self.round_timeout, 0.0, strict=False),
+                runner=one_of("runner", self.runner, RUNNERS),
+                min_vehicles=None if self.min_vehicles is None else integer("min_vehicles", self.min_vehicles, 1),
+                dp=_part("dp", self.dp, DPConfig), privacy_sweep=_part("privacy_sweep", self.privacy_sweep, PrivacySweepConfig))
+
+
+def _settle(settings, **checked) -> None:
+    """Store the checked (normalised: ints, floats, tuples) field values of a frozen dataclass."""
+    for name, value in checked.items():
+        object.__setattr__(settings, name, value)
+
+
+def _delta(argument: str, value: Any) -> float:
+    value = number(argument, value, 0.0, strict=True)
+    if value >= 1:
+        raise ArgumentError(argument, f"must be < 1, got {value!r}")
+    return value
+
+
+def _part(argument: str, value: Any, cls: type) -> Any:
+    """``value``: None or a ``cls`` (a settings table nested in another)."""
+    if value is not None and not isinstance(value, cls):
+        raise ArgumentError(argument, f"must be a federated.config.{cls.__name__} or None, got {type(value).__name__}")
+    return value
+
 
 def _fail(path: Path, key: str, message: str) -> ConfigError:
     return ConfigError(f"{path}: {key}: {message}")
 
 
-def _int(path: Path, key: str, value: Any, lo: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-        raise _fail(path, key, f"must be an integer >= {lo}, got {value!r}")
-    return value
+Settings = TypeVar("Settings")
 
 
-def _float(path: Path, key: str, value: Any, lo: float, strict: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise _fail(path, key, f"must be a finite number, got {value!r}")
-    if value < lo or (strict and value == lo):
-        raise _fail(path, key, f"must be {'>' if strict else '>='} {lo:g}, got {value!r}")
-    return float(value)
+def _build(path: Path, table: str, make: Callable[[], Settings]) -> Settings:
+    """``make()`` of a settings dataclass from a table: its :class:`ArgumentError` as the file's
+    ConfigError naming ``table.<argument>`` (the same words)."""
+    try:
+        return make()
+    except ArgumentError as exc:
+        raise _fail(path, f"{table}.{exc.argument}", exc.problem) from None
 
 
-def _choice(path: Path, key: str, value: Any, allowed) -> str:
-    if value not in allowed:
-        raise _fail(path, key, f"must be one of {', '.join(allowed)}, got {value!r}")
-    return value
-
-
-def _check_keys(path: Path, raw: dict, cls, table: str) -> None:
-    allowed = {f.name for f in fields(cls)}
+def _check_keys(path: Path, raw: dict, classes, table: str) -> None:
+    """Every key of ``raw`` a field of one of ``classes`` (a dataclass or a tuple of them); the error lists them all."""
+    allowed = {f.name for cls in (classes if isinstance(classes, tuple) else (classes,)) for f in fields(cls)}
     for key in raw:
         if key not in allowed:
             raise _fail(path, f"{table}.{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
@@ -159,40 +248,22 @@ class ReportConfig:
 
     paper_claims: str | None = None
 
+    def __post_init__(self) -> None:
+        if self.paper_claims is not None:
+            one_of("paper_claims", self.paper_claims, PAPER_CLAIMS)
+
 
 def parse_report(raw: dict | None, path: Path) -> ReportConfig:
     raw = dict(raw or {})
     _check_keys(path, raw, ReportConfig, "report")
-    claims = raw.get("paper_claims")
-    if claims is not None:
-        _choice(path, "report.paper_claims", claims, PAPER_CLAIMS)
-    return ReportConfig(paper_claims=claims)
+    return _build(path, "report", lambda: ReportConfig(**raw))
 
 
 def parse_model(raw: dict | None, path: Path) -> ModelConfig:
+    """The :class:`ModelConfig` keys of ``[model]`` (a recorded experiment's others are :func:`parse_prior`'s)."""
     raw = dict(raw or {})
     _check_keys(path, raw, ModelConfig, "model")
-    preset = _choice(path, "model.preset", raw.get("preset", "paper"), tuple(PRESETS))
-    inputs = raw.get("inputs")
-    if inputs is not None:
-        if preset != "dynamic":
-            raise _fail(path, "model.inputs", "only the dynamic preset takes custom inputs")
-        if not isinstance(inputs, list) or not inputs or len(set(inputs)) != len(inputs):
-            raise _fail(path, "model.inputs", f"must be a non-empty list of distinct feature names, got {inputs!r}")
-        for name in inputs:
-            _choice(path, "model.inputs", name, INPUT_FEATURES)
-        inputs = tuple(inputs)
-    methods = raw.get("methods", list(METHOD_FAMILIES))
-    if not isinstance(methods, list) or not methods:
-        raise _fail(path, "model.methods", f"must be a non-empty list, got {methods!r}")
-    for m in methods:
-        _choice(path, "model.methods", m, tuple(METHOD_FAMILIES))
-    for m in methods:
-        kind, mean = METHOD_FAMILIES[m]
-        if kind == "personalized" and (("federated" if mean == "zero" else "federated_mean") not in methods):
-            raise _fail(path, "model.methods", f"{m!r} personalizes the global model of its federated method: list that too")
-    return ModelConfig(preset=preset, inputs=inputs, cond_cap=_int(path, "model.cond_cap", raw.get("cond_cap", 512), 1),
-                       methods=tuple(methods))
+    return _build(path, "model", lambda: ModelConfig(**raw))
 
 
 def _table(path: Path, key: str, value: Any, cls, required: tuple[str, ...]) -> dict:
@@ -210,17 +281,7 @@ def parse_dp(value: Any, path: Path) -> DPConfig | None:
     if value is None:
         return None
     raw = _table(path, "federated.dp", value, DPConfig, ("clip", "noise_multiplier"))
-    return DPConfig(clip=_float(path, "federated.dp.clip", raw["clip"], 0.0, strict=True),
-                    noise_multiplier=_float(path, "federated.dp.noise_multiplier", raw["noise_multiplier"], 0.0, strict=True),
-                    delta=_delta(path, "federated.dp.delta", raw.get("delta", 1e-5)),
-                    noise_seed=None if raw.get("noise_seed") is None else _int(path, "federated.dp.noise_seed", raw["noise_seed"], 0))
-
-
-def _delta(path: Path, key: str, value: Any) -> float:
-    value = _float(path, key, value, 0.0, strict=True)
-    if value >= 1:
-        raise _fail(path, key, f"must be < 1, got {value!r}")
-    return value
+    return _build(path, "federated", lambda: DPConfig(**raw))
 
 
 def parse_privacy_sweep(value: Any, path: Path, model: ModelConfig) -> PrivacySweepConfig | None:
@@ -229,17 +290,6 @@ def parse_privacy_sweep(value: Any, path: Path, model: ModelConfig) -> PrivacySw
         return None
     key = "federated.privacy_sweep"
     raw = _table(path, key, value, PrivacySweepConfig, ("noise_multipliers",))
-    levels = raw["noise_multipliers"]
-    if not isinstance(levels, list) or not levels:
-        raise _fail(path, f"{key}.noise_multipliers", f"must be a non-empty list of numbers > 0, got {levels!r}")
-    levels = tuple(_float(path, f"{key}.noise_multipliers", z, 0.0, strict=True) for z in levels)
-    if len(set(levels)) != len(levels):
-        raise _fail(path, f"{key}.noise_multipliers", f"has repeated values: {list(levels)}")
-    clip = raw.get("clip", "median")
-    if clip != "median":
-        if isinstance(clip, str):
-            raise _fail(path, f"{key}.clip", f'must be a number > 0 or "median", got {clip!r}')
-        clip = _float(path, f"{key}.clip", clip, 0.0, strict=True)
     private = [m for m in model.methods if METHOD_FAMILIES[m][0] in ("federated", "personalized")]
     if not private:
         raise _fail(path, key, "model.methods has no federated method to make private")
@@ -249,34 +299,21 @@ def parse_privacy_sweep(value: Any, path: Path, model: ModelConfig) -> PrivacySw
     for m in methods:
         if m not in private:
             raise _fail(path, f"{key}.methods", f"{m!r} is not a federated or personalized method of model.methods {private}")
-    for m in methods:
-        kind, mean = METHOD_FAMILIES[m]
-        if kind == "personalized" and (("federated" if mean == "zero" else "federated_mean") not in methods):
-            raise _fail(path, f"{key}.methods", f"{m!r} personalizes its federated method's private model: list that too")
-    return PrivacySweepConfig(noise_multipliers=levels, clip=clip, delta=_delta(path, f"{key}.delta", raw.get("delta", 1e-5)),
-                              repeats=_int(path, f"{key}.repeats", raw.get("repeats", 1), 1), methods=tuple(methods))
+    return _build(path, "federated", lambda: PrivacySweepConfig(**{**raw, "methods": methods}))
 
 
 def parse_federated(raw: dict | None, path: Path, default_seed: int, model: ModelConfig | None = None) -> FederatedConfig:
+    """``[federated]`` (``seed`` default: the experiment's); its ``dp`` and ``privacy_sweep`` tables after the values."""
     raw = dict(raw or {})
     _check_keys(path, raw, FederatedConfig, "federated")
-    d = FederatedConfig()
-    return FederatedConfig(
-        rounds=_int(path, "federated.rounds", raw.get("rounds", d.rounds), 1),
-        local_steps=_int(path, "federated.local_steps", raw.get("local_steps", d.local_steps), 1),
-        lr=_float(path, "federated.lr", raw.get("lr", d.lr), 0.0, strict=True),
-        batch_size=_int(path, "federated.batch_size", raw.get("batch_size", d.batch_size), 2),
-        optimizer=_choice(path, "federated.optimizer", raw.get("optimizer", d.optimizer), ("adam", "sgd")),
-        omega=_float(path, "federated.omega", raw.get("omega", d.omega), 0.0, strict=False),
-        personalization_steps=_int(path, "federated.personalization_steps", raw.get("personalization_steps", d.personalization_steps), 0),
-        seed=_int(path, "federated.seed", raw.get("seed", default_seed), 0),
-        min_replies=_int(path, "federated.min_replies", raw.get("min_replies", d.min_replies), 1),
-        round_timeout=_float(path, "federated.round_timeout", raw.get("round_timeout", d.round_timeout), 0.0, strict=False),
-        runner=_choice(path, "federated.runner", raw.get("runner", d.runner), RUNNERS),
-        min_vehicles=None if raw.get("min_vehicles") is None else _int(path, "federated.min_vehicles", raw["min_vehicles"], 1),
-        dp=parse_dp(raw.get("dp"), path),
-        privacy_sweep=parse_privacy_sweep(raw.get("privacy_sweep"), path, model or ModelConfig()),
-    )
+    values = {k: v for k, v in raw.items() if k not in ("dp", "privacy_sweep")}
+    fed = _build(path, "federated", lambda: FederatedConfig(**{"seed": default_seed, **values}))
+    return replace(fed, dp=parse_dp(raw.get("dp"), path),
+                   privacy_sweep=parse_privacy_sweep(raw.get("privacy_sweep"), path, model or ModelConfig()))
+
+
+PRIORS = ("calibrated", "none")
+RESIDUAL_VARIANCES = ("scaled", "epistemic")  # as federated.model.kinds.physics_mean.RESIDUAL_VARIANCES
 
 
 @dataclass(frozen=True)
@@ -305,6 +342,24 @@ class PriorConfig:
     residual_variance: str = "scaled"
     setting_law: bool = False
 
+    def __post_init__(self) -> None:
+        prior = one_of("prior", self.prior, PRIORS)
+        scale = self.residual_scale
+        if not (scale in ("per_car", "fleet") or (not isinstance(scale, (bool, str)) and isinstance(scale, (int, float)))):
+            raise ArgumentError("residual_scale", f"must be per_car, fleet or a number >= 0, got {scale!r}")
+        if not isinstance(scale, str):
+            scale = number("residual_scale", scale, 0.0, strict=False)
+        grid = self.residual_scales
+        if not isinstance(grid, (list, tuple)) or not grid:
+            raise ArgumentError("residual_scales", f"must be a non-empty list of numbers >= 0, got {grid!r}")
+        grid = tuple(sorted({number("residual_scales", g, 0.0, strict=False) for g in grid}))
+        _settle(self, prior=prior, residual_scale=scale, residual_scales=grid,
+                calibration_lag=flag("calibration_lag", self.calibration_lag),
+                calibration_starts=integer("calibration_starts", self.calibration_starts, 1),
+                fleet_law=flag("fleet_law", self.fleet_law),
+                residual_variance=one_of("residual_variance", self.residual_variance, RESIDUAL_VARIANCES),
+                setting_law=flag("setting_law", self.setting_law))
+
     def record(self) -> dict:
         """The settings as recorded (model_hash, ``settings.prior``): asdict without a default residual_variance
         or a false setting_law."""
@@ -317,37 +372,11 @@ class PriorConfig:
 
 
 PRIOR_KEYS = {f.name for f in fields(PriorConfig)}
-RESIDUAL_VARIANCES = ("scaled", "epistemic")  # as federated.model.kinds.physics_mean.RESIDUAL_VARIANCES
 
 
 def parse_prior(raw: dict, path: Path) -> PriorConfig:
     """The :class:`PriorConfig` keys of ``[model]`` (the others are :func:`parse_model`'s)."""
-    d = PriorConfig()
-    prior = _choice(path, "model.prior", raw.get("prior", d.prior), ("calibrated", "none"))
-    scale = raw.get("residual_scale", d.residual_scale)
-    if not (scale in ("per_car", "fleet") or (not isinstance(scale, (bool, str)) and isinstance(scale, (int, float)))):
-        raise _fail(path, "model.residual_scale", f"must be per_car, fleet or a number >= 0, got {scale!r}")
-    if not isinstance(scale, str):
-        scale = _float(path, "model.residual_scale", scale, 0.0, strict=False)
-    grid = raw.get("residual_scales", list(d.residual_scales))
-    if not isinstance(grid, list) or not grid:
-        raise _fail(path, "model.residual_scales", f"must be a non-empty list of numbers >= 0, got {grid!r}")
-    grid = tuple(sorted({_float(path, "model.residual_scales", g, 0.0, strict=False) for g in grid}))
-    lag = raw.get("calibration_lag", d.calibration_lag)
-    if not isinstance(lag, bool):
-        raise _fail(path, "model.calibration_lag", f"must be true or false, got {lag!r}")
-    starts = _int(path, "model.calibration_starts", raw.get("calibration_starts", d.calibration_starts), 1)
-    fleet = raw.get("fleet_law", d.fleet_law)
-    if not isinstance(fleet, bool):
-        raise _fail(path, "model.fleet_law", f"must be true or false, got {fleet!r}")
-    variance = raw.get("residual_variance", d.residual_variance)
-    if not isinstance(variance, str):
-        raise _fail(path, "model.residual_variance", f"must be one of scaled, epistemic, got {variance!r}")
-    variance = _choice(path, "model.residual_variance", variance, RESIDUAL_VARIANCES)
-    setting = raw.get("setting_law", d.setting_law)
-    if not isinstance(setting, bool):
-        raise _fail(path, "model.setting_law", f"must be true or false, got {setting!r}")
-    return PriorConfig(prior, scale, grid, lag, starts, fleet, variance, setting)
+    return _build(path, "model", lambda: PriorConfig(**raw))
 
 
 @dataclass(frozen=True)

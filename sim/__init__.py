@@ -12,7 +12,9 @@ imports no SciPy):
 - traces: ``Trace`` (one follower behind one leader, the dataset columns: what a dataset file,
   a recorded stretch and a calibration track all are), ``as_trace`` (``sim.datasets.trace``);
 - calibration of Eq. 1-2 by open-loop rollouts: ``calibrate(tracks, step_length, ...)``,
-  ``Calibration`` (``sim.recorded.calibration``).
+  ``Calibration`` (``sim.recorded.calibration``);
+- errors: ``ArgumentError`` (``sim.config.arguments``: a ValueError naming the bad argument of a
+  library call, in the words of the config key it matches).
 
 Internal contracts: docs/ARCHITECTURE.md (``sim.datasets.recorder``, ``python -m sim generate
 CONFIG...``). ``sim`` never imports ``federated``.
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 _PUBLIC = {
     "config": ("load_config", "parse_config", "ExperimentConfig", "VehicleClass", "ConfigError"),
+    "arguments": ("ArgumentError",),
     "api": ("run_scenario",),
     "engine": ("simulate", "Follower", "Trajectory", "SimulationError"),
     "controllers": ("LinearACC",),
@@ -37,6 +40,8 @@ def __getattr__(name: str):
     module = next((m for m, names in _PUBLIC.items() if name in names), None)
     if module == "config":
         from sim.config import experiment as source
+    elif module == "arguments":
+        from sim.config import arguments as source
     elif module == "api":
         from sim import api as source
     elif module == "engine":
