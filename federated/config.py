@@ -431,6 +431,8 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
     raw_prior = {k: raw_model.pop(k) for k in list(raw_model) if k in PRIOR_KEYS}
     if raw_prior and not exp.segment_data:
         raise _fail(exp.path, f"model.{sorted(raw_prior)[0]}", "only an experiment on [recorded] data has a calibrated baseline")
+    # one [model] table, two dataclasses: a typo names every key it could have meant
+    _check_keys(exp.path, {**raw_model, **raw_prior}, (ModelConfig, PriorConfig) if exp.segment_data else ModelConfig, "model")
     prior = parse_prior(raw_prior, exp.path) if exp.segment_data else None
     model = parse_model(raw_model, exp.path)
     fed = parse_federated(exp.extra.get("federated"), exp.path, exp.seed, model)

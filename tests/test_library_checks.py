@@ -102,3 +102,13 @@ def test_settings_normalise_as_the_reader_does():
     fed = FederatedConfig(lr=1, rounds=np.int64(3))
     assert type(fed.lr) is float and type(fed.rounds) is int
     assert replace(fed, omega=2).omega == 2.0
+
+
+def test_a_recorded_model_table_typo_lists_every_key(tmp_path, results_dir):
+    text = RECORDED.read_text().replace('"data/openacc/', f'"{SCENARIOS}/data/openacc/')
+    config = tmp_path / "typo.toml"
+    config.write_text(text.replace("calibration_starts = 2", "calibration_start = 2"))
+    outcome = run_cli(["-m", "federated", "train", config], cwd=REPO)
+    every = sorted(f.name for cls in (ModelConfig, PriorConfig) for f in fields(cls))
+    check_failure(outcome, 2, [config, "model.calibration_start: unknown key (allowed: " + ", ".join(every) + ")"])
+    assert not results_dir.exists()
