@@ -14,7 +14,9 @@ script: no config file, no datasets on disk.
 Arrays are in physical units (SI: m, m/s, m/s²); the fixed standardisation of the feature
 spec is applied inside. Settings are :class:`federated.config.FederatedConfig` (the
 ``[federated]`` table: rounds S, local_steps U, lr η, batch_size b, optimizer, ω,
-personalization_steps, seed, min_replies, dp).
+personalization_steps, seed, min_replies, dp). A bad argument raises
+:class:`~sim.config.arguments.ArgumentError` (a ValueError) naming it, in the words a config
+file's error uses for the same key.
 """
 from __future__ import annotations
 
@@ -23,14 +25,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.datasets.trace import as_trace
+from sim.config.arguments import ArgumentError, integer, one_of
+from sim.datasets.trace import trace_argument, trace_list
 
 from federated.config import FederatedConfig
 from federated.federation.builders import client_settings, make_strategy
 from federated.federation.client import VehicleClient
 from federated.federation.inprocess import RoundRecord, run_inprocess
+from federated.model.driver_model import DriverModel
 from federated.model.kinds.gp_driver import GPDriverModel
-from federated.model.features import FeatureSpec, make_feature_spec, stacked_pairs
+from federated.model.features import PRESETS, FeatureSpec, make_feature_spec, stacked_pairs
 from federated.model.gp.gaussian_process import GPSpec
 from federated.model.evaluation import scoring
 from federated.model.evaluation.rollout import RolloutResult
@@ -40,7 +44,57 @@ MEANS = ("zero", "linear")  # the GP's prior mean: zero, or linear in the standa
 
 def feature_spec(features: str | FeatureSpec) -> FeatureSpec:
     """A :class:`FeatureSpec` from a preset name ("paper" | "dynamic") or a spec (returned as it is)."""
-    return features if isinstance(features, FeatureSpec) else make_feature_spec(features)
+    if isinstance(features, FeatureSpec):
+        return features
+    return make_feature_spec(one_of("features", features, tuple(PRESETS)))
+
+
+def _settings(settings) -> FederatedConfig:
+    """``settings``: a FederatedConfig (None: the defaults)."""
+    if settings is None:
+        return FederatedConfig()
+    if not isinstance(settings, FederatedConfig):
+        hint = " (FederatedConfig(**settings) makes one of a dict)" if isinstance(settings, Mapping) else ""
+        raise ArgumentError("settings", f"must be a federated.FederatedConfig, got {type(settings).__name__}{hint}")
+    return settings
+
+
+def _model(model) -> DriverModel:
+    """``model``: a driver model (what fit, federate and load_model give)."""
+    if not isinstance(model, DriverModel):
+        raise ArgumentError("model", "must be a driver model (what federated.fit, federate or load_model give), "
+                                     f"got {type(model).__name__}")
+    return model
+
+
+def _finite(argument: str, values: np.ndarray, names: tuple[str, ...] = ()) -> None:
+    bad = np.argwhere(~np.isfinite(values))
+    if bad.size:
+        at = tuple(int(i) for i in bad[0])
+        column = f", column {at[1]} ({names[at[1]]})" if len(at) == 2 and names else ""
+        raise ArgumentError(argument, f"row {at[0]}{column} is {values[at]}: training pairs must be finite "
+                                      "(drop the rows that hold NaN or inf)")
+
+
+def _pairs(argument: str, x, y, spec: FeatureSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Raw (x (n, d), y (n,)) of one vehicle checked: numeric, matching shapes, finite; ``argument``
+    prefixes the names (``data['car1'] `` for one vehicle of federate)."""
+    arrays = []
+    for name, value in (("x", x), ("y", y)):
+        try:
+            arrays.append(np.asarray(value, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise ArgumentError(f"{argument}{name}", f"must be a numeric array, got {type(value).__name__}") from None
+    x, y = arrays
+    if x.ndim == 1 and spec.dim == 1:
+        x = x[:, None]
+    if x.ndim != 2 or x.shape[1] != spec.dim or not x.shape[0]:
+        raise ArgumentError(f"{argument}x", f"must be (n, {spec.dim}) with n >= 1 for inputs {spec.inputs}, got shape {x.shape}")
+    if y.shape != (x.shape[0],):
+        raise ArgumentError(f"{argument}y", f"must be ({x.shape[0]},), one target a row of x, got shape {y.shape}")
+    _finite(f"{argument}x", x, spec.inputs)
+    _finite(f"{argument}y", y)
+    return x, y
 
 
 def training_arrays(trajectories, features: str | FeatureSpec = "dynamic") -> tuple[np.ndarray, np.ndarray]:
@@ -51,18 +105,15 @@ def training_arrays(trajectories, features: str | FeatureSpec = "dynamic") -> tu
     leader accel m/s²) at rows 0..T-2, y = (v[k+1] − v[k])/dt m/s² (a pair never spans two
     trajectories); ``paper``: x = leader speed, y = speed (m/s), every row.
     """
-    one = hasattr(trajectories, "speed")  # a trajectory, not a collection of them
-    return stacked_pairs(feature_spec(features), [as_trace(t) for t in ([trajectories] if one else trajectories)])
+    spec = feature_spec(features)
+    return stacked_pairs(spec, trace_list(trajectories, "trajectories"))
 
 
-def _client(vehicle: str, x, y, spec: FeatureSpec, mean: str, settings: FederatedConfig, cond_cap: int) -> VehicleClient:
-    if mean not in MEANS:
-        raise ValueError(f"mean must be one of {', '.join(MEANS)}, got {mean!r}")
-    x = np.asarray(x, dtype=np.float64)
-    if x.ndim == 1 and spec.dim == 1:
-        x = x[:, None]
-    if x.ndim != 2 or x.shape[1] != spec.dim:
-        raise ValueError(f"vehicle {vehicle}: x must be (n, {spec.dim}) for inputs {spec.inputs}, got shape {x.shape}")
+def _client(vehicle: str, x, y, spec: FeatureSpec, mean: str, settings: FederatedConfig, cond_cap: int,
+            argument: str = "") -> VehicleClient:
+    one_of("mean", mean, MEANS)
+    integer("cond_cap", cond_cap, 1)
+    x, y = _pairs(argument, x, y, spec)
     template = GPDriverModel(GPSpec(spec.dim, mean, cond_cap), spec)
     return VehicleClient(vehicle, template, spec.standardize_x(x), spec.standardize_y(y), client_settings(settings))
 
@@ -77,7 +128,7 @@ def fit(x, y, features: str | FeatureSpec = "dynamic", *, mean: str = "zero", se
     schedule of the pipeline's ``local`` method; the model conditions its predictions on at
     most ``cond_cap`` of the points. ``mean``: "zero" or "linear".
     """
-    settings = settings or FederatedConfig()
+    settings = _settings(settings)
     spec = feature_spec(features)
     return _client(vehicle, x, y, spec, mean, settings, cond_cap).train_local(settings.rounds)
 
@@ -106,16 +157,21 @@ def federate(data: Mapping[str, tuple[np.ndarray, np.ndarray]], features: str | 
     :func:`federated.federation.inprocess.run_inprocess` (``min_replies``); then each
     vehicle's federated and personalized model (as ``make train`` builds them in-process).
     """
-    settings = settings or FederatedConfig()
+    settings = _settings(settings)
     if settings.runner != "inprocess":
-        raise ValueError(f"federate runs in this process; runner {settings.runner!r} is the CLI's "
-                         "(python -m federated train --runner flower)")
+        raise ArgumentError("settings.runner", f"federate runs in this process; runner {settings.runner!r} is the CLI's "
+                                               "(python -m federated train --runner flower)")
+    if not isinstance(data, Mapping):
+        raise ArgumentError("data", f"must be a dict {{vehicle: (x, y)}}, got {type(data).__name__}")
     if not data:
-        raise ValueError("federate needs at least one vehicle")
+        raise ArgumentError("data", "is empty: federate needs at least one vehicle")
+    for vehicle, pair in data.items():
+        if not isinstance(pair, (tuple, list)) or len(pair) != 2:
+            raise ArgumentError(f"data[{vehicle!r}]", f"must be an (x, y) pair, got {type(pair).__name__}")
     if settings.min_replies > len(data):
-        raise ValueError(f"min_replies = {settings.min_replies} is more than the {len(data)} vehicle(s)")
+        raise ArgumentError("settings.min_replies", f"{settings.min_replies} is more than the {len(data)} vehicle(s) of data")
     spec = feature_spec(features)
-    clients = [_client(v, x, y, spec, mean, settings, cond_cap) for v, (x, y) in data.items()]
+    clients = [_client(v, x, y, spec, mean, settings, cond_cap, f"data[{v!r}] ") for v, (x, y) in data.items()]
     template = clients[0].model
     result = run_inprocess(clients, template.get_shared(), make_strategy(template, settings, len(clients)),
                            settings.rounds, round_timeout=settings.round_timeout or None, progress=progress,
@@ -130,14 +186,17 @@ def rollout(model, trajectory) -> RolloutResult:
     """Open-loop rollout of a dynamic model along ``trajectory``'s leader (speed and acceleration),
     from its first recorded state (speed m/s, gap m, acceleration m/s²): the model's own speed and
     gap fed back each step (:func:`federated.model.evaluation.rollout.open_loop_rollout`), how ``make train``
-    scores a dynamic model. ``trajectory``: as :func:`training_arrays` takes."""
-    return scoring.rollout(model, as_trace(trajectory))
+    scores a dynamic model. ``trajectory``: one trace, as :func:`training_arrays` takes."""
+    if not _model(model).features.dynamic:
+        raise ArgumentError("model", f"preset {model.features.preset!r} does not predict acceleration: nothing to roll out "
+                                     "(federated.speed_rmse scores it)")
+    return scoring.rollout(model, trace_argument(trajectory, "trajectory"))
 
 
 def speed_rmse(model, trajectory) -> float:
     """Speed RMSE (m/s) of the model on ``trajectory``: a dynamic model's open-loop rollout, a
     ``paper`` model's prediction at every leader speed (:func:`federated.model.evaluation.scoring.speed_rmse`)."""
-    return scoring.speed_rmse(model, as_trace(trajectory))
+    return scoring.speed_rmse(_model(model), trace_argument(trajectory, "trajectory"))
 
 
 __all__ = ["MEANS", "Federation", "feature_spec", "federate", "fit", "rollout", "speed_rmse",

@@ -104,6 +104,141 @@ def test_settings_normalise_as_the_reader_does():
     assert replace(fed, omega=2).omega == 2.0
 
 
+def test_fit_refuses_bad_settings_instead_of_training():
+    x, y = law_pairs()
+    with pytest.raises(sim.ArgumentError, match=r"^lr: must be > 0, got -1$"):
+        federated.fit(x, y, settings=FederatedConfig(lr=-1))
+    with pytest.raises(sim.ArgumentError, match=r"^rounds: must be an integer >= 1, got 0$"):
+        federated.fit(x, y, settings=FederatedConfig(rounds=0))
+    with pytest.raises(sim.ArgumentError, match=r"^settings: must be a federated.FederatedConfig, got dict .*FederatedConfig\(\*\*settings\)"):
+        federated.fit(x, y, settings={"rounds": 1, "local_steps": 5})
+    with pytest.raises(sim.ArgumentError, match=r"^cond_cap: must be an integer >= 1, got 0$"):
+        federated.fit(x, y, settings=TINY, cond_cap=0)
+    with pytest.raises(sim.ArgumentError, match=r"^features: must be one of paper, dynamic, got 'dynamc'$"):
+        federated.fit(x, y, "dynamc", settings=TINY)
+
+
+@pytest.mark.parametrize("where, value, words", [
+    ("x", math.nan, r"^x: row 3, column 1 \(dv\) is nan: training pairs must be finite"),
+    ("x", math.inf, r"^x: row 3, column 1 \(dv\) is inf"),
+    ("y", math.nan, r"^y: row 3 is nan"),
+])
+def test_fit_names_the_first_non_finite_training_value(where, value, words):
+    x, y = law_pairs()
+    if where == "x":
+        x[3, 1] = value
+    else:
+        y[3] = value
+    with pytest.raises(sim.ArgumentError, match=words):
+        federated.fit(x, y, settings=TINY)
+
+
+def test_fit_and_federate_name_bad_arrays_and_data():
+    x, y = law_pairs()
+    with pytest.raises(sim.ArgumentError, match=r"^y: must be \(80,\), one target a row of x, got shape \(79,\)$"):
+        federated.fit(x, y[:-1], settings=TINY)
+    with pytest.raises(sim.ArgumentError, match=r"^x: must be \(n, 4\)"):
+        federated.fit(x[:, :3], y, settings=TINY)
+    bad = x.copy()
+    bad[7, 0] = math.nan
+    with pytest.raises(sim.ArgumentError, match=r"^data\['b'\] x: row 7, column 0 \(gap\) is nan"):
+        federated.federate({"a": (x, y), "b": (bad, y)}, settings=TINY)
+    with pytest.raises(sim.ArgumentError, match=r"^data: must be a dict \{vehicle: \(x, y\)\}, got list"):
+        federated.federate([(x, y)], settings=TINY)
+    with pytest.raises(sim.ArgumentError, match=r"^data\['a'\]: must be an \(x, y\) pair, got ndarray"):
+        federated.federate({"a": x}, settings=TINY)
+    with pytest.raises(sim.ArgumentError, match=r"^settings.min_replies: 3 is more than the 1 vehicle"):
+        federated.federate({"a": (x, y)}, settings=replace(TINY, min_replies=3))
+
+
+def test_predict_with_another_width_names_the_inputs(model):
+    x, _ = law_pairs(5)
+    for predict in (model.predict, model.predict_dist):
+        with pytest.raises(sim.ArgumentError, match=r"^x_raw: must be \(n, 4\), one column a model input "
+                                                    r"\(gap, dv, speed, leader_accel\), got shape \(5, 3\)$"):
+            predict(x[:, :3])
+    assert_close(model.predict(x[0]), model.predict(x[:1]))  # one row as a 1-d array
+
+
+@pytest.mark.parametrize("bad, words", [
+    (None, "got None"),
+    ({}, "got dict without leader_speed, leader_accel, speed, accel, gap"),
+    (np.zeros(5), r"got ndarray of shape \(5,\)"),
+])
+def test_a_trajectory_that_is_not_one_is_named(model, bad, words):
+    for call, argument in ((lambda: federated.rollout(model, bad), "trajectory"),
+                           (lambda: federated.speed_rmse(model, bad), "trajectory"),
+                           (lambda: federated.training_arrays(bad), "trajectories"),
+                           (lambda: federated.training_arrays([flat_trace(), bad]), r"trajectories\[1\]")):
+        with pytest.raises(sim.ArgumentError, match=rf"^{argument}: must be a trace \(a sim.Trace, .*\), {words}$"):
+            call()
+
+
+def test_a_trajectory_with_nan_is_named(model):
+    with pytest.raises(sim.ArgumentError, match=r"^trajectory: speed\[4\] is nan: a trace's values must be finite$"):
+        federated.rollout(model, flat_trace(speed=np.r_[np.full(4, 10.0), np.nan, np.full(45, 10.0)]))
+    with pytest.raises(sim.ArgumentError, match=r"^model: must be a driver model .*got LinearACC"):
+        federated.rollout(LinearACC(VehicleClass("c", (0.3, 0.6, 0.0), 1.5, 5.0, -4.0, 2.5)), flat_trace())
+
+
+def test_save_model_refuses_before_writing(model, tmp_path):
+    path = tmp_path / "m.pt"
+    with pytest.raises(sim.ArgumentError, match=r"^model: must be a driver model .*got str; nothing written"):
+        federated.save_model("hello", path)
+    with pytest.raises(sim.ArgumentError, match=r"^about\['x'\]: holds a value of type object \(a model file holds plain values"):
+        federated.save_model(model, path, about={"x": object()})
+    with pytest.raises(sim.ArgumentError, match=r"^about\['runs'\]: holds a value of type ndarray"):
+        federated.save_model(model, path, about={"runs": [1, np.zeros(2)]})
+    with pytest.raises(sim.ArgumentError, match=r"^about: must be a dict or None, got list"):
+        federated.save_model(model, path, about=["vehicle"])
+    broken = copy.deepcopy(model)
+    params = broken.get_shared()
+    params["log_sigma_o"] = np.full_like(params["log_sigma_o"], np.nan)
+    broken.set_shared(params)
+    with pytest.raises(sim.ArgumentError, match=r"^model: .*load_model would refuse the file; nothing written"):
+        federated.save_model(broken, path)
+    assert list(tmp_path.iterdir()) == []
+    about = {"vehicle": "a", "runs": [1, 2.5, None, True], "notes": {"k": ["v"]}}
+    federated.save_model(model, path, about=about)
+    assert federated.load_model(path).about == about
+
+
+def test_calibrate_checks_its_tracks_and_step():
+    track = flat_trace()
+    with pytest.raises(sim.ArgumentError, match=r"^tracks: is empty: give at least one trace$"):
+        sim.calibrate([], DT)
+    with pytest.raises(sim.ArgumentError, match=r"^step_length: must be > 0, got 0.0$"):
+        sim.calibrate([track], 0.0)
+    with pytest.raises(sim.ArgumentError, match=r"^step_length: 0.2 s is not the time step of tracks\[0\] \(0.1 s\)"):
+        sim.calibrate([track], 0.2)
+    columns = {k: getattr(track, k) for k in ("time", "leader_speed", "leader_accel", "speed", "accel", "gap")}
+    with pytest.raises(sim.ArgumentError, match=r"^step_length: 0.1 s is not the time step of tracks\[0\] \(0.2 s\)"):
+        sim.calibrate([{**columns, "time": 2 * track.time}], DT)  # a mapping's own step is its time column's
+    gap = track.gap.copy()
+    gap[5] = np.nan
+    with pytest.raises(sim.ArgumentError, match=r"^tracks\[1\]: gap\[5\] is nan: a trace's values must be finite$"):
+        sim.calibrate([track, replace(track, gap=gap)], DT)
+    for bad, words in ((None, "got None"), ({"speed": track.speed}, "got dict without leader_speed"),
+                       (np.zeros(3), r"got ndarray of shape \(3,\)")):
+        with pytest.raises(sim.ArgumentError, match=rf"^tracks\[0\]: must be a trace .*{words}"):
+            sim.calibrate([bad], DT)
+    with pytest.raises(sim.ArgumentError, match=r"^tracks\[0\]: has 1 row\(s\); a trace needs at least 2$"):
+        sim.calibrate([track.window(0, 1)], DT)
+    with pytest.raises(sim.ArgumentError, match=r"^candidates: is 0 with no init and no prior"):
+        sim.calibrate([track], DT, candidates=0)
+    with pytest.raises(sim.ArgumentError, match=r"^init\[0\]: must be θ = \(k_s, k_v, k_a, tau, delta, actuator_lag\)"):
+        sim.calibrate([track], DT, init=[[0.1, 0.2]])
+
+
+def test_calibrate_starts_has_the_words_of_its_config_key():
+    with pytest.raises(sim.ArgumentError) as from_call:
+        sim.calibrate([flat_trace()], DT, starts=0)
+    with pytest.raises(sim.ArgumentError) as from_settings:
+        PriorConfig(calibration_starts=0)
+    assert from_call.value.problem == from_settings.value.problem
+    assert from_call.value.argument == "starts"
+
+
 def test_a_recorded_model_table_typo_lists_every_key(tmp_path, results_dir):
     text = RECORDED.read_text().replace('"data/openacc/', f'"{SCENARIOS}/data/openacc/')
     config = tmp_path / "typo.toml"

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 
 from sim.base.atomic import write_atomic
+from sim.config.arguments import ArgumentError
 
 from federated.model.features import FeatureSpec
 from federated.model.gp.gaussian_process import initial_params
@@ -88,12 +89,49 @@ MODEL_KINDS = {"gp": GPDriverModel, "gp_physics": GPDriverModel, PhysicsDriverMo
 
 def save_model(model, path: Path, about: dict | None = None) -> None:
     """Write a model file (any kind of :data:`MODEL_KINDS`) atomically (temp file + os.replace);
-    ``about``: see :data:`ABOUT_KEYS`."""
-    buffer = io.BytesIO()
+    ``about``: see :data:`ABOUT_KEYS`, plain values (str, int, float, bool, None, lists and str-keyed
+    dicts of them: what :func:`load_model` reads back).
+
+    Refuses before writing anything (:class:`~sim.config.arguments.ArgumentError` naming the argument)
+    what :func:`load_model` would refuse to read: an object that is not a driver model, a model
+    with unusable parameters (:func:`model_problem`), an ``about`` of other values.
+    """
+    path = Path(path)
+    if not isinstance(model, DriverModel):
+        raise ArgumentError("model", f"must be a driver model (what federated.fit, federate or load_model give), got "
+                                     f"{type(model).__name__}; nothing written to {path}")
+    if about is not None and not isinstance(about, dict):
+        raise ArgumentError("about", f"must be a dict or None, got {type(about).__name__}; nothing written to {path}")
+    for key, value in (about or {}).items():
+        problem = _plain_problem(value)
+        if not isinstance(key, str) or problem:
+            where = f"about[{key!r}]" if isinstance(key, str) else "about"
+            raise ArgumentError(where, f"{problem or f'has a key {key!r} that is not a string'} (a model file holds "
+                                       f"plain values: str, int, float, bool, None, lists and dicts); nothing written to {path}")
     payload = model.to_payload()
+    if payload.get("kind") not in MODEL_KINDS:
+        raise ArgumentError("model", f"kind {payload.get('kind')!r} is none of the kinds a model file holds "
+                                     f"({', '.join(sorted(MODEL_KINDS))}); nothing written to {path}")
+    problem = model_problem(model)
+    if problem is not None:
+        raise ArgumentError("model", f"{problem}: load_model would refuse the file; nothing written to {path}")
+    buffer = io.BytesIO()
     payload.update(format=FORMAT, about=dict(about or {}))
     torch.save(payload, buffer)
-    write_atomic(Path(path), buffer.getvalue())
+    write_atomic(path, buffer.getvalue())
+
+
+def _plain_problem(value, depth: int = 0) -> str | None:
+    """Why ``value`` is not a plain value a model file's ``about`` can hold, or None."""
+    if value is None or isinstance(value, (str, bool, int, float)):
+        return None
+    if depth < 16 and isinstance(value, (list, tuple)):
+        return next(filter(None, (_plain_problem(v, depth + 1) for v in value)), None)
+    if depth < 16 and isinstance(value, dict):
+        if not all(isinstance(k, str) for k in value):
+            return "holds a dict with a key that is not a string"
+        return next(filter(None, (_plain_problem(v, depth + 1) for v in value.values())), None)
+    return f"holds a value of type {type(value).__name__}"
 
 
 def _read_payload(path: Path) -> dict:

@@ -25,6 +25,8 @@ from functools import cached_property
 
 import numpy as np
 
+from sim.config.arguments import ArgumentError
+
 # name -> (center, scale) in SI units; physical, fleet-wide, fixed.
 PHYSICAL_SCALES: dict[str, tuple[float, float]] = {
     "gap": (20.0, 10.0),  # m
@@ -68,6 +70,18 @@ class FeatureSpec:
     def _x_scaling(self) -> tuple[np.ndarray, np.ndarray]:
         """(centers, scales) as arrays, made once: ``standardize_x`` runs every rollout step."""
         return np.asarray(self.centers), np.asarray(self.scales)
+
+    def raw_inputs(self, x_raw) -> np.ndarray:
+        """``x_raw`` (physical units, columns in ``inputs`` order) as a float64 (n, dim) array: a 1-d
+        array is one row, or n values of a one-input spec. Another width raises
+        :class:`~sim.config.arguments.ArgumentError` naming ``x_raw`` and the inputs."""
+        x = np.asarray(x_raw, dtype=np.float64)
+        if x.ndim == 1:
+            x = x[:, None] if self.dim == 1 else x[None, :]
+        if x.ndim != 2 or x.shape[1] != self.dim:
+            raise ArgumentError("x_raw", f"must be (n, {self.dim}), one column a model input ({', '.join(self.inputs)}), "
+                                         f"got shape {np.shape(x_raw)}")
+        return x
 
     def standardize_x(self, x: np.ndarray) -> np.ndarray:
         centers, scales = self._x_scaling

@@ -10,10 +10,12 @@ the numbers come from: :func:`as_trace` makes one from a one-follower run of the
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
+
+from sim.config.arguments import ArgumentError
 
 #: The car-following columns of a trace, in dataset order after ``time``
 COLUMNS = ("leader_speed", "leader_accel", "speed", "accel", "gap")
@@ -94,3 +96,50 @@ def as_trace(obj, scenario: str | None = None, step_length: float | None = None)
     vehicle = names[0] if names is not None else get("vehicle", "")
     return Trace(vehicle, scenario if scenario is not None else get("scenario", ""), float(dt), time, *columns,
                  segment=int(get("segment", 0)), setting=get("setting"), start=float(get("start", 0.0)))
+
+
+def _looks_like_trace(obj) -> bool:
+    """Whether ``obj`` is one trace rather than a collection of them: a mapping of columns or an object with ``speed``."""
+    return isinstance(obj, Mapping) or hasattr(obj, "speed")
+
+
+def _described(obj) -> str:
+    shape = getattr(obj, "shape", None)
+    return "None" if obj is None else f"{type(obj).__name__}" + (f" of shape {shape}" if shape is not None else "")
+
+
+def trace_argument(obj, argument: str, step_length: float | None = None) -> Trace:
+    """:func:`as_trace` of a library function's argument, checked: :class:`~sim.config.arguments.ArgumentError`
+    naming ``argument`` unless ``obj`` is one follower's trace with every column (:data:`COLUMNS`) of one
+    length, at least 2 rows and finite values (``step_length``: as :func:`as_trace` takes it)."""
+    mapping = isinstance(obj, Mapping)
+    missing = [k for k in COLUMNS if (k not in obj if mapping else not hasattr(obj, k))]
+    if missing:
+        lacks = f" without {', '.join(missing)}" if _looks_like_trace(obj) else ""
+        raise ArgumentError(argument, f"must be a trace (a sim.Trace, a one-follower sim.Trajectory, or a mapping of "
+                                      f"the columns {', '.join(COLUMNS)}), got {_described(obj)}{lacks}")
+    try:
+        trace = as_trace(obj, step_length=step_length)
+    except (ValueError, TypeError) as exc:
+        raise ArgumentError(argument, str(exc)) from None
+    for name in ("time", *COLUMNS):
+        values = getattr(trace, name)
+        if values.size != trace.rows:
+            raise ArgumentError(argument, f"its columns differ in length: {name} has {values.size} rows, speed {trace.rows}")
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            raise ArgumentError(argument, f"{name}[{bad[0]}] is {values[bad[0]]}: a trace's values must be finite")
+    if trace.rows < 2:
+        raise ArgumentError(argument, f"has {trace.rows} row(s); a trace needs at least 2")
+    return trace
+
+
+def trace_list(obj, argument: str, step_length: float | None = None) -> list[Trace]:
+    """One trace or a list (any iterable) of them as checked traces (:func:`trace_argument`; an item named
+    ``argument[i]``); ArgumentError naming ``argument`` when it holds none."""
+    if _looks_like_trace(obj) or not isinstance(obj, Iterable) or isinstance(obj, (str, bytes, np.ndarray)):
+        return [trace_argument(obj, argument, step_length)]
+    items = list(obj)
+    if not items:
+        raise ArgumentError(argument, "is empty: give at least one trace")
+    return [trace_argument(x, f"{argument}[{i}]", step_length) for i, x in enumerate(items)]

@@ -25,6 +25,7 @@ counts (rollouts whose gap goes below 0); :func:`rollout_windows` gives the roll
 """
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -32,8 +33,9 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.optimize import least_squares
 
+from sim.config.arguments import ArgumentError, flag, integer, number
 from sim.config.experiment import VehicleClass
-from sim.datasets.trace import Trace, as_trace
+from sim.datasets.trace import Trace, as_trace, trace_list
 from sim.sumo.controllers import closed_loop_matrices  # the reference physics: the same (A, B) LinearACC discretises
 
 WINDOW = 60.0  # s, the scoring windows of recorded car-following (the headline of every recorded score)
@@ -371,8 +373,13 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
     ``prior`` θ̄ (6,) with ``prior_weight`` ω ((m/s)²) adds the personalization penalty
     ω·‖φ − φ̄‖² over the fitted parameters, φ = :func:`to_space` (θ̄ joins the candidates).
     ``init``: further full θ (6,) to join the candidates (warm starts).
+
+    ``tracks``: one trace or a list (:func:`sim.datasets.trace.trace_list`), finite, each sampled at
+    ``step_length`` s. A bad argument raises :class:`~sim.config.arguments.ArgumentError` naming it.
     """
-    dt = float(step_length)
+    tracks, dt = _checked_arguments(tracks, step_length, lag=lag, fit_on=fit_on, gap_weight=gap_weight, starts=starts,
+                                    candidates=candidates, seed=seed, k_a=k_a, prior=prior, prior_weight=prior_weight,
+                                    init=init)
     free = np.array(FREE + ((5,) if lag else ()))
     lo, hi = LOWER[free], UPPER[free]
     base = np.array([0.0, 0.0, k_a, 0.0, 0.0, 0.0])
@@ -423,6 +430,47 @@ def calibrate(tracks: Sequence, step_length: float, *, name: str = "calibrated",
     return Calibration(vehicle_class=vc, speed_rmse=fitted.speed_rmse, gap_rmse=fitted.gap_rmse,
                        cost=float(best.cost), fit_on="segments" if not np.isfinite(fit_on) else f"windows:{fit_on:g}",
                        starts=len(finals), nfev=evals, start_costs=tuple(finals), at_bounds=at_bounds)
+
+
+def _theta_argument(argument: str, value) -> np.ndarray:
+    """A full θ (k_s, k_v, k_a, τ*, δ*, τ_a): 6 finite numbers."""
+    try:
+        theta = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        theta = None
+    if theta is None or theta.shape != (len(PARAMS),) or not np.isfinite(theta).all():
+        raise ArgumentError(argument, f"must be θ = ({', '.join(PARAMS)}), {len(PARAMS)} finite numbers, got {value!r}")
+    return theta
+
+
+def _checked_arguments(tracks, step_length, *, lag, fit_on, gap_weight, starts, candidates, seed, k_a, prior,
+                       prior_weight, init) -> tuple[list[Trace], float]:
+    """:func:`calibrate`'s arguments checked (the words of the config keys they come from): its tracks and dt."""
+    dt = number("step_length", step_length, 0.0, strict=True)
+    flag("lag", lag)
+    if isinstance(fit_on, bool) or not isinstance(fit_on, numbers.Real) or not fit_on > 0:
+        raise ArgumentError("fit_on", f"must be a window length > 0 s, or inf for whole tracks, got {fit_on!r}")
+    number("gap_weight", gap_weight, 0.0, strict=False)
+    integer("starts", starts, 1)
+    integer("candidates", candidates, 0)
+    integer("seed", seed, 0)
+    if number("k_a", k_a, -np.inf, strict=False) >= 1.0:
+        raise ArgumentError("k_a", f"must be < 1 (a = u/(1 − k_a)), got {k_a!r}")
+    if prior is not None:
+        _theta_argument("prior", prior)
+    number("prior_weight", prior_weight, 0.0, strict=False)
+    for i, theta in enumerate(init):
+        _theta_argument(f"init[{i}]", theta)
+    if candidates == 0 and prior is None and not len(init):
+        raise ArgumentError("candidates", "is 0 with no init and no prior: nothing to start the fit from")
+    traces = trace_list(tracks, "tracks", step_length=dt)
+    for i, t in enumerate(traces):
+        own = float(np.median(np.diff(t.time)))
+        for step in (t.step_length, own):
+            if abs(step - dt) > 1e-6 + 1e-4 * dt:  # the tolerance a recorded file's period gets (sim.recorded.pairs_format)
+                raise ArgumentError("step_length", f"{dt:g} s is not the time step of tracks[{i}] ({step:g} s): "
+                                                   "give the tracks' own step")
+    return traces, dt
 
 
 #: what a headway setting's scale λ multiplies in d* = v·τ* + δ* (indices into θ): the whole desired

@@ -162,7 +162,7 @@ class GPDriverModel:
 
     def predict(self, x_raw: np.ndarray) -> np.ndarray:
         """Posterior mean in physical units for raw inputs ``(n, dim)``."""
-        z = self.features.standardize_x(np.atleast_2d(x_raw))
+        z = self.features.standardize_x(self.features.raw_inputs(x_raw))
         return self.features.unstandardize_y(self.predict_standardized(z))
 
     def unexplained_var(self) -> float:
@@ -200,7 +200,7 @@ class GPDriverModel:
     def dist_inputs(self, x_raw: np.ndarray) -> tuple[np.ndarray, GPPredictor | None]:
         """(z standardised (n, dim), the GP predictor :meth:`predict_dist` evaluates); the predictor is
         None when the law alone is the predictive (c_r = 0, ``"scaled"``)."""
-        z = self.features.standardize_x(np.atleast_2d(x_raw))
+        z = self.features.standardize_x(self.features.raw_inputs(x_raw))
         if self.law_prior is not None and self.residual_scale == 0.0 and self.residual_variance == "scaled":
             return z, None
         return z, self.predictor()

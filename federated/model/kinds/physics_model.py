@@ -101,7 +101,7 @@ class PhysicsDriverModel:
         ``features.inputs`` order), s = ``residual_std`` (m/s², fitted on the training files).
         The law itself is deterministic: with ``noise`` False the (latent) variance is 0.
         """
-        x = np.atleast_2d(np.asarray(x_raw, dtype=np.float64))
+        x = self.features.raw_inputs(x_raw)
         mean = law_accel(self.coefficients, x, self.features.inputs)
         return mean, np.full(mean.shape, self.residual_std ** 2 if noise else 0.0)
 
