@@ -12,6 +12,8 @@ Library API (docs/library.md; loaded on first use, so ``import federated`` impor
   ``predict_dist(x) -> (mean, variance)``;
 - evaluation: ``rollout(model, trajectory) -> RolloutResult`` (open loop along the leader),
   ``speed_rmse(model, trajectory)``;
+- in SUMO: ``controller(model)``, the model as a ``sim`` controller (``sim.Follower(name,
+  federated.controller(model), initial_gap=...)``);
 - files: ``save_model(model, path, about=None)``, ``load_model(path, expect=None)``;
 - errors: ``ArgumentError`` (a ValueError naming the bad argument, in the words of the config
   key it matches), ``ModelFileError``.
@@ -24,7 +26,8 @@ from __future__ import annotations
 import importlib
 
 _PUBLIC = {  # module → its public names
-    "federated.api": ("training_arrays", "feature_spec", "fit", "federate", "Federation", "rollout", "speed_rmse"),
+    "federated.api": ("training_arrays", "feature_spec", "fit", "federate", "Federation", "rollout", "speed_rmse",
+                      "controller"),
     "federated.config": ("FederatedConfig", "DPConfig", "load_setup"),
     "federated.model.features": ("FeatureSpec", "make_feature_spec"),
     "federated.model.kinds.gp_driver": ("GPDriverModel",),

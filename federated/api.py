@@ -9,7 +9,8 @@ script: no config file, no datasets on disk.
   ``local``/``local_mean`` method, :meth:`~federated.federation.client.VehicleClient.train_local`);
 - :func:`federate`: Algorithm 1 over vehicles' (x, y) in this process (FedAvg, or DP-FedAvg
   with ``settings.dp``), then each vehicle's federated and personalized (Eq. 8) model;
-- :func:`rollout`: open-loop rollout of a dynamic model along a trajectory's leader.
+- :func:`rollout`: open-loop rollout of a dynamic model along a trajectory's leader;
+- :func:`controller`: a model as a ``sim`` controller, to drive it in SUMO (``sim.Follower``).
 
 Arrays are in physical units (SI: m, m/s, m/s²); the fixed standardisation of the feature
 spec is applied inside. Settings are :class:`federated.config.FederatedConfig` (the
@@ -38,6 +39,7 @@ from federated.model.features import PRESETS, FeatureSpec, make_feature_spec, st
 from federated.model.gp.gaussian_process import GPSpec
 from federated.model.evaluation import scoring
 from federated.model.evaluation.rollout import RolloutResult
+from federated.replay.learned_controller import LearnedController
 
 MEANS = ("zero", "linear")  # the GP's prior mean: zero, or linear in the standardised inputs (shared weights)
 
@@ -199,5 +201,15 @@ def speed_rmse(model, trajectory) -> float:
     return scoring.speed_rmse(_model(model), trace_argument(trajectory, "trajectory"))
 
 
-__all__ = ["MEANS", "Federation", "feature_spec", "federate", "fit", "rollout", "speed_rmse",
+def controller(model) -> LearnedController:
+    """The driver model as a ``sim`` controller (:class:`~federated.replay.learned_controller.LearnedController`):
+    ``sim.Follower(name, federated.controller(model), initial_gap=...)`` drives it in SUMO (``sim.simulate``).
+
+    A dynamic model commands v + â·dt each step, a ``paper`` model f(v_L at the step's end).
+    It has no equilibrium gap, so a Follower it drives needs ``initial_gap`` (m).
+    """
+    return LearnedController(_model(model))
+
+
+__all__ = ["MEANS", "Federation", "controller", "feature_spec", "federate", "fit", "rollout", "speed_rmse",
            "training_arrays"]

@@ -239,6 +239,36 @@ def test_calibrate_starts_has_the_words_of_its_config_key():
     assert from_call.value.argument == "starts"
 
 
+def test_a_driver_model_is_refused_as_a_controller_with_the_door_named(model):
+    with pytest.raises(sim.ArgumentError, match=r"^controller: follower 'gp': a driver model \(GPDriverModel\) is not "
+                                                r"a controller: use federated.controller\(model\)$"):
+        sim.Follower("gp", model, initial_gap=20.0)
+    with pytest.raises(sim.ArgumentError, match=r"^controller: follower 'x': must have reset\(state\) and command"):
+        sim.Follower("x", object(), initial_gap=20.0)
+    with pytest.raises(sim.ArgumentError, match=r"^initial_gap: follower 'gp': missing: its controller "
+                                                r"\(LearnedController\) has no equilibrium_gap.*give initial_gap"):
+        sim.Follower("gp", federated.controller(model))
+    with pytest.raises(sim.ArgumentError, match=r"^model: must be a driver model"):
+        federated.controller(LinearACC(VehicleClass("c", (0.3, 0.6, 0.0), 1.5, 5.0, -4.0, 2.5)))
+
+
+def test_a_learned_model_drives_in_sumo_through_the_public_names():
+    """fit on a LinearACC run, then drive the model in SUMO behind the same leader: closed loop
+    behind a given leader is the open-loop rollout that scores it (the same physics, SUMO's positions)."""
+    law = VehicleClass("acc", (0.3, 0.6, 0.0), 1.5, 5.0, -4.0, 2.5)
+    leader = 12.0 + 3.0 * np.sin(np.arange(150) * DT / 2.0)
+    recorded = sim.as_trace(sim.simulate(leader, [sim.Follower("acc", LinearACC(law))], step_length=DT))
+    learned = federated.fit(*federated.training_arrays(recorded), mean="linear",
+                            settings=FederatedConfig(rounds=2, local_steps=20, batch_size=64))
+    follower = sim.Follower("gp", federated.controller(learned), initial_gap=float(recorded.gap[0]),
+                            initial_speed=float(recorded.speed[0]), initial_accel=float(recorded.accel[0]))
+    run = sim.simulate(leader, [follower], step_length=DT)
+    scored = federated.rollout(learned, recorded)
+    assert_close(run.speed[:, 0], scored.speed, rtol=1e-9, atol=1e-9)
+    assert_close(run.gap[:, 0], scored.gap, rtol=1e-9, atol=1e-9)
+    assert 0.0 < np.abs(run.speed[:, 0] - recorded.speed).max() < 0.1  # its own driving, close to the law's
+
+
 def test_a_recorded_model_table_typo_lists_every_key(tmp_path, results_dir):
     text = RECORDED.read_text().replace('"data/openacc/', f'"{SCENARIOS}/data/openacc/')
     config = tmp_path / "typo.toml"

@@ -47,6 +47,7 @@ from math import isfinite
 
 import numpy as np
 
+from sim.config.arguments import ArgumentError
 from sim.sumo.controllers import FollowerState
 
 from federated.model.gp.lockstep import Lockstep
@@ -126,10 +127,10 @@ class LearnedController:
         self.features = model.features
         self.dynamic = bool(self.features.dynamic)
         if not self.dynamic and self.features.target != "speed":
-            raise ValueError(f"learned controller: cannot drive with target {self.features.target!r}")
+            raise ArgumentError("model", f"a learned controller cannot drive with target {self.features.target!r}")
         unknown = [name for name in self.features.inputs if name not in STATE_COLUMNS]
         if unknown:
-            raise ValueError(f"learned controller: model reads feature(s) {unknown} that a follower state does not provide")
+            raise ArgumentError("model", f"reads feature(s) {unknown} that a follower state does not provide")
         self._inputs = tuple(self.features.inputs)
         self._dim = len(self._inputs)
         self._speed_column = self._inputs.index("speed") if "speed" in self._inputs else None

@@ -37,6 +37,7 @@ from typing import Any, Sequence
 import numpy as np
 import sumo
 
+from sim.config.arguments import ArgumentError
 from sim.sumo.controllers import Controller, FollowerState, LinearACC
 from sim.sumo.network import EDGE_ID, LANE_SPEED, road_network, roads_network, sumo_binary
 
@@ -62,6 +63,11 @@ class Follower:
     ``FollowerState.accel`` the controller's ``reset`` sees (a recording's a(0); 0 from
     rest or equilibrium); a controller with its own ``accel`` (e.g. a law with actuator
     lag) reports it from reset on.
+
+    ``controller``: any object with ``reset(state)`` and ``command(state, dt)``
+    (:class:`~sim.sumo.controllers.Controller`); a learned driver model drives through
+    ``federated.controller(model)``. A controller without ``equilibrium_gap`` (a learned one)
+    needs ``initial_gap``. Else :class:`~sim.config.arguments.ArgumentError` naming the argument.
     """
 
     name: str
@@ -70,6 +76,21 @@ class Follower:
     initial_gap: float | None = None
     initial_speed: float | None = None
     initial_accel: float = 0.0
+
+    def __post_init__(self) -> None:
+        ctrl = self.controller
+        if not (callable(getattr(ctrl, "reset", None)) and callable(getattr(ctrl, "command", None))):
+            got = type(ctrl).__name__
+            if hasattr(ctrl, "predict_dist") or hasattr(ctrl, "accel_command"):
+                raise ArgumentError("controller", f"follower {self.name!r}: a driver model ({got}) is not a controller: "
+                                                  "use federated.controller(model)")
+            raise ArgumentError("controller", f"follower {self.name!r}: must have reset(state) and command(state, dt) "
+                                              f"(sim.sumo.controllers.Controller), got {got}")
+        if self.initial_gap is None and not hasattr(ctrl, "equilibrium_gap"):
+            raise ArgumentError("initial_gap", f"follower {self.name!r}: missing: its controller ({type(ctrl).__name__}) "
+                                               "has no equilibrium_gap(speed) to start it at, so give initial_gap, the "
+                                               f"bumper-to-bumper gap (m) at t = 0: Follower({self.name!r}, controller, "
+                                               "initial_gap=20.0)")
 
 
 @dataclass(frozen=True)
@@ -172,12 +193,8 @@ def _initial_accels(followers: Sequence[Follower]) -> np.ndarray:
 def _initial_gaps(followers: Sequence[Follower], speeds0: np.ndarray) -> np.ndarray:
     gaps = []
     for f, v0 in zip(followers, speeds0[1:].tolist()):
-        if f.initial_gap is not None:
-            gap = float(f.initial_gap)
-        elif hasattr(f.controller, "equilibrium_gap"):
-            gap = float(f.controller.equilibrium_gap(v0))
-        else:
-            raise ValueError(f"follower {f.name!r}: give initial_gap (its controller has no equilibrium_gap)")
+        # Follower checked that a controller without equilibrium_gap has an initial_gap
+        gap = float(f.initial_gap) if f.initial_gap is not None else float(f.controller.equilibrium_gap(v0))
         if not np.isfinite(gap) or gap < 0:
             raise ValueError(f"follower {f.name!r}: initial gap must be a finite value >= 0 m, got {gap}")
         gaps.append(gap)
