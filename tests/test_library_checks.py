@@ -277,3 +277,14 @@ def test_a_recorded_model_table_typo_lists_every_key(tmp_path, results_dir):
     every = sorted(f.name for cls in (ModelConfig, PriorConfig) for f in fields(cls))
     check_failure(outcome, 2, [config, "model.calibration_start: unknown key (allowed: " + ", ".join(every) + ")"])
     assert not results_dir.exists()
+
+
+def test_pyproject_license_is_an_spdx_string_setuptools_reads_without_a_warning():
+    from setuptools.config.pyprojecttoml import apply_configuration
+    from setuptools.dist import Distribution
+    from setuptools.warnings import SetuptoolsDeprecationWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SetuptoolsDeprecationWarning)
+        dist = apply_configuration(Distribution(), REPO / "pyproject.toml")
+    assert dist.metadata.license_expression == "MIT"
