@@ -6,7 +6,9 @@ by ``leader_pos, pos``), SI units, one row per step; ``manifest.json`` lists eve
 with its vehicle, scenario, role(s) and row count. A recorded experiment (``sim.recorded.importer``)
 may hold several segments of one (vehicle, scenario): files ``<vehicle>__<scenario>~s<k>.csv``
 whose manifest entries say ``"segment": k, "segments": n``; they are read as separate
-trajectories keyed ``<scenario>~s<k>`` and grouped back by :meth:`VehicleData.segments`.
+trajectories keyed ``<scenario>~s<k>`` and grouped back by :meth:`VehicleData.segments`; an entry's
+``run`` (a recorded file holding several runs) is the trace's ``run``, and :meth:`VehicleData.recordings`
+groups by recording (file and run), what the training folds hold out (:mod:`federated.model.folds`).
 Every problem is a :class:`DataError`
 naming the file and, for values, the line (1-based, the header is line 1) and column.
 Files are UTF-8; a leading BOM (Excel writes one) is accepted.
@@ -24,6 +26,7 @@ import numpy as np
 
 from sim.base.text import read_utf8
 from sim.datasets.trace import Trace
+from sim.recorded.cleaning import MAX_SPEED
 
 REQUIRED_COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap")
 OPTIONAL_COLUMNS = ("leader_pos", "pos")
@@ -55,6 +58,14 @@ class VehicleData:
         out: dict[str, list[Trace]] = {}
         for traj in sorted(getattr(self, role).values(), key=lambda t: (t.scenario, t.segment)):
             out.setdefault(traj.scenario, []).append(traj)
+        return out
+
+    def recordings(self, role: str) -> dict[str, list[Trace]]:
+        """recording → its trajectories of ``role``, in segment order: as :meth:`segments`, but a file
+        holding several runs gives one recording per run (``Trace.recording``: ``<scenario>/<run>``)."""
+        out: dict[str, list[Trace]] = {}
+        for traj in sorted(getattr(self, role).values(), key=lambda t: (t.recording, t.segment)):
+            out.setdefault(traj.recording, []).append(traj)
         return out
 
 
@@ -118,6 +129,10 @@ def read_trajectory(path: Path, vehicle: str, scenario: str, step_length: float,
         neg = np.flatnonzero(col[name] < 0)
         if neg.size:
             raise DataError(f"{path}: line {int(neg[0]) + 2}, column {name!r}: negative speed {col[name][neg[0]]}")
+        fast = np.flatnonzero(col[name] > MAX_SPEED)
+        if fast.size:
+            raise DataError(f"{path}: line {int(fast[0]) + 2}, column {name!r}: speed {col[name][fast[0]]:g} m/s is above "
+                            f"{MAX_SPEED:g} m/s, no car's")
     return Trace(vehicle, scenario, step_length, col["time"], col["leader_speed"], col["leader_accel"],
                  col["speed"], col["accel"], col["gap"], segment)
 
@@ -242,11 +257,11 @@ def read_segments(data_dir: Path, role: str) -> tuple[list[str], dict[str, dict[
 
 
 def _trace(data_dir: Path, fname: str, entry: dict, segment: int, dt: float) -> Trace:
-    """One manifest file read as a Trace, with its entry's ``setting`` and file time ``start`` (s)."""
+    """One manifest file read as a Trace, with its entry's ``setting``, file time ``start`` (s) and ``run``."""
     traj = read_trajectory(data_dir / fname, entry["vehicle"], entry["scenario"], dt, entry.get("rows"), segment)
-    setting = entry.get("setting")
+    setting, run = entry.get("setting"), entry.get("run")
     return dataclasses.replace(traj, setting=None if setting is None else str(setting),
-                               start=float(entry.get("start", 0.0)))
+                               start=float(entry.get("start", 0.0)), run=None if run is None else str(run))
 
 
 # A Flower process hosting many nodes parses and checks a fleet's manifest once instead of once a
@@ -283,17 +298,42 @@ def _changes(kind: str, old: dict, new: dict) -> list[str]:
     return out
 
 
+def _recorded_vehicle_changes(manifest: dict, cfg) -> list[str]:
+    """``vehicles.<car> added/removed``: the cars of the datasets against those the config's recorded files give
+    now (imported again, nothing written), or why the files no longer import."""
+    from sim.config.experiment import ConfigError
+    from sim.recorded.importer import load_recorded
+
+    try:
+        now = load_recorded(cfg).vehicles
+    except ConfigError as exc:
+        return [f"and the files no longer import ({exc})"]
+    return _changes("vehicles", dict.fromkeys(manifest["vehicles"]), dict.fromkeys(now))
+
+
 def check_fresh(data: ExperimentData, cfg, data_dir: Path) -> None:
     """Refuse datasets made from another version of the config's simulation part.
 
     ``cfg`` is the :class:`sim.config.experiment.ExperimentConfig`; the manifest's ``sim_hash`` must be
-    ``cfg.sim_hash``. The DataError names the manifest, what changed and the command to rerun.
+    ``cfg.sim_hash``. The DataError names the manifest, what changed and the command to rerun: the keys
+    of the simulation part that changed (a simulated experiment's from the classes, vehicles and profiles
+    its manifest lists; a recorded or network one's from the manifest's ``inputs``,
+    :func:`sim.config.provenance.dataset_inputs`), the files whose content changed, and for a recorded
+    experiment the cars its files give now that they did not, or no longer give.
     """
     m = data.manifest
     if m.get("sim_hash") == cfg.sim_hash:
         return
     if "sim_hash" not in m:
         what = ["the manifest has no sim_hash (written by an older drivefed)"]
+    elif cfg.segment_data:
+        from sim.config.provenance import dataset_inputs, input_changes
+
+        what = input_changes(m["inputs"], dataset_inputs(cfg)) if isinstance(m.get("inputs"), dict) else []
+        if cfg.recorded is not None:
+            what += _recorded_vehicle_changes(m, cfg)
+        what = what or ["the simulation part (a key restated with the value it had, or datasets written by an "
+                        "older drivefed, which did not record what they were made from)"]
     else:
         what = [f"{key} changed" for key in ("seed", "step_length") if m.get(key) != getattr(cfg, key)]
         what += _changes("classes", m.get("classes", {}), {n: c.as_dict() for n, c in cfg.classes.items()})

@@ -5,7 +5,9 @@ yet replayed experiment is unchanged.
 """
 from __future__ import annotations
 
+from federated.report.law_parameters import gains_text, law_value
 from federated.report.results import ExperimentResults
+from federated.report.ties import best
 
 #: Closed-loop accuracy expected of the best personalized dynamic models (stated for Exp 2's oscillation).
 TARGET_SPEED_RMSE = 0.2  # m/s
@@ -21,12 +23,12 @@ def _num(x, digits: int = 3) -> str:
 
 
 def _yes(flag) -> str:
-    return "yes" if flag else "**no**"
+    return "—" if flag is None else "yes" if flag else "**no**"
 
 
 def _metric_row(label: str, vehicle: str, m: dict, with_rmse: bool) -> str:
     if "error" in m:
-        return f"| {label} | {vehicle} | run failed: {m['error']} | | | | | |"
+        return f"| {label} | {vehicle} | not run: {m['error']} | | | | | |"
     ttc = "never closes in" if m["min_ttc"] is None else "> 1000" if m["min_ttc"] > 1000 else _num(m["min_ttc"], 2)
     collisions = str(m["collisions"]) if not m["collisions"] else f"**{m['collisions']}** (first at {m['first_collision']:.1f} s)"
     rmse = (_num(m["speed_rmse"]), _num(m["gap_rmse"])) if with_rmse else ("—", "—")
@@ -34,8 +36,9 @@ def _metric_row(label: str, vehicle: str, m: dict, with_rmse: bool) -> str:
             f"{_num(m['max_abs_jerk'], 2)} |")
 
 
-def _best_personalized(replay: dict, scenario: str) -> str | None:
-    """The personalized-family method with the lowest worst-vehicle speed RMSE on ``scenario``."""
+def _best_personalized(replay: dict, scenario: str) -> list[str]:
+    """The personalized-family methods tied for the lowest worst-vehicle speed RMSE on ``scenario``
+    (:func:`federated.report.ties.best`: one when it wins)."""
     scores = {}
     for method in PERSONALIZED:
         per_v = replay["replay"].get(method)
@@ -44,7 +47,7 @@ def _best_personalized(replay: dict, scenario: str) -> str | None:
         vals = [per_v[v].get(scenario, {}).get("speed_rmse") for v in per_v]
         if vals and all(x is not None for x in vals):
             scores[method] = max(vals)
-    return min(scores, key=scores.get) if scores else None
+    return best(scores)
 
 
 def section_replay(results: ExperimentResults) -> str | None:
@@ -78,7 +81,8 @@ def section_replay(results: ExperimentResults) -> str | None:
     failed = sum(1 for m in runs if "error" in m)
     out += [f"{len(runs)} learned runs ({len(replay['methods'])} methods × {len(replay['vehicles'])} vehicles × "
             f"{len(replay['scenarios'])} scenario{'s' if len(replay['scenarios']) != 1 else ''}): **{collided} collided**"
-            + (f", {failed} could not finish" if failed else "") + "; the true controllers never collide"
+            + (f", {failed} not run (they did not complete: no scores, in no count; the reason in their row)"
+               if failed else "") + "; the true controllers never collide"
             + ("." if not any(m["collisions"] for per_s in replay["true"].values() for m in per_s.values())
                else " — except as listed."), ""]
     vehicles = list(replay["vehicles"])
@@ -106,28 +110,33 @@ def _targets(replay: dict) -> list[str]:
     scenario = replay["string_stability"]["scenario"]
     if scenario not in replay["scenarios"]:
         return []
-    best = _best_personalized(replay, scenario)
-    if best is None:
+    tied = _best_personalized(replay, scenario)
+    if not tied:
         return []
-    learned = replay["string_stability"]["learned"].get(best, {})
-    out = [f"### Closed-loop checks: best personalized method `{best}`", "",
-           f"Best = the personalized method with the lowest worst-vehicle replay speed RMSE on `{scenario}`. "
+    title = f"method `{tied[0]}`" if len(tied) == 1 else "methods, a tie: " + ", ".join(f"`{m}`" for m in tied)
+    out = [f"### Closed-loop checks: best personalized {title}", "",
+           f"Best = the personalized method with the lowest worst-vehicle replay speed RMSE on `{scenario}`, or every "
+           "one tied with it (the resolution at the top of this report). "
            "In sample: the vehicle trained on that scenario. The string-stability verdict is the platoon check "
            "below (one per model).", "",
-           f"| scenario | vehicle | class | sample | speed RMSE ≤ {TARGET_SPEED_RMSE} m/s | zero collisions | "
+           f"| method | scenario | vehicle | class | sample | speed RMSE ≤ {TARGET_SPEED_RMSE} m/s | zero collisions | "
            "string-stability verdict = true class's |",
-           "| --- | --- | --- | --- | --- | --- | --- |"]
-    for scen in replay["scenarios"]:
-        for v, spec in replay["vehicles"].items():
-            m = replay["replay"][best][v][scen]
-            sample = "in" if scen in spec.get("train", []) else "out"
-            verdict = learned.get(v, {})
-            match = "—" if not verdict else f"{_yes(verdict['matches_true'])} (ratio {_num(verdict.get('amplitude_ratio'))})"
-            if "error" in m:
-                out.append(f"| {scen} | {v} | {spec['class']} | {sample} | **no** (run failed) | **no** | {match} |")
-                continue
-            out.append(f"| {scen} | {v} | {spec['class']} | {sample} | {_yes(m['speed_rmse'] <= TARGET_SPEED_RMSE)} "
-                       f"({_num(m['speed_rmse'])}) | {_yes(m['collisions'] == 0)} | {match} |")
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for method in tied:
+        learned = replay["string_stability"]["learned"].get(method, {})
+        for scen in replay["scenarios"]:
+            for v, spec in replay["vehicles"].items():
+                m = replay["replay"][method][v][scen]
+                sample = "in" if scen in spec.get("train", []) else "out"
+                entry = learned.get(v, {})
+                match = ("—" if not entry else f"not run: {entry['not_run']}" if "not_run" in entry
+                         else f"{_yes(entry['matches_true'])} (ratio {_num(entry.get('amplitude_ratio'))})")
+                head = f"| {method} | {scen} | {v} | {spec['class']} | {sample} |"
+                if "error" in m:
+                    out.append(f"{head} not run: {m['error']} | — | {match} |")
+                    continue
+                out.append(f"{head} {_yes(m['speed_rmse'] <= TARGET_SPEED_RMSE)} ({_num(m['speed_rmse'])}) | "
+                           f"{_yes(m['collisions'] == 0)} | {match} |")
     return out + [""]
 
 
@@ -160,28 +169,29 @@ def section_stability(results: ExperimentResults) -> str | None:
     for name, c in st["classes"].items():
         p, a, e = c["parameters"], c["analytic"], c["empirical"]
         ratio = e.get("amplitude_ratio")
+        empirical = (f"not run: {e['not_run']} | — | —" if "not_run" in e
+                     else f"{_num(ratio)} | {_yes(e['string_stable'])} | {e.get('collided', '')}")
         if a is None:  # a SUMO-native class: no transfer function, the empirical platoon only
-            out.append(f"| {name} | SUMO {p['car_follow_model']} | {_num(p.get('tau'))} | – | – | – | – | "
-                       f"{_num(ratio)} | {_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+            out.append(f"| {name} | SUMO {p['car_follow_model']} | {_num(p.get('tau'))} | – | – | – | – | {empirical} |")
             continue
         peak = "∞ (closed loop unstable)" if a["peak_gain"] is None else _num(a["peak_gain"], 4)
-        out.append(f"| {name} | {p['K']} | {p['tau']:g} | {p['actuator_lag']:g} | {peak} | "
-                   f"{_num(a['peak_frequency'], 3)} | {_yes(a['string_stable'])} | {_num(ratio)} | "
-                   f"{_yes(e['string_stable'])} | {e.get('collided', e.get('error', ''))} |")
+        out.append(f"| {name} | {gains_text(p['K'])} | {law_value('tau', p['tau'])} | "
+                   f"{law_value('actuator_lag', p['actuator_lag'])} | {peak} | {_num(a['peak_frequency'], 3)} | "
+                   f"{_yes(a['string_stable'])} | {empirical} |")
     out.append("")
     if replay["preset"] != "dynamic":
         out.append("The learned models here are static maps (preset `paper`): they have no dynamics of their own "
                    "to test in a platoon, so only the true classes are checked.")
         return "\n".join(out)
     out += ["Learned `dynamic` models, each vehicle's model driving all followers of the platoon (starting at the "
-            "true class's equilibrium gap):", "",
+            "true class's equilibrium gap); a verdict is compared only where both platoons ran:", "",
             "| method | vehicle | class | empirical ratio | string-stable | true class string-stable | verdict matches | followers that collided |",
             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for method, per_v in st["learned"].items():
         for v, e in per_v.items():
-            if "error" in e:
-                out.append(f"| {method} | {v} | {e['class']} | run failed: {e['error']} | **no** | "
-                           f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | |")
+            if "not_run" in e:
+                out.append(f"| {method} | {v} | {e['class']} | not run: {e['not_run']} | — | "
+                           f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | — |")
                 continue
             out.append(f"| {method} | {v} | {e['class']} | {_num(e['amplitude_ratio'])} | {_yes(e['string_stable'])} | "
                        f"{_yes(e['true_string_stable'])} | {_yes(e['matches_true'])} | {e['collided']} of {st['platoon_size']} |")

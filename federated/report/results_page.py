@@ -1,8 +1,13 @@
 """docs/results.md and the README's headline table, generated from every experiment's results.
 
-``python -m federated docs [--out docs/results.md] [--readme README.md]`` (``make docs``; the
-last step of ``make reproduce``) reads ``$DRIVEFED_RESULTS/<exp>/metrics.json`` and
-``replay.json`` (default ``results/``) of every experiment folder there and writes
+``python -m federated docs [--out PAGE] [--readme README]`` (``make docs``; the last step of
+``make reproduce``) reads ``$DRIVEFED_RESULTS/<exp>/metrics.json`` and ``replay.json`` (default
+``results/``) of every experiment folder there. Without ``--out``/``--readme`` it rewrites the
+tracked pages, docs/results.md and the README's table, only when every experiment ``make
+reproduce`` runs has results there (:func:`shipped_experiments`, :func:`missing_results`), so
+that they never lose the rows of experiments that were not rerun; otherwise it writes the page
+of what there is to ``$DRIVEFED_RESULTS/results.md`` and says so on stderr. With ``--out`` or
+``--readme`` it writes the files given, whatever the results hold. It writes
 
 - the results page: per experiment, method × median speed RMSE on its test scenarios,
   the per-vehicle table of a small fleet, the families of a sampled fleet, the predictive
@@ -30,10 +35,14 @@ from sim.base.atomic import write_atomic
 from sim.traffic.study import describe_network, traffic_table
 
 from federated.config import ordered_methods
+from federated.records import verdict
+from federated.report.bounds_sections import bound_counts, counts_text, tau_delta_traded
+from federated.report.law_parameters import law_value
 from federated.report.learning_curves import vehicle_score
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.replay_recorded_sections import per_car_rmse
 from federated.report.results import ExperimentResults
+from federated.report.ties import RULE, best_text
 
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
@@ -41,6 +50,9 @@ END = "<!-- results:end -->"
 README_METHODS = ("local", "pooled", "federated", "personalized", "personalized_mean")
 #: A simulated experiment with at most this many vehicles also gets its per-vehicle table.
 SMALL_FLEET = 4
+#: Under the headline table, on both pages that show it.
+BEST_NOTE = (f"Median speed RMSE (m/s) over each experiment's scored cells; `best`: the method with the lowest median, "
+             f"or every method tied with it ({RULE}).")
 
 
 class ResultsPageError(ValueError):
@@ -122,8 +134,9 @@ def _table(head: list[str], rows: Iterable[list[str]]) -> list[str]:
 # --- replay -----------------------------------------------------------------------------------------
 
 
-def replay_headline(replay: dict) -> dict[str, tuple[float | None, float | None, int, int]]:
-    """{method: (median closed-loop speed RMSE, median gap RMSE, runs with a collision, runs)} of replay.json."""
+def replay_headline(replay: dict) -> dict[str, tuple[float | None, float | None, int, int, int]]:
+    """{method: (median closed-loop speed RMSE, median gap RMSE, runs with a collision, runs completed, runs not
+    completed)} of replay.json; a run that did not complete (its ``error``) is in no other count."""
     out = {}
     recorded = replay.get("kind") == "recorded"
     for m in ordered_methods(replay.get("replay", {})):
@@ -135,19 +148,25 @@ def replay_headline(replay: dict) -> dict[str, tuple[float | None, float | None,
         else:
             speeds = [r["speed_rmse"] for r in ok if r.get("speed_rmse") is not None]
             gaps = [r["gap_rmse"] for r in ok if r.get("gap_rmse") is not None]
-        crashed = sum(1 for r in runs if "error" in r or r.get("collisions", 0) > 0)
+        crashed = sum(1 for r in ok if r.get("collisions", 0) > 0)
         out[m] = (statistics.median(speeds) if speeds else None, statistics.median(gaps) if gaps else None,
-                  crashed, len(runs))
+                  crashed, len(ok), len(runs) - len(ok))
     return out
+
+
+def collision_cell(crashed: int, completed: int, not_run: int) -> str:
+    """``3 / 32`` runs with a collision of the runs completed, ``, 1 not run`` when some did not complete."""
+    return f"{crashed} / {completed}" + (f", {not_run} not run" if not_run else "")
 
 
 def _replay_lines(replay: dict) -> list[str]:
     rows = []
-    for m, (speed, gap, crashed, n) in replay_headline(replay).items():
-        rows.append([f"`{m}`", fmt(speed), fmt(gap), f"{crashed} / {n}"])
+    for m, (speed, gap, crashed, n, missing) in replay_headline(replay).items():
+        rows.append([f"`{m}`", fmt(speed), fmt(gap), collision_cell(crashed, n, missing)])
     what = ("60 s windows from the recorded state, each car's test files pooled" if replay.get("kind") == "recorded"
             else "every (vehicle, test scenario)")
-    out = ["", "Closed loop in SUMO (replay.json; median over " + what + "):", ""]
+    out = ["", "Closed loop in SUMO (replay.json; median over " + what + "; a run that did not complete is not run, "
+           "in no count; report.md gives its reason):", ""]
     out += _table(["method", "speed RMSE (m/s)", "gap RMSE (m)", "runs with a collision"], rows)
     true_runs = [r for per_v in replay.get("true", {}).values() for r in per_v.values()]
     if true_runs and replay.get("kind") != "recorded":
@@ -162,18 +181,24 @@ def _verdict(flag) -> str:
 
 
 def stability_summary(replay: dict) -> dict:
-    """{"reference": {name: (analytic, empirical)}, "learned": {method: (matching, total)}} of replay.json."""
+    """Of replay.json's ``string_stability``: {"reference": {name: (analytic, empirical)} (a verdict None: none, or
+    its platoon did not run), "not_run": {name: reason} of the reference platoons that did not complete,
+    "learned": {method: (matching, compared, not run)}}: a learned platoon is compared with its reference
+    only when both ran (:func:`federated.records.agreement`)."""
     st = replay.get("string_stability") or {}
     recorded = replay.get("kind") == "recorded"
     ref = st.get("cars" if recorded else "classes", {}) or {}
-    reference = {name: ((spec.get("analytic") or {}).get("string_stable"),
-                        (spec.get("empirical") or {}).get("string_stable")) for name, spec in sorted(ref.items())}
+    reference = {name: ((spec.get("analytic") or {}).get("string_stable"), verdict(spec.get("empirical")))
+                 for name, spec in sorted(ref.items())}
+    missing = {name: spec["empirical"]["not_run"] for name, spec in sorted(ref.items())
+               if "not_run" in (spec.get("empirical") or {})}
     key = "matches_calibrated" if recorded else "matches_true"
     learned = {}
     for m in ordered_methods(st.get("learned", {})):
-        flags = [e.get(key) for e in st["learned"][m].values() if e.get(key) is not None]
-        learned[m] = (sum(bool(f) for f in flags), len(flags))
-    return {"reference": reference, "learned": learned}
+        entries = list(st["learned"][m].values())
+        flags = [e.get(key) for e in entries if e.get(key) is not None]
+        learned[m] = (sum(bool(f) for f in flags), len(flags), sum(1 for e in entries if "not_run" in e))
+    return {"reference": reference, "not_run": missing, "learned": learned}
 
 
 def _stability_lines(replay: dict) -> list[str]:
@@ -181,22 +206,28 @@ def _stability_lines(replay: dict) -> list[str]:
     if not summary["reference"] and not summary["learned"]:
         return []
     recorded = replay.get("kind") == "recorded"
+    missing = summary["not_run"]
     out = ["", "String stability (an 8-follower platoon" + (", and the analytic peak gain" if summary["reference"] else "")
-           + "):", ""]
+           + "; a platoon that did not complete is not run and in no count):", ""]
     if summary["reference"]:
-        rows = [[f"`{name}`", _verdict(a), _verdict(e)] for name, (a, e) in summary["reference"].items()]
+        rows = [[f"`{name}`", _verdict(a), f"not run: {missing[name]}" if name in missing else _verdict(e)]
+                for name, (a, e) in summary["reference"].items()]
         if recorded:
             n = len(rows)
+            ran = n - len(missing)
             ua = sum(1 for a, _ in summary["reference"].values() if a is False)
             ue = sum(1 for _, e in summary["reference"].values() if e is False)
             out += [f"Calibrated laws of the {n} cars: analytically string-unstable {ua} of {n}, "
-                    f"empirically {ue} of {n}.", ""]
+                    f"empirically {ue} of {ran}" + (f" ({len(missing)} not run: "
+                                                    + "; ".join(f"`{c}`: {r}" for c, r in missing.items()) + ")"
+                                                    if missing else "") + ".", ""]
         else:
             out += _table(["true class", "analytic", "empirical platoon"], rows) + [""]
     if summary["learned"]:
         ref = "its car's calibrated law" if recorded else "its true class"
-        rows = [[f"`{m}`", f"{k} / {n}"] for m, (k, n) in summary["learned"].items()]
-        out += _table(["method", f"verdict = {ref}'s"], rows)
+        rows = [[f"`{m}`", f"{k} / {n}" + (f" ({gone} not run)" if gone else "")]
+                for m, (k, n, gone) in summary["learned"].items()]
+        out += _table(["method", f"verdict = {ref}'s (platoons that both ran)"], rows)
     return out
 
 
@@ -276,7 +307,7 @@ def _describe(metrics: dict) -> str:
     k = kind(metrics)
     if k == "recorded":
         cars = scored_cars(metrics)
-        files = sorted({f for per_c in metrics["recorded"]["calibrated"].values() for f in per_c})
+        files = sorted({f for per_c in metrics["recorded"].get("calibrated", {}).values() for f in per_c})
         return (f"Recorded production-ACC cars: {len(cars)} cars, {len(files)} held-out test files; open-loop "
                 "rollouts along the recorded leader, 60 s windows from the recorded state.")
     n = len(_vehicles(metrics))
@@ -294,7 +325,7 @@ def experiment_section(results: ExperimentResults) -> str:
     head = headline_cells(metrics)
     if not head:
         out.append("No test scenarios: the models were trained, nothing was scored.")
-        return "\n".join(out)
+        return "\n".join(out + _bounds_lines(metrics))
     what = {"recorded": "cars", "fleet": "vehicles (each its mean over test scenarios)",
             "simulated": "(vehicle, test scenario)"}[kind(metrics)]
     unc = uncertainty_summary(metrics)
@@ -305,6 +336,7 @@ def experiment_section(results: ExperimentResults) -> str:
     out += [f"Speed RMSE (m/s), median over {what}, with its range; one-step predictive uncertainty "
             "(median 95 % coverage and NLPD, nats/point):", ""]
     out += _table(["method", "median", "min", "max", "95 % coverage", "NLPD"], rows)
+    out += _bounds_lines(metrics)
     if kind(metrics) == "fleet":
         out += _fleet_lines(metrics)
     elif kind(metrics) == "simulated" and len(_vehicles(metrics)) <= SMALL_FLEET:
@@ -317,11 +349,28 @@ def experiment_section(results: ExperimentResults) -> str:
     return "\n".join(out)
 
 
+def _bounds_lines(metrics: dict) -> list[str]:
+    """How many law fits stopped on a bound of their box, per method (metrics.json ``calibration_bounds``)."""
+    record = metrics.get("calibration_bounds")
+    if not record:
+        return []
+    parts = [f"`{m}` {hit} of {n}" + (f" ({counts_text(counts)})" if hit else "")
+             for m, (hit, n, counts) in bound_counts(record).items()]
+    traded = [car for car in sorted(record["training_speeds"]) if tau_delta_traded(record, car)]
+    out = ["", "Law fits with a parameter on a bound of their box (the number is the bound, not the car's): "
+           + "; ".join(parts) + "."]
+    if traded:
+        out[-1] += (f" On {len(traded)} of {len(record['training_speeds'])} cars the `calibrated` fit put τ* or δ* on a "
+                    "bound: their data fix the desired gap τ*·v̄ + δ* at their mean speed v̄, not τ* and δ* apart "
+                    "(each car's numbers: the *Law fits on a bound* section of report.md).")
+    return out
+
+
 def _vtype_lines(vtypes: dict) -> list[str]:
     """The exported SUMO vTypes against the law (vtypes.json of ``python -m sim export-vtypes``)."""
     cars = vtypes.get("cars", {})
     rows = [[f"`{car}`", fmt(c["lag_free"]["speed_rmse"]), fmt(c["as_calibrated"]["speed_rmse"]),
-             fmt(c["actuator_lag"])] for car, c in sorted(cars.items())]
+             law_value("actuator_lag", c["actuator_lag"])] for car, c in sorted(cars.items())]
     return ["", "Each car as a SUMO ACC vType (`python -m sim export-vtypes`, vtypes.add.xml): speed RMSE (m/s) "
             "of SUMO's ACC with it behind the car's recorded test leader, against the lag-free law (what the vType "
             "holds) and the law as calibrated (the actuator lag τ_a, s, is what SUMO's ACC cannot hold):", ""] + _table(
@@ -362,22 +411,20 @@ def bench_lines(root: Path) -> list[str]:
 
 
 def readme_table(runs: list[ExperimentResults]) -> str:
-    """The README's headline table: one row per experiment (between the markers)."""
+    """The README's headline table, one row per experiment, and what its `best` means (between the markers)."""
     rows = []
     for r in runs:
         metrics = r.metrics
         med = headline(metrics)
-        best = min(med, key=med.get) if med else None
         replay = "—"
         if r.replay is not None:
             rh = replay_headline(r.replay)
-            crashed, n = sum(v[2] for v in rh.values()), sum(v[3] for v in rh.values())
-            replay = f"{crashed} / {n}"
+            replay = collision_cell(*(sum(v[i] for v in rh.values()) for i in (2, 3, 4)))
         rows.append([f"`{metrics.get('experiment', r.path.name)}`", kind(metrics), str(len(_vehicles(metrics)) or len(scored_cars(metrics)))]
                     + [fmt(med.get(m)) for m in README_METHODS]
-                    + [f"`{best}` {fmt(med[best])}" if best else "—", replay])
+                    + [best_text(med, fmt), replay])
     head = ["experiment", "kind", "vehicles"] + [f"`{m}`" for m in README_METHODS] + ["best", "replay: runs with a collision"]
-    return "\n".join(_table(head, rows))
+    return "\n".join(_table(head, rows) + ["", BEST_NOTE])
 
 
 def results_page(runs: list[ExperimentResults], root: Path | None = None) -> str:
@@ -388,8 +435,7 @@ def results_page(runs: list[ExperimentResults], root: Path | None = None) -> str
              "how each experiment is set up and what its numbers mean: [experiments.md](experiments.md). "
              "Each experiment's full report (every table, the federation rounds, figures) is "
              "`results/<experiment>/report.md`.", ""]
-    out = intro + readme_table(runs).splitlines() + ["", "Median speed RMSE over each experiment's scored cells; `best` is the method with "
-                                    "the lowest median.", ""]
+    out = intro + readme_table(runs).splitlines() + [""]
     for r in runs:
         out += [experiment_section(r), ""]
     if root is not None:
@@ -405,6 +451,19 @@ def replace_between_markers(text: str, body: str, where: str = "README.md") -> s
     if start < 0 or end < start:
         raise ResultsPageError(f"{where}: no {BEGIN} ... {END} markers to put the results table between")
     return text[: start + len(BEGIN)] + "\n" + body.rstrip("\n") + "\n" + text[end:]
+
+
+def shipped_experiments(scenarios: Path) -> list[str]:
+    """The experiments ``make reproduce`` runs by default, by name: the stem of every ``scenarios/*.toml`` and of
+    every traffic experiment ``scenarios/networks/exp*.toml``."""
+    scenarios = Path(scenarios)
+    return sorted(p.stem for p in [*scenarios.glob("*.toml"), *(scenarios / "networks").glob("exp*.toml")])
+
+
+def missing_results(root: Path, names: Iterable[str]) -> list[str]:
+    """The experiments of ``names`` without results under ``root`` (neither a metrics.json nor a traffic.json)."""
+    root = Path(root)
+    return [n for n in names if not ((root / n / "metrics.json").is_file() or (root / n / "traffic.json").is_file())]
 
 
 def write_pages(root: Path, out: Path, readme: Path | None) -> list[Path]:

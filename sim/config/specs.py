@@ -19,6 +19,7 @@ from sim.sumo.network import LANE_SPEED
 PROFILE_KINDS = ("cruise", "decel", "accel", "oscillation", "csv")
 MAX_SAMPLES_PER_RUN = 1_000_000  # rows of one simulation (27.8 h at 0.1 s; ~80 MB of CSV)
 MIN_STEP_LENGTH = 0.001  # s: SUMO's time resolution (steps are whole milliseconds)
+MAX_STEP_LENGTH = 1.0  # s: the longest step_length
 MAX_NAME_LENGTH = 64
 # Vehicle, class and profile names name files (<vehicle>__<scenario>.csv): ASCII letters,
 # digits, '.', '-', '_', starting with a letter or digit, no '__' and no trailing '_' (so
@@ -148,15 +149,15 @@ class RecordedSpec:
     columns: tuple[tuple[str, str], ...] = ()
     units: tuple[tuple[str, str], ...] = ()
     resample: bool = False
-    cleaning: tuple[tuple[str, float], ...] = ()  # [recorded.cleaning]: sim.recorded.cleaning.Cleaning fields overridden
+    cleaning: tuple[tuple[str, float | str | bool], ...] = ()  # [recorded.cleaning]: sim.recorded.cleaning.Cleaning fields overridden
 
     def column(self, name: str) -> str | None:
         """The file column mapped to drivefed's ``name`` (None: not mapped)."""
         return dict(self.columns).get(name)
 
     def unit(self, quantity: str) -> str:
-        """The unit of ``quantity`` (speed, gap, accel) in the files: the configured one, else SI."""
-        return dict(self.units).get(quantity, {"speed": "m/s", "gap": "m", "accel": "m/s^2"}[quantity])
+        """The unit of ``quantity`` (time, speed, gap, accel) in the files: the configured one, else SI."""
+        return dict(self.units).get(quantity, {"time": "s", "speed": "m/s", "gap": "m", "accel": "m/s^2"}[quantity])
 
 
 class ConfigReader:
@@ -284,15 +285,16 @@ def _check_profile_shape(r: ConfigReader, prefix: str, kind: str, p: dict[str, A
             raise r.fail(f"{prefix}.duration", f"the oscillation ends at {end:g} s, after duration {p['duration']:g} s")
 
 
-def parse_class(r: ConfigReader, name: str, raw: Any) -> VehicleClass:
-    prefix = f"classes.{name}"
+def parse_class(r: ConfigReader, name: str, raw: Any, prefix: str | None = None) -> VehicleClass:
+    """Validate one class table (``prefix``: its dotted key in messages, default ``classes.<name>``)."""
+    prefix = prefix or f"classes.{name}"
     if not isinstance(raw, dict):
         raise r.fail(prefix, f"must be a table, got {type_name(raw)}")
     if raw.get("model", "linear_acc") != "linear_acc":  # sim.sumo.native: SUMO's own car-following models
         from sim.sumo.native import parse_native_class
         if raw["model"] != "sumo":
             raise r.fail(f"{prefix}.model", f"must be 'linear_acc' or 'sumo', got {raw['model']!r}")
-        return parse_native_class(r, name, raw)
+        return parse_native_class(r, name, raw, prefix)
     raw = {k: v for k, v in raw.items() if k != "model"}
     required = ("K", "tau", "delta", "a_min", "a_max")
     optional = ("actuator_lag", "noise_gap", "noise_speed")
