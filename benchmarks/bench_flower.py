@@ -82,7 +82,7 @@ def flower_run(setup, clients, template, strategy, rounds: int, federation, roun
     from federated.federation.flower.runner import run_flower
 
     started = time.perf_counter()
-    result = run_flower(clients, template.get_shared(), strategy, rounds, setup=setup, mean="zero",
+    result = run_flower(clients, template.get_shared(), strategy, rounds, setup=setup, method="federated",
                         federation=federation, personalize=False, progress=False, round_timeout=round_timeout,
                         connect_timeout=connect_timeout)
     wall = time.perf_counter() - started

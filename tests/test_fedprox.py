@@ -14,7 +14,7 @@ from federated.federation.inprocess import run_inprocess
 from federated.federation.strategies.fedavg import FedAvg
 from federated.federation.strategies.fedprox import FedProx, FedProxOptions
 from federated.model.features import make_feature_spec
-from federated.model.gp.gaussian_process import GPSpec
+from federated.model.gp.gaussian_process import GPSpec, scaled_nll
 from federated.model.gp.training import SGDSettings, sgd_steps
 from federated.model.kinds.gp_driver import GPDriverModel
 
@@ -50,11 +50,10 @@ def test_the_proximal_term_is_half_mu_times_the_squared_norm():
     for client, reply in zip(clients(), replies):
         model = GPDriverModel(client.model.spec, FEATURES)
         model.set_shared(theta_hat)
-        plain_loss = model.loss
 
         def loss(params, z, t):
             penalty = sum(((params[k] - torch.as_tensor(theta_hat[k])) ** 2).sum() for k in params)
-            return plain_loss(params, z, t) + 0.5 * mu * penalty
+            return scaled_nll(params, z, t) + 0.5 * mu * penalty
 
         model.loss = loss
         model.nll_targets = None  # not fleet-batchable: sgd_steps differentiates this loss by autograd

@@ -88,7 +88,7 @@ def test_killed_supernode_leaves_the_round_to_the_others(smoke_data, tmp_path, m
                              inner=LocalDeployment(per_vehicle=own))
     monkeypatch.setenv("DRIVEFED_RESULTS", str(tmp_path / "coordinator"))  # empty: a node that looked there would fail
     result = flower_runner.run_flower(clients, template.get_shared(), strategy, ROUNDS, round_timeout=ROUND_TIMEOUT,
-                                      progress=False, setup=setup, mean="zero", federation=federation,
+                                      progress=False, setup=setup, method="federated", federation=federation,
                                       work_dir=work, connect_timeout=90)
     assert killed, "the SuperNode was never killed"
     assert not Path(f"/proc/{killed[0][1]}").exists()  # the killed node was reaped

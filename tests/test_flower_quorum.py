@@ -58,9 +58,9 @@ def server_identity(monkeypatch):
 
 def _spec(min_vehicles: int = 0, connect_timeout: float = 0.3) -> RunSpec:
     return RunSpec(
-        experiment="/x/smoke.toml", mean="zero", vehicles=("a1", "p1", "p2"), initial_params={"a": np.array(0.0)},
+        experiment="/x/smoke.toml", method="federated", vehicles=("a1", "p1", "p2"), initial_params={"a": np.array(0.0)},
         bounds={"a": (-1.0, 1.0)}, min_replies=1, rounds=1, round_timeout=30.0, connect_timeout=connect_timeout,
-        poll_interval=0.02, fingerprints={"a1": "fa1", "p1": "fp1", "p2": "fp2"}, personalize=True, result="",
+        poll_interval=0.02, fingerprints={"a1": "fa1", "p1": "fp1", "p2": "fp2"}, personalize=True, personal_method="personalized", result="",
         progress="", min_vehicles=min_vehicles)
 
 

@@ -56,7 +56,7 @@ def trained(tmp_path_factory):
 
 def test_recorded_train_on_flower_reproduces_the_inprocess_metrics(trained):
     metrics, calls = trained
-    assert [c["mean"] for c in calls] == ["linear"]  # federated_mean ran on Flower, once
+    assert [c["method"] for c in calls] == ["federated_mean"]  # federated_mean ran on Flower, once
     inprocess, on_flower = json.loads(metrics["inprocess"]), json.loads(metrics["flower"])
     assert inprocess["settings"]["federated"].pop("runner") == "inprocess"
     assert on_flower["settings"]["federated"].pop("runner") == "flower"

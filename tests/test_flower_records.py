@@ -83,11 +83,11 @@ def test_content_summary_describes_shapes_and_bytes_without_values():
 
 def _spec(**changes) -> RunSpec:
     values = dict(
-        experiment="/x/smoke.toml", mean="linear", vehicles=("a1", "p1"),
+        experiment="/x/smoke.toml", method="federated_mean", vehicles=("a1", "p1"),
         initial_params={"a": np.array(0.1), "b": np.array([1 / 3, -2.5e-17])},
         bounds={"a": (-12.0, 12.0), "b": (float("-inf"), float("inf"))},
         min_replies=2, rounds=20, round_timeout=30.0, connect_timeout=60.0, poll_interval=0.1,
-        fingerprints={"a1": "abc", "p1": "def"}, personalize=True, result="/tmp/r.json", progress="",
+        fingerprints={"a1": "abc", "p1": "def"}, personalize=True, personal_method="personalized", result="/tmp/r.json", progress="",
     )
     values.update(changes)
     return RunSpec(**values)

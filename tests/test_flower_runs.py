@@ -85,15 +85,15 @@ def assert_no_flower_processes_left(work: Path) -> None:
 @contextlib.contextmanager
 def flower_calls_recorded(tmp_path_factory):
     """Inside the block every ``run_flower`` call of the pipeline runs for real (its own work folder)
-    and is appended to the yielded list: clients, initial, strategy, rounds, mean, result, work."""
+    and is appended to the yielded list: clients, initial, strategy, rounds, method, result, work."""
     calls: list[dict] = []
     real_run_flower = flower_runner.run_flower
 
     def recording_run_flower(clients, initial_params, strategy, rounds, **kwargs):
-        work = tmp_path_factory.mktemp(f"flower_work_{kwargs.get('mean')}")
+        work = tmp_path_factory.mktemp(f"flower_work_{kwargs.get('method')}")
         result = real_run_flower(clients, initial_params, strategy, rounds, work_dir=work, **kwargs)
         calls.append({"clients": clients, "initial": initial_params, "strategy": strategy, "rounds": rounds,
-                      "mean": kwargs.get("mean"), "result": result, "work": work})
+                      "method": kwargs.get("method"), "result": result, "work": work})
         return result
 
     flower_runner.run_flower = recording_run_flower
@@ -141,7 +141,7 @@ def trained(smoke_data, tmp_path_factory):
 
 def test_train_on_flower_reproduces_the_inprocess_metrics(trained):
     metrics, calls = trained
-    assert [c["mean"] for c in calls] == ["zero"]  # federated ran on Flower, once
+    assert [c["method"] for c in calls] == ["federated"]  # federated ran on Flower, once
     inprocess, on_flower = json.loads(metrics["inprocess"]), json.loads(metrics["flower"])
     assert inprocess["settings"]["federated"].pop("runner") == "inprocess"
     assert on_flower["settings"]["federated"].pop("runner") == "flower"
@@ -301,7 +301,7 @@ def test_faults_on_flower_follow_the_inprocess_rules(smoke_data, faulty_app, tmp
         # Two Ray workers (client_cpus=1): the slow vehicle blocks one, not the other's reply.
         with pytest.raises(FederationError) as flower_error:
             flower_runner.run_flower(clients, template.get_shared(), strategy, 4, round_timeout=ROUND_DEADLINE,
-                                  progress=False, setup=setup, mean="zero", app_dir=faulty_app, work_dir=work,
+                                  progress=False, setup=setup, method="federated", app_dir=faulty_app, work_dir=work,
                                   federation=Simulation(client_cpus=1), personalize=False)
     assert_no_flower_processes_left(work)
     for error in (inproc_error.value, flower_error.value):

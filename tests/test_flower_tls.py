@@ -22,12 +22,13 @@ from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 
 import federated.federation.flower.runner as flower_runner
+from federated.config import load_setup
 from federated.federation.flower import tls
 from federated.federation.flower.deploy import SecureLocalDeployment, register_supernode
 from federated.federation.flower.launch import FlowerError, flower_environment, start_superlink, start_supernode, write_connection
 from federated.federation.flower.processes import ProcessSet, free_ports, pids_with_env
 from federated.federation.inprocess import run_inprocess
-from federated.pipelines.methods import federation_models
+from federated.pipelines.methods import method_models
 from test_flower_cli import _cli
 from test_flower_runs import (
     SMOKE, assert_no_flower_processes_left, assert_params_close, fleet, node_folders, results_at)
@@ -99,7 +100,7 @@ def secure_run(smoke_data, certs, wrong_ca, tmp_path_factory):
     })
     with results_at(work.parent / "tls_coordinator"):
         result = flower_runner.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
-                                          setup=setup, mean="linear", federation=federation, work_dir=work,
+                                          setup=setup, method="federated_mean", federation=federation, work_dir=work,
                                           connect_timeout=QUORUM_CONNECT_TIMEOUT, min_vehicles=1)
     return {"clients": clients, "seen": seen, "reference": reference, "result": result, "work": work,
             "exit_codes": federation.exit_codes}
@@ -230,9 +231,9 @@ def test_an_unenrolled_vehicle_is_refused_and_the_quorum_goes_on_without_it(secu
     assert [(r.replied, r.missing, r.rejected) for r in result.history] == [(["a1"], {}, {})]
     # the coordinator personalizes the absent p1 itself, from the run's θ̂ (train/privacy_sweep)
     p1 = next(c for c in secure_run["clients"] if c.vehicle == "p1")
-    models = federation_models({"federated": "federated_mean", "personalized": "personalized_mean"},
-                               secure_run["clients"], result)
-    assert_params_close(p1.personalize(result.params).get_shared(), models["personalized_mean"]["p1"].get_shared())
+    setup = load_setup(SMOKE)
+    models = method_models(setup, setup.method("personalized_mean"), secure_run["clients"], result)
+    assert_params_close(p1.personalize(result.params).get_shared(), models["p1"].get_shared())
 
 
 # -- certificates and the user command (no Flower process) ------------------------------------

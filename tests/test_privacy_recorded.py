@@ -18,7 +18,8 @@ import pytest
 from federated.config import load_setup
 from federated.data import load_experiment
 from federated.federation import accountant
-from federated.federation.builders import vehicle_arrays
+from federated.model.families.gp import choose_scales
+from federated.pipelines.methods import TrainOutcome, Trainer
 from federated.model.selection import residual_scale
 from federated.pipelines import recorded
 from federated.pipelines.privacy_sweep import run_sweep
@@ -45,8 +46,7 @@ def smoke(tmp_path_factory):
     finally:
         os.environ.pop("DRIVEFED_RESULTS") if old is None else os.environ.__setitem__("DRIVEFED_RESULTS", old)
     laws = recorded.calibrate_cars(setup, data)
-    arrays = {v: vehicle_arrays(setup.features, vd) for v, vd in data.vehicles.items()}
-    build = recorded.physics_clients(setup, arrays, laws, data.step_length)
+    trainer = Trainer(setup, data, laws)
     score = recorded.private_scores(setup, data)
     seen: list[dict] = []  # every scored call: {method: {car: model}} before c_r is chosen
 
@@ -54,16 +54,16 @@ def smoke(tmp_path_factory):
         seen.append(models)
         return score(models)
 
-    first = rounded(run_sweep(setup, len(arrays), build, capturing))
+    first = rounded(run_sweep(setup, len(data.vehicles), trainer, capturing))
     calls = list(seen)
     # a second run of the z = 20 level alone (cheaper): the same clip, the same noise seeds
     fed = setup.fed
     one = replace(setup, fed=replace(fed, privacy_sweep=replace(fed.privacy_sweep, noise_multipliers=(20.0,))))
-    second = rounded(run_sweep(one, len(arrays), build, score))
-    # the ordinary run of the same methods: train_physics, c_r on training files, the headline rmse
-    outcome = recorded.train_physics(setup, data, laws)
+    second = rounded(run_sweep(one, len(data.vehicles), Trainer(one, data, laws), score))
+    # the ordinary run of the same methods: the train loop, c_r on training files, the headline rmse
+    outcome = Trainer(setup, data, laws).run(TrainOutcome(), ["federated", "personalized"])
     models = {m: outcome.models[m] for m in ("federated", "personalized")}
-    scales, _ = recorded.choose_scales(setup, data, models)
+    scales, _ = choose_scales(models, data, setup.prior)
     rmse, _, _ = recorded.evaluate_recorded(models, data)
     return {"setup": setup, "data": data, "calls": calls, "first": first, "second": second,
             "rmse": rounded(rmse), "scales": rounded(scales), "global": outcome.global_params["federated"]}

@@ -122,7 +122,7 @@ def test_every_law_fit_reports_its_parameters_on_a_bound(trained):
     # a fit pulled toward the fleet's law (personalized_calibrated) is recorded the same way
     data = load_experiment(trained.out / "data")
     _, _, pulled = fleet_law.fleet_laws(data.vehicles, laws, DT, 1e-2, lag=lag)
-    got = bounds_record({"calibrated": laws, "personalized_calibrated": pulled}, None, data, lag)["at_bounds"]
+    got = bounds_record({"calibrated": laws, "personalized_calibrated": pulled}, laws, None, data, lag)["at_bounds"]
     assert got["calibrated"] == record["at_bounds"]["calibrated"]
     assert got["personalized_calibrated"] == {c: at_bounds(params_of(m.vehicle_class), lag) for c, m in pulled.items()}
 
