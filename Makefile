@@ -22,6 +22,12 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$
 
 .PHONY: setup scenarios train replay vtypes traffic reproduce docs bench test clean
 
+# Python writes each module's bytecode on its first import (the install compiles nothing, below): a
+# PYTHONDONTWRITEBYTECODE in the caller's environment would make every process compile torch and the package
+# again (importing the train pipeline: 8 CPU-s without bytecode, 4 with, measured), and the test suite starts
+# ~200 of them (the CLI as a user runs it). The targets run without it.
+unexport PYTHONDONTWRITEBYTECODE
+
 setup: $(STAMP)
 
 # The venv's pip first (Python 3.11 ships pip 23.2, whose scan of the index pages took ~10 s more of the

@@ -40,6 +40,7 @@ from sim.base.atomic import write_atomic
 from sim.datasets.trace import as_trace
 from sim.recorded.calibration import calibrate, rollout_windows
 from sim.config.experiment import VehicleClass
+from sim.sumo.controllers import LinearACC
 from sim.stability import class_stability
 
 torch.set_num_threads(1)
@@ -78,12 +79,15 @@ tail = 10.0
 
 
 class CalibratedStandIn:
-    """The interface of the training side's physics model: ``kind`` and ``vehicle_class``."""
+    """The interface of the training side's physics model: ``kind``, ``vehicle_class`` and its ``controller``."""
 
     kind = "linear_acc"
 
     def __init__(self, vehicle_class: VehicleClass):
         self.vehicle_class = vehicle_class
+
+    def controller(self, seed: int = 0) -> LinearACC:
+        return LinearACC(self.vehicle_class, seed=seed)
 
     @classmethod
     def from_payload(cls, payload: dict) -> "CalibratedStandIn":

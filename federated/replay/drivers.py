@@ -1,25 +1,21 @@
 """A saved model as the controller that drives it in SUMO.
 
-- ``calibrated`` (a physics model, ``kind == "linear_acc"``, attribute ``vehicle_class``:
-  a :class:`sim.config.experiment.VehicleClass`): Eq. 1-2 through ``sim.sumo.controllers.LinearACC``,
-  the exact ZOH integration the calibration fitted (noise-free).
-- every other model (a GP driver model): :class:`~federated.replay.learned_controller.LearnedController`.
+- a model with a controller of its own (``model.controller(seed=)``: a law, e.g. the calibrated
+  Eq. 1-2 class, which drives through ``sim.sumo.controllers.LinearACC``, the exact ZOH
+  integration the calibration fitted): that controller;
+- every other model (a learned one: the GP, a user's family): its predictions through
+  :class:`~federated.replay.learned_controller.LearnedController` (many of them batched as one
+  ``LearnedFleet`` by the replay).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from sim.sumo.controllers import LinearACC
-
 from federated.replay.learned_controller import LearnedController
 
-PHYSICS_KIND = "linear_acc"
-PHYSICS_KINDS = (PHYSICS_KIND, "linear_acc_setting")  # + the law per headway setting (its fallback class here)
-
-
 def is_physics(model) -> bool:
-    """Whether ``model`` is a calibrated Eq. 1-2 class (driven by LinearACC), not a learned model."""
-    return getattr(model, "kind", "gp") in PHYSICS_KINDS
+    """Whether ``model`` drives by a controller of its own (a law, ``model.controller``), not as a learned model."""
+    return callable(getattr(model, "controller", None))
 
 
 def is_dynamic(model) -> bool:
@@ -30,7 +26,7 @@ def is_dynamic(model) -> bool:
 def controller_for(model, seed: int = 0):
     """The controller that drives ``model`` (see the module docstring)."""
     if is_physics(model):
-        return LinearACC(model.vehicle_class, seed=seed)
+        return model.controller(seed=seed)
     return LearnedController(model)
 
 

@@ -27,6 +27,7 @@ import numpy as np
 from sim.recorded.calibration import calibrate, rollout_windows, step_maps
 from sim.recorded.calibration import params_of
 from sim.config.experiment import VehicleClass
+from sim.sumo.controllers import LinearACC
 
 from federated.model.features import FeatureSpec, inputs_from_state, make_feature_spec
 
@@ -104,6 +105,10 @@ class PhysicsDriverModel:
         x = self.features.raw_inputs(x_raw)
         mean = law_accel(self.coefficients, x, self.features.inputs)
         return mean, np.full(mean.shape, self.residual_std ** 2 if noise else 0.0)
+
+    def controller(self, seed: int = 0) -> LinearACC:
+        """The law as a SUMO controller: ``LinearACC`` of its class (the exact ZOH integration it was fitted with)."""
+        return LinearACC(self.vehicle_class, seed=seed)
 
     def rollout(self, tracks: Sequence, window: float = np.inf):
         """Exact open-loop rollouts (``sim.recorded.calibration.rollout_windows``) of whole tracks or ``window``-s windows."""
