@@ -8,10 +8,9 @@ failure is one ``error:`` line on stderr and leaves the previous results as they
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from sim.base.cli import run_main
+from sim.base.cli import exit_command, run_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,4 +92,4 @@ def _docs(out: Path, readme: Path) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_command(main)

@@ -13,7 +13,10 @@ holding hard links to the current version's files (so what the run does not rewr
 carried over; every writer replaces files via ``sim.base.atomic.write_atomic``, never in place,
 so the current version is never touched). When the run's block ends, the staging folder
 is renamed ``v-<token>`` and ``current`` is swapped to it with one ``os.replace`` of a
-symlink: the single atomic step. A reader sees the old set or the new one.
+symlink: the single atomic step. A reader sees the old set or the new one. A signal the
+command took before that step, its exception lost on the way, stops it there
+(:func:`sim.base.signals.raise_if_signalled`); one arriving in it takes effect after it,
+and the command's line says the results are complete.
 
 Recovery from a kill at any instant: a staging folder is ``flock``-ed by its writer for
 its whole life (the kernel drops the lock when the process dies); the next run that
@@ -35,6 +38,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from sim.base.atomic import WriteError, check_folder
+from sim.base.signals import raise_if_signalled, results_complete
 
 #: What a user reads in ``results/<exp>/``, each a symlink into the current version.
 OUTPUTS = ("metrics.json", "models", "figures", "report.md", "replay.json")
@@ -210,11 +214,13 @@ def staged_outputs(exp_dir: Path) -> Iterator[Path]:
             tmp_link = outputs / f".current-{version.name}"
             try:
                 with _signals_deferred():
+                    raise_if_signalled()  # a signal whose exception was lost on the way: nothing swapped in
                     os.replace(staging, version)
                     staging = version
                     os.symlink(version.name, tmp_link)
                     os.replace(tmp_link, outputs / "current")  # the commit
                     _link_outputs(exp_dir, version)
+                    results_complete(exp_dir)
                 _remove_stale(outputs, keep={version.name})
             except OSError as exc:
                 raise WriteError(exp_dir, exc) from None

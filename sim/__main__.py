@@ -26,13 +26,12 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import sys
 from pathlib import Path
 
 from tqdm import tqdm
 
 from sim.base.atomic import WriteError, check_folder
-from sim.base.cli import fail as _fail, run_main
+from sim.base.cli import exit_command, fail as _fail, run_main
 from sim.config.experiment import ConfigError, load_config
 from sim.sumo.engine import SimulationError
 from sim.sumo.network import NetworkError
@@ -256,4 +255,4 @@ def _main(argv: list[str] | None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_command(main)

@@ -16,6 +16,8 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
+from sim.base.signals import raise_if_signalled, results_complete
+
 
 class WriteError(OSError):
     """Writing ``path`` failed; ``str()`` is one line: the path and the OS reason.
@@ -127,10 +129,12 @@ def replace_folder(folder: Path, fill: Callable[[Path], None]) -> None:
 
     ``fill`` writes into a hidden staging folder beside ``folder``; only when it returns is
     the old folder moved aside, the new one renamed in and the old one deleted. If ``fill``
-    raises, the staging folder is removed and ``folder`` is untouched. If the process is
-    killed, what it left (its staging folder; between the two renames the previous folder
-    as ``.<name>.old-<pid>-*``) is recovered by the next call (:func:`recover_folder`). An OS
-    failure (also inside ``fill``) raises :class:`WriteError` naming ``folder``.
+    raises (or a signal the command took never arrived as an exception:
+    :func:`sim.base.signals.raise_if_signalled`), the staging folder is removed and ``folder`` is
+    untouched. If the process is killed, what it left (its staging folder; between the two
+    renames the previous folder as ``.<name>.old-<pid>-*``) is recovered by the next call
+    (:func:`recover_folder`). An OS failure (also inside ``fill``) raises :class:`WriteError`
+    naming ``folder``.
     """
     folder = Path(folder)
     _check_parent(folder)
@@ -144,9 +148,11 @@ def replace_folder(folder: Path, fill: Callable[[Path], None]) -> None:
     try:
         os.chmod(staging, 0o777 & ~_umask())  # mkdtemp makes 0700
         fill(staging)
+        raise_if_signalled()  # a signal whose exception was lost on the way: the folder stays as it was
         if folder.exists():
             os.replace(folder, old)
         os.replace(staging, folder)
+        results_complete(folder)
     except BaseException as exc:
         shutil.rmtree(staging, ignore_errors=True)
         if old.exists() and not folder.exists():
