@@ -4,27 +4,49 @@ per-experiment train / replay run on many cores.
 Fork, not spawn: a worker starts in milliseconds with the parent's imports. The parent must not
 have started threads that a child needs (a libsumo simulation, torch's thread pool); OpenBLAS
 re-creates its threads after a fork.
+
+Signals: a worker ignores SIGINT (Ctrl-C reaches the parent, which decides) and ends on
+SIGTERM as the parent's command would (its staging folders removed, no traceback), exiting
+143. A SIGTERM sent to the whole process group (a supervisor, ``kill -- -PGID``) thus ends
+the run once, from the parent, with the command's one line: the parent takes a worker that
+ended so as a SIGTERM to itself. When the parent leaves early (a signal, an exception) it
+sends its busy workers SIGTERM, so none of them swaps results in after it has gone.
 """
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
+import sys
+import time
 from multiprocessing.connection import wait
 from typing import Callable, Sequence
+
+from sim.base.signals import SIGNAL_STATUS, Terminated
+
+STOP_GRACE = 5.0  # s the workers have, together, to end once the parent leaves; then they are killed
 
 
 def _worker(conn, task: Callable) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; Ctrl-C reaches it
-    while True:
-        msg = conn.recv()
-        if msg is None:
-            return
-        key, item = msg
-        try:
-            result = ("ok", task(item))
-        except Exception as exc:  # reported to the parent, which names the item
-            result = ("error", f"{type(exc).__name__}: {exc}")
-        conn.send((key, *result))
+    try:
+        while True:
+            msg = conn.recv()
+            if msg is None:
+                return
+            key, item = msg
+            try:
+                result = ("ok", task(item))
+            except Exception as exc:  # reported to the parent, which names the item
+                result = ("error", f"{type(exc).__name__}: {exc}")
+            conn.send((key, *result))
+    except Terminated:  # SIGTERM (from the parent leaving, or to the whole group): the parent says the line
+        sys.exit(SIGNAL_STATUS[signal.SIGTERM])
+
+
+def _signalled(code: int | None) -> bool:
+    """Whether a worker's exit status says SIGTERM ended it (by its handler, or killed by the signal)."""
+    return code in (SIGNAL_STATUS[signal.SIGTERM], -signal.SIGTERM)
 
 
 def worker_pool(items: Sequence, jobs: int, on_done: Callable[[object, str, object], None], task: Callable) -> None:
@@ -33,9 +55,11 @@ def worker_pool(items: Sequence, jobs: int, on_done: Callable[[object, str, obje
     "error", why)`` in the parent as each finishes (``why``: the exception, or how the worker died).
 
     Each worker has its own pipe, so one that dies (killed, a native crash) is seen at once: its
-    item fails, a fresh worker takes the rest. Workers ignore SIGINT (the parent decides); when
-    the parent leaves (done, or an exception such as Ctrl-C), it waits up to 5 s for each worker,
-    then kills it. Items and values cross a pipe (they pickle); the task is inherited by the fork.
+    item fails, a fresh worker takes the rest; one that SIGTERM ended raises :class:`Terminated`
+    here (the module docstring). Workers ignore SIGINT (the parent decides); when the parent
+    leaves early (an exception such as Ctrl-C) it sends the busy ones SIGTERM; it then waits
+    up to :data:`STOP_GRACE` s for them all, and kills what is left. Items and values cross a
+    pipe (they pickle); the task is inherited by the fork.
     """
     ctx = mp.get_context("fork")
     todo = list(range(len(items)))
@@ -83,6 +107,8 @@ def worker_pool(items: Sequence, jobs: int, on_done: Callable[[object, str, obje
                 if proc.sentinel in ready or not proc.is_alive():
                     proc.join()
                     code = proc.exitcode
+                    if _signalled(code):
+                        raise Terminated()
                     why = (f"worker pid {proc.pid} killed by signal {-code}" if code is not None and code < 0
                            else f"worker pid {proc.pid} exited with status {code}")
                     on_done(items[key], "error", why)
@@ -91,13 +117,23 @@ def worker_pool(items: Sequence, jobs: int, on_done: Callable[[object, str, obje
                     if todo:
                         spawn()
                         feed(list(workers)[-1])
+    except BaseException:
+        for proc, key in workers.values():
+            if key is not None and proc.is_alive():  # busy: its item must not be swapped in now
+                try:
+                    os.kill(proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        raise
     finally:
+        deadline = time.monotonic() + STOP_GRACE
         for conn, (proc, key) in workers.items():
             try:
                 if key is not None:
                     conn.send(None)
             except OSError:
                 pass
-            proc.join(timeout=5)
+            proc.join(timeout=max(0.0, deadline - time.monotonic()))
             if proc.is_alive():
                 proc.kill()
+                proc.join()
