@@ -13,7 +13,10 @@ REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
 
 
-def _cli(*args: str, results: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+CLI_CAP = 900.0  # s a `python -m federated flower` call may take before the test gives up (seconds to a minute idle)
+
+
+def _cli(*args: str, results: Path, timeout: float = CLI_CAP) -> subprocess.CompletedProcess:
     env = {**os.environ, "DRIVEFED_RESULTS": str(results)}
     return subprocess.run([sys.executable, "-m", "federated", "flower", *args], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=timeout)
@@ -22,7 +25,7 @@ def _cli(*args: str, results: Path, timeout: float = 300) -> subprocess.Complete
 def test_a_bad_config_exits_2_naming_the_file_and_key(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(SMOKE.read_text() + "\n[federated]\nrounds = 0\n")
-    done = _cli("run", str(bad), results=tmp_path / "results", timeout=120)
+    done = _cli("run", str(bad), results=tmp_path / "results")
     assert done.returncode == 2
     assert f"{bad}: federated.rounds: must be an integer >= 1" in done.stderr
 
@@ -30,7 +33,7 @@ def test_a_bad_config_exits_2_naming_the_file_and_key(tmp_path):
 def test_a_recorded_experiment_is_sent_to_make_train(tmp_path):
     """The coordinator of `flower run` reads no datasets, so it cannot know a [recorded] experiment's cars."""
     config = REPO / "tests" / "data" / "openacc" / "recorded_smoke.toml"
-    done = _cli("run", str(config), results=tmp_path / "results", timeout=120)
+    done = _cli("run", str(config), results=tmp_path / "results")
     assert done.returncode == 2
     assert done.stderr.startswith("error: ") and len(done.stderr.strip().splitlines()) == 1
     assert f"run `make train CONFIG={config} RUNNER=flower`" in done.stderr

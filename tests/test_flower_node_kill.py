@@ -7,7 +7,9 @@ the coordinator's is empty. Round 0 runs on both nodes and equals the in-process
 Once the ServerApp reports round 0 done, one SuperNode is killed with SIGKILL;
 ``min_replies = 1`` lets the survivor carry on, so every later round aggregates it alone
 and names the killed vehicle as missing, the survivor personalizes on its node and the dead
-one is reported as failed. The run returns a result and no process is left running.
+one is reported as failed. The round deadline is a generous cap: what ends the rounds after
+the kill is the SuperLink declaring the dead node unavailable once its heartbeats stop
+(Flower: 2 × 30 s), not the deadline. The run returns a result and no process is left running.
 """
 from __future__ import annotations
 
@@ -34,8 +36,9 @@ from test_flower_runs import node_folders
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
-ROUNDS = 2  # round 0 with both nodes, round 1 after the kill: the survivor alone, the dead node waited for
-ROUND_TIMEOUT = 25.0  # s a round waits for replies: the dead node's wait
+ROUNDS = 2  # round 0 with both nodes, round 1 after the kill: the survivor alone, the dead node until it is unavailable
+ROUND_TIMEOUT = 600.0  # s, a cap on a round's wait for replies (the live node's: seconds idle, more under load)
+UNAVAILABLE = "Node Unavailable"  # the SuperLink's error reply for a node whose heartbeats stopped
 
 
 @dataclass(frozen=True)
@@ -53,7 +56,7 @@ class KillOneNode:
         node = next(p for p in procs.procs if p.name == f"supernode-{self.victim}")
 
         def watch():
-            deadline = time.monotonic() + 300
+            deadline = time.monotonic() + 3 * ROUND_TIMEOUT  # a cap: round 1 begins within seconds idle
             while time.monotonic() < deadline and node.popen.poll() is None:
                 try:
                     state = json.loads(self.progress.read_text())
@@ -89,7 +92,7 @@ def test_killed_supernode_leaves_the_round_to_the_others(smoke_data, tmp_path, m
     monkeypatch.setenv("DRIVEFED_RESULTS", str(tmp_path / "coordinator"))  # empty: a node that looked there would fail
     result = flower_runner.run_flower(clients, template.get_shared(), strategy, ROUNDS, round_timeout=ROUND_TIMEOUT,
                                       progress=False, setup=setup, mean="zero", federation=federation,
-                                      work_dir=work, connect_timeout=90)
+                                      work_dir=work, connect_timeout=ROUND_TIMEOUT)
     assert killed, "the SuperNode was never killed"
     assert not Path(f"/proc/{killed[0][1]}").exists()  # the killed node was reaped
     assert len(set(result.fleet.values())) == len(clients)  # one node per vehicle
@@ -101,7 +104,7 @@ def test_killed_supernode_leaves_the_round_to_the_others(smoke_data, tmp_path, m
     for name, value in first.items():  # round 0 on the nodes, each reading only its own data
         np.testing.assert_allclose(result.round_params[0][name], value, rtol=0, atol=1e-12, err_msg=name)
     last = history[-1]
-    assert last.replied == [survivor.vehicle] and victim.vehicle in last.missing
+    assert last.replied == [survivor.vehicle] and UNAVAILABLE in last.missing[victim.vehicle]
     # the rounds after the kill aggregated the survivor alone: θ̂ of the last round = its reply
     params = result.round_params[-2]
     expected, _ = run_round([survivor], params, strategy, ROUNDS - 1)
@@ -111,7 +114,7 @@ def test_killed_supernode_leaves_the_round_to_the_others(smoke_data, tmp_path, m
     node_log = (work / "logs" / f"supernode-{survivor.vehicle}.log").read_text()
     assert "Receiving: train message" in node_log and "Receiving: train.personalize message" in node_log
     assert set(result.personalized) == {survivor.vehicle}
-    assert result.personalize_failed == {victim.vehicle: f"no reply within {ROUND_TIMEOUT:g} s"}
+    assert list(result.personalize_failed) == [victim.vehicle] and UNAVAILABLE in result.personalize_failed[victim.vehicle]
     for name, value in survivor.personalize(result.params).get_shared().items():
         np.testing.assert_allclose(result.personalized[survivor.vehicle][name], value, rtol=0, atol=1e-12,
                                    err_msg=name)

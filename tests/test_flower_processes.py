@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from federated.federation.flower.launch import config_arg, flower_environment, start_superlink, start_supernode
+from federated.federation.flower.launch import READY_TIMEOUT, config_arg, flower_environment, start_superlink, start_supernode
 from federated.federation.flower.processes import ProcessError, ProcessSet, free_ports, tagged_pids
 
 
@@ -31,10 +31,10 @@ def _port_is_free(port: int) -> bool:
 def test_superlink_and_its_detached_superexec_are_stopped(tmp_path, env):
     port = free_ports(1)[0]
     with ProcessSet(tmp_path / "logs", env=env) as procs:
-        link = start_superlink(procs, port=port, ready_timeout=60)
+        link = start_superlink(procs, port=port)
         # The SuperLink spawns flower-superexec in a session of its own: a process-group
         # kill would miss it; the tag finds it.
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + READY_TIMEOUT  # a cap: a second idle
         while len(procs.alive()) < 2 and time.monotonic() < deadline:
             time.sleep(0.2)
         pids = procs.alive()
@@ -52,7 +52,7 @@ def test_an_exception_inside_the_block_still_stops_everything(tmp_path, env):
     port, node_port = free_ports(2)
     with pytest.raises(RuntimeError, match="test failure"):
         with ProcessSet(tmp_path / "logs", env=env) as procs:
-            start_superlink(procs, port=port, ready_timeout=60)
+            start_superlink(procs, port=port)
             # a SuperNode of a vehicle that never gets work
             start_supernode(procs, name="supernode-x", superlink=f"127.0.0.1:{port}", port=node_port,
                             node_config={"vehicle": "x"})
@@ -71,8 +71,8 @@ def test_a_superlink_that_cannot_bind_fails_fast_with_its_log(tmp_path, env):
         with ProcessSet(tmp_path / "logs", env=env) as procs:
             started = time.monotonic()
             with pytest.raises(ProcessError, match=r"superlink exited with code \d+") as info:
-                start_superlink(procs, port=port, ready_timeout=60)
-            assert time.monotonic() - started < 30
+                start_superlink(procs, port=port)
+            assert time.monotonic() - started < READY_TIMEOUT / 2  # at its exit, not at the readiness cap
             assert "address already in use" in str(info.value)
             tag = procs.tag
     assert tagged_pids(tag) == []
@@ -84,7 +84,7 @@ def test_readiness_wait_is_bounded(tmp_path, env):
         started = time.monotonic()
         with pytest.raises(ProcessError, match=r"sleeper: 'never printed' not in its log after 0.5 s"):
             procs.wait_log(proc, "never printed", timeout=0.5)
-        assert time.monotonic() - started < 5
+        assert time.monotonic() - started < 30  # at its timeout, not at the sleeper's end
     assert proc.popen.returncode is not None
 
 

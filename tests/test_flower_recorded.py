@@ -47,7 +47,7 @@ def trained(tmp_path_factory):
     roots = {runner: root / runner for runner in ("inprocess", "flower")}
     proc = subprocess.run([sys.executable, "-m", "sim", "generate", str(config)], cwd=REPO,
                           env={**os.environ, "DRIVEFED_RESULTS": str(roots["inprocess"])},
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=900)  # a cap: seconds idle
     assert proc.returncode == 0, proc.stderr[-2000:]
     (roots["flower"] / config.stem).mkdir(parents=True)
     os.symlink(roots["inprocess"] / config.stem / "data", roots["flower"] / config.stem / "data")

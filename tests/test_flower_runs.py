@@ -114,7 +114,7 @@ def train_both_runners(config: Path, roots: dict[str, Path], tmp_path_factory) -
         with flower_calls_recorded(tmp_path_factory) as calls, results_at(roots["flower"]):
             assert train_main([config], runner="flower") == 0
     finally:
-        _, err = inprocess.communicate(timeout=600)
+        _, err = inprocess.communicate(timeout=1800)  # a cap: the in-process train takes seconds idle
     assert inprocess.returncode == 0, err[-2000:]
     return {runner: (root / config.stem / "metrics.json").read_text() for runner, root in roots.items()}, calls
 
@@ -208,14 +208,18 @@ def test_no_message_carries_data(trained):
 
 # -- faults ---------------------------------------------------------------------------------
 
-ROUND_DEADLINE = 10.0  # s, Flower round deadline in the fault run (healthy rounds: < 1 s idle, seconds under load)
+# s, Flower round deadline in the fault run: the wait for the slow vehicle, so the expected duration of
+# its round, and the healthy replies' cap (< 1 s idle, seconds under load)
+ROUND_DEADLINE = 10.0
 INPROCESS_TIMEOUT = 5.0  # s, in-process round_timeout for the same plan
 # (vehicle, round) -> what goes wrong; round 3 leaves no valid reply.
 PLAN = {("a1", 0): "error", ("p1", 1): "slow", ("a1", 2): "dropout", ("a1", 3): "nan", ("p1", 3): "wild"}
 
 FAULTY_CLIENT = '''
 """A drivefed ClientApp with faults injected by (vehicle, round) (test only)."""
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 from flwr.app import Message
@@ -228,7 +232,7 @@ from federated.federation.flower.run_config import RunSpec
 from federated.federation.inprocess import DroppedOut
 
 PLAN = {plan!r}
-SLEEP = {sleep!r}
+CAP = {cap!r}  # s, the slow vehicle's wait for its round to close without it (a cap)
 
 app = ClientApp()
 app.query("identify")(base.identify)
@@ -244,8 +248,16 @@ def train(msg, context):
         raise RuntimeError(f"sensor failure on {{vehicle}}")
     if fault == "dropout":
         raise DroppedOut("link lost")
-    if fault == "slow":
-        time.sleep(SLEEP)
+    if fault == "slow":  # reply once the round has closed without this reply (the ServerApp's progress file)
+        progress = Path(RunSpec.from_run_config(context.run_config).progress)
+        give_up = time.monotonic() + CAP
+        while time.monotonic() < give_up:
+            try:
+                if json.loads(progress.read_text())["round"] > round_index:
+                    break
+            except (OSError, ValueError, KeyError):
+                pass
+            time.sleep(0.1)
     reply = base.node_client(context).fit(params_from_record(msg.content[PARAMS]), round_index)
     if fault in ("nan", "wild"):
         value = np.nan if fault == "nan" else 1e6
@@ -286,7 +298,7 @@ def faulty_app(tmp_path_factory) -> Path:
     manifest = manifest.replace('name = "drivefed-flower"', 'name = "drivefed-faults"')
     manifest = manifest.replace('clientapp = "federated.federation.flower.client_app:app"', 'clientapp = "faulty_client:app"')
     (app / "pyproject.toml").write_text(manifest)
-    (app / "faulty_client.py").write_text(textwrap.dedent(FAULTY_CLIENT.format(plan=PLAN, sleep=ROUND_DEADLINE * 1.5)))
+    (app / "faulty_client.py").write_text(textwrap.dedent(FAULTY_CLIENT.format(plan=PLAN, cap=ROUND_DEADLINE * 30)))
     return app
 
 

@@ -24,7 +24,8 @@ from cryptography.hazmat.primitives import serialization
 import federated.federation.flower.runner as flower_runner
 from federated.federation.flower import tls
 from federated.federation.flower.deploy import SecureLocalDeployment, register_supernode
-from federated.federation.flower.launch import FlowerError, flower_environment, start_superlink, start_supernode, write_connection
+from federated.federation.flower.launch import (READY_TIMEOUT, FlowerError, flower_environment, start_superlink, start_supernode,
+                                                write_connection)
 from federated.federation.flower.processes import ProcessSet, free_ports, pids_with_env
 from federated.federation.inprocess import run_inprocess
 from federated.pipelines.methods import federation_models
@@ -32,7 +33,8 @@ from test_flower_cli import _cli
 from test_flower_runs import (
     SMOKE, assert_no_flower_processes_left, assert_params_close, fleet, node_folders, results_at)
 
-REFUSED_WITHIN = 60.0  # s for a refused SuperNode to give up and exit
+REFUSED_WITHIN = READY_TIMEOUT  # s, a cap for a refused SuperNode to give up and exit (seconds idle)
+ROUND_TIMEOUT = 600.0  # s, a cap: no reply is waited for in vain here (p1 never joins the run)
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +77,9 @@ class WithIntruders:
         return connection
 
 
-QUORUM_CONNECT_TIMEOUT = 25.0  # s: the run waits this long for p1, which never comes; a1 is up in a few
+# s: the run waits this long for p1, which never comes; a1 has connected before the run is submitted
+# (the deployment waits for its SuperNode ID), and its identification is bounded by the round timeout
+QUORUM_CONNECT_TIMEOUT = 25.0
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +102,7 @@ def secure_run(smoke_data, certs, wrong_ca, tmp_path_factory):
         "wrong-ca": {"root_certificates": wrong_ca, "auth_private_key": certs.node_private_key("a1")},
     })
     with results_at(work.parent / "tls_coordinator"):
-        result = flower_runner.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=120, progress=False,
+        result = flower_runner.run_flower(clients, template.get_shared(), strategy, 1, round_timeout=ROUND_TIMEOUT, progress=False,
                                           setup=setup, mean="linear", federation=federation, work_dir=work,
                                           connect_timeout=QUORUM_CONNECT_TIMEOUT, min_vehicles=1)
     return {"clients": clients, "seen": seen, "reference": reference, "result": result, "work": work,
@@ -260,8 +264,7 @@ def test_generated_certificates_chain_to_the_ca_and_name_the_hosts(tmp_path):
 
 
 def test_certs_command_writes_the_folder_and_prints_the_deployment(tmp_path):
-    done = _cli("certs", str(SMOKE), "--certs", str(tmp_path / "certs"), "--host", "10.0.0.5", results=tmp_path / "r",
-                timeout=120)
+    done = _cli("certs", str(SMOKE), "--certs", str(tmp_path / "certs"), "--host", "10.0.0.5", results=tmp_path / "r")
     assert done.returncode == 0, done.stderr
     folder = tls.CertFolder(tmp_path / "certs")
     folder.check(["a1", "p1"])
@@ -272,6 +275,6 @@ def test_certs_command_writes_the_folder_and_prints_the_deployment(tmp_path):
     assert f"--superlink 10.0.0.5:9092 --root-certificates {folder.ca_cert}" in out
     assert f"--auth-supernode-private-key {folder.node_private_key('a1')}" in out
     # a local deployment dials 127.0.0.1, which this certificate does not name
-    local = _cli("secure-local", str(SMOKE), "--certs", str(folder.root), results=tmp_path / "r", timeout=120)
+    local = _cli("secure-local", str(SMOKE), "--certs", str(folder.root), results=tmp_path / "r")
     assert local.returncode == 1
     assert f"{folder.server_cert}: the certificate names ['10.0.0.5'], not 127.0.0.1" in local.stderr

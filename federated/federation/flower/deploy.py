@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from federated.federation.flower.federations import CONNECTION, Connection, with_free_ports
-from federated.federation.flower.launch import (FlowerError, flwr_cli, json_output, config_arg, start_superlink, start_supernode,
-                                     write_connection)
+from federated.federation.flower.launch import (READY_TIMEOUT, FlowerError, flwr_cli, json_output, config_arg, start_superlink,
+                                     start_supernode, wait_connected, write_connection)
 from federated.federation.flower.processes import ProcessSet
 from federated.federation.flower.tls import CertFolder, server_hosts
 
@@ -50,7 +50,7 @@ class SecureLocalDeployment:
     certs: CertFolder
     node_config: Mapping[str, str] = field(default_factory=dict)
     per_vehicle: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
-    ready_timeout: float = 60.0
+    ready_timeout: float = READY_TIMEOUT
 
     def start(self, procs: ProcessSet, home: Path, vehicles: Sequence[str]) -> Connection:
         self.certs.check(vehicles)
@@ -69,12 +69,13 @@ class SecureLocalDeployment:
                 node_id = register_supernode(procs.env, CONNECTION, self.certs.node_public_key(vehicle), vehicle)
                 lines.append(f"{vehicle} {node_id}")
             (procs.log_dir / "registered.log").write_text("\n".join(lines) + "\n")
-            for vehicle, port in zip(vehicles, ports[1:]):
-                start_supernode(procs, name=f"supernode-{vehicle}", superlink=superlink, port=port,
-                                node_config={**self.node_config, **self.per_vehicle.get(vehicle, {}), "vehicle": vehicle},
-                                root_certificates=self.certs.ca_cert,
-                                auth_private_key=self.certs.node_private_key(vehicle),
-                                ready_timeout=self.ready_timeout)
+            nodes = [start_supernode(procs, name=f"supernode-{vehicle}", superlink=superlink, port=port,
+                                     node_config={**self.node_config, **self.per_vehicle.get(vehicle, {}), "vehicle": vehicle},
+                                     root_certificates=self.certs.ca_cert,
+                                     auth_private_key=self.certs.node_private_key(vehicle),
+                                     ready_timeout=self.ready_timeout)
+                     for vehicle, port in zip(vehicles, ports[1:])]
+            wait_connected(procs, nodes, self.ready_timeout)
             return superlink
 
         address = with_free_ports(procs, 1 + len(vehicles), launch)

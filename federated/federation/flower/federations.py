@@ -20,7 +20,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from federated.federation.flower.launch import start_superlink, start_supernode, write_connection
+from federated.federation.flower.launch import READY_TIMEOUT, start_superlink, start_supernode, wait_connected, write_connection
 from federated.federation.flower.processes import ProcessError, ProcessSet, free_ports
 
 CONNECTION = "drivefed"
@@ -62,7 +62,7 @@ class Simulation:
     """
 
     client_cpus: int = 2
-    ready_timeout: float = 60.0
+    ready_timeout: float = READY_TIMEOUT
     #: messages kept pushed and unanswered (federated.federation.flower.grid: the engine's
     #: per-sweep cost grows with nodes × stored messages); ample for its few Ray workers
     in_flight: int = 64
@@ -89,16 +89,17 @@ class LocalDeployment:
 
     node_config: Mapping[str, str] = field(default_factory=dict)
     per_vehicle: Mapping[str, Mapping[str, str]] = field(default_factory=dict)
-    ready_timeout: float = 60.0
+    ready_timeout: float = READY_TIMEOUT
 
     def start(self, procs: ProcessSet, home: Path, vehicles: Sequence[str]) -> Connection:
         def launch(ports):
             start_superlink(procs, port=ports[0], simulation=False, ready_timeout=self.ready_timeout)
             superlink = f"127.0.0.1:{ports[0]}"
-            for vehicle, port in zip(vehicles, ports[1:]):
-                start_supernode(procs, name=f"supernode-{vehicle}", superlink=superlink, port=port,
-                                node_config={**self.node_config, **self.per_vehicle.get(vehicle, {}), "vehicle": vehicle},
-                                ready_timeout=self.ready_timeout)
+            nodes = [start_supernode(procs, name=f"supernode-{vehicle}", superlink=superlink, port=port,
+                                     node_config={**self.node_config, **self.per_vehicle.get(vehicle, {}), "vehicle": vehicle},
+                                     ready_timeout=self.ready_timeout)
+                     for vehicle, port in zip(vehicles, ports[1:])]
+            wait_connected(procs, nodes, self.ready_timeout)
             return superlink
 
         address = with_free_ports(procs, 1 + len(vehicles), launch)

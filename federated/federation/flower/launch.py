@@ -34,7 +34,12 @@ APP_DIR = Path(__file__).resolve().parent / "app"
 """The Flower App (its ``pyproject.toml``) that ``flwr run`` bundles and submits."""
 
 FLOWER_HINT = "install the Flower extra: .venv/bin/pip install -e '.[flower]'"
-_CLI_TIMEOUT = 120.0  # s, for one short flwr CLI call (submit, status)
+# Caps, not expected durations: each wait polls for its condition and fails at once when the
+# process it waits on exits. Idle, a program is ready or a CLI call answers in seconds; on a
+# busy 2-core machine (load 5 and more) each takes ten times that, so the caps are minutes.
+CLI_TIMEOUT = 600.0  # s, for one short flwr CLI call (submit, status, register)
+READY_TIMEOUT = 300.0  # s, for a SuperLink to answer, a SuperNode to start or connect
+SUPERLINK = "superlink"  # the name (and log file) of the SuperLink process a deployment starts
 
 
 class FlowerError(FederationError):
@@ -135,8 +140,8 @@ def start_superlink(
     simulation: bool = False,
     tls: TLSFiles | None = None,
     enable_supernode_auth: bool = False,
-    ready_timeout: float = 60.0,
-    name: str = "superlink",
+    ready_timeout: float = READY_TIMEOUT,
+    name: str = SUPERLINK,
 ) -> Managed:
     """Start ``flower-superlink`` on ``host:port`` (one HTTP port for the Fleet, Control
     and Runtime APIs in 1.42) and wait until its health endpoint answers."""
@@ -170,9 +175,10 @@ def start_supernode(
     root_certificates: Path | None = None,
     auth_private_key: Path | None = None,
     max_retries: int | None = None,
-    ready_timeout: float = 60.0,
+    ready_timeout: float = READY_TIMEOUT,
 ) -> Managed:
-    """Start one ``flower-supernode`` connecting to ``superlink`` (``host:port``).
+    """Start one ``flower-supernode`` connecting to ``superlink`` (``host:port``), once it has
+    started (:func:`wait_connected`: once it has connected).
 
     ``port`` is the node's own local Runtime API port (distinct per node on a machine);
     ``node_config`` tells the ClientApp which vehicle this node is. ``max_retries``: give
@@ -189,8 +195,20 @@ def start_supernode(
     if max_retries is not None:
         argv += ["--max-retries", str(max_retries)]
     proc = procs.start(name, argv)
-    procs.wait_log(proc, "Starting Flower SuperNode", ready_timeout)
+    procs.wait_log(proc, "Starting Flower SuperNode", ready_timeout, watch=_superlinks(procs))
     return proc
+
+
+def wait_connected(procs: ProcessSet, nodes: Sequence[Managed], timeout: float = READY_TIMEOUT) -> None:
+    """Wait until every SuperNode of ``nodes`` has connected to the SuperLink (its ``SuperNode ID``
+    logged), so that a run submitted next finds them all and its connect deadline waits only for
+    vehicles that do not come. :class:`ProcessError` at once if a node or the set's SuperLink exits."""
+    for node in nodes:
+        procs.wait_log(node, "SuperNode ID:", timeout, watch=_superlinks(procs))
+
+
+def _superlinks(procs: ProcessSet) -> list[Managed]:
+    return [p for p in procs.procs if p.name == SUPERLINK]
 
 
 def flwr_cli(env: Mapping[str, str], args: Sequence[str], what: str) -> str:
@@ -200,11 +218,11 @@ def flwr_cli(env: Mapping[str, str], args: Sequence[str], what: str) -> str:
             env=dict(env),
             capture_output=True,
             text=True,
-            timeout=_CLI_TIMEOUT,
+            timeout=CLI_TIMEOUT,
             stdin=subprocess.DEVNULL,
         )
     except subprocess.TimeoutExpired as exc:
-        raise FlowerError(f"{what}: `flwr {' '.join(args)}` did not answer within {_CLI_TIMEOUT:g} s") from exc
+        raise FlowerError(f"{what}: `flwr {' '.join(args)}` did not answer within {CLI_TIMEOUT:g} s") from exc
     if done.returncode != 0:
         raise FlowerError(f"{what}: `flwr {' '.join(args)}` failed ({done.returncode}):\n{done.stdout}\n{done.stderr}")
     return done.stdout
@@ -262,6 +280,9 @@ def stop_run(env: Mapping[str, str], connection: str, run_id: int) -> None:
 
 __all__ = [
     "APP_DIR",
+    "CLI_TIMEOUT",
+    "READY_TIMEOUT",
+    "SUPERLINK",
     "FlowerError",
     "ProcessError",
     "TLSFiles",
@@ -275,6 +296,7 @@ __all__ = [
     "stream_logs",
     "submit_run",
     "toml_value",
+    "wait_connected",
     "write_atomic",
     "write_connection",
 ]

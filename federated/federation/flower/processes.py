@@ -171,11 +171,13 @@ class ProcessSet:
                 )
             time.sleep(0.2)
 
-    def wait_log(self, proc: Managed, text: str, timeout: float) -> None:
-        """Wait until ``text`` appears in ``proc``'s log; :class:`ProcessError` on exit or timeout."""
+    def wait_log(self, proc: Managed, text: str, timeout: float, watch: Sequence[Managed] = ()) -> None:
+        """Wait until ``text`` appears in ``proc``'s log; :class:`ProcessError` on timeout, or at once
+        when ``proc`` or one of ``watch`` (what it needs, e.g. its SuperLink) exits."""
         deadline = time.monotonic() + timeout
         while True:
-            self.check_alive(proc)
+            for needed in (proc, *watch):
+                self.check_alive(needed)
             with contextlib.suppress(FileNotFoundError):
                 if text in proc.log_path.read_text(errors="replace"):
                     return

@@ -19,7 +19,8 @@ How a run goes (everything it starts is stopped when it returns or fails):
 2. the federation starts (:mod:`federated.federation.flower.federations`; default: the simulation
    engine), ``flwr run`` submits the app, ``flwr log --stream`` records the run's log;
 3. a progress bar follows the rounds; the whole run has a deadline (start-up + connect
-   + one ``round_timeout`` per round and for personalization);
+   + one ``round_timeout`` for identification, per round and for personalization), and
+   fails at once if the SuperLink it started exits;
 4. the result file is read; a failed round (too few replies) raises
    :class:`FederationError` as in-process, any other failure :class:`FlowerError` with
    the ServerApp's message and the log's last lines.
@@ -44,15 +45,17 @@ from sim.base.progress import progress_bar
 from federated.federation.client import VehicleClient
 from federated.federation.flower.client_app import client_fingerprint
 from federated.federation.flower.federations import ExistingSuperLink, Simulation
-from federated.federation.flower.launch import APP_DIR, FlowerError, flower_environment, run_status, stop_run, stream_logs, submit_run
-from federated.federation.flower.processes import ProcessSet
+from federated.federation.flower.launch import (APP_DIR, SUPERLINK, FlowerError, flower_environment, run_status, stop_run,
+                                                stream_logs, submit_run)
+from federated.federation.flower.processes import ProcessError, ProcessSet
 from federated.federation.flower.run_config import RunSpec
 from federated.federation.inprocess import FederationResult, RoundRecord
 from federated.federation.privacy import DPFedAvg
 from federated.federation.strategy import FedAvg, FederationError
 
 DEFAULT_ROUND_TIMEOUT = 600.0  # s: a distributed round always has a deadline
-STARTUP_BUDGET = 180.0  # s: SuperLink, Ray and app start-up on a loaded 2-core machine
+STARTUP_BUDGET = 600.0  # s: SuperLink, Ray and app start-up on a loaded 2-core machine (a cap: seconds idle)
+LOG_GRACE = 120.0  # s for the log stream to end once the result is in (it ends with the run; a cap)
 
 log = logging.getLogger("federated.federation.flower")
 
@@ -251,7 +254,7 @@ def run_spec(
     # as Ray's Unix socket paths must stay under 108 characters.
     ray_dir = Path(tempfile.mkdtemp(prefix="dfray-", dir="/tmp" if Path("/tmp").is_dir() else None))
     env["RAY_TMPDIR"] = str(ray_dir)
-    budget = STARTUP_BUDGET + spec.connect_timeout + spec.round_timeout * (spec.rounds + 1)
+    budget = STARTUP_BUDGET + spec.connect_timeout + spec.round_timeout * (spec.rounds + 2)
     keep = keep_work_dir or not own_dir
     try:
         with ProcessSet(work / "logs", env=env, also_marked_by=[f"FLWR_HOME={home}"]) as procs:
@@ -280,7 +283,10 @@ def _run(procs, federation, home, env, vehicles, spec, run_config, app_dir, budg
         logs = stream_logs(procs, connection.name, run_id)
         bar.set_postfix_str(f"run {run_id}: waiting for {len(vehicles)} vehicles")
         status = ("", "")
+        superlinks = [p for p in procs.procs if p.name == SUPERLINK]
         while True:
+            for superlink in superlinks:  # a SuperLink that died fails the run now, not at the budget
+                procs.check_alive(superlink)
             state = _read_json(Path(spec.progress))
             if state and state["round"] > bar.n:
                 bar.update(state["round"] - bar.n)
@@ -289,9 +295,10 @@ def _run(procs, federation, home, env, vehicles, spec, run_config, app_dir, budg
             # (no `flwr ls` call: each costs a second of CPU); an error result, or a log
             # stream that ended without a result, is explained by the run's status.
             record = _read_json(Path(spec.result))
-            if record is not None and "params" in record and "error" not in record:
+            if record is not None:
                 with contextlib.suppress(subprocess.TimeoutExpired):
-                    logs.popen.wait(timeout=2.0)  # let the run's last log lines arrive
+                    logs.popen.wait(timeout=LOG_GRACE)  # the run's last log lines: the stream ends with the run
+            if record is not None and "params" in record and "error" not in record:
                 return record, ("finished:completed", "")
             if record is not None or logs.popen.poll() is not None:
                 status = run_status(env, connection.name, run_id)
@@ -304,6 +311,8 @@ def _run(procs, federation, home, env, vehicles, spec, run_config, app_dir, budg
                     f" logs in {procs.log_dir}:\n{_log_tail(procs)}"
                 )
             time.sleep(0.2)
+    except ProcessError as exc:  # a Flower program exited or never became ready: a failed run, one message
+        raise FlowerError(str(exc)) from None
     finally:
         bar.close()
 
