@@ -71,6 +71,28 @@ def test_the_whole_fleet_goes_ahead_without_waiting_for_the_deadline():
     assert time.monotonic() - started < 5.0
 
 
+class SlowStartGrid(FakeGrid):
+    """Its nodes' ClientApps answer the first message ``start`` s after it is sent (started for it, on a
+    busy machine): a wait shorter than that gets no reply."""
+
+    def __init__(self, nodes: dict[int, tuple[str, str]], start: float):
+        super().__init__(nodes)
+        self.start = start
+
+    def send_and_receive(self, messages, *, timeout=None):
+        return super().send_and_receive(messages) if timeout is None or timeout >= self.start else []
+
+
+def test_a_connected_node_has_the_round_timeout_to_identify_not_the_connect_deadline():
+    """The connect deadline is how long to wait for vehicles that do not come; a node that is there may
+    take as long to answer as any reply (its ClientApp starts for this first message)."""
+    nodes = {5: ("a1", "fa1"), 7: ("p1", "fp1"), 9: ("p2", "fp2")}
+    fleet = identify_fleet(SlowStartGrid(nodes, start=5.0), _spec(connect_timeout=0.3), [])
+    assert fleet == {"a1": 5, "p1": 7, "p2": 9}
+    with pytest.raises(FleetError, match=r"nodes \[5, 7, 9\] did not identify within 30 s \(round-timeout\)"):
+        identify_fleet(SlowStartGrid(nodes, start=60.0), _spec(connect_timeout=0.3), [])
+
+
 def test_by_default_an_absent_vehicle_fails_the_run_naming_it():
     with pytest.raises(FleetError, match=r"2 of 3 vehicles identified within 0.3 s \(the whole fleet\): no node for \['p1'\]"):
         identify_fleet(FakeGrid({5: ("a1", "fa1"), 9: ("p2", "fp2")}), _spec(), [])
