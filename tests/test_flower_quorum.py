@@ -12,10 +12,12 @@ import tomllib
 import numpy as np
 import pytest
 from flwr.app import ConfigRecord, Message, MetricRecord, RecordDict
+from flwr.server.superlink.linkstate.utils import create_message_error_unavailable_res_message
 from flwr.supercore.task_identity import TaskIdentity
 
 from federated.config import load_setup
 from federated.federation.flower.client_app import FINGERPRINT
+from federated.federation.flower.grid import PollingGrid
 from federated.federation.flower.launch import FlowerError
 from federated.federation.flower.records import INFO, METRICS, NUM_EXAMPLES, VEHICLE
 from federated.federation.flower.run_config import RunConfigError, RunSpec
@@ -91,6 +93,41 @@ def test_a_connected_node_has_the_round_timeout_to_identify_not_the_connect_dead
     assert fleet == {"a1": 5, "p1": 7, "p2": 9}
     with pytest.raises(FleetError, match=r"nodes \[5, 7, 9\] did not identify within 30 s \(round-timeout\)"):
         identify_fleet(SlowStartGrid(nodes, start=60.0), _spec(connect_timeout=0.3), [])
+
+
+class SuperLinkAnswersFor(FakeGrid):
+    """The inner grid of a :class:`PollingGrid`: its nodes answer, but for the ``dead`` ones the SuperLink
+    answers in their place, as Flower's link state does once a node's heartbeats stop."""
+
+    def __init__(self, nodes: dict[int, tuple[str, str]], dead: set[int]):
+        super().__init__(nodes)
+        self.dead, self.pushed = dead, {}
+
+    def push_messages(self, messages):
+        ids = []
+        for msg in messages:
+            msg.metadata.__dict__["_message_id"] = msg.object_id  # as Flower's grid does
+            self.pushed[msg.metadata.message_id] = msg
+            ids.append(msg.metadata.message_id)
+        return ids
+
+    def pull_messages(self, message_ids):
+        out = []
+        for message_id in message_ids:
+            msg = self.pushed[message_id]
+            if msg.metadata.dst_node_id in self.dead:
+                out.append(create_message_error_unavailable_res_message(msg.metadata, "node_unavail"))
+            else:
+                out.extend(FakeGrid.send_and_receive(self, [msg]))
+        return out
+
+
+def test_a_node_the_superlink_declares_unavailable_is_named_with_the_superlinks_reason():
+    """The SuperLink's error reply has the SuperLink as its sender; it is the dead node's answer."""
+    inner = SuperLinkAnswersFor({5: ("a1", "fa1"), 7: ("p1", "fp1"), 9: ("p2", "fp2")}, dead={7})
+    with pytest.raises(FleetError, match=r"node 7 failed to identify: Error: Node Unavailable") as info:
+        identify_fleet(PollingGrid(inner, poll_interval=0.0), _spec(connect_timeout=0.3), [])
+    assert "did not identify" not in str(info.value)
 
 
 def test_by_default_an_absent_vehicle_fails_the_run_naming_it():

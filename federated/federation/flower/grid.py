@@ -6,6 +6,10 @@ which adds up to 3 s to every round however fast the vehicles answer (measured h
 everything to the grid Flower hands the ServerApp and only replaces that loop, pulling
 every ``poll_interval`` seconds until every reply is in or the deadline passes.
 
+An error reply the SuperLink sends in a node's place (``Node Unavailable``: the node's
+heartbeats stopped, e.g. it was killed; a reply lost) carries the SuperLink as its sender;
+:func:`replying_node` names the node it answers for, from the messages the grid pushed.
+
 ``in_flight`` > 0 keeps at most that many messages pushed and unanswered, pushing the next
 as replies come in. Flower's simulation engine needs it at fleet scale: every 0.1 s it asks
 its in-memory link state for each node's next message, and each ask walks (and re-checks)
@@ -19,6 +23,7 @@ import time
 from collections.abc import Iterable
 
 from flwr.app import Message, RecordDict
+from flwr.common.constant import SUPERLINK_NODE_ID
 from flwr.serverapp import Grid
 
 
@@ -29,6 +34,7 @@ class PollingGrid(Grid):
         self.inner = grid
         self.poll_interval = float(poll_interval)
         self.in_flight = int(in_flight)  # 0: push every message at once
+        self.sent: dict[str, Message] = {}  # message id -> the message pushed
 
     def set_run(self, run) -> None:
         self.inner.set_run(run)
@@ -48,7 +54,10 @@ class PollingGrid(Grid):
         return self.inner.get_nodes()
 
     def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:
-        return self.inner.push_messages(messages)
+        messages = list(messages)
+        ids = list(self.inner.push_messages(messages))  # in the order given (None: not pushed)
+        self.sent.update((message_id, msg) for message_id, msg in zip(ids, messages) if message_id is not None)
+        return ids
 
     def pull_messages(self, message_ids: Iterable[str]) -> Iterable[Message]:
         return self.inner.pull_messages(message_ids)
@@ -74,3 +83,13 @@ class PollingGrid(Grid):
                 continue  # room in the window: push the next at once
             time.sleep(self.poll_interval if deadline is None else max(0.0, min(self.poll_interval, deadline - time.monotonic())))
         return replies
+
+
+def replying_node(grid: Grid, reply: Message) -> int:
+    """The node ``reply`` answers for: its sender, or for an error the SuperLink sent in the node's
+    place, the node the message went to (known to a :class:`PollingGrid`; other grids: the sender)."""
+    sender = reply.metadata.src_node_id
+    if sender == SUPERLINK_NODE_ID and isinstance(grid, PollingGrid):
+        sent = grid.sent.get(reply.metadata.reply_to_message_id)
+        return sender if sent is None else sent.metadata.dst_node_id
+    return sender

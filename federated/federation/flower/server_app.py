@@ -36,7 +36,7 @@ from flwr.app import ConfigRecord, Context, Message, MessageType, RecordDict
 from flwr.serverapp import Grid, ServerApp
 
 from federated.federation.flower.client_app import FINGERPRINT
-from federated.federation.flower.grid import PollingGrid
+from federated.federation.flower.grid import PollingGrid, replying_node
 from federated.federation.flower.launch import write_atomic
 from federated.federation.flower.records import (
     INFO,
@@ -92,7 +92,7 @@ def identify_fleet(grid: Grid, spec: RunSpec, audit: list[dict]) -> dict[str, in
     found: dict[str, int] = {}
     problems: list[str] = []
     for msg in replies:
-        node = msg.metadata.src_node_id
+        node = replying_node(grid, msg)
         if msg.has_error():
             problems.append(f"node {node} failed to identify: {short_reason(msg.error.reason)}")
             continue
@@ -114,7 +114,7 @@ def identify_fleet(grid: Grid, spec: RunSpec, audit: list[dict]) -> dict[str, in
                 f"(fingerprint {info.get(FINGERPRINT)} != {expected}): same experiment config and datasets?"
             )
         found[vehicle] = node
-    answered = {msg.metadata.src_node_id for msg in replies}
+    answered = {replying_node(grid, msg) for msg in replies}
     silent = [n for n in nodes if n not in answered]
     if silent:
         problems.append(f"nodes {silent} did not identify within {spec.round_timeout:g} s (round-timeout)")
@@ -144,7 +144,7 @@ def personalize_fleet(grid: Grid, fleet: dict[str, int], fedavg: FedAvg, params,
         audit.append({"phase": "personalize", "to": vehicle, **content_summary(content)})
         messages.append(Message(content, dst_node_id=node, message_type=f"{MessageType.TRAIN}.personalize",
                                 ttl=spec.round_timeout))
-    by_node = {m.metadata.src_node_id: m for m in grid.send_and_receive(messages, timeout=spec.round_timeout)}
+    by_node = {replying_node(grid, m): m for m in grid.send_and_receive(messages, timeout=spec.round_timeout)}
     personal: dict[str, dict[str, np.ndarray]] = {}
     failed: dict[str, str] = {}
     for vehicle, node in fleet.items():

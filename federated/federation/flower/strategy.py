@@ -30,6 +30,7 @@ from flwr.serverapp import Grid
 from flwr.serverapp.strategy import Strategy
 
 from federated.federation.client import Reply
+from federated.federation.flower.grid import replying_node
 from federated.federation.flower.records import INFO, PARAMS, ROUND, MalformedReply, content_summary, params_from_record, params_record, reply_from_content
 from federated.federation.inprocess import DroppedOut, RoundRecord, run_round
 from federated.federation.strategy import FedAvg
@@ -71,10 +72,12 @@ class _Received:
 
 
 def decode_replies(
-    fleet: Mapping[str, int], replies: Iterable[Message], deadline: float | None
+    fleet: Mapping[str, int], replies: Iterable[Message], deadline: float | None,
+    node_of: Callable[[Message], int] = lambda msg: msg.metadata.src_node_id,
 ) -> list[_Received]:
-    """One stand-in per fleet vehicle (fleet order) from the round's reply messages."""
-    by_node = {msg.metadata.src_node_id: msg for msg in replies}
+    """One stand-in per fleet vehicle (fleet order) from the round's reply messages, each the reply
+    of the node ``node_of`` names (:func:`federated.federation.flower.grid.replying_node`)."""
+    by_node = {node_of(msg): msg for msg in replies}
     received = []
     for vehicle, node_id in fleet.items():
         msg = by_node.get(node_id)
@@ -115,6 +118,7 @@ class FleetFedAvg(Strategy):
         self.round_params: list[dict[str, np.ndarray]] = []
         self.audit: list[dict] = [] if audit is None else audit
         self._current: dict[str, np.ndarray] | None = None
+        self._grid: Grid | None = None
 
     def summary(self) -> None:
         log.info("FleetFedAvg: %d vehicles, min_replies %d, round deadline %g s",
@@ -122,6 +126,7 @@ class FleetFedAvg(Strategy):
 
     def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid) -> Iterable[Message]:
         self._current = params_from_record(arrays)
+        self._grid = grid
         messages = []
         for vehicle, node_id in self.fleet.items():
             content = RecordDict({PARAMS: arrays, INFO: ConfigRecord({ROUND: server_round - 1})})
@@ -136,7 +141,7 @@ class FleetFedAvg(Strategy):
             if not msg.has_error():
                 sender = next((v for v, n in self.fleet.items() if n == msg.metadata.src_node_id), "?")
                 self.audit.append({"phase": "train", "round": server_round - 1, "from": sender, **content_summary(msg.content)})
-        received = decode_replies(self.fleet, replies, self.round_timeout)
+        received = decode_replies(self.fleet, replies, self.round_timeout, lambda msg: replying_node(self._grid, msg))
         params, record = run_round(received, self._current, self.fedavg, server_round - 1, round_timeout=None)
         self.history.append(record)
         self.round_params.append({k: v.copy() for k, v in params.items()})
