@@ -7,22 +7,27 @@ instants, after the results were swapped in, and inside a garbage-collector call
 Python drops the exception a signal handler raises (a ``sitecustomize`` on the run's
 ``PYTHONPATH`` sends the signal from there once SUMO is loaded). The worker pool's signals
 run on a toy command (real forked workers, real signals, each item swapping a results folder
-in through :func:`federated.outputs.staged_outputs`).
+in through :func:`federated.outputs.staged_outputs`), and ``sim generate --runner ray``
+(a local Ray instance, whose start installs its own SIGTERM handler) is signalled once Ray runs.
 """
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
+import uuid
 from pathlib import Path
 
 import pytest
 
 from badinput import REPO, error_lines, snapshot
+from federated.federation.flower.processes import pids_with_env
 
 SMOKE = REPO / "scenarios" / "smoke" / "smoke.toml"
 # Trains in a few seconds; a replay of the two vehicles' test runs and short platoons.
@@ -178,3 +183,25 @@ def test_a_sigterm_stops_the_busy_workers_before_they_swap_results_in(tmp_path, 
     one_line(outcome, 143, UNTOUCHED)
     time.sleep(3.5)  # a worker left running would have swapped its folder in by now
     assert not (tmp_path / "a" / "report.md").exists() and not (tmp_path / "b" / "report.md").exists()
+
+
+# -- Ray (its start replaces the command's SIGTERM handler with its own, sys.exit) ----------------
+
+def test_a_sigterm_once_ray_runs_the_sweep_ends_143_and_stops_ray(tmp_path):
+    ray_dir = Path(tempfile.mkdtemp(prefix="dfray-", dir="/tmp"))  # short: Ray's socket paths stay < 108 characters
+    tag = f"DRIVEFED_TEST_TAG={uuid.uuid4().hex}"  # every process of this run carries it
+    key, value = tag.split("=")
+    try:
+        outcome = run(["-m", "sim", "generate", "--runner", "ray", SMOKE],
+                      {"DRIVEFED_RESULTS": str(tmp_path / "results"), "DRIVEFED_CACHE": str(tmp_path / "cache"),
+                       "RAY_TMPDIR": str(ray_dir), key: value},
+                      ready=lambda: any(ray_dir.glob("**/session_*")))  # Ray is starting: its handler is in
+        assert outcome["signalled"]
+        one_line(outcome, 143, UNTOUCHED)
+        assert not (tmp_path / "results" / "smoke" / "data").exists()
+        give_up = time.monotonic() + 120  # a cap: Ray's processes are gone within seconds of the command
+        while pids_with_env(tag) and time.monotonic() < give_up:
+            time.sleep(0.2)
+        assert not pids_with_env(tag), "Ray processes left running"
+    finally:
+        shutil.rmtree(ray_dir, ignore_errors=True)

@@ -19,7 +19,12 @@ from __future__ import annotations
 
 import signal
 import sys
+import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
+
+T = TypeVar("T")
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 #: The exit status a signal ends a command with.
@@ -29,6 +34,7 @@ _received: list[int] = []  # the signals the command's handler took, in order of
 _complete: list[Path] = []  # the results folder swapped in whole by the command's current item (at most one)
 _raising = False  # whether the handler raises (while the body runs) or only records (around it)
 _unraisable_hooks: list = []  # sys.unraisablehook as it was before the command
+_starting = False  # inside keeping_handlers' start(): a SystemExit there is a library's SIGTERM handler
 
 
 class Terminated(BaseException):
@@ -61,6 +67,9 @@ def begin_command() -> None:
 def _unraisable(unraisable) -> None:
     if isinstance(unraisable.exc_value, (KeyboardInterrupt, Terminated)) and _received:
         return  # a signal's, recorded: answered by the command
+    if _starting and isinstance(unraisable.exc_value, SystemExit):  # a library's SIGTERM handler, dropped
+        _received.append(signal.SIGTERM)
+        return
     (_unraisable_hooks[0] if _unraisable_hooks else sys.__unraisablehook__)(unraisable)
 
 
@@ -88,6 +97,32 @@ def end_command() -> None:
     del _received[:]
     if _unraisable_hooks:
         sys.unraisablehook = _unraisable_hooks.pop()
+
+
+def keeping_handlers(start: Callable[[], T]) -> T:
+    """``start()``, with the SIGINT/SIGTERM handlers put back as they were after it: for a library
+    that installs its own as it starts. ``ray.init`` makes SIGTERM ``sys.exit(15)`` (``sys.exit(1)``
+    once it has stopped the processes of the local instance it started), and keeps it so after
+    ``ray.shutdown``: a command ended with status 15 or 1 and no line. A ``SystemExit`` out of
+    ``start()``, or one Python dropped while ``start()`` ran (raised in a finalizer), is that
+    handler at work: it is taken as the SIGTERM (recorded, raised as :class:`Terminated`)."""
+    global _starting
+    if threading.current_thread() is not threading.main_thread():
+        return start()
+    before = {signum: signal.getsignal(signum) for signum in SIGNALS}
+    _starting = True
+    try:
+        started = start()
+    except SystemExit:
+        _received.append(signal.SIGTERM)
+        raise Terminated() from None
+    finally:
+        _starting = False
+        for signum, handler in before.items():
+            if handler is not None and signal.getsignal(signum) is not handler:
+                signal.signal(signum, handler)
+    raise_if_signalled()
+    return started
 
 
 def raise_if_signalled() -> None:

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from sim.base.pool import worker_pool
+from sim.base.signals import keeping_handlers
 from sim.sumo.batch import Member, Run, run_batch
 from sim.config.experiment import ExperimentConfig
 from sim.datasets.recorder import results_dir, trajectory_csv
@@ -116,11 +117,11 @@ def _ray_pool(batches: list[Batch], jobs: int, on_done: Callable) -> None:
     import ray
 
     started = not ray.is_initialized()
-    if started:
-        address = os.environ.get("RAY_ADDRESS")
-        ray.init(address=address or None, num_cpus=None if address else jobs, include_dashboard=False,
-                 log_to_driver=False, configure_logging=False)
     try:
+        if started:  # Ray's SIGTERM handler would end the command with status 15 and no line
+            address = os.environ.get("RAY_ADDRESS")
+            keeping_handlers(lambda: ray.init(address=address or None, num_cpus=None if address else jobs,
+                                              include_dashboard=False, log_to_driver=False, configure_logging=False))
         root = str(Path(__file__).resolve().parents[2])  # the checkout holding this sim package
         env = {"PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
                "DRIVEFED_CACHE": os.environ.get("DRIVEFED_CACHE", str(Path(".cache").resolve()))}
