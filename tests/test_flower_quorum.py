@@ -87,11 +87,11 @@ class SlowStartGrid(FakeGrid):
 
 def test_a_connected_node_has_the_round_timeout_to_identify_not_the_connect_deadline():
     """The connect deadline is how long to wait for vehicles that do not come; a node that is there may
-    take as long to answer as any reply (its ClientApp starts for this first message)."""
+    take as long to answer as any reply (its ClientApp starts for this first message): the longer of the two."""
     nodes = {5: ("a1", "fa1"), 7: ("p1", "fp1"), 9: ("p2", "fp2")}
     fleet = identify_fleet(SlowStartGrid(nodes, start=5.0), _spec(connect_timeout=0.3), [])
     assert fleet == {"a1": 5, "p1": 7, "p2": 9}
-    with pytest.raises(FleetError, match=r"nodes \[5, 7, 9\] did not identify within 30 s \(round-timeout\)"):
+    with pytest.raises(FleetError, match=r"nodes \[5, 7, 9\] did not identify within 30 s;"):
         identify_fleet(SlowStartGrid(nodes, start=60.0), _spec(connect_timeout=0.3), [])
 
 

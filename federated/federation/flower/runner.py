@@ -18,9 +18,9 @@ How a run goes (everything it starts is stopped when it returns or fails):
    config, the ServerApp's result and progress files, one log per process;
 2. the federation starts (:mod:`federated.federation.flower.federations`; default: the simulation
    engine), ``flwr run`` submits the app, ``flwr log --stream`` records the run's log;
-3. a progress bar follows the rounds; the whole run has a deadline (start-up + connect
-   + one ``round_timeout`` for identification, per round and for personalization), and
-   fails at once if the SuperLink it started exits;
+3. a progress bar follows the rounds; the whole run has a deadline (start-up, connect,
+   identification, one ``round_timeout`` per round and for personalization), and fails at
+   once if the SuperLink it started exits;
 4. the result file is read; a failed round (too few replies) raises
    :class:`FederationError` as in-process, any other failure :class:`FlowerError` with
    the ServerApp's message and the log's last lines.
@@ -254,7 +254,8 @@ def run_spec(
     # as Ray's Unix socket paths must stay under 108 characters.
     ray_dir = Path(tempfile.mkdtemp(prefix="dfray-", dir="/tmp" if Path("/tmp").is_dir() else None))
     env["RAY_TMPDIR"] = str(ray_dir)
-    budget = STARTUP_BUDGET + spec.connect_timeout + spec.round_timeout * (spec.rounds + 2)
+    budget = (STARTUP_BUDGET + spec.connect_timeout + max(spec.connect_timeout, spec.round_timeout)  # connect, identify
+              + spec.round_timeout * (spec.rounds + 1))  # the rounds, personalization
     keep = keep_work_dir or not own_dir
     try:
         with ProcessSet(work / "logs", env=env, also_marked_by=[f"FLWR_HOME={home}"]) as procs:

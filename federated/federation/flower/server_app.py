@@ -4,8 +4,9 @@ Steps (run config: :class:`federated.federation.flower.run_config.RunSpec`):
 
 1. wait (≤ ``connect-timeout`` s) until the SuperLink has a node per vehicle (or the
    deadline passes), then ask each node who it is (``query.identify``); every node must
-   answer (≤ ``round-timeout`` s, as any reply: its ClientApp starts for the first message,
-   which takes long on a busy machine), as a fleet vehicle no other node claims, with
+   answer (within the longer of ``connect-timeout`` and ``round-timeout``: its ClientApp
+   starts for this first message, which takes long on a busy machine, and a round's replies
+   may take the round's time), as a fleet vehicle no other node claims, with
    N_v ≥ 1 and the fingerprint the coordinator expects (same settings and data), else the
    run fails naming the vehicle.
    A vehicle with no node by the deadline is *absent*: the run fails naming the absent
@@ -86,9 +87,10 @@ def identify_fleet(grid: Grid, spec: RunSpec, audit: list[dict]) -> dict[str, in
     ``query.identify`` reply; :class:`FleetError` for a node that fails the checks (step 1)
     or fewer than ``spec.quorum`` vehicles identified."""
     nodes = wait_for_nodes(grid, len(spec.vehicles), spec.connect_timeout, spec.poll_interval)
+    answer_within = max(spec.connect_timeout, spec.round_timeout)  # s, a cap: the node is there
     messages = [Message(RecordDict({INFO: ConfigRecord({"phase": "identify"})}), dst_node_id=n,
-                        message_type=f"{MessageType.QUERY}.identify", ttl=spec.round_timeout) for n in nodes]
-    replies = list(grid.send_and_receive(messages, timeout=spec.round_timeout)) if messages else []
+                        message_type=f"{MessageType.QUERY}.identify", ttl=answer_within) for n in nodes]
+    replies = list(grid.send_and_receive(messages, timeout=answer_within)) if messages else []
     found: dict[str, int] = {}
     problems: list[str] = []
     for msg in replies:
@@ -117,7 +119,7 @@ def identify_fleet(grid: Grid, spec: RunSpec, audit: list[dict]) -> dict[str, in
     answered = {replying_node(grid, msg) for msg in replies}
     silent = [n for n in nodes if n not in answered]
     if silent:
-        problems.append(f"nodes {silent} did not identify within {spec.round_timeout:g} s (round-timeout)")
+        problems.append(f"nodes {silent} did not identify within {answer_within:g} s")
     absent = [v for v in spec.vehicles if v not in found]
     if problems:
         if absent:
