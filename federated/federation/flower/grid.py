@@ -6,9 +6,11 @@ which adds up to 3 s to every round however fast the vehicles answer (measured h
 everything to the grid Flower hands the ServerApp and only replaces that loop, pulling
 every ``poll_interval`` seconds until every reply is in or the deadline passes.
 
-An error reply the SuperLink sends in a node's place (``Node Unavailable``: the node's
-heartbeats stopped, e.g. it was killed; a reply lost) carries the SuperLink as its sender;
-:func:`replying_node` names the node it answers for, from the messages the grid pushed.
+The SuperLink answers in a node's place when the node's heartbeats stopped (``Node
+Unavailable``: it was killed, its machine is gone); that reply carries the SuperLink as its
+sender, and :func:`replying_node` names the node it answers for, from the messages the grid
+pushed. Its other answers (a message or reply expired, its TTL being the deadline) stay the
+SuperLink's: for the node they mean no reply before the deadline.
 
 ``in_flight`` > 0 keeps at most that many messages pushed and unanswered, pushing the next
 as replies come in. Flower's simulation engine needs it at fleet scale: every 0.1 s it asks
@@ -23,7 +25,7 @@ import time
 from collections.abc import Iterable
 
 from flwr.app import Message, RecordDict
-from flwr.common.constant import SUPERLINK_NODE_ID
+from flwr.common.constant import SUPERLINK_NODE_ID, ErrorCode
 from flwr.serverapp import Grid
 
 
@@ -86,10 +88,11 @@ class PollingGrid(Grid):
 
 
 def replying_node(grid: Grid, reply: Message) -> int:
-    """The node ``reply`` answers for: its sender, or for an error the SuperLink sent in the node's
-    place, the node the message went to (known to a :class:`PollingGrid`; other grids: the sender)."""
+    """The node ``reply`` answers for: its sender, or for the SuperLink's ``Node Unavailable`` in the
+    node's place, the node the message went to (known to a :class:`PollingGrid`; other grids: the sender)."""
     sender = reply.metadata.src_node_id
-    if sender == SUPERLINK_NODE_ID and isinstance(grid, PollingGrid):
+    if (sender == SUPERLINK_NODE_ID and isinstance(grid, PollingGrid) and reply.has_error()
+            and reply.error.code == ErrorCode.NODE_UNAVAILABLE):
         sent = grid.sent.get(reply.metadata.reply_to_message_id)
         return sender if sent is None else sent.metadata.dst_node_id
     return sender
