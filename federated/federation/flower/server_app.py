@@ -4,8 +4,11 @@ Steps (run config: :class:`federated.federation.flower.run_config.RunSpec`):
 
 1. wait (≤ ``connect-timeout`` s) until the SuperLink has a node per vehicle (or the
    deadline passes), then ask each node who it is (``query.identify``); every node must
-   answer, as a fleet vehicle no other node claims, with N_v ≥ 1 and the fingerprint the
-   coordinator expects (same settings and data), else the run fails naming the vehicle.
+   answer (within the longer of ``connect-timeout`` and ``round-timeout``: its ClientApp
+   starts for this first message, which takes long on a busy machine, and a round's replies
+   may take the round's time), as a fleet vehicle no other node claims, with
+   N_v ≥ 1 and the fingerprint the coordinator expects (same settings and data), else the
+   run fails naming the vehicle.
    A vehicle with no node by the deadline is *absent*: the run fails naming the absent
    vehicles if fewer than ``min-vehicles`` identified (default: the whole fleet), else it
    goes on with the present ones (a warning names the absent);
@@ -34,7 +37,7 @@ from flwr.app import ConfigRecord, Context, Message, MessageType, RecordDict
 from flwr.serverapp import Grid, ServerApp
 
 from federated.federation.flower.client_app import FINGERPRINT
-from federated.federation.flower.grid import PollingGrid
+from federated.federation.flower.grid import PollingGrid, replying_node
 from federated.federation.flower.launch import write_atomic
 from federated.federation.flower.records import (
     INFO,
@@ -84,13 +87,14 @@ def identify_fleet(grid: Grid, spec: RunSpec, audit: list[dict]) -> dict[str, in
     ``query.identify`` reply; :class:`FleetError` for a node that fails the checks (step 1)
     or fewer than ``spec.quorum`` vehicles identified."""
     nodes = wait_for_nodes(grid, len(spec.vehicles), spec.connect_timeout, spec.poll_interval)
+    answer_within = max(spec.connect_timeout, spec.round_timeout)  # s, a cap: the node is there
     messages = [Message(RecordDict({INFO: ConfigRecord({"phase": "identify"})}), dst_node_id=n,
-                        message_type=f"{MessageType.QUERY}.identify", ttl=spec.connect_timeout) for n in nodes]
-    replies = list(grid.send_and_receive(messages, timeout=spec.connect_timeout)) if messages else []
+                        message_type=f"{MessageType.QUERY}.identify", ttl=answer_within) for n in nodes]
+    replies = list(grid.send_and_receive(messages, timeout=answer_within)) if messages else []
     found: dict[str, int] = {}
     problems: list[str] = []
     for msg in replies:
-        node = msg.metadata.src_node_id
+        node = replying_node(grid, msg)
         if msg.has_error():
             problems.append(f"node {node} failed to identify: {short_reason(msg.error.reason)}")
             continue
@@ -112,10 +116,10 @@ def identify_fleet(grid: Grid, spec: RunSpec, audit: list[dict]) -> dict[str, in
                 f"(fingerprint {info.get(FINGERPRINT)} != {expected}): same experiment config and datasets?"
             )
         found[vehicle] = node
-    answered = {msg.metadata.src_node_id for msg in replies}
+    answered = {replying_node(grid, msg) for msg in replies}
     silent = [n for n in nodes if n not in answered]
     if silent:
-        problems.append(f"nodes {silent} did not identify within {spec.connect_timeout:g} s")
+        problems.append(f"nodes {silent} did not identify within {answer_within:g} s")
     absent = [v for v in spec.vehicles if v not in found]
     if problems:
         if absent:
@@ -142,7 +146,7 @@ def personalize_fleet(grid: Grid, fleet: dict[str, int], fedavg: FedAvg, params,
         audit.append({"phase": "personalize", "to": vehicle, **content_summary(content)})
         messages.append(Message(content, dst_node_id=node, message_type=f"{MessageType.TRAIN}.personalize",
                                 ttl=spec.round_timeout))
-    by_node = {m.metadata.src_node_id: m for m in grid.send_and_receive(messages, timeout=spec.round_timeout)}
+    by_node = {replying_node(grid, m): m for m in grid.send_and_receive(messages, timeout=spec.round_timeout)}
     personal: dict[str, dict[str, np.ndarray]] = {}
     failed: dict[str, str] = {}
     for vehicle, node in fleet.items():
