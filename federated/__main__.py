@@ -8,6 +8,7 @@ failure is one ``error:`` line on stderr and leaves the previous results as they
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from sim.base.cli import exit_command, run_main

@@ -19,6 +19,7 @@ is one ``error:`` line on stderr, and the previous results stay as they were.
 from __future__ import annotations
 
 import os
+import sys
 
 # sim's matrices are tiny (one follower's 7x22 map): BLAS threads only spin, and with
 # --jobs N worker processes each process's spinning threads took ~2x the CPU (measured

@@ -94,8 +94,25 @@ def smoke(smoke_data, tmp_path_factory):
     done = run(["-m", "federated", "train", config], env)
     assert done["code"] == 0, done["stderr"][-3000:]
     started = time.monotonic()
-    last = run(["-m", "federated", "replay", config], env, after_stdout="smoke: wrote")
-    return config, env, results, time.monotonic() - started, last
+    plain = run(["-m", "federated", "replay", config], env)
+    assert plain["code"] == 0, plain["stderr"][-3000:]
+    seconds = time.monotonic() - started
+    # signalled after its last line: an exit function that waits keeps the process there until the signal
+    # lands (without it a fast exit may beat the signal, and there would be nothing to test)
+    hook = root / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(textwrap.dedent("""
+        import atexit, time
+
+        @atexit.register
+        def _wait_for_the_signal():
+            end = time.monotonic() + 120
+            while time.monotonic() < end:
+                time.sleep(0.01)
+    """))
+    last = run(["-m", "federated", "replay", config], {**env, "PYTHONPATH": f"{hook}{os.pathsep}{REPO}"},
+               after_stdout="smoke: wrote")
+    return config, env, results, seconds, last
 
 
 def test_a_sigterm_after_the_results_were_swapped_in_says_they_are_complete(smoke):
