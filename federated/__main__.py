@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sim.base.cli import run_main
+from sim.base.cli import exit_command, run_main
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,4 +112,4 @@ def _docs(out: Path | None, readme: Path | None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_command(main)

@@ -19,6 +19,7 @@ is one ``error:`` line on stderr, and the previous results stay as they were.
 from __future__ import annotations
 
 import os
+import sys
 
 # sim's matrices are tiny (one follower's 7x22 map): BLAS threads only spin, and with
 # --jobs N worker processes each process's spinning threads took ~2x the CPU (measured
@@ -26,13 +27,12 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import sys
 from pathlib import Path
 
 from tqdm import tqdm
 
 from sim.base.atomic import WriteError, check_folder
-from sim.base.cli import fail as _fail, run_main
+from sim.base.cli import exit_command, fail as _fail, run_main
 from sim.config.experiment import ConfigError, load_config
 from sim.sumo.engine import SimulationError
 from sim.sumo.network import NetworkError
@@ -257,4 +257,4 @@ def _main(argv: list[str] | None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_command(main)

@@ -6,6 +6,12 @@ which adds up to 3 s to every round however fast the vehicles answer (measured h
 everything to the grid Flower hands the ServerApp and only replaces that loop, pulling
 every ``poll_interval`` seconds until every reply is in or the deadline passes.
 
+The SuperLink answers in a node's place when the node's heartbeats stopped (``Node
+Unavailable``: it was killed, its machine is gone); that reply carries the SuperLink as its
+sender, and :func:`replying_node` names the node it answers for, from the messages the grid
+pushed. Its other answers (a message or reply expired, its TTL being the deadline) stay the
+SuperLink's: for the node they mean no reply before the deadline.
+
 ``in_flight`` > 0 keeps at most that many messages pushed and unanswered, pushing the next
 as replies come in. Flower's simulation engine needs it at fleet scale: every 0.1 s it asks
 its in-memory link state for each node's next message, and each ask walks (and re-checks)
@@ -19,6 +25,7 @@ import time
 from collections.abc import Iterable
 
 from flwr.app import Message, RecordDict
+from flwr.common.constant import SUPERLINK_NODE_ID, ErrorCode
 from flwr.serverapp import Grid
 
 
@@ -29,6 +36,7 @@ class PollingGrid(Grid):
         self.inner = grid
         self.poll_interval = float(poll_interval)
         self.in_flight = int(in_flight)  # 0: push every message at once
+        self.sent: dict[str, Message] = {}  # message id -> the message pushed
 
     def set_run(self, run) -> None:
         self.inner.set_run(run)
@@ -48,7 +56,10 @@ class PollingGrid(Grid):
         return self.inner.get_nodes()
 
     def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:
-        return self.inner.push_messages(messages)
+        messages = list(messages)
+        ids = list(self.inner.push_messages(messages))  # in the order given (None: not pushed)
+        self.sent.update((message_id, msg) for message_id, msg in zip(ids, messages) if message_id is not None)
+        return ids
 
     def pull_messages(self, message_ids: Iterable[str]) -> Iterable[Message]:
         return self.inner.pull_messages(message_ids)
@@ -74,3 +85,14 @@ class PollingGrid(Grid):
                 continue  # room in the window: push the next at once
             time.sleep(self.poll_interval if deadline is None else max(0.0, min(self.poll_interval, deadline - time.monotonic())))
         return replies
+
+
+def replying_node(grid: Grid, reply: Message) -> int:
+    """The node ``reply`` answers for: its sender, or for the SuperLink's ``Node Unavailable`` in the
+    node's place, the node the message went to (known to a :class:`PollingGrid`; other grids: the sender)."""
+    sender = reply.metadata.src_node_id
+    if (sender == SUPERLINK_NODE_ID and isinstance(grid, PollingGrid) and reply.has_error()
+            and reply.error.code == ErrorCode.NODE_UNAVAILABLE):
+        sent = grid.sent.get(reply.metadata.reply_to_message_id)
+        return sender if sent is None else sent.metadata.dst_node_id
+    return sender
