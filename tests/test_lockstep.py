@@ -40,7 +40,7 @@ def test_gp_stack_equals_each_predictor(rows):
             ref_mean, ref_var = gp.mean_and_variance(zi, noise)
             assert_close(mean, ref_mean)
             assert_close(var, ref_var)
-    assert GPStack(gps).mean_and_variance(z, False)[1][1][0] == gps[1].var_o
+    assert GPStack(gps).mean_and_variance(z, False)[1][1][0] == gps[1].cross.variance
 
 
 def test_gp_stack_refuses_mixed_shapes_and_bad_inputs():

@@ -17,13 +17,14 @@ from tests.numerics import assert_close
 
 def _plain_mean_and_variance(gp: GPPredictor, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The former out-of-place torch expression of ``GPPredictor.mean_and_variance`` (latent)."""
+    rbf = gp.cross  # the RBF kernel against the conditioning set
     inv_l, cond_t, cond_sq, alpha = (torch.from_numpy(np.ascontiguousarray(a)) for a in
-                                     (gp.inv_l, gp.cond_scaled.T, gp.cond_sq, gp.alpha))
+                                     (rbf.inv_l, rbf.cond_scaled.T, rbf.cond_sq, gp.alpha))
     a = torch.from_numpy(z) * inv_l
     sq = (a * a).sum(-1)[:, None] + cond_sq[None, :] - 2.0 * (a @ cond_t)
-    k = gp.var_o * torch.exp(-0.5 * sq.clamp_min(0.0))
+    k = rbf.variance * torch.exp(-0.5 * sq.clamp_min(0.0))
     v = torch.linalg.solve_triangular(gp.chol, k.T, upper=False)
-    return gp.mean(z) + (k @ alpha).numpy(), (gp.var_o - (v * v).sum(0)).clamp_min(0.0).numpy()
+    return gp.mean(z) + (k @ alpha).numpy(), (rbf.variance - (v * v).sum(0)).clamp_min(0.0).numpy()
 
 
 def _gp(seed: int = 0, n: int = 80, dim: int = 5) -> GPPredictor:

@@ -12,9 +12,10 @@ client, the strategy, evaluation and replay rely on of it:
 
 - ``get_shared() -> dict[str, np.ndarray]`` (copies), ``set_shared(params)``
 - ``loss(params: dict[str, torch.Tensor], z, t) -> torch scalar``: the training loss
-- ``spec`` and ``nll_targets(z, t) -> torch tensor`` (optional): a GP of ``spec`` whose loss
-  is ``scaled_nll(params, z, nll_targets(z, t))``; such a model is trained with a fleet at
-  once (:mod:`federated.model.gp.batched_training`)
+- ``spec``, ``mean``, ``kernel`` and ``nll_targets(z, t) -> torch tensor`` (optional): a GP of
+  ``spec`` whose loss is ``scaled_nll(params, z, nll_targets(z, t), mean, kernel)``; such a model
+  is trained with a fleet at once (:mod:`federated.model.gp.batched_training`) when its mean and
+  kernel give the closed-form pieces
 - ``param_bounds() -> dict[str, (lo, hi)]``: plausible box, used to reject wild replies
 - ``train_box() -> dict[str, (lo, hi)]``: the (narrower) box training projects onto
 - ``condition(z, t)``: fix the data predictions condition on (capped, copied)

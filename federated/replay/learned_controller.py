@@ -16,14 +16,16 @@ Presets (:mod:`federated.model.features`):
   leader's speed at the end of the step (its acceleration is held over the step). The
   map ignores the gap, so closed-loop it drifts in gap: the replay reports that.
 
-GP fast path. A GP's posterior mean is m(z) + σ_o²·Σ_j exp(−½‖a − a_j‖²)·α_j with
+GP fast path. A GP's posterior mean is m(z) + σ_o²·Σ_j exp(−½‖a − a_j‖²)·α_j (RBF kernel) with
 α = (K + σ²I)⁻¹(t − m(Z)) fixed once the model is conditioned, z = (x − c)/s the fixed
 standardisation, a = z/l and a_j the conditioning inputs scaled the same way. Writing
 a = x∘w − b (w = 1/(s∘l), b = c∘w) and expanding the square, every exponent and the
 linear prior mean are linear in the design row [x, x∘x, 1]:
 
-    −½‖a − a_j‖² = x·(w∘(a_j + b)) + (x∘x)·(−½ w∘w) + (−b·a_j − ½‖a_j‖² − ½‖b‖²).
+    −½‖a − a_j‖² = x·(w∘(a_j + b)) + (x∘x)·(−½ w∘w) + (−b·a_j − ½‖a_j‖² − ½‖b‖²)
 
+(the kernel's expansion, :meth:`federated.model.gp.kernels.RBFCross.design`; the mean's affine
+coefficients, :meth:`federated.model.gp.means.Mean.affine`).
 So at construction the adapter builds one (2d+1, M) matrix B of exponents and one
 (2d+1,) vector of the prior mean in raw units, and a step is: fill the design rows X of
 the n followers into a reused buffer, one product X·B, one in-place exp, one mat-vec
@@ -33,7 +35,9 @@ numpy's per-call overhead, not arithmetic, is the cost, and torch's dispatch ove
 larger still (``benchmarks/bench_replay.py`` measures the adapter, the model's own
 ``predict`` and a torch version: about 13, 33 and 80 µs for 8 followers). The expansion loses nothing that
 matters: the exponent is a difference of terms of size ‖a‖², exact to ~1e-15·‖a‖².
-Models that are not GPs use their own batched ``predict``.
+Other models use their own batched ``predict``: those that are not GPs, a GP under a fixed
+mean (its law and c_r: :mod:`federated.model.gp.means`), a GP whose kernel has no design
+expansion or whose mean is not affine.
 
 ``bind`` is the same computation on the engine's record arrays (the protocol of
 ``sim.sumo.controllers.LinearACC.bind``): no FollowerState and no output copies per step.
@@ -58,29 +62,32 @@ STATE_COLUMNS = ("gap", "dv", "speed", "leader_speed", "leader_accel", "accel")
 class _GPDesign:
     """Posterior mean of a conditioned GP from design rows [x, x∘x, 1] (see the module docstring)."""
 
-    def __init__(self, model):
-        features = model.features
-        predictor = model.predictor()  # holds α = (K + σ²I)⁻¹(t − m(Z)) and Z/l, computed once
+    @classmethod
+    def of(cls, model) -> "_GPDesign | None":
+        """The folded path of ``model``, or None: a GP whose prediction is its posterior mean (no fixed
+        mean), of a kernel that expands in design rows (``CrossKernel.design``) and an affine mean."""
+        if not hasattr(model, "predictor") or not getattr(getattr(model, "prior", None), "identity", False):
+            return None
+        predictor = model.predictor()  # holds α = (K + σ²I)⁻¹(t − m(Z)) and the kernel against Z, computed once
+        if predictor.cross.design is None or predictor.affine_mean is None:
+            return None
+        return cls(model.features, predictor)
+
+    def __init__(self, features, predictor):
         centers = np.asarray(features.centers, dtype=np.float64)
         scales = np.asarray(features.scales, dtype=np.float64)
-        w = predictor.inv_l / scales
-        b = centers * w
-        cond = predictor.cond_scaled  # (M, d): a_j
-        d = cond.shape[1]
-        exponents = np.empty((2 * d + 1, cond.shape[0]))
-        exponents[:d] = w[:, None] * (cond + b).T
-        exponents[d:2 * d] = (-0.5 * w * w)[:, None]
-        exponents[2 * d] = -(cond @ b) - 0.5 * predictor.cond_sq - 0.5 * float(b @ b)
+        exponents, factor = predictor.cross.design(centers, scales)  # k(z(x), Z) = factor·exp(X·B)
         self.exponents = exponents  # contiguous: exp runs on a contiguous block
+        d = exponents.shape[0] // 2
         # t_c + t_s·m(z), m(z) = w₀ + Σ w_d (x_d − c_d)/s_d: linear in the design row too
+        w0, w = predictor.affine_mean
         mean = np.zeros(2 * d + 1)
         mean[2 * d] = float(features.target_center)
-        if predictor.weights is not None:
-            mean_w = predictor.weights[1:] / scales
-            mean[:d] = features.target_scale * mean_w
-            mean[2 * d] += features.target_scale * (predictor.weights[0] - float(centers @ mean_w))
+        mean_w = w / scales
+        mean[:d] = features.target_scale * mean_w
+        mean[2 * d] += features.target_scale * (w0 - float(centers @ mean_w))
         self.mean = mean
-        self.alpha = predictor.alpha * predictor.var_o * features.target_scale
+        self.alpha = predictor.alpha * factor * features.target_scale
         self._scaled: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     def weights(self, scale: float = 1.0, plus_column: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -133,8 +140,7 @@ class LearnedController:
         self._inputs = tuple(self.features.inputs)
         self._dim = len(self._inputs)
         self._speed_column = self._inputs.index("speed") if "speed" in self._inputs else None
-        plain_gp = hasattr(model, "predictor") and getattr(model, "law_prior", None) is None  # t̂ = the GP's mean
-        self._gp = _GPDesign(model) if fast and plain_gp else None
+        self._gp = _GPDesign.of(model) if fast else None
         self._design: dict[int, np.ndarray] = {}  # n -> reused (n, 2d+1) buffer, last column 1
         self.accel: np.ndarray = np.zeros(0)
 

@@ -7,27 +7,31 @@ model, for V models side by side, and gives each the same result but for roundin
   schedule drawn first (:func:`~federated.model.gp.training.minibatch_schedule`, equal to the
   step-by-step draws);
 - the parameters are stacked, one (V, ·) tensor per name; a step builds the (V, b, b)
-  kernels in one batched product, factors each in place and takes the scaled NLL of every vehicle
-  (:func:`federated.model.gp.gaussian_process.scaled_nll`) with its gradient in closed form (below);
+  kernels in one batched product (the kernel's ``batched_matrix``), factors each in place and
+  takes the scaled NLL of every vehicle (:func:`federated.model.gp.gaussian_process.scaled_nll`)
+  with its gradient in closed form (below: the kernel's ``batched_gradient``, the mean's
+  ``batched_residual`` and ``batched_gradient``, :mod:`federated.model.gp.kernels`,
+  :mod:`federated.model.gp.means`);
 - the optimiser (Adam or SGD, created fresh at every call) steps the stacked tensors: both
   are elementwise, so one step of the stack is each vehicle's own step;
 - after every step the parameters are projected onto the model's ``train_box()``; a
   non-finite loss raises ``FloatingPointError`` and a kernel that is not positive-definite
   ``torch.linalg.LinAlgError``, both naming the vehicle.
 
-Vehicles are grouped by structure (input dimension, mean kind) and batch size
+Vehicles are grouped by structure (input dimension, mean, kernel) and batch size
 b = min(batch_size, n), so every group is exact (no padding). A model joins if it is
 :func:`batchable`: a GP of ``model.spec`` whose loss is the scaled NLL of
-``model.nll_targets(z, t)`` (the plain GP: t; the calibrated-prior GP: t − m_v(z)); any other
-model is trained alone by :func:`~federated.model.gp.training.sgd_steps`.
+``model.nll_targets(z, t)`` (the plain GP: t; the calibrated-prior GP: t − m_v(z)) and whose
+kernel and mean give the batched pieces; any other model (another kind, a user's kernel or mean
+without them) is trained alone by :func:`~federated.model.gp.training.sgd_steps`, through autograd.
 
 Gradient, with K = C + (σ_ε² + jitter) I = L Lᵀ, r = t − m(Z), α = K⁻¹r, W = K⁻¹ − ααᵀ,
 M = W ∘ C, a = z / l (scaled inputs) and L(θ) the scaled NLL of b points:
 
-    ∂L/∂log σ_o = Σ_ij M_ij / b
+    ∂L/∂log σ_o = Σ_ij M_ij / b                                                   (RBF kernel)
     ∂L/∂log l_d = ½ Σ_ij M_ij (a_id − a_jd)² / b = (Σ_i a_id² Σ_j M_ij − Σ_ij a_id M_ij a_jd) / b
-    ∂L/∂log σ_ε = σ_ε² tr W / b
-    ∂L/∂w       = −[Σ_i α_i, Zᵀα] / b          (linear mean w₀ + wᵀz)
+    ∂L/∂log σ_ε = σ_ε² tr W / b                                                   (the likelihood: here)
+    ∂L/∂w       = −[Σ_i α_i, Zᵀα] / b                                             (linear mean w₀ + wᵀz)
 
 Closed form against autograd through the same batched ops, b = 128, d = 4, per vehicle
 and step on this machine (2 shared cores, one thread; one 128 × 128 Cholesky 0.17 ms):
@@ -52,6 +56,8 @@ import torch
 from scipy.linalg import blas, lapack
 
 from federated.model.gp.gaussian_process import DTYPE, JITTER, GPSpec, conditioning_indices
+from federated.model.gp.kernels import Kernel
+from federated.model.gp.means import Mean
 from federated.model.gp.optimizer import optimizer
 from federated.model.gp.training import SGDSettings, evaluation_loss, minibatch_schedule, sgd_steps, single_threaded
 
@@ -60,10 +66,16 @@ GATHER = 32  # steps whose minibatches are gathered at once (memory: GATHER · V
 CHUNK = 64  # vehicles whose b × b buffers a step works through at a time (cache-sized; see Workspace)
 
 
+BATCHED_PIECES = (("kernel", "batched_matrix"), ("kernel", "batched_gradient"), ("mean", "batched_residual"),
+                  ("mean", "batched_gradient"))  # what a model's kernel and mean give the closed-form steps
+
+
 def batchable(model) -> bool:
     """Whether :func:`sgd_steps_batched` can train ``model``: a GP of ``model.spec`` whose loss is
-    ``scaled_nll(params, z, model.nll_targets(z, t))``."""
-    return isinstance(getattr(model, "spec", None), GPSpec) and callable(getattr(model, "nll_targets", None))
+    ``scaled_nll(params, z, model.nll_targets(z, t), model.mean, model.kernel)``, its kernel and mean
+    with the batched pieces (:data:`BATCHED_PIECES`)."""
+    return (isinstance(getattr(model, "spec", None), GPSpec) and callable(getattr(model, "nll_targets", None))
+            and all(callable(getattr(getattr(model, part, None), name, None)) for part, name in BATCHED_PIECES))
 
 
 class Workspace:
@@ -87,8 +99,9 @@ class Workspace:
     strict lower one is untouched.
     """
 
-    def __init__(self, vehicles: int, b: int, d: int, chunk: int = CHUNK):
+    def __init__(self, vehicles: int, b: int, d: int, mean: Mean, kernel: Kernel, chunk: int = CHUNK):
         self.b, self.d, self.chunk = b, d, min(chunk, vehicles)
+        self.mean, self.kernel = mean, kernel
         self.C = torch.empty(self.chunk, b, b, dtype=DTYPE)
         self.K = torch.empty(self.chunk, b, b, dtype=DTYPE)
 
@@ -109,22 +122,13 @@ class Workspace:
         return loss, grads
 
     def _chunk(self, p: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor, grad: bool, first: int):
-        V, b, d = z.shape
+        V, b, _ = z.shape
         C, K = self.C[:V], self.K[:V]
-        log_so, log_se = p["log_sigma_o"], p["log_sigma_eps"]  # (V, 1)
-        a = z / torch.exp(p["log_lengthscale"])[:, None, :]  # (V, b, d) scaled inputs
-        # C_ij = σ_o² exp(−½‖a_i − a_j‖²) = exp(a_i·a_j + u_i + u_j), u = log σ_o − ½‖a‖²: one bmm
-        u = log_so - 0.5 * (a * a).sum(-1)
-        ones = torch.ones(V, b, 1, dtype=DTYPE)
-        left = torch.cat([a, u[:, :, None], ones], 2)
-        right = torch.cat([a, ones, u[:, :, None]], 2).transpose(1, 2).contiguous()
-        torch.bmm(left, right, out=C)
-        C.exp_()
-        noise = torch.exp(2.0 * log_se)  # (V, 1) σ_ε²
+        saved = self.kernel.batched_matrix(p, z, C)  # the kernels C (V, b, b)
+        noise = torch.exp(2.0 * p["log_sigma_eps"])  # (V, 1) σ_ε²
         K.copy_(C)
         K.diagonal(dim1=1, dim2=2).add_(noise + JITTER)
-        w = p.get("mean_weights")
-        r = t if w is None else t - w[:, :1] - torch.bmm(z, w[:, 1:, None])[:, :, 0]
+        r = self.mean.batched_residual(p, z, t)  # t − m(z) (V, b)
         k_np, r_np = K.numpy(), np.ascontiguousarray(r.numpy())
         alpha_np, info = np.empty((V, b)), np.zeros(V, dtype=np.int64)
         for v in range(V):  # K = L Lᵀ in place, α = K⁻¹r
@@ -151,29 +155,31 @@ class Workspace:
             lapack.dpotri(k_np[v].T, lower=1, overwrite_c=1)
         K.addcmul_(alpha[:, :, None], alpha[:, None, :], value=-1.0)  # W = K⁻¹ − ααᵀ (upper triangle)
         trace_w = K.diagonal(dim1=1, dim2=2).sum(1)
-        K.mul_(C)  # M = W ∘ C (upper triangle)
-        rhs = torch.cat([a, ones], 2).transpose(1, 2).contiguous().numpy()  # (V, d + 1, b): [a, 1]ᵀ
-        ma_np = np.empty((V, d + 1, b))
-        for v in range(V):  # [M a, M 1] from M's one triangle
-            ma_np[v] = blas.dsymm(1.0, k_np[v].T, rhs[v].T, side=0, lower=1).T
-        ma = torch.from_numpy(ma_np).transpose(1, 2)  # (V, b, d + 1)
-        rows = ma[:, :, d]  # Σ_j M_ij
-        g = {
-            "log_sigma_o": rows.sum(1)[:, None] / b,
-            "log_lengthscale": ((a * a) * rows[:, :, None] - a * ma[:, :, :d]).sum(1) / b,
-            "log_sigma_eps": noise * trace_w[:, None] / b,
-        }
-        if w is not None:
-            g["mean_weights"] = -torch.cat([alpha.sum(1, keepdim=True), torch.bmm(alpha[:, None, :], z)[:, 0, :]], 1) / b
+        g = self.kernel.batched_gradient(p, saved, C, K, symmetric_product)
+        g["log_sigma_eps"] = noise * trace_w[:, None] / b
+        g.update(self.mean.batched_gradient(alpha, z))
         return loss, g
 
 
+def symmetric_product(S: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """S[v]·X[v] (V, b, k) for V symmetric matrices S (V, b, b) held in their upper triangle (the
+    :class:`Workspace` layout: the lower one in the Fortran order BLAS reads), one dsymm each."""
+    V, b, k = X.shape
+    s_np = S.numpy()
+    rhs = X.transpose(1, 2).contiguous().numpy()  # (V, k, b)
+    out = np.empty((V, k, b))
+    for v in range(V):
+        out[v] = blas.dsymm(1.0, s_np[v].T, rhs[v].T, side=0, lower=1).T
+    return torch.from_numpy(out).transpose(1, 2)
+
+
 def _groups(models: Sequence, sizes: Sequence[int], batch_size: int) -> dict[tuple, list[int]]:
-    """{(input_dim, mean, b): [model positions]}: the models one computation can hold; a model
+    """{(input_dim, mean, kernel, b): [model positions]}: the models one computation can hold; a model
     that is not :func:`batchable` is a group of its own, ``("alone", position)``."""
     groups: dict[tuple, list[int]] = {}
     for i, (model, n) in enumerate(zip(models, sizes)):
-        key = (model.spec.input_dim, model.spec.mean, min(batch_size, n)) if batchable(model) else ("alone", i)
+        key = (model.spec.input_dim, model.mean, model.kernel, min(batch_size, n)) if batchable(model) \
+            else ("alone", i)
         groups.setdefault(key, []).append(i)
     return groups
 
@@ -243,11 +249,10 @@ def sgd_steps_batched(
                 raise FloatingPointError(f"{_name(names, i)}: {exc}") from None
             results[i] = (alone.get_shared(), losses)
             continue
-        d, _, b = key
         trained, losses = _train_group([models[i] for i in members], [zs[i] for i in members], [ts[i] for i in members],
                                        steps, settings, [seeds[i] for i in members],
                                        None if anchors is None else [anchors[i] for i in members], omega,
-                                       [_name(names, i) for i in members], b, d)
+                                       [_name(names, i) for i in members], key)
         for j, i in enumerate(members):
             results[i] = (trained[j], losses[j])
     for model, (params, _) in zip(models, results):
@@ -255,8 +260,9 @@ def sgd_steps_batched(
     return [losses for _, losses in results]
 
 
-def _train_group(models, zs, ts, steps, settings, seeds, anchors, omega, labels, b, d):
-    """One group's steps: ([{name: array}], [[loss]]) per member."""
+def _train_group(models, zs, ts, steps, settings, seeds, anchors, omega, labels, key):
+    """One group's steps: ([{name: array}], [[loss]]) per member; ``key`` the group's (d, mean, kernel, b)."""
+    d, mean, kernel, b = key
     V = len(models)
     data = [(_tensor(z), _tensor(t)) for z, t in zip(zs, ts)]  # the vehicles' own arrays, not copied
     schedules = [minibatch_schedule(len(tt), b, steps, torch.Generator().manual_seed(seed))
@@ -270,7 +276,7 @@ def _train_group(models, zs, ts, steps, settings, seeds, anchors, omega, labels,
     leaves = [params[k] for k in sorted(params)]
     opt = optimizer(settings.optimizer, leaves, settings.lr)
     box = models[0].train_box()
-    work = Workspace(V, b, d)
+    work = Workspace(V, b, d, mean, kernel)
     losses = torch.empty(steps, V, dtype=DTYPE)
     with torch.no_grad():
         for s in range(steps):
@@ -311,13 +317,13 @@ def evaluation_losses(models: Sequence, zs: Sequence[np.ndarray], ts: Sequence[n
         if key[0] == "alone":
             out[members[0]] = evaluation_loss(models[members[0]], np.asarray(zs[members[0]]), np.asarray(ts[members[0]]), cap)
             continue
-        d, _, m = key
+        d, mean, kernel, m = key
         data = [_targets(models[i], np.asarray(zs[i])[subsets[i]], np.asarray(ts[i])[subsets[i]]) for i in members]
         shared = [models[i].get_shared() for i in members]
         params = {k: torch.tensor(np.stack([s[k] for s in shared]), dtype=DTYPE) for k in shared[0]}
         try:
             with torch.no_grad():
-                loss, _ = Workspace(len(members), m, d).loss_and_grad(
+                loss, _ = Workspace(len(members), m, d, mean, kernel).loss_and_grad(
                     params, torch.stack([zt for zt, _ in data]), torch.stack([tt for _, tt in data]), grad=False)
         except torch.linalg.LinAlgError as exc:
             raise torch.linalg.LinAlgError(f"{_name(names, members[exc.bad_vehicle])}: evaluation loss: {exc}") from None

@@ -1,21 +1,22 @@
-"""Gaussian-process driver model (paper §4.1), hand-written in torch float64.
+"""Gaussian-process driver model (paper §4.1), hand-written in torch float64, of a mean and a kernel object.
 
 Model, in standardised coordinates (:mod:`federated.model.features`):
 
-    f ~ GP(m, c),   c(z, z') = σ_o² · exp(−½ Σ_d (z_d − z'_d)² / l_d²),   t = f(z) + ε,  ε ~ N(0, σ_ε²)
+    f ~ GP(m, c),   t = f(z) + ε,  ε ~ N(0, σ_ε²)
 
-with ARD length scales l (one per input) and a prior mean m that is either
-- ``zero``: m = 0, the paper's literal model; or
-- ``linear``: m(z) = w₀ + Σ_d w_d z_d, weights shared by the federation so that the
-  function itself (e.g. the linear ACC law, or speed ≈ leader speed) transfers between
-  vehicles while the GP models each vehicle's residual locally.
+with the prior mean m an object of :mod:`federated.model.gp.means` (``zero``: m = 0, the paper's
+literal model; ``linear``: m(z) = w₀ + Σ_d w_d z_d, weights shared by the federation so that the
+function itself, e.g. the linear ACC law, transfers between vehicles while the GP models each
+vehicle's residual locally) and the covariance c one of :mod:`federated.model.gp.kernels` (the
+paper's RBF with ARD length scales, c(z, z') = σ_o² · exp(−½ Σ_d (z_d − z'_d)² / l_d²)).
 
-Parameters (``dict[str, torch.Tensor]``, the record that is trained, shared and averaged):
-``log_sigma_o`` (1,), ``log_lengthscale`` (d,), ``log_sigma_eps`` (1,) and, for the linear
-mean, ``mean_weights`` (d+1,). Hyperparameters are kept and **averaged in log space**:
-that is the unconstrained space the optimiser steps in, so FedAvg averages exactly the
-iterates of Algorithm 2; an average of logs is a geometric mean, always a valid positive
-value and invariant to the units of σ and l. Nothing else (no cached matrices) is shared.
+Parameters (``dict[str, torch.Tensor]``, the record that is trained, shared and averaged): the
+kernel's (RBF: ``log_sigma_o`` (1,), ``log_lengthscale`` (d,)), the likelihood's ``log_sigma_eps``
+(1,) and the mean's (linear: ``mean_weights`` (d+1,)), in that order. Hyperparameters are kept
+and **averaged in log space**: that is the unconstrained space the optimiser steps in, so FedAvg
+averages exactly the iterates of Algorithm 2; an average of logs is a geometric mean, always a
+valid positive value and invariant to the units of σ and l. Nothing else (no cached matrices) is
+shared.
 
 Loss: the scaled negative log marginal likelihood of a (mini)batch of n points,
 
@@ -31,7 +32,7 @@ the set is fixed, so a prediction costs O(cond_cap · d) per point.
 Predictive variance (:meth:`GPPredictor.variance`), exact for the same conditioning set Z
 (M points), with K = C(Z, Z) + (σ_ε² + jitter) I = L Lᵀ and k* = C(z*, Z):
 
-    var f(z*) = σ_o² − k*ᵀ K⁻¹ k* = σ_o² − ‖L⁻¹ k*‖²,      var y(z*) = var f(z*) + σ_ε² + jitter,
+    var f(z*) = c(z*, z*) − k*ᵀ K⁻¹ k* = σ_o² − ‖L⁻¹ k*‖²,      var y(z*) = var f(z*) + σ_ε² + jitter,
 
 one triangular solve against the stored factor, O(M²) per point, vectorised over points
 (torch, so ``torch.set_num_threads(1)`` holds: on the shared 2-core machine numpy's
@@ -41,96 +42,77 @@ The mean path (``__call__``, the replay's fast path) never touches it.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-DTYPE = torch.float64
+from federated.model.gp.kernels import DTYPE, LOG_BOUND, RBF, Kernel
+from federated.model.gp.means import LinearMean, Mean, ZeroMean, gp_mean
+
 JITTER = 1e-6  # added to the noise variance for numerical safety (standardised units²)
-# Box in which a parameter is plausible at all; a reply outside is rejected (strategy).
-LOG_BOUND = 12.0  # |log σ|, |log l| ≤ 12 (a factor e¹² ≈ 1.6e5 in standardised units)
-WEIGHT_BOUND = 1.0e3  # |w| in standardised units
-# Box that training projects onto after every step (strictly inside the one above, so an
-# honest vehicle never sends a rejected reply). The noise floor σ_ε ≥ 1e-3 (standardised:
-# 5 mm/s of speed, 1e-3 m/s² of acceleration) matters on noise-free simulated data: there
-# the likelihood keeps improving as σ_ε → 0 until the jitter dominates, and Adam, which
-# normalises the vanishing gradient, would walk log σ_ε down without end.
-TRAIN_BOX = {
-    "log_sigma_o": (-7.0, 7.0),
-    "log_lengthscale": (-7.0, 7.0),
-    "log_sigma_eps": (math.log(1e-3), math.log(10.0)),
-    "mean_weights": (-100.0, 100.0),
-}
+# The box training projects log σ_ε onto (the kernel's and the mean's parameters: their own
+# train_box), strictly inside the plausible box ±LOG_BOUND, so an honest vehicle never sends a
+# rejected reply. The noise floor σ_ε ≥ 1e-3 (standardised: 5 mm/s of speed, 1e-3 m/s² of
+# acceleration) matters on noise-free simulated data: there the likelihood keeps improving as
+# σ_ε → 0 until the jitter dominates, and Adam, which normalises the vanishing gradient, would
+# walk log σ_ε down without end.
+NOISE_BOX = (math.log(1e-3), math.log(10.0))
 
 
 @dataclass(frozen=True)
 class GPSpec:
-    """Structure of a GP model: input dimension, mean kind, prediction cap."""
+    """Structure of a GP model: input dimension, the mean's name in a model file (``means.MEANS``), prediction cap."""
 
     input_dim: int
     mean: str = "zero"  # "zero" | "linear"
     cond_cap: int = 512
 
     def __post_init__(self) -> None:
-        if self.mean not in ("zero", "linear"):
-            raise ValueError(f"GP mean must be 'zero' or 'linear', got {self.mean!r}")
         if self.input_dim < 1 or self.cond_cap < 1:
             raise ValueError("GP input_dim and cond_cap must be >= 1")
 
 
-def initial_params(spec: GPSpec) -> dict[str, np.ndarray]:
-    """θ₀: σ_o = 1, l = 1, σ_ε = 0.1 (standardised units), zero mean weights."""
-    params = {
-        "log_sigma_o": np.zeros(1),
-        "log_lengthscale": np.zeros(spec.input_dim),
-        "log_sigma_eps": np.full(1, math.log(0.1)),
-    }
-    if spec.mean == "linear":
-        params["mean_weights"] = np.zeros(spec.input_dim + 1)
-    return params
+def initial_params(spec: GPSpec, mean: Mean | None = None, kernel: Kernel = RBF()) -> dict[str, np.ndarray]:
+    """θ₀: the kernel's (RBF: σ_o = 1, l = 1), σ_ε = 0.1 (standardised units), the mean's (zero weights);
+    ``mean`` None: the one ``spec.mean`` names."""
+    mean = gp_mean(spec.mean) if mean is None else mean
+    return {**kernel.initial_params(spec.input_dim), "log_sigma_eps": np.full(1, math.log(0.1)),
+            **mean.initial_params(spec.input_dim)}
 
 
-def param_bounds(spec: GPSpec) -> dict[str, tuple[float, float]]:
+def param_bounds(spec: GPSpec, mean: Mean | None = None, kernel: Kernel = RBF()) -> dict[str, tuple[float, float]]:
     """Plausible range of every shared parameter (used to reject wild replies)."""
-    bounds = {name: (-LOG_BOUND, LOG_BOUND) for name in ("log_sigma_o", "log_lengthscale", "log_sigma_eps")}
-    if spec.mean == "linear":
-        bounds["mean_weights"] = (-WEIGHT_BOUND, WEIGHT_BOUND)
-    return bounds
+    mean = gp_mean(spec.mean) if mean is None else mean
+    return {**kernel.param_bounds(spec.input_dim), "log_sigma_eps": (-LOG_BOUND, LOG_BOUND),
+            **mean.param_bounds(spec.input_dim)}
 
 
-def train_box(spec: GPSpec) -> dict[str, tuple[float, float]]:
-    """The box training projects every parameter onto (see TRAIN_BOX)."""
-    return {k: TRAIN_BOX[k] for k in initial_params(spec)}
+def train_box(spec: GPSpec, mean: Mean | None = None, kernel: Kernel = RBF()) -> dict[str, tuple[float, float]]:
+    """The box training projects every parameter onto."""
+    mean = gp_mean(spec.mean) if mean is None else mean
+    return {**kernel.train_box(spec.input_dim), "log_sigma_eps": NOISE_BOX, **mean.train_box(spec.input_dim)}
 
 
-def rbf(z1: torch.Tensor, z2: torch.Tensor, log_sigma_o: torch.Tensor, log_lengthscale: torch.Tensor) -> torch.Tensor:
-    """σ_o² exp(−½ ‖(z1 − z2)/l‖²) for all pairs, shape (n1, n2)."""
-    a = z1 / torch.exp(log_lengthscale)
-    b = z2 / torch.exp(log_lengthscale)
-    sq = (a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T
-    return torch.exp(2.0 * log_sigma_o) * torch.exp(-0.5 * sq.clamp_min(0.0))
-
-
-def prior_mean(z: torch.Tensor, params: dict[str, torch.Tensor]) -> torch.Tensor:
-    """m(z): 0, or w₀ + wᵀz for the linear mean."""
-    w = params.get("mean_weights")
-    if w is None:
-        return torch.zeros(z.shape[0], dtype=z.dtype)
-    return w[0] + z @ w[1:]
+def record_mean(params: Mapping) -> Mean:
+    """The shipped mean a record holds: linear with ``mean_weights``, else zero."""
+    return LinearMean() if "mean_weights" in params else ZeroMean()
 
 
 def noise_var(params: dict[str, torch.Tensor]) -> torch.Tensor:
     return torch.exp(2.0 * params["log_sigma_eps"]) + JITTER
 
 
-def scaled_nll(params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """−(1/n) log p(t | z, θ), a scalar tensor (differentiable in ``params``)."""
+def scaled_nll(params: dict[str, torch.Tensor], z: torch.Tensor, t: torch.Tensor, mean: Mean | None = None,
+               kernel: Kernel = RBF()) -> torch.Tensor:
+    """−(1/n) log p(t | z, θ), a scalar tensor (differentiable in ``params``); ``mean`` None: :func:`record_mean`."""
+    mean = record_mean(params) if mean is None else mean
     n = z.shape[0]
-    K = rbf(z, z, params["log_sigma_o"], params["log_lengthscale"])
+    K = kernel.matrix(params, z, z)
     K = K + noise_var(params) * torch.eye(n, dtype=z.dtype)
     L = torch.linalg.cholesky(K)
-    r = (t - prior_mean(z, params))[:, None]
+    r = (t - mean.torch(z, params))[:, None]
     alpha = torch.cholesky_solve(r, L)
     quad = (r * alpha).sum()
     logdet_half = torch.log(torch.diagonal(L)).sum()
@@ -145,71 +127,62 @@ def conditioning_indices(n: int, cap: int) -> np.ndarray:
 
 
 class GPPredictor:
-    """Posterior of a fitted GP, numpy only: mean cheap per call (O(M·d) per point).
+    """Posterior of a fitted GP: mean cheap per call (O(M·d) per point, numpy).
 
-    Built from parameters and a conditioning set; ``__call__(z)`` returns the posterior
-    mean in standardised target units for standardised inputs ``z`` (n, d);
-    ``variance(z, noise=)`` the predictive variance (standardised units², O(M²) per point).
+    Built from parameters and a conditioning set (``mean`` None: :func:`record_mean`);
+    ``__call__(z)`` returns the posterior mean in standardised target units for standardised inputs
+    ``z`` (n, d); ``variance(z, noise=)`` the predictive variance (standardised units², O(M²) per
+    point). ``cross``: the kernel against the conditioning set (:meth:`Kernel.cross`); ``alpha`` =
+    K⁻¹(t − m(Z)); ``chol`` the factor of K; ``affine_mean``: (w₀, w) of an affine mean, else None.
     """
 
-    def __init__(self, params: dict[str, np.ndarray], cond_z: np.ndarray, cond_t: np.ndarray):
-        self.log_sigma_o = float(params["log_sigma_o"][0])
-        self.inv_l = np.exp(-np.asarray(params["log_lengthscale"], dtype=np.float64))
-        self.weights = None if "mean_weights" not in params else np.asarray(params["mean_weights"], dtype=np.float64)
+    def __init__(self, params: dict[str, np.ndarray], cond_z: np.ndarray, cond_t: np.ndarray,
+                 mean: Mean | None = None, kernel: Kernel = RBF()):
+        self.params = {k: np.asarray(v, dtype=np.float64) for k, v in params.items()}
+        self.gp_mean = record_mean(params) if mean is None else mean
+        self.cross = kernel.cross(self.params, cond_z)
+        self.affine_mean = self.gp_mean.affine(self.params, np.shape(cond_z)[1])
         tp = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in params.items()}
         z = torch.as_tensor(cond_z, dtype=DTYPE)
         t = torch.as_tensor(cond_t, dtype=DTYPE)
         with torch.no_grad():
-            K = rbf(z, z, tp["log_sigma_o"], tp["log_lengthscale"]) + noise_var(tp) * torch.eye(z.shape[0], dtype=DTYPE)
+            K = kernel.matrix(tp, z, z) + noise_var(tp) * torch.eye(z.shape[0], dtype=DTYPE)
             L = torch.linalg.cholesky(K)
-            r = (t - prior_mean(z, tp))[:, None]
+            r = (t - self.gp_mean.torch(z, tp))[:, None]
             self.alpha = torch.cholesky_solve(r, L)[:, 0].numpy()
         self.chol = L  # lower Cholesky factor of K (M, M), torch: the variance's solve obeys torch's thread count
         self.noise_var = float(noise_var(tp)[0])  # σ_ε² + jitter, standardised units²
-        self.cond_scaled = np.asarray(cond_z, dtype=np.float64) * self.inv_l
-        self.cond_sq = (self.cond_scaled**2).sum(-1)
-        self.var_o = math.exp(2.0 * self.log_sigma_o)
-        self._torch: tuple | None = None
+        self._alpha_t: torch.Tensor | None = None
 
     def mean(self, z: np.ndarray) -> np.ndarray:
-        z = np.atleast_2d(np.asarray(z, dtype=np.float64))
-        if self.weights is None:
-            return np.zeros(z.shape[0])
-        return self.weights[0] + z @ self.weights[1:]
+        """The prior mean m(z) (standardised target units)."""
+        return self.gp_mean(np.atleast_2d(np.asarray(z, dtype=np.float64)), self.params)
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
-        a = z * self.inv_l
-        sq = (a * a).sum(-1)[:, None] + self.cond_sq[None, :] - 2.0 * a @ self.cond_scaled.T
-        k = self.var_o * np.exp(-0.5 * np.maximum(sq, 0.0))
-        return self.mean(z) + k @ self.alpha
+        return self.mean(z) + self.cross.numpy(z) @ self.alpha
 
     def variance(self, z: np.ndarray, noise: bool = True) -> np.ndarray:
         """Predictive variance (standardised units², shape (n,)): of y = f + ε if ``noise``, else of f.
 
-        var f = σ_o² − ‖L⁻¹k*‖² (clipped at 0 against round-off), var y = var f + σ_ε² + jitter.
+        var f = c(z, z) − ‖L⁻¹k*‖² (clipped at 0 against round-off), var y = var f + σ_ε² + jitter.
         """
         return self.mean_and_variance(z, noise)[1]
 
     def mean_and_variance(self, z: np.ndarray, noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """(posterior mean, predictive variance) in standardised units, one kernel evaluation (torch)."""
+        """(posterior mean, predictive variance) in standardised units, one kernel evaluation (torch).
+
+        The sampled rollouts call this once a step on a few dozen rows: the kernel (``cross.torch``)
+        and the variance are updated in place (σ_o² − Σ v² in the same IEEE operations and order as
+        out of place, bit-identical; −20 % of this call at n = 40)."""
         z = np.atleast_2d(np.asarray(z, dtype=np.float64))
-        if self._torch is None:  # the conditioning set as torch tensors, made on first use
-            self._torch = tuple(torch.from_numpy(np.ascontiguousarray(a)) for a in
-                                (self.inv_l, self.cond_scaled.T, self.cond_sq, self.alpha))
-        inv_l, cond_t, cond_sq, alpha = self._torch
-        # The sampled rollouts call this once a step on a few dozen rows, where each torch op's
-        # fixed cost (µs) outweighs its arithmetic: the kernel and the variance are updated in
-        # place (the same IEEE operations in the same order as σ_o²·exp(−½·max(0, |a|² + |c|² −
-        # 2a·c)) and σ_o² − Σ v², so every value is bit-identical; −20 % of this call at n = 40).
+        if self._alpha_t is None:
+            self._alpha_t = torch.from_numpy(np.ascontiguousarray(self.alpha))
         with torch.no_grad():
-            a = torch.from_numpy(z) * inv_l
-            two_ac = (a @ cond_t).mul_(2.0)
-            k = ((a * a).sum(-1)[:, None] + cond_sq).sub_(two_ac)  # squared scaled distances (n, M)
-            k.clamp_min_(0.0).mul_(-0.5).exp_().mul_(self.var_o)  # (n, M) kernel, in place
+            k = self.cross.torch(z)  # (n, M)
             v = torch.linalg.solve_triangular(self.chol, k.T, upper=False)
-            latent = v.mul_(v).sum(0).neg_().add_(self.var_o).clamp_min_(0.0).numpy()
-            mean = self.mean(z) + (k @ alpha).numpy()
+            latent = v.mul_(v).sum(0).neg_().add_(self.cross.variance).clamp_min_(0.0).numpy()
+            mean = self.mean(z) + (k @ self._alpha_t).numpy()
         return mean, latent + self.noise_var if noise else latent
 
 
@@ -235,11 +208,15 @@ class GPStack:
         self.predictors = list(predictors)
         if not self.predictors:
             raise ValueError("GPStack needs at least one predictor")
-        shapes = {p.cond_scaled.shape for p in self.predictors}
+        shapes = {p.cross.shape for p in self.predictors}
         if len(shapes) != 1:
             raise ValueError(f"GPStack needs conditioning sets of one shape, got {sorted(shapes)}")
-        # each method's stacked arrays, made on its first call (the variance's (P, M, M) factors are
-        # the large part, and a mean rollout of many models never needs them)
+        # the kernels as one batch (None: a kernel that does not stack, or two kinds of kernel: one
+        # predictor at a time); each method's stacked arrays made on its first call (the variance's
+        # (P, M, M) factors are the large part, and a mean rollout of many models never needs them)
+        kinds = {type(p.cross) for p in self.predictors}
+        stack = getattr(kinds.pop(), "stack", None) if len(kinds) == 1 else None
+        self.cross = None if stack is None else stack([p.cross for p in self.predictors])
         self._torch: tuple | None = None
         self._numpy: tuple | None = None
 
@@ -248,24 +225,17 @@ class GPStack:
         z = np.asarray(z, dtype=np.float64)
         if z.ndim != 3 or z.shape[0] != len(self.predictors):
             raise ValueError(f"GPStack of {len(self.predictors)} predictors needs inputs (P, n, d), got {z.shape}")
-        if z.shape[1] < STACK_MIN_ROWS:
+        if z.shape[1] < STACK_MIN_ROWS or self.cross is None:
             return [p.mean_and_variance(zi, noise) for p, zi in zip(self.predictors, z)]
         if self._torch is None:
             ps = self.predictors
-            self._torch = (torch.from_numpy(np.stack([p.inv_l for p in ps]))[:, None, :],  # (P, 1, d)
-                           torch.from_numpy(np.stack([p.cond_scaled.T for p in ps])),  # (P, d, M)
-                           torch.from_numpy(np.stack([p.cond_sq for p in ps]))[:, None, :],  # (P, 1, M)
-                           torch.stack([p.chol for p in ps]),  # (P, M, M)
-                           torch.tensor([p.var_o for p in ps], dtype=DTYPE),  # (P,)
+            self._torch = (torch.stack([p.chol for p in ps]),  # (P, M, M)
                            [torch.from_numpy(np.ascontiguousarray(p.alpha)) for p in ps])
-        inv_l, cond_t, cond_sq, chol, var_o, alpha = self._torch
+        chol, alpha = self._torch
         with torch.no_grad():  # the steps of GPPredictor.mean_and_variance, batched over P
-            a = torch.from_numpy(z) * inv_l
-            two_ac = torch.bmm(a, cond_t).mul_(2.0)
-            k = ((a * a).sum(-1)[:, :, None] + cond_sq).sub_(two_ac)
-            k.clamp_min_(0.0).mul_(-0.5).exp_().mul_(var_o[:, None, None])
+            k = self.cross.torch(z)  # (P, n, M)
             v = torch.linalg.solve_triangular(chol, k.transpose(1, 2), upper=False)
-            latent = v.mul_(v).sum(1).neg_().add_(var_o[:, None]).clamp_min_(0.0).numpy()
+            latent = v.mul_(v).sum(1).neg_().add_(self.cross.variance[:, None]).clamp_min_(0.0).numpy()
             out = []
             for i, p in enumerate(self.predictors):
                 mean = p.mean(z[i]) + (k[i] @ alpha[i]).numpy()
@@ -279,17 +249,19 @@ class GPStack:
         z = np.asarray(z, dtype=np.float64)
         if z.ndim != 3 or z.shape[0] != len(self.predictors):
             raise ValueError(f"GPStack of {len(self.predictors)} predictors needs inputs (P, n, d), got {z.shape}")
+        if self.cross is None:
+            return np.stack([p(zi) for p, zi in zip(self.predictors, z)])
         if self._numpy is None:
             ps = self.predictors
-            d = z.shape[2]
-            # the prior mean w0 + z·w, zero weights for a zero-mean predictor (0 + z·0 is +0 exactly, as its zeros)
-            w = np.stack([np.zeros(d + 1) if p.weights is None else p.weights for p in ps])
-            self._numpy = (np.stack([p.inv_l for p in ps])[:, None, :], np.stack([p.cond_scaled.T for p in ps]),
-                           np.stack([p.cond_sq for p in ps])[:, None, :],
-                           np.array([p.var_o for p in ps])[:, None, None], np.stack([p.alpha for p in ps])[:, :, None],
-                           w[:, :1], np.ascontiguousarray(w[:, 1:, None]))
-        inv_l, cond_t, cond_sq, var_o, alpha, w0, w = self._numpy
-        a = z * inv_l
-        sq = (a * a).sum(-1)[:, :, None] + cond_sq - np.matmul(2.0 * a, cond_t)
-        k = var_o * np.exp(-0.5 * np.maximum(sq, 0.0))
-        return (w0 + np.matmul(z, w)[:, :, 0]) + np.matmul(k, alpha)[:, :, 0]
+            affine = [p.affine_mean for p in ps]
+            # the prior means w0 + z·w as one product (a zero mean: zero weights, 0 + z·0 is +0 exactly, as its zeros)
+            weights = None if any(a is None for a in affine) else (
+                np.array([[a[0]] for a in affine]), np.ascontiguousarray(np.stack([a[1] for a in affine])[:, :, None]))
+            self._numpy = (np.stack([p.alpha for p in ps])[:, :, None], weights)
+        alpha, weights = self._numpy
+        k = self.cross.numpy(z)
+        if weights is None:
+            prior = np.stack([p.mean(zi) for p, zi in zip(self.predictors, z)])
+        else:
+            prior = weights[0] + np.matmul(z, weights[1])[:, :, 0]
+        return prior + np.matmul(k, alpha)[:, :, 0]

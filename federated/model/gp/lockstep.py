@@ -69,10 +69,10 @@ class Lockstep:
         elementwise steps); ``other(i)`` for the rest."""
         out = np.empty(x.shape[:2])
         done = np.zeros(len(self.members), dtype=bool)
-        for idx, stack, centers, scales, t_scale, t_center, with_law in self._mean_groups():
+        for idx, stack, centers, scales, t_scale, t_center, fixed in self._mean_groups():
             z = (x[idx] - centers) / scales  # FeatureSpec.standardize_x of each block
             r = stack.means(z) if len(idx) > 1 else stack.predictors[0](z[0])[None]
-            for j in with_law:
+            for j in fixed:
                 r[j] = self.members[idx[j]].mean_from_gp(z[j], r[j])
             out[idx] = r * t_scale + t_center  # FeatureSpec.unstandardize_y
             done[idx] = True
@@ -82,8 +82,9 @@ class Lockstep:
 
     def _mean_groups(self) -> list[tuple]:
         """(members, their GPStack, stacked x centres and scales (P, 1, d), target scales and centres (P, 1),
-        the positions in the group of the members with a law prior) per conditioning-set shape of the GP
-        members, made once per set of predictors."""
+        the positions in the group of the members whose prediction is not the GP's posterior mean itself:
+        a fixed mean, :meth:`~federated.model.gp.means.FixedMean.predictive_mean`) per conditioning-set shape
+        of the GP members, made once per set of predictors."""
         gps = {i: m.predictor() for i, m in enumerate(self.members) if hasattr(m, "mean_from_gp")}
         key = tuple(id(gp) for gp in gps.values())
         if self._groups_key != key:
@@ -92,10 +93,10 @@ class Lockstep:
                 feats = [self.members[i].features for i in idx]
                 centers = np.stack([np.broadcast_to(np.asarray(f.centers), (f.dim,)) for f in feats])[:, None, :]
                 scales = np.stack([np.broadcast_to(np.asarray(f.scales), (f.dim,)) for f in feats])[:, None, :]
-                with_law = [j for j, i in enumerate(idx) if self.members[i].law_prior is not None]
+                fixed = [j for j, i in enumerate(idx) if not self.members[i].prior.identity]
                 groups.append((idx, self._stack(tuple(idx), [gps[i] for i in idx]), centers, scales,
                                np.array([[f.target_scale] for f in feats]), np.array([[f.target_center] for f in feats]),
-                               with_law))
+                               fixed))
             self._groups, self._groups_key = groups, key
         return self._groups
 
@@ -136,5 +137,5 @@ def _by_shape(gps: dict[int, object]) -> dict[tuple, list[int]]:
     the predictors that can run as one GPStack."""
     groups: dict[tuple, list[int]] = {}
     for i, gp in gps.items():
-        groups.setdefault(gp.cond_scaled.shape, []).append(i)
+        groups.setdefault(gp.cross.shape, []).append(i)
     return groups

@@ -1,4 +1,4 @@
-"""A car's calibrated Eq. 1-2 law as a GP's fixed prior mean (:class:`LawMean`).
+"""A car's calibrated Eq. 1-2 law as a GP's fixed prior mean (:class:`LawMean`, a :class:`~federated.model.gp.means.FixedMean`).
 
 In standardised coordinates (:mod:`federated.model.features`) with the dynamic target
 t = (y − 0)/1, y the next-step acceleration (m/s²), the law of a car
@@ -8,9 +8,9 @@ t = (y − 0)/1, y the next-step acceleration (m/s²), the law of a car
 
 fixed and **never shared** (each car its own calibration). A
 :class:`~federated.model.kinds.gp_driver.GPDriverModel` with ``law_prior=LawMean(...)`` is a GP on the
-residual t − m_v(z) (the model, c_r and the predictive variance are described there).
-With no law (``law`` None) m_v = 0: the plain GP of a recorded experiment, whose noise term
-is the in-sample σ_u² like every law-prior model's.
+residual t − m_v(z) (the model, c_r and the predictive variance are described there and in
+:mod:`federated.model.gp.means`). With no law (``law`` None) m_v = 0: the plain GP of a recorded
+experiment, whose noise term is the in-sample σ_u² like every law-prior model's.
 """
 from __future__ import annotations
 
@@ -20,9 +20,8 @@ import torch
 from sim.config.experiment import VehicleClass
 
 from federated.model.features import FeatureSpec
+from federated.model.gp.means import RESIDUAL_VARIANCES, FixedMean  # noqa: F401 (RESIDUAL_VARIANCES: physics_mean's)
 from federated.model.kinds.physics_model import PhysicsDriverModel, law_coefficients
-
-RESIDUAL_VARIANCES = ("scaled", "epistemic")  # the predictive variance (module docstring)
 
 
 def standardized_law(features: FeatureSpec, vc: VehicleClass | None, dt: float) -> tuple[float, np.ndarray]:
@@ -44,7 +43,7 @@ def standardized_law(features: FeatureSpec, vc: VehicleClass | None, dt: float) 
     return float(b0), b
 
 
-class LawMean:
+class LawMean(FixedMean):
     """m_v(z) = b₀ + bᵀz, a car's calibrated law (or 0 for ``law`` None) in ``features``' standardised units."""
 
     def __init__(self, features: FeatureSpec, law: VehicleClass | None, step_length: float):

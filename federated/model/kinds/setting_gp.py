@@ -66,11 +66,11 @@ class SettingGPModel:
     kind = "gp_physics_setting"
 
     def __init__(self, gp: GPDriverModel, laws: SettingLawModel, frame: bool = True):
-        if gp.law_prior is None:
-            raise ValueError("a setting-aware GP needs a GP with a law prior mean")
         if frame and laws.effect != "distance":  # gap/λ_s is the reference frame only when λ scales all of d*
             raise ValueError(f"the setting's frame needs laws whose setting scales the whole desired distance, "
                              f"not {laws.effect!r}")
+        if not isinstance(gp.prior, LawMean):
+            raise ValueError("a setting-aware GP needs a GP with a law prior mean")
         self.gp, self.laws, self.frame = gp, laws, bool(frame)
         self.about: dict = {}
 
@@ -90,7 +90,7 @@ class SettingGPModel:
         log = self.laws.log_scales.get(setting) if setting and self.frame else None
         features = in_reference_frame(self.gp.features, log)
         if features is not self.gp.features:
-            out.features, out.law_prior = features, LawMean(features, law, self.laws.step_length)
+            out.features, out.prior = features, LawMean(features, law, self.laws.step_length)
         return out
 
     def to_payload(self) -> dict:
