@@ -96,22 +96,18 @@ def loop_seconds(controller, n: int, vl: np.ndarray) -> float:
 
 
 def torch_predictor(model: GPDriverModel):
-    """The same posterior mean in torch float64 (α, scaled Z precomputed), for comparison."""
+    """The same posterior mean in torch float64 (α and the kernel against Z precomputed), for comparison."""
     p = model.predictor()
     f = model.features
-    inv_l = torch.as_tensor(p.inv_l)
     centers, scales = torch.as_tensor(f.centers), torch.as_tensor(f.scales)
-    cond = torch.as_tensor(p.cond_scaled)
-    cond_sq = torch.as_tensor(p.cond_sq)
     alpha = torch.as_tensor(p.alpha)
-    w = torch.as_tensor(p.weights)
+    w0, w = p.affine_mean
+    w = torch.as_tensor(w)
 
     def predict(x: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             z = (torch.as_tensor(x) - centers) / scales
-            a = z * inv_l
-            sq = (a * a).sum(-1)[:, None] + cond_sq[None, :] - 2.0 * a @ cond.T
-            t = w[0] + z @ w[1:] + (p.var_o * torch.exp(-0.5 * sq.clamp_min(0.0))) @ alpha
+            t = w0 + z @ w + p.cross.torch(z.numpy()) @ alpha
             return (t * f.target_scale + f.target_center).numpy()
     return predict
 

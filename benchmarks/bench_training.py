@@ -33,7 +33,8 @@ from tqdm import tqdm
 from sim.base.atomic import write_atomic
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.model.features import make_feature_spec
-from federated.model.gp.gaussian_process import DTYPE, GPSpec, noise_var, rbf
+from federated.model.gp.gaussian_process import DTYPE, GPSpec, noise_var
+from federated.model.gp.kernels import RBF
 from federated.model.kinds.gp_driver import GPDriverModel
 from federated.federation.inprocess import run_round
 from federated.federation.strategy import FedAvg
@@ -97,7 +98,7 @@ def cholesky_seconds(fleet, b: int, reps: int = 400) -> float:
     model = fleet_template()
     params = {k: torch.as_tensor(v, dtype=DTYPE) for k, v in model.get_shared().items()}
     z = torch.as_tensor(fleet[0][0][:b], dtype=DTYPE)
-    K = rbf(z, z, params["log_sigma_o"], params["log_lengthscale"]) + noise_var(params) * torch.eye(b, dtype=DTYPE)
+    K = RBF().matrix(params, z, z) + noise_var(params) * torch.eye(b, dtype=DTYPE)
     torch.linalg.cholesky(K)
     start = time.perf_counter()
     for _ in range(reps):
