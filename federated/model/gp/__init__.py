@@ -1,1 +1,1 @@
-"""The Gaussian process (paper §4.1): kernel, likelihood, predictor, Algorithm 2 training."""
+"""The Gaussian process (paper §4.1) of named parts: its kernels, its means, the likelihood and predictor, Algorithm 2 training."""

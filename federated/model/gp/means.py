@@ -32,6 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from federated.model.features import FeatureSpec
+
 WEIGHT_BOUND = 1.0e3  # |w| plausible at all (standardised units)
 WEIGHT_BOX = (-100.0, 100.0)  # the box training projects the weights onto
 RESIDUAL_VARIANCES = ("scaled", "epistemic")  # the predictive variance under a fixed mean (module docstring)
@@ -154,7 +156,7 @@ class FixedMean:
         """m(z) on torch tensors (the training targets)."""
         raise NotImplementedError
 
-    def check(self, features, residual_scale: float, residual_variance: str) -> None:
+    def check(self, features: FeatureSpec, residual_scale: float, residual_variance: str) -> None:
         """Raise ValueError if a model of ``features`` cannot have this mean with these options."""
         if not features.dynamic:
             raise ValueError("the calibrated prior mean needs the dynamic preset")
@@ -222,7 +224,7 @@ class NoFixedMean(FixedMean):
     def torch(self, z: torch.Tensor) -> torch.Tensor:
         return torch.zeros(z.shape[0], dtype=z.dtype)
 
-    def check(self, features, residual_scale: float, residual_variance: str) -> None:
+    def check(self, features: FeatureSpec, residual_scale: float, residual_variance: str) -> None:
         if residual_scale != 1.0 or residual_variance != "scaled":
             raise ValueError("residual_scale and residual_variance need a law prior mean")
 
@@ -238,10 +240,11 @@ class NoFixedMean(FixedMean):
     def needs_gp(self, residual_scale: float, residual_variance: str) -> bool:
         return True
 
-    def predictive(self, z, gp, residual_scale, residual_variance):
+    def predictive(self, z: np.ndarray, gp: tuple[np.ndarray, np.ndarray] | None, residual_scale: float,
+                   residual_variance: str) -> tuple[np.ndarray, np.ndarray]:
         return gp
 
-    def unexplained_var(self, gp, residual_scale, cond_z, cond_r) -> float:
+    def unexplained_var(self, gp, residual_scale: float, cond_z: np.ndarray, cond_r: np.ndarray) -> float:
         return gp.noise_var
 
     def payload(self, residual_scale: float, residual_variance: str) -> dict:
