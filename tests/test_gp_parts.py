@@ -377,7 +377,7 @@ def test_a_user_kernel_trains_predicts_and_drives(passive_run):
     model = trained(template, z, t)
     assert model.get_shared()["log_sigma_eps"][0] < np.log(0.1) - 1.0  # it learned (θ₀: σ_ε = 0.1)
     # the posterior through the generic cross kernel, against the explicit formulas
-    p, params = model.predictor(), {k: torch.tensor(v) for k, v in model.get_shared().items()}
+    params = {k: torch.tensor(v) for k, v in model.get_shared().items()}
     Z, x = torch.tensor(model.cond_z), traj_inputs(traj)[::37]
     zs = torch.tensor(FS.standardize_x(x))
     with torch.no_grad():
@@ -392,7 +392,7 @@ def test_a_user_kernel_trains_predicts_and_drives(passive_run):
     assert_close(model.predict(x), got_mean)
     # it drives in SUMO through the model's own predict (no design expansion), close to the class it learned
     assert LearnedController(model)._gp is None
-    assert drives_like_the_truth(model, traj) < 0.05
+    assert drives_like_the_truth(model, traj) < 0.01
     with pytest.raises(ValueError, match="RBF kernel, not LinearMean and Matern52"):
         model.to_payload()
 
@@ -407,7 +407,7 @@ def test_a_user_kernel_rolls_out_sampled_beside_an_rbf_gp(passive_run):
     traj, columns, z, t = passive_run
     matern = GPDriverModel(GPSpec(FS.dim, "zero", 64), FS, kernel=Matern52())
     rbf = GPDriverModel(GPSpec(FS.dim, "zero", 64), FS)
-    for model in (matern, rbf, copy.deepcopy(matern)):
+    for model in (matern, rbf):
         model.condition(z, t)
     track = SimpleNamespace(setting=None, **{k: np.asarray(v)[:120] for k, v in vars(columns).items()})
     together = lockstep_track_rollouts([matern, rbf], [track], DT, 6, [1, 2], [0.0, 0.5])
@@ -465,7 +465,8 @@ def test_a_user_law_mean_trains_predicts_and_drives(passive_run):
     assert_close(mean, FS.unstandardize_y(law(zs)))
     assert_close(var, np.full(len(x), max(model.predictor().noise_var, np.mean(model.cond_t ** 2)) * FS.target_scale ** 2))
     assert LearnedController(model)._gp is None  # t̂ = m + c_r·r̄: the model's own predict
-    assert drives_like_the_truth(model, traj) < 0.2
+    assert drives_like_the_truth(model, traj) < 0.01  # the GP's residual makes the law drive like the car
+    assert drives_like_the_truth(scaled, traj) > 0.3  # the law alone (c_r = 0) does not
     with pytest.raises(ValueError, match="not a ConstantTimeHeadway"):
         model.to_payload()
     with pytest.raises(ValueError, match="with_law needs a model with a law prior mean"):
