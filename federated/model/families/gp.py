@@ -69,7 +69,7 @@ class GPFamily(Family):
         r = np.concatenate([c.t - c.model.law_mean(c.z) for c in clients])
         setup = self.setup
         blank = GPDriverModel(GPSpec(setup.features.dim, self.options.mean, setup.model.cond_cap), setup.features,
-                              law_prior=LawMean(setup.features, None, first.model.law_prior.step_length))
+                              law_prior=LawMean(setup.features, None, first.model.prior.step_length))
         pooled = type(first)("pooled", blank, z, r, first.settings, self).train_local(setup.fed.rounds)
         return {c.vehicle: pooled.with_law(c.model.law) for c in clients}
 
