@@ -25,7 +25,7 @@ from sim.sumo.engine import Follower, simulate
 
 from federated.federation.client import ClientSettings, VehicleClient
 from federated.federation.inprocess import run_inprocess
-from federated.federation.strategy import FedAvg
+from federated.federation.strategies.fedavg import FedAvg
 from federated.model.driver_model import load_model, save_model
 from federated.model.evaluation.sampled_rollout import lockstep_track_rollouts, sampled_track_rollouts
 from federated.model.features import make_feature_spec, training_pairs
