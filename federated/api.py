@@ -5,10 +5,11 @@ script: no config file, no datasets on disk.
 
 - :func:`training_arrays`: raw (x, y) of trajectories in memory (``sim.run_scenario``'s or
   a dataset's), the pairs :func:`federated.model.features.training_pairs` makes;
-- :func:`fit`: one vehicle's local GP, Algorithm 2 on its own (x, y) (the pipeline's
-  ``local``/``local_mean`` method, :meth:`~federated.federation.client.VehicleClient.train_local`);
-- :func:`federate`: Algorithm 1 over vehicles' (x, y) in this process (FedAvg, or DP-FedAvg
-  with ``settings.dp``), then each vehicle's federated and personalized (Eq. 8) model;
+- :func:`fit`: one vehicle's local model of a family (default the GP), trained on its own (x, y)
+  (the pipeline's ``local`` sharing, :meth:`~federated.federation.client.VehicleClient.train_local`);
+- :func:`federate`: Algorithm 1 over vehicles' (x, y) in this process with a registered strategy
+  (default FedAvg; DP-FedAvg with ``settings.dp``), then each vehicle's federated and personalized
+  (Eq. 8) model;
 - :func:`rollout`: open-loop rollout of a dynamic model along a trajectory's leader;
 - :func:`controller`: a model as a ``sim`` controller, to drive it in SUMO (``sim.Follower``).
 
@@ -22,21 +23,20 @@ file's error uses for the same key.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from sim.config.arguments import ArgumentError, integer, one_of
 from sim.datasets.trace import trace_argument, trace_list
 
+from federated import registry
 from federated.config import FederatedConfig
 from federated.federation.builders import client_settings, make_strategy
 from federated.federation.client import VehicleClient
 from federated.federation.inprocess import RoundRecord, run_inprocess
 from federated.model.driver_model import DriverModel
-from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.features import PRESETS, FeatureSpec, make_feature_spec, stacked_pairs
-from federated.model.gp.gaussian_process import GPSpec
 from federated.model.evaluation import scoring
 from federated.model.evaluation.rollout import RolloutResult
 from federated.replay.learned_controller import LearnedController
@@ -111,28 +111,84 @@ def training_arrays(trajectories, features: str | FeatureSpec = "dynamic") -> tu
     return stacked_pairs(spec, trace_list(trajectories, "trajectories"))
 
 
-def _client(vehicle: str, x, y, spec: FeatureSpec, mean: str, settings: FederatedConfig, cond_cap: int,
-            argument: str = "") -> VehicleClient:
-    one_of("mean", mean, MEANS)
-    integer("cond_cap", cond_cap, 1)
+@dataclass(frozen=True)
+class _Cap:
+    cond_cap: int
+
+
+@dataclass(frozen=True)
+class _Seed:
+    seed: int
+
+
+@dataclass(frozen=True)
+class ArraysSetup:
+    """What a family reads of an experiment when its data are arrays in memory: the feature spec, the
+    ``[federated]`` settings, the GP's conditioning cap; no recorded cars (no calibrated prior)."""
+
+    features: FeatureSpec
+    fed: FederatedConfig
+    model: _Cap = _Cap(512)
+    experiment: _Seed = field(default_factory=lambda: _Seed(0))
+    prior: None = None
+    calibrated_prior: bool = False
+
+
+def _family(family: str, options: Mapping | None, setup: ArraysSetup):
+    """The family ``family`` (a registry name) with ``options`` (its Options' keys) on ``setup``."""
+    try:
+        cls = registry.family(family)
+    except registry.PluginError as exc:
+        raise ArgumentError("family", str(exc)) from None
+    if options is not None and not isinstance(options, Mapping):
+        raise ArgumentError("options", f"must be a dict of the family's keys, got {type(options).__name__}")
+    try:
+        made = cls(cls.Options(**dict(options or {})), setup)
+    except TypeError as exc:
+        raise ArgumentError("options", f"{exc} (the keys of family {family!r}: its Options dataclass)") from None
+    except ValueError as exc:
+        raise ArgumentError("options", str(exc)) from None
+    problem = made.problem()
+    if problem is not None:
+        raise ArgumentError("family", f"{family!r} cannot fit arrays here: {problem}")
+    return made
+
+
+def _client(vehicle: str, x, y, spec: FeatureSpec, family, settings: FederatedConfig, argument: str = "") -> VehicleClient:
     x, y = _pairs(argument, x, y, spec)
-    template = GPDriverModel(GPSpec(spec.dim, mean, cond_cap), spec)
-    return VehicleClient(vehicle, template, spec.standardize_x(x), spec.standardize_y(y), client_settings(settings))
+    try:
+        template = family.template(vehicle, None, 0.0)
+    except (AttributeError, TypeError) as exc:  # a family that fits on trajectories, not on arrays
+        raise ArgumentError("family", f"{family.name!r} fits on a vehicle's trajectories, not on (x, y) arrays "
+                                      f"({type(exc).__name__}: {exc}); train it with python -m federated train") from None
+    return VehicleClient(vehicle, template, spec.standardize_x(x), spec.standardize_y(y), client_settings(settings), family)
 
 
-def fit(x, y, features: str | FeatureSpec = "dynamic", *, mean: str = "zero", settings: FederatedConfig | None = None,
-        cond_cap: int = 512, vehicle: str = "vehicle") -> GPDriverModel:
-    """One vehicle's GP driver model fitted on its own raw x (n, d) and y (n,) (Algorithm 2; x may be
-    (n,) for a one-input spec such as ``paper``).
+def _gp_options(family: str, options: Mapping | None, mean: str) -> dict | None:
+    """``mean`` (the GP's shorthand) merged into the GP family's options."""
+    one_of("mean", mean, MEANS)
+    if family != "gp":
+        return None if options is None else dict(options)
+    return {"mean": mean, **dict(options or {})}
 
-    ``settings.rounds`` blocks of ``settings.local_steps`` minibatch steps (``batch_size``,
-    ``lr``, ``optimizer``; minibatch seeds from ``settings.seed`` and ``vehicle``), the
-    schedule of the pipeline's ``local`` method; the model conditions its predictions on at
-    most ``cond_cap`` of the points. ``mean``: "zero" or "linear".
+
+def fit(x, y, features: str | FeatureSpec = "dynamic", *, family: str = "gp", options: Mapping | None = None,
+        mean: str = "zero", settings: FederatedConfig | None = None, cond_cap: int = 512,
+        vehicle: str = "vehicle") -> DriverModel:
+    """One vehicle's driver model of ``family`` (a registered name, default the GP) fitted on its own raw
+    x (n, d) and y (n,) (x may be (n,) for a one-input spec such as ``paper``).
+
+    ``settings.rounds`` blocks of ``settings.local_steps`` steps of the family's training
+    (``batch_size``, ``lr``, ``optimizer``; minibatch seeds from ``settings.seed`` and ``vehicle``),
+    the schedule of the pipeline's ``local`` sharing. ``options``: the family's keys (its ``Options``);
+    ``mean`` ("zero" or "linear") is the GP's. A GP conditions its predictions on at most
+    ``cond_cap`` of the points.
     """
     settings = _settings(settings)
     spec = feature_spec(features)
-    return _client(vehicle, x, y, spec, mean, settings, cond_cap).train_local(settings.rounds)
+    setup = ArraysSetup(spec, settings, _Cap(integer("cond_cap", cond_cap, 1)), _Seed(settings.seed))
+    made = _family(family, _gp_options(family, options, mean), setup)
+    return _client(vehicle, x, y, spec, made, settings).train_local(settings.rounds)
 
 
 @dataclass(frozen=True)
@@ -145,19 +201,23 @@ class Federation:
 
     params: dict[str, np.ndarray]
     history: list[RoundRecord]
-    federated: dict[str, GPDriverModel]
-    personalized: dict[str, GPDriverModel]
+    federated: dict[str, DriverModel]
+    personalized: dict[str, DriverModel]
 
 
 def federate(data: Mapping[str, tuple[np.ndarray, np.ndarray]], features: str | FeatureSpec = "dynamic", *,
-             mean: str = "zero", settings: FederatedConfig | None = None, cond_cap: int = 512,
-             personalize: bool = True, progress: bool = False) -> Federation:
+             family: str = "gp", options: Mapping | None = None, strategy: str = "fedavg",
+             strategy_options: Mapping | None = None, mean: str = "zero", settings: FederatedConfig | None = None,
+             cond_cap: int = 512, personalize: bool = True, progress: bool = False) -> Federation:
     """Algorithm 1 in this process over ``{vehicle: (x, y)}`` (raw arrays; only parameters are shared).
 
-    ``settings.rounds`` rounds of ``settings.local_steps`` local steps on every vehicle, then
-    FedAvg (α_v = N_v/ΣN; DP-FedAvg over the fleet with ``settings.dp``), the fault rules of
-    :func:`federated.federation.inprocess.run_inprocess` (``min_replies``); then each
-    vehicle's federated and personalized model (as ``make train`` builds them in-process).
+    ``settings.rounds`` rounds of ``strategy`` (a registered name, default ``fedavg``; its keys in
+    ``strategy_options``, e.g. FedProx's ``{"mu": 0.1}``) over ``family``'s models (default the GP,
+    ``mean`` its prior mean; ``options`` the family's keys): each vehicle's ``settings.local_steps``
+    local steps, then the strategy's aggregation (FedAvg: α_v = N_v/ΣN; private over the fleet with
+    ``settings.dp``), with the fault rules of :func:`federated.federation.inprocess.run_inprocess`
+    (``min_replies``); then each vehicle's federated model (θ̂ on its own data) and personalized one
+    (Eq. 8 from θ̂, ω = ``settings.omega``), as ``make train`` builds them in-process.
     """
     settings = _settings(settings)
     if settings.runner != "inprocess":
@@ -173,11 +233,22 @@ def federate(data: Mapping[str, tuple[np.ndarray, np.ndarray]], features: str | 
     if settings.min_replies > len(data):
         raise ArgumentError("settings.min_replies", f"{settings.min_replies} is more than the {len(data)} vehicle(s) of data")
     spec = feature_spec(features)
-    clients = [_client(v, x, y, spec, mean, settings, cond_cap, f"data[{v!r}] ") for v, (x, y) in data.items()]
+    setup = ArraysSetup(spec, settings, _Cap(integer("cond_cap", cond_cap, 1)), _Seed(settings.seed))
+    made = _family(family, _gp_options(family, options, mean), setup)
+    if strategy_options is not None and not isinstance(strategy_options, Mapping):
+        raise ArgumentError("strategy_options", f"must be a dict of the strategy's keys, got {type(strategy_options).__name__}")
+    try:
+        method = registry.MethodSpec("federate", family, strategy, options=dict(strategy_options or {}))
+        registry.options_of(registry.strategy(strategy), method)
+    except registry.PluginError as exc:
+        raise ArgumentError("strategy", str(exc)) from None
+    except (TypeError, ValueError) as exc:
+        raise ArgumentError("strategy_options", str(exc)) from None
+    clients = [_client(v, x, y, spec, made, settings, f"data[{v!r}] ") for v, (x, y) in data.items()]
     template = clients[0].model
-    result = run_inprocess(clients, template.get_shared(), make_strategy(template, settings, len(clients)),
-                           settings.rounds, round_timeout=settings.round_timeout or None, progress=progress,
-                           desc="federate")
+    result = run_inprocess(clients, template.get_shared(), make_strategy(template, settings, len(clients), method),
+                           made.rounds(settings.rounds), round_timeout=settings.round_timeout or None,
+                           progress=progress, desc="federate")
     return Federation(
         params=result.params, history=result.history,
         federated={c.vehicle: c.conditioned(result.params) for c in clients},

@@ -144,3 +144,38 @@ def test_a_family_that_cannot_run_is_refused_at_load_naming_the_method(tmp_path)
     assert done.returncode == 2
     assert done.stderr.count("error:") == 1
     assert "model.methods: 'federated_calibrated' (law) cannot run here" in done.stderr
+
+
+def test_the_library_fits_and_federates_by_registry_name():
+    """federated.fit / federate take a family and a strategy by name; a family that fits on trajectories, an
+    unknown name or a bad option is an ArgumentError naming the argument."""
+    import numpy as np
+
+    import federated
+    from sim.config.arguments import ArgumentError
+
+    rng = np.random.default_rng(1)
+    x = np.column_stack([rng.uniform(5, 40, 80), rng.normal(0, 1, 80), rng.uniform(5, 20, 80), rng.normal(0, 0.3, 80)])
+    y = 0.05 * (x[:, 0] - 20) + 0.4 * x[:, 1]
+    settings = federated.FederatedConfig(rounds=2, local_steps=3, batch_size=16, personalization_steps=2)
+    plain = federated.fit(x, y, settings=settings)
+    named = federated.fit(x, y, family="gp", options={"mean": "zero"}, settings=settings)
+    for k, v in plain.get_shared().items():
+        np.testing.assert_array_equal(v, named.get_shared()[k])  # the same code path, run twice
+    data = {"a": (x[:40], y[:40]), "b": (x[40:], y[40:])}
+    fedavg = federated.federate(data, settings=settings, personalize=False)
+    prox = federated.federate(data, settings=settings, personalize=False, strategy="fedprox", strategy_options={"mu": 0.0})
+    for k in fedavg.params:
+        np.testing.assert_array_equal(fedavg.params[k], prox.params[k])  # μ = 0: FedAvg's steps
+    strong = federated.federate(data, settings=settings, personalize=False, strategy="fedprox",
+                                strategy_options={"mu": 50.0})
+    assert any(not np.allclose(fedavg.params[k], strong.params[k]) for k in fedavg.params)
+    for call, argument in [(lambda: federated.fit(x, y, family="nope"), "family"),
+                           (lambda: federated.fit(x, y, family="idm"), "family"),
+                           (lambda: federated.fit(x, y, options={"mean": "cubic"}), "options"),
+                           (lambda: federated.federate(data, strategy="nope"), "strategy"),
+                           (lambda: federated.federate(data, strategy="fedprox", strategy_options={"mu": -1}),
+                            "strategy_options")]:
+        with pytest.raises(ArgumentError) as caught:
+            call()
+        assert caught.value.argument == argument, caught.value
