@@ -5,6 +5,8 @@ import json
 from functools import cached_property
 from pathlib import Path
 
+from federated.report.roles import ReportMethods
+
 
 class ExperimentResults:
     """``results/<exp>/``; each file is read once, on first use."""
@@ -16,6 +18,12 @@ class ExperimentResults:
     def metrics(self) -> dict:
         """metrics.json (written by ``make train``; a report needs it)."""
         return json.loads((self.path / "metrics.json").read_text())
+
+    @cached_property
+    def methods(self) -> ReportMethods:
+        """The experiment's method table and roles (:meth:`ReportMethods.of_metrics`; the registry's before
+        metrics.json exists)."""
+        return ReportMethods.of_metrics(self.metrics if (self.path / "metrics.json").is_file() else {})
 
     @cached_property
     def replay(self) -> dict | None:
