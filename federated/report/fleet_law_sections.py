@@ -2,8 +2,8 @@
 
 :func:`section_fleet_law`: the FedAvg prior θ̄, the personalization weight ω and its choice
 (the medians over cars of the leave-one-training-file-out fold scores per ω, read from
-metrics.json), and the test scores of ``calibrated`` / ``federated_calibrated`` /
-``personalized_calibrated`` (median car, cars ≤ calibrated).
+metrics.json), and the test scores of the baseline law and of the methods of its family (``calibrated`` /
+``federated_calibrated`` / ``personalized_calibrated``: median car, cars ≤ the baseline).
 """
 from __future__ import annotations
 
@@ -12,9 +12,8 @@ import statistics
 from federated.report.law_parameters import law_text
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
+from federated.report.roles import Role
 from federated.report.ties import at_most
-
-LAWS = ("calibrated", "federated_calibrated", "personalized_calibrated")
 
 
 def prior_text(prior: dict) -> str:
@@ -43,10 +42,15 @@ def section_fleet_law(results: ExperimentResults) -> str | None:
     cars = scored_cars(metrics)
     prior = prior_text(fl["prior"])
     omega = fl["omega"]
+    table = results.methods
+    base = table.baseline
+    laws = table.family_methods(base, metrics["recorded"])  # the baseline and the methods of its family
+    fleet = next(iter(table.built_on(base, Role.FEDERATED)), "—")
+    personal = next(iter(table.built_on(base, Role.PERSONALIZED)), "—")
     out = ["## Fleet prior of the law (federated calibration + personalization)", "",
            "Each car sends φ_v = log(θ_v + shift) of its calibrated law; the server averages once with the FedAvg "
            f"weights α_v = n_v/Σn (training steps): θ̄ = exp(Σ α_v φ_v) − shift = ({prior}). "
-           "`federated_calibrated` drives every car with θ̄; `personalized_calibrated` refits each car on its own "
+           f"`{fleet}` drives every car with θ̄; `{personal}` refits each car on its own "
            "files with the penalty ω·‖φ − φ̄‖². ω is one fleet value chosen on training files only: per car and fold "
            "(two folds: the training files alternately held out; one-file cars: the file's halves) the law is "
            "refitted on the other files, the fold prior "
@@ -55,10 +59,10 @@ def section_fleet_law(results: ExperimentResults) -> str | None:
            f"within 10 % of ω = 0's wins: **ω = {'inf' if omega is None else f'{omega:g}'}** (m/s)².", ""]
     out += omega_lines(fl["omega_folds"])
     out += ["", "Test files (60 s windows):", "", "| method | speed RMSE, median car (m/s) | gap RMSE, median car (m) | "
-            "cars ≤ calibrated (speed; ties count) | crashed windows |", "| --- | --- | --- | --- | --- |"]
-    for m in [m for m in LAWS if m in metrics["recorded"]]:
+            f"cars ≤ {base} (speed; ties count) | crashed windows |", "| --- | --- | --- | --- | --- |"]
+    for m in laws:
         sc = {c: car_score(metrics, m, c, "windows") for c in cars}
-        cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
+        cal = {c: car_score(metrics, base, c, "windows") for c in cars}
         out.append(f"| {m} | {statistics.median(s[0] for s in sc.values()):.3f} | "
                    f"{statistics.median(s[1] for s in sc.values()):.2f} | "
                    f"{sum(at_most(sc[c][0], cal[c][0]) for c in cars)} of {len(cars)} | {sum(s[2] for s in sc.values())} |")

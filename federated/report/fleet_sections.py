@@ -10,6 +10,7 @@ import math
 from federated.report.fleet_figures import FIGURE
 from federated.report.learning_curves import bucket_label, curves, targets
 from federated.report.results import ExperimentResults
+from federated.report.roles import Role
 from federated.report.ties import best_text
 
 
@@ -52,12 +53,13 @@ def section_learning_curves(results: ExperimentResults) -> str | None:
     for t in targets(metrics):
         pooled = "–" if t.pooled_ratio is None else _fmt(t.pooled_ratio)
         verdict = "–" if t.pooled_met is None else ("holds" if t.pooled_met else "**does not hold**")
-        out.append(f"| {t.family} | `{t.personalized}` vs `{t.local}`, `{t.pooled}` | {_fmt(t.worst_local_ratio)} "
+        pooled_name = f", `{t.pooled}`" if t.pooled else ""
+        out.append(f"| {t.family} | `{t.personalized}` vs `{t.local}`{pooled_name} | {_fmt(t.worst_local_ratio)} "
                    f"({bucket_label(t.worst_bucket)}) | {'holds' if t.local_met else '**does not hold**'} | {pooled} "
                    f"({bucket_label(t.largest_bucket)}) | {verdict} |")
     out += ["", "Reading the curves (medians of each family, m/s):", ""]
     for family, per_method in per_family.items():
-        local = {m: per_method[m] for m in ("local", "local_mean") if per_method.get(m)}
+        local = {m: per_method[m] for m in results.methods.having(per_method, Role.LOCAL) if per_method.get(m)}
         if not local:
             continue
         first = min(pts[0].bucket for pts in local.values())

@@ -8,23 +8,20 @@ family (metrics.json ``fleet.vehicle_family``) and by data-size bucket
 curve gives the median and the interquartile range (25th-75th percentile) over its
 vehicles. Only test scenarios are scored and nothing is chosen on them.
 
-Checks, per family, for the median vehicle: personalized* ≤ local* in every
-bucket and personalized* ≤ pooled* in the largest bucket, with * the same prior mean on
-both sides (``personalized`` vs ``local``/``pooled``, ``personalized_mean`` vs
-``local_mean``/``pooled_mean``).
+Checks, per family, for the median vehicle: each personalized method ≤ its local method in
+every bucket and ≤ its pooled method in the largest bucket, its local and pooled being of
+the same family and options (:meth:`federated.report.roles.ReportMethods.of`:
+``personalized`` vs ``local``/``pooled``, ``personalized_mean`` vs ``local_mean``/``pooled_mean``).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
+from federated.report.roles import Role, methods_of
+
 #: Data-size bucket edges (minutes): (0, 2], (2, 4], (4, 6], (6, 8], (8, ∞).
 BUCKETS = (0.0, 2.0, 4.0, 6.0, 8.0, math.inf)
-#: The methods a curve is drawn for, in this order (only those trained).
-CURVE_METHODS = ("local", "local_mean", "pooled", "pooled_mean", "federated", "federated_mean", "personalized",
-                 "personalized_mean")
-#: (personalized method, its local baseline, its pooled baseline)
-TARGET_PAIRS = (("personalized", "local", "pooled"), ("personalized_mean", "local_mean", "pooled_mean"))
 
 
 def bucket_label(i: int) -> str:
@@ -72,7 +69,8 @@ def vehicle_score(per_scenario: dict) -> float:
 
 
 def curves(metrics: dict) -> dict[str, dict[str, list[CurvePoint]]]:
-    """``{family: {method: [CurvePoint per non-empty bucket]}}``; empty without a fleet."""
+    """``{family: {method: [CurvePoint per non-empty bucket]}}``, every method trained in table order; empty
+    without a fleet."""
     fleet = metrics.get("fleet")
     if not fleet:
         return {}
@@ -82,7 +80,7 @@ def curves(metrics: dict) -> dict[str, dict[str, list[CurvePoint]]]:
     out: dict[str, dict[str, list[CurvePoint]]] = {}
     for family in sorted(set(families.values())):
         vehicles = [v for v, f in families.items() if f == family and v in minutes]
-        for method in (m for m in CURVE_METHODS if m in rmse):
+        for method in methods_of(metrics).order(rmse):
             groups: dict[int, list[str]] = {}
             for v in vehicles:
                 if rmse[method].get(v):
@@ -104,7 +102,7 @@ class TargetCheck:
     family: str
     personalized: str
     local: str
-    pooled: str
+    pooled: str | None  # None: the family has no pooled method
     worst_local_ratio: float
     worst_bucket: int
     pooled_ratio: float | None
@@ -120,11 +118,13 @@ class TargetCheck:
 
 
 def targets(metrics: dict) -> list[TargetCheck]:
-    """Every (family, prior mean) whose personalized and local methods were trained."""
+    """Every (family, personalized method) whose personalized and local methods were trained."""
     out = []
+    methods = methods_of(metrics)
     for family, per_method in curves(metrics).items():
-        for pers, local, pooled in TARGET_PAIRS:
-            if pers not in per_method or local not in per_method:
+        for pers in methods.having(per_method, Role.PERSONALIZED):
+            local, pooled = methods.of(pers, Role.LOCAL), methods.of(pers, Role.POOLED)
+            if local not in per_method:
                 continue
             p = {c.bucket: c.median for c in per_method[pers]}
             lo = {c.bucket: c.median for c in per_method[local]}

@@ -7,12 +7,10 @@ used to draw the line). Every number is read from metrics.json.
 """
 from __future__ import annotations
 
-from federated.config import ordered_methods
 from federated.report.results import ExperimentResults
+from federated.report.roles import ReportMethods, Role
 from federated.report.uncertainty_sections import CALIBRATED, pooled, uncertainty_of, verdict
 
-METHODS = ("local", "pooled", "federated", "personalized", "personalized_mean", "calibrated",
-           "personalized_calibrated")  # the table's columns, those present
 MAX_ROWS = 20  # (vehicle, scenario) rows in the table, the most novel first
 
 
@@ -22,12 +20,21 @@ def _pooled(unc: dict, method: str, part: str) -> dict | None:
                    if "novelty" in r and r["novelty"][part]["points"]])
 
 
+def columns(table: ReportMethods, methods: list[str]) -> list[str]:
+    """The per-vehicle table's columns: the paper family's headline methods (:meth:`ReportMethods.headline`), then
+    the baseline law and its personalized methods; the first six when none of those is there."""
+    law = [table.baseline] if table.baseline in methods else []
+    law += [m for m in table.family_methods(table.baseline, methods) if table.role(m) is Role.PERSONALIZED] if law else []
+    return table.headline(methods) + law or methods[:6]
+
+
 def section_novelty(results: ExperimentResults) -> str | None:
     unc = uncertainty_of(results.metrics)
-    methods = [m for m in ordered_methods(unc) if any("novelty" in r for per_s in unc[m].values() for r in per_s.values())]
+    table = results.methods
+    methods = [m for m in table.order(unc) if any("novelty" in r for per_s in unc[m].values() for r in per_s.values())]
     if not methods:
         return None
-    shown = [m for m in METHODS if m in methods] or methods[:6]
+    shown = columns(table, methods)
     first = unc[methods[0]]
     entries = sorted(((v, s, r["novelty"]) for v, per_s in first.items() for s, r in per_s.items() if "novelty" in r),
                      key=lambda e: (-e[2]["novel_fraction"], e[0], e[1]))

@@ -2,15 +2,16 @@
 
 Reads metrics.json's ``"privacy"`` record (written by ``federated.pipelines.privacy_sweep``);
 no section when the experiment configures no differential privacy. The gain of a method for
-a vehicle is its ``local`` RMSE over the method's RMSE (mean over test scenarios and, for
-the sweep, over noise seeds); 3× is the knowledge-sharing gain Exp. 1's check asks of
-sharing without privacy.
+a vehicle is the RMSE of the paper's local method (``local``,
+:meth:`federated.report.roles.ReportMethods.reference_local`) over the method's RMSE (mean over
+test scenarios and, for the sweep, over noise seeds); 3× is the knowledge-sharing gain Exp.
+1's check asks of sharing without privacy.
 
 A recorded experiment (metrics.json ``recorded``) gets one table instead of one per method:
 per level, the median over cars of each car's 60 s window speed RMSE (its test files pooled
 as in :func:`federated.report.recorded_sections.car_score`; mean ± std over noise seeds of
-that median), and the cars on which the private personalized model still beats ``local``
-and ``calibrated``, the non-private references beside.
+that median), and the cars on which each private personalized model still beats the paper's
+local method and the baseline law (``local`` and ``calibrated``), the non-private references beside.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from federated.report.recorded_sections import car_score
 from federated.report.results import ExperimentResults
+from federated.report.roles import Role, methods_of
 
 TARGET_GAIN = 3.0  # × over local (exp1's v1_cruise: the knowledge-sharing check)
 TARGET_EPSILON = 8.0  # at δ = 1e-5
@@ -41,12 +43,13 @@ def _cell(rmse: float, gain: float | None, std: float | None = None) -> str:
     return text + ("" if gain is None else f" ({gain:.2f}×)")
 
 
-def _sweep_lines(sweep: dict, local: dict | None) -> list[str]:
+def _sweep_lines(sweep: dict, local_name: str | None, local: dict | None) -> list[str]:
     levels = sweep["levels"]
     vehicles = sorted(next(iter(sweep["non_private"].values())))
     lines = [
         f"RMSE against ε (δ = {sweep['delta']:g}, S = {sweep['rounds']} rounds, n = {sweep['fleet_size']} vehicles, "
-        f"{sweep['repeats']} noise seed(s) per level: mean ± std over seeds, m/s; in brackets the gain over `local`). "
+        f"{sweep['repeats']} noise seed(s) per level: mean ± std over seeds, m/s"
+        + (f"; in brackets the gain over `{local_name}`). " if local_name else "). ") +
         "Clip norm C: " + "; ".join(f"`{m}` {c:.3g} ({sweep['clip_source'][m]}; update norms p10/median/p90/max "
                                      + "/".join(f"{sweep['update_norms'][m][q]:.3g}" for q in ("p10", "median", "p90", "max")) + ")"
                                      for m, c in sweep["clip"].items()) + ".",
@@ -117,7 +120,8 @@ def _pooled(per_file: dict, windows: dict) -> float:
 
 def _recorded_level(metrics: dict, per_car_runs: dict, repeats: int) -> tuple[float, float, dict]:
     """(mean, std over seeds of the median over cars, {car: mean over seeds of its pooled RMSE})."""
-    windows = {car: {s: e["windows"] for s, e in files.items()} for car, files in metrics["recorded"]["calibrated"].items()}
+    baseline = methods_of(metrics).baseline
+    windows = {car: {s: e["windows"] for s, e in files.items()} for car, files in metrics["recorded"][baseline].items()}
     cars = sorted(per_car_runs)
     per_seed = [{c: _pooled({s: runs[i] for s, runs in per_car_runs[c].items()}, windows[c]) for c in cars}
                 for i in range(repeats)]
@@ -139,8 +143,9 @@ def _zero_scales(runs: list, cars: list[str]) -> str:
 
 def _recorded_sweep_lines(sweep: dict, metrics: dict) -> list[str]:
     methods = sweep["methods"]
-    personalized = [m for m in methods if m.startswith("personalized")]
-    refs = [r for r in ("local", "calibrated") if r in metrics["recorded"]]
+    table = methods_of(metrics)
+    personalized = table.having(methods, Role.PERSONALIZED)
+    refs = [r for r in (table.reference_local(metrics["recorded"]), table.baseline) if r in metrics["recorded"]]
     cars = sorted(next(iter(sweep["non_private"].values())))
     n = len(cars)
     head = ["z", "ε (RDP)", "ε (exact)", "noise std on θ̂"] + [f"`{m}`" for m in methods] + [
@@ -227,7 +232,9 @@ def section_privacy(results: ExperimentResults) -> str | None:
                   f"takes part in every round (no amplification by sampling) and the noise on the average is z·C/n: a "
                   f"fleet of 10·{n} cars with updates of this size pays ten times less noise than these {n}."]
     elif "sweep" in privacy:
-        lines += _sweep_lines(privacy["sweep"], results.metrics.get("rmse", {}).get("local"))
+        rmse = results.metrics.get("rmse", {})
+        local = results.methods.reference_local(rmse)
+        lines += _sweep_lines(privacy["sweep"], local, rmse.get(local))
         lines.append("The clip norm is a training-side quantity of this fleet's own non-private run: in a deployment it "
                      "must be fixed in advance (a pilot fleet, or private quantile estimation), or it leaks. With few "
                      "vehicles and every one in every round there is no amplification by sampling and the noise on the "

@@ -16,14 +16,10 @@ from __future__ import annotations
 import math
 import statistics
 
-from federated.config import ordered_methods
 from federated.report.law_parameters import law_value, legend
 from federated.report.results import ExperimentResults
+from federated.report.roles import ReportMethods, Role, methods_of
 from federated.report.ties import at_most, beats
-
-PERSONALIZED = ("personalized", "personalized_mean", "personalized_calibrated")
-LOCAL = ("local", "local_mean")
-POOLED = ("pooled", "pooled_mean")
 
 
 def car_score(metrics: dict, method: str, car: str, kind: str) -> tuple[float, float, int] | None:
@@ -38,8 +34,8 @@ def car_score(metrics: dict, method: str, car: str, kind: str) -> tuple[float, f
 
 
 def scored_cars(metrics: dict) -> list[str]:
-    """The cars of a recorded experiment's scores (those of its calibrated baseline), sorted."""
-    return sorted(metrics.get("recorded", {}).get("calibrated", {}))
+    """The cars of a recorded experiment's scores (those of its baseline law), sorted."""
+    return sorted(metrics.get("recorded", {}).get(methods_of(metrics).baseline, {}))
 
 
 def _median(metrics: dict, method: str, kind: str, index: int) -> float:
@@ -50,7 +46,7 @@ def section_recorded_scores(results: ExperimentResults) -> str | None:
     metrics = results.metrics
     if "recorded" not in metrics or not scored_cars(metrics):  # no test files: section_rmse says nothing was scored
         return None
-    methods = ordered_methods(metrics["recorded"])
+    methods = results.methods.order(metrics["recorded"])
     cars = scored_cars(metrics)
     who = "The network's AVs" if results.from_network else "Recorded cars"
     out = [f"## {who}: open-loop rollouts on the held-out files", "",
@@ -106,7 +102,7 @@ def section_calibrated(results: ExperimentResults) -> str | None:
     record = metrics.get("calibration_bounds") or {}
     for car, c in sorted(cal.items()):
         unstable += not c["string_stable"]
-        sides = (record.get("at_bounds") or {}).get("calibrated", {}).get(car)
+        sides = (record.get("at_bounds") or {}).get(results.methods.baseline, {}).get(car)
         cells = [law_value("k_s", c["K"][0], sides), law_value("k_v", c["K"][1], sides), law_value("tau", c["tau"], sides),
                  law_value("delta", c["delta"], sides), law_value("actuator_lag", c["actuator_lag"], sides)]
         out.append(f"| {car} | {' | '.join(cells)} | {c['residual_std']:.3f} | {c['peak_gain']:.3f} | "
@@ -129,6 +125,7 @@ def section_residual_scale(results: ExperimentResults) -> str | None:
         return None
     prior = metrics["settings"].get("prior", {})
     cars = scored_cars(metrics) or sorted({c for per_car in scales.values() for c in per_car})  # no test files: every car
+    methods = results.methods
     out = ["## Residual scale c_r (chosen on training files only)", "",
            f"Prior mean: each car's calibrated law; prediction = law + c_r·(residual GP). Mode "
            f"`{prior.get('residual_scale')}`, grid {prior.get('residual_scales')}: per (method, car), the residual GP "
@@ -136,42 +133,59 @@ def section_residual_scale(results: ExperimentResults) -> str | None:
            "file (a car with one training file: its halves); the c_r with the lowest pooled speed RMSE among those "
            "without a crash and with gap RMSE within 10 % of c_r = 0 wins. Test files are never read. A model with "
            "c_r = 0 is its car's law alone, in the memoryless form (actuator state estimated from the last applied "
-           "acceleration): its difference from `calibrated` (exact rollout carrying the actuator state) is that "
+           f"acceleration): its difference from `{methods.baseline}` (exact rollout carrying the actuator state) is that "
            "estimate's, not learning.", "",
            "| method | " + " | ".join(cars) + " |", "| --- |" + " --- |" * len(cars)]
-    for m in ordered_methods(scales):
+    for m in methods.order(scales):
         out.append(f"| {m} | " + " | ".join(f"{scales[m].get(c, float('nan')):g}" for c in cars) + " |")
     return "\n".join(out)
 
 
-def targets(metrics: dict) -> list[tuple[str, bool, str]]:
-    """The checks against the calibrated law: (what, holds, the numbers). Headline = 60 s windows; one-file checks when the
-    experiment name says ``onefile``."""
-    cars = scored_cars(metrics)
+def checked_methods(methods: ReportMethods, present) -> list[str]:
+    """The personalized methods of ``present`` checked against the baseline law, the learned ones first; those
+    that know the headway setting are checked in their own section."""
+    return [m for m in methods.having(methods.learned_first(present), Role.PERSONALIZED)
+            if m not in methods.setting_methods]
+
+
+def one_file_pairs(methods: ReportMethods, checked: list[str]) -> list[tuple[str, str | None, str | None]]:
+    """(personalized method, its local, its fleet's one model) for each checked method; a method of a family the
+    experiment does not learn is also set beside each learned family's local and pooled methods."""
     out = []
-    for m in [p for p in PERSONALIZED if p in metrics["recorded"]]:
-        cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
+    for m in checked:
+        out.append((m, methods.of(m, Role.LOCAL), methods.fleet_model_of(m)))
+        if methods.family(m) not in methods.learned_families:
+            out += [(m, methods.of(m, Role.LOCAL, f), methods.of(m, Role.POOLED, f)) for f in methods.learned_families]
+    return out
+
+
+def targets(metrics: dict) -> list[tuple[str, bool, str]]:
+    """The checks against the baseline law: (what, holds, the numbers). Headline = 60 s windows; one-file checks when
+    the experiment name says ``onefile``."""
+    cars = scored_cars(metrics)
+    methods = methods_of(metrics)
+    base = methods.baseline
+    rec = metrics["recorded"]
+    checked = checked_methods(methods, rec)
+    out = []
+    for m in checked:
+        cal = {c: car_score(metrics, base, c, "windows") for c in cars}
         own = {c: car_score(metrics, m, c, "windows") for c in cars}
-        med_m, med_c = _median(metrics, m, "windows", 0), _median(metrics, "calibrated", "windows", 0)
+        med_m, med_c = _median(metrics, m, "windows", 0), _median(metrics, base, "windows", 0)
         better = sum(at_most(own[c][0], cal[c][0]) for c in cars)
-        gap_m, gap_c = _median(metrics, m, "windows", 1), _median(metrics, "calibrated", "windows", 1)
-        out.append((f"`{m}` ≤ `calibrated` speed RMSE, median car", at_most(med_m, med_c),
+        gap_m, gap_c = _median(metrics, m, "windows", 1), _median(metrics, base, "windows", 1)
+        out.append((f"`{m}` ≤ `{base}` speed RMSE, median car", at_most(med_m, med_c),
                     f"{med_m:.3f} vs {med_c:.3f} m/s ({(med_m - med_c) / med_c:+.1%})"))
         need = math.ceil(0.6 * len(cars))  # 6 of 10
-        out.append((f"`{m}` ≤ `calibrated` speed RMSE for ≥ {need} of {len(cars)} cars", better >= need,
+        out.append((f"`{m}` ≤ `{base}` speed RMSE for ≥ {need} of {len(cars)} cars", better >= need,
                     f"{better} of {len(cars)}"))
-        out.append((f"`{m}` gap RMSE within 10 % of `calibrated`'s, median car", gap_m <= 1.1 * gap_c,
+        out.append((f"`{m}` gap RMSE within 10 % of `{base}`'s, median car", gap_m <= 1.1 * gap_c,
                     f"{gap_m:.2f} vs {gap_c:.2f} m ({(gap_m - gap_c) / gap_c:+.1%})"))
-    for m in [p for p in ("calibrated",) + PERSONALIZED if p in metrics["recorded"]]:
+    for m in [p for p in [base] + checked if p in rec]:
         crashes = sum(car_score(metrics, m, c, k)[2] for c in cars for k in ("windows", "whole"))
         out.append((f"no rollout of `{m}` crashes", crashes == 0, f"{crashes} crashed rollouts (windows + whole)"))
     if "onefile" in metrics["experiment"]:
-        for m, loc, poo in (("personalized", "local", "pooled"), ("personalized_mean", "local_mean", "pooled_mean"),
-                            ("personalized_calibrated", "calibrated", "federated_calibrated"),
-                            ("personalized_calibrated", "local", "pooled")):
-            rec = metrics["recorded"]
-            if m not in rec:
-                continue
+        for m, loc, poo in one_file_pairs(methods, checked):
             if loc in rec:
                 n = sum(beats(car_score(metrics, m, c, "windows")[0], car_score(metrics, loc, c, "windows")[0])
                         for c in cars)

@@ -65,8 +65,8 @@ def section_recorded_replay(results: ExperimentResults) -> str | None:
         "",
         "Every model drove each car in SUMO behind the recorded leader speed of each of the car's test files, from "
         "the recorded speed and gap (acceleration 0): learned models through their predicted acceleration, "
-        "`calibrated` as Eq. 1-2 (LinearACC). Scores compare the replayed car with the recorded one, the segments "
-        "of a file pooled. **Headline: 60 s windows**, each a fresh SUMO run from the recorded state at its start "
+        f"`{results.methods.baseline}` as Eq. 1-2 (LinearACC). Scores compare the replayed car with the recorded one, "
+        "the segments of a file pooled. **Headline: 60 s windows**, each a fresh SUMO run from the recorded state at its start "
         "(the recorded spacing drifts against the integrated recorded speeds over a long file, so a whole-segment "
         "gap RMSE partly measures that drift); the whole segments (the closed loop left alone for the whole "
         "recording) beside them. Minimum gap, TTC and |jerk| are of the whole-segment runs; collisions are "
@@ -131,10 +131,11 @@ def section_recorded_stability(results: ExperimentResults) -> str | None:
         return None
     st = replay["string_stability"]
     m = st["manoeuvre"]
+    base = results.methods.baseline
     out = [
         "## String stability per car",
         "",
-        "Each car's `calibrated` Eq. 1-2 class (fitted to its own training files): the analytic peak gain "
+        f"Each car's `{base}` Eq. 1-2 class (fitted to its own training files): the analytic peak gain "
         "max_ω |G(jω)| of G(s) = (k_v·s + k_s) / (τ_a·s³ + (1 − k_a)·s² + (k_v + k_s·τ*)·s + k_s) (string-stable "
         f"when ≤ 1), and an empirical platoon of {st['platoon_size']} copies in SUMO behind one leader wave inside "
         f"the recorded envelope, the same for every car: {m['speed_high']:g} m/s, braking at {m['decel_rate']:g} "
@@ -151,9 +152,9 @@ def section_recorded_stability(results: ExperimentResults) -> str | None:
         "",
     ]
     cars = st["cars"]
-    bounds = ((results.metrics.get("calibration_bounds") or {}).get("at_bounds") or {}).get("calibrated", {})
+    bounds = ((results.metrics.get("calibration_bounds") or {}).get("at_bounds") or {}).get(base, {})
     if not cars:
-        out += ["No `calibrated` models were replayed: no per-car class to check.", ""]
+        out += [f"No `{base}` models were replayed: no per-car class to check.", ""]
     else:
         ran = [c for c in cars.values() if verdict(c["empirical"]) is not None]
         unstable_a = sum(1 for c in cars.values() if not c["analytic"]["string_stable"])

@@ -7,11 +7,11 @@ from __future__ import annotations
 
 from federated.report.law_parameters import gains_text, law_value
 from federated.report.results import ExperimentResults
+from federated.report.roles import ReportMethods, Role
 from federated.report.ties import best
 
 #: Closed-loop accuracy expected of the best personalized dynamic models (stated for Exp 2's oscillation).
 TARGET_SPEED_RMSE = 0.2  # m/s
-PERSONALIZED = ("personalized", "personalized_mean")
 
 
 def _num(x, digits: int = 3) -> str:
@@ -36,11 +36,11 @@ def _metric_row(label: str, vehicle: str, m: dict, with_rmse: bool) -> str:
             f"{_num(m['max_abs_jerk'], 2)} |")
 
 
-def _best_personalized(replay: dict, scenario: str) -> list[str]:
-    """The personalized-family methods tied for the lowest worst-vehicle speed RMSE on ``scenario``
+def _best_personalized(replay: dict, scenario: str, methods: ReportMethods) -> list[str]:
+    """The personalized methods tied for the lowest worst-vehicle speed RMSE on ``scenario``
     (:func:`federated.report.ties.best`: one when it wins)."""
     scores = {}
-    for method in PERSONALIZED:
+    for method in methods.having(methods.order(replay["replay"]), Role.PERSONALIZED):
         per_v = replay["replay"].get(method)
         if not per_v:
             continue
@@ -101,16 +101,16 @@ def section_replay(results: ExperimentResults) -> str | None:
         if figs:
             out += ["Speed and gap, learned vs true, per vehicle:", "", *figs, ""]
     if dynamic:
-        out += _targets(replay)
+        out += _targets(replay, results.methods)
     return "\n".join(out).rstrip()
 
 
-def _targets(replay: dict) -> list[str]:
+def _targets(replay: dict, methods: ReportMethods) -> list[str]:
     """The closed-loop checks of the best personalized method, on every test scenario."""
     scenario = replay["string_stability"]["scenario"]
     if scenario not in replay["scenarios"]:
         return []
-    tied = _best_personalized(replay, scenario)
+    tied = _best_personalized(replay, scenario, methods)
     if not tied:
         return []
     title = f"method `{tied[0]}`" if len(tied) == 1 else "methods, a tie: " + ", ".join(f"`{m}`" for m in tied)

@@ -34,7 +34,6 @@ from pathlib import Path
 from sim.base.atomic import write_atomic
 from sim.traffic.study import describe_network, traffic_table
 
-from federated.config import ordered_methods
 from federated.records import verdict
 from federated.report.bounds_sections import bound_counts, counts_text, tau_delta_traded
 from federated.report.law_parameters import law_value
@@ -42,12 +41,11 @@ from federated.report.learning_curves import vehicle_score
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.replay_recorded_sections import per_car_rmse
 from federated.report.results import ExperimentResults
+from federated.report.roles import ReportMethods, methods_of
 from federated.report.ties import RULE, best_text
 
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
-#: The README table's method columns (a method an experiment did not train shows "—").
-README_METHODS = ("local", "pooled", "federated", "personalized", "personalized_mean")
 #: A simulated experiment with at most this many vehicles also gets its per-vehicle table.
 SMALL_FLEET = 4
 #: Under the headline table, on both pages that show it.
@@ -99,13 +97,14 @@ def headline_cells(metrics: dict) -> dict[str, list[float]]:
     """{method: the scores its headline median is taken over} (see the module docstring)."""
     out: dict[str, list[float]] = {}
     k = kind(metrics)
+    methods = methods_of(metrics)
     if k == "recorded":
         cars = scored_cars(metrics)
-        for m in ordered_methods(metrics["recorded"]):
+        for m in methods.order(metrics["recorded"]):
             scores = [car_score(metrics, m, c, "windows") for c in cars]
             out[m] = [s[0] for s in scores if s is not None]
     else:
-        for m in ordered_methods(metrics.get("rmse", {})):
+        for m in methods.order(metrics.get("rmse", {})):
             per_vehicle = metrics["rmse"][m]
             if k == "fleet":
                 out[m] = [vehicle_score(s) for s in per_vehicle.values() if s]
@@ -134,12 +133,14 @@ def _table(head: list[str], rows: Iterable[list[str]]) -> list[str]:
 # --- replay -----------------------------------------------------------------------------------------
 
 
-def replay_headline(replay: dict) -> dict[str, tuple[float | None, float | None, int, int, int]]:
+def replay_headline(replay: dict, methods: ReportMethods | None = None
+                    ) -> dict[str, tuple[float | None, float | None, int, int, int]]:
     """{method: (median closed-loop speed RMSE, median gap RMSE, runs with a collision, runs completed, runs not
-    completed)} of replay.json; a run that did not complete (its ``error``) is in no other count."""
+    completed)} of replay.json, in the order of ``methods``' table; a run that did not complete (its ``error``) is
+    in no other count."""
     out = {}
     recorded = replay.get("kind") == "recorded"
-    for m in ordered_methods(replay.get("replay", {})):
+    for m in (methods or ReportMethods()).order(replay.get("replay", {})):
         runs = [r for per_v in replay["replay"][m].values() for r in per_v.values()]
         ok = [r for r in runs if "error" not in r]
         if recorded:
@@ -159,9 +160,9 @@ def collision_cell(crashed: int, completed: int, not_run: int) -> str:
     return f"{crashed} / {completed}" + (f", {not_run} not run" if not_run else "")
 
 
-def _replay_lines(replay: dict) -> list[str]:
+def _replay_lines(replay: dict, methods: ReportMethods) -> list[str]:
     rows = []
-    for m, (speed, gap, crashed, n, missing) in replay_headline(replay).items():
+    for m, (speed, gap, crashed, n, missing) in replay_headline(replay, methods).items():
         rows.append([f"`{m}`", fmt(speed), fmt(gap), collision_cell(crashed, n, missing)])
     what = ("60 s windows from the recorded state, each car's test files pooled" if replay.get("kind") == "recorded"
             else "every (vehicle, test scenario)")
@@ -172,7 +173,7 @@ def _replay_lines(replay: dict) -> list[str]:
     if true_runs and replay.get("kind") != "recorded":
         crashed = sum(1 for r in true_runs if r.get("collisions", 0) > 0)
         out += ["", f"The true controllers behind the same leaders: {crashed} of {len(true_runs)} runs with a collision."]
-    out += _stability_lines(replay)
+    out += _stability_lines(replay, methods)
     return out
 
 
@@ -180,7 +181,7 @@ def _verdict(flag) -> str:
     return "—" if flag is None else ("stable" if flag else "unstable")
 
 
-def stability_summary(replay: dict) -> dict:
+def stability_summary(replay: dict, methods: ReportMethods | None = None) -> dict:
     """Of replay.json's ``string_stability``: {"reference": {name: (analytic, empirical)} (a verdict None: none, or
     its platoon did not run), "not_run": {name: reason} of the reference platoons that did not complete,
     "learned": {method: (matching, compared, not run)}}: a learned platoon is compared with its reference
@@ -194,15 +195,15 @@ def stability_summary(replay: dict) -> dict:
                if "not_run" in (spec.get("empirical") or {})}
     key = "matches_calibrated" if recorded else "matches_true"
     learned = {}
-    for m in ordered_methods(st.get("learned", {})):
+    for m in (methods or ReportMethods()).order(st.get("learned", {})):
         entries = list(st["learned"][m].values())
         flags = [e.get(key) for e in entries if e.get(key) is not None]
         learned[m] = (sum(bool(f) for f in flags), len(flags), sum(1 for e in entries if "not_run" in e))
     return {"reference": reference, "not_run": missing, "learned": learned}
 
 
-def _stability_lines(replay: dict) -> list[str]:
-    summary = stability_summary(replay)
+def _stability_lines(replay: dict, methods: ReportMethods) -> list[str]:
+    summary = stability_summary(replay, methods)
     if not summary["reference"] and not summary["learned"]:
         return []
     recorded = replay.get("kind") == "recorded"
@@ -238,7 +239,7 @@ def uncertainty_summary(metrics: dict) -> dict[str, tuple[float, float]]:
     """{method: (median 95 % coverage, median NLPD)} over every one-step record of metrics.json ``uncertainty``."""
     out = {}
     unc = metrics.get("uncertainty") or {}
-    for m in ordered_methods(unc):
+    for m in methods_of(metrics).order(unc):
         recs = [r["one_step"] for per_v in unc[m].values() for r in per_v.values() if "one_step" in r]
         if recs:
             out[m] = (statistics.median(r["coverage_95"] for r in recs), statistics.median(r["nlpd"] for r in recs))
@@ -258,7 +259,7 @@ def _privacy_lines(metrics: dict) -> list[str]:
     levels = sweep.get("levels")
     if not levels:
         return []
-    methods = ordered_methods(levels[0].get("rmse", {}))
+    methods = methods_of(metrics).order(levels[0].get("rmse", {}))
     plain = sweep.get("non_private", {})
     vehicles = _vehicles(metrics)
     per_vehicle = kind(metrics) == "simulated" and len(vehicles) <= SMALL_FLEET
@@ -280,7 +281,7 @@ def _privacy_lines(metrics: dict) -> list[str]:
 def _fleet_lines(metrics: dict) -> list[str]:
     family_of = metrics["fleet"]["vehicle_family"]
     families = sorted(set(family_of.values()))
-    methods = ordered_methods(metrics.get("rmse", {}))
+    methods = methods_of(metrics).order(metrics.get("rmse", {}))
     rows = []
     for fam in families:
         vs = [v for v, f in family_of.items() if f == fam]
@@ -297,7 +298,7 @@ def _per_vehicle_lines(metrics: dict) -> list[str]:
     out = []
     for s in _scenarios(metrics):
         rows = []
-        for m in ordered_methods(metrics["rmse"]):
+        for m in methods_of(metrics).order(metrics["rmse"]):
             rows.append([f"`{m}`"] + [fmt(metrics["rmse"][m].get(v, {}).get(s)) for v in vehicles])
         out += ["", f"Per vehicle, test scenario `{s}`:", ""] + _table(["method"] + [f"`{v}`" for v in vehicles], rows)
     return out
@@ -307,7 +308,7 @@ def _describe(metrics: dict) -> str:
     k = kind(metrics)
     if k == "recorded":
         cars = scored_cars(metrics)
-        files = sorted({f for per_c in metrics["recorded"].get("calibrated", {}).values() for f in per_c})
+        files = sorted({f for per_c in metrics["recorded"].get(methods_of(metrics).baseline, {}).values() for f in per_c})
         return (f"Recorded production-ACC cars: {len(cars)} cars, {len(files)} held-out test files; open-loop "
                 "rollouts along the recorded leader, 60 s windows from the recorded state.")
     n = len(_vehicles(metrics))
@@ -343,7 +344,7 @@ def experiment_section(results: ExperimentResults) -> str:
         out += _per_vehicle_lines(metrics)
     out += _privacy_lines(metrics)
     if results.replay is not None:
-        out += _replay_lines(results.replay)
+        out += _replay_lines(results.replay, results.methods)
     if results.vtypes is not None:
         out += _vtype_lines(results.vtypes)
     return "\n".join(out)
@@ -355,12 +356,13 @@ def _bounds_lines(metrics: dict) -> list[str]:
     if not record:
         return []
     parts = [f"`{m}` {hit} of {n}" + (f" ({counts_text(counts)})" if hit else "")
-             for m, (hit, n, counts) in bound_counts(record).items()]
-    traded = [car for car in sorted(record["training_speeds"]) if tau_delta_traded(record, car)]
+             for m, (hit, n, counts) in bound_counts(record, methods_of(metrics)).items()]
+    base = methods_of(metrics).baseline
+    traded = [car for car in sorted(record["training_speeds"]) if tau_delta_traded(record, car, base)]
     out = ["", "Law fits with a parameter on a bound of their box (the number is the bound, not the car's): "
            + "; ".join(parts) + "."]
     if traded:
-        out[-1] += (f" On {len(traded)} of {len(record['training_speeds'])} cars the `calibrated` fit put τ* or δ* on a "
+        out[-1] += (f" On {len(traded)} of {len(record['training_speeds'])} cars the `{base}` fit put τ* or δ* on a "
                     "bound: their data fix the desired gap τ*·v̄ + δ* at their mean speed v̄, not τ* and δ* apart "
                     "(each car's numbers: the *Law fits on a bound* section of report.md).")
     return out
@@ -410,20 +412,28 @@ def bench_lines(root: Path) -> list[str]:
             "[benchmarks.md](benchmarks.md).", ""] + _table(["file", "ratio", "value"], rows)
 
 
+def readme_methods(runs: list[ExperimentResults]) -> list[str]:
+    """The README table's method columns: the paper family's headline methods (:meth:`ReportMethods.headline`) of
+    the registry's table and of the specs the experiments record (a method an experiment did not train shows "—")."""
+    table = ReportMethods.of_pages(r.methods for r in runs)
+    return table.headline(table.specs)
+
+
 def readme_table(runs: list[ExperimentResults]) -> str:
     """The README's headline table, one row per experiment, and what its `best` means (between the markers)."""
     rows = []
+    columns = readme_methods(runs)
     for r in runs:
         metrics = r.metrics
         med = headline(metrics)
         replay = "—"
         if r.replay is not None:
-            rh = replay_headline(r.replay)
+            rh = replay_headline(r.replay, r.methods)
             replay = collision_cell(*(sum(v[i] for v in rh.values()) for i in (2, 3, 4)))
         rows.append([f"`{metrics.get('experiment', r.path.name)}`", kind(metrics), str(len(_vehicles(metrics)) or len(scored_cars(metrics)))]
-                    + [fmt(med.get(m)) for m in README_METHODS]
+                    + [fmt(med.get(m)) for m in columns]
                     + [best_text(med, fmt), replay])
-    head = ["experiment", "kind", "vehicles"] + [f"`{m}`" for m in README_METHODS] + ["best", "replay: runs with a collision"]
+    head = ["experiment", "kind", "vehicles"] + [f"`{m}`" for m in columns] + ["best", "replay: runs with a collision"]
     return "\n".join(_table(head, rows) + ["", BEST_NOTE])
 
 

@@ -14,9 +14,18 @@ from __future__ import annotations
 
 from federated.report.figures import png_bytes, plt
 from federated.report.recorded_figures import draw_rollouts
+from federated.report.roles import ReportMethods, Role
 
 FIGURE = "settings/transfer.png"
-METHODS = ("calibrated", "personalized_calibrated", "calibrated_setting", "personalized_setting")
+
+
+def figure_methods(methods: ReportMethods) -> list[str]:
+    """The methods drawn, in this order: the baseline law, the personalized methods of its family, then the
+    methods that know the setting (:attr:`ReportMethods.setting_methods`)."""
+    base = methods.baseline
+    own = [m for m in methods.family_methods(base, methods.specs) if methods.role(m) is Role.PERSONALIZED
+           and m not in methods.setting_methods]
+    return [base] + own + list(methods.setting_methods)
 
 
 def transfer_cases(record: dict) -> list[tuple[str, str, str, str]]:
@@ -31,17 +40,22 @@ def transfer_cases(record: dict) -> list[tuple[str, str, str, str]]:
     return out
 
 
-def transfer_figure(experiment: str, record: dict, traces: dict, dt: float) -> bytes | None:
+def transfer_figure(experiment: str, record: dict, traces: dict, dt: float,
+                    methods: ReportMethods | None = None) -> bytes | None:
     """PNG bytes of every transfer case (module docstring); None without one. ``traces``: method → car →
-    test file → whole-segment rollouts (objects with ``track``, ``speed``, ``gap``), ``dt`` s."""
-    cases = [c for c in transfer_cases(record) if any(c[1] in traces.get(m, {}).get(c[0], {}) for m in METHODS)]
+    test file → whole-segment rollouts (objects with ``track``, ``speed``, ``gap``), ``dt`` s; ``methods`` the
+    experiment's method table (default :meth:`ReportMethods.recorded`)."""
+    methods = methods or ReportMethods.recorded()
+    shown = figure_methods(methods)
+    law = methods.setting_methods[0]
+    cases = [c for c in transfer_cases(record) if any(c[1] in traces.get(m, {}).get(c[0], {}) for m in shown)]
     if not cases:
         return None
     fig, axes = plt.subplots(len(cases), 2, figsize=(11, 2.8 * len(cases)), squeeze=False)
     fig.suptitle(f"{experiment}: cars on a headway setting they never drove (open-loop rollouts)")
     for (ax_v, ax_g), (car, stem, setting, source) in zip(axes, cases):
-        runs = {m: traces[m][car][stem][0] for m in METHODS if stem in traces.get(m, {}).get(car, {})}
-        draw_rollouts(ax_v, ax_g, car, dt, runs, labels={"calibrated_setting": f"calibrated_setting ({source} {setting})"})
+        runs = {m: traces[m][car][stem][0] for m in shown if stem in traces.get(m, {}).get(car, {})}
+        draw_rollouts(ax_v, ax_g, car, dt, runs, methods, labels={law: f"{law} ({source} {setting})"})
         ax_v.set_title(f"{car} on {stem} ({setting}; trained without it)", fontsize=9)
     for ax in axes[-1]:
         ax.set_xlabel("time (s) from the segment start")
@@ -50,8 +64,9 @@ def transfer_figure(experiment: str, record: dict, traces: dict, dt: float) -> b
     return png_bytes(fig)
 
 
-def render_all(experiment: str, record: dict, traces: dict, dt: float) -> dict[str, bytes]:
+def render_all(experiment: str, record: dict, traces: dict, dt: float,
+               methods: ReportMethods | None = None) -> dict[str, bytes]:
     """{:data:`FIGURE`: PNG bytes} when ``record`` (metrics.json's record) holds a ``setting_law`` with a
     transfer case that was rolled out; else {}."""
-    png = transfer_figure(experiment, record["setting_law"], traces, dt) if "setting_law" in record else None
+    png = transfer_figure(experiment, record["setting_law"], traces, dt, methods) if "setting_law" in record else None
     return {} if png is None else {FIGURE: png}

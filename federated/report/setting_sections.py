@@ -13,13 +13,21 @@ import statistics
 from federated.report.fleet_law_sections import omega_lines, prior_text
 from federated.report.recorded_sections import car_score, scored_cars
 from federated.report.results import ExperimentResults
+from federated.report.roles import ReportMethods
 from federated.report.ties import at_most
-from federated.report.setting_figures import FIGURE, transfer_cases
+from federated.report.setting_figures import FIGURE, figure_methods, transfer_cases
 from federated.report.uncertainty_sections import CALIBRATED, RECAL, pooled
 
-METHOD = "calibrated_setting"
-COMPARED = ("calibrated", "personalized_calibrated", "personalized", "calibrated_setting", "personalized_setting")
-SUMMARISED = ("calibrated_setting", "personalized_setting")  # the methods that know the setting
+
+def compared(metrics: dict, methods: ReportMethods) -> list[str]:
+    """The transfer table's columns, those scored: the figure's methods (:func:`figure_methods`: the baseline law,
+    its personalized methods, the setting methods) with the GP the setting GP is built on (metrics.json
+    ``setting_gp.base``) before the setting methods."""
+    shown = figure_methods(methods)
+    base_gp = (metrics.get("setting_gp") or {}).get("base")
+    at = len(shown) - len(methods.setting_methods)
+    shown = shown[:at] + ([base_gp] if base_gp and base_gp not in shown else []) + shown[at:]
+    return [m for m in shown if m in metrics["recorded"]]
 
 
 def _file_score(metrics: dict, method: str, car: str, stem: str) -> str:
@@ -32,11 +40,14 @@ def _file_score(metrics: dict, method: str, car: str, stem: str) -> str:
 def section_settings(results: ExperimentResults) -> str | None:
     metrics = results.metrics
     rec = metrics.get("setting_law")
-    if not rec or METHOD not in metrics["recorded"]:
+    methods = results.methods
+    law, setting_gp = methods.setting_methods
+    base = methods.baseline
+    if not rec or law not in metrics["recorded"]:
         return None
     cars = scored_cars(metrics)
     fleet = ", ".join(f"{s} λ̄ = {math.exp(v):.3f}" for s, v in rec["fleet_log_scales"].items())
-    out = ["## The law per headway setting (`calibrated_setting`)", "",
+    out = [f"## The law per headway setting (`{law}`)", "",
            "A segment's known condition is its car's ACC headway setting (OpenACC `Distance_setting`; the "
            "\"mixed\" files do not say each car's, so their segments are unknown). Each car fits one Eq. 1-2 law "
            "on all its training files with the desired distance scaled per setting, d*_s = λ_s·(v·τ* + δ*), "
@@ -89,7 +100,7 @@ def section_settings(results: ExperimentResults) -> str | None:
             tests.append(f"{stem}: {s} ({src})")
         out.append(f"| {c} | {', '.join(cr['train_settings'])} | {own} | {'; '.join(tests)} |")
     out += ["", "Transfer cases (a car scored on a setting it never drove; speed / gap RMSE, 60 s windows):", ""]
-    present = [m for m in COMPARED if m in metrics["recorded"]]
+    present = compared(metrics, methods)
     if transfer:
         out += ["| car | test file | setting (law) | " + " | ".join(f"`{m}`" for m in present) + " |",
                 "| --- | --- | --- | " + " | ".join("---" for _ in present) + " |"]
@@ -102,7 +113,7 @@ def section_settings(results: ExperimentResults) -> str | None:
         out.append("None: every car is tested only on settings it drove in training.")
     gp = metrics.get("setting_gp")
     if gp is not None:
-        out += ["", f"`personalized_setting`: each car's `{gp['base']}` GP (its record and c_r) on its law per setting, "
+        out += ["", f"`{setting_gp}`: each car's `{gp['base']}` GP (its record and c_r) on its law per setting, "
                 "conditioned on the residuals of each training segment's own setting law and rolled out with the law "
                 "of the segment's setting. Its GP reads the gap in the setting's frame (gap/λ_s, where the law of s is "
                 f"the reference law): **{'yes' if gp['frame'] else 'no'}**, chosen on the held-out-setting folds above"]
@@ -114,18 +125,18 @@ def section_settings(results: ExperimentResults) -> str | None:
                         f"{med['frame'][1]:.2f} / {med['raw'][1]:.2f} m, over {len(folds)} folds).")
         else:
             out[-1] += " (no fold: the frame)."
-    cal = {c: car_score(metrics, "calibrated", c, "windows") for c in cars}
+    cal = {c: car_score(metrics, base, c, "windows") for c in cars}
     out.append("")
-    for method in (m for m in SUMMARISED if m in metrics["recorded"]):
+    for method in (m for m in methods.setting_methods if m in metrics["recorded"]):
         sc = {c: car_score(metrics, method, c, "windows") for c in cars}
         out.append(f"- `{method}` over all test files: median car {statistics.median(s[0] for s in sc.values()):.3f} m/s / "
-                   f"{statistics.median(s[1] for s in sc.values()):.2f} m (`calibrated` "
+                   f"{statistics.median(s[1] for s in sc.values()):.2f} m (`{base}` "
                    f"{statistics.median(s[0] for s in cal.values()):.3f} / "
                    f"{statistics.median(s[1] for s in cal.values()):.2f}); "
-                   f"≤ `calibrated` (speed, ties counted) for {sum(at_most(sc[c][0], cal[c][0]) for c in cars)} of "
+                   f"≤ `{base}` (speed, ties counted) for {sum(at_most(sc[c][0], cal[c][0]) for c in cars)} of "
                    f"{len(cars)} cars; "
                    f"crashed windows {sum(s[2] for s in sc.values())}.")
-    out += coverage_lines(metrics, rec, cars)
+    out += coverage_lines(metrics, rec, cars, methods)
     return "\n".join(out)
 
 
@@ -139,12 +150,12 @@ def _cov(x: float | None) -> str:
     return "—" if x is None else f"{x:.3f}"
 
 
-def coverage_lines(metrics: dict, rec: dict, cars: list[str]) -> list[str]:
+def coverage_lines(metrics: dict, rec: dict, cars: list[str], table: ReportMethods) -> list[str]:
     """Per car, the 95 % one-step coverage of each setting-aware method on its test files of a setting it drove
     (or an unknown one) and on its transfer files (a setting it never drove; beside it the coverage of their
     novel rows, :mod:`federated.model.evaluation.novelty`); raw → recalibrated on the training folds."""
     unc = metrics.get("uncertainty", {})
-    methods = [m for m in SUMMARISED if m in unc]
+    methods = [m for m in table.setting_methods if m in unc]
     if not methods:
         return []
     transfer = {(c, stem) for c, stem, _, _ in transfer_cases(rec)}

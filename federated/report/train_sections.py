@@ -1,19 +1,20 @@
 """report.md sections from metrics.json: settings, RMSE tables, the paper's numbers, checks of its claims, rounds, figures."""
 from __future__ import annotations
 
-from federated.config import ordered_methods
 from federated.report.results import ExperimentResults
+from federated.report.roles import ReportMethods, Role, methods_of
 from federated.report.ties import RULE, at_most
 
-# The paper's Table 1 (Exp. 2, speed RMSE m/s)
-PAPER_EXP2 = {"pooled": {"aggressive": 0.53, "passive": 2.46}, "personalized": {"aggressive": 0.12, "passive": 0.22}}
+# The paper's Table 1 (Exp. 2, speed RMSE m/s), of its GP's pooled and personalized methods
+PAPER_EXP2 = {Role.POOLED: {"aggressive": 0.53, "passive": 2.46},
+              Role.PERSONALIZED: {"aggressive": 0.12, "passive": 0.22}}
 
 
 NOTHING_SCORED = "No test scenarios (`test = []`): the models were trained, nothing was scored."
 
 
 def _methods(metrics: dict) -> list[str]:
-    return ordered_methods(metrics.get("rmse", {}))
+    return methods_of(metrics).order(metrics.get("rmse", {}))
 
 
 def _scenarios(metrics: dict) -> list[str]:
@@ -89,59 +90,76 @@ def section_paper(results: ExperimentResults) -> str | None:
            f"Speed RMSE (m/s) on `{scenario}` (the paper scores on its training oscillation).", "",
            "| method | aggressive | passive | paper aggressive | paper passive |",
            "| --- | --- | --- | --- | --- |"]
-    for m in _methods(metrics):
-        kind = "pooled" if m.startswith("pooled") else "personalized" if m.startswith("personalized") else None
+    methods = results.methods
+    for m in methods.order(metrics.get("rmse", {})):
+        paper = PAPER_EXP2.get(methods.role(m), {}) if methods.family(m) == methods.paper_family else {}
         vals = []
         for cls in ("aggressive", "passive"):
             scores = [metrics["rmse"][m][v][scenario] for v, c in classes.items() if c == cls and scenario in metrics["rmse"][m].get(v, {})]
             vals.append(sum(scores) / len(scores) if scores else None)
-        paper = PAPER_EXP2.get(kind, {}) if kind else {}
         out.append(f"| {m} | {_fmt(vals[0])} | {_fmt(vals[1])} | {_fmt(paper.get('aggressive'))} | {_fmt(paper.get('passive'))} |")
     return "\n".join(out)
 
 
-SHARING_METHODS = ("federated", "personalized", "federated_mean", "personalized_mean")
+def _sharing_methods(methods: ReportMethods, present) -> list[str]:
+    """The paper family's federated and personalized methods of ``present``: per local method (table order),
+    those it is the local of, the federated before the personalized."""
+    ours = [m for m in methods.order(present) if methods.family(m) == methods.paper_family]
+    locals_ = methods.having(methods.specs, Role.LOCAL, methods.paper_family) + [None]  # trained or not
+    out = []
+    for local in locals_:
+        for role in (Role.FEDERATED, Role.PERSONALIZED):
+            out += [m for m in methods.having(ours, role) if methods.of(m, Role.LOCAL) == local]
+    return out
 
 
 def _exp1_targets(metrics: dict) -> list[str]:
-    """Exp. 1: with sharing, every vehicle ≤ its local RMSE; the cruise vehicle ≥ 3× lower."""
+    """Exp. 1: with sharing, every vehicle ≤ the paper's local RMSE; the cruise vehicle ≥ 3× lower."""
     rmse = metrics["rmse"]
-    if "local" not in rmse:
+    methods = methods_of(metrics)
+    local = methods.reference_local(rmse)
+    if local is None:
         return []
     scenario = "oscillation"
-    vehicles = [v for v in _vehicles(metrics) if scenario in rmse["local"].get(v, {})]
+    vehicles = [v for v in _vehicles(metrics) if scenario in rmse[local].get(v, {})]
     cruise = next((v for v in vehicles if "cruise" in v), None)
-    out = ["| method | every vehicle ≤ its `local` | v1_cruise: local / method | holds |", "| --- | --- | --- | --- |"]
-    for m in SHARING_METHODS:
-        if m not in rmse:
-            continue
-        worse = [v for v in vehicles if not at_most(rmse[m][v][scenario], rmse["local"][v][scenario])]
-        ratio = rmse["local"][cruise][scenario] / max(rmse[m][cruise][scenario], 1e-12) if cruise else None
+    out = [f"| method | every vehicle ≤ its `{local}` | v1_cruise: {local} / method | holds |",
+           "| --- | --- | --- | --- |"]
+    for m in _sharing_methods(methods, rmse):
+        worse = [v for v in vehicles if not at_most(rmse[m][v][scenario], rmse[local][v][scenario])]
+        ratio = rmse[local][cruise][scenario] / max(rmse[m][cruise][scenario], 1e-12) if cruise else None
         met = not worse and (ratio is None or ratio >= 3.0)
         out.append(f"| {m} | {'yes' if not worse else 'no: ' + ', '.join(worse)} | "
                    f"{'—' if ratio is None else f'{ratio:.3g}×'} | {'**yes**' if met else 'no'} |")
     return [f"Test scenario `{scenario}`. The paper's claim for Exp. 1, checked: with sharing every vehicle is at most "
-            "its `local` RMSE (or tied with it), and the cruise-only `v1_cruise` is ≥ 3× lower (it learns the "
+            f"its `{local}` RMSE (or tied with it), and the cruise-only `v1_cruise` is ≥ 3× lower (it learns the "
             "oscillation from the others).", ""] + out
 
 
 def _exp2_targets(metrics: dict) -> list[str]:
-    """Exp. 2: personalized ≤ 0.12 / 0.22 m/s; the best pooled ≥ 2× personalized for both classes."""
+    """Exp. 2: the paper family's personalized ≤ 0.12 / 0.22 m/s; its best pooled ≥ 2× personalized for both
+    classes."""
     rmse = metrics["rmse"]
+    methods = methods_of(metrics)
     classes = {v: spec["class"] for v, spec in metrics["settings"]["vehicles"].items()}
     agg = [v for v, c in classes.items() if c == "aggressive"]
     pas = [v for v, c in classes.items() if c == "passive"]
     if not agg or not pas:
         return []
-    limits = PAPER_EXP2["personalized"]
-    pooled = [m for m in ("pooled", "pooled_mean") if m in rmse]
-    out = ["The paper's claim for Exp. 2 (Table 1), checked: `personalized*` ≤ 0.12 (aggressive) and ≤ 0.22 m/s "
-           "(passive), and the better of `pooled`/`pooled_mean` ≥ 2× the personalized RMSE for both classes.", "",
+    limits = PAPER_EXP2[Role.PERSONALIZED]
+    present = methods.order(rmse)
+    pooled = methods.having(present, Role.POOLED, methods.paper_family)
+    personalized = methods.having(present, Role.PERSONALIZED, methods.paper_family)
+    if not personalized:
+        return []
+    out = [f"The paper's claim for Exp. 2 (Table 1), checked: `{personalized[0]}*` ≤ 0.12 (aggressive) and ≤ 0.22 m/s "
+           f"(passive), and the better of {'/'.join(f'`{q}`' for q in pooled)} ≥ 2× the personalized RMSE for both "
+           "classes.", "",
            "| scenario | method | aggressive | passive | ≤ paper | best pooled / method (agg, pas) | pooled ≥ 2× | holds |",
            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for scenario in _scenarios(metrics):
-        for m in ("personalized", "personalized_mean"):
-            if m not in rmse or not pooled:
+        for m in personalized:
+            if not pooled:
                 continue
             a = max(rmse[m][v][scenario] for v in agg)
             p = max(rmse[m][v][scenario] for v in pas)

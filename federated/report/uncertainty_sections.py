@@ -13,19 +13,21 @@ from __future__ import annotations
 
 import statistics
 
-from federated.config import ordered_methods
 from federated.report.results import ExperimentResults
+from federated.report.roles import ReportMethods, Role
 
 CALIBRATED = (0.90, 0.98)  # 95 % coverage band called calibrated
 TIE = 0.01  # nats/point: an NLPD difference below this is reported as "about equal"
 ROLLOUT_TARGET = 0.80  # fraction of the recorded speed inside the 5-95 % rollout band
-LOCAL_OF = {"federated": "local", "personalized": "local", "federated_mean": "local_mean",
-            "personalized_mean": "local_mean"}  # the local model of the same GP family
+
+
+VERDICTS = ("calibrated", "over-confident", "under-confident")  # of intervals, in the tallies' order
 
 
 def verdict(coverage_95: float) -> str:
     lo, hi = CALIBRATED
-    return "calibrated" if lo <= coverage_95 <= hi else "under-confident" if coverage_95 > hi else "over-confident"
+    good, narrow, wide = VERDICTS
+    return good if lo <= coverage_95 <= hi else wide if coverage_95 > hi else narrow
 
 
 def uncertainty_of(metrics: dict) -> dict:
@@ -65,6 +67,13 @@ def _per_car(unc: dict, method: str, key: str) -> dict[str, dict]:
     return out
 
 
+def sharing_pairs(methods: ReportMethods, unc: dict, roles=(Role.FEDERATED, Role.PERSONALIZED)) -> list[tuple[str, str]]:
+    """(method, its local method) for the learned methods of ``roles`` scored in ``unc`` whose local is scored too,
+    in table order."""
+    pairs = [(m, methods.of(m, Role.LOCAL)) for m in methods.learned_among(unc) if methods.role(m) in roles]
+    return [(m, base) for m, base in pairs if base in unc]
+
+
 def _dynamic(metrics: dict) -> bool:
     return metrics["settings"]["features"]["target"] == "next_accel"
 
@@ -85,14 +94,16 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
            f"central 90 % / 95 % interval μ ± z·σ; width = mean 95 % interval width ({unit}). "
            f"Verdict on the 95 % coverage: calibrated in [{CALIBRATED[0]:.2f}, {CALIBRATED[1]:.2f}], "
            "under-confident (intervals too wide) above, over-confident (too narrow) below."]
+    methods = results.methods
     if "recorded" in metrics:
         window = next((r["rollout"]["window"] for per_v in unc.values() for per_s in per_v.values()
                        for r in per_s.values() if "rollout" in r), 60)
         epistemic = (metrics.get("settings", {}).get("prior") or {}).get("residual_variance") == "epistemic"
         latent = "var r (the residual GP's full latent variance, `residual_variance = \"epistemic\"`)" if epistemic \
             else "c_r²·var r"
-        out.append("Recorded data: one table per test file, its segments pooled. `calibrated`: the law's mean with "
-                   "the variance of its one-step training residual (residual_std²); the GP methods: law + c_r·r̄ "
+        out.append("Recorded data: one table per test file, its segments pooled. "
+                   f"`{methods.baseline}`: the law's mean with the variance of its one-step training residual "
+                   "(residual_std²); the GP methods: law + c_r·r̄ "
                    f"with variance {latent} + max(σ_ε², residual left by the scaled model on its conditioning "
                    f"set). Rollout band: the 5-95 % envelope of seeded sampled rollouts on every {window:g} s window "
                    "of the file, each started from the recorded state; *inside* = fraction of the recorded speed "
@@ -118,7 +129,7 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
         head += " NLPD recal. | cov. 95 % recal. | width 95 % recal. |"
     for scenario in _scenarios(unc):
         out += ["", f"### {scenario}", "", head + " verdict |", "| --- " * (head.count("|") - 1 + 1) + "|"]
-        for m in ordered_methods(unc):
+        for m in methods.order(unc):
             for v, per_s in unc[m].items():
                 if scenario not in per_s:
                     continue
@@ -137,15 +148,15 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
         if band:
             out += ["", f"![bands {scenario}](figures/uncertainty/bands_{scenario}.png)"]
     out += ["", "Summary (95 % coverage over every vehicle and test scenario):", ""]
-    for m in ordered_methods(unc):
+    for m in methods.order(unc):
         cov = [r["one_step"]["coverage_95"] for per_s in unc[m].values() for r in per_s.values()]
         kinds = [verdict(c) for c in cov]
-        tally = ", ".join(f"{kinds.count(k)} {k}" for k in ("calibrated", "over-confident", "under-confident") if kinds.count(k))
+        tally = ", ".join(f"{kinds.count(k)} {k}" for k in VERDICTS if kinds.count(k))
         line = f"- `{m}`: coverage {min(cov):.3f}-{max(cov):.3f}; {tally} (of {len(cov)})"
         rc = [r[RECAL]["coverage_95"] for per_s in unc[m].values() for r in per_s.values() if RECAL in r]
         if rc:
             kinds = [verdict(c) for c in rc]
-            tally = ", ".join(f"{kinds.count(k)} {k}" for k in ("calibrated", "over-confident", "under-confident") if kinds.count(k))
+            tally = ", ".join(f"{kinds.count(k)} {k}" for k in VERDICTS if kinds.count(k))
             line += f"; recalibrated {min(rc):.3f}-{max(rc):.3f}, {tally}"
         out.append(line + ".")
     fits = metrics.get("recalibration") or {}
@@ -154,7 +165,7 @@ def section_uncertainty(results: ExperimentResults) -> str | None:
                 "∞ = Gaussian; fold cov. 95 % = the pooled fold residuals' coverage, raw → recalibrated, the latter in "
                 "sample):", "", "| method | s (min-median-max) | ν (median; ∞ count) | fold cov. 95 % raw (median) | "
                 "fold cov. 95 % recal. (median) |", "| --- | --- | --- | --- | --- |"]
-        for m in ordered_methods(fits):
+        for m in methods.order(fits):
             f = list(fits[m].values())
             sc = [x["scale"] for x in f]
             nus = [x["nu"] for x in f if x["nu"] is not None]
@@ -170,7 +181,7 @@ def section_uncertainty_sharing(results: ExperimentResults) -> str | None:
     """Where the shared hyperparameters make a vehicle's intervals better or worse than its local model's."""
     metrics = results.metrics
     unc = uncertainty_of(metrics)
-    pairs = [(m, LOCAL_OF[m]) for m in ordered_methods(unc) if m in LOCAL_OF and LOCAL_OF[m] in unc]
+    pairs = sharing_pairs(results.methods, unc)
     if not pairs:
         return None
     lines, tally = [], {"better": 0, "worse": 0, "about equal": 0}
@@ -203,12 +214,13 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
     NLPD ≤ local's for the median vehicle, held-out rollout bands ≥ 80 % inside (dynamic)."""
     metrics = results.metrics
     unc = uncertainty_of(metrics)
-    methods = [m for m in ("personalized", "personalized_mean") if m in unc and LOCAL_OF[m] in unc]
+    local_of = dict(sharing_pairs(results.methods, unc, (Role.PERSONALIZED,)))
+    methods = list(local_of)
     if not methods:
         return None
     dynamic = _dynamic(metrics)
     out = ["## Expected behaviour of the predictive uncertainty", "",
-           f"Expected of `personalized*`: 95 % coverage in [{CALIBRATED[0]:.2f}, {CALIBRATED[1]:.2f}] for every vehicle; "
+           f"Expected of `{methods[0]}*`: 95 % coverage in [{CALIBRATED[0]:.2f}, {CALIBRATED[1]:.2f}] for every vehicle; "
            "median over vehicles of NLPD − NLPD(local of the same family) ≤ 0"
            + (f"; on held-out tests ≥ {ROLLOUT_TARGET:.0%} of the recorded speed inside the rollout band." if dynamic else "."),
            "", "| scenario | method | cov. 95 % (min-max) | in band | median ΔNLPD | NLPD ≤ local | rollout inside (min) | holds |",
@@ -216,12 +228,12 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
     recal = _has_recal(unc)
     for s in _scenarios(unc):
         for m in methods:
-            vehicles = [v for v in unc[m] if s in unc[m][v] and s in unc[LOCAL_OF[m]].get(v, {})]
+            vehicles = [v for v in unc[m] if s in unc[m][v] and s in unc[local_of[m]].get(v, {})]
             if not vehicles:
                 continue
             cov = [unc[m][v][s]["one_step"]["coverage_95"] for v in vehicles]
             ok_cov = all(CALIBRATED[0] <= c <= CALIBRATED[1] for c in cov)
-            dn = statistics.median(unc[m][v][s]["one_step"]["nlpd"] - unc[LOCAL_OF[m]][v][s]["one_step"]["nlpd"]
+            dn = statistics.median(unc[m][v][s]["one_step"]["nlpd"] - unc[local_of[m]][v][s]["one_step"]["nlpd"]
                                    for v in vehicles)
             held = [v for v in vehicles if _held_out(metrics, v, s)]
             inside = [unc[m][v][s]["rollout"]["inside_5_95"] for v in held if "rollout" in unc[m][v][s]]
@@ -231,7 +243,7 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
             out.append(f"| {s} | {m} | {min(cov):.3f}-{max(cov):.3f} | {'yes' if ok_cov else 'no'} | {dn:+.3f} | "
                        f"{'yes' if dn <= 0 else 'no'} | {roll} | {'**yes**' if met else 'no'} |")
             if recal:
-                out.append(_recal_target_row(unc, s, m, vehicles))
+                out.append(_recal_target_row(unc, s, m, local_of[m], vehicles))
     if recal:
         out += ["", "Per car, its test files pooled (point-weighted), \"every vehicle\" read per car: 95 % coverage in "
                 "band and the median ΔNLPD vs the local model of the same family, each side scored raw or both "
@@ -240,7 +252,7 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
                 "| --- | --- | --- | --- | --- | --- | --- |"]
         for m in methods:
             for label, key in (("raw", "one_step"), ("recalibrated", RECAL)):
-                own, base = _per_car(unc, m, key), _per_car(unc, LOCAL_OF[m], key)
+                own, base = _per_car(unc, m, key), _per_car(unc, local_of[m], key)
                 cars = sorted(v for v in own if v in base)
                 if not cars:
                     continue
@@ -254,13 +266,13 @@ def section_uncertainty_targets(results: ExperimentResults) -> str | None:
     return "\n".join(out)
 
 
-def _recal_target_row(unc: dict, s: str, m: str, vehicles: list[str]) -> str:
-    """The expectations row of ``m`` on ``s`` with both sides recalibrated (ΔNLPD vs the recalibrated local model)."""
-    got = [v for v in vehicles if RECAL in unc[m][v][s] and RECAL in unc[LOCAL_OF[m]][v][s]]
+def _recal_target_row(unc: dict, s: str, m: str, local: str, vehicles: list[str]) -> str:
+    """The expectations row of ``m`` on ``s`` with both sides recalibrated (ΔNLPD vs the recalibrated ``local``)."""
+    got = [v for v in vehicles if RECAL in unc[m][v][s] and RECAL in unc[local][v][s]]
     if not got:
         return f"| {s} | {m} (recalibrated) | — | — | — | — | — | — |"
     cov = [unc[m][v][s][RECAL]["coverage_95"] for v in got]
     ok = all(CALIBRATED[0] <= c <= CALIBRATED[1] for c in cov)
-    dn = statistics.median(unc[m][v][s][RECAL]["nlpd"] - unc[LOCAL_OF[m]][v][s][RECAL]["nlpd"] for v in got)
+    dn = statistics.median(unc[m][v][s][RECAL]["nlpd"] - unc[local][v][s][RECAL]["nlpd"] for v in got)
     return (f"| {s} | {m} (recalibrated) | {min(cov):.3f}-{max(cov):.3f} | {'yes' if ok else 'no'} | {dn:+.3f} | "
             f"{'yes' if dn <= 0 else 'no'} | — | {'**yes**' if ok and dn <= 0 else 'no'} |")
