@@ -57,6 +57,7 @@ from federated.pipelines.methods import TrainOutcome, Trainer
 from federated.pipelines.privacy_sweep import privacy_record
 from federated.records import rounded
 from federated.report import recorded_figures, setting_figures, uncertainty_figures
+from federated.report.roles import ReportMethods
 
 
 @dataclass
@@ -204,7 +205,8 @@ def train_recorded(setup: TrainSetup, data: ExperimentData) -> RecordedOutcome:
     score = private_scores(setup, data) if data.has_test else None  # test = []: no sweep to score
     outcome.privacy = privacy_record(setup, len(data.vehicles), trainer, score,
                                      post_processing=PRIVATE_POST_PROCESSING)
-    outcome.figures = recorded_figures.render_all(data, traces)
-    outcome.figures.update(setting_figures.render_all(data.experiment, outcome.record, traces, data.step_length))
-    outcome.figures.update(uncertainty_figures.render_all(data, outcome.record["uncertainty"], bands, True))
+    table = ReportMethods.of_setup(setup)
+    outcome.figures = recorded_figures.render_all(data, traces, table)
+    outcome.figures.update(setting_figures.render_all(data.experiment, outcome.record, traces, data.step_length, table))
+    outcome.figures.update(uncertainty_figures.render_all(data, outcome.record["uncertainty"], bands, True, table))
     return outcome

@@ -23,14 +23,16 @@ from federated.replay.closed_loop import NothingToReplay, ReplayError, ReplayOut
 from federated.replay.recorded import replay_recorded
 from federated.report.document import write_report
 from federated.report.replay_figures import FIGURE_DIR, render_replay_figures
+from federated.report.roles import ReportMethods
 
 log = logging.getLogger("federated.pipelines.replay")
 
 
 def write_outputs(exp_dir: Path, outcome: ReplayOutcome) -> None:
     """figures/replay/ (new), replay.json, then report.md: staged with the rest, swapped in with one rename."""
+    table = ReportMethods.of_setup(outcome.setup) if outcome.setup is not None else None
     pngs = render_replay_figures(outcome.experiment, outcome.record["methods"], outcome.traces, outcome.runs,
-                                 outcome.experiment.step_length)
+                                 outcome.experiment.step_length, table)
     with staged_outputs(exp_dir) as stage:
         shutil.rmtree(stage / "figures" / FIGURE_DIR, ignore_errors=True)
         for name, png in pngs.items():

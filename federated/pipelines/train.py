@@ -51,6 +51,7 @@ from federated.report import figures, uncertainty_figures
 from federated.report.fleet_figures import FIGURE as CURVES_FIGURE, learning_curve_figure
 from federated.report.replay_figures import FIGURE_DIR as REPLAY_FIGURES
 from federated.report.document import write_report
+from federated.report.roles import ReportMethods
 
 log = logging.getLogger("federated.pipelines.train")
 
@@ -167,7 +168,8 @@ def train_one(config_path: Path, runner: str | None = None) -> tuple[Path, bool]
         record = {**record, **rounded(outcome.records), "uncertainty": rounded(uncertainty)}
         metrics_text = record_text(record)
         pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
-        pngs.update(uncertainty_figures.render_all(data, record["uncertainty"], bands, setup.features.dynamic))
+        pngs.update(uncertainty_figures.render_all(data, record["uncertainty"], bands, setup.features.dynamic,
+                                                   ReportMethods.of_setup(setup)))
         if (curves_png := learning_curve_figure(record)) is not None:  # a fleet: rmse vs minutes of data
             pngs[CURVES_FIGURE] = curves_png
     with staged_outputs(out) as stage:

@@ -171,6 +171,7 @@ class ReplayOutcome:
     record: dict  # the content of replay.json
     runs: dict  # {method: {vehicle: {scenario: metrics}}} before rounding
     traces: dict  # {vehicle: {scenario: {"leader", "true", method...: {"speed", "gap"}}}}
+    setup: TrainSetup | None = None  # the experiment's setup (its method table: the figures' roles and styles)
 
 
 def replay_experiment(config_path: Path, progress: bool = True, before_runs=None) -> ReplayOutcome:
@@ -301,7 +302,7 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
             "learned": learned,
         },
     })
-    return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces)
+    return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces, setup=setup)
 
 
 def sample_record(exp: ExperimentConfig, chosen: tuple[str, ...]) -> dict:

@@ -211,7 +211,8 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
                     replay[method].setdefault(car, {})[stem] = metrics
                     trace["methods"][method] = seg_traces
             traces.setdefault(car, {})[stem] = trace
-    stability = recorded_string_stability(models, settings, dt, exp.seed, progress=progress)
+    stability = recorded_string_stability(models, settings, dt, exp.seed, progress=progress,
+                                          baseline=setup.prior_method)
     extra = {}
     if exp.network is not None:  # the AVs of a SUMO network: each method's models back in it (federated.replay.network)
         from federated.replay.network import network_replay
@@ -236,4 +237,4 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
         "string_stability": stability,
         **extra,
     })
-    return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces)
+    return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces, setup=setup)

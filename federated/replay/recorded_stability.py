@@ -40,6 +40,7 @@ from sim.sumo.controllers import LinearACC
 from sim.stability import class_stability, padded_leader
 
 from federated.records import agreement, not_run, verdict
+from federated import registry
 from federated.replay.drivers import is_dynamic, is_physics, model_equilibrium_gap
 from federated.replay.runs import Drive, platoon_verdicts
 from federated.replay.settings import ReplaySettings
@@ -66,11 +67,13 @@ def manoeuvre_speeds(dt: float) -> np.ndarray:
 
 
 def recorded_string_stability(models: dict, settings: ReplaySettings, dt: float, seed: int,
-                              progress: bool = True) -> dict:
-    """The ``string_stability`` entry of a recorded experiment's replay.json (see the module docstring)."""
+                              progress: bool = True, baseline: str = registry.RECORDED_BASELINE) -> dict:
+    """The ``string_stability`` entry of a recorded experiment's replay.json (see the module docstring);
+    ``baseline``: the method whose laws every learned model's verdict is compared with (the experiment's
+    ``prior_method``)."""
     leader, start = padded_leader(manoeuvre_speeds(dt), dt, settings.settle, settings.tail)
     v0 = float(leader[0])
-    calibrated = {car: m for car, m in models.get("calibrated", {}).items() if is_physics(m)}
+    calibrated = {car: m for car, m in models.get(baseline, {}).items() if is_physics(m)}
     dynamic = {method: per_car for method, per_car in models.items()
                if all(is_dynamic(m) for m in per_car.values())}
     bar = progress_bar(total=len(calibrated) + sum(len(p) for p in dynamic.values()), desc="string stability", unit="platoon",

@@ -1,10 +1,13 @@
 """Figures of a trained experiment (the paper's Figs. 3, 5, 6/7), rendered to PNG bytes.
 
 - ``training_data.png``: each vehicle's training scenarios, leader and AV speed (Fig. 3).
-- ``knowledge_sharing_<scenario>.png``: per vehicle, truth vs local and federated
-  predictions on a test scenario (Fig. 5).
-- ``personalization_<scenario>.png``: per vehicle, truth vs pooled and personalized
-  predictions (Figs. 6 and 7).
+- ``knowledge_sharing_<scenario>.png``: per vehicle, truth vs the local and the federated
+  methods' predictions on a test scenario (Fig. 5).
+- ``personalization_<scenario>.png``: per vehicle, truth vs the pooled and the personalized
+  methods' predictions (Figs. 6 and 7).
+
+Which methods each figure draws is their role (:func:`figure_methods`), how each is drawn its
+style (:mod:`federated.report.styles`).
 """
 from __future__ import annotations
 
@@ -15,16 +18,12 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-SHARING = ("local", "local_mean", "federated", "federated_mean")
-PERSONAL = ("pooled", "pooled_mean", "personalized", "personalized_mean")
-STYLE = {
-    "local": ("tab:red", "-"), "local_mean": ("tab:red", ":"),
-    "federated": ("tab:blue", "-"), "federated_mean": ("tab:blue", "--"),
-    "pooled": ("tab:cyan", "-"), "pooled_mean": ("tab:cyan", ":"),
-    "personalized": ("tab:green", "-"), "personalized_mean": ("tab:green", "--"),
-    "calibrated": ("tab:orange", "-"), "federated_calibrated": ("tab:purple", "-."),
-    "personalized_calibrated": ("tab:brown", "-."),
-}
+from federated.report.roles import ReportMethods, Role  # noqa: E402
+from federated.report.styles import baseline_drawn_wide, style  # noqa: E402
+
+#: The prediction figures: file stem, the roles they draw, title
+PREDICTION_FIGURES = (("knowledge_sharing", (Role.LOCAL, Role.FEDERATED), "before/after knowledge sharing"),
+                      ("personalization", (Role.POOLED, Role.PERSONALIZED), "pooled vs personalized"))
 
 
 def png_bytes(fig) -> bytes:
@@ -63,7 +62,15 @@ def training_figure(data) -> bytes:
     return png_bytes(fig)
 
 
-def prediction_figure(data, traces: dict, scenario: str, methods: tuple[str, ...], title: str) -> bytes | None:
+def figure_methods(methods: ReportMethods, present) -> dict[str, list[str]]:
+    """{file stem: the methods of ``present`` its prediction figures draw, in table order}."""
+    names = methods.order(present)
+    return {stem: [m for m in names if methods.role(m) in roles] for stem, roles, _ in PREDICTION_FIGURES}
+
+
+def prediction_figure(data, traces: dict, scenario: str, methods: list[str], title: str,
+                      table: ReportMethods | None = None) -> bytes | None:
+    table = table or ReportMethods()
     shown = [m for m in methods if m in traces]
     vehicles = [v for v in data.vehicles if scenario in data.vehicles[v].test][:MAX_VEHICLES]
     if not shown or not vehicles:
@@ -74,8 +81,8 @@ def prediction_figure(data, traces: dict, scenario: str, methods: tuple[str, ...
         ax.plot(traj.time, traj.leader_speed, color="black", lw=0.8, alpha=0.5, label="leader")
         ax.plot(traj.time, traj.speed, color="black", lw=1.6, label=f"{v} truth")
         for m in shown:
-            color, ls = STYLE[m]
-            base = m.startswith(("local", "pooled"))  # baselines drawn wide underneath, so overlaps stay visible
+            color, ls = style(m, table)
+            base = baseline_drawn_wide(m, table)
             ax.plot(traj.time, traces[m][v][scenario], color=color, ls=ls, lw=2.6 if base else 1.2,
                     alpha=0.6 if base else 1.0, label=m)
         ax.set_ylabel("speed (m/s)")
@@ -88,11 +95,12 @@ def prediction_figure(data, traces: dict, scenario: str, methods: tuple[str, ...
 def render_all(setup, data, traces: dict) -> dict[str, bytes]:
     """Every figure of an experiment as {file name: PNG bytes} (nothing written yet)."""
     out = {"training_data.png": training_figure(data)}
+    table = ReportMethods.of_setup(setup)
+    drawn = figure_methods(table, traces)
     scenarios = sorted({s for vd in data.vehicles.values() for s in vd.test})
     for s in scenarios:
-        for stem, methods, title in (("knowledge_sharing", SHARING, "before/after knowledge sharing"),
-                                     ("personalization", PERSONAL, "pooled vs personalized")):
-            png = prediction_figure(data, traces, s, methods, title)
+        for stem, _, title in PREDICTION_FIGURES:
+            png = prediction_figure(data, traces, s, drawn[stem], title, table)
             if png is not None:
                 out[f"{stem}_{s}.png"] = png
     return out

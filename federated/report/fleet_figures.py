@@ -1,6 +1,6 @@
 """``learning_curves.png``: test rollout RMSE against minutes of own data, one panel per family.
 
-Per method (colours and line styles of :data:`federated.report.figures.STYLE`) the
+Per method (its colour and line style, :func:`federated.report.styles.style`) the
 median over the bucket's vehicles, drawn at the bucket's median minutes, with the
 interquartile range as a band; log RMSE axis (:mod:`federated.report.learning_curves`).
 """
@@ -11,8 +11,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from federated.report.figures import STYLE, png_bytes
+from federated.report.figures import png_bytes
 from federated.report.learning_curves import curves
+from federated.report.roles import methods_of
+from federated.report.styles import style
 
 FIGURE = "learning_curves.png"
 
@@ -22,6 +24,7 @@ def learning_curve_figure(metrics: dict) -> bytes | None:
     per_family = curves(metrics)
     if not per_family:
         return None
+    methods = methods_of(metrics)
     n = len(per_family)
     cols = min(n, 2)
     rows = (n + cols - 1) // cols
@@ -31,7 +34,7 @@ def learning_curve_figure(metrics: dict) -> bytes | None:
         for method, points in per_method.items():
             if not points:
                 continue
-            color, ls = STYLE.get(method, ("tab:gray", "-"))
+            color, ls = style(method, methods)
             x = [p.minutes for p in points]
             ax.plot(x, [p.median for p in points], color=color, ls=ls, marker="o", ms=3, lw=1.4, label=method)
             ax.fill_between(x, [p.q25 for p in points], [p.q75 for p in points], color=color, alpha=0.12, lw=0)

@@ -1,5 +1,6 @@
 """Figures of a replay: per vehicle and test scenario, speed and gap of every learned model vs the true
-controller (simulated experiments) or vs the recorded car (``[recorded]`` experiments)."""
+controller (simulated experiments) or vs the recorded car (``[recorded]`` experiments), each method in its
+style (:func:`federated.report.styles.style`)."""
 from __future__ import annotations
 
 import io
@@ -8,7 +9,8 @@ import numpy as np
 
 from sim.config.experiment import ExperimentConfig
 
-from federated import registry
+from federated.report.roles import ReportMethods
+from federated.report.styles import style
 
 FIGURE_DIR = "replay"  # results/<exp>/figures/replay/<vehicle>__<scenario>.png
 
@@ -17,18 +19,21 @@ def figure_name(vehicle: str, scenario: str) -> str:
     return f"{FIGURE_DIR}/{vehicle}__{scenario}.png"
 
 
-def render_replay_figures(exp: ExperimentConfig, methods, traces: dict, replay: dict, dt: float) -> dict[str, bytes]:
+def render_replay_figures(exp: ExperimentConfig, methods, traces: dict, replay: dict, dt: float,
+                          table: ReportMethods | None = None) -> dict[str, bytes]:
     """Per vehicle and test scenario: speed and gap, learned (every method in ``methods``) vs true.
 
     ``traces`` and ``replay`` (the unrounded runs) as in ``federated.replay.closed_loop.ReplayOutcome``;
-    returns {``replay/<vehicle>__<scenario>.png``: PNG bytes}.
+    ``table``: the experiment's method table (default the registry's); returns
+    {``replay/<vehicle>__<scenario>.png``: PNG bytes}.
 
     A collided run is marked with an x at its first collision and "(collided)" in the
     legend; the gap axis is cut at twice the true run's largest gap so that a wreck the
     leader drives away from does not flatten the rest.
     """
+    table = table or ReportMethods()
     if exp.segment_data:
-        return render_recorded_figures(exp, methods, traces, dt)
+        return render_recorded_figures(exp, methods, traces, dt, table)
     plt = _pyplot()
     out: dict[str, bytes] = {}
     for vehicle, per_scenario in traces.items():
@@ -44,10 +49,10 @@ def render_replay_figures(exp: ExperimentConfig, methods, traces: dict, replay: 
                         continue
                     hit = replay[method][vehicle][scenario].get("first_collision")
                     label = method if hit is None else f"{method} (collided)"
-                    ax.plot(t, trace[method][key], color=COLOURS.get(method), lw=1.2,
-                            ls="--" if method.endswith("_mean") else "-", label=label)
+                    colour, ls = style(method, table)
+                    ax.plot(t, trace[method][key], color=colour, lw=1.2, ls=ls, label=label)
                     if hit is not None and key == "gap":
-                        ax.plot([hit], [0.0], marker="x", ms=8, color=COLOURS.get(method))
+                        ax.plot([hit], [0.0], marker="x", ms=8, color=colour)
             ax_v.set_ylabel("speed (m/s)")
             ax_g.set_ylabel("gap (m)")
             ax_g.axhline(0.0, color="tab:red", lw=0.8, ls=":")
@@ -57,11 +62,6 @@ def render_replay_figures(exp: ExperimentConfig, methods, traces: dict, replay: 
             ax_v.legend(fontsize=7, ncol=3, loc="best")
             out[figure_name(vehicle, scenario)] = png_bytes(plt, fig)
     return out
-
-
-COLOURS = dict(zip(registry.methods(), ("tab:red", "tab:orange", "tab:cyan", "tab:purple", "tab:blue", "tab:olive",
-                                  "tab:green", "tab:pink")))
-COLOURS["calibrated"] = "tab:brown"
 
 
 def _pyplot():
@@ -80,7 +80,8 @@ def png_bytes(plt, fig) -> bytes:
     return buf.getvalue()
 
 
-def render_recorded_figures(exp: ExperimentConfig, methods, traces: dict, dt: float) -> dict[str, bytes]:
+def render_recorded_figures(exp: ExperimentConfig, methods, traces: dict, dt: float,
+                            table: ReportMethods | None = None) -> dict[str, bytes]:
     """Per car and test file of a ``[recorded]`` experiment: recorded vs replayed speed and gap, every method.
 
     ``traces``: {car: {stem: {"segments": [{"start", "leader", "speed", "gap"}], "methods":
@@ -89,6 +90,7 @@ def render_recorded_figures(exp: ExperimentConfig, methods, traces: dict, dt: fl
     runs are drawn (the closed loop left alone for the whole segment); an x marks a collision.
     """
     plt = _pyplot()
+    table = table or ReportMethods.recorded()
     out: dict[str, bytes] = {}
     for car, per_file in traces.items():
         for stem, trace in per_file.items():
@@ -108,11 +110,12 @@ def render_recorded_figures(exp: ExperimentConfig, methods, traces: dict, dt: fl
                     run = runs[j]
                     hit = run["first_collision"]
                     label = (method if hit is None else f"{method} (collided)") if first else None
-                    style = {"color": COLOURS.get(method), "lw": 1.1, "ls": "--" if method.endswith("_mean") else "-"}
-                    ax_v.plot(t, run["speed"], label=label, **style)
-                    ax_g.plot(t, run["gap"], **style)
+                    colour, ls = style(method, table)
+                    line = {"color": colour, "lw": 1.1, "ls": ls}
+                    ax_v.plot(t, run["speed"], label=label, **line)
+                    ax_g.plot(t, run["gap"], **line)
                     if hit is not None:
-                        ax_g.plot([seg["start"] + hit], [0.0], marker="x", ms=8, color=COLOURS.get(method))
+                        ax_g.plot([seg["start"] + hit], [0.0], marker="x", ms=8, color=colour)
             recorded_gap = max(float(np.max(s["gap"])) for s in trace["segments"])
             lowest = min([float(np.min(s["gap"])) for s in trace["segments"]]
                          + [float(np.min(r["gap"])) for rs in trace["methods"].values() for r in rs])

@@ -21,14 +21,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from federated.config import ordered_methods
-from federated.report.figures import MAX_VEHICLES, STYLE, png_bytes
+from federated.report.figures import MAX_VEHICLES, png_bytes
+from federated.report.roles import ReportMethods, Role
+from federated.report.styles import style
 
 FOLDER = "uncertainty"
 RECAL = "one_step_recalibrated"  # recorded experiments: federated.model.selection.recalibration
 TICKS = partial(MaxNLocator, nbins=4)  # a few ticks a panel: each tick is a handful of artists to lay out
 GRID_RC = {"axes.titley": 1.0, "xtick.labelsize": 7, "ytick.labelsize": 7}  # see band_figure
-BAND_METHODS = ("local", "local_mean", "pooled", "personalized", "personalized_mean", "calibrated")
 
 
 def _margins(fig, left: float, right: float, bottom: float, top: float, **space) -> None:
@@ -48,8 +48,20 @@ def pooled_reliability(per_vehicle: dict, scenario: str, key: str = "one_step") 
             [sum(r["reliability"][p] * r["points"] for r in rows) / total for p in levels])
 
 
-def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step") -> bytes | None:
-    """One panel a scored scenario (None when nothing was scored: ``test = []``)."""
+def band_methods(methods: ReportMethods, bands) -> list[str]:
+    """The band figures' columns, those with bands: the learned local methods, the first learned pooled one, the
+    learned personalized ones (the comparisons of the uncertainty sections), then the baseline law."""
+    learned = methods.learned_among(bands)
+    shown = (methods.having(learned, Role.LOCAL) + methods.having(learned, Role.POOLED)[:1]
+             + methods.having(learned, Role.PERSONALIZED))
+    return shown + ([methods.baseline] if methods.baseline in bands and methods.baseline not in shown else [])
+
+
+def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step",
+                       methods: ReportMethods | None = None) -> bytes | None:
+    """One panel a scored scenario (None when nothing was scored: ``test = []``); every method of ``uncertainty``
+    in the table order and style of ``methods`` (default the registry's)."""
+    methods = methods or ReportMethods()
     scenarios = sorted({s for per_v in uncertainty.values() for per_s in per_v.values() for s in per_s})
     if not scenarios:
         return None
@@ -58,9 +70,9 @@ def reliability_figure(experiment: str, uncertainty: dict, key: str = "one_step"
     fig.suptitle(f"{experiment}: reliability of the {what}")
     for ax, scenario in zip(axes[0], scenarios):
         ax.plot([0, 1], [0, 1], color="black", lw=0.8, ls=":", label="ideal (observed = nominal)")
-        for m in ordered_methods(uncertainty):
+        for m in methods.order(uncertainty):
             nominal, observed = pooled_reliability(uncertainty[m], scenario, key)
-            color, ls = STYLE.get(m, ("tab:gray", "-"))
+            color, ls = style(m, methods)
             ax.plot(nominal, observed, color=color, ls=ls, marker=".", lw=1.2, label=m)
         ax.set_title(scenario, fontsize=9)
         ax.set_xlabel("nominal coverage")
@@ -81,8 +93,9 @@ def _trace(data, band: tuple, vehicle: str, scenario: str) -> tuple:
     return (traj.time, traj.speed, *band)
 
 
-def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None:
-    methods = [m for m in BAND_METHODS if m in bands]
+def band_figure(data, bands: dict, scenario: str, dynamic: bool, table: ReportMethods | None = None) -> bytes | None:
+    table = table or ReportMethods()
+    methods = band_methods(table, bands)
     vehicles = [v for v in data.vehicles if all(bands[m].get(v, {}).get(scenario) is not None for m in methods)][:MAX_VEHICLES]
     if not methods or not vehicles:
         return None
@@ -97,7 +110,7 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
         for j, m in enumerate(methods):
             ax = axes[i][j]
             time, speed, low, mid, high = _trace(data, bands[m][v][scenario], v, scenario)
-            color = STYLE.get(m, ("tab:gray", "-"))[0]
+            color = style(m, table).colour
             ax.fill_between(time, low, high, color=color, alpha=0.3, lw=0)
             ax.plot(time, mid, color=color, lw=0.9)
             ax.plot(time, speed, color="black", lw=0.7)
@@ -114,17 +127,18 @@ def band_figure(data, bands: dict, scenario: str, dynamic: bool) -> bytes | None
     return png_bytes(fig)
 
 
-def render_all(data, uncertainty: dict, bands: dict, dynamic: bool) -> dict[str, bytes]:
+def render_all(data, uncertainty: dict, bands: dict, dynamic: bool,
+               methods: ReportMethods | None = None) -> dict[str, bytes]:
     """{``uncertainty/<name>.png``: PNG bytes}: the reliability diagram and a band figure per test
-    scenario; none without test scenarios."""
-    reliability = reliability_figure(data.experiment, uncertainty)
+    scenario; none without test scenarios. ``methods``: the experiment's method table (default the registry's)."""
+    reliability = reliability_figure(data.experiment, uncertainty, methods=methods)
     if reliability is None:
         return {}
     out = {f"{FOLDER}/reliability.png": reliability}
     if any(RECAL in r for per_v in uncertainty.values() for per_s in per_v.values() for r in per_s.values()):
-        out[f"{FOLDER}/reliability_recalibrated.png"] = reliability_figure(data.experiment, uncertainty, RECAL)
+        out[f"{FOLDER}/reliability_recalibrated.png"] = reliability_figure(data.experiment, uncertainty, RECAL, methods)
     for s in sorted({s for per_v in bands.values() for per_s in per_v.values() for s in per_s}):
-        png = band_figure(data, bands, s, dynamic)
+        png = band_figure(data, bands, s, dynamic, methods)
         if png is not None:
             out[f"{FOLDER}/bands_{s}.png"] = png
     return out
