@@ -78,6 +78,7 @@ def test_train_writes_metrics_models_report_figures(trained_twice, smoke_data):
             model = load_model(path)
             # the saved model reproduces the reported score from the recorded test data
             assert speed_rmse(model, data.vehicles[vehicle].test["wave"]) == pytest.approx(score, rel=1e-5, abs=1e-6)
+    assert "methods" not in metrics["settings"]  # no [methods] / [plugins]: the built-in table, nothing recorded
     rounds = metrics["rounds"]["federated"]
     assert len(rounds) == metrics["settings"]["federated"]["rounds"]
     assert all(r["replied"] == ["a1", "p1"] and not r["missing"] for r in rounds)

@@ -98,6 +98,25 @@ def test_a_family_and_a_strategy_from_the_docs_train_score_replay_and_report(sim
     assert "ridge_fedmedian" in report and "ridge_personal" in report
 
 
+def test_the_report_places_the_users_methods_by_the_specs_metrics_json_records(simulated, tmp_path):
+    """metrics.json records each trained method's spec ([plugins] / [methods]); the report sets ridge_personal beside
+    ridge, the local method of its family, and ``make docs``, which imports no plug-in, tables them all."""
+    root, env = simulated
+    out = root / "results" / "smoke"
+    metrics = json.loads((out / "metrics.json").read_text())
+    specs = metrics["settings"]["methods"]
+    assert specs["ridge_personal"] == {"family": "ridge", "sharing": "fedmedian", "personalization": "eq8", "options": {}}
+    assert specs["ridge_strong"]["options"] == {"alpha": 0.1} and specs["local"]["sharing"] == "local"
+    assert set(specs) == set(metrics["rmse"])
+    report = (out / "report.md").read_text()
+    assert "- `ridge_personal` vs `ridge`, a1:" in report and "- `ridge_fedmedian` vs `ridge`, a1:" in report
+    page = tmp_path / "results.md"
+    done = cli(["-m", "federated", "docs", "--out", page], env)
+    assert done.returncode == 0, done.stderr
+    for method in ("ridge", "ridge_fedmedian", "ridge_personal", "ridge_strong", "ridge_heavy", "fedprox"):
+        assert f"| `{method}` | " in page.read_text(), method
+
+
 def test_options_of_a_methods_table_reach_the_family(simulated):
     """ridge_heavy (alpha = 100) and ridge_strong (alpha = 0.1, the page's [methods] table), both FedAvg: the
     heavier penalty shrinks the global weights toward zero."""

@@ -93,6 +93,10 @@ def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcom
             "vehicles": {v: {"class": vd.class_name, "train": sorted(vd.train), "test": sorted(vd.test)}
                          for v, vd in data.vehicles.items()},
             **({"report": asdict(setup.report)} if setup.report.paper_claims is not None else {}),
+            # [methods] / [plugins]: each trained method's spec, so that the report reads its roles without the
+            # user's modules (otherwise the registry's built-in table is the experiment's, and nothing is added)
+            **({"methods": {m: setup.method(m).record() for m in setup.trained_methods}}
+               if setup.methods_configured else {}),
         },
         "num_examples": outcome.num_examples,
         "global_params": outcome.global_params,
