@@ -51,6 +51,7 @@ from federated.report import figures, uncertainty_figures
 from federated.report.fleet_figures import FIGURE as CURVES_FIGURE, learning_curve_figure
 from federated.report.replay_figures import FIGURE_DIR as REPLAY_FIGURES
 from federated.report.document import write_report
+from federated.report.roles import ReportMethods
 
 log = logging.getLogger("federated.pipelines.train")
 
@@ -92,6 +93,10 @@ def metrics_record(setup: TrainSetup, data: ExperimentData, outcome: TrainOutcom
             "vehicles": {v: {"class": vd.class_name, "train": sorted(vd.train), "test": sorted(vd.test)}
                          for v, vd in data.vehicles.items()},
             **({"report": asdict(setup.report)} if setup.report.paper_claims is not None else {}),
+            # [methods] / [plugins]: each trained method's spec, so that the report reads its roles without the
+            # user's modules (otherwise the registry's built-in table is the experiment's, and nothing is added)
+            **({"methods": {m: setup.method(m).record() for m in setup.trained_methods}}
+               if setup.methods_configured else {}),
         },
         "num_examples": outcome.num_examples,
         "global_params": outcome.global_params,
@@ -167,7 +172,8 @@ def train_one(config_path: Path, runner: str | None = None) -> tuple[Path, bool]
         record = {**record, **rounded(outcome.records), "uncertainty": rounded(uncertainty)}
         metrics_text = record_text(record)
         pngs = figures.render_all(setup, data, traces)  # {file name: png bytes}, before any write
-        pngs.update(uncertainty_figures.render_all(data, record["uncertainty"], bands, setup.features.dynamic))
+        pngs.update(uncertainty_figures.render_all(data, record["uncertainty"], bands, setup.features.dynamic,
+                                                   ReportMethods.of_setup(setup)))
         if (curves_png := learning_curve_figure(record)) is not None:  # a fleet: rmse vs minutes of data
             pngs[CURVES_FIGURE] = curves_png
     with staged_outputs(out) as stage:

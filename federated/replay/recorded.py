@@ -237,4 +237,4 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
         "string_stability": stability,
         **extra,
     })
-    return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces)
+    return ReplayOutcome(experiment=exp, record=record, runs=replay, traces=traces, setup=setup)
