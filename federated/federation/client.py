@@ -151,6 +151,10 @@ def _fit_together(clients: Sequence[VehicleClient], global_params: dict[str, np.
     anchors = [global_params] * len(clients) if proximal else None
     losses = train_together(clients, models, first.settings.local_steps, [c._seed(round_index, "fit") for c in clients],
                             anchors, proximal)
+    if not all(len(loss) for loss in losses):  # a one-shot fit has no step losses: its loss after the update
+        after = first.family.losses(models, [c.z for c in clients], [c.t for c in clients], first.settings.eval_cap,
+                                    names)
+        losses = [loss if len(loss) else [a] for loss, a in zip(losses, after)]
     return [
         Reply(
             vehicle=c.vehicle,

@@ -24,7 +24,8 @@ A **family** (a subclass of :class:`Family`, which gives the minibatch-SGD defau
 - ``train(models, zs, ts, steps, sgd, seeds, names, anchors=None, weight=0.0)``: ``steps``
   local steps of every model on its own standardised (z, t), in place, one batched computation
   where it can; with ``anchors`` the objective gains ``weight·‖θ − anchor‖²`` (Eq. 8's
-  penalty, FedProx's proximal term with weight μ/2); returns each model's step losses;
+  penalty, FedProx's proximal term with weight μ/2); returns each model's step losses (empty
+  lists for a one-shot fit: the round then reports its ``losses`` after the update);
 - ``losses(models, zs, ts, cap, names)``: each model's loss on its data (a round's loss at θ̂);
 - ``rounds(rounds)``: how many federated rounds it needs (a one-shot fit: 1);
 - ``pooled(clients)``: the pooled baseline, ``{vehicle: model}`` (default: one learner trained on
