@@ -15,8 +15,10 @@ tables stays with the readers.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import math
 from collections.abc import Callable
 from contextvars import ContextVar
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -24,11 +26,14 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from sim.config.arguments import ArgumentError, flag, integer, number, one_of
-from sim.config.experiment import ConfigError, ExperimentConfig, load_config
+from sim.config.experiment import MAX_SAMPLES_PER_RUN, ConfigError, ExperimentConfig, load_config
 from sim.datasets.recorder import results_dir
+from sim.stability import EMPIRICAL_TOLERANCE, PLATOON_SIZE
 
 from federated import registry
 from federated.model.features import INPUT_FEATURES, PRESETS, FeatureSpec, make_feature_spec
+from federated.model.gp.training import SGDSettings
+from federated.model.selection.residual_scale import SCALES as RESIDUAL_SCALES
 
 RUNNERS = ("inprocess", "flower")
 OPTIMIZERS = ("adam", "sgd")
@@ -171,9 +176,9 @@ class FederatedConfig:
 
     rounds: int = 20
     local_steps: int = 25
-    lr: float = 0.05
-    batch_size: int = 128
-    optimizer: str = "adam"
+    lr: float = SGDSettings.lr  # Algorithm 2's optimiser defaults live in SGDSettings
+    batch_size: int = SGDSettings.batch_size
+    optimizer: str = SGDSettings.optimizer
     omega: float = 1.0
     personalization_steps: int = 100
     seed: int = 0
@@ -366,7 +371,7 @@ class PriorConfig:
 
     prior: str = "calibrated"
     residual_scale: str | float = "per_car"
-    residual_scales: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+    residual_scales: tuple[float, ...] = RESIDUAL_SCALES
     calibration_lag: bool = True
     calibration_starts: int = 2
     fleet_law: bool = False
@@ -408,6 +413,74 @@ PRIOR_KEYS = {f.name for f in fields(PriorConfig)}
 def parse_prior(raw: dict, path: Path) -> PriorConfig:
     """The :class:`PriorConfig` keys of ``[model]`` (the others are :func:`parse_model`'s)."""
     return _build(path, "model", lambda: PriorConfig(**raw))
+
+
+# -- [replay] -------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ReplaySettings:
+    """The ``[replay]`` table: ``methods`` (list; default every method with models), ``platoon_size`` (8),
+    ``settle`` (s, 10), ``tail`` (s, 60), ``stability_scenario`` (profile name), ``tolerance`` (0.01: a ratio
+    ≤ 1.01 is not amplifying), ``sample`` (replay this many vehicles, a seeded sample stratified by family;
+    default all). Sizes are bounded by ``MAX_SAMPLES_PER_RUN``: ``settle`` and ``tail`` each, and the platoon
+    run's vehicle-samples, platoon_size × (settle + scenario + tail) / step_length. Parsed with the rest of
+    the config (:func:`load_setup`), before any work."""
+
+    methods: tuple[str, ...] | None = None
+    platoon_size: int = PLATOON_SIZE
+    settle: float = 10.0
+    tail: float = 60.0
+    stability_scenario: str | None = None
+    tolerance: float = EMPIRICAL_TOLERANCE
+    sample: int | None = None  # vehicles replayed (federated.replay.sample); None: all
+
+
+def parse_replay(raw: dict | None, exp: ExperimentConfig) -> ReplaySettings:
+    """Validate ``[replay]``; errors name the file and the key."""
+    raw = dict(raw or {})
+    path = exp.path
+    allowed = {f.name for f in dataclasses.fields(ReplaySettings)}
+    for key in raw:
+        if key not in allowed:
+            raise ConfigError(f"{path}: replay.{key}: unknown key (allowed: {', '.join(sorted(allowed))})")
+    d = ReplaySettings()
+    methods = raw.get("methods", d.methods)
+    if methods is not None:
+        if not isinstance(methods, list) or not methods or not all(isinstance(m, str) and m for m in methods):
+            raise ConfigError(f"{path}: replay.methods: must be a non-empty list of method names, got {methods!r}")
+        methods = tuple(dict.fromkeys(methods))
+
+    def number(key: str, lo: float, strict: bool) -> float:
+        value = raw.get(key, getattr(d, key))
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                or value < lo or (strict and value == lo):
+            raise ConfigError(f"{path}: replay.{key}: must be a number {'>' if strict else '>='} {lo:g}, got {value!r}")
+        return float(value)
+
+    size = raw.get("platoon_size", d.platoon_size)
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise ConfigError(f"{path}: replay.platoon_size: must be an integer >= 1, got {size!r}")
+    sample = raw.get("sample", d.sample)
+    if sample is not None and (isinstance(sample, bool) or not isinstance(sample, int) or sample < 1):
+        raise ConfigError(f"{path}: replay.sample: must be an integer >= 1 (vehicles replayed), got {sample!r}")
+    scenario = raw.get("stability_scenario", d.stability_scenario)
+    if scenario is not None and scenario not in exp.profiles:
+        raise ConfigError(f"{path}: replay.stability_scenario: unknown profile {scenario!r} "
+                          f"(profiles: {', '.join(exp.profiles)})")
+    settle, tail = number("settle", 0.0, False), number("tail", 0.0, False)
+    dt = exp.step_length
+    for key, value in (("settle", settle), ("tail", tail)):
+        if value / dt > MAX_SAMPLES_PER_RUN:
+            raise ConfigError(f"{path}: replay.{key}: {value:g} s gives {value / dt:.3g} samples at step_length {dt} s, "
+                              f"above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
+    name = scenario if scenario is not None else next(iter(exp.test), None)
+    duration = (exp.profiles[name].duration or 0.0) if name is not None else 0.0
+    samples = size * (settle + duration + tail) / dt
+    if samples > MAX_SAMPLES_PER_RUN:
+        raise ConfigError(f"{path}: replay.platoon_size: {size} followers × (settle + {name} + tail) gives {samples:.3g} "
+                          f"vehicle-samples, above the limit of {MAX_SAMPLES_PER_RUN} samples per run")
+    return ReplaySettings(methods=methods, platoon_size=size, settle=settle, tail=tail, stability_scenario=scenario,
+                          tolerance=number("tolerance", 0.0, False), sample=sample)
 
 
 @dataclass(frozen=True)
@@ -516,6 +589,7 @@ class TrainSetup:
     report: ReportConfig = ReportConfig()
     table: dict = field(default_factory=registry.methods, compare=False)
     plugins: PluginsConfig = PluginsConfig()
+    replay: "ReplaySettings" = field(default_factory=lambda: ReplaySettings())
     methods_configured: bool = False  # whether the config has [methods] or [plugins] (then model_hash records the specs)
 
     def method(self, name: str) -> registry.MethodSpec:
@@ -621,8 +695,13 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
     if prior is not None and prior.prior == "calibrated" and model.preset != "dynamic":
         raise _fail(exp.path, "model.prior", "the calibrated prior mean needs preset = \"dynamic\"")
     report = parse_report(exp.extra.get("report"), exp.path)
-    setup = TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior, report, table, plugins,
-                       "methods" in exp.extra or "plugins" in exp.extra)
+    replay = parse_replay(exp.extra.get("replay"), exp)
+    for m in replay.methods or ():
+        if m not in table:
+            raise _fail(exp.path, "replay.methods", f"unknown method {m!r} (known: {', '.join(table)})")
+    setup = TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior, report, table=table,
+                       plugins=plugins, methods_configured="methods" in exp.extra or "plugins" in exp.extra,
+                       replay=replay)
     check_families(setup)
     return setup
 

@@ -181,7 +181,7 @@ def test_exp4_ships_a_fleet_with_learning_and_replay_tables():
     learning curves compare, and a replay sample that covers every family."""
     from pathlib import Path
 
-    from federated.replay.settings import parse_replay
+    from federated.config import parse_replay
 
     path = Path(__file__).resolve().parents[1] / "scenarios" / "exp4_fleet.toml"
     setup = load_setup(path)

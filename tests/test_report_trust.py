@@ -30,7 +30,7 @@ from federated.model.kinds.gp_driver import GPDriverModel
 from federated.model.kinds import fleet_law
 from federated.model.kinds.physics_model import PhysicsDriverModel
 from federated.replay.recorded_stability import recorded_string_stability
-from federated.replay.settings import ReplaySettings
+from federated.config import ReplaySettings
 from federated.report import recorded_sections, results_page
 from federated.report.fleet_law_sections import prior_text
 from federated.report.law_parameters import MARK, law_value

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from federated import registry
+from federated.config import FederatedConfig
 from federated.model.gp.training import SGDSettings, stream_seed
 
 
@@ -32,14 +33,15 @@ class Reply:
 
 @dataclass(frozen=True)
 class ClientSettings:
-    """Per-vehicle training settings: U local steps, optimiser, personalization (ω, steps)."""
+    """Per-vehicle training settings: U local steps, optimiser, personalization (ω, steps); the defaults are
+    ``[federated]``'s (:class:`federated.config.FederatedConfig`)."""
 
-    local_steps: int = 25
+    local_steps: int = FederatedConfig.local_steps
     sgd: SGDSettings = SGDSettings()
-    personalization_steps: int = 100
-    omega: float = 1.0
+    personalization_steps: int = FederatedConfig.personalization_steps
+    omega: float = FederatedConfig.omega
     eval_cap: int = 256  # points of the fixed subset the round loss is evaluated on
-    seed: int = 0
+    seed: int = FederatedConfig.seed
 
 
 class VehicleClient:

@@ -65,13 +65,12 @@ from sim.datasets.recorder import results_dir
 from sim.stability import class_stability, padded_leader
 
 from federated import registry
-from federated.config import PRIOR_KEYS, TrainSetup, load_setup, ordered_methods
+from federated.config import PRIOR_KEYS, ReplaySettings, TrainSetup, load_setup, ordered_methods
 from federated.model.driver_model import load_model
 from federated.records import agreement, not_run, rounded, verdict
 from federated.replay.safety import replay_metrics, safety_metrics
 from federated.replay.runs import Drive, drive_all, platoon_verdicts
 from federated.replay.sample import replay_vehicles, vehicle_families
-from federated.replay.settings import ReplaySettings, parse_replay
 from federated.replay.truth import is_native, native_platoon, native_run, start_gap
 
 log = logging.getLogger("federated.replay.closed_loop")
@@ -181,7 +180,7 @@ def replay_experiment(config_path: Path, progress: bool = True, before_runs=None
     """
     setup = load_setup(config_path)
     exp = setup.experiment
-    settings = parse_replay(exp.extra.get("replay"), exp)
+    settings = setup.replay
     if not exp.test:
         raise NothingToReplay(f"{exp.path}: test = []: no test scenarios, nothing to replay "
                               "(replay.json and the report left as they were)")

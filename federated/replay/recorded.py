@@ -52,7 +52,6 @@ from federated.replay.drivers import controller_for, is_physics
 from federated.replay.recorded_stability import recorded_string_stability
 from federated.replay.runs import Drive, drive_all
 from federated.replay.safety import max_abs_jerk, min_time_to_collision, safety_metrics
-from federated.replay.settings import parse_replay
 
 
 
@@ -171,7 +170,7 @@ def replay_recorded(config_path: Path, progress: bool = True, before_runs=None) 
     """
     setup = load_setup(config_path)
     exp = setup.experiment
-    settings = parse_replay(exp.extra.get("replay"), exp)
+    settings = setup.replay
     exp_dir = results_dir() / exp.name
     dt = exp.step_length
     cars, tests = read_segments(exp_dir / "data", "test")  # the test files alone

@@ -43,7 +43,7 @@ from federated.records import agreement, not_run, verdict
 from federated import registry
 from federated.replay.drivers import is_dynamic, is_physics, model_equilibrium_gap
 from federated.replay.runs import Drive, platoon_verdicts
-from federated.replay.settings import ReplaySettings
+from federated.config import ReplaySettings
 
 #: The leader manoeuvre of every recorded car's platoons (m/s, m/s², s).
 MANOEUVRE = {"kind": "oscillation", "speed_high": 12.0, "speed_low": 8.0, "decel_rate": 1.5, "accel_rate": 1.0,

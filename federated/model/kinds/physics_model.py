@@ -141,7 +141,7 @@ def one_step_residual(model, trajectories: Sequence) -> np.ndarray:
 
 
 def calibrate_model(vehicle: str, trajectories: Sequence, step_length: float, *, lag: bool = True,
-                    fit_on: float = np.inf, gap_weight: float = 0.1, starts: int = 8, seed: int = 0) -> PhysicsDriverModel:
+                    fit_on: float = np.inf, gap_weight: float = 0.1, starts: int, seed: int = 0) -> PhysicsDriverModel:
     """Fit Eq. 1-2 to a car's training trajectories (``sim.recorded.calibration.calibrate``) → its model.
 
     Defaults: the variant ``studies.calibration_variants.Variant`` chose by leave-one-training-file-out
