@@ -24,6 +24,7 @@ from cryptography.hazmat.primitives import serialization
 import federated.federation.flower.runner as flower_runner
 from federated.federation.flower import tls
 from federated.federation.flower.deploy import SecureLocalDeployment, register_supernode
+from federated.federation.flower.federations import with_free_ports
 from federated.federation.flower.launch import (READY_TIMEOUT, FlowerError, flower_environment, start_superlink, start_supernode,
                                                 write_connection)
 from federated.federation.flower.processes import ProcessSet, free_ports, pids_with_env
@@ -63,15 +64,16 @@ class WithIntruders:
     def start(self, procs, home, vehicles):
         enrolled = [v for v in vehicles if v not in self.unenrolled]
         connection = SecureLocalDeployment(self.certs, per_vehicle=self.per_vehicle).start(procs, home, enrolled)
-        started = {vehicle: start_supernode(procs, name=f"supernode-{vehicle}", superlink=connection.address,
-                                            port=free_ports(1)[0],
-                                            node_config={**self.per_vehicle[vehicle], "vehicle": vehicle},
-                                            root_certificates=self.certs.ca_cert,
-                                            auth_private_key=self.certs.node_private_key(vehicle), max_retries=0)
+
+        def dial(name, **options):  # a node on a port of its own (another taken meanwhile: retried)
+            return with_free_ports(procs, 1, lambda ports: start_supernode(
+                procs, name=name, superlink=connection.address, port=ports[0], max_retries=0, **options))
+
+        started = {vehicle: dial(f"supernode-{vehicle}", node_config={**self.per_vehicle[vehicle], "vehicle": vehicle},
+                                 root_certificates=self.certs.ca_cert,
+                                 auth_private_key=self.certs.node_private_key(vehicle))
                    for vehicle in self.unenrolled}
-        started |= {name: start_supernode(procs, name=name, superlink=connection.address, port=free_ports(1)[0],
-                                          node_config={"vehicle": "a1"}, max_retries=0, **options)
-                    for name, options in self.intruders.items()}
+        started |= {name: dial(name, node_config={"vehicle": "a1"}, **options) for name, options in self.intruders.items()}
         for name, proc in started.items():
             self.exit_codes[name] = proc.popen.wait(timeout=REFUSED_WITHIN)
         return connection

@@ -177,8 +177,8 @@ def start_supernode(
     max_retries: int | None = None,
     ready_timeout: float = READY_TIMEOUT,
 ) -> Managed:
-    """Start one ``flower-supernode`` connecting to ``superlink`` (``host:port``), once it has
-    started (:func:`wait_connected`: once it has connected).
+    """Start one ``flower-supernode`` connecting to ``superlink`` (``host:port``); return once
+    its Runtime API listens (:func:`wait_connected`: once it has connected).
 
     ``port`` is the node's own local Runtime API port (distinct per node on a machine);
     ``node_config`` tells the ClientApp which vehicle this node is. ``max_retries``: give
@@ -195,7 +195,9 @@ def start_supernode(
     if max_retries is not None:
         argv += ["--max-retries", str(max_retries)]
     proc = procs.start(name, argv)
-    procs.wait_log(proc, "Starting Flower SuperNode", ready_timeout, watch=_superlinks(procs))
+    # Its Runtime HTTP API bound ``port`` (a port taken meanwhile: it exits, ProcessError, and
+    # :func:`~federated.federation.flower.federations.with_free_ports` retries with others).
+    procs.wait_log(proc, "Uvicorn running on", ready_timeout, watch=_superlinks(procs))
     return proc
 
 

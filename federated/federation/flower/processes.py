@@ -176,11 +176,12 @@ class ProcessSet:
         when ``proc`` or one of ``watch`` (what it needs, e.g. its SuperLink) exits."""
         deadline = time.monotonic() + timeout
         while True:
-            for needed in (proc, *watch):
-                self.check_alive(needed)
+            # The log first: a process that wrote ``text`` and then exited did write it.
             with contextlib.suppress(FileNotFoundError):
                 if text in proc.log_path.read_text(errors="replace"):
                     return
+            for needed in (proc, *watch):
+                self.check_alive(needed)
             if time.monotonic() > deadline:
                 raise ProcessError(f"{proc.name}: {text!r} not in its log after {timeout:g} s:\n{proc.log_tail()}")
             time.sleep(0.2)
