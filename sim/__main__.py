@@ -41,7 +41,7 @@ from sim.sumo.profiles import ProfileError
 
 def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, runner: str = "local") -> int:
     from sim.datasets.generate import generate, jobs, leader_profiles
-    from sim.recorded.importer import load_recorded
+    from sim.recorded.importer import load_recorded, write_recorded
     from sim.datasets.recorder import results_dir
     from sim.datasets.sweep import sweep
 
@@ -75,7 +75,8 @@ def cmd_generate(paths: list[Path], backend: str, n_jobs: int | None = None, run
             if not cfg.segment_data:
                 continue
             try:
-                folder = generate(cfg, recorded=recorded.get(cfg.path))
+                # a recorded experiment's files were imported above; a network experiment runs its network here
+                folder = write_recorded(cfg, imp=recorded[cfg.path]) if cfg.path in recorded else generate(cfg)
             except (WriteError, SimulationError, NetworkError) as exc:
                 status = _fail(f"{cfg.path}: {exc} (previous results of {cfg.name!r} left as they were)", 1)
             except ConfigError as exc:  # a vType or detector the network does not have

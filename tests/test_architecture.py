@@ -185,6 +185,81 @@ def test_sim_lives_in_rooms_with_its_base_at_the_bottom():
     assert not up, "sim.base imports the project:\n" + "\n".join(up)
 
 
+# sim's rooms, bottom first (SIM_ROOMS); its doors and the string-stability analysis stand above them all
+SIM_DOORS = ("sim", "sim.__main__", "sim.api", "sim.stability")
+
+
+def sim_room_of(module: str) -> int:
+    """The rank of ``module``'s room in :data:`SIM_ROOMS` (bottom 0); the doors rank above every room."""
+    if module in SIM_DOORS:
+        return len(SIM_ROOMS)
+    room = module.split(".")[1] if module.startswith("sim.") else ""
+    if room not in SIM_ROOMS:
+        raise AssertionError(f"{module} belongs to no room of SIM_ROOMS: add it")
+    return SIM_ROOMS.index(room)
+
+
+def sim_room_violations(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of a sim room's module that points up (to a higher room or a door) or sideways (to another
+    room of the same rank: none while the rooms form one line, but a rank holding two would show it)."""
+    wrong = []
+    for module, targets in graph.items():
+        if not module.startswith("sim.") or module in SIM_DOORS:
+            continue
+        for target in targets:
+            if not (target == "sim" or target.startswith("sim.")):
+                continue
+            own, other = sim_room_of(module), sim_room_of(target)
+            if other > own or (other == own and target.split(".")[:2] != module.split(".")[:2]):
+                wrong.append(f"{module} -> {target}")
+    return sorted(wrong)
+
+
+def test_sim_rooms_point_down():
+    """base < config < sumo < datasets < recorded < traffic: a sim module imports from its own room or below, lazy
+    imports included; the config reader finds the tables of the rooms above by name (sim.config.tables)."""
+    graph = import_graph(REPO)
+    assert sum(m.startswith("sim.") for m in graph) > 40
+    wrong = sim_room_violations(graph)
+    assert not wrong, "imports against sim's rooms (base < config < sumo < datasets < recorded < traffic):\n" + \
+        "\n".join(wrong)
+
+
+def test_a_planted_upward_sim_import_is_found(tmp_path):
+    pkg = tmp_path / "sim"
+    for room in ("config", "sumo", "recorded"):
+        (pkg / room).mkdir(parents=True)
+        (pkg / room / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("from sim import api\n")  # a door imports anything
+    (pkg / "api.py").write_text("from sim.recorded import spec\n")
+    (pkg / "config" / "experiment.py").write_text("def load():\n    from sim.recorded.spec import parse\n")  # lazy: up
+    (pkg / "sumo" / "engine.py").write_text("from ..config import experiment\n")  # relative: down
+    (pkg / "sumo" / "batch.py").write_text("import sim.api\n")  # a door: up
+    (pkg / "recorded" / "spec.py").write_text("from sim.config.experiment import load\nfrom sim.sumo import engine\n")
+    graph = import_graph(tmp_path, packages=("sim",))
+    assert graph["sim.sumo.engine"] == {"sim.config.experiment"}
+    assert sim_room_violations(graph) == ["sim.config.experiment -> sim.recorded.spec", "sim.sumo.batch -> sim.api"]
+
+
+def test_the_config_tables_name_parsers_of_the_rooms_above_config():
+    """What sim.config.tables names by string (no import edge the walk above could see) exists, in a room above
+    config: the table's own room."""
+    from sim.config.tables import CLASS_MODELS, TABLES, resolve
+
+    owners = {"recorded": "recorded", "network": "traffic", "fleet": "datasets", "platoons": "datasets",
+              "sumo": "sumo"}
+    targets = [(name, t.parse) for name, t in TABLES.items()] + [(name, t.datasets) for name, t in TABLES.items()
+                                                                  if t.datasets] + list(CLASS_MODELS.items())
+    assert {name for name, _ in targets} == set(owners)
+    modules = module_files(REPO, packages=("sim",))
+    for name, target in targets:
+        module = target.partition(":")[0]
+        assert module in modules, target
+        assert module.split(".")[1] == owners[name], target
+        assert sim_room_of(module) > SIM_ROOMS.index("config"), target
+        assert callable(resolve(target)), target
+
+
 def test_no_private_name_is_imported_across_modules():
     """``from a.b import _x`` of a module of the tree: a private name another module depends on should be public."""
     modules = module_files(REPO)

@@ -1,4 +1,4 @@
-"""Sampled fleets ([fleet] in sim.config.experiment via sim.config.fleet): shares, bounds, seeding, derived profiles, errors."""
+"""Sampled fleets ([fleet] in sim.config.experiment via sim.datasets.fleet): shares, bounds, seeding, derived profiles, errors."""
 from __future__ import annotations
 
 import json
@@ -8,7 +8,7 @@ import pytest
 
 from sim.__main__ import main
 from sim.config.experiment import ConfigError, VehicleClass, load_config
-from sim.config.fleet import RepeatProfile
+from sim.datasets.fleet import RepeatProfile
 from sim.sumo.native import NativeClass
 from sim.sumo.profiles import leader_speeds
 from conftest import REPO
@@ -179,17 +179,17 @@ def _simulated_samples(exp) -> int:
 def test_work_limit_refuses_before_the_draw_and_allow_large_opts_out(write_config, monkeypatch):
     """Above the cap a ConfigError names fleet.size and the estimate; fleet.allow_large = true draws it
     anyway and changes no dataset (left out of sim_hash)."""
-    import sim.config.fleet
+    import sim.datasets.fleet
     text = FLEET.replace("{size}", "40")
     small = load_config(write_config(text))
-    estimate = sim.config.fleet.estimated_samples(40, ["wave", "brake", "cruise"], 2, {"uniform": [0.1, 0.4]}, small.profiles,
+    estimate = sim.datasets.fleet.estimated_samples(40, ["wave", "brake", "cruise"], 2, {"uniform": [0.1, 0.4]}, small.profiles,
                                            {}, ("wave",), small.step_length)
     exact = _simulated_samples(small)
     assert 0.8 < estimate / exact < 1.25  # minutes at the centre of its distribution
-    monkeypatch.setattr(sim.config.fleet, "MAX_FLEET_SAMPLES", int(estimate) - 1)
+    monkeypatch.setattr(sim.datasets.fleet, "MAX_FLEET_SAMPLES", int(estimate) - 1)
     drawn = []
-    monkeypatch.setattr(sim.config.fleet, "_vehicle_rng", lambda *a: drawn.append(a) or np.random.default_rng(0))
-    with pytest.raises(ConfigError, match=rf"exp.toml: fleet.size: 40 vehicles would simulate ~{sim.config.fleet._sci(estimate)} "
+    monkeypatch.setattr(sim.datasets.fleet, "_vehicle_rng", lambda *a: drawn.append(a) or np.random.default_rng(0))
+    with pytest.raises(ConfigError, match=rf"exp.toml: fleet.size: 40 vehicles would simulate ~{sim.datasets.fleet._sci(estimate)} "
                                           r"samples, above the limit of .*set fleet.allow_large = true"):
         load_config(write_config(text))
     assert drawn == []  # refused before any vehicle was drawn
@@ -199,7 +199,7 @@ def test_work_limit_refuses_before_the_draw_and_allow_large_opts_out(write_confi
 
 
 def test_shipped_fleet_is_far_below_the_work_limits():
-    import sim.config.fleet
+    import sim.datasets.fleet
     exp = load_config(REPO / "scenarios" / "exp4_fleet.toml")
-    assert len(exp.vehicles) * 100 < sim.config.fleet.MAX_FLEET_VEHICLES
-    assert _simulated_samples(exp) * 100 < sim.config.fleet.MAX_FLEET_SAMPLES
+    assert len(exp.vehicles) * 100 < sim.datasets.fleet.MAX_FLEET_VEHICLES
+    assert _simulated_samples(exp) * 100 < sim.datasets.fleet.MAX_FLEET_SAMPLES

@@ -1,10 +1,10 @@
 """The parts of an experiment config, parsed and validated: profiles, vehicle classes, vehicles.
 
-:mod:`sim.config.experiment` assembles them (with recorded data and sampled fleets) into an
-:class:`~sim.config.experiment.ExperimentConfig`; the modules it builds on (:mod:`sim.sumo.profiles`,
-:mod:`sim.config.fleet`, :mod:`sim.sumo.native`) import the types from here, so that nothing below
-:mod:`sim.config.experiment` imports it. Every error is a :class:`ConfigError` whose message names
-the file and the dotted key.
+:mod:`sim.config.experiment` assembles them (with the tables the rooms above parse: recorded data,
+networks, sampled fleets; :mod:`sim.config.tables`) into an
+:class:`~sim.config.experiment.ExperimentConfig`; the modules that build on the parts
+(:mod:`sim.sumo.profiles`, :mod:`sim.datasets.fleet`, :mod:`sim.sumo.native`) import the types from
+here. Every error is a :class:`ConfigError` whose message names the file and the dotted key.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sim.sumo.network import LANE_SPEED
+from sim.config.tables import CLASS_MODELS, class_parser
 
 PROFILE_KINDS = ("cruise", "decel", "accel", "oscillation", "csv")
 MAX_SAMPLES_PER_RUN = 1_000_000  # rows of one simulation (27.8 h at 0.1 s; ~80 MB of CSV)
@@ -25,6 +25,8 @@ MAX_NAME_LENGTH = 64
 # digits, '.', '-', '_', starting with a letter or digit, no '__' and no trailing '_' (so
 # the '__' separator splits a file name one way only).
 _NAME = re.compile(r"[A-Za-z0-9](?:[A-Za-z0-9.-]|_(?!_))*(?<!_)")
+LANE_SPEED = 70.0  # m/s, the lane speed limit of the road of every simulated run (sim.sumo.network): far above
+# any scenario, it never clamps a command; a profile faster than it is refused
 SPEED_KEYS = ("speed", "speed_start", "speed_end", "speed_high", "speed_low")
 
 # Allowed keys per profile kind: key -> (type, default or REQUIRED). Units in ProfileSpec.
@@ -127,37 +129,6 @@ class VehicleSpec:
     name: str
     class_name: str
     train: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class RecordedSpec:
-    """``[recorded]``: datasets imported from recorded files instead of SUMO runs.
-
-    ``train``/``test`` are resolved paths (relative ones are relative to the config);
-    ``vehicles`` the car names to keep (None: every follower with training data).
-    ``format = "pairs"`` only: ``columns`` (drivefed name, file column) pairs, ``units``
-    (quantity, unit) pairs as given (missing quantities are SI), ``resample`` (linear
-    interpolation onto the step grid when the data's sampling period differs).
-    ``cleaning``: (field, value) pairs of :class:`sim.recorded.cleaning.Cleaning` given in
-    ``[recorded.cleaning]`` (any format; the rest keep their defaults).
-    """
-
-    format: str
-    train: tuple[Path, ...]
-    test: tuple[Path, ...]
-    vehicles: tuple[str, ...] | None = None
-    columns: tuple[tuple[str, str], ...] = ()
-    units: tuple[tuple[str, str], ...] = ()
-    resample: bool = False
-    cleaning: tuple[tuple[str, float | str | bool], ...] = ()  # [recorded.cleaning]: sim.recorded.cleaning.Cleaning fields overridden
-
-    def column(self, name: str) -> str | None:
-        """The file column mapped to drivefed's ``name`` (None: not mapped)."""
-        return dict(self.columns).get(name)
-
-    def unit(self, quantity: str) -> str:
-        """The unit of ``quantity`` (time, speed, gap, accel) in the files: the configured one, else SI."""
-        return dict(self.units).get(quantity, {"time": "s", "speed": "m/s", "gap": "m", "accel": "m/s^2"}[quantity])
 
 
 class ConfigReader:
@@ -290,11 +261,11 @@ def parse_class(r: ConfigReader, name: str, raw: Any, prefix: str | None = None)
     prefix = prefix or f"classes.{name}"
     if not isinstance(raw, dict):
         raise r.fail(prefix, f"must be a table, got {type_name(raw)}")
-    if raw.get("model", "linear_acc") != "linear_acc":  # sim.sumo.native: SUMO's own car-following models
-        from sim.sumo.native import parse_native_class
-        if raw["model"] != "sumo":
-            raise r.fail(f"{prefix}.model", f"must be 'linear_acc' or 'sumo', got {raw['model']!r}")
-        return parse_native_class(r, name, raw, prefix)
+    if raw.get("model", "linear_acc") != "linear_acc":  # "sumo": SUMO's own car-following models (sim.sumo.native)
+        if raw["model"] not in CLASS_MODELS:
+            models = " or ".join(repr(m) for m in ("linear_acc", *CLASS_MODELS))
+            raise r.fail(f"{prefix}.model", f"must be {models}, got {raw['model']!r}")
+        return class_parser(raw["model"])(r, name, raw, prefix)
     raw = {k: v for k, v in raw.items() if k != "model"}
     required = ("K", "tau", "delta", "a_min", "a_max")
     optional = ("actuator_lag", "noise_gap", "noise_speed")

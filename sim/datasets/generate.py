@@ -16,31 +16,26 @@ from pathlib import Path
 from typing import Callable
 
 from sim.config.experiment import ExperimentConfig
+from sim.config.tables import datasets_writer
 from sim.datasets.pairs import Job, jobs, leader_profiles, manifest, pair_seed, sumo_version  # noqa: F401 (this module's API)
 
 plan = jobs  # ``generate``'s own parameter is named ``jobs`` (worker processes)
 
 
 def generate(cfg: ExperimentConfig, *, backend: str = "libsumo", out_root: Path | None = None,
-             on_job_done: Callable[[Job], None] | None = None, recorded=None, jobs: int = 1,
-             runner: str = "local") -> Path:
+             on_job_done: Callable[[Job], None] | None = None, jobs: int = 1, runner: str = "local") -> Path:
     """Simulate every pair of ``cfg`` and write ``<results>/<experiment>/data/`` atomically.
 
     The pairs run batched (:mod:`sim.datasets.sweep`, :mod:`sim.sumo.batch`: many runs in one SUMO
     instance, ``jobs`` processes or Ray); raises :class:`~sim.sumo.engine.SimulationError`
-    naming the failed pairs. An experiment with ``[recorded]`` imports its files instead
-    (:mod:`sim.recorded.importer`; no SUMO); ``recorded`` may pass an already loaded
-    :class:`~sim.recorded.importer.RecordedImport`. An experiment on a ``[network]`` runs it once
-    and writes its AVs' stretches (:mod:`sim.traffic.datasets`).
+    naming the failed pairs. An experiment of another kind writes the datasets its table's
+    room makes (:func:`sim.config.tables.datasets_writer`): a ``[recorded]`` one imports its files
+    (:mod:`sim.recorded.importer`; no SUMO), one on a ``[network]`` runs it once and writes its AVs'
+    stretches (:mod:`sim.traffic.datasets`).
     """
-    if cfg.recorded is not None:
-        from sim.recorded.importer import write_recorded
-
-        return write_recorded(cfg, recorded, out_root)
-    if cfg.network is not None:  # the AVs of a SUMO network (sim.traffic.datasets): one network run
-        from sim.traffic.datasets import write_network
-
-        return write_network(cfg, out_root)
+    writer = datasets_writer(cfg)
+    if writer is not None:
+        return writer(cfg, out_root)
     from sim.sumo.engine import SimulationError
     from sim.datasets.sweep import sweep
 
@@ -56,4 +51,3 @@ def generate(cfg: ExperimentConfig, *, backend: str = "libsumo", out_root: Path 
     if isinstance(result, str):
         raise SimulationError(result)
     return result
-

@@ -82,7 +82,7 @@ def manifest(cfg: ExperimentConfig, job_list: list[Job], rows: dict[str, int],
 
 
 def _fleet_manifest(cfg: ExperimentConfig) -> dict:
-    """Manifest additions of sim.config.fleet (only when the config has platoons or a fleet): ``platoons``, ``fleet``."""
+    """Manifest additions of sim.datasets.fleet (only when the config has platoons or a fleet): ``platoons``, ``fleet``."""
     out: dict = {}
     if cfg.platoons:
         out["platoons"] = {name: list(order) for name, order in cfg.platoons.items()}

@@ -32,8 +32,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from sim.config.experiment import PAIRS_UNITS, ConfigError
+from sim.config.specs import ConfigError
 from sim.recorded.cleaning import GAP_WINDOW, Cleaning, PairReport, RecordedFile, SpeedJump, impossible_reason
+from sim.recorded.spec import PAIRS_UNITS
 
 UNITS_BAND = (0.8, 1.25)  # accepted slope of Δgap against ∫(v_L − v) dt (the shipped OpenACC files: 0.93 to 1.04)
 UNITS_MIN_CHANGE = 10.0   # m, Σ|∫(v_L − v) dt| over a file's windows below which the slope cannot tell units apart
@@ -70,7 +71,7 @@ def unit_mistake(slope: float, declared: Mapping[str, str], keys: bool) -> str |
 
     ``declared``: the speed and gap units the file was read in; a file in speed unit s and gap
     unit g read as (s₀, g₀) gives slope (f(g₀)·f(s)) / (f(g)·f(s₀)), f the unit's SI factor
-    (``sim.config.experiment.PAIRS_UNITS``). Of the unit pairs within the band's factor of the
+    (``sim.recorded.spec.PAIRS_UNITS``). Of the unit pairs within the band's factor of the
     measured slope, those changing the fewest units, then the closest (every one as close: m read
     as ft and ft/s read as m/s give the same slope), a declared non-SI unit's mistake first.
     ``keys``: name the ``recorded.units`` setting that fixes it (formats whose config states units).

@@ -224,7 +224,7 @@ def recorded_dataset(cfg: ExperimentConfig, imp: RecordedImport) -> tuple[dict[s
     return texts, manifest
 
 
-def write_recorded(cfg: ExperimentConfig, imp: RecordedImport | None = None, out_root: Path | None = None) -> Path:
+def write_recorded(cfg: ExperimentConfig, out_root: Path | None = None, imp: RecordedImport | None = None) -> Path:
     """Import (unless ``imp`` is given) and write ``<results>/<experiment>/data/`` atomically."""
     imp = imp if imp is not None else load_recorded(cfg)
     texts, manifest = recorded_dataset(cfg, imp)

@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from sim.recorded.cleaning import Cleaning, PairReport, RecordedFile, Segment, clean_recording
-from sim.config.experiment import MAX_SAMPLES_PER_RUN, ConfigError, recorded_stem
+from sim.config.specs import MAX_SAMPLES_PER_RUN, ConfigError
+from sim.recorded.spec import recorded_stem
 from sim.recorded.settings import openacc_settings
 from sim.base.text import recorded_lines
 

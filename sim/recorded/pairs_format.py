@@ -11,7 +11,7 @@ is unknown). A car has one setting in a recording (a run) when every row of it t
 states the same; when its rows state several the recording is "mixed" for it, and its setting
 there is unknown (as in OpenACC's mixed tests, :mod:`sim.recorded.settings`). The file's
 ``settings`` in the manifest say the same over all its runs.
-``[recorded.units]`` states non-SI units (``sim.config.experiment.PAIRS_UNITS``: time in s or ms,
+``[recorded.units]`` states non-SI units (``sim.recorded.spec.PAIRS_UNITS``: time in s or ms,
 speeds, gaps, accelerations); values are converted to SI on reading. An empty cell is a
 missing sample (the cleaning fills or splits it); a time cell may not be empty, nor a mapped
 column empty in every row; any other text in a number column that is not a finite number
@@ -48,9 +48,8 @@ import numpy as np
 
 from sim.recorded.cleaning import (MOSTLY_IMPOSSIBLE, Cleaning, RecordedFile, Segment, clean_recording,
                                    impossible_reason, impossible_samples)
-from sim.config.experiment import (MAX_SAMPLES_PER_RUN, MAX_STEP_LENGTH, MIN_STEP_LENGTH, PAIRS_UNITS, ConfigError,
-                                   name_problem, recorded_stem)
-from sim.config.specs import RecordedSpec
+from sim.config.specs import MAX_SAMPLES_PER_RUN, MAX_STEP_LENGTH, MIN_STEP_LENGTH, ConfigError, name_problem
+from sim.recorded.spec import PAIRS_UNITS, RecordedSpec, recorded_stem
 from sim.base.text import recorded_lines
 from sim.recorded.settings import SETTINGS, agreed, setting_of
 

@@ -15,9 +15,10 @@ from pathlib import Path
 
 import sumo
 
+from sim.config.specs import LANE_SPEED  # the road's speed limit, which a config's profiles are checked against
+
 EDGE_ID = "road"
 LANE_ID = "road_0"
-LANE_SPEED = 70.0  # m/s, speed limit of the lane: far above any scenario, never clamps a command
 LENGTH_QUANTUM = 500.0  # m
 ROAD_SPACING = 20.0  # m between the parallel roads of roads_network (they share no node, so never interact)
 

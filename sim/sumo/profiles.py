@@ -39,7 +39,7 @@ def _piecewise_linear(knots_t: list[float], knots_v: list[float], n: int, dt: fl
 
 def leader_speeds(spec: ProfileSpec, step_length: float) -> np.ndarray:
     """Leader speed (m/s) at t_k = k·step_length for the profile ``spec``."""
-    if spec.kind == "repeat":  # a fleet's derived profile (sim.config.fleet.RepeatProfile)
+    if spec.kind == "repeat":  # a fleet's derived profile (sim.datasets.fleet.RepeatProfile)
         return repeat_speeds(spec, step_length)
     p = dict(spec.params)
     if spec.kind == "csv":

@@ -1,4 +1,5 @@
-"""Sampled fleets (``[fleet]``) and platoons (``[platoons]``), expanded inside ``load_config``.
+"""Sampled fleets (``[fleet]``) and platoons (``[platoons]``): the tables ``load_config`` hands to this module
+(:mod:`sim.config.tables`), expanded while the config loads.
 
 A fleet is drawn into ordinary classes, vehicles and profiles, so nothing downstream
 needs a special case::
@@ -63,6 +64,8 @@ from typing import Any, Callable
 import numpy as np
 
 from sim.config.specs import ProfileSpec, VehicleSpec, parse_class
+from sim.sumo.native import NATIVE_MODELS, parse_native_class
+from sim.sumo.profiles import leader_speeds
 
 FAMILY_MODELS = ("linear_acc", "sumo")
 LINEAR_KEYS = ("k_s", "k_v", "k_a", "tau", "delta", "a_min", "a_max", "actuator_lag", "noise_gap", "noise_speed")
@@ -172,7 +175,6 @@ def _sci(x: float) -> str:
 
 
 def _profile_samples(spec: ProfileSpec, step_length: float) -> int:
-    from sim.sumo.profiles import leader_speeds
     if spec.duration is not None:
         return max(2, round(spec.duration / step_length))
     return len(leader_speeds(spec, step_length))  # a csv profile's whole span
@@ -209,8 +211,6 @@ def expand_fleet(r, raw: dict, profiles: dict, classes: dict, vehicles: dict, st
                  test: tuple[str, ...] = ()) -> FleetInfo:
     """Draw the fleet into ``classes``, ``vehicles`` and ``profiles`` (updated in place), once its
     estimated work is within the limits (``test``: the experiment's test scenarios)."""
-    from sim.sumo.native import NATIVE_MODELS, parse_native_class
-
     r.check_keys(raw, {"size", "seed", "families", "scenarios", "allow_large"}, "fleet")
     size = raw.get("size")
     if isinstance(size, bool) or not isinstance(size, int) or size < 1:
