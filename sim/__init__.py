@@ -7,7 +7,8 @@ imports no SciPy):
   ``ExperimentConfig``, ``VehicleClass``, ``ConfigError`` (``sim.config.experiment``);
 - simulation: ``run_scenario(config, vehicle, scenario) -> Trajectory`` (one pair in memory,
   the numbers ``python -m sim generate`` writes; ``sim.api``), ``simulate``, ``Follower``,
-  ``Trajectory``, ``SimulationError`` (``sim.sumo.engine``), ``LinearACC`` (``sim.sumo.controllers``),
+  ``SimulationError`` (``sim.sumo.engine``), ``Trajectory`` (``sim.sumo.trajectory``: what every SUMO
+  run returns), ``LinearACC`` (``sim.sumo.controllers``),
   ``leader_speeds`` (``sim.sumo.profiles``), ``pair_seed`` (``sim.datasets.pairs``);
 - traces: ``Trace`` (one follower behind one leader, the dataset columns: what a dataset file,
   a recorded stretch and a calibration track all are), ``as_trace`` (``sim.datasets.trace``);
@@ -25,7 +26,8 @@ _PUBLIC = {
     "config": ("load_config", "parse_config", "ExperimentConfig", "VehicleClass", "ConfigError"),
     "arguments": ("ArgumentError",),
     "api": ("run_scenario",),
-    "engine": ("simulate", "Follower", "Trajectory", "SimulationError"),
+    "engine": ("simulate", "Follower", "SimulationError"),
+    "trajectory": ("Trajectory",),
     "controllers": ("LinearACC",),
     "profiles": ("leader_speeds",),
     "pairs": ("pair_seed",),
@@ -46,6 +48,8 @@ def __getattr__(name: str):
         from sim import api as source
     elif module == "engine":
         from sim.sumo import engine as source
+    elif module == "trajectory":
+        from sim.sumo import trajectory as source
     elif module == "controllers":
         from sim.sumo import controllers as source
     elif module == "profiles":

@@ -1,7 +1,7 @@
 """The library surface of ``sim`` beyond its modules: one (vehicle, scenario) pair simulated in memory.
 
 ``python -m sim generate`` writes every pair of a config to CSV; :func:`run_scenario`
-gives one pair's numbers as a :class:`~sim.sumo.engine.Trajectory` and writes nothing: the same
+gives one pair's numbers as a :class:`~sim.sumo.trajectory.Trajectory` and writes nothing: the same
 run (:func:`sim.datasets.sweep.pair_run`: the vehicle alone behind the leader, or its whole
 ``[platoons]`` entry; the pair's noise seed :func:`sim.datasets.pairs.pair_seed`) through the same
 harness (:func:`sim.sumo.batch.run_batch`), so the numbers equal the CSV's to its rounding
@@ -10,7 +10,7 @@ harness (:func:`sim.sumo.batch.run_batch`), so the numbers equal the CSV's to it
 from __future__ import annotations
 
 from sim.config.experiment import ExperimentConfig
-from sim.sumo.engine import Trajectory
+from sim.sumo.trajectory import Trajectory
 
 
 def run_scenario(config: ExperimentConfig, vehicle: str, scenario: str, *, backend: str = "libsumo") -> Trajectory:

@@ -259,7 +259,7 @@ def _check_measure_from(measure_from: int, samples: int) -> None:
 
 def platoon_stability(traj, measure_from: int = 0, tolerance: float = EMPIRICAL_TOLERANCE) -> EmpiricalStability:
     """The verdict of :func:`empirical_string_stability` on a platoon's trajectory (a
-    ``sim.sumo.engine.Trajectory``, e.g. one of many run side by side)."""
+    ``sim.sumo.trajectory.Trajectory``, e.g. one of many run side by side)."""
     _check_measure_from(measure_from, traj.leader_speed.size)
     lead = traj.leader_speed[measure_from:]
     leader_amplitude = float(np.max(np.abs(lead - lead[0])))

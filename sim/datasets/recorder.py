@@ -14,7 +14,7 @@ import numpy as np
 
 from sim.base.atomic import replace_folder
 from sim.base.paths import results_dir  # noqa: F401  (re-exported: where every command reads and writes)
-from sim.sumo.engine import Trajectory
+from sim.sumo.trajectory import Trajectory
 
 COLUMNS = ("time", "leader_speed", "leader_accel", "speed", "accel", "gap", "leader_pos", "pos")
 # time in s to the ms; speeds m/s, accelerations m/s², gap and positions m to 1e-6

@@ -4,7 +4,7 @@ The one type for a car-following stretch everywhere in drivefed: a dataset file 
 (``federated.data``), a recorded test stretch a replay follows, a calibration track
 (``sim.recorded.calibration``), a scoring window. What differs between them is only where
 the numbers come from: :func:`as_trace` makes one from a one-follower run of the engine
-(``sim.sumo.engine.Trajectory``, a platoon's (T, n) arrays), from a column mapping
+(``sim.sumo.trajectory.Trajectory``, a platoon's (T, n) arrays), from a column mapping
 (``sim.recorded.cleaning.segment_columns``) or from any object with those attributes.
 """
 from __future__ import annotations
@@ -66,7 +66,7 @@ class Trace:
 
 def as_trace(obj, scenario: str | None = None, step_length: float | None = None) -> Trace:
     """The :class:`Trace` of ``obj``: a Trace itself (renamed to ``scenario`` if given), a
-    one-follower ``sim.sumo.engine.Trajectory`` (its (T, 1) columns; ``Trajectory.follower(name)``
+    one-follower ``sim.sumo.trajectory.Trajectory`` (its (T, 1) columns; ``Trajectory.follower(name)``
     picks one of a platoon), a column mapping or any object with the :data:`COLUMNS` attributes.
 
     A mapping without ``time`` needs ``step_length`` (s); rows are then at k·step_length.

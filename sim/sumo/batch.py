@@ -15,37 +15,34 @@ positions start at 0 on every road, so a run's numbers (positions included) are 
   follower as the single-run engine, measured bit-identical), RK4 sub-steps via the
   class's own ``LinearACC._rk4`` where they saturate, sensor noise pre-drawn from the
   pair's generator in the engine's order;
-- the engine's trapezoid bookkeeping q_{k+1} = q_k + (v_k + v_{k+1})·dt/2 on
-  q = pos + Σ lengths ahead, gap = q_pred − q.
+- the engine's step loop itself (:func:`sim.sumo.loop.drive`: the trapezoid bookkeeping
+  q_{k+1} = q_k + (v_k + v_{k+1})·dt/2 on q = pos + Σ lengths ahead, gap = q_pred − q, the
+  collision, teleport and arrival checks, the state checks).
 
 Native followers (:class:`~sim.sumo.native.NativeClass`) are stepped by SUMO: their speed,
 acceleration and lane position are read back every step (so a controlled follower behind
 one sees SUMO's state). The periodic state check compares SUMO's positions and speeds of
-the commanded vehicles with the engine's every ``verify_every`` steps, at every run's
-last row and at the end (1e-6 m, 1e-9 m/s); positions accumulate, so a divergence
-persists until a check sees it. Runs shorter than the batch hold their leader's last
+the commanded vehicles with the loop's every ``verify_every`` steps, at every run's
+last row and at the end (1e-6 m, 1e-9 m/s). Runs shorter than the batch hold their leader's last
 speed to the end of the batch and are cropped to their own rows (the last row's
 leader_accel repeats the one before, as in the engine).
 """
 from __future__ import annotations
 
-import collections
-import os
 import tempfile
-import time as _time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import sumo
 
 from sim.config.experiment import VehicleClass
 from sim.sumo.controllers import FollowerState, LinearACC
-from sim.sumo.engine import (POSITION_TOLERANCE, ROAD_MARGIN, SPEED_TOLERANCE, SimulationError, Trajectory, close_sumo,
-                             commanded_vtypes, start_sumo, sumo_api)
+from sim.sumo.loop import Layout, Placed, Records, commanded_vtypes, drive, insert, place
 from sim.sumo.native import NativeClass
-from sim.sumo.network import LANE_SPEED, roads_network, sumo_binary
+from sim.sumo.network import LANE_SPEED, sumo_binary
+from sim.sumo.session import Session, sumo_api, sumo_command
+from sim.sumo.trajectory import Trajectory
 
 LEADER_LENGTH = 5.0  # m
 SUMO_DEFAULT_DECEL = 4.5  # m/s², SUMO's passenger-car decel: what a native follower assumes its leader can brake
@@ -96,129 +93,131 @@ def run_batch(runs: Sequence[Run], *, step_length: float, backend: str = "libsum
 
     ``record=False`` (benchmarks) skips reading native followers back (their logged
     columns are then meaningless). ``fcd_output``: also write SUMO's FCD (precision 6).
-    Collisions, teleports and arrivals raise :class:`SimulationError` naming the run.
+    ``seed``: SUMO's (default the first run's first member's). ``timings``: where the step
+    loop's time goes too (``Trajectory.timings``). Collisions, teleports and arrivals raise
+    :class:`SimulationError` naming the run.
     """
     if not runs:
         return []
     dt = float(step_length)
-    lengths_t = [len(r.leader_speeds) for r in runs]
-    T = max(lengths_t)
-    if min(lengths_t) < 2:
+    if min(len(r.leader_speeds) for r in runs) < 2:
         raise ValueError("every run needs at least 2 leader speeds")
-    # flat vehicle layout: per run its leader, then its followers
-    lead_col, fol_col, pred_col, members, run_of = [], [], [], [], []
-    pos0, offset0, lengths_all, speeds_all = [], [], [], []
-    for ri, run in enumerate(runs):
-        vl = np.asarray(run.leader_speeds, dtype=float)
-        if not np.isfinite(vl).all() or vl.min() < 0 or vl.max() > LANE_SPEED:
-            raise ValueError(f"run {run.key}: leader speeds must be finite, >= 0 and <= {LANE_SPEED} m/s")
-        n = len(run.members)
-        lengths = np.array([LEADER_LENGTH] + [m.length for m in run.members], dtype=float)
-        v0 = float(vl[0])
-        gaps0 = np.asarray([m.vehicle_class.initial_gap(v0) if isinstance(m.vehicle_class, NativeClass)
-                            else float(LinearACC(m.vehicle_class).equilibrium_gap(v0)) for m in run.members])
-        pos = np.empty(n + 1)  # exactly as sim.sumo.engine.simulate places a platoon
-        pos[n] = ROAD_MARGIN + lengths[n]
-        for i in range(n - 1, -1, -1):
-            pos[i] = pos[i + 1] + gaps0[i] + lengths[i]
-        offset = np.concatenate([[0.0], np.cumsum(lengths[:-1])])
-        base = len(pos0)
-        lead_col.append(base)
-        for i, m in enumerate(run.members):
-            fol_col.append(base + 1 + i)
-            pred_col.append(base + i)
-            members.append(m)
-            run_of.append(ri)
-        pos0.extend(pos.tolist())
-        offset0.extend(offset.tolist())
-        lengths_all.extend(lengths.tolist())
-        ext = np.concatenate([vl, np.full(T - vl.size, vl[-1])])
-        speeds_all.append(ext)
-    lead_col, fol_col, pred_col = map(np.asarray, (lead_col, fol_col, pred_col))
-    offset = np.asarray(offset0)
-    road = max(p + float(np.sum(s[:-1] + s[1:]) * dt / 2) for p, s in zip(np.asarray(pos0)[lead_col], speeds_all))
-    net = roads_network(len(runs), road + ROAD_MARGIN)
-
+    vehicles = sum(len(r.members) + 1 for r in runs)
+    layout = Layout([_place(run, dt) for run in runs], dt, run_labels=[f"run {r.key}" for r in runs],
+                    ids=[f"v{g}" for g in range(vehicles)])
+    members = [m for run in runs for m in run.members]
     native = np.array([isinstance(m.vehicle_class, NativeClass) for m in members], dtype=bool)
-    api = sumo_api(backend, False)
-    cmd = [sumo_binary("sumo"), "--net-file", str(net), "--step-length", repr(dt), "--begin", "0",
-           "--step-method.ballistic", "true", "--collision.action", "warn",
-           "--collision.mingap-factor", "0", "--time-to-teleport", "-1",
-           "--seed", str(int(runs[0].members[0].seed if seed is None else seed) % 2**31),
-           "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true"]
-    tmp = tempfile.TemporaryDirectory(prefix="drivefed-batch-")
-    vtypes: dict[str, str] = {}
-    if native.any():
-        lines = []
-        for m in (m for m, nat in zip(members, native) if nat):
-            key = repr((m.vehicle_class, m.length))
-            if key not in vtypes:
-                vtypes[key] = f"n{len(vtypes)}"
-                lines.append("  " + m.vehicle_class.vtype_xml(vtypes[key], m.length, LANE_SPEED))
-        add = Path(tmp.name) / "native.add.xml"
-        add.write_text("<additional>\n" + "\n".join(lines) + "\n</additional>\n")
-        cmd += ["--additional-files", str(add)]
-    if fcd_output is not None:
-        cmd += ["--fcd-output", str(fcd_output), "--fcd-output.acceleration", "true", "--precision", "6"]
-    os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
-    try:
-        start_sumo(api, backend, cmd[0], cmd)  # the engine's start: SUMO's own message if it cannot start
-    except SimulationError as exc:
-        tmp.cleanup()
-        raise SimulationError(f"SUMO failed to start ({net.name}): {exc}") from None
-    errors = tuple(e for e in (getattr(api, "TraCIException", None), getattr(api, "FatalTraCIError", None))
-                   if isinstance(e, type))
-    try:
-        return _run(api, runs, dt, T, lengths_t, np.vstack(speeds_all).T, lead_col, fol_col, pred_col, members,
-                    run_of, native, np.asarray(pos0), offset, np.asarray(lengths_all), vtypes, verify_every,
-                    record, timings)
-    except errors as exc:
-        raise SimulationError(f"SUMO failed during the batch: {exc}") from None
-    finally:
-        close_sumo(api)
-        tmp.cleanup()
+    net = layout.network()
+    api = sumo_api(backend)
+    with tempfile.TemporaryDirectory(prefix="drivefed-batch-") as tmp:
+        inputs = ["--net-file", str(net)]
+        native_types: dict[str, str] = {}
+        if native.any():
+            lines = []
+            for m in (m for m, nat in zip(members, native) if nat):
+                key = repr((m.vehicle_class, m.length))
+                if key not in native_types:
+                    native_types[key] = f"n{len(native_types)}"
+                    lines.append("  " + m.vehicle_class.vtype_xml(native_types[key], m.length, LANE_SPEED))
+            add = Path(tmp) / "native.add.xml"
+            add.write_text("<additional>\n" + "\n".join(lines) + "\n</additional>\n")
+            inputs += ["--additional-files", str(add)]
+        cmd = sumo_command(sumo_binary("sumo"), inputs, step_length=dt,
+                           seed=runs[0].members[0].seed if seed is None else seed)
+        if fcd_output is not None:
+            cmd += ["--fcd-output", str(fcd_output), "--fcd-output.acceleration", "true", "--precision", "6"]
+        session = Session(api, backend, cmd, name=net.name)
+        with session.run("the batch"):
+            native_cols = layout.fol_cols[native]
+            mine = np.ones(vehicles, dtype=bool)  # commanded: the leaders and the Eq. 1-2 followers
+            mine[native_cols] = False
+            insert(session, layout, _vtypes(api, layout, members, native, native_types, dt), mine.tolist())
+            read_back = _reader(session, layout, native_cols) if native_cols.size and record else None
+            return drive(session, layout, lambda rec: _linear_followers(layout, members, native, rec),
+                         verify_every=verify_every, phases=timings, read_back=read_back,
+                         commanded=np.flatnonzero(mine) if native_cols.size else None)
 
 
-def _insert(api, runs, ids, lengths, pos, v0s, lead_col, fol_col, members, native, vtypes, dt):
-    types = commanded_vtypes(api, lengths, dt)  # the engine's vTypes for commanded vehicles
-    type_of = [types[x] for x in lengths.tolist()]
-    for j, f in enumerate(fol_col):
-        if native[j]:
-            m = members[j]
-            type_of[f] = vtypes[repr((m.vehicle_class, m.length))]
-            p = f - 1  # the vehicle ahead of a native follower: SUMO's default decelerations, which
-            if type_of[p].startswith("t"):  # its model reads as the leader's braking ability
-                seen = type_of[p].replace("t", "p", 1)
-                if seen not in types.values():
-                    api.vehicletype.copy(type_of[p], seen)
-                    api.vehicletype.setDecel(seen, SUMO_DEFAULT_DECEL)
-                    api.vehicletype.setEmergencyDecel(seen, SUMO_DEFAULT_EMERGENCY_DECEL)
-                    api.vehicletype.setApparentDecel(seen, SUMO_DEFAULT_DECEL)
-                    types[-len(types) - 1] = seen
-                type_of[p] = seen
-    run_index = np.zeros(len(ids), dtype=int)
-    bounds = list(lead_col) + [len(ids)]
-    for ri in range(len(runs)):
-        run_index[bounds[ri]:bounds[ri + 1]] = ri
-        api.route.add(f"r{ri}", [f"e{ri}"])
-    for g, vid in enumerate(ids):
-        ri = run_index[g]
-        api.vehicle.add(vid, f"r{ri}", typeID=type_of[g], depart="now", departLane="0",
-                        departPos=repr(float(pos[g])), departSpeed=repr(float(v0s[ri])))
-    api.simulationStep()
-    present = set(api.vehicle.getIDList())
-    missing = [vid for vid in ids if vid not in present]
-    if missing:
-        raise SimulationError(f"SUMO did not insert vehicle(s) {missing[:5]} at t=0 s (runs "
-                              f"{sorted({runs[run_index[ids.index(v)]].key for v in missing[:5]})}): the initial "
-                              f"gap must pass SUMO's insertion safety check")
-    native_cols = set(fol_col[native].tolist())
-    commanded = [vid for g, vid in enumerate(ids) if g not in native_cols]
-    for vid in ids:
-        api.vehicle.setLaneChangeMode(vid, 0)
-    for vid in commanded:
-        api.vehicle.setSpeedMode(vid, 32)
-    return run_index
+def _place(run: Run, dt: float) -> Placed:
+    """The run checked and placed as the engine places a platoon, each follower at its class's initial gap."""
+    vl = np.asarray(run.leader_speeds, dtype=float)
+    if not np.isfinite(vl).all() or vl.min() < 0 or vl.max() > LANE_SPEED:
+        raise ValueError(f"run {run.key}: leader speeds must be finite, >= 0 and <= {LANE_SPEED} m/s")
+    n = len(run.members)
+    lengths = np.array([LEADER_LENGTH] + [m.length for m in run.members], dtype=float)
+    v0 = float(vl[0])
+    gaps0 = np.asarray([m.vehicle_class.initial_gap(v0) if isinstance(m.vehicle_class, NativeClass)
+                        else float(LinearACC(m.vehicle_class).equilibrium_gap(v0)) for m in run.members])
+    return place(vl, [m.name for m in run.members], lengths, gaps0, np.full(n + 1, v0), np.zeros(n), dt)
+
+
+def _vtypes(api, layout: Layout, members: list[Member], native: np.ndarray, native_types: dict[str, str],
+            dt: float) -> list[str]:
+    """Every vehicle's vType: the engine's for commanded vehicles, its class's for a native follower; the vehicle
+    ahead of a native follower gets SUMO's default decelerations, which its model reads as the leader's braking
+    ability (a copy ``p<i>`` of its commanded vType)."""
+    types = commanded_vtypes(api, layout.lengths, dt)
+    type_of = [types[x] for x in layout.lengths.tolist()]
+    braking: set[str] = set()
+    for j, f in enumerate(layout.fol_cols.tolist()):
+        if not native[j]:
+            continue
+        m = members[j]
+        type_of[f] = native_types[repr((m.vehicle_class, m.length))]
+        p = f - 1
+        if type_of[p].startswith("t"):
+            seen = type_of[p].replace("t", "p", 1)
+            if seen not in braking:
+                api.vehicletype.copy(type_of[p], seen)
+                api.vehicletype.setDecel(seen, SUMO_DEFAULT_DECEL)
+                api.vehicletype.setEmergencyDecel(seen, SUMO_DEFAULT_EMERGENCY_DECEL)
+                api.vehicletype.setApparentDecel(seen, SUMO_DEFAULT_DECEL)
+                braking.add(seen)
+            type_of[p] = seen
+    return type_of
+
+
+def _reader(session: Session, layout: Layout, cols: np.ndarray):
+    """``read_back(records, k)``: the native followers' speed, acceleration and lane position from SUMO into row k
+    (a controlled follower behind one sees SUMO's state)."""
+    ids = [layout.ids[g] for g in cols.tolist()]
+    offset = layout.offset[cols]
+    get_speed, get_accel, get_pos = session.get_speed, session.get_accel, session.get_position
+
+    def read(rec: Records, k: int) -> None:
+        rec.speed[k, cols] = np.fromiter(map(get_speed, ids), float, cols.size)
+        rec.accel[k, cols] = np.fromiter(map(get_accel, ids), float, cols.size)
+        rec.q[k, cols] = np.fromiter(map(get_pos, ids), float, cols.size) + offset
+
+    return read
+
+
+def _linear_followers(layout: Layout, members: list[Member], native: np.ndarray, rec: Records):
+    """The Eq. 1-2 followers in one :class:`_LinearGroup` per state size, each at the law's acceleration at the
+    insertion state (LinearACC.reset); ``advance(k)`` for :func:`sim.sumo.loop.drive`."""
+    fol_col, pred_col, dt = layout.fol_cols, layout.pred_cols, layout.dt
+    rows = [layout.placed[r].speeds.size for r in layout.run_of.tolist()]
+    lin = np.flatnonzero(~native)
+    groups = []
+    for k_state in (3, 4):
+        idx = np.asarray([j for j in lin if (members[j].vehicle_class.actuator_lag > 0) == (k_state == 4)], dtype=int)
+        if idx.size:
+            groups.append((_LinearGroup(idx, members, dt, layout.steps, rows), fol_col[idx], pred_col[idx]))
+    for g, _, _ in groups:  # LinearACC.reset: a0 = the law's acceleration at the insertion state
+        for ctrl, ix in g.by_class:
+            j = g.idx[ix]
+            st = FollowerState(0.0, rec.gap[0, j], rec.speed[0, fol_col[j]], rec.accel[0, fol_col[j]],
+                               rec.speed[0, pred_col[j]], rec.accel[0, pred_col[j]])
+            rec.accel[0, fol_col[j]] = ctrl.current_accel(st)
+    speed, accel, gap = rec.speed, rec.accel, rec.gap
+
+    def advance(k: int) -> None:
+        for g, cols, preds in groups:
+            v_end, a_end = g.advance(k, gap[k], speed[k], accel[k], cols, preds, dt)
+            speed[k + 1, cols] = v_end
+            accel[k + 1, cols] = a_end
+
+    return advance
 
 
 class _LinearGroup:
@@ -270,131 +269,3 @@ class _LinearGroup:
                     v_end[sel] = v
                     a_end[sel] = a
         return v_end, a_end
-
-
-def _run(api, runs, dt, T, lengths_t, leader_speeds, lead_col, fol_col, pred_col, members, run_of, native,
-         pos0, offset, lengths, vtypes, verify_every, record, timings):
-    V, F = pos0.size, fol_col.size
-    ids = [f"v{g}" for g in range(V)]
-    v0s = leader_speeds[0]
-    run_index = _insert(api, runs, ids, lengths, pos0, v0s, lead_col, fol_col, members, native, vtypes, dt)
-    rows = [lengths_t[r] for r in run_of]
-    # zeros, not empty: a native follower's speed at k+1 is read from SUMO after the position update of
-    # step k, which sums every column (its position is then read too); uninitialised memory there gave
-    # "invalid value" warnings when it happened to hold NaN
-    rec_speed = np.zeros((T, V))
-    rec_accel = np.zeros((T, V))
-    rec_q = np.empty((T, V))
-    rec_gap = np.empty((T, F))
-    rec_speed[0] = v0s[run_index]
-    rec_speed[:, lead_col] = leader_speeds
-    al_ext = np.diff(leader_speeds, axis=0) / dt
-    rec_accel[:, lead_col] = np.vstack([al_ext, al_ext[-1:]])
-    rec_q[0] = pos0 + offset
-    nat_cols = fol_col[native]
-    nat_ids = [ids[g] for g in nat_cols]
-    raw = getattr(getattr(api, "libsumo", None), "_libsumo", None)
-    if raw is not None and hasattr(raw, "vehicle_setSpeed"):
-        set_speed, step = raw.vehicle_setSpeed, raw.simulation_step
-        get_speed, get_pos, get_accel = raw.vehicle_getSpeed, raw.vehicle_getLanePosition, raw.vehicle_getAcceleration
-        n_colliding, n_teleports, n_arrived = (raw.simulation_getCollidingVehiclesNumber,
-                                               raw.simulation_getStartingTeleportNumber, raw.simulation_getArrivedNumber)
-    else:
-        set_speed, step = api.vehicle.setSpeed, api.simulationStep
-        get_speed, get_pos, get_accel = api.vehicle.getSpeed, api.vehicle.getLanePosition, api.vehicle.getAcceleration
-        n_colliding, n_teleports, n_arrived = (api.simulation.getCollidingVehiclesNumber,
-                                               api.simulation.getStartingTeleportNumber, api.simulation.getArrivedNumber)
-
-    def read_native(k: int) -> None:
-        if nat_cols.size and record:
-            rec_speed[k, nat_cols] = np.fromiter(map(get_speed, nat_ids), float, nat_cols.size)
-            rec_accel[k, nat_cols] = np.fromiter(map(get_accel, nat_ids), float, nat_cols.size)
-            rec_q[k, nat_cols] = np.fromiter(map(get_pos, nat_ids), float, nat_cols.size) + offset[nat_cols]
-
-    read_native(0)
-    np.subtract(rec_q[0, pred_col], rec_q[0, fol_col], out=rec_gap[0])
-    lin = np.flatnonzero(~native)
-    groups = []
-    for k_state in (3, 4):
-        idx = np.asarray([j for j in lin if (members[j].vehicle_class.actuator_lag > 0) == (k_state == 4)], dtype=int)
-        if idx.size:
-            g = _LinearGroup(idx, members, dt, T, rows)
-            groups.append((g, fol_col[idx], pred_col[idx]))
-    for g, cols, _ in groups:  # LinearACC.reset: a0 = the law's acceleration at the insertion state
-        for ctrl, ix in g.by_class:
-            j = g.idx[ix]
-            st = FollowerState(0.0, rec_gap[0, j], rec_speed[0, fol_col[j]], rec_accel[0, fol_col[j]],
-                               rec_speed[0, pred_col[j]], rec_accel[0, pred_col[j]])
-            rec_accel[0, fol_col[j]] = ctrl.current_accel(st)
-    cmd_cols = np.concatenate([lead_col, fol_col[~native]])
-    cmd_ids = [ids[g] for g in cmd_cols]
-    verify_at = {T - 1, *(r - 1 for r in lengths_t)}
-    if verify_every:
-        verify_at |= set(range(verify_every, T, verify_every))
-    half_dt = np.full(V, dt / 2)
-    trapezoid = np.empty(V)
-    sink = collections.deque(maxlen=0)
-    labels = {ids[g]: (runs[run_index[g]].key, "leader") for g in lead_col.tolist()}
-    for j, g in enumerate(fol_col):
-        labels[ids[g]] = (runs[run_of[j]].key, members[j].name)
-    follower_of = {ids[g]: j for j, g in enumerate(fol_col)}
-    clock = _time.perf_counter
-    t_loop, cpu_loop = clock(), _time.process_time()
-    for k in range(T - 1):
-        k1 = k + 1
-        for g, cols, preds in groups:
-            v_end, a_end = g.advance(k, rec_gap[k], rec_speed[k], rec_accel[k], cols, preds, dt)
-            rec_speed[k1, cols] = v_end
-            rec_accel[k1, cols] = a_end
-        sink.extend(map(set_speed, cmd_ids, rec_speed[k1, cmd_cols].tolist()))
-        step(0.0)
-        np.add(rec_speed[k], rec_speed[k1], trapezoid)
-        np.multiply(trapezoid, half_dt, trapezoid)
-        np.add(rec_q[k], trapezoid, rec_q[k1])
-        read_native(k1)
-        np.subtract(rec_q[k1, pred_col], rec_q[k1, fol_col], out=rec_gap[k1])
-        if n_colliding():
-            for c in api.simulation.getCollisions():
-                if c.collider in follower_of:
-                    j = follower_of[c.collider]
-                    victim = labels.get(c.victim, ("", "?"))[1]
-                    raise SimulationError(f"collision: follower {members[j].name!r} ran into {victim!r} at "
-                                          f"t={k1 * dt:.2f} s, gap {rec_gap[k1, j]:.3f} m (run {runs[run_of[j]].key})")
-        if n_teleports():
-            who = [labels.get(v) for v in api.simulation.getStartingTeleportIDList()]
-            raise SimulationError(f"SUMO teleported (run, vehicle) {who[:5]} at t={k1 * dt:.2f} s")
-        if n_arrived():
-            who = [labels.get(v) for v in api.simulation.getArrivedIDList()]
-            raise SimulationError(f"(run, vehicle) {who[:5]} reached the end of the road at t={k1 * dt:.2f} s")
-        if k1 in verify_at:
-            _verify(api, cmd_ids, cmd_cols, rec_q[k1] - offset, rec_speed[k1], labels, k1 * dt)
-    loop, loop_cpu = clock() - t_loop, _time.process_time() - cpu_loop
-    if T == 1:
-        _verify(api, cmd_ids, cmd_cols, rec_q[0] - offset, rec_speed[0], labels, 0.0)
-    rec_pos = rec_q - offset
-    out = []
-    for ri, run in enumerate(runs):
-        n_rows, L = lengths_t[ri], lead_col[ri]
-        cols = np.arange(L + 1, L + 1 + len(run.members))
-        fj = np.flatnonzero(np.asarray(run_of) == ri)
-        al = np.diff(np.asarray(run.leader_speeds, dtype=float)) / dt
-        out.append(Trajectory(step_length=dt, time=np.arange(n_rows) * dt,
-                              leader_speed=rec_speed[:n_rows, L].copy(), leader_accel=np.append(al, al[-1]),
-                              leader_pos=rec_pos[:n_rows, L].copy(),
-                              follower_names=tuple(m.name for m in run.members),
-                              speed=rec_speed[:n_rows, cols].copy(), accel=rec_accel[:n_rows, cols].copy(),
-                              gap=rec_gap[:n_rows, fj].copy(), pos=rec_pos[:n_rows, cols].copy(),
-                              timings={"loop": loop, "loop_cpu": loop_cpu} if timings else {}))
-    return out
-
-
-def _verify(api, ids, cols, pos, speed, labels, t) -> None:
-    """SUMO's lane positions and speeds of the commanded vehicles must equal the engine's."""
-    sumo_pos = np.fromiter(map(api.vehicle.getLanePosition, ids), float, len(ids))
-    sumo_speed = np.fromiter(map(api.vehicle.getSpeed, ids), float, len(ids))
-    dp, dv = np.abs(sumo_pos - pos[cols]), np.abs(sumo_speed - speed[cols])
-    if dp.max() > POSITION_TOLERANCE or dv.max() > SPEED_TOLERANCE:
-        i = int(np.argmax(dp / POSITION_TOLERANCE + dv / SPEED_TOLERANCE))
-        raise SimulationError(f"SUMO diverged from the commanded motion: (run, vehicle) {labels[ids[i]]} at "
-                              f"t={t:.2f} s: SUMO pos {sumo_pos[i]:.6f} m speed {sumo_speed[i]:.9f} m/s, "
-                              f"engine pos {pos[cols][i]:.6f} m speed {speed[cols][i]:.9f} m/s")

@@ -32,7 +32,7 @@ from sim.config.provenance import dataset_inputs
 from sim.datasets.pairs import sumo_version
 from sim.datasets.recorder import COLUMNS, results_dir, trajectory_csv, write_dataset
 from sim.recorded.importer import segment_file_name
-from sim.sumo.engine import Trajectory
+from sim.sumo.trajectory import Trajectory
 from sim.traffic.run import NetworkRun, Segment, run_network
 
 MIN_PIECE = 5.0  # s: a shorter stretch behind one leader is dropped

@@ -34,26 +34,25 @@ Logged per AV and step with a real leader (the dataset columns of :mod:`sim.data
 time (SUMO's, s), leader_speed, leader_accel, speed, accel (SUMO's measured acceleration
 over the step ending at ``time``, for the AV and its leader alike), gap, pos (the AV's
 odometer, m) and leader_pos = pos + gap + leader length. One segment per stretch behind
-one leader (:class:`Segment`, its trajectory a one-follower :class:`sim.sumo.engine.Trajectory`).
+one leader (:class:`Segment`, its trajectory a one-follower :class:`sim.sumo.trajectory.Trajectory`).
 
 Traffic metrics (:class:`TrafficMetrics`) over every vehicle and step after the warm-up.
 """
 from __future__ import annotations
 
 import math
-import os
 import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import sumo
 
 from sim.config.experiment import ConfigError, ConfigReader, ExperimentConfig
 from sim.sumo.controllers import Controller, FollowerState, LinearACC
-from sim.sumo.engine import SimulationError, Trajectory, close_sumo, start_sumo
 from sim.sumo.network import sumo_binary
+from sim.sumo.session import Onsets, Session, SimulationError, SumoStartError, sumo_command
+from sim.sumo.trajectory import Collision, Trajectory
 from sim.datasets.pairs import pair_seed
 from sim.traffic.ring import ring_network, ring_routes, start_positions
 from sim.traffic.files import sumo_files
@@ -91,16 +90,6 @@ class LeaderChange:
     new_leader: str
     old_gap: float | None  # m; None: free road
     new_gap: float | None
-
-
-@dataclass(frozen=True)
-class Collision:
-    """A collision onset SUMO reported: ``collider`` ran into ``victim`` at ``time`` s."""
-
-    time: float
-    collider: str
-    victim: str
-    collider_is_av: bool
 
 
 @dataclass(frozen=True)
@@ -159,7 +148,7 @@ class NetworkRun:
     avs: dict[str, str]  # AV vehicle id -> its vType
     segments: tuple[Segment, ...]
     leader_changes: tuple[LeaderChange, ...]
-    collisions: tuple[Collision, ...]
+    collisions: tuple[Collision, ...]  # vehicle: the collider, leader: the vehicle it ran into (SUMO ids)
     metrics: TrafficMetrics
     trace: RingTrace | None = None
     penetration: int | None = None  # the ring's AV count, the mix's percent
@@ -213,18 +202,12 @@ def run_network(config: ExperimentConfig, controllers: Mapping[str, Controller |
     import libsumo as api
 
     with tempfile.TemporaryDirectory(prefix="drivefed-net-") as tmp:
-        cmd = _command(config, network, Path(tmp))
-        os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
         try:
-            start_sumo(api, "libsumo", cmd[0], cmd)
-        except SimulationError as exc:
-            raise _refused(config, network, str(exc)) from None
-        try:
-            return _Loop(api, config, network, factories, on_step, trace).run()
-        except api.TraCIException as exc:
-            raise SimulationError(f"SUMO failed during {config.name}'s network run: {exc}") from None
-        finally:
-            close_sumo(api)
+            session = Session(api, "libsumo", _command(config, network, Path(tmp)), name=config.name)
+        except SumoStartError as exc:
+            raise _refused(config, network, exc.reason) from None
+        with session.run(f"{config.name}'s network run"):
+            return _Loop(session, config, network, factories, on_step, trace).run()
 
 
 def _refused(config: ExperimentConfig, net: NetworkSpec, message: str) -> ConfigError:
@@ -241,23 +224,22 @@ def _refused(config: ExperimentConfig, net: NetworkSpec, message: str) -> Config
 
 
 def _command(config: ExperimentConfig, net: NetworkSpec, tmp: Path) -> list[str]:
-    cmd = [sumo_binary("sumo")]
+    """SUMO's command line for the network: SUMO's own position update; the ring without teleports (its jams must
+    dissolve, not vanish), a user network with SUMO's."""
     if net.ring is not None:
         human = config.classes[net.ring.human]
         routes = tmp / "ring.rou.xml"
         routes.write_text(ring_routes(net.ring, human, net.ring_av_vtype, net.ring.penetration, net.duration,
                                       net.emission_class, config.seed))
-        cmd += ["--net-file", str(ring_network(net.ring.length, net.ring.lane_speed)), "--route-files", str(routes),
-                "--time-to-teleport", "-1"]
+        inputs = ["--net-file", str(ring_network(net.ring.length, net.ring.lane_speed)), "--route-files", str(routes)]
     elif net.sumocfg is not None:
-        cmd += ["--configuration-file", str(net.sumocfg)]
+        inputs = ["--configuration-file", str(net.sumocfg)]
     else:
-        cmd += ["--net-file", str(net.net), "--route-files", ",".join(map(str, net.routes))]
+        inputs = ["--net-file", str(net.net), "--route-files", ",".join(map(str, net.routes))]
         if net.additional:
-            cmd += ["--additional-files", ",".join(map(str, net.additional))]
-    return cmd + ["--step-length", repr(config.step_length), "--begin", "0", "--seed", str(config.seed % 2**31),
-                  "--collision.action", "warn", "--collision.mingap-factor", "0", "--no-step-log", "true",
-                  "--no-warnings", "true", "--duration-log.disable", "true"]
+            inputs += ["--additional-files", ",".join(map(str, net.additional))]
+    return sumo_command(sumo_binary("sumo"), inputs, step_length=config.step_length, seed=config.seed,
+                        ballistic=False, teleports=net.ring is None)
 
 
 def _is_controller(obj) -> bool:
@@ -276,8 +258,9 @@ class _Open:
 class _Loop:
     """The step loop of one run (state kept on the instance; :meth:`run` once)."""
 
-    def __init__(self, api, config, network: NetworkSpec, factories, on_step, trace: bool):
-        self.api, self.cfg, self.net, self.factories, self.on_step = api, config, network, factories, on_step
+    def __init__(self, session: Session, config, network: NetworkSpec, factories, on_step, trace: bool):
+        self.session, self.api = session, session.api
+        self.cfg, self.net, self.factories, self.on_step = config, network, factories, on_step
         self.dt = config.step_length
         self.av_types = network.av_classes
         self.controllers: dict[str, Controller] = {}  # AV -> the controller a factory gave it
@@ -308,7 +291,8 @@ class _Loop:
         samples = 0
         fuel = co2 = distance = 0.0
         min_ttc = min_ttc_av = math.inf
-        colliding_before: set[tuple[str, str]] = set()
+        onsets = Onsets()  # collisions by (collider, victim)
+        step, colliding, teleports_now = self.session.step, self.session.colliding, self.session.teleports
         teleports = 0
         counted = 0  # throughput crossings / detections / arrivals after the warm-up
         ring = net.ring
@@ -321,7 +305,7 @@ class _Loop:
         seen_vehicles: set[str] = set()
         mix, mixed = net.mix, 0  # mixed: departed vehicles of the mix vType so far
         for k in range(1, steps + 1):
-            api.simulationStep()
+            step(0.0)
             t = api.simulation.getTime()
             after = k > warm_steps
             if k == 1:  # before anyone is switched to an AV vType: it must exist
@@ -366,15 +350,10 @@ class _Loop:
                         self.shared[vt].remove(vid)
             if after and ring is None and not net.detector:
                 counted += len(arrived)
-            teleports += api.simulation.getStartingTeleportNumber()
-            now: set[tuple[str, str]] = set()
-            if api.simulation.getCollidingVehiclesNumber():
-                for c in api.simulation.getCollisions():
-                    pair = (c.collider, c.victim)
-                    now.add(pair)
-                    if pair not in colliding_before:
-                        self.collisions.append(Collision(round(t, 9), c.collider, c.victim, c.collider in self.av_vtype))
-            colliding_before = now
+            teleports += teleports_now()
+            reports = self.session.collisions() if colliding() else ()
+            for collider, victim in onsets.new((c.collider, c.victim) for c in reports):
+                self.collisions.append(Collision(vehicle=collider, leader=victim, time=round(t, 9)))
 
             ids = v.getIDList()
             speed = {vid: v.getSpeed(vid) for vid in ids}
@@ -442,7 +421,7 @@ class _Loop:
             mean_speed=mean, speed_std=std, throughput=counted / span_h if span_h else 0.0,
             fuel=fuel / 1000.0, co2=co2 / 1000.0, fuel_per_km=fuel / 1000.0 / km if km > MIN_DISTANCE_KM else None,
             co2_per_km=co2 / 1000.0 / km if km > MIN_DISTANCE_KM else None, collisions=len(self.collisions),
-            av_collisions=sum(c.collider_is_av for c in self.collisions),
+            av_collisions=sum(c.vehicle in self.av_vtype for c in self.collisions),
             min_ttc=None if math.isinf(min_ttc) else min_ttc, min_ttc_av=None if math.isinf(min_ttc_av) else min_ttc_av,
             leader_changes=len(self.changes), free_road_steps=self.free_steps, avs=len(self.av_vtype),
             vehicles=len(seen_vehicles), teleports=teleports)
@@ -541,7 +520,7 @@ class _Loop:
             raise SimulationError(f"controller of AV(s) {ids[:3]} returned {cmd!r} at t={t:.2f} s "
                                   f"(want {len(ids)} finite speed(s))")
         cmd = np.minimum(np.maximum(cmd, 0.0), rows[:, 5])
-        set_speed = self.api.vehicle.setSpeed
+        set_speed = self.session.set_speed
         for vid, value in zip(ids, cmd.tolist()):
             set_speed(vid, value)
 

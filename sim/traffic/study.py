@@ -107,8 +107,8 @@ def traffic_record(config: ExperimentConfig, runs: list[NetworkRun]) -> dict:
         records.append({
             "penetration": run.penetration, "class": run.av_class,
             "metrics": {k: _num(v) for k, v in run.metrics.as_dict().items()},
-            "collisions": [{"time": _num(c.time), "collider": c.collider, "victim": c.victim,
-                            "collider_is_av": c.collider_is_av} for c in run.collisions],
+            "collisions": [{"time": _num(c.time), "collider": c.vehicle, "victim": c.leader,
+                            "collider_is_av": c.vehicle in run.avs} for c in run.collisions],
             "av_segments": len(run.segments)})
     out = {"experiment": config.name, "config_hash": config.config_hash, "sim_hash": config.sim_hash,
            "seed": config.seed, "step_length": config.step_length, "sumo_version": sumo_version(),
