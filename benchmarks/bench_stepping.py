@@ -178,7 +178,7 @@ def main(out_dir: Path) -> dict:
                     "ratio": statistics.median(native) / statistics.median(engine),
                     "ratio_per_pair": ratios,
                     "engine_breakdown_us_per_vehicle_step": {
-                        k: 1e6 * v / veh_steps for k, v in parts.items() if k != "loop"},
+                        k: 1e6 * v / veh_steps for k, v in parts.items() if k not in ("loop", "loop_cpu")},
                     # the ratio if the Python side (controller, bookkeeping, checks) cost nothing:
                     # native against the timed run's setSpeed calls + SUMO step alone
                     "ratio_floor_python_free": statistics.median(native) * veh_steps

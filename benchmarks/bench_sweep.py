@@ -69,7 +69,7 @@ def timed_task(batch: Batch) -> dict:
     from sim.datasets.recorder import trajectory_csv
 
     t0 = time.perf_counter()
-    trajs = run_batch(batch.runs, step_length=batch.step_length, timings=True)
+    trajs = run_batch(batch.runs, step_length=batch.step_length)  # timings: the loop's wall and CPU s
     stepped = time.perf_counter()
     texts = [trajectory_csv(t, 0) for t in trajs]
     return {"loop": trajs[0].timings["loop"], "loop_cpu": trajs[0].timings["loop_cpu"], "simulate": stepped - t0, "csv": time.perf_counter() - stepped,
@@ -82,7 +82,7 @@ def run_native(bs: list[Batch], record: bool) -> tuple[float, float, float]:
     """(loop seconds, wall seconds, loop CPU seconds) of the native batches in this process."""
     loop, cpu, t0 = 0.0, 0.0, time.perf_counter()
     for b in bs:
-        t = run_batch(b.runs, step_length=STEP, record=record, timings=True)[0].timings
+        t = run_batch(b.runs, step_length=STEP, record=record)[0].timings
         loop, cpu = loop + t["loop"], cpu + t["loop_cpu"]
     return loop, time.perf_counter() - t0, cpu
 

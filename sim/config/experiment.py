@@ -6,7 +6,7 @@ The layout is the contract of docs/ARCHITECTURE.md. Every error is a
 ``federated`` and ``replay`` belong to ``federated.config`` and are kept raw in
 :attr:`ExperimentConfig.extra`; ``[recorded]``, ``[network]``, ``[fleet]`` and ``[platoons]``
 are parsed by the rooms that own them, which this module finds by name
-(:mod:`sim.config.tables`) and never imports.
+(:mod:`sim.config.tables`: no import of a room above, each loaded when a config has its table).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The config tables the rooms above ``sim.config`` parse, by name: the config reader never imports them.
+"""The config tables the rooms above ``sim.config`` parse, by name: the config reader has no import of them.
 
 :func:`sim.config.experiment.load_config` reads the keys every experiment shares (``seed``,
 ``step_length``, ``profiles``, ``classes``, ``vehicles``, ``test``) itself. A table that belongs
