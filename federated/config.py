@@ -32,8 +32,7 @@ from sim.stability import EMPIRICAL_TOLERANCE, PLATOON_SIZE
 
 from federated import registry
 from federated.model.features import INPUT_FEATURES, PRESETS, FeatureSpec, make_feature_spec
-from federated.model.gp.training import SGDSettings
-from federated.model.selection.residual_scale import SCALES as RESIDUAL_SCALES
+from federated.model.gp.sgd_settings import SGDSettings
 
 RUNNERS = ("inprocess", "flower")
 OPTIMIZERS = ("adam", "sgd")
@@ -371,7 +370,7 @@ class PriorConfig:
 
     prior: str = "calibrated"
     residual_scale: str | float = "per_car"
-    residual_scales: tuple[float, ...] = RESIDUAL_SCALES
+    residual_scales: tuple[float, ...] = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)  # the c_r candidates
     calibration_lag: bool = True
     calibration_starts: int = 2
     fleet_law: bool = False
@@ -696,9 +695,6 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
         raise _fail(exp.path, "model.prior", "the calibrated prior mean needs preset = \"dynamic\"")
     report = parse_report(exp.extra.get("report"), exp.path)
     replay = parse_replay(exp.extra.get("replay"), exp)
-    for m in replay.methods or ():
-        if m not in table:
-            raise _fail(exp.path, "replay.methods", f"unknown method {m!r} (known: {', '.join(table)})")
     setup = TrainSetup(exp, model, fed, make_feature_spec(model.preset, model.inputs), prior, report, table=table,
                        plugins=plugins, methods_configured="methods" in exp.extra or "plugins" in exp.extra,
                        replay=replay)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg  # noqa: F401  (its OpenBLAS loaded before the thread limit below looks for BLAS libraries)
@@ -29,15 +28,7 @@ from threadpoolctl import ThreadpoolController
 
 from federated.model.gp.gaussian_process import DTYPE, conditioning_indices
 from federated.model.gp.optimizer import optimizer
-
-
-@dataclass(frozen=True)
-class SGDSettings:
-    """Optimiser settings of Algorithm 2 (η = ``lr``, b = ``batch_size``)."""
-
-    lr: float = 0.05
-    batch_size: int = 128
-    optimizer: str = "adam"  # "adam" | "sgd"
+from federated.model.gp.sgd_settings import SGDSettings  # noqa: F401  (where it has always been imported from)
 
 
 _BLAS: ThreadpoolController | None = None  # numpy's and scipy's OpenBLAS, found once (a lookup costs ~1.6 ms)

@@ -1,7 +1,7 @@
 """Choosing the residual scale c_r of a physics-mean GP on training data only, by rollouts.
 
-For a trained model (its GP record θ fixed) and each candidate c_r (:data:`SCALES`), every
-fold holds out one of the car's training files: the residual GP is conditioned on the car's
+For a trained model (its GP record θ fixed) and each candidate c_r (``[model] residual_scales``),
+every fold holds out one of the car's training files: the residual GP is conditioned on the car's
 other training files only and rolled out (:mod:`federated.model.evaluation.recorded_scoring`) in
 60 s windows of the held-out file, each from the recorded state. The fold scores are
 pooled per c_r: speed RMSE (m/s), gap RMSE (m), crashes (windows whose gap went below 0).
@@ -34,21 +34,18 @@ from federated.model.features import inputs_from_state, training_pairs
 from federated.model.folds import training_folds
 from federated.model.evaluation.recorded_scoring import batched_rollout, pooled_scores
 
-SCALES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
-
-
 def _arrays(model, trajs: Sequence[Trace]) -> tuple[np.ndarray, np.ndarray]:
     xs, ys = zip(*(training_pairs(model.features, t, t.step_length) for t in trajs))
     return model.features.standardize_x(np.concatenate(xs)), model.features.standardize_y(np.concatenate(ys))
 
 
-def scale_table(model, vehicle: VehicleData, dt: float, scales: Sequence[float] = SCALES,
+def scale_table(model, vehicle: VehicleData, dt: float, scales: Sequence[float],
                 window: float = WINDOW) -> dict[float, dict]:
     """c_r → pooled fold scores {"speed_rmse", "gap_rmse", "crashes", "rollouts"} on the car's training files."""
     return scale_tables({"": model}, vehicle, dt, scales, window)[""]
 
 
-def scale_tables(models: dict, vehicle: VehicleData, dt: float, scales: Sequence[float] = SCALES,
+def scale_tables(models: dict, vehicle: VehicleData, dt: float, scales: Sequence[float],
                  window: float = WINDOW) -> dict[str, dict[float, dict]]:
     """:func:`scale_table` of several models of one car (name → model), each fold's rollouts of every
     (model, c_r, window) stepped as one batch. Models of one car read the same inputs, so a step
