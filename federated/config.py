@@ -632,7 +632,10 @@ def check_families(setup: TrainSetup) -> None:
     for name in setup.trained_methods:
         spec = setup.method(name)
         cls = registry.family(spec.family)
-        problem = cls(registry.options_of(cls, spec), setup).problem()
+        family = cls(registry.options_of(cls, spec), setup)
+        problem = family.problem()
+        for owner in _method_owners(spec)[1:]:  # the strategy and personalization over this family
+            problem = problem or owner.problem(family, setup, registry.options_of(owner, spec))
         if problem is not None:
             key = f"methods.{name}" if name in (setup.experiment.extra.get("methods") or {}) else "model.methods"
             raise _fail(setup.experiment.path, key, f"{name!r} ({spec.family}) cannot run here: {problem}")

@@ -68,6 +68,8 @@ class MethodSpec:
         family, sharing and the options, the personalization's excluded."""
         own = personalization(self.personalization).Options if self.personalization != NONE else None
         skip = {f.name for f in fields(own)} if own is not None else set()
+        if own is not None and self.federated:  # a key the strategy also reads (Per-FedAvg's alpha) names the run
+            skip -= {f.name for f in fields(strategy(self.sharing).Options)}
         return (self.family, self.sharing, tuple(sorted((k, v) for k, v in self.options.items() if k not in skip)))
 
     def record(self) -> dict:
@@ -88,13 +90,25 @@ _FAMILIES: dict[str, Any] = {
 _STRATEGIES: dict[str, Any] = {
     "fedavg": "federated.federation.strategies.fedavg:FedAvg",
     "fedprox": "federated.federation.strategies.fedprox:FedProx",
+    "fedavgm": "federated.federation.strategies.fedavgm:FedAvgM",
+    "fedadam": "federated.federation.strategies.fedadam:FedAdam",
+    "fedyogi": "federated.federation.strategies.fedyogi:FedYogi",
+    "ditto": "federated.federation.strategies.ditto:Ditto",
+    "pfedme": "federated.federation.strategies.pfedme:PFedMe",
+    "perfedavg": "federated.federation.strategies.perfedavg:PerFedAvg",
+    "apfl": "federated.federation.strategies.apfl:APFL",
+    "ifca": "federated.federation.strategies.ifca:IFCA",
 }
 _PERSONALIZATIONS: dict[str, Any] = {
     "eq8": "federated.federation.strategies.eq8:Eq8",
+    "personal": "federated.federation.strategies.personal:Personal",
+    "adapt": "federated.federation.strategies.adapt:Adapt",
+    "mix": "federated.federation.strategies.mix:Mix",
+    "cluster": "federated.federation.strategies.cluster:Cluster",
 }
 #: model-file kind → the family that reads it (``federated.model.driver_model.load_model``)
 _KINDS: dict[str, str] = {"gp": "gp", "gp_physics": "gp", "linear_acc": "law", "linear_acc_setting": "setting_law",
-                          "gp_physics_setting": "setting_gp", "idm": "idm"}
+                          "gp_physics_setting": "setting_gp", "idm": "idm", "gp_mixture": "gp"}
 
 _GP_MEAN = {"mean": "linear"}
 #: The built-in methods, in the order tables, figures and replay.json list them.
@@ -121,7 +135,21 @@ _METHODS: dict[str, MethodSpec] = {m.name: m for m in (
                note="each car's IDM refitted toward the fleet's, omega chosen on training folds"),
     MethodSpec("fedprox", "gp", "fedprox", note="FedProx: local steps with (mu/2)·|theta − theta_t|²"),
     MethodSpec("fedprox_mean", "gp", "fedprox", options=_GP_MEAN, note="fedprox with the linear prior mean"),
+    *(spec for name, sharing, personalization, note in (
+        ("fedavgm", "fedavgm", NONE, "FedAvgM: FedAvg with server momentum"),
+        ("fedadam", "fedadam", NONE, "FedAdam: the server's Adam step on FedAvg's pseudo-gradient"),
+        ("fedyogi", "fedyogi", NONE, "FedYogi: FedAdam with Yogi's second moment"),
+        ("ditto", "ditto", "personal", "Ditto: a personal model pulled toward the global one by (lam/2)·|v − theta|²"),
+        ("pfedme", "pfedme", "personal", "pFedMe: Moreau-envelope personal models, the server mixing by beta"),
+        ("perfedavg", "perfedavg", "adapt", "Per-FedAvg: a global model that adapts in one local step"),
+        ("apfl", "apfl", "mix", "APFL: a learned mix (alpha) of personal and global predictive means"),
+        ("ifca", "ifca", "cluster", "IFCA: k cluster models, each vehicle the one of lowest loss"),
+    ) for spec in (MethodSpec(name, "gp", sharing, personalization, note=note),
+                   MethodSpec(f"{name}_mean", "gp", sharing, personalization, _GP_MEAN, f"{name} with the linear prior mean"))),
 )}
+#: The personalized-FL baselines (each a method and its ``_mean``): their strategies' key hyperparameters are chosen
+#: on training folds (``[baselines]``, :mod:`federated.pipelines.tuning`)
+PFL_METHODS = ("fedprox", "fedavgm", "fedadam", "fedyogi", "ditto", "pfedme", "perfedavg", "apfl", "ifca")
 #: What a recorded experiment always trains beside ``[model] methods``: the car's own calibrated law, whose
 #: model is also the GP's prior mean under ``[model] prior = "calibrated"`` (a method name)
 RECORDED_BASELINE = "calibrated"
@@ -285,6 +313,6 @@ def load_plugins(modules, base: Path | None = None) -> list[str]:
     return loaded
 
 
-__all__ = ["DEFAULT_METHODS", "FLAG_METHODS", "LOCAL", "RECORDED_BASELINE", "NONE", "POOLED", "MethodSpec", "PluginError", "family", "family_of_kind",
+__all__ = ["DEFAULT_METHODS", "FLAG_METHODS", "LOCAL", "PFL_METHODS", "RECORDED_BASELINE", "NONE", "POOLED", "MethodSpec", "PluginError", "family", "family_of_kind",
            "load_plugins", "method", "methods", "names", "options_of", "ordered", "personalization", "register_family",
            "register_method", "register_personalization", "register_strategy", "strategy", "with_options"]

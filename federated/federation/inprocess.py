@@ -47,15 +47,19 @@ class RoundRecord:
     replied: list[str]
     missing: dict[str, str] = field(default_factory=dict)
     rejected: dict[str, str] = field(default_factory=dict)
+    details: dict = field(default_factory=dict)  # the strategy's own record of the round (IFCA: each vehicle's cluster)
 
     def to_dict(self) -> dict:
-        return {
+        out = {
             "round": self.round,
             "global_loss": self.global_loss,
             "replied": list(self.replied),
             "missing": dict(self.missing),
             "rejected": dict(self.rejected),
         }
+        if self.details:
+            out["details"] = dict(self.details)
+        return out
 
 
 @dataclass
@@ -164,6 +168,7 @@ def run_round(
         replied=[r.vehicle for r in accepted],
         missing=missing,
         rejected=rejected,
+        details=strategy.details(accepted, round_index),
     )
     return new_params, record
 

@@ -57,6 +57,7 @@ def run_federation(
         runner = "inprocess"
     spec = setup.method(method) if setup is not None else None
     run = RUNNERS[runner]()
-    return run(clients, template.get_shared(), make_strategy(template, fed, len(clients), spec),
+    strategy = make_strategy(template, fed, len(clients), spec)
+    return run(clients, strategy.initial(template.get_shared()), strategy,
                family.rounds(fed.rounds), round_timeout=fed.round_timeout or None, progress=True, desc=desc,
                setup=setup, method=method, personalize=personalize, min_vehicles=fed.min_vehicles)

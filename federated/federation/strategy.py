@@ -91,6 +91,20 @@ class Strategy:
         self.min_replies = int(min_replies)
         self.options = options if options is not None else self.Options()
 
+    @classmethod
+    def problem(cls, family: Any, setup: Any, options: Any) -> str | None:
+        """Why the strategy with ``options`` cannot run over ``family`` on ``setup``'s experiment (None: it can);
+        checked when the config loads, the method named in the ``error:`` line."""
+        return None
+
+    def initial(self, params: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """θ̂ of the first round from the family's θ₀ (the record itself by default; IFCA: its k cluster models)."""
+        return {k: np.array(v, dtype=np.float64, copy=True) for k, v in params.items()}
+
+    def details(self, replies: Sequence[Reply], round_index: int) -> dict[str, Any]:
+        """What the round record keeps of the strategy's round beside the loss (plain values; none by default)."""
+        return {}
+
     def configure(self, round_index: int, params: Mapping[str, np.ndarray]) -> dict[str, Any]:
         """Instructions every vehicle receives with θ̂ (none by default)."""
         return {}
@@ -125,6 +139,16 @@ class Personalization:
         self.options = options if options is not None else self.Options()
         self.fed = fed
 
+    @classmethod
+    def problem(cls, family: Any, setup: Any, options: Any) -> str | None:
+        """Why the personalization cannot run over ``family`` on ``setup``'s experiment (None: it can)."""
+        return None
+
     def configure(self, clients: Sequence, params: Mapping[str, np.ndarray]) -> tuple[dict[str, Any], dict | None]:
         """Instructions every vehicle personalizes with, and the record of how they were chosen (none by default)."""
         return {}, None
+
+    def model_from(self, client, params: Mapping[str, np.ndarray]):
+        """The vehicle's personalized model from the record its node sent back (``personalize``'s model's
+        ``get_shared()``, on Flower): by default those parameters conditioned on the vehicle's own data."""
+        return client.conditioned(dict(params))

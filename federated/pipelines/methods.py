@@ -62,7 +62,8 @@ def method_models(setup: TrainSetup, spec: registry.MethodSpec, clients: Sequenc
     ran = dict(zip([c.vehicle for c in rest],
                    personalization.personalize(rest, result.params, instructions, getattr(result, "states", {}))
                    if rest else []))
-    return {c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else ran[c.vehicle] for c in clients}
+    return {c.vehicle: personalization.model_from(c, done[c.vehicle]) if c.vehicle in done else ran[c.vehicle]
+            for c in clients}
 
 
 class Trainer:

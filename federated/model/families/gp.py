@@ -18,6 +18,7 @@ import numpy as np
 from federated.model.families.protocol import Family
 from federated.model.gp.gaussian_process import GPSpec
 from federated.model.kinds.gp_driver import GPDriverModel
+from federated.model.kinds.gp_mixture import GPMixture
 from federated.model.kinds.physics_mean import LawMean
 from federated.model.selection import residual_scale
 
@@ -74,7 +75,10 @@ class GPFamily(Family):
         return {c.vehicle: pooled.with_law(c.model.law) for c in clients}
 
     @staticmethod
-    def from_payload(payload: dict) -> GPDriverModel:
+    def from_payload(payload: dict):
+        """A GP driver model's file back to it (or APFL's mix of two, :class:`GPMixture`)."""
+        if payload["kind"] == GPMixture.kind:
+            return GPMixture.from_payload(payload, GPDriverModel.from_payload)
         return GPDriverModel.from_payload(payload)
 
     @staticmethod
