@@ -53,6 +53,8 @@ def needs_base(spec: registry.MethodSpec, methods, table: dict) -> str | None:
     personalization) when none of ``methods`` is it, else None."""
     if spec.personalization == registry.NONE or not spec.federated:
         return None
+    if getattr(registry.personalization(spec.personalization), "standalone", False):
+        return None  # the strategy's own models on the vehicles (Ditto's personal ones): no global method needed
     for m in methods:
         other = table[m]
         if other.personalization == registry.NONE and other.federation == spec.federation:
@@ -638,4 +640,7 @@ def check_families(setup: TrainSetup) -> None:
             problem = problem or owner.problem(family, setup, registry.options_of(owner, spec))
         if problem is not None:
             key = f"methods.{name}" if name in (setup.experiment.extra.get("methods") or {}) else "model.methods"
+            option, _, why = problem.partition(": ")
+            if why and option in spec.options:  # the option at fault (IFCA's k) names the key
+                key, problem = f"methods.{name}.{option}", why
             raise _fail(setup.experiment.path, key, f"{name!r} ({spec.family}) cannot run here: {problem}")

@@ -134,6 +134,9 @@ class Personalization:
 
     name: ClassVar[str] = ""
     Options: ClassVar[type] = NoOptions
+    #: whether its method stands alone (it reads what the strategy left on the vehicles: Ditto's personal models),
+    #: else the config must also train the federation's unpersonalized method (``federated`` beside ``personalized``)
+    standalone: ClassVar[bool] = False
 
     def __init__(self, options: Any = None, fed: Any = None):
         self.options = options if options is not None else self.Options()

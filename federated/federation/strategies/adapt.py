@@ -22,6 +22,7 @@ class Adapt(Personalization):
     """One adaptation step from θ̂ (see the module docstring)."""
 
     name = "adapt"
+    standalone = True
     Options = PerFedAvgOptions
 
     @classmethod

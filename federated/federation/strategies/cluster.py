@@ -13,6 +13,7 @@ class Cluster(Personalization):
     """The lowest-loss cluster model (see the module docstring)."""
 
     name = "cluster"
+    standalone = True
 
     def personalize(self, clients, params, instructions, states) -> list:
         clusters = clusters_of(params)

@@ -19,7 +19,7 @@ class FedAvgMOptions:
     """``server_lr``: η > 0; ``momentum``: β ∈ [0, 1)."""
 
     server_lr: float = 1.0
-    momentum: float = 0.9
+    momentum: float = 0.5
 
     def __post_init__(self):
         number("server_lr", self.server_lr, 0.0, above=True)

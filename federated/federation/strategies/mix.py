@@ -18,6 +18,7 @@ class Mix(Personalization):
     """α_v·personal + (1 − α_v)·global (see the module docstring)."""
 
     name = "mix"
+    standalone = True
     Options = APFLOptions
 
     @classmethod

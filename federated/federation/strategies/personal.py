@@ -80,6 +80,7 @@ class Personal(Personalization):
     θ̂ conditioned for a vehicle without state."""
 
     name = "personal"
+    standalone = True
 
     def personalize(self, clients, params, instructions, states) -> list:
         out = []
