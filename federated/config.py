@@ -629,6 +629,20 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
     return setup
 
 
+def folds_problem(spec: registry.MethodSpec, setup: TrainSetup) -> str | None:
+    """Why the strategy options ``spec`` sets to "folds" cannot be chosen on training folds here (None: they can)."""
+    keys = registry.folds_keys(spec)
+    if keys and setup.fed.runner != "inprocess":
+        return (f'{keys[0]}: "{registry.FOLDS}" is chosen in-process on training folds, and the Flower nodes read '
+                "the config: give a value to run on Flower")
+    vehicles = None if setup.experiment.segment_data else len(setup.experiment.vehicles)
+    for key in keys:
+        if not registry.folds_grid(spec, key, vehicles):
+            return (f"{key}: the grid to choose it from on training folds is empty ({spec.sharing} states none"
+                    f"{' within the fleet' if key == 'k' else ''}): give a value")
+    return None
+
+
 def check_families(setup: TrainSetup) -> None:
     """ConfigError naming the method when a trained method's family cannot run on the experiment (its ``problem``)."""
     for name in setup.trained_methods:
@@ -638,6 +652,7 @@ def check_families(setup: TrainSetup) -> None:
         problem = family.problem()
         for owner in _method_owners(spec)[1:]:  # the strategy and personalization over this family
             problem = problem or owner.problem(family, setup, registry.options_of(owner, spec))
+        problem = problem or folds_problem(spec, setup)
         if problem is not None:
             key = f"methods.{name}" if name in (setup.experiment.extra.get("methods") or {}) else "model.methods"
             option, _, why = problem.partition(": ")

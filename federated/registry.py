@@ -274,6 +274,25 @@ def options_of(cls, spec: MethodSpec):
     return cls.Options(**{k: v for k, v in spec.options.items() if k in own})
 
 
+FOLDS = "folds"  # a strategy option's value asking for it to be chosen on training folds (federated.pipelines.tuning)
+
+
+def folds_keys(spec: MethodSpec) -> list[str]:
+    """The options of ``spec``'s strategy that ``spec`` sets to ``"folds"`` (chosen on training folds)."""
+    if not spec.federated:
+        return []
+    return [f.name for f in fields(strategy(spec.sharing).Options) if spec.options.get(f.name) == FOLDS]
+
+
+def folds_grid(spec: MethodSpec, key: str, vehicles: int | None = None) -> tuple:
+    """The stated grid ``key`` of ``spec`` is chosen from: its strategy's ``grid`` (a fleet's k at most its
+    ``vehicles``); empty when the strategy states none."""
+    values = tuple(getattr(strategy(spec.sharing), "grid", {}).get(key, ()))
+    if key == "k" and vehicles is not None:
+        values = tuple(v for v in values if v <= vehicles)
+    return values
+
+
 def with_options(spec: MethodSpec, **options) -> MethodSpec:
     """``spec`` with ``options`` set over its own."""
     return replace(spec, options={**spec.options, **options})
@@ -313,6 +332,6 @@ def load_plugins(modules, base: Path | None = None) -> list[str]:
     return loaded
 
 
-__all__ = ["DEFAULT_METHODS", "FLAG_METHODS", "LOCAL", "PFL_METHODS", "RECORDED_BASELINE", "NONE", "POOLED", "MethodSpec", "PluginError", "family", "family_of_kind",
+__all__ = ["DEFAULT_METHODS", "FLAG_METHODS", "LOCAL", "PFL_METHODS", "FOLDS", "folds_grid", "folds_keys", "RECORDED_BASELINE", "NONE", "POOLED", "MethodSpec", "PluginError", "family", "family_of_kind",
            "load_plugins", "method", "methods", "names", "options_of", "ordered", "personalization", "register_family",
            "register_method", "register_personalization", "register_strategy", "strategy", "with_options"]

@@ -1,7 +1,9 @@
 """The personalized-FL baselines on Flower (real Flower processes): one training of the smoke experiment with
 RUNNER=flower covers a server-side optimiser (FedAdam: its state in the ServerApp), personal models in the
-nodes' own context.state (Ditto, APFL's mixture sent back from the node) and IFCA's k-cluster record; every
-round's loss, θ̂, each vehicle's clusters and the personalized models' scores equal the in-process run's."""
+nodes' own context.state (APFL: the personal GP and α kept between rounds, the mixture sent back from the
+node) and IFCA's k-cluster record; every round's loss, θ̂, each vehicle's clusters and the personalized
+models' scores equal the in-process run's. Each method is a Flower run of its own (~30 s of start-up), so
+the suite runs these three; ``DRIVEFED_FLOWER_ALL_BASELINES=1`` runs every algorithm."""
 from __future__ import annotations
 
 import json
@@ -15,7 +17,8 @@ import pytest
 
 from conftest import REPO, SMOKE
 
-METHODS = ["fedadam", "ditto", "apfl", "ifca_mean"]
+ALL = ["fedprox", "fedavgm", "fedadam", "fedyogi", "ditto", "pfedme", "perfedavg", "apfl", "ifca_mean"]
+METHODS = ALL if os.environ.get("DRIVEFED_FLOWER_ALL_BASELINES") else ["fedadam", "apfl", "ifca_mean"]
 TABLES = f"""
 [model]
 preset = "dynamic"

@@ -47,6 +47,7 @@ RUNNERS: dict[str, Callable[[], Callable[..., FederationResult]]] = {"inprocess"
 def run_federation(
     runner: str, clients: Sequence[VehicleClient], template, fed: FederatedConfig, desc: str,
     setup: TrainSetup | None = None, method: str = "federated", personalize: str | None = None,
+    spec=None,
 ) -> FederationResult:
     """Algorithm 1 of ``method`` (a registry name; its strategy from the method's sharing) on the named runner;
     every runner takes the same clients and strategy, for the rounds the clients' family needs."""
@@ -55,7 +56,8 @@ def run_federation(
     family = clients[0].family
     if not getattr(family, "flower", True):
         runner = "inprocess"
-    spec = setup.method(method) if setup is not None else None
+    if spec is None:  # ``spec``: the method's spec when it differs from the config's (a value chosen on folds)
+        spec = setup.method(method) if setup is not None else None
     run = RUNNERS[runner]()
     strategy = make_strategy(template, fed, len(clients), spec)
     return run(clients, strategy.initial(template.get_shared()), strategy,

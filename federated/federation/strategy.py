@@ -81,6 +81,9 @@ class Strategy:
 
     name: ClassVar[str] = ""
     Options: ClassVar[type] = NoOptions
+    #: the stated grid of its key hyperparameter, {option: values}: what an option set to "folds" is chosen from on
+    #: training folds (:mod:`federated.pipelines.tuning`)
+    grid: ClassVar[dict[str, tuple]] = {}
 
     def __init__(self, template: Mapping[str, np.ndarray], bounds: Mapping[str, tuple[float, float]],
                  min_replies: int = 1, options: Any = None):

@@ -31,6 +31,7 @@ from federated.data import ExperimentData
 from federated.federation.builders import make_clients, make_personalization, vehicle_arrays
 from federated.federation.client import VehicleClient, train_local_many
 from federated.federation.runners import run_federation
+from federated.pipelines import tuning
 
 
 @dataclass
@@ -107,7 +108,7 @@ class Trainer:
                          and self.setup.method(m).personalization == registry.NONE), spec.name)
             result = run_federation(self.setup.fed.runner, clients, clients[0].model, self.setup.fed,
                                     desc=f"{self.setup.experiment.name} {base}", setup=self.setup,
-                                    method=base, personalize=self.personalizing(spec))
+                                    method=base, personalize=self.personalizing(spec), spec=spec)
             self._runs[key] = result
             if outcome is not None:
                 outcome.global_params[base] = result.params
@@ -120,6 +121,9 @@ class Trainer:
         if hasattr(family_cls, "fit_method"):
             family = family_cls(registry.options_of(family_cls, spec), self.setup)
             return family.fit_method(spec, self, outcome)
+        if registry.folds_keys(spec):  # a hyperparameter chosen on training folds first
+            spec, record = tuning.choose(self, spec)
+            outcome.records.setdefault("tuning", {})[spec.name] = record
         clients = self.clients(spec)
         if spec.sharing == registry.LOCAL:
             return dict(zip([c.vehicle for c in clients], train_local_many(clients, self.setup.fed.rounds)))

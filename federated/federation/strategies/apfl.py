@@ -37,11 +37,11 @@ PHASE = "personal"
 class APFLOptions:
     """``alpha``: α's start in [0, 1] (the personal model's weight); ``alpha_lr``: η_α ≥ 0."""
 
-    alpha: float = 0.5
+    alpha: float | str = 0.5
     alpha_lr: float = 1.0
 
     def __post_init__(self):
-        number("alpha", self.alpha, 0.0, 1.0)
+        number("alpha", self.alpha, 0.0, 1.0, folds=True)
         number("alpha_lr", self.alpha_lr, 0.0)
 
 
@@ -75,6 +75,7 @@ class APFL(FedAvg):
     """FedAvg's global rounds, a personal model and a mixing weight per vehicle (see the module docstring)."""
 
     name = "apfl"
+    grid = {"alpha": (0.25, 0.5, 0.75)}
     Options = APFLOptions
 
     @classmethod

@@ -25,16 +25,17 @@ from federated.federation.strategies.personal import personal_steps, state_param
 class DittoOptions:
     """``lam``: λ ≥ 0, the personal model's pull toward θ̂ (loss per squared parameter unit)."""
 
-    lam: float = 0.1
+    lam: float | str = 0.1
 
     def __post_init__(self):
-        number("lam", self.lam, 0.0)
+        number("lam", self.lam, 0.0, folds=True)
 
 
 class Ditto(FedAvg):
     """FedAvg's global rounds and a personal model per vehicle (see the module docstring)."""
 
     name = "ditto"
+    grid = {"lam": (0.01, 0.1, 1.0)}
     Options = DittoOptions
 
     def configure(self, round_index, params) -> dict:

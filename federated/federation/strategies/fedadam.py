@@ -23,13 +23,13 @@ from federated.federation.strategies.server_step import ServerStep
 class FedAdamOptions:
     """``server_lr`` η > 0, ``beta1`` β₁ and ``beta2`` β₂ in [0, 1), ``tau`` τ > 0."""
 
-    server_lr: float = 0.1
+    server_lr: float | str = 0.1
     beta1: float = 0.9
     beta2: float = 0.99
     tau: float = 1e-3
 
     def __post_init__(self):
-        number("server_lr", self.server_lr, 0.0, above=True)
+        number("server_lr", self.server_lr, 0.0, above=True, folds=True)
         number("beta1", self.beta1, 0.0, 1.0, below=True)
         number("beta2", self.beta2, 0.0, 1.0, below=True)
         number("tau", self.tau, 0.0, above=True)
@@ -39,6 +39,7 @@ class FedAdam(ServerStep):
     """The server's Adam step (see the module docstring); FedYogi changes :meth:`second_moment` only."""
 
     name = "fedadam"
+    grid = {"server_lr": (0.01, 0.03, 0.1)}
     Options = FedAdamOptions
 
     def __init__(self, *args, **kwargs):

@@ -19,17 +19,18 @@ class FedAvgMOptions:
     """``server_lr``: η > 0; ``momentum``: β ∈ [0, 1)."""
 
     server_lr: float = 1.0
-    momentum: float = 0.5
+    momentum: float | str = 0.5
 
     def __post_init__(self):
         number("server_lr", self.server_lr, 0.0, above=True)
-        number("momentum", self.momentum, 0.0, 1.0, below=True)
+        number("momentum", self.momentum, 0.0, 1.0, below=True, folds=True)
 
 
 class FedAvgM(ServerStep):
     """Server momentum over FedAvg's pseudo-gradient (see the module docstring)."""
 
     name = "fedavgm"
+    grid = {"momentum": (0.0, 0.5, 0.9)}
     Options = FedAvgMOptions
 
     def __init__(self, *args, **kwargs):

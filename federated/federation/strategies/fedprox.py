@@ -21,9 +21,11 @@ from federated.federation.strategies.fedavg import FedAvg
 class FedProxOptions:
     """``mu``: the proximal weight μ (≥ 0, units of the loss per squared parameter unit)."""
 
-    mu: float = 0.01
+    mu: float | str = 0.01
 
     def __post_init__(self):
+        if self.mu == "folds":  # chosen on training folds (federated.pipelines.tuning)
+            return
         if isinstance(self.mu, bool) or not isinstance(self.mu, (int, float)) or not math.isfinite(self.mu) \
                 or self.mu < 0:
             raise ValueError(f"mu: must be a finite number >= 0, got {self.mu!r}")
@@ -34,6 +36,7 @@ class FedProx(FedAvg):
 
     name = "fedprox"
     Options = FedProxOptions
+    grid = {"mu": (0.001, 0.01, 0.1)}
 
     def configure(self, round_index, params) -> dict:
         return {"mu": float(self.options.mu)}

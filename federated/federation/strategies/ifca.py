@@ -39,10 +39,10 @@ _PREFIXED = re.compile(r"^c(\d+)\.(.+)$")
 class IFCAOptions:
     """``k``: the number of cluster models (≥ 1, ≤ the fleet's vehicles)."""
 
-    k: int = 2
+    k: int | str = 2
 
     def __post_init__(self):
-        integer("k", self.k, 1)
+        integer("k", self.k, 1, folds=True)
 
 
 def prefixed(j: int, name: str) -> str:
@@ -86,6 +86,7 @@ class IFCA(FedAvg):
     """k cluster models (see the module docstring)."""
 
     name = "ifca"
+    grid = {"k": (1, 2, 3)}
     Options = IFCAOptions
 
     def __init__(self, template, bounds, min_replies: int = 1, options=None):
@@ -103,7 +104,8 @@ class IFCA(FedAvg):
     @classmethod
     def problem(cls, family, setup, options):
         vehicles = getattr(getattr(setup, "experiment", None), "vehicles", None)
-        if vehicles and not getattr(setup.experiment, "segment_data", False) and options.k > len(vehicles):
+        if vehicles and not getattr(setup.experiment, "segment_data", False) and isinstance(options.k, int) \
+                and options.k > len(vehicles):
             return f"k: {options.k} cluster models for {len(vehicles)} vehicles (k must be <= the fleet's vehicles)"
         return private_problem(cls, setup)
 

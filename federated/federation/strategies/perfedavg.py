@@ -34,11 +34,11 @@ from federated.model.gp.training import minibatch_schedule, single_threaded
 class PerFedAvgOptions:
     """``alpha``: the adaptation step a ≥ 0; ``beta``: the meta step b > 0 (None: ``[federated] lr``)."""
 
-    alpha: float = 0.01
+    alpha: float | str = 0.01
     beta: float | None = None
 
     def __post_init__(self):
-        number("alpha", self.alpha, 0.0)
+        number("alpha", self.alpha, 0.0, folds=True)
         if self.beta is not None:
             number("beta", self.beta, 0.0, above=True)
 
@@ -94,6 +94,7 @@ class PerFedAvg(FedAvg):
     """Per-FedAvg's vehicles (MAML steps), FedAvg's server (see the module docstring)."""
 
     name = "perfedavg"
+    grid = {"alpha": (0.001, 0.01, 0.1)}
     Options = PerFedAvgOptions
 
     @classmethod

@@ -31,12 +31,12 @@ from federated.federation.strategies.personal import each_or_alone, personal_ste
 class PFedMeOptions:
     """``lam`` λ ≥ 0 (the envelope's pull), ``inner_steps`` K ≥ 1, ``beta`` β ∈ (0, 1] (the server's mixing)."""
 
-    lam: float = 1.0
+    lam: float | str = 1.0
     inner_steps: int = 5
     beta: float = 1.0
 
     def __post_init__(self):
-        number("lam", self.lam, 0.0)
+        number("lam", self.lam, 0.0, folds=True)
         integer("inner_steps", self.inner_steps, 1)
         number("beta", self.beta, 0.0, 1.0, above=True)
 
@@ -45,6 +45,7 @@ class PFedMe(FedAvg):
     """pFedMe's vehicles and server (see the module docstring)."""
 
     name = "pfedme"
+    grid = {"lam": (1.0, 5.0, 15.0)}
     Options = PFedMeOptions
 
     @classmethod
