@@ -114,7 +114,7 @@ class VehicleClient:
 # (federated.model.gp.batched_training), each vehicle's result its own but for rounding.
 
 
-def _by_settings(clients: Sequence[VehicleClient]) -> list[list[int]]:
+def by_settings(clients: Sequence[VehicleClient]) -> list[list[int]]:
     """Positions of the clients, grouped by equal family and settings (one batched computation each)."""
     groups: dict[tuple, list[int]] = {}
     for i, client in enumerate(clients):
@@ -173,7 +173,7 @@ def fit_many(clients: Sequence[VehicleClient], global_params: dict[str, np.ndarr
     gives (the others' replies but for rounding).
     """
     out: list[Reply | Exception | None] = [None] * len(clients)
-    for members in _by_settings(clients):
+    for members in by_settings(clients):
         group = [clients[i] for i in members]
         try:
             replies = _fit_together(group, global_params, round_index, proximal)
@@ -193,7 +193,7 @@ def train_local_many(clients: Sequence[VehicleClient], rounds: int,
                      initial: dict[str, np.ndarray] | None = None) -> list:
     """:meth:`VehicleClient.train_local` of every client (its rounds of U steps batched over the clients)."""
     out: list = [None] * len(clients)
-    for members in _by_settings(clients):
+    for members in by_settings(clients):
         group = [clients[i] for i in members]
         models = _started(group, initial)
         for r in range(group[0].family.rounds(rounds)):
@@ -209,7 +209,7 @@ def personalize_many(clients: Sequence[VehicleClient], global_params: dict[str, 
     """:meth:`VehicleClient.personalize` of every client from the same θ̂ (its steps batched over the clients);
     ``weight``: Eq. 8's ω (default each client's ``settings.omega``)."""
     out: list = [None] * len(clients)
-    for members in _by_settings(clients):
+    for members in by_settings(clients):
         group = [clients[i] for i in members]
         settings = group[0].settings
         models = _started(group, global_params)

@@ -131,6 +131,10 @@ class Trainer:
             return clients[0].family.pooled(clients)
         return method_models(self.setup, spec, clients, self.federation(spec, outcome), outcome.records)
 
+    def train_on(self, data: ExperimentData, spec: registry.MethodSpec) -> dict | None:
+        """{vehicle: model} of ``spec`` trained on other data of the experiment (a training fold's), nothing kept."""
+        return Trainer(self.setup, data, self.laws).train(spec, TrainOutcome())
+
     def run(self, outcome: TrainOutcome, methods: Sequence[str] | None = None) -> TrainOutcome:
         """Every method of ``methods`` (default the setup's trained methods) into ``outcome``: the generic ones
         first, then each family's ``finalize`` over its methods, then the families with a training of their own."""

@@ -50,9 +50,8 @@ def nlpd(model, features, trajectories) -> float:
 
 
 def choose(trainer, spec: registry.MethodSpec) -> tuple[registry.MethodSpec, dict]:
-    """``spec`` with each "folds" option chosen on ``trainer``'s training folds, and the record of every choice."""
-    from federated.pipelines.methods import TrainOutcome, Trainer
-
+    """``spec`` with each "folds" option chosen on ``trainer``'s training folds, and the record of every choice
+    (``trainer``: a :class:`federated.pipelines.methods.Trainer`, whose ``train_on`` trains on a fold's data)."""
     record = {}
     vehicles = len(trainer.data.vehicles)
     folds = [fold_data(trainer.data, f) for f in range(PARTS)]
@@ -63,7 +62,7 @@ def choose(trainer, spec: registry.MethodSpec) -> tuple[registry.MethodSpec, dic
             candidate = registry.with_options(spec, **{key: value})
             per_fold = []
             for data, held in folds:
-                models = Trainer(trainer.setup, data, trainer.laws).train(candidate, TrainOutcome())
+                models = trainer.train_on(data, candidate)
                 per_fold.append(float(np.mean([nlpd(models[v], trainer.setup.features, held[v]) for v in held])))
             scores[f"{value:g}"] = per_fold
         means = [float(np.mean(scores[f"{v:g}"])) for v in grid]

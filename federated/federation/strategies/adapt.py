@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from federated.federation.strategies.perfedavg import (PerFedAvgOptions, _projected, _tensors, differentiable_problem,
+from federated.federation.strategies.perfedavg import (PerFedAvgOptions, projected, tensors, differentiable_problem,
                                                        loss_gradient)
 from federated.federation.strategies.personal import started
 from federated.federation.strategy import Personalization
@@ -36,9 +36,9 @@ class Adapt(Personalization):
             for client in clients:
                 model = started([client], [params])[0]
                 idx = conditioning_indices(client.num_examples, client.settings.sgd.batch_size)
-                theta = _tensors(params)
+                theta = tensors(params)
                 grad = loss_gradient(model, theta, torch.as_tensor(client.z[idx], dtype=DTYPE),
                                      torch.as_tensor(client.t[idx], dtype=DTYPE))
-                moved = _projected({k: theta[k] - alpha * grad[k] for k in theta}, model.train_box())
+                moved = projected({k: theta[k] - alpha * grad[k] for k in theta}, model.train_box())
                 out.append(client.conditioned({k: v.detach().numpy().copy() for k, v in moved.items()}))
         return out

@@ -51,11 +51,11 @@ def differentiable_problem(cls, family) -> str | None:
     return None
 
 
-def _tensors(params) -> dict[str, torch.Tensor]:
+def tensors(params) -> dict[str, torch.Tensor]:
     return {k: torch.tensor(np.asarray(v, dtype=np.float64), dtype=DTYPE, requires_grad=True) for k, v in params.items()}
 
 
-def _projected(params: dict[str, torch.Tensor], box) -> dict[str, torch.Tensor]:
+def projected(params: dict[str, torch.Tensor], box) -> dict[str, torch.Tensor]:
     return {k: (v.clamp(*box[k]) if k in box else v).detach().requires_grad_(True) for k, v in params.items()}
 
 
@@ -75,16 +75,16 @@ def meta_steps(model, z: np.ndarray, t: np.ndarray, steps: int, batch_size: int,
     n = len(tt)
     schedule = minibatch_schedule(n, min(batch_size, n), 3 * steps, torch.Generator().manual_seed(seed))
     box = model.train_box()
-    theta = _tensors(model.get_shared())
+    theta = tensors(model.get_shared())
     for s in range(steps):
         d1, d2, d3 = schedule[3 * s], schedule[3 * s + 1], schedule[3 * s + 2]
         g1 = loss_gradient(model, theta, zt[d1], tt[d1])
-        adapted = _projected({k: theta[k] - alpha * g1[k] for k in theta}, box)
+        adapted = projected({k: theta[k] - alpha * g1[k] for k in theta}, box)
         g2 = {k: g.detach() for k, g in loss_gradient(model, adapted, zt[d2], tt[d2]).items()}
         g3 = loss_gradient(model, theta, zt[d3], tt[d3], create_graph=True)
         names = sorted(theta)
         hv = dict(zip(names, torch.autograd.grad(sum((g3[k] * g2[k]).sum() for k in names), [theta[k] for k in names])))
-        theta = _projected({k: theta[k] - beta * (g2[k] - alpha * hv[k]) for k in theta}, box)
+        theta = projected({k: theta[k] - beta * (g2[k] - alpha * hv[k]) for k in theta}, box)
         if not all(bool(torch.isfinite(v).all()) for v in theta.values()):
             raise FloatingPointError(f"non-finite parameters at meta step {s}")
     return {k: v.detach().numpy().copy() for k, v in theta.items()}

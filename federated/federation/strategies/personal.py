@@ -17,7 +17,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from federated.federation.client import _by_settings, train_together
+from federated.federation.client import by_settings, train_together
 from federated.federation.strategy import Personalization
 
 
@@ -26,7 +26,7 @@ def each_or_alone(clients: Sequence, work) -> list:
     and settings, batched; when a batch fails, each of its clients alone, so a failing vehicle's outcome is its own
     exception and the others' results are theirs (but for rounding)."""
     out: list = [None] * len(clients)
-    for members in _by_settings(clients):
+    for members in by_settings(clients):
         group = [clients[i] for i in members]
         try:
             results = work(group)
