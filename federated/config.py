@@ -57,6 +57,8 @@ def needs_base(spec: registry.MethodSpec, methods, table: dict) -> str | None:
     personalization) when none of ``methods`` is it, else None."""
     if spec.personalization == registry.NONE or not spec.federated:
         return None
+    if getattr(registry.personalization(spec.personalization), "standalone", False):
+        return None  # the strategy's own models on the vehicles (Ditto's personal ones): no global method needed
     for m in methods:
         other = table[m]
         if other.personalization == registry.NONE and other.federation == spec.federation:
@@ -702,12 +704,33 @@ def load_setup(config: Path | ExperimentConfig, runner: str | None = None) -> Tr
     return setup
 
 
+def folds_problem(spec: registry.MethodSpec, setup: TrainSetup) -> str | None:
+    """Why the strategy options ``spec`` sets to "folds" cannot be chosen on training folds here (None: they can)."""
+    keys = registry.folds_keys(spec)
+    if keys and setup.fed.runner != "inprocess":
+        return (f'{keys[0]}: "{registry.FOLDS}" is chosen in-process on training folds, and the Flower nodes read '
+                "the config: give a value to run on Flower")
+    vehicles = None if setup.experiment.segment_data else len(setup.experiment.vehicles)
+    for key in keys:
+        if not registry.folds_grid(spec, key, vehicles):
+            return (f"{key}: the grid to choose it from on training folds is empty ({spec.sharing} states none"
+                    f"{' within the fleet' if key == 'k' else ''}): give a value")
+    return None
+
+
 def check_families(setup: TrainSetup) -> None:
     """ConfigError naming the method when a trained method's family cannot run on the experiment (its ``problem``)."""
     for name in setup.trained_methods:
         spec = setup.method(name)
         cls = registry.family(spec.family)
-        problem = cls(registry.options_of(cls, spec), setup).problem()
+        family = cls(registry.options_of(cls, spec), setup)
+        problem = family.problem()
+        for owner in _method_owners(spec)[1:]:  # the strategy and personalization over this family
+            problem = problem or owner.problem(family, setup, registry.options_of(owner, spec))
+        problem = problem or folds_problem(spec, setup)
         if problem is not None:
             key = f"methods.{name}" if name in (setup.experiment.extra.get("methods") or {}) else "model.methods"
+            option, _, why = problem.partition(": ")
+            if why and option in spec.options:  # the option at fault (IFCA's k) names the key
+                key, problem = f"methods.{name}.{option}", why
             raise _fail(setup.experiment.path, key, f"{name!r} ({spec.family}) cannot run here: {problem}")

@@ -31,6 +31,7 @@ from federated.data import ExperimentData
 from federated.federation.builders import make_clients, make_personalization, vehicle_arrays
 from federated.federation.client import VehicleClient, train_local_many
 from federated.federation.runners import run_federation
+from federated.pipelines import tuning
 
 
 @dataclass
@@ -62,7 +63,8 @@ def method_models(setup: TrainSetup, spec: registry.MethodSpec, clients: Sequenc
     ran = dict(zip([c.vehicle for c in rest],
                    personalization.personalize(rest, result.params, instructions, getattr(result, "states", {}))
                    if rest else []))
-    return {c.vehicle: c.conditioned(done[c.vehicle]) if c.vehicle in done else ran[c.vehicle] for c in clients}
+    return {c.vehicle: personalization.model_from(c, done[c.vehicle]) if c.vehicle in done else ran[c.vehicle]
+            for c in clients}
 
 
 class Trainer:
@@ -106,7 +108,7 @@ class Trainer:
                          and self.setup.method(m).personalization == registry.NONE), spec.name)
             result = run_federation(self.setup.fed.runner, clients, clients[0].model, self.setup.fed,
                                     desc=f"{self.setup.experiment.name} {base}", setup=self.setup,
-                                    method=base, personalize=self.personalizing(spec))
+                                    method=base, personalize=self.personalizing(spec), spec=spec)
             self._runs[key] = result
             if outcome is not None:
                 outcome.global_params[base] = result.params
@@ -119,12 +121,19 @@ class Trainer:
         if hasattr(family_cls, "fit_method"):
             family = family_cls(registry.options_of(family_cls, spec), self.setup)
             return family.fit_method(spec, self, outcome)
+        if registry.folds_keys(spec):  # a hyperparameter chosen on training folds first
+            spec, record = tuning.choose(self, spec)
+            outcome.records.setdefault("tuning", {})[spec.name] = record
         clients = self.clients(spec)
         if spec.sharing == registry.LOCAL:
             return dict(zip([c.vehicle for c in clients], train_local_many(clients, self.setup.fed.rounds)))
         if spec.sharing == registry.POOLED:
             return clients[0].family.pooled(clients)
         return method_models(self.setup, spec, clients, self.federation(spec, outcome), outcome.records)
+
+    def train_on(self, data: ExperimentData, spec: registry.MethodSpec) -> dict | None:
+        """{vehicle: model} of ``spec`` trained on other data of the experiment (a training fold's), nothing kept."""
+        return Trainer(self.setup, data, self.laws).train(spec, TrainOutcome())
 
     def run(self, outcome: TrainOutcome, methods: Sequence[str] | None = None) -> TrainOutcome:
         """Every method of ``methods`` (default the setup's trained methods) into ``outcome``: the generic ones
