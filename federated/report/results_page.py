@@ -34,6 +34,7 @@ from pathlib import Path
 from sim.base.atomic import write_atomic
 from sim.traffic.study import describe_network, traffic_table
 
+from federated import registry
 from federated.records import verdict
 from federated.report.bounds_sections import bound_counts, counts_text, tau_delta_traded
 from federated.report.law_parameters import law_value
@@ -413,10 +414,12 @@ def bench_lines(root: Path) -> list[str]:
 
 
 def readme_methods(runs: list[ExperimentResults]) -> list[str]:
-    """The README table's method columns: the paper family's headline methods (:meth:`ReportMethods.headline`) of
-    the registry's table and of the specs the experiments record (a method an experiment did not train shows "—")."""
+    """The README table's method columns: the paper family's headline methods (:meth:`ReportMethods.headline`)
+    among the registry's default methods and those an experiment trained (one it did not train shows "—"; a
+    registered method no experiment trained has no column)."""
     table = ReportMethods.of_pages(r.methods for r in runs)
-    return table.headline(table.specs)
+    trained = {m for r in runs for m in headline(r.metrics)}
+    return table.headline([m for m in table.specs if m in trained or m in registry.DEFAULT_METHODS])
 
 
 def readme_table(runs: list[ExperimentResults]) -> str:
