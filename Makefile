@@ -14,9 +14,9 @@ CONFIG ?= $(sort $(wildcard scenarios/*.toml))
 JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 # Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once),
 # the longest files first (tests/conftest.py LONGEST_FIRST; xdist would order them by test count).
-# The Flower tests mostly wait on their processes: one worker more than cores fills that time
-# (two a core measured no faster on 2 cores: the rest contend).
-TEST_JOBS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
+# The Flower tests mostly wait on their processes: two workers more than cores fill that time (2 cores:
+# 8 min 35 s of tests with 4 workers, 12 min with 3).
+TEST_JOBS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 2 )))
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
 

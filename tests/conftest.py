@@ -22,9 +22,10 @@ SMOKE = SCENARIOS / "smoke" / "smoke.toml"
 # so that their waiting on Flower processes overlaps the rest of the suite instead of ending it.
 # xdist's default order, by number of tests per file, put these few-test files last. A
 # scheduling hint only: a file not named here runs after them, in collection order.
-LONGEST_FIRST = ("test_flower_runs.py", "test_flower_tls.py", "test_bad_input_federated.py", "test_flower_recorded.py",
-                 "test_flower_node_kill.py", "test_flower_cli.py", "test_fed_pipeline.py", "test_sim_traffic.py",
-                 "test_sim_sweep.py", "test_bad_input_sim.py")
+LONGEST_FIRST = ("test_pfl_flower.py", "test_flower_tls.py", "test_flower_runs.py", "test_plugins.py",
+                 "test_flower_node_kill.py", "test_bad_input_federated.py", "test_flower_cli.py", "test_flower_recorded.py",
+                 "test_sim_sweep.py", "test_families.py", "test_signals.py", "test_setting_effect.py", "test_setting_law.py",
+                 "test_setting_gp.py", "test_fed_pipeline.py", "test_sim_traffic.py", "test_bad_input_sim.py")
 
 
 def pytest_collection_modifyitems(config, items):
