@@ -12,9 +12,9 @@ from pathlib import Path
 
 from sim.base.atomic import write_atomic
 
-from federated.report import (bounds_sections, fleet_law_sections, fleet_sections, novelty_sections, privacy_sections,
-                             recorded_sections, replay_recorded_sections, replay_sections, setting_sections, train_sections,
-                             uncertainty_sections)
+from federated.report import (bounds_sections, cluster_sections, fleet_law_sections, fleet_sections, novelty_sections,
+                             privacy_sections, recorded_sections, replay_recorded_sections, replay_sections, setting_sections,
+                             train_sections, uncertainty_sections)
 from federated.report.results import ExperimentResults
 
 Section = Callable[[ExperimentResults], "str | None"]
@@ -35,6 +35,7 @@ SECTIONS: tuple[Section, ...] = (
     train_sections.section_findings,
     fleet_sections.section_learning_curves,
     train_sections.section_rounds,
+    cluster_sections.section_clusters,
     uncertainty_sections.section_uncertainty,
     uncertainty_sections.section_uncertainty_targets,
     uncertainty_sections.section_uncertainty_sharing,
