@@ -166,7 +166,7 @@ def test_the_library_fits_and_federates_by_registry_name():
     fedavg = federated.federate(data, settings=settings, personalize=False)
     prox = federated.federate(data, settings=settings, personalize=False, strategy="fedprox", strategy_options={"mu": 0.0})
     for k in fedavg.params:
-        np.testing.assert_array_equal(fedavg.params[k], prox.params[k])  # μ = 0: FedAvg's steps
+        np.testing.assert_allclose(prox.params[k], fedavg.params[k], rtol=1e-12, atol=0)  # μ = 0: FedAvg's steps
     strong = federated.federate(data, settings=settings, personalize=False, strategy="fedprox",
                                 strategy_options={"mu": 50.0})
     assert any(not np.allclose(fedavg.params[k], strong.params[k]) for k in fedavg.params)

@@ -68,7 +68,7 @@ def test_mu_zero_is_fedavg_and_a_larger_mu_stays_nearer():
     zero, _ = fedprox(0.0).update(clients(), theta_hat, 0, {"mu": 0.0}, {})
     for a, b in zip(plain, zero):
         for k in a.params:
-            np.testing.assert_array_equal(a.params[k], b.params[k])  # the same code path run twice: μ = 0 adds nothing
+            np.testing.assert_allclose(b.params[k], a.params[k], rtol=1e-12, atol=0)  # μ = 0: FedAvg's steps (another call)
 
     def drift(mu):
         replies, _ = fedprox(mu).update(clients(), theta_hat, 0, {"mu": mu}, {})

@@ -97,19 +97,12 @@ class Mechanism:
         return cls(float(raw["clip"]), float(raw["noise_multiplier"]), int(raw["fleet_size"]), int(raw["seed"]))
 
 
-class DPFedAvg(FedAvg):
-    """A strategy's rounds with the module's mechanism: clipped updates, uniform 1/n, Gaussian noise.
+class Wrapping(FedAvg):
+    """A strategy over another's vehicles: ``inner``'s ``configure`` and ``update`` (default FedAvg's U
+    local steps), the wrapper's own ``aggregate``; ``norms`` collects the updates' ‖Δ_v‖₂."""
 
-    ``inner``: the strategy whose vehicles' work it keeps (``configure`` and ``update``; default
-    FedAvg's U local steps, e.g. FedProx's proximal steps); the aggregation is always the
-    mechanism's (:meth:`aggregate`), so a private strategy is any strategy whose server averages.
-    ``norms`` collects every accepted update's ‖Δ_v‖₂ before clipping (the aggregator's
-    own diagnostic; it is not published).
-    """
-
-    def __init__(self, template, bounds, mechanism: Mechanism, min_replies: int = 1, inner: FedAvg | None = None):
+    def __init__(self, template, bounds, min_replies: int = 1, inner: FedAvg | None = None):
         super().__init__(template, bounds, min_replies)
-        self.mechanism = mechanism
         self.inner = inner
         self.norms: list[float] = []
 
@@ -120,6 +113,21 @@ class DPFedAvg(FedAvg):
         if self.inner is None:
             return super().update(clients, params, round_index, instructions, states)
         return self.inner.update(clients, params, round_index, instructions, states)
+
+
+class DPFedAvg(Wrapping):
+    """A strategy's rounds with the module's mechanism: clipped updates, uniform 1/n, Gaussian noise.
+
+    ``inner``: the strategy whose vehicles' work it keeps (``configure`` and ``update``; default
+    FedAvg's U local steps, e.g. FedProx's proximal steps); the aggregation is always the
+    mechanism's (:meth:`aggregate`), so a private strategy is any strategy whose server averages.
+    ``norms`` collects every accepted update's ‖Δ_v‖₂ before clipping (the aggregator's
+    own diagnostic; it is not published).
+    """
+
+    def __init__(self, template, bounds, mechanism: Mechanism, min_replies: int = 1, inner: FedAvg | None = None):
+        super().__init__(template, bounds, min_replies, inner)
+        self.mechanism = mechanism
 
     def aggregate(self, replies: Sequence[Reply], start=None, round_index: int = 0) -> dict[str, np.ndarray]:
         self.enough(replies)
@@ -142,25 +150,12 @@ class DPFedAvg(FedAvg):
         return float(np.mean([r.metrics[key] for r in replies]))
 
 
-class NormRecorder(FedAvg):
+class NormRecorder(Wrapping):
     """A strategy's rounds unchanged (``inner``, default FedAvg: the same θ̂) that record every update's
     ‖θ_v − θ̂‖₂ per round.
 
     Used to choose the clip norm from a non-private run's training-side quantities.
     """
-
-    def __init__(self, template, bounds, min_replies: int = 1, inner: FedAvg | None = None):
-        super().__init__(template, bounds, min_replies)
-        self.inner = inner
-        self.norms: list[float] = []
-
-    def configure(self, round_index, params):
-        return {} if self.inner is None else self.inner.configure(round_index, params)
-
-    def update(self, clients, params, round_index, instructions, states):
-        if self.inner is None:
-            return super().update(clients, params, round_index, instructions, states)
-        return self.inner.update(clients, params, round_index, instructions, states)
 
     def aggregate(self, replies: Sequence[Reply], start=None, round_index: int = 0) -> dict[str, np.ndarray]:
         base = flatten(start)

@@ -12,6 +12,7 @@ A step of 1·Δ_t is FedAvg.
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -22,16 +23,16 @@ from federated.federation.strategies.fedavg import FedAvg
 from federated.federation.strategy import weighted_mean
 
 
-class ServerStep(FedAvg):
+class ServerStep(FedAvg, ABC):
     """FedAvg's vehicles, a server optimiser's step (subclasses write :meth:`step`)."""
 
     @classmethod
     def problem(cls, family, setup, options):
         return private_problem(cls, setup)
 
+    @abstractmethod
     def step(self, params: dict[str, np.ndarray], delta: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """θ_{t+1} from θ_t and Δ_t (before the projection); updates the optimiser's state."""
-        raise NotImplementedError
 
     def aggregate(self, replies: Sequence[Reply], start: Mapping[str, np.ndarray] | None = None,
                   round_index: int = 0) -> dict[str, np.ndarray]:

@@ -37,6 +37,7 @@ when it wrote the formula itself.
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -48,7 +49,7 @@ LOG_BOUND = 12.0  # |log σ|, |log l| ≤ 12 plausible at all (a factor e¹² �
 LOG_BOX = (-7.0, 7.0)  # the box training projects log σ_o and log l onto (strictly inside LOG_BOUND)
 
 
-class Kernel:
+class Kernel(ABC):
     """A stationary covariance c(z, z') of standardised inputs whose parameters are shared-record entries.
 
     Subclasses give ``initial_params``, ``param_bounds``, ``train_box`` and ``matrix``; the rest has
@@ -56,21 +57,21 @@ class Kernel:
 
     in_file = False  # whether a model file can hold it (files imply the RBF kernel)
 
+    @abstractmethod
     def initial_params(self, input_dim: int) -> dict[str, np.ndarray]:
         """θ₀ of the kernel's parameters (their names and shapes in the record)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def param_bounds(self, input_dim: int) -> dict[str, tuple[float, float]]:
         """The plausible range of each parameter (a reply outside is rejected)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def train_box(self, input_dim: int) -> dict[str, tuple[float, float]]:
         """The box training projects each parameter onto (inside ``param_bounds``)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def matrix(self, params: Mapping[str, torch.Tensor], z1: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
         """c(z1_i, z2_j) for all pairs, shape (n1, n2), differentiable in ``params``."""
-        raise NotImplementedError
 
     def cross(self, params: Mapping[str, np.ndarray], cond_z: np.ndarray) -> "CrossKernel":
         """k(·, Z) at ``params`` against the conditioning set ``cond_z`` (M, d)."""

@@ -26,6 +26,7 @@ which the caller falls back: ``affine`` (the stacked posterior means and the rep
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -39,7 +40,7 @@ WEIGHT_BOX = (-100.0, 100.0)  # the box training projects the weights onto
 RESIDUAL_VARIANCES = ("scaled", "epistemic")  # the predictive variance under a fixed mean (module docstring)
 
 
-class Mean:
+class Mean(ABC):
     """The GP's own prior mean m_r(z; θ) (standardised target units); θ: its entries of the shared record."""
 
     name = ""  # the model file's GPSpec.mean (a name in MEANS)
@@ -53,13 +54,13 @@ class Mean:
     def train_box(self, input_dim: int) -> dict[str, tuple[float, float]]:
         return {}
 
+    @abstractmethod
     def __call__(self, z: np.ndarray, params: Mapping[str, np.ndarray]) -> np.ndarray:
         """m_r(z) (n,) for standardised inputs z (n, d)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def torch(self, z: torch.Tensor, params: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """m_r(z) on torch tensors, differentiable in ``params`` (the training loss)."""
-        raise NotImplementedError
 
     def affine(self, params: Mapping[str, np.ndarray], input_dim: int) -> tuple[float, np.ndarray] | None:
         """(w₀, w) with m_r(z) = w₀ + wᵀz, or None for a mean that is not affine."""
@@ -137,7 +138,7 @@ def gp_mean(name: str) -> Mean:
     return MEANS[name]()
 
 
-class FixedMean:
+class FixedMean(ABC):
     """m(z), a fixed mean under the GP (standardised target units), never shared; see the module docstring.
 
     A subclass gives ``__call__`` (numpy) and ``torch``; a car's law also ``with_law`` and the file's
@@ -148,13 +149,13 @@ class FixedMean:
     law = None  # the car's calibrated law, when the mean is one
     identity = False  # whether t̂ is the GP's posterior mean itself (only NO_FIXED_MEAN)
 
+    @abstractmethod
     def __call__(self, z: np.ndarray) -> np.ndarray:
         """m(z) (n,) for standardised inputs z (n, d)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def torch(self, z: torch.Tensor) -> torch.Tensor:
         """m(z) on torch tensors (the training targets)."""
-        raise NotImplementedError
 
     def check(self, features: FeatureSpec, residual_scale: float, residual_variance: str) -> None:
         """Raise ValueError if a model of ``features`` cannot have this mean with these options."""
