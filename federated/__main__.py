@@ -4,6 +4,8 @@ page and the README's table from every experiment's results) and ``python -m fed
 Exit status (as ``python -m sim``, :mod:`sim.base.cli`): 0 done, 2 bad input, 1 a failure
 (training, SUMO, or results that cannot be written), 130 SIGINT, 143 SIGTERM; every
 failure is one ``error:`` line on stderr and leaves the previous results as they were.
+A signal while the pipeline's modules load (torch, whose import aborts the process on a
+Python exception) is held until they are loaded (:func:`sim.base.signals.held`).
 """
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from sim.base import signals
 from sim.base.cli import exit_command, run_main
 
 
@@ -42,7 +45,8 @@ def _main(argv: list[str] | None) -> int:
     flower.add_argument("args", nargs=argparse.REMAINDER)
     args = parser.parse_args(argv)
     if args.command == "flower":
-        from federated.federation.flower.__main__ import main as flower_main
+        with signals.held():  # torch's import cannot take a signal's exception: the module docstring
+            from federated.federation.flower.__main__ import main as flower_main
 
         return flower_main(args.args)
     if args.command == "docs":
@@ -52,10 +56,12 @@ def _main(argv: list[str] | None) -> int:
             bad = _config_error(args.configs[0], args.runner)  # what train_main would stop at first
             if bad is not None:
                 return bad
-        from federated.pipelines.train import train_main
+        with signals.held():
+            from federated.pipelines.train import train_main
 
         return train_main(args.configs, runner=args.runner, jobs=args.jobs)
-    from federated.pipelines.replay import replay_main
+    with signals.held():
+        from federated.pipelines.replay import replay_main
 
     return replay_main(args.configs, jobs=args.jobs)
 

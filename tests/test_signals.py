@@ -167,6 +167,38 @@ def test_a_replay_signalled_at_a_spread_of_instants_ends_143_untouched_or_comple
             assert snapshot(results) == before, f"the results changed (signal at {fraction * seconds:.1f} s)"
 
 
+def test_a_sigterm_while_torch_loads_waits_for_its_import_then_ends_143(tmp_path):
+    """torch's import runs Python from C++ where an exception aborts the process (``terminate called
+    after throwing an instance of 'pybind11::error_already_set'``, status -6, no line). Where the
+    signal lands inside that C++ is a matter of microseconds, so the abort cannot be aimed at; what
+    is checked is the mechanism that prevents it: a SIGTERM as torch's first module is looked up
+    raises nothing inside the import (torch is whole afterwards), and then ends the command, 143."""
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    fired, loaded = tmp_path / "fired", tmp_path / "loaded"
+    (hook / "sitecustomize.py").write_text(textwrap.dedent(f"""
+        import atexit, os, signal, sys
+
+        class _SignalAtTorch:
+            def find_spec(self, name, path=None, target=None):
+                if name == "torch":
+                    sys.meta_path.remove(self)
+                    open({str(fired)!r}, "w").close()
+                    os.kill(os.getpid(), signal.SIGTERM)
+                return None
+
+        sys.meta_path.insert(0, _SignalAtTorch())
+        atexit.register(lambda: open({str(loaded)!r}, "w").write(
+            " ".join(m for m in ("torch.nn", "torch.functional", "torch.sparse") if m in sys.modules)))
+    """))
+    config = tmp_path / "unread.toml"  # the pipeline's modules load before the config is read
+    outcome = run(["-m", "federated", "replay", config], {"PYTHONPATH": f"{hook}{os.pathsep}{REPO}",
+                                                          "DRIVEFED_RESULTS": str(tmp_path / "results")})
+    assert fired.exists(), outcome["stderr"][-3000:]
+    one_line(outcome, 143, UNTOUCHED)
+    assert loaded.read_text().split() == ["torch.nn", "torch.functional", "torch.sparse"], outcome["stderr"][-3000:]
+
+
 # -- the worker pool (a toy command: each item sleeps, then swaps its results folder in) ---------
 
 TOY = textwrap.dedent("""

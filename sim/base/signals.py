@@ -20,7 +20,8 @@ from __future__ import annotations
 import signal
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TypeVar
 
@@ -84,6 +85,24 @@ def stop_raising() -> None:
     """The command's body is over: from now on the handler only records."""
     global _raising
     _raising = False
+
+
+@contextmanager
+def held() -> Iterator[None]:
+    """A signal inside is recorded, not raised, and raised as the block ends: for native code
+    that cannot take a Python exception. torch's import runs Python from C++ (pybind11) where
+    an exception is ``std::terminate``: a SIGTERM raised there aborted the process (status -6,
+    a C++ message, no line). Main thread only; elsewhere (and outside a command) it does nothing."""
+    global _raising
+    if threading.current_thread() is not threading.main_thread() or not _raising:
+        yield
+        return
+    _raising = False
+    try:
+        yield
+    finally:
+        _raising = True
+    raise_if_signalled()
 
 
 def received() -> int | None:

@@ -23,6 +23,7 @@ import json
 import sys
 from pathlib import Path
 
+from sim.base import signals
 from sim.config.experiment import ConfigError
 
 from federated.federation.flower import tls
@@ -76,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     certs.add_argument("--port", type=int, default=9092, help="SuperLink port in the printed commands")
     args = parser.parse_args(argv)
 
-    from federated.federation.flower.runner import run_fleet
+    with signals.held():  # torch's import cannot take a signal's exception (sim.base.signals.held)
+        from federated.federation.flower.runner import run_fleet
     from federated.config import load_setup
     from sim.datasets.recorder import results_dir
 
