@@ -15,6 +15,8 @@ of what there is to ``$DRIVEFED_RESULTS/results.md`` and says so on stderr. With
   verdicts, every number read from those files;
 - per traffic experiment (a ``traffic.json`` of ``python -m sim traffic``, with or without a
   metrics.json beside it): every run's traffic metrics by AV class and penetration;
+- every sharing method against its local one over the experiments: a table and a heat map
+  (:mod:`federated.report.baseline_comparison`, the figure beside the page);
 - the README's compact table (one row per experiment), between :data:`BEGIN` and
   :data:`END`; the rest of the README is left as it is.
 
@@ -36,6 +38,7 @@ from sim.traffic.study import describe_network, traffic_table
 
 from federated import registry
 from federated.records import verdict
+from federated.report.baseline_comparison import FIGURE, comparison, comparison_lines, heatmap_png
 from federated.report.bounds_sections import bound_counts, counts_text, tau_delta_traded
 from federated.report.law_parameters import law_value
 from federated.report.learning_curves import vehicle_score
@@ -449,6 +452,9 @@ def results_page(runs: list[ExperimentResults], root: Path | None = None) -> str
              "Each experiment's full report (every table, the federation rounds, figures) is "
              "`results/<experiment>/report.md`.", ""]
     out = intro + readme_table(runs).splitlines() + [""]
+    lines = comparison_lines(comparison(runs, headline), fmt)
+    if lines:
+        out += lines + [""]
     for r in runs:
         out += [experiment_section(r), ""]
     if root is not None:
@@ -489,8 +495,13 @@ def write_pages(root: Path, out: Path, readme: Path | None) -> list[Path]:
     if readme is not None and Path(readme).is_file():  # checked before anything is written
         text = Path(readme).read_text()
         new = replace_between_markers(text, readme_table(runs), str(readme))
+    comp = comparison(runs, headline)
+    written = []
+    if comp.cells:  # the page links it
+        write_atomic(Path(out).parent / FIGURE, heatmap_png(comp))
+        written.append(Path(out).parent / FIGURE)
     write_atomic(Path(out), page)
-    written = [Path(out)]
+    written.append(Path(out))
     if new is not None:
         if new != text:
             write_atomic(Path(readme), new)
