@@ -13,8 +13,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from sim.base import signals
-from sim.base.cli import exit_command, run_main
+from sim.base.threads import one_thread_each
+
+one_thread_each()  # before numpy and torch are imported (sim.base.threads: the measured cost of more)
+
+from sim.base import signals  # noqa: E402
+from sim.base.cli import exit_command, run_main  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,10 +21,12 @@ from __future__ import annotations
 import os
 import sys
 
+from sim.base.threads import one_thread_each
+
 # sim's matrices are tiny (one follower's 7x22 map): BLAS threads only spin, and with
 # --jobs N worker processes each process's spinning threads took ~2x the CPU (measured
-# on exp4_fleet: 13.5 vs 6.2 s user). Set before numpy is imported; same results.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# on exp4_fleet: 13.5 vs 6.2 s user). Set before numpy is imported.
+one_thread_each()
 
 import argparse
 from pathlib import Path

@@ -8,10 +8,14 @@ import sys
 import textwrap
 from pathlib import Path
 
-import numpy as np
-import pytest
+from sim.base.threads import one_thread_each
 
-from sim.config.experiment import VehicleClass
+one_thread_each()  # each test worker a thread per library, as the commands (before numpy and torch are imported)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from sim.config.experiment import VehicleClass  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIOS = REPO / "scenarios"

@@ -27,7 +27,7 @@ from matplotlib.colors import TwoSlopeNorm  # noqa: E402
 
 from federated.report.figures import png_bytes  # noqa: E402
 from federated.report.roles import ReportMethods, Role  # noqa: E402
-from federated.report.ties import RULE, tied  # noqa: E402
+from federated.report.ties import tied  # noqa: E402
 
 #: Where the results page links the figure, relative to docs/results.md.
 FIGURE = "figures/baselines.png"
@@ -133,7 +133,8 @@ def comparison_lines(comp: Comparison, fmt: Callable[[float | None], str]) -> li
     out = ["## Sharing against local, every experiment", "",
            "Each sharing method's median speed RMSE over its local method's (same family and options: `local` for "
            "`ifca`, `local_mean` for `ifca_mean`, `calibrated` for `federated_calibrated`); below 1 sharing helped, "
-           f"`tie`: within the resolution ({RULE}); —: not trained there.", "", f"![ratio to local]({FIGURE})", ""]
+           "`tie`: the two within the resolution stated under the table above, whatever the ratio; —: not trained "
+           "there.", "", f"![ratio to local]({FIGURE})", ""]
     head = ["method"] + [f"`{e}`" for e in comp.experiments] + ["beats local", "ties", "loses"]
     out += ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for m in comp.methods:
