@@ -12,6 +12,7 @@ import pytest
 from federated.data import ExperimentData, VehicleData
 from federated.model.selection import recalibration
 from federated.model.features import training_pairs
+from federated.model.kinds.gp_mixture import GPMixture
 from federated.model.kinds.physics_model import PhysicsDriverModel
 from federated.model.evaluation.uncertainty import gaussian_scores
 from tests.test_recorded_uncertainty import DT, LAW, physics_gp, trajectory
@@ -113,3 +114,20 @@ def test_recalibration_never_reads_the_test_files():
     moved = ExperimentData("x", DT, {}, {"car": dataclasses.replace(car, train={k: dataclasses.replace(
         v, accel=v.accel + 0.5) for k, v in car.train.items()})})
     assert recalibration.fit_models(models, moved)[0] != fitted
+
+
+def test_an_apfl_mix_is_refitted_on_a_fold_gp_by_gp_its_alpha_kept():
+    """APFL's model (a mix of a personal and a global GP) on a recorded car: each GP conditioned on the fold's
+    files, as each alone would be; the fold residuals are those of the mix of the two fold models."""
+    car = _car(3)
+    files = list(car.train.values())
+    personal, global_ = physics_gp(0.5, files), physics_gp(1.0, files)
+    mix = GPMixture(personal, global_, 0.3)
+    fold = recalibration.fold_model(mix, files[:2])
+    assert isinstance(fold, GPMixture) and fold.alpha == 0.3
+    x, _ = training_pairs(mix.features, files[2], DT)
+    for got, alone in ((fold.personal, recalibration.fold_model(personal, files[:2])),
+                       (fold.global_, recalibration.fold_model(global_, files[:2]))):
+        np.testing.assert_allclose(got.predict_dist(x)[0], alone.predict_dist(x)[0], rtol=1e-12, atol=1e-12)
+    assert not np.allclose(fold.predict(x), mix.predict(x), rtol=1e-6)  # the fold held file 3 out
+    assert [r.size for r in recalibration.fold_residuals(mix, car)] == [499, 499, 499]

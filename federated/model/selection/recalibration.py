@@ -16,7 +16,8 @@ from the car's **training files only**:
    conditioning set), a ``linear_acc`` law (:class:`~federated.model.kinds.physics_model.PhysicsDriverModel`)
    takes residual_std = the std of its one-step residual on the other folds, a
    :class:`~federated.model.kinds.residual_gaussian.ResidualGaussian` its mean squared residual
-   there. Then u = (y − μ)/σ of the fold model's one-step predictions on the held-out file.
+   there, APFL's mix (:class:`~federated.model.kinds.gp_mixture.GPMixture`) each of its two GPs
+   (α kept). Then u = (y − μ)/σ of the fold model's one-step predictions on the held-out file.
 3. The u of all folds are pooled and the **rule** (fixed in advance, :func:`fit`): a
    Student-t on u with location 0 (the mean is not touched), scale s and degrees of freedom
    ν by maximum likelihood, ν on the grid :data:`NU_GRID` (∞ = Gaussian, s² = mean u²), s
@@ -53,6 +54,7 @@ from scipy.stats import t as student_t
 
 from federated.data import VehicleData
 from federated.model.features import training_pairs
+from federated.model.kinds.gp_mixture import GPMixture
 from federated.model.kinds.physics_model import PhysicsDriverModel, one_step_residual
 from federated.model.kinds.setting_gp import SettingGPModel, setting_gp
 from federated.model.kinds.residual_gaussian import ResidualGaussian
@@ -94,6 +96,8 @@ def fold_model(model, train):
         return out
     if isinstance(model, ResidualGaussian):
         return ResidualGaussian(model.features, model.mean_fn, *_arrays(model, train))
+    if isinstance(model, GPMixture):  # APFL's mix: each of its GPs refitted, alpha kept
+        return GPMixture(fold_model(model.personal, train), fold_model(model.global_, train), model.alpha)
     if hasattr(model, "condition"):  # a GP (a copy keeps its law prior and c_r)
         out = copy.deepcopy(model)
         x, y = _arrays(model, train)
