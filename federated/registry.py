@@ -150,6 +150,9 @@ _METHODS: dict[str, MethodSpec] = {m.name: m for m in (
 #: The personalized-FL baselines (each a method and its ``_mean``): their strategies' key hyperparameters are chosen
 #: on training folds (``[baselines]``, :mod:`federated.pipelines.tuning`)
 PFL_METHODS = ("fedprox", "fedavgm", "fedadam", "fedyogi", "ditto", "pfedme", "perfedavg", "apfl", "ifca")
+#: Every baseline method: each of :data:`PFL_METHODS` and its ``_mean`` (the results page compares them in a section
+#: of their own, not in the README's compact table)
+BASELINE_METHODS = tuple(name for base in PFL_METHODS for name in (base, f"{base}_mean"))
 #: What a recorded experiment always trains beside ``[model] methods``: the car's own calibrated law, whose
 #: model is also the GP's prior mean under ``[model] prior = "calibrated"`` (a method name)
 RECORDED_BASELINE = "calibrated"
@@ -332,6 +335,6 @@ def load_plugins(modules, base: Path | None = None) -> list[str]:
     return loaded
 
 
-__all__ = ["DEFAULT_METHODS", "FLAG_METHODS", "LOCAL", "PFL_METHODS", "FOLDS", "folds_grid", "folds_keys", "RECORDED_BASELINE", "NONE", "POOLED", "MethodSpec", "PluginError", "family", "family_of_kind",
+__all__ = ["BASELINE_METHODS", "DEFAULT_METHODS", "FLAG_METHODS", "LOCAL", "PFL_METHODS", "FOLDS", "folds_grid", "folds_keys", "RECORDED_BASELINE", "NONE", "POOLED", "MethodSpec", "PluginError", "family", "family_of_kind",
            "load_plugins", "method", "methods", "names", "options_of", "ordered", "personalization", "register_family",
            "register_method", "register_personalization", "register_strategy", "strategy", "with_options"]

@@ -11,7 +11,7 @@ import pytest
 from federated.__main__ import main
 from federated.report.baseline_comparison import FIGURE, comparison, comparison_lines, heatmap_png
 from federated.report.results import ExperimentResults
-from federated.report.results_page import fmt, headline
+from federated.report.results_page import fmt, headline, readme_table
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -64,3 +64,12 @@ def test_the_docs_command_writes_the_figure_beside_the_page(tmp_path, monkeypatc
     first = figure.read_bytes()
     assert main(["docs", "--out", str(out)]) == 0
     assert figure.read_bytes() == first  # the same results, the same bytes
+
+
+def test_the_readme_leaves_the_baselines_to_the_page(tmp_path):
+    """The README's compact table keeps the paper's methods; a trained baseline is in the page's comparison."""
+    runs = [experiment(tmp_path, "e", {"local": 1.0, "personalized": 0.9, "ifca_mean": 0.5, "local_mean": 1.0})]
+    head = readme_table(runs).splitlines()[0]
+    assert "`personalized`" in head and "ifca" not in head
+    assert "`ifca_mean` 0.5" in readme_table(runs)  # the best is still named
+    assert "| `ifca_mean` | 0.5 |" in "\n".join(comparison_lines(comparison(runs, headline), fmt))

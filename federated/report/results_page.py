@@ -419,9 +419,10 @@ def bench_lines(root: Path) -> list[str]:
 def readme_methods(runs: list[ExperimentResults]) -> list[str]:
     """The README table's method columns: the paper family's headline methods (:meth:`ReportMethods.headline`)
     among the registry's default methods and those an experiment trained (one it did not train shows "—"; a
-    registered method no experiment trained has no column)."""
+    registered method no experiment trained has no column), the personalized-FL baselines left to the page's
+    comparison section (:mod:`federated.report.baseline_comparison`)."""
     table = ReportMethods.of_pages(r.methods for r in runs)
-    trained = {m for r in runs for m in headline(r.metrics)}
+    trained = {m for r in runs for m in headline(r.metrics)} - set(registry.BASELINE_METHODS)
     return table.headline([m for m in table.specs if m in trained or m in registry.DEFAULT_METHODS])
 
 
