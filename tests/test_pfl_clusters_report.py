@@ -59,3 +59,12 @@ def test_a_fleet_is_compared_with_its_families(tmp_path):
 def test_no_section_without_clusters_or_groups(tmp_path):
     assert section_clusters(write_metrics(tmp_path, [{}], {"a": {"class": "c"}})) is None
     assert section_clusters(write_metrics(tmp_path, [{"a": 0}], {})) is None
+
+
+def test_vehicles_of_one_class_are_listed_not_scored(tmp_path):
+    """exp1's three cars are of one class, recorded cars all "recorded": a purity of 1 would say nothing."""
+    results = write_metrics(tmp_path, [{"a": 0, "b": 1, "c": 0}],
+                            vehicles={v: {"class": "acc"} for v in "abc"})
+    text = section_clusters(results)
+    assert "cluster 0: acc 2; cluster 1: acc 1" in text and "nothing to score" in text
+    assert "purity" not in text.split("ARI:")[1]  # only the heading explains the two numbers

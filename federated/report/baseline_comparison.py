@@ -112,7 +112,7 @@ def heatmap_png(comp: Comparison) -> bytes:
         for j, e in enumerate(comp.experiments):
             c = comp.cell(e, m)
             if c is not None:
-                text = "tie" if c.tie else (f"{c.ratio:.2f}" if c.ratio < 10 else f"{c.ratio:.0f}")
+                text = "tie" if c.tie else (f"{c.ratio:.2f}" if c.ratio < 10 else f"{c.ratio:.2g}")
                 ax.text(j, i, text, ha="center", va="center", fontsize=6.5,
                         color="white" if abs(values[i, j]) > 0.6 else "black")
     ax.set_xticks(range(cols), comp.experiments, rotation=35, ha="right", fontsize=7)

@@ -11,7 +11,8 @@ else the vehicles' classes (``settings.vehicles.<v>.class``). Two numbers:
   pair of vehicles, corrected for chance (1.0 identical, about 0 at chance); undefined ("—")
   when both partitions put every vehicle alone or all together, as with one vehicle per class.
 
-Recorded cars have no known group here: no section.
+Where every vehicle is of one group (exp1's one class, recorded cars, all of class ``recorded``) there is
+nothing to score: the clusters are listed, without purity or ARI (a purity of 1 would say nothing).
 """
 from __future__ import annotations
 
@@ -87,9 +88,12 @@ def section_clusters(results: ExperimentResults) -> str | None:
             members.setdefault(j, Counter())[groups.get(v, "?")] += 1
         parts = "; ".join(f"cluster {j}: " + ", ".join(f"{g} {n}" for g, n in sorted(c.items()))
                           for j, c in sorted(members.items()))
+        line = f"- `{method}`: {len(members)} cluster(s) of {len(clusters)} vehicles ({parts})"
+        if len(set(groups.values())) < 2:
+            out.append(line + f"; the vehicles are all of one of the {what}: nothing to score.")
+            continue
         ari = adjusted_rand_index(clusters, groups)
-        out.append(f"- `{method}`: {len(members)} cluster(s) of {len(clusters)} vehicles ({parts}); purity "
-                   f"{purity(clusters, groups):.2f}, ARI {'—' if ari is None else f'{ari:.2f}'}.")
+        out.append(line + f"; purity {purity(clusters, groups):.2f}, ARI {'—' if ari is None else f'{ari:.2f}'}.")
     return "\n".join(out) + "\n"
 
 
