@@ -15,7 +15,7 @@ JOBS ?= $(shell nproc 2>/dev/null || echo 1)
 # Test workers (pytest-xdist; whole files to a worker, so a module's fixtures are built once),
 # the longest files first (tests/conftest.py LONGEST_FIRST; xdist would order them by test count).
 # The Flower tests mostly wait on their processes: two workers more than cores fill that time (2 cores:
-# 8 min 35 s of tests with 4 workers, 12 min with 3; 6 min 50 s with 4 once each ran its libraries one thread each).
+# 8 min 35 s of tests with 4 workers, 12 min with 3; 5 min 53 s with 4 once each ran its libraries one thread each).
 TEST_JOBS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 2 )))
 # The stamp names the pyproject hash, so changing dependencies reinstalls.
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-10)-$(EXTRAS)
