@@ -99,7 +99,8 @@ def _docs(out: Path | None, readme: Path | None) -> int:
     from sim.base.cli import fail
     from sim.datasets.recorder import results_dir
 
-    from federated.report.results_page import ResultsPageError, missing_results, shipped_experiments, write_pages
+    with signals.held():  # matplotlib's and torch's native modules load here too
+        from federated.report.results_page import ResultsPageError, missing_results, shipped_experiments, write_pages
 
     root = results_dir()
     expected = shipped_experiments(SCENARIOS) if out is None and readme is None else []
