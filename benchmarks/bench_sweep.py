@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `python -m sim` does (effective if numpy is not loaded yet)
+from sim.base.threads import one_thread_each
+
+one_thread_each()  # as `python -m sim` does (effective if numpy is not loaded yet)
 
 import json  # noqa: E402
 import resource  # noqa: E402

@@ -77,6 +77,7 @@ def section_clusters(results: ExperimentResults) -> str | None:
     if not found or known is None:
         return None
     what, groups = known
+    one_group = len(set(groups.values())) < 2
     out = ["## Clusters", "",
            f"Each clustered method's clusters at its last round against the vehicles' {what} (purity: the share of "
            "vehicles in their cluster's most common group; ARI: the adjusted Rand index, 1 identical, about 0 at "
@@ -89,7 +90,7 @@ def section_clusters(results: ExperimentResults) -> str | None:
         parts = "; ".join(f"cluster {j}: " + ", ".join(f"{g} {n}" for g, n in sorted(c.items()))
                           for j, c in sorted(members.items()))
         line = f"- `{method}`: {len(members)} cluster(s) of {len(clusters)} vehicles ({parts})"
-        if len(set(groups.values())) < 2:
+        if one_group:
             out.append(line + f"; the vehicles are all of one of the {what}: nothing to score.")
             continue
         ari = adjusted_rand_index(clusters, groups)
